@@ -1,0 +1,212 @@
+"""Float design model: the segment friction model (eqs 2-12) and a float reference controller.
+
+This is the oracle the fixed-point image is tested against and the source the LUTs are sampled
+from. Everything here is SI units and float64; nothing here runs on the drive.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from host.params import ControllerParams
+from protocol.image import FeatureFlag, FrictionParams
+from protocol.modes import ControlMode
+
+
+@dataclass(frozen=True)
+class SegmentFrictionModel:
+    """Segment friction model of one direction (paper §3), magnitudes in SI units.
+
+    ``friction``: breakaway f_max, Coulomb f_k (N·m), Stribeck speed omega_s (rad/s), viscous
+    m_v (N·m·s/rad). ``f_yh``: the sigmoid's value at t_yh (0.5 < f_yh < 1, eq 4).
+    ``lambda_j``: eq 12's adjustment factor (s·sqrt(N·m)).
+    """
+
+    friction: FrictionParams
+    f_yh: float
+    lambda_j: float
+
+    @property
+    def k1(self) -> float:
+        """Eq 6: k1 = f_max / (1 - 2 f_yh), N·m."""
+        return self.friction.f_max / (1.0 - 2.0 * self.f_yh)
+
+    @property
+    def k2(self) -> float:
+        """Eq 6: k2 = 2 / (2 f_yh - 1), dimensionless."""
+        return 2.0 / (2.0 * self.f_yh - 1.0)
+
+    def k3(self, t_yh: float) -> float:
+        """Eqs 4 and 2: k3 = c = ln(f_yh / (1 - f_yh)) / t_yh, 1/s."""
+        return math.log(self.f_yh / (1.0 - self.f_yh)) / t_yh
+
+    def m_sta(self, t: float, t_yh: float) -> float:
+        """Eq 2: static-zone friction magnitude t seconds after start-up, N·m (0 at t=0,
+        f_max at t=t_yh)."""
+        return self.k1 + self.k2 * self.friction.f_max / (1.0 + math.exp(-self.k3(t_yh) * t))
+
+    def m_dyna(self, omega: float) -> float:
+        """Eq 7: Stribeck friction at speed omega (rad/s), signed like omega, N·m."""
+        f = self.friction
+        if omega == 0.0:
+            return 0.0
+        w = abs(omega)
+        mag = f.f_k + (f.f_max - f.f_k) * math.exp(-((w / f.omega_s) ** 2)) + f.m_v * w
+        return math.copysign(mag, omega)
+
+    @property
+    def f_ms(self) -> float:
+        """Eq 10 intercept e^-1 f_max + (1 - e^-1) f_k (the paper rounds to 0.3679/0.6321), N·m."""
+        e1 = math.exp(-1.0)
+        return e1 * self.friction.f_max + (1.0 - e1) * self.friction.f_k
+
+    def t_yh(self, u_in: float) -> float:
+        """Eq 12: transition time lambda_J / sqrt(u_in), s (u_in in N·m, > 0)."""
+        return self.lambda_j / math.sqrt(u_in)
+
+
+def static_shape(tau: float, f_yh: float) -> float:
+    """M_sta / f_max as a function of tau = t / t_yh in [0, 1] (independent of t_yh, f_max)."""
+    big_l = math.log(f_yh / (1.0 - f_yh))
+    return (1.0 / (1.0 + math.exp(-big_l * tau)) - 0.5) * 2.0 / (2.0 * f_yh - 1.0)
+
+
+def models(params: ControllerParams) -> tuple[SegmentFrictionModel, SegmentFrictionModel]:
+    """The (cw, ccw) segment models of a parameter set."""
+    return (
+        SegmentFrictionModel(params.cw, params.f_yh, params.lambda_j),
+        SegmentFrictionModel(params.ccw, params.f_yh, params.lambda_j),
+    )
+
+
+class FloatFcpid:
+    """Float64 reference of the whole controller (eq 18 plus feed-forward), SI units.
+
+    Same structure and decisions as :class:`firmware_sim.controller.FcpidController`; used as the
+    oracle in tests. ``tick`` takes the measured speed (rad/s), a :class:`ControlMode`, the
+    reference (rad/s in SPEED/POSITION, N·m in TORQUE) and the position target (rad).
+    """
+
+    def __init__(self, params: ControllerParams, period_s: float | None = None) -> None:
+        self.p = params
+        self.period = params.period_s if period_s is None else period_s
+        self.cw, self.ccw = models(params)
+        self.flags = params.features
+        self.alpha_d = params.t_f / (params.t_f + self.period)
+        self.gq_beta = 1.0 - math.exp(-2.0 * math.pi * params.loop_bandwidth_hz * self.period)
+        anti_windup = bool(self.flags & FeatureFlag.ANTI_WINDUP)
+        self.i_limit = params.torque_limit_nm if anti_windup else params.torque_fs_nm
+        self.theta = 0.0
+        self.reset()
+
+    def reset(self) -> None:
+        """Clear the loop state (not the integrated angle)."""
+        self.integ = 0.0
+        self.u_d = 0.0
+        self.e_prev = 0.0
+        self.w_prev = 0.0
+        self.primed = False
+        self.r_est = 0.0
+        self.ref_sign = 0
+        self.static_active = False
+        self.static_ticks = 0
+        self.t_yh = 0.0
+        self.ff = 0.0
+        self.u_pid = 0.0
+        self.cmd = 0.0
+
+    def alpha_i(self, e_abs: float) -> float:
+        """Eq 14 with the erratum fixed (|e|)."""
+        l1, l2 = self.p.lambda1, self.p.lambda2
+        if e_abs <= l1:
+            return 1.0
+        if e_abs >= l2:
+            return 0.0
+        return (l2 - e_abs) / (l2 - l1)
+
+    def transition_time(self, u_abs: float) -> float:
+        """Eq 12 clamped to [t_yh_min, t_yh_max], s."""
+        if u_abs <= 0.0:
+            return self.p.t_yh_max_s
+        return min(max(self.p.lambda_j / math.sqrt(u_abs), self.p.t_yh_min_s), self.p.t_yh_max_s)
+
+    def feedforward(self, sign: int, speed_est: float, static_t: float | None,
+                    t_yh: float) -> float:
+        """Signed feed-forward torque (N·m) for commanded direction ``sign``; see the fixed
+        version for the meaning of the arguments (``static_t`` in seconds here)."""
+        model = self.cw if sign > 0 else self.ccw
+        if static_t is not None and static_t <= t_yh:
+            return sign * model.m_sta(static_t, t_yh)
+        w = max(0.0, sign * speed_est)
+        mag = abs(model.m_dyna(w)) if w > 0.0 else model.friction.f_max
+        return sign * mag
+
+    def tick(self, w: float, mode: int, ref: float, pos_ref: float = 0.0) -> float:
+        """One control period; returns the torque command in N·m."""
+        p = self.p
+        self.theta += w * self.period
+        if mode not in (ControlMode.SPEED, ControlMode.POSITION):
+            self.reset()
+            lim = p.torque_limit_nm
+            self.cmd = min(max(ref, -lim), lim) if mode == ControlMode.TORQUE else 0.0
+            return self.cmd
+        if mode == ControlMode.POSITION:
+            r = ref + p.kpos * (pos_ref - self.theta)
+        else:
+            r = ref
+        r = min(max(r, -p.speed_limit_rad_s), p.speed_limit_rad_s)
+        e = r - w
+        u_p = p.kp * e
+        alpha = self.alpha_i(abs(e)) if self.flags & FeatureFlag.VARIABLE_INTEGRAL else 1.0
+        inc = p.ki * self.period * alpha * e
+        integ = min(max(self.integ + inc, -self.i_limit), self.i_limit)
+        v = p.kd / self.period * (e - self.e_prev)
+        if self.flags & FeatureFlag.INCOMPLETE_DERIVATIVE:
+            u_d = self.alpha_d * self.u_d + (1.0 - self.alpha_d) * v
+        else:
+            u_d = v
+        u_g = 0.0
+        if self.flags & FeatureFlag.ACCEL_FEEDBACK and self.primed:
+            tg = p.tau_g * (w - self.w_prev) / self.period
+            if abs(tg) >= p.a_g and abs(w) <= p.omega_g:
+                u_g = tg - math.copysign(p.a_g, tg)
+        lim = p.torque_limit_nm
+        u_pid = min(max(u_p + integ + u_d - u_g, -lim), lim)
+        self.r_est += self.gq_beta * (r - self.r_est)
+        sign = (r > 0) - (r < 0)
+        ff = 0.0
+        if sign and self.flags & FeatureFlag.FEEDFORWARD:
+            if sign != self.ref_sign and self.flags & FeatureFlag.STATIC_ZONE:
+                self.static_active = True
+                self.static_ticks = 0
+                self.t_yh = self.transition_time(abs(u_pid))
+            if self.static_active:
+                t = self.static_ticks * self.period
+                if t > self.t_yh:
+                    self.static_active = False
+                else:
+                    self.static_ticks += 1
+                    ff = self.feedforward(sign, self.r_est, t, self.t_yh)
+            if not self.static_active:
+                ff = self.feedforward(sign, self.r_est, None, 0.0)
+        else:
+            self.static_active = False
+        self.ref_sign = sign
+        u_raw = u_pid + ff
+        u = min(max(u_raw, -lim), lim)
+        if self.flags & FeatureFlag.ANTI_WINDUP and (
+            (u_raw > lim and inc > 0) or (u_raw < -lim and inc < 0)
+        ):
+            integ = self.integ
+            u_pid = min(max(u_p + integ + u_d - u_g, -lim), lim)
+            u = min(max(u_pid + ff, -lim), lim)
+        self.integ = integ
+        self.u_d = u_d
+        self.e_prev = e
+        self.w_prev = w
+        self.primed = True
+        self.ff = ff
+        self.u_pid = u_pid
+        self.cmd = u
+        return u

@@ -1,0 +1,161 @@
+"""Turn a design (ControllerParams) into a controller image: sample the LUTs, quantise.
+
+The header scalings are quantised first (integer ns, µrad/s, µN·m) and every coefficient is then
+computed from that quantised header, so the host and the drive interpret the integers the same
+way. Quantisation rounds to nearest (ties up) and refuses values that do not fit, naming them.
+"""
+
+from __future__ import annotations
+
+import math
+
+from host.design import models, static_shape
+from host.params import ControllerParams, ParamsError
+from protocol.image import (
+    ControllerCoefficients,
+    ControllerImage,
+    DesignRecord,
+    DirectionCoefficients,
+    FrictionParams,
+    ImageHeader,
+)
+from protocol.scaling import (
+    GAIN_FRAC_BITS,
+    INT16_MAX,
+    INT32_MAX,
+    LUT_POINTS_DEFAULT,
+    Q15_FRAC_BITS,
+    Q31_FRAC_BITS,
+    STRIBECK_LUT_SPAN,
+    TICK_FRAC_BITS,
+    Scalings,
+    ScalingError,
+    quantize,
+)
+
+
+def stribeck_magnitude(f: FrictionParams, w_abs: float) -> float:
+    """|M_dyna| of eq 7 at speed magnitude w_abs >= 0 (the limit f_max at w -> 0+), N·m."""
+    return f.f_k + (f.f_max - f.f_k) * math.exp(-((w_abs / f.omega_s) ** 2)) + f.m_v * w_abs
+
+
+def stribeck_lut_span_rad_s(f: FrictionParams) -> float:
+    """Speed range covered by the Stribeck LUT (rad/s); eq 9 is used analytically beyond."""
+    return STRIBECK_LUT_SPAN * f.omega_s
+
+
+def stribeck_table(f: FrictionParams, scalings: Scalings, points: int) -> tuple[int, ...]:
+    """Q15 samples of |eq 7| on a uniform grid over [0, span] (clamped to [0, INT16_MAX])."""
+    span = stribeck_lut_span_rad_s(f)
+    values = []
+    for i in range(points):
+        torque = stribeck_magnitude(f, span * i / (points - 1)) / scalings.torque_fs_nm
+        values.append(min(max(math.floor(torque * (1 << Q15_FRAC_BITS) + 0.5), 0), INT16_MAX))
+    return tuple(values)
+
+
+def sigmoid_table(f_yh: float, points: int) -> tuple[int, ...]:
+    """Q15 samples of M_sta/f_max (eq 2 normalised) over t/t_yh in [0, 1]; 1.0 -> 32767."""
+    return tuple(
+        min(math.floor(static_shape(i / (points - 1), f_yh) * (1 << Q15_FRAC_BITS) + 0.5),
+            INT16_MAX)
+        for i in range(points)
+    )
+
+
+def lut_index_scale(span_rad_s: float, scalings: Scalings, points: int) -> tuple[int, int]:
+    """(inv_step, shift) with ``(|w_q31| * inv_step) >> shift`` = LUT position in Q16.
+
+    The shift is the largest that keeps ``inv_step`` within int32, for the best resolution.
+    """
+    step_q31 = span_rad_s / scalings.speed_fs_rad_s * (1 << Q31_FRAC_BITS) / (points - 1)
+    inverse = (1 << 16) / step_q31
+    shift = 62
+    while shift > 0 and math.floor(inverse * (1 << shift) + 0.5) > INT32_MAX:
+        shift -= 1
+    inv_step = math.floor(inverse * (1 << shift) + 0.5)
+    if inv_step <= 0 or inv_step > INT32_MAX:
+        raise ParamsError(f"Stribeck LUT span {span_rad_s} rad/s cannot be indexed at this scaling")
+    return inv_step, shift
+
+
+def quantized_header(params: ControllerParams) -> ImageHeader:
+    """Integer header scalings for ``params`` (ns, µrad/s, µN·m)."""
+    return ImageHeader(
+        hardware_id=params.hardware_id,
+        axis_id=params.axis_id,
+        period_ns=round(params.period_s * 1e9),
+        speed_fs_urad_s=round(params.speed_fs_rad_s * 1e6),
+        torque_fs_unm=round(params.torque_fs_nm * 1e6),
+    )
+
+
+def build_controller_image(params: ControllerParams,
+                           lut_points: int = LUT_POINTS_DEFAULT) -> ControllerImage:
+    """Quantise ``params`` into an image; raises ParamsError naming any unrepresentable value."""
+    if params.t_yh_min_s < params.period_s:
+        raise ParamsError(f"static_zone.t_yh_min_s: {params.t_yh_min_s} is shorter than one "
+                          f"period ({params.period_s} s)")
+    header = quantized_header(params)
+    s = header.scalings
+    period = s.period_s
+    g = s.speed_gain_scale
+
+    def gain(value: float, name: str) -> int:
+        return quantize(value, GAIN_FRAC_BITS, 32, name)
+
+    def fraction_q31(value: float, name: str) -> int:
+        return min(quantize(value, Q31_FRAC_BITS, 33, name), INT32_MAX)
+
+    def direction(f: FrictionParams, label: str) -> DirectionCoefficients:
+        inv_step, shift = lut_index_scale(stribeck_lut_span_rad_s(f), s, lut_points)
+        return DirectionCoefficients(
+            f_max_q15=s.torque_to_q15(f.f_max, f"friction.{label}.f_max"),
+            f_k_q15=s.torque_to_q15(f.f_k, f"friction.{label}.f_k"),
+            m_v_q23=gain(f.m_v * g, f"friction.{label}.m_v"),
+            lut_inv_step=inv_step,
+            lut_inv_shift=shift,
+        )
+
+    try:
+        coefficients = ControllerCoefficients(
+            flags=int(params.features),
+            lut_points=lut_points,
+            kp_q23=gain(params.kp * g, "pid.kp"),
+            ki_t_q23=gain(params.ki * period * g, "pid.ki"),
+            kd_t_q23=gain(params.kd / period * g, "pid.kd"),
+            deriv_beta_q31=fraction_q31(period / (params.t_f + period), "pid.t_f"),
+            lambda1_q31=s.speed_to_q31(params.lambda1, "pid.lambda1"),
+            lambda2_q31=s.speed_to_q31(params.lambda2, "pid.lambda2"),
+            tau_g_t_q23=gain(params.tau_g / period * g, "accel_feedback.tau_g"),
+            a_g_q31=s.torque_to_q31(params.a_g, "accel_feedback.a_g"),
+            omega_g_q31=s.speed_to_q31(params.omega_g, "accel_feedback.omega_g"),
+            kpos_t_q31=quantize(params.kpos * period, Q31_FRAC_BITS, 32, "position.kpos"),
+            speed_limit_q31=fraction_q31(params.speed_limit_rad_s / s.speed_fs_rad_s,
+                                         "limits.speed_rad_s"),
+            torque_limit_q31=fraction_q31(params.torque_limit_nm / s.torque_fs_nm,
+                                          "limits.torque_nm"),
+            gq_beta_q31=fraction_q31(
+                1.0 - math.exp(-2.0 * math.pi * params.loop_bandwidth_hz * period),
+                "feedforward.loop_bandwidth_hz"),
+            lambda_j_q16=quantize(params.lambda_j / (period * math.sqrt(s.torque_fs_nm)),
+                                  TICK_FRAC_BITS, 32, "static_zone.lambda_j"),
+            t_yh_min_q16=quantize(params.t_yh_min_s / period, TICK_FRAC_BITS, 32,
+                                  "static_zone.t_yh_min_s"),
+            t_yh_max_q16=quantize(params.t_yh_max_s / period, TICK_FRAC_BITS, 32,
+                                  "static_zone.t_yh_max_s"),
+            cw=direction(params.cw, "cw"),
+            ccw=direction(params.ccw, "ccw"),
+        )
+    except ScalingError as exc:
+        raise ParamsError(str(exc)) from None
+    cw_model, ccw_model = models(params)
+    return ControllerImage(
+        header=header,
+        coefficients=coefficients,
+        stribeck_cw=stribeck_table(cw_model.friction, s, lut_points),
+        stribeck_ccw=stribeck_table(ccw_model.friction, s, lut_points),
+        sigmoid=sigmoid_table(params.f_yh, lut_points),
+        design=DesignRecord(cw=params.cw, ccw=params.ccw, f_yh=params.f_yh,
+                            lambda_j=params.lambda_j),
+    )

@@ -1,0 +1,534 @@
+"""Controller image format: header, fixed-point parameter block, Q15 LUT sections, CRC-32.
+
+Layout (all little-endian; see ``protocol/SPEC.md`` for the field-by-field table)::
+
+    header (36 bytes, ends with a CRC-32 of its first 32 bytes)
+    section* : kind u16, length u32, payload[length]
+    crc32 u32 : CRC-32 (IEEE 802.3, as zlib.crc32) of every preceding byte
+
+Checks are ordered so that each failure class gets its own error: a short buffer or a header
+that declares more bytes than present is *truncated*; any flipped bit is caught by the header CRC
+or the image CRC (*corrupt*); a well-formed image of another format version is *version*;
+declared lengths that disagree with each other are *layout*; values the tick cannot run with
+are *value*. Pure: no I/O.
+"""
+
+from __future__ import annotations
+
+import enum
+import zlib
+from dataclasses import dataclass, field
+
+from construct import (
+    Array,
+    Bytes,
+    ConstructError,
+    Float64l,
+    Int8ul,
+    Int16sl,
+    Int16ul,
+    Int32sl,
+    Int32ul,
+    Padding,
+    Struct,
+)
+
+from protocol.scaling import INT32_MAX, Q15_FRAC_BITS, Scalings
+
+IMAGE_MAGIC = b"FCPI"
+FORMAT_VERSION = 1
+HEADER_SIZE = 36
+CRC_SIZE = 4
+MAX_LUT_POINTS = 1025
+
+
+class FeatureFlag(enum.IntFlag):
+    """Independently switchable additions to the eq 13 PID (image ``flags`` field)."""
+
+    FEEDFORWARD = 0x0001
+    """Friction feed-forward from the reference (Fig. 1b), dynamic zone eq 7."""
+    STATIC_ZONE = 0x0002
+    """Static-zone sigmoid (eqs 2-6) for t <= t_yh after start-up (eqs 11-12)."""
+    VARIABLE_INTEGRAL = 0x0004
+    """Variable-speed integral (eqs 14-15)."""
+    INCOMPLETE_DERIVATIVE = 0x0008
+    """First-order filtered derivative (eq 16, recursive form)."""
+    ACCEL_FEEDBACK = 0x0010
+    """Nonlinear acceleration negative feedback (eq 17)."""
+    ANTI_WINDUP = 0x0020
+    """Integrator clamped to the torque limit and frozen while the output saturates."""
+
+    @classmethod
+    def fcpid(cls) -> FeatureFlag:
+        """Every addition on: the paper's FCPID."""
+        return cls(sum(cls))
+
+    @classmethod
+    def pid_baseline(cls) -> FeatureFlag:
+        """Every addition off: the traditional PID of eq 13."""
+        return cls(0)
+
+
+class SectionKind(enum.IntEnum):
+    """Kinds of image sections; each must appear exactly once."""
+
+    PARAMS = 1
+    LUT_STRIBECK_CW = 2
+    LUT_STRIBECK_CCW = 3
+    LUT_SIGMOID = 4
+    DESIGN = 5
+
+
+class ImageError(ValueError):
+    """Base of every image refusal; ``code`` is a stable short identifier."""
+
+    code = "image"
+
+
+class ImageTruncatedError(ImageError):
+    """Fewer bytes than the header needs, or than it declares."""
+
+    code = "truncated"
+
+
+class ImageCrcError(ImageError):
+    """Header CRC or image CRC mismatch: the bytes were altered."""
+
+    code = "crc"
+
+
+class ImageMagicError(ImageError):
+    """Not a controller image at all."""
+
+    code = "magic"
+
+
+class ImageVersionError(ImageError):
+    """A valid image of a format version this drive does not run."""
+
+    code = "version"
+
+
+class ImageLayoutError(ImageError):
+    """Declared lengths or sections are inconsistent with each other."""
+
+    code = "layout"
+
+
+class ImageValueError(ImageError):
+    """Fields decode but hold values the controller cannot run with."""
+
+    code = "value"
+
+
+HeaderStruct = Struct(
+    "magic" / Bytes(4),
+    "format_version" / Int16ul,
+    "header_size" / Int16ul,
+    "hardware_id" / Int16ul,
+    "axis_id" / Int8ul,
+    Padding(1),
+    "image_length" / Int32ul,
+    "period_ns" / Int32ul,
+    "speed_fs_urad_s" / Int32ul,
+    "torque_fs_unm" / Int32ul,
+    "section_count" / Int16ul,
+    Padding(2),
+    "header_crc32" / Int32ul,
+)
+assert HeaderStruct.sizeof() == HEADER_SIZE
+
+SectionHeaderStruct = Struct("kind" / Int16ul, "length" / Int32ul)
+SECTION_HEADER_SIZE = SectionHeaderStruct.sizeof()
+
+DirectionStruct = Struct(
+    "f_max_q15" / Int16sl,
+    "f_k_q15" / Int16sl,
+    "m_v_q23" / Int32sl,
+    "lut_inv_step" / Int32sl,
+    "lut_inv_shift" / Int8ul,
+    Padding(3),
+)
+
+ParamsStruct = Struct(
+    "flags" / Int16ul,
+    "lut_points" / Int16ul,
+    "kp_q23" / Int32sl,
+    "ki_t_q23" / Int32sl,
+    "kd_t_q23" / Int32sl,
+    "deriv_beta_q31" / Int32sl,
+    "lambda1_q31" / Int32sl,
+    "lambda2_q31" / Int32sl,
+    "tau_g_t_q23" / Int32sl,
+    "a_g_q31" / Int32sl,
+    "omega_g_q31" / Int32sl,
+    "kpos_t_q31" / Int32sl,
+    "speed_limit_q31" / Int32sl,
+    "torque_limit_q31" / Int32sl,
+    "gq_beta_q31" / Int32sl,
+    "lambda_j_q16" / Int32sl,
+    "t_yh_min_q16" / Int32sl,
+    "t_yh_max_q16" / Int32sl,
+    "cw" / DirectionStruct,
+    "ccw" / DirectionStruct,
+)
+
+FrictionDesignStruct = Struct(
+    "f_max" / Float64l, "f_k" / Float64l, "omega_s" / Float64l, "m_v" / Float64l
+)
+DesignStruct = Struct(
+    "cw" / FrictionDesignStruct,
+    "ccw" / FrictionDesignStruct,
+    "f_yh" / Float64l,
+    "lambda_j" / Float64l,
+)
+
+
+@dataclass(frozen=True)
+class ImageHeader:
+    """Identity and physical scalings of an image (integers, so host and drive agree exactly).
+
+    ``period_ns``: control period T in ns. ``speed_fs_urad_s``: full-scale speed in µrad/s.
+    ``torque_fs_unm``: full-scale (peak) torque in µN·m.
+    """
+
+    hardware_id: int
+    axis_id: int
+    period_ns: int
+    speed_fs_urad_s: int
+    torque_fs_unm: int
+    format_version: int = FORMAT_VERSION
+
+    @property
+    def scalings(self) -> Scalings:
+        """The float view of the header scalings used by host-side conversions."""
+        return Scalings(
+            speed_fs_rad_s=self.speed_fs_urad_s * 1e-6,
+            torque_fs_nm=self.torque_fs_unm * 1e-6,
+            period_s=self.period_ns * 1e-9,
+        )
+
+
+@dataclass(frozen=True)
+class DirectionCoefficients:
+    """Per-direction friction coefficients of the fixed-point tick.
+
+    ``f_max_q15``, ``f_k_q15``: breakaway and Coulomb torque, Q15 of full-scale torque.
+    ``m_v_q23``: viscous slope, Q8.23 torque-fraction per speed-fraction.
+    ``lut_inv_step``, ``lut_inv_shift``: ``(|w_q31| * lut_inv_step) >> lut_inv_shift`` is the
+    Stribeck LUT position in Q16 (index in the high bits, fraction in the low 16).
+    """
+
+    f_max_q15: int
+    f_k_q15: int
+    m_v_q23: int
+    lut_inv_step: int
+    lut_inv_shift: int
+
+
+@dataclass(frozen=True)
+class ControllerCoefficients:
+    """The parameter block: every number the tick uses besides the LUTs (see SPEC.md)."""
+
+    flags: int
+    lut_points: int
+    kp_q23: int
+    ki_t_q23: int
+    kd_t_q23: int
+    deriv_beta_q31: int
+    lambda1_q31: int
+    lambda2_q31: int
+    tau_g_t_q23: int
+    a_g_q31: int
+    omega_g_q31: int
+    kpos_t_q31: int
+    speed_limit_q31: int
+    torque_limit_q31: int
+    gq_beta_q31: int
+    lambda_j_q16: int
+    t_yh_min_q16: int
+    t_yh_max_q16: int
+    cw: DirectionCoefficients
+    ccw: DirectionCoefficients
+
+
+@dataclass(frozen=True)
+class FrictionParams:
+    """Segment-model friction of one direction as designed: magnitudes in SI units."""
+
+    f_max: float
+    f_k: float
+    omega_s: float
+    m_v: float
+
+
+@dataclass(frozen=True)
+class DesignRecord:
+    """Provenance: the design values the image was built from (informational, not used by
+    the tick, which runs on the fixed-point block only)."""
+
+    cw: FrictionParams
+    ccw: FrictionParams
+    f_yh: float
+    lambda_j: float
+
+
+@dataclass(frozen=True)
+class ControllerImage:
+    """A complete controller image, decoded. ``to_bytes`` and ``parse_image`` are inverses."""
+
+    header: ImageHeader
+    coefficients: ControllerCoefficients
+    stribeck_cw: tuple[int, ...]
+    stribeck_ccw: tuple[int, ...]
+    sigmoid: tuple[int, ...]
+    design: DesignRecord
+    _encoded: bytes = field(default=b"", compare=False, repr=False)
+
+    def to_bytes(self) -> bytes:
+        """Serialise to the wire/flash layout, CRCs included."""
+        return build_image(self)
+
+    @property
+    def crc32(self) -> int:
+        """The image CRC-32 (the last four bytes of the encoding)."""
+        data = self._encoded or self.to_bytes()
+        return int.from_bytes(data[-CRC_SIZE:], "little")
+
+    @property
+    def flags(self) -> FeatureFlag:
+        """The feature switches of the parameter block."""
+        return FeatureFlag(self.coefficients.flags)
+
+
+def _direction_dict(d: DirectionCoefficients) -> dict[str, int]:
+    return {
+        "f_max_q15": d.f_max_q15,
+        "f_k_q15": d.f_k_q15,
+        "m_v_q23": d.m_v_q23,
+        "lut_inv_step": d.lut_inv_step,
+        "lut_inv_shift": d.lut_inv_shift,
+    }
+
+
+def _section(kind: SectionKind, payload: bytes) -> bytes:
+    return SectionHeaderStruct.build({"kind": int(kind), "length": len(payload)}) + payload
+
+
+def build_image(image: ControllerImage) -> bytes:
+    """Encode ``image``; raises :class:`ImageValueError` if a field cannot be represented."""
+    c = image.coefficients
+    n = c.lut_points
+    for name, table in (
+        ("stribeck_cw", image.stribeck_cw),
+        ("stribeck_ccw", image.stribeck_ccw),
+        ("sigmoid", image.sigmoid),
+    ):
+        if len(table) != n:
+            raise ImageValueError(f"{name} has {len(table)} entries, lut_points is {n}")
+    params = dict(vars(c))
+    params["cw"] = _direction_dict(c.cw)
+    params["ccw"] = _direction_dict(c.ccw)
+    design = {
+        "cw": vars(image.design.cw),
+        "ccw": vars(image.design.ccw),
+        "f_yh": image.design.f_yh,
+        "lambda_j": image.design.lambda_j,
+    }
+    try:
+        body = b"".join(
+            (
+                _section(SectionKind.PARAMS, ParamsStruct.build(params)),
+                _section(SectionKind.LUT_STRIBECK_CW, Array(n, Int16sl).build(image.stribeck_cw)),
+                _section(SectionKind.LUT_STRIBECK_CCW, Array(n, Int16sl).build(image.stribeck_ccw)),
+                _section(SectionKind.LUT_SIGMOID, Array(n, Int16sl).build(image.sigmoid)),
+                _section(SectionKind.DESIGN, DesignStruct.build(design)),
+            )
+        )
+    except ConstructError as exc:
+        raise ImageValueError(f"field out of range for its wire type: {exc}") from exc
+    h = image.header
+    header_fields = {
+        "magic": IMAGE_MAGIC,
+        "format_version": h.format_version,
+        "header_size": HEADER_SIZE,
+        "hardware_id": h.hardware_id,
+        "axis_id": h.axis_id,
+        "image_length": HEADER_SIZE + len(body) + CRC_SIZE,
+        "period_ns": h.period_ns,
+        "speed_fs_urad_s": h.speed_fs_urad_s,
+        "torque_fs_unm": h.torque_fs_unm,
+        "section_count": len(SectionKind),
+        "header_crc32": 0,
+    }
+    try:
+        provisional = HeaderStruct.build(header_fields)
+    except ConstructError as exc:
+        raise ImageValueError(f"header field out of range: {exc}") from exc
+    header_fields["header_crc32"] = zlib.crc32(provisional[: HEADER_SIZE - CRC_SIZE])
+    data = HeaderStruct.build(header_fields) + body
+    return data + zlib.crc32(data).to_bytes(CRC_SIZE, "little")
+
+
+def parse_header(data: bytes) -> ImageHeader:
+    """Decode and verify only the header (for compatibility checks before a transfer)."""
+    if len(data) < HEADER_SIZE:
+        raise ImageTruncatedError(
+            f"image is {len(data)} bytes, shorter than the {HEADER_SIZE}-byte header"
+        )
+    hdr = HeaderStruct.parse(data[:HEADER_SIZE])
+    computed = zlib.crc32(data[: HEADER_SIZE - CRC_SIZE])
+    if computed != hdr.header_crc32:
+        raise ImageCrcError(
+            f"header CRC mismatch: stored 0x{hdr.header_crc32:08x}, computed 0x{computed:08x}"
+        )
+    if hdr.magic != IMAGE_MAGIC:
+        raise ImageMagicError(f"magic is {hdr.magic!r}, expected {IMAGE_MAGIC!r}")
+    if hdr.format_version != FORMAT_VERSION:
+        raise ImageVersionError(
+            f"format version {hdr.format_version} is not supported (this drive runs "
+            f"version {FORMAT_VERSION})"
+        )
+    if hdr.header_size != HEADER_SIZE:
+        raise ImageLayoutError(f"header_size {hdr.header_size} != {HEADER_SIZE}")
+    if hdr.period_ns == 0 or hdr.speed_fs_urad_s == 0 or hdr.torque_fs_unm == 0:
+        raise ImageValueError("period and full-scale speed and torque must be non-zero")
+    return ImageHeader(
+        hardware_id=hdr.hardware_id,
+        axis_id=hdr.axis_id,
+        period_ns=hdr.period_ns,
+        speed_fs_urad_s=hdr.speed_fs_urad_s,
+        torque_fs_unm=hdr.torque_fs_unm,
+        format_version=hdr.format_version,
+    )
+
+
+def _split_sections(body: bytes, count: int) -> dict[SectionKind, bytes]:
+    sections: dict[SectionKind, bytes] = {}
+    offset = 0
+    for _ in range(count):
+        if offset + SECTION_HEADER_SIZE > len(body):
+            raise ImageLayoutError("section table runs past the end of the image")
+        sh = SectionHeaderStruct.parse(body[offset : offset + SECTION_HEADER_SIZE])
+        offset += SECTION_HEADER_SIZE
+        if offset + sh.length > len(body):
+            raise ImageLayoutError(f"section kind {sh.kind} runs past the end of the image")
+        try:
+            kind = SectionKind(sh.kind)
+        except ValueError:
+            raise ImageLayoutError(f"unknown section kind {sh.kind}") from None
+        if kind in sections:
+            raise ImageLayoutError(f"section {kind.name} appears twice")
+        sections[kind] = body[offset : offset + sh.length]
+        offset += sh.length
+    if offset != len(body):
+        raise ImageLayoutError(f"{len(body) - offset} bytes after the last section")
+    missing = set(SectionKind) - set(sections)
+    if missing:
+        raise ImageLayoutError("missing sections: " + ", ".join(k.name for k in sorted(missing)))
+    return sections
+
+
+def _expect_length(kind: SectionKind, payload: bytes, expected: int) -> None:
+    if len(payload) != expected:
+        raise ImageLayoutError(f"section {kind.name} is {len(payload)} bytes, expected {expected}")
+
+
+def _validate(c: ControllerCoefficients, tables: dict[str, tuple[int, ...]]) -> None:
+    q31_one = INT32_MAX
+    problems = []
+    if c.flags & ~int(FeatureFlag.fcpid()):
+        problems.append(f"unknown feature flag bits 0x{c.flags & ~int(FeatureFlag.fcpid()):04x}")
+    if not 0 < c.torque_limit_q31 <= q31_one:
+        problems.append("torque_limit_q31 must be in (0, 1]")
+    if not 0 < c.speed_limit_q31 <= q31_one:
+        problems.append("speed_limit_q31 must be in (0, 1]")
+    for name in ("deriv_beta_q31", "gq_beta_q31"):
+        if not 0 < getattr(c, name) <= q31_one:
+            problems.append(f"{name} must be in (0, 1]")
+    if not 0 <= c.lambda1_q31 < c.lambda2_q31:
+        problems.append("need 0 <= lambda1 < lambda2")
+    if not (1 << 16) <= c.t_yh_min_q16 <= c.t_yh_max_q16:
+        problems.append("need 1 tick <= t_yh_min <= t_yh_max")
+    for name in ("kp_q23", "ki_t_q23", "kd_t_q23", "tau_g_t_q23", "a_g_q31", "omega_g_q31",
+                 "kpos_t_q31", "lambda_j_q16"):
+        if getattr(c, name) < 0:
+            problems.append(f"{name} must not be negative")
+    for label, d in (("cw", c.cw), ("ccw", c.ccw)):
+        if not 0 <= d.f_k_q15 <= d.f_max_q15:
+            problems.append(f"{label}: need 0 <= f_k <= f_max")
+        if d.m_v_q23 < 0 or d.lut_inv_step <= 0 or not 0 <= d.lut_inv_shift <= 62:
+            problems.append(f"{label}: bad viscous slope or LUT index scale")
+    for name, table in tables.items():
+        if any(v < 0 for v in table):
+            problems.append(f"{name} LUT holds negative entries (tables are magnitudes)")
+    if any(v > (1 << Q15_FRAC_BITS) - 1 for v in tables["sigmoid"]):
+        problems.append("sigmoid LUT exceeds 1.0")
+    if problems:
+        raise ImageValueError("; ".join(problems))
+
+
+def parse_image(data: bytes) -> ControllerImage:
+    """Decode and verify a complete image; raises a specific :class:`ImageError` subclass."""
+    data = bytes(data)
+    hdr = parse_header(data)
+    raw_hdr = HeaderStruct.parse(data[:HEADER_SIZE])
+    if raw_hdr.image_length > len(data):
+        raise ImageTruncatedError(
+            f"header declares {raw_hdr.image_length} bytes, only {len(data)} present"
+        )
+    if raw_hdr.image_length < len(data):
+        raise ImageLayoutError(
+            f"{len(data) - raw_hdr.image_length} bytes beyond the declared image length "
+            f"{raw_hdr.image_length}"
+        )
+    if raw_hdr.image_length < HEADER_SIZE + CRC_SIZE:
+        raise ImageLayoutError(f"declared image length {raw_hdr.image_length} is too small")
+    stored = int.from_bytes(data[-CRC_SIZE:], "little")
+    computed = zlib.crc32(data[:-CRC_SIZE])
+    if stored != computed:
+        raise ImageCrcError(f"image CRC mismatch: stored 0x{stored:08x}, computed 0x{computed:08x}")
+    sections = _split_sections(data[HEADER_SIZE:-CRC_SIZE], raw_hdr.section_count)
+    _expect_length(SectionKind.PARAMS, sections[SectionKind.PARAMS], ParamsStruct.sizeof())
+    _expect_length(SectionKind.DESIGN, sections[SectionKind.DESIGN], DesignStruct.sizeof())
+    p = ParamsStruct.parse(sections[SectionKind.PARAMS])
+    n = p.lut_points
+    if not 2 <= n <= MAX_LUT_POINTS:
+        raise ImageValueError(f"lut_points {n} outside 2..{MAX_LUT_POINTS}")
+    tables: dict[str, tuple[int, ...]] = {}
+    for kind, name in (
+        (SectionKind.LUT_STRIBECK_CW, "stribeck_cw"),
+        (SectionKind.LUT_STRIBECK_CCW, "stribeck_ccw"),
+        (SectionKind.LUT_SIGMOID, "sigmoid"),
+    ):
+        _expect_length(kind, sections[kind], 2 * n)
+        tables[name] = tuple(Array(n, Int16sl).parse(sections[kind]))
+
+    def direction(container: object) -> DirectionCoefficients:
+        return DirectionCoefficients(
+            **{k: getattr(container, k) for k in DirectionCoefficients.__dataclass_fields__}
+        )
+
+    fields = {k: getattr(p, k) for k in ControllerCoefficients.__dataclass_fields__}
+    fields["cw"] = direction(p.cw)
+    fields["ccw"] = direction(p.ccw)
+    coefficients = ControllerCoefficients(**fields)
+    _validate(coefficients, tables)
+    d = DesignStruct.parse(sections[SectionKind.DESIGN])
+
+    def friction(container: object) -> FrictionParams:
+        return FrictionParams(
+            **{k: getattr(container, k) for k in FrictionParams.__dataclass_fields__}
+        )
+
+    design = DesignRecord(cw=friction(d.cw), ccw=friction(d.ccw), f_yh=d.f_yh,
+                          lambda_j=d.lambda_j)
+    return ControllerImage(
+        header=hdr,
+        coefficients=coefficients,
+        stribeck_cw=tables["stribeck_cw"],
+        stribeck_ccw=tables["stribeck_ccw"],
+        sigmoid=tables["sigmoid"],
+        design=design,
+        _encoded=data,
+    )
