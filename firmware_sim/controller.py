@@ -63,15 +63,15 @@ def static_zone_q15(
 ) -> int | None:
     """Static-zone friction magnitude (eq 2 normalised) ``ticks`` after start-up -> Q15.
 
-    Returns None once ``ticks > t_yh`` (the segment switch of eq 11). The sigmoid LUT is
-    ``M_sta/f_max`` over ``t/t_yh`` in [0, 1]; position ``ticks*(N-1)*2**32 // t_yh_q16`` is Q16
-    (64-bit, truncating division of non-negative operands). The product with ``f_max`` is
-    Q15*Q15 rounded half up to Q15.
+    Returns None once ``ticks > t_yh`` (the segment switch of eq 11; compared exactly as
+    ``ticks << 16 > t_yh_q16``). The sigmoid LUT is ``M_sta/f_max`` over ``t/t_yh`` in [0, 1];
+    its position ``ticks*(N-1)*2**32 // t_yh_q16`` is Q16 (64-bit, truncating division of
+    non-negative operands). The product with ``f_max`` is Q15*Q15 rounded half up to Q15.
     """
+    if ticks << 16 > t_yh_q16:
+        return None
     last = len(sigmoid) - 1
     pos = ((ticks * last) << 32) // t_yh_q16
-    if pos > last << 16:
-        return None
     i = pos >> 16
     s = sigmoid[last] if i >= last else interp_q15(sigmoid[i], sigmoid[i + 1], pos & 0xFFFF)
     return (f_max_q15 * s + (1 << 14)) >> 15
@@ -97,14 +97,15 @@ def transition_ticks_q16(
 def variable_integral_alpha(e_abs_q31: int, lambda1_q31: int, lambda2_q31: int) -> int:
     """Variable-speed integral coefficient alpha_i (eq 14, erratum fixed: uses |e|).
 
-    Unsigned Q15 with 1.0 == 32768 exactly; the middle branch ``((l2-|e|) << 15) // (l2-l1)``
-    truncates (non-negative operands).
+    Unsigned Q15 with 1.0 == 32768 exactly. The middle branch divides non-negative operands
+    and rounds half up (``(((l2-|e|) << 16) // (l2-l1) + 1) >> 1``), so the integral is not
+    biased by a truncating division tick after tick.
     """
     if e_abs_q31 <= lambda1_q31:
         return ALPHA_ONE
     if e_abs_q31 >= lambda2_q31:
         return 0
-    return ((lambda2_q31 - e_abs_q31) << 15) // (lambda2_q31 - lambda1_q31)
+    return ((((lambda2_q31 - e_abs_q31) << 16) // (lambda2_q31 - lambda1_q31)) + 1) >> 1
 
 
 class FcpidController:

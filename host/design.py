@@ -113,6 +113,7 @@ class FloatFcpid:
         self.static_ticks = 0
         self.t_yh = 0.0
         self.ff = 0.0
+        self.u_g = 0.0
         self.u_pid = 0.0
         self.cmd = 0.0
 
@@ -156,19 +157,24 @@ class FloatFcpid:
         else:
             r = ref
         r = min(max(r, -p.speed_limit_rad_s), p.speed_limit_rad_s)
-        e = r - w
-        u_p = p.kp * e
+        # The image's terms live in fixed ranges (speeds within ±speed_fs, torque terms within
+        # ±torque_fs) and saturate there; the reference models the same narrowing points.
+        fs_w, fs_t = p.speed_fs_rad_s, p.torque_fs_nm
+        e = min(max(r - w, -fs_w), fs_w)
+        u_p = min(max(p.kp * e, -fs_t), fs_t)
         alpha = self.alpha_i(abs(e)) if self.flags & FeatureFlag.VARIABLE_INTEGRAL else 1.0
         inc = p.ki * self.period * alpha * e
         integ = min(max(self.integ + inc, -self.i_limit), self.i_limit)
-        v = p.kd / self.period * (e - self.e_prev)
+        de = min(max(e - self.e_prev, -fs_w), fs_w)
+        v = min(max(p.kd / self.period * de, -fs_t), fs_t)
         if self.flags & FeatureFlag.INCOMPLETE_DERIVATIVE:
             u_d = self.alpha_d * self.u_d + (1.0 - self.alpha_d) * v
         else:
             u_d = v
         u_g = 0.0
         if self.flags & FeatureFlag.ACCEL_FEEDBACK and self.primed:
-            tg = p.tau_g * (w - self.w_prev) / self.period
+            dw = min(max(w - self.w_prev, -fs_w), fs_w)
+            tg = min(max(p.tau_g * dw / self.period, -fs_t), fs_t)
             if abs(tg) >= p.a_g and abs(w) <= p.omega_g:
                 u_g = tg - math.copysign(p.a_g, tg)
         lim = p.torque_limit_nm
@@ -207,6 +213,7 @@ class FloatFcpid:
         self.w_prev = w
         self.primed = True
         self.ff = ff
+        self.u_g = u_g
         self.u_pid = u_pid
         self.cmd = u
         return u

@@ -28,8 +28,8 @@ from protocol.scaling import (
     Q31_FRAC_BITS,
     STRIBECK_LUT_SPAN,
     TICK_FRAC_BITS,
-    Scalings,
     ScalingError,
+    Scalings,
     quantize,
 )
 

@@ -1,0 +1,109 @@
+"""What ``fcpid image inspect`` reports: header, parameters, segment-model constants, and the
+feed-forward curves evaluated through the fixed-point tick path (not the float model)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from firmware_sim.controller import FcpidController, static_zone_q15
+from host.design import SegmentFrictionModel
+from protocol.image import ControllerImage, FeatureFlag
+from protocol.scaling import GAIN_FRAC_BITS, Q31_FRAC_BITS, TICK_FRAC_BITS, dequantize
+
+STATIC_GRID_POINTS = 101
+
+
+def default_t_yh(image: ControllerImage, direction: str) -> float:
+    """The stated t_yh for k3 when none is given: eq 12 with u_in = f_max of that direction."""
+    f = getattr(image.design, direction)
+    return image.design.lambda_j / math.sqrt(f.f_max)
+
+
+def speed_grid(image: ControllerImage) -> list[float]:
+    """Speeds (rad/s) covering ±10·omega_s finely and log-spaced up to full scale, both signs."""
+    s = image.header.scalings
+    ws = max(image.design.cw.omega_s, image.design.ccw.omega_s)
+    fine = np.linspace(0.0, 10.0 * ws, 101)[1:]
+    coarse = np.geomspace(10.0 * ws, s.speed_fs_rad_s * (1 - 1e-9), 40)[1:]
+    positive = np.unique(np.concatenate([fine, coarse]))
+    return [float(x) for x in np.concatenate([-positive[::-1], [0.0], positive])]
+
+
+def feedforward_curves(image: ControllerImage) -> dict[str, Any]:
+    """Steady-state (dynamic-zone) and static-zone feed-forward torque, from the integer path."""
+    ctl = FcpidController(image)
+    s = image.header.scalings
+    speeds = speed_grid(image)
+    torque = []
+    for w in speeds:
+        sign = (w > 0) - (w < 0)
+        q = ctl.feedforward_q15(sign, s.speed_to_q31(w), None, 0) if sign else 0
+        torque.append(s.torque_from_q15(q))
+    # t_yh of (grid - 1) ticks makes every grid point an exact tick count.
+    t_yh_q16 = (STATIC_GRID_POINTS - 1) << TICK_FRAC_BITS
+    c = image.coefficients
+    static = {"t_over_tyh": [i / (STATIC_GRID_POINTS - 1) for i in range(STATIC_GRID_POINTS)]}
+    for label, d in (("cw", c.cw), ("ccw", c.ccw)):
+        sign = 1 if label == "cw" else -1
+        static[f"torque_nm_{label}"] = [
+            sign * s.torque_from_q15(static_zone_q15(image.sigmoid, d.f_max_q15, i, t_yh_q16) or 0)
+            for i in range(STATIC_GRID_POINTS)
+        ]
+    return {"speed_rad_s": speeds, "torque_nm": torque, **static}
+
+
+def image_report(image: ControllerImage, t_yh_s: float | None = None) -> dict[str, Any]:
+    """The JSON document of ``fcpid image inspect`` (SI units; raw integers under ``raw``)."""
+    h, c, design = image.header, image.coefficients, image.design
+    s = h.scalings
+    g = s.speed_gain_scale
+    friction = {}
+    for label in ("cw", "ccw"):
+        f = getattr(design, label)
+        model = SegmentFrictionModel(f, design.f_yh, design.lambda_j)
+        t_yh = t_yh_s if t_yh_s is not None else default_t_yh(image, label)
+        friction[label] = {
+            "f_max": f.f_max, "f_k": f.f_k, "omega_s": f.omega_s, "m_v": f.m_v,
+            "t_yh_s": t_yh, "k1": model.k1, "k2": model.k2, "k3": model.k3(t_yh),
+        }
+
+    def gain(raw: int) -> float:
+        return dequantize(raw, GAIN_FRAC_BITS) / g
+
+    period = s.period_s
+    return {
+        "format_version": h.format_version,
+        "crc32": f"0x{image.crc32:08x}",
+        "size_bytes": len(image.to_bytes()),
+        "hardware_id": h.hardware_id,
+        "axis_id": h.axis_id,
+        "period_s": period,
+        "speed_fs_rad_s": s.speed_fs_rad_s,
+        "torque_fs_nm": s.torque_fs_nm,
+        "features": sorted(f.name.lower() for f in FeatureFlag if c.flags & f),
+        "lut_points": c.lut_points,
+        "friction": friction,
+        "f_yh": design.f_yh,
+        "lambda_j": design.lambda_j,
+        "controller": {
+            "kp": gain(c.kp_q23),
+            "ki": gain(c.ki_t_q23) / period,
+            "kd": gain(c.kd_t_q23) * period,
+            "t_f": period * ((1 << Q31_FRAC_BITS) / c.deriv_beta_q31 - 1.0),
+            "lambda1": s.speed_from_q31(c.lambda1_q31),
+            "lambda2": s.speed_from_q31(c.lambda2_q31),
+            "tau_g": gain(c.tau_g_t_q23) * period,
+            "a_g": s.torque_from_q31(c.a_g_q31),
+            "omega_g": s.speed_from_q31(c.omega_g_q31),
+            "kpos": dequantize(c.kpos_t_q31, Q31_FRAC_BITS) / period,
+            "torque_limit_nm": s.torque_from_q31(c.torque_limit_q31),
+            "speed_limit_rad_s": s.speed_from_q31(c.speed_limit_q31),
+            "t_yh_min_s": dequantize(c.t_yh_min_q16, TICK_FRAC_BITS) * period,
+            "t_yh_max_s": dequantize(c.t_yh_max_q16, TICK_FRAC_BITS) * period,
+        },
+        "feedforward": feedforward_curves(image),
+        "raw": {k: v for k, v in vars(c).items() if isinstance(v, int)},
+    }

@@ -1,0 +1,75 @@
+"""The fcpid CLI as a user runs it (in-process main(), real files)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from host.cli import EXIT_IMAGE_REFUSED, EXIT_USAGE, main
+from host.params import REFERENCE_PARAMS
+
+
+@pytest.fixture()
+def built(tmp_path: Path) -> Path:
+    out = tmp_path / "table1.fcpimg"
+    assert main(["image", "build", "--params", str(REFERENCE_PARAMS), "-o", str(out)]) == 0
+    return out
+
+
+def test_build_then_inspect_json_contract(built: Path, tmp_path: Path) -> None:
+    report_path = tmp_path / "inspect.json"
+    assert main(["image", "inspect", str(built), "--json", str(report_path)]) == 0
+    r = json.loads(report_path.read_text())
+    assert r["format_version"] == 1
+    assert r["crc32"].startswith("0x") and r["period_s"] == 0.001
+    for d, f_max in (("cw", 0.286), ("ccw", 0.359)):
+        assert r["friction"][d]["f_max"] == f_max
+        assert {"f_k", "omega_s", "m_v", "k1", "k2", "k3", "t_yh_s"} <= set(r["friction"][d])
+    ff = r["feedforward"]
+    speeds = ff["speed_rad_s"]
+    assert min(speeds) < -0.03 and max(speeds) > 0.03  # covers ±10·omega_s
+    assert max(speeds) > 0.99 * r["speed_fs_rad_s"]
+    assert len(ff["torque_nm"]) == len(speeds)
+    i = speeds.index(max(speeds))
+    assert ff["torque_nm"][i] == pytest.approx(0.107 + 0.025 * speeds[i], abs=2e-4)
+    assert ff["t_over_tyh"][0] == 0.0 and ff["t_over_tyh"][-1] == 1.0
+    assert ff["torque_nm_cw"][0] == 0.0
+    assert ff["torque_nm_cw"][-1] == pytest.approx(0.286, abs=1e-4)
+    assert ff["torque_nm_ccw"][-1] == pytest.approx(-0.359, abs=1e-4)
+
+
+def test_pid_preset_builds_baseline(tmp_path: Path) -> None:
+    out = tmp_path / "pid.fcpimg"
+    summary = tmp_path / "s.json"
+    assert main(["image", "build", "--params", str(REFERENCE_PARAMS), "-o", str(out),
+                 "--controller", "pid", "--json", str(summary)]) == 0
+    assert json.loads(summary.read_text())["features"] == []
+
+
+@pytest.mark.parametrize("damage,code", [
+    (lambda b: b[:100], "truncated"),
+    (lambda b: b[:500] + bytes([b[500] ^ 4]) + b[501:], "crc"),
+])
+def test_inspect_refuses_damaged_images(built: Path, capsys, damage, code: str) -> None:
+    built.write_bytes(damage(built.read_bytes()))
+    assert main(["image", "inspect", str(built)]) == EXIT_IMAGE_REFUSED
+    assert f"image refused ({code})" in capsys.readouterr().err
+
+
+def test_missing_and_invalid_inputs_exit_with_usage_error(tmp_path: Path, capsys) -> None:
+    assert main(["image", "inspect", str(tmp_path / "none.fcpimg")]) == EXIT_USAGE
+    assert "no such file" in capsys.readouterr().err
+    bad = tmp_path / "p.toml"
+    bad.write_text(REFERENCE_PARAMS.read_text().replace("f_k = 0.107", "f_k = -1"))
+    assert main(["image", "build", "--params", str(bad), "-o", str(tmp_path / "x")]) == EXIT_USAGE
+    assert "friction.cw.f_k" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_bench_writes_json(tmp_path: Path) -> None:
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--ticks", "2000", "--json", str(out)]) == 0
+    figures = json.loads(out.read_text())
+    assert figures["controller_ticks_per_s"]["fcpid"] > 0

@@ -1,0 +1,201 @@
+"""Compare the fixed-point image with the float design model.
+
+    python tools/fixed_vs_float.py [--random-ticks 1000000] [--json FILE]
+
+1. Feed-forward: random (direction, estimated speed, static-zone time, t_yh) states, the fixed
+   path (``FcpidController.feedforward_q15``) against the float model (eqs 2-12). Tolerance:
+   2 Q15 LSB + 0.1 % of f_max of that direction.
+2. Whole controller: every closed-loop conformance sequence (tests/vectors) replayed through the
+   fixed tick and the float reference with identical inputs; the command difference is checked
+   against the derived bound (README "Fixed vs float") on ticks where both took the same
+   discrete decisions; ticks where a threshold decision differs are counted and reported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import random
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from firmware_sim.controller import FcpidController  # noqa: E402
+from firmware_sim.vectors import TickInput, read_vector  # noqa: E402
+from host.design import FloatFcpid  # noqa: E402
+from host.params import REFERENCE_PARAMS, ControllerParams, load_params  # noqa: E402
+from protocol.image import ControllerImage, FeatureFlag, parse_image  # noqa: E402
+from protocol.modes import ControlMode  # noqa: E402
+from protocol.scaling import TICK_FRAC_BITS  # noqa: E402
+
+VECTORS = ROOT / "tests" / "vectors"
+FLOAT_COMPARABLE = ("step", "square", "ramp", "reversals", "saturation", "noise", "position",
+                    "modes")
+"""Sequences whose inputs stay in range; 'extremes' saturates int32 inputs on purpose, which the
+float model (unbounded) does not imitate."""
+
+
+@dataclass(frozen=True)
+class FeedforwardResult:
+    samples: int
+    worst_excess_nm: float
+    worst_error_nm: float
+    worst_error_lsb: float
+    worst_case: dict
+
+    @property
+    def within_tolerance(self) -> bool:
+        return self.worst_excess_nm <= 0.0
+
+
+def feedforward_tolerance_nm(image: ControllerImage, sign: int) -> float:
+    """2 Q15 LSB + 0.1 % of f_max of the commanded direction (N·m)."""
+    s = image.header.scalings
+    f = image.design.cw if sign > 0 else image.design.ccw
+    return 2 * s.torque_fs_nm / (1 << 15) + 1e-3 * f.f_max
+
+
+def compare_feedforward(image: ControllerImage, params: ControllerParams, samples: int,
+                        seed: int = 0) -> FeedforwardResult:
+    """Random feed-forward states through both paths; worst error against the tolerance."""
+    rng = random.Random(seed)
+    fixed = FcpidController(image)
+    ref = FloatFcpid(params, period_s=image.header.scalings.period_s)
+    s = image.header.scalings
+    lsb = s.torque_fs_nm / (1 << 15)
+    c = image.coefficients
+    worst_excess, worst_err, worst_case = -math.inf, 0.0, {}
+    for _ in range(samples):
+        sign = rng.choice((1, -1))
+        ws = (image.design.cw if sign > 0 else image.design.ccw).omega_s
+        kind = rng.random()
+        if kind < 0.6:  # Stribeck region, where the LUT works
+            w = rng.uniform(-0.5 * ws, 6 * ws)
+        else:  # log-spread up to full scale, both signs of the estimate
+            w = math.copysign(10 ** rng.uniform(-7, math.log10(s.speed_fs_rad_s * 0.999)),
+                              rng.random() - 0.2)
+        w_q31 = s.speed_to_q31(w)
+        static = rng.random() < 0.4
+        if static:
+            t_yh_q16 = rng.randint(c.t_yh_min_q16, c.t_yh_max_q16)
+            ticks = rng.randint(0, t_yh_q16 >> TICK_FRAC_BITS)
+        else:
+            t_yh_q16, ticks = 0, None
+        q = fixed.feedforward_q15(sign, w_q31, ticks, t_yh_q16)
+        t_yh_s = t_yh_q16 / (1 << TICK_FRAC_BITS) * s.period_s
+        u = ref.feedforward(sign, s.speed_from_q31(w_q31),
+                            None if ticks is None else ticks * s.period_s, t_yh_s)
+        err = abs(s.torque_from_q15(q) - u)
+        excess = err - feedforward_tolerance_nm(image, sign)
+        if excess > worst_excess:
+            worst_excess = excess
+            worst_case = {"sign": sign, "speed_rad_s": s.speed_from_q31(w_q31),
+                          "static_ticks": ticks, "t_yh_s": t_yh_s, "fixed_nm":
+                          s.torque_from_q15(q), "float_nm": u}
+        worst_err = max(worst_err, err)
+    return FeedforwardResult(samples, worst_excess, worst_err, worst_err / lsb, worst_case)
+
+
+def output_bound_nm(image: ControllerImage) -> float:
+    """The derived bound on |command_fixed - command_float| with matching decisions (N·m):
+    feed-forward tolerance (largest direction) + 1 Q15 LSB for the PID terms and the final
+    Q31 -> Q15 rounding (README "Fixed vs float" derives the PID share as < 0.5 LSB)."""
+    lsb = image.header.scalings.torque_fs_nm / (1 << 15)
+    return max(feedforward_tolerance_nm(image, 1), feedforward_tolerance_nm(image, -1)) + lsb
+
+
+@dataclass(frozen=True)
+class ControllerResult:
+    ticks: int
+    compared_ticks: int
+    decision_mismatch_ticks: int
+    worst_error_nm: float
+    worst_error_lsb: float
+    bound_nm: float
+    worst_at: str
+
+    @property
+    def within_bound(self) -> bool:
+        return self.worst_error_nm <= self.bound_nm
+
+
+def _inputs_to_float(image: ControllerImage, inp: TickInput) -> tuple[float, int, float, float]:
+    s = image.header.scalings
+    ref = (s.torque_from_q15(inp.ref) if inp.mode == ControlMode.TORQUE
+           else s.speed_from_q31(inp.ref))
+    return s.speed_from_q31(inp.gyro_q31), inp.mode, ref, s.angle_from_units(inp.pos_ref)
+
+
+def compare_controller(image: ControllerImage, params: ControllerParams,
+                       runs: dict[str, list[TickInput]]) -> ControllerResult:
+    """Replay input sequences through both controllers; worst command error (N·m)."""
+    s = image.header.scalings
+    lsb = s.torque_fs_nm / (1 << 15)
+    ticks = compared = mismatched = 0
+    worst, worst_at = 0.0, ""
+    for name, inputs in runs.items():
+        fixed = FcpidController(image)
+        ref = FloatFcpid(params, period_s=s.period_s)
+        for n, inp in enumerate(inputs):
+            cmd = fixed.tick(inp.gyro_q31, inp.mode, inp.ref, inp.pos_ref)
+            u = ref.tick(*_inputs_to_float(image, inp))
+            ticks += 1
+            same_branch = (fixed.static_active == ref.static_active
+                           and (fixed.static_ticks == ref.static_ticks or not ref.static_active))
+            if inp.mode in (ControlMode.SPEED, ControlMode.POSITION):
+                same_branch = same_branch and (fixed.u_g_q31 == 0) == (ref.u_g == 0.0)
+            if not same_branch:
+                mismatched += 1
+                continue
+            compared += 1
+            err = abs(s.torque_from_q15(cmd) - u)
+            if err > worst:
+                worst, worst_at = err, f"{name} tick {n}"
+    return ControllerResult(ticks, compared, mismatched, worst, worst / lsb,
+                            output_bound_nm(image), worst_at)
+
+
+def vector_runs(image_name: str) -> dict[str, list[TickInput]]:
+    """Inputs of the float-comparable conformance sequences of one vector image."""
+    runs = {}
+    for seq in FLOAT_COMPARABLE:
+        path = VECTORS / f"{image_name}__{seq}.csv"
+        if path.exists():
+            runs[seq] = read_vector(path).inputs
+    return runs
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--random-ticks", type=int, default=1_000_000)
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args()
+    base = load_params(REFERENCE_PARAMS)
+    report: dict = {}
+    ok = True
+    for name, features in (("fcpid", FeatureFlag.fcpid()), ("pid", FeatureFlag.pid_baseline())):
+        image = parse_image((VECTORS / f"{name}.fcpimg").read_bytes())
+        params = base.with_features(features)
+        entry: dict = {}
+        if name == "fcpid":
+            ff = compare_feedforward(image, params, args.random_ticks)
+            entry["feedforward"] = {**vars(ff), "within_tolerance": ff.within_tolerance}
+            ok &= ff.within_tolerance
+        res = compare_controller(image, params, vector_runs(name))
+        entry["controller"] = {**vars(res), "within_bound": res.within_bound}
+        ok &= res.within_bound
+        report[name] = entry
+    text = json.dumps(report, indent=2)
+    print(text)
+    if args.json:
+        args.json.write_text(text + "\n")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,247 @@
+"""Write the conformance vectors under tests/vectors/ (images and per-tick CSV files).
+
+    python tools/gen_vectors.py [--out tests/vectors]
+
+Inputs come from fixed sequences (steps, square waves, ramps, zero crossings, saturation, noise,
+position ramps, mode changes, extreme values). Closed-loop sequences close the loop through a
+small *integer-only* plant (inertia, Coulomb friction with stiction, LCG gyro noise), so the
+gyro column looks like real closed-loop data and regeneration is exactly reproducible. The
+vectors then record, tick by tick, what the controller image does with those inputs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from firmware_sim.controller import FcpidController  # noqa: E402
+from firmware_sim.vectors import TickInput, format_vector, record_row  # noqa: E402
+from host.image_builder import build_controller_image  # noqa: E402
+from host.params import REFERENCE_PARAMS, ControllerParams, load_params  # noqa: E402
+from protocol.image import ControllerImage, FeatureFlag  # noqa: E402
+from protocol.modes import ControlMode  # noqa: E402
+from protocol.scaling import INT32_MAX, INT32_MIN, Scalings  # noqa: E402
+
+DEFAULT_OUT = ROOT / "tests" / "vectors"
+SPEED, POSITION, TORQUE, DISABLED = (int(m) for m in (ControlMode.SPEED, ControlMode.POSITION,
+                                                      ControlMode.TORQUE, ControlMode.DISABLED))
+
+
+class Lcg:
+    """Deterministic integer noise (Numerical Recipes LCG), identical on every platform."""
+
+    def __init__(self, seed: int) -> None:
+        self.state = seed & 0xFFFFFFFF
+
+    def next_signed(self, amplitude: int) -> int:
+        """Uniform integer in [-amplitude, amplitude]."""
+        self.state = (1664525 * self.state + 1013904223) & 0xFFFFFFFF
+        return (self.state * (2 * amplitude + 1) >> 32) - amplitude
+
+
+@dataclass
+class IntegerPlant:
+    """w += (cmd - friction) * gain per tick; stiction holds w at 0 while |cmd| < breakaway."""
+
+    gain_q31_per_q15: int
+    coulomb_q15: int
+    breakaway_q15: int
+    noise_q31: int
+    seed: int
+    w_q31: int = 0
+
+    def __post_init__(self) -> None:
+        self.rng = Lcg(self.seed)
+
+    def step(self, cmd_q15: int) -> int:
+        """Advance one tick under ``cmd_q15``; returns the next gyro reading (Q31)."""
+        w = self.w_q31
+        if w == 0 and abs(cmd_q15) < self.breakaway_q15:
+            w = 0
+        else:
+            friction = self.coulomb_q15 if (w > 0 or (w == 0 and cmd_q15 > 0)) else \
+                -self.coulomb_q15
+            new = w + (cmd_q15 - friction) * self.gain_q31_per_q15
+            w = 0 if (w > 0 > new) or (w < 0 < new) else max(min(new, INT32_MAX), INT32_MIN)
+        self.w_q31 = w
+        return max(min(w + self.rng.next_signed(self.noise_q31), INT32_MAX), INT32_MIN)
+
+
+Reference = Callable[[int], tuple[int, int, int]]
+"""tick -> (mode, ref, pos_ref)."""
+
+
+@dataclass(frozen=True)
+class Sequence:
+    """A named input sequence: its reference programme, length and whether the loop is closed."""
+
+    name: str
+    ticks: int
+    reference: Callable[[Scalings], Reference]
+    closed_loop: bool = True
+    description: str = ""
+
+
+def _speed(s: Scalings, rad_s: float) -> int:
+    return s.speed_to_q31(rad_s)
+
+
+def _step(s: Scalings) -> Reference:
+    amp = _speed(s, math.radians(0.2))
+    return lambda n: (SPEED, amp if n >= 50 else 0, 0)
+
+
+def _square(s: Scalings) -> Reference:
+    amp = _speed(s, math.radians(0.2))
+    return lambda n: (SPEED, amp if (n // 180) % 2 == 0 else -amp, 0)
+
+
+def _ramp(s: Scalings) -> Reference:
+    lo = _speed(s, -0.02)
+    return lambda n: (SPEED, lo + (-2 * lo) * n // 799, 0)
+
+
+def _reversals(s: Scalings) -> Reference:
+    pattern = (0.004, 0.0, -0.003, -0.006, 0.0, 0.002, -0.001, 0.008)
+    return lambda n: (SPEED, _speed(s, pattern[(n // 60) % len(pattern)]), 0)
+
+
+def _saturation(s: Scalings) -> Reference:
+    hi = _speed(s, 1.5)
+    return lambda n: (SPEED, hi if n < 300 else -hi if n < 600 else 0, 0)
+
+
+def _noise(s: Scalings) -> Reference:
+    return lambda n: (SPEED, 0, 0)
+
+
+def _position(s: Scalings) -> Reference:
+    v = _speed(s, math.radians(0.05))
+    return lambda n: (POSITION, v if n < 500 else 0, v * min(n, 500))
+
+
+def _modes(s: Scalings) -> Reference:
+    amp = _speed(s, 0.01)
+
+    def ref(n: int) -> tuple[int, int, int]:
+        if n < 100:
+            return TORQUE, (n - 50) * 200, 0
+        if n < 200:
+            return SPEED, amp, 0
+        if n < 250:
+            return DISABLED, 0, 0
+        if n < 400:
+            return SPEED, -amp, 0
+        if n < 450:
+            return TORQUE, 40000 if n < 425 else -40000, 0
+        return POSITION, 0, 0
+
+    return ref
+
+
+def _extremes(s: Scalings) -> Reference:
+    rng = Lcg(7)
+    values = (INT32_MAX, INT32_MIN, 0, 1, -1, INT32_MAX // 2, INT32_MIN // 2)
+
+    def ref(n: int) -> tuple[int, int, int]:
+        mode = (SPEED, POSITION, SPEED, SPEED)[n % 4]
+        r = values[(n // 3) % len(values)] if n % 5 else rng.next_signed(INT32_MAX)
+        pos = rng.next_signed(1 << 62)
+        return mode, r, pos
+
+    return ref
+
+
+SEQUENCES = (
+    Sequence("step", 600, _step, description="speed step 0 -> 0.2 deg/s at tick 50"),
+    Sequence("square", 1100, _square, description="+-0.2 deg/s square wave, 360 ms period"),
+    Sequence("ramp", 800, _ramp, description="speed ramp -0.02 -> +0.02 rad/s (zero crossing)"),
+    Sequence("reversals", 960, _reversals, description="small references, zeros, reversals"),
+    Sequence("saturation", 900, _saturation, description="+-1.5 rad/s steps: torque limit, "
+             "alpha_i = 0, anti-windup"),
+    Sequence("noise", 600, _noise, description="zero reference, noisy gyro"),
+    Sequence("position", 900, _position, description="position ramp 0.05 deg/s, then hold"),
+    Sequence("modes", 600, _modes, description="torque, speed, disabled, position mode changes"),
+    Sequence("extremes", 400, _extremes, closed_loop=False,
+             description="int32 extremes and random values in every input (open loop)"),
+)
+
+
+def vector_images(base: ControllerParams) -> dict[str, tuple[ControllerImage, tuple[str, ...]]]:
+    """The fixed images and which sequences each one runs."""
+    every = tuple(seq.name for seq in SEQUENCES)
+    tight = replace(base, torque_fs_nm=1.0, torque_limit_nm=0.4, t_f=0.0, lambda1=0.0,
+                    kp=8.0, ki=300.0, kd=0.004, tau_g=1e-3, loop_bandwidth_hz=80.0,
+                    t_yh_min_s=0.001)
+    return {
+        "fcpid": (build_controller_image(base.with_features(FeatureFlag.fcpid())), every),
+        "pid": (build_controller_image(base.with_features(FeatureFlag.pid_baseline())), every),
+        "tight": (build_controller_image(tight.with_features(FeatureFlag.fcpid()), lut_points=33),
+                  ("square", "reversals", "saturation", "extremes")),
+    }
+
+
+def generate(image: ControllerImage, seq: Sequence, seed: int) -> Iterator[tuple[int, ...]]:
+    """Run ``seq`` against ``image`` (closing the loop through the integer plant if asked)."""
+    s = image.header.scalings
+    reference = seq.reference(s)
+    plant = IntegerPlant(
+        gain_q31_per_q15=round(s.torque_fs_nm / (1 << 15) / 0.02 * s.period_s
+                               / s.speed_fs_rad_s * (1 << 31)),
+        coulomb_q15=s.torque_to_q15(0.12), breakaway_q15=s.torque_to_q15(0.25),
+        noise_q31=s.speed_to_q31(3e-4), seed=seed)
+    ctl = FcpidController(image)
+    rng = Lcg(seed)
+    gyro = 0
+    for n in range(seq.ticks):
+        mode, ref, pos_ref = reference(n)
+        if not seq.closed_loop:
+            gyro = rng.next_signed(INT32_MAX) if n % 3 else (INT32_MAX, INT32_MIN)[n % 2]
+        inp = TickInput(gyro, mode, ref, pos_ref)
+        cmd = ctl.tick(inp.gyro_q31, inp.mode, inp.ref, inp.pos_ref)
+        yield record_row(n, inp, ctl)
+        if seq.closed_loop:
+            gyro = plant.step(cmd)
+
+
+def write_vectors(out: Path, params_path: Path = REFERENCE_PARAMS) -> list[Path]:
+    """Write every image and vector file into ``out``; returns the files written."""
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    base = load_params(params_path)
+    for seed, (name, (image, names)) in enumerate(vector_images(base).items(), start=1):
+        image_path = out / f"{name}.fcpimg"
+        image_path.write_bytes(image.to_bytes())
+        written.append(image_path)
+        for seq in SEQUENCES:
+            if seq.name not in names:
+                continue
+            text = format_vector(image_path.name, image.crc32,
+                                 f"sequence: {seq.name} ({seq.description})",
+                                 generate(image, seq, seed))
+            path = out / f"{name}__{seq.name}.csv"
+            path.write_text(text, encoding="utf-8")
+            written.append(path)
+    return written
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output directory")
+    args = parser.parse_args()
+    files = write_vectors(args.out)
+    total = sum(p.stat().st_size for p in files)
+    print(f"wrote {len(files)} files ({total / 1e6:.2f} MB) to {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
