@@ -118,10 +118,13 @@ class ControllerResult:
     worst_error_lsb: float
     bound_nm: float
     worst_at: str
+    worst_feedforward_error_nm: float
+    feedforward_tolerance_nm: float
 
     @property
     def within_bound(self) -> bool:
-        return self.worst_error_nm <= self.bound_nm
+        return (self.worst_error_nm <= self.bound_nm
+                and self.worst_feedforward_error_nm <= self.feedforward_tolerance_nm)
 
 
 def _inputs_to_float(image: ControllerImage, inp: TickInput) -> tuple[float, int, float, float]:
@@ -137,7 +140,7 @@ def compare_controller(image: ControllerImage, params: ControllerParams,
     s = image.header.scalings
     lsb = s.torque_fs_nm / (1 << 15)
     ticks = compared = mismatched = 0
-    worst, worst_at = 0.0, ""
+    worst, worst_at, worst_ff = 0.0, "", 0.0
     for name, inputs in runs.items():
         fixed = FcpidController(image)
         ref = FloatFcpid(params, period_s=s.period_s)
@@ -153,11 +156,14 @@ def compare_controller(image: ControllerImage, params: ControllerParams,
                 mismatched += 1
                 continue
             compared += 1
+            worst_ff = max(worst_ff, abs(s.torque_from_q15(fixed.ff_q15) - ref.ff))
             err = abs(s.torque_from_q15(cmd) - u)
             if err > worst:
                 worst, worst_at = err, f"{name} tick {n}"
     return ControllerResult(ticks, compared, mismatched, worst, worst / lsb,
-                            output_bound_nm(image), worst_at)
+                            output_bound_nm(image), worst_at, worst_ff,
+                            min(feedforward_tolerance_nm(image, 1),
+                                feedforward_tolerance_nm(image, -1)))
 
 
 def vector_runs(image_name: str) -> dict[str, list[TickInput]]:

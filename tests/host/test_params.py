@@ -73,3 +73,13 @@ def test_features_can_be_switched_off_individually() -> None:
     p = params_from_mapping(doc)
     off = FeatureFlag.STATIC_ZONE | FeatureFlag.ACCEL_FEEDBACK
     assert p.features == FeatureFlag.fcpid() & ~off
+
+
+def test_readme_params_reference_is_current() -> None:
+    from tools.params_doc import params_table
+
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    begin = readme.index("<!-- params-reference:begin")
+    start = readme.index("\n", begin) + 1
+    end = readme.index("<!-- params-reference:end -->")
+    assert readme[start:end].strip() == params_table(), "run tools/params_doc.py into README"
