@@ -8,103 +8,81 @@ an unknown key are each rejected with an error that names ``section.key``.
 
 from __future__ import annotations
 
-import math
-import tomllib
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from protocol.image import FeatureFlag, FrictionParams
+from protocol.tomlschema import (
+    FRICTION_KEYS,
+    REQUIRED,
+    ConfigError,
+    Key,
+    Schema,
+    anything,
+    non_negative,
+    positive,
+    read_toml,
+    resolve,
+)
 
-REQUIRED = object()
-"""Marker: the key has no default."""
-
-Check = Callable[[float], bool]
-
-
-def _positive(x: float) -> bool:
-    return x > 0.0
-
-
-def _non_negative(x: float) -> bool:
-    return x >= 0.0
-
-
-@dataclass(frozen=True)
-class Key:
-    """One TOML key: default (or REQUIRED), validity check, the rule in words, and why."""
-
-    default: Any
-    check: Check
-    rule: str
-    doc: str
-    kind: type = float
-
-
-_FRICTION_KEYS = {
-    "f_max": Key(REQUIRED, _positive, "> 0", "N·m, maximum static (breakaway) friction"),
-    "f_k": Key(REQUIRED, _non_negative, ">= 0", "N·m, Coulomb friction"),
-    "omega_s": Key(REQUIRED, _positive, "> 0", "rad/s, Stribeck speed"),
-    "m_v": Key(REQUIRED, _non_negative, ">= 0", "N·m·s/rad, viscous friction coefficient"),
-}
-
-SCHEMA: dict[str, dict[str, Key]] = {
-    "friction.cw": _FRICTION_KEYS,
-    "friction.ccw": _FRICTION_KEYS,
+SCHEMA: Schema = {
+    "friction.cw": FRICTION_KEYS,
+    "friction.ccw": FRICTION_KEYS,
     "static_zone": {
         "f_yh": Key(REQUIRED, lambda x: 0.5 < x < 1.0, "0.5 < f_yh < 1",
                     "sigmoid value reached at t_yh (eq 4)"),
-        "lambda_j": Key(REQUIRED, _positive, "> 0",
+        "lambda_j": Key(REQUIRED, positive, "> 0",
                         "s·sqrt(N·m), eq 12: t_yh = lambda_j / sqrt(u_in)"),
-        "t_yh_min_s": Key(0.002, _positive, "> 0",
+        "t_yh_min_s": Key(0.002, positive, "> 0",
                           "s; eq 12 is clamped: a large start-up output must not make the "
                           "static zone vanish"),
-        "t_yh_max_s": Key(0.1, _positive, "> 0",
+        "t_yh_max_s": Key(0.1, positive, "> 0",
                           "s; a tiny start-up output must not hold the static zone for ever"),
     },
     "pid": {
-        "kp": Key(5.0, _non_negative, ">= 0", "N·m/(rad/s), proportional gain (eq 13)"),
-        "ki": Key(100.0, _non_negative, ">= 0", "N·m/rad, integral gain (eq 13)"),
-        "kd": Key(0.002, _non_negative, ">= 0", "N·m·s²/rad, derivative gain (eq 13)"),
-        "t_f": Key(0.002, _non_negative, ">= 0",
+        "kp": Key(5.0, non_negative, ">= 0", "N·m/(rad/s), proportional gain (eq 13)"),
+        "ki": Key(100.0, non_negative, ">= 0", "N·m/rad, integral gain (eq 13)"),
+        "kd": Key(0.002, non_negative, ">= 0", "N·m·s²/rad, derivative gain (eq 13)"),
+        "t_f": Key(0.002, non_negative, ">= 0",
                    "s, incomplete-derivative filter time constant T_f (eq 16)"),
-        "lambda1": Key(0.005, _non_negative, ">= 0",
+        "lambda1": Key(0.005, non_negative, ">= 0",
                        "rad/s, full integration below this |error| (eq 14)"),
-        "lambda2": Key(0.05, _positive, "> lambda1",
+        "lambda2": Key(0.05, positive, "> lambda1",
                        "rad/s, no integration above this |error| (eq 14)"),
     },
     "accel_feedback": {
-        "tau_g": Key(2e-4, _non_negative, ">= 0",
+        "tau_g": Key(2e-4, non_negative, ">= 0",
                      "N·m·s²/rad, acceleration feedback gain tau_g (eq 17)"),
-        "a_g": Key(0.004, _non_negative, ">= 0",
+        "a_g": Key(0.004, non_negative, ">= 0",
                    "N·m, dead band a_g: below it gyro noise is not fed back (eq 17)"),
-        "omega_g": Key(0.02, _non_negative, ">= 0",
+        "omega_g": Key(0.02, non_negative, ">= 0",
                        "rad/s, feedback only at |w| <= omega_g, so response speed is kept (eq 17)"),
     },
     "feedforward": {
-        "loop_bandwidth_hz": Key(30.0, _positive, "> 0",
+        "loop_bandwidth_hz": Key(30.0, positive, "> 0",
                                  "Hz, bandwidth of G_q, the closed speed loop model "
                                  "(first-order lag) that turns the reference into the "
                                  "estimated speed (Fig. 1b)"),
     },
     "position": {
-        "kpos": Key(20.0, _non_negative, ">= 0",
+        "kpos": Key(20.0, non_negative, ">= 0",
                     "1/s, outer position loop gain (speed reference per rad of error)"),
     },
     "limits": {
-        "torque_nm": Key(1.5, _positive, "> 0", "N·m, output saturation (|command| limit)"),
-        "speed_rad_s": Key(2.0, _positive, "> 0", "rad/s, |speed reference| limit"),
+        "torque_nm": Key(1.5, positive, "> 0", "N·m, output saturation (|command| limit)"),
+        "speed_rad_s": Key(2.0, positive, "> 0", "rad/s, |speed reference| limit"),
     },
     "scaling": {
-        "speed_fs_rad_s": Key(4.0, _positive, "> 0",
+        "speed_fs_rad_s": Key(4.0, positive, "> 0",
                               "rad/s, Q31 full scale: above the 1.1 rad/s peak rate of 10° "
                               "at 1 Hz base motion with margin; LSB 1.9e-9 rad/s"),
-        "torque_fs_nm": Key(2.0, _positive, "> 0",
+        "torque_fs_nm": Key(2.0, positive, "> 0",
                             "N·m, peak drive torque = Q15 full scale; LSB 61 µN·m"),
     },
     "timing": {
-        "period_s": Key(0.001, _positive, "> 0", "s, control period T (1 kHz, as in the paper)"),
+        "period_s": Key(0.001, positive, "> 0", "s, control period T (1 kHz, as in the paper)"),
     },
     "identity": {
         "hardware_id": Key(1, lambda x: 0 <= x <= 0xFFFF, "0..65535",
@@ -112,15 +90,15 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "axis_id": Key(1, lambda x: 0 <= x <= 0xFF, "0..255", "axis the image is for", int),
     },
     "features": {
-        flag.name.lower(): Key(True, lambda x: True, "true/false",
+        flag.name.lower(): Key(True, anything, "true/false",
                                f"switch for {flag.__doc__ or flag.name}", bool)
         for flag in FeatureFlag
     },
 }
 
 
-class ParamsError(ValueError):
-    """The parameters file is unreadable, incomplete or inconsistent; the message names the key."""
+ParamsError = ConfigError
+"""The parameters file is unreadable, incomplete or inconsistent; the message names the key."""
 
 
 @dataclass(frozen=True)
@@ -155,63 +133,12 @@ class ControllerParams:
 
     def with_features(self, features: FeatureFlag) -> ControllerParams:
         """The same parameters with another feature set (e.g. the PID baseline)."""
-        from dataclasses import replace
-
         return replace(self, features=features)
-
-
-def _flatten(doc: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
-    """TOML tables -> {"friction.cw": {...}, "pid": {...}}; rejects unknown sections."""
-    out: dict[str, dict[str, Any]] = {}
-    for name, value in doc.items():
-        if name == "friction" and isinstance(value, Mapping):
-            for direction, table in value.items():
-                section = f"friction.{direction}"
-                if section not in SCHEMA or not isinstance(table, Mapping):
-                    raise ParamsError(f"unknown section [{section}]")
-                out[section] = dict(table)
-        elif name in SCHEMA and isinstance(value, Mapping):
-            out[name] = dict(value)
-        else:
-            raise ParamsError(f"unknown section or key at top level: {name!r}")
-    return out
-
-
-def _value(section: str, key: str, spec: Key, raw: Any) -> Any:
-    where = f"{section}.{key}"
-    if spec.kind is bool:
-        if not isinstance(raw, bool):
-            raise ParamsError(f"{where}: expected true or false, got {raw!r}")
-        return raw
-    if isinstance(raw, bool) or not isinstance(raw, int | float):
-        raise ParamsError(f"{where}: expected a number, got {raw!r}")
-    if spec.kind is int and not isinstance(raw, int):
-        raise ParamsError(f"{where}: expected an integer, got {raw!r}")
-    value = spec.kind(raw)
-    if isinstance(value, float) and not math.isfinite(value):
-        raise ParamsError(f"{where}: {raw!r} is not finite")
-    if not spec.check(value):
-        raise ParamsError(f"{where}: {raw!r} violates {spec.rule}")
-    return value
 
 
 def params_from_mapping(doc: Mapping[str, Any]) -> ControllerParams:
     """Validate a parsed TOML document and fill in defaults."""
-    given = _flatten(doc)
-    resolved: dict[str, dict[str, Any]] = {}
-    for section, keys in SCHEMA.items():
-        table = given.get(section, {})
-        for key in table:
-            if key not in keys:
-                raise ParamsError(f"unknown key {section}.{key}")
-        resolved[section] = {}
-        for key, spec in keys.items():
-            if key in table:
-                resolved[section][key] = _value(section, key, spec, table[key])
-            elif spec.default is REQUIRED:
-                raise ParamsError(f"missing required key {section}.{key}")
-            else:
-                resolved[section][key] = spec.default
+    resolved = resolve(doc, SCHEMA)
     for direction in ("cw", "ccw"):
         f = resolved[f"friction.{direction}"]
         if f["f_k"] > f["f_max"]:
@@ -260,17 +187,7 @@ def params_from_mapping(doc: Mapping[str, Any]) -> ControllerParams:
 
 def load_params(path: str | Path) -> ControllerParams:
     """Read and validate a params TOML file."""
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ParamsError(f"{path}: no such file") from None
-    except OSError as exc:
-        raise ParamsError(f"{path}: cannot read ({exc.strerror})") from None
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ParamsError(f"{path}: not valid TOML ({exc})") from None
+    doc = read_toml(path)
     try:
         return params_from_mapping(doc)
     except ParamsError as exc:

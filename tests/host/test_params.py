@@ -42,7 +42,7 @@ def test_negative_value_is_named() -> None:
 
 @pytest.mark.parametrize("mutate,match", [
     (lambda d: d["pid"].__setitem__("kq", 1.0), "unknown key pid.kq"),
-    (lambda d: d.__setitem__("pidd", {}), "unknown section or key at top level: 'pidd'"),
+    (lambda d: d.__setitem__("pidd", {}), r"unknown section \[pidd\]"),
     (lambda d: d["friction"].__setitem__("up", {}), r"unknown section \[friction.up\]"),
     (lambda d: d["static_zone"].__setitem__("f_yh", 0.4), "static_zone.f_yh"),
     (lambda d: d["pid"].__setitem__("lambda2", 0.001), "pid.lambda2"),

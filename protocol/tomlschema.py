@@ -1,0 +1,162 @@
+"""Schema machinery for the project's TOML files (controller params, platform), pure.
+
+A schema maps ``section`` (dotted for nested tables, e.g. ``friction.cw``) to keys, each with
+a default (or :data:`REQUIRED`), a validity check, the rule in words and its meaning/rationale.
+:func:`resolve` validates a parsed document against it: unknown sections and keys, missing
+required keys, wrong types and out-of-range values are errors naming ``section.key``.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+REQUIRED = object()
+"""Marker: the key has no default."""
+
+Check = Callable[[Any], bool]
+
+
+class ConfigError(ValueError):
+    """A TOML file is unreadable, incomplete or inconsistent; the message names the key."""
+
+
+def positive(x: float) -> bool:
+    return x > 0.0
+
+
+def non_negative(x: float) -> bool:
+    return x >= 0.0
+
+
+def anything(_: object) -> bool:
+    return True
+
+
+@dataclass(frozen=True)
+class Key:
+    """One TOML key: default (or REQUIRED), validity check, the rule in words, and why."""
+
+    default: Any
+    check: Check
+    rule: str
+    doc: str
+    kind: type = float
+
+
+Schema = dict[str, dict[str, Key]]
+
+FRICTION_KEYS: dict[str, Key] = {
+    "f_max": Key(REQUIRED, positive, "> 0", "N·m, maximum static (breakaway) friction"),
+    "f_k": Key(REQUIRED, non_negative, ">= 0", "N·m, Coulomb friction"),
+    "omega_s": Key(REQUIRED, positive, "> 0", "rad/s, Stribeck speed"),
+    "m_v": Key(REQUIRED, non_negative, ">= 0", "N·m·s/rad, viscous friction coefficient"),
+}
+"""Friction per direction, shared by the params TOML and the platform TOML (magnitudes, SI)."""
+
+
+def _flatten(doc: Mapping[str, Any], schema: Schema, prefix: str = "") -> dict[str, dict]:
+    """Nested TOML tables -> {"a.b": {...}}; rejects sections the schema does not have."""
+    out: dict[str, dict[str, Any]] = {}
+    own: dict[str, Any] = {}
+    for name, value in doc.items():
+        section = f"{prefix}{name}"
+        if isinstance(value, Mapping):
+            if section not in schema and not any(s.startswith(section + ".") for s in schema):
+                raise ConfigError(f"unknown section [{section}]")
+            out.update(_flatten(value, schema, section + "."))
+        elif prefix:
+            own[name] = value
+        else:
+            raise ConfigError(f"unknown key at top level: {name!r}")
+    if prefix:
+        section = prefix[:-1]
+        if own and section not in schema:
+            raise ConfigError(f"unknown key {section}.{next(iter(own))}")
+        if section in schema:
+            out[section] = {**out.get(section, {}), **own}
+    return out
+
+
+def _value(where: str, spec: Key, raw: Any) -> Any:
+    if spec.kind is bool:
+        if not isinstance(raw, bool):
+            raise ConfigError(f"{where}: expected true or false, got {raw!r}")
+        return raw
+    if spec.kind is str:
+        if not isinstance(raw, str):
+            raise ConfigError(f"{where}: expected a string, got {raw!r}")
+        if not spec.check(raw):
+            raise ConfigError(f"{where}: {raw!r} violates {spec.rule}")
+        return raw
+    if isinstance(raw, bool) or not isinstance(raw, int | float):
+        raise ConfigError(f"{where}: expected a number, got {raw!r}")
+    if spec.kind is int and not isinstance(raw, int):
+        raise ConfigError(f"{where}: expected an integer, got {raw!r}")
+    value = spec.kind(raw)
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"{where}: {raw!r} is not finite")
+    if not spec.check(value):
+        raise ConfigError(f"{where}: {raw!r} violates {spec.rule}")
+    return value
+
+
+def resolve(doc: Mapping[str, Any], schema: Schema) -> dict[str, dict[str, Any]]:
+    """Validate ``doc`` against ``schema`` and fill in defaults: {section: {key: value}}."""
+    given = _flatten(doc, schema)
+    resolved: dict[str, dict[str, Any]] = {}
+    for section, keys in schema.items():
+        table = given.get(section, {})
+        for key in table:
+            if key not in keys:
+                raise ConfigError(f"unknown key {section}.{key}")
+        resolved[section] = {}
+        for key, spec in keys.items():
+            if key in table:
+                resolved[section][key] = _value(f"{section}.{key}", spec, table[key])
+            elif spec.default is REQUIRED:
+                raise ConfigError(f"missing required key {section}.{key}")
+            else:
+                resolved[section][key] = spec.default
+    return resolved
+
+
+def parse_toml_text(text: str, origin: str) -> dict[str, Any]:
+    """Parse TOML text; syntax errors become ConfigError naming ``origin``."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{origin}: not valid TOML ({exc})") from None
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """Read and parse a TOML file with clear errors for missing/unreadable files."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+    return parse_toml_text(text, str(path))
+
+
+def schema_table(schema: Schema) -> str:
+    """A Markdown reference table of every key: default, rule, meaning and rationale."""
+    lines = ["| key | default | rule | meaning and rationale |", "|---|---|---|---|"]
+    for section, keys in schema.items():
+        for key, spec in keys.items():
+            if spec.default is REQUIRED:
+                default = "**required**"
+            elif isinstance(spec.default, bool):
+                default = str(spec.default).lower()
+            elif isinstance(spec.default, str):
+                default = f'"{spec.default}"'
+            else:
+                default = str(spec.default)
+            lines.append(f"| `{section}.{key}` | {default} | {spec.rule} | {spec.doc} |")
+    return "\n".join(lines)
