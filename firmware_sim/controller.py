@@ -207,8 +207,9 @@ class FcpidController:
         """Run one control period; returns the torque command (Q15 of full-scale torque).
 
         ``gyro_q31``: measured inertial speed (Q31). ``mode``: a :class:`ControlMode`.
-        ``ref``: SPEED -> speed reference (Q31); POSITION -> speed feed-forward (Q31) added to the
-        position loop's output; TORQUE -> torque command (Q15); DISABLED -> ignored.
+        ``ref``: SPEED -> speed reference (Q31); POSITION -> the trajectory's speed (Q31), added to
+        the position loop's output and driving the friction feed-forward; TORQUE -> torque
+        command (Q15); DISABLED -> ignored.
         ``pos_ref``: POSITION only, target integrated angle (int64 angle units).
         """
         w = gyro_q31
@@ -289,10 +290,17 @@ class FcpidController:
         u_pid = tlim if u_pid > tlim else -tlim if u_pid < -tlim else u_pid
 
         # Friction feed-forward from the reference through G_q (Fig. 1b), segment model eq 11.
+        # Its input is the *reference* speed: in position mode the trajectory's own speed
+        # (``ref``), never the position loop's output, which carries feedback and would turn the
+        # friction model into the friction feedback of Fig. 1a.
+        ff_ref = ref if mode == _POSITION else r
+        ff_ref = slim if ff_ref > slim else -slim if ff_ref < -slim else ff_ref
         r_est = self.r_est_q31
-        r_est += (self._gq_beta * (r - r_est) + _HALF_Q31) >> Q31_FRAC_BITS
+        r_est += (self._gq_beta * (ff_ref - r_est) + _HALF_Q31) >> Q31_FRAC_BITS
         self.r_est_q31 = r_est
-        sign = (r > 0) - (r < 0)
+        # The direction is that of the estimated motion: t_0 of a reversal is when the estimated
+        # speed passes zero (paper §3.1), not the instant the reference jumps.
+        sign = ((r_est > 0) - (r_est < 0)) if ff_ref else 0
         ff = 0
         if sign and flags & FeatureFlag.FEEDFORWARD:
             if sign != self.ref_sign and flags & FeatureFlag.STATIC_ZONE:

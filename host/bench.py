@@ -51,6 +51,27 @@ def controller_ticks_per_second(params: ControllerParams, features: FeatureFlag,
     return ticks / best
 
 
+def cosim_realtime_factor(params: ControllerParams, ticks: int) -> dict[str, Any]:
+    """Plant plus FCPID tick in-process at 1 kHz (square wave, not recording): × real time."""
+    from firmware_sim.cosim import CoSimulation
+    from firmware_sim.platform.config import reference_platform
+
+    image = build_controller_image(params.with_features(FeatureFlag.fcpid()))
+    platform = reference_platform().with_base("none")
+    s = image.header.scalings
+    amp = s.speed_to_q31(SQUARE_AMPLITUDE_RAD_S)
+    mode = int(ControlMode.SPEED)
+    half = SQUARE_HALF_PERIOD_TICKS
+    best = math.inf
+    for _ in range(2):
+        sim = CoSimulation(image, platform)
+        start = time.perf_counter()
+        sim.run(ticks, lambda n: (mode, amp if (n // half) % 2 == 0 else -amp, 0), record=False)
+        best = min(best, time.perf_counter() - start)
+    return {"ticks": ticks, "sub_steps": platform.axis.sub_steps,
+            "realtime_factor": ticks * s.period_s / best}
+
+
 def run_benchmarks(params: ControllerParams, ticks: int,
                    progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Every benchmark figure of the project, as one JSON-ready document."""
@@ -65,4 +86,7 @@ def run_benchmarks(params: ControllerParams, ticks: int,
             progress(f"controller tick ({name})")
         results["controller_ticks_per_s"][name] = controller_ticks_per_second(
             params, features, ticks)
+    if progress:
+        progress("co-simulation")
+    results["cosim"] = cosim_realtime_factor(params, max(ticks // 4, 1000))
     return results

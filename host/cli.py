@@ -24,7 +24,7 @@ EXIT_USAGE = 2
 EXIT_IMAGE_REFUSED = 3
 
 out = Console()
-err = Console(stderr=True)
+err = Console(stderr=True, soft_wrap=True)
 
 
 def write_json(path: str, document: dict[str, Any]) -> None:
@@ -126,9 +126,46 @@ def cmd_bench(args: argparse.Namespace) -> int:
     for name, rate in results["controller_ticks_per_s"].items():
         t.add_row(f"controller tick ({name}), ticks/s", f"{rate:,.0f}",
                   "≥ 100,000" if name == "fcpid" else "")
+    co = results["cosim"]
+    t.add_row(f"plant + controller at 1 kHz ({co['sub_steps']} sub-steps), × real time",
+              f"{co['realtime_factor']:.1f}", "≥ 40")
     out.print(t)
     if args.json:
         write_json(args.json, results)
+    return 0
+
+
+def cmd_platform_check(args: argparse.Namespace) -> int:
+    from firmware_sim.platform.config import load_platform
+    from host.platform_check import platform_check
+
+    cfg = load_platform(args.platform)
+    with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(),
+                  console=err, transient=True) as progress:
+        task = progress.add_task("platform check", total=None)
+        report = platform_check(cfg, progress=lambda s: progress.update(task, description=s))
+    t = Table(title=f"platform check ({args.platform or 'reference platform'})")
+    for col in ("measurement", "cw", "ccw", "configured cw / ccw"):
+        t.add_column(col)
+    ss = report["steady_state"]
+    t.add_row("steady-state friction, worst error over "
+              f"{ss['cw']['speed_rad_s'][0]:.0e}..{ss['cw']['speed_rad_s'][-1]:.2f} rad/s",
+              f"{ss['cw']['max_relative_error']:.2e}", f"{ss['ccw']['max_relative_error']:.2e}",
+              "Stribeck curve (eq 7)")
+    b, bc = report["breakaway_nm"], report["breakaway_configured_nm"]
+    t.add_row("breakaway under a 0.05 N·m/s ramp, N·m", f"{b['cw']:.4f}", f"{b['ccw']:.4f}",
+              f"{bc['cw']:.4f} / {bc['ccw']:.4f}")
+    for p in report["presliding"]:
+        t.add_row(f"displacement at {p['torque_nm']:.3f} N·m held, µrad",
+                  f"{p['displacement_rad'] * 1e6:.1f}", "",
+                  f"elastic {p['elastic_estimate_rad'] * 1e6:.1f}")
+    ol = report["open_loop_step"]
+    t.add_row(f"open-loop {ol['torque_nm']} N·m step, mean accel. rad/s²",
+              f"{ol['mean_acceleration_rad_s2']:.2f}", "",
+              f"(T-f_k)/J = {ol['coulomb_estimate_rad_s2']:.2f}")
+    out.print(t)
+    if args.json:
+        write_json(args.json, report)
     return 0
 
 
@@ -157,6 +194,13 @@ def build_parser() -> argparse.ArgumentParser:
                          help="t_yh at which k3 is stated (default: eq 12 with u_in = f_max)")
     inspect.add_argument("--json", metavar="FILE", help="write the report as JSON ('-': stdout)")
     inspect.set_defaults(func=cmd_image_inspect)
+
+    platform = verbs.add_parser("platform", help="the platform emulator")
+    platform_verbs = platform.add_subparsers(dest="platform_verb", required=True, metavar="ACTION")
+    check = platform_verbs.add_parser("check", help="self-characterise the emulated axis")
+    check.add_argument("--platform", help="platform TOML (default: the reference platform)")
+    check.add_argument("--json", metavar="FILE", help="write the report as JSON ('-': stdout)")
+    check.set_defaults(func=cmd_platform_check)
 
     bench = verbs.add_parser("bench", help="measure performance figures")
     bench.add_argument("--params", default=str(REFERENCE_PARAMS),

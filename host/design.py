@@ -179,8 +179,10 @@ class FloatFcpid:
                 u_g = tg - math.copysign(p.a_g, tg)
         lim = p.torque_limit_nm
         u_pid = min(max(u_p + integ + u_d - u_g, -lim), lim)
-        self.r_est += self.gq_beta * (r - self.r_est)
-        sign = (r > 0) - (r < 0)
+        ff_ref = ref if mode == ControlMode.POSITION else r
+        ff_ref = min(max(ff_ref, -p.speed_limit_rad_s), p.speed_limit_rad_s)
+        self.r_est += self.gq_beta * (ff_ref - self.r_est)
+        sign = ((self.r_est > 0) - (self.r_est < 0)) if ff_ref else 0
         ff = 0.0
         if sign and self.flags & FeatureFlag.FEEDFORWARD:
             if sign != self.ref_sign and self.flags & FeatureFlag.STATIC_ZONE:

@@ -55,8 +55,9 @@ SCHEMA: Schema = {
     "accel_feedback": {
         "tau_g": Key(2e-4, non_negative, ">= 0",
                      "N·m·s²/rad, acceleration feedback gain tau_g (eq 17)"),
-        "a_g": Key(0.004, non_negative, ">= 0",
-                   "N·m, dead band a_g: below it gyro noise is not fed back (eq 17)"),
+        "a_g": Key(0.001, non_negative, ">= 0",
+                   "N·m, dead band a_g (eq 17): with tau_g 2e-4, 5 rad/s², 100x what gyro "
+                   "noise produces, so noise is not fed back"),
         "omega_g": Key(0.02, non_negative, ">= 0",
                        "rad/s, feedback only at |w| <= omega_g, so response speed is kept (eq 17)"),
     },

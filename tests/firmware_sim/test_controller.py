@@ -109,6 +109,10 @@ def test_reversal_restarts_static_zone_with_ccw_parameters(fcpid_image: Controll
         ctl.tick(ref, SPEED, ref)
     assert not ctl.static_active and ctl.ff_q15 > 0
     ctl.tick(ref, SPEED, -ref)
+    # until the estimated speed passes zero the old direction is still compensated
+    assert ctl.r_est_q31 > 0 and ctl.ff_q15 > 0 and not ctl.static_active
+    while ctl.r_est_q31 > 0:
+        ctl.tick(-ref, SPEED, -ref)
     assert ctl.static_active and ctl.static_ticks == 1 and ctl.ff_q15 == 0
     for _ in range(300):
         ctl.tick(-ref, SPEED, -ref)

@@ -1,0 +1,293 @@
+"""Physics of one stabilised-platform axis: the emulator's truth, independent of the controller.
+
+Model (inertial frame, SI units):
+
+* Torque motor: the command is quantised and limited, then a first-order current-loop lag.
+* Shaft (motor-side inertia ``J_m``) carries the bearing friction, which acts on the speed
+  *relative to the base*. An elasto-plastic bristle state ``z`` (Dupont et al. 2002; LuGre when
+  ``elastic_fraction`` = 0) gives pre-sliding without LuGre's drift under held loads:
+  ``dz/dt = v·(1 - alpha(z, v)·sigma0·z·sgn(v)/g(v))`` and
+  ``F = sigma0·z + sigma1·e^{-(v/w_s)^2}·dz/dt + m_v·v``.
+  Here ``g(v) = f_k + (f_max - f_k)·e^{-(v/w_s)^2}`` per direction, scaled by drift and ripple.
+  Its steady state is exactly the Stribeck curve of the configured truth.
+* Payload (inertia ``J_l``, where the gyro sits) hangs on the shaft through one lightly damped
+  structural mode. With ``resonance_hz = 0`` the axis is one rigid body.
+* Base motion (none, sine, or a time series) moves the bearing's outer race.
+
+Integration: fixed sub-steps inside the control period. Over one sub-step the relative speed is
+held, and the bristle state is advanced by the *exact* solution of its linear ODE
+(``z_ss + (z - z_ss)·e^{-a·h}``), which is stable at any speed. The masses use symplectic
+Euler, stable because the config refuses sub-steps above the stiffest mode's limit
+(:func:`firmware_sim.platform.config.stability_limit_problems`). The motor lag and the gyro
+filter use exact exponential factors. Everything is deterministic for a given seed.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+import random
+from collections import deque
+
+from firmware_sim.platform.config import PlatformConfig
+
+TWO_PI = 2.0 * math.pi
+
+
+class BaseMotion:
+    """Angle and rate of the base (vehicle) about the axis, as functions of time."""
+
+    def __init__(self, cfg: PlatformConfig) -> None:
+        b = cfg.base
+        self.kind = b.motion
+        self.amplitude = math.radians(b.amplitude_deg)
+        self.omega = TWO_PI * b.frequency_hz
+        self.times = [t for t, _ in b.samples]
+        self.angles = [a for _, a in b.samples]
+
+    def angle(self, t: float) -> float:
+        """Base angle at time t (rad)."""
+        if self.kind == "sine":
+            return self.amplitude * math.sin(self.omega * t)
+        if self.kind == "file":
+            i = bisect.bisect_right(self.times, t) - 1
+            if i < 0:
+                return self.angles[0]
+            if i >= len(self.times) - 1:
+                return self.angles[-1]
+            t0, t1 = self.times[i], self.times[i + 1]
+            a0, a1 = self.angles[i], self.angles[i + 1]
+            return a0 + (a1 - a0) * (t - t0) / (t1 - t0)
+        return 0.0
+
+    def rate(self, t: float) -> float:
+        """Base rate at time t (rad/s)."""
+        if self.kind == "sine":
+            return self.amplitude * self.omega * math.cos(self.omega * t)
+        if self.kind == "file":
+            i = bisect.bisect_right(self.times, t) - 1
+            if i < 0 or i >= len(self.times) - 1:
+                return 0.0
+            return (self.angles[i + 1] - self.angles[i]) / (self.times[i + 1] - self.times[i])
+        return 0.0
+
+    @property
+    def still(self) -> bool:
+        return self.kind == "none"
+
+
+class AxisPlant:
+    """The emulated axis. Drive it with :meth:`set_torque_command` and :meth:`advance`; read it
+    with :meth:`sample_gyro`, :meth:`encoder_counts` and the true-state attributes."""
+
+    def __init__(self, cfg: PlatformConfig, period_s: float) -> None:
+        self.cfg = cfg
+        self.period_s = period_s
+        self.h_max = period_s / cfg.axis.sub_steps
+        a, m, p = cfg.axis, cfg.motor, cfg.presliding
+        self.rigid = a.resonance_hz <= 0.0
+        self.j_m = a.motor_inertia_kg_m2 + (a.load_inertia_kg_m2 if self.rigid else 0.0)
+        self.j_l = a.load_inertia_kg_m2
+        if self.rigid:
+            self.k_s = self.c_s = 0.0
+        else:
+            j_eff = a.motor_inertia_kg_m2 * a.load_inertia_kg_m2 / (
+                a.motor_inertia_kg_m2 + a.load_inertia_kg_m2)
+            w_r = TWO_PI * a.resonance_hz
+            self.k_s = w_r * w_r * j_eff
+            self.c_s = 2.0 * a.resonance_damping * math.sqrt(self.k_s * j_eff)
+        self.sigma0 = p.stiffness_nm_per_rad
+        self.sigma1 = p.damping_nms_per_rad
+        self.elastic_fraction = p.elastic_fraction
+        f = cfg.friction
+        self.friction = {
+            1: (f.cw.f_k * f.drift, (f.cw.f_max - f.cw.f_k) * f.drift, f.cw.omega_s,
+                f.cw.m_v * f.drift),
+            -1: (f.ccw.f_k * f.drift, (f.ccw.f_max - f.ccw.f_k) * f.drift, f.ccw.omega_s,
+                 f.ccw.m_v * f.drift),
+        }
+        self.ripple = f.ripple_fraction
+        self.ripple_n = f.ripple_cycles_per_rev
+        self.peak = m.peak_torque_nm
+        self.torque_lsb = m.torque_resolution_nm
+        self.tau_motor = 1.0 / (TWO_PI * m.current_bandwidth_hz)
+        self.tau_gyro = 1.0 / (TWO_PI * cfg.gyro.bandwidth_hz)
+        self.base = BaseMotion(cfg)
+        self.rng = random.Random(cfg.seed)
+        self.gyro_noise = cfg.gyro.noise_rms_rad_s
+        self.gyro_bias = cfg.gyro.bias_rad_s
+        self.gyro_lsb = cfg.gyro.lsb_rad_s
+        self.gyro_fifo: deque[float] = deque([0.0] * cfg.gyro.delay_samples)
+        self.counts_per_rev = cfg.encoder.counts_per_rev
+        self._factors: dict[float, tuple[int, float, float, float]] = {}
+        self.reset()
+
+    def reset(self) -> None:
+        """Axis at rest, aligned with the base, bristles relaxed, motor off."""
+        self.t = 0.0
+        b0 = self.base.angle(0.0)
+        w0 = self.base.rate(0.0)
+        self.theta_m = self.theta_l = b0
+        self.w_m = self.w_l = w0  # moving with the base: no relative motion at start
+        self.z = 0.0
+        self.torque_nm = 0.0
+        self.torque_cmd_nm = 0.0
+        self.gyro_state = w0
+        self.friction_nm = 0.0
+
+    # -- actuation -------------------------------------------------------------------------
+    def set_torque_command(self, torque_nm: float) -> None:
+        """New amplifier command (held until the next call): quantised, then limited."""
+        if self.torque_lsb > 0.0:
+            torque_nm = math.floor(torque_nm / self.torque_lsb + 0.5) * self.torque_lsb
+        self.torque_cmd_nm = min(max(torque_nm, -self.peak), self.peak)
+
+    def _coefficients(self, duration: float) -> tuple[int, float, float, float]:
+        cached = self._factors.get(duration)
+        if cached is None:
+            n = max(1, math.ceil(duration / self.h_max - 1e-9))
+            h = duration / n
+            cached = (n, h, -math.expm1(-h / self.tau_motor), -math.expm1(-h / self.tau_gyro))
+            self._factors[duration] = cached
+        return cached
+
+    def advance(self, duration_s: float) -> None:
+        """Integrate the axis over ``duration_s`` with the current torque command held."""
+        if duration_s <= 0.0:
+            return
+        n, h, motor_a, gyro_a = self._coefficients(duration_s)
+        base = self.base
+        still = base.still
+        sine = base.kind == "sine"
+        amp_w, w_base = base.amplitude * base.omega, base.omega
+        friction_step = self.friction_step
+        rigid = self.rigid
+        j_m, j_l, k_s, c_s = self.j_m, self.j_l, self.k_s, self.c_s
+        t, z = self.t, self.z
+        th_m, w_m, th_l, w_l = self.theta_m, self.w_m, self.theta_l, self.w_l
+        tq, tq_cmd, gy = self.torque_nm, self.torque_cmd_nm, self.gyro_state
+        f_total = 0.0
+        for _ in range(n):
+            tm = t + 0.5 * h
+            if still:
+                wb = 0.0
+            elif sine:
+                wb = amp_w * math.cos(w_base * tm)
+            else:
+                wb = base.rate(tm)
+            z, f_total = friction_step(w_m - wb, z, h, th_m, tm)
+            if rigid:
+                w_m += h * (tq - f_total) / j_m
+                th_m += h * w_m
+                w_l, th_l = w_m, th_m
+            else:
+                ts = k_s * (th_m - th_l) + c_s * (w_m - w_l)
+                w_m += h * (tq - f_total - ts) / j_m
+                w_l += h * ts / j_l
+                th_m += h * w_m
+                th_l += h * w_l
+            tq += (tq_cmd - tq) * motor_a
+            gy += (w_l - gy) * gyro_a
+            t += h
+        self.t, self.z = t, z
+        self.theta_m, self.w_m, self.theta_l, self.w_l = th_m, w_m, th_l, w_l
+        self.torque_nm, self.gyro_state = tq, gy
+        self.friction_nm = f_total
+
+    def friction_step(self, v: float, z: float, h: float, theta_m: float, t: float
+                      ) -> tuple[float, float]:
+        """One sub-step of the LuGre element at relative speed ``v`` held for ``h`` seconds:
+        returns (new bristle state, friction torque in N·m). The only friction code."""
+        f_k, d_f, w_s, m_v = self.friction[1] if v >= 0.0 else self.friction[-1]
+        x = v / w_s
+        ex = math.exp(-x * x)
+        g = f_k + d_f * ex
+        if self.ripple:
+            g *= 1.0 + self.ripple * math.sin(self.ripple_n * (theta_m - self.base.angle(t)))
+        s0 = self.sigma0
+        z_new = z
+        if v != 0.0:
+            z_max = g / s0
+            alpha = self._plastic_fraction(z, v, z_max)
+            if alpha >= 1.0:
+                # dz/dt = v - a z with a constant over the sub-step: exact exponential solution.
+                z_ss = z_max if v > 0.0 else -z_max
+                ah = s0 * abs(v) * h / g
+                z_new = z_ss if ah > 40.0 else z_ss + (z - z_ss) * math.exp(-ah)
+            else:
+                a = alpha * s0 * abs(v) / g
+                ah = a * h
+                phi = 1.0 if ah < 1e-12 else -math.expm1(-ah) / ah  # (1 - e^-ah)/ah
+                z_new = z + (v - a * z) * h * phi
+                # a loading bristle never passes its steady deflection within one sub-step
+                if v > 0.0 and z_new > z_max:
+                    z_new = max(z, z_max)
+                elif v < 0.0 and z_new < -z_max:
+                    z_new = min(z, -z_max)
+        return z_new, s0 * z_new + self.sigma1 * ex * (z_new - z) / h + m_v * v
+
+    def _plastic_fraction(self, z: float, v: float, z_max: float) -> float:
+        """alpha(z, v) of the elasto-plastic model (Dupont et al. 2002): 0 while the bristle
+        is unloading or within its elastic deflection z_ba, 1 at the steady deflection z_max,
+        a smooth sine blend between. With elastic_fraction 0 it is LuGre (alpha = 1)."""
+        if self.elastic_fraction <= 0.0:
+            return 1.0
+        if (z > 0.0) != (v > 0.0) or z == 0.0:
+            return 0.0
+        z_abs = abs(z)
+        z_ba = self.elastic_fraction * z_max
+        if z_abs <= z_ba:
+            return 0.0
+        if z_abs >= z_max:
+            return 1.0
+        return 0.5 * math.sin(math.pi * (z_abs - 0.5 * (z_max + z_ba)) / (z_max - z_ba)) + 0.5
+
+    def steady_friction_at(self, speed_rad_s: float, settle_s: float) -> float:
+        """Friction torque (N·m) after sliding at a constant relative speed for ``settle_s``,
+        through the plant's own friction element and sub-step (the shaft speed is imposed)."""
+        z, f, t = 0.0, 0.0, 0.0
+        theta = 0.0
+        for _ in range(max(1, math.ceil(settle_s / self.h_max))):
+            z, f = self.friction_step(speed_rad_s, z, self.h_max, theta, t)
+            theta += speed_rad_s * self.h_max
+            t += self.h_max
+        return f
+
+    # -- sensing ---------------------------------------------------------------------------
+    def sample_gyro(self) -> float:
+        """Gyro output now (rad/s): filtered inertial payload rate, bias, noise, quantum, delay."""
+        value = self.gyro_state + self.gyro_bias
+        if self.gyro_noise:
+            value += self.rng.gauss(0.0, self.gyro_noise)
+        if self.gyro_lsb:
+            value = math.floor(value / self.gyro_lsb + 0.5) * self.gyro_lsb
+        if self.gyro_fifo:
+            self.gyro_fifo.append(value)
+            value = self.gyro_fifo.popleft()
+        return value
+
+    def relative_angle(self) -> float:
+        """Shaft angle relative to the base (rad)."""
+        return self.theta_m - self.base.angle(self.t)
+
+    def encoder_counts(self) -> int:
+        """Relative-angle encoder reading (counts, unwrapped)."""
+        return math.floor(self.relative_angle() / TWO_PI * self.counts_per_rev)
+
+    @property
+    def inertial_angle(self) -> float:
+        """True inertial angle of the payload (rad): what stabilisation is judged on."""
+        return self.theta_l
+
+    @property
+    def relative_speed(self) -> float:
+        """Shaft speed relative to the base (rad/s)."""
+        return self.w_m - self.base.rate(self.t)
+
+    def energy_j(self) -> float:
+        """Kinetic + elastic energy relative to a still base (J), for passivity checks."""
+        e = 0.5 * self.j_m * self.w_m ** 2 + 0.5 * self.sigma0 * self.z ** 2
+        if not self.rigid:
+            twist = self.theta_m - self.theta_l
+            e += 0.5 * self.j_l * self.w_l ** 2 + 0.5 * self.k_s * twist ** 2
+        return e

@@ -1,0 +1,128 @@
+"""``fcpid platform check``: the emulator's self-characterisation against its configured truth.
+
+* steady-state friction vs relative speed, both directions, 1e-4 rad/s to the base rate
+  (the plant's own friction element, sliding at an imposed speed until steady);
+* breakaway torque under a slow open-loop torque ramp (full dynamic plant, still base);
+  macroscopic motion is declared when the shaft's relative speed exceeds half the Stribeck
+  speed;
+* pre-sliding displacement at 30, 50, 70 and 90 % of f_max (slow ramp, then held; full plant);
+* open-loop torque step: acceleration against (T - f_k)/J.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from firmware_sim.platform.config import PlatformConfig
+from firmware_sim.platform.plant import AxisPlant
+
+PERIOD_S = 1e-3
+STEADY_POINTS = 25
+RAMP_RATE_NM_S = 0.05
+STEP_TORQUE_NM = 0.6
+STEP_DURATION_S = 0.2
+
+
+def _configured(cfg: PlatformConfig, direction: str, speed: float) -> float:
+    f = getattr(cfg.friction, direction)
+    d = cfg.friction.drift
+    return d * (f.f_k + (f.f_max - f.f_k) * math.exp(-((speed / f.omega_s) ** 2)) + f.m_v * speed)
+
+
+def base_rate_rad_s(cfg: PlatformConfig) -> float:
+    """Peak base rate of the configured sine (10° at 1 Hz: 1.1 rad/s), the sweep's top."""
+    return math.radians(cfg.base.amplitude_deg) * 2 * math.pi * cfg.base.frequency_hz or 1.0
+
+
+def steady_state(cfg: PlatformConfig) -> dict[str, dict[str, list[float] | float]]:
+    plant = AxisPlant(cfg.with_base("none"), PERIOD_S)
+    speeds = np.geomspace(1e-4, base_rate_rad_s(cfg), STEADY_POINTS)
+    out: dict[str, dict[str, Any]] = {}
+    for direction, sign in (("cw", 1.0), ("ccw", -1.0)):
+        measured, configured = [], []
+        for v in speeds:
+            # settle for many bristle time constants g/(sigma0·v) plus a floor
+            settle = max(0.2, 20.0 * 0.5 / (cfg.presliding.stiffness_nm_per_rad * v))
+            measured.append(abs(plant.steady_friction_at(sign * float(v), settle)))
+            configured.append(_configured(cfg, direction, float(v)))
+        errors = [abs(m - c) / c for m, c in zip(measured, configured, strict=True)]
+        out[direction] = {"speed_rad_s": [float(v) for v in speeds], "friction_nm": measured,
+                          "configured_nm": configured, "max_relative_error": max(errors)}
+    return out
+
+
+def breakaway(cfg: PlatformConfig, sign: float) -> float:
+    """Torque (N·m) at which a slow ramp first produces macroscopic motion."""
+    plant = AxisPlant(cfg.with_base("none"), PERIOD_S)
+    f = cfg.friction.cw if sign > 0 else cfg.friction.ccw
+    threshold = 0.5 * f.omega_s
+    limit = 2.0 * f.f_max * cfg.friction.drift
+    t = 0.0
+    while True:
+        torque = RAMP_RATE_NM_S * t
+        if torque > limit:
+            raise RuntimeError("no breakaway below twice f_max")
+        plant.set_torque_command(sign * torque)
+        plant.advance(PERIOD_S)
+        t += PERIOD_S
+        if abs(plant.w_m) > threshold:
+            return plant.torque_nm * sign
+
+
+def presliding(cfg: PlatformConfig) -> list[dict[str, float]]:
+    out = []
+    for fraction in (0.3, 0.5, 0.7, 0.9):
+        plant = AxisPlant(cfg.with_base("none"), PERIOD_S)
+        torque = fraction * cfg.friction.cw.f_max * cfg.friction.drift
+        # ramp slowly (a step would ring the bristle mode past the Stribeck speed), then hold
+        ramp_ticks = 200
+        for i in range(1, ramp_ticks + 1):
+            plant.set_torque_command(torque * i / ramp_ticks)
+            plant.advance(PERIOD_S)
+        plant.advance(0.1)
+        out.append({"torque_nm": torque, "displacement_rad": plant.relative_angle(),
+                    "elastic_estimate_rad": torque / cfg.presliding.stiffness_nm_per_rad})
+    return out
+
+
+def open_loop_step(cfg: PlatformConfig) -> dict[str, float]:
+    plant = AxisPlant(cfg.with_base("none"), PERIOD_S)
+    plant.set_torque_command(STEP_TORQUE_NM)
+    plant.advance(STEP_DURATION_S)
+    inertia = cfg.axis.load_inertia_kg_m2 + cfg.axis.motor_inertia_kg_m2
+    expected = (STEP_TORQUE_NM - cfg.friction.cw.f_k * cfg.friction.drift) / inertia
+    return {"torque_nm": STEP_TORQUE_NM, "duration_s": STEP_DURATION_S,
+            "mean_acceleration_rad_s2": plant.w_l / STEP_DURATION_S,
+            "coulomb_estimate_rad_s2": expected}
+
+
+def platform_check(cfg: PlatformConfig,
+                   progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Every self-characterisation, as one JSON-ready document (SI units, magnitudes)."""
+    def step(name: str) -> None:
+        if progress:
+            progress(name)
+
+    step("steady-state friction")
+    steady = steady_state(cfg)
+    step("breakaway")
+    measured = {"cw": breakaway(cfg, 1.0), "ccw": breakaway(cfg, -1.0)}
+    configured = {"cw": cfg.friction.cw.f_max * cfg.friction.drift,
+                  "ccw": cfg.friction.ccw.f_max * cfg.friction.drift}
+    step("pre-sliding")
+    pre = presliding(cfg)
+    step("open-loop step")
+    ol = open_loop_step(cfg)
+    return {
+        "steady_state": steady,
+        "breakaway_nm": measured,
+        "breakaway_configured_nm": configured,
+        "breakaway_relative_error": {k: abs(measured[k] - configured[k]) / configured[k]
+                                     for k in measured},
+        "presliding": pre,
+        "open_loop_step": ol,
+    }

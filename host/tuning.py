@@ -1,0 +1,188 @@
+"""Critical-proportioning (Ziegler–Nichols ultimate-gain) tuning on the platform, as the paper;
+plus identification of G_q, the closed speed loop model that the feed-forward runs through.
+
+The speed loop runs P-only (every addition off) at a sliding speed well above the Stribeck
+region, so friction is nearly constant. The gain is raised until a small disturbance neither
+decays nor grows: that is the ultimate gain ``K_u``, and ``T_u`` is the period of the
+oscillation. The classic rules give the PID gains (Kp = 0.6 K_u, Ti = T_u/2, Td = T_u/8). The
+outer position loop gets the same treatment with the tuned speed loop inside, and the P-only rule
+(0.5 K_u). Both controllers (PID and FCPID) share these gains.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from firmware_sim.cosim import CoSimulation
+from firmware_sim.platform.config import PlatformConfig
+from host.image_builder import build_controller_image
+from host.params import ControllerParams
+from protocol.image import FeatureFlag
+from protocol.modes import ControlMode
+
+SLIDING_SPEED_RAD_S = 0.3
+SPEED_BUMP_RAD_S = 0.03
+POSITION_STEP_RAD = 2e-4
+SETTLE_TICKS = 300
+EARLY_WINDOW = (5, 60)
+LATE_WINDOW = (200, 300)
+
+
+@dataclass(frozen=True)
+class UltimateGain:
+    """Where the loop sits at the edge of stability: gain (loop units) and period (s)."""
+
+    gain: float
+    period_s: float
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(x))))
+
+
+def _growth(deviation: np.ndarray) -> float:
+    """RMS deviation long after the disturbance over RMS deviation just after it: < 1 decays,
+    >= 1 the oscillation is sustained or growing. The disturbance is ~1000 gyro noise levels, so
+    noise does not decide."""
+    early = _rms(deviation[EARLY_WINDOW[0]:EARLY_WINDOW[1]])
+    late = _rms(deviation[LATE_WINDOW[0]:LATE_WINDOW[1]])
+    return late / early if early > 0 else math.inf
+
+
+def _period(deviation: np.ndarray, period_s: float) -> float:
+    x = deviation[EARLY_WINDOW[0]:LATE_WINDOW[1]]
+    x = x - np.mean(x)
+    crossings = np.nonzero((x[:-1] < 0) & (x[1:] >= 0))[0]
+    if len(crossings) < 2:
+        return math.nan
+    return float(np.mean(np.diff(crossings))) * period_s
+
+
+def _speed_loop_response(params: ControllerParams, platform: PlatformConfig,
+                         kp: float) -> np.ndarray:
+    """Speed deviation after a one-tick reference bump, P-only loop sliding at 0.3 rad/s."""
+    trial = replace(params.with_features(FeatureFlag(0)), kp=kp, ki=0.0, kd=0.0)
+    image = build_controller_image(trial)
+    s = image.header.scalings
+    base = s.speed_to_q31(SLIDING_SPEED_RAD_S)
+    bump = s.speed_to_q31(SLIDING_SPEED_RAD_S + SPEED_BUMP_RAD_S / max(kp, 1e-9) * 10)
+    sim = CoSimulation(image, platform)
+    mode = int(ControlMode.SPEED)
+    trace = sim.run(SETTLE_TICKS + LATE_WINDOW[1],
+                    lambda n: (mode, bump if n == SETTLE_TICKS else base, 0))
+    w = trace["gyro_rad_s"]
+    steady = float(np.mean(w[SETTLE_TICKS - 100:SETTLE_TICKS]))
+    return w[SETTLE_TICKS:] - steady
+
+
+def _position_loop_response(params: ControllerParams, platform: PlatformConfig,
+                            kpos: float) -> np.ndarray:
+    """Position error after a small target step, P-only position loop around the speed loop."""
+    trial = replace(params.with_features(FeatureFlag(0)), kpos=kpos)
+    image = build_controller_image(trial)
+    s = image.header.scalings
+    v = s.speed_to_q31(SLIDING_SPEED_RAD_S)
+    step = s.angle_to_units(POSITION_STEP_RAD)
+    sim = CoSimulation(image, platform)
+    mode = int(ControlMode.POSITION)
+    trace = sim.run(SETTLE_TICKS + LATE_WINDOW[1], lambda n: (
+        mode, v, v * n + (step if n >= SETTLE_TICKS else 0)))
+    target = s.speed_from_q31(v) * trace["t_s"] + np.where(
+        np.arange(len(trace)) >= SETTLE_TICKS, s.angle_from_units(step), 0.0)
+    err = (trace["inertial_angle_rad"] - target)[SETTLE_TICKS:]
+    return err - float(np.mean(err[-50:]))
+
+
+def _bisect_ultimate(response, lo: float, hi: float, period_s: float, ceiling: float,
+                     iterations: int = 14) -> UltimateGain:
+    """Geometric bisection of the gain at which the oscillation neither grows nor decays.
+
+    ``ceiling`` is the largest gain the image can represent; a loop still stable there reports
+    the ceiling as its ultimate gain (with period NaN)."""
+    while _growth(response(hi)) < 1.0:
+        if hi >= ceiling:
+            return UltimateGain(ceiling, math.nan)
+        lo, hi = hi, min(hi * 2.0, ceiling)
+    while _growth(response(lo)) >= 1.0:
+        lo, hi = lo / 2.0, lo
+        if lo < 1e-6:
+            raise RuntimeError("no ultimate gain found: the loop is unstable at any gain")
+    for _ in range(iterations):
+        mid = math.sqrt(lo * hi)
+        if _growth(response(mid)) >= 1.0:
+            hi = mid
+        else:
+            lo = mid
+    k_u = math.sqrt(lo * hi)
+    return UltimateGain(k_u, _period(response(k_u), period_s))
+
+
+def speed_loop_ultimate(params: ControllerParams, platform: PlatformConfig) -> UltimateGain:
+    """K_u in N·m/(rad/s) and T_u of the P-only speed loop on ``platform``."""
+    ceiling = 250.0 / params.speed_fs_rad_s * params.torque_fs_nm  # Q8.23 range
+    return _bisect_ultimate(lambda kp: _speed_loop_response(params, platform, kp),
+                            0.05, 1.0, params.period_s, ceiling)
+
+
+def position_loop_ultimate(params: ControllerParams, platform: PlatformConfig) -> UltimateGain:
+    """K_u in 1/s and T_u of the P-only position loop around the tuned speed loop."""
+    ceiling = 0.5 / params.period_s  # kpos·T must stay well inside Q0.31
+    return _bisect_ultimate(lambda k: _position_loop_response(params, platform, k),
+                            1.0, 20.0, params.period_s, ceiling)
+
+
+def closed_loop_bandwidth_hz(params: ControllerParams, platform: PlatformConfig) -> float:
+    """Bandwidth of the tuned PID speed loop (first-order fit: 63 % rise of a small step while
+    sliding), the G_q model of Fig. 1b. Identified on the PID baseline, never on FCPID."""
+    image = build_controller_image(params.with_features(FeatureFlag.pid_baseline()))
+    s = image.header.scalings
+    base = s.speed_to_q31(SLIDING_SPEED_RAD_S)
+    step = s.speed_to_q31(SLIDING_SPEED_RAD_S + SPEED_BUMP_RAD_S)
+    mode = int(ControlMode.SPEED)
+    trace = CoSimulation(image, platform).run(
+        SETTLE_TICKS + LATE_WINDOW[1], lambda n: (mode, step if n >= SETTLE_TICKS else base, 0))
+    w = trace["gyro_rad_s"]
+    before = float(np.mean(w[SETTLE_TICKS - 100:SETTLE_TICKS]))
+    after = float(np.mean(w[-100:]))
+    rise = (w[SETTLE_TICKS:] - before) / (after - before)
+    reached = np.nonzero(rise >= 1.0 - math.exp(-1.0))[0]
+    if len(reached) == 0:
+        raise RuntimeError("the tuned speed loop does not follow a step")
+    tau = (reached[0] + 0.5) * params.period_s
+    return 1.0 / (2.0 * math.pi * tau)
+
+
+@dataclass(frozen=True)
+class TuningResult:
+    speed: UltimateGain
+    position: UltimateGain
+    loop_bandwidth_hz: float
+    params: ControllerParams
+
+
+RULES = {
+    "classic": (0.6, 0.5, 0.125),
+    "some-overshoot": (0.33, 0.5, 1.0 / 3.0),
+    "no-overshoot": (0.2, 0.5, 1.0 / 3.0),
+}
+"""Ziegler–Nichols family: (Kp/K_u, Ti/T_u, Td/T_u). "classic" is the critical-proportioning
+rule; the other two are the standard fine-tuned variants for less overshoot."""
+
+
+def ziegler_nichols(params: ControllerParams, platform: PlatformConfig,
+                    rule: str = "classic") -> TuningResult:
+    """Tune kp, ki, kd (ZN PID by ``rule``) and kpos (ZN P) on the platform; other keys kept."""
+    still = platform.with_base("none")
+    speed = speed_loop_ultimate(params, still)
+    kp_ratio, ti_ratio, td_ratio = RULES[rule]
+    kp = kp_ratio * speed.gain
+    t_u = speed.period_s if math.isfinite(speed.period_s) else 10 * params.period_s
+    tuned = replace(params, kp=kp, ki=kp / (ti_ratio * t_u), kd=kp * td_ratio * t_u)
+    bandwidth = closed_loop_bandwidth_hz(tuned, still)
+    tuned = replace(tuned, loop_bandwidth_hz=bandwidth)
+    position = position_loop_ultimate(tuned, still)
+    tuned = replace(tuned, kpos=0.5 * position.gain)
+    return TuningResult(speed, position, bandwidth, tuned)

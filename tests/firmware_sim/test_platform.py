@@ -1,0 +1,165 @@
+"""The platform emulator: config handling, physics truth, passivity, determinism."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from firmware_sim.cosim import CoSimulation
+from firmware_sim.platform.config import (
+    REFERENCE_PLATFORM_TOML,
+    load_platform,
+    platform_from_mapping,
+    reference_platform,
+)
+from firmware_sim.platform.plant import AxisPlant
+from host.platform_check import breakaway, steady_state
+from protocol.image import ControllerImage
+from protocol.modes import ControlMode
+from protocol.tomlschema import ConfigError
+from tools.platform_doc import reference_toml
+
+ROOT = Path(__file__).resolve().parents[2]
+
+OTHER_PLATFORMS = {
+    "asymmetric": {"friction": {"cw": {"f_max": 0.15, "f_k": 0.05, "omega_s": 0.004, "m_v": 0.01},
+                                "ccw": {"f_max": 0.5, "f_k": 0.3, "omega_s": 0.001,
+                                        "m_v": 0.05}}},
+    "low_stribeck": {"friction": {"cw": {"omega_s": 0.0005}, "ccw": {"omega_s": 0.0008}}},
+    "high_stribeck": {"friction": {"cw": {"omega_s": 0.02}, "ccw": {"omega_s": 0.03}}},
+    "rigid": {"axis": {"resonance_hz": 0.0}},
+}
+
+
+def test_reference_toml_is_generated_from_the_schema() -> None:
+    assert REFERENCE_PLATFORM_TOML.read_text() == reference_toml(), \
+        "run python tools/platform_doc.py"
+    assert load_platform(REFERENCE_PLATFORM_TOML) == reference_platform()
+
+
+def test_partial_file_takes_reference_defaults(tmp_path: Path) -> None:
+    path = tmp_path / "p.toml"
+    path.write_text("[friction.cw]\nf_max = 0.3\n[gyro]\nnoise_rms_rad_s = 0.0\n")
+    cfg = load_platform(path)
+    ref = reference_platform()
+    assert cfg.friction.cw.f_max == 0.3 and cfg.friction.cw.f_k == ref.friction.cw.f_k
+    assert cfg.gyro.noise_rms_rad_s == 0.0 and cfg.axis == ref.axis
+
+
+@pytest.mark.parametrize("doc,match", [
+    ({"axis": {"inertia": 1.0}}, "unknown key axis.inertia"),
+    ({"axle": {}}, r"unknown section \[axle\]"),
+    ({"gyro": {"bandwidth_hz": -5.0}}, "gyro.bandwidth_hz"),
+    ({"friction": {"ccw": {"f_k": 0.5}}}, "friction.ccw.f_k"),
+    ({"friction": {"ripple_fraction": 0.7}}, "friction.ripple_fraction"),
+    ({"base": {"motion": "spin"}}, "base.motion"),
+    ({"base": {"motion": "file"}}, "base.file"),
+    ({"axis": {"sub_steps": 1}}, "presliding.stiffness_nm_per_rad.*axis.sub_steps >= "),
+    ({"seed": {"value": 1.5}}, "seed.value"),
+])
+def test_invalid_platform_names_the_key(doc: dict, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        platform_from_mapping(doc)
+
+
+def test_base_motion_from_file(tmp_path: Path) -> None:
+    (tmp_path / "base.csv").write_text("time_s,angle_rad\n0,0\n1,0.1\n2,0.1\n")
+    (tmp_path / "p.toml").write_text('[base]\nmotion = "file"\nfile = "base.csv"\n')
+    plant = AxisPlant(load_platform(tmp_path / "p.toml"), 1e-3)
+    assert plant.base.angle(0.5) == pytest.approx(0.05)
+    assert plant.base.rate(0.5) == pytest.approx(0.1)
+    assert plant.base.rate(1.5) == 0.0 and plant.base.angle(5.0) == pytest.approx(0.1)
+    (tmp_path / "bad.toml").write_text('[base]\nmotion = "file"\nfile = "none.csv"\n')
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_platform(tmp_path / "bad.toml")
+
+
+@pytest.mark.parametrize("name", ["reference", *OTHER_PLATFORMS])
+def test_steady_state_friction_is_the_configured_stribeck_curve(name: str) -> None:
+    cfg = reference_platform() if name == "reference" else platform_from_mapping(
+        OTHER_PLATFORMS[name])
+    result = steady_state(cfg)
+    for direction in ("cw", "ccw"):
+        assert result[direction]["speed_rad_s"][0] == pytest.approx(1e-4)
+        assert result[direction]["speed_rad_s"][-1] == pytest.approx(
+            math.radians(10) * 2 * math.pi, rel=1e-6)
+        assert result[direction]["max_relative_error"] < 0.005
+
+
+@pytest.mark.parametrize("name", ["reference", *OTHER_PLATFORMS])
+def test_breakaway_under_slow_ramp_is_f_max(name: str) -> None:
+    cfg = reference_platform() if name == "reference" else platform_from_mapping(
+        OTHER_PLATFORMS[name])
+    for sign, f in ((1.0, cfg.friction.cw), (-1.0, cfg.friction.ccw)):
+        assert breakaway(cfg, sign) == pytest.approx(f.f_max, rel=0.03)
+
+
+@pytest.mark.parametrize("speed", [1e-4, 1e-3, 0.01, 0.1, 1.1])
+@pytest.mark.parametrize("rigid", [True, False])
+def test_free_axis_never_gains_energy(speed: float, rigid: bool) -> None:
+    doc = {"axis": {"resonance_hz": 0.0}} if rigid else {}
+    cfg = platform_from_mapping(doc).with_base("none")
+    plant = AxisPlant(cfg, 1e-3)
+    plant.w_m = plant.w_l = speed
+    initial = plant.energy_j()
+    for _ in range(3000):
+        plant.advance(1e-3)
+        now = plant.energy_j()
+        # symplectic Euler keeps a modified energy: the true one may wiggle by O(w·h) per
+        # step, but it never rises above where it started
+        assert math.isfinite(now) and now <= initial * (1 + 1e-6)
+    assert plant.energy_j() < 1e-3 * initial  # friction brought it (nearly) to rest
+
+
+def test_stable_under_base_motion_at_full_rate() -> None:
+    """Uncontrolled, the payload is dragged by the base through friction (10° at 1 Hz)."""
+    plant = AxisPlant(reference_platform(), 1e-3)
+    peak = math.radians(10) * 2 * math.pi
+    for _ in range(3000):
+        plant.advance(1e-3)
+        assert math.isfinite(plant.w_m) and abs(plant.w_l) < 1.2 * peak
+        assert abs(plant.friction_nm) < 1.0
+
+
+def _trace_digest(image: ControllerImage) -> str:
+    s = image.header.scalings
+    amp = s.speed_to_q31(math.radians(0.2))
+    mode = int(ControlMode.SPEED)
+    trace = CoSimulation(image, reference_platform()).run(
+        500, lambda n: (mode, amp if (n // 180) % 2 == 0 else -amp, 0))
+    data = np.column_stack([trace[c] for c in trace.columns])
+    return hashlib.sha256(data.tobytes()).hexdigest()
+
+
+def test_same_toml_and_seed_give_identical_traces(fcpid_image: ControllerImage) -> None:
+    assert _trace_digest(fcpid_image) == _trace_digest(fcpid_image)
+
+
+def test_identical_across_processes(fcpid_image: ControllerImage) -> None:
+    code = (
+        "import sys; sys.path.insert(0, '.');"
+        "from tests.firmware_sim.test_platform import _trace_digest;"
+        "from host.image_builder import build_controller_image;"
+        "from host.params import load_params, REFERENCE_PARAMS;"
+        "from protocol.image import FeatureFlag;"
+        "p = load_params(REFERENCE_PARAMS).with_features(FeatureFlag.fcpid());"
+        "print(_trace_digest(build_controller_image(p)))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == _trace_digest(fcpid_image)
+
+
+def test_seed_changes_the_noise_only() -> None:
+    a = AxisPlant(reference_platform(), 1e-3)
+    b = AxisPlant(reference_platform().with_seed(2), 1e-3)
+    sa = [a.sample_gyro() for _ in range(100)]
+    sb = [b.sample_gyro() for _ in range(100)]
+    assert sa != sb
+    assert np.std(sa) == pytest.approx(reference_platform().gyro.noise_rms_rad_s, rel=0.3)

@@ -1,0 +1,151 @@
+"""Calibrate and report the reference platform against the paper's PID figures.
+
+    python tools/calibrate.py [--platform FILE] [--rule classic] [--json FILE]
+    python tools/calibrate.py --search [--json FILE]
+
+Procedure (ARCHITECTURE.md §6): the friction is Table 1 and is never touched. For a platform,
+the gains come from critical proportioning on that platform (host/tuning.py), and then the
+**PID baseline** runs the paper's three experiments. ``--search`` evaluates a documented grid
+of the *unknown* plant parameters (structural mode, payload inertia, pre-sliding stiffness) and
+ranks them by distance to the paper's PID figures only. FCPID figures are printed as the
+prediction and play no part in the ranking.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from firmware_sim.platform.config import (  # noqa: E402
+    load_platform,
+    platform_from_mapping,
+)
+from host.experiments import isolation, lowest_smooth_speed, ramp, square_wave  # noqa: E402
+from host.image_builder import build_controller_image  # noqa: E402
+from host.metrics import ARCSEC  # noqa: E402
+from host.params import REFERENCE_PARAMS, load_params  # noqa: E402
+from host.tuning import ziegler_nichols  # noqa: E402
+from protocol.image import FeatureFlag  # noqa: E402
+from protocol.tomlschema import ConfigError  # noqa: E402
+
+PAPER_PID = {"lowest_smooth_speed_deg_s": 0.0328, "isolation_db": -38.1}
+PAPER_FCPID = {"steady_state_error_deg_s": 0.05, "response_time_ms": 15.0,
+               "lowest_smooth_speed_deg_s": 0.0043, "isolation_db": -44.7}
+PROFILE_SPEEDS_DEG_S = tuple(float(v) for v in np.geomspace(0.001, 0.3, 10))
+
+SEARCH_GRID = {
+    "axis.resonance_hz": (0.0, 90.0, 200.0),
+    "axis.load_inertia_kg_m2": (0.018, 0.05),
+    "presliding.stiffness_nm_per_rad": (1.5e3, 1.5e4),
+}
+"""Unknown plant parameters searched (with damping 0.1 for the mode, sigma_1 = 3 N·m·s/rad
+at the softer bristle); everything else stays at the reference defaults."""
+
+
+def evaluate(platform, rule: str = "classic", profile: bool = True) -> dict:
+    """Tune on ``platform``, then run both controllers through the three experiments."""
+    params = load_params(REFERENCE_PARAMS)
+    tuning = ziegler_nichols(params, platform, rule)
+    out: dict = {"tuning": {"rule": rule, "speed_ku": tuning.speed.gain,
+                            "speed_tu_s": tuning.speed.period_s,
+                            "position_ku": tuning.position.gain,
+                            "kp": tuning.params.kp, "ki": tuning.params.ki,
+                            "kd": tuning.params.kd, "kpos": tuning.params.kpos}}
+    for name, features in (("pid", FeatureFlag.pid_baseline()), ("fcpid", FeatureFlag.fcpid())):
+        image = build_controller_image(tuning.params.with_features(features))
+        sq, _ = square_wave(image, platform)
+        lss, why = lowest_smooth_speed(image, platform)
+        iso = isolation(image, platform)
+        entry = {"square": sq.as_json(), "lowest_smooth_speed_deg_s": lss,
+                 "isolation_db": iso.isolation_db,
+                 "isolation_max_error_deg": math.degrees(iso.max_error_rad)}
+        if why:
+            entry["lowest_smooth_speed_reason"] = why
+        if profile:
+            entry["ramp_max_error_arcsec"] = {
+                f"{v:.4g}": ramp(image, platform, math.radians(v)).max_error_rad / ARCSEC
+                for v in PROFILE_SPEEDS_DEG_S}
+        out[name] = entry
+    return out
+
+
+def pid_distance(result: dict) -> float:
+    """Distance of the PID figures to the paper's, in units of the issue's tolerances."""
+    pid = result["pid"]
+    d_iso = abs(pid["isolation_db"] - PAPER_PID["isolation_db"]) / 2.0
+    lss = pid["lowest_smooth_speed_deg_s"]
+    d_lss = 10.0 if lss is None else abs(math.log(lss / PAPER_PID["lowest_smooth_speed_deg_s"])
+                                         ) / math.log(1.25)
+    return math.hypot(d_iso, d_lss)
+
+
+def _nest(flat: dict[str, float]) -> dict:
+    doc: dict = {}
+    for key, value in flat.items():
+        section, name = key.rsplit(".", 1)
+        doc.setdefault(section, {})[name] = value
+    return doc
+
+
+def search(rule: str) -> list[dict]:
+    """Evaluate every grid point; returns them ranked by PID distance."""
+    rows = []
+    names = list(SEARCH_GRID)
+    for values in itertools.product(*SEARCH_GRID.values()):
+        flat = dict(zip(names, values, strict=True))
+        if flat["axis.resonance_hz"]:
+            flat["axis.resonance_damping"] = 0.1
+        if flat["presliding.stiffness_nm_per_rad"] < 5e3:
+            flat["presliding.damping_nms_per_rad"] = 3.0
+        try:
+            platform = platform_from_mapping(_nest(flat))
+            result = evaluate(platform, rule, profile=False)
+        except (ConfigError, RuntimeError) as exc:
+            print(f"skip {flat}: {exc}", file=sys.stderr)
+            continue
+        row = {"overrides": flat, "pid_distance": pid_distance(result), **result}
+        rows.append(row)
+        pid = result["pid"]
+        print(f"{pid_distance(result):6.2f}  {flat}  PID lss {pid['lowest_smooth_speed_deg_s']}"
+              f"  iso {pid['isolation_db']:.1f} dB", file=sys.stderr)
+    rows.sort(key=lambda r: r["pid_distance"])
+    return rows
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--platform", help="platform TOML (default: the reference platform)")
+    parser.add_argument("--rule", default="classic", help="ZN rule (see host/tuning.py RULES)")
+    parser.add_argument("--search", action="store_true", help="rank the SEARCH_GRID plants")
+    parser.add_argument("--json", type=Path, help="write the results as JSON")
+    args = parser.parse_args()
+    if args.search:
+        document: dict = {"grid": {k: list(v) for k, v in SEARCH_GRID.items()},
+                          "ranked": search(args.rule)}
+    else:
+        platform = load_platform(args.platform)
+        document = {"platform": args.platform or "reference",
+                    "axis": asdict(platform.axis), "presliding": asdict(platform.presliding),
+                    **evaluate(platform, args.rule),
+                    "paper": {"pid": PAPER_PID, "fcpid": PAPER_FCPID}}
+        document["pid_distance"] = pid_distance(document)
+    text = json.dumps(document, indent=2, default=float)
+    if args.json:
+        args.json.write_text(text + "\n")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
