@@ -267,3 +267,20 @@ def test_same_inputs_same_state(fcpid_image: ControllerImage) -> None:
     for inp in inputs:
         assert a.tick(inp.gyro_q31, inp.mode, inp.ref) == b.tick(inp.gyro_q31, inp.mode, inp.ref)
     assert a.state() == b.state()
+
+
+def test_position_mode_feedforward_follows_the_trajectory_speed(
+        fcpid_image: ControllerImage) -> None:
+    """Fig. 1b: the friction model sees the reference, never the position loop's output."""
+    s = fcpid_image.header.scalings
+    ctl = FcpidController(fcpid_image)
+    v = s.speed_to_q31(0.01)
+    signs = set()
+    for n in range(300):
+        # a measured speed that makes the position loop's output swing through zero
+        gyro = v + (-s.speed_to_q31(0.5) if (n // 20) % 2 else s.speed_to_q31(0.5))
+        ctl.tick(gyro, POSITION, v, v * n)
+        signs.add((ctl.r_q31 > 0) - (ctl.r_q31 < 0))
+        if n > 10:
+            assert ctl.ff_q15 > 0
+    assert signs >= {1, -1}  # r did change sign; the feed-forward did not follow it

@@ -163,3 +163,13 @@ def test_seed_changes_the_noise_only() -> None:
     sb = [b.sample_gyro() for _ in range(100)]
     assert sa != sb
     assert np.std(sa) == pytest.approx(reference_platform().gyro.noise_rms_rad_s, rel=0.3)
+
+
+def test_readme_platform_reference_is_current() -> None:
+    from tools.platform_doc import platform_table
+
+    readme = (ROOT / "README.md").read_text()
+    begin = readme.index("<!-- platform-reference:begin")
+    start = readme.index("\n", begin) + 1
+    end = readme.index("<!-- platform-reference:end -->")
+    assert readme[start:end].strip() == platform_table(), "run tools/platform_doc.py into README"

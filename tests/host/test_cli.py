@@ -73,3 +73,23 @@ def test_bench_writes_json(tmp_path: Path) -> None:
     assert main(["bench", "--ticks", "2000", "--json", str(out)]) == 0
     figures = json.loads(out.read_text())
     assert figures["controller_ticks_per_s"]["fcpid"] > 0
+
+
+def test_platform_check_json_contract(tmp_path: Path) -> None:
+    out = tmp_path / "check.json"
+    assert main(["platform", "check", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    for d in ("cw", "ccw"):
+        ss = r["steady_state"][d]
+        assert ss["speed_rad_s"][0] == pytest.approx(1e-4)
+        assert len(ss["speed_rad_s"]) == len(ss["friction_nm"])
+        assert all(f > 0 for f in ss["friction_nm"])
+        assert ss["max_relative_error"] < 0.005
+        assert r["breakaway_nm"][d] == pytest.approx(r["breakaway_configured_nm"][d], rel=0.03)
+
+
+def test_platform_check_refuses_bad_file(tmp_path: Path, capsys) -> None:
+    bad = tmp_path / "p.toml"
+    bad.write_text("[gyro]\nbandwith_hz = 5\n")
+    assert main(["platform", "check", "--platform", str(bad)]) == EXIT_USAGE
+    assert "unknown key gyro.bandwith_hz" in capsys.readouterr().err

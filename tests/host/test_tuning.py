@@ -1,0 +1,34 @@
+"""Critical-proportioning tuning on the emulated platform."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from firmware_sim.platform.config import reference_platform
+from host.params import ControllerParams
+from host.tuning import RULES, _growth, _speed_loop_response, ziegler_nichols
+
+
+def test_ultimate_gain_separates_decay_from_growth(reference_params: ControllerParams) -> None:
+    result = ziegler_nichols(reference_params, reference_platform())
+    k_u = result.speed.gain
+    still = reference_platform().with_base("none")
+    assert _growth(_speed_loop_response(reference_params, still, 0.7 * k_u)) < 0.5  # decays
+    # above K_u the oscillation is sustained (torque saturation caps it at a limit cycle)
+    assert _growth(_speed_loop_response(reference_params, still, 1.4 * k_u)) > 0.95
+    assert 2e-3 < result.speed.period_s < 20e-3
+
+
+def test_zn_rules_and_gq_are_applied(reference_params: ControllerParams) -> None:
+    result = ziegler_nichols(reference_params, reference_platform(), rule="classic")
+    p, k_u, t_u = result.params, result.speed.gain, result.speed.period_s
+    kp_ratio, ti_ratio, td_ratio = RULES["classic"]
+    assert p.kp == pytest.approx(kp_ratio * k_u)
+    assert p.ki == pytest.approx(p.kp / (ti_ratio * t_u))
+    assert p.kd == pytest.approx(p.kp * td_ratio * t_u)
+    assert p.kpos == pytest.approx(0.5 * result.position.gain)
+    assert 5.0 < result.loop_bandwidth_hz < 500.0 and math.isfinite(p.loop_bandwidth_hz)
+    # friction and the FCPID additions are untouched
+    assert p.cw == reference_params.cw and p.lambda_j == reference_params.lambda_j
