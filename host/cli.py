@@ -137,7 +137,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def cmd_platform_check(args: argparse.Namespace) -> int:
     from firmware_sim.platform.config import load_platform
-    from host.platform_check import platform_check
+    from host.platform_check import RAMP_RATE_NM_S, platform_check
 
     cfg = load_platform(args.platform)
     with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(),
@@ -153,7 +153,8 @@ def cmd_platform_check(args: argparse.Namespace) -> int:
               f"{ss['cw']['max_relative_error']:.2e}", f"{ss['ccw']['max_relative_error']:.2e}",
               "Stribeck curve (eq 7)")
     b, bc = report["breakaway_nm"], report["breakaway_configured_nm"]
-    t.add_row("breakaway under a 0.05 N·m/s ramp, N·m", f"{b['cw']:.4f}", f"{b['ccw']:.4f}",
+    t.add_row(f"breakaway under a {RAMP_RATE_NM_S} N·m/s ramp, N·m",
+              f"{b['cw']:.4f}", f"{b['ccw']:.4f}",
               f"{bc['cw']:.4f} / {bc['ccw']:.4f}")
     for p in report["presliding"]:
         t.add_row(f"displacement at {p['torque_nm']:.3f} N·m held, µrad",

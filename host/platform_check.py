@@ -3,9 +3,9 @@
 * steady-state friction vs relative speed, both directions, 1e-4 rad/s to the base rate
   (the plant's own friction element, sliding at an imposed speed until steady);
 * breakaway torque under a slow open-loop torque ramp (full dynamic plant, still base);
-  macroscopic motion is declared when the shaft's relative speed exceeds half the Stribeck
-  speed;
-* pre-sliding displacement at 30, 50, 70 and 90 % of f_max (slow ramp, then held; full plant);
+  macroscopic motion is declared when the shaft has moved twice the pre-sliding deflection at
+  breakaway (2·f_max/sigma_0) from rest: beyond anything the bristles can take elastically;
+* pre-sliding displacement at 25, 50 and 75 % of f_max (slow ramp, then held; full plant);
 * open-loop torque step: acceleration against (T - f_k)/J.
 """
 
@@ -22,7 +22,8 @@ from firmware_sim.platform.plant import AxisPlant
 
 PERIOD_S = 1e-3
 STEADY_POINTS = 25
-RAMP_RATE_NM_S = 0.05
+RAMP_RATE_NM_S = 0.01
+"""Slow enough that plastic creep near f_max stays far below the Stribeck speed."""
 STEP_TORQUE_NM = 0.6
 STEP_DURATION_S = 0.2
 
@@ -59,7 +60,7 @@ def breakaway(cfg: PlatformConfig, sign: float) -> float:
     """Torque (N·m) at which a slow ramp first produces macroscopic motion."""
     plant = AxisPlant(cfg.with_base("none"), PERIOD_S)
     f = cfg.friction.cw if sign > 0 else cfg.friction.ccw
-    threshold = 0.5 * f.omega_s
+    threshold = 2.0 * f.f_max * cfg.friction.drift / cfg.presliding.stiffness_nm_per_rad
     limit = 2.0 * f.f_max * cfg.friction.drift
     t = 0.0
     while True:
@@ -69,17 +70,17 @@ def breakaway(cfg: PlatformConfig, sign: float) -> float:
         plant.set_torque_command(sign * torque)
         plant.advance(PERIOD_S)
         t += PERIOD_S
-        if abs(plant.w_m) > threshold:
+        if abs(plant.relative_angle()) > threshold:
             return plant.torque_nm * sign
 
 
 def presliding(cfg: PlatformConfig) -> list[dict[str, float]]:
     out = []
-    for fraction in (0.3, 0.5, 0.7, 0.9):
+    for fraction in (0.25, 0.5, 0.75):
         plant = AxisPlant(cfg.with_base("none"), PERIOD_S)
         torque = fraction * cfg.friction.cw.f_max * cfg.friction.drift
         # ramp slowly (a step would ring the bristle mode past the Stribeck speed), then hold
-        ramp_ticks = 200
+        ramp_ticks = 1000
         for i in range(1, ramp_ticks + 1):
             plant.set_torque_command(torque * i / ramp_ticks)
             plant.advance(PERIOD_S)

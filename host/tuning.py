@@ -147,11 +147,15 @@ def closed_loop_bandwidth_hz(params: ControllerParams, platform: PlatformConfig)
     w = trace["gyro_rad_s"]
     before = float(np.mean(w[SETTLE_TICKS - 100:SETTLE_TICKS]))
     after = float(np.mean(w[-100:]))
-    rise = (w[SETTLE_TICKS:] - before) / (after - before)
-    reached = np.nonzero(rise >= 1.0 - math.exp(-1.0))[0]
-    if len(reached) == 0:
+    if abs(after - before) < 0.5 * SPEED_BUMP_RAD_S:
         raise RuntimeError("the tuned speed loop does not follow a step")
-    tau = (reached[0] + 0.5) * params.period_s
+    rise = (w[SETTLE_TICKS:] - before) / (after - before)
+    # least-squares first-order fit y = 1 - exp(-t/tau): robust to the derivative kick and
+    # ringing of the real response, which would fool a threshold or an area method
+    t = (np.arange(len(rise)) + 0.5) * params.period_s
+    candidates = np.geomspace(params.period_s / 4, 0.2, 400)
+    costs = [float(np.sum((rise - (1.0 - np.exp(-t / tau))) ** 2)) for tau in candidates]
+    tau = float(candidates[int(np.argmin(costs))])
     return 1.0 / (2.0 * math.pi * tau)
 
 
@@ -168,21 +172,40 @@ RULES = {
     "some-overshoot": (0.33, 0.5, 1.0 / 3.0),
     "no-overshoot": (0.2, 0.5, 1.0 / 3.0),
 }
-"""Ziegler–Nichols family: (Kp/K_u, Ti/T_u, Td/T_u). "classic" is the critical-proportioning
-rule; the other two are the standard fine-tuned variants for less overshoot."""
+"""Ziegler–Nichols family: (Kp/K_u, Ti/T_u, Td/T_u). "classic" is the rough critical-
+proportioning rule; "some-overshoot" (the default) is its standard fine-tuned variant."""
+
+DEFAULT_RULE = "some-overshoot"
+DERIVATIVE_FILTER_N = 10.0
+"""Incomplete derivative (eq 16): T_f = T_d / N, the textbook filter ratio, so the filter keeps
+the phase lead the tuned derivative provides up to about N times the derivative corner."""
+CASCADE_RATIO = 5.0
+"""Position-loop bandwidth = speed-loop bandwidth / this (the usual cascade separation)."""
 
 
 def ziegler_nichols(params: ControllerParams, platform: PlatformConfig,
-                    rule: str = "classic") -> TuningResult:
-    """Tune kp, ki, kd (ZN PID by ``rule``) and kpos (ZN P) on the platform; other keys kept."""
+                    rule: str = DEFAULT_RULE, position_rule: str = "cascade") -> TuningResult:
+    """Tune the speed PID (ZN ``rule``, derivative filter T_d/N), identify G_q, then the
+    position gain.
+
+    ``position_rule``: "cascade" sets kpos = 2π·f_speed/5 from the identified speed-loop
+    bandwidth; "zn" uses the ZN P rule (0.5·K_u) on the outer loop.
+    """
     still = platform.with_base("none")
     speed = speed_loop_ultimate(params, still)
     kp_ratio, ti_ratio, td_ratio = RULES[rule]
     kp = kp_ratio * speed.gain
     t_u = speed.period_s if math.isfinite(speed.period_s) else 10 * params.period_s
-    tuned = replace(params, kp=kp, ki=kp / (ti_ratio * t_u), kd=kp * td_ratio * t_u)
+    t_d = td_ratio * t_u
+    tuned = replace(params, kp=kp, ki=kp / (ti_ratio * t_u), kd=kp * t_d,
+                    t_f=t_d / DERIVATIVE_FILTER_N)
     bandwidth = closed_loop_bandwidth_hz(tuned, still)
     tuned = replace(tuned, loop_bandwidth_hz=bandwidth)
-    position = position_loop_ultimate(tuned, still)
-    tuned = replace(tuned, kpos=0.5 * position.gain)
+    if position_rule == "zn":
+        position = position_loop_ultimate(tuned, still)
+        kpos = 0.5 * position.gain
+    else:
+        kpos = min(2.0 * math.pi * bandwidth / CASCADE_RATIO, 0.5 / params.period_s)
+        position = UltimateGain(math.nan, math.nan)
+    tuned = replace(tuned, kpos=kpos)
     return TuningResult(speed, position, bandwidth, tuned)

@@ -35,7 +35,7 @@ from host.experiments import isolation, lowest_smooth_speed, ramp, square_wave  
 from host.image_builder import build_controller_image  # noqa: E402
 from host.metrics import ARCSEC  # noqa: E402
 from host.params import REFERENCE_PARAMS, load_params  # noqa: E402
-from host.tuning import ziegler_nichols  # noqa: E402
+from host.tuning import DEFAULT_RULE, ziegler_nichols  # noqa: E402
 from protocol.image import FeatureFlag  # noqa: E402
 from protocol.tomlschema import ConfigError  # noqa: E402
 
@@ -53,7 +53,7 @@ SEARCH_GRID = {
 at the softer bristle); everything else stays at the reference defaults."""
 
 
-def evaluate(platform, rule: str = "classic", profile: bool = True) -> dict:
+def evaluate(platform, rule: str = DEFAULT_RULE, profile: bool = True) -> dict:
     """Tune on ``platform``, then run both controllers through the three experiments."""
     params = load_params(REFERENCE_PARAMS)
     tuning = ziegler_nichols(params, platform, rule)
@@ -126,7 +126,7 @@ def search(rule: str) -> list[dict]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--platform", help="platform TOML (default: the reference platform)")
-    parser.add_argument("--rule", default="classic", help="ZN rule (see host/tuning.py RULES)")
+    parser.add_argument("--rule", default=DEFAULT_RULE, help="ZN rule (see host/tuning.py RULES)")
     parser.add_argument("--search", action="store_true", help="rank the SEARCH_GRID plants")
     parser.add_argument("--json", type=Path, help="write the results as JSON")
     args = parser.parse_args()

@@ -2,7 +2,7 @@
 
     python tools/params_doc.py
 
-README.md embeds this output between the ``params-reference`` markers; a test keeps them equal.
+Rewrites the README section between the ``params-reference`` markers; a test keeps them equal.
 """
 
 from __future__ import annotations
@@ -24,4 +24,6 @@ def params_table() -> str:
 
 
 if __name__ == "__main__":
-    print(params_table())
+    from tools.readme_sections import write_section
+
+    write_section("params-reference", params_table())

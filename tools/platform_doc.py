@@ -1,7 +1,7 @@
 """Generate ``firmware_sim/platform/reference.toml`` and the README platform table from the
 platform schema (the one place the defaults live).
 
-    python tools/platform_doc.py            # rewrite reference.toml, print the README table
+    python tools/platform_doc.py            # rewrite reference.toml and the README table
 """
 
 from __future__ import annotations
@@ -43,5 +43,7 @@ def platform_table() -> str:
 
 
 if __name__ == "__main__":
+    from tools.readme_sections import write_section
+
     REFERENCE_PLATFORM_TOML.write_text(reference_toml(), encoding="utf-8")
-    print(platform_table())
+    write_section("platform-reference", platform_table())

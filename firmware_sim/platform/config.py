@@ -46,12 +46,13 @@ SCHEMA: Schema = {
                                   "axis with its sensor package"),
         "motor_inertia_kg_m2": Key(0.004, positive, "> 0",
                                    "rotor, shaft and bearing-side inertia, where friction acts"),
-        "resonance_hz": Key(200.0, non_negative, ">= 0",
-                            "first structural mode between shaft and payload (0: rigid); with "
-                            "the delays it sets the ultimate gain (docs/calibration.md)"),
+        "resonance_hz": Key(0.0, non_negative, ">= 0",
+                            "first structural mode between shaft and payload (0: rigid). The "
+                            "reference is rigid: a lightly damped mode under the eq 13 baseline's "
+                            "unfiltered derivative rings (docs/calibration.md)"),
         "resonance_damping": Key(0.1, positive, "> 0",
                                  "modal damping ratio of that mode (bolted structure with "
-                                 "damped mounts; calibrated)"),
+                                 "damped mounts)"),
         "sub_steps": Key(8, lambda n: 1 <= n <= 1000, "1..1000",
                          "integration sub-steps per control period; the file is refused when "
                          "a stiffness or damping would make them unstable", int),
@@ -76,11 +77,11 @@ SCHEMA: Schema = {
     "friction.cw": _friction_keys(TABLE1["cw"]),
     "friction.ccw": _friction_keys(TABLE1["ccw"]),
     "presliding": {
-        "stiffness_nm_per_rad": Key(1.5e4, positive, "> 0",
+        "stiffness_nm_per_rad": Key(1.5e3, positive, "> 0",
                                     "bristle stiffness sigma_0: pre-sliding displacement at "
-                                    "breakaway f_max/sigma_0 ≈ 20 µrad, typical of gimbal "
-                                    "bearings and seals"),
-        "damping_nms_per_rad": Key(8.0, non_negative, ">= 0",
+                                    "breakaway f_max/sigma_0 ≈ 190 µrad (bearings plus dynamic "
+                                    "seals and cable wrap; calibrated: docs/calibration.md)"),
+        "damping_nms_per_rad": Key(3.0, non_negative, ">= 0",
                                    "bristle damping sigma_1 (applied as sigma_1·exp(-(v/w_s)^2), "
                                    "so it acts only in pre-sliding and stays passive)"),
         "elastic_fraction": Key(0.9, lambda x: 0.0 <= x < 1.0, "0 <= x < 1",
@@ -89,7 +90,9 @@ SCHEMA: Schema = {
                                 "stiction); 0 gives the LuGre model"),
     },
     "gyro": {
-        "bandwidth_hz": Key(400.0, positive, "> 0", "rate gyro bandwidth (first-order), FOG class"),
+        "bandwidth_hz": Key(100.0, positive, "> 0",
+                            "rate gyro output bandwidth (first-order): a FOG behind its "
+                            "decimation filter; the loop's dominant lag (calibrated)"),
         "noise_rms_rad_s": Key(3.5e-5, non_negative, ">= 0",
                                "white noise per sample, 0.002 °/s rms: a tactical FOG at 1 kHz"),
         "bias_rad_s": Key(0.0, lambda x: True, "any", "constant rate bias"),

@@ -167,9 +167,6 @@ def test_seed_changes_the_noise_only() -> None:
 
 def test_readme_platform_reference_is_current() -> None:
     from tools.platform_doc import platform_table
+    from tools.readme_sections import read_section
 
-    readme = (ROOT / "README.md").read_text()
-    begin = readme.index("<!-- platform-reference:begin")
-    start = readme.index("\n", begin) + 1
-    end = readme.index("<!-- platform-reference:end -->")
-    assert readme[start:end].strip() == platform_table(), "run tools/platform_doc.py into README"
+    assert read_section("platform-reference") == platform_table(), "run tools/platform_doc.py"

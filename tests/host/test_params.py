@@ -77,9 +77,6 @@ def test_features_can_be_switched_off_individually() -> None:
 
 def test_readme_params_reference_is_current() -> None:
     from tools.params_doc import params_table
+    from tools.readme_sections import read_section
 
-    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
-    begin = readme.index("<!-- params-reference:begin")
-    start = readme.index("\n", begin) + 1
-    end = readme.index("<!-- params-reference:end -->")
-    assert readme[start:end].strip() == params_table(), "run tools/params_doc.py into README"
+    assert read_section("params-reference") == params_table(), "run tools/params_doc.py"

@@ -8,7 +8,7 @@ import pytest
 
 from firmware_sim.platform.config import reference_platform
 from host.params import ControllerParams
-from host.tuning import RULES, _growth, _speed_loop_response, ziegler_nichols
+from host.tuning import CASCADE_RATIO, RULES, _growth, _speed_loop_response, ziegler_nichols
 
 
 def test_ultimate_gain_separates_decay_from_growth(reference_params: ControllerParams) -> None:
@@ -28,7 +28,9 @@ def test_zn_rules_and_gq_are_applied(reference_params: ControllerParams) -> None
     assert p.kp == pytest.approx(kp_ratio * k_u)
     assert p.ki == pytest.approx(p.kp / (ti_ratio * t_u))
     assert p.kd == pytest.approx(p.kp * td_ratio * t_u)
-    assert p.kpos == pytest.approx(0.5 * result.position.gain)
+    assert p.kpos == pytest.approx(2 * math.pi * result.loop_bandwidth_hz / CASCADE_RATIO)
     assert 5.0 < result.loop_bandwidth_hz < 500.0 and math.isfinite(p.loop_bandwidth_hz)
+    zn_outer = ziegler_nichols(reference_params, reference_platform(), position_rule="zn")
+    assert zn_outer.params.kpos == pytest.approx(0.5 * zn_outer.position.gain)
     # friction and the FCPID additions are untouched
     assert p.cw == reference_params.cw and p.lambda_j == reference_params.lambda_j
