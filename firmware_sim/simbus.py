@@ -14,29 +14,39 @@ from __future__ import annotations
 import heapq
 import itertools
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Protocol
 
-from protocol.canbits import frame_bits
+from protocol.canbits import check_frame, frame_bits
 
 NS_PER_S = 1_000_000_000
 
 
-@dataclass(frozen=True, order=True)
 class SimFrame:
-    """A classical CAN data frame on the simulated bus (standard 11-bit identifier)."""
+    """A classical CAN data frame delivered by the simulated bus (standard 11-bit id).
 
-    arbitration_id: int
-    data: bytes = b""
-    sender: str = field(default="", compare=False)
-    timestamp_ns: int = field(default=0, compare=False)
-    """End of transmission (when receivers see it)."""
+    ``timestamp_ns`` is the end of transmission, when receivers see it."""
+
+    __slots__ = ("arbitration_id", "data", "sender", "timestamp_ns")
+
+    def __init__(self, arbitration_id: int, data: bytes = b"", sender: str = "",
+                 timestamp_ns: int = 0) -> None:
+        self.arbitration_id = arbitration_id
+        self.data = data
+        self.sender = sender
+        self.timestamp_ns = timestamp_ns
+
+    def __repr__(self) -> str:
+        return (f"SimFrame(0x{self.arbitration_id:03x}, {self.data.hex()}, {self.sender!r}, "
+                f"{self.timestamp_ns})")
 
 
 class SimNode(Protocol):
-    """Anything that receives frames from the bus."""
+    """Anything that receives frames from the bus. ``accepts`` is its acceptance filter: a set
+    of identifiers, or None for every frame (as a CAN controller's filter registers)."""
 
     name: str
+    accepts: frozenset[int] | None
 
     def on_frame(self, frame: SimFrame, now_ns: int) -> None: ...
 
@@ -58,29 +68,33 @@ class SimBus:
         self.now_ns = 0
         self.nodes: list[SimNode] = []
         self.stats = BusStatistics()
-        self._pending: list[tuple[int, int, SimFrame]] = []  # (id, seq, frame)
+        self._pending: list[tuple[int, int, str, bytes]] = []  # (id, seq, sender, data)
         self._events: list[tuple[int, int, Callable[[], None]]] = []
         self._seq = itertools.count()
         self._busy_until_ns = 0
         self._arbitration_scheduled = False
+        self._ns_per_bit = NS_PER_S // bitrate if NS_PER_S % bitrate == 0 else 0
+        self._limit_ns = 0
 
     def attach(self, node: SimNode) -> None:
         self.nodes.append(node)
 
     def frame_duration_ns(self, arbitration_id: int, data: bytes) -> int:
         """Exact bus time of a frame, intermission included, in ns (rounded up)."""
-        bits = frame_bits(arbitration_id, data)
+        bits = frame_bits(arbitration_id, data, checked=True)
+        if self._ns_per_bit:
+            return bits * self._ns_per_bit
         return -(-bits * NS_PER_S // self.bitrate)
 
     def schedule(self, at_ns: int, callback: Callable[[], None]) -> None:
         """Run ``callback`` at virtual time ``at_ns`` (not before now)."""
-        heapq.heappush(self._events, (max(at_ns, self.now_ns), next(self._seq), callback))
+        now = self.now_ns
+        heapq.heappush(self._events, (at_ns if at_ns > now else now, next(self._seq), callback))
 
     def send(self, sender: str, arbitration_id: int, data: bytes) -> None:
         """Queue a frame for transmission now; raises ValueError for an invalid frame."""
-        frame_bits(arbitration_id, bytes(data))  # validates id and length
-        frame = SimFrame(arbitration_id, bytes(data), sender)
-        heapq.heappush(self._pending, (arbitration_id, next(self._seq), frame))
+        check_frame(arbitration_id, data)
+        heapq.heappush(self._pending, (arbitration_id, next(self._seq), sender, bytes(data)))
         self.stats.max_queue = max(self.stats.max_queue, len(self._pending))
         self._request_arbitration(max(self.now_ns, self._busy_until_ns))
 
@@ -91,33 +105,44 @@ class SimBus:
 
     def _arbitrate(self) -> None:
         self._arbitration_scheduled = False
-        if not self._pending:
+        pending, events = self._pending, self._events
+        while pending:
+            if self.now_ns < self._busy_until_ns:
+                self._request_arbitration(self._busy_until_ns)
+                return
+            arbitration_id, _, sender, data = heapq.heappop(pending)
+            duration = self.frame_duration_ns(arbitration_id, data)
+            end = self.now_ns + duration
+            self._busy_until_ns = end
+            self.stats.frames += 1
+            self.stats.busy_ns += duration
+            delivered = SimFrame(arbitration_id, data, sender, end)
+            if end <= self._limit_ns and (not events or events[0][0] > end):
+                # Nothing else happens before this frame ends: deliver it now and arbitrate
+                # the next one at once. Same order as going through the event queue.
+                self.now_ns = end
+                self._deliver(delivered)
+                continue
+            self.schedule(end, lambda f=delivered: self._deliver(f))
+            if pending:
+                self._request_arbitration(end)
             return
-        if self.now_ns < self._busy_until_ns:
-            self._request_arbitration(self._busy_until_ns)
-            return
-        _, _, frame = heapq.heappop(self._pending)
-        duration = self.frame_duration_ns(frame.arbitration_id, frame.data)
-        end = self.now_ns + duration
-        self._busy_until_ns = end
-        self.stats.frames += 1
-        self.stats.busy_ns += duration
-        delivered = SimFrame(frame.arbitration_id, frame.data, frame.sender, end)
-        self.schedule(end, lambda: self._deliver(delivered))
-        if self._pending:
-            self._request_arbitration(end)
 
     def _deliver(self, frame: SimFrame) -> None:
+        ident = frame.arbitration_id
         for node in self.nodes:
-            if node.name != frame.sender:
+            accepts = getattr(node, "accepts", None)
+            if node.name != frame.sender and (accepts is None or ident in accepts):
                 node.on_frame(frame, self.now_ns)
-        if self._pending:
+        if self._pending and not self._arbitration_scheduled:
             self._request_arbitration(self.now_ns)
 
     def run_until(self, t_ns: int) -> None:
         """Process every event up to and including ``t_ns``; the clock ends at ``t_ns``."""
-        while self._events and self._events[0][0] <= t_ns:
-            at, _, callback = heapq.heappop(self._events)
+        self._limit_ns = t_ns
+        events = self._events
+        while events and events[0][0] <= t_ns:
+            at, _, callback = heapq.heappop(events)
             self.now_ns = at
             callback()
         self.now_ns = max(self.now_ns, t_ns)

@@ -12,44 +12,93 @@ UNSTUFFED_TRAILER_BITS = 1 + 1 + 1 + 7  # CRC delimiter, ACK slot, ACK delimiter
 INTERMISSION_BITS = 3
 
 
-def _crc15(bits: list[int]) -> int:
-    crc = 0
-    for bit in bits:
-        feedback = bit ^ ((crc >> 14) & 1)
+CRC15_POLY = 0x4599
+
+
+def _crc15_bits(crc: int, value: int, width: int) -> int:
+    """Advance CRC-15 over the ``width`` most significant-first bits of ``value``."""
+    for i in range(width - 1, -1, -1):
+        feedback = ((value >> i) & 1) ^ ((crc >> 14) & 1)
         crc = (crc << 1) & 0x7FFF
         if feedback:
-            crc ^= 0x4599
+            crc ^= CRC15_POLY
     return crc
 
 
-def _bits(value: int, width: int) -> list[int]:
-    return [(value >> (width - 1 - i)) & 1 for i in range(width)]
+_CRC15_TABLE = tuple(_crc15_bits(top << 7, 0, 8) for top in range(256))
+"""CRC-15 byte step: crc' = ((crc << 8) & 0x7FFF) ^ TABLE[(crc >> 7) ^ byte]."""
+
+
+def _stuff_step(last: int, run: int, value: int, width: int) -> tuple[int, int, int]:
+    """Stuff bits inserted while sending ``width`` bits of ``value``: (count, last, run)."""
+    count = 0
+    for i in range(width - 1, -1, -1):
+        bit = (value >> i) & 1
+        if bit == last:
+            run += 1
+        else:
+            last, run = bit, 1
+        if run == 5:
+            count += 1
+            last, run = 1 - bit, 1  # the stuff bit starts a new run of the opposite level
+    return count, last, run
+
+
+def _state(last: int, run: int) -> int:
+    return last * 5 + run
+
+
+_STUFF_TABLE = tuple(
+    tuple((n, _state(last2, run2)) for n, last2, run2 in
+          (_stuff_step(last, run, byte, 8) for byte in range(256)))
+    if 1 <= run <= 4 else ()
+    for last in (0, 1) for run in range(5)
+)
+"""Stuffing state s = last_bit·5 + run (run 1..4) -> per byte: (stuff bits, next state)."""
+_HEAD3 = tuple((n, _state(last, run)) for n, last, run in
+               (_stuff_step(2, 0, v, 3) for v in range(8)))
+_CRC3 = tuple(_crc15_bits(0, v, 3) for v in range(8))
+_TAIL7 = tuple(
+    tuple(_stuff_step(last, run, v, 7)[0] for v in range(128)) if 1 <= run <= 4 else ()
+    for last in (0, 1) for run in range(5)
+)
 
 
 def stuffed_bits(arbitration_id: int, data: bytes) -> int:
-    """Bits from SOF to the end of the CRC after stuffing, for a standard data frame."""
+    """Bits from SOF to the end of the CRC after stuffing, for a standard data frame (exact,
+    table-driven: byte-wise CRC-15 and a per-byte stuffing transition table)."""
+    check_frame(arbitration_id, data)
+    return _stuffed_bits(arbitration_id, data)
+
+
+def _stuffed_bits(arbitration_id: int, data: bytes) -> int:
+    # SOF(0), identifier(11), RTR(0), IDE(0), r0(0), DLC(4): 19 bits; 3 bits, then 2 bytes
+    header = (arbitration_id << 7) | len(data)
+    top = header >> 16
+    crc = _CRC3[top]
+    count, state = _HEAD3[top]
+    crc_table, table = _CRC15_TABLE, _STUFF_TABLE
+    for byte in ((header >> 8) & 0xFF, header & 0xFF, *data):
+        crc = ((crc << 8) & 0x7FFF) ^ crc_table[(crc >> 7) ^ byte]
+        n, state = table[state][byte]
+        count += n
+    n, state = table[state][crc >> 7]
+    return 34 + 8 * len(data) + count + n + _TAIL7[state][crc & 0x7F]
+
+
+def check_frame(arbitration_id: int, data: bytes) -> None:
+    """Raise ValueError unless this is a valid classical standard data frame."""
     if not 0 <= arbitration_id < 1 << 11:
         raise ValueError(f"standard identifier 0x{arbitration_id:x} out of range")
     if len(data) > 8:
         raise ValueError(f"classical CAN carries at most 8 data bytes, got {len(data)}")
-    bits = [0, *_bits(arbitration_id, 11), 0, 0, 0, *_bits(len(data), 4)]
-    for byte in data:
-        bits += _bits(byte, 8)
-    bits += _bits(_crc15(bits), 15)
-    count, run, last = 0, 0, None
-    for bit in bits:
-        count += 1
-        run = run + 1 if bit == last else 1
-        last = bit
-        if run == 5:
-            count += 1  # the stuff bit, itself the start of a new run
-            last, run = 1 - bit, 1
-    return count
 
 
-def frame_bits(arbitration_id: int, data: bytes) -> int:
-    """Bus time of one frame in bit times, including intermission."""
-    return stuffed_bits(arbitration_id, data) + UNSTUFFED_TRAILER_BITS + INTERMISSION_BITS
+def frame_bits(arbitration_id: int, data: bytes, checked: bool = False) -> int:
+    """Bus time of one frame in bit times, including intermission (``checked``: the caller
+    has already validated identifier and length)."""
+    bits = _stuffed_bits(arbitration_id, data) if checked else stuffed_bits(arbitration_id, data)
+    return bits + UNSTUFFED_TRAILER_BITS + INTERMISSION_BITS
 
 
 def worst_case_frame_bits(data_length: int) -> int:

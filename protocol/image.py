@@ -434,7 +434,8 @@ def _expect_length(kind: SectionKind, payload: bytes, expected: int) -> None:
         raise ImageLayoutError(f"section {kind.name} is {len(payload)} bytes, expected {expected}")
 
 
-def _validate(c: ControllerCoefficients, tables: dict[str, tuple[int, ...]]) -> None:
+def validate_coefficients(c: ControllerCoefficients, tables: dict[str, tuple[int, ...]]) -> None:
+    """Refuse (ImageValueError) coefficients and tables the tick cannot run with."""
     q31_one = INT32_MAX
     problems = []
     if c.flags & ~int(FeatureFlag.fcpid()):
@@ -513,7 +514,7 @@ def parse_image(data: bytes) -> ControllerImage:
     fields["cw"] = direction(p.cw)
     fields["ccw"] = direction(p.ccw)
     coefficients = ControllerCoefficients(**fields)
-    _validate(coefficients, tables)
+    validate_coefficients(coefficients, tables)
     d = DesignStruct.parse(sections[SectionKind.DESIGN])
 
     def friction(container: object) -> FrictionParams:

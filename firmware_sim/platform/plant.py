@@ -148,8 +148,13 @@ class AxisPlant:
             n = max(1, math.ceil(duration / self.h_max - 1e-9))
             h = duration / n
             cached = (n, h, -math.expm1(-h / self.tau_motor), -math.expm1(-h / self.tau_gyro))
-            self._factors[duration] = cached
+            if len(self._factors) < 256:  # bus timing makes a few recurring durations
+                self._factors[duration] = cached
         return cached
+
+    def advance_to(self, t_s: float) -> None:
+        """Integrate up to absolute time ``t_s`` (no-op if already there)."""
+        self.advance(t_s - self.t)
 
     def advance(self, duration_s: float) -> None:
         """Integrate the axis over ``duration_s`` with the current torque command held."""

@@ -1,0 +1,334 @@
+"""The drive as a CAN node: SYNC-driven tick around the controller image, CiA 402 states,
+watchdog, sequencer and services. No threads, no sockets, no wall clock, integers only.
+
+The adapter (simulation or a python-can bus) calls :meth:`DriveNode.on_frame` for every frame
+and :meth:`DriveNode.poll` on a timer, both with the current time in ns; the node hands its
+frames to ``transmit(arbitration_id, data, delay_ns)``, where ``delay_ns`` is the compute slot
+for the frames a tick produces.
+
+Per period: SYNC(n) arrives, the platform answers with the sensor frame sampled at SYNC(n),
+and on that sensor frame the drive runs one controller step and sends the actuator frame and
+its telemetry. A sensor frame from another period is counted and ignored.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from firmware_sim.controller import FcpidController
+from firmware_sim.drive.sequencer import Sequencer
+from firmware_sim.drive.services import UdsServer
+from protocol import frames as fr
+from protocol.frames import Controlword, DriveState, FaultCode, Function, SequencerState
+from protocol.image import ControllerImage
+from protocol.isotp import IsoTpEndpoint
+from protocol.modes import ControlMode
+from protocol.scaling import INT16_MAX, INT16_MIN, INT32_MAX, INT32_MIN
+
+Transmit = Callable[[int, bytes, int], None]
+FAULT_LOG_SIZE = 16
+
+
+@dataclass
+class DriveConfig:
+    """Per-drive configuration (what a real drive keeps in its non-volatile settings)."""
+
+    node_id: int = 1
+    secret: bytes = b"fcpid-demo-secret"
+    watchdog_ticks: int = 10
+    heartbeat_ticks: int = 100
+    """Heartbeat period in control periods (and at once on every state change)."""
+    telemetry_divider: int = 1
+    compute_slot_ns: int = 100_000
+    serial_number: str = "SIM-0001"
+    firmware_version: str = "fcpid-drive-sim 0.1.0"
+
+
+class FrameScaling:
+    """Integer conversions between the frames' physical units and the image's Q formats,
+    derived once from the image header (Q24 multipliers, 64-bit products, round half up)."""
+
+    def __init__(self, image: ControllerImage) -> None:
+        h = image.header
+        self.speed_fs_1e8 = h.speed_fs_urad_s * 100  # full-scale speed in 1e-8 rad/s
+        self.torque_fs_unm = h.torque_fs_unm
+        self.k_speed_q24 = (1 << 55) // self.speed_fs_1e8  # Q31 per (1e-8 rad/s), Q24
+        self.k_torque_q24 = (1 << 39) // self.torque_fs_unm  # Q15 per µN·m, Q24
+        # integrated-angle units per 1e-8 rad, Q24 (computed in two steps to stay in 64 bits)
+        self.k_angle_q24 = ((1 << 55) // h.speed_fs_urad_s * 10_000_000) // h.period_ns
+
+    def speed_to_q31(self, value: int) -> int:
+        q = (value * self.k_speed_q24 + (1 << 23)) >> 24
+        return INT32_MAX if q > INT32_MAX else INT32_MIN if q < INT32_MIN else q
+
+    def torque_to_q15(self, value_unm: int) -> int:
+        q = (value_unm * self.k_torque_q24 + (1 << 23)) >> 24
+        return INT16_MAX if q > INT16_MAX else INT16_MIN if q < INT16_MIN else q
+
+    def angle_to_units(self, value_1e8: int) -> int:
+        return (value_1e8 * self.k_angle_q24 + (1 << 23)) >> 24
+
+    def q31_to_speed(self, q: int) -> int:
+        return (q * self.speed_fs_1e8 + (1 << 30)) >> 31
+
+    def q15_to_unm(self, q: int) -> int:
+        return (q * self.torque_fs_unm + (1 << 14)) >> 15
+
+    def q31_to_term(self, q: int) -> int:
+        """Q31 torque -> telemetry units (1e-4 N·m), saturated to int16."""
+        unm = (q * self.torque_fs_unm + (1 << 30)) >> 31
+        t = (unm + 50) // 100
+        return INT16_MAX if t > INT16_MAX else INT16_MIN if t < INT16_MIN else t
+
+    def q15_to_term(self, q: int) -> int:
+        t = (self.q15_to_unm(q) + 50) // 100
+        return INT16_MAX if t > INT16_MAX else INT16_MIN if t < INT16_MIN else t
+
+
+@dataclass
+class Counters:
+    received: int = 0
+    rejected_length: int = 0
+    rejected_id: int = 0
+    rejected_service: int = 0
+    ticks: int = 0
+    missed_sensor: int = 0
+    missed_sync: int = 0
+    faults: list[tuple[int, int]] = field(default_factory=list)
+
+
+class DriveNode:
+    """One axis drive on the bus."""
+
+    def __init__(self, image: ControllerImage, config: DriveConfig, transmit: Transmit) -> None:
+        self.config = config
+        self.node_id = config.node_id
+        self.transmit = transmit
+        self.counters = Counters()
+        self.ids = {f: fr.can_id(f, config.node_id) for f in Function}
+        self.isotp = IsoTpEndpoint(self._send_isotp)
+        self.services = UdsServer(self)
+        self.load_image(image)
+        self.now_ns = 0
+        self.reset()
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def load_image(self, image: ControllerImage) -> None:
+        self.image = image
+        self.scaling = FrameScaling(image)
+        self.controller = FcpidController(image)
+        self.period_ns = image.header.period_ns
+
+    def reset(self) -> None:
+        """Power-on state (ECUReset): switch-on disabled, manual reference off, timers clear."""
+        self.state = DriveState.SWITCH_ON_DISABLED
+        self.controller = FcpidController(self.image)
+        self.sequencer = Sequencer()
+        self.manual = (int(ControlMode.DISABLED), 0, 0)
+        self.manual_mode = int(ControlMode.DISABLED)
+        self.position_origin = 0
+        self.last_controlword = 0
+        self.sync_seen = False
+        self.last_sync_ns = 0
+        self.sync_tick = 0
+        self.sensor_pending = False
+        self.sensor_misses = 0
+        self.encoder_last: int | None = None
+        self.telemetry_divider = self.config.telemetry_divider
+        self.watchdog_ticks = self.config.watchdog_ticks
+        self.heartbeat_due = 0
+        self.services.reset()
+
+    # -- frames in ------------------------------------------------------------------------
+    def on_frame(self, arbitration_id: int, data: bytes, now_ns: int) -> None:
+        """Handle one frame from the bus; nothing raised, everything counted."""
+        self.now_ns = now_ns
+        self.counters.received += 1
+        if arbitration_id == fr.SYNC_ID:
+            if len(data) != fr.SYNC.length:
+                self.counters.rejected_length += 1
+                return
+            self._on_sync(fr.SYNC.decode(data)[0], now_ns)
+        elif arbitration_id == self.ids[Function.SENSOR]:
+            if len(data) != fr.SENSOR.length:
+                self.counters.rejected_length += 1
+                return
+            self._on_sensor(data, now_ns)
+        elif arbitration_id == self.ids[Function.SETPOINT]:
+            if len(data) != fr.SETPOINT.length:
+                self.counters.rejected_length += 1
+                return
+            self._on_setpoint(data)
+        elif arbitration_id == self.ids[Function.SERVICE_REQUEST]:
+            request = self.isotp.on_frame(bytes(data), now_ns)
+            if request is not None:
+                response = self.services.handle(request, now_ns)
+                if response:
+                    self.isotp.send(response, now_ns)
+                self.services.after_response(now_ns)
+        elif arbitration_id in self._own_ids_outbound():
+            self.counters.rejected_id += 1  # another node claims our identifiers
+        # other identifiers belong to other nodes: not ours to count
+
+    def _own_ids_outbound(self) -> tuple[int, ...]:
+        ids = self.ids
+        return (ids[Function.ACTUATOR], ids[Function.TELEMETRY_A], ids[Function.TELEMETRY_B],
+                ids[Function.TELEMETRY_C], ids[Function.HEARTBEAT], ids[Function.EMERGENCY],
+                ids[Function.SERVICE_RESPONSE])
+
+    def _on_sync(self, tick: int, now_ns: int) -> None:
+        if self.sensor_pending:
+            self.counters.missed_sensor += 1
+            self.sensor_misses += 1
+            if self.sensor_misses >= self.watchdog_ticks:
+                self.fault(FaultCode.SENSOR_TIMEOUT)
+        if self.sync_seen and now_ns - self.last_sync_ns > (3 * self.period_ns) // 2:
+            self.counters.missed_sync += (now_ns - self.last_sync_ns) // self.period_ns - 1
+        self.sync_seen = True
+        self.last_sync_ns = now_ns
+        self.sync_tick = tick
+        self.sensor_pending = True
+
+    def _on_sensor(self, data: bytes, now_ns: int) -> None:
+        gyro, encoder, sync_tick, status = fr.SENSOR.decode(data)
+        if not self.sensor_pending or sync_tick != (self.sync_tick & 0xFF):
+            self.counters.rejected_id += 1  # stale or unsolicited sensor frame
+            return
+        self.sensor_pending = False
+        self.sensor_misses = 0
+        self._tick(self.scaling.speed_to_q31(gyro), encoder, status, now_ns)
+
+    def _on_setpoint(self, data: bytes) -> None:
+        controlword, mode, _, value = fr.SETPOINT.decode(data)
+        self._controlword(controlword)
+        if self.sequencer.running:
+            return
+        s = self.scaling
+        if mode == ControlMode.SPEED:
+            self.manual = (mode, s.speed_to_q31(value), 0)
+        elif mode == ControlMode.TORQUE:
+            self.manual = (mode, s.torque_to_q15(value), 0)
+        elif mode == ControlMode.POSITION:
+            if self.manual_mode != ControlMode.POSITION:
+                self.position_origin = self.controller.theta
+            self.manual = (mode, 0, self.position_origin + s.angle_to_units(value))
+        elif mode == ControlMode.DISABLED:
+            self.manual = (int(ControlMode.DISABLED), 0, 0)
+        else:
+            self.counters.rejected_length += 1  # unknown mode: the frame is malformed
+            return
+        self.manual_mode = mode
+
+    def _controlword(self, cw: int) -> None:
+        previous, self.last_controlword = self.last_controlword, cw
+        s = self.state
+        if s == DriveState.FAULT:
+            if cw & Controlword.FAULT_RESET and not previous & Controlword.FAULT_RESET:
+                self.state = DriveState.SWITCH_ON_DISABLED
+            return
+        command = cw & 0x000F
+        if command & 0x0002 == 0:  # disable voltage
+            self._set_state(DriveState.SWITCH_ON_DISABLED)
+        elif command == Controlword.SHUTDOWN:
+            if s in (DriveState.SWITCH_ON_DISABLED, DriveState.SWITCHED_ON,
+                     DriveState.OPERATION_ENABLED):
+                self._set_state(DriveState.READY_TO_SWITCH_ON)
+        elif command == Controlword.SWITCH_ON:
+            if s in (DriveState.READY_TO_SWITCH_ON, DriveState.OPERATION_ENABLED):
+                self._set_state(DriveState.SWITCHED_ON)
+        elif command == Controlword.ENABLE_OPERATION:
+            if s == DriveState.SWITCHED_ON:
+                self._set_state(DriveState.OPERATION_ENABLED)
+
+    def _set_state(self, state: DriveState) -> None:
+        if state != DriveState.OPERATION_ENABLED:
+            self.sequencer.abort()
+        if state != self.state:
+            self.state = state
+            self.heartbeat_due = 0
+
+    def fault(self, code: FaultCode) -> None:
+        """Enter FAULT: torque zero, sequence aborted, emergency frame, fault logged."""
+        if self.state == DriveState.FAULT:
+            return
+        self.sequencer.abort()
+        self.state = DriveState.FAULT
+        self.controller.tick(0, int(ControlMode.DISABLED), 0)
+        self.counters.faults.append((int(code), self.counters.ticks))
+        del self.counters.faults[:-FAULT_LOG_SIZE]
+        self.transmit(self.ids[Function.EMERGENCY],
+                      fr.EMERGENCY.encode(int(code), 1, self.counters.ticks & 0xFFFFFFFF, 0), 0)
+        self.transmit(self.ids[Function.ACTUATOR],
+                      fr.ACTUATOR.encode(0, self.sync_tick & 0xFF, 0), 0)
+        self.heartbeat_due = 0
+
+    # -- the control step -----------------------------------------------------------------
+    def reference(self) -> tuple[int, int, int]:
+        if self.state != DriveState.OPERATION_ENABLED:
+            return int(ControlMode.DISABLED), 0, 0
+        if self.sequencer.running:
+            return self.sequencer.next_reference()
+        return self.manual
+
+    def _tick(self, gyro_q31: int, encoder: int, status: int, now_ns: int) -> None:
+        if self.state == DriveState.FAULT:
+            mode, ref, pos_ref = int(ControlMode.DISABLED), 0, 0
+        else:
+            mode, ref, pos_ref = self.reference()
+        ctl = self.controller
+        cmd = ctl.tick(gyro_q31, mode, ref, pos_ref)
+        s = self.scaling
+        enabled = int(self.state == DriveState.OPERATION_ENABLED)
+        slot = self.config.compute_slot_ns
+        tick = self.counters.ticks
+        self.counters.ticks = tick + 1
+        self.transmit(self.ids[Function.ACTUATOR],
+                      fr.ACTUATOR.encode(s.q15_to_unm(cmd) if enabled else 0,
+                                         self.sync_tick & 0xFF, enabled), slot)
+        divider = self.telemetry_divider
+        if divider and tick % divider == 0:
+            t16 = tick & 0xFFFF
+            flags = (int(ctl.static_active) | (int(abs(ctl.u_pid_q31) >= ctl.image.coefficients
+                                                    .torque_limit_q31) << 1)
+                     | (int(self.sequencer.running) << 2) | (mode << 4))
+            self.transmit(self.ids[Function.TELEMETRY_A], fr.TELEMETRY_A.encode(
+                t16, s.q31_to_speed(ctl.r_q31), s.q15_to_term(ctl.ff_q15)), slot)
+            self.transmit(self.ids[Function.TELEMETRY_B], fr.TELEMETRY_B.encode(
+                t16, s.q31_to_term(ctl.u_p_q31), s.q31_to_term(ctl.u_i_q31),
+                s.q31_to_term(ctl.u_d_q31)), slot)
+            self.transmit(self.ids[Function.TELEMETRY_C], fr.TELEMETRY_C.encode(
+                t16, s.q31_to_term(ctl.u_g_q31), s.q15_to_term(cmd), int(self.state), flags),
+                slot)
+
+    def _heartbeat(self) -> None:
+        self.transmit(self.ids[Function.HEARTBEAT], fr.HEARTBEAT.encode(
+            int(self.state), self.reference_mode(), int(self.sequencer.state),
+            int(self.state == DriveState.FAULT)), 0)
+        self.heartbeat_due = self.now_ns + self.config.heartbeat_ticks * self.period_ns
+
+    def reference_mode(self) -> int:
+        if self.state != DriveState.OPERATION_ENABLED:
+            return int(ControlMode.DISABLED)
+        if self.sequencer.running:
+            return self.sequencer.steps[self.sequencer.index].mode
+        return self.manual[0]
+
+    # -- timers ---------------------------------------------------------------------------
+    def poll(self, now_ns: int) -> None:
+        """Timer interrupt: SYNC watchdog, service timers, paced ISO-TP frames."""
+        self.now_ns = now_ns
+        if (self.sync_seen and self.state != DriveState.FAULT
+                and now_ns - self.last_sync_ns > self.watchdog_ticks * self.period_ns):
+            self.fault(FaultCode.SYNC_TIMEOUT)
+        self.isotp.poll(now_ns)
+        self.services.poll(now_ns)
+        if now_ns >= self.heartbeat_due:
+            self._heartbeat()
+
+    def _send_isotp(self, data: bytes) -> None:
+        self.transmit(self.ids[Function.SERVICE_RESPONSE], data, 0)
+
+    @property
+    def sequencer_state(self) -> SequencerState:
+        return self.sequencer.state

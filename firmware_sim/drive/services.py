@@ -1,0 +1,334 @@
+"""The drive's UDS server: sessions, security access, data identifiers, routines, reset.
+
+Every request gets a positive response or a negative response with a specific code; nothing
+raises out of :meth:`UdsServer.handle`. Runs beside the tick: it only reads and writes node
+state between ticks.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+from dataclasses import replace
+from typing import TYPE_CHECKING
+
+from construct import ConstructError
+
+from firmware_sim.drive.sequencer import Step
+from protocol import uds
+from protocol.frames import DriveState, SequencerState
+from protocol.image import (
+    FORMAT_VERSION,
+    HEADER_SIZE,
+    ImageValueError,
+    validate_coefficients,
+)
+from protocol.modes import ControlMode
+from protocol.uds import Did, Nrc, Routine, RoutineControlType, Service, Session
+
+if TYPE_CHECKING:
+    from firmware_sim.drive.node import DriveNode
+
+S3_SERVER_NS = 5_000_000_000
+"""A non-default session falls back to default after 5 s without requests (ISO 14229 S3)."""
+MAX_KEY_ATTEMPTS = 3
+LOCKOUT_NS = 10_000_000_000
+"""After three wrong keys, SecurityAccess is refused for 10 s (brute force is slowed)."""
+P2_MS, P2_STAR_10MS = 50, 500
+
+
+class ServiceError(Exception):
+    def __init__(self, nrc: Nrc) -> None:
+        self.nrc = nrc
+
+
+class UdsServer:
+    def __init__(self, node: DriveNode) -> None:
+        self.node = node
+        self.attempts = 0
+        self.locked_until_ns = 0
+        self.reset()
+
+    def reset(self) -> None:
+        self.session = Session.DEFAULT
+        self.unlocked = False
+        self.seed: bytes | None = None
+        self.last_request_ns = 0
+        self.pending_reset = False
+
+    # -- dispatch -------------------------------------------------------------------------
+    def handle(self, request: bytes, now_ns: int) -> bytes:
+        """One request -> its response (b'' when the positive response is suppressed)."""
+        self.last_request_ns = now_ns
+        if not request:
+            self.node.counters.rejected_service += 1
+            return b""
+        sid = request[0]
+        handler = {
+            Service.DIAGNOSTIC_SESSION_CONTROL: self._session_control,
+            Service.ECU_RESET: self._ecu_reset,
+            Service.READ_DATA_BY_IDENTIFIER: self._read,
+            Service.SECURITY_ACCESS: self._security,
+            Service.WRITE_DATA_BY_IDENTIFIER: self._write,
+            Service.ROUTINE_CONTROL: self._routine,
+            Service.TESTER_PRESENT: self._tester_present,
+        }.get(sid)
+        if handler is None:
+            self.node.counters.rejected_service += 1
+            return uds.negative_response(sid, Nrc.SERVICE_NOT_SUPPORTED)
+        try:
+            return handler(request, now_ns)
+        except ServiceError as exc:
+            self.node.counters.rejected_service += 1
+            return uds.negative_response(sid, exc.nrc)
+        except (ConstructError, struct.error, ValueError, IndexError):
+            self.node.counters.rejected_service += 1
+            return uds.negative_response(sid, Nrc.INCORRECT_LENGTH)
+
+    def after_response(self, now_ns: int) -> None:
+        """Actions that must follow the response (a reset answers first, then resets)."""
+        if self.pending_reset:
+            self.node.reset()
+
+    def poll(self, now_ns: int) -> None:
+        if self.session != Session.DEFAULT and now_ns - self.last_request_ns > S3_SERVER_NS:
+            self.session = Session.DEFAULT
+            self.unlocked = False
+
+    # -- services --------------------------------------------------------------------------
+    @staticmethod
+    def _sub(request: bytes, length: int | None = None) -> tuple[int, bool]:
+        if len(request) < 2 or (length is not None and len(request) != length):
+            raise ServiceError(Nrc.INCORRECT_LENGTH)
+        return request[1] & 0x7F, bool(request[1] & 0x80)
+
+    def _session_control(self, request: bytes, now_ns: int) -> bytes:
+        sub, suppress = self._sub(request, 2)
+        if sub not in tuple(Session):
+            raise ServiceError(Nrc.SUB_FUNCTION_NOT_SUPPORTED)
+        if sub == Session.PROGRAMMING and self.node.state == DriveState.OPERATION_ENABLED:
+            raise ServiceError(Nrc.CONDITIONS_NOT_CORRECT)
+        if sub != self.session:
+            self.unlocked = False
+        self.session = Session(sub)
+        if suppress:
+            return b""
+        return bytes((0x50, sub)) + struct.pack(">HH", P2_MS, P2_STAR_10MS)
+
+    def _ecu_reset(self, request: bytes, now_ns: int) -> bytes:
+        sub, suppress = self._sub(request, 2)
+        if sub not in tuple(uds.ResetType):
+            raise ServiceError(Nrc.SUB_FUNCTION_NOT_SUPPORTED)
+        self.pending_reset = True
+        return b"" if suppress else bytes((0x51, sub))
+
+    def _tester_present(self, request: bytes, now_ns: int) -> bytes:
+        sub, suppress = self._sub(request, 2)
+        if sub != 0:
+            raise ServiceError(Nrc.SUB_FUNCTION_NOT_SUPPORTED)
+        return b"" if suppress else b"\x7e\x00"
+
+    def _security(self, request: bytes, now_ns: int) -> bytes:
+        sub, _ = self._sub(request)
+        if self.session == Session.DEFAULT:
+            raise ServiceError(Nrc.SERVICE_NOT_SUPPORTED_IN_SESSION)
+        if sub == 0x01:
+            if len(request) != 2:
+                raise ServiceError(Nrc.INCORRECT_LENGTH)
+            if now_ns < self.locked_until_ns:
+                raise ServiceError(Nrc.REQUIRED_TIME_DELAY_NOT_EXPIRED)
+            if self.unlocked:
+                return b"\x67\x01" + bytes(uds.SEED_SIZE)
+            self.seed = os.urandom(uds.SEED_SIZE)
+            return b"\x67\x01" + self.seed
+        if sub == 0x02:
+            if len(request) != 2 + 4:
+                raise ServiceError(Nrc.INCORRECT_LENGTH)
+            if now_ns < self.locked_until_ns:
+                raise ServiceError(Nrc.REQUIRED_TIME_DELAY_NOT_EXPIRED)
+            if self.seed is None:
+                raise ServiceError(Nrc.REQUEST_SEQUENCE_ERROR)
+            seed, self.seed = self.seed, None
+            if request[2:] != uds.security_key(seed, self.node.config.secret):
+                self.attempts += 1
+                if self.attempts >= MAX_KEY_ATTEMPTS:
+                    self.attempts = 0
+                    self.locked_until_ns = now_ns + LOCKOUT_NS
+                    raise ServiceError(Nrc.EXCEEDED_NUMBER_OF_ATTEMPTS)
+                raise ServiceError(Nrc.INVALID_KEY)
+            self.attempts = 0
+            self.unlocked = True
+            return b"\x67\x02"
+        raise ServiceError(Nrc.SUB_FUNCTION_NOT_SUPPORTED)
+
+    # -- data identifiers -------------------------------------------------------------------
+    def read_did(self, did: int) -> bytes:
+        node = self.node
+        c = node.counters
+        image = node.image
+        if did == Did.PART_NUMBER:
+            return b"FCPID-AXIS"
+        if did == Did.SERIAL_NUMBER:
+            return node.config.serial_number.encode()
+        if did == Did.HARDWARE_ID:
+            return struct.pack(">H", image.header.hardware_id)
+        if did == Did.FIRMWARE_VERSION:
+            return node.config.firmware_version.encode()
+        if did == Did.NODE_ID:
+            return bytes((node.node_id,))
+        if did == Did.IMAGE_FORMAT_VERSION:
+            return struct.pack(">H", FORMAT_VERSION)
+        if did == Did.ACTIVE_IMAGE_CRC:
+            return struct.pack(">I", image.crc32)
+        if did == Did.IMAGE_HEADER:
+            return image.to_bytes()[:HEADER_SIZE]
+        if did == Did.FAULT_LOG:
+            return b"".join(uds.FaultEntry.build({"code": code, "tick": tick})
+                            for code, tick in c.faults)
+        if did == Did.FRAME_COUNTERS:
+            return uds.FrameCounters.build({
+                "received": c.received & 0xFFFFFFFF, "rejected_length": c.rejected_length,
+                "rejected_id": c.rejected_id, "rejected_service": c.rejected_service,
+                "isotp_errors": node.isotp.errors})
+        if did == Did.TICK_COUNTERS:
+            return uds.TickCounters.build({"ticks": c.ticks & 0xFFFFFFFF,
+                                           "missed_sensor": c.missed_sensor,
+                                           "missed_sync": c.missed_sync})
+        if did == Did.WATCHDOG_TICKS:
+            return struct.pack(">H", node.watchdog_ticks)
+        if did == Did.TELEMETRY_DIVIDER:
+            return struct.pack(">H", node.telemetry_divider)
+        if did == Did.DRIVE_STATE:
+            return bytes((int(node.state),))
+        index = did - Did.PARAMETER_BASE
+        if 0 <= index < len(uds.PARAMETER_NAMES):
+            return struct.pack(">i", self._parameter(uds.PARAMETER_NAMES[index]))
+        raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
+
+    def _parameter(self, name: str) -> int:
+        c = self.node.image.coefficients
+        if "." in name:
+            direction, field = name.split(".")
+            return getattr(getattr(c, direction), field)
+        return getattr(c, name)
+
+    def _read(self, request: bytes, now_ns: int) -> bytes:
+        if len(request) < 3 or (len(request) - 1) % 2:
+            raise ServiceError(Nrc.INCORRECT_LENGTH)
+        out = bytearray(b"\x62")
+        for i in range(1, len(request), 2):
+            did = (request[i] << 8) | request[i + 1]
+            out += request[i:i + 2] + self.read_did(did)
+        if len(out) > 4095:
+            raise ServiceError(Nrc.INCORRECT_LENGTH)
+        return bytes(out)
+
+    def _write(self, request: bytes, now_ns: int) -> bytes:
+        if len(request) < 4:
+            raise ServiceError(Nrc.INCORRECT_LENGTH)
+        did = (request[1] << 8) | request[2]
+        data = request[3:]
+        node = self.node
+        if did in (Did.WATCHDOG_TICKS, Did.TELEMETRY_DIVIDER):
+            if len(data) != 2:
+                raise ServiceError(Nrc.INCORRECT_LENGTH)
+            value = struct.unpack(">H", data)[0]
+            if did == Did.WATCHDOG_TICKS:
+                if not 1 <= value <= 10_000:
+                    raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
+                node.watchdog_ticks = value
+            else:
+                node.telemetry_divider = value
+            return b"\x6e" + request[1:3]
+        index = did - Did.PARAMETER_BASE
+        if not 0 <= index < len(uds.PARAMETER_NAMES):
+            raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
+        if len(data) != 4:
+            raise ServiceError(Nrc.INCORRECT_LENGTH)
+        if self.session == Session.DEFAULT:
+            raise ServiceError(Nrc.SERVICE_NOT_SUPPORTED_IN_SESSION)
+        if not self.unlocked:
+            raise ServiceError(Nrc.SECURITY_ACCESS_DENIED)
+        if node.state == DriveState.OPERATION_ENABLED:
+            raise ServiceError(Nrc.CONDITIONS_NOT_CORRECT)
+        value = struct.unpack(">i", data)[0]
+        self._set_parameter(uds.PARAMETER_NAMES[index], value)
+        return b"\x6e" + request[1:3]
+
+    def _set_parameter(self, name: str, value: int) -> None:
+        image = self.node.image
+        c = image.coefficients
+        if "." in name:
+            direction, field = name.split(".")
+            coefficients = replace(c, **{direction: replace(getattr(c, direction),
+                                                             **{field: value})})
+        else:
+            coefficients = replace(c, **{name: value})
+        if name in ("lut_points",):
+            raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)  # layout, not a tunable
+        try:
+            validate_coefficients(coefficients, {"stribeck_cw": image.stribeck_cw,
+                                     "stribeck_ccw": image.stribeck_ccw,
+                                     "sigmoid": image.sigmoid})
+            new_image = replace(image, coefficients=coefficients, _encoded=b"")
+            new_image.to_bytes()
+        except ImageValueError:
+            raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE) from None
+        theta = self.node.controller.theta
+        self.node.load_image(new_image)
+        self.node.controller.theta = theta
+
+    # -- routines ---------------------------------------------------------------------------
+    def _routine(self, request: bytes, now_ns: int) -> bytes:
+        if len(request) < 4:
+            raise ServiceError(Nrc.INCORRECT_LENGTH)
+        control, routine = request[1] & 0x7F, (request[2] << 8) | request[3]
+        record = request[4:]
+        if control not in tuple(RoutineControlType):
+            raise ServiceError(Nrc.SUB_FUNCTION_NOT_SUPPORTED)
+        head = bytes((0x71, control)) + request[2:4]
+        node = self.node
+        if routine == Routine.SEQUENCER:
+            seq = node.sequencer
+            if control == RoutineControlType.START:
+                steps = self._parse_segments(record)
+                if node.state != DriveState.OPERATION_ENABLED:
+                    raise ServiceError(Nrc.CONDITIONS_NOT_CORRECT)
+                seq.start(steps, node.controller.theta, node.counters.ticks)
+                return head + bytes((int(seq.state),))
+            if record:
+                raise ServiceError(Nrc.INCORRECT_LENGTH)
+            if control == RoutineControlType.STOP:
+                seq.abort()
+                return head + bytes((int(seq.state),))
+            return head + uds.SequencerResults.build({
+                "state": int(seq.state), "segment": seq.index, "segments": len(seq.steps),
+                "ticks_run": seq.ticks_run & 0xFFFFFFFF,
+                "first_tick": seq.first_tick & 0xFFFFFFFF})
+        if routine == Routine.CLEAR_FAULT_LOG:
+            if control != RoutineControlType.START:
+                raise ServiceError(Nrc.SUB_FUNCTION_NOT_SUPPORTED)
+            if record:
+                raise ServiceError(Nrc.INCORRECT_LENGTH)
+            node.counters.faults.clear()
+            return head + b"\x00"
+        raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
+
+    @staticmethod
+    def _parse_segments(record: bytes) -> tuple[Step, ...]:
+        if not record or len(record) % uds.SEGMENT_SIZE:
+            raise ServiceError(Nrc.INCORRECT_LENGTH)
+        count = len(record) // uds.SEGMENT_SIZE
+        if count > uds.MAX_SEGMENTS:
+            raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
+        steps = []
+        for i in range(count):
+            s = uds.Segment.parse(record[i * uds.SEGMENT_SIZE:(i + 1) * uds.SEGMENT_SIZE])
+            if s.mode not in tuple(int(m) for m in ControlMode) or s.duration_ticks == 0 \
+                    or s.flags:
+                raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
+            steps.append(Step(s.mode, s.duration_ticks, s.start, s.end))
+        return tuple(steps)
+
+
+__all__ = ["SequencerState", "UdsServer"]

@@ -1,0 +1,265 @@
+"""Cyclic CAN frames: identifiers, layouts, scalings — one definition each.
+
+Identifiers follow CANopen: ``function code + node id`` (node 1..127), so several axes share a
+bus. Every frame is a list of :class:`Field` (name, construct type, scale, unit, meaning); from
+that one list come the construct ``Struct`` (the definition), the precompiled ``struct`` codec
+used on the hot path (:meth:`FrameSpec.encode`/:meth:`FrameSpec.decode`), the DBC export and the
+tables in ``protocol/SPEC.md``. Physical value = raw · scale. Pure: no I/O.
+"""
+
+from __future__ import annotations
+
+import enum
+import struct
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+from construct import Construct, Int8ul, Int16sl, Int16ul, Int32sl, Int32ul, Struct
+
+NODE_ID_MIN = 1
+NODE_ID_MAX = 127
+
+
+class Function(enum.IntEnum):
+    """Per-node function codes: the identifier of node N is code + N. SYNC, which belongs to no
+    node, is :data:`SYNC_ID` (the emergency code with node 0, as in CANopen)."""
+
+    EMERGENCY = 0x080
+    SENSOR = 0x180
+    ACTUATOR = 0x200
+    TELEMETRY_A = 0x280
+    SETPOINT = 0x300
+    TELEMETRY_B = 0x380
+    TELEMETRY_C = 0x480
+    SERVICE_RESPONSE = 0x580
+    SERVICE_REQUEST = 0x600
+    HEARTBEAT = 0x700
+
+
+SYNC_ID = 0x080
+
+
+def can_id(function: Function, node_id: int) -> int:
+    """Identifier of ``function`` for ``node_id`` (1..127)."""
+    if not NODE_ID_MIN <= node_id <= NODE_ID_MAX:
+        raise ValueError(f"node id {node_id} outside {NODE_ID_MIN}..{NODE_ID_MAX}")
+    return int(function) + node_id
+
+
+_STRUCT_CODES: dict[Construct, str] = {
+    Int8ul: "B", Int16ul: "H", Int16sl: "h", Int32ul: "I", Int32sl: "i",
+}
+
+
+@dataclass(frozen=True)
+class Field:
+    """One field: construct type, scale (physical = raw·scale), unit, meaning."""
+
+    name: str
+    kind: Construct
+    scale: float = 1.0
+    unit: str = ""
+    doc: str = ""
+
+    @property
+    def signed(self) -> bool:
+        return self.kind in (Int16sl, Int32sl)
+
+    @property
+    def bits(self) -> int:
+        return 8 * self.kind.sizeof()
+
+    @property
+    def raw_range(self) -> tuple[int, int]:
+        if self.signed:
+            return -(1 << (self.bits - 1)), (1 << (self.bits - 1)) - 1
+        return 0, (1 << self.bits) - 1
+
+
+class FrameSpec:
+    """A cyclic frame: function code, fields, the construct Struct and a struct codec."""
+
+    def __init__(self, name: str, function: Function | None, fields: tuple[Field, ...],
+                 doc: str, sender: str, period: str) -> None:
+        self.name = name
+        self.function = function
+        self.fields = fields
+        self.doc = doc
+        self.sender = sender
+        self.period = period
+        self.struct = Struct(*(f.name / f.kind for f in fields))
+        self.length = self.struct.sizeof()
+        self._codec = struct.Struct("<" + "".join(_STRUCT_CODES[f.kind] for f in fields))
+        assert self._codec.size == self.length
+        self.names = tuple(f.name for f in fields)
+
+    def encode(self, *values: int) -> bytes:
+        """Raw field values (in order) -> payload; struct.error for out-of-range values."""
+        return self._codec.pack(*values)
+
+    def decode(self, payload: bytes) -> tuple[int, ...]:
+        """Payload -> raw field values; raises FrameError on a wrong length."""
+        if len(payload) != self.length:
+            raise FrameError(f"{self.name}: {len(payload)} bytes, expected {self.length}")
+        return self._codec.unpack(payload)
+
+    def build(self, values: Mapping[str, int]) -> bytes:
+        """Encode through construct (the definition itself); for tests and tools."""
+        return self.struct.build(dict(values))
+
+    def parse(self, payload: bytes) -> dict[str, int]:
+        """Decode through construct (the definition itself)."""
+        container = self.struct.parse(payload)
+        return {name: container[name] for name in self.names}
+
+    def physical(self, payload: bytes) -> dict[str, float]:
+        """Decoded values in physical units (raw · scale)."""
+        return {f.name: v * f.scale for f, v in zip(self.fields, self.decode(payload),
+                                                    strict=True)}
+
+
+class FrameError(ValueError):
+    """A cyclic frame has the wrong length or contents."""
+
+
+SPEED_LSB_RAD_S = 1e-8
+"""Speed fields: 1e-8 rad/s per LSB (int32: ±21.47 rad/s)."""
+TORQUE_LSB_NM = 1e-6
+"""Actuator torque: 1 µN·m per LSB (int32)."""
+TERM_LSB_NM = 1e-4
+"""Telemetry torque terms: 0.1 mN·m per LSB (int16: ±3.27 N·m)."""
+ANGLE_LSB_RAD = 1e-8
+"""Position setpoints: 1e-8 rad per LSB (int32: ±21.47 rad)."""
+
+
+class StatusBit(enum.IntFlag):
+    """Sensor frame ``status`` bits."""
+
+    GYRO_VALID = 0x01
+    ENCODER_VALID = 0x02
+
+
+class TelemetryFlag(enum.IntFlag):
+    """Telemetry C ``flags`` bits (low nibble; the high nibble carries the control mode)."""
+
+    STATIC_ZONE = 0x01
+    SATURATED = 0x02
+    SEQUENCER = 0x04
+
+
+SYNC = FrameSpec("SYNC", None, (
+    Field("tick", Int16ul, 1, "", "SYNC counter (wraps at 65536)"),
+), "Start of a control period; the platform samples its sensors on it", "platform", "T")
+
+SENSOR = FrameSpec("SENSOR", Function.SENSOR, (
+    Field("gyro_rate", Int32sl, SPEED_LSB_RAD_S, "rad/s", "inertial rate of the payload"),
+    Field("encoder", Int16ul, 1, "count", "relative angle, low 16 bits of the encoder count"),
+    Field("sync_tick", Int8ul, 1, "", "low byte of the SYNC counter it was sampled on"),
+    Field("status", Int8ul, 1, "", "StatusBit flags"),
+), "Gyro and encoder sampled at SYNC", "platform", "T")
+
+ACTUATOR = FrameSpec("ACTUATOR", Function.ACTUATOR, (
+    Field("torque", Int32sl, TORQUE_LSB_NM, "N*m", "motor torque command"),
+    Field("sync_tick", Int8ul, 1, "", "low byte of the SYNC counter it answers"),
+    Field("enabled", Int8ul, 1, "", "1 when the drive is in operation enabled"),
+), "Torque command computed from the sensor frame of the same period", "drive", "T")
+
+SETPOINT = FrameSpec("SETPOINT", Function.SETPOINT, (
+    Field("controlword", Int16ul, 1, "", "CiA 402 controlword"),
+    Field("mode", Int8ul, 1, "", "ControlMode"),
+    Field("reserved", Int8ul, 1, "", "0"),
+    Field("value", Int32sl, 1, "", "speed 1e-8 rad/s, torque 1e-6 N*m, or position 1e-8 rad "
+          "(relative to the angle on entering position mode), by mode"),
+), "Host command: state-machine transitions and a manual reference", "host", "event")
+
+TELEMETRY_A = FrameSpec("TELEMETRY_A", Function.TELEMETRY_A, (
+    Field("tick", Int16ul, 1, "", "drive tick counter (low 16 bits)"),
+    Field("reference", Int32sl, SPEED_LSB_RAD_S, "rad/s", "speed reference r"),
+    Field("feedforward", Int16sl, TERM_LSB_NM, "N*m", "friction feed-forward"),
+), "Controller internals 1/3", "drive", "T (divider)")
+
+TELEMETRY_B = FrameSpec("TELEMETRY_B", Function.TELEMETRY_B, (
+    Field("tick", Int16ul, 1, "", "drive tick counter (low 16 bits)"),
+    Field("u_p", Int16sl, TERM_LSB_NM, "N*m", "proportional term"),
+    Field("u_i", Int16sl, TERM_LSB_NM, "N*m", "integral term"),
+    Field("u_d", Int16sl, TERM_LSB_NM, "N*m", "derivative term"),
+), "Controller internals 2/3", "drive", "T (divider)")
+
+TELEMETRY_C = FrameSpec("TELEMETRY_C", Function.TELEMETRY_C, (
+    Field("tick", Int16ul, 1, "", "drive tick counter (low 16 bits)"),
+    Field("u_g", Int16sl, TERM_LSB_NM, "N*m", "acceleration feedback (subtracted)"),
+    Field("command", Int16sl, TERM_LSB_NM, "N*m", "torque command"),
+    Field("state", Int8ul, 1, "", "CiA 402 state (DriveState)"),
+    Field("flags", Int8ul, 1, "", "TelemetryFlag bits | mode << 4"),
+), "Controller internals 3/3", "drive", "T (divider)")
+
+HEARTBEAT = FrameSpec("HEARTBEAT", Function.HEARTBEAT, (
+    Field("state", Int8ul, 1, "", "CiA 402 state (DriveState)"),
+    Field("mode", Int8ul, 1, "", "ControlMode"),
+    Field("sequencer", Int8ul, 1, "", "SequencerState"),
+    Field("error_register", Int8ul, 1, "", "CANopen error register (bit 0: generic)"),
+), "Liveness and state", "drive", "100 ms")
+
+EMERGENCY = FrameSpec("EMERGENCY", Function.EMERGENCY, (
+    Field("error_code", Int16ul, 1, "", "FaultCode"),
+    Field("error_register", Int8ul, 1, "", "CANopen error register"),
+    Field("tick", Int32ul, 1, "", "drive tick of the fault"),
+    Field("reserved", Int8ul, 1, "", "0"),
+), "Fault entered (CANopen EMCY layout: code, register, manufacturer data)", "drive", "event")
+
+CYCLIC_FRAMES: tuple[FrameSpec, ...] = (SYNC, SENSOR, ACTUATOR, SETPOINT, TELEMETRY_A,
+                                        TELEMETRY_B, TELEMETRY_C, HEARTBEAT, EMERGENCY)
+TELEMETRY_FRAMES = (TELEMETRY_A, TELEMETRY_B, TELEMETRY_C)
+
+
+class DriveState(enum.IntEnum):
+    """CiA 402 power drive states (statusword semantics, compact codes)."""
+
+    NOT_READY_TO_SWITCH_ON = 0
+    SWITCH_ON_DISABLED = 1
+    READY_TO_SWITCH_ON = 2
+    SWITCHED_ON = 3
+    OPERATION_ENABLED = 4
+    FAULT_REACTION_ACTIVE = 5
+    FAULT = 6
+
+
+class Controlword(enum.IntEnum):
+    """CiA 402 controlword commands (the bit patterns that select a transition)."""
+
+    DISABLE_VOLTAGE = 0x0000
+    SHUTDOWN = 0x0006
+    SWITCH_ON = 0x0007
+    ENABLE_OPERATION = 0x000F
+    FAULT_RESET = 0x0080
+
+
+class FaultCode(enum.IntEnum):
+    """Emergency / fault-log codes (CANopen-style ranges)."""
+
+    NONE = 0x0000
+    SYNC_TIMEOUT = 0x8130
+    SENSOR_TIMEOUT = 0x8131
+    SETPOINT_INVALID = 0x8600
+    IMAGE_INVALID = 0x6310
+    SEQUENCE_ABORTED = 0x8700
+
+
+class SequencerState(enum.IntEnum):
+    IDLE = 0
+    RUNNING = 1
+    DONE = 2
+    ABORTED = 3
+
+
+def frame_for_id(arbitration_id: int) -> tuple[FrameSpec, int] | None:
+    """(frame, node id) for a cyclic identifier; None for others (services, unknown)."""
+    if arbitration_id == SYNC_ID:
+        return SYNC, 0
+    function, node = arbitration_id & ~0x7F, arbitration_id & 0x7F
+    if node == 0:
+        return None
+    for spec in CYCLIC_FRAMES:
+        if spec.function is not None and int(spec.function) == function:
+            return spec, node
+    return None

@@ -1,0 +1,166 @@
+"""Services: the UDS (ISO 14229) subset the drive serves over ISO-TP. Pure definitions.
+
+All multi-byte values in service data are big-endian (ISO 14229 convention). The host uses
+``udsoncan`` as the client; the drive implements the server side itself
+(``firmware_sim/drive/services.py``). Requests go to ``0x600 + node`` and responses come from
+``0x580 + node`` (normal 11-bit ISO-TP addressing).
+"""
+
+from __future__ import annotations
+
+import enum
+import zlib
+from dataclasses import dataclass
+
+from construct import Array, Int8ub, Int32sb, Int32ub, Struct
+
+from protocol.image import ControllerCoefficients, DirectionCoefficients
+
+
+class Service(enum.IntEnum):
+    DIAGNOSTIC_SESSION_CONTROL = 0x10
+    ECU_RESET = 0x11
+    READ_DATA_BY_IDENTIFIER = 0x22
+    SECURITY_ACCESS = 0x27
+    WRITE_DATA_BY_IDENTIFIER = 0x2E
+    ROUTINE_CONTROL = 0x31
+    TESTER_PRESENT = 0x3E
+
+
+POSITIVE_OFFSET = 0x40
+NEGATIVE_RESPONSE = 0x7F
+
+
+class Nrc(enum.IntEnum):
+    """Negative response codes used by the drive."""
+
+    GENERAL_REJECT = 0x10
+    SERVICE_NOT_SUPPORTED = 0x11
+    SUB_FUNCTION_NOT_SUPPORTED = 0x12
+    INCORRECT_LENGTH = 0x13
+    CONDITIONS_NOT_CORRECT = 0x22
+    REQUEST_SEQUENCE_ERROR = 0x24
+    REQUEST_OUT_OF_RANGE = 0x31
+    SECURITY_ACCESS_DENIED = 0x33
+    INVALID_KEY = 0x35
+    EXCEEDED_NUMBER_OF_ATTEMPTS = 0x36
+    REQUIRED_TIME_DELAY_NOT_EXPIRED = 0x37
+    SUB_FUNCTION_NOT_SUPPORTED_IN_SESSION = 0x7E
+    SERVICE_NOT_SUPPORTED_IN_SESSION = 0x7F
+
+
+class Session(enum.IntEnum):
+    DEFAULT = 0x01
+    PROGRAMMING = 0x02
+    EXTENDED = 0x03
+
+
+class ResetType(enum.IntEnum):
+    HARD = 0x01
+    SOFT = 0x03
+
+
+class RoutineControlType(enum.IntEnum):
+    START = 0x01
+    STOP = 0x02
+    RESULTS = 0x03
+
+
+class Routine(enum.IntEnum):
+    SEQUENCER = 0x0200
+    """Run an uploaded segment list tick-exactly (option record: segments)."""
+    CLEAR_FAULT_LOG = 0x0201
+
+
+class Did(enum.IntEnum):
+    """Data identifiers. Identity and versions use the ISO 14229 range, the rest 0xFDxx."""
+
+    PART_NUMBER = 0xF187
+    SERIAL_NUMBER = 0xF18C
+    HARDWARE_ID = 0xF191
+    FIRMWARE_VERSION = 0xF195
+    NODE_ID = 0xFD00
+    IMAGE_FORMAT_VERSION = 0xFD01
+    ACTIVE_IMAGE_CRC = 0xFD02
+    IMAGE_HEADER = 0xFD03
+    FAULT_LOG = 0xFD10
+    FRAME_COUNTERS = 0xFD11
+    TICK_COUNTERS = 0xFD12
+    WATCHDOG_TICKS = 0xFD20
+    TELEMETRY_DIVIDER = 0xFD21
+    DRIVE_STATE = 0xFD30
+    PARAMETER_BASE = 0xFE00
+    """0xFE00 + index: the controller coefficient :data:`PARAMETER_NAMES` [index] (int32)."""
+
+
+PARAMETER_NAMES: tuple[str, ...] = tuple(
+    name for name in ControllerCoefficients.__dataclass_fields__ if name not in ("cw", "ccw")
+) + tuple(f"{d}.{name}" for d in ("cw", "ccw")
+          for name in DirectionCoefficients.__dataclass_fields__)
+"""Every controller coefficient, addressable as DID 0xFE00 + index (value: int32 raw)."""
+
+
+def parameter_did(name: str) -> int:
+    """DID of a controller coefficient by name (e.g. ``"kp_q23"``, ``"cw.f_max_q15"``)."""
+    return int(Did.PARAMETER_BASE) + PARAMETER_NAMES.index(name)
+
+
+FrameCounters = Struct(
+    "received" / Int32ub, "rejected_length" / Int32ub, "rejected_id" / Int32ub,
+    "rejected_service" / Int32ub, "isotp_errors" / Int32ub,
+)
+TickCounters = Struct("ticks" / Int32ub, "missed_sensor" / Int32ub, "missed_sync" / Int32ub)
+FaultEntry = Struct("code" / Int32ub, "tick" / Int32ub)
+
+Segment = Struct(
+    "mode" / Int8ub,
+    "flags" / Int8ub,
+    "duration_ticks" / Int32ub,
+    "start" / Int32sb,
+    "end" / Int32sb,
+)
+"""A sequencer segment: for ``duration_ticks`` the reference ramps linearly from ``start`` to
+``end`` (exactly ``start`` when they are equal), in the image's raw formats: speed Q31, torque
+Q15; in position mode the value is the trajectory speed (Q31) and the position target advances
+by it every tick from where the previous segment left it."""
+SEGMENT_SIZE = Segment.sizeof()
+MAX_SEGMENTS = 256
+SequencerResults = Struct(
+    "state" / Int8ub, "segment" / Int8ub, "segments" / Int8ub, "ticks_run" / Int32ub,
+    "first_tick" / Int32ub,
+)
+
+
+@dataclass(frozen=True)
+class SegmentSpec:
+    """One sequencer segment (see :data:`Segment`)."""
+
+    mode: int
+    duration_ticks: int
+    start: int
+    end: int | None = None
+
+    def encode(self) -> bytes:
+        return Segment.build({"mode": self.mode, "flags": 0,
+                              "duration_ticks": self.duration_ticks, "start": self.start,
+                              "end": self.start if self.end is None else self.end})
+
+
+def encode_segments(segments: list[SegmentSpec]) -> bytes:
+    """The option record of a sequencer start."""
+    return Array(len(segments), Segment).build(
+        [{"mode": s.mode, "flags": 0, "duration_ticks": s.duration_ticks, "start": s.start,
+          "end": s.start if s.end is None else s.end} for s in segments])
+
+
+SEED_SIZE = 4
+
+
+def security_key(seed: bytes, secret: bytes) -> bytes:
+    """Key for a seed: CRC-32 of seed || secret, big-endian (the per-drive secret is in its
+    configuration). Deliberately simple; what matters here is the protocol and the lockout."""
+    return zlib.crc32(seed + secret).to_bytes(4, "big")
+
+
+def negative_response(service: int, nrc: Nrc) -> bytes:
+    return bytes((NEGATIVE_RESPONSE, service & 0xFF, int(nrc)))

@@ -1,0 +1,62 @@
+"""A host stand-in for drive tests: setpoints and services on the simulated network."""
+
+from __future__ import annotations
+
+from firmware_sim.netsim import Network
+from firmware_sim.platform.config import reference_platform
+from firmware_sim.simbus import SimFrame
+from protocol import frames as fr
+from protocol import uds
+from protocol.frames import Controlword, Function
+from protocol.image import ControllerImage
+from protocol.isotp import IsoTpEndpoint
+
+
+class Harness:
+    def __init__(self, image: ControllerImage, node: int = 1) -> None:
+        self.node = node
+        self.net = Network(reference_platform().with_base("none"), {node: image})
+        self.drive = self.net.drives[node]
+        self.frames: list[SimFrame] = []
+        self.net.taps.append(self._tap)
+        self.request_id = fr.can_id(Function.SERVICE_REQUEST, node)
+        self.response_id = fr.can_id(Function.SERVICE_RESPONSE, node)
+        self.client = IsoTpEndpoint(lambda data: self.net.inject(self.request_id, data))
+        self.responses: list[bytes] = []
+
+    def _tap(self, frame: SimFrame) -> None:
+        self.frames.append(frame)
+        if frame.arbitration_id == self.response_id:
+            message = self.client.on_frame(frame.data, frame.timestamp_ns)
+            if message is not None:
+                self.responses.append(message)
+
+    def of(self, function: Function) -> list[SimFrame]:
+        ident = fr.can_id(function, self.node)
+        return [f for f in self.frames if f.arbitration_id == ident]
+
+    def setpoint(self, controlword: int, mode: int = 0, value: int = 0) -> None:
+        self.net.inject(fr.can_id(Function.SETPOINT, self.node),
+                        fr.SETPOINT.encode(controlword, mode, 0, value))
+        self.net.step()
+
+    def enable(self, mode: int = 0, value: int = 0) -> None:
+        for cw in (Controlword.SHUTDOWN, Controlword.SWITCH_ON, Controlword.ENABLE_OPERATION):
+            self.setpoint(cw, mode, value)
+
+    def uds(self, request: bytes, max_ticks: int = 200) -> bytes | None:
+        """Send one request; the response (None if suppressed or none within max_ticks)."""
+        self.responses.clear()
+        self.client.send(request, self.net.now_ns)
+        for _ in range(max_ticks):
+            self.net.step()
+            self.client.poll(self.net.now_ns)
+            if self.responses:
+                return self.responses.pop(0)
+        return None
+
+    def unlock(self) -> None:
+        assert self.uds(b"\x10\x03")[0] == 0x50
+        seed = self.uds(b"\x27\x01")[2:]
+        assert self.uds(b"\x27\x02" + uds.security_key(seed, self.drive.config.secret)) == \
+            b"\x67\x02"

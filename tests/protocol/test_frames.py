@@ -1,0 +1,63 @@
+"""Cyclic frames: the struct hot path equals the construct definition; the DBC agrees."""
+
+from __future__ import annotations
+
+import cantools
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from host.dbc import dbc_text
+from protocol import frames as fr
+
+DB = cantools.database.load_string(dbc_text([1, 5, 127]), "dbc")
+
+
+def values_for(spec: fr.FrameSpec) -> st.SearchStrategy[tuple[int, ...]]:
+    return st.tuples(*(st.integers(*f.raw_range) for f in spec.fields))
+
+
+@pytest.mark.parametrize("spec", fr.CYCLIC_FRAMES, ids=lambda s: s.name)
+@settings(max_examples=200, deadline=None)
+@given(data=st.data())
+def test_round_trip_and_definition_agree(spec: fr.FrameSpec, data: st.DataObject) -> None:
+    values = data.draw(values_for(spec))
+    payload = spec.encode(*values)
+    assert len(payload) == spec.length <= 8
+    assert spec.decode(payload) == values
+    assert spec.build(dict(zip(spec.names, values, strict=True))) == payload
+    assert tuple(spec.parse(payload).values()) == values
+
+
+@pytest.mark.parametrize("spec", fr.CYCLIC_FRAMES, ids=lambda s: s.name)
+@settings(max_examples=50, deadline=None)
+@given(data=st.data())
+def test_dbc_decodes_like_our_decoder(spec: fr.FrameSpec, data: st.DataObject) -> None:
+    values = data.draw(values_for(spec))
+    payload = spec.encode(*values)
+    node = data.draw(st.sampled_from([1, 5, 127]))
+    ident = fr.SYNC_ID if spec is fr.SYNC else fr.can_id(spec.function, node)
+    decoded = DB.decode_message(ident, payload, decode_choices=False)
+    ours = spec.physical(payload)
+    assert decoded.keys() == ours.keys()
+    for name, value in ours.items():
+        assert decoded[name] == pytest.approx(value, rel=1e-12, abs=1e-15)
+
+
+def test_wrong_length_is_refused() -> None:
+    with pytest.raises(fr.FrameError, match="expected 8"):
+        fr.SENSOR.decode(b"\x00" * 7)
+
+
+def test_identifiers() -> None:
+    assert fr.can_id(fr.Function.SENSOR, 1) == 0x181
+    assert fr.frame_for_id(0x181) == (fr.SENSOR, 1)
+    assert fr.frame_for_id(0x080) == (fr.SYNC, 0)
+    assert fr.frame_for_id(0x0A3) == (fr.EMERGENCY, 0x23)
+    assert fr.frame_for_id(0x601) is None  # services are not cyclic frames
+    assert fr.frame_for_id(0x100) is None
+    for bad in (0, 128):
+        with pytest.raises(ValueError):
+            fr.can_id(fr.Function.SENSOR, bad)
+    ids = [int(s.function) for s in fr.CYCLIC_FRAMES if s.function is not None]
+    assert len(set(ids)) == len(ids) == len(fr.Function)
