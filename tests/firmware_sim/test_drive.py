@@ -52,11 +52,11 @@ def test_watchdog_faults_on_missing_sync_and_needs_a_reset(h: Harness) -> None:
     h.enable(int(ControlMode.TORQUE), 100_000)
     h.net.run(10)
     limit = d.watchdog_ticks
-    for n in range(limit + 2):
+    periods = 0
+    while d.state != DriveState.FAULT and periods <= limit + 1:
         h.net.step(sync=False)
-        if d.state == DriveState.FAULT:
-            break
-    assert d.state == DriveState.FAULT and n <= limit
+        periods += 1
+    assert d.state == DriveState.FAULT and periods <= limit + 1
     h.net.step(sync=False)  # the emergency frame is on the bus during the next period
     emcy = [fr.EMERGENCY.decode(f.data) for f in h.of(Function.EMERGENCY)]
     assert emcy and emcy[-1][0] == FaultCode.SYNC_TIMEOUT
@@ -226,7 +226,7 @@ def test_fuzz_random_service_requests_get_well_formed_answers(h: Harness) -> Non
     sids = [0x10, 0x11, 0x22, 0x27, 0x2E, 0x31, 0x3E, 0x19, 0x34, 0x85, 0x00, 0xFF]
     known = {int(n) for n in Nrc}
     answered = 0
-    for i in range(10_000):
+    for _ in range(10_000):
         sid = rng.choice(sids)
         body = bytes(rng.randrange(256) for _ in range(rng.randrange(0, 12)))
         if sid == 0x11 and body[:1] in (b"\x01", b"\x03", b"\x81", b"\x83"):

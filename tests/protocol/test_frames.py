@@ -60,4 +60,5 @@ def test_identifiers() -> None:
         with pytest.raises(ValueError):
             fr.can_id(fr.Function.SENSOR, bad)
     ids = [int(s.function) for s in fr.CYCLIC_FRAMES if s.function is not None]
-    assert len(set(ids)) == len(ids) == len(fr.Function)
+    services = {fr.Function.SERVICE_REQUEST, fr.Function.SERVICE_RESPONSE}
+    assert set(ids) == {int(f) for f in fr.Function} - services and len(ids) == len(set(ids))
