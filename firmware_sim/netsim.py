@@ -102,9 +102,9 @@ class Network:
     def now_ns(self) -> int:
         return self.bus.now_ns
 
-    def inject(self, arbitration_id: int, data: bytes) -> None:
+    def inject(self, arbitration_id: int, data: bytes, sender: str = "external") -> None:
         """A frame from outside the simulation, sent now; invalid frames raise ValueError."""
-        self.bus.send("external", arbitration_id, bytes(data))
+        self.bus.send(sender, arbitration_id, bytes(data))
 
     def step(self, sync: bool = True) -> None:
         """One control period (``sync=False`` withholds SYNC: a dead bus master)."""

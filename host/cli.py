@@ -170,6 +170,177 @@ def cmd_platform_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sim(args: argparse.Namespace) -> int:
+    import signal
+
+    from firmware_sim.platform.config import load_platform
+    from firmware_sim.runner import SimRunner
+    from firmware_sim.transport import PythonCanPort, SocketcandServer
+    from host.client import bus_configured, open_bus
+    from host.simulate import build_network, is_loopback, parse_endpoint
+
+    platform = load_platform(args.platform)
+    network = build_network(platform, args.node or [1], args.image, args.params)
+    ports = []
+    if args.serve_socketcand:
+        host, port = parse_endpoint(args.serve_socketcand)
+        if not is_loopback(host):
+            err.print(f"[yellow]warning[/yellow]: serving on {host}, not loopback: other machines "
+                      "can reach this bus", highlight=False)
+        server = SocketcandServer(host, port, channel="can0")
+        ports.append(server)
+        out.print(f"socketcand on {server.address[0]}:{server.address[1]}, channel can0 "
+                  f"(python-can: -i socketcand --bus-kwargs host={server.address[0]} "
+                  f"port={server.address[1]} -c can0)", highlight=False)
+    if args.interface or (not ports and bus_configured(args)):
+        bus = open_bus(args)
+        ports.append(PythonCanPort(bus))
+        out.print(f"attached to {bus.channel_info}", highlight=False)
+    if not ports and args.duration is None:
+        raise ValueError("nothing to serve: give --serve-socketcand, a python-can bus "
+                         "(-i/-c), or --duration for a standalone run")
+    runner = SimRunner(network, ports, realtime=args.realtime)
+    nodes = ", ".join(str(n) for n in network.drives)
+    out.print(f"platform {args.platform or 'reference'}, drive node(s) {nodes}, "
+              f"{'real time' if args.realtime else 'virtual time (paced by attached hosts)'}",
+              highlight=False)
+    previous = signal.getsignal(signal.SIGTERM)
+    signal.signal(signal.SIGTERM, lambda *_: setattr(runner, "stop_requested", True))
+    ticks = None if args.duration is None else round(args.duration / (network.period_ns * 1e-9))
+    try:
+        with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(),
+                      console=err, transient=True) as progress:
+            task = progress.add_task("running", total=None)
+
+            def show(stats) -> None:
+                sim_s = stats.ticks * network.period_ns * 1e-9
+                progress.update(task, description=f"{stats.ticks} ticks, {sim_s:.1f} s "
+                                f"simulated, {stats.missed_deadlines} missed deadlines")
+            runner.run(ticks, progress=show)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        for port in ports:
+            port.close()
+    stats = runner.stats
+    report = {"ticks": stats.ticks, "sim_time_s": stats.ticks * network.period_ns * 1e-9,
+              "wall_s": stats.wall_s, "paused_s": stats.paused_s,
+              "missed_deadlines": stats.missed_deadlines, "inbound_frames": stats.inbound_frames,
+              "inbound_rejected": stats.inbound_rejected, "bus_load": network.bus.load,
+              "drives": {n: {"state": d.state.name, "ticks": d.counters.ticks,
+                             "missed_sensor": d.counters.missed_sensor,
+                             "faults": d.counters.faults} for n, d in network.drives.items()}}
+    out.print(f"stopped after {stats.ticks} ticks ({report['sim_time_s']:.2f} s simulated, "
+              f"{stats.wall_s:.2f} s wall, bus load {network.bus.load:.0%})", highlight=False)
+    if args.json:
+        write_json(args.json, report)
+    return 0
+
+
+def cmd_protocol_dbc(args: argparse.Namespace) -> int:
+    from host.dbc import dbc_text
+
+    text = dbc_text(args.node or [1])
+    target = Path(args.output)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_text(text, encoding="utf-8")
+    out.print(f"wrote {target} ({text.count('BO_ ')} messages)")
+    return 0
+
+
+def cmd_telemetry_record(args: argparse.Namespace) -> int:
+    from host.client import open_bus
+    from host.telemetry import record
+
+    bus = open_bus(args)
+    try:
+        ticks = round(args.duration / args.period)
+        with Progress(SpinnerColumn(), TextColumn("{task.description}"), console=err,
+                      transient=True) as progress:
+            task = progress.add_task("recording", total=ticks)
+            result = record(bus, args.node, ticks, Path(args.output), args.period,
+                            progress=lambda n: progress.update(task, completed=n,
+                                                               description=f"{n}/{ticks} ticks"))
+    finally:
+        bus.shutdown()
+    out.print(f"{result['ticks']} ticks to {result['trace']} and {result['csv']}; "
+              f"lost ticks: {result['lost_ticks']}", highlight=False)
+    if args.json:
+        write_json(args.json, result)
+    if not result["complete"]:
+        err.print(f"[red]error[/red]: incomplete recording ({result['ticks']} of "
+                  f"{result['ticks_requested']} ticks, {result['lost_ticks']} lost)")
+        return EXIT_FAILED
+    return 0
+
+
+def cmd_monitor(args: argparse.Namespace) -> int:
+    import time
+
+    from rich.live import Live
+
+    from host.client import CyclicReader, open_bus
+    from protocol.frames import DriveState, FaultCode, SequencerState
+    from protocol.modes import ControlMode
+
+    bus = open_bus(args)
+    reader = CyclicReader(args.node)
+    notifier = __import__("can").Notifier(bus, [reader], timeout=0.05)
+    start = time.monotonic()
+
+    def table() -> Table:
+        t = Table(title=f"drive node {args.node}")
+        t.add_column("item")
+        t.add_column("value")
+        elapsed = max(time.monotonic() - start, 1e-9)
+        with reader.lock:
+            hb = reader.last.get("HEARTBEAT")
+            counts = dict(reader.counts)
+            lost = reader.lost_ticks
+            emcy = list(reader.emergencies)
+            last_d = reader.last.get("TELEMETRY_D")
+            last_b = reader.last.get("TELEMETRY_B")
+        if hb:
+            t.add_row("state", DriveState(int(hb["state"])).name)
+            t.add_row("mode", ControlMode(int(hb["mode"])).name)
+            t.add_row("sequencer", SequencerState(int(hb["sequencer"])).name)
+        else:
+            t.add_row("state", "no heartbeat yet")
+        if last_b:
+            t.add_row("measured speed", f"{last_b['measured']:.6f} rad/s")
+            t.add_row("command", f"{last_b['command']:.4f} N·m")
+        if last_d:
+            t.add_row("telemetry tick", str(int(last_d["tick"])))
+        for name, n in sorted(counts.items()):
+            t.add_row(f"{name} rate", f"{n / elapsed:.0f} /s")
+        t.add_row("lost telemetry ticks", str(lost))
+        for code, tick in emcy[-3:]:
+            name = FaultCode(code).name if code in FaultCode._value2member_map_ else hex(code)
+            t.add_row("emergency", f"{name} at tick {tick}")
+        return t
+
+    try:
+        with Live(table(), console=out, refresh_per_second=4, transient=False) as live:
+            while args.duration is None or time.monotonic() - start < args.duration:
+                time.sleep(0.25)
+                live.update(table())
+    except KeyboardInterrupt:
+        pass
+    finally:
+        notifier.stop()
+        bus.shutdown()
+    if args.json:
+        elapsed = time.monotonic() - start
+        with reader.lock:
+            write_json(args.json, {"node": args.node, "elapsed_s": elapsed,
+                                   "frames": dict(reader.counts),
+                                   "lost_ticks": reader.lost_ticks,
+                                   "emergencies": reader.emergencies,
+                                   "heartbeat": reader.last.get("HEARTBEAT")})
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="fcpid",
@@ -203,6 +374,53 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--json", metavar="FILE", help="write the report as JSON ('-': stdout)")
     check.set_defaults(func=cmd_platform_check)
 
+    from host.client import add_bus_arguments
+
+    sim = verbs.add_parser("sim", help="run the platform emulator and drive node(s) on a bus")
+    sim.add_argument("--platform", help="platform TOML (default: the reference platform)")
+    source = sim.add_mutually_exclusive_group()
+    source.add_argument("--image", help="controller image for the drive(s)")
+    source.add_argument("--params", help="params TOML to build the image from (default Table 1)")
+    sim.add_argument("--node", type=int, action="append",
+                     help="drive node id, repeatable for several axes (default 1)")
+    sim.add_argument("--serve-socketcand", metavar="[HOST:]PORT",
+                     help="serve the bus over the socketcand protocol (binds 127.0.0.1 unless a "
+                          "host is given); the bus is channel can0")
+    sim.add_argument("--realtime", action="store_true",
+                     help="pace by the wall clock (default: virtual time, paced by hosts)")
+    sim.add_argument("--duration", type=float, metavar="SECONDS",
+                     help="stop after this much simulated time (default: until Ctrl-C)")
+    sim.add_argument("--json", metavar="FILE", help="write run statistics as JSON")
+    add_bus_arguments(sim, node=False)
+    sim.set_defaults(func=cmd_sim)
+
+    monitor = verbs.add_parser("monitor", help="live state, rates and faults of a drive")
+    add_bus_arguments(monitor)
+    monitor.add_argument("--duration", type=float, help="seconds to watch (default: Ctrl-C)")
+    monitor.add_argument("--json", metavar="FILE", help="write the final counts as JSON")
+    monitor.set_defaults(func=cmd_monitor)
+
+    telemetry = verbs.add_parser("telemetry", help="record telemetry")
+    telemetry_verbs = telemetry.add_subparsers(dest="telemetry_verb", required=True,
+                                               metavar="ACTION")
+    rec = telemetry_verbs.add_parser("record", help="record a trace and a decoded CSV")
+    add_bus_arguments(rec)
+    rec.add_argument("--duration", type=float, required=True,
+                     help="seconds of drive time, counted in telemetry ticks")
+    rec.add_argument("--period", type=float, default=1e-3, help="control period, s (1e-3)")
+    rec.add_argument("-o", "--output", required=True,
+                     help="trace file (.blf, .asc or .log); the CSV goes beside it")
+    rec.add_argument("--json", metavar="FILE", help="write the recording summary as JSON")
+    rec.set_defaults(func=cmd_telemetry_record)
+
+    protocol_parser = verbs.add_parser("protocol", help="protocol artefacts")
+    protocol_verbs = protocol_parser.add_subparsers(dest="protocol_verb", required=True,
+                                                    metavar="ACTION")
+    dbc = protocol_verbs.add_parser("dbc", help="export the cyclic frames as a DBC file")
+    dbc.add_argument("-o", "--output", required=True, help="DBC file to write")
+    dbc.add_argument("--node", type=int, action="append", help="node ids (default 1)")
+    dbc.set_defaults(func=cmd_protocol_dbc)
+
     bench = verbs.add_parser("bench", help="measure performance figures")
     bench.add_argument("--params", default=str(REFERENCE_PARAMS),
                        help="controller parameters TOML (default: the paper's Table 1)")
@@ -220,7 +438,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ImageError as exc:
         err.print(f"[red]error[/red] image refused ({exc.code}): {exc}", highlight=False)
         return EXIT_IMAGE_REFUSED
-    except (ParamsError, ValueError) as exc:
+    except (ParamsError, ValueError, OSError) as exc:
         err.print(f"[red]error[/red]: {exc}", highlight=False)
         return EXIT_USAGE
     except KeyboardInterrupt:

@@ -31,6 +31,7 @@ class Function(enum.IntEnum):
     SETPOINT = 0x300
     TELEMETRY_B = 0x380
     TELEMETRY_C = 0x480
+    TELEMETRY_D = 0x500
     SERVICE_RESPONSE = 0x580
     SERVICE_REQUEST = 0x600
     HEARTBEAT = 0x700
@@ -140,7 +141,7 @@ class StatusBit(enum.IntFlag):
 
 
 class TelemetryFlag(enum.IntFlag):
-    """Telemetry C ``flags`` bits (low nibble; the high nibble carries the control mode)."""
+    """Telemetry D ``flags`` bits (low nibble; the high nibble carries the control mode)."""
 
     STATIC_ZONE = 0x01
     SATURATED = 0x02
@@ -176,22 +177,27 @@ TELEMETRY_A = FrameSpec("TELEMETRY_A", Function.TELEMETRY_A, (
     Field("tick", Int16ul, 1, "", "drive tick counter (low 16 bits)"),
     Field("reference", Int32sl, SPEED_LSB_RAD_S, "rad/s", "speed reference r"),
     Field("feedforward", Int16sl, TERM_LSB_NM, "N*m", "friction feed-forward"),
-), "Controller internals 1/3", "drive", "T (divider)")
+), "Telemetry 1/4: reference and feed-forward", "drive", "T (divider)")
 
 TELEMETRY_B = FrameSpec("TELEMETRY_B", Function.TELEMETRY_B, (
+    Field("tick", Int16ul, 1, "", "drive tick counter (low 16 bits)"),
+    Field("measured", Int32sl, SPEED_LSB_RAD_S, "rad/s", "measured speed the tick used"),
+    Field("command", Int16sl, TERM_LSB_NM, "N*m", "torque command"),
+), "Telemetry 2/4: measured speed and command", "drive", "T (divider)")
+
+TELEMETRY_C = FrameSpec("TELEMETRY_C", Function.TELEMETRY_C, (
     Field("tick", Int16ul, 1, "", "drive tick counter (low 16 bits)"),
     Field("u_p", Int16sl, TERM_LSB_NM, "N*m", "proportional term"),
     Field("u_i", Int16sl, TERM_LSB_NM, "N*m", "integral term"),
     Field("u_d", Int16sl, TERM_LSB_NM, "N*m", "derivative term"),
-), "Controller internals 2/3", "drive", "T (divider)")
+), "Telemetry 3/4: PID terms", "drive", "T (divider)")
 
-TELEMETRY_C = FrameSpec("TELEMETRY_C", Function.TELEMETRY_C, (
+TELEMETRY_D = FrameSpec("TELEMETRY_D", Function.TELEMETRY_D, (
     Field("tick", Int16ul, 1, "", "drive tick counter (low 16 bits)"),
     Field("u_g", Int16sl, TERM_LSB_NM, "N*m", "acceleration feedback (subtracted)"),
-    Field("command", Int16sl, TERM_LSB_NM, "N*m", "torque command"),
     Field("state", Int8ul, 1, "", "CiA 402 state (DriveState)"),
     Field("flags", Int8ul, 1, "", "TelemetryFlag bits | mode << 4"),
-), "Controller internals 3/3", "drive", "T (divider)")
+), "Telemetry 4/4: acceleration feedback, state, flags", "drive", "T (divider)")
 
 HEARTBEAT = FrameSpec("HEARTBEAT", Function.HEARTBEAT, (
     Field("state", Int8ul, 1, "", "CiA 402 state (DriveState)"),
@@ -208,8 +214,9 @@ EMERGENCY = FrameSpec("EMERGENCY", Function.EMERGENCY, (
 ), "Fault entered (CANopen EMCY layout: code, register, manufacturer data)", "drive", "event")
 
 CYCLIC_FRAMES: tuple[FrameSpec, ...] = (SYNC, SENSOR, ACTUATOR, SETPOINT, TELEMETRY_A,
-                                        TELEMETRY_B, TELEMETRY_C, HEARTBEAT, EMERGENCY)
-TELEMETRY_FRAMES = (TELEMETRY_A, TELEMETRY_B, TELEMETRY_C)
+                                        TELEMETRY_B, TELEMETRY_C, TELEMETRY_D, HEARTBEAT,
+                                        EMERGENCY)
+TELEMETRY_FRAMES = (TELEMETRY_A, TELEMETRY_B, TELEMETRY_C, TELEMETRY_D)
 
 
 class DriveState(enum.IntEnum):

@@ -174,8 +174,8 @@ class DriveNode:
     def _own_ids_outbound(self) -> tuple[int, ...]:
         ids = self.ids
         return (ids[Function.ACTUATOR], ids[Function.TELEMETRY_A], ids[Function.TELEMETRY_B],
-                ids[Function.TELEMETRY_C], ids[Function.HEARTBEAT], ids[Function.EMERGENCY],
-                ids[Function.SERVICE_RESPONSE])
+                ids[Function.TELEMETRY_C], ids[Function.TELEMETRY_D], ids[Function.HEARTBEAT],
+                ids[Function.EMERGENCY], ids[Function.SERVICE_RESPONSE])
 
     def _on_sync(self, tick: int, now_ns: int) -> None:
         if self.sensor_pending:
@@ -295,11 +295,12 @@ class DriveNode:
             self.transmit(self.ids[Function.TELEMETRY_A], fr.TELEMETRY_A.encode(
                 t16, s.q31_to_speed(ctl.r_q31), s.q15_to_term(ctl.ff_q15)), slot)
             self.transmit(self.ids[Function.TELEMETRY_B], fr.TELEMETRY_B.encode(
+                t16, s.q31_to_speed(gyro_q31), s.q15_to_term(cmd)), slot)
+            self.transmit(self.ids[Function.TELEMETRY_C], fr.TELEMETRY_C.encode(
                 t16, s.q31_to_term(ctl.u_p_q31), s.q31_to_term(ctl.u_i_q31),
                 s.q31_to_term(ctl.u_d_q31)), slot)
-            self.transmit(self.ids[Function.TELEMETRY_C], fr.TELEMETRY_C.encode(
-                t16, s.q31_to_term(ctl.u_g_q31), s.q15_to_term(cmd), int(self.state), flags),
-                slot)
+            self.transmit(self.ids[Function.TELEMETRY_D], fr.TELEMETRY_D.encode(
+                t16, s.q31_to_term(ctl.u_g_q31), int(self.state), flags), slot)
 
     def _heartbeat(self) -> None:
         self.transmit(self.ids[Function.HEARTBEAT], fr.HEARTBEAT.encode(

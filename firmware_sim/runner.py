@@ -1,0 +1,92 @@
+"""Run a simulated network against outside ports, in virtual time or paced by the wall clock.
+
+Per control period: frames that arrived on the ports enter the bus, the network runs one
+period, and the frames of that period go out to every port but the one they came from.
+Virtual time (the default) runs as fast as the ports accept frames and pauses while a port has
+no client attached; real time sleeps to each period's deadline and counts the missed ones.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from firmware_sim.netsim import Network
+from firmware_sim.simbus import SimFrame
+
+
+class Port(Protocol):
+    name: str
+
+    @property
+    def attached(self) -> bool: ...
+
+    def drain(self): ...
+
+    def deliver(self, frames: list[SimFrame]) -> None: ...
+
+
+@dataclass
+class RunnerStats:
+    ticks: int = 0
+    missed_deadlines: int = 0
+    inbound_frames: int = 0
+    inbound_rejected: int = 0
+    wall_s: float = 0.0
+    paused_s: float = 0.0
+
+
+@dataclass
+class SimRunner:
+    network: Network
+    ports: list = field(default_factory=list)
+    realtime: bool = False
+    stats: RunnerStats = field(default_factory=RunnerStats)
+    stop_requested: bool = False
+
+    def __post_init__(self) -> None:
+        self._period_frames: list[SimFrame] = []
+        self.network.taps.append(self._period_frames.append)
+
+    def _wait_for_clients(self) -> None:
+        if self.realtime or all(p.attached for p in self.ports):
+            return
+        start = time.perf_counter()
+        while not self.stop_requested and not all(p.attached for p in self.ports):
+            time.sleep(0.01)
+        self.stats.paused_s += time.perf_counter() - start
+
+    def run(self, ticks: int | None = None,
+            progress: Callable[[RunnerStats], None] | None = None) -> RunnerStats:
+        """Run ``ticks`` periods (None: until :attr:`stop_requested`)."""
+        period_s = self.network.period_ns * 1e-9
+        start = time.perf_counter()
+        n = 0
+        while not self.stop_requested and (ticks is None or n < ticks):
+            self._wait_for_clients()
+            for port in self.ports:
+                for sender, ident, data in port.drain():
+                    self.stats.inbound_frames += 1
+                    try:
+                        self.network.inject(ident, data, sender)
+                    except ValueError:
+                        self.stats.inbound_rejected += 1
+            self.network.step()
+            frames, self._period_frames[:] = list(self._period_frames), []
+            for port in self.ports:
+                port.deliver(frames)
+            n += 1
+            self.stats.ticks += 1
+            if self.realtime:
+                slack = start + n * period_s - time.perf_counter()
+                if slack > 0:
+                    time.sleep(slack)
+                else:
+                    self.stats.missed_deadlines += 1
+            if progress is not None and n % 1000 == 0:
+                self.stats.wall_s = time.perf_counter() - start
+                progress(self.stats)
+        self.stats.wall_s = time.perf_counter() - start
+        return self.stats

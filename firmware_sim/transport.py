@@ -1,0 +1,233 @@
+"""Edges between the simulated network and the outside: socketcand server, python-can bus.
+
+Each port gives the simulation the frames it received (:meth:`drain`) and takes the frames the
+simulation put on the bus (:meth:`deliver`). Ports never drop frames: a slow receiver blocks the
+simulation (TCP backpressure through a bounded queue), so virtual time can never outrun an
+attached host. The socketcand server binds 127.0.0.1 unless told otherwise.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import socket
+import threading
+from collections.abc import Iterable
+
+from firmware_sim.simbus import SimFrame
+
+log = logging.getLogger(__name__)
+OUTBOUND_QUEUE_FRAMES = 20_000
+
+
+def format_frame(frame: SimFrame) -> bytes:
+    """socketcand rawmode frame line: ``< frame ID SECONDS.USEC DATAHEX >``."""
+    seconds = frame.timestamp_ns / 1e9
+    return f"< frame {frame.arbitration_id:03X} {seconds:.6f} {frame.data.hex().upper()} >".encode()
+
+
+def parse_commands(buffer: str) -> tuple[list[str], str]:
+    """Split complete ``< ... >`` commands off the front of ``buffer``; returns (commands,
+    rest). Text outside angle brackets is discarded."""
+    commands = []
+    while True:
+        start = buffer.find("<")
+        if start < 0:
+            return commands, ""
+        end = buffer.find(">", start)
+        if end < 0:
+            return commands, buffer[start:] if len(buffer) - start < 1024 else ""
+        commands.append(buffer[start + 1:end].strip())
+        buffer = buffer[end + 1:]
+
+
+def parse_send(command: str) -> tuple[int, bytes]:
+    """``send ID LEN B0 B1 ...`` (hex) -> (identifier, data); ValueError if malformed."""
+    parts = command.split()
+    if len(parts) < 3 or parts[0] != "send":
+        raise ValueError(f"not a send command: {command!r}")
+    ident = int(parts[1], 16)
+    length = int(parts[2], 16)
+    data = bytes(int(b, 16) for b in parts[3:])
+    if length != len(data) or length > 8 or not 0 <= ident < 0x800:
+        raise ValueError(f"malformed frame: {command!r}")
+    return ident, data
+
+
+class _Client:
+    def __init__(self, sock: socket.socket, channel: str, server: SocketcandServer) -> None:
+        self.sock = sock
+        self.channel = channel
+        self.server = server
+        self.name = f"socketcand:{sock.getpeername()}"
+        self.outbound: queue.Queue[bytes | None] = queue.Queue(OUTBOUND_QUEUE_FRAMES)
+        self.ready = threading.Event()
+        self.closed = threading.Event()
+        self.malformed = 0
+        threading.Thread(target=self._reader, daemon=True, name=f"{self.name}-rx").start()
+        threading.Thread(target=self._writer, daemon=True, name=f"{self.name}-tx").start()
+
+    def _reader(self) -> None:
+        buffer = ""
+        try:
+            self.sock.sendall(b"< hi >")
+            state = "open"
+            while not self.closed.is_set():
+                chunk = self.sock.recv(65536)
+                if not chunk:
+                    break
+                commands, buffer = parse_commands(buffer + chunk.decode("ascii", "replace"))
+                for command in commands:
+                    if state == "open":
+                        if command.split()[:2] == ["open", self.channel]:
+                            self.sock.sendall(b"< ok >")
+                            state = "mode"
+                        else:
+                            self.sock.sendall(b"< error could not open bus >")
+                    elif state == "mode":
+                        if command == "rawmode":
+                            self.sock.sendall(b"< ok >")
+                            state = "raw"
+                            # let the client read its "< ok >" on its own before frames flow
+                            threading.Timer(0.1, self.ready.set).start()
+                        else:
+                            self.sock.sendall(b"< error only rawmode is served >")
+                    elif command.startswith("send "):
+                        try:
+                            self.server.inbound.put((self.name, *parse_send(command)))
+                        except ValueError:
+                            self.malformed += 1
+                    elif command in ("echo",):
+                        self.sock.sendall(b"< echo >")
+                    else:
+                        self.malformed += 1
+        except OSError:
+            pass
+        finally:
+            self.close()
+
+    def _writer(self) -> None:
+        try:
+            while True:
+                line = self.outbound.get()
+                if line is None:
+                    return
+                batch = [line]
+                while len(batch) < 256:
+                    try:
+                        item = self.outbound.get_nowait()
+                    except queue.Empty:
+                        break
+                    if item is None:
+                        self.sock.sendall(b"".join(batch))
+                        return
+                    batch.append(item)
+                self.sock.sendall(b"".join(batch))
+        except OSError:
+            self.close()
+
+    def close(self) -> None:
+        if not self.closed.is_set():
+            self.closed.set()
+            self.ready.clear()
+            try:
+                self.outbound.put_nowait(None)
+            except queue.Full:
+                pass
+            try:
+                self.sock.close()
+            except OSError:
+                pass
+
+
+class SocketcandServer:
+    """A socketcand-protocol server (rawmode) offering the simulated bus as ``channel``."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 29536, channel: str = "can0") -> None:
+        self.channel = channel
+        self.inbound: queue.Queue[tuple[str, int, bytes]] = queue.Queue()
+        self.clients: list[_Client] = []
+        self._lock = threading.Lock()
+        self._listener = socket.create_server((host, port))
+        self.address = self._listener.getsockname()
+        self._stop = threading.Event()
+        threading.Thread(target=self._accept, daemon=True, name="socketcand-accept").start()
+
+    def _accept(self) -> None:
+        while not self._stop.is_set():
+            try:
+                sock, _ = self._listener.accept()
+            except OSError:
+                return
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            with self._lock:
+                self.clients.append(_Client(sock, self.channel, self))
+
+    @property
+    def attached(self) -> bool:
+        """At least one client is in rawmode."""
+        with self._lock:
+            self.clients = [c for c in self.clients if not c.closed.is_set()]
+            return any(c.ready.is_set() for c in self.clients)
+
+    def drain(self) -> Iterable[tuple[str, int, bytes]]:
+        while True:
+            try:
+                yield self.inbound.get_nowait()
+            except queue.Empty:
+                return
+
+    def deliver(self, frames: list[SimFrame]) -> None:
+        """Queue frames to every rawmode client but their sender (blocks while one is full)."""
+        if not frames:
+            return
+        with self._lock:
+            clients = [c for c in self.clients if c.ready.is_set() and not c.closed.is_set()]
+        for client in clients:
+            for frame in frames:
+                if frame.sender != client.name:
+                    while not client.closed.is_set():
+                        try:
+                            client.outbound.put(format_frame(frame), timeout=0.5)
+                            break
+                        except queue.Full:
+                            continue
+
+    def close(self) -> None:
+        self._stop.set()
+        self._listener.close()
+        with self._lock:
+            for c in self.clients:
+                c.close()
+
+
+class PythonCanPort:
+    """Attach the simulation to an existing python-can bus (vcan0, can0, virtual, ...)."""
+
+    def __init__(self, bus) -> None:
+        self.bus = bus
+        self.name = f"python-can:{bus.channel_info}"
+
+    def drain(self) -> Iterable[tuple[str, int, bytes]]:
+        while True:
+            msg = self.bus.recv(timeout=0)
+            if msg is None:
+                return
+            if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+                continue
+            yield self.name, msg.arbitration_id, bytes(msg.data)
+
+    def deliver(self, frames: list[SimFrame]) -> None:
+        import can
+
+        for frame in frames:
+            if frame.sender != self.name:
+                self.bus.send(can.Message(arbitration_id=frame.arbitration_id, data=frame.data,
+                                          is_extended_id=False))
+
+    @property
+    def attached(self) -> bool:
+        return True
+
+    def close(self) -> None:
+        self.bus.shutdown()

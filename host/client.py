@@ -1,0 +1,297 @@
+"""Host side of the drive protocol: the python-can bus, the cyclic-frame reader, and a drive
+client that speaks the services with udsoncan over can-isotp.
+
+Bus options follow python-can's own tools: ``-i/--interface``, ``-c/--channel``,
+``-b/--bitrate``, ``--bus-kwargs KEY=VALUE ...``, and otherwise python-can's configuration
+file and ``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_BITRATE``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import logging
+import struct
+import threading
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import can
+import isotp
+import udsoncan
+from udsoncan.client import Client
+from udsoncan.connections import PythonIsoTpConnection
+
+from protocol import frames as fr
+from protocol import uds
+from protocol.frames import Controlword, DriveState, Function
+from protocol.image import HEADER_SIZE, ImageHeader, parse_header
+from protocol.uds import Did, Routine, SegmentSpec, encode_segments
+
+logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser, node: bool = True) -> None:
+    """The python-can command-line options (and ``--node``)."""
+    group = parser.add_argument_group("CAN bus (python-can)")
+    group.add_argument("-i", "--interface", help="python-can interface (socketcand, socketcan, "
+                       "slcan, virtual, ...); default: python-can configuration")
+    group.add_argument("-c", "--channel", help="channel (can0, vcan0, a serial port, ...)")
+    group.add_argument("-b", "--bitrate", type=int, help="bitrate in bit/s")
+    group.add_argument("--bus-kwargs", nargs="+", default=[], metavar="KEY=VALUE",
+                       help="extra python-can bus arguments, e.g. host=127.0.0.1 port=29536")
+    if node:
+        parser.add_argument("--node", type=int, default=1, help="drive node id (default 1)")
+
+
+def parse_bus_kwargs(items: list[str]) -> dict[str, object]:
+    """``KEY=VALUE`` strings -> keyword arguments (Python literals where they parse)."""
+    out: dict[str, object] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--bus-kwargs: expected KEY=VALUE, got {item!r}")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
+
+
+def bus_configured(args: argparse.Namespace) -> bool:
+    """True when the options or python-can's configuration name an interface."""
+    if args.interface:
+        return True
+    try:
+        return bool(can.util.load_config().get("interface"))
+    except can.CanInterfaceNotImplementedError:
+        return False
+
+
+def open_bus(args: argparse.Namespace) -> can.BusABC:
+    """A python-can bus from the options (python-can's config and environment fill the gaps)."""
+    kwargs = parse_bus_kwargs(args.bus_kwargs)
+    if args.interface:
+        kwargs["interface"] = args.interface
+    if args.channel:
+        kwargs["channel"] = args.channel
+    if args.bitrate:
+        kwargs["bitrate"] = args.bitrate
+    return can.Bus(**kwargs)
+
+
+@dataclass
+class TelemetrySample:
+    """One tick of telemetry, decoded to SI units (None until all three frames arrived)."""
+
+    tick: int
+    values: dict[str, float] = field(default_factory=dict)
+
+
+class CyclicReader(can.Listener):
+    """Collects and decodes the cyclic frames of one node; detects lost telemetry ticks."""
+
+    def __init__(self, node_id: int) -> None:
+        self.node_id = node_id
+        self.lock = threading.Lock()
+        self.counts: dict[str, int] = defaultdict(int)
+        self.last: dict[str, dict[str, float]] = {}
+        self.rows: list[dict[str, float | int]] = []
+        self.keep_samples = False
+        self.lost_ticks = 0
+        self.telemetry_ticks = 0
+        self.last_tick: int | None = None
+        self._unwrapped = -1
+        self.emergencies: list[tuple[int, int]] = []
+        self.ids = {fr.can_id(spec.function, node_id): spec for spec in fr.CYCLIC_FRAMES
+                    if spec.function is not None}
+        self.ids[fr.SYNC_ID] = fr.SYNC
+
+    def on_message_received(self, msg: can.Message) -> None:
+        spec = self.ids.get(msg.arbitration_id)
+        if spec is None or msg.is_extended_id:
+            return
+        try:
+            values = spec.physical(bytes(msg.data))
+        except fr.FrameError:
+            return
+        with self.lock:
+            self.counts[spec.name] += 1
+            self.last[spec.name] = values
+            if spec is fr.EMERGENCY:
+                self.emergencies.append((int(values["error_code"]), int(values["tick"])))
+            if spec in fr.TELEMETRY_FRAMES:
+                tick = int(values["tick"])
+                if spec is fr.TELEMETRY_A:
+                    if self.last_tick is not None:
+                        step = (tick - self.last_tick) & 0xFFFF
+                        self.lost_ticks += step - 1 if step else 0
+                        self._unwrapped += step
+                    else:
+                        self._unwrapped = tick
+                    self.last_tick = tick
+                    self.telemetry_ticks += 1
+                    if self.keep_samples:
+                        self.rows.append({"tick": self._unwrapped})
+                if self.keep_samples and self.rows and tick == self.last_tick:
+                    row = self.rows[-1]
+                    for name, value in values.items():
+                        if name != "tick":
+                            row[TELEMETRY_COLUMNS.get(name, name)] = value
+
+
+TELEMETRY_COLUMNS = {
+    "reference": "reference_rad_s", "feedforward": "feedforward_nm", "measured": "measured_rad_s",
+    "command": "command_nm", "u_p": "u_p_nm", "u_i": "u_i_nm", "u_d": "u_d_nm",
+    "u_g": "u_g_nm", "state": "state", "flags": "flags",
+}
+"""Telemetry field -> CSV column (units in the names)."""
+
+
+class DriveError(RuntimeError):
+    """A service request was refused or timed out."""
+
+
+class _RawCodec(udsoncan.DidCodec):
+    """DID values as raw bytes of any length."""
+
+    def encode(self, value: bytes) -> bytes:  # type: ignore[override]
+        return bytes(value)
+
+    def decode(self, payload: bytes) -> bytes:  # type: ignore[override]
+        return bytes(payload)
+
+    def __len__(self) -> int:
+        raise udsoncan.DidCodec.ReadAllRemainingData
+
+
+class DriveClient:
+    """Services and setpoints of one drive node over a python-can bus."""
+
+    def __init__(self, bus: can.BusABC, node_id: int = 1,
+                 secret: bytes = b"fcpid-demo-secret", timeout_s: float = 2.0) -> None:
+        self.bus = bus
+        self.node_id = node_id
+        self.secret = secret
+        self.reader = CyclicReader(node_id)
+        self.notifier = can.Notifier(bus, [self.reader], timeout=0.05)
+        address = isotp.Address(isotp.AddressingMode.Normal_11bits,
+                                txid=fr.can_id(Function.SERVICE_REQUEST, node_id),
+                                rxid=fr.can_id(Function.SERVICE_RESPONSE, node_id))
+        self.stack = isotp.NotifierBasedCanStack(bus, self.notifier, address=address,
+                                                 params={"blocking_send": False})
+        self.connection = PythonIsoTpConnection(self.stack)
+        config = dict(udsoncan.configs.default_client_config)
+        config.update({
+            "data_identifiers": {"default": _RawCodec},
+            "security_algo": lambda level, seed, params: uds.security_key(seed, self.secret),
+            "request_timeout": timeout_s, "p2_timeout": timeout_s, "p2_star_timeout": timeout_s,
+            "exception_on_negative_response": True, "exception_on_invalid_response": True,
+            "exception_on_unexpected_response": True,
+        })
+        self.uds = Client(self.connection, config=config)
+        self.uds.open()
+
+    def close(self) -> None:
+        try:
+            self.uds.close()
+        finally:
+            self.notifier.stop()
+
+    def __enter__(self) -> DriveClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _call(self, fn: Callable, *args: object):
+        try:
+            return fn(*args)
+        except udsoncan.exceptions.NegativeResponseException as exc:
+            raise DriveError(f"drive {self.node_id} refused: {exc.response.code_name} "
+                             f"(NRC 0x{exc.response.code:02x})") from None
+        except udsoncan.exceptions.TimeoutException:
+            raise DriveError(f"drive {self.node_id} did not answer (timeout)") from None
+
+    # -- services ------------------------------------------------------------------------
+    def read(self, did: int) -> bytes:
+        response = self._call(self.uds.read_data_by_identifier, did)
+        return response.service_data.values[did]
+
+    def write(self, did: int, value: bytes) -> None:
+        self._call(self.uds.write_data_by_identifier, did, value)
+
+    def read_parameter(self, name: str) -> int:
+        return struct.unpack(">i", self.read(uds.parameter_did(name)))[0]
+
+    def write_parameter(self, name: str, value: int) -> None:
+        self.write(uds.parameter_did(name), struct.pack(">i", value))
+
+    def image_header(self) -> ImageHeader:
+        data = self.read(Did.IMAGE_HEADER)
+        if len(data) != HEADER_SIZE:
+            raise DriveError(f"image header is {len(data)} bytes")
+        return parse_header(data)
+
+    def identity(self) -> dict[str, object]:
+        return {
+            "firmware_version": self.read(Did.FIRMWARE_VERSION).decode(errors="replace"),
+            "serial_number": self.read(Did.SERIAL_NUMBER).decode(errors="replace"),
+            "hardware_id": struct.unpack(">H", self.read(Did.HARDWARE_ID))[0],
+            "node_id": self.read(Did.NODE_ID)[0],
+            "image_crc32": f"0x{struct.unpack('>I', self.read(Did.ACTIVE_IMAGE_CRC))[0]:08x}",
+        }
+
+    def tick_counters(self) -> dict[str, int]:
+        c = uds.TickCounters.parse(self.read(Did.TICK_COUNTERS))
+        return {"ticks": c.ticks, "missed_sensor": c.missed_sensor, "missed_sync": c.missed_sync}
+
+    def frame_counters(self) -> dict[str, int]:
+        c = uds.FrameCounters.parse(self.read(Did.FRAME_COUNTERS))
+        return {k: c[k] for k in ("received", "rejected_length", "rejected_id",
+                                  "rejected_service", "isotp_errors")}
+
+    def extended_session(self, unlock: bool = False) -> None:
+        self._call(self.uds.change_session, uds.Session.EXTENDED)
+        if unlock:
+            self._call(self.uds.unlock_security_access, 1)
+
+    def run_sequence(self, segments: list[SegmentSpec]) -> None:
+        self._call(self.uds.start_routine, Routine.SEQUENCER, encode_segments(segments))
+
+    def stop_sequence(self) -> None:
+        self._call(self.uds.stop_routine, Routine.SEQUENCER)
+
+    def sequence_results(self) -> dict[str, int]:
+        response = self._call(self.uds.get_routine_result, Routine.SEQUENCER)
+        r = uds.SequencerResults.parse(response.service_data.routine_status_record)
+        return {k: r[k] for k in ("state", "segment", "segments", "ticks_run", "first_tick")}
+
+    # -- cyclic --------------------------------------------------------------------------
+    def setpoint(self, controlword: int, mode: int = 0, value: int = 0) -> None:
+        self.bus.send(can.Message(arbitration_id=fr.can_id(Function.SETPOINT, self.node_id),
+                                  data=fr.SETPOINT.encode(controlword, mode, 0, value),
+                                  is_extended_id=False))
+
+    def state(self) -> DriveState:
+        return DriveState(self.read(Did.DRIVE_STATE)[0])
+
+    def wait_state(self, state: DriveState, timeout_s: float = 2.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while self.state() != state:
+            if time.monotonic() > deadline:
+                raise DriveError(f"drive {self.node_id} did not reach {state.name}")
+            time.sleep(0.005)
+
+    def enable(self, mode: int = 0, value: int = 0) -> None:
+        """Walk the CiA 402 state machine to operation enabled (needs SYNC running)."""
+        for cw, state in ((Controlword.SHUTDOWN, DriveState.READY_TO_SWITCH_ON),
+                          (Controlword.SWITCH_ON, DriveState.SWITCHED_ON),
+                          (Controlword.ENABLE_OPERATION, DriveState.OPERATION_ENABLED)):
+            self.setpoint(cw, mode, value)
+            self.wait_state(state)
+
+    def disable(self) -> None:
+        self.setpoint(Controlword.DISABLE_VOLTAGE)

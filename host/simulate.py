@@ -1,0 +1,57 @@
+"""What ``fcpid sim`` starts: the platform and drive nodes on a simulated bus, with ports."""
+
+from __future__ import annotations
+
+import ipaddress
+from dataclasses import replace
+from pathlib import Path
+
+from firmware_sim.netsim import Network
+from firmware_sim.platform.config import PlatformConfig
+from host.image_builder import build_controller_image
+from host.params import REFERENCE_PARAMS, load_params
+from protocol.image import ControllerImage, parse_image
+
+DEFAULT_SOCKETCAND_PORT = 29536
+
+
+def parse_endpoint(text: str) -> tuple[str, int]:
+    """``PORT`` or ``HOST:PORT`` (host defaults to 127.0.0.1)."""
+    host, sep, port = text.rpartition(":")
+    if not sep:
+        host, port = "127.0.0.1", text
+    try:
+        number = int(port)
+    except ValueError:
+        raise ValueError(f"--serve-socketcand: {text!r} is not [HOST:]PORT") from None
+    if not 0 <= number <= 65535:
+        raise ValueError(f"--serve-socketcand: port {number} out of range")
+    return host or "127.0.0.1", number
+
+
+def is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
+def node_images(nodes: list[int], image_path: str | None, params_path: str | None
+                ) -> dict[int, ControllerImage]:
+    """One image per node: the given image file, or built from params (default Table 1),
+    with the node id as the image's axis id."""
+    if image_path:
+        image = parse_image(Path(image_path).read_bytes())
+        return {n: image for n in nodes}
+    params = load_params(params_path or REFERENCE_PARAMS)
+    return {n: build_controller_image(replace(params, axis_id=n)) for n in nodes}
+
+
+def build_network(platform: PlatformConfig, nodes: list[int], image_path: str | None = None,
+                  params_path: str | None = None) -> Network:
+    if len(set(nodes)) != len(nodes):
+        raise ValueError(f"--node given twice: {nodes}")
+    for n in nodes:
+        if not 1 <= n <= 127:
+            raise ValueError(f"--node {n}: node ids are 1..127")
+    return Network(platform, node_images(nodes, image_path, params_path))

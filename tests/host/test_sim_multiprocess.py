@@ -1,0 +1,87 @@
+"""fcpid sim in its own process, a host in this one over python-can's socketcand interface."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from host.client import DriveClient
+from host.telemetry import record
+from protocol.frames import SequencerState
+from protocol.modes import ControlMode
+from protocol.scaling import Scalings
+from protocol.uds import SegmentSpec
+
+ROOT = Path(__file__).resolve().parents[2]
+STILL = ROOT / "tests" / "data" / "still_platform.toml"
+
+
+@pytest.fixture()
+def sim_process(tmp_path: Path):
+    stats = tmp_path / "sim.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "host.cli", "sim", "--platform", str(STILL),
+         "--serve-socketcand", "127.0.0.1:0", "--json", str(stats)],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 30
+    port = None
+    while port is None and time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        match = re.search(r"socketcand on 127\.0\.0\.1:(\d+)", line)
+        if match:
+            port = int(match.group(1))
+    if port is None:
+        proc.kill()
+        pytest.fail(f"fcpid sim did not start: {proc.stderr.read()}")
+    yield port, proc, stats
+    if proc.poll() is None:
+        proc.terminate()
+        proc.wait(timeout=20)
+
+
+def test_host_process_reads_runs_a_sequence_and_records_without_loss(sim_process,
+                                                                      tmp_path: Path) -> None:
+    port, proc, stats = sim_process
+    bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="can0")
+    try:
+        with DriveClient(bus, node_id=1) as client:
+            header = client.image_header()
+            kp = client.read_parameter("kp_q23")
+            assert kp > 0 and client.identity()["node_id"] == 1
+            s = Scalings(header.speed_fs_urad_s * 1e-6, header.torque_fs_unm * 1e-6,
+                         header.period_ns * 1e-9)
+            client.enable()
+            speed = s.speed_to_q31(0.02)
+            segments = [SegmentSpec(int(ControlMode.SPEED), 6000, speed),
+                        SegmentSpec(int(ControlMode.SPEED), 6000, -speed)]
+            client.run_sequence(segments)
+            result = record(bus, 1, 10_000, tmp_path / "telemetry.log", wall_timeout_s=120,
+                            notifier=client.notifier)
+            assert result["ticks"] == 10_000 and result["lost_ticks"] == 0
+            deadline = time.monotonic() + 60
+            while client.sequence_results()["state"] == SequencerState.RUNNING:
+                assert time.monotonic() < deadline
+                time.sleep(0.05)
+            results = client.sequence_results()
+            assert results["state"] == SequencerState.DONE and results["ticks_run"] == 12_000
+            assert client.tick_counters()["missed_sensor"] == 0
+            client.disable()
+    finally:
+        bus.shutdown()
+    rows = (tmp_path / "telemetry.csv").read_text().splitlines()
+    assert rows[0].startswith("tick,reference_rad_s,feedforward_nm,measured_rad_s")
+    ticks = [int(r.split(",")[0]) for r in rows[1:]]
+    assert ticks == list(range(ticks[0], ticks[0] + 10_000))  # contiguous: nothing lost
+    proc.terminate()
+    assert proc.wait(timeout=20) == 0
+    report = json.loads(stats.read_text())
+    assert report["drives"]["1"]["missed_sensor"] == 0 and report["ticks"] > 10_000
