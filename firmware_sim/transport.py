@@ -231,3 +231,119 @@ class PythonCanPort:
 
     def close(self) -> None:
         self.bus.shutdown()
+
+
+class SlcanPtyPort:
+    """The bus offered as an SLCAN (LAWICEL) serial device on a pseudo-terminal: the drive's
+    serial link, with the pty standing in for the UART. Connect with python-can's ``slcan``
+    interface on :attr:`path`. Standard data frames only; other commands answer BEL."""
+
+    VERSION = b"V1013\r"
+    SERIAL = b"NFCPD\r"
+
+    def __init__(self) -> None:
+        import os
+        import tty
+
+        self._os = os
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        self.path = os.ttyname(self.slave)
+        self.name = f"slcan:{self.path}"
+        self.inbound: queue.Queue[tuple[str, int, bytes]] = queue.Queue()
+        self.is_open = False
+        self.malformed = 0
+        self._closed = threading.Event()
+        self._write_lock = threading.Lock()
+        threading.Thread(target=self._reader, daemon=True, name="slcan-rx").start()
+
+    def _reply(self, data: bytes) -> None:
+        with self._write_lock:
+            try:
+                self._os.write(self.master, data)
+            except OSError:
+                self._closed.set()  # closed while answering: the reader stops
+
+    def _command(self, line: str) -> None:
+        if not line:
+            return
+        head = line[0]
+        if head in "Ss":
+            self._reply(b"\r")
+        elif head in "OL":
+            self.is_open = True
+            self._reply(b"\r")
+        elif head == "C":
+            self.is_open = False
+            self._reply(b"\r")
+        elif head in "Vv":
+            self._reply(self.VERSION)
+        elif head == "N":
+            self._reply(self.SERIAL)
+        elif head == "t":
+            try:
+                ident, length = int(line[1:4], 16), int(line[4])
+                data = bytes.fromhex(line[5:5 + 2 * length])
+                if length > 8 or len(data) != length or len(line) != 5 + 2 * length:
+                    raise ValueError(line)
+            except (ValueError, IndexError):
+                self.malformed += 1
+                self._reply(b"\a")
+                return
+            self.inbound.put((self.name, ident, data))
+            self._reply(b"z\r")
+        else:
+            self.malformed += 1
+            self._reply(b"\a")
+
+    def _reader(self) -> None:
+        buffer = b""
+        while not self._closed.is_set():
+            try:
+                chunk = self._os.read(self.master, 4096)
+            except OSError:
+                return
+            if not chunk:
+                return
+            buffer += chunk
+            *lines, buffer = buffer.split(b"\r")
+            for line in lines:
+                self._command(line.decode("ascii", "replace").strip("\n"))
+            if len(buffer) > 4096:
+                buffer = b""
+                self.malformed += 1
+
+    @property
+    def attached(self) -> bool:
+        return self.is_open
+
+    def drain(self) -> Iterable[tuple[str, int, bytes]]:
+        while True:
+            try:
+                yield self.inbound.get_nowait()
+            except queue.Empty:
+                return
+
+    def deliver(self, frames: list[SimFrame]) -> None:
+        if not self.is_open:
+            return
+        lines = b"".join(
+            b"t%03X%d%s\r" % (f.arbitration_id, len(f.data), f.data.hex().upper().encode())
+            for f in frames if f.sender != self.name)
+        if lines:
+            with self._write_lock:
+                view = memoryview(lines)
+                while view and not self._closed.is_set():
+                    try:  # blocks while the host does not read: never outrun it
+                        written = self._os.write(self.master, view)
+                    except OSError:
+                        return  # the port was closed under us: nothing left to deliver to
+                    view = view[written:]
+
+    def close(self) -> None:
+        self._closed.set()
+        for fd in (self.master, self.slave):
+            try:
+                self._os.close(fd)
+            except OSError:
+                pass

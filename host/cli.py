@@ -175,7 +175,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     from firmware_sim.platform.config import load_platform
     from firmware_sim.runner import SimRunner
-    from firmware_sim.transport import PythonCanPort, SocketcandServer
+    from firmware_sim.transport import PythonCanPort, SlcanPtyPort, SocketcandServer
     from host.client import bus_configured, open_bus
     from host.simulate import build_network, is_loopback, parse_endpoint
 
@@ -192,13 +192,18 @@ def cmd_sim(args: argparse.Namespace) -> int:
         out.print(f"socketcand on {server.address[0]}:{server.address[1]}, channel can0 "
                   f"(python-can: -i socketcand --bus-kwargs host={server.address[0]} "
                   f"port={server.address[1]} -c can0)", highlight=False)
+    if args.serial_pty:
+        pty_port = SlcanPtyPort()
+        ports.append(pty_port)
+        out.print(f"SLCAN serial device on {pty_port.path} (python-can: -i slcan "
+                  f"-c {pty_port.path} -b 1000000)", highlight=False)
     if args.interface or (not ports and bus_configured(args)):
         bus = open_bus(args)
         ports.append(PythonCanPort(bus))
         out.print(f"attached to {bus.channel_info}", highlight=False)
     if not ports and args.duration is None:
-        raise ValueError("nothing to serve: give --serve-socketcand, a python-can bus "
-                         "(-i/-c), or --duration for a standalone run")
+        raise ValueError("nothing to serve: give --serve-socketcand, --serial-pty, a python-can "
+                         "bus (-i/-c), or --duration for a standalone run")
     runner = SimRunner(network, ports, realtime=args.realtime)
     nodes = ", ".join(str(n) for n in network.drives)
     out.print(f"platform {args.platform or 'reference'}, drive node(s) {nodes}, "
@@ -386,6 +391,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--serve-socketcand", metavar="[HOST:]PORT",
                      help="serve the bus over the socketcand protocol (binds 127.0.0.1 unless a "
                           "host is given); the bus is channel can0")
+    sim.add_argument("--serial-pty", action="store_true",
+                     help="offer the bus as an SLCAN device on a pseudo-terminal (prints its path)")
     sim.add_argument("--realtime", action="store_true",
                      help="pace by the wall clock (default: virtual time, paced by hosts)")
     sim.add_argument("--duration", type=float, metavar="SECONDS",

@@ -1,4 +1,5 @@
-"""Replace a generated section of README.md between its begin/end markers."""
+"""Replace a generated section of a Markdown file (README.md by default) between its
+begin/end markers."""
 
 from __future__ import annotations
 

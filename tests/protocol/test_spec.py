@@ -25,3 +25,26 @@ def test_every_image_field_is_documented() -> None:
 def test_documented_sizes_match() -> None:
     assert HeaderStruct.sizeof() == 36 and "36 bytes" in SPEC
     assert f"{ParamsStruct.sizeof()} bytes" in SPEC
+
+
+def test_generated_bus_tables_are_current() -> None:
+    from tools.readme_sections import read_section
+    from tools.spec_tables import SPEC as SPEC_PATH
+    from tools.spec_tables import generated
+
+    assert read_section("protocol-tables", SPEC_PATH) == generated(), \
+        "run python tools/spec_tables.py"
+
+
+def test_every_frame_field_and_service_is_documented() -> None:
+    from protocol.frames import CYCLIC_FRAMES
+    from protocol.uds import Nrc, Service
+
+    for spec in CYCLIC_FRAMES:
+        assert f"**{spec.name}**" in SPEC
+        for f in spec.fields:
+            assert f"`{f.name}`" in SPEC
+    for service in Service:
+        assert f"0x{int(service):02X} " in SPEC, service.name
+    for nrc in Nrc:
+        assert f"0x{int(nrc):02X}" in SPEC, nrc.name
