@@ -72,8 +72,73 @@ def cosim_realtime_factor(params: ControllerParams, ticks: int) -> dict[str, Any
             "realtime_factor": ticks * s.period_s / best}
 
 
+def network_realtime_factor(params: ControllerParams, ticks: int) -> dict[str, Any]:
+    """Drive node + platform node on the simulated bus, every cyclic frame encoded, arbitrated
+    (exact stuffing) and decoded: × real time."""
+    from firmware_sim.netsim import Network
+    from firmware_sim.platform.config import reference_platform
+
+    image = build_controller_image(params.with_features(FeatureFlag.fcpid()))
+    best = math.inf
+    frames = 0
+    for _ in range(2):
+        net = Network(reference_platform().with_base("none"), {1: image})
+        start = time.perf_counter()
+        net.run(ticks)
+        best = min(best, time.perf_counter() - start)
+        frames = net.bus.stats.frames
+    return {"ticks": ticks, "frames": frames, "bus_load": frames and net.bus.load,
+            "realtime_factor": ticks * image.header.scalings.period_s / best}
+
+
+def socketcand_telemetry(params: ControllerParams, seconds: float) -> dict[str, Any]:
+    """``fcpid sim --realtime`` serving socketcand in its own process; this process records
+    telemetry over loopback with python-can's socketcand interface: lost ticks, and the
+    simulator's missed deadlines (from its JSON report)."""
+    import json
+    import re
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    import can
+
+    from host.telemetry import record
+
+    with tempfile.TemporaryDirectory() as tmp:
+        stats_path = Path(tmp) / "sim.json"
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "host.cli", "sim", "--realtime", "--serve-socketcand",
+             "127.0.0.1:0", "--json", str(stats_path)],
+            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        try:
+            port = None
+            while port is None:
+                line = proc.stdout.readline()
+                if not line:
+                    raise RuntimeError("fcpid sim did not start")
+                match = re.search(r"socketcand on 127\.0\.0\.1:(\d+)", line)
+                port = int(match.group(1)) if match else None
+            bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="can0")
+            ticks = round(seconds * 1000)
+            try:
+                result = record(bus, 1, ticks, Path(tmp) / "bench.log",
+                                wall_timeout_s=seconds * 2 + 10)
+            finally:
+                bus.shutdown()
+        finally:
+            proc.terminate()
+            proc.wait(timeout=30)
+        sim = json.loads(stats_path.read_text()) if stats_path.exists() else {}
+    return {"seconds": seconds, "ticks_requested": ticks, "ticks_recorded": result["ticks"],
+            "lost_ticks": result["lost_ticks"], "frames": sum(result["frames"].values()),
+            "sim_ticks": sim.get("ticks"), "missed_deadlines": sim.get("missed_deadlines")}
+
+
 def run_benchmarks(params: ControllerParams, ticks: int,
-                   progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+                   progress: Callable[[str], None] | None = None,
+                   socketcand_seconds: float = 5.0) -> dict[str, Any]:
     """Every benchmark figure of the project, as one JSON-ready document."""
     results: dict[str, Any] = {
         "python": platform.python_version(),
@@ -89,4 +154,11 @@ def run_benchmarks(params: ControllerParams, ticks: int,
     if progress:
         progress("co-simulation")
     results["cosim"] = cosim_realtime_factor(params, max(ticks // 4, 1000))
+    if progress:
+        progress("network (drive + platform nodes, all frames)")
+    results["network"] = network_realtime_factor(params, max(ticks // 20, 1000))
+    if socketcand_seconds:
+        if progress:
+            progress(f"socketcand telemetry, {socketcand_seconds:g} s real time")
+        results["socketcand"] = socketcand_telemetry(params, socketcand_seconds)
     return results

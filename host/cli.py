@@ -118,7 +118,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
                   console=err, transient=True) as progress:
         task = progress.add_task("benchmarks", total=None)
         results = run_benchmarks(
-            params, args.ticks, progress=lambda name: progress.update(task, description=name))
+            params, args.ticks, progress=lambda name: progress.update(task, description=name),
+            socketcand_seconds=args.socketcand_seconds)
     t = Table(title=f"fcpid bench (Python {results['python']}, {results['machine']})")
     t.add_column("figure")
     t.add_column("value", justify="right")
@@ -129,6 +130,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
     co = results["cosim"]
     t.add_row(f"plant + controller at 1 kHz ({co['sub_steps']} sub-steps), × real time",
               f"{co['realtime_factor']:.1f}", "≥ 40")
+    net = results["network"]
+    t.add_row("drive + platform nodes, all frames on the simulated bus, × real time",
+              f"{net['realtime_factor']:.1f}", "≥ 25")
+    if "socketcand" in results:
+        sc = results["socketcand"]
+        t.add_row(f"socketcand telemetry, {sc['seconds']:g} s real time: lost ticks / missed "
+                  "deadlines", f"{sc['lost_ticks']} / {sc['missed_deadlines']}", "0")
     out.print(t)
     if args.json:
         write_json(args.json, results)
@@ -432,6 +440,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--params", default=str(REFERENCE_PARAMS),
                        help="controller parameters TOML (default: the paper's Table 1)")
     bench.add_argument("--ticks", type=int, default=200_000, help="ticks per measurement")
+    bench.add_argument("--socketcand-seconds", type=float, default=5.0,
+                       help="real-time socketcand telemetry run (0: skip; 60 for acceptance)")
     bench.add_argument("--json", metavar="FILE", help="write the figures as JSON ('-': stdout)")
     bench.set_defaults(func=cmd_bench)
     return parser

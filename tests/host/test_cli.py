@@ -93,3 +93,41 @@ def test_platform_check_refuses_bad_file(tmp_path: Path, capsys) -> None:
     bad.write_text("[gyro]\nbandwith_hz = 5\n")
     assert main(["platform", "check", "--platform", str(bad)]) == EXIT_USAGE
     assert "unknown key gyro.bandwith_hz" in capsys.readouterr().err
+
+
+def test_sim_standalone_run_reports_json(tmp_path: Path) -> None:
+    out = tmp_path / "sim.json"
+    platform = Path(__file__).resolve().parents[1] / "data" / "still_platform.toml"
+    assert main(["sim", "--platform", str(platform), "--duration", "0.5", "--node", "1",
+                 "--node", "3", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["ticks"] == 500 and report["sim_time_s"] == pytest.approx(0.5)
+    assert set(report["drives"]) == {"1", "3"}
+    assert all(d["ticks"] == 500 and d["missed_sensor"] == 0 for d in report["drives"].values())
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["sim"], "nothing to serve"),
+    (["sim", "--node", "0", "--duration", "1"], "node ids are 1..127"),
+    (["sim", "--node", "2", "--node", "2", "--duration", "1"], "--node given twice"),
+    (["sim", "--serve-socketcand", "127.0.0.1:notaport"], "is not [HOST:]PORT"),
+])
+def test_sim_usage_errors(argv: list[str], message: str, capsys) -> None:
+    assert main(argv) == EXIT_USAGE
+    assert message in capsys.readouterr().err
+
+
+def test_protocol_dbc_writes_a_loadable_file(tmp_path: Path) -> None:
+    import cantools
+
+    out = tmp_path / "fcpid.dbc"
+    assert main(["protocol", "dbc", "-o", str(out), "--node", "1", "--node", "2"]) == 0
+    db = cantools.database.load_file(str(out))
+    names = {m.name for m in db.messages}
+    assert {"SYNC", "SENSOR_1", "TELEMETRY_D_2", "EMERGENCY_2"} <= names
+
+
+def test_telemetry_record_refuses_unknown_trace_format(tmp_path: Path, capsys) -> None:
+    assert main(["telemetry", "record", "-i", "virtual", "-c", "nothing", "--duration", "0.01",
+                 "-o", str(tmp_path / "x.txt")]) == EXIT_USAGE
+    assert "trace format by suffix" in capsys.readouterr().err
