@@ -67,6 +67,7 @@ class SimBus:
         self.bitrate = bitrate
         self.now_ns = 0
         self.nodes: list[SimNode] = []
+        self._receivers: list[tuple] = []
         self.stats = BusStatistics()
         self._pending: list[tuple[int, int, str, bytes]] = []  # (id, seq, sender, data)
         self._events: list[tuple[int, int, Callable[[], None]]] = []
@@ -78,6 +79,11 @@ class SimBus:
 
     def attach(self, node: SimNode) -> None:
         self.nodes.append(node)
+        # (name, static filter or None, dynamic node or None, handler), resolved once
+        accepts = getattr(node, "accepts", None)
+        dynamic = isinstance(type(node).__dict__.get("accepts"), property)
+        self._receivers.append((node.name, None if dynamic else accepts,
+                                node if dynamic else None, node.on_frame))
 
     def frame_duration_ns(self, arbitration_id: int, data: bytes) -> int:
         """Exact bus time of a frame, intermission included, in ns (rounded up)."""
@@ -129,11 +135,12 @@ class SimBus:
             return
 
     def _deliver(self, frame: SimFrame) -> None:
-        ident = frame.arbitration_id
-        for node in self.nodes:
-            accepts = getattr(node, "accepts", None)
-            if node.name != frame.sender and (accepts is None or ident in accepts):
-                node.on_frame(frame, self.now_ns)
+        ident, sender, now = frame.arbitration_id, frame.sender, self.now_ns
+        for name, accepts, dynamic, handler in self._receivers:
+            if dynamic is not None:
+                accepts = dynamic.accepts
+            if name != sender and (accepts is None or ident in accepts):
+                handler(frame, now)
         if self._pending and not self._arbitration_scheduled:
             self._request_arbitration(self.now_ns)
 

@@ -20,6 +20,15 @@ log = logging.getLogger(__name__)
 OUTBOUND_QUEUE_FRAMES = 20_000
 
 
+def _drained(inbound: queue.Queue) -> Iterable[tuple[str, int, bytes]]:
+    """Everything queued so far, without waiting."""
+    while True:
+        try:
+            yield inbound.get_nowait()
+        except queue.Empty:
+            return
+
+
 def format_frame(frame: SimFrame) -> bytes:
     """socketcand rawmode frame line: ``< frame ID SECONDS.USEC DATAHEX >``."""
     seconds = frame.timestamp_ns / 1e9
@@ -171,11 +180,7 @@ class SocketcandServer:
             return any(c.ready.is_set() for c in self.clients)
 
     def drain(self) -> Iterable[tuple[str, int, bytes]]:
-        while True:
-            try:
-                yield self.inbound.get_nowait()
-            except queue.Empty:
-                return
+        return _drained(self.inbound)
 
     def deliver(self, frames: list[SimFrame]) -> None:
         """Queue frames to every rawmode client but their sender (blocks while one is full)."""
@@ -318,11 +323,7 @@ class SlcanPtyPort:
         return self.is_open
 
     def drain(self) -> Iterable[tuple[str, int, bytes]]:
-        while True:
-            try:
-                yield self.inbound.get_nowait()
-            except queue.Empty:
-                return
+        return _drained(self.inbound)
 
     def deliver(self, frames: list[SimFrame]) -> None:
         if not self.is_open:

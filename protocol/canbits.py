@@ -55,6 +55,9 @@ _STUFF_TABLE = tuple(
     for last in (0, 1) for run in range(5)
 )
 """Stuffing state s = last_bit·5 + run (run 1..4) -> per byte: (stuff bits, next state)."""
+_STUFF_COUNT = tuple(entry[0] for row in _STUFF_TABLE for entry in (row or ((0, 0),) * 256))
+_STUFF_NEXT = tuple(entry[1] * 256 for row in _STUFF_TABLE for entry in (row or ((0, 0),) * 256))
+"""The same table flattened: index state·256 + byte -> stuff bits, and next state·256."""
 _HEAD3 = tuple((n, _state(last, run)) for n, last, run in
                (_stuff_step(2, 0, v, 3) for v in range(8)))
 _CRC3 = tuple(_crc15_bits(0, v, 3) for v in range(8))
@@ -77,13 +80,16 @@ def _stuffed_bits(arbitration_id: int, data: bytes) -> int:
     top = header >> 16
     crc = _CRC3[top]
     count, state = _HEAD3[top]
-    crc_table, table = _CRC15_TABLE, _STUFF_TABLE
+    state *= 256
+    crc_table, counts, nexts = _CRC15_TABLE, _STUFF_COUNT, _STUFF_NEXT
     for byte in ((header >> 8) & 0xFF, header & 0xFF, *data):
         crc = ((crc << 8) & 0x7FFF) ^ crc_table[(crc >> 7) ^ byte]
-        n, state = table[state][byte]
-        count += n
-    n, state = table[state][crc >> 7]
-    return 34 + 8 * len(data) + count + n + _TAIL7[state][crc & 0x7F]
+        index = state + byte
+        count += counts[index]
+        state = nexts[index]
+    index = state + (crc >> 7)
+    return (34 + 8 * len(data) + count + counts[index]
+            + _TAIL7[nexts[index] >> 8][crc & 0x7F])
 
 
 def check_frame(arbitration_id: int, data: bytes) -> None:
