@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from rich.console import Console
-from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from host.params import REFERENCE_PARAMS, ParamsError, load_params
@@ -354,6 +354,90 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_identify(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from firmware_sim.platform.config import load_platform
+    from host.client import DriveClient, open_bus
+    from host.embedded import EmbeddedEmulator
+    from host.identify import IdentifyOptions, identify
+    from host.identify_report import params_toml, public_report, write_plots, write_sweep_csv
+    from host.image_builder import build_controller_image
+    from host.params import params_from_mapping
+    from host.tuning import ziegler_nichols
+    from protocol.tomlschema import parse_toml_text
+
+    options = IdentifyOptions(repeats=args.repeats, max_torque_nm=args.max_torque,
+                              max_speed_rad_s=args.max_speed)
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    base = load_params(args.params)
+    embedded = None
+    truth = None
+    if args.interface:
+        bus = open_bus(args)
+        source = f"drive {args.node} on {bus.channel_info}"
+    else:
+        platform = load_platform(args.platform).with_base("none")
+        err.print("tuning the embedded emulator's speed loop (critical proportioning)…")
+        base = ziegler_nichols(base, platform).params
+        image = build_controller_image(base.with_features(FeatureFlag.pid_baseline()))
+        embedded = EmbeddedEmulator(platform, {args.node: image}).start()
+        bus = embedded.bus
+        truth = {d: {k: getattr(getattr(platform.friction, d), k) * (
+            platform.friction.drift if k != "omega_s" else 1.0)
+            for k in ("f_max", "f_k", "omega_s", "m_v")} for d in ("cw", "ccw")}
+        source = f"embedded emulator ({args.platform or 'reference platform'})"
+    try:
+        with DriveClient(bus, args.node) as client, Progress(
+                SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
+                TimeElapsedColumn(), console=err, transient=True) as progress:
+            task = progress.add_task("identification", total=1.0)
+            result = identify(client, options, progress=lambda step, fraction: progress.update(
+                task, completed=fraction, description=step))
+    finally:
+        if embedded is not None:
+            embedded.stop()
+        else:
+            bus.shutdown()
+    if truth is not None:
+        result["truth"] = truth
+    result["source"] = source
+    result["options"] = asdict(options)
+    toml_text = params_toml(result, base)
+    params_path = out_dir / "params.toml"
+    params_path.write_text(toml_text, encoding="utf-8")
+    params_from_mapping(parse_toml_text(toml_text, str(params_path)))  # ready for image build
+    write_sweep_csv(result, out_dir / "sweep.csv")
+    plots = write_plots(result, out_dir)
+    document = public_report(result)
+    write_json(str(out_dir / "report.json"), document)
+    t = Table(title=f"identified friction ({source})")
+    for col in ("dir", "f_max N·m", "f_k N·m", "ω_s rad/s", "m_v N·m·s/rad", "ω_s method"):
+        t.add_column(col)
+    for d in ("cw", "ccw"):
+        r = result[d]
+        row = [d] + [f"{r[k]:.5g}" for k in ("f_max", "f_k", "omega_s", "m_v")]
+        t.add_row(*row, result["details"][d]["omega_s_method"])
+        if truth is not None:
+            t.add_row("  truth", *(f"{truth[d][k]:.5g}" for k in ("f_max", "f_k", "omega_s",
+                                                                "m_v")), "")
+    out.print(t)
+    out.print(f"λ_J {result['lambda_j']:.5g} s·√(N·m), f_yh {result['f_yh']}; "
+              f"{result['sim_time_s']:.1f} s simulated in {result['elapsed_s']:.1f} s; wrote "
+              f"{params_path}, {out_dir / 'report.json'}, {out_dir / 'sweep.csv'}, "
+              + ", ".join(str(p) for p in plots), highlight=False)
+    if args.build_image:
+        params = load_params(params_path)
+        image_bytes = build_controller_image(params).to_bytes()
+        Path(args.build_image).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.build_image).write_bytes(image_bytes)
+        out.print(f"built {args.build_image} ({len(image_bytes)} bytes)")
+    if args.json:
+        write_json(args.json, document)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="fcpid",
@@ -388,6 +472,20 @@ def build_parser() -> argparse.ArgumentParser:
     check.set_defaults(func=cmd_platform_check)
 
     from host.client import add_bus_arguments
+
+    ident = verbs.add_parser("identify", help="identify the axis friction (paper §3.2)")
+    ident.add_argument("--platform", help="platform TOML for the embedded emulator (default: "
+                       "the reference platform); ignored with -i")
+    ident.add_argument("--params", default=str(REFERENCE_PARAMS),
+                       help="params TOML for everything but friction (default Table 1 file)")
+    ident.add_argument("--out", default="identify-out", help="output directory")
+    ident.add_argument("--json", metavar="FILE", help="also write the JSON report here")
+    ident.add_argument("--build-image", metavar="IMAGE", help="build the FCPID image too")
+    ident.add_argument("--repeats", type=int, default=3, help="breakaway ramps per direction")
+    ident.add_argument("--max-torque", type=float, default=1.0, help="torque limit, N·m")
+    ident.add_argument("--max-speed", type=float, default=1.0, help="speed limit, rad/s")
+    add_bus_arguments(ident)
+    ident.set_defaults(func=cmd_identify)
 
     sim = verbs.add_parser("sim", help="run the platform emulator and drive node(s) on a bus")
     sim.add_argument("--platform", help="platform TOML (default: the reference platform)")
@@ -460,6 +558,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt:
         err.print("interrupted")
+        return EXIT_FAILED
+    except RuntimeError as exc:  # a drive refused, timed out, or a test found nothing
+        err.print(f"[red]error[/red]: {exc}", highlight=False)
         return EXIT_FAILED
 
 

@@ -87,6 +87,8 @@ class Did(enum.IntEnum):
     TICK_COUNTERS = 0xFD12
     WATCHDOG_TICKS = 0xFD20
     TELEMETRY_DIVIDER = 0xFD21
+    MOTION_THRESHOLD = 0xFD22
+    """Q31 speed (int32) above which a STOP_ON_MOTION segment ends (default 5e-4 rad/s)."""
     DRIVE_STATE = 0xFD30
     PARAMETER_BASE = 0xFE00
     """0xFE00 + index: the controller coefficient :data:`PARAMETER_NAMES` [index] (int32)."""
@@ -110,6 +112,12 @@ FrameCounters = Struct(
 )
 TickCounters = Struct("ticks" / Int32ub, "missed_sensor" / Int32ub, "missed_sync" / Int32ub)
 FaultEntry = Struct("code" / Int32ub, "tick" / Int32ub)
+
+class SegmentFlag(enum.IntFlag):
+    STOP_ON_MOTION = 0x01
+    """End the segment (go on with the next) on the first tick |measured speed| exceeds the
+    motion threshold (DID 0xFD22): the paper's breakaway test stops where motion starts."""
+
 
 Segment = Struct(
     "mode" / Int8ub,
@@ -138,18 +146,17 @@ class SegmentSpec:
     duration_ticks: int
     start: int
     end: int | None = None
+    flags: int = 0
 
-    def encode(self) -> bytes:
-        return Segment.build({"mode": self.mode, "flags": 0,
-                              "duration_ticks": self.duration_ticks, "start": self.start,
-                              "end": self.start if self.end is None else self.end})
+    def as_dict(self) -> dict[str, int]:
+        return {"mode": self.mode, "flags": int(self.flags),
+                "duration_ticks": self.duration_ticks, "start": self.start,
+                "end": self.start if self.end is None else self.end}
 
 
 def encode_segments(segments: list[SegmentSpec]) -> bytes:
     """The option record of a sequencer start."""
-    return Array(len(segments), Segment).build(
-        [{"mode": s.mode, "flags": 0, "duration_ticks": s.duration_ticks, "start": s.start,
-          "end": s.start if s.end is None else s.end} for s in segments])
+    return Array(len(segments), Segment).build([s.as_dict() for s in segments])
 
 
 SEED_SIZE = 4

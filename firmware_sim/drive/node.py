@@ -28,6 +28,8 @@ from protocol.scaling import INT16_MAX, INT16_MIN, INT32_MAX, INT32_MIN
 
 Transmit = Callable[[int, bytes, int], None]
 FAULT_LOG_SIZE = 16
+DEFAULT_MOTION_THRESHOLD_RAD_S = 5e-4
+"""Stop-on-motion threshold: 14 sigma of the reference gyro's noise, far below the sweep."""
 
 
 @dataclass
@@ -137,6 +139,8 @@ class DriveNode:
         self.encoder_last: int | None = None
         self.telemetry_divider = self.config.telemetry_divider
         self.watchdog_ticks = self.config.watchdog_ticks
+        self.motion_threshold_q31 = self.image.header.scalings.speed_to_q31(
+            DEFAULT_MOTION_THRESHOLD_RAD_S)
         self.heartbeat_due = 0
         self.services.reset()
 
@@ -264,18 +268,18 @@ class DriveNode:
         self.heartbeat_due = 0
 
     # -- the control step -----------------------------------------------------------------
-    def reference(self) -> tuple[int, int, int]:
+    def reference(self, gyro_q31: int = 0) -> tuple[int, int, int]:
         if self.state != DriveState.OPERATION_ENABLED:
             return int(ControlMode.DISABLED), 0, 0
         if self.sequencer.running:
-            return self.sequencer.next_reference()
+            return self.sequencer.next_reference(gyro_q31, self.motion_threshold_q31)
         return self.manual
 
     def _tick(self, gyro_q31: int, encoder: int, status: int, now_ns: int) -> None:
         if self.state == DriveState.FAULT:
             mode, ref, pos_ref = int(ControlMode.DISABLED), 0, 0
         else:
-            mode, ref, pos_ref = self.reference()
+            mode, ref, pos_ref = self.reference(gyro_q31)
         ctl = self.controller
         cmd = ctl.tick(gyro_q31, mode, ref, pos_ref)
         s = self.scaling

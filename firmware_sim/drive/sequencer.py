@@ -16,12 +16,13 @@ from protocol.modes import ControlMode
 
 @dataclass(frozen=True)
 class Step:
-    """One segment as the sequencer runs it."""
+    """One segment as the sequencer runs it (``stop_on_motion``: see SegmentFlag)."""
 
     mode: int
     duration_ticks: int
     start: int
     end: int
+    stop_on_motion: bool = False
 
 
 def ramp_value(start: int, end: int, k: int, duration: int) -> int:
@@ -60,9 +61,19 @@ class Sequencer:
     def running(self) -> bool:
         return self.state == SequencerState.RUNNING
 
-    def next_reference(self) -> tuple[int, int, int]:
-        """The reference for this tick; moves to DONE after the last tick of the last segment."""
+    def next_reference(self, speed_q31: int = 0, motion_threshold_q31: int = 0
+                       ) -> tuple[int, int, int]:
+        """The reference for this tick; moves to DONE after the last tick of the last segment.
+        A stop-on-motion segment ends as soon as |speed_q31| exceeds the threshold."""
         step = self.steps[self.index]
+        if step.stop_on_motion and abs(speed_q31) > motion_threshold_q31 and self.k:
+            self.k = 0
+            self.index += 1
+            if self.index >= len(self.steps):
+                self.state = SequencerState.DONE
+                self.index = len(self.steps) - 1
+                return int(ControlMode.DISABLED), 0, self.pos_ref
+            step = self.steps[self.index]
         ref = ramp_value(step.start, step.end, self.k, step.duration_ticks)
         if step.mode == ControlMode.POSITION:
             self.pos_ref += ref

@@ -198,6 +198,8 @@ class UdsServer:
             return struct.pack(">H", node.watchdog_ticks)
         if did == Did.TELEMETRY_DIVIDER:
             return struct.pack(">H", node.telemetry_divider)
+        if did == Did.MOTION_THRESHOLD:
+            return struct.pack(">i", node.motion_threshold_q31)
         if did == Did.DRIVE_STATE:
             return bytes((int(node.state),))
         index = did - Did.PARAMETER_BASE
@@ -239,6 +241,14 @@ class UdsServer:
                 node.watchdog_ticks = value
             else:
                 node.telemetry_divider = value
+            return b"\x6e" + request[1:3]
+        if did == Did.MOTION_THRESHOLD:
+            if len(data) != 4:
+                raise ServiceError(Nrc.INCORRECT_LENGTH)
+            value = struct.unpack(">i", data)[0]
+            if value <= 0:
+                raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
+            node.motion_threshold_q31 = value
             return b"\x6e" + request[1:3]
         index = did - Did.PARAMETER_BASE
         if not 0 <= index < len(uds.PARAMETER_NAMES):
@@ -325,9 +335,10 @@ class UdsServer:
         for i in range(count):
             s = uds.Segment.parse(record[i * uds.SEGMENT_SIZE:(i + 1) * uds.SEGMENT_SIZE])
             if s.mode not in tuple(int(m) for m in ControlMode) or s.duration_ticks == 0 \
-                    or s.flags:
+                    or s.flags & ~int(uds.SegmentFlag.STOP_ON_MOTION):
                 raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
-            steps.append(Step(s.mode, s.duration_ticks, s.start, s.end))
+            steps.append(Step(s.mode, s.duration_ticks, s.start, s.end,
+                              bool(s.flags & uds.SegmentFlag.STOP_ON_MOTION)))
         return tuple(steps)
 
 

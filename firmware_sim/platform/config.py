@@ -82,8 +82,8 @@ SCHEMA: Schema = {
                                     "breakaway f_max/sigma_0 ≈ 190 µrad (bearings plus dynamic "
                                     "seals and cable wrap; calibrated: docs/calibration.md)"),
         "damping_nms_per_rad": Key(3.0, non_negative, ">= 0",
-                                   "bristle damping sigma_1 (applied as sigma_1·exp(-(v/w_s)^2), "
-                                   "so it acts only in pre-sliding and stays passive)"),
+                                   "bristle damping sigma_1: whole while elastic, fading as "
+                                   "sigma_1·exp(-(v/w_s)^2) once sliding (passive at any speed)"),
         "elastic_fraction": Key(0.9, lambda x: 0.0 <= x < 1.0, "0 <= x < 1",
                                 "elasto-plastic model: share of the breakaway deflection that is "
                                 "purely elastic (no creep under held loads below it, as real "

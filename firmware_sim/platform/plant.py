@@ -7,7 +7,8 @@ Model (inertial frame, SI units):
   *relative to the base*. An elasto-plastic bristle state ``z`` (Dupont et al. 2002; LuGre when
   ``elastic_fraction`` = 0) gives pre-sliding without LuGre's drift under held loads:
   ``dz/dt = v·(1 - alpha(z, v)·sigma0·z·sgn(v)/g(v))`` and
-  ``F = sigma0·z + sigma1·e^{-(v/w_s)^2}·dz/dt + m_v·v``.
+  ``F = sigma0·z + sigma1·(1 - alpha·(1 - e^{-(v/w_s)^2}))·dz/dt + m_v·v``: the bristle damping
+  is whole while the bristle is elastic and fades as in LuGre once it slides.
   Here ``g(v) = f_k + (f_max - f_k)·e^{-(v/w_s)^2}`` per direction, scaled by drift and ripple.
   Its steady state is exactly the Stribeck curve of the configured truth.
 * Payload (inertia ``J_l``, where the gyro sits) hangs on the shaft through one lightly damped
@@ -211,9 +212,13 @@ class AxisPlant:
             g *= 1.0 + self.ripple * math.sin(self.ripple_n * (theta_m - self.base.angle(t)))
         s0 = self.sigma0
         z_new = z
+        damping = ex
         if v != 0.0:
             z_max = g / s0
             alpha = self._plastic_fraction(z, v, z_max)
+            # full sigma_1 while the bristle is elastic (Dupont's model), LuGre's
+            # sigma_1·exp(-(v/w_s)^2) as sliding takes over: a stuck axis never rings undamped
+            damping = 1.0 - alpha * (1.0 - ex)
             if alpha >= 1.0:
                 # dz/dt = v - a z with a constant over the sub-step: exact exponential solution.
                 z_ss = z_max if v > 0.0 else -z_max
@@ -229,7 +234,7 @@ class AxisPlant:
                     z_new = max(z, z_max)
                 elif v < 0.0 and z_new < -z_max:
                     z_new = min(z, -z_max)
-        return z_new, s0 * z_new + self.sigma1 * ex * (z_new - z) / h + m_v * v
+        return z_new, s0 * z_new + self.sigma1 * damping * (z_new - z) / h + m_v * v
 
     def _plastic_fraction(self, z: float, v: float, z_max: float) -> float:
         """alpha(z, v) of the elasto-plastic model (Dupont et al. 2002): 0 while the bristle

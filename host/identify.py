@@ -1,0 +1,375 @@
+"""Friction identification (paper §3.2): drive-side sequences, evaluated from telemetry.
+
+Every test runs on the drive as a sequencer programme, so nothing depends on host timing.
+The host only uploads segments, waits for the sequence to finish and reads the telemetry of
+exactly those ticks (tick counters).
+
+1. **Breakaway** (f_max, per direction). An open-loop torque ramp stops on the drive at the
+   first tick |gyro| exceeds the motion threshold (5e-4 rad/s, 14 sigma of the reference
+   gyro's noise; DID 0xFD22). Macroscopic motion is confirmed when the integrated measured
+   speed over the next 50 ms exceeds 50 µrad, beyond the pre-sliding range of a bearing.
+   f_max is the torque commanded on the last tick before motion. A coarse fast ramp first
+   finds the range; then ``repeats`` slow ramps (0.02 N·m/s) measure, reported as mean ± spread.
+2. **Constant-speed sweep** in the closed speed loop: log-spaced speeds across the Stribeck
+   region and linear ones above, alternating direction so that net travel stays small. The
+   steady torque is averaged over the second half of each segment. A least-squares line over
+   the points above ``linear_from_rad_s`` gives f_k (intercept) and m_v (slope), eq 9, with
+   residuals and 95 % intervals.
+3. **Stribeck speed** by two methods: the intersection of eq 10's line f_ms + m_v·w with the
+   measured curve (log-linear interpolation), and a direct least-squares fit of eq 7 (grid on
+   omega_s, linear in the rest). The one whose eq 7 curve, with the identified f_max, f_k and
+   m_v, fits the Stribeck-region points with the smaller RMS residual is used.
+4. **Transition time**: speed steps from rest; t_yh is the time from the step to the first
+   macroscopic motion and u_in the controller output on the step's first tick. λ_J is the
+   least-squares fit of t_yh = λ_J/√u_in (eq 12). f_yh is set to 0.99, so the sigmoid reaches
+   99 % of f_max at t_yh (a choice, not a measurement).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from host.client import DriveClient, DriveError
+from protocol.frames import SequencerState
+from protocol.image import ImageHeader
+from protocol.modes import ControlMode
+from protocol.uds import SegmentFlag, SegmentSpec
+
+MOTION_THRESHOLD_RAD_S = 5e-4
+CONFIRM_TICKS = 50
+CONFIRM_DISPLACEMENT_RAD = 5e-5
+F_YH = 0.99
+TORQUE, SPEED, DISABLED = int(ControlMode.TORQUE), int(ControlMode.SPEED), int(
+    ControlMode.DISABLED)
+
+
+@dataclass
+class IdentifyOptions:
+    """Safe limits and test design (SI units)."""
+
+    repeats: int = 3
+    ramp_rate_nm_s: float = 0.02
+    coarse_rate_nm_s: float = 0.1
+    preload_rate_nm_s: float = 0.2
+    """Ramps must stay slow enough that the elastic pre-sliding speed (ramp / bristle
+    stiffness) stays far below the motion threshold: 0.2 N·m/s on 1500 N·m/rad is 1.3e-4 rad/s."""
+    max_torque_nm: float = 1.0
+    max_speed_rad_s: float = 1.0
+    stribeck_speeds_rad_s: tuple[float, ...] = tuple(float(v) for v in np.geomspace(4e-4, 0.03, 10))
+    linear_speeds_rad_s: tuple[float, ...] = (0.1, 0.2, 0.35, 0.5, 0.7, 1.0)
+    linear_from_rad_s: float = 0.08
+    segment_s: float = 0.8
+    startup_speeds_rad_s: tuple[float, ...] = (0.0005, 0.001, 0.002, 0.004)
+    steady_tolerance: float = 0.1
+    """A sweep point counts when its mean speed is within 10 % of the reference (steady
+    sliding); stick-slip points are reported but left out of the fits."""
+    startup_s: float = 0.4
+
+
+@dataclass
+class Trace:
+    """Telemetry of one sequence, one entry per tick (SI units)."""
+
+    measured: np.ndarray
+    command: np.ndarray
+    reference: np.ndarray
+    period_s: float
+    segment_starts: list[int] = field(default_factory=list)
+
+
+class Identifier:
+    """Runs the tests through a DriveClient (embedded emulator or a real drive)."""
+
+    def __init__(self, client: DriveClient, options: IdentifyOptions,
+                 progress: Callable[[str, float], None] | None = None) -> None:
+        self.client = client
+        self.options = options
+        self.progress = progress or (lambda step, fraction: None)
+        header: ImageHeader = client.image_header()
+        self.scalings = header.scalings
+        self.period_s = self.scalings.period_s
+        self.sim_ticks = 0
+        client.write(_did_motion(), int(self.scalings.speed_to_q31(
+            MOTION_THRESHOLD_RAD_S)).to_bytes(4, "big", signed=True))
+
+    # -- plumbing ------------------------------------------------------------------------
+    def ticks(self, seconds: float) -> int:
+        return max(1, round(seconds / self.period_s))
+
+    def torque_q15(self, torque_nm: float) -> int:
+        limit = self.options.max_torque_nm
+        return self.scalings.torque_to_q15(max(-limit, min(limit, torque_nm)))
+
+    def speed_q31(self, speed: float) -> int:
+        limit = self.options.max_speed_rad_s
+        return self.scalings.speed_to_q31(max(-limit, min(limit, speed)))
+
+    def run(self, segments: list[SegmentSpec]) -> Trace:
+        """Run a sequence on the drive and return its telemetry, tick by tick."""
+        reader = self.client.reader
+        with reader.lock:
+            reader.rows.clear()
+            reader.keep_samples = True
+        self.client.run_sequence(segments)
+        deadline = time.monotonic() + 120 + 5 * sum(s.duration_ticks for s in segments) \
+            * self.period_s
+        while True:
+            results = self.client.sequence_results()
+            if results["state"] != SequencerState.RUNNING:
+                break
+            if time.monotonic() > deadline:
+                raise DriveError("sequence did not finish")
+            time.sleep(0.02)
+        if results["state"] != SequencerState.DONE:
+            raise DriveError(f"sequence ended in state {SequencerState(results['state']).name}")
+        first, count = results["first_tick"], results["ticks_run"]
+        wanted = {(first + k) & 0xFFFF: k for k in range(count)}
+        measured = np.full(count, np.nan)
+        command = np.full(count, np.nan)
+        reference = np.full(count, np.nan)
+        while True:
+            with reader.lock:
+                rows = list(reader.rows)
+            for row in rows:
+                k = wanted.get(int(row["tick"]) & 0xFFFF)
+                if k is not None and "command_nm" in row and "measured_rad_s" in row:
+                    measured[k] = row["measured_rad_s"]
+                    command[k] = row["command_nm"]
+                    reference[k] = row.get("reference_rad_s", 0.0)
+            if not np.isnan(measured).any() or time.monotonic() > deadline:
+                break
+            time.sleep(0.02)
+        with reader.lock:
+            reader.keep_samples = False
+        if np.isnan(measured).any():
+            raise DriveError(f"{int(np.isnan(measured).sum())} of {count} telemetry ticks lost")
+        self.sim_ticks += count
+        return Trace(measured, command, reference, self.period_s)
+
+    # -- 1. breakaway --------------------------------------------------------------------
+    def _motion_tick(self, trace: Trace, start: int) -> int | None:
+        w = trace.measured
+        for k in range(start, len(w)):
+            if abs(w[k]) > MOTION_THRESHOLD_RAD_S:
+                window = w[k:k + CONFIRM_TICKS]
+                if abs(np.sum(window)) * self.period_s > CONFIRM_DISPLACEMENT_RAD:
+                    return k
+        return None
+
+    def breakaway_trial(self, sign: int, low_nm: float, high_nm: float, rate_nm_s: float
+                        ) -> tuple[float | None, Trace]:
+        preload = self.ticks(max(low_nm / self.options.preload_rate_nm_s, 0.05))
+        hold = self.ticks(0.1)  # let the pre-sliding transient of the preload die out
+        pre = preload + hold
+        ramp = self.ticks((high_nm - low_nm) / rate_nm_s)
+        low_q = self.torque_q15(sign * low_nm)
+        segments = [
+            SegmentSpec(TORQUE, preload, 0, low_q),
+            SegmentSpec(TORQUE, hold, low_q),
+            SegmentSpec(TORQUE, ramp, low_q, self.torque_q15(sign * high_nm),
+                        SegmentFlag.STOP_ON_MOTION),
+            SegmentSpec(TORQUE, self.ticks(0.3), 0),
+        ]
+        trace = self.run(segments)
+        k = self._motion_tick(trace, pre)
+        if k is None or k <= pre:
+            return None, trace
+        return float(abs(trace.command[k - 1])), trace
+
+    def breakaway(self, sign: int) -> dict[str, Any]:
+        o = self.options
+        coarse, _ = self.breakaway_trial(sign, 0.0, o.max_torque_nm, o.coarse_rate_nm_s)
+        if coarse is None:
+            raise DriveError(f"no breakaway below {o.max_torque_nm} N·m "
+                             f"({'cw' if sign > 0 else 'ccw'})")
+        values, traces = [], []
+        for _ in range(o.repeats):
+            value, trace = self.breakaway_trial(sign, 0.85 * coarse,
+                                                min(1.3 * coarse, o.max_torque_nm),
+                                                o.ramp_rate_nm_s)
+            traces.append(trace)
+            if value is not None:
+                values.append(value)
+            # return towards where we started, so repeated trials do not walk off
+        if not values:
+            raise DriveError("no breakaway in the slow ramps")
+        return {"f_max": float(np.mean(values)), "spread": float(np.ptp(values)),
+                "trials": values, "coarse": coarse, "traces": traces}
+
+    # -- 2./3. constant-speed sweep and Stribeck speed ---------------------------------
+    def sweep(self) -> dict[str, Any]:
+        o = self.options
+        speeds = [v for v in (*o.stribeck_speeds_rad_s, *o.linear_speeds_rad_s)
+                  if v <= o.max_speed_rad_s]
+        seg = self.ticks(o.segment_s)
+        segments = []
+        for v in speeds:
+            segments.append(SegmentSpec(SPEED, seg, self.speed_q31(v)))
+            segments.append(SegmentSpec(SPEED, seg, self.speed_q31(-v)))
+        segments.append(SegmentSpec(SPEED, self.ticks(0.2), 0))
+        trace = self.run(segments)
+        points = {"cw": [], "ccw": []}
+        for i, v in enumerate(speeds):
+            for j, (direction, sign) in enumerate((("cw", 1), ("ccw", -1))):
+                a = (2 * i + j) * seg
+                window = slice(a + seg // 2, a + seg)
+                speed = float(np.mean(trace.measured[window])) * sign
+                points[direction].append({
+                    "speed_rad_s": speed,
+                    "reference_rad_s": v,
+                    "friction_nm": float(np.mean(trace.command[window])) * sign,
+                    "torque_std_nm": float(np.std(trace.command[window])),
+                    "steady": abs(speed - v) <= o.steady_tolerance * v,
+                })
+        return {"points": points, "trace": trace}
+
+    # -- 4. transition time --------------------------------------------------------------
+    def startup(self) -> dict[str, Any]:
+        o = self.options
+        n = self.ticks(o.startup_s)
+        rows = []
+        for v in o.startup_speeds_rad_s:
+            for sign in (1, -1):
+                segments = [SegmentSpec(SPEED, self.ticks(0.3), 0),
+                            SegmentSpec(SPEED, n, self.speed_q31(sign * v)),
+                            SegmentSpec(SPEED, self.ticks(0.3), 0)]
+                trace = self.run(segments)
+                start = self.ticks(0.3)
+                k = self._motion_tick(trace, start)
+                u_in = abs(float(trace.command[start]))
+                if k is not None and u_in > 0:
+                    rows.append({"speed_rad_s": sign * v, "u_in_nm": u_in,
+                                 "t_yh_s": (k - start) * self.period_s})
+        if not rows:
+            raise DriveError("no start-up produced motion")
+        x = np.array([r["u_in_nm"] for r in rows]) ** -0.5
+        t = np.array([r["t_yh_s"] for r in rows])
+        lambda_j = float(np.sum(t * x) / np.sum(x * x))
+        return {"lambda_j": lambda_j, "runs": rows}
+
+
+def _did_motion() -> int:
+    from protocol.uds import Did
+
+    return int(Did.MOTION_THRESHOLD)
+
+
+def fit_line(points: list[dict[str, float]], from_speed: float) -> dict[str, float]:
+    """Eq 9: least squares F = f_k + m_v·w over the high-speed points, with 95 % intervals."""
+    w = np.array([p["speed_rad_s"] for p in points if p["reference_rad_s"] >= from_speed])
+    f = np.array([p["friction_nm"] for p in points if p["reference_rad_s"] >= from_speed])
+    if len(w) < 3:
+        raise DriveError("fewer than three sweep points above the linear-fit speed")
+    a = np.column_stack([np.ones_like(w), w])
+    coef, *_ = np.linalg.lstsq(a, f, rcond=None)
+    residuals = f - a @ coef
+    dof = max(len(w) - 2, 1)
+    sigma2 = float(np.sum(residuals ** 2) / dof)
+    cov = sigma2 * np.linalg.inv(a.T @ a)
+    half = 1.96 * np.sqrt(np.diag(cov))
+    return {"f_k": float(coef[0]), "m_v": float(coef[1]), "f_k_ci95": float(half[0]),
+            "m_v_ci95": float(half[1]), "residual_rms_nm": float(np.sqrt(np.mean(residuals ** 2))),
+            "points": len(w)}
+
+
+def stribeck_by_intersection(points: list[dict[str, float]], f_max: float, f_k: float,
+                             m_v: float) -> float | None:
+    """Eq 10: where F(w) - m_v·w falls through f_ms (log-linear interpolation)."""
+    f_ms = math.exp(-1.0) * f_max + (1 - math.exp(-1.0)) * f_k
+    pts = sorted((p["speed_rad_s"], p["friction_nm"] - m_v * p["speed_rad_s"]) for p in points
+                 if p["speed_rad_s"] > 0)
+    for (w0, g0), (w1, g1) in zip(pts, pts[1:], strict=False):
+        if g0 >= f_ms > g1:
+            x = (g0 - f_ms) / (g0 - g1)
+            return float(math.exp(math.log(w0) + x * (math.log(w1) - math.log(w0))))
+    return None
+
+
+def stribeck_by_fit(points: list[dict[str, float]]) -> dict[str, float]:
+    """Direct least squares of eq 7: grid on omega_s, linear in (f_k, f_max - f_k, m_v)."""
+    w = np.array([p["speed_rad_s"] for p in points if p["speed_rad_s"] > 0])
+    f = np.array([p["friction_nm"] for p in points if p["speed_rad_s"] > 0])
+    best = None
+    for ws in np.geomspace(1e-4, 0.1, 400):
+        a = np.column_stack([np.ones_like(w), np.exp(-(w / ws) ** 2), w])
+        coef, *_ = np.linalg.lstsq(a, f, rcond=None)
+        rms = float(np.sqrt(np.mean((f - a @ coef) ** 2)))
+        if best is None or rms < best[0]:
+            best = (rms, ws, coef)
+    rms, ws, coef = best
+    return {"omega_s": float(ws), "f_k": float(coef[0]), "f_max": float(coef[0] + coef[1]),
+            "m_v": float(coef[2]), "residual_rms_nm": rms}
+
+
+def stribeck_rms(points: list[dict[str, float]], f_max: float, f_k: float, m_v: float,
+                 omega_s: float, below: float) -> float:
+    """RMS of eq 7 (given parameters) over the points below ``below`` rad/s."""
+    sel = [p for p in points if 0 < p["speed_rad_s"] < below]
+    if not sel:
+        return math.inf
+    err = [p["friction_nm"] - (f_k + (f_max - f_k) * math.exp(-(p["speed_rad_s"] / omega_s) ** 2)
+                               + m_v * p["speed_rad_s"]) for p in sel]
+    return float(np.sqrt(np.mean(np.square(err))))
+
+
+def identify(client: DriveClient, options: IdentifyOptions | None = None,
+             progress: Callable[[str, float], None] | None = None) -> dict[str, Any]:
+    """The whole identification; returns the JSON-ready result (SI units, magnitudes)."""
+    o = options or IdentifyOptions()
+    ident = Identifier(client, o, progress)
+    start = time.monotonic()
+    report: dict[str, Any] = {"details": {}}
+    steps = 5
+    client.enable()
+    try:
+        results = {}
+        for i, (direction, sign) in enumerate((("cw", 1), ("ccw", -1))):
+            ident.progress(f"breakaway {direction}", i / steps)
+            results[direction] = ident.breakaway(sign)
+        ident.progress("constant-speed sweep", 2 / steps)
+        sweep = ident.sweep()
+        ident.progress("start-up transition time", 3 / steps)
+        startup = ident.startup()
+    finally:
+        try:
+            client.disable()
+        except DriveError:
+            pass
+    ident.progress("fitting", 4 / steps)
+    for direction in ("cw", "ccw"):
+        pts = [p for p in sweep["points"][direction] if p["steady"]]
+        line = fit_line(pts, o.linear_from_rad_s)
+        f_max = results[direction]["f_max"]
+        inter = stribeck_by_intersection(pts, f_max, line["f_k"], line["m_v"])
+        fit = stribeck_by_fit(pts)
+        candidates = {"eq10_intersection": inter, "eq7_least_squares": fit["omega_s"]}
+        scores = {name: stribeck_rms(pts, f_max, line["f_k"], line["m_v"], ws,
+                                     o.linear_from_rad_s) if ws else math.inf
+                  for name, ws in candidates.items()}
+        chosen = min(scores, key=scores.get)
+        report[direction] = {"f_max": f_max, "f_k": line["f_k"],
+                             "omega_s": candidates[chosen], "m_v": line["m_v"]}
+        report["details"][direction] = {
+            "breakaway": {k: v for k, v in results[direction].items() if k != "traces"},
+            "line_eq9": line, "omega_s_eq10": inter, "omega_s_eq7_fit": fit,
+            "omega_s_rms_nm": scores, "omega_s_method": chosen,
+            "omega_s_reason": (f"{chosen}: smaller RMS of eq 7 over the Stribeck-region points "
+                               f"({scores[chosen] * 1e3:.3f} mN·m)"),
+            "unsteady_points": [p["reference_rad_s"] for p in sweep["points"][direction]
+                                if not p["steady"]],
+        }
+    report["lambda_j"] = startup["lambda_j"]
+    report["f_yh"] = F_YH
+    report["details"]["startup"] = startup["runs"]
+    report["sim_time_s"] = ident.sim_ticks * ident.period_s
+    report["elapsed_s"] = time.monotonic() - start
+    report["_sweep"] = sweep
+    report["_breakaway_traces"] = {d: results[d]["traces"] for d in ("cw", "ccw")}
+    ident.progress("done", 1.0)
+    return report

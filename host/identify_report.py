@@ -1,0 +1,128 @@
+"""Outputs of ``fcpid identify``: params TOML, JSON report, sweep CSV, PNG plots."""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from host.params import ControllerParams
+from protocol.image import FeatureFlag, FrictionParams
+
+
+def public_report(result: dict[str, Any]) -> dict[str, Any]:
+    """The JSON document (drops the raw traces)."""
+    return {k: v for k, v in result.items() if not k.startswith("_")}
+
+
+def friction_of(result: dict[str, Any], direction: str) -> FrictionParams:
+    r = result[direction]
+    return FrictionParams(f_max=r["f_max"], f_k=r["f_k"], omega_s=r["omega_s"], m_v=r["m_v"])
+
+
+def params_toml(result: dict[str, Any], base: ControllerParams) -> str:
+    """A params TOML ready for ``fcpid image build``: identified friction and static zone,
+    the rest (gains, limits, scalings) from ``base``."""
+    lines = ["# Identified by fcpid identify. Friction: magnitudes, SI units.", ""]
+    for direction in ("cw", "ccw"):
+        f = friction_of(result, direction)
+        lines += [f"[friction.{direction}]"] + [f"{k.name} = {getattr(f, k.name)!r}"
+                                                for k in fields(FrictionParams)] + [""]
+    lines += ["[static_zone]", f"f_yh = {result['f_yh']!r}", f"lambda_j = {result['lambda_j']!r}",
+              f"t_yh_min_s = {base.t_yh_min_s!r}", f"t_yh_max_s = {base.t_yh_max_s!r}", "",
+              "[pid]", f"kp = {base.kp!r}", f"ki = {base.ki!r}", f"kd = {base.kd!r}",
+              f"t_f = {base.t_f!r}", f"lambda1 = {base.lambda1!r}",
+              f"lambda2 = {base.lambda2!r}", "",
+              "[accel_feedback]", f"tau_g = {base.tau_g!r}", f"a_g = {base.a_g!r}",
+              f"omega_g = {base.omega_g!r}", "",
+              "[feedforward]", f"loop_bandwidth_hz = {base.loop_bandwidth_hz!r}", "",
+              "[position]", f"kpos = {base.kpos!r}", "",
+              "[limits]", f"torque_nm = {base.torque_limit_nm!r}",
+              f"speed_rad_s = {base.speed_limit_rad_s!r}", "",
+              "[scaling]", f"speed_fs_rad_s = {base.speed_fs_rad_s!r}",
+              f"torque_fs_nm = {base.torque_fs_nm!r}", "",
+              "[timing]", f"period_s = {base.period_s!r}", "",
+              "[identity]", f"hardware_id = {base.hardware_id!r}", f"axis_id = {base.axis_id!r}",
+              "", "[features]"]
+    lines += [f"{flag.name.lower()} = true" for flag in FeatureFlag]
+    return "\n".join(lines) + "\n"
+
+
+def write_sweep_csv(result: dict[str, Any], path: Path) -> None:
+    with path.open("w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(["direction", "reference_rad_s", "speed_rad_s", "friction_nm",
+                    "torque_std_nm", "steady"])
+        for direction in ("cw", "ccw"):
+            for p in result["_sweep"]["points"][direction]:
+                w.writerow([direction, p["reference_rad_s"], p["speed_rad_s"],
+                            p["friction_nm"], p["torque_std_nm"], int(p["steady"])])
+
+
+def write_plots(result: dict[str, Any], out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for ax, direction in zip(axes, ("cw", "ccw"), strict=True):
+        pts = result["_sweep"]["points"][direction]
+        f = friction_of(result, direction)
+        steady = [p for p in pts if p["steady"]]
+        other = [p for p in pts if not p["steady"]]
+        ax.semilogx([p["speed_rad_s"] for p in steady], [p["friction_nm"] for p in steady],
+                    "o", label="sweep (steady)")
+        if other:
+            ax.semilogx([max(p["speed_rad_s"], 1e-5) for p in other],
+                        [p["friction_nm"] for p in other], "x", label="sweep (not steady)")
+        w = np.geomspace(min(p["reference_rad_s"] for p in pts) / 2, 1.2 * max(
+            p["reference_rad_s"] for p in pts), 300)
+        model = f.f_k + (f.f_max - f.f_k) * np.exp(-(w / f.omega_s) ** 2) + f.m_v * w
+        ax.semilogx(w, model, "-", label="identified eq 7")
+        ax.semilogx(w, f.f_k + f.m_v * w, "--", label="eq 9 line")
+        f_ms = math.exp(-1) * f.f_max + (1 - math.exp(-1)) * f.f_k
+        ax.semilogx(w, f_ms + f.m_v * w, ":", label="eq 10 line")
+        ax.axvline(f.omega_s, color="grey", lw=0.8)
+        if "truth" in result:
+            t = result["truth"][direction]
+            ax.semilogx(w, t["f_k"] + (t["f_max"] - t["f_k"]) * np.exp(-(w / t["omega_s"]) ** 2)
+                        + t["m_v"] * w, color="k", lw=0.8, alpha=0.5, label="emulator truth")
+        ax.set_title(f"{direction}: f_max {f.f_max:.4f}, f_k {f.f_k:.4f} N·m, "
+                     f"ω_s {f.omega_s:.4g} rad/s")
+        ax.set_xlabel("speed (rad/s)")
+        ax.set_ylabel("friction (N·m)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = out / "friction_speed.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    written.append(path)
+
+    fig, axes = plt.subplots(2, 1, figsize=(9, 5.5), sharex=False)
+    for ax, direction in zip(axes, ("cw", "ccw"), strict=True):
+        for i, trace in enumerate(result["_breakaway_traces"][direction]):
+            t = np.arange(len(trace.command)) * trace.period_s
+            ax.plot(t, np.abs(trace.command), lw=1, label=f"trial {i + 1} torque")
+        ax2 = ax.twinx()
+        for trace in result["_breakaway_traces"][direction]:
+            t = np.arange(len(trace.measured)) * trace.period_s
+            ax2.plot(t, np.abs(trace.measured) * 1e3, lw=0.6, alpha=0.6)
+        ax.axhline(result[direction]["f_max"], color="k", ls="--", lw=0.8)
+        ax.set_title(f"breakaway {direction}: f_max {result[direction]['f_max']:.4f} N·m")
+        ax.set_ylabel("|torque| (N·m)")
+        ax2.set_ylabel("|speed| (mrad/s)")
+        ax.set_xlabel("time (s)")
+        ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    path = out / "breakaway.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    written.append(path)
+    return written

@@ -1,0 +1,86 @@
+"""Friction identification: the fits on known data, and end-to-end runs on the emulator."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from firmware_sim.platform.config import reference_platform
+from host.cli import main
+from host.client import DriveClient
+from host.embedded import EmbeddedEmulator
+from host.identify import (
+    fit_line,
+    identify,
+    stribeck_by_fit,
+    stribeck_by_intersection,
+)
+from host.image_builder import build_controller_image
+from host.params import ControllerParams, load_params
+from host.tuning import ziegler_nichols
+from protocol.image import FeatureFlag
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+TOLERANCE = {"f_max": 0.05, "f_k": 0.05, "m_v": 0.05, "omega_s": 0.25}
+
+
+def _points(f_max: float, f_k: float, ws: float, mv: float) -> list[dict]:
+    speeds = [*np.geomspace(ws / 4, 10 * ws, 12), 0.1, 0.3, 0.6, 1.0]
+    return [{"speed_rad_s": float(v), "reference_rad_s": float(v),
+             "friction_nm": f_k + (f_max - f_k) * math.exp(-((v / ws) ** 2)) + mv * v}
+            for v in speeds]
+
+
+def test_fits_recover_eq7_parameters_from_exact_points() -> None:
+    pts = _points(0.3, 0.1, 0.002, 0.02)
+    line = fit_line(pts, 0.08)
+    assert line["f_k"] == pytest.approx(0.1, rel=1e-6)
+    assert line["m_v"] == pytest.approx(0.02, rel=1e-5)
+    assert stribeck_by_intersection(pts, 0.3, line["f_k"], line["m_v"]) == pytest.approx(
+        0.002, rel=0.05)
+    fit = stribeck_by_fit(pts)
+    assert fit["omega_s"] == pytest.approx(0.002, rel=0.02)
+    assert fit["f_max"] == pytest.approx(0.3, rel=1e-3)
+
+
+def _check(result: dict, truth: dict) -> None:
+    for d in ("cw", "ccw"):
+        for key, tol in TOLERANCE.items():
+            assert result[d][key] == pytest.approx(truth[d][key], rel=tol), (d, key)
+
+
+def test_reference_platform_within_tolerance(reference_params: ControllerParams) -> None:
+    cfg = reference_platform().with_base("none")
+    tuned = ziegler_nichols(reference_params, cfg).params
+    image = build_controller_image(tuned.with_features(FeatureFlag.pid_baseline()))
+    with EmbeddedEmulator(cfg, {1: image}) as emu, DriveClient(emu.bus, 1) as client:
+        result = identify(client)
+    truth = {d: vars(getattr(cfg.friction, d)) for d in ("cw", "ccw")}
+    _check(result, truth)
+    assert result["lambda_j"] > 0 and result["f_yh"] == 0.99
+    assert result["sim_time_s"] > 30
+
+
+def test_cli_identify_asymmetric_platform_contract_and_outputs(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    report_path = tmp_path / "report.json"
+    image = tmp_path / "identified.fcpimg"
+    assert main(["identify", "--platform", str(DATA / "asymmetric_platform.toml"),
+                 "--out", str(out), "--json", str(report_path), "--build-image",
+                 str(image)]) == 0
+    r = json.loads(report_path.read_text())
+    for d in ("cw", "ccw"):
+        assert set(r[d]) == {"f_max", "f_k", "omega_s", "m_v"}
+    assert {"lambda_j", "f_yh", "elapsed_s", "sim_time_s", "truth"} <= set(r)
+    _check(r, r["truth"])
+    for name in ("params.toml", "report.json", "sweep.csv", "friction_speed.png",
+                 "breakaway.png"):
+        assert (out / name).stat().st_size > 0
+    params = load_params(out / "params.toml")
+    assert params.ccw.f_max == pytest.approx(r["ccw"]["f_max"])
+    assert params.features == FeatureFlag.fcpid()
+    assert image.stat().st_size > 0
