@@ -27,6 +27,7 @@ exactly those ticks (tick counters).
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from collections.abc import Callable
@@ -284,7 +285,7 @@ def stribeck_by_intersection(points: list[dict[str, float]], f_max: float, f_k: 
     f_ms = math.exp(-1.0) * f_max + (1 - math.exp(-1.0)) * f_k
     pts = sorted((p["speed_rad_s"], p["friction_nm"] - m_v * p["speed_rad_s"]) for p in points
                  if p["speed_rad_s"] > 0)
-    for (w0, g0), (w1, g1) in zip(pts, pts[1:], strict=False):
+    for (w0, g0), (w1, g1) in itertools.pairwise(pts):
         if g0 >= f_ms > g1:
             x = (g0 - f_ms) / (g0 - g1)
             return float(math.exp(math.log(w0) + x * (math.log(w1) - math.log(w0))))
