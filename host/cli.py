@@ -368,7 +368,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
     from protocol.tomlschema import parse_toml_text
 
     options = IdentifyOptions(repeats=args.repeats, max_torque_nm=args.max_torque,
-                              max_speed_rad_s=args.max_speed)
+                              max_speed_rad_s=args.max_speed, max_travel_rad=args.max_travel)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     base = load_params(args.params)
@@ -484,6 +484,8 @@ def build_parser() -> argparse.ArgumentParser:
     ident.add_argument("--repeats", type=int, default=3, help="breakaway ramps per direction")
     ident.add_argument("--max-torque", type=float, default=1.0, help="torque limit, N·m")
     ident.add_argument("--max-speed", type=float, default=1.0, help="speed limit, rad/s")
+    ident.add_argument("--max-travel", type=float, default=1.0,
+                       help="largest excursion of any sweep segment, rad")
     add_bus_arguments(ident)
     ident.set_defaults(func=cmd_identify)
 

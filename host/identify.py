@@ -11,7 +11,8 @@ exactly those ticks (tick counters).
    f_max is the torque commanded on the last tick before motion. A coarse fast ramp first
    finds the range; then ``repeats`` slow ramps (0.02 N·m/s) measure, reported as mean ± spread.
 2. **Constant-speed sweep** in the closed speed loop: log-spaced speeds across the Stribeck
-   region and linear ones above, alternating direction so that net travel stays small. The
+   region and linear ones above, alternating direction so that net travel stays small; no
+   segment travels further than ``max_travel_rad``. The
    steady torque is averaged over the second half of each segment. A least-squares line over
    the points above ``linear_from_rad_s`` gives f_k (intercept) and m_v (slope), eq 9, with
    residuals and 95 % intervals.
@@ -62,6 +63,9 @@ class IdentifyOptions:
     stiffness) stays far below the motion threshold: 0.2 N·m/s on 1500 N·m/rad is 1.3e-4 rad/s."""
     max_torque_nm: float = 1.0
     max_speed_rad_s: float = 1.0
+    max_travel_rad: float = 1.0
+    """No segment moves the axis further than this; sweep directions alternate, so the
+    excursion from the start stays within it."""
     stribeck_speeds_rad_s: tuple[float, ...] = tuple(float(v) for v in np.geomspace(4e-4, 0.03, 10))
     linear_speeds_rad_s: tuple[float, ...] = (0.1, 0.2, 0.35, 0.5, 0.7, 1.0)
     linear_from_rad_s: float = 0.08
@@ -208,17 +212,22 @@ class Identifier:
         o = self.options
         speeds = [v for v in (*o.stribeck_speeds_rad_s, *o.linear_speeds_rad_s)
                   if v <= o.max_speed_rad_s]
-        seg = self.ticks(o.segment_s)
-        segments = []
-        for v in speeds:
-            segments.append(SegmentSpec(SPEED, seg, self.speed_q31(v)))
-            segments.append(SegmentSpec(SPEED, seg, self.speed_q31(-v)))
+        durations = [self.ticks(min(o.segment_s, o.max_travel_rad / v)) for v in speeds]
+        if min(durations) < self.ticks(0.1):
+            raise DriveError(f"--max-travel {o.max_travel_rad} rad is too short for "
+                             f"{max(speeds)} rad/s (segments under 0.1 s)")
+        segments, starts, at = [], [], 0
+        for v, seg in zip(speeds, durations, strict=True):
+            for sign in (1, -1):
+                segments.append(SegmentSpec(SPEED, seg, self.speed_q31(sign * v)))
+                starts.append(at)
+                at += seg
         segments.append(SegmentSpec(SPEED, self.ticks(0.2), 0))
         trace = self.run(segments)
         points = {"cw": [], "ccw": []}
-        for i, v in enumerate(speeds):
+        for i, (v, seg) in enumerate(zip(speeds, durations, strict=True)):
             for j, (direction, sign) in enumerate((("cw", 1), ("ccw", -1))):
-                a = (2 * i + j) * seg
+                a = starts[2 * i + j]
                 window = slice(a + seg // 2, a + seg)
                 speed = float(np.mean(trace.measured[window])) * sign
                 points[direction].append({
