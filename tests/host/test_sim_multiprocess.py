@@ -26,10 +26,11 @@ STILL = ROOT / "tests" / "data" / "still_platform.toml"
 @pytest.fixture()
 def sim_process(tmp_path: Path):
     stats = tmp_path / "sim.json"
+    log = (tmp_path / "sim.stderr").open("w")  # a file, never a pipe nobody reads
     proc = subprocess.Popen(
         [sys.executable, "-m", "host.cli", "sim", "--platform", str(STILL),
          "--serve-socketcand", "127.0.0.1:0", "--json", str(stats)],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=log, text=True)
     deadline = time.monotonic() + 30
     port = None
     while port is None and time.monotonic() < deadline:
@@ -41,11 +42,12 @@ def sim_process(tmp_path: Path):
             port = int(match.group(1))
     if port is None:
         proc.kill()
-        pytest.fail(f"fcpid sim did not start: {proc.stderr.read()}")
+        pytest.fail(f"fcpid sim did not start: {(tmp_path / 'sim.stderr').read_text()}")
     yield port, proc, stats
     if proc.poll() is None:
         proc.terminate()
         proc.wait(timeout=20)
+    log.close()
 
 
 def test_host_process_reads_runs_a_sequence_and_records_without_loss(sim_process,
@@ -53,7 +55,7 @@ def test_host_process_reads_runs_a_sequence_and_records_without_loss(sim_process
     port, proc, stats = sim_process
     bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="can0")
     try:
-        with DriveClient(bus, node_id=1) as client:
+        with DriveClient(bus, node_id=1, timeout_s=5.0) as client:
             header = client.image_header()
             kp = client.read_parameter("kp_q23")
             assert kp > 0 and client.identity()["node_id"] == 1
@@ -82,6 +84,6 @@ def test_host_process_reads_runs_a_sequence_and_records_without_loss(sim_process
     ticks = [int(r.split(",")[0]) for r in rows[1:]]
     assert ticks == list(range(ticks[0], ticks[0] + 10_000))  # contiguous: nothing lost
     proc.terminate()
-    assert proc.wait(timeout=20) == 0
+    assert proc.wait(timeout=20) == 0, (tmp_path / "sim.stderr").read_text()
     report = json.loads(stats.read_text())
     assert report["drives"]["1"]["missed_sensor"] == 0 and report["ticks"] > 10_000
