@@ -13,6 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from firmware_sim.drive.node import DriveConfig, DriveNode
+from firmware_sim.flash import Flash
 from firmware_sim.platform.config import PlatformConfig
 from firmware_sim.platform.node import PlatformNode
 from firmware_sim.simbus import SimBus, SimFrame
@@ -54,7 +55,8 @@ class Network:
     """One platform and its drives on a simulated bus."""
 
     def __init__(self, platform: PlatformConfig, images: dict[int, ControllerImage],
-                 configs: dict[int, DriveConfig] | None = None) -> None:
+                 configs: dict[int, DriveConfig] | None = None,
+                 flashes: dict[int, Flash] | None = None) -> None:
         periods = {img.header.period_ns for img in images.values()}
         if len(periods) != 1:
             raise ValueError("all drives on one bus must share the control period")
@@ -68,7 +70,8 @@ class Network:
         compute_ns = round(platform.timing.compute_slot_s * 1e9)
         for n, image in sorted(images.items()):
             cfg = (configs or {}).get(n) or DriveConfig(node_id=n, compute_slot_ns=compute_ns)
-            drive = DriveNode(image, cfg, self._transmitter(f"drive{n}"))
+            drive = DriveNode(image, cfg, self._transmitter(f"drive{n}"),
+                              flash=(flashes or {}).get(n))
             self.drives[n] = drive
             # every identifier but the drive's own outputs: it counts frames that claim them
             self.bus.attach(_Port(f"drive{n}", drive.on_frame))

@@ -85,6 +85,8 @@ class SimRunner:
                     time.sleep(slack)
                 else:
                     self.stats.missed_deadlines += 1
+            elif n % 8 == 0:
+                time.sleep(0)  # let host threads in this process (an embedded host) run
             if progress is not None and n % 1000 == 0:
                 self.stats.wall_s = time.perf_counter() - start
                 progress(self.stats)

@@ -136,6 +136,78 @@ def socketcand_telemetry(params: ControllerParams, seconds: float) -> dict[str, 
             "sim_ticks": sim.get("ticks"), "missed_deadlines": sim.get("missed_deadlines")}
 
 
+def flash_throughput(params: ControllerParams, over_socketcand: bool) -> dict[str, Any]:
+    """fcpid flash's transfer rate for an image with 1025-point LUTs (7 KiB), in process on the
+    virtual bus, or to ``fcpid sim --flash`` in another process over socketcand."""
+    import re
+    import subprocess
+    import sys
+    import tempfile
+    from dataclasses import replace
+    from pathlib import Path
+
+    import can
+
+    from firmware_sim.flash import Flash
+    from firmware_sim.platform.config import reference_platform
+    from host.client import DriveClient
+    from host.flash import flash_image
+
+    big = build_controller_image(replace(params, kp=params.kp * 1.01), lut_points=1025)
+    data = big.to_bytes()
+    with tempfile.TemporaryDirectory() as tmp:
+        flash_path = Path(tmp) / "bench.flash"
+        if not over_socketcand:
+            import threading
+
+            from firmware_sim.netsim import Network
+            from firmware_sim.runner import SimRunner
+            from firmware_sim.transport import PythonCanPort
+
+            platform = reference_platform().with_base("none")
+            net = Network(platform, {1: build_controller_image(params)},
+                          flashes={1: Flash(flash_path)})
+            channel = "fcpid-bench-flash"
+            sim_bus = can.Bus(interface="virtual", channel=channel)
+            runner = SimRunner(net, [PythonCanPort(sim_bus)])
+            thread = threading.Thread(target=runner.run, daemon=True)
+            thread.start()
+            bus = can.Bus(interface="virtual", channel=channel)
+            try:
+                with DriveClient(bus, 1, timeout_s=5.0) as client:
+                    result = flash_image(client, data)
+            finally:
+                runner.stop_requested = True
+                thread.join(5)
+                bus.shutdown()
+                sim_bus.shutdown()
+        else:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "host.cli", "sim", "--serve-socketcand", "127.0.0.1:0",
+                 "--flash", str(flash_path)],
+                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+            try:
+                port = None
+                while port is None:
+                    line = proc.stdout.readline()
+                    if not line:
+                        raise RuntimeError("fcpid sim did not start")
+                    m = re.search(r"socketcand on 127\.0\.0\.1:(\d+)", line)
+                    port = int(m.group(1)) if m else None
+                bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port,
+                              channel="can0")
+                try:
+                    with DriveClient(bus, 1, timeout_s=5.0) as client:
+                        result = flash_image(client, data)
+                finally:
+                    bus.shutdown()
+            finally:
+                proc.terminate()
+                proc.wait(timeout=30)
+    return {"image_bytes": len(data), "bytes_per_s": result["bytes_per_s"],
+            "seconds": result["seconds"], "slot": result["slot"]}
+
+
 def run_benchmarks(params: ControllerParams, ticks: int,
                    progress: Callable[[str], None] | None = None,
                    socketcand_seconds: float = 5.0) -> dict[str, Any]:
@@ -161,4 +233,8 @@ def run_benchmarks(params: ControllerParams, ticks: int,
         if progress:
             progress(f"socketcand telemetry, {socketcand_seconds:g} s real time")
         results["socketcand"] = socketcand_telemetry(params, socketcand_seconds)
+    if progress:
+        progress("flash throughput")
+    results["flash"] = {"in_process": flash_throughput(params, over_socketcand=False),
+                        "socketcand": flash_throughput(params, over_socketcand=True)}
     return results

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -133,6 +134,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     net = results["network"]
     t.add_row("drive + platform nodes, all frames on the simulated bus, × real time",
               f"{net['realtime_factor']:.1f}", "≥ 25")
+    for where, fl in results.get("flash", {}).items():
+        t.add_row(f"flash {fl['image_bytes']} bytes ({where.replace('_', ' ')}), KB/s",
+                  f"{fl['bytes_per_s'] / 1e3:.1f}", "≥ 20" if where == "in_process" else "")
     if "socketcand" in results:
         sc = results["socketcand"]
         t.add_row(f"socketcand telemetry, {sc['seconds']:g} s real time: lost ticks / missed "
@@ -188,7 +192,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from host.simulate import build_network, is_loopback, parse_endpoint
 
     platform = load_platform(args.platform)
-    network = build_network(platform, args.node or [1], args.image, args.params)
+    network = build_network(platform, args.node or [1], args.image, args.params, args.flash)
     ports = []
     if args.serve_socketcand:
         host, port = parse_endpoint(args.serve_socketcand)
@@ -289,8 +293,7 @@ def cmd_telemetry_record(args: argparse.Namespace) -> int:
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:
-    import time
-
+    import can
     from rich.live import Live
 
     from host.client import CyclicReader, open_bus
@@ -299,7 +302,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 
     bus = open_bus(args)
     reader = CyclicReader(args.node)
-    notifier = __import__("can").Notifier(bus, [reader], timeout=0.05)
+    notifier = can.Notifier(bus, [reader], timeout=0.05)
     start = time.monotonic()
 
     def table() -> Table:
@@ -438,6 +441,76 @@ def cmd_identify(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_flash(args: argparse.Namespace) -> int:
+    from host.client import DriveClient, open_bus
+    from host.flash import check_compatible, flash_image
+
+    data = Path(args.image).read_bytes() if Path(args.image).exists() else None
+    if data is None:
+        raise ParamsError(f"{args.image}: no such file")
+    parse_image(data)
+    if not args.interface:
+        raise ValueError("fcpid flash needs the drive's bus: give -i/-c (e.g. -i socketcand "
+                         "--bus-kwargs host=127.0.0.1 port=29536 -c can0)")
+    bus = open_bus(args)
+    try:
+        with DriveClient(bus, args.node, secret=args.secret.encode(), timeout_s=5.0) as client:
+            if args.dry_run:
+                result = check_compatible(client, data)
+                out.print("compatible" if result["compatible"] else
+                          "[red]not compatible[/red]: " + "; ".join(result["problems"]))
+            else:
+                with Progress(TextColumn("{task.description}"), BarColumn(),
+                              TextColumn("{task.fields[rate]}"), console=err,
+                              transient=True) as progress:
+                    task = progress.add_task("flashing", total=len(data), rate="")
+                    t0 = time.monotonic()
+
+                    def show(sent: int, total: int) -> None:
+                        dt = max(time.monotonic() - t0, 1e-6)
+                        progress.update(task, completed=sent, rate=f"{sent / dt / 1e3:.1f} KB/s")
+                    result = flash_image(client, data, progress=show)
+                state = "trial" if result["trial"] else "confirmed"
+                out.print(f"flashed {result['bytes']} bytes into slot {result['written_slot']} "
+                          f"at {result['bytes_per_s'] / 1e3:.1f} KB/s; running "
+                          f"{result['crc32']} from slot {result['slot']} ({state})",
+                          highlight=False)
+    finally:
+        bus.shutdown()
+    if args.json:
+        write_json(args.json, result)
+    return 0 if result.get("compatible", True) else EXIT_IMAGE_REFUSED
+
+
+def cmd_image_read(args: argparse.Namespace) -> int:
+    from host.client import DriveClient, open_bus
+    from protocol import uds
+
+    if not args.interface:
+        raise ValueError("fcpid image read needs the drive's bus: give -i/-c")
+    bus = open_bus(args)
+    try:
+        with DriveClient(bus, args.node) as client:
+            header = client.image_header()
+            identity = client.identity()
+            parameters = {name: client.read_parameter(name) for name in uds.PARAMETER_NAMES}
+            slot, trial = client.read(uds.Did.BOOT_STATE)
+    finally:
+        bus.shutdown()
+    report = {"format_version": header.format_version, "crc32": identity["image_crc32"],
+              "hardware_id": header.hardware_id, "axis_id": header.axis_id,
+              "period_s": header.period_ns * 1e-9, "speed_fs_rad_s": header.speed_fs_urad_s * 1e-6,
+              "torque_fs_nm": header.torque_fs_unm * 1e-6, "slot": "AB"[slot],
+              "trial": bool(trial), "raw": parameters}
+    t = Table(title=f"image on drive {args.node}", show_header=False)
+    for key in ("format_version", "crc32", "hardware_id", "axis_id", "period_s", "slot", "trial"):
+        t.add_row(key, str(report[key]))
+    out.print(t)
+    if args.json:
+        write_json(args.json, report)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="fcpid",
@@ -506,6 +579,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--duration", type=float, metavar="SECONDS",
                      help="stop after this much simulated time (default: until Ctrl-C)")
     sim.add_argument("--json", metavar="FILE", help="write run statistics as JSON")
+    sim.add_argument("--flash", metavar="FILE",
+                     help="keep the drive's flash in FILE (created with the image if missing); "
+                          "a restarted sim boots what was flashed. Several nodes: FILE.nodeN")
     add_bus_arguments(sim, node=False)
     sim.set_defaults(func=cmd_sim)
 
@@ -535,6 +611,22 @@ def build_parser() -> argparse.ArgumentParser:
     dbc.add_argument("-o", "--output", required=True, help="DBC file to write")
     dbc.add_argument("--node", type=int, action="append", help="node ids (default 1)")
     dbc.set_defaults(func=cmd_protocol_dbc)
+
+    from host.client import add_bus_arguments as _bus_args
+
+    fl = verbs.add_parser("flash", help="deploy an image to a drive (verified, A/B, trial boot)")
+    fl.add_argument("image", help="controller image file")
+    fl.add_argument("--dry-run", action="store_true", help="only check compatibility")
+    fl.add_argument("--secret", default="fcpid-demo-secret",
+                    help="the drive's security secret (default: the emulator's)")
+    fl.add_argument("--json", metavar="FILE", help="write the result as JSON")
+    _bus_args(fl)
+    fl.set_defaults(func=cmd_flash)
+
+    read = image_verbs.add_parser("read", help="read the running image from a drive")
+    read.add_argument("--json", metavar="FILE", help="write the report as JSON")
+    _bus_args(read)
+    read.set_defaults(func=cmd_image_read)
 
     bench = verbs.add_parser("bench", help="measure performance figures")
     bench.add_argument("--params", default=str(REFERENCE_PARAMS),

@@ -180,14 +180,16 @@ class DriveClient:
         address = isotp.Address(isotp.AddressingMode.Normal_11bits,
                                 txid=fr.can_id(Function.SERVICE_REQUEST, node_id),
                                 rxid=fr.can_id(Function.SERVICE_RESPONSE, node_id))
+        # blocking sends: P2 starts when a long request (a 1 KiB transfer block) has left
         self.stack = isotp.NotifierBasedCanStack(bus, self.notifier, address=address,
-                                                 params={"blocking_send": False})
+                                                 params={"blocking_send": True})
         self.connection = PythonIsoTpConnection(self.stack)
         config = dict(udsoncan.configs.default_client_config)
         config.update({
             "data_identifiers": {"default": _RawCodec},
             "security_algo": lambda level, seed, params: uds.security_key(seed, self.secret),
             "request_timeout": timeout_s, "p2_timeout": timeout_s, "p2_star_timeout": timeout_s,
+            "use_server_timing": False,  # over a host-paced bus, the client's timeouts rule
             "exception_on_negative_response": True, "exception_on_invalid_response": True,
             "exception_on_unexpected_response": True,
         })

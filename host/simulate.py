@@ -48,10 +48,16 @@ def node_images(nodes: list[int], image_path: str | None, params_path: str | Non
 
 
 def build_network(platform: PlatformConfig, nodes: list[int], image_path: str | None = None,
-                  params_path: str | None = None) -> Network:
+                  params_path: str | None = None, flash_path: str | None = None) -> Network:
+    from firmware_sim.flash import Flash
+
     if len(set(nodes)) != len(nodes):
         raise ValueError(f"--node given twice: {nodes}")
     for n in nodes:
         if not 1 <= n <= 127:
             raise ValueError(f"--node {n}: node ids are 1..127")
-    return Network(platform, node_images(nodes, image_path, params_path))
+    flashes = None
+    if flash_path:
+        flashes = {n: Flash(flash_path if len(nodes) == 1 else f"{flash_path}.node{n}")
+                   for n in nodes}
+    return Network(platform, node_images(nodes, image_path, params_path), flashes=flashes)

@@ -24,6 +24,9 @@ class Service(enum.IntEnum):
     SECURITY_ACCESS = 0x27
     WRITE_DATA_BY_IDENTIFIER = 0x2E
     ROUTINE_CONTROL = 0x31
+    REQUEST_DOWNLOAD = 0x34
+    TRANSFER_DATA = 0x36
+    REQUEST_TRANSFER_EXIT = 0x37
     TESTER_PRESENT = 0x3E
 
 
@@ -45,6 +48,9 @@ class Nrc(enum.IntEnum):
     INVALID_KEY = 0x35
     EXCEEDED_NUMBER_OF_ATTEMPTS = 0x36
     REQUIRED_TIME_DELAY_NOT_EXPIRED = 0x37
+    UPLOAD_DOWNLOAD_NOT_ACCEPTED = 0x70
+    GENERAL_PROGRAMMING_FAILURE = 0x72
+    WRONG_BLOCK_SEQUENCE_COUNTER = 0x73
     SERVICE_NOT_SUPPORTED_IN_SESSION = 0x7F
 
 
@@ -69,6 +75,27 @@ class Routine(enum.IntEnum):
     SEQUENCER = 0x0200
     """Run an uploaded segment list tick-exactly (option record: segments)."""
     CLEAR_FAULT_LOG = 0x0201
+    ERASE_SLOT = 0xFF00
+    """Erase the inactive image slot (programming session, unlocked); result: slot u8,
+    address u32, size u32."""
+    CHECK_SLOT = 0xFF01
+    """Verify the downloaded slot (CRC, header, version, hardware/axis); on success the next
+    reset boots it on trial. Result: CheckStatus u8."""
+
+
+class CheckStatus(enum.IntEnum):
+    OK = 0
+    TRUNCATED = 1
+    CRC = 2
+    VERSION = 3
+    INVALID = 4
+    WRONG_TARGET = 5
+    INCOMPLETE = 6
+
+
+TRANSFER_BLOCK = 1024
+"""Data bytes per TransferData (the response to RequestDownload announces 1026 with SID and
+counter)."""
 
 
 class Did(enum.IntEnum):
@@ -82,6 +109,8 @@ class Did(enum.IntEnum):
     IMAGE_FORMAT_VERSION = 0xFD01
     ACTIVE_IMAGE_CRC = 0xFD02
     IMAGE_HEADER = 0xFD03
+    BOOT_STATE = 0xFD04
+    """Running slot u8 (0 = A, 1 = B), trial u8 (1 while not yet confirmed)."""
     FAULT_LOG = 0xFD10
     FRAME_COUNTERS = 0xFD11
     TICK_COUNTERS = 0xFD12

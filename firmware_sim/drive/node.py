@@ -17,14 +17,17 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from firmware_sim.controller import FcpidController
+from firmware_sim.drive.boot import boot, confirm, install
 from firmware_sim.drive.sequencer import Sequencer
 from firmware_sim.drive.services import UdsServer
+from firmware_sim.flash import Flash, read_boot_record
 from protocol import frames as fr
 from protocol.frames import Controlword, DriveState, FaultCode, Function, SequencerState
 from protocol.image import ControllerImage
 from protocol.isotp import IsoTpEndpoint
 from protocol.modes import ControlMode
 from protocol.scaling import INT16_MAX, INT16_MIN, INT32_MAX, INT32_MIN
+from protocol.uds import Session
 
 Transmit = Callable[[int, bytes, int], None]
 FAULT_LOG_SIZE = 16
@@ -45,6 +48,11 @@ class DriveConfig:
     compute_slot_ns: int = 100_000
     serial_number: str = "SIM-0001"
     firmware_version: str = "fcpid-drive-sim 0.1.0"
+    hardware_id: int = 1
+    axis_id: int | None = None
+    """The drive's own identity; an image must match it to boot (None: the node id)."""
+    confirm_ticks: int = 1000
+    """A trial image is confirmed after this many healthy control periods."""
 
 
 class FrameScaling:
@@ -103,7 +111,10 @@ class Counters:
 class DriveNode:
     """One axis drive on the bus."""
 
-    def __init__(self, image: ControllerImage, config: DriveConfig, transmit: Transmit) -> None:
+    def __init__(self, image: ControllerImage | None, config: DriveConfig, transmit: Transmit,
+                 flash: Flash | None = None) -> None:
+        """With ``flash`` the drive boots from it (``image`` is then only the factory image
+        installed into a blank flash); without, it runs ``image``."""
         self.config = config
         self.node_id = config.node_id
         self.transmit = transmit
@@ -111,8 +122,38 @@ class DriveNode:
         self.ids = {f: fr.can_id(f, config.node_id) for f in Function}
         self.isotp = IsoTpEndpoint(self._send_isotp)
         self.services = UdsServer(self)
-        self.load_image(image)
+        self.flash = flash
+        self.trial = False
+        self.boot_slot = 0
+        self.boot_note = ""
+        self.boot_tick = 0
+        if flash is not None:
+            if image is not None and read_boot_record(flash)[0] is None:
+                install(flash, image.to_bytes())
+            self._boot()
+        elif image is None:
+            raise ValueError("a drive without flash needs an image")
+        else:
+            self.load_image(image)
         self.now_ns = 0
+        self.reset()
+
+    @property
+    def identity(self) -> tuple[int, int]:
+        """(hardware id, axis id) an image must carry to run on this drive."""
+        return self.config.hardware_id, (self.config.axis_id if self.config.axis_id is not None
+                                         else self.node_id)
+
+    def _boot(self) -> None:
+        result = boot(self.flash, *self.identity)
+        self.load_image(result.image)
+        self.trial, self.boot_slot, self.boot_note = result.trial, result.slot, result.note
+        self.boot_tick = self.counters.ticks
+
+    def reboot(self) -> None:
+        """ECUReset: boot again (from flash when there is one) into switch-on disabled."""
+        if self.flash is not None:
+            self._boot()
         self.reset()
 
     # -- lifecycle -------------------------------------------------------------------------
@@ -227,6 +268,9 @@ class DriveNode:
     def _controlword(self, cw: int) -> None:
         previous, self.last_controlword = self.last_controlword, cw
         s = self.state
+        if self.services.session == Session.PROGRAMMING and cw & 0x000F in (
+                Controlword.SWITCH_ON, Controlword.ENABLE_OPERATION):
+            return  # no power stage while the drive is being programmed
         if s == DriveState.FAULT:
             if cw & Controlword.FAULT_RESET and not previous & Controlword.FAULT_RESET:
                 self.state = DriveState.SWITCH_ON_DISABLED
@@ -291,7 +335,8 @@ class DriveNode:
                       fr.ACTUATOR.encode(s.q15_to_unm(cmd) if enabled else 0,
                                          self.sync_tick & 0xFF, enabled), slot)
         divider = self.telemetry_divider
-        if divider and tick % divider == 0:
+        # in the programming session the axis is disabled: its bus time goes to the download
+        if divider and tick % divider == 0 and self.services.session != Session.PROGRAMMING:
             t16 = tick & 0xFFFF
             flags = (int(ctl.static_active) | (int(abs(ctl.u_pid_q31) >= ctl.image.coefficients
                                                     .torque_limit_q31) << 1)
@@ -328,6 +373,10 @@ class DriveNode:
             self.fault(FaultCode.SYNC_TIMEOUT)
         self.isotp.poll(now_ns)
         self.services.poll(now_ns)
+        if (self.trial and self.state != DriveState.FAULT
+                and self.counters.ticks - self.boot_tick >= self.config.confirm_ticks):
+            confirm(self.flash)
+            self.trial = False
         if now_ns >= self.heartbeat_due:
             self._heartbeat()
 

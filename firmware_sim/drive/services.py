@@ -55,6 +55,9 @@ class UdsServer:
         self.seed: bytes | None = None
         self.last_request_ns = 0
         self.pending_reset = False
+        self.erased_slot: int | None = None
+        self.download: dict | None = None
+        self.downloaded: tuple[int, int] | None = None  # (slot, size) of a finished transfer
 
     # -- dispatch -------------------------------------------------------------------------
     def handle(self, request: bytes, now_ns: int) -> bytes:
@@ -72,6 +75,9 @@ class UdsServer:
             Service.WRITE_DATA_BY_IDENTIFIER: self._write,
             Service.ROUTINE_CONTROL: self._routine,
             Service.TESTER_PRESENT: self._tester_present,
+            Service.REQUEST_DOWNLOAD: self._request_download,
+            Service.TRANSFER_DATA: self._transfer_data,
+            Service.REQUEST_TRANSFER_EXIT: self._transfer_exit,
         }.get(sid)
         if handler is None:
             self.node.counters.rejected_service += 1
@@ -88,12 +94,13 @@ class UdsServer:
     def after_response(self, now_ns: int) -> None:
         """Actions that must follow the response (a reset answers first, then resets)."""
         if self.pending_reset:
-            self.node.reset()
+            self.node.reboot()
 
     def poll(self, now_ns: int) -> None:
         if self.session != Session.DEFAULT and now_ns - self.last_request_ns > S3_SERVER_NS:
             self.session = Session.DEFAULT
             self.unlocked = False
+            self.download = None  # an abandoned transfer never completes
 
     # -- services --------------------------------------------------------------------------
     @staticmethod
@@ -106,8 +113,9 @@ class UdsServer:
         sub, suppress = self._sub(request, 2)
         if sub not in tuple(Session):
             raise ServiceError(Nrc.SUB_FUNCTION_NOT_SUPPORTED)
-        if sub == Session.PROGRAMMING and self.node.state == DriveState.OPERATION_ENABLED:
-            raise ServiceError(Nrc.CONDITIONS_NOT_CORRECT)
+        if sub == Session.PROGRAMMING and self.node.state in (DriveState.SWITCHED_ON,
+                                                                DriveState.OPERATION_ENABLED):
+            raise ServiceError(Nrc.CONDITIONS_NOT_CORRECT)  # only disabled at zero torque
         if sub != self.session:
             self.unlocked = False
         self.session = Session(sub)
@@ -182,6 +190,8 @@ class UdsServer:
             return struct.pack(">I", image.crc32)
         if did == Did.IMAGE_HEADER:
             return image.to_bytes()[:HEADER_SIZE]
+        if did == Did.BOOT_STATE:
+            return bytes((node.boot_slot, int(node.trial)))
         if did == Did.FAULT_LOG:
             return b"".join(uds.FaultEntry.build({"code": code, "tick": tick})
                             for code, tick in c.faults)
@@ -315,6 +325,8 @@ class UdsServer:
                 "state": int(seq.state), "segment": seq.index, "segments": len(seq.steps),
                 "ticks_run": seq.ticks_run & 0xFFFFFFFF,
                 "first_tick": seq.first_tick & 0xFFFFFFFF})
+        if routine in (Routine.ERASE_SLOT, Routine.CHECK_SLOT):
+            return head + self._programming_routine(routine, control, record)
         if routine == Routine.CLEAR_FAULT_LOG:
             if control != RoutineControlType.START:
                 raise ServiceError(Nrc.SUB_FUNCTION_NOT_SUPPORTED)
@@ -323,6 +335,98 @@ class UdsServer:
             node.counters.faults.clear()
             return head + b"\x00"
         raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
+
+    # -- programming ------------------------------------------------------------------------
+    def _require_programming(self) -> None:
+        if self.node.flash is None:
+            raise ServiceError(Nrc.CONDITIONS_NOT_CORRECT)
+        if self.session != Session.PROGRAMMING:
+            raise ServiceError(Nrc.SERVICE_NOT_SUPPORTED_IN_SESSION)
+        if not self.unlocked:
+            raise ServiceError(Nrc.SECURITY_ACCESS_DENIED)
+
+    def _programming_routine(self, routine: int, control: int, record: bytes) -> bytes:
+        from firmware_sim.drive import boot as bootmod
+        from firmware_sim.flash import SECTOR_SIZE, SLOT_BASE, SLOT_SECTORS, SLOT_SIZE
+
+        self._require_programming()
+        if control != RoutineControlType.START or record:
+            raise ServiceError(Nrc.SUB_FUNCTION_NOT_SUPPORTED if record == b"" else
+                               Nrc.INCORRECT_LENGTH)
+        flash = self.node.flash
+        inactive = 1 - bootmod.active_slot(flash)
+        if routine == Routine.ERASE_SLOT:
+            self.download = None
+            self.downloaded = None
+            first = SLOT_BASE[inactive] // SECTOR_SIZE
+            for sector in range(first, first + SLOT_SECTORS):
+                flash.erase_sector(sector)
+            self.erased_slot = inactive
+            return struct.pack(">BII", inactive, SLOT_BASE[inactive], SLOT_SIZE)
+        # CHECK_SLOT
+        if self.downloaded is None or self.downloaded[0] != inactive:
+            return bytes((uds.CheckStatus.INCOMPLETE,))
+        image, why = bootmod.slot_image(flash, inactive, *self.node.identity)
+        if image is None:
+            status = {"truncated": uds.CheckStatus.TRUNCATED, "crc": uds.CheckStatus.CRC,
+                      "version": uds.CheckStatus.VERSION}.get(why.split(":")[1].strip(),
+                                                              uds.CheckStatus.INVALID)
+            if "image is for hardware" in why:
+                status = uds.CheckStatus.WRONG_TARGET
+            return bytes((status,))
+        if len(image.to_bytes()) != self.downloaded[1]:
+            return bytes((uds.CheckStatus.INVALID,))
+        bootmod.arm_trial(flash, inactive)
+        self.downloaded = None
+        return bytes((uds.CheckStatus.OK,))
+
+    def _request_download(self, request: bytes, now_ns: int) -> bytes:
+        from firmware_sim.flash import SLOT_BASE, SLOT_SIZE
+
+        self._require_programming()
+        if len(request) != 11 or request[1] != 0x00 or request[2] != 0x44:
+            raise ServiceError(Nrc.INCORRECT_LENGTH if len(request) != 11 else
+                               Nrc.REQUEST_OUT_OF_RANGE)
+        address, size = struct.unpack(">II", request[3:11])
+        if self.erased_slot is None or address != SLOT_BASE[self.erased_slot]:
+            raise ServiceError(Nrc.UPLOAD_DOWNLOAD_NOT_ACCEPTED)
+        if not 0 < size <= SLOT_SIZE:
+            raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
+        self.download = {"slot": self.erased_slot, "address": address, "size": size,
+                         "received": 0, "counter": 0}
+        self.erased_slot = None  # one download per erase: flash cannot be rewritten in place
+        return b"\x74\x20" + struct.pack(">H", uds.TRANSFER_BLOCK + 2)
+
+    def _transfer_data(self, request: bytes, now_ns: int) -> bytes:
+        self._require_programming()
+        d = self.download
+        if d is None:
+            raise ServiceError(Nrc.REQUEST_SEQUENCE_ERROR)
+        if len(request) < 3 or len(request) > uds.TRANSFER_BLOCK + 2:
+            raise ServiceError(Nrc.INCORRECT_LENGTH)
+        counter, data = request[1], request[2:]
+        if counter == d["counter"] and d["received"]:
+            return b"\x76" + bytes((counter,))  # a repeated block: already written
+        if counter != (d["counter"] + 1) & 0xFF:
+            raise ServiceError(Nrc.WRONG_BLOCK_SEQUENCE_COUNTER)
+        if d["received"] + len(data) > d["size"] or (d["received"] + len(data) < d["size"]
+                                                      and len(data) != uds.TRANSFER_BLOCK):
+            raise ServiceError(Nrc.INCORRECT_LENGTH)
+        self.node.flash.program(d["address"] + d["received"], data)
+        d["received"] += len(data)
+        d["counter"] = counter
+        return b"\x76" + bytes((counter,))
+
+    def _transfer_exit(self, request: bytes, now_ns: int) -> bytes:
+        self._require_programming()
+        d = self.download
+        if d is None or d["received"] != d["size"]:
+            raise ServiceError(Nrc.REQUEST_SEQUENCE_ERROR)
+        if len(request) != 1:
+            raise ServiceError(Nrc.INCORRECT_LENGTH)
+        self.downloaded = (d["slot"], d["size"])
+        self.download = None
+        return b"\x77"
 
     @staticmethod
     def _parse_segments(record: bytes) -> tuple[Step, ...]:

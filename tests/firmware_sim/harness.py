@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from firmware_sim.flash import Flash
 from firmware_sim.netsim import Network
 from firmware_sim.platform.config import reference_platform
 from firmware_sim.simbus import SimFrame
@@ -13,16 +14,23 @@ from protocol.isotp import IsoTpEndpoint
 
 
 class Harness:
-    def __init__(self, image: ControllerImage, node: int = 1) -> None:
+    def __init__(self, image: ControllerImage, node: int = 1, flash: Flash | None = None,
+                 frame_filter=None) -> None:
         self.node = node
-        self.net = Network(reference_platform().with_base("none"), {node: image})
+        self.net = Network(reference_platform().with_base("none"), {node: image},
+                           flashes={node: flash} if flash is not None else None)
         self.drive = self.net.drives[node]
         self.frames: list[SimFrame] = []
         self.net.taps.append(self._tap)
         self.request_id = fr.can_id(Function.SERVICE_REQUEST, node)
         self.response_id = fr.can_id(Function.SERVICE_RESPONSE, node)
-        self.client = IsoTpEndpoint(lambda data: self.net.inject(self.request_id, data))
+        self.frame_filter = frame_filter or (lambda data: [data])
+        self.client = IsoTpEndpoint(self._send_request_frame)
         self.responses: list[bytes] = []
+
+    def _send_request_frame(self, data: bytes) -> None:
+        for out in self.frame_filter(data):  # a test may drop or duplicate frames here
+            self.net.inject(self.request_id, out)
 
     def _tap(self, frame: SimFrame) -> None:
         self.frames.append(frame)
@@ -55,8 +63,8 @@ class Harness:
                 return self.responses.pop(0)
         return None
 
-    def unlock(self) -> None:
-        assert self.uds(b"\x10\x03")[0] == 0x50
+    def unlock(self, session: bytes = b"\x10\x03") -> None:
+        assert self.uds(session)[0] == 0x50
         seed = self.uds(b"\x27\x01")[2:]
         assert self.uds(b"\x27\x02" + uds.security_key(seed, self.drive.config.secret)) == \
             b"\x67\x02"

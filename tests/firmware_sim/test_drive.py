@@ -223,7 +223,8 @@ def test_fuzz_over_the_bus_within_its_capacity(h: Harness) -> None:
 def test_fuzz_random_service_requests_get_well_formed_answers(h: Harness) -> None:
     """10^4 random service requests: each answered positively or with a known NRC."""
     rng = random.Random(11)
-    sids = [0x10, 0x11, 0x22, 0x27, 0x2E, 0x31, 0x3E, 0x19, 0x34, 0x85, 0x00, 0xFF]
+    supported = {int(s) for s in uds.Service}
+    sids = [*sorted(supported), 0x19, 0x85, 0x00, 0xFF]
     known = {int(n) for n in Nrc}
     answered = 0
     for _ in range(10_000):
@@ -239,7 +240,7 @@ def test_fuzz_random_service_requests_get_well_formed_answers(h: Harness) -> Non
             assert response[1] == sid and response[2] in known and len(response) == 3
         else:
             assert response[0] == sid + 0x40
-        if sid not in (0x10, 0x11, 0x22, 0x27, 0x2E, 0x31, 0x3E):
+        if sid not in supported:
             assert response == bytes((0x7F, sid, Nrc.SERVICE_NOT_SUPPORTED))
     assert answered > 9_000
     assert h.drive.counters.missed_sensor == 0

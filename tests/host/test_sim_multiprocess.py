@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import json
-import re
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -18,36 +15,13 @@ from protocol.frames import SequencerState
 from protocol.modes import ControlMode
 from protocol.scaling import Scalings
 from protocol.uds import SegmentSpec
-
-ROOT = Path(__file__).resolve().parents[2]
-STILL = ROOT / "tests" / "data" / "still_platform.toml"
+from tests.host import simproc
 
 
 @pytest.fixture()
 def sim_process(tmp_path: Path):
-    stats = tmp_path / "sim.json"
-    log = (tmp_path / "sim.stderr").open("w")  # a file, never a pipe nobody reads
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "host.cli", "sim", "--platform", str(STILL),
-         "--serve-socketcand", "127.0.0.1:0", "--json", str(stats)],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=log, text=True)
-    deadline = time.monotonic() + 30
-    port = None
-    while port is None and time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        match = re.search(r"socketcand on 127\.0\.0\.1:(\d+)", line)
-        if match:
-            port = int(match.group(1))
-    if port is None:
-        proc.kill()
-        pytest.fail(f"fcpid sim did not start: {(tmp_path / 'sim.stderr').read_text()}")
-    yield port, proc, stats
-    if proc.poll() is None:
-        proc.terminate()
-        proc.wait(timeout=20)
-    log.close()
+    with simproc.sim_process(tmp_path) as running:
+        yield running
 
 
 def test_host_process_reads_runs_a_sequence_and_records_without_loss(sim_process,

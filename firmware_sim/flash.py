@@ -1,0 +1,156 @@
+"""Emulated NOR flash and the drive's boot layout: two image slots (A/B) and a boot record.
+
+Flash semantics: erase sets a whole sector to 0xFF; programming can only clear bits (new =
+old & data), in aligned units of ``write_unit`` bytes. Every byte erased or programmed is written
+through to the backing file at once, so after a power cut the file holds exactly what the flash
+held. A power cut can be injected after any number of bytes (:meth:`Flash.power_cut_after`).
+
+Layout: sectors 0 and 1 hold the boot record in ping-pong; slot A and slot B follow. The boot
+record is written last and atomically: the new record goes to the sector not holding the
+current one, and the valid record with the higher sequence number wins. A cut while writing it
+leaves the old record in charge.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+SECTOR_SIZE = 4096
+WRITE_UNIT = 8
+SLOT_SECTORS = 4
+"""16 KiB per slot: an image is about 1 KiB today, with room to grow."""
+BOOT_SECTORS = (0, 1)
+SLOT_BASE = {0: 2 * SECTOR_SIZE, 1: (2 + SLOT_SECTORS) * SECTOR_SIZE}
+SLOT_SIZE = SLOT_SECTORS * SECTOR_SIZE
+FLASH_SIZE = (2 + 2 * SLOT_SECTORS) * SECTOR_SIZE
+SLOT_NAMES = ("A", "B")
+
+
+class PowerLoss(Exception):  # noqa: N818 - it is an event, not an error of the code
+    """The injected power cut happened: the operation stopped part-way."""
+
+
+class Flash:
+    """NOR flash backed by a file (or only memory when ``path`` is None)."""
+
+    def __init__(self, path: str | Path | None = None) -> None:
+        self.path = Path(path) if path is not None else None
+        if self.path is not None and self.path.exists():
+            data = self.path.read_bytes()
+            if len(data) != FLASH_SIZE:
+                raise ValueError(f"{self.path}: {len(data)} bytes, a flash file is "
+                                 f"{FLASH_SIZE}")
+            self.data = bytearray(data)
+        else:
+            self.data = bytearray(b"\xff" * FLASH_SIZE)
+            self._flush(0, FLASH_SIZE)
+        self._budget: int | None = None
+        self.bytes_written = 0
+
+    def power_cut_after(self, nbytes: int | None) -> None:
+        """Raise PowerLoss once ``nbytes`` more bytes have been erased or programmed."""
+        self._budget = nbytes
+
+    def _spend(self) -> None:
+        if self._budget is not None:
+            if self._budget <= 0:
+                raise PowerLoss
+            self._budget -= 1
+        self.bytes_written += 1
+
+    def _flush(self, start: int, end: int) -> None:
+        if self.path is None:
+            return
+        mode = "r+b" if self.path.exists() else "wb"
+        with self.path.open(mode) as fh:
+            fh.seek(start)
+            fh.write(self.data[start:end])
+
+    def read(self, address: int, length: int) -> bytes:
+        if address < 0 or address + length > FLASH_SIZE:
+            raise ValueError("read outside the flash")
+        return bytes(self.data[address:address + length])
+
+    def erase_sector(self, sector: int) -> None:
+        start = sector * SECTOR_SIZE
+        if not 0 <= start < FLASH_SIZE:
+            raise ValueError(f"no sector {sector}")
+        try:
+            for i in range(start, start + SECTOR_SIZE):
+                self._spend()
+                self.data[i] = 0xFF
+        finally:
+            self._flush(start, start + SECTOR_SIZE)
+
+    def program(self, address: int, data: bytes) -> None:
+        if address % WRITE_UNIT or address < 0 or address + len(data) > FLASH_SIZE:
+            raise ValueError(f"program at 0x{address:x}: unaligned or outside the flash")
+        padded = bytes(data) + b"\xff" * (-len(data) % WRITE_UNIT)
+        try:
+            for i, byte in enumerate(padded):
+                self._spend()
+                self.data[address + i] &= byte
+        finally:
+            self._flush(address, address + len(padded))
+
+
+BOOT_MAGIC = b"FCBR"
+BootRecordStruct = struct.Struct("<4sIBBBBI")  # magic, sequence, slot, state, trials, previous
+CONFIRMED, TRIAL = 1, 2
+MAX_TRIAL_BOOTS = 1
+"""A trial image gets one boot to prove itself; the next boot without confirmation rolls back."""
+
+
+@dataclass(frozen=True)
+class BootRecord:
+    sequence: int
+    active_slot: int
+    state: int
+    trial_boots: int
+    previous_slot: int
+
+    def encode(self) -> bytes:
+        body = BootRecordStruct.pack(BOOT_MAGIC, self.sequence, self.active_slot, self.state,
+                                     self.trial_boots, self.previous_slot, 0)[:-4]
+        return body + struct.pack("<I", zlib.crc32(body))
+
+    @classmethod
+    def decode(cls, data: bytes) -> BootRecord | None:
+        raw = data[:BootRecordStruct.size]
+        magic, seq, slot, state, trials, previous, crc = BootRecordStruct.unpack(raw)
+        if magic != BOOT_MAGIC or zlib.crc32(raw[:-4]) != crc or slot not in (0, 1) \
+                or state not in (CONFIRMED, TRIAL) or previous not in (0, 1):
+            return None
+        return cls(seq, slot, state, trials, previous)
+
+
+def read_boot_record(flash: Flash) -> tuple[BootRecord | None, int]:
+    """(newest valid record, sector it is in); (None, -1) on a blank or corrupt pair."""
+    best, where = None, -1
+    for sector in BOOT_SECTORS:
+        rec = BootRecord.decode(flash.read(sector * SECTOR_SIZE, BootRecordStruct.size))
+        if rec is not None and (best is None or rec.sequence > best.sequence):
+            best, where = rec, sector
+    return best, where
+
+
+def write_boot_record(flash: Flash, record: BootRecord) -> None:
+    """Write ``record`` atomically: into the sector not holding the current record."""
+    _, current = read_boot_record(flash)
+    target = BOOT_SECTORS[1] if current == BOOT_SECTORS[0] else BOOT_SECTORS[0]
+    flash.erase_sector(target)
+    flash.program(target * SECTOR_SIZE, record.encode())
+
+
+def slot_bytes(flash: Flash, slot: int) -> bytes:
+    """The image stored in ``slot``, cut to the length its header declares (or raw if that
+    cannot be read)."""
+    raw = flash.read(SLOT_BASE[slot], SLOT_SIZE)
+    if len(raw) >= 16:
+        length = struct.unpack_from("<I", raw, 12)[0]
+        if 0 < length <= SLOT_SIZE:
+            return raw[:length]
+    return raw

@@ -1,0 +1,88 @@
+"""``fcpid flash``: deploy a controller image to a drive over CAN (udsoncan), verified,
+atomic and reversible: erase the inactive slot, download, check, reset into a trial boot,
+and read back the running image's CRC."""
+
+from __future__ import annotations
+
+import struct
+import time
+from collections.abc import Callable
+from typing import Any
+
+from udsoncan import MemoryLocation
+
+from host.client import DriveClient, DriveError
+from protocol.image import FORMAT_VERSION, parse_image
+from protocol.uds import CheckStatus, Did, Routine, Session
+
+SLOT_NAMES = ("A", "B")
+
+
+def check_compatible(client: DriveClient, image_bytes: bytes) -> dict[str, Any]:
+    """What the drive would say to this image, without writing anything."""
+    image = parse_image(image_bytes)
+    hw = struct.unpack(">H", client.read(Did.HARDWARE_ID))[0]
+    version = struct.unpack(">H", client.read(Did.IMAGE_FORMAT_VERSION))[0]
+    node = client.read(Did.NODE_ID)[0]
+    problems = []
+    if image.header.hardware_id != hw:
+        problems.append(f"image is for hardware {image.header.hardware_id}, drive is {hw}")
+    if image.header.axis_id != node:
+        problems.append(f"image is for axis {image.header.axis_id}, drive is node {node}")
+    if image.header.format_version != version or version != FORMAT_VERSION:
+        problems.append(f"image format {image.header.format_version}, drive runs {version}")
+    return {"compatible": not problems, "problems": problems, "bytes": len(image_bytes),
+            "crc32": f"0x{image.crc32:08x}"}
+
+
+def flash_image(client: DriveClient, image_bytes: bytes,
+                progress: Callable[[int, int], None] | None = None,
+                reset_timeout_s: float = 10.0) -> dict[str, Any]:
+    """Deploy ``image_bytes``; returns bytes, seconds, bytes_per_s, crc32, slot, trial."""
+    image = parse_image(image_bytes)  # never send what the drive would refuse
+    compat = check_compatible(client, image_bytes)
+    if not compat["compatible"]:
+        raise DriveError("; ".join(compat["problems"]))
+    start = time.monotonic()
+    client._call(client.uds.change_session, Session.PROGRAMMING)
+    client._call(client.uds.unlock_security_access, 1)
+    erased = client._call(client.uds.start_routine, Routine.ERASE_SLOT)
+    slot, address, _size = struct.unpack(">BII", erased.service_data.routine_status_record)
+    response = client._call(client.uds.request_download,
+                            MemoryLocation(address, len(image_bytes), 32, 32))
+    block = response.service_data.max_length - 2
+    counter = 0
+    sent = 0
+    transfer_start = time.monotonic()
+    while sent < len(image_bytes):
+        counter = (counter + 1) & 0xFF
+        chunk = image_bytes[sent:sent + block]
+        client._call(client.uds.transfer_data, counter, chunk)
+        sent += len(chunk)
+        if progress:
+            progress(sent, len(image_bytes))
+    transfer_s = time.monotonic() - transfer_start
+    client._call(client.uds.request_transfer_exit)
+    checked = client._call(client.uds.start_routine, Routine.CHECK_SLOT)
+    status = CheckStatus(checked.service_data.routine_status_record[0])
+    if status != CheckStatus.OK:
+        raise DriveError(f"the drive refused the downloaded image: {status.name}")
+    client._call(client.uds.ecu_reset, 1)
+    deadline = time.monotonic() + reset_timeout_s
+    running = None
+    while time.monotonic() < deadline:
+        try:
+            running = struct.unpack(">I", client.read(Did.ACTIVE_IMAGE_CRC))[0]
+            boot_slot, trial = client.read(Did.BOOT_STATE)
+            break
+        except DriveError:
+            time.sleep(0.05)
+    if running != image.crc32:
+        raise DriveError(f"after reset the drive runs 0x{running or 0:08x}, "
+                         f"not the new image 0x{image.crc32:08x}")
+    seconds = time.monotonic() - start
+    return {"bytes": len(image_bytes), "seconds": seconds,
+            "bytes_per_s": len(image_bytes) / transfer_s if transfer_s > 0 else None,
+            "transfer_seconds": transfer_s, "crc32": f"0x{image.crc32:08x}",
+            "slot": SLOT_NAMES[boot_slot], "written_slot": SLOT_NAMES[slot],
+            "trial": bool(trial), "format_version": image.header.format_version}

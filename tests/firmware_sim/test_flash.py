@@ -1,0 +1,202 @@
+"""Flash-equivalent deployment: the drive always boots a valid image, whatever happens."""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from firmware_sim.drive.node import DriveConfig, DriveNode
+from firmware_sim.flash import FLASH_SIZE, SECTOR_SIZE, SLOT_SECTORS, Flash, PowerLoss
+from host.image_builder import build_controller_image
+from host.params import ControllerParams
+from protocol.image import ControllerImage
+from protocol.uds import CheckStatus, Nrc
+from tests.firmware_sim.harness import Harness
+
+
+@pytest.fixture()
+def images(reference_params: ControllerParams) -> tuple[ControllerImage, ControllerImage]:
+    old = build_controller_image(reference_params)
+    new = build_controller_image(replace(reference_params, kp=6.5))
+    return old, new
+
+
+def boot_crc(path: Path) -> int:
+    """What a drive powering up from this flash file runs. Booting writes the boot record,
+    so it boots a copy and leaves the file as it was."""
+    copy = path.with_name(path.name + ".boot")
+    copy.write_bytes(path.read_bytes())
+    drive = DriveNode(None, DriveConfig(node_id=1), lambda *a: None, flash=Flash(copy))
+    return drive.image.crc32
+
+
+def program(h: Harness, data: bytes, *, corrupt_at: int | None = None,
+            counters: list[int] | None = None) -> dict:
+    """The deployment a host performs; returns what each step answered."""
+    h.unlock(b"\x10\x02")
+    erased = h.uds(b"\x31\x01\xff\x00")
+    assert erased[:4] == b"\x71\x01\xff\x00", erased
+    _slot, address, _size = struct.unpack(">BII", erased[4:])
+    steps = {"download": h.uds(b"\x34\x00\x44" + struct.pack(">II", address, len(data)))}
+    payload = bytearray(data)
+    if corrupt_at is not None:
+        payload[corrupt_at] ^= 0x10
+    blocks = [bytes(payload[i:i + 1024]) for i in range(0, len(payload), 1024)]
+    counters = counters or [(i + 1) & 0xFF for i in range(len(blocks))]
+    steps["transfer"] = [h.uds(bytes((0x36, c)) + b)
+                         for c, b in zip(counters, blocks, strict=False)]
+    steps["exit"] = h.uds(b"\x37")
+    steps["check"] = h.uds(b"\x31\x01\xff\x01")
+    steps["reset"] = h.uds(b"\x11\x01")
+    return steps
+
+
+def fresh(tmp_path: Path, image: ControllerImage) -> tuple[Path, Flash]:
+    path = tmp_path / "flash.bin"
+    path.unlink(missing_ok=True)
+    return path, Flash(path)
+
+
+def test_complete_deployment_boots_the_new_image_on_trial_then_confirms(
+        tmp_path: Path, images) -> None:
+    old, new = images
+    path, flash = fresh(tmp_path, old)
+    h = Harness(old, flash=flash)
+    steps = program(h, new.to_bytes())
+    assert steps["download"][:2] == b"\x74\x20"
+    assert steps["check"][4] == CheckStatus.OK
+    assert h.drive.image.crc32 == new.crc32 and h.drive.trial
+    h.net.run(1100)  # healthy periods: the trial image is confirmed
+    assert not h.drive.trial
+    assert boot_crc(path) == new.crc32  # a restart from the flash file runs it
+
+
+def test_unconfirmed_trial_image_rolls_back(tmp_path: Path, images) -> None:
+    old, new = images
+    path, flash = fresh(tmp_path, old)
+    h = Harness(old, flash=flash)
+    program(h, new.to_bytes())
+    assert h.drive.image.crc32 == new.crc32 and h.drive.trial
+    assert boot_crc(path) == old.crc32  # the next boot, without confirmation, rolls back
+
+
+def _cut_points(old: ControllerImage, new: ControllerImage, tmp_path: Path) -> dict[str, list]:
+    """Byte counts (from the first flash write of the deployment) at which to cut power."""
+    erase = SLOT_SECTORS * SECTOR_SIZE
+    image = len(new.to_bytes()) + (-len(new.to_bytes()) % 8)
+    return {"erase": [0, 1, 4095, 4096, 9000, erase - 1],
+            "transfer": [erase + round(i * (image - 1) / 20) for i in range(21)],
+            "boot record": [erase + image + k for k in (0, 1, 2000, 4095, 4096, 4100, 4119)]}
+
+
+@pytest.mark.parametrize("phase", ["erase", "transfer", "boot record"])
+def test_power_cut_at_any_point_leaves_a_valid_image(tmp_path: Path, images, phase: str) -> None:
+    old, new = images
+    points = _cut_points(old, new, tmp_path)[phase]
+    assert len(points) >= (20 if phase == "transfer" else 5)
+    for cut in points:
+        path, flash = fresh(tmp_path, old)
+        h = Harness(old, flash=flash)
+        flash.power_cut_after(cut)
+        with pytest.raises(PowerLoss):
+            program(h, new.to_bytes())
+        assert len(path.read_bytes()) == FLASH_SIZE
+        crc = boot_crc(path)
+        assert crc in (old.crc32, new.crc32), (phase, cut)
+        if phase != "boot record":
+            assert crc == old.crc32, (phase, cut)  # never an image that was not verified
+
+
+def test_power_cut_during_trial_bookkeeping_still_boots(tmp_path: Path, images) -> None:
+    old, new = images
+    path, flash = fresh(tmp_path, old)
+    h = Harness(old, flash=flash)
+    program(h, new.to_bytes())
+    for cut in (0, 1, 100, 4095, 4100):  # the boot-record write of the next power-up
+        flash2 = Flash(path)
+        flash2.power_cut_after(cut)
+        with pytest.raises(PowerLoss):
+            DriveNode(None, DriveConfig(node_id=1), lambda *a: None, flash=flash2)
+        assert boot_crc(path) in (old.crc32, new.crc32)
+
+
+def test_corrupted_or_foreign_images_are_never_booted(tmp_path: Path, images,
+                                                      reference_params: ControllerParams
+                                                      ) -> None:
+    old, new = images
+    path, flash = fresh(tmp_path, old)
+    h = Harness(old, flash=flash)
+    steps = program(h, new.to_bytes(), corrupt_at=500)
+    assert steps["check"][4] == CheckStatus.CRC
+    assert h.drive.image.crc32 == old.crc32
+    foreign = build_controller_image(replace(reference_params, axis_id=7))
+    steps = program(h, foreign.to_bytes())
+    assert steps["check"][4] == CheckStatus.WRONG_TARGET
+    assert boot_crc(path) == old.crc32
+
+
+def test_wrong_sequence_duplicates_and_dropped_frames(tmp_path: Path, images) -> None:
+    old, new = images
+    data = new.to_bytes()
+    path, flash = fresh(tmp_path, old)
+    h = Harness(old, flash=flash)
+    # a repeated block is acknowledged and not written twice; a skipped counter is refused
+    h.unlock(b"\x10\x02")
+    erased = h.uds(b"\x31\x01\xff\x00")
+    address = struct.unpack(">I", erased[5:9])[0]
+    h.uds(b"\x34\x00\x44" + struct.pack(">II", address, len(data)))
+    assert h.uds(b"\x36\x02" + data[:1024]) == bytes((0x7F, 0x36, Nrc.WRONG_BLOCK_SEQUENCE_COUNTER))
+    assert h.uds(b"\x36\x01" + data[:1024]) == b"\x76\x01"
+    assert h.uds(b"\x36\x01" + data[:1024]) == b"\x76\x01"  # duplicate: fine
+    assert h.uds(b"\x31\x01\xff\x01")[4] == CheckStatus.INCOMPLETE
+    # frames lost or doubled on the bus: the request never completes, nothing is armed
+    state = {"n": 0}
+
+    def lossy(frame: bytes) -> list[bytes]:
+        state["n"] += 1
+        if frame[0] >> 4 == 2 and state["n"] % 37 == 0:
+            return []
+        if frame[0] >> 4 == 2 and state["n"] % 53 == 0:
+            return [frame, frame]
+        return [frame]
+
+    h2 = Harness(old, flash=Flash(path), frame_filter=lossy)
+    steps = program(h2, data)
+    assert steps["check"] is None or steps["check"][4] != CheckStatus.OK
+    assert boot_crc(path) == old.crc32
+
+
+def test_nothing_is_written_without_security_access(tmp_path: Path, images) -> None:
+    old, _ = images
+    _, flash = fresh(tmp_path, old)
+    h = Harness(old, flash=flash)
+    before = flash.bytes_written
+    assert h.uds(b"\x31\x01\xff\x00") == bytes((0x7F, 0x31, Nrc.SERVICE_NOT_SUPPORTED_IN_SESSION))
+    h.uds(b"\x10\x02")
+    assert h.uds(b"\x31\x01\xff\x00") == bytes((0x7F, 0x31, Nrc.SECURITY_ACCESS_DENIED))
+    assert h.uds(b"\x34\x00\x44" + bytes(8)) == bytes((0x7F, 0x34, Nrc.SECURITY_ACCESS_DENIED))
+    assert flash.bytes_written == before
+
+
+def test_programming_needs_a_disabled_axis(tmp_path: Path, images) -> None:
+    old, _ = images
+    _, flash = fresh(tmp_path, old)
+    h = Harness(old, flash=flash)
+    h.enable()
+    assert h.uds(b"\x10\x02") == bytes((0x7F, 0x10, Nrc.CONDITIONS_NOT_CORRECT))
+
+
+def test_abandoned_transfer_times_out(tmp_path: Path, images) -> None:
+    old, _ = images
+    path, flash = fresh(tmp_path, old)
+    h = Harness(old, flash=flash)
+    h.unlock(b"\x10\x02")
+    erased = h.uds(b"\x31\x01\xff\x00")
+    address = struct.unpack(">I", erased[5:9])[0]
+    h.uds(b"\x34\x00\x44" + struct.pack(">II", address, 2048))
+    h.net.run(5200)  # S3: the session falls back to default and the transfer is dropped
+    assert h.uds(b"\x36\x01" + bytes(1024))[2] == Nrc.SERVICE_NOT_SUPPORTED_IN_SESSION
+    assert boot_crc(path) == old.crc32
