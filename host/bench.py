@@ -12,6 +12,7 @@ from typing import Any
 from firmware_sim.controller import FcpidController
 from host.image_builder import build_controller_image
 from host.params import ControllerParams
+from host.simulate import spawned_sim
 from protocol.image import FeatureFlag
 from protocol.modes import ControlMode
 
@@ -96,9 +97,6 @@ def socketcand_telemetry(params: ControllerParams, seconds: float) -> dict[str, 
     telemetry over loopback with python-can's socketcand interface: lost ticks, and the
     simulator's missed deadlines (from its JSON report)."""
     import json
-    import re
-    import subprocess
-    import sys
     import tempfile
     from pathlib import Path
 
@@ -108,18 +106,7 @@ def socketcand_telemetry(params: ControllerParams, seconds: float) -> dict[str, 
 
     with tempfile.TemporaryDirectory() as tmp:
         stats_path = Path(tmp) / "sim.json"
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "host.cli", "sim", "--realtime", "--serve-socketcand",
-             "127.0.0.1:0", "--json", str(stats_path)],
-            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-        try:
-            port = None
-            while port is None:
-                line = proc.stdout.readline()
-                if not line:
-                    raise RuntimeError("fcpid sim did not start")
-                match = re.search(r"socketcand on 127\.0\.0\.1:(\d+)", line)
-                port = int(match.group(1)) if match else None
+        with spawned_sim("--realtime", "--json", str(stats_path)) as (port, _proc):
             bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="can0")
             ticks = round(seconds * 1000)
             try:
@@ -127,9 +114,6 @@ def socketcand_telemetry(params: ControllerParams, seconds: float) -> dict[str, 
                                 wall_timeout_s=seconds * 2 + 10)
             finally:
                 bus.shutdown()
-        finally:
-            proc.terminate()
-            proc.wait(timeout=30)
         sim = json.loads(stats_path.read_text()) if stats_path.exists() else {}
     return {"seconds": seconds, "ticks_requested": ticks, "ticks_recorded": result["ticks"],
             "lost_ticks": result["lost_ticks"], "frames": sum(result["frames"].values()),
@@ -139,9 +123,6 @@ def socketcand_telemetry(params: ControllerParams, seconds: float) -> dict[str, 
 def flash_throughput(params: ControllerParams, over_socketcand: bool) -> dict[str, Any]:
     """fcpid flash's transfer rate for an image with 1025-point LUTs (7 KiB), in process on the
     virtual bus, or to ``fcpid sim --flash`` in another process over socketcand."""
-    import re
-    import subprocess
-    import sys
     import tempfile
     from dataclasses import replace
     from pathlib import Path
@@ -182,18 +163,7 @@ def flash_throughput(params: ControllerParams, over_socketcand: bool) -> dict[st
                 bus.shutdown()
                 sim_bus.shutdown()
         else:
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "host.cli", "sim", "--serve-socketcand", "127.0.0.1:0",
-                 "--flash", str(flash_path)],
-                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-            try:
-                port = None
-                while port is None:
-                    line = proc.stdout.readline()
-                    if not line:
-                        raise RuntimeError("fcpid sim did not start")
-                    m = re.search(r"socketcand on 127\.0\.0\.1:(\d+)", line)
-                    port = int(m.group(1)) if m else None
+            with spawned_sim("--flash", str(flash_path)) as (port, _proc):
                 bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port,
                               channel="can0")
                 try:
@@ -201,9 +171,6 @@ def flash_throughput(params: ControllerParams, over_socketcand: bool) -> dict[st
                         result = flash_image(client, data)
                 finally:
                     bus.shutdown()
-            finally:
-                proc.terminate()
-                proc.wait(timeout=30)
     return {"image_bytes": len(data), "bytes_per_s": result["bytes_per_s"],
             "seconds": result["seconds"], "slot": result["slot"]}
 

@@ -3,8 +3,15 @@
 from __future__ import annotations
 
 import ipaddress
+import re
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
+from typing import IO
 
 from firmware_sim.netsim import Network
 from firmware_sim.platform.config import PlatformConfig
@@ -61,3 +68,29 @@ def build_network(platform: PlatformConfig, nodes: list[int], image_path: str | 
         flashes = {n: Flash(flash_path if len(nodes) == 1 else f"{flash_path}.node{n}")
                    for n in nodes}
     return Network(platform, node_images(nodes, image_path, params_path), flashes=flashes)
+
+
+@contextmanager
+def spawned_sim(*args: str, stderr: IO[str] | int = subprocess.DEVNULL,
+                start_timeout_s: float = 30.0) -> Iterator[tuple[int, subprocess.Popen]]:
+    """``fcpid sim --serve-socketcand 127.0.0.1:0 ARGS`` in its own process: yields (port,
+    process) once it listens, and terminates it on exit."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "host.cli", "sim", "--serve-socketcand", "127.0.0.1:0", *args],
+        stdout=subprocess.PIPE, stderr=stderr, text=True)
+    try:
+        deadline = time.monotonic() + start_timeout_s
+        port = None
+        while port is None and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            match = re.search(r"socketcand on 127\.0\.0\.1:(\d+)", line)
+            port = int(match.group(1)) if match else None
+        if port is None:
+            raise RuntimeError("fcpid sim did not start")
+        yield port, proc
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            proc.wait(timeout=30)
