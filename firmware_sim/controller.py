@@ -14,8 +14,6 @@ the primitives of :mod:`firmware_sim.fixedpoint` by hand for speed; the conforma
 
 from __future__ import annotations
 
-import math
-
 from firmware_sim.fixedpoint import abs_sat32, clamp, interp_q15, isqrt_u64, sat16, sat32, sat64
 from protocol.image import ControllerImage, DirectionCoefficients, FeatureFlag
 from protocol.modes import ControlMode
@@ -364,7 +362,3 @@ class FcpidController:
         """The loop state carried to the next tick, by :data:`STATE_FIELDS` name."""
         return {name: int(getattr(self, name)) for name in self.STATE_FIELDS}
 
-
-def ticks_to_seconds(ticks_q16: int, period_s: float) -> float:
-    """Q16.16 ticks -> seconds (host-side display helper)."""
-    return math.ldexp(ticks_q16, -16) * period_s

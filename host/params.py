@@ -21,9 +21,10 @@ from protocol.tomlschema import (
     Key,
     Schema,
     anything,
+    file_error,
     non_negative,
+    parse_toml_text,
     positive,
-    read_toml,
     resolve,
 )
 
@@ -188,7 +189,11 @@ def params_from_mapping(doc: Mapping[str, Any]) -> ControllerParams:
 
 def load_params(path: str | Path) -> ControllerParams:
     """Read and validate a params TOML file."""
-    doc = read_toml(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise file_error(path, exc) from None
+    doc = parse_toml_text(text, str(path))
     try:
         return params_from_mapping(doc)
     except ParamsError as exc:

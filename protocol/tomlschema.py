@@ -133,16 +133,12 @@ def parse_toml_text(text: str, origin: str) -> dict[str, Any]:
         raise ConfigError(f"{origin}: not valid TOML ({exc})") from None
 
 
-def read_toml(path: str | Path) -> dict[str, Any]:
-    """Read and parse a TOML file with clear errors for missing/unreadable files."""
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file") from None
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
-    return parse_toml_text(text, str(path))
+def file_error(path: str | Path, exc: OSError) -> ConfigError:
+    """The ConfigError for a file that could not be read (callers do the reading: this package
+    performs no I/O)."""
+    if isinstance(exc, FileNotFoundError):
+        return ConfigError(f"{path}: no such file")
+    return ConfigError(f"{path}: cannot read ({exc.strerror})")
 
 
 def schema_table(schema: Schema) -> str:

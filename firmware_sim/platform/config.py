@@ -20,9 +20,10 @@ from protocol.tomlschema import (
     ConfigError,
     Key,
     Schema,
+    file_error,
     non_negative,
+    parse_toml_text,
     positive,
-    read_toml,
     resolve,
 )
 
@@ -303,7 +304,11 @@ def load_platform(path: str | Path | None = None) -> PlatformConfig:
     """Read a platform TOML (None: the reference platform)."""
     if path is None:
         return reference_platform()
-    doc = read_toml(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise file_error(path, exc) from None
+    doc = parse_toml_text(text, str(path))
     try:
         return platform_from_mapping(doc, base_dir=Path(path).resolve().parent)
     except ConfigError as exc:
