@@ -67,16 +67,20 @@ def flash_image(client: DriveClient, image_bytes: bytes,
     status = CheckStatus(checked.service_data.routine_status_record[0])
     if status != CheckStatus.OK:
         raise DriveError(f"the drive refused the downloaded image: {status.name}")
+    with client.reader.lock:
+        heartbeats = client.reader.counts["HEARTBEAT"]
     client._call(client.uds.ecu_reset, 1)
     deadline = time.monotonic() + reset_timeout_s
-    running = None
-    while time.monotonic() < deadline:
-        try:
-            running = struct.unpack(">I", client.read(Did.ACTIVE_IMAGE_CRC))[0]
-            boot_slot, trial = client.read(Did.BOOT_STATE)
-            break
-        except DriveError:
-            time.sleep(0.05)
+    while True:  # the rebooted drive announces itself with a heartbeat
+        with client.reader.lock:
+            if client.reader.counts["HEARTBEAT"] > heartbeats:
+                break
+        if time.monotonic() > deadline:
+            raise DriveError("no heartbeat from the drive after the reset")
+        time.sleep(0.01)
+    running = struct.unpack(">I", client.read(Did.ACTIVE_IMAGE_CRC))[0]
+    version = struct.unpack(">H", client.read(Did.IMAGE_FORMAT_VERSION))[0]
+    boot_slot, trial = client.read(Did.BOOT_STATE)
     if running != image.crc32:
         raise DriveError(f"after reset the drive runs 0x{running or 0:08x}, "
                          f"not the new image 0x{image.crc32:08x}")
@@ -85,4 +89,4 @@ def flash_image(client: DriveClient, image_bytes: bytes,
             "bytes_per_s": len(image_bytes) / transfer_s if transfer_s > 0 else None,
             "transfer_seconds": transfer_s, "crc32": f"0x{image.crc32:08x}",
             "slot": SLOT_NAMES[boot_slot], "written_slot": SLOT_NAMES[slot],
-            "trial": bool(trial), "format_version": image.header.format_version}
+            "trial": bool(trial), "format_version": version}
