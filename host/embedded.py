@@ -26,7 +26,7 @@ class EmbeddedEmulator:
     images: dict[int, ControllerImage]
 
     def start(self) -> EmbeddedEmulator:
-        channel = f"fcpid-embedded-{next(_channels)}"
+        channel = self.channel = f"fcpid-embedded-{next(_channels)}"
         self.network = Network(self.platform, self.images)
         self._sim_bus = can.Bus(interface="virtual", channel=channel)
         self.runner = SimRunner(self.network, [PythonCanPort(self._sim_bus)])

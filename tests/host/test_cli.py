@@ -131,3 +131,17 @@ def test_telemetry_record_refuses_unknown_trace_format(tmp_path: Path, capsys) -
     assert main(["telemetry", "record", "-i", "virtual", "-c", "nothing", "--duration", "0.01",
                  "-o", str(tmp_path / "x.txt")]) == EXIT_USAGE
     assert "trace format by suffix" in capsys.readouterr().err
+
+
+def test_monitor_reports_state_and_rates(tmp_path: Path, fcpid_image) -> None:
+    from firmware_sim.platform.config import reference_platform
+    from host.embedded import EmbeddedEmulator
+
+    out = tmp_path / "monitor.json"
+    with EmbeddedEmulator(reference_platform().with_base("none"), {1: fcpid_image}) as emu:
+        assert main(["monitor", "-i", "virtual", "-c", emu.channel, "--duration", "0.6",
+                     "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["frames"]["SYNC"] > 100 and report["frames"]["TELEMETRY_A"] > 100
+    assert report["heartbeat"]["state"] == 1  # switch-on disabled
+    assert report["lost_ticks"] == 0 and report["emergencies"] == []
