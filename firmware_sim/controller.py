@@ -201,7 +201,8 @@ class FcpidController:
         mag = stribeck_q15(self._str_cw if sign > 0 else self._str_ccw, d, w)
         return mag if sign > 0 else -mag
 
-    def tick(self, gyro_q31: int, mode: int, ref: int, pos_ref: int = 0) -> int:
+    def tick(self, gyro_q31: int, mode: int, ref: int, pos_ref: int = 0,
+             base_rate_q31: int = 0) -> int:
         """Run one control period; returns the torque command (Q15 of full-scale torque).
 
         ``gyro_q31``: measured inertial speed (Q31). ``mode``: a :class:`ControlMode`.
@@ -209,6 +210,8 @@ class FcpidController:
         the position loop's output and driving the friction feed-forward; TORQUE -> torque
         command (Q15); DISABLED -> ignored.
         ``pos_ref``: POSITION only, target integrated angle (int64 angle units).
+        ``base_rate_q31``: the base's inertial rate as the drive estimates it (Q31; see
+        :mod:`firmware_sim.sensing`), used by the feed-forward when BASE_RELATIVE is set.
         """
         w = gyro_q31
         theta = self.theta + w
@@ -292,6 +295,10 @@ class FcpidController:
         # (``ref``), never the position loop's output, which carries feedback and would turn the
         # friction model into the friction feedback of Fig. 1a.
         ff_ref = ref if mode == _POSITION else r
+        if flags & FeatureFlag.BASE_RELATIVE:
+            # Friction acts on the speed relative to the base, r - w_b. It passes G_q with the
+            # reference, which also smooths the encoder's per-tick quantisation.
+            ff_ref -= base_rate_q31
         ff_ref = slim if ff_ref > slim else -slim if ff_ref < -slim else ff_ref
         r_est = self.r_est_q31
         r_est += (self._gq_beta * (ff_ref - r_est) + _HALF_Q31) >> Q31_FRAC_BITS

@@ -26,6 +26,7 @@ import numpy as np
 from firmware_sim.controller import FcpidController
 from firmware_sim.platform.config import PlatformConfig
 from firmware_sim.platform.plant import AxisPlant
+from firmware_sim.sensing import BaseRateEstimator
 from protocol.canbits import frame_time_s, worst_case_frame_bits
 from protocol.image import ControllerImage
 from protocol.modes import ControlMode
@@ -109,6 +110,8 @@ class CoSimulation:
         self.controller = FcpidController(self.image)
         self.plant = AxisPlant(self.platform, scal.period_s)
         self.timing = Timing.for_platform(self.platform, scal.period_s)
+        self.base_rate = BaseRateEstimator(self.platform.encoder.counts_per_rev,
+                                           self.image.header)
 
     def run(self, ticks: int, reference: Reference, record: bool = True,
             progress: Callable[[int], None] | None = None) -> Trace:
@@ -123,6 +126,7 @@ class CoSimulation:
         plant, ctl = self.plant, self.controller
         tick, advance, set_cmd, sample = ctl.tick, plant.advance, plant.set_torque_command, \
             plant.sample_gyro
+        base_rate, encoder = self.base_rate.update, plant.encoder_counts
         rows: list[tuple] = []
         append = rows.append
         missed = 0
@@ -135,8 +139,9 @@ class CoSimulation:
             q = gyro * gyro_to_q31
             q = int(q + 0.5) if q >= 0 else -int(0.5 - q)
             q = INT32_MAX if q > INT32_MAX else INT32_MIN if q < INT32_MIN else q
+            w_b = base_rate(q, encoder() & 0xFFFF)
             mode, ref, pos_ref = reference(n)
-            cmd = tick(q, mode, ref, pos_ref)
+            cmd = tick(q, mode, ref, pos_ref, w_b)
             advance(delay)
             set_cmd(cmd * q15_to_nm)
             if record:

@@ -65,11 +65,13 @@ class Network:
         self.platform = PlatformNode(platform, self.period_ns, sorted(images),
                                      self._transmitter("platform"))
         self.bus.attach(_Port("platform", self.platform.on_frame,
-                              frozenset(self.platform.actuator_ids)))
+                              frozenset(self.platform.accepted_ids)))
         self.drives: dict[int, DriveNode] = {}
         compute_ns = round(platform.timing.compute_slot_s * 1e9)
         for n, image in sorted(images.items()):
-            cfg = (configs or {}).get(n) or DriveConfig(node_id=n, compute_slot_ns=compute_ns)
+            cfg = (configs or {}).get(n) or DriveConfig(
+                node_id=n, compute_slot_ns=compute_ns,
+                encoder_counts_per_rev=platform.encoder.counts_per_rev)
             drive = DriveNode(image, cfg, self._transmitter(f"drive{n}"),
                               flash=(flashes or {}).get(n))
             self.drives[n] = drive

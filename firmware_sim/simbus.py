@@ -1,9 +1,14 @@
-"""A CAN bus in virtual time: arbitration by identifier, exact frame durations, delivery.
+"""A CAN bus in virtual time: arbitration by identifier, frame durations, delivery.
 
 Nodes attach and get :meth:`SimNode.on_frame` calls. Frames go in with :meth:`SimBus.send`.
 When the bus is idle, the lowest identifier among the pending frames wins arbitration and
-occupies the bus for its exact stuffed length at the bitrate
-(:func:`protocol.canbits.frame_bits`). At the end of transmission every node except the sender
+occupies the bus for its length at the bitrate. By default that is the worst-case stuffed
+length for its data length (:func:`protocol.canbits.worst_case_frame_bits`): bus timing then
+never depends on frame contents such as the SYNC counter, so an experiment gives the same
+result whatever tick it starts on. ``exact_stuffing=True`` uses each frame's exact stuffed
+length (:func:`protocol.canbits.frame_bits`) instead, for bus-load studies; the difference is
+at most 24 bit times (24 µs at 1 Mbit/s) per 8-byte frame. At the end of transmission every
+node except the sender
 receives it with that timestamp. Timed callbacks (:meth:`SimBus.schedule`) interleave with the
 frames in time order, ties broken by insertion order, so a run is deterministic.
 Times are integer nanoseconds.
@@ -17,7 +22,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
-from protocol.canbits import check_frame, frame_bits
+from protocol.canbits import check_frame, frame_bits, worst_case_frame_bits
 
 NS_PER_S = 1_000_000_000
 
@@ -61,7 +66,7 @@ class BusStatistics:
 class SimBus:
     """The bus, its virtual clock and its event queue."""
 
-    def __init__(self, bitrate: int = 1_000_000) -> None:
+    def __init__(self, bitrate: int = 1_000_000, exact_stuffing: bool = False) -> None:
         if not 10_000 <= bitrate <= 1_000_000:
             raise ValueError(f"bitrate {bitrate} outside 10 kbit/s..1 Mbit/s")
         self.bitrate = bitrate
@@ -75,6 +80,8 @@ class SimBus:
         self._busy_until_ns = 0
         self._arbitration_scheduled = False
         self._ns_per_bit = NS_PER_S // bitrate if NS_PER_S % bitrate == 0 else 0
+        self.exact_stuffing = exact_stuffing
+        self._worst_ns = [self._bits_to_ns(worst_case_frame_bits(n)) for n in range(9)]
         self._limit_ns = 0
 
     def attach(self, node: SimNode) -> None:
@@ -85,12 +92,17 @@ class SimBus:
         self._receivers.append((node.name, None if dynamic else accepts,
                                 node if dynamic else None, node.on_frame))
 
-    def frame_duration_ns(self, arbitration_id: int, data: bytes) -> int:
-        """Exact bus time of a frame, intermission included, in ns (rounded up)."""
-        bits = frame_bits(arbitration_id, data, checked=True)
+    def _bits_to_ns(self, bits: int) -> int:
         if self._ns_per_bit:
             return bits * self._ns_per_bit
         return -(-bits * NS_PER_S // self.bitrate)
+
+    def frame_duration_ns(self, arbitration_id: int, data: bytes) -> int:
+        """Bus time of a frame, intermission included, in ns (rounded up): worst-case or
+        exact stuffing (see the module docstring)."""
+        if self.exact_stuffing:
+            return self._bits_to_ns(frame_bits(arbitration_id, data, checked=True))
+        return self._worst_ns[len(data)]
 
     def schedule(self, at_ns: int, callback: Callable[[], None]) -> None:
         """Run ``callback`` at virtual time ``at_ns`` (not before now)."""

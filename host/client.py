@@ -105,6 +105,11 @@ class CyclicReader(can.Listener):
         self.last_tick: int | None = None
         self._unwrapped = -1
         self.emergencies: list[tuple[int, int]] = []
+        self.sync_tick: int | None = None
+        """The latest SYNC counter, unwrapped (None before the first SYNC)."""
+        self.truth: dict[int, tuple[float, float]] = {}
+        """While :attr:`keep_samples`: RIG_TRUTH (inertial angle, base angle in rad) by
+        unwrapped SYNC counter."""
         self.ids = {fr.can_id(spec.function, node_id): spec for spec in fr.CYCLIC_FRAMES
                     if spec.function is not None}
         self.ids[fr.SYNC_ID] = fr.SYNC
@@ -120,7 +125,16 @@ class CyclicReader(can.Listener):
         with self.lock:
             self.counts[spec.name] += 1
             self.last[spec.name] = values
-            if spec is fr.EMERGENCY:
+            if spec is fr.SYNC:
+                tick = int(values["tick"])
+                self.sync_tick = tick if self.sync_tick is None else (
+                    self.sync_tick + ((tick - self.sync_tick) & 0xFFFF))
+            elif spec is fr.RIG_TRUTH:
+                if self.keep_samples and self.sync_tick is not None:
+                    # sent in the period it was sampled in: unwrap against the latest SYNC
+                    tick = self.sync_tick - ((self.sync_tick - int(values["tick"])) & 0xFFFF)
+                    self.truth[tick] = (values["inertial_angle"], values["base_angle"])
+            elif spec is fr.EMERGENCY:
                 self.emergencies.append((int(values["error_code"]), int(values["tick"])))
             if spec in fr.TELEMETRY_FRAMES:
                 tick = int(values["tick"])
@@ -262,6 +276,23 @@ class DriveClient:
 
     def run_sequence(self, segments: list[SegmentSpec]) -> None:
         self._call(self.uds.start_routine, Routine.SEQUENCER, encode_segments(segments))
+
+    def arm_sequence(self, start_sync_tick: int, segments: list[SegmentSpec]) -> None:
+        """Arm ``segments`` to start on SYNC ``start_sync_tick``; DriveError if refused (NRC
+        0x31: that SYNC is already past or too far ahead)."""
+        self._call(self.uds.start_routine, Routine.SEQUENCER_AT,
+                   uds.encode_armed_segments(start_sync_tick, segments))
+
+    def rig_control(self, at_sync_tick: int, seed: int, friction_scale: float,
+                    flags: int) -> None:
+        """Send the emulator's RIG_CONTROL frame for this axis (test rig only)."""
+        scale = round(friction_scale / fr.FRICTION_SCALE_LSB)
+        if not 1 <= scale <= 0xFFFF:
+            raise ValueError(f"friction scale {friction_scale} outside 1e-4..6.55")
+        self.bus.send(can.Message(
+            arbitration_id=fr.can_id(Function.RIG_CONTROL, self.node_id),
+            data=fr.RIG_CONTROL.encode(at_sync_tick & 0xFFFF, seed & 0xFFFF, scale, flags, 0),
+            is_extended_id=False))
 
     def stop_sequence(self) -> None:
         self._call(self.uds.stop_routine, Routine.SEQUENCER)

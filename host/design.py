@@ -143,7 +143,8 @@ class FloatFcpid:
         mag = abs(model.m_dyna(w)) if w > 0.0 else model.friction.f_max
         return sign * mag
 
-    def tick(self, w: float, mode: int, ref: float, pos_ref: float = 0.0) -> float:
+    def tick(self, w: float, mode: int, ref: float, pos_ref: float = 0.0,
+             base_rate: float = 0.0) -> float:
         """One control period; returns the torque command in N·m."""
         p = self.p
         self.theta += w * self.period
@@ -180,6 +181,8 @@ class FloatFcpid:
         lim = p.torque_limit_nm
         u_pid = min(max(u_p + integ + u_d - u_g, -lim), lim)
         ff_ref = ref if mode == ControlMode.POSITION else r
+        if self.flags & FeatureFlag.BASE_RELATIVE:
+            ff_ref -= base_rate  # rad/s, as the image (BASE_RELATIVE)
         ff_ref = min(max(ff_ref, -p.speed_limit_rad_s), p.speed_limit_rad_s)
         self.r_est += self.gq_beta * (ff_ref - self.r_est)
         sign = ((self.r_est > 0) - (self.r_est < 0)) if ff_ref else 0

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import can
 
+from firmware_sim.flash import Flash
 from firmware_sim.netsim import Network
 from firmware_sim.platform.config import PlatformConfig
 from firmware_sim.runner import SimRunner
@@ -24,10 +25,12 @@ class EmbeddedEmulator:
 
     platform: PlatformConfig
     images: dict[int, ControllerImage]
+    flashes: dict[int, Flash] | None = None
+    """With flash the drives boot from it (``images`` are then the factory images)."""
 
     def start(self) -> EmbeddedEmulator:
         channel = self.channel = f"fcpid-embedded-{next(_channels)}"
-        self.network = Network(self.platform, self.images)
+        self.network = Network(self.platform, self.images, flashes=self.flashes)
         self._sim_bus = can.Bus(interface="virtual", channel=channel)
         self.runner = SimRunner(self.network, [PythonCanPort(self._sim_bus)])
         self._thread = threading.Thread(target=self.runner.run, daemon=True,

@@ -1,17 +1,25 @@
-"""The paper's three experiments run on the embedded co-simulation (virtual time).
+"""The paper's three experiments (§5) as drive-side sequences, with their metrics.
 
-These run the controller image and the emulator directly in one process: the reference path
-used for calibration and batch studies. Metrics are in :mod:`host.metrics`; true angles come
-from the emulator.
+Each experiment is a segment list the drive's sequencer runs tick-exactly; a runner from
+:mod:`host.sequence` executes it (over the bus, or directly in the co-simulation) and returns
+telemetry and the emulator's true inertial angle. Metric definitions are in
+:mod:`host.metrics`.
+
+Exp. 3's feed-forward speed: friction acts on the speed relative to the base, so with
+``BASE_RELATIVE`` in the image the feed-forward runs on ``r - w_b``, where the drive estimates
+the base rate ``w_b`` as gyro minus encoder rate (:mod:`firmware_sim.sensing`). With the
+reference 0 that is ``-w_b``: the friction the base drags the payload with.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
 
-from firmware_sim.cosim import CoSimulation, Trace
-from firmware_sim.platform.config import PlatformConfig
+import numpy as np
+
 from host.metrics import (
     SMOOTH_LIMIT_RAD,
     SquareWaveMetrics,
@@ -19,88 +27,149 @@ from host.metrics import (
     max_tracking_error_rad,
     square_wave_metrics,
 )
-from protocol.image import ControllerImage
+from host.sequence import RunTrace
 from protocol.modes import ControlMode
+from protocol.scaling import Scalings
+from protocol.uds import SegmentSpec
 
 SQUARE_AMPLITUDE_DEG_S = 0.2
 SQUARE_PERIOD_S = 0.360
+SQUARE_PERIODS = 6
+"""The first period is excluded from the metrics: five are measured."""
 RAMP_DURATION_S = 6.0
 RAMP_SETTLE_S = 2.0
+RAMP_SEARCH_DEG_S = (0.001, 0.1)
+RAMP_RESOLUTION = 0.05
 ISOLATION_SETTLE_S = 2.0
 ISOLATION_PERIODS = 5
+ISOLATION_BASE_HZ = 1.0
+"""Used only to size the run: the measured window is ISOLATION_PERIODS of the base motion."""
+
+SPEED, POSITION = int(ControlMode.SPEED), int(ControlMode.POSITION)
 
 
-def square_wave(image: ControllerImage, platform: PlatformConfig, periods: int = 6
-                ) -> tuple[SquareWaveMetrics, Trace]:
-    """Exp. 1: ±0.2 °/s speed square wave, 360 ms period, still base."""
-    s = image.header.scalings
-    half = round(SQUARE_PERIOD_S / 2 / s.period_s)
-    amp = s.speed_to_q31(math.radians(SQUARE_AMPLITUDE_DEG_S))
-    speed = int(ControlMode.SPEED)
-    sim = CoSimulation(image, platform.with_base("none"))
-    trace = sim.run(2 * half * periods, lambda n: (speed, amp if (n // half) % 2 == 0 else -amp, 0))
-    metrics = square_wave_metrics(trace["r_rad_s"], trace["gyro_rad_s"], half, s.period_s)
-    return metrics, trace
+class Runner(Protocol):
+    period_s: float
+
+    def run(self, segments: list[SegmentSpec], base_motion: bool = False) -> RunTrace: ...
 
 
+# -- Exp. 1 --------------------------------------------------------------------------------
+def square_segments(scalings: Scalings, periods: int = SQUARE_PERIODS) -> tuple[list[SegmentSpec],
+                                                                                 int]:
+    """±0.2 °/s speed square wave, 360 ms period: (segments, half-period in ticks)."""
+    half = round(SQUARE_PERIOD_S / 2 / scalings.period_s)
+    amp = scalings.speed_to_q31(math.radians(SQUARE_AMPLITUDE_DEG_S))
+    return [SegmentSpec(SPEED, half, amp if k % 2 == 0 else -amp) for k in range(2 * periods)
+            ], half
+
+
+def square_wave(runner: Runner, scalings: Scalings, periods: int = SQUARE_PERIODS
+                ) -> tuple[SquareWaveMetrics, RunTrace]:
+    """Exp. 1 on a still base: metrics from the reference and the measured (gyro) speed."""
+    segments, half = square_segments(scalings, periods)
+    run = runner.run(segments)
+    return square_wave_metrics(run.reference_rad_s, run.measured_rad_s, half,
+                               scalings.period_s), run
+
+
+# -- Exp. 2 --------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class RampResult:
     speed_rad_s: float
     max_error_rad: float
-    trace: Trace
+    run: RunTrace = field(repr=False)
 
     @property
     def smooth(self) -> bool:
         return self.max_error_rad <= SMOOTH_LIMIT_RAD
 
+    @property
+    def target_rad(self) -> np.ndarray:
+        return self.speed_rad_s * self.run.t_s
 
-def ramp(image: ControllerImage, platform: PlatformConfig, speed_rad_s: float,
+
+def ramp(runner: Runner, scalings: Scalings, speed_rad_s: float,
          duration_s: float = RAMP_DURATION_S) -> RampResult:
-    """Exp. 2 at one speed: position ramp theta_r = v·t (with v as speed feed-forward)."""
-    s = image.header.scalings
-    v = s.speed_to_q31(speed_rad_s)
-    position = int(ControlMode.POSITION)
-    sim = CoSimulation(image, platform.with_base("none"))
-    trace = sim.run(round(duration_s / s.period_s), lambda n: (position, v, v * n))
-    target = s.speed_from_q31(v) * trace["t_s"]
-    err = max_tracking_error_rad(target, trace["inertial_angle_rad"],
-                                 round(RAMP_SETTLE_S / s.period_s))
-    return RampResult(speed_rad_s, err, trace)
+    """Exp. 2 at one speed: position ramp theta_r = v·t on a still base (true angle)."""
+    v = scalings.speed_to_q31(speed_rad_s)
+    run = runner.run([SegmentSpec(POSITION, round(duration_s / scalings.period_s), v)])
+    if run.inertial_angle_rad is None:
+        raise ValueError("slope tracking needs the true angle (the emulator's rig)")
+    speed = scalings.speed_from_q31(v)
+    err = max_tracking_error_rad(speed * run.t_s, run.inertial_angle_rad,
+                                 round(RAMP_SETTLE_S / scalings.period_s))
+    return RampResult(speed, err, run)
 
 
-def lowest_smooth_speed(image: ControllerImage, platform: PlatformConfig,
-                        lo_deg_s: float = 0.001, hi_deg_s: float = 0.1,
-                        resolution: float = 0.05) -> tuple[float | None, str]:
-    """Exp. 2: bisection on log v for the lowest smooth speed (deg/s), with a reason if none."""
-    if ramp(image, platform, math.radians(lo_deg_s)).smooth:
-        return lo_deg_s, f"smooth already at the search floor {lo_deg_s} °/s"
-    if not ramp(image, platform, math.radians(hi_deg_s)).smooth:
-        return None, f"not smooth even at {hi_deg_s} °/s"
+@dataclass
+class SmoothSpeedSearch:
+    """Result of the bisection on log v: the lowest smooth speed (°/s) or None with a reason,
+    and every ramp tried (speed °/s -> max error arcsec)."""
+
+    lowest_deg_s: float | None
+    reason: str
+    tried: dict[float, float]
+    runs: dict[float, RampResult] = field(default_factory=dict, repr=False)
+
+
+def lowest_smooth_speed(runner: Runner, scalings: Scalings,
+                        lo_deg_s: float = RAMP_SEARCH_DEG_S[0],
+                        hi_deg_s: float = RAMP_SEARCH_DEG_S[1],
+                        resolution: float = RAMP_RESOLUTION,
+                        duration_s: float = RAMP_DURATION_S,
+                        on_try: Callable[[float], None] | None = None) -> SmoothSpeedSearch:
+    """Exp. 2: bisection on log v between ``lo`` and ``hi`` to ``resolution`` (5 %);
+    ``on_try(v_deg_s)`` is told each speed before it runs."""
+    search = SmoothSpeedSearch(None, "", {})
+
+    def smooth(v_deg_s: float) -> bool:
+        if on_try is not None:
+            on_try(v_deg_s)
+        result = ramp(runner, scalings, math.radians(v_deg_s), duration_s)
+        search.tried[v_deg_s] = math.degrees(result.max_error_rad) * 3600.0
+        search.runs[v_deg_s] = result
+        return result.smooth
+
+    if smooth(lo_deg_s):
+        search.lowest_deg_s = lo_deg_s
+        search.reason = f"smooth already at the search floor {lo_deg_s} °/s"
+        return search
+    if not smooth(hi_deg_s):
+        search.reason = f"not smooth even at {hi_deg_s} °/s"
+        return search
     while hi_deg_s / lo_deg_s > 1.0 + resolution:
         mid = math.sqrt(lo_deg_s * hi_deg_s)
-        if ramp(image, platform, math.radians(mid)).smooth:
+        if smooth(mid):
             hi_deg_s = mid
         else:
             lo_deg_s = mid
-    return hi_deg_s, ""
+    search.lowest_deg_s = hi_deg_s
+    return search
 
 
+# -- Exp. 3 --------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class IsolationResult:
     max_error_rad: float
+    base_amplitude_rad: float
     isolation_db: float
-    trace: Trace
+    settle_ticks: int
+    run: RunTrace = field(repr=False)
 
 
-def isolation(image: ControllerImage, platform: PlatformConfig) -> IsolationResult:
-    """Exp. 3: hold inertial position 0 while the base moves (default 10° at 1 Hz)."""
-    s = image.header.scalings
-    cfg = platform if platform.base.motion != "none" else platform.with_base("sine")
-    period = 1.0 / cfg.base.frequency_hz
-    ticks = round((ISOLATION_SETTLE_S + ISOLATION_PERIODS * period) / s.period_s)
-    position = int(ControlMode.POSITION)
-    sim = CoSimulation(image, cfg)
-    trace = sim.run(ticks, lambda n: (position, 0, 0))
-    settle = round(ISOLATION_SETTLE_S / s.period_s)
-    err = float(abs(trace["inertial_angle_rad"][settle:]).max())
-    return IsolationResult(err, isolation_db(err, math.radians(cfg.base.amplitude_deg)), trace)
+def isolation(runner: Runner, scalings: Scalings, base_hz: float = ISOLATION_BASE_HZ
+              ) -> IsolationResult:
+    """Exp. 3: hold inertial position 0 while the base moves (the platform's configured
+    motion, 10° at 1 Hz by default); the base amplitude is measured from the rig's base angle."""
+    settle = round(ISOLATION_SETTLE_S / scalings.period_s)
+    ticks = settle + round(ISOLATION_PERIODS / base_hz / scalings.period_s)
+    run = runner.run([SegmentSpec(POSITION, ticks, 0)], base_motion=True)
+    if run.inertial_angle_rad is None or run.base_angle_rad is None:
+        raise ValueError("disturbance isolation needs the true angle (the emulator's rig)")
+    base = run.base_angle_rad[settle:]
+    amplitude = 0.5 * float(np.max(base) - np.min(base))
+    if amplitude <= 0.0:
+        raise ValueError("the base did not move: the platform has no base motion configured")
+    err = float(np.max(np.abs(run.inertial_angle_rad[settle:])))
+    return IsolationResult(err, amplitude, isolation_db(err, amplitude), settle, run)

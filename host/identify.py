@@ -32,16 +32,16 @@ import itertools
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from host.client import DriveClient, DriveError
-from protocol.frames import SequencerState
+from host.sequence import BusSequenceRunner, Rig, RunTrace
 from protocol.image import ImageHeader
 from protocol.modes import ControlMode
-from protocol.uds import SegmentFlag, SegmentSpec
+from protocol.uds import Did, SegmentFlag, SegmentSpec
 
 MOTION_THRESHOLD_RAD_S = 5e-4
 CONFIRM_TICKS = 50
@@ -77,31 +77,25 @@ class IdentifyOptions:
     startup_s: float = 0.4
 
 
-@dataclass
-class Trace:
-    """Telemetry of one sequence, one entry per tick (SI units)."""
-
-    measured: np.ndarray
-    command: np.ndarray
-    reference: np.ndarray
-    period_s: float
-    segment_starts: list[int] = field(default_factory=list)
-
-
 class Identifier:
     """Runs the tests through a DriveClient (embedded emulator or a real drive)."""
 
     def __init__(self, client: DriveClient, options: IdentifyOptions,
-                 progress: Callable[[str, float], None] | None = None) -> None:
+                 progress: Callable[[str, float], None] | None = None,
+                 rig: Rig | None = None) -> None:
         self.client = client
         self.options = options
         self.progress = progress or (lambda step, fraction: None)
         header: ImageHeader = client.image_header()
         self.scalings = header.scalings
         self.period_s = self.scalings.period_s
-        self.sim_ticks = 0
-        client.write(_did_motion(), int(self.scalings.speed_to_q31(
+        self.runner = BusSequenceRunner(client, rig)
+        client.write(Did.MOTION_THRESHOLD, int(self.scalings.speed_to_q31(
             MOTION_THRESHOLD_RAD_S)).to_bytes(4, "big", signed=True))
+
+    @property
+    def sim_ticks(self) -> int:
+        return self.runner.sim_ticks
 
     # -- plumbing ------------------------------------------------------------------------
     def ticks(self, seconds: float) -> int:
@@ -115,51 +109,13 @@ class Identifier:
         limit = self.options.max_speed_rad_s
         return self.scalings.speed_to_q31(max(-limit, min(limit, speed)))
 
-    def run(self, segments: list[SegmentSpec]) -> Trace:
+    def run(self, segments: list[SegmentSpec]) -> RunTrace:
         """Run a sequence on the drive and return its telemetry, tick by tick."""
-        reader = self.client.reader
-        with reader.lock:
-            reader.rows.clear()
-            reader.keep_samples = True
-        self.client.run_sequence(segments)
-        deadline = time.monotonic() + 120 + 5 * sum(s.duration_ticks for s in segments) \
-            * self.period_s
-        while True:
-            results = self.client.sequence_results()
-            if results["state"] != SequencerState.RUNNING:
-                break
-            if time.monotonic() > deadline:
-                raise DriveError("sequence did not finish")
-            time.sleep(0.02)
-        if results["state"] != SequencerState.DONE:
-            raise DriveError(f"sequence ended in state {SequencerState(results['state']).name}")
-        first, count = results["first_tick"], results["ticks_run"]
-        wanted = {(first + k) & 0xFFFF: k for k in range(count)}
-        measured = np.full(count, np.nan)
-        command = np.full(count, np.nan)
-        reference = np.full(count, np.nan)
-        while True:
-            with reader.lock:
-                rows = list(reader.rows)
-            for row in rows:
-                k = wanted.get(int(row["tick"]) & 0xFFFF)
-                if k is not None and "command_nm" in row and "measured_rad_s" in row:
-                    measured[k] = row["measured_rad_s"]
-                    command[k] = row["command_nm"]
-                    reference[k] = row.get("reference_rad_s", 0.0)
-            if not np.isnan(measured).any() or time.monotonic() > deadline:
-                break
-            time.sleep(0.02)
-        with reader.lock:
-            reader.keep_samples = False
-        if np.isnan(measured).any():
-            raise DriveError(f"{int(np.isnan(measured).sum())} of {count} telemetry ticks lost")
-        self.sim_ticks += count
-        return Trace(measured, command, reference, self.period_s)
+        return self.runner.run(segments)
 
     # -- 1. breakaway --------------------------------------------------------------------
-    def _motion_tick(self, trace: Trace, start: int) -> int | None:
-        w = trace.measured
+    def _motion_tick(self, trace: RunTrace, start: int) -> int | None:
+        w = trace.measured_rad_s
         for k in range(start, len(w)):
             if abs(w[k]) > MOTION_THRESHOLD_RAD_S:
                 window = w[k:k + CONFIRM_TICKS]
@@ -168,7 +124,7 @@ class Identifier:
         return None
 
     def breakaway_trial(self, sign: int, low_nm: float, high_nm: float, rate_nm_s: float
-                        ) -> tuple[float | None, Trace]:
+                        ) -> tuple[float | None, RunTrace]:
         preload = self.ticks(max(low_nm / self.options.preload_rate_nm_s, 0.05))
         hold = self.ticks(0.1)  # let the pre-sliding transient of the preload die out
         pre = preload + hold
@@ -185,7 +141,7 @@ class Identifier:
         k = self._motion_tick(trace, pre)
         if k is None or k <= pre:
             return None, trace
-        return float(abs(trace.command[k - 1])), trace
+        return float(abs(trace.command_nm[k - 1])), trace
 
     def breakaway(self, sign: int) -> dict[str, Any]:
         o = self.options
@@ -229,12 +185,12 @@ class Identifier:
             for j, (direction, sign) in enumerate((("cw", 1), ("ccw", -1))):
                 a = starts[2 * i + j]
                 window = slice(a + seg // 2, a + seg)
-                speed = float(np.mean(trace.measured[window])) * sign
+                speed = float(np.mean(trace.measured_rad_s[window])) * sign
                 points[direction].append({
                     "speed_rad_s": speed,
                     "reference_rad_s": v,
-                    "friction_nm": float(np.mean(trace.command[window])) * sign,
-                    "torque_std_nm": float(np.std(trace.command[window])),
+                    "friction_nm": float(np.mean(trace.command_nm[window])) * sign,
+                    "torque_std_nm": float(np.std(trace.command_nm[window])),
                     "steady": abs(speed - v) <= o.steady_tolerance * v,
                 })
         return {"points": points, "trace": trace}
@@ -252,7 +208,7 @@ class Identifier:
                 trace = self.run(segments)
                 start = self.ticks(0.3)
                 k = self._motion_tick(trace, start)
-                u_in = abs(float(trace.command[start]))
+                u_in = abs(float(trace.command_nm[start]))
                 if k is not None and u_in > 0:
                     rows.append({"speed_rad_s": sign * v, "u_in_nm": u_in,
                                  "t_yh_s": (k - start) * self.period_s})
@@ -262,12 +218,6 @@ class Identifier:
         t = np.array([r["t_yh_s"] for r in rows])
         lambda_j = float(np.sum(t * x) / np.sum(x * x))
         return {"lambda_j": lambda_j, "runs": rows}
-
-
-def _did_motion() -> int:
-    from protocol.uds import Did
-
-    return int(Did.MOTION_THRESHOLD)
 
 
 def fit_line(points: list[dict[str, float]], from_speed: float) -> dict[str, float]:
@@ -329,10 +279,12 @@ def stribeck_rms(points: list[dict[str, float]], f_max: float, f_k: float, m_v: 
 
 
 def identify(client: DriveClient, options: IdentifyOptions | None = None,
-             progress: Callable[[str, float], None] | None = None) -> dict[str, Any]:
-    """The whole identification; returns the JSON-ready result (SI units, magnitudes)."""
+             progress: Callable[[str, float], None] | None = None,
+             rig: Rig | None = None) -> dict[str, Any]:
+    """The whole identification; returns the JSON-ready result (SI units, magnitudes).
+    With ``rig`` (the emulator) every test starts from a restarted axis: reproducible."""
     o = options or IdentifyOptions()
-    ident = Identifier(client, o, progress)
+    ident = Identifier(client, o, progress, rig)
     start = time.monotonic()
     report: dict[str, Any] = {"details": {}}
     steps = 5
@@ -349,6 +301,7 @@ def identify(client: DriveClient, options: IdentifyOptions | None = None,
     finally:
         try:
             client.disable()
+            ident.runner.close()
         except DriveError:
             pass
     ident.progress("fitting", 4 / steps)

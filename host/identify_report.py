@@ -108,12 +108,12 @@ def write_plots(result: dict[str, Any], out: Path) -> list[Path]:
     fig, axes = plt.subplots(2, 1, figsize=(9, 5.5), sharex=False)
     for ax, direction in zip(axes, ("cw", "ccw"), strict=True):
         for i, trace in enumerate(result["_breakaway_traces"][direction]):
-            t = np.arange(len(trace.command)) * trace.period_s
-            ax.plot(t, np.abs(trace.command), lw=1, label=f"trial {i + 1} torque")
+            t = np.arange(len(trace.command_nm)) * trace.period_s
+            ax.plot(t, np.abs(trace.command_nm), lw=1, label=f"trial {i + 1} torque")
         ax2 = ax.twinx()
         for trace in result["_breakaway_traces"][direction]:
-            t = np.arange(len(trace.measured)) * trace.period_s
-            ax2.plot(t, np.abs(trace.measured) * 1e3, lw=0.6, alpha=0.6)
+            t = np.arange(len(trace.measured_rad_s)) * trace.period_s
+            ax2.plot(t, np.abs(trace.measured_rad_s) * 1e3, lw=0.6, alpha=0.6)
         ax.axhline(result[direction]["f_max"], color="k", ls="--", lw=0.8)
         ax.set_title(f"breakaway {direction}: f_max {result[direction]['f_max']:.4f} N·m")
         ax.set_ylabel("|torque| (N·m)")

@@ -34,7 +34,9 @@ class Function(enum.IntEnum):
     TELEMETRY_D = 0x500
     SERVICE_RESPONSE = 0x580
     SERVICE_REQUEST = 0x600
+    RIG_CONTROL = 0x680
     HEARTBEAT = 0x700
+    RIG_TRUTH = 0x780
 
 
 SYNC_ID = 0x080
@@ -213,9 +215,49 @@ EMERGENCY = FrameSpec("EMERGENCY", Function.EMERGENCY, (
     Field("reserved", Int8ul, 1, "", "0"),
 ), "Fault entered (CANopen EMCY layout: code, register, manufacturer data)", "drive", "event")
 
+class RigFlag(enum.IntFlag):
+    """RIG_CONTROL ``flags`` bits."""
+
+    RESTART = 0x01
+    """Restart the axis at the SYNC instant ``at_tick``: at rest, aligned with the base, bristles
+    relaxed, base time zero, noise reseeded with ``seed``, friction scaled by
+    ``friction_scale``."""
+    BASE_MOTION = 0x02
+    """After the restart the base runs the platform's configured motion (else it is still)."""
+    TRUTH = 0x04
+    """Send RIG_TRUTH every period (applies at once)."""
+
+
+ANGLE_TRUTH_LSB_RAD = 1e-8
+"""RIG_TRUTH inertial angle: 1e-8 rad per LSB (int32: ±21.47 rad)."""
+BASE_ANGLE_LSB_RAD = 1e-5
+"""RIG_TRUTH base angle: 1e-5 rad per LSB (int16: ±0.33 rad, ±18.8°)."""
+FRICTION_SCALE_LSB = 1e-4
+"""RIG_CONTROL friction scale: 1e-4 per LSB (10000 = the configured friction)."""
+
+RIG_CONTROL = FrameSpec("RIG_CONTROL", Function.RIG_CONTROL, (
+    Field("at_tick", Int16ul, 1, "", "SYNC counter whose instant a RESTART takes effect at"),
+    Field("seed", Int16ul, 1, "", "noise seed of the restarted axis"),
+    Field("friction_scale", Int16ul, FRICTION_SCALE_LSB, "",
+          "friction drift factor of the restarted axis (1 = as configured)"),
+    Field("flags", Int8ul, 1, "", "RigFlag bits"),
+    Field("reserved", Int8ul, 1, "", "0"),
+), "Emulator test rig only (no drive uses it): restart an axis in a defined state at a "
+   "given SYNC, so that an experiment armed for the same tick is reproducible", "host",
+   "event")
+
+RIG_TRUTH = FrameSpec("RIG_TRUTH", Function.RIG_TRUTH, (
+    Field("tick", Int16ul, 1, "", "SYNC counter of the sampling instant"),
+    Field("inertial_angle", Int32sl, ANGLE_TRUTH_LSB_RAD, "rad",
+          "true inertial angle of the payload (0 at the restart)"),
+    Field("base_angle", Int16sl, BASE_ANGLE_LSB_RAD, "rad", "base angle"),
+), "Emulator test rig only: ground truth sampled at SYNC (the reference sensor of a real "
+   "rig), sent after the period's actuator frame so it never delays the control loop",
+   "platform", "T (RigFlag.TRUTH)")
+
 CYCLIC_FRAMES: tuple[FrameSpec, ...] = (SYNC, SENSOR, ACTUATOR, SETPOINT, TELEMETRY_A,
                                         TELEMETRY_B, TELEMETRY_C, TELEMETRY_D, HEARTBEAT,
-                                        EMERGENCY)
+                                        EMERGENCY, RIG_CONTROL, RIG_TRUTH)
 TELEMETRY_FRAMES = (TELEMETRY_A, TELEMETRY_B, TELEMETRY_C, TELEMETRY_D)
 
 
@@ -257,6 +299,8 @@ class SequencerState(enum.IntEnum):
     RUNNING = 1
     DONE = 2
     ABORTED = 3
+    ARMED = 4
+    """Uploaded with a start tick (routine SEQUENCER_AT); starts on that SYNC."""
 
 
 def frame_for_id(arbitration_id: int) -> tuple[FrameSpec, int] | None:

@@ -57,6 +57,9 @@ class FeatureFlag(enum.IntFlag):
     """Nonlinear acceleration negative feedback (eq 17)."""
     ANTI_WINDUP = 0x0020
     """Integrator clamped to the torque limit and frozen while the output saturates."""
+    BASE_RELATIVE = 0x0040
+    """Feed-forward on the speed relative to the base: the reference minus the base rate the
+    drive estimates from gyro and encoder (friction acts on the relative speed; Exp. 3)."""
 
     @classmethod
     def fcpid(cls) -> FeatureFlag:

@@ -9,6 +9,7 @@ All multi-byte values in service data are big-endian (ISO 14229 convention). The
 from __future__ import annotations
 
 import enum
+import struct
 import zlib
 from dataclasses import dataclass
 
@@ -75,6 +76,11 @@ class Routine(enum.IntEnum):
     SEQUENCER = 0x0200
     """Run an uploaded segment list tick-exactly (option record: segments)."""
     CLEAR_FAULT_LOG = 0x0201
+    SEQUENCER_AT = 0x0202
+    """Arm a segment list to start on a given SYNC (option record: SYNC counter u16, then the
+    segments). Refused with requestOutOfRange unless that SYNC is 1..30000 periods ahead.
+    At the start the loop state is cleared, so a run depends only on what happens from that
+    tick on. Results and stop: as SEQUENCER."""
     ERASE_SLOT = 0xFF00
     """Erase the inactive image slot (programming session, unlocked); result: slot u8,
     address u32, size u32."""
@@ -118,6 +124,10 @@ class Did(enum.IntEnum):
     TELEMETRY_DIVIDER = 0xFD21
     MOTION_THRESHOLD = 0xFD22
     """Q31 speed (int32) above which a STOP_ON_MOTION segment ends (default 5e-4 rad/s)."""
+    TELEMETRY_FRAMES = 0xFD23
+    """u8 mask of the telemetry frames sent (bit 0: A ... bit 3: D; default 0x0F). Experiments
+    keep A and B (reference, feed-forward, measured speed, command) to leave bus time for the
+    rig's truth frame."""
     DRIVE_STATE = 0xFD30
     PARAMETER_BASE = 0xFE00
     """0xFE00 + index: the controller coefficient :data:`PARAMETER_NAMES` [index] (int32)."""
@@ -186,6 +196,15 @@ class SegmentSpec:
 def encode_segments(segments: list[SegmentSpec]) -> bytes:
     """The option record of a sequencer start."""
     return Array(len(segments), Segment).build([s.as_dict() for s in segments])
+
+
+ARM_HORIZON_TICKS = 30_000
+"""How far ahead (in periods) SEQUENCER_AT may arm a start."""
+
+
+def encode_armed_segments(start_sync_tick: int, segments: list[SegmentSpec]) -> bytes:
+    """The option record of SEQUENCER_AT: the SYNC counter (u16) to start on, the segments."""
+    return struct.pack(">H", start_sync_tick & 0xFFFF) + encode_segments(segments)
 
 
 SEED_SIZE = 4

@@ -35,6 +35,7 @@ from host.experiments import isolation, lowest_smooth_speed, ramp, square_wave  
 from host.image_builder import build_controller_image  # noqa: E402
 from host.metrics import ARCSEC  # noqa: E402
 from host.params import REFERENCE_PARAMS, load_params  # noqa: E402
+from host.sequence import CosimSequenceRunner  # noqa: E402
 from host.tuning import DEFAULT_RULE, ziegler_nichols  # noqa: E402
 from protocol.image import FeatureFlag  # noqa: E402
 from protocol.tomlschema import ConfigError  # noqa: E402
@@ -64,17 +65,19 @@ def evaluate(platform, rule: str = DEFAULT_RULE, profile: bool = True) -> dict:
                             "kd": tuning.params.kd, "kpos": tuning.params.kpos}}
     for name, features in (("pid", FeatureFlag.pid_baseline()), ("fcpid", FeatureFlag.fcpid())):
         image = build_controller_image(tuning.params.with_features(features))
-        sq, _ = square_wave(image, platform)
-        lss, why = lowest_smooth_speed(image, platform)
-        iso = isolation(image, platform)
-        entry = {"square": sq.as_json(), "lowest_smooth_speed_deg_s": lss,
+        runner = CosimSequenceRunner(image, platform, seed=platform.seed)
+        scal = image.header.scalings
+        sq, _ = square_wave(runner, scal)
+        search = lowest_smooth_speed(runner, scal)
+        iso = isolation(runner, scal, platform.base.frequency_hz)
+        entry = {"square": sq.as_json(), "lowest_smooth_speed_deg_s": search.lowest_deg_s,
                  "isolation_db": iso.isolation_db,
                  "isolation_max_error_deg": math.degrees(iso.max_error_rad)}
-        if why:
-            entry["lowest_smooth_speed_reason"] = why
+        if search.reason:
+            entry["lowest_smooth_speed_reason"] = search.reason
         if profile:
             entry["ramp_max_error_arcsec"] = {
-                f"{v:.4g}": ramp(image, platform, math.radians(v)).max_error_rad / ARCSEC
+                f"{v:.4g}": ramp(runner, scal, math.radians(v)).max_error_rad / ARCSEC
                 for v in PROFILE_SPEEDS_DEG_S}
         out[name] = entry
     return out

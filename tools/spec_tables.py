@@ -61,17 +61,22 @@ def bus_load_table() -> str:
                f"{(without + heartbeat) * RATE_HZ / BITRATE:.1%} |")
     out.append(f"| each further axis (SYNC is shared) | {total_axis + heartbeat:.0f} bits = "
                f"{(total_axis + heartbeat) * RATE_HZ / BITRATE:.1%} |")
+    rig = without + sum(worst_case_frame_bits(spec.length)
+                        for spec in (fr.TELEMETRY_A, fr.TELEMETRY_B, fr.RIG_TRUTH))
+    out.append(f"| one axis during an experiment (telemetry A+B, RIG_TRUTH) | "
+               f"{rig + heartbeat:.0f} bits = {(rig + heartbeat) * RATE_HZ / BITRATE:.1%} |")
     return "\n".join(out)
 
 
 def did_table() -> str:
     out = ["| DID | name | read | write |", "|---|---|---|---|"]
-    writable = {uds.Did.WATCHDOG_TICKS, uds.Did.TELEMETRY_DIVIDER}
+    writable = {uds.Did.WATCHDOG_TICKS: "uint16", uds.Did.TELEMETRY_DIVIDER: "uint16",
+                uds.Did.MOTION_THRESHOLD: "int32", uds.Did.TELEMETRY_FRAMES: "uint8"}
     for did in uds.Did:
         if did == uds.Did.PARAMETER_BASE:
             continue
         out.append(f"| 0x{int(did):04X} | {did.name} | yes | "
-                   f"{'yes (uint16)' if did in writable else 'no'} |")
+                   f"{f'yes ({writable[did]})' if did in writable else 'no'} |")
     for i, name in enumerate(uds.PARAMETER_NAMES):
         out.append(f"| 0x{int(uds.Did.PARAMETER_BASE) + i:04X} | parameter `{name}` (int32) | "
                    f"yes | extended session + security, not while operation enabled |")

@@ -21,8 +21,16 @@ from firmware_sim.drive.boot import boot, confirm, install
 from firmware_sim.drive.sequencer import Sequencer
 from firmware_sim.drive.services import UdsServer
 from firmware_sim.flash import Flash, read_boot_record
+from firmware_sim.sensing import BaseRateEstimator
 from protocol import frames as fr
-from protocol.frames import Controlword, DriveState, FaultCode, Function, SequencerState
+from protocol.frames import (
+    Controlword,
+    DriveState,
+    FaultCode,
+    Function,
+    SequencerState,
+    StatusBit,
+)
 from protocol.image import ControllerImage
 from protocol.isotp import IsoTpEndpoint
 from protocol.modes import ControlMode
@@ -53,6 +61,10 @@ class DriveConfig:
     """The drive's own identity; an image must match it to boot (None: the node id)."""
     confirm_ticks: int = 1000
     """A trial image is confirmed after this many healthy control periods."""
+    encoder_counts_per_rev: int = 1 << 20
+    """Resolution of the axis encoder the drive is wired to (the base-rate estimate needs it)."""
+    telemetry_mask: int = 0x0F
+    """Telemetry frames sent (bit 0 = A ... bit 3 = D); DID TELEMETRY_FRAMES."""
 
 
 class FrameScaling:
@@ -161,12 +173,14 @@ class DriveNode:
         self.image = image
         self.scaling = FrameScaling(image)
         self.controller = FcpidController(image)
+        self.base_rate = BaseRateEstimator(self.config.encoder_counts_per_rev, image.header)
         self.period_ns = image.header.period_ns
 
     def reset(self) -> None:
         """Power-on state (ECUReset): switch-on disabled, manual reference off, timers clear."""
         self.state = DriveState.SWITCH_ON_DISABLED
         self.controller = FcpidController(self.image)
+        self.base_rate.reset()
         self.sequencer = Sequencer()
         self.manual = (int(ControlMode.DISABLED), 0, 0)
         self.manual_mode = int(ControlMode.DISABLED)
@@ -179,6 +193,7 @@ class DriveNode:
         self.sensor_misses = 0
         self.encoder_last: int | None = None
         self.telemetry_divider = self.config.telemetry_divider
+        self.telemetry_mask = self.config.telemetry_mask
         self.watchdog_ticks = self.config.watchdog_ticks
         self.motion_threshold_q31 = self.image.header.scalings.speed_to_q31(
             DEFAULT_MOTION_THRESHOLD_RAD_S)
@@ -319,13 +334,31 @@ class DriveNode:
             return self.sequencer.next_reference(gyro_q31, self.motion_threshold_q31)
         return self.manual
 
+    def _start_armed(self) -> None:
+        """The armed sequence starts on this tick from a cleared loop state (the integrated
+        angle and tick counter carry on), so its run depends only on what follows."""
+        self.controller.reset()
+        self.base_rate.reset()
+        self.sequencer.start(self.sequencer.steps, self.controller.theta, self.counters.ticks)
+        self.heartbeat_due = 0
+
     def _tick(self, gyro_q31: int, encoder: int, status: int, now_ns: int) -> None:
+        seq = self.sequencer
+        seq_state = seq.state
+        if (seq_state == SequencerState.ARMED
+                and (self.sync_tick & 0xFFFF) == seq.armed_sync_tick):
+            self._start_armed()
+        if status & StatusBit.ENCODER_VALID:
+            base_rate = self.base_rate.update(gyro_q31, encoder)
+        else:
+            self.base_rate.reset()
+            base_rate = 0
         if self.state == DriveState.FAULT:
             mode, ref, pos_ref = int(ControlMode.DISABLED), 0, 0
         else:
             mode, ref, pos_ref = self.reference(gyro_q31)
         ctl = self.controller
-        cmd = ctl.tick(gyro_q31, mode, ref, pos_ref)
+        cmd = ctl.tick(gyro_q31, mode, ref, pos_ref, base_rate)
         s = self.scaling
         enabled = int(self.state == DriveState.OPERATION_ENABLED)
         slot = self.config.compute_slot_ns
@@ -338,23 +371,35 @@ class DriveNode:
         # in the programming session the axis is disabled: its bus time goes to the download
         if divider and tick % divider == 0 and self.services.session != Session.PROGRAMMING:
             t16 = tick & 0xFFFF
-            flags = (int(ctl.static_active) | (int(abs(ctl.u_pid_q31) >= ctl.image.coefficients
-                                                    .torque_limit_q31) << 1)
-                     | (int(self.sequencer.running) << 2) | (mode << 4))
-            self.transmit(self.ids[Function.TELEMETRY_A], fr.TELEMETRY_A.encode(
-                t16, s.q31_to_speed(ctl.r_q31), s.q15_to_term(ctl.ff_q15)), slot)
-            self.transmit(self.ids[Function.TELEMETRY_B], fr.TELEMETRY_B.encode(
-                t16, s.q31_to_speed(gyro_q31), s.q15_to_term(cmd)), slot)
-            self.transmit(self.ids[Function.TELEMETRY_C], fr.TELEMETRY_C.encode(
-                t16, s.q31_to_term(ctl.u_p_q31), s.q31_to_term(ctl.u_i_q31),
-                s.q31_to_term(ctl.u_d_q31)), slot)
-            self.transmit(self.ids[Function.TELEMETRY_D], fr.TELEMETRY_D.encode(
-                t16, s.q31_to_term(ctl.u_g_q31), int(self.state), flags), slot)
+            mask = self.telemetry_mask
+            if mask & 0x01:
+                self.transmit(self.ids[Function.TELEMETRY_A], fr.TELEMETRY_A.encode(
+                    t16, s.q31_to_speed(ctl.r_q31), s.q15_to_term(ctl.ff_q15)), slot)
+            if mask & 0x02:
+                self.transmit(self.ids[Function.TELEMETRY_B], fr.TELEMETRY_B.encode(
+                    t16, s.q31_to_speed(gyro_q31), s.q15_to_term(cmd)), slot)
+            if mask & 0x04:
+                self.transmit(self.ids[Function.TELEMETRY_C], fr.TELEMETRY_C.encode(
+                    t16, s.q31_to_term(ctl.u_p_q31), s.q31_to_term(ctl.u_i_q31),
+                    s.q31_to_term(ctl.u_d_q31)), slot)
+            if mask & 0x08:
+                flags = (int(ctl.static_active)
+                         | (int(abs(ctl.u_pid_q31) >= ctl.image.coefficients.torque_limit_q31)
+                            << 1)
+                         | (int(self.sequencer.running) << 2) | (mode << 4))
+                self.transmit(self.ids[Function.TELEMETRY_D], fr.TELEMETRY_D.encode(
+                    t16, s.q31_to_term(ctl.u_g_q31), int(self.state), flags), slot)
+        if seq.state != seq_state:
+            self.heartbeat_due = 0  # a sequencer state change is reported at once
+        if now_ns >= self.heartbeat_due:
+            # with SYNC running the heartbeat follows the tick's frames, at a phase fixed by
+            # the tick count, so it never delays a SYNC or a sensor frame
+            self._heartbeat(slot)
 
-    def _heartbeat(self) -> None:
+    def _heartbeat(self, delay_ns: int = 0) -> None:
         self.transmit(self.ids[Function.HEARTBEAT], fr.HEARTBEAT.encode(
             int(self.state), self.reference_mode(), int(self.sequencer.state),
-            int(self.state == DriveState.FAULT)), 0)
+            int(self.state == DriveState.FAULT)), delay_ns)
         self.heartbeat_due = self.now_ns + self.config.heartbeat_ticks * self.period_ns
 
     def reference_mode(self) -> int:
@@ -377,8 +422,13 @@ class DriveNode:
                 and self.counters.ticks - self.boot_tick >= self.config.confirm_ticks):
             confirm(self.flash)
             self.trial = False
-        if now_ns >= self.heartbeat_due:
+        # without ticks (no SYNC, a fault) the timer keeps the heartbeat alive; while ticks
+        # run they send it (one period of grace)
+        if now_ns >= self.heartbeat_due + (self.period_ns if self._ticking(now_ns) else 0):
             self._heartbeat()
+
+    def _ticking(self, now_ns: int) -> bool:
+        return self.sync_seen and now_ns - self.last_sync_ns <= self.period_ns
 
     def _send_isotp(self, data: bytes) -> None:
         self.transmit(self.ids[Function.SERVICE_RESPONSE], data, 0)

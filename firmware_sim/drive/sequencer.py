@@ -43,6 +43,15 @@ class Sequencer:
         self.ticks_run = 0
         self.first_tick = 0
         self.pos_ref = 0
+        self.armed_sync_tick = 0
+
+    def arm(self, steps: tuple[Step, ...], sync_tick: int) -> None:
+        """Hold ``steps`` until the period of SYNC counter ``sync_tick`` (low 16 bits)."""
+        self.steps = steps
+        self.index = 0
+        self.ticks_run = 0
+        self.armed_sync_tick = sync_tick & 0xFFFF
+        self.state = SequencerState.ARMED
 
     def start(self, steps: tuple[Step, ...], theta_now: int, tick_now: int) -> None:
         self.steps = steps
@@ -54,7 +63,7 @@ class Sequencer:
         self.state = SequencerState.RUNNING
 
     def abort(self) -> None:
-        if self.state == SequencerState.RUNNING:
+        if self.state in (SequencerState.RUNNING, SequencerState.ARMED):
             self.state = SequencerState.ABORTED
 
     @property

@@ -210,6 +210,8 @@ class UdsServer:
             return struct.pack(">H", node.telemetry_divider)
         if did == Did.MOTION_THRESHOLD:
             return struct.pack(">i", node.motion_threshold_q31)
+        if did == Did.TELEMETRY_FRAMES:
+            return bytes((node.telemetry_mask,))
         if did == Did.DRIVE_STATE:
             return bytes((int(node.state),))
         index = did - Did.PARAMETER_BASE
@@ -251,6 +253,13 @@ class UdsServer:
                 node.watchdog_ticks = value
             else:
                 node.telemetry_divider = value
+            return b"\x6e" + request[1:3]
+        if did == Did.TELEMETRY_FRAMES:
+            if len(data) != 1:
+                raise ServiceError(Nrc.INCORRECT_LENGTH)
+            if data[0] > 0x0F:
+                raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
+            node.telemetry_mask = data[0]
             return b"\x6e" + request[1:3]
         if did == Did.MOTION_THRESHOLD:
             if len(data) != 4:
@@ -308,13 +317,24 @@ class UdsServer:
             raise ServiceError(Nrc.SUB_FUNCTION_NOT_SUPPORTED)
         head = bytes((0x71, control)) + request[2:4]
         node = self.node
-        if routine == Routine.SEQUENCER:
+        if routine in (Routine.SEQUENCER, Routine.SEQUENCER_AT):
             seq = node.sequencer
             if control == RoutineControlType.START:
+                if routine == Routine.SEQUENCER_AT:
+                    if len(record) < 2:
+                        raise ServiceError(Nrc.INCORRECT_LENGTH)
+                    at_tick = (record[0] << 8) | record[1]
+                    record = record[2:]
                 steps = self._parse_segments(record)
                 if node.state != DriveState.OPERATION_ENABLED:
                     raise ServiceError(Nrc.CONDITIONS_NOT_CORRECT)
-                seq.start(steps, node.controller.theta, node.counters.ticks)
+                if routine == Routine.SEQUENCER:
+                    seq.start(steps, node.controller.theta, node.counters.ticks)
+                else:
+                    ahead = (at_tick - node.sync_tick) & 0xFFFF
+                    if not 1 <= ahead <= uds.ARM_HORIZON_TICKS:
+                        raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)  # already past, or too far
+                    seq.arm(steps, at_tick)
                 return head + bytes((int(seq.state),))
             if record:
                 raise ServiceError(Nrc.INCORRECT_LENGTH)

@@ -118,22 +118,27 @@ class AxisPlant:
         self.gyro_noise = cfg.gyro.noise_rms_rad_s
         self.gyro_bias = cfg.gyro.bias_rad_s
         self.gyro_lsb = cfg.gyro.lsb_rad_s
-        self.gyro_fifo: deque[float] = deque([0.0] * cfg.gyro.delay_samples)
+        self.gyro_delay = cfg.gyro.delay_samples
         self.counts_per_rev = cfg.encoder.counts_per_rev
         self._factors: dict[float, tuple[int, float, float, float]] = {}
         self.reset()
 
     def reset(self) -> None:
-        """Axis at rest, aligned with the base, bristles relaxed, motor off."""
+        """Axis aligned with the base and at rest in inertial space (as if already stabilised
+        when the base starts moving), bristles relaxed, motor off.
+
+        Starting it at the base's rate instead would have the loop brake 1.1 rad/s in the
+        first milliseconds, and the gyro's bandwidth lag would leave the integrated gyro angle
+        tau·w0 (about 360 arcsec) away from the truth for the rest of the run.
+        """
         self.t = 0.0
-        b0 = self.base.angle(0.0)
-        w0 = self.base.rate(0.0)
-        self.theta_m = self.theta_l = b0
-        self.w_m = self.w_l = w0  # moving with the base: no relative motion at start
+        self.theta_m = self.theta_l = self.base.angle(0.0)
+        self.w_m = self.w_l = 0.0
         self.z = 0.0
         self.torque_nm = 0.0
         self.torque_cmd_nm = 0.0
-        self.gyro_state = w0
+        self.gyro_state = 0.0
+        self.gyro_fifo: deque[float] = deque([self.gyro_bias] * self.gyro_delay)
         self.friction_nm = 0.0
 
     # -- actuation -------------------------------------------------------------------------

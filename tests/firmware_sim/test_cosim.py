@@ -51,8 +51,9 @@ class Recorder:
         self.frames.append((frame, now_ns))
 
 
-def test_bus_arbitrates_by_identifier_and_times_frames_exactly() -> None:
-    bus = SimBus(1_000_000)
+@pytest.mark.parametrize("exact", [False, True])
+def test_bus_arbitrates_by_identifier_and_times_frames(exact: bool) -> None:
+    bus = SimBus(1_000_000, exact_stuffing=exact)
     a, b = Recorder("a"), Recorder("b")
     bus.attach(a)
     bus.attach(b)
@@ -63,15 +64,16 @@ def test_bus_arbitrates_by_identifier_and_times_frames_exactly() -> None:
     ids = [f.arbitration_id for f, _ in b.frames]
     assert ids == [0x080, 0x181, 0x300]
     assert a.frames == []  # no echo to the sender
-    t1 = frame_bits(0x080, bytes(8)) * 1000
-    t2 = t1 + frame_bits(0x181, b"\x01\x02") * 1000
+    bits = frame_bits if exact else (lambda ident, data: worst_case_frame_bits(len(data)))
+    t1 = bits(0x080, bytes(8)) * 1000
+    t2 = t1 + bits(0x181, b"\x01\x02") * 1000
     assert [now for _, now in b.frames][:2] == [t1, t2]
     assert all(f.timestamp_ns == now for f, now in b.frames)
     assert bus.stats.frames == 3 and bus.load == pytest.approx(bus.stats.busy_ns / 10_000_000)
 
 
 def test_frames_queued_while_busy_wait_and_events_interleave() -> None:
-    bus = SimBus(500_000)
+    bus = SimBus(500_000, exact_stuffing=True)
     r = Recorder("r")
     bus.attach(r)
     log: list[str] = []

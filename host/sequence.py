@@ -1,0 +1,226 @@
+"""Run a drive-side sequence and collect what it did, tick by tick.
+
+Two executors give the same :class:`RunTrace` for the same segment list:
+
+* :class:`BusSequenceRunner`, the product path: the drive's sequencer over CAN (embedded
+  emulator, ``fcpid sim`` or a real drive). Telemetry comes from the drive's frames; the true
+  inertial angle from the emulator's RIG_TRUTH frames when a :class:`Rig` is present.
+* :class:`CosimSequenceRunner`: the same drive sequencer code driving the controller image
+  and the plant in one lockstep loop, for calibration and batch studies.
+
+Reproducibility over the bus: with a rig, every run is *armed* for a SYNC a little ahead
+(routine SEQUENCER_AT) and the rig restarts the axis at that same SYNC (RIG_CONTROL). From
+that instant the run depends only on the seed, the images and the segments; the host sends
+nothing while it runs (it waits on the SYNC counter it sees), so no host frame can shift the
+control loop's frames on the bus.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_sim.cosim import CoSimulation
+from firmware_sim.drive.sequencer import Sequencer, Step
+from firmware_sim.platform.config import PlatformConfig
+from host.client import DriveClient, DriveError
+from protocol.frames import RigFlag, SequencerState
+from protocol.image import ControllerImage
+from protocol.uds import Did, Nrc, SegmentFlag, SegmentSpec
+
+EXPERIMENT_TELEMETRY_MASK = 0x03
+"""Telemetry A and B: reference, feed-forward, measured speed and command (DID 0xFD23)."""
+FIRST_ARM_MARGIN_TICKS = 400
+MAX_ARM_MARGIN_TICKS = 25_000
+
+
+@dataclass
+class RunTrace:
+    """One sequence, one entry per tick (SI units). ``inertial_angle_rad`` and
+    ``base_angle_rad`` are the emulator's truth (None without a rig)."""
+
+    reference_rad_s: np.ndarray
+    measured_rad_s: np.ndarray
+    command_nm: np.ndarray
+    feedforward_nm: np.ndarray
+    period_s: float
+    inertial_angle_rad: np.ndarray | None = None
+    base_angle_rad: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.measured_rad_s)
+
+    @property
+    def t_s(self) -> np.ndarray:
+        return np.arange(len(self)) * self.period_s
+
+
+@dataclass
+class Rig:
+    """The emulator's test-rig controls for one axis; ``seed`` numbers the runs' noise."""
+
+    seed: int = 0
+    friction_scale: float = 1.0
+    runs: int = 0
+
+    def next_seed(self) -> int:
+        self.runs += 1
+        return (self.seed + self.runs - 1) & 0xFFFF
+
+
+class BusSequenceRunner:
+    """Runs sequences on a drive through :class:`DriveClient`."""
+
+    def __init__(self, client: DriveClient, rig: Rig | None = None) -> None:
+        self.client = client
+        self.rig = rig
+        header = client.image_header()
+        self.period_s = header.scalings.period_s
+        self.margin = FIRST_ARM_MARGIN_TICKS
+        self.sim_ticks = 0
+        if rig is not None:
+            client.write(Did.TELEMETRY_FRAMES, bytes((EXPERIMENT_TELEMETRY_MASK,)))
+
+    def close(self) -> None:
+        """Leave the rig idle (no truth frames, nothing pending) and telemetry complete."""
+        if self.rig is not None:
+            self.client.rig_control(0, 0, 1.0, 0)
+            self.client.write(Did.TELEMETRY_FRAMES, b"\x0f")
+
+    def run(self, segments: list[SegmentSpec], base_motion: bool = False) -> RunTrace:
+        """Run ``segments`` and return their telemetry (and truth, with a rig)."""
+        reader = self.client.reader
+        with reader.lock:
+            reader.rows.clear()
+            reader.truth.clear()
+            reader.keep_samples = True
+        try:
+            if self.rig is None:
+                self.client.run_sequence(segments)
+                start = None
+            else:
+                start = self._arm(segments, base_motion)
+            results = self._wait(segments, start)
+            return self._collect(results, start)
+        finally:
+            with reader.lock:
+                reader.keep_samples = False
+
+    def _sync_now(self) -> int:
+        deadline = time.monotonic() + 5.0
+        while self.client.reader.sync_tick is None:
+            if time.monotonic() > deadline:
+                raise DriveError("no SYNC on the bus")
+            time.sleep(0.005)
+        return self.client.reader.sync_tick
+
+    def _arm(self, segments: list[SegmentSpec], base_motion: bool) -> int:
+        rig = self.rig
+        assert rig is not None
+        seed = rig.next_seed()
+        flags = int(RigFlag.RESTART | RigFlag.TRUTH | (RigFlag.BASE_MOTION if base_motion
+                                                       else 0))
+        while True:
+            start = self._sync_now() + self.margin
+            self.client.rig_control(start, seed, rig.friction_scale, flags)
+            try:
+                self.client.arm_sequence(start, segments)
+                return start
+            except DriveError as exc:
+                if f"0x{int(Nrc.REQUEST_OUT_OF_RANGE):02x}" not in str(exc) or \
+                        self.margin >= MAX_ARM_MARGIN_TICKS:
+                    raise
+                self.margin = min(2 * self.margin, MAX_ARM_MARGIN_TICKS)  # the host was slow
+
+    def _wait(self, segments: list[SegmentSpec], start: int | None) -> dict[str, int]:
+        total = sum(s.duration_ticks for s in segments)
+        deadline = time.monotonic() + 120 + 5 * total * self.period_s
+        if start is not None:
+            # passive: nothing goes on the bus until the drive has run the whole sequence
+            while self.client.reader.sync_tick < start + total + 2:
+                if time.monotonic() > deadline:
+                    raise DriveError("sequence did not finish")
+                time.sleep(0.01)
+        while True:
+            results = self.client.sequence_results()
+            if results["state"] not in (SequencerState.RUNNING, SequencerState.ARMED):
+                break
+            if time.monotonic() > deadline:
+                raise DriveError("sequence did not finish")
+            time.sleep(0.02)
+        if results["state"] != SequencerState.DONE:
+            raise DriveError(f"sequence ended in state {SequencerState(results['state']).name}")
+        return results
+
+    def _collect(self, results: dict[str, int], start: int | None) -> RunTrace:
+        reader = self.client.reader
+        first, count = results["first_tick"], results["ticks_run"]
+        wanted = {(first + k) & 0xFFFF: k for k in range(count)}
+        columns = {name: np.full(count, np.nan) for name in (
+            "reference_rad_s", "measured_rad_s", "command_nm", "feedforward_nm")}
+        deadline = time.monotonic() + 10.0
+        while True:
+            with reader.lock:
+                rows = list(reader.rows)
+            for row in rows:
+                k = wanted.get(int(row["tick"]) & 0xFFFF)
+                if k is not None and "command_nm" in row and "reference_rad_s" in row:
+                    for name, column in columns.items():
+                        column[k] = row.get(name, np.nan)
+            if not np.isnan(columns["measured_rad_s"]).any() or time.monotonic() > deadline:
+                break
+            time.sleep(0.02)
+        lost = int(np.isnan(columns["measured_rad_s"]).sum())
+        if lost:
+            raise DriveError(f"{lost} of {count} telemetry ticks lost")
+        angle = base = None
+        if start is not None:
+            with reader.lock:
+                truth = dict(reader.truth)
+            pairs = [truth.get(start + k) for k in range(count)]
+            missing = sum(p is None for p in pairs)
+            if missing:
+                raise DriveError(f"{missing} of {count} RIG_TRUTH ticks lost")
+            angle = np.array([p[0] for p in pairs])
+            base = np.array([p[1] for p in pairs])
+        self.sim_ticks += count
+        return RunTrace(period_s=self.period_s, inertial_angle_rad=angle, base_angle_rad=base,
+                        **columns)
+
+
+class CosimSequenceRunner:
+    """The drive's sequencer feeding the controller image and plant directly (no bus)."""
+
+    def __init__(self, image: ControllerImage, platform: PlatformConfig, seed: int = 0,
+                 friction_scale: float = 1.0) -> None:
+        self.image = image
+        self.platform = platform
+        self.rig = Rig(seed, friction_scale)
+        self.period_s = image.header.scalings.period_s
+        self.sim_ticks = 0
+
+    def run(self, segments: list[SegmentSpec], base_motion: bool = False) -> RunTrace:
+        cfg = self.platform.with_seed(self.rig.next_seed())
+        cfg = cfg.with_friction(drift=cfg.friction.drift * self.rig.friction_scale)
+        if not base_motion:
+            cfg = cfg.with_base("none")
+        sim = CoSimulation(self.image, cfg)
+        seq = Sequencer()
+        seq.start(tuple(Step(s.mode, s.duration_ticks, s.start,
+                             s.start if s.end is None else s.end,
+                             bool(s.flags & SegmentFlag.STOP_ON_MOTION))
+                        for s in segments), 0, 0)
+        total = sum(s.duration_ticks for s in segments)
+
+        def reference(n: int) -> tuple[int, int, int]:
+            return seq.next_reference()
+
+        trace = sim.run(total, reference)
+        self.sim_ticks += total
+        scal = self.image.header.scalings
+        return RunTrace(reference_rad_s=trace["r_rad_s"], measured_rad_s=trace["gyro_rad_s"],
+                        command_nm=trace["cmd_nm"], feedforward_nm=trace["ff_nm"],
+                        period_s=scal.period_s, inertial_angle_rad=trace["inertial_angle_rad"],
+                        base_angle_rad=trace["base_angle_rad"])

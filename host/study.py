@@ -1,0 +1,148 @@
+"""The paper's experiments against a drive over the bus: PID against FCPID, ablation, drift.
+
+A :class:`DriveLab` holds one drive session. It switches the controller by writing the image's
+``flags`` coefficient (extended session, security access, with the axis disabled), so PID,
+FCPID and every ablation run the same gains and friction tables, and it runs each experiment
+as a drive-side sequence (:mod:`host.experiments`). Results are JSON-ready dicts in the units
+their keys name; a figure that cannot be determined is ``None`` with a ``…_reason`` beside it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from host import experiments as ex
+from host.client import DriveClient
+from host.sequence import BusSequenceRunner, Rig
+from protocol.image import FeatureFlag
+
+CONTROLLERS: dict[str, FeatureFlag] = {
+    "pid": FeatureFlag.pid_baseline(),
+    "fcpid": FeatureFlag.fcpid(),
+}
+ABLATIONS: dict[str, FeatureFlag] = {
+    "feed-forward": FeatureFlag.FEEDFORWARD,
+    "static zone": FeatureFlag.STATIC_ZONE,
+    "variable integral": FeatureFlag.VARIABLE_INTEGRAL,
+    "incomplete derivative": FeatureFlag.INCOMPLETE_DERIVATIVE,
+    "acceleration feedback": FeatureFlag.ACCEL_FEEDBACK,
+    "base-relative feed-forward speed": FeatureFlag.BASE_RELATIVE,
+}
+"""FCPID with each addition removed in turn (removing the feed-forward removes the static
+zone and the base-relative speed with it: both act only through it)."""
+DRIFT_SCALES = (0.7, 1.0, 1.3)
+EXPERIMENTS = ("square", "ramp", "isolation")
+
+Progress = Callable[[str], None]
+
+
+@dataclass
+class Plan:
+    """How thoroughly to run (the demo's defaults are the issue's definitions)."""
+
+    square_periods: int = ex.SQUARE_PERIODS
+    ramp_resolution: float = ex.RAMP_RESOLUTION
+    ramp_duration_s: float = ex.RAMP_DURATION_S
+    isolation_base_hz: float = ex.ISOLATION_BASE_HZ
+
+
+@dataclass
+class DriveLab:
+    """Experiments on one drive; ``rig`` is the emulator's (None on a real drive)."""
+
+    client: DriveClient
+    rig: Rig | None
+    plan: Plan = field(default_factory=Plan)
+    progress: Progress = field(default=lambda text: None)
+
+    def __post_init__(self) -> None:
+        self.runner = BusSequenceRunner(self.client, self.rig)
+        self.scalings = self.client.image_header().scalings
+        self.features: FeatureFlag | None = None
+
+    @property
+    def sim_time_s(self) -> float:
+        return self.runner.sim_ticks * self.scalings.period_s
+
+    def close(self) -> None:
+        self.client.disable()
+        self.runner.close()
+
+    def use_features(self, features: FeatureFlag) -> None:
+        """Switch the drive's controller (same image, other ``flags``) and enable it."""
+        if features != self.features:
+            self.client.disable()
+            self.client.extended_session(unlock=True)
+            self.client.write_parameter("flags", int(features))
+            self.features = features
+        self.client.enable()
+
+    # -- the three experiments -------------------------------------------------------------
+    def square(self) -> tuple[dict[str, Any], Any]:
+        metrics, run = ex.square_wave(self.runner, self.scalings, self.plan.square_periods)
+        return metrics.as_json(), run
+
+    def ramp(self) -> tuple[dict[str, Any], ex.SmoothSpeedSearch]:
+        search = ex.lowest_smooth_speed(
+            self.runner, self.scalings, resolution=self.plan.ramp_resolution,
+            duration_s=self.plan.ramp_duration_s,
+            on_try=lambda v: self.progress(f"slope tracking at {v:.4g} °/s"))
+        doc: dict[str, Any] = {"lowest_smooth_speed_deg_s": None}
+        floor = ex.RAMP_SEARCH_DEG_S[0]
+        if search.lowest_deg_s is not None and search.lowest_deg_s > floor:
+            doc["lowest_smooth_speed_deg_s"] = search.lowest_deg_s
+        elif search.lowest_deg_s is not None:
+            doc["lowest_smooth_speed_reason"] = (
+                f"smooth at the search floor {floor} °/s: the lowest smooth speed is at most "
+                f"{floor} °/s, below the range searched")
+            doc["lowest_smooth_speed_at_most_deg_s"] = floor
+        else:
+            doc["lowest_smooth_speed_reason"] = search.reason
+        doc["max_error_arcsec_by_speed_deg_s"] = {f"{v:.5g}": e for v, e in
+                                                  sorted(search.tried.items())}
+        return doc, search
+
+    def isolation(self) -> tuple[dict[str, Any], ex.IsolationResult]:
+        result = ex.isolation(self.runner, self.scalings, self.plan.isolation_base_hz)
+        return {"max_error_deg": math.degrees(result.max_error_rad),
+                "isolation_db": result.isolation_db,
+                "base_amplitude_deg": math.degrees(result.base_amplitude_rad)}, result
+
+    def run(self, experiment: str, features: FeatureFlag) -> tuple[dict[str, Any], Any]:
+        """One experiment with one controller: (JSON figures, traces for the plots)."""
+        self.use_features(features)
+        if experiment == "square":
+            return self.square()
+        if experiment == "ramp":
+            return self.ramp()
+        if experiment == "isolation":
+            return self.isolation()
+        raise ValueError(f"unknown experiment {experiment!r} (one of {', '.join(EXPERIMENTS)})")
+
+    # -- studies --------------------------------------------------------------------------
+    def ablation(self, experiment: str) -> dict[str, dict[str, Any]]:
+        """FCPID, then FCPID with each addition removed in turn."""
+        rows = {}
+        for name, flag in (("none (FCPID)", FeatureFlag(0)), *ABLATIONS.items()):
+            self.progress(f"ablation: {experiment} without {name}")
+            rows[name], _ = self.run(experiment, FeatureFlag.fcpid() & ~flag)
+        return rows
+
+    def drift(self, experiment: str, features: FeatureFlag,
+              scales: tuple[float, ...] = DRIFT_SCALES) -> dict[str, dict[str, Any]]:
+        """The emulator's friction scaled against an unchanged image (needs the rig)."""
+        if self.rig is None:
+            raise ValueError("--drift scales the emulator's friction: it needs the emulator")
+        rows = {}
+        nominal = self.rig.friction_scale
+        try:
+            for scale in scales:
+                self.progress(f"drift: {experiment} with friction × {scale}")
+                self.rig.friction_scale = nominal * scale
+                rows[f"{scale:g}"], _ = self.run(experiment, features)
+        finally:
+            self.rig.friction_scale = nominal
+        return rows
