@@ -75,7 +75,7 @@ def cosim_realtime_factor(params: ControllerParams, ticks: int) -> dict[str, Any
 
 def network_realtime_factor(params: ControllerParams, ticks: int) -> dict[str, Any]:
     """Drive node + platform node on the simulated bus, every cyclic frame encoded, arbitrated
-    (exact stuffing) and decoded: × real time."""
+    (worst-case stuffing, the simulator's default) and decoded: × real time."""
     from firmware_sim.netsim import Network
     from firmware_sim.platform.config import reference_platform
 
@@ -175,9 +175,25 @@ def flash_throughput(params: ControllerParams, over_socketcand: bool) -> dict[st
             "seconds": result["seconds"], "slot": result["slot"]}
 
 
+def demo_wall_time(seed: int = 1) -> dict[str, Any]:
+    """The full ``fcpid demo`` on the reference platform (into a temporary directory)."""
+    import tempfile
+    from pathlib import Path
+
+    from firmware_sim.platform.config import reference_platform
+    from host.demo import DemoOptions, run_demo
+    from host.params import REFERENCE_PARAMS, load_params
+
+    with tempfile.TemporaryDirectory() as tmp:
+        document = run_demo(reference_platform(), load_params(REFERENCE_PARAMS),
+                            DemoOptions(seed=seed), Path(tmp))
+    return {"elapsed_s": document["elapsed_s"], "sim_time_s": document["sim_time_s"],
+            "realtime_factor": document["sim_time_s"] / document["elapsed_s"]}
+
+
 def run_benchmarks(params: ControllerParams, ticks: int,
                    progress: Callable[[str], None] | None = None,
-                   socketcand_seconds: float = 5.0) -> dict[str, Any]:
+                   socketcand_seconds: float = 5.0, demo: bool = True) -> dict[str, Any]:
     """Every benchmark figure of the project, as one JSON-ready document."""
     results: dict[str, Any] = {
         "python": platform.python_version(),
@@ -204,4 +220,8 @@ def run_benchmarks(params: ControllerParams, ticks: int,
         progress("flash throughput")
     results["flash"] = {"in_process": flash_throughput(params, over_socketcand=False),
                         "socketcand": flash_throughput(params, over_socketcand=True)}
+    if demo:
+        if progress:
+            progress("fcpid demo (full, reference platform)")
+        results["demo"] = demo_wall_time()
     return results

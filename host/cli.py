@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -28,9 +29,23 @@ out = Console()
 err = Console(stderr=True, soft_wrap=True)
 
 
+def json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float (NaN, ±inf) replaced by None: strict JSON."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if hasattr(value, "item") and not isinstance(value, (str, bytes)):  # numpy scalars
+        return json_safe(value.item())
+    return value
+
+
 def write_json(path: str, document: dict[str, Any]) -> None:
-    """Write ``document`` as JSON to ``path`` ('-' is standard output), creating parent dirs."""
-    text = json.dumps(document, indent=2, sort_keys=False) + "\n"
+    """Write ``document`` as strict JSON (non-finite numbers become null) to ``path`` ('-' is
+    standard output), creating parent dirs."""
+    text = json.dumps(json_safe(document), indent=2, sort_keys=False, allow_nan=False) + "\n"
     if path == "-":
         sys.stdout.write(text)
         return
@@ -120,7 +135,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         task = progress.add_task("benchmarks", total=None)
         results = run_benchmarks(
             params, args.ticks, progress=lambda name: progress.update(task, description=name),
-            socketcand_seconds=args.socketcand_seconds)
+            socketcand_seconds=args.socketcand_seconds, demo=not args.skip_demo)
     t = Table(title=f"fcpid bench (Python {results['python']}, {results['machine']})")
     t.add_column("figure")
     t.add_column("value", justify="right")
@@ -141,6 +156,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         sc = results["socketcand"]
         t.add_row(f"socketcand telemetry, {sc['seconds']:g} s real time: lost ticks / missed "
                   "deadlines", f"{sc['lost_ticks']} / {sc['missed_deadlines']}", "0")
+    if "demo" in results:
+        d = results["demo"]
+        t.add_row(f"fcpid demo wall time ({d['sim_time_s']:.0f} s simulated), s",
+                  f"{d['elapsed_s']:.1f}", "≤ 120")
     out.print(t)
     if args.json:
         write_json(args.json, results)
@@ -364,7 +383,13 @@ def cmd_identify(args: argparse.Namespace) -> int:
     from host.client import DriveClient, open_bus
     from host.embedded import EmbeddedEmulator
     from host.identify import IdentifyOptions, identify
-    from host.identify_report import params_toml, public_report, write_plots, write_sweep_csv
+    from host.identify_report import (
+        friction_truth,
+        params_toml,
+        public_report,
+        write_plots,
+        write_sweep_csv,
+    )
     from host.image_builder import build_controller_image
     from host.params import params_from_mapping
     from host.tuning import ziegler_nichols
@@ -387,9 +412,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
         image = build_controller_image(base.with_features(FeatureFlag.pid_baseline()))
         embedded = EmbeddedEmulator(platform, {args.node: image}).start()
         bus = embedded.bus
-        truth = {d: {k: getattr(getattr(platform.friction, d), k) * (
-            platform.friction.drift if k != "omega_s" else 1.0)
-            for k in ("f_max", "f_k", "omega_s", "m_v")} for d in ("cw", "ccw")}
+        truth = friction_truth(platform)
         source = f"embedded emulator ({args.platform or 'reference platform'})"
     try:
         with DriveClient(bus, args.node) as client, Progress(
@@ -511,6 +534,140 @@ def cmd_image_read(args: argparse.Namespace) -> int:
     return 0
 
 
+def _comparison_table(document: dict[str, Any]) -> Table:
+    from host.report import comparison_rows
+
+    table = Table(title="PID against FCPID (emulated reference platform)")
+    for col in ("metric", "PID", "FCPID", "paper PID", "paper FCPID", "better"):
+        table.add_column(col)
+    for row in comparison_rows(document):
+        table.add_row(*row)
+    return table
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from firmware_sim.platform.config import load_platform
+    from host.demo import DemoOptions, quick_options, run_demo
+
+    platform = load_platform(args.platform)
+    params = load_params(args.params)
+    options = quick_options(args.seed) if args.quick else DemoOptions(seed=args.seed)
+    out_dir = Path(args.out)
+    with Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
+                  TimeElapsedColumn(), console=err, transient=True) as progress:
+        task = progress.add_task("demo", total=1.0)
+        document = run_demo(platform, params, options, out_dir, progress=lambda text, f:
+                            progress.update(task, completed=f, description=text))
+    write_json(str(out_dir / "report.json"), document)
+    if args.json:
+        write_json(args.json, document)
+    out.print(_comparison_table(document))
+    out.print(f"{document['sim_time_s']:.1f} s simulated in {document['elapsed_s']:.1f} s "
+              f"(seed {document['seed']}); wrote {out_dir / 'report.md'}, "
+              f"{out_dir / 'report.html'}, {out_dir / 'report.json'} and the plots",
+              highlight=False)
+    return 0
+
+
+def _experiment_lab(args: argparse.Namespace, stack: Any) -> Any:
+    """A DriveLab on the bus the options name, or on the embedded emulator."""
+    from host.client import DriveClient, open_bus
+    from host.sequence import Rig, detect_rig
+    from host.study import DriveLab
+
+    image_bytes = None
+    if args.image:
+        path = Path(args.image)
+        if not path.exists():
+            raise ParamsError(f"{args.image}: no such file")
+        image_bytes = path.read_bytes()
+        parse_image(image_bytes)
+    if args.interface:
+        from host.flash import flash_image
+
+        bus = open_bus(args)
+        stack.callback(bus.shutdown)
+        client = stack.enter_context(DriveClient(bus, args.node, timeout_s=5.0))
+        if image_bytes is not None:
+            err.print(f"flashing {args.image}…")
+            flash_image(client, image_bytes)
+        rig = Rig(seed=args.seed) if detect_rig(client) else None
+        if rig is None:
+            err.print("no emulator rig on this bus: runs start at once, no true angle")
+    else:
+        from firmware_sim.platform.config import load_platform
+        from host.embedded import EmbeddedEmulator
+        from host.image_builder import build_controller_image
+        from host.tuning import ziegler_nichols
+
+        platform = load_platform(args.platform)
+        if image_bytes is not None:
+            image = parse_image(image_bytes)
+        else:
+            err.print("tuning the embedded emulator's speed loop (critical proportioning)…")
+            image = build_controller_image(ziegler_nichols(load_params(args.params),
+                                                           platform).params)
+        emulator = stack.enter_context(EmbeddedEmulator(platform, {args.node: image}))
+        client = stack.enter_context(DriveClient(emulator.bus, args.node))
+        rig = Rig(seed=args.seed)
+    lab = DriveLab(client, rig)
+    stack.callback(lab.close)
+    return lab
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from contextlib import ExitStack
+
+    from host.report import study_table, write_plots
+    from host.study import CONTROLLERS
+
+    features = CONTROLLERS[args.controller]
+    scales = tuple(float(x) for x in args.drift.split(",")) if args.drift else ()
+    if any(s <= 0 for s in scales):
+        raise ValueError(f"--drift: scales must be positive, got {args.drift}")
+    start = time.monotonic()
+    document: dict[str, Any] = {"experiment": args.experiment, "controller": args.controller,
+                                "seed": args.seed}
+    out_dir = Path(args.out)
+    plots: list[Path] = []
+    with ExitStack() as stack, Progress(SpinnerColumn(), TextColumn("{task.description}"),
+                                        TimeElapsedColumn(), console=err,
+                                        transient=True) as progress:
+        task = progress.add_task(f"{args.experiment} ({args.controller})")
+        lab = _experiment_lab(args, stack)
+        lab.progress = lambda text: progress.update(task, description=text)
+        if args.ablation:
+            document["ablation"] = lab.ablation(args.experiment)
+        elif scales:
+            document["drift"] = lab.drift(args.experiment, features, scales)
+        else:
+            figures, trace = lab.run(args.experiment, features)
+            document[args.experiment] = figures
+            plots = write_plots({args.experiment: {args.controller: trace}}, out_dir)
+        document["sim_time_s"] = lab.sim_time_s
+    document["elapsed_s"] = time.monotonic() - start
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json(str(out_dir / f"{args.experiment}.json"), document)
+    if args.json:
+        write_json(args.json, document)
+    for name in ("ablation", "drift"):
+        if name in document:
+            rows = document[name]
+            keys = tuple(k for k, v in next(iter(rows.values())).items()
+                         if v is None or isinstance(v, (int, float)))
+            out.print(study_table(rows, keys, "removed" if name == "ablation"
+                                  else "friction scale"))
+    if args.experiment in document:
+        for key, value in document[args.experiment].items():
+            if not isinstance(value, dict):
+                out.print(f"{key}: {value if not isinstance(value, float) else f'{value:.4g}'}",
+                          highlight=False)
+    out.print(f"{document['sim_time_s']:.1f} s simulated in {document['elapsed_s']:.1f} s; "
+              f"wrote {out_dir / (args.experiment + '.json')}"
+              + "".join(f", {p}" for p in plots), highlight=False)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="fcpid",
@@ -561,6 +718,42 @@ def build_parser() -> argparse.ArgumentParser:
                        help="largest excursion of any sweep segment, rad")
     add_bus_arguments(ident)
     ident.set_defaults(func=cmd_identify)
+
+    experiment = verbs.add_parser("experiment", help="one of the paper's experiments (§5)")
+    experiment.add_argument("experiment", choices=("square", "ramp", "isolation"),
+                            help="square: Exp. 1; ramp: Exp. 2 (lowest smooth speed); "
+                                 "isolation: Exp. 3")
+    experiment.add_argument("--controller", choices=("pid", "fcpid"), default="fcpid",
+                            help="the image's controller: FCPID or its PID baseline (eq 13)")
+    experiment.add_argument("--image", help="controller image (embedded: run it; on a bus: "
+                            "flash it first). Default: the Table 1 image tuned on the platform")
+    experiment.add_argument("--platform", help="platform TOML for the embedded emulator")
+    experiment.add_argument("--params", default=str(REFERENCE_PARAMS),
+                            help="params TOML for the default image")
+    study = experiment.add_mutually_exclusive_group()
+    study.add_argument("--ablation", action="store_true",
+                       help="FCPID with each addition removed in turn (a table)")
+    study.add_argument("--drift", nargs="?", const="0.7,1.0,1.3", metavar="SCALES",
+                       help="scale the emulator's friction (default 0.7,1.0,1.3) against the "
+                            "unchanged image (a table)")
+    experiment.add_argument("--seed", type=int, default=1, help="noise seed of the runs")
+    experiment.add_argument("--json", metavar="FILE", help="also write the results here")
+    experiment.add_argument("--out", default="experiment-out",
+                            help="directory for the JSON and the plots")
+    add_bus_arguments(experiment)
+    experiment.set_defaults(func=cmd_experiment)
+
+    demo = verbs.add_parser("demo", help="identify, build, flash and compare PID with FCPID "
+                            "on the embedded emulator (the paper's §5)")
+    demo.add_argument("--out", default="demo-out", help="output directory (report, plots)")
+    demo.add_argument("--json", metavar="FILE", help="also write the JSON here")
+    demo.add_argument("--seed", type=int, default=1, help="noise seed (same seed, same JSON)")
+    demo.add_argument("--platform", help="platform TOML (default: the reference platform)")
+    demo.add_argument("--params", default=str(REFERENCE_PARAMS),
+                      help="params TOML for everything identification does not measure")
+    demo.add_argument("--quick", action="store_true",
+                      help="a shortened run (fewer points, coarse searches), for smoke tests")
+    demo.set_defaults(func=cmd_demo)
 
     sim = verbs.add_parser("sim", help="run the platform emulator and drive node(s) on a bus")
     sim.add_argument("--platform", help="platform TOML (default: the reference platform)")
@@ -635,6 +828,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--socketcand-seconds", type=float, default=5.0,
                        help="real-time socketcand telemetry run (0: skip; 60 for acceptance)")
     bench.add_argument("--json", metavar="FILE", help="write the figures as JSON ('-': stdout)")
+    bench.add_argument("--skip-demo", action="store_true",
+                       help="leave out the full demo run (about a minute)")
     bench.set_defaults(func=cmd_bench)
     return parser
 

@@ -158,12 +158,12 @@ class IsolationResult:
     run: RunTrace = field(repr=False)
 
 
-def isolation(runner: Runner, scalings: Scalings, base_hz: float = ISOLATION_BASE_HZ
-              ) -> IsolationResult:
+def isolation(runner: Runner, scalings: Scalings, base_hz: float = ISOLATION_BASE_HZ,
+              periods: int = ISOLATION_PERIODS) -> IsolationResult:
     """Exp. 3: hold inertial position 0 while the base moves (the platform's configured
     motion, 10° at 1 Hz by default); the base amplitude is measured from the rig's base angle."""
     settle = round(ISOLATION_SETTLE_S / scalings.period_s)
-    ticks = settle + round(ISOLATION_PERIODS / base_hz / scalings.period_s)
+    ticks = settle + round(periods / base_hz / scalings.period_s)
     run = runner.run([SegmentSpec(POSITION, ticks, 0)], base_motion=True)
     if run.inertial_angle_rad is None or run.base_angle_rad is None:
         raise ValueError("disturbance isolation needs the true angle (the emulator's rig)")

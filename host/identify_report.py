@@ -10,8 +10,16 @@ from typing import Any
 
 import numpy as np
 
+from firmware_sim.platform.config import PlatformConfig
 from host.params import ControllerParams
 from protocol.image import FeatureFlag, FrictionParams
+
+
+def friction_truth(platform: PlatformConfig) -> dict[str, dict[str, float]]:
+    """The emulator's configured friction (drift applied), as identification reports it."""
+    f = platform.friction
+    return {d: {k: getattr(getattr(f, d), k) * (f.drift if k != "omega_s" else 1.0)
+                for k in ("f_max", "f_k", "omega_s", "m_v")} for d in ("cw", "ccw")}
 
 
 def public_report(result: dict[str, Any]) -> dict[str, Any]:

@@ -224,3 +224,22 @@ class CosimSequenceRunner:
                         command_nm=trace["cmd_nm"], feedforward_nm=trace["ff_nm"],
                         period_s=scal.period_s, inertial_angle_rad=trace["inertial_angle_rad"],
                         base_angle_rad=trace["base_angle_rad"])
+
+
+def detect_rig(client: DriveClient, timeout_s: float = 1.0) -> bool:
+    """True when the bus has the emulator's test rig for this axis (it answers RIG_CONTROL
+    with RIG_TRUTH frames); a real drive's bus has none."""
+    reader = client.reader
+    with reader.lock:
+        before = reader.counts["RIG_TRUTH"]
+    client.rig_control(0, 0, 1.0, int(RigFlag.TRUTH))
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline:
+            with reader.lock:
+                if reader.counts["RIG_TRUTH"] > before:
+                    return True
+            time.sleep(0.01)
+        return False
+    finally:
+        client.rig_control(0, 0, 1.0, 0)

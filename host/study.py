@@ -47,6 +47,7 @@ class Plan:
     ramp_resolution: float = ex.RAMP_RESOLUTION
     ramp_duration_s: float = ex.RAMP_DURATION_S
     isolation_base_hz: float = ex.ISOLATION_BASE_HZ
+    isolation_periods: int = ex.ISOLATION_PERIODS
 
 
 @dataclass
@@ -106,7 +107,8 @@ class DriveLab:
         return doc, search
 
     def isolation(self) -> tuple[dict[str, Any], ex.IsolationResult]:
-        result = ex.isolation(self.runner, self.scalings, self.plan.isolation_base_hz)
+        result = ex.isolation(self.runner, self.scalings, self.plan.isolation_base_hz,
+                              self.plan.isolation_periods)
         return {"max_error_deg": math.degrees(result.max_error_rad),
                 "isolation_db": result.isolation_db,
                 "base_amplitude_deg": math.degrees(result.base_amplitude_rad)}, result

@@ -17,13 +17,6 @@ from protocol.uds import Did, Nrc, SegmentSpec, encode_segments
 from tests.firmware_sim.harness import Harness
 
 
-@pytest.fixture()
-def h(fcpid_image: ControllerImage) -> Harness:
-    harness = Harness(fcpid_image)
-    harness.net.run(5)
-    return harness
-
-
 def test_cia402_state_machine(h: Harness) -> None:
     d = h.drive
     assert d.state == DriveState.SWITCH_ON_DISABLED

@@ -1,0 +1,127 @@
+"""``fcpid demo``: the whole job on the embedded emulator, from an unknown axis to the report.
+
+1. The drive boots a factory image: the PID baseline with gains from critical proportioning
+   on the platform (``host.tuning``), as a servo engineer would commission it.
+2. Identification over the bus (``host.identify``) gives the friction and the static zone.
+3. The FCPID image built from it is flashed over the bus (``host.flash``).
+4. The three experiments of §5 run for PID and FCPID (same image, ``flags`` switched).
+5. ``report.md``, ``report.html``, ``report.json`` and the plots go to the output directory.
+
+Every sequence runs armed against a rig restart (:mod:`host.sequence`), so the same seed gives
+the same JSON apart from ``elapsed_s``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from firmware_sim.flash import Flash
+from firmware_sim.platform.config import PlatformConfig
+from host.client import DriveClient
+from host.embedded import EmbeddedEmulator
+from host.flash import flash_image
+from host.identify import IdentifyOptions, identify
+from host.identify_report import friction_truth, params_toml, public_report
+from host.image_builder import build_controller_image
+from host.params import ControllerParams, params_from_mapping
+from host.report import report_html, report_markdown, write_plots
+from host.sequence import Rig
+from host.study import CONTROLLERS, EXPERIMENTS, DriveLab, Plan
+from host.tuning import ziegler_nichols
+from protocol.image import FeatureFlag
+from protocol.tomlschema import parse_toml_text
+
+Progress = Callable[[str, float], None]
+"""(what is running, overall fraction done 0..1)."""
+
+STEP_WEIGHTS = {"identify": 0.25, "flash": 0.02, "square": 0.05, "ramp": 0.53,
+                "isolation": 0.12, "report": 0.03}
+"""Share of the demo's wall time per step (measured), for the progress bar."""
+
+
+@dataclass
+class DemoOptions:
+    seed: int = 1
+    node: int = 1
+    identify: IdentifyOptions = field(default_factory=IdentifyOptions)
+    plan: Plan = field(default_factory=Plan)
+
+
+def quick_options(seed: int = 1) -> DemoOptions:
+    """A shortened demo (for the test suite): one breakaway ramp per direction, fewer sweep
+    points, a coarse ramp search, two square periods, a short isolation run."""
+    ident = IdentifyOptions(repeats=1, segment_s=0.5,
+                            stribeck_speeds_rad_s=(5e-4, 1.5e-3, 4e-3, 1e-2, 3e-2),
+                            linear_speeds_rad_s=(0.1, 0.3, 0.6, 1.0),
+                            startup_speeds_rad_s=(0.001, 0.004))
+    return DemoOptions(seed=seed, identify=ident,
+                       plan=Plan(square_periods=3, ramp_resolution=1.0, ramp_duration_s=3.0,
+                                 isolation_periods=2))
+
+
+def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: DemoOptions,
+             out_dir: Path, progress: Progress | None = None) -> dict[str, Any]:
+    """Run everything; writes the report files into ``out_dir`` and returns the JSON."""
+    say = progress or (lambda text, fraction: None)
+    start = time.monotonic()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    done = 0.0
+
+    def step(name: str) -> Callable[[str], None]:
+        nonlocal done
+        base, done = done, done + STEP_WEIGHTS[name]
+        return lambda text: say(f"{name}: {text}", base)
+
+    say("tuning the factory PID by critical proportioning", 0.0)
+    tuned = ziegler_nichols(base_params, platform).params
+    factory = build_controller_image(tuned.with_features(FeatureFlag.pid_baseline()))
+    node = options.node
+    rig = Rig(seed=options.seed)
+    results: dict[str, Any] = {}
+    traces: dict[str, dict[str, Any]] = {}
+    with EmbeddedEmulator(platform, {node: factory}, flashes={node: Flash()}) as emulator, \
+            DriveClient(emulator.bus, node) as client:
+        tell = step("identify")
+        ident = identify(client, options.identify,
+                         progress=lambda text, fraction: tell(text), rig=rig)
+        ident["truth"] = friction_truth(platform)
+        toml_text = params_toml(ident, tuned)
+        (out_dir / "params.toml").write_text(toml_text, encoding="utf-8")
+        params = params_from_mapping(parse_toml_text(toml_text, str(out_dir / "params.toml")))
+        image_bytes = build_controller_image(params).to_bytes()
+        (out_dir / "fcpid.fcpimg").write_bytes(image_bytes)
+        sim_s = ident["sim_time_s"]
+        tell = step("flash")
+        tell(f"{len(image_bytes)} bytes")
+        flashed = flash_image(client, image_bytes)
+        lab = DriveLab(client, rig, options.plan)
+        for experiment in EXPERIMENTS:
+            tell = step(experiment)
+            results[experiment], traces[experiment] = {}, {}
+            for controller, features in CONTROLLERS.items():
+                lab.progress = lambda text, c=controller, t=tell: t(f"{c} {text}")
+                tell(controller)
+                figures, trace = lab.run(experiment, features)
+                results[experiment][controller] = figures
+                traces[experiment][controller] = trace
+        lab.close()
+        sim_s += lab.sim_time_s
+    step("report")("plots")
+    document: dict[str, Any] = {
+        "identification": {k: v for k, v in public_report(ident).items() if k != "elapsed_s"},
+        **results,
+        "flash": {k: flashed[k] for k in ("bytes", "crc32", "slot", "trial")},
+        "seed": options.seed,
+        "sim_time_s": sim_s,
+    }
+    plots = write_plots(traces, out_dir)
+    document["elapsed_s"] = time.monotonic() - start
+    markdown = report_markdown(document, plots)
+    (out_dir / "report.md").write_text(markdown, encoding="utf-8")
+    (out_dir / "report.html").write_text(report_html(markdown, out_dir), encoding="utf-8")
+    say("done", 1.0)
+    return document

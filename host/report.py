@@ -1,0 +1,288 @@
+"""Plots like the paper's Figs. 3-8 and the PID-vs-FCPID report (Markdown and HTML).
+
+Pure presentation: everything here reads results and traces produced elsewhere and writes
+files into the output directory it is given.
+"""
+
+from __future__ import annotations
+
+import base64
+import math
+import re
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from host import experiments as ex
+from host.metrics import RESPONSE_BAND_RAD_S, SMOOTH_LIMIT_RAD
+from host.sequence import RunTrace
+
+ARCSEC_PER_RAD = 180.0 / math.pi * 3600.0
+LABELS = {"pid": "PID", "fcpid": "FCPID"}
+
+PAPER: dict[str, dict[str, dict[str, Any]]] = {
+    "square": {
+        "steady_state_error_deg_s": {"pid": "obvious error", "fcpid": "≤ 0.05"},
+        "response_time_ms": {"pid": "—", "fcpid": "< 15"},
+        "overshoot_pct": {"pid": "large", "fcpid": "no big overshoot"},
+    },
+    "ramp": {"lowest_smooth_speed_deg_s": {"pid": 0.0328, "fcpid": 0.0043}},
+    "isolation": {
+        "max_error_deg": {"pid": 0.125, "fcpid": "< 0.08"},
+        "isolation_db": {"pid": -38.1, "fcpid": -44.7},
+    },
+}
+"""The paper's figures (§5). Its two FCPID isolation numbers disagree: 0.08° of 10° is
+-41.9 dB, not -44.7 dB."""
+
+ROWS = (
+    ("square", "steady_state_error_deg_s", "Exp. 1 steady-state error (°/s)", "lower"),
+    ("square", "response_time_ms", "Exp. 1 response time (ms)", "lower"),
+    ("square", "overshoot_pct", "Exp. 1 overshoot (%)", "lower"),
+    ("ramp", "lowest_smooth_speed_deg_s", "Exp. 2 lowest smooth speed (°/s)", "lower"),
+    ("isolation", "max_error_deg", "Exp. 3 max error (°)", "lower"),
+    ("isolation", "isolation_db", "Exp. 3 isolation (dB)", "lower"),
+)
+"""(experiment, key, label, which way is better) for the comparison table."""
+
+
+UNIT_SUFFIXES = ("_deg_s", "_ms", "_pct", "_deg", "_db")
+
+
+def reason_key(key: str) -> str:
+    """Where the reason for a missing figure sits: ``response_time_ms`` ->
+    ``response_time_reason``."""
+    for suffix in UNIT_SUFFIXES:
+        if key.endswith(suffix):
+            return key.removesuffix(suffix) + "_reason"
+    return key + "_reason"
+
+
+def figure_value(results: dict[str, Any], experiment: str, key: str, controller: str
+                 ) -> tuple[float | None, str]:
+    """(value or None, text for the table: the number, or the reason it is missing)."""
+    entry = results.get(experiment, {}).get(controller)
+    if entry is None:
+        return None, "not run"
+    value = entry.get(key)
+    if value is None:
+        bound = entry.get(key.replace("_deg_s", "_at_most_deg_s"))
+        if bound is not None:
+            return None, f"≤ {bound:g} (search floor)"
+        reason = entry.get(reason_key(key), "")
+        return None, f"n/a ({reason})" if reason else "n/a"
+    return float(value), f"{value:.4g}"
+
+
+def better(results: dict[str, Any], experiment: str, key: str) -> str:
+    """'FCPID', 'PID', 'tie' or '?' for one table row (lower is better for every row)."""
+    pid, _ = figure_value(results, experiment, key, "pid")
+    fcpid, _ = figure_value(results, experiment, key, "fcpid")
+    bound_key = key.replace("_deg_s", "_at_most_deg_s")
+    entries = results.get(experiment, {})
+    pid_b = entries.get("pid", {}).get(bound_key) if bound_key != key else None
+    fc_b = entries.get("fcpid", {}).get(bound_key) if bound_key != key else None
+    if pid_b is not None and fc_b is not None:
+        return "?"  # both below the search range
+    # a bound at the search floor beats any measured figure above it
+    pid = pid if pid is not None else pid_b
+    fcpid = fcpid if fcpid is not None else fc_b
+    if pid is None or fcpid is None:
+        return "?"
+    if math.isclose(pid, fcpid, rel_tol=1e-9):
+        return "tie"
+    return "FCPID" if fcpid < pid else "PID"
+
+
+def comparison_rows(results: dict[str, Any]) -> list[tuple[str, str, str, str, str, str]]:
+    """(label, PID, FCPID, paper PID, paper FCPID, better) for every metric."""
+    rows = []
+    for experiment, key, label, _ in ROWS:
+        paper = PAPER[experiment][key]
+        rows.append((label, figure_value(results, experiment, key, "pid")[1],
+                     figure_value(results, experiment, key, "fcpid")[1],
+                     str(paper["pid"]), str(paper["fcpid"]), better(results, experiment, key)))
+    return rows
+
+
+# -- plots ---------------------------------------------------------------------------------
+def plot_square(run: RunTrace, controller: str, path: Path) -> Path:
+    """Fig. 3/4: speed output against the square-wave reference, with a zoomed panel."""
+    t = run.t_s
+    fig, (ax, zoom) = plt.subplots(2, 1, figsize=(9, 6.5), constrained_layout=True)
+    for a in (ax, zoom):
+        a.plot(t, np.degrees(run.reference_rad_s), "k--", lw=1, label="reference")
+        a.plot(t, np.degrees(run.measured_rad_s), lw=0.8, label="gyro speed")
+        a.set_xlabel("time (s)")
+        a.set_ylabel("speed (°/s)")
+        a.grid(alpha=0.3)
+    ax.set_title(f"(a) {LABELS[controller]} low-speed tracking, ±{ex.SQUARE_AMPLITUDE_DEG_S} °/s, "
+                 f"{ex.SQUARE_PERIOD_S * 1e3:.0f} ms")
+    ax.legend(loc="upper right")
+    edge = 2 * ex.SQUARE_PERIOD_S  # a rising edge after the excluded first period
+    zoom.set_xlim(edge - 0.03, edge + 0.15)
+    band = math.degrees(RESPONSE_BAND_RAD_S)
+    zoom.axhspan(ex.SQUARE_AMPLITUDE_DEG_S - band, ex.SQUARE_AMPLITUDE_DEG_S + band,
+                 color="g", alpha=0.12, label="±0.05 °/s")
+    zoom.set_title("(b) partial enlarged picture: one reversal")
+    zoom.legend(loc="lower right")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_ramp(search: ex.SmoothSpeedSearch, controller: str, path: Path) -> Path:
+    """Fig. 5/6: position output of slope tracking; the error at the speeds around the
+    smooth limit (the lowest smooth one and the fastest rough one tried)."""
+    smooth = sorted(v for v, r in search.runs.items() if r.smooth)
+    rough = sorted(v for v, r in search.runs.items() if not r.smooth)
+    shown = [v for v in (smooth[0] if smooth else None, rough[-1] if rough else None)
+             if v is not None]
+    fig, (ax, err) = plt.subplots(2, 1, figsize=(9, 6.5), constrained_layout=True)
+    for v in shown:
+        r = search.runs[v]
+        t = r.run.t_s
+        tag = "smooth" if r.smooth else "not smooth"
+        ax.plot(t, r.run.inertial_angle_rad * ARCSEC_PER_RAD, lw=0.9,
+                label=f"{v:.4g} °/s output ({tag})")
+        ax.plot(t, r.target_rad * ARCSEC_PER_RAD, "k--", lw=0.6)
+        err.plot(t, (r.run.inertial_angle_rad - r.target_rad) * ARCSEC_PER_RAD, lw=0.8,
+                 label=f"{v:.4g} °/s: max {r.max_error_rad * ARCSEC_PER_RAD:.1f}″ after settling")
+    limit = SMOOTH_LIMIT_RAD * ARCSEC_PER_RAD
+    err.axhline(limit, color="r", lw=0.8, ls=":")
+    err.axhline(-limit, color="r", lw=0.8, ls=":", label="±10″")
+    err.axvline(ex.RAMP_SETTLE_S, color="grey", lw=0.8, ls="--")
+    ax.set_title(f"{LABELS[controller]} slope tracking position output (dashed: θ_r = v·t)")
+    ax.set_ylabel("inertial angle (″)")
+    err.set_ylabel("position error (″)")
+    for a in (ax, err):
+        a.set_xlabel("time (s)")
+        a.grid(alpha=0.3)
+        if shown:
+            a.legend(loc="upper left", fontsize=8)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_isolation(result: ex.IsolationResult, controller: str, path: Path) -> Path:
+    """Fig. 7/8: the payload's inertial angle while the base moves, and a zoom on the peak."""
+    run = result.run
+    t = run.t_s
+    angle = np.degrees(run.inertial_angle_rad)
+    fig, (ax, zoom) = plt.subplots(2, 1, figsize=(9, 6.5), constrained_layout=True)
+    ax.plot(t, angle, lw=0.8, label="inertial angle")
+    ax.set_ylabel("inertial angle (°)")
+    twin = ax.twinx()
+    twin.plot(t, np.degrees(run.base_angle_rad), color="grey", lw=0.6, alpha=0.6)
+    twin.set_ylabel("base angle (°)", color="grey")
+    ax.axvline(result.settle_ticks * run.period_s, color="grey", lw=0.8, ls="--")
+    ax.set_title(f"{LABELS[controller]} disturbance isolation: max "
+                 f"{math.degrees(result.max_error_rad):.4g}° → {result.isolation_db:.1f} dB")
+    settle = result.settle_ticks
+    peak = settle + int(np.argmax(np.abs(run.inertial_angle_rad[settle:])))
+    zoom.plot(t, angle * 3600.0, lw=0.9)
+    zoom.set_xlim(t[peak] - 0.05, t[peak] + 0.05)
+    zoom.set_ylabel("inertial angle (″)")
+    zoom.set_title("partial enlarged picture: the largest error")
+    for a in (ax, zoom):
+        a.set_xlabel("time (s)")
+        a.grid(alpha=0.3)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_plots(traces: dict[str, dict[str, Any]], out_dir: Path) -> list[Path]:
+    """Every plot for ``traces[experiment][controller]`` (the second value of DriveLab.run)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    plotters = {"square": plot_square, "ramp": plot_ramp, "isolation": plot_isolation}
+    paths = []
+    for experiment, by_controller in traces.items():
+        for controller, trace in by_controller.items():
+            paths.append(plotters[experiment](trace, controller,
+                                              out_dir / f"{experiment}_{controller}.png"))
+    return paths
+
+
+# -- report --------------------------------------------------------------------------------
+def _table(header: tuple[str, ...], rows: list[tuple[str, ...]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def study_table(rows: dict[str, dict[str, Any]], keys: tuple[str, ...], first: str) -> str:
+    """A table of one experiment's figures per variant (ablation, drift)."""
+    def cell(entry: dict[str, Any], key: str) -> str:
+        value = entry.get(key)
+        return "n/a" if value is None else f"{value:.4g}"
+    return _table((first, *keys), [(name, *(cell(e, k) for k in keys)) for name, e in rows.items()])
+
+
+def report_markdown(results: dict[str, Any], plots: list[Path]) -> str:
+    """The demo report: identification, the comparison table, notes, plots."""
+    ident = results.get("identification", {})
+    parts = ["# fcpid demo: PID against FCPID on the emulated platform", ""]
+    parts.append(f"Seed {results.get('seed')}; {results.get('sim_time_s', 0):.1f} s simulated in "
+                 f"{results.get('elapsed_s', 0):.1f} s. Every experiment ran on the drive as a "
+                 "sequencer programme over the bus; metrics come from the drive's telemetry and "
+                 "the emulator's true inertial angle (RIG_TRUTH).")
+    if ident:
+        parts += ["", "## Identified friction (paper §3.2)", ""]
+        rows = []
+        for d in ("cw", "ccw"):
+            r = ident.get(d, {})
+            truth = ident.get("truth", {}).get(d, {})
+            rows.append((d, *(f"{r.get(k, float('nan')):.4g}"
+                              + (f" ({truth[k]:.4g})" if k in truth else "")
+                              for k in ("f_max", "f_k", "omega_s", "m_v"))))
+        parts.append(_table(("direction", "f_max N·m (truth)", "f_k N·m (truth)",
+                             "ω_s rad/s (truth)", "m_v N·m·s/rad (truth)"), rows))
+        if "lambda_j" in ident:
+            parts.append(f"\nλ_J = {ident['lambda_j']:.4g} s·√(N·m), f_yh = {ident.get('f_yh')}")
+    parts += ["", "## PID against FCPID (paper §5)", "",
+              _table(("metric", "PID", "FCPID", "paper PID", "paper FCPID", "better"),
+                     comparison_rows(results))]
+    parts += ["", "The paper's FCPID isolation figures disagree with each other: 0.08° of 10° "
+              "is −41.9 dB, not −44.7 dB. Lower is better in every row."]
+    for name in ("ablation", "drift"):
+        if name in results:
+            parts += ["", f"## {name.capitalize()}", ""]
+            for experiment, rows in results[name].items():
+                keys = tuple(k for k in next(iter(rows.values())) if isinstance(
+                    next(iter(rows.values()))[k], (int, float)) or
+                    next(iter(rows.values()))[k] is None)
+                parts += [f"**{experiment}**", "",
+                          study_table(rows, keys, "removed" if name == "ablation"
+                                      else "friction scale"), ""]
+    if plots:
+        parts += ["", "## Plots", ""]
+        parts += [f"![{p.stem}]({p.name})" for p in plots]
+    return "\n".join(parts) + "\n"
+
+
+def report_html(markdown: str, out_dir: Path) -> str:
+    """The Markdown report as one self-contained HTML page (plots inline)."""
+    from markdown_it import MarkdownIt
+
+    body = MarkdownIt("commonmark").enable("table").render(markdown)
+
+    def inline(match: re.Match[str]) -> str:
+        path = out_dir / match.group(1)
+        if not path.exists():
+            return match.group(0)
+        data = base64.b64encode(path.read_bytes()).decode("ascii")
+        return f'src="data:image/png;base64,{data}"'
+
+    body = re.sub(r'src="([^"]+\.png)"', inline, body)
+    style = ("body{font-family:sans-serif;max-width:60em;margin:2em auto;padding:0 1em}"
+             "table{border-collapse:collapse}td,th{border:1px solid #bbb;padding:.25em .6em}"
+             "img{max-width:100%}")
+    return (f"<!doctype html><html><head><meta charset='utf-8'><title>fcpid demo report"
+            f"</title><style>{style}</style></head><body>{body}</body></html>\n")

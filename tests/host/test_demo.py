@@ -1,0 +1,111 @@
+"""``fcpid demo`` and ``fcpid experiment`` as a user runs them, and their reproducibility."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from firmware_sim.platform.config import reference_platform
+from host.cli import EXIT_USAGE, main
+from host.client import DriveClient
+from host.embedded import EmbeddedEmulator
+from host.image_builder import build_controller_image
+from host.params import REFERENCE_PARAMS, load_params
+from host.report import better, comparison_rows
+from host.sequence import Rig
+from host.study import CONTROLLERS, DriveLab, Plan
+
+CONTRACT = {
+    "square": ("steady_state_error_deg_s", "response_time_ms", "overshoot_pct"),
+    "ramp": ("lowest_smooth_speed_deg_s",),
+    "isolation": ("max_error_deg", "isolation_db"),
+}
+
+
+def test_shortened_demo_end_to_end(tmp_path: Path) -> None:
+    out, extra = tmp_path / "demo", tmp_path / "demo.json"
+    assert main(["demo", "--quick", "--seed", "3", "--out", str(out), "--json",
+                 str(extra)]) == 0
+    doc = json.loads(extra.read_text())
+    assert json.loads((out / "report.json").read_text()) == doc
+    assert doc["seed"] == 3 and doc["elapsed_s"] > 0 and doc["sim_time_s"] > 10
+    ident = doc["identification"]
+    for d, truth in (("cw", 0.286), ("ccw", 0.359)):  # identified over the bus, near truth
+        assert ident[d]["f_max"] == pytest.approx(truth, rel=0.05)
+    for experiment, keys in CONTRACT.items():
+        for controller in ("pid", "fcpid"):
+            entry = doc[experiment][controller]
+            for key in keys:
+                assert key in entry
+                value = entry[key]
+                if value is None:  # never a made-up number: a reason beside it
+                    assert any(k.endswith("_reason") for k in entry), entry
+                else:
+                    assert math.isfinite(value)
+    assert doc["isolation"]["pid"]["base_amplitude_deg"] == pytest.approx(10.0, abs=0.01)
+    assert doc["flash"]["trial"] is True and doc["flash"]["crc32"].startswith("0x")
+    for name in ("report.md", "report.html", "params.toml", "fcpid.fcpimg",
+                 *(f"{e}_{c}.png" for e in CONTRACT for c in ("pid", "fcpid"))):
+        assert (out / name).stat().st_size > 0, name
+    md = (out / "report.md").read_text()
+    assert "| metric | PID | FCPID | paper PID | paper FCPID | better |" in md
+    assert "0.0328" in md and "-38.1" in md
+    html = (out / "report.html").read_text()
+    assert html.count("data:image/png;base64,") == 6 and "<table>" in html
+
+
+def _square_figures(seed: int) -> dict:
+    platform = reference_platform()
+    image = build_controller_image(load_params(REFERENCE_PARAMS))
+    with EmbeddedEmulator(platform, {1: image}) as emulator, \
+            DriveClient(emulator.bus, 1) as client:
+        lab = DriveLab(client, Rig(seed=seed), Plan(square_periods=2))
+        figures = {c: lab.run("square", f)[0] for c, f in CONTROLLERS.items()}
+        lab.close()
+    return figures
+
+
+def test_same_seed_same_figures_over_the_bus() -> None:
+    first, again, other = _square_figures(4), _square_figures(4), _square_figures(5)
+    assert json.dumps(first) == json.dumps(again)
+    assert json.dumps(first) != json.dumps(other)  # the seed reaches the gyro noise
+
+
+def test_experiment_cli_with_drift_table(tmp_path: Path) -> None:
+    out = tmp_path / "exp"
+    assert main(["experiment", "square", "--controller", "pid", "--out", str(out)]) == 0
+    single = json.loads((out / "square.json").read_text())
+    assert set(CONTRACT["square"]) <= set(single["square"])
+    assert (out / "square_pid.png").stat().st_size > 0
+    assert main(["experiment", "square", "--drift", "0.7,1.3", "--out", str(out),
+                 "--json", str(tmp_path / "drift.json")]) == 0
+    drift = json.loads((tmp_path / "drift.json").read_text())["drift"]
+    assert list(drift) == ["0.7", "1.3"]
+    assert drift["0.7"]["steady_state_error_deg_s"] != drift["1.3"]["steady_state_error_deg_s"]
+    assert main(["experiment", "square", "--drift", "0,1"]) == EXIT_USAGE
+    assert main(["experiment", "square", "--image", str(tmp_path / "none.fcpimg")]) == EXIT_USAGE
+
+
+def test_comparison_table_treats_missing_figures_honestly() -> None:
+    doc = {
+        "square": {"pid": {"steady_state_error_deg_s": 0.09, "response_time_ms": None,
+                           "response_time_reason": "never settled", "overshoot_pct": 30.0},
+                   "fcpid": {"steady_state_error_deg_s": 0.04, "response_time_ms": 12.0,
+                             "overshoot_pct": 30.0}},
+        "ramp": {"pid": {"lowest_smooth_speed_deg_s": 0.03},
+                 "fcpid": {"lowest_smooth_speed_deg_s": None,
+                           "lowest_smooth_speed_at_most_deg_s": 0.001}},
+        "isolation": {"pid": {"max_error_deg": 0.1, "isolation_db": -40.0},
+                      "fcpid": {"max_error_deg": 0.2, "isolation_db": -34.0}},
+    }
+    assert better(doc, "square", "steady_state_error_deg_s") == "FCPID"
+    assert better(doc, "square", "response_time_ms") == "?"
+    assert better(doc, "square", "overshoot_pct") == "tie"
+    assert better(doc, "ramp", "lowest_smooth_speed_deg_s") == "FCPID"  # bound below 0.03
+    assert better(doc, "isolation", "isolation_db") == "PID"
+    rows = {r[0]: r for r in comparison_rows(doc)}
+    assert rows["Exp. 1 response time (ms)"][1] == "n/a (never settled)"
+    assert rows["Exp. 2 lowest smooth speed (°/s)"][2] == "≤ 0.001 (search floor)"
