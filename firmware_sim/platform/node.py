@@ -135,3 +135,5 @@ class PlatformNode:
         if flags & RigFlag.RESTART:
             self.pending_restart[n] = RigRestart(at_tick, seed, scale * fr.FRICTION_SCALE_LSB,
                                                  bool(flags & RigFlag.BASE_MOTION))
+        else:
+            self.pending_restart.pop(n, None)

@@ -98,11 +98,13 @@ def test_rig_restart_and_truth_frames(h: Harness) -> None:
     act, tru = fr.can_id(Function.ACTUATOR, 1), fr.can_id(Function.RIG_TRUTH, 1)
     first_truth = order.index(tru)
     assert act in order[:first_truth]
-    _rig(h, 0, 0)  # truth off
+    _rig(h, _sync_tick(h) + 50, int(RigFlag.RESTART))
+    assert h.net.step() is None and h.net.platform.pending_restart
+    _rig(h, 0, 0)  # truth off, and the pending restart cancelled
     h.net.run(2)
     h.frames.clear()
     h.net.run(5)
-    assert not h.of(Function.RIG_TRUTH)
+    assert not h.of(Function.RIG_TRUTH) and not h.net.platform.pending_restart
 
 
 def test_malformed_rig_frames_are_counted_not_fatal(h: Harness) -> None:
