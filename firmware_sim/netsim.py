@@ -88,11 +88,11 @@ class Network:
 
         def flush(due: int) -> None:
             for arbitration_id, data in batches.pop(due):
-                bus.send(name, arbitration_id, data)
+                bus.send(name, arbitration_id, data, checked=True)
 
         def transmit(arbitration_id: int, data: bytes, delay_ns: int) -> None:
             if not delay_ns:
-                bus.send(name, arbitration_id, data)
+                bus.send(name, arbitration_id, data, checked=True)
                 return
             due = bus.now_ns + delay_ns
             batch = batches.get(due)

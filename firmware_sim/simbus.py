@@ -109,12 +109,23 @@ class SimBus:
         now = self.now_ns
         heapq.heappush(self._events, (at_ns if at_ns > now else now, next(self._seq), callback))
 
-    def send(self, sender: str, arbitration_id: int, data: bytes) -> None:
-        """Queue a frame for transmission now; raises ValueError for an invalid frame."""
-        check_frame(arbitration_id, data)
-        heapq.heappush(self._pending, (arbitration_id, next(self._seq), sender, bytes(data)))
-        self.stats.max_queue = max(self.stats.max_queue, len(self._pending))
-        self._request_arbitration(max(self.now_ns, self._busy_until_ns))
+    def send(self, sender: str, arbitration_id: int, data: bytes, checked: bool = False) -> None:
+        """Queue a frame for transmission now; raises ValueError for an invalid frame.
+        ``checked``: the sender is a simulated node whose frames come from the protocol's own
+        encoders (identifier and length already valid, ``data`` already bytes)."""
+        if not checked:
+            check_frame(arbitration_id, data)
+            data = bytes(data)
+        pending = self._pending
+        heapq.heappush(pending, (arbitration_id, next(self._seq), sender, data))
+        stats = self.stats
+        if len(pending) > stats.max_queue:
+            stats.max_queue = len(pending)
+        if not self._arbitration_scheduled:
+            self._arbitration_scheduled = True
+            now, busy = self.now_ns, self._busy_until_ns
+            heapq.heappush(self._events, (busy if busy > now else now, next(self._seq),
+                                          self._arbitrate))
 
     def _request_arbitration(self, at_ns: int) -> None:
         if not self._arbitration_scheduled:
@@ -122,18 +133,24 @@ class SimBus:
             self.schedule(at_ns, self._arbitrate)
 
     def _arbitrate(self) -> None:
-        self._arbitration_scheduled = False
+        # While this runs it is the pending arbitration: deliveries made here need not ask
+        # for another one (that would put an event before the next frame's end and force
+        # every frame through the event queue).
+        self._arbitration_scheduled = True
         pending, events = self._pending, self._events
+        worst = None if self.exact_stuffing else self._worst_ns
+        stats = self.stats
         while pending:
             if self.now_ns < self._busy_until_ns:
-                self._request_arbitration(self._busy_until_ns)
+                self.schedule(self._busy_until_ns, self._arbitrate)
                 return
             arbitration_id, _, sender, data = heapq.heappop(pending)
-            duration = self.frame_duration_ns(arbitration_id, data)
+            duration = worst[len(data)] if worst is not None else self.frame_duration_ns(
+                arbitration_id, data)
             end = self.now_ns + duration
             self._busy_until_ns = end
-            self.stats.frames += 1
-            self.stats.busy_ns += duration
+            stats.frames += 1
+            stats.busy_ns += duration
             delivered = SimFrame(arbitration_id, data, sender, end)
             if end <= self._limit_ns and (not events or events[0][0] > end):
                 # Nothing else happens before this frame ends: deliver it now and arbitrate
@@ -143,8 +160,11 @@ class SimBus:
                 continue
             self.schedule(end, lambda f=delivered: self._deliver(f))
             if pending:
-                self._request_arbitration(end)
+                self.schedule(end, self._arbitrate)
+            else:
+                self._arbitration_scheduled = False
             return
+        self._arbitration_scheduled = False
 
     def _deliver(self, frame: SimFrame) -> None:
         ident, sender, now = frame.arbitration_id, frame.sender, self.now_ns

@@ -38,6 +38,7 @@ from protocol.scaling import INT16_MAX, INT16_MIN, INT32_MAX, INT32_MIN
 from protocol.uds import Session
 
 Transmit = Callable[[int, bytes, int], None]
+_ENCODER_VALID = int(StatusBit.ENCODER_VALID)
 FAULT_LOG_SIZE = 16
 DEFAULT_MOTION_THRESHOLD_RAD_S = 5e-4
 """Stop-on-motion threshold: 14 sigma of the reference gyro's noise, far below the sweep."""
@@ -132,6 +133,12 @@ class DriveNode:
         self.transmit = transmit
         self.counters = Counters()
         self.ids = {f: fr.can_id(f, config.node_id) for f in Function}
+        # the identifiers of the per-tick path as plain ints (no enum hashing per frame)
+        ids = self.ids
+        self._sensor_id, self._setpoint_id = ids[Function.SENSOR], ids[Function.SETPOINT]
+        self._request_id, self._actuator_id = ids[Function.SERVICE_REQUEST], ids[Function.ACTUATOR]
+        self._telemetry_ids = tuple(ids[f] for f in (Function.TELEMETRY_A, Function.TELEMETRY_B,
+                                                       Function.TELEMETRY_C, Function.TELEMETRY_D))
         self.isotp = IsoTpEndpoint(self._send_isotp)
         self.services = UdsServer(self)
         self.flash = flash
@@ -210,17 +217,17 @@ class DriveNode:
                 self.counters.rejected_length += 1
                 return
             self._on_sync(fr.SYNC.decode(data)[0], now_ns)
-        elif arbitration_id == self.ids[Function.SENSOR]:
+        elif arbitration_id == self._sensor_id:
             if len(data) != fr.SENSOR.length:
                 self.counters.rejected_length += 1
                 return
             self._on_sensor(data, now_ns)
-        elif arbitration_id == self.ids[Function.SETPOINT]:
+        elif arbitration_id == self._setpoint_id:
             if len(data) != fr.SETPOINT.length:
                 self.counters.rejected_length += 1
                 return
             self._on_setpoint(data)
-        elif arbitration_id == self.ids[Function.SERVICE_REQUEST]:
+        elif arbitration_id == self._request_id:
             request = self.isotp.on_frame(bytes(data), now_ns)
             if request is not None:
                 response = self.services.handle(request, now_ns)
@@ -348,7 +355,7 @@ class DriveNode:
         if (seq_state == SequencerState.ARMED
                 and (self.sync_tick & 0xFFFF) == seq.armed_sync_tick):
             self._start_armed()
-        if status & StatusBit.ENCODER_VALID:
+        if status & _ENCODER_VALID:
             base_rate = self.base_rate.update(gyro_q31, encoder)
         else:
             self.base_rate.reset()
@@ -364,7 +371,7 @@ class DriveNode:
         slot = self.config.compute_slot_ns
         tick = self.counters.ticks
         self.counters.ticks = tick + 1
-        self.transmit(self.ids[Function.ACTUATOR],
+        self.transmit(self._actuator_id,
                       fr.ACTUATOR.encode(s.q15_to_unm(cmd) if enabled else 0,
                                          self.sync_tick & 0xFF, enabled), slot)
         divider = self.telemetry_divider
@@ -372,14 +379,15 @@ class DriveNode:
         if divider and tick % divider == 0 and self.services.session != Session.PROGRAMMING:
             t16 = tick & 0xFFFF
             mask = self.telemetry_mask
+            tel_ids = self._telemetry_ids
             if mask & 0x01:
-                self.transmit(self.ids[Function.TELEMETRY_A], fr.TELEMETRY_A.encode(
+                self.transmit(tel_ids[0], fr.TELEMETRY_A.encode(
                     t16, s.q31_to_speed(ctl.r_q31), s.q15_to_term(ctl.ff_q15)), slot)
             if mask & 0x02:
-                self.transmit(self.ids[Function.TELEMETRY_B], fr.TELEMETRY_B.encode(
+                self.transmit(tel_ids[1], fr.TELEMETRY_B.encode(
                     t16, s.q31_to_speed(gyro_q31), s.q15_to_term(cmd)), slot)
             if mask & 0x04:
-                self.transmit(self.ids[Function.TELEMETRY_C], fr.TELEMETRY_C.encode(
+                self.transmit(tel_ids[2], fr.TELEMETRY_C.encode(
                     t16, s.q31_to_term(ctl.u_p_q31), s.q31_to_term(ctl.u_i_q31),
                     s.q31_to_term(ctl.u_d_q31)), slot)
             if mask & 0x08:
@@ -387,7 +395,7 @@ class DriveNode:
                          | (int(abs(ctl.u_pid_q31) >= ctl.image.coefficients.torque_limit_q31)
                             << 1)
                          | (int(self.sequencer.running) << 2) | (mode << 4))
-                self.transmit(self.ids[Function.TELEMETRY_D], fr.TELEMETRY_D.encode(
+                self.transmit(tel_ids[3], fr.TELEMETRY_D.encode(
                     t16, s.q31_to_term(ctl.u_g_q31), int(self.state), flags), slot)
         if seq.state != seq_state:
             self.heartbeat_due = 0  # a sequencer state change is reported at once
