@@ -33,6 +33,11 @@ class _Port:
     def on_frame(self, frame: SimFrame, now_ns: int) -> None:
         self.handler(frame.arbitration_id, frame.data, now_ns)
 
+    @property
+    def raw_handler(self) -> Callable[[int, bytes, int], None]:
+        """The node's own ``(id, data, now)`` handler, which the bus calls directly."""
+        return self.handler
+
 
 class _TapPort:
     """Outside listeners: sees every frame while a tap is registered, none otherwise."""

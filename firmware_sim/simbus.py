@@ -86,11 +86,15 @@ class SimBus:
 
     def attach(self, node: SimNode) -> None:
         self.nodes.append(node)
-        # (name, static filter or None, dynamic node or None, handler), resolved once
+        # (name, static filter or None, dynamic node or None, handler, raw), resolved once. A
+        # node with ``raw_handler(id, data, now)`` gets that called directly, saving a call
+        # and an attribute lookup per frame on the hot path.
         accepts = getattr(node, "accepts", None)
         dynamic = isinstance(type(node).__dict__.get("accepts"), property)
+        raw = getattr(node, "raw_handler", None)
         self._receivers.append((node.name, None if dynamic else accepts,
-                                node if dynamic else None, node.on_frame))
+                                node if dynamic else None,
+                                raw if raw is not None else node.on_frame, raw is not None))
 
     def _bits_to_ns(self, bits: int) -> int:
         if self._ns_per_bit:
@@ -168,11 +172,14 @@ class SimBus:
 
     def _deliver(self, frame: SimFrame) -> None:
         ident, sender, now = frame.arbitration_id, frame.sender, self.now_ns
-        for name, accepts, dynamic, handler in self._receivers:
+        for name, accepts, dynamic, handler, raw in self._receivers:
             if dynamic is not None:
                 accepts = dynamic.accepts
             if name != sender and (accepts is None or ident in accepts):
-                handler(frame, now)
+                if raw:
+                    handler(ident, frame.data, now)
+                else:
+                    handler(frame, now)
         if self._pending and not self._arbitration_scheduled:
             self._request_arbitration(self.now_ns)
 

@@ -82,7 +82,7 @@ def network_realtime_factor(params: ControllerParams, ticks: int) -> dict[str, A
     image = build_controller_image(params.with_features(FeatureFlag.fcpid()))
     best = math.inf
     frames = 0
-    for _ in range(2):
+    for _ in range(5):  # best of 5: the figure is the code's speed, not the machine's noise
         net = Network(reference_platform().with_base("none"), {1: image})
         start = time.perf_counter()
         net.run(ticks)

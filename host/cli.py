@@ -392,6 +392,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
     )
     from host.image_builder import build_controller_image
     from host.params import params_from_mapping
+    from host.sequence import Rig, detect_rig
     from host.tuning import ziegler_nichols
     from protocol.tomlschema import parse_toml_text
 
@@ -419,8 +420,9 @@ def cmd_identify(args: argparse.Namespace) -> int:
                 SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
                 TimeElapsedColumn(), console=err, transient=True) as progress:
             task = progress.add_task("identification", total=1.0)
+            rig = Rig(seed=args.seed) if embedded is not None or detect_rig(client) else None
             result = identify(client, options, progress=lambda step, fraction: progress.update(
-                task, completed=fraction, description=step))
+                task, completed=fraction, description=step), rig=rig)
     finally:
         if embedded is not None:
             embedded.stop()
@@ -587,7 +589,8 @@ def _experiment_lab(args: argparse.Namespace, stack: Any) -> Any:
 
         bus = open_bus(args)
         stack.callback(bus.shutdown)
-        client = stack.enter_context(DriveClient(bus, args.node, timeout_s=5.0))
+        client = stack.enter_context(DriveClient(bus, args.node, secret=args.secret.encode(),
+                                                 timeout_s=5.0))
         if image_bytes is not None:
             err.print(f"flashing {args.image}…")
             flash_image(client, image_bytes)
@@ -716,6 +719,8 @@ def build_parser() -> argparse.ArgumentParser:
     ident.add_argument("--max-speed", type=float, default=1.0, help="speed limit, rad/s")
     ident.add_argument("--max-travel", type=float, default=1.0,
                        help="largest excursion of any sweep segment, rad")
+    ident.add_argument("--seed", type=int, default=1,
+                       help="noise seed of the emulator's runs (with its rig: reproducible)")
     add_bus_arguments(ident)
     ident.set_defaults(func=cmd_identify)
 
@@ -737,6 +742,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="scale the emulator's friction (default 0.7,1.0,1.3) against the "
                             "unchanged image (a table)")
     experiment.add_argument("--seed", type=int, default=1, help="noise seed of the runs")
+    experiment.add_argument("--secret", default="fcpid-demo-secret",
+                            help="the drive's security secret (switching the controller "
+                                 "writes a parameter)")
     experiment.add_argument("--json", metavar="FILE", help="also write the results here")
     experiment.add_argument("--out", default="experiment-out",
                             help="directory for the JSON and the plots")
