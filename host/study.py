@@ -115,14 +115,19 @@ class DriveLab:
 
     def run(self, experiment: str, features: FeatureFlag) -> tuple[dict[str, Any], Any]:
         """One experiment with one controller: (JSON figures, traces for the plots)."""
+        if experiment not in EXPERIMENTS:
+            raise ValueError(f"unknown experiment {experiment!r} (one of "
+                             f"{', '.join(EXPERIMENTS)})")
+        if experiment != "square" and self.rig is None:
+            raise ValueError(f"{experiment} is judged on the true inertial angle, which only "
+                             "the emulator's rig provides (RIG_TRUTH); on this bus only "
+                             "'square' can run")
         self.use_features(features)
         if experiment == "square":
             return self.square()
         if experiment == "ramp":
             return self.ramp()
-        if experiment == "isolation":
-            return self.isolation()
-        raise ValueError(f"unknown experiment {experiment!r} (one of {', '.join(EXPERIMENTS)})")
+        return self.isolation()
 
     # -- studies --------------------------------------------------------------------------
     def ablation(self, experiment: str) -> dict[str, dict[str, Any]]:

@@ -109,3 +109,18 @@ def test_comparison_table_treats_missing_figures_honestly() -> None:
     rows = {r[0]: r for r in comparison_rows(doc)}
     assert rows["Exp. 1 response time (ms)"][1] == "n/a (never settled)"
     assert rows["Exp. 2 lowest smooth speed (°/s)"][2] == "≤ 0.001 (search floor)"
+
+
+def test_experiments_needing_the_truth_refuse_a_bus_without_the_rig() -> None:
+    image = build_controller_image(load_params(REFERENCE_PARAMS))
+    with EmbeddedEmulator(reference_platform(), {1: image}) as emulator, \
+            DriveClient(emulator.bus, 1) as client:
+        lab = DriveLab(client, None)  # as on a real drive's bus
+        for experiment in ("ramp", "isolation"):
+            with pytest.raises(ValueError, match="true inertial angle"):
+                lab.run(experiment, CONTROLLERS["fcpid"])
+        with pytest.raises(ValueError, match="unknown experiment"):
+            lab.run("sine", CONTROLLERS["fcpid"])
+        figures, run = lab.run("square", CONTROLLERS["pid"])  # telemetry alone suffices
+        assert run.inertial_angle_rad is None and figures["steady_state_error_deg_s"] > 0
+        lab.close()
