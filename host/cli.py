@@ -6,8 +6,6 @@ Exit codes: 0 success, 1 an operation failed, 2 bad usage or bad input file, 3 i
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import sys
 import time
 from collections.abc import Sequence
@@ -18,6 +16,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from host.jsonio import write_json
 from host.params import REFERENCE_PARAMS, ParamsError, load_params
 from protocol.image import FeatureFlag, ImageError, parse_image
 
@@ -27,33 +26,6 @@ EXIT_IMAGE_REFUSED = 3
 
 out = Console()
 err = Console(stderr=True, soft_wrap=True)
-
-
-def json_safe(value: Any) -> Any:
-    """``value`` with every non-finite float (NaN, ±inf) replaced by None: strict JSON."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
-    if hasattr(value, "item") and not isinstance(value, (str, bytes)):  # numpy scalars
-        return json_safe(value.item())
-    return value
-
-
-def write_json(path: str, document: dict[str, Any]) -> None:
-    """Write ``document`` as strict JSON (non-finite numbers become null) to ``path`` ('-' is
-    standard output), creating parent dirs."""
-    text = json.dumps(json_safe(document), indent=2, sort_keys=False, allow_nan=False) + "\n"
-    if path == "-":
-        sys.stdout.write(text)
-        return
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(target.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(target)
 
 
 def _read_image(path: str):

@@ -6,6 +6,7 @@
 3. The FCPID image built from it is flashed over the bus (``host.flash``).
 4. The three experiments of §5 run for PID and FCPID (same image, ``flags`` switched).
 5. ``report.md``, ``report.html``, ``report.json`` and the plots go to the output directory.
+   If anything fails, what was measured until then goes to ``partial.json`` with the error.
 
 Every sequence runs armed against a rig restart (:mod:`host.sequence`), so the same seed gives
 the same JSON apart from ``elapsed_s``.
@@ -27,6 +28,7 @@ from host.flash import flash_image
 from host.identify import IdentifyOptions, identify
 from host.identify_report import friction_truth, params_toml, public_report
 from host.image_builder import build_controller_image
+from host.jsonio import write_json
 from host.params import ControllerParams, params_from_mapping
 from host.report import report_html, report_markdown, write_plots
 from host.sequence import Rig
@@ -81,43 +83,50 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
     factory = build_controller_image(tuned.with_features(FeatureFlag.pid_baseline()))
     node = options.node
     rig = Rig(seed=options.seed)
-    results: dict[str, Any] = {}
+    document: dict[str, Any] = {"seed": options.seed}
     traces: dict[str, dict[str, Any]] = {}
-    with EmbeddedEmulator(platform, {node: factory}, flashes={node: Flash()}) as emulator, \
-            DriveClient(emulator.bus, node) as client:
-        tell = step("identify")
-        ident = identify(client, options.identify,
-                         progress=lambda text, fraction: tell(text), rig=rig)
-        ident["truth"] = friction_truth(platform)
-        toml_text = params_toml(ident, tuned)
-        (out_dir / "params.toml").write_text(toml_text, encoding="utf-8")
-        params = params_from_mapping(parse_toml_text(toml_text, str(out_dir / "params.toml")))
-        image_bytes = build_controller_image(params).to_bytes()
-        (out_dir / "fcpid.fcpimg").write_bytes(image_bytes)
-        sim_s = ident["sim_time_s"]
-        tell = step("flash")
-        tell(f"{len(image_bytes)} bytes")
-        flashed = flash_image(client, image_bytes)
-        lab = DriveLab(client, rig, options.plan)
-        for experiment in EXPERIMENTS:
-            tell = step(experiment)
-            results[experiment], traces[experiment] = {}, {}
-            for controller, features in CONTROLLERS.items():
-                lab.progress = lambda text, c=controller, t=tell: t(f"{c} {text}")
-                tell(controller)
-                figures, trace = lab.run(experiment, features)
-                results[experiment][controller] = figures
-                traces[experiment][controller] = trace
-        lab.close()
-        sim_s += lab.sim_time_s
+    try:
+        with EmbeddedEmulator(platform, {node: factory}, flashes={node: Flash()}) as emulator, \
+                DriveClient(emulator.bus, node) as client:
+            tell = step("identify")
+            ident = identify(client, options.identify,
+                             progress=lambda text, fraction: tell(text), rig=rig)
+            ident["truth"] = friction_truth(platform)
+            document["identification"] = {k: v for k, v in public_report(ident).items()
+                                          if k != "elapsed_s"}
+            sim_s = ident["sim_time_s"]
+            toml_text = params_toml(ident, tuned)
+            (out_dir / "params.toml").write_text(toml_text, encoding="utf-8")
+            params = params_from_mapping(parse_toml_text(toml_text,
+                                                         str(out_dir / "params.toml")))
+            image_bytes = build_controller_image(params).to_bytes()
+            (out_dir / "fcpid.fcpimg").write_bytes(image_bytes)
+            tell = step("flash")
+            tell(f"{len(image_bytes)} bytes")
+            flashed = flash_image(client, image_bytes)
+            document["flash"] = {k: flashed[k] for k in ("bytes", "crc32", "slot", "trial")}
+            lab = DriveLab(client, rig, options.plan)
+            for experiment in EXPERIMENTS:
+                tell = step(experiment)
+                document[experiment], traces[experiment] = {}, {}
+                for controller, features in CONTROLLERS.items():
+                    lab.progress = lambda text, c=controller, t=tell: t(f"{c} {text}")
+                    tell(controller)
+                    figures, trace = lab.run(experiment, features)
+                    document[experiment][controller] = figures
+                    traces[experiment][controller] = trace
+            lab.close()
+            sim_s += lab.sim_time_s
+    except BaseException as exc:
+        # nothing measured is lost: what finished goes to partial.json with the error
+        document["error"] = f"{type(exc).__name__}: {exc}"
+        document["elapsed_s"] = time.monotonic() - start
+        write_json(str(out_dir / "partial.json"), document)
+        raise
+    document["sim_time_s"] = sim_s
     step("report")("plots")
-    document: dict[str, Any] = {
-        "identification": {k: v for k, v in public_report(ident).items() if k != "elapsed_s"},
-        **results,
-        "flash": {k: flashed[k] for k in ("bytes", "crc32", "slot", "trial")},
-        "seed": options.seed,
-        "sim_time_s": sim_s,
-    }
+    document = {key: document[key] for key in ("identification", *EXPERIMENTS, "flash", "seed",
+                                               "sim_time_s")}
     plots = write_plots(traces, out_dir)
     document["elapsed_s"] = time.monotonic() - start
     markdown = report_markdown(document, plots)

@@ -124,3 +124,19 @@ def test_experiments_needing_the_truth_refuse_a_bus_without_the_rig() -> None:
         figures, run = lab.run("square", CONTROLLERS["pid"])  # telemetry alone suffices
         assert run.inertial_angle_rad is None and figures["steady_state_error_deg_s"] > 0
         lab.close()
+
+
+def test_a_failing_demo_keeps_what_it_measured(tmp_path: Path, monkeypatch) -> None:
+    import host.demo
+    from host.client import DriveError
+
+    def refuse(client, image_bytes):
+        raise DriveError("drive 1 refused: securityAccessDenied (NRC 0x33)")
+
+    monkeypatch.setattr(host.demo, "flash_image", refuse)
+    out = tmp_path / "demo"
+    assert main(["demo", "--quick", "--out", str(out)]) == 1  # the error is reported
+    partial = json.loads((out / "partial.json").read_text())
+    assert "securityAccessDenied" in partial["error"]
+    assert partial["identification"]["cw"]["f_max"] == pytest.approx(0.286, rel=0.05)
+    assert (out / "params.toml").exists() and not (out / "report.json").exists()
