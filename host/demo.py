@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -92,6 +92,8 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
             ident = identify(client, options.identify,
                              progress=lambda text, fraction: tell(text), rig=rig)
             ident["truth"] = friction_truth(platform)
+            ident["source"] = "embedded emulator"
+            ident["options"] = asdict(options.identify)
             document["identification"] = {k: v for k, v in public_report(ident).items()
                                           if k != "elapsed_s"}
             sim_s = ident["sim_time_s"]
