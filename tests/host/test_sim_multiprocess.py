@@ -61,3 +61,22 @@ def test_host_process_reads_runs_a_sequence_and_records_without_loss(sim_process
     assert proc.wait(timeout=20) == 0, (tmp_path / "sim.stderr").read_text()
     report = json.loads(stats.read_text())
     assert report["drives"]["1"]["missed_sensor"] == 0 and report["ticks"] > 10_000
+
+
+def test_an_experiment_over_socketcand_equals_the_embedded_one(tmp_path: Path) -> None:
+    """Same image, same seed: the drive in another process, reached over socketcand, gives
+    the figures of the embedded emulator to the last digit (armed starts, rig restarts)."""
+    from host.cli import main
+
+    image = tmp_path / "fcpid.fcpimg"
+    assert main(["image", "build", "--params", str(simproc.ROOT / "host/data/params_table1.toml"),
+                 "-o", str(image)]) == 0
+    embedded = tmp_path / "embedded.json"
+    assert main(["experiment", "square", "--image", str(image), "--platform", str(simproc.STILL),
+                 "--seed", "7", "--json", str(embedded), "--out", str(tmp_path / "e")]) == 0
+    remote = tmp_path / "remote.json"
+    with simproc.sim_process(tmp_path, "--image", str(image)) as (port, _proc, _stats):
+        assert main(["experiment", "square", "--seed", "7", "--json", str(remote),
+                     "--out", str(tmp_path / "r"), *simproc.bus_args(port)]) == 0
+    a, b = json.loads(embedded.read_text()), json.loads(remote.read_text())
+    assert a["square"] == b["square"] and a["square"]["steady_state_error_deg_s"] > 0
