@@ -165,7 +165,12 @@ TELEMETRY_COLUMNS = {
 
 
 class DriveError(RuntimeError):
-    """A service request was refused or timed out."""
+    """A service request was refused or timed out; ``nrc`` is the negative response code of
+    a refusal (None otherwise)."""
+
+    def __init__(self, message: str, nrc: int | None = None) -> None:
+        super().__init__(message)
+        self.nrc = nrc
 
 
 class _RawCodec(udsoncan.DidCodec):
@@ -227,7 +232,7 @@ class DriveClient:
             return fn(*args)
         except udsoncan.exceptions.NegativeResponseException as exc:
             raise DriveError(f"drive {self.node_id} refused: {exc.response.code_name} "
-                             f"(NRC 0x{exc.response.code:02x})") from None
+                             f"(NRC 0x{exc.response.code:02x})", exc.response.code) from None
         except udsoncan.exceptions.TimeoutException:
             raise DriveError(f"drive {self.node_id} did not answer (timeout)") from None
 

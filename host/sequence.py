@@ -129,8 +129,7 @@ class BusSequenceRunner:
                 self.client.arm_sequence(start, segments)
                 return start
             except DriveError as exc:
-                if f"0x{int(Nrc.REQUEST_OUT_OF_RANGE):02x}" not in str(exc) or \
-                        self.margin >= MAX_ARM_MARGIN_TICKS:
+                if exc.nrc != Nrc.REQUEST_OUT_OF_RANGE or self.margin >= MAX_ARM_MARGIN_TICKS:
                     raise
                 self.margin = min(2 * self.margin, MAX_ARM_MARGIN_TICKS)  # the host was slow
 

@@ -140,3 +140,20 @@ def test_a_failing_demo_keeps_what_it_measured(tmp_path: Path, monkeypatch) -> N
     assert "securityAccessDenied" in partial["error"]
     assert partial["identification"]["cw"]["f_max"] == pytest.approx(0.286, rel=0.05)
     assert (out / "params.toml").exists() and not (out / "report.json").exists()
+
+
+def test_a_slow_host_rearms_later_and_gets_the_same_run() -> None:
+    """Arming for a SYNC the host cannot make in time is refused (NRC 0x31); the runner arms
+    further ahead, and the result does not depend on where it started."""
+    image = build_controller_image(load_params(REFERENCE_PARAMS))
+    results = []
+    for margin in (1, 400):
+        with EmbeddedEmulator(reference_platform(), {1: image}) as emulator, \
+                DriveClient(emulator.bus, 1) as client:
+            lab = DriveLab(client, Rig(seed=11), Plan(square_periods=2))
+            lab.runner.margin = margin
+            results.append(lab.run("square", CONTROLLERS["pid"])[0])
+            if margin == 1:
+                assert lab.runner.margin > 1  # it had to re-arm
+            lab.close()
+    assert results[0] == results[1]
