@@ -31,8 +31,16 @@ from firmware_sim.platform.config import (  # noqa: E402
     load_platform,
     platform_from_mapping,
 )
-from host.experiments import isolation, lowest_smooth_speed, ramp, square_wave  # noqa: E402
+from host.experiments import (  # noqa: E402
+    RAMP_SEARCH_DEG_S,
+    SQUARE_AMPLITUDE_DEG_S,
+    isolation,
+    lowest_smooth_speed,
+    ramp,
+    square_wave,
+)
 from host.image_builder import build_controller_image  # noqa: E402
+from host.jsonio import json_safe  # noqa: E402
 from host.metrics import ARCSEC  # noqa: E402
 from host.params import REFERENCE_PARAMS, load_params  # noqa: E402
 from host.sequence import CosimSequenceRunner  # noqa: E402
@@ -43,15 +51,19 @@ from protocol.tomlschema import ConfigError  # noqa: E402
 PAPER_PID = {"lowest_smooth_speed_deg_s": 0.0328, "isolation_db": -38.1}
 PAPER_FCPID = {"steady_state_error_deg_s": 0.05, "response_time_ms": 15.0,
                "lowest_smooth_speed_deg_s": 0.0043, "isolation_db": -44.7}
+OSCILLATING_ERROR = 5.0
+"""Square-wave error, in amplitudes, above which a tuned PID counts as oscillating."""
 PROFILE_SPEEDS_DEG_S = tuple(float(v) for v in np.geomspace(0.001, 0.3, 10))
 
 SEARCH_GRID = {
-    "axis.resonance_hz": (0.0, 90.0, 200.0),
-    "axis.load_inertia_kg_m2": (0.018, 0.05),
+    "gyro.bandwidth_hz": (100.0, 50.0, 30.0),
+    "gyro.delay_samples": (0, 2, 3),
     "presliding.stiffness_nm_per_rad": (1.5e3, 1.5e4),
 }
-"""Unknown plant parameters searched (with damping 0.1 for the mode, sigma_1 = 3 N·m·s/rad
-at the softer bristle); everything else stays at the reference defaults."""
+"""Unknown plant parameters searched: the gyro's output lag, which sets the loop's softness,
+and the bristle stiffness (sigma_1 = 3 N·m·s/rad at the softer bristle); everything else
+stays at the reference defaults. Structural modes and heavier payloads were tried before
+(docs/calibration.md) and need a more robust tuning procedure first."""
 
 
 def evaluate(platform, rule: str = DEFAULT_RULE, profile: bool = True) -> dict:
@@ -84,12 +96,20 @@ def evaluate(platform, rule: str = DEFAULT_RULE, profile: bool = True) -> dict:
 
 
 def pid_distance(result: dict) -> float:
-    """Distance of the PID figures to the paper's, in units of the issue's tolerances."""
+    """Distance of the PID figures to the paper's, in units of the issue's tolerances.
+
+    A lowest smooth speed outside the search range counts as its bound (≤ the floor, or
+    > the ceiling). A PID baseline whose square-wave error exceeds five times the amplitude
+    is disqualified (infinite distance): that tuning oscillates, while the paper's PID crawls
+    and spikes."""
     pid = result["pid"]
+    if pid["square"]["steady_state_error_deg_s"] > OSCILLATING_ERROR * SQUARE_AMPLITUDE_DEG_S:
+        return math.inf
     d_iso = abs(pid["isolation_db"] - PAPER_PID["isolation_db"]) / 2.0
     lss = pid["lowest_smooth_speed_deg_s"]
-    d_lss = 10.0 if lss is None else abs(math.log(lss / PAPER_PID["lowest_smooth_speed_deg_s"])
-                                         ) / math.log(1.25)
+    if lss is None:
+        lss = RAMP_SEARCH_DEG_S[1]  # not smooth even at the ceiling
+    d_lss = abs(math.log(lss / PAPER_PID["lowest_smooth_speed_deg_s"])) / math.log(1.25)
     return math.hypot(d_iso, d_lss)
 
 
@@ -107,8 +127,6 @@ def search(rule: str) -> list[dict]:
     names = list(SEARCH_GRID)
     for values in itertools.product(*SEARCH_GRID.values()):
         flat = dict(zip(names, values, strict=True))
-        if flat["axis.resonance_hz"]:
-            flat["axis.resonance_damping"] = 0.1
         if flat["presliding.stiffness_nm_per_rad"] < 5e3:
             flat["presliding.damping_nms_per_rad"] = 3.0
         try:
@@ -143,7 +161,7 @@ def main() -> int:
                     **evaluate(platform, args.rule),
                     "paper": {"pid": PAPER_PID, "fcpid": PAPER_FCPID}}
         document["pid_distance"] = pid_distance(document)
-    text = json.dumps(document, indent=2, default=float)
+    text = json.dumps(json_safe(document), indent=2, allow_nan=False)
     if args.json:
         args.json.write_text(text + "\n")
     print(text)
