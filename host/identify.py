@@ -22,7 +22,8 @@ exactly those ticks (tick counters).
    m_v, fits the Stribeck-region points with the smaller RMS residual is used.
 4. **Transition time**: speed steps from rest; t_yh is the time from the step to the first
    macroscopic motion and u_in the controller output on the step's first tick. λ_J is the
-   least-squares fit of t_yh = λ_J/√u_in (eq 12). f_yh is set to 0.99, so the sigmoid reaches
+   least-squares fit of eq 12, t_yh = λ_J/√u_in, in log space (a power law with
+   multiplicative scatter). f_yh is set to 0.99, so the sigmoid reaches
    99 % of f_max at t_yh (a choice, not a measurement).
 """
 
@@ -214,10 +215,19 @@ class Identifier:
                                  "t_yh_s": (k - start) * self.period_s})
         if not rows:
             raise DriveError("no start-up produced motion")
-        x = np.array([r["u_in_nm"] for r in rows]) ** -0.5
-        t = np.array([r["t_yh_s"] for r in rows])
-        lambda_j = float(np.sum(t * x) / np.sum(x * x))
-        return {"lambda_j": lambda_j, "runs": rows}
+        u = np.array([r["u_in_nm"] for r in rows])
+        # one period is the measurement's resolution: a start-up within it counts as one
+        t = np.maximum(np.array([r["t_yh_s"] for r in rows]), self.period_s)
+        # eq 12 is a power law, t_yh = lambda_J·u^-1/2, with multiplicative scatter: fit it in
+        # log space. A least-squares fit of t against u^-1/2 is dominated by the longest
+        # start-up and sets t_yh far above every other measurement; it is reported beside.
+        log_lambda = float(np.mean(np.log(t) + 0.5 * np.log(u)))
+        residual = np.log(t) - (log_lambda - 0.5 * np.log(u))
+        x = u ** -0.5
+        return {"lambda_j": math.exp(log_lambda),
+                "lambda_j_linear_fit": float(np.sum(t * x) / np.sum(x * x)),
+                "fit": "least squares of log t_yh = log lambda_J - log(u_in)/2",
+                "log_rms": float(np.sqrt(np.mean(residual ** 2))), "runs": rows}
 
 
 def fit_line(points: list[dict[str, float]], from_speed: float) -> dict[str, float]:
@@ -328,6 +338,8 @@ def identify(client: DriveClient, options: IdentifyOptions | None = None,
                                 if not p["steady"]],
         }
     report["lambda_j"] = startup["lambda_j"]
+    report["details"]["lambda_j_fit"] = {k: startup[k] for k in ("fit", "log_rms",
+                                                                 "lambda_j_linear_fit")}
     report["f_yh"] = F_YH
     report["details"]["startup"] = startup["runs"]
     report["sim_time_s"] = ident.sim_ticks * ident.period_s
