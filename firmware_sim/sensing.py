@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import math
 
+from firmware_sim.fixedpoint import sat32
 from protocol.image import ImageHeader
-from protocol.scaling import INT32_MAX, INT32_MIN
 
 ENCODER_WRAP = 1 << 16
 """The sensor frame carries the low 16 bits of the encoder count."""
@@ -70,8 +70,7 @@ class BaseRateEstimator:
         delta = ((encoder_low16 - last + (ENCODER_WRAP >> 1)) & (ENCODER_WRAP - 1)) \
             - (ENCODER_WRAP >> 1)
         relative = (delta * self._k_q24 + (1 << (RATE_SHIFT - 1))) >> RATE_SHIFT
-        raw = gyro_q31 - relative
-        raw = INT32_MAX if raw > INT32_MAX else INT32_MIN if raw < INT32_MIN else raw
+        raw = sat32(gyro_q31 - relative)
         y = self.filtered_q31
         y += (raw - y + (1 << (FILTER_SHIFT - 1))) >> FILTER_SHIFT
         self.filtered_q31 = y

@@ -627,11 +627,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         write_json(args.json, document)
     for name in ("ablation", "drift"):
         if name in document:
-            rows = document[name]
-            keys = tuple(k for k, v in next(iter(rows.values())).items()
-                         if v is None or isinstance(v, (int, float)))
-            out.print(study_table(rows, keys, "removed" if name == "ablation"
-                                  else "friction scale"))
+            out.print(study_table(name, document[name]))
     if args.experiment in document:
         for key, value in document[args.experiment].items():
             if not isinstance(value, dict):

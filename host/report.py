@@ -217,12 +217,20 @@ def _table(header: tuple[str, ...], rows: list[tuple[str, ...]]) -> str:
     return "\n".join(lines)
 
 
-def study_table(rows: dict[str, dict[str, Any]], keys: tuple[str, ...], first: str) -> str:
-    """A table of one experiment's figures per variant (ablation, drift)."""
+STUDY_FIRST_COLUMN = {"ablation": "removed", "drift": "friction scale"}
+
+
+def study_table(study: str, rows: dict[str, dict[str, Any]]) -> str:
+    """A Markdown table of one experiment's figures per variant of ``study`` (ablation or
+    drift): every numeric (or missing) figure is a column."""
+    first = next(iter(rows.values()))
+    keys = tuple(k for k, v in first.items() if v is None or isinstance(v, (int, float)))
+
     def cell(entry: dict[str, Any], key: str) -> str:
         value = entry.get(key)
         return "n/a" if value is None else f"{value:.4g}"
-    return _table((first, *keys), [(name, *(cell(e, k) for k in keys)) for name, e in rows.items()])
+    return _table((STUDY_FIRST_COLUMN[study], *keys),
+                  [(name, *(cell(e, k) for k in keys)) for name, e in rows.items()])
 
 
 def report_markdown(results: dict[str, Any], plots: list[Path]) -> str:
@@ -251,16 +259,6 @@ def report_markdown(results: dict[str, Any], plots: list[Path]) -> str:
                      comparison_rows(results))]
     parts += ["", "The paper's FCPID isolation figures disagree with each other: 0.08° of 10° "
               "is −41.9 dB, not −44.7 dB. Lower is better in every row."]
-    for name in ("ablation", "drift"):
-        if name in results:
-            parts += ["", f"## {name.capitalize()}", ""]
-            for experiment, rows in results[name].items():
-                keys = tuple(k for k in next(iter(rows.values())) if isinstance(
-                    next(iter(rows.values()))[k], (int, float)) or
-                    next(iter(rows.values()))[k] is None)
-                parts += [f"**{experiment}**", "",
-                          study_table(rows, keys, "removed" if name == "ablation"
-                                      else "friction scale"), ""]
     if plots:
         parts += ["", "## Plots", ""]
         parts += [f"![{p.stem}]({p.name})" for p in plots]

@@ -1,12 +1,10 @@
 """Run a drive-side sequence and collect what it did, tick by tick.
 
-Two executors give the same :class:`RunTrace` for the same segment list:
-
-* :class:`BusSequenceRunner`, the product path: the drive's sequencer over CAN (embedded
-  emulator, ``fcpid sim`` or a real drive). Telemetry comes from the drive's frames; the true
-  inertial angle from the emulator's RIG_TRUTH frames when a :class:`Rig` is present.
-* :class:`CosimSequenceRunner`: the same drive sequencer code driving the controller image
-  and the plant in one lockstep loop, for calibration and batch studies.
+:class:`BusSequenceRunner` runs it on the drive's sequencer over CAN (embedded emulator,
+``fcpid sim`` or a real drive). Telemetry comes from the drive's frames; the true inertial
+angle from the emulator's RIG_TRUTH frames when a :class:`Rig` is present. For calibration
+and batch studies, ``tools/cosim_runner.py`` gives the same :class:`RunTrace` from the lockstep
+co-simulation (the host never imports the simulator for that).
 
 Reproducibility over the bus: with a rig, every run is *armed* for a SYNC a little ahead
 (routine SEQUENCER_AT) and the rig restarts the axis at that same SYNC (RIG_CONTROL). From
@@ -22,13 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_sim.cosim import CoSimulation
-from firmware_sim.drive.sequencer import Sequencer, Step
-from firmware_sim.platform.config import PlatformConfig
 from host.client import DriveClient, DriveError
 from protocol.frames import RigFlag, SequencerState
-from protocol.image import ControllerImage
-from protocol.uds import Did, Nrc, SegmentFlag, SegmentSpec
+from protocol.uds import Did, Nrc, SegmentSpec
 
 EXPERIMENT_TELEMETRY_MASK = 0x03
 """Telemetry A and B: reference, feed-forward, measured speed and command (DID 0xFD23)."""
@@ -187,42 +181,6 @@ class BusSequenceRunner:
         self.sim_ticks += count
         return RunTrace(period_s=self.period_s, inertial_angle_rad=angle, base_angle_rad=base,
                         **columns)
-
-
-class CosimSequenceRunner:
-    """The drive's sequencer feeding the controller image and plant directly (no bus)."""
-
-    def __init__(self, image: ControllerImage, platform: PlatformConfig, seed: int = 0,
-                 friction_scale: float = 1.0) -> None:
-        self.image = image
-        self.platform = platform
-        self.rig = Rig(seed, friction_scale)
-        self.period_s = image.header.scalings.period_s
-        self.sim_ticks = 0
-
-    def run(self, segments: list[SegmentSpec], base_motion: bool = False) -> RunTrace:
-        cfg = self.platform.with_seed(self.rig.next_seed())
-        cfg = cfg.with_friction(drift=cfg.friction.drift * self.rig.friction_scale)
-        if not base_motion:
-            cfg = cfg.with_base("none")
-        sim = CoSimulation(self.image, cfg)
-        seq = Sequencer()
-        seq.start(tuple(Step(s.mode, s.duration_ticks, s.start,
-                             s.start if s.end is None else s.end,
-                             bool(s.flags & SegmentFlag.STOP_ON_MOTION))
-                        for s in segments), 0, 0)
-        total = sum(s.duration_ticks for s in segments)
-
-        def reference(n: int) -> tuple[int, int, int]:
-            return seq.next_reference()
-
-        trace = sim.run(total, reference)
-        self.sim_ticks += total
-        scal = self.image.header.scalings
-        return RunTrace(reference_rad_s=trace["r_rad_s"], measured_rad_s=trace["gyro_rad_s"],
-                        command_nm=trace["cmd_nm"], feedforward_nm=trace["ff_nm"],
-                        period_s=scal.period_s, inertial_angle_rad=trace["inertial_angle_rad"],
-                        base_angle_rad=trace["base_angle_rad"])
 
 
 def detect_rig(client: DriveClient, timeout_s: float = 1.0) -> bool:

@@ -43,10 +43,10 @@ from host.image_builder import build_controller_image  # noqa: E402
 from host.jsonio import json_safe  # noqa: E402
 from host.metrics import ARCSEC  # noqa: E402
 from host.params import REFERENCE_PARAMS, load_params  # noqa: E402
-from host.sequence import CosimSequenceRunner  # noqa: E402
 from host.tuning import DEFAULT_RULE, ziegler_nichols  # noqa: E402
 from protocol.image import FeatureFlag  # noqa: E402
 from protocol.tomlschema import ConfigError  # noqa: E402
+from tools.cosim_runner import CosimSequenceRunner  # noqa: E402
 
 PAPER_PID = {"lowest_smooth_speed_deg_s": 0.0328, "isolation_db": -38.1}
 PAPER_FCPID = {"steady_state_error_deg_s": 0.05, "response_time_ms": 15.0,

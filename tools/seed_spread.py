@@ -3,7 +3,7 @@
     python tools/seed_spread.py out/demo/params.toml [--platform FILE] [--seeds 10]
 
 One demo run is one noise sample; this runs the same image through the drive's sequencer code
-on the lockstep co-simulation (``host.sequence.CosimSequenceRunner``) for several seeds.
+on the lockstep co-simulation (``tools/cosim_runner.py``) for several seeds.
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ from firmware_sim.platform.config import load_platform  # noqa: E402
 from host import experiments as ex  # noqa: E402
 from host.image_builder import build_controller_image  # noqa: E402
 from host.params import load_params  # noqa: E402
-from host.sequence import CosimSequenceRunner  # noqa: E402
 from host.study import CONTROLLERS  # noqa: E402
+from tools.cosim_runner import CosimSequenceRunner  # noqa: E402
 
 
 def main() -> int:

@@ -35,6 +35,7 @@ class RigRestart:
 
 
 def _saturate(value: float, bits: int) -> int:
+    """A physical value in LSBs -> the nearest signed ``bits``-bit integer, saturating."""
     limit = (1 << (bits - 1)) - 1
     return max(min(math.floor(value + 0.5), limit), -limit - 1)
 
@@ -76,13 +77,11 @@ class PlatformNode:
         for n, plant in self.axes.items():
             restart = self.pending_restart.get(n)
             if restart is not None and restart.at_tick == tick16:
-                plant.advance_to((now_ns - self.origin_ns[n]) * NS)
                 plant = self._restart(n, restart, now_ns)
             plant.advance_to((now_ns - self.origin_ns[n]) * NS)
-            gyro = plant.sample_gyro() / fr.SPEED_LSB_RAD_S
-            gyro_raw = max(min(math.floor(gyro + 0.5), 0x7FFFFFFF), -0x80000000)
             self.transmit(self.sensor_ids[n], fr.SENSOR.encode(
-                gyro_raw, plant.encoder_counts() & 0xFFFF, tick8,
+                _saturate(plant.sample_gyro() / fr.SPEED_LSB_RAD_S, 32),
+                plant.encoder_counts() & 0xFFFF, tick8,
                 int(StatusBit.GYRO_VALID | StatusBit.ENCODER_VALID)), 0)
             if n in self.truth_enabled:
                 self.truth_pending[n] = fr.RIG_TRUTH.encode(
