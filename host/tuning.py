@@ -43,10 +43,17 @@ def _rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(x))))
 
 
+SUSTAINED_GROWTH = 0.5
+"""Growth at or above which an oscillation counts as sustained. Not 1: above K_u a P-only loop
+grows into the torque limit and settles in a saturated limit cycle whose late/early ratio
+scatters around 1 (0.98–1.02 on a 40 Hz gyro). Below K_u friction and the lag damp it so
+strongly that the ratio is under 0.05, so the threshold does not move K_u measurably."""
+
+
 def _growth(deviation: np.ndarray) -> float:
-    """RMS deviation long after the disturbance over RMS deviation just after it: < 1 decays,
-    >= 1 the oscillation is sustained or growing. The disturbance is ~1000 gyro noise levels, so
-    noise does not decide."""
+    """RMS deviation long after the disturbance over RMS deviation just after it: small, it
+    decays; near or above 1, the oscillation is sustained or growing. The disturbance is ~1000
+    gyro noise levels, so noise does not decide."""
     early = _rms(deviation[EARLY_WINDOW[0]:EARLY_WINDOW[1]])
     late = _rms(deviation[LATE_WINDOW[0]:LATE_WINDOW[1]])
     return late / early if early > 0 else math.inf
@@ -102,17 +109,17 @@ def _bisect_ultimate(response, lo: float, hi: float, period_s: float, ceiling: f
 
     ``ceiling`` is the largest gain the image can represent; a loop still stable there reports
     the ceiling as its ultimate gain (with period NaN)."""
-    while _growth(response(hi)) < 1.0:
+    while _growth(response(hi)) < SUSTAINED_GROWTH:
         if hi >= ceiling:
             return UltimateGain(ceiling, math.nan)
         lo, hi = hi, min(hi * 2.0, ceiling)
-    while _growth(response(lo)) >= 1.0:
+    while _growth(response(lo)) >= SUSTAINED_GROWTH:
         lo, hi = lo / 2.0, lo
         if lo < 1e-6:
             raise RuntimeError("no ultimate gain found: the loop is unstable at any gain")
     for _ in range(iterations):
         mid = math.sqrt(lo * hi)
-        if _growth(response(mid)) >= 1.0:
+        if _growth(response(mid)) >= SUSTAINED_GROWTH:
             hi = mid
         else:
             lo = mid

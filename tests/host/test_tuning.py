@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from firmware_sim.platform.config import reference_platform
+from firmware_sim.platform.config import platform_from_mapping, reference_platform
 from host.params import ControllerParams
 from host.tuning import CASCADE_RATIO, RULES, _growth, _speed_loop_response, ziegler_nichols
 
@@ -34,3 +34,16 @@ def test_zn_rules_and_gq_are_applied(reference_params: ControllerParams) -> None
     assert zn_outer.params.kpos == pytest.approx(0.5 * zn_outer.position.gain)
     # friction and the FCPID additions are untouched
     assert p.cw == reference_params.cw and p.lambda_j == reference_params.lambda_j
+
+
+def test_ultimate_gain_is_the_onset_not_the_saturated_plateau(
+        reference_params: ControllerParams) -> None:
+    """Above K_u the P loop settles in a torque-saturated limit cycle whose growth ratio
+    scatters around 1; K_u is where that starts, so the gain just below it decays clearly
+    and the tuned loop is the same on repeated runs (no plateau wandering)."""
+    slow = platform_from_mapping({"gyro": {"bandwidth_hz": 40.0}}).with_base("none")
+    k_u = ziegler_nichols(reference_params, slow).speed.gain
+    assert _growth(_speed_loop_response(reference_params, slow, 0.9 * k_u)) < 0.5
+    assert _growth(_speed_loop_response(reference_params, slow, 1.1 * k_u)) > 0.9
+    # a 40 Hz gyro lags more than the 100 Hz reference: a lower ultimate gain
+    assert k_u < ziegler_nichols(reference_params, reference_platform()).speed.gain
