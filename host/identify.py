@@ -7,7 +7,12 @@ exactly those ticks (tick counters).
 1. **Breakaway** (f_max, per direction). An open-loop torque ramp stops on the drive at the
    first tick |gyro| exceeds the motion threshold (5e-4 rad/s, 14 sigma of the reference
    gyro's noise; DID 0xFD22). Macroscopic motion is confirmed when the integrated measured
-   speed over the next 50 ms exceeds 50 µrad, beyond the pre-sliding range of a bearing.
+   speed over the next 50 ms exceeds 50 µrad, beyond the pre-sliding range of a bearing, or
+   when the speed is beyond half the threshold for 3 consecutive samples through the
+   detection (no noise does that at 7 sigma). Both count motion in the direction of the
+   applied torque only, and only up to the tick the drive cut the torque: the shaft springs
+   back when the torque is cut, and that rebound is neither the breakaway nor in its
+   direction. (Before this rule the rebound was what confirmed the breakaway.)
    f_max is the torque commanded on the last tick before motion. A coarse fast ramp first
    finds the range; then ``repeats`` slow ramps (0.02 N·m/s) measure, reported as mean ± spread.
 2. **Constant-speed sweep** in the closed speed loop: log-spaced speeds across the Stribeck
@@ -42,11 +47,13 @@ from host.client import DriveClient, DriveError
 from host.sequence import BusSequenceRunner, Rig, RunTrace
 from protocol.image import ImageHeader
 from protocol.modes import ControlMode
+from protocol.scaling import Scalings
 from protocol.uds import Did, SegmentFlag, SegmentSpec
 
 MOTION_THRESHOLD_RAD_S = 5e-4
 CONFIRM_TICKS = 50
 CONFIRM_DISPLACEMENT_RAD = 5e-5
+CONFIRM_SAMPLES = 3
 F_YH = 0.99
 TORQUE, SPEED, DISABLED = int(ControlMode.TORQUE), int(ControlMode.SPEED), int(
     ControlMode.DISABLED)
@@ -115,12 +122,24 @@ class Identifier:
         return self.runner.run(segments)
 
     # -- 1. breakaway --------------------------------------------------------------------
-    def _motion_tick(self, trace: RunTrace, start: int) -> int | None:
-        w = trace.measured_rad_s
-        for k in range(start, len(w)):
-            if abs(w[k]) > MOTION_THRESHOLD_RAD_S:
+    def _motion_tick(self, trace: RunTrace, start: int, sign: int) -> int | None:
+        """First tick from ``start`` of confirmed motion in direction ``sign`` while the ramp's
+        torque is still applied (the drive cuts it to 0 at detection), or None."""
+        w = trace.measured_rad_s * sign
+        end = len(w)
+        applied = np.flatnonzero(trace.command_nm[start:] != 0.0)
+        if len(applied):
+            first = start + int(applied[0])
+            cut = np.flatnonzero(trace.command_nm[first:] == 0.0)
+            end = first + int(cut[0]) if len(cut) else len(w)
+        for k in range(start, min(end + 1, len(w))):
+            if w[k] > MOTION_THRESHOLD_RAD_S:
                 window = w[k:k + CONFIRM_TICKS]
-                if abs(np.sum(window)) * self.period_s > CONFIRM_DISPLACEMENT_RAD:
+                reverse = np.flatnonzero(window < 0.0)
+                forward = window[:reverse[0]] if len(reverse) else window
+                if np.sum(forward) * self.period_s > CONFIRM_DISPLACEMENT_RAD:
+                    return k
+                if _run_through(w > 0.5 * MOTION_THRESHOLD_RAD_S, k) >= CONFIRM_SAMPLES:
                     return k
         return None
 
@@ -139,7 +158,7 @@ class Identifier:
             SegmentSpec(TORQUE, self.ticks(0.3), 0),
         ]
         trace = self.run(segments)
-        k = self._motion_tick(trace, pre)
+        k = self._motion_tick(trace, pre, sign)
         if k is None or k <= pre:
             return None, trace
         return float(abs(trace.command_nm[k - 1])), trace
@@ -166,35 +185,7 @@ class Identifier:
 
     # -- 2./3. constant-speed sweep and Stribeck speed ---------------------------------
     def sweep(self) -> dict[str, Any]:
-        o = self.options
-        speeds = [v for v in (*o.stribeck_speeds_rad_s, *o.linear_speeds_rad_s)
-                  if v <= o.max_speed_rad_s]
-        durations = [self.ticks(min(o.segment_s, o.max_travel_rad / v)) for v in speeds]
-        if min(durations) < self.ticks(0.1):
-            raise DriveError(f"--max-travel {o.max_travel_rad} rad is too short for "
-                             f"{max(speeds)} rad/s (segments under 0.1 s)")
-        segments, starts, at = [], [], 0
-        for v, seg in zip(speeds, durations, strict=True):
-            for sign in (1, -1):
-                segments.append(SegmentSpec(SPEED, seg, self.speed_q31(sign * v)))
-                starts.append(at)
-                at += seg
-        segments.append(SegmentSpec(SPEED, self.ticks(0.2), 0))
-        trace = self.run(segments)
-        points = {"cw": [], "ccw": []}
-        for i, (v, seg) in enumerate(zip(speeds, durations, strict=True)):
-            for j, (direction, sign) in enumerate((("cw", 1), ("ccw", -1))):
-                a = starts[2 * i + j]
-                window = slice(a + seg // 2, a + seg)
-                speed = float(np.mean(trace.measured_rad_s[window])) * sign
-                points[direction].append({
-                    "speed_rad_s": speed,
-                    "reference_rad_s": v,
-                    "friction_nm": float(np.mean(trace.command_nm[window])) * sign,
-                    "torque_std_nm": float(np.std(trace.command_nm[window])),
-                    "steady": abs(speed - v) <= o.steady_tolerance * v,
-                })
-        return {"points": points, "trace": trace}
+        return constant_speed_sweep(self.run, self.scalings, self.options)
 
     # -- 4. transition time --------------------------------------------------------------
     def startup(self) -> dict[str, Any]:
@@ -208,7 +199,7 @@ class Identifier:
                             SegmentSpec(SPEED, self.ticks(0.3), 0)]
                 trace = self.run(segments)
                 start = self.ticks(0.3)
-                k = self._motion_tick(trace, start)
+                k = self._motion_tick(trace, start, sign)
                 u_in = abs(float(trace.command_nm[start]))
                 if k is not None and u_in > 0:
                     rows.append({"speed_rad_s": sign * v, "u_in_nm": u_in,
@@ -228,6 +219,61 @@ class Identifier:
                 "lambda_j_linear_fit": float(np.sum(t * x) / np.sum(x * x)),
                 "fit": "least squares of log t_yh = log lambda_J - log(u_in)/2",
                 "log_rms": float(np.sqrt(np.mean(residual ** 2))), "runs": rows}
+
+
+def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings: Scalings,
+                         options: IdentifyOptions) -> dict[str, Any]:
+    """The closed-loop constant-speed sweep as one sequence through ``run`` (the drive over the
+    bus, or the co-simulation's runner): per direction, the mean speed and torque over the
+    second half of each segment, and whether that point slid steadily."""
+    o = options
+
+    def ticks(seconds: float) -> int:
+        return max(1, round(seconds / scalings.period_s))
+
+    def speed_q31(speed: float) -> int:
+        limit = o.max_speed_rad_s
+        return scalings.speed_to_q31(max(-limit, min(limit, speed)))
+
+    speeds = [v for v in (*o.stribeck_speeds_rad_s, *o.linear_speeds_rad_s)
+              if v <= o.max_speed_rad_s]
+    durations = [ticks(min(o.segment_s, o.max_travel_rad / v)) for v in speeds]
+    if min(durations) < ticks(0.1):
+        raise DriveError(f"--max-travel {o.max_travel_rad} rad is too short for "
+                         f"{max(speeds)} rad/s (segments under 0.1 s)")
+    segments, starts, at = [], [], 0
+    for v, seg in zip(speeds, durations, strict=True):
+        for sign in (1, -1):
+            segments.append(SegmentSpec(SPEED, seg, speed_q31(sign * v)))
+            starts.append(at)
+            at += seg
+    segments.append(SegmentSpec(SPEED, ticks(0.2), 0))
+    trace = run(segments)
+    points: dict[str, list[dict[str, Any]]] = {"cw": [], "ccw": []}
+    for i, (v, seg) in enumerate(zip(speeds, durations, strict=True)):
+        for j, (direction, sign) in enumerate((("cw", 1), ("ccw", -1))):
+            a = starts[2 * i + j]
+            window = slice(a + seg // 2, a + seg)
+            speed = float(np.mean(trace.measured_rad_s[window])) * sign
+            points[direction].append({
+                "speed_rad_s": speed,
+                "reference_rad_s": v,
+                "friction_nm": float(np.mean(trace.command_nm[window])) * sign,
+                "torque_std_nm": float(np.std(trace.command_nm[window])),
+                "steady": abs(speed - v) <= o.steady_tolerance * v,
+            })
+    return {"points": points, "trace": trace}
+
+
+def _run_through(flags: np.ndarray, k: int) -> int:
+    """Length of the run of True in ``flags`` that contains index ``k`` (0 if flags[k] is False)."""
+    if not flags[k]:
+        return 0
+    before = np.flatnonzero(~flags[:k][::-1])
+    after = np.flatnonzero(~flags[k:])
+    start = k - (int(before[0]) if len(before) else k)
+    end = k + (int(after[0]) if len(after) else len(flags) - k)
+    return end - start
 
 
 def fit_line(points: list[dict[str, float]], from_speed: float) -> dict[str, float]:

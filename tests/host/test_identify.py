@@ -9,11 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware_sim.platform.config import reference_platform
+from firmware_sim.platform.config import platform_from_mapping, reference_platform
 from host.cli import main
 from host.client import DriveClient
 from host.embedded import EmbeddedEmulator
 from host.identify import (
+    Identifier,
+    IdentifyOptions,
+    _run_through,
     fit_line,
     identify,
     stribeck_by_fit,
@@ -21,6 +24,7 @@ from host.identify import (
 )
 from host.image_builder import build_controller_image
 from host.params import ControllerParams, load_params
+from host.sequence import Rig
 from host.tuning import ziegler_nichols
 from protocol.image import FeatureFlag
 
@@ -84,3 +88,28 @@ def test_cli_identify_asymmetric_platform_contract_and_outputs(tmp_path: Path) -
     assert params.ccw.f_max == pytest.approx(r["ccw"]["f_max"])
     assert params.features == FeatureFlag.fcpid()
     assert image.stat().st_size > 0
+
+
+def test_run_through_counts_the_run_containing_an_index() -> None:
+    flags = np.array([False, True, True, False, True, True, True, False])
+    assert [_run_through(flags, k) for k in range(len(flags))] == [0, 2, 2, 0, 3, 3, 3, 0]
+    assert _run_through(np.array([True, True]), 1) == 2
+
+
+def test_breakaway_on_stiff_bristles_ignores_the_spring_back(
+        reference_params: ControllerParams) -> None:
+    """Stiff bristles (19 µrad at breakaway) behind a slow, delayed gyro: the drive cuts the
+    torque at detection and the shaft springs back against the ramp. The breakaway is the
+    ramp's torque, within 3 % of f_max both ways, never the rebound after the cut."""
+    cfg = platform_from_mapping({"gyro": {"bandwidth_hz": 30.0, "delay_samples": 3},
+                                 "presliding": {"stiffness_nm_per_rad": 15000.0}})
+    cfg = cfg.with_base("none")
+    tuned = ziegler_nichols(reference_params, cfg).params
+    image = build_controller_image(tuned.with_features(FeatureFlag.pid_baseline()))
+    with EmbeddedEmulator(cfg, {1: image}) as emu, DriveClient(emu.bus, 1) as client:
+        ident = Identifier(client, IdentifyOptions(repeats=2), rig=Rig(seed=1))
+        client.enable()
+        for sign, truth in ((1, cfg.friction.cw.f_max), (-1, cfg.friction.ccw.f_max)):
+            result = ident.breakaway(sign)
+            assert len(result["trials"]) == 2
+            assert result["f_max"] == pytest.approx(truth, rel=0.03), sign
