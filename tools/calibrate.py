@@ -39,9 +39,10 @@ from host.experiments import (  # noqa: E402
     ramp,
     square_wave,
 )
+from host.identify import IdentifyOptions, constant_speed_sweep  # noqa: E402
 from host.image_builder import build_controller_image  # noqa: E402
 from host.jsonio import json_safe  # noqa: E402
-from host.metrics import ARCSEC  # noqa: E402
+from host.metrics import ARCSEC, SMOOTH_LIMIT_RAD  # noqa: E402
 from host.params import REFERENCE_PARAMS, load_params  # noqa: E402
 from host.tuning import DEFAULT_RULE, ziegler_nichols  # noqa: E402
 from protocol.image import FeatureFlag  # noqa: E402
@@ -56,14 +57,13 @@ OSCILLATING_ERROR = 5.0
 PROFILE_SPEEDS_DEG_S = tuple(float(v) for v in np.geomspace(0.001, 0.3, 10))
 
 SEARCH_GRID = {
-    "gyro.bandwidth_hz": (100.0, 50.0, 30.0),
-    "gyro.delay_samples": (0, 2, 3),
+    "gyro.bandwidth_hz": (100.0, 60.0, 40.0, 30.0),
+    "gyro.delay_samples": (0, 1, 2, 3),
     "presliding.stiffness_nm_per_rad": (1.5e3, 1.5e4),
 }
 """Unknown plant parameters searched: the gyro's output lag, which sets the loop's softness,
-and the bristle stiffness (sigma_1 = 3 N·m·s/rad at the softer bristle); everything else
-stays at the reference defaults. Structural modes and heavier payloads were tried before
-(docs/calibration.md) and need a more robust tuning procedure first."""
+and the bristle stiffness; everything else stays at the reference defaults. Structural modes
+and heavier payloads were tried before (docs/calibration.md)."""
 
 
 def evaluate(platform, rule: str = DEFAULT_RULE, profile: bool = True) -> dict:
@@ -88,11 +88,29 @@ def evaluate(platform, rule: str = DEFAULT_RULE, profile: bool = True) -> dict:
         if search.reason:
             entry["lowest_smooth_speed_reason"] = search.reason
         if profile:
-            entry["ramp_max_error_arcsec"] = {
-                f"{v:.4g}": ramp(runner, scal, math.radians(v)).max_error_rad / ARCSEC
-                for v in PROFILE_SPEEDS_DEG_S}
+            errors = {v: ramp(runner, scal, math.radians(v)).max_error_rad
+                      for v in PROFILE_SPEEDS_DEG_S}
+            entry["ramp_max_error_arcsec"] = {f"{v:.4g}": e / ARCSEC for v, e in errors.items()}
+            entry["ramp_rough_deg_s"] = [v for v, e in errors.items() if e > SMOOTH_LIMIT_RAD]
+        if name == "pid":
+            entry["identification_sweep"] = sweep_steadiness(runner, scal)
         out[name] = entry
     return out
+
+
+def sweep_steadiness(runner: CosimSequenceRunner, scalings) -> dict:
+    """Can ``fcpid identify`` measure the Stribeck region on this plant? Its own constant-speed
+    sweep, run on the factory PID in the co-simulation: the Stribeck-region speeds where the
+    loop slid steadily (mean speed within 10 % of the reference), per direction. Points that
+    stick-slip are left out of the fits, so with few steady ones omega_s is not identified."""
+    options = IdentifyOptions()
+    points = constant_speed_sweep(runner.run, scalings, options)["points"]
+    region = set(options.stribeck_speeds_rad_s)
+    steady = {d: [p["reference_rad_s"] for p in pts if p["reference_rad_s"] in region
+                  and p["steady"]] for d, pts in points.items()}
+    return {"stribeck_speeds_rad_s": sorted(region), "steady_rad_s": steady,
+            "steady_points": sum(len(v) for v in steady.values()),
+            "of": 2 * len(region)}
 
 
 def pid_distance(result: dict) -> float:
