@@ -21,6 +21,7 @@ from typing import Protocol
 import numpy as np
 
 from host.metrics import (
+    ARCSEC,
     SMOOTH_LIMIT_RAD,
     SquareWaveMetrics,
     isolation_db,
@@ -104,13 +105,22 @@ def ramp(runner: Runner, scalings: Scalings, speed_rad_s: float,
 
 @dataclass
 class SmoothSpeedSearch:
-    """Result of the bisection on log v: the lowest smooth speed (°/s) or None with a reason,
-    and every ramp tried (speed °/s -> max error arcsec)."""
+    """Result of the search: the lowest smooth speed (°/s) or None with a reason, and every
+    ramp tried (speed °/s -> max error arcsec)."""
 
     lowest_deg_s: float | None
     reason: str
     tried: dict[float, float]
     runs: dict[float, RampResult] = field(default_factory=dict, repr=False)
+
+    @property
+    def rough_deg_s(self) -> list[float]:
+        """The speeds tried whose tracking was not smooth, ascending."""
+        return sorted(v for v, e in self.tried.items() if e * ARCSEC > SMOOTH_LIMIT_RAD)
+
+
+RAMP_LADDER_POINTS = 5
+"""Speeds of the downward ladder, log-spaced from the ceiling to the floor inclusive."""
 
 
 def lowest_smooth_speed(runner: Runner, scalings: Scalings,
@@ -119,32 +129,45 @@ def lowest_smooth_speed(runner: Runner, scalings: Scalings,
                         resolution: float = RAMP_RESOLUTION,
                         duration_s: float = RAMP_DURATION_S,
                         on_try: Callable[[float], None] | None = None) -> SmoothSpeedSearch:
-    """Exp. 2: bisection on log v between ``lo`` and ``hi`` to ``resolution`` (5 %);
-    ``on_try(v_deg_s)`` is told each speed before it runs."""
+    """Exp. 2 as the paper runs it, lowering the slope until tracking is no longer smooth.
+
+    A ladder of RAMP_LADDER_POINTS speeds from ``hi`` down to ``lo`` finds the first rough
+    speed; a bisection on log v between it and the smooth rung above refines the boundary to
+    ``resolution`` (5 %). Speeds below the first rough one do not count: on some plants
+    smoothness is not monotonic in speed (creep within the pre-sliding range is smooth again
+    below a stick-slip band), and the figure is the speed *down to which* tracking stays
+    smooth. ``on_try(v_deg_s)`` is told each speed before it runs."""
     search = SmoothSpeedSearch(None, "", {})
 
     def smooth(v_deg_s: float) -> bool:
         if on_try is not None:
             on_try(v_deg_s)
         result = ramp(runner, scalings, math.radians(v_deg_s), duration_s)
-        search.tried[v_deg_s] = math.degrees(result.max_error_rad) * 3600.0
+        search.tried[v_deg_s] = result.max_error_rad / ARCSEC
         search.runs[v_deg_s] = result
         return result.smooth
 
-    if smooth(lo_deg_s):
+    ladder = np.geomspace(hi_deg_s, lo_deg_s, RAMP_LADDER_POINTS)
+    smooth_above = None
+    for rung in (float(v) for v in ladder):
+        if not smooth(rung):
+            break
+        smooth_above = rung
+    else:
         search.lowest_deg_s = lo_deg_s
         search.reason = f"smooth already at the search floor {lo_deg_s} °/s"
         return search
-    if not smooth(hi_deg_s):
+    if smooth_above is None:
         search.reason = f"not smooth even at {hi_deg_s} °/s"
         return search
-    while hi_deg_s / lo_deg_s > 1.0 + resolution:
-        mid = math.sqrt(lo_deg_s * hi_deg_s)
+    lo, hi = rung, smooth_above
+    while hi / lo > 1.0 + resolution:
+        mid = math.sqrt(lo * hi)
         if smooth(mid):
-            hi_deg_s = mid
+            hi = mid
         else:
-            lo_deg_s = mid
-    search.lowest_deg_s = hi_deg_s
+            lo = mid
+    search.lowest_deg_s = hi
     return search
 
 

@@ -66,10 +66,12 @@ def square_wave_metrics(reference: np.ndarray, speed: np.ndarray, half_period_ti
             never += 1
         else:
             responses.append((outside[-1] + 1) * period_s)
+    measured = n_half - skip_half_periods
     if never or not responses:
-        return SquareWaveMetrics(sse, None, overshoot, n_half - skip_half_periods,
-                                 f"never settled inside ±0.05 °/s in {never} half-periods")
-    return SquareWaveMetrics(sse, max(responses), overshoot, n_half - skip_half_periods)
+        return SquareWaveMetrics(sse, None, overshoot, measured,
+                                 f"never settled inside ±0.05 °/s in {never} of {measured} "
+                                 "half-periods")
+    return SquareWaveMetrics(sse, max(responses), overshoot, measured)
 
 
 def max_tracking_error_rad(target: np.ndarray, angle: np.ndarray, settle_ticks: int) -> float:
