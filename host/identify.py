@@ -235,33 +235,43 @@ def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings:
         limit = o.max_speed_rad_s
         return scalings.speed_to_q31(max(-limit, min(limit, speed)))
 
-    speeds = [v for v in (*o.stribeck_speeds_rad_s, *o.linear_speeds_rad_s)
-              if v <= o.max_speed_rad_s]
-    durations = [ticks(min(o.segment_s, o.max_travel_rad / v)) for v in speeds]
-    if min(durations) < ticks(0.1):
+    def duration(v: float) -> int:
+        return ticks(min(o.segment_s, o.max_travel_rad / v))
+
+    stribeck = sorted((v for v in o.stribeck_speeds_rad_s if v <= o.max_speed_rad_s),
+                      reverse=True)
+    linear = sorted(v for v in o.linear_speeds_rad_s if v <= o.max_speed_rad_s)
+    if min(duration(v) for v in (*stribeck, *linear)) < ticks(0.1):
         raise DriveError(f"--max-travel {o.max_travel_rad} rad is too short for "
-                         f"{max(speeds)} rad/s (segments under 0.1 s)")
-    segments, starts, at = [], [], 0
-    for v, seg in zip(speeds, durations, strict=True):
-        for sign in (1, -1):
-            segments.append(SegmentSpec(SPEED, seg, speed_q31(sign * v)))
-            starts.append(at)
-            at += seg
+                         f"{max((*stribeck, *linear))} rad/s (segments under 0.1 s)")
+    # Run order. Through the Stribeck region each direction steps *down* in speed, so the
+    # integrator only has to follow the small rise of friction from one point to the next:
+    # a reversal there would need 2·f_max/(Ki·v) to wind through (seconds on a soft loop at
+    # 4e-4 rad/s), far longer than a segment. Above it directions alternate, so net travel
+    # stays small.
+    order = [(direction, sign, v) for direction, sign in (("cw", 1), ("ccw", -1))
+             for v in stribeck]
+    order += [(direction, sign, v) for v in linear
+              for direction, sign in (("cw", 1), ("ccw", -1))]
+    segments = [SegmentSpec(SPEED, duration(v), speed_q31(sign * v)) for _, sign, v in order]
     segments.append(SegmentSpec(SPEED, ticks(0.2), 0))
     trace = run(segments)
     points: dict[str, list[dict[str, Any]]] = {"cw": [], "ccw": []}
-    for i, (v, seg) in enumerate(zip(speeds, durations, strict=True)):
-        for j, (direction, sign) in enumerate((("cw", 1), ("ccw", -1))):
-            a = starts[2 * i + j]
-            window = slice(a + seg // 2, a + seg)
-            speed = float(np.mean(trace.measured_rad_s[window])) * sign
-            points[direction].append({
-                "speed_rad_s": speed,
-                "reference_rad_s": v,
-                "friction_nm": float(np.mean(trace.command_nm[window])) * sign,
-                "torque_std_nm": float(np.std(trace.command_nm[window])),
-                "steady": abs(speed - v) <= o.steady_tolerance * v,
-            })
+    at = 0
+    for (direction, sign, v), segment in zip(order, segments, strict=False):
+        seg = segment.duration_ticks
+        window = slice(at + seg // 2, at + seg)
+        at += seg
+        speed = float(np.mean(trace.measured_rad_s[window])) * sign
+        points[direction].append({
+            "speed_rad_s": speed,
+            "reference_rad_s": v,
+            "friction_nm": float(np.mean(trace.command_nm[window])) * sign,
+            "torque_std_nm": float(np.std(trace.command_nm[window])),
+            "steady": abs(speed - v) <= o.steady_tolerance * v,
+        })
+    for direction_points in points.values():
+        direction_points.sort(key=lambda p: p["reference_rad_s"])
     return {"points": points, "trace": trace}
 
 

@@ -17,6 +17,7 @@ from host.identify import (
     Identifier,
     IdentifyOptions,
     _run_through,
+    constant_speed_sweep,
     fit_line,
     identify,
     stribeck_by_fit,
@@ -24,9 +25,9 @@ from host.identify import (
 )
 from host.image_builder import build_controller_image
 from host.params import ControllerParams, load_params
-from host.sequence import Rig
+from host.sequence import Rig, RunTrace
 from host.tuning import ziegler_nichols
-from protocol.image import FeatureFlag
+from protocol.image import ControllerImage, FeatureFlag
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 TOLERANCE = {"f_max": 0.05, "f_k": 0.05, "m_v": 0.05, "omega_s": 0.25}
@@ -113,3 +114,44 @@ def test_breakaway_on_stiff_bristles_ignores_the_spring_back(
             result = ident.breakaway(sign)
             assert len(result["trials"]) == 2
             assert result["f_max"] == pytest.approx(truth, rel=0.03), sign
+
+
+class _EchoRunner:
+    """Each segment's speed is met exactly, with a torque that encodes the segment's speed, so
+    the sweep's bookkeeping (which window belongs to which point) can be checked."""
+
+    def __init__(self, scalings) -> None:
+        self.scalings = scalings
+        self.segments: list = []
+
+    def run(self, segments: list) -> RunTrace:
+        self.segments = segments
+        speed = np.concatenate([np.full(s.duration_ticks, self.scalings.speed_from_q31(s.start))
+                                for s in segments])
+        torque = 0.1 + 0.5 * speed  # signed, like friction
+        zeros = np.zeros_like(speed)
+        return RunTrace(speed, speed, torque, zeros, self.scalings.period_s)
+
+
+def test_sweep_steps_down_through_the_stribeck_region_per_direction(
+        pid_image: ControllerImage) -> None:
+    scalings = pid_image.header.scalings
+    runner = _EchoRunner(scalings)
+    options = IdentifyOptions()
+    points = constant_speed_sweep(runner.run, scalings, options)["points"]
+    refs = [scalings.speed_from_q31(s.start) for s in runner.segments[:-1]]
+    n = len(options.stribeck_speeds_rad_s)
+    assert refs[:n] == pytest.approx(sorted(options.stribeck_speeds_rad_s, reverse=True),
+                                     rel=1e-5)  # cw, stepping down
+    assert refs[n:2 * n] == pytest.approx([-v for v in refs[:n]], rel=1e-5)  # then ccw
+    linear = refs[2 * n:]
+    assert linear[0::2] == pytest.approx(list(options.linear_speeds_rad_s), rel=1e-5)
+    assert linear[1::2] == pytest.approx([-v for v in options.linear_speeds_rad_s], rel=1e-5)
+    for direction, sign in (("cw", 1), ("ccw", -1)):
+        speeds = [p["reference_rad_s"] for p in points[direction]]
+        assert speeds == sorted(speeds) and len(speeds) == n + len(linear) // 2
+        for p in points[direction]:
+            assert p["speed_rad_s"] == pytest.approx(p["reference_rad_s"], rel=1e-5)
+            assert p["friction_nm"] == pytest.approx(sign * 0.1 + 0.5 * p["speed_rad_s"],
+                                                     rel=1e-5)
+            assert p["steady"] and p["torque_std_nm"] < 1e-9
