@@ -16,9 +16,11 @@ exactly those ticks (tick counters).
    f_max is the torque commanded on the last tick before motion. A coarse fast ramp first
    finds the range; then ``repeats`` slow ramps (0.02 N·m/s) measure, reported as mean ± spread.
 2. **Constant-speed sweep** in the closed speed loop: log-spaced speeds across the Stribeck
-   region and linear ones above, alternating direction so that net travel stays small; no
-   segment travels further than ``max_travel_rad``. The
-   steady torque is averaged over the second half of each segment. A least-squares line over
+   region, stepping down in speed one direction at a time, and linear ones above with
+   alternating direction so that net travel stays small; no segment travels further than
+   ``max_travel_rad``. The steady torque is averaged over the second half of each segment; a
+   point counts as steady sliding when its mean speed is within 10 % of the reference and
+   its torque varies by at most a quarter of its mean. A least-squares line over
    the points above ``linear_from_rad_s`` gives f_k (intercept) and m_v (slope), eq 9, with
    residuals and 95 % intervals.
 3. **Stribeck speed** by two methods: the intersection of eq 10's line f_ms + m_v·w with the
@@ -82,6 +84,10 @@ class IdentifyOptions:
     steady_tolerance: float = 0.1
     """A sweep point counts when its mean speed is within 10 % of the reference (steady
     sliding); stick-slip points are reported but left out of the fits."""
+    steady_torque_spread: float = 0.25
+    """...and when the torque's standard deviation over the window is at most this fraction
+    of its mean. A loop that rings inside the pre-sliding range can hold the mean speed while
+    its torque swings through zero; such a mean is not the friction."""
     startup_s: float = 0.4
 
 
@@ -263,12 +269,15 @@ def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings:
         window = slice(at + seg // 2, at + seg)
         at += seg
         speed = float(np.mean(trace.measured_rad_s[window])) * sign
+        friction = float(np.mean(trace.command_nm[window])) * sign
+        spread = float(np.std(trace.command_nm[window]))
         points[direction].append({
             "speed_rad_s": speed,
             "reference_rad_s": v,
-            "friction_nm": float(np.mean(trace.command_nm[window])) * sign,
-            "torque_std_nm": float(np.std(trace.command_nm[window])),
-            "steady": abs(speed - v) <= o.steady_tolerance * v,
+            "friction_nm": friction,
+            "torque_std_nm": spread,
+            "steady": abs(speed - v) <= o.steady_tolerance * v
+            and spread <= o.steady_torque_spread * abs(friction),
         })
     for direction_points in points.values():
         direction_points.sort(key=lambda p: p["reference_rad_s"])
