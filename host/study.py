@@ -97,7 +97,8 @@ class DriveLab:
             doc["lowest_smooth_speed_deg_s"] = search.lowest_deg_s
         elif search.lowest_deg_s is not None:
             doc["lowest_smooth_speed_reason"] = (
-                f"smooth at the search floor {floor} °/s: the lowest smooth speed is at most "
+                f"smooth at every speed tried, down to the search floor {floor} °/s: the lowest "
+                f"smooth speed is at most "
                 f"{floor} °/s, below the range searched")
             doc["lowest_smooth_speed_at_most_deg_s"] = floor
         else:

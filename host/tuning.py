@@ -46,8 +46,9 @@ def _rms(x: np.ndarray) -> float:
 SUSTAINED_GROWTH = 0.5
 """Growth at or above which an oscillation counts as sustained. Not 1: above K_u a P-only loop
 grows into the torque limit and settles in a saturated limit cycle whose late/early ratio
-scatters around 1 (0.98–1.02 on a 40 Hz gyro). Below K_u friction and the lag damp it so
-strongly that the ratio is under 0.05, so the threshold does not move K_u measurably."""
+scatters around 1 (0.98–1.02 on a 40 Hz gyro). Near K_u the ratio climbs from under 0.3 to
+about 1 within 4 % of gain (22.5 to 23.5 N·m/(rad/s) on the reference), so the threshold moves
+K_u by less than that."""
 
 
 def _growth(deviation: np.ndarray) -> float:
