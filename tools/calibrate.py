@@ -6,9 +6,10 @@
 Procedure (ARCHITECTURE.md §6): the friction is Table 1 and is never touched. For a platform,
 the gains come from critical proportioning on that platform (host/tuning.py), and then the
 **PID baseline** runs the paper's three experiments. ``--search`` evaluates a documented grid
-of the *unknown* plant parameters (structural mode, payload inertia, pre-sliding stiffness) and
-ranks them by distance to the paper's PID figures only. FCPID figures are printed as the
-prediction and play no part in the ranking.
+of the *unknown* plant parameters (gyro bandwidth and delay, pre-sliding stiffness) and ranks
+them by distance to the paper's PID figures only. FCPID figures are printed as the prediction
+and play no part in the ranking. The figures are printed beside the paper's as Markdown;
+``--json`` also writes every figure (the ramp profile, the identification sweep's steadiness).
 """
 
 from __future__ import annotations
@@ -162,27 +163,76 @@ def search(rule: str) -> list[dict]:
     return rows
 
 
+def _speed(entry: dict) -> str:
+    lss = entry["lowest_smooth_speed_deg_s"]
+    if lss is None:
+        return f"> {RAMP_SEARCH_DEG_S[1]:g} °/s"
+    return f"≤ {lss:g} °/s" if lss <= RAMP_SEARCH_DEG_S[0] else f"{lss:.3g} °/s"
+
+
+def _square(entry: dict) -> str:
+    sq = entry["square"]
+    return f"{sq['steady_state_error_deg_s']:.3g} °/s / {sq['overshoot_pct'] or 0:.0f} %"
+
+
+def summary(document: dict) -> str:
+    """The figures beside the paper's, as Markdown (the JSON holds everything)."""
+    if "ranked" in document:
+        lines = ["| plant | PID isolation | PID lowest smooth speed | PID square error / "
+                 "overshoot | steady sweep points | distance |", "|---|---|---|---|---|---|"]
+        for row in document["ranked"]:
+            pid = row["pid"]
+            plant = ", ".join(f"{k} {v:g}" for k, v in row["overrides"].items())
+            sweep = pid["identification_sweep"]
+            lines.append(f"| {plant} | {pid['isolation_db']:.1f} dB | {_speed(pid)} | "
+                         f"{_square(pid)} | {sweep['steady_points']}/{sweep['of']} | "
+                         f"{row['pid_distance']:.1f} |")
+        return "\n".join(lines)
+    t, pid, fcpid = document["tuning"], document["pid"], document["fcpid"]
+    sweep = pid["identification_sweep"]
+    return "\n".join([
+        f"{document['platform']}: K_u {t['speed_ku']:.3g} N·m/(rad/s), T_u "
+        f"{t['speed_tu_s'] * 1e3:.3g} ms; Kp {t['kp']:.3g}, Ki {t['ki']:.4g}, Kd {t['kd']:.3g}, "
+        f"kpos {t['kpos']:.3g} /s; {sweep['steady_points']} of {sweep['of']} Stribeck-region "
+        "sweep points steady",
+        "",
+        "| figure | PID | paper PID | FCPID (prediction) | paper FCPID |",
+        "|---|---|---|---|---|",
+        f"| isolation | {pid['isolation_db']:.1f} dB | {PAPER_PID['isolation_db']} dB | "
+        f"{fcpid['isolation_db']:.1f} dB | {PAPER_FCPID['isolation_db']} dB |",
+        f"| lowest smooth speed | {_speed(pid)} | {PAPER_PID['lowest_smooth_speed_deg_s']} °/s | "
+        f"{_speed(fcpid)} | {PAPER_FCPID['lowest_smooth_speed_deg_s']} °/s |",
+        f"| square: error / overshoot | {_square(pid)} | crawl, large | {_square(fcpid)} | "
+        f"≤ {PAPER_FCPID['steady_state_error_deg_s']} °/s, no big overshoot |",
+        "",
+        f"distance to the paper's PID figures: {document['pid_distance']:.1f}",
+    ])
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--platform", help="platform TOML (default: the reference platform)")
     parser.add_argument("--rule", default=DEFAULT_RULE, help="ZN rule (see host/tuning.py RULES)")
     parser.add_argument("--search", action="store_true", help="rank the SEARCH_GRID plants")
-    parser.add_argument("--json", type=Path, help="write the results as JSON")
+    parser.add_argument("--json", type=Path, help="also write every figure as JSON")
     args = parser.parse_args()
-    if args.search:
-        document: dict = {"grid": {k: list(v) for k, v in SEARCH_GRID.items()},
-                          "ranked": search(args.rule)}
-    else:
-        platform = load_platform(args.platform)
-        document = {"platform": args.platform or "reference",
-                    "axis": asdict(platform.axis), "presliding": asdict(platform.presliding),
-                    **evaluate(platform, args.rule),
-                    "paper": {"pid": PAPER_PID, "fcpid": PAPER_FCPID}}
-        document["pid_distance"] = pid_distance(document)
-    text = json.dumps(json_safe(document), indent=2, allow_nan=False)
+    try:
+        if args.search:
+            document: dict = {"grid": {k: list(v) for k, v in SEARCH_GRID.items()},
+                              "ranked": search(args.rule)}
+        else:
+            platform = load_platform(args.platform)
+            document = {"platform": args.platform or "reference",
+                        "axis": asdict(platform.axis), "presliding": asdict(platform.presliding),
+                        **evaluate(platform, args.rule),
+                        "paper": {"pid": PAPER_PID, "fcpid": PAPER_FCPID}}
+            document["pid_distance"] = pid_distance(document)
+    except (ConfigError, OSError, RuntimeError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     if args.json:
-        args.json.write_text(text + "\n")
-    print(text)
+        args.json.write_text(json.dumps(json_safe(document), indent=2, allow_nan=False) + "\n")
+    print(summary(document))
     return 0
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from tools.calibrate import pid_distance
+from tools.calibrate import pid_distance, summary
 
 
 def _result(iso_db: float, lss: float | None, square_error: float = 0.1) -> dict:
@@ -31,3 +31,20 @@ def test_out_of_range_speeds_count_as_their_bound_and_fcpid_never_counts() -> No
 def test_an_oscillating_pid_is_disqualified() -> None:
     assert pid_distance(_result(-38.1, 0.0328, square_error=1.2)) == math.inf
     assert pid_distance(_result(-38.1, 0.0328, square_error=0.6)) == 0.0  # crawl and spikes
+
+
+def test_summary_prints_the_figures_beside_the_papers() -> None:
+    entry = {"isolation_db": -39.77, "lowest_smooth_speed_deg_s": None,
+             "square": {"steady_state_error_deg_s": 0.582, "overshoot_pct": 68.6},
+             "identification_sweep": {"steady_points": 12, "of": 20}}
+    doc = {"platform": "cand.toml", "pid_distance": 5.0,
+           "tuning": {"speed_ku": 5.47, "speed_tu_s": 0.0265, "kp": 1.81, "ki": 136.2,
+                      "kd": 0.0159, "kpos": 30.0},
+           "pid": entry, "fcpid": {**entry, "lowest_smooth_speed_deg_s": 0.001}}
+    text = summary(doc)
+    assert "| isolation | -39.8 dB | -38.1 dB | -39.8 dB | -44.7 dB |" in text
+    assert "| lowest smooth speed | > 0.1 °/s | 0.0328 °/s | ≤ 0.001 °/s |" in text
+    assert "0.582 °/s / 69 %" in text and "12 of 20" in text and "5.0" in text
+    ranked = summary({"ranked": [{"overrides": {"gyro.delay_samples": 4}, "pid": entry,
+                                  "pid_distance": 5.04}]})
+    assert "| gyro.delay_samples 4 | -39.8 dB | > 0.1 °/s |" in ranked and "12/20" in ranked
