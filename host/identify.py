@@ -91,6 +91,17 @@ class IdentifyOptions:
     startup_s: float = 0.4
 
 
+def ticks_for(scalings: Scalings, seconds: float) -> int:
+    """Control periods in ``seconds`` (at least one)."""
+    return max(1, round(seconds / scalings.period_s))
+
+
+def limited_speed_q31(scalings: Scalings, options: IdentifyOptions, speed: float) -> int:
+    """Speed reference (Q31) within the options' safe speed limit."""
+    limit = options.max_speed_rad_s
+    return scalings.speed_to_q31(max(-limit, min(limit, speed)))
+
+
 class Identifier:
     """Runs the tests through a DriveClient (embedded emulator or a real drive)."""
 
@@ -113,15 +124,14 @@ class Identifier:
 
     # -- plumbing ------------------------------------------------------------------------
     def ticks(self, seconds: float) -> int:
-        return max(1, round(seconds / self.period_s))
+        return ticks_for(self.scalings, seconds)
 
     def torque_q15(self, torque_nm: float) -> int:
         limit = self.options.max_torque_nm
         return self.scalings.torque_to_q15(max(-limit, min(limit, torque_nm)))
 
     def speed_q31(self, speed: float) -> int:
-        limit = self.options.max_speed_rad_s
-        return self.scalings.speed_to_q31(max(-limit, min(limit, speed)))
+        return limited_speed_q31(self.scalings, self.options, speed)
 
     def run(self, segments: list[SegmentSpec]) -> RunTrace:
         """Run a sequence on the drive and return its telemetry, tick by tick."""
@@ -235,11 +245,7 @@ def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings:
     o = options
 
     def ticks(seconds: float) -> int:
-        return max(1, round(seconds / scalings.period_s))
-
-    def speed_q31(speed: float) -> int:
-        limit = o.max_speed_rad_s
-        return scalings.speed_to_q31(max(-limit, min(limit, speed)))
+        return ticks_for(scalings, seconds)
 
     def duration(v: float) -> int:
         return ticks(min(o.segment_s, o.max_travel_rad / v))
@@ -259,7 +265,8 @@ def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings:
              for v in stribeck]
     order += [(direction, sign, v) for v in linear
               for direction, sign in (("cw", 1), ("ccw", -1))]
-    segments = [SegmentSpec(SPEED, duration(v), speed_q31(sign * v)) for _, sign, v in order]
+    segments = [SegmentSpec(SPEED, duration(v), limited_speed_q31(scalings, o, sign * v))
+                for _, sign, v in order]
     segments.append(SegmentSpec(SPEED, ticks(0.2), 0))
     trace = run(segments)
     points: dict[str, list[dict[str, Any]]] = {"cw": [], "ccw": []}

@@ -97,14 +97,14 @@ class DriveLab:
             doc["lowest_smooth_speed_deg_s"] = search.lowest_deg_s
         elif search.lowest_deg_s is not None:
             doc["lowest_smooth_speed_reason"] = (
-                f"smooth at every speed tried, down to the search floor {floor} °/s: the lowest "
-                f"smooth speed is at most "
-                f"{floor} °/s, below the range searched")
+                f"smooth at every speed tried, down to the search floor {floor} °/s: the "
+                f"lowest smooth speed is at most {floor} °/s, below the range searched")
             doc["lowest_smooth_speed_at_most_deg_s"] = floor
         else:
             doc["lowest_smooth_speed_reason"] = search.reason
         doc["max_error_arcsec_by_speed_deg_s"] = {f"{v:.5g}": e for v, e in
                                                   sorted(search.tried.items())}
+        doc["rough_speeds_deg_s"] = search.rough_deg_s
         return doc, search
 
     def isolation(self) -> tuple[dict[str, Any], ex.IsolationResult]:
