@@ -116,7 +116,7 @@ class SmoothSpeedSearch:
     @property
     def rough_deg_s(self) -> list[float]:
         """The speeds tried whose tracking was not smooth, ascending."""
-        return sorted(v for v, e in self.tried.items() if e * ARCSEC > SMOOTH_LIMIT_RAD)
+        return sorted(v for v, run in self.runs.items() if not run.smooth)
 
 
 RAMP_LADDER_POINTS = 5

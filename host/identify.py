@@ -244,16 +244,13 @@ def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings:
     second half of each segment, and whether that point slid steadily."""
     o = options
 
-    def ticks(seconds: float) -> int:
-        return ticks_for(scalings, seconds)
-
     def duration(v: float) -> int:
-        return ticks(min(o.segment_s, o.max_travel_rad / v))
+        return ticks_for(scalings, min(o.segment_s, o.max_travel_rad / v))
 
     stribeck = sorted((v for v in o.stribeck_speeds_rad_s if v <= o.max_speed_rad_s),
                       reverse=True)
     linear = sorted(v for v in o.linear_speeds_rad_s if v <= o.max_speed_rad_s)
-    if min(duration(v) for v in (*stribeck, *linear)) < ticks(0.1):
+    if min(duration(v) for v in (*stribeck, *linear)) < ticks_for(scalings, 0.1):
         raise DriveError(f"--max-travel {o.max_travel_rad} rad is too short for "
                          f"{max((*stribeck, *linear))} rad/s (segments under 0.1 s)")
     # Run order. Through the Stribeck region each direction steps *down* in speed, so the
@@ -267,11 +264,11 @@ def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings:
               for direction, sign in (("cw", 1), ("ccw", -1))]
     segments = [SegmentSpec(SPEED, duration(v), limited_speed_q31(scalings, o, sign * v))
                 for _, sign, v in order]
-    segments.append(SegmentSpec(SPEED, ticks(0.2), 0))
+    segments.append(SegmentSpec(SPEED, ticks_for(scalings, 0.2), 0))
     trace = run(segments)
     points: dict[str, list[dict[str, Any]]] = {"cw": [], "ccw": []}
     at = 0
-    for (direction, sign, v), segment in zip(order, segments, strict=False):
+    for (direction, sign, v), segment in zip(order, segments[:-1], strict=True):
         seg = segment.duration_ticks
         window = slice(at + seg // 2, at + seg)
         at += seg
