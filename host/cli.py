@@ -388,7 +388,9 @@ def cmd_identify(args: argparse.Namespace) -> int:
         truth = friction_truth(platform)
         source = f"embedded emulator ({args.platform or 'reference platform'})"
     try:
-        with DriveClient(bus, args.node) as client, Progress(
+        client = embedded.client(args.node) if embedded is not None else DriveClient(
+            bus, args.node)
+        with client, Progress(
                 SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
                 TimeElapsedColumn(), console=err, transient=True) as progress:
             task = progress.add_task("identification", total=1.0)
@@ -583,7 +585,7 @@ def _experiment_lab(args: argparse.Namespace, stack: Any) -> Any:
             image = build_controller_image(ziegler_nichols(load_params(args.params),
                                                            platform).params)
         emulator = stack.enter_context(EmbeddedEmulator(platform, {args.node: image}))
-        client = stack.enter_context(DriveClient(emulator.bus, args.node))
+        client = stack.enter_context(emulator.client(args.node))
         rig = Rig(seed=args.seed)
     lab = DriveLab(client, rig)
     stack.callback(lab.close)

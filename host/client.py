@@ -186,6 +186,10 @@ class _RawCodec(udsoncan.DidCodec):
         raise udsoncan.DidCodec.ReadAllRemainingData
 
 
+ISO_TP_RX_TIMEOUT_MS = 1000
+"""ISO 15765-2's N_Bs and N_Cr (ms): the floor of the client's transport receive timeouts."""
+
+
 class DriveClient:
     """Services and setpoints of one drive node over a python-can bus."""
 
@@ -199,9 +203,15 @@ class DriveClient:
         address = isotp.Address(isotp.AddressingMode.Normal_11bits,
                                 txid=fr.can_id(Function.SERVICE_REQUEST, node_id),
                                 rxid=fr.can_id(Function.SERVICE_RESPONSE, node_id))
-        # blocking sends: P2 starts when a long request (a 1 KiB transfer block) has left
-        self.stack = isotp.NotifierBasedCanStack(bus, self.notifier, address=address,
-                                                 params={"blocking_send": True})
+        # Blocking sends: P2 starts when a long request (a 1 KiB transfer block) has left.
+        # The receive timeouts N_Bs/N_Cr follow the caller's timeout (never below ISO
+        # 15765-2's 1 s): a caller that tolerates a slow drive must not lose a multi-frame
+        # response to the transport's shorter default.
+        n_ms = max(ISO_TP_RX_TIMEOUT_MS, round(timeout_s * 1000))
+        self.stack = isotp.NotifierBasedCanStack(
+            bus, self.notifier, address=address,
+            params={"blocking_send": True, "rx_flowcontrol_timeout": n_ms,
+                    "rx_consecutive_frame_timeout": n_ms})
         self.connection = PythonIsoTpConnection(self.stack)
         config = dict(udsoncan.configs.default_client_config)
         config.update({

@@ -22,7 +22,6 @@ from typing import Any
 
 from firmware_sim.flash import Flash
 from firmware_sim.platform.config import PlatformConfig
-from host.client import DriveClient
 from host.embedded import EmbeddedEmulator
 from host.flash import flash_image
 from host.identify import IdentifyOptions, identify
@@ -87,7 +86,7 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
     traces: dict[str, dict[str, Any]] = {}
     try:
         with EmbeddedEmulator(platform, {node: factory}, flashes={node: Flash()}) as emulator, \
-                DriveClient(emulator.bus, node) as client:
+                emulator.client(node) as client:
             tell = step("identify")
             ident = identify(client, options.identify,
                              progress=lambda text, fraction: tell(text), rig=rig)

@@ -14,9 +14,15 @@ from firmware_sim.netsim import Network
 from firmware_sim.platform.config import PlatformConfig
 from firmware_sim.runner import SimRunner
 from firmware_sim.transport import PythonCanPort
+from host.client import DriveClient
 from protocol.image import ControllerImage
 
 _channels = itertools.count()
+
+CLIENT_TIMEOUT_S = 10.0
+"""Service timeout of a client of the embedded emulator (s). The drive runs in this process,
+so a late answer means the host itself was starved of CPU (a loaded machine), not a dead
+drive; the bus default of 2 s would turn that into a failed run."""
 
 
 @dataclass
@@ -38,6 +44,10 @@ class EmbeddedEmulator:
         self._thread.start()
         self.bus = can.Bus(interface="virtual", channel=channel)
         return self
+
+    def client(self, node_id: int = 1) -> DriveClient:
+        """A service client of drive ``node_id`` on this emulator's bus."""
+        return DriveClient(self.bus, node_id, timeout_s=CLIENT_TIMEOUT_S)
 
     def stop(self) -> None:
         self.runner.stop_requested = True

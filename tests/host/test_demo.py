@@ -10,7 +10,6 @@ import pytest
 
 from firmware_sim.platform.config import reference_platform
 from host.cli import EXIT_USAGE, main
-from host.client import DriveClient
 from host.embedded import EmbeddedEmulator
 from host.image_builder import build_controller_image
 from host.params import REFERENCE_PARAMS, load_params
@@ -61,7 +60,7 @@ def _square_figures(seed: int) -> dict:
     platform = reference_platform()
     image = build_controller_image(load_params(REFERENCE_PARAMS))
     with EmbeddedEmulator(platform, {1: image}) as emulator, \
-            DriveClient(emulator.bus, 1) as client:
+            emulator.client(1) as client:
         lab = DriveLab(client, Rig(seed=seed), Plan(square_periods=2))
         figures = {c: lab.run("square", f)[0] for c, f in CONTROLLERS.items()}
         lab.close()
@@ -114,7 +113,7 @@ def test_comparison_table_treats_missing_figures_honestly() -> None:
 def test_experiments_needing_the_truth_refuse_a_bus_without_the_rig() -> None:
     image = build_controller_image(load_params(REFERENCE_PARAMS))
     with EmbeddedEmulator(reference_platform(), {1: image}) as emulator, \
-            DriveClient(emulator.bus, 1) as client:
+            emulator.client(1) as client:
         lab = DriveLab(client, None)  # as on a real drive's bus
         for experiment in ("ramp", "isolation"):
             with pytest.raises(ValueError, match="true inertial angle"):
@@ -149,7 +148,7 @@ def test_a_slow_host_rearms_later_and_gets_the_same_run() -> None:
     results = []
     for margin in (1, 400):
         with EmbeddedEmulator(reference_platform(), {1: image}) as emulator, \
-                DriveClient(emulator.bus, 1) as client:
+                emulator.client(1) as client:
             lab = DriveLab(client, Rig(seed=11), Plan(square_periods=2))
             lab.runner.margin = margin
             results.append(lab.run("square", CONTROLLERS["pid"])[0])

@@ -11,7 +11,6 @@ import pytest
 
 from firmware_sim.platform.config import platform_from_mapping, reference_platform
 from host.cli import main
-from host.client import DriveClient
 from host.embedded import EmbeddedEmulator
 from host.identify import (
     Identifier,
@@ -62,7 +61,7 @@ def test_reference_platform_within_tolerance(reference_params: ControllerParams)
     cfg = reference_platform().with_base("none")
     tuned = ziegler_nichols(reference_params, cfg).params
     image = build_controller_image(tuned.with_features(FeatureFlag.pid_baseline()))
-    with EmbeddedEmulator(cfg, {1: image}) as emu, DriveClient(emu.bus, 1) as client:
+    with EmbeddedEmulator(cfg, {1: image}) as emu, emu.client(1) as client:
         result = identify(client)
     truth = {d: vars(getattr(cfg.friction, d)) for d in ("cw", "ccw")}
     _check(result, truth)
@@ -107,7 +106,7 @@ def test_breakaway_on_stiff_bristles_ignores_the_spring_back(
     cfg = cfg.with_base("none")
     tuned = ziegler_nichols(reference_params, cfg).params
     image = build_controller_image(tuned.with_features(FeatureFlag.pid_baseline()))
-    with EmbeddedEmulator(cfg, {1: image}) as emu, DriveClient(emu.bus, 1) as client:
+    with EmbeddedEmulator(cfg, {1: image}) as emu, emu.client(1) as client:
         ident = Identifier(client, IdentifyOptions(repeats=2), rig=Rig(seed=1))
         client.enable()
         for sign, truth in ((1, cfg.friction.cw.f_max), (-1, cfg.friction.ccw.f_max)):

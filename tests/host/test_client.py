@@ -1,0 +1,72 @@
+"""The service client against a hand-driven drive: transport timeouts follow the caller's."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+
+import can
+import pytest
+
+from host.client import DriveClient, DriveError
+from protocol import frames as fr
+from protocol.frames import Function
+
+DID = 0xF190
+VALUE = bytes(range(20))
+CF_PAUSE_S = 1.5
+"""Pause of the slow drive between its first frame and the consecutive frames: longer than
+ISO 15765-2's 1 s N_Cr, which a client that allows more must not apply."""
+
+
+def _slow_drive(channel: str, stop: threading.Event) -> None:
+    """Answers one ReadDataByIdentifier as a multi-frame response, pausing before the CFs."""
+    request_id = fr.can_id(Function.SERVICE_REQUEST, 1)
+    response_id = fr.can_id(Function.SERVICE_RESPONSE, 1)
+    payload = bytes([0x62, DID >> 8, DID & 0xFF]) + VALUE
+    with can.Bus(interface="virtual", channel=channel) as bus:
+        while not stop.is_set():
+            msg = bus.recv(0.05)
+            if msg is None or msg.arbitration_id != request_id or msg.data[1] != 0x22:
+                continue
+            bus.send(can.Message(arbitration_id=response_id, is_extended_id=False,
+                                 data=bytes([0x10, len(payload)]) + payload[:6]))
+            while not stop.is_set():  # the client's flow control
+                fc = bus.recv(0.05)
+                if fc is not None and fc.arbitration_id == request_id and fc.data[0] == 0x30:
+                    break
+            time.sleep(CF_PAUSE_S)
+            rest = payload[6:]
+            for seq, start in enumerate(range(0, len(rest), 7), start=1):
+                chunk = rest[start:start + 7]
+                bus.send(can.Message(arbitration_id=response_id, is_extended_id=False,
+                                     data=bytes([0x20 | seq & 0xF]) + chunk
+                                     + b"\xcc" * (7 - len(chunk))))
+
+
+@pytest.fixture()
+def slow_drive_bus(request: pytest.FixtureRequest) -> Iterator[can.BusABC]:
+    channel = f"fcpid-test-client-{request.node.name}"
+    stop = threading.Event()
+    with can.Bus(interface="virtual", channel=channel) as host_bus:
+        thread = threading.Thread(target=_slow_drive, args=(channel, stop), daemon=True)
+        thread.start()
+        time.sleep(0.05)  # the drive's end of the channel exists before the request
+        try:
+            yield host_bus
+        finally:
+            stop.set()
+            thread.join(5)
+
+
+def test_a_patient_client_waits_past_the_iso_tp_default(slow_drive_bus: can.BusABC) -> None:
+    with DriveClient(slow_drive_bus, 1, timeout_s=4.0) as client:
+        assert client.read(DID) == VALUE
+
+
+def test_a_client_at_the_standard_timeout_gives_up_with_a_clear_error(
+        slow_drive_bus: can.BusABC) -> None:
+    with DriveClient(slow_drive_bus, 1, timeout_s=1.0) as client, \
+            pytest.raises(DriveError, match="did not answer"):
+        client.read(DID)
