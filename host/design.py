@@ -66,6 +66,14 @@ class SegmentFrictionModel:
         return self.lambda_j / math.sqrt(u_in)
 
 
+def m_dyna_slope(friction: FrictionParams, speed: float) -> float:
+    """d|M_dyna|/d|omega| of eq 7 at the magnitude ``speed`` (rad/s), N·m·s/rad: negative
+    where friction weakens with speed (the Stribeck region), m_v far above omega_s."""
+    x = abs(speed) / friction.omega_s
+    return (friction.m_v
+            - 2.0 * (friction.f_max - friction.f_k) * x / friction.omega_s * math.exp(-x * x))
+
+
 def static_shape(tau: float, f_yh: float) -> float:
     """M_sta / f_max as a function of tau = t / t_yh in [0, 1] (independent of t_yh, f_max)."""
     big_l = math.log(f_yh / (1.0 - f_yh))

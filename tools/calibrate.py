@@ -32,6 +32,7 @@ from firmware_sim.platform.config import (  # noqa: E402
     load_platform,
     platform_from_mapping,
 )
+from host.design import m_dyna_slope  # noqa: E402
 from host.experiments import (  # noqa: E402
     RAMP_SEARCH_DEG_S,
     SQUARE_AMPLITUDE_DEG_S,
@@ -41,12 +42,13 @@ from host.experiments import (  # noqa: E402
     square_wave,
 )
 from host.identify import IdentifyOptions, constant_speed_sweep  # noqa: E402
+from host.identify_report import friction_truth  # noqa: E402
 from host.image_builder import build_controller_image  # noqa: E402
 from host.jsonio import json_safe  # noqa: E402
 from host.metrics import ARCSEC, SMOOTH_LIMIT_RAD  # noqa: E402
 from host.params import REFERENCE_PARAMS, load_params  # noqa: E402
 from host.tuning import DEFAULT_RULE, ziegler_nichols  # noqa: E402
-from protocol.image import FeatureFlag  # noqa: E402
+from protocol.image import FeatureFlag, FrictionParams  # noqa: E402
 from protocol.tomlschema import ConfigError  # noqa: E402
 from tools.cosim_runner import CosimSequenceRunner  # noqa: E402
 
@@ -67,6 +69,55 @@ and the bristle stiffness; everything else stays at the reference defaults. Stru
 and heavier payloads were tried before (docs/calibration.md)."""
 
 
+STABILITY_GRID_RAD_S = np.geomspace(1e-6, 1.0, 6001)
+"""Speeds at which eq 7's slope is compared with the loop's damping (rad/s)."""
+
+
+def _edge(friction: FrictionParams, kp: float, stable: float, unstable: float) -> float:
+    """The speed between ``stable`` and ``unstable`` where kp + slope changes sign (rad/s)."""
+    for _ in range(60):
+        mid = math.sqrt(stable * unstable)
+        if kp + m_dyna_slope(friction, mid) < 0.0:
+            unstable = mid
+        else:
+            stable = mid
+    return math.sqrt(stable * unstable)
+
+
+def sliding_stability(platform, kp: float) -> dict:
+    """Linear stability of steady sliding under the speed loop's damping ``kp`` (N·m·s/rad).
+
+    Near steady sliding at speed v, J·dδω/dt = -(kp + slope(v))·δω + (integral terms), where
+    slope is d|friction|/d|ω| of the platform's Stribeck curve (eq 7, drift applied): sliding is
+    unstable wherever the curve falls faster than kp. Per direction: that band (°/s, None when
+    kp damps the whole curve), the damping that smooth sliding from the paper's lowest smooth
+    speed upwards would need, and whether Exp. 1's ±0.2 °/s level lies in the band. Bristle
+    memory (a soft pre-sliding spring) can still stabilise speeds inside the band; outside it
+    no loop of this damping stick-slips by this mechanism."""
+    paper_lss = math.radians(PAPER_PID["lowest_smooth_speed_deg_s"])
+    square = math.radians(SQUARE_AMPLITUDE_DEG_S)
+    out: dict = {"kp_nms_per_rad": kp}
+    for direction, values in friction_truth(platform).items():
+        friction = FrictionParams(**values)
+        grid = STABILITY_GRID_RAD_S
+        margin = np.array([kp + m_dyna_slope(friction, v) for v in grid])
+        unstable = np.nonzero(margin < 0.0)[0]
+        band = None
+        if len(unstable):
+            i, j = int(unstable[0]), int(unstable[-1])
+            band = [math.degrees(_edge(friction, kp, grid[max(i - 1, 0)], grid[i])),
+                    math.degrees(_edge(friction, kp, grid[min(j + 1, len(grid) - 1)],
+                                       grid[j]))]
+        above = grid[grid >= paper_lss]
+        out[direction] = {
+            "unstable_deg_s": band,
+            "kp_needed_above_paper_lss": max(0.0, -min(m_dyna_slope(friction, float(v))
+                                                       for v in above)),
+            "square_level_unstable": bool(kp + m_dyna_slope(friction, square) < 0.0),
+        }
+    return out
+
+
 def evaluate(platform, rule: str = DEFAULT_RULE, profile: bool = True) -> dict:
     """Tune on ``platform``, then run both controllers through the three experiments."""
     params = load_params(REFERENCE_PARAMS)
@@ -75,7 +126,8 @@ def evaluate(platform, rule: str = DEFAULT_RULE, profile: bool = True) -> dict:
                             "speed_tu_s": tuning.speed.period_s,
                             "position_ku": tuning.position.gain,
                             "kp": tuning.params.kp, "ki": tuning.params.ki,
-                            "kd": tuning.params.kd, "kpos": tuning.params.kpos}}
+                            "kd": tuning.params.kd, "kpos": tuning.params.kpos},
+                           "sliding_stability": sliding_stability(platform, tuning.params.kp)}
     for name, features in (("pid", FeatureFlag.pid_baseline()), ("fcpid", FeatureFlag.fcpid())):
         image = build_controller_image(tuning.params.with_features(features))
         runner = CosimSequenceRunner(image, platform, seed=platform.seed)
@@ -205,8 +257,26 @@ def summary(document: dict) -> str:
         f"| square: error / overshoot | {_square(pid)} | crawl, large | {_square(fcpid)} | "
         f"≤ {PAPER_FCPID['steady_state_error_deg_s']} °/s, no big overshoot |",
         "",
+        _stability(document["sliding_stability"]),
+        "",
         f"distance to the paper's PID figures: {document['pid_distance']:.1f}",
     ])
+
+
+def _stability(stability: dict) -> str:
+    """One sentence per direction on the linear stability of steady sliding."""
+    kp = stability["kp_nms_per_rad"]
+    parts = []
+    for direction in ("cw", "ccw"):
+        d = stability[direction]
+        band = d["unstable_deg_s"]
+        where = ("stable at every speed" if band is None
+                 else f"linearly unstable at {band[0]:.2g}–{band[1]:.2g} °/s")
+        level = "inside" if d["square_level_unstable"] else "outside"
+        parts.append(f"{direction}: {where} (Exp. 1's {SQUARE_AMPLITUDE_DEG_S} °/s {level}); "
+                     f"smooth from {PAPER_PID['lowest_smooth_speed_deg_s']} °/s up needs Kp ≥ "
+                     f"{d['kp_needed_above_paper_lss']:.3g}")
+    return f"steady sliding under Kp {kp:.3g} N·m·s/rad — " + "; ".join(parts)
 
 
 def main() -> int:

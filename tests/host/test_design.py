@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from host.design import SegmentFrictionModel, static_shape
+from host.design import SegmentFrictionModel, m_dyna_slope, static_shape
 from protocol.image import FrictionParams
 
 TABLE1_CW = FrictionParams(f_max=0.286, f_k=0.107, omega_s=0.002, m_v=0.025)
@@ -48,3 +48,12 @@ def test_stribeck_curve_limits_and_eq10() -> None:
 def test_eq12_transition_time() -> None:
     m = SegmentFrictionModel(TABLE1_CW, 0.99, 0.004)
     assert m.t_yh(0.16) == pytest.approx(0.01)
+
+
+@given(st.floats(1e-5, 0.05))
+def test_the_stribeck_slope_is_the_derivative_of_eq7(speed: float) -> None:
+    m = SegmentFrictionModel(TABLE1_CW, 0.99, 0.004)
+    h = speed * 1e-6
+    numeric = (m.m_dyna(speed + h) - m.m_dyna(speed - h)) / (2 * h)
+    assert m_dyna_slope(TABLE1_CW, speed) == pytest.approx(numeric, rel=1e-5, abs=1e-6)
+    assert m_dyna_slope(TABLE1_CW, -speed) == m_dyna_slope(TABLE1_CW, speed)  # a magnitude

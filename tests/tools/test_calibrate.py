@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import math
 
-from tools.calibrate import pid_distance, summary
+import pytest
+
+from firmware_sim.platform.config import reference_platform
+from host.design import m_dyna_slope
+from protocol.image import FrictionParams
+from tools.calibrate import pid_distance, sliding_stability, summary
 
 
 def _result(iso_db: float, lss: float | None, square_error: float = 0.1) -> dict:
@@ -40,11 +45,36 @@ def test_summary_prints_the_figures_beside_the_papers() -> None:
     doc = {"platform": "cand.toml", "pid_distance": 5.0,
            "tuning": {"speed_ku": 5.47, "speed_tu_s": 0.0265, "kp": 1.81, "ki": 136.2,
                       "kd": 0.0159, "kpos": 30.0},
-           "pid": entry, "fcpid": {**entry, "lowest_smooth_speed_deg_s": 0.001}}
+           "pid": entry, "fcpid": {**entry, "lowest_smooth_speed_deg_s": 0.001},
+           "sliding_stability": sliding_stability(reference_platform(), 1.81)}
     text = summary(doc)
     assert "| isolation | -39.8 dB | -38.1 dB | -39.8 dB | -44.7 dB |" in text
     assert "| lowest smooth speed | > 0.1 °/s | 0.0328 °/s | ≤ 0.001 °/s |" in text
     assert "0.582 °/s / 69 %" in text and "12 of 20" in text and "5.0" in text
+    assert "under Kp 1.81" in text and "needs Kp ≥ 76.7" in text
     ranked = summary({"ranked": [{"overrides": {"gyro.delay_samples": 4}, "pid": entry,
                                   "pid_distance": 5.04}]})
     assert "| gyro.delay_samples 4 | -39.8 dB | > 0.1 °/s |" in ranked and "12/20" in ranked
+
+
+def test_sliding_is_unstable_exactly_where_table1_falls_faster_than_the_damping() -> None:
+    kp = 7.54
+    stability = sliding_stability(reference_platform(), kp)
+    cw = stability["cw"]
+    lo, hi = cw["unstable_deg_s"]
+    table1_cw = FrictionParams(f_max=0.286, f_k=0.107, omega_s=0.002, m_v=0.025)
+    for edge in (lo, hi):  # the damping just balances the curve's fall at both edges
+        assert kp + m_dyna_slope(table1_cw, math.radians(edge)) == pytest.approx(0.0, abs=1e-6)
+    assert 0.004 < lo < 0.006 and 0.2 < hi < 0.25  # 0.0048-0.22 °/s
+    assert cw["square_level_unstable"]  # Exp. 1's 0.2 °/s is inside
+    # The steepest fall, at omega_s/sqrt(2) (0.081 °/s, above the paper's 0.0328 °/s):
+    # 2·(f_max - f_k)·e^(-1/2)/(sqrt(2)·omega_s) - m_v.
+    steepest = 2 * 0.179 * math.exp(-0.5) / (math.sqrt(2) * 0.002) - 0.025
+    assert cw["kp_needed_above_paper_lss"] == pytest.approx(steepest, rel=1e-4)
+
+
+def test_a_loop_damping_the_whole_curve_has_no_unstable_band() -> None:
+    stability = sliding_stability(reference_platform(), 100.0)
+    assert stability["cw"]["unstable_deg_s"] is None
+    assert stability["ccw"]["unstable_deg_s"] is None
+    assert not stability["ccw"]["square_level_unstable"]
