@@ -406,29 +406,40 @@ def cmd_identify(args: argparse.Namespace) -> int:
         result["truth"] = truth
     result["source"] = source
     result["options"] = asdict(options)
-    toml_text = params_toml(result, base)
-    params_path = out_dir / "params.toml"
-    params_path.write_text(toml_text, encoding="utf-8")
-    params_from_mapping(parse_toml_text(toml_text, str(params_path)))  # ready for image build
+    written = []
+    if "error" not in result:
+        toml_text = params_toml(result, base)
+        params_path = out_dir / "params.toml"
+        params_path.write_text(toml_text, encoding="utf-8")
+        params_from_mapping(parse_toml_text(toml_text, str(params_path)))  # ready to build
+        written.append(params_path)
     write_sweep_csv(result, out_dir / "sweep.csv")
     plots = write_plots(result, out_dir)
     document = public_report(result)
     write_json(str(out_dir / "report.json"), document)
+    written += [out_dir / "report.json", out_dir / "sweep.csv", *plots]
     t = Table(title=f"identified friction ({source})")
     for col in ("dir", "f_max N·m", "f_k N·m", "ω_s rad/s", "m_v N·m·s/rad", "ω_s method"):
         t.add_column(col)
     for d in ("cw", "ccw"):
         r = result[d]
-        row = [d] + [f"{r[k]:.5g}" for k in ("f_max", "f_k", "omega_s", "m_v")]
-        t.add_row(*row, result["details"][d]["omega_s_method"])
+        row = [d] + ["—" if r[k] is None else f"{r[k]:.5g}"
+                     for k in ("f_max", "f_k", "omega_s", "m_v")]
+        t.add_row(*row, result["details"][d]["omega_s_method"] or "not identified")
         if truth is not None:
             t.add_row("  truth", *(f"{truth[d][k]:.5g}" for k in ("f_max", "f_k", "omega_s",
                                                                 "m_v")), "")
     out.print(t)
     out.print(f"λ_J {result['lambda_j']:.5g} s·√(N·m), f_yh {result['f_yh']}; "
               f"{result['sim_time_s']:.1f} s simulated in {result['elapsed_s']:.1f} s; wrote "
-              f"{params_path}, {out_dir / 'report.json'}, {out_dir / 'sweep.csv'}, "
-              + ", ".join(str(p) for p in plots), highlight=False)
+              + ", ".join(str(p) for p in written), highlight=False)
+    if "error" in result:
+        err.print(f"error: {result['error']}. No params.toml or image was written; the "
+                  "sweep (sweep.csv, friction_speed.png) shows which points were not steady.",
+                  highlight=False)
+        if args.json:
+            write_json(args.json, document)
+        return 1
     if args.build_image:
         params = load_params(params_path)
         image_bytes = build_controller_image(params).to_bytes()

@@ -22,6 +22,7 @@ from typing import Any
 
 from firmware_sim.flash import Flash
 from firmware_sim.platform.config import PlatformConfig
+from host.client import DriveError
 from host.embedded import EmbeddedEmulator
 from host.flash import flash_image
 from host.identify import IdentifyOptions, identify
@@ -96,6 +97,8 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
             document["identification"] = {k: v for k, v in public_report(ident).items()
                                           if k != "elapsed_s"}
             sim_s = ident["sim_time_s"]
+            if "error" in ident:
+                raise DriveError(f"identification: {ident['error']}")
             toml_text = params_toml(ident, tuned)
             (out_dir / "params.toml").write_text(toml_text, encoding="utf-8")
             params = params_from_mapping(parse_toml_text(toml_text,

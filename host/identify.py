@@ -19,14 +19,18 @@ exactly those ticks (tick counters).
    region, stepping down in speed one direction at a time, and linear ones above with
    alternating direction so that net travel stays small; no segment travels further than
    ``max_travel_rad``. The steady torque is averaged over the second half of each segment; a
-   point counts as steady sliding when its mean speed is within 10 % of the reference and
-   its torque varies by at most a quarter of its mean. A least-squares line over
+   point counts as steady sliding when its mean speed is within 10 % of the reference, its
+   torque varies by at most a quarter of its mean, and the shaft never stops (its speed
+   averaged over 5 ms stays above zero). A least-squares line over
    the points above ``linear_from_rad_s`` gives f_k (intercept) and m_v (slope), eq 9, with
    residuals and 95 % intervals.
 3. **Stribeck speed** by two methods: the intersection of eq 10's line f_ms + m_v·w with the
    measured curve (log-linear interpolation), and a direct least-squares fit of eq 7 (grid on
    omega_s, linear in the rest). The one whose eq 7 curve, with the identified f_max, f_k and
-   m_v, fits the Stribeck-region points with the smaller RMS residual is used.
+   m_v, fits the Stribeck-region points with the smaller RMS residual is used. Neither is
+   tried, and omega_s is reported as not identified (the report's ``error``), unless a
+   steady point stands a tenth of f_max - f_k above the eq 9 line: a sweep that only slid
+   steadily on the flat tail says nothing about where the curve rises.
 4. **Transition time**: speed steps from rest; t_yh is the time from the step to the first
    macroscopic motion and u_in the controller output on the step's first tick. λ_J is the
    least-squares fit of eq 12, t_yh = λ_J/√u_in, in log space (a power law with
@@ -88,6 +92,16 @@ class IdentifyOptions:
     """...and when the torque's standard deviation over the window is at most this fraction
     of its mean. A loop that rings inside the pre-sliding range can hold the mean speed while
     its torque swings through zero; such a mean is not the friction."""
+    stop_window_s: float = 0.005
+    """...and when the shaft never stops: its speed, averaged over this window, stays above
+    zero throughout. A loop that stick-slips fast can hold the mean speed with a steady torque
+    while the shaft sticks and surges; its mean torque is then near the kinetic level, not the
+    curve. (Speed that swings while the shaft keeps sliding still averages along the curve.)"""
+    min_rise_points: int = 1
+    """omega_s is identified only from a curve whose rise was seen: at least this many steady
+    points, per direction, standing above the eq 9 line by ``rise_fraction`` of f_max - f_k.
+    One is enough, since the breakaway fixes the top of the curve."""
+    rise_fraction: float = 0.1
     startup_s: float = 0.4
 
 
@@ -272,16 +286,20 @@ def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings:
         seg = segment.duration_ticks
         window = slice(at + seg // 2, at + seg)
         at += seg
-        speed = float(np.mean(trace.measured_rad_s[window])) * sign
+        speed = trace.measured_rad_s[window] * sign
+        averaging = min(ticks_for(scalings, o.stop_window_s), len(speed))
+        averaged = np.convolve(speed, np.full(averaging, 1.0 / averaging), mode="valid")
         friction = float(np.mean(trace.command_nm[window])) * sign
         spread = float(np.std(trace.command_nm[window]))
         points[direction].append({
-            "speed_rad_s": speed,
+            "speed_rad_s": float(np.mean(speed)),
             "reference_rad_s": v,
             "friction_nm": friction,
             "torque_std_nm": spread,
-            "steady": abs(speed - v) <= o.steady_tolerance * v
-            and spread <= o.steady_torque_spread * abs(friction),
+            "min_speed_rad_s": float(np.min(averaged)),
+            "steady": abs(float(np.mean(speed)) - v) <= o.steady_tolerance * v
+            and spread <= o.steady_torque_spread * abs(friction)
+            and float(np.min(averaged)) > 0.0,
         })
     for direction_points in points.values():
         direction_points.sort(key=lambda p: p["reference_rad_s"])
@@ -357,6 +375,52 @@ def stribeck_rms(points: list[dict[str, float]], f_max: float, f_k: float, m_v: 
     return float(np.sqrt(np.mean(np.square(err))))
 
 
+def fit_direction(points: list[dict[str, Any]], breakaway: dict[str, Any],
+                  o: IdentifyOptions) -> tuple[dict[str, float | None], dict[str, Any]]:
+    """One direction's friction from its breakaway and sweep points: (the four parameters,
+    the details). f_k and m_v come from the eq 9 line, omega_s from the better of eq 10 and an
+    eq 7 fit; omega_s is None, with the reason in the details, when fewer than
+    ``o.min_rise_points`` steady points show the curve's rise above that line."""
+    pts = [p for p in points if p["steady"]]
+    line = fit_line(pts, o.linear_from_rad_s)
+    f_max = breakaway["f_max"]
+    details: dict[str, Any] = {
+        "breakaway": {k: v for k, v in breakaway.items() if k != "traces"},
+        "line_eq9": line,
+        "unsteady_points": [p["reference_rad_s"] for p in points if not p["steady"]],
+    }
+    friction: dict[str, float | None] = {"f_max": f_max, "f_k": line["f_k"], "omega_s": None,
+                                         "m_v": line["m_v"]}
+    rise = o.rise_fraction * (f_max - line["f_k"])
+    risen = [p for p in pts
+             if p["friction_nm"] - line["f_k"] - line["m_v"] * p["speed_rad_s"] >= rise]
+    if len(risen) < o.min_rise_points:
+        details["omega_s_method"] = None
+        details["omega_s_reason"] = (
+            f"not identified: {len(risen)} steady sweep points stand above the eq 9 line by "
+            f"{o.rise_fraction:.0%} of f_max - f_k (at least {o.min_rise_points} needed), so "
+            "the Stribeck rise was not seen; "
+            + (f"not sliding steadily at {', '.join(f'{v:.2g}' for v in unsteady)} rad/s "
+               "(the speed loop stick-slips there)" if (unsteady := details["unsteady_points"])
+               else "every point slid steadily: omega_s may lie below the slowest sweep speed"))
+        return friction, details
+    inter = stribeck_by_intersection(pts, f_max, line["f_k"], line["m_v"])
+    fit = stribeck_by_fit(pts)
+    candidates = {"eq10_intersection": inter, "eq7_least_squares": fit["omega_s"]}
+    scores = {name: stribeck_rms(pts, f_max, line["f_k"], line["m_v"], ws,
+                                 o.linear_from_rad_s) if ws else math.inf
+              for name, ws in candidates.items()}
+    chosen = min(scores, key=scores.get)
+    friction["omega_s"] = candidates[chosen]
+    details.update({
+        "omega_s_eq10": inter, "omega_s_eq7_fit": fit, "omega_s_rms_nm": scores,
+        "omega_s_method": chosen,
+        "omega_s_reason": (f"{chosen}: smaller RMS of eq 7 over the Stribeck-region points "
+                           f"({scores[chosen] * 1e3:.3f} mN·m)"),
+    })
+    return friction, details
+
+
 def identify(client: DriveClient, options: IdentifyOptions | None = None,
              progress: Callable[[str, float], None] | None = None,
              rig: Rig | None = None) -> dict[str, Any]:
@@ -385,27 +449,13 @@ def identify(client: DriveClient, options: IdentifyOptions | None = None,
             pass
     ident.progress("fitting", 4 / steps)
     for direction in ("cw", "ccw"):
-        pts = [p for p in sweep["points"][direction] if p["steady"]]
-        line = fit_line(pts, o.linear_from_rad_s)
-        f_max = results[direction]["f_max"]
-        inter = stribeck_by_intersection(pts, f_max, line["f_k"], line["m_v"])
-        fit = stribeck_by_fit(pts)
-        candidates = {"eq10_intersection": inter, "eq7_least_squares": fit["omega_s"]}
-        scores = {name: stribeck_rms(pts, f_max, line["f_k"], line["m_v"], ws,
-                                     o.linear_from_rad_s) if ws else math.inf
-                  for name, ws in candidates.items()}
-        chosen = min(scores, key=scores.get)
-        report[direction] = {"f_max": f_max, "f_k": line["f_k"],
-                             "omega_s": candidates[chosen], "m_v": line["m_v"]}
-        report["details"][direction] = {
-            "breakaway": {k: v for k, v in results[direction].items() if k != "traces"},
-            "line_eq9": line, "omega_s_eq10": inter, "omega_s_eq7_fit": fit,
-            "omega_s_rms_nm": scores, "omega_s_method": chosen,
-            "omega_s_reason": (f"{chosen}: smaller RMS of eq 7 over the Stribeck-region points "
-                               f"({scores[chosen] * 1e3:.3f} mN·m)"),
-            "unsteady_points": [p["reference_rad_s"] for p in sweep["points"][direction]
-                                if not p["steady"]],
-        }
+        report[direction], report["details"][direction] = fit_direction(
+            sweep["points"][direction], results[direction], o)
+    unidentified = [d for d in ("cw", "ccw") if report[d]["omega_s"] is None]
+    if unidentified:
+        report["error"] = (f"omega_s not identified ({', '.join(unidentified)}): "
+                           + "; ".join(f"{d}: {report['details'][d]['omega_s_reason']}"
+                                       for d in unidentified))
     report["lambda_j"] = startup["lambda_j"]
     report["details"]["lambda_j_fit"] = {k: startup[k] for k in ("fit", "log_rms",
                                                                  "lambda_j_linear_fit")}

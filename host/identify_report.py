@@ -64,11 +64,12 @@ def write_sweep_csv(result: dict[str, Any], path: Path) -> None:
     with path.open("w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
         w.writerow(["direction", "reference_rad_s", "speed_rad_s", "friction_nm",
-                    "torque_std_nm", "steady"])
+                    "torque_std_nm", "min_speed_rad_s", "steady"])
         for direction in ("cw", "ccw"):
             for p in result["_sweep"]["points"][direction]:
                 w.writerow([direction, p["reference_rad_s"], p["speed_rad_s"],
-                            p["friction_nm"], p["torque_std_nm"], int(p["steady"])])
+                            p["friction_nm"], p["torque_std_nm"], p["min_speed_rad_s"],
+                            int(p["steady"])])
 
 
 def write_plots(result: dict[str, Any], out: Path) -> list[Path]:
@@ -81,7 +82,6 @@ def write_plots(result: dict[str, Any], out: Path) -> list[Path]:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     for ax, direction in zip(axes, ("cw", "ccw"), strict=True):
         pts = result["_sweep"]["points"][direction]
-        f = friction_of(result, direction)
         steady = [p for p in pts if p["steady"]]
         other = [p for p in pts if not p["steady"]]
         ax.semilogx([p["speed_rad_s"] for p in steady], [p["friction_nm"] for p in steady],
@@ -91,18 +91,21 @@ def write_plots(result: dict[str, Any], out: Path) -> list[Path]:
                         [p["friction_nm"] for p in other], "x", label="sweep (not steady)")
         w = np.geomspace(min(p["reference_rad_s"] for p in pts) / 2, 1.2 * max(
             p["reference_rad_s"] for p in pts), 300)
-        model = f.f_k + (f.f_max - f.f_k) * np.exp(-(w / f.omega_s) ** 2) + f.m_v * w
-        ax.semilogx(w, model, "-", label="identified eq 7")
-        ax.semilogx(w, f.f_k + f.m_v * w, "--", label="eq 9 line")
-        f_ms = math.exp(-1) * f.f_max + (1 - math.exp(-1)) * f.f_k
-        ax.semilogx(w, f_ms + f.m_v * w, ":", label="eq 10 line")
-        ax.axvline(f.omega_s, color="grey", lw=0.8)
+        r = result[direction]
+        if r["omega_s"] is not None:
+            ax.semilogx(w, r["f_k"] + (r["f_max"] - r["f_k"]) * np.exp(-(w / r["omega_s"]) ** 2)
+                        + r["m_v"] * w, "-", label="identified eq 7")
+            ax.axvline(r["omega_s"], color="grey", lw=0.8)
+        ax.semilogx(w, r["f_k"] + r["m_v"] * w, "--", label="eq 9 line")
+        f_ms = math.exp(-1) * r["f_max"] + (1 - math.exp(-1)) * r["f_k"]
+        ax.semilogx(w, f_ms + r["m_v"] * w, ":", label="eq 10 line")
         if "truth" in result:
             t = result["truth"][direction]
             ax.semilogx(w, t["f_k"] + (t["f_max"] - t["f_k"]) * np.exp(-(w / t["omega_s"]) ** 2)
                         + t["m_v"] * w, color="k", lw=0.8, alpha=0.5, label="emulator truth")
-        ax.set_title(f"{direction}: f_max {f.f_max:.4f}, f_k {f.f_k:.4f} N·m, "
-                     f"ω_s {f.omega_s:.4g} rad/s")
+        omega_s = "not identified" if r["omega_s"] is None else f"{r['omega_s']:.4g} rad/s"
+        ax.set_title(f"{direction}: f_max {r['f_max']:.4f}, f_k {r['f_k']:.4f} N·m, "
+                     f"ω_s {omega_s}")
         ax.set_xlabel("speed (rad/s)")
         ax.set_ylabel("friction (N·m)")
         ax.grid(True, which="both", alpha=0.3)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +18,7 @@ from host.identify import (
     IdentifyOptions,
     _run_through,
     constant_speed_sweep,
+    fit_direction,
     fit_line,
     identify,
     stribeck_by_fit,
@@ -154,3 +156,102 @@ def test_sweep_steps_down_through_the_stribeck_region_per_direction(
             assert p["friction_nm"] == pytest.approx(sign * 0.1 + 0.5 * p["speed_rad_s"],
                                                      rel=1e-5)
             assert p["steady"] and p["torque_std_nm"] < 1e-9
+
+
+class _SurgingRunner(_EchoRunner):
+    """Gyro noise on every segment; at the ``surging`` speeds the shaft stops and surges
+    (alternately still and at twice the reference, every 10 ms) around the right mean speed,
+    with a steady torque: the mean alone looks like steady sliding."""
+
+    NOISE_RAD_S = 3.5e-5
+
+    def __init__(self, scalings, surging: set[float]) -> None:
+        super().__init__(scalings)
+        self.surging = surging
+
+    def run(self, segments: list) -> RunTrace:
+        trace = super().run(segments)
+        speed = trace.measured_rad_s.copy()
+        at = 0
+        for s in segments:
+            v = self.scalings.speed_from_q31(s.start)
+            if any(math.isclose(abs(v), u, rel_tol=1e-4) for u in self.surging):
+                phase = (np.arange(s.duration_ticks) // 10) % 2
+                speed[at:at + s.duration_ticks] = v * 2.0 * phase
+            at += s.duration_ticks
+        speed += np.random.default_rng(1).normal(0.0, self.NOISE_RAD_S, len(speed))
+        return RunTrace(speed, speed, trace.command_nm, trace.feedforward_nm, trace.period_s)
+
+
+def test_a_point_that_sticks_and_surges_is_not_steady(pid_image: ControllerImage) -> None:
+    scalings = pid_image.header.scalings
+    options = IdentifyOptions()
+    surging = {options.stribeck_speeds_rad_s[3], options.stribeck_speeds_rad_s[6]}
+    points = constant_speed_sweep(_SurgingRunner(scalings, surging).run, scalings,
+                                  options)["points"]
+    for direction in ("cw", "ccw"):
+        for p in points[direction]:
+            surges = any(math.isclose(p["reference_rad_s"], u, rel_tol=1e-4) for u in surging)
+            # the gyro's noise alone (9 % of the slowest reference) never fails a point
+            assert p["steady"] is not surges, (direction, p["reference_rad_s"])
+            assert p["speed_rad_s"] == pytest.approx(p["reference_rad_s"], rel=0.1)
+            assert (p["min_speed_rad_s"] <= 0.0) is surges
+
+
+def _sweep_points(steady: Callable[[float], bool]) -> list[dict]:
+    """Table 1 cw sweep points (exact friction); ``steady(v)`` says which Stribeck-region
+    points slid steadily, the linear ones all did."""
+    options = IdentifyOptions()
+    pts = [{"reference_rad_s": v, "speed_rad_s": v, "steady": steady(v),
+            "friction_nm": 0.107 + 0.179 * math.exp(-(v / 0.002) ** 2) + 0.025 * v}
+           for v in sorted(options.stribeck_speeds_rad_s)]
+    return pts + [{"reference_rad_s": v, "speed_rad_s": v, "steady": True,
+                   "friction_nm": 0.107 + 0.025 * v} for v in options.linear_speeds_rad_s]
+
+
+def test_omega_s_needs_steady_points_on_the_stribeck_rise() -> None:
+    options = IdentifyOptions()
+    friction, _ = fit_direction(_sweep_points(lambda v: True), {"f_max": 0.286}, options)
+    assert friction["omega_s"] == pytest.approx(0.002, rel=0.02)
+    # Only the flat tail (>= 3.5 omega_s) slid steadily, as on a loop that stick-slips below.
+    friction, details = fit_direction(_sweep_points(lambda v: v > 0.007), {"f_max": 0.286},
+                                      options)
+    assert friction["omega_s"] is None and details["omega_s_method"] is None
+    assert details["omega_s_reason"].startswith("not identified: 0 steady sweep points")
+    assert "not sliding steadily at 0.0004, 0.00065" in details["omega_s_reason"]
+    assert friction["f_k"] == pytest.approx(0.107) and friction["m_v"] == pytest.approx(0.025)
+    assert friction["f_max"] == 0.286  # what was measured is kept
+    # one point on the rise places it, with f_max from the breakaway
+    friction, details = fit_direction(_sweep_points(lambda v: 0.002 < v < 0.003 or v > 0.007),
+                                      {"f_max": 0.286}, options)
+    assert friction["omega_s"] == pytest.approx(0.002, rel=0.02)
+
+
+def test_cli_identify_without_omega_s_writes_the_report_and_no_params(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A plant whose speed loop stick-slips through the Stribeck region: the measured report
+    and sweep are written, no params.toml or image, and the exit code says it failed."""
+    import host.identify
+
+    def unidentifiable(client, options, progress=None, rig=None) -> dict:
+        sweep = _sweep_points(lambda v: v > 0.007)
+        friction, details = fit_direction(sweep, {"f_max": 0.286, "traces": []}, options)
+        points = [{**p, "torque_std_nm": 0.0, "min_speed_rad_s": 0.0} for p in sweep]
+        return {"cw": friction, "ccw": friction, "details": {"cw": details, "ccw": details},
+                "error": f"omega_s not identified (cw, ccw): {details['omega_s_reason']}",
+                "lambda_j": 0.004, "f_yh": 0.99, "sim_time_s": 1.0, "elapsed_s": 1.0,
+                "_sweep": {"points": {"cw": points, "ccw": points}},
+                "_breakaway_traces": {d: [RunTrace(*np.zeros((4, 10)), 0.001)]
+                                      for d in ("cw", "ccw")}}
+
+    monkeypatch.setattr(host.identify, "identify", unidentifiable)
+    out = tmp_path / "out"
+    code = main(["identify", "--out", str(out), "--json", str(tmp_path / "r.json"),
+                 "--build-image", str(tmp_path / "x.fcpimg")])
+    assert code == 1
+    report = json.loads((out / "report.json").read_text())
+    assert report["cw"]["omega_s"] is None and "not identified" in report["error"]
+    assert report["cw"]["f_k"] == pytest.approx(0.107)
+    assert json.loads((tmp_path / "r.json").read_text()) == report
+    assert (out / "sweep.csv").stat().st_size > 0 and (out / "friction_speed.png").exists()
+    assert not (out / "params.toml").exists() and not (tmp_path / "x.fcpimg").exists()
