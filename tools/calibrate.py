@@ -41,7 +41,7 @@ from host.experiments import (  # noqa: E402
     ramp,
     square_wave,
 )
-from host.identify import IdentifyOptions, constant_speed_sweep  # noqa: E402
+from host.identify import IdentifyOptions, constant_speed_sweep, fit_direction  # noqa: E402
 from host.identify_report import friction_truth  # noqa: E402
 from host.image_builder import build_controller_image  # noqa: E402
 from host.jsonio import json_safe  # noqa: E402
@@ -146,24 +146,32 @@ def evaluate(platform, rule: str = DEFAULT_RULE, profile: bool = True) -> dict:
             entry["ramp_max_error_arcsec"] = {f"{v:.4g}": e / ARCSEC for v, e in errors.items()}
             entry["ramp_rough_deg_s"] = [v for v, e in errors.items() if e > SMOOTH_LIMIT_RAD]
         if name == "pid":
-            entry["identification_sweep"] = sweep_steadiness(runner, scal)
+            entry["identification_sweep"] = sweep_steadiness(runner, scal, platform)
         out[name] = entry
     return out
 
 
-def sweep_steadiness(runner: CosimSequenceRunner, scalings) -> dict:
+def sweep_steadiness(runner: CosimSequenceRunner, scalings, platform) -> dict:
     """Can ``fcpid identify`` measure the Stribeck region on this plant? Its own constant-speed
     sweep, run on the factory PID in the co-simulation: the Stribeck-region speeds where the
-    loop slid steadily (mean speed within 10 % of the reference), per direction. Points that
-    stick-slip are left out of the fits, so with few steady ones omega_s is not identified."""
+    loop slid steadily, per direction, and the omega_s identification's own fit makes of the
+    sweep (with the true f_max standing in for the breakaway test): its error against the
+    truth in %, or None when it finds no steady point on the curve's rise."""
     options = IdentifyOptions()
     points = constant_speed_sweep(runner.run, scalings, options)["points"]
     region = set(options.stribeck_speeds_rad_s)
     steady = {d: [p["reference_rad_s"] for p in pts if p["reference_rad_s"] in region
                   and p["steady"]] for d, pts in points.items()}
+    truth = friction_truth(platform)
+    omega_s_error = {}
+    for direction, pts in points.items():
+        friction, _ = fit_direction(pts, {"f_max": truth[direction]["f_max"]}, options)
+        omega_s_error[direction] = (None if friction["omega_s"] is None else
+                                    (friction["omega_s"] / truth[direction]["omega_s"] - 1)
+                                    * 100.0)
     return {"stribeck_speeds_rad_s": sorted(region), "steady_rad_s": steady,
             "steady_points": sum(len(v) for v in steady.values()),
-            "of": 2 * len(region)}
+            "of": 2 * len(region), "omega_s_error_pct": omega_s_error}
 
 
 def pid_distance(result: dict) -> float:
@@ -227,18 +235,25 @@ def _square(entry: dict) -> str:
     return f"{sq['steady_state_error_deg_s']:.3g} °/s / {sq['overshoot_pct'] or 0:.0f} %"
 
 
+def _omega_s(sweep: dict) -> str:
+    errors = sweep["omega_s_error_pct"]
+    return " / ".join("not identified" if errors[d] is None else f"{errors[d]:+.0f} %"
+                      for d in ("cw", "ccw"))
+
+
 def summary(document: dict) -> str:
     """The figures beside the paper's, as Markdown (the JSON holds everything)."""
     if "ranked" in document:
         lines = ["| plant | PID isolation | PID lowest smooth speed | PID square error / "
-                 "overshoot | steady sweep points | distance |", "|---|---|---|---|---|---|"]
+                 "overshoot | steady sweep points | ω_s from the sweep | distance |",
+                 "|---|---|---|---|---|---|---|"]
         for row in document["ranked"]:
             pid = row["pid"]
             plant = ", ".join(f"{k} {v:g}" for k, v in row["overrides"].items())
             sweep = pid["identification_sweep"]
             lines.append(f"| {plant} | {pid['isolation_db']:.1f} dB | {_speed(pid)} | "
                          f"{_square(pid)} | {sweep['steady_points']}/{sweep['of']} | "
-                         f"{row['pid_distance']:.1f} |")
+                         f"{_omega_s(sweep)} | {row['pid_distance']:.1f} |")
         return "\n".join(lines)
     t, pid, fcpid = document["tuning"], document["pid"], document["fcpid"]
     sweep = pid["identification_sweep"]
@@ -246,7 +261,7 @@ def summary(document: dict) -> str:
         f"{document['platform']}: K_u {t['speed_ku']:.3g} N·m/(rad/s), T_u "
         f"{t['speed_tu_s'] * 1e3:.3g} ms; Kp {t['kp']:.3g}, Ki {t['ki']:.4g}, Kd {t['kd']:.3g}, "
         f"kpos {t['kpos']:.3g} /s; {sweep['steady_points']} of {sweep['of']} Stribeck-region "
-        "sweep points steady",
+        f"sweep points steady; omega_s from the sweep {_omega_s(sweep)}",
         "",
         "| figure | PID | paper PID | FCPID (prediction) | paper FCPID |",
         "|---|---|---|---|---|",

@@ -41,7 +41,8 @@ def test_an_oscillating_pid_is_disqualified() -> None:
 def test_summary_prints_the_figures_beside_the_papers() -> None:
     entry = {"isolation_db": -39.77, "lowest_smooth_speed_deg_s": None,
              "square": {"steady_state_error_deg_s": 0.582, "overshoot_pct": 68.6},
-             "identification_sweep": {"steady_points": 12, "of": 20}}
+             "identification_sweep": {"steady_points": 12, "of": 20,
+                                      "omega_s_error_pct": {"cw": None, "ccw": 14.6}}}
     doc = {"platform": "cand.toml", "pid_distance": 5.0,
            "tuning": {"speed_ku": 5.47, "speed_tu_s": 0.0265, "kp": 1.81, "ki": 136.2,
                       "kd": 0.0159, "kpos": 30.0},
@@ -52,9 +53,11 @@ def test_summary_prints_the_figures_beside_the_papers() -> None:
     assert "| lowest smooth speed | > 0.1 °/s | 0.0328 °/s | ≤ 0.001 °/s |" in text
     assert "0.582 °/s / 69 %" in text and "12 of 20" in text and "5.0" in text
     assert "under Kp 1.81" in text and "needs Kp ≥ 76.7" in text
+    assert "omega_s from the sweep not identified / +15 %" in text
     ranked = summary({"ranked": [{"overrides": {"gyro.delay_samples": 4}, "pid": entry,
                                   "pid_distance": 5.04}]})
-    assert "| gyro.delay_samples 4 | -39.8 dB | > 0.1 °/s |" in ranked and "12/20" in ranked
+    assert "| gyro.delay_samples 4 | -39.8 dB | > 0.1 °/s |" in ranked
+    assert "| 12/20 | not identified / +15 % | 5.0 |" in ranked
 
 
 def test_sliding_is_unstable_exactly_where_table1_falls_faster_than_the_damping() -> None:
