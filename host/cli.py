@@ -433,12 +433,12 @@ def cmd_identify(args: argparse.Namespace) -> int:
     out.print(f"λ_J {result['lambda_j']:.5g} s·√(N·m), f_yh {result['f_yh']}; "
               f"{result['sim_time_s']:.1f} s simulated in {result['elapsed_s']:.1f} s; wrote "
               + ", ".join(str(p) for p in written), highlight=False)
+    if args.json:
+        write_json(args.json, document)
     if "error" in result:
         err.print(f"error: {result['error']}. No params.toml or image was written; the "
                   "sweep (sweep.csv, friction_speed.png) shows which points were not steady.",
                   highlight=False)
-        if args.json:
-            write_json(args.json, document)
         return 1
     if args.build_image:
         params = load_params(params_path)
@@ -446,8 +446,6 @@ def cmd_identify(args: argparse.Namespace) -> int:
         Path(args.build_image).parent.mkdir(parents=True, exist_ok=True)
         Path(args.build_image).write_bytes(image_bytes)
         out.print(f"built {args.build_image} ({len(image_bytes)} bytes)")
-    if args.json:
-        write_json(args.json, document)
     return 0
 
 

@@ -286,20 +286,21 @@ def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings:
         seg = segment.duration_ticks
         window = slice(at + seg // 2, at + seg)
         at += seg
-        speed = trace.measured_rad_s[window] * sign
-        averaging = min(ticks_for(scalings, o.stop_window_s), len(speed))
-        averaged = np.convolve(speed, np.full(averaging, 1.0 / averaging), mode="valid")
+        speeds = trace.measured_rad_s[window] * sign
+        averaging = min(ticks_for(scalings, o.stop_window_s), len(speeds))
+        slowest = float(np.min(np.convolve(speeds, np.full(averaging, 1.0 / averaging),
+                                           mode="valid")))
+        speed = float(np.mean(speeds))
         friction = float(np.mean(trace.command_nm[window])) * sign
         spread = float(np.std(trace.command_nm[window]))
         points[direction].append({
-            "speed_rad_s": float(np.mean(speed)),
+            "speed_rad_s": speed,
             "reference_rad_s": v,
             "friction_nm": friction,
             "torque_std_nm": spread,
-            "min_speed_rad_s": float(np.min(averaged)),
-            "steady": abs(float(np.mean(speed)) - v) <= o.steady_tolerance * v
-            and spread <= o.steady_torque_spread * abs(friction)
-            and float(np.min(averaged)) > 0.0,
+            "min_speed_rad_s": slowest,
+            "steady": abs(speed - v) <= o.steady_tolerance * v
+            and spread <= o.steady_torque_spread * abs(friction) and slowest > 0.0,
         })
     for direction_points in points.values():
         direction_points.sort(key=lambda p: p["reference_rad_s"])
@@ -396,12 +397,13 @@ def fit_direction(points: list[dict[str, Any]], breakaway: dict[str, Any],
              if p["friction_nm"] - line["f_k"] - line["m_v"] * p["speed_rad_s"] >= rise]
     if len(risen) < o.min_rise_points:
         details["omega_s_method"] = None
+        unsteady = details["unsteady_points"]
         details["omega_s_reason"] = (
-            f"not identified: {len(risen)} steady sweep points stand above the eq 9 line by "
-            f"{o.rise_fraction:.0%} of f_max - f_k (at least {o.min_rise_points} needed), so "
-            "the Stribeck rise was not seen; "
-            + (f"not sliding steadily at {', '.join(f'{v:.2g}' for v in unsteady)} rad/s "
-               "(the speed loop stick-slips there)" if (unsteady := details["unsteady_points"])
+            f"not identified: {len(risen)} steady sweep point(s) above the eq 9 line by "
+            f"{o.rise_fraction:.0%} of f_max - f_k, {o.min_rise_points} needed, so the "
+            "Stribeck rise was not seen; "
+            + (f"not sliding steadily at {', '.join(f'{v:.2g}' for v in unsteady)} rad/s (the "
+               "speed loop stick-slips or rings there)" if unsteady
                else "every point slid steadily: omega_s may lie below the slowest sweep speed"))
         return friction, details
     inter = stribeck_by_intersection(pts, f_max, line["f_k"], line["m_v"])

@@ -217,7 +217,7 @@ def test_omega_s_needs_steady_points_on_the_stribeck_rise() -> None:
     friction, details = fit_direction(_sweep_points(lambda v: v > 0.007), {"f_max": 0.286},
                                       options)
     assert friction["omega_s"] is None and details["omega_s_method"] is None
-    assert details["omega_s_reason"].startswith("not identified: 0 steady sweep points")
+    assert details["omega_s_reason"].startswith("not identified: 0 steady sweep point(s)")
     assert "not sliding steadily at 0.0004, 0.00065" in details["omega_s_reason"]
     assert friction["f_k"] == pytest.approx(0.107) and friction["m_v"] == pytest.approx(0.025)
     assert friction["f_max"] == 0.286  # what was measured is kept
