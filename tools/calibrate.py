@@ -35,6 +35,7 @@ from firmware_sim.platform.config import (  # noqa: E402
 from host.design import m_dyna_slope  # noqa: E402
 from host.experiments import (  # noqa: E402
     RAMP_SEARCH_DEG_S,
+    SPEED,
     SQUARE_AMPLITUDE_DEG_S,
     isolation,
     lowest_smooth_speed,
@@ -45,11 +46,12 @@ from host.identify import IdentifyOptions, constant_speed_sweep, fit_direction  
 from host.identify_report import friction_truth  # noqa: E402
 from host.image_builder import build_controller_image  # noqa: E402
 from host.jsonio import json_safe  # noqa: E402
-from host.metrics import ARCSEC, SMOOTH_LIMIT_RAD  # noqa: E402
+from host.metrics import ARCSEC, RESPONSE_BAND_RAD_S, SMOOTH_LIMIT_RAD  # noqa: E402
 from host.params import REFERENCE_PARAMS, load_params  # noqa: E402
 from host.tuning import DEFAULT_RULE, ziegler_nichols  # noqa: E402
 from protocol.image import FeatureFlag, FrictionParams  # noqa: E402
 from protocol.tomlschema import ConfigError  # noqa: E402
+from protocol.uds import SegmentSpec  # noqa: E402
 from tools.cosim_runner import CosimSequenceRunner  # noqa: E402
 
 PAPER_PID = {"lowest_smooth_speed_deg_s": 0.0328, "isolation_db": -38.1}
@@ -118,6 +120,34 @@ def sliding_stability(platform, kp: float) -> dict:
     return out
 
 
+CONSTANT_SPEEDS_DEG_S = (0.1, SQUARE_AMPLITUDE_DEG_S, 0.3)
+"""Constant speeds held to see whether the loop slides steadily there (°/s): Exp. 1's level and
+one on either side."""
+CONSTANT_HOLD_S, CONSTANT_SETTLE_S, CONSTANT_RUNS = 3.0, 1.0, 3
+
+
+def constant_speed_holds(runner: CosimSequenceRunner, scalings) -> dict:
+    """Each constant speed held CONSTANT_RUNS times per direction (a new noise seed each): how
+    many runs end in an oscillation, |measured - reference| beyond Exp. 1's ±0.05 °/s band
+    after CONSTANT_SETTLE_S, and the worst error (°/s). Steady sliding and a limit cycle can
+    both be stable at one speed; which one a run ends in depends on its start."""
+    hold, settle = (round(s / scalings.period_s) for s in (CONSTANT_HOLD_S, CONSTANT_SETTLE_S))
+    out: dict = {}
+    for direction, sign in (("cw", 1), ("ccw", -1)):
+        out[direction] = {}
+        for v in CONSTANT_SPEEDS_DEG_S:
+            reference = scalings.speed_to_q31(sign * math.radians(v))
+            errors = []
+            for _ in range(CONSTANT_RUNS):
+                run = runner.run([SegmentSpec(SPEED, hold, reference)])
+                error = run.measured_rad_s[settle:] - run.reference_rad_s[settle:]
+                errors.append(float(np.max(np.abs(error))))
+            out[direction][f"{v:g}"] = {
+                "oscillating_runs": sum(e > RESPONSE_BAND_RAD_S for e in errors),
+                "runs": CONSTANT_RUNS, "max_error_deg_s": math.degrees(max(errors))}
+    return out
+
+
 def evaluate(platform, rule: str = DEFAULT_RULE, profile: bool = True) -> dict:
     """Tune on ``platform``, then run both controllers through the three experiments."""
     params = load_params(REFERENCE_PARAMS)
@@ -145,6 +175,8 @@ def evaluate(platform, rule: str = DEFAULT_RULE, profile: bool = True) -> dict:
                       for v in PROFILE_SPEEDS_DEG_S}
             entry["ramp_max_error_arcsec"] = {f"{v:.4g}": e / ARCSEC for v, e in errors.items()}
             entry["ramp_rough_deg_s"] = [v for v, e in errors.items() if e > SMOOTH_LIMIT_RAD]
+        if profile:
+            entry["constant_speed"] = constant_speed_holds(runner, scal)
         if name == "pid":
             entry["identification_sweep"] = sweep_steadiness(runner, scal, platform)
         out[name] = entry
@@ -271,11 +303,23 @@ def summary(document: dict) -> str:
         f"{_speed(fcpid)} | {PAPER_FCPID['lowest_smooth_speed_deg_s']} °/s |",
         f"| square: error / overshoot | {_square(pid)} | crawl, large | {_square(fcpid)} | "
         f"≤ {PAPER_FCPID['steady_state_error_deg_s']} °/s, no big overshoot |",
+        *([_constant(pid, fcpid)] if "constant_speed" in pid else []),
         "",
         _stability(document["sliding_stability"]),
         "",
         f"distance to the paper's PID figures: {document['pid_distance']:.1f}",
     ])
+
+
+def _constant(pid: dict, fcpid: dict) -> str:
+    """The constant-speed holds as a table row: oscillating runs cw/ccw at each speed."""
+    def cell(entry: dict) -> str:
+        holds = entry["constant_speed"]
+        return " · ".join(f"{v}: {holds['cw'][v]['oscillating_runs']}/"
+                          f"{holds['ccw'][v]['oscillating_runs']}" for v in holds["cw"])
+    runs = pid["constant_speed"]["cw"][f"{SQUARE_AMPLITUDE_DEG_S:g}"]["runs"]
+    return (f"| held at °/s: runs of {runs} oscillating cw/ccw | {cell(pid)} | — | "
+            f"{cell(fcpid)} | within ±0.05 °/s at 0.2 (Exp. 1) |")
 
 
 def _stability(stability: dict) -> str:

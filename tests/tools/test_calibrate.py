@@ -9,7 +9,7 @@ import pytest
 from firmware_sim.platform.config import reference_platform
 from host.design import m_dyna_slope
 from protocol.image import FrictionParams
-from tools.calibrate import pid_distance, sliding_stability, summary
+from tools.calibrate import constant_speed_holds, pid_distance, sliding_stability, summary
 
 
 def _result(iso_db: float, lss: float | None, square_error: float = 0.1) -> dict:
@@ -81,3 +81,24 @@ def test_a_loop_damping_the_whole_curve_has_no_unstable_band() -> None:
     assert stability["cw"]["unstable_deg_s"] is None
     assert stability["ccw"]["unstable_deg_s"] is None
     assert not stability["ccw"]["square_level_unstable"]
+
+
+def test_the_reference_pid_slides_steadily_at_0_3_and_oscillates_at_0_2_deg_s_ccw() -> None:
+    """Exp. 1's 0.2 °/s lies in the band where Table 1's curve falls faster than Kp damps."""
+    from firmware_sim.platform.config import reference_platform as ref
+    from host.image_builder import build_controller_image
+    from host.params import REFERENCE_PARAMS, load_params
+    from host.tuning import ziegler_nichols
+    from protocol.image import FeatureFlag
+    from tools.cosim_runner import CosimSequenceRunner
+
+    platform = ref()
+    tuned = ziegler_nichols(load_params(REFERENCE_PARAMS), platform).params
+    image = build_controller_image(tuned.with_features(FeatureFlag.pid_baseline()))
+    holds = constant_speed_holds(CosimSequenceRunner(image, platform, seed=1),
+                                 image.header.scalings)
+    for direction in ("cw", "ccw"):
+        assert holds[direction]["0.3"]["oscillating_runs"] == 0
+        assert holds[direction]["0.3"]["max_error_deg_s"] < 0.05
+    assert holds["ccw"]["0.2"]["oscillating_runs"] >= 1
+    assert holds["ccw"]["0.2"]["max_error_deg_s"] > 0.1
