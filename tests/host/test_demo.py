@@ -141,6 +141,30 @@ def test_a_failing_demo_keeps_what_it_measured(tmp_path: Path, monkeypatch) -> N
     assert (out / "params.toml").exists() and not (out / "report.json").exists()
 
 
+def test_a_demo_whose_identification_finds_no_omega_s_stops_there(tmp_path: Path,
+                                                                   monkeypatch) -> None:
+    """A plant whose loop stick-slips through the Stribeck region: no image is built from an
+    unidentified model, the error says why, and the identification is kept."""
+    import host.demo
+
+    real = host.demo.identify
+
+    def without_omega_s(*args, **kwargs) -> dict:
+        result = real(*args, **kwargs)
+        result["ccw"]["omega_s"] = None
+        result["error"] = "omega_s not identified (ccw): ccw: not identified: 0 steady ..."
+        return result
+
+    monkeypatch.setattr(host.demo, "identify", without_omega_s)
+    out = tmp_path / "demo"
+    assert main(["demo", "--quick", "--out", str(out)]) == 1
+    partial = json.loads((out / "partial.json").read_text())
+    assert "identification: omega_s not identified (ccw)" in partial["error"]
+    assert partial["identification"]["ccw"]["omega_s"] is None
+    assert partial["identification"]["cw"]["f_k"] == pytest.approx(0.107, rel=0.05)
+    assert not (out / "params.toml").exists() and not (out / "fcpid.fcpimg").exists()
+
+
 def test_a_slow_host_rearms_later_and_gets_the_same_run() -> None:
     """Arming for a SYNC the host cannot make in time is refused (NRC 0x31); the runner arms
     further ahead, and the result does not depend on where it started."""
