@@ -155,14 +155,13 @@ class SimBus:
             self._busy_until_ns = end
             stats.frames += 1
             stats.busy_ns += duration
-            delivered = SimFrame(arbitration_id, data, sender, end)
             if end <= self._limit_ns and (not events or events[0][0] > end):
                 # Nothing else happens before this frame ends: deliver it now and arbitrate
                 # the next one at once. Same order as going through the event queue.
                 self.now_ns = end
-                self._deliver(delivered)
+                self._deliver(arbitration_id, data, sender)
                 continue
-            self.schedule(end, lambda f=delivered: self._deliver(f))
+            self.schedule(end, lambda i=arbitration_id, d=data, s=sender: self._deliver(i, d, s))
             if pending:
                 self.schedule(end, self._arbitrate)
             else:
@@ -170,15 +169,20 @@ class SimBus:
             return
         self._arbitration_scheduled = False
 
-    def _deliver(self, frame: SimFrame) -> None:
-        ident, sender, now = frame.arbitration_id, frame.sender, self.now_ns
+    def _deliver(self, ident: int, data: bytes, sender: str) -> None:
+        """End of a frame's transmission (now): every accepting node but the sender gets it.
+        Raw handlers take (id, data, now); a SimFrame is built only for the others."""
+        now = self.now_ns
+        frame = None
         for name, accepts, dynamic, handler, raw in self._receivers:
             if dynamic is not None:
                 accepts = dynamic.accepts
             if name != sender and (accepts is None or ident in accepts):
                 if raw:
-                    handler(ident, frame.data, now)
+                    handler(ident, data, now)
                 else:
+                    if frame is None:
+                        frame = SimFrame(ident, data, sender, now)
                     handler(frame, now)
         if self._pending and not self._arbitration_scheduled:
             self._request_arbitration(self.now_ns)
