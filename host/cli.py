@@ -519,10 +519,10 @@ def cmd_image_read(args: argparse.Namespace) -> int:
     return 0
 
 
-def _comparison_table(document: dict[str, Any]) -> Table:
+def _comparison_table(document: dict[str, Any], platform: str | None) -> Table:
     from host.report import comparison_rows
 
-    table = Table(title="PID against FCPID (emulated reference platform)")
+    table = Table(title=f"PID against FCPID (emulated {platform or 'reference platform'})")
     for col in ("metric", "PID", "FCPID", "paper PID", "paper FCPID", "better"):
         table.add_column(col)
     for row in comparison_rows(document):
@@ -546,7 +546,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     write_json(str(out_dir / "report.json"), document)
     if args.json:
         write_json(args.json, document)
-    out.print(_comparison_table(document))
+    out.print(_comparison_table(document, args.platform))
     out.print(f"{document['sim_time_s']:.1f} s simulated in {document['elapsed_s']:.1f} s "
               f"(seed {document['seed']}); wrote {out_dir / 'report.md'}, "
               f"{out_dir / 'report.html'}, {out_dir / 'report.json'} and the plots",

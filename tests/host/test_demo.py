@@ -108,6 +108,9 @@ def test_comparison_table_treats_missing_figures_honestly() -> None:
     rows = {r[0]: r for r in comparison_rows(doc)}
     assert rows["Exp. 1 response time (ms)"][1] == "n/a (never settled)"
     assert rows["Exp. 2 lowest smooth speed (°/s)"][2] == "≤ 0.001 (search floor)"
+    from host.cli import _comparison_table
+    assert _comparison_table(doc, None).title == "PID against FCPID (emulated reference platform)"
+    assert "emulated docs/cand.toml" in _comparison_table(doc, "docs/cand.toml").title
 
 
 def test_experiments_needing_the_truth_refuse_a_bus_without_the_rig() -> None:
