@@ -437,8 +437,11 @@ def cmd_identify(args: argparse.Namespace) -> int:
         write_json(args.json, document)
     if "error" in result:
         err.print(f"error: {result['error']}. No params.toml or image was written; the "
-                  "sweep (sweep.csv, friction_speed.png) shows which points were not steady.",
-                  highlight=False)
+                  "sweep (sweep.csv, friction_speed.png) shows which points were not steady. "
+                  "Either identify again with a speed loop stiff enough to slide steadily at "
+                  "those speeds, or write omega_s by hand into a params TOML with the "
+                  f"measured f_max, f_k and m_v of {out_dir / 'report.json'} and build it "
+                  "with `fcpid image build --params`.", highlight=False)
         return 1
     if args.build_image:
         params = load_params(params_path)
