@@ -102,19 +102,17 @@ def sliding_stability(platform, kp: float) -> dict:
     for direction, values in friction_truth(platform).items():
         friction = FrictionParams(**values)
         grid = STABILITY_GRID_RAD_S
-        margin = np.array([kp + m_dyna_slope(friction, v) for v in grid])
-        unstable = np.nonzero(margin < 0.0)[0]
+        slope = np.array([m_dyna_slope(friction, float(v)) for v in grid])
+        unstable = np.nonzero(kp + slope < 0.0)[0]
         band = None
         if len(unstable):
             i, j = int(unstable[0]), int(unstable[-1])
             band = [math.degrees(_edge(friction, kp, grid[max(i - 1, 0)], grid[i])),
                     math.degrees(_edge(friction, kp, grid[min(j + 1, len(grid) - 1)],
                                        grid[j]))]
-        above = grid[grid >= paper_lss]
         out[direction] = {
             "unstable_deg_s": band,
-            "kp_needed_above_paper_lss": max(0.0, -min(m_dyna_slope(friction, float(v))
-                                                       for v in above)),
+            "kp_needed_above_paper_lss": max(0.0, -float(np.min(slope[grid >= paper_lss]))),
             "square_level_unstable": bool(kp + m_dyna_slope(friction, square) < 0.0),
         }
     return out
