@@ -3,7 +3,8 @@
 Per control period: frames that arrived on the ports enter the bus, the network runs one
 period, and the frames of that period go out to every port but the one they came from.
 Virtual time (the default) runs as fast as the ports accept frames and pauses while a port has
-no client attached; real time sleeps to each period's deadline and counts the missed ones.
+no client attached; real time sleeps to each period's deadline and counts the missed ones. A port
+that cannot hold the simulation back (a socket CAN bus) makes the run real time.
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ from firmware_sim.simbus import SimFrame
 
 class Port(Protocol):
     name: str
+    paces_simulation: bool
+    """True when a slow receiver blocks :meth:`deliver` instead of losing frames."""
 
     @property
     def attached(self) -> bool: ...
@@ -50,8 +53,13 @@ class SimRunner:
         self._period_frames: list[SimFrame] = []
         self.network.taps.append(self._period_frames.append)
 
+    @property
+    def wall_clock_paced(self) -> bool:
+        """Real time: asked for, or forced by a port that cannot hold the simulation back."""
+        return self.realtime or not all(p.paces_simulation for p in self.ports)
+
     def _wait_for_clients(self) -> None:
-        if self.realtime or all(p.attached for p in self.ports):
+        if self.wall_clock_paced or all(p.attached for p in self.ports):
             return
         start = time.perf_counter()
         while not self.stop_requested and not all(p.attached for p in self.ports):
@@ -62,6 +70,7 @@ class SimRunner:
             progress: Callable[[RunnerStats], None] | None = None) -> RunnerStats:
         """Run ``ticks`` periods (None: until :attr:`stop_requested`)."""
         period_s = self.network.period_ns * 1e-9
+        realtime = self.wall_clock_paced
         start = time.perf_counter()
         n = 0
         while not self.stop_requested and (ticks is None or n < ticks):
@@ -79,7 +88,7 @@ class SimRunner:
                 port.deliver(frames)
             n += 1
             self.stats.ticks += 1
-            if self.realtime:
+            if realtime:
                 slack = start + n * period_s - time.perf_counter()
                 if slack > 0:
                     time.sleep(slack)

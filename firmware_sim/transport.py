@@ -1,9 +1,12 @@
 """Edges between the simulated network and the outside: socketcand server, python-can bus.
 
 Each port gives the simulation the frames it received (:meth:`drain`) and takes the frames the
-simulation put on the bus (:meth:`deliver`). Ports never drop frames: a slow receiver blocks the
-simulation (TCP backpressure through a bounded queue), so virtual time can never outrun an
-attached host. The socketcand server binds 127.0.0.1 unless told otherwise.
+simulation put on the bus (:meth:`deliver`). The socketcand and SLCAN ports never drop frames: a
+slow receiver blocks the simulation (TCP or pty backpressure through small buffers), so virtual
+time can never outrun an attached host by more than those buffers hold. A python-can bus gives
+no backpressure (a slow reader's socket drops frames), so it is served in real time
+(:attr:`PythonCanPort.paces_simulation` is False). The socketcand server binds 127.0.0.1 unless
+told otherwise.
 """
 
 from __future__ import annotations
@@ -17,7 +20,18 @@ from collections.abc import Iterable
 from firmware_sim.simbus import SimFrame
 
 log = logging.getLogger(__name__)
-OUTBOUND_QUEUE_FRAMES = 20_000
+
+# A port's backlog is latency. A drive's answer queues behind every frame already buffered for
+# the host, and while the host works through them the drive's ISO-TP timers (N_Bs, N_Cr = 1 s)
+# run in virtual time, the host's in wall time. Left to the kernel's autotuning, the loopback
+# buffers grow to 4 MiB (~100 000 frames, ~15 s of simulated bus): a host slower than the
+# simulation then saw every multi-frame exchange time out. At 7 frames per period, the bounds
+# below keep a stalled host within ~0.3 s of simulated time plus what its own receive buffer
+# holds.
+OUTBOUND_QUEUE_FRAMES = 1024
+"""Frames queued per socketcand client in this process, beyond the kernel's socket buffers."""
+SOCKET_SEND_BUFFER_BYTES = 16 * 1024
+"""SO_SNDBUF asked for each socketcand client (Linux doubles it: 32 KiB, ~800 frame lines)."""
 
 
 def _drained(inbound: queue.Queue) -> Iterable[tuple[str, int, bytes]]:
@@ -106,14 +120,23 @@ class _Client:
                             self.server.inbound.put((self.name, *parse_send(command)))
                         except ValueError:
                             self.malformed += 1
-                    elif command in ("echo",):
-                        self.sock.sendall(b"< echo >")
+                    elif command == "echo":
+                        self.enqueue(b"< echo >")  # the writer's turn: never mid-batch
                     else:
                         self.malformed += 1
         except OSError:
             pass
         finally:
             self.close()
+
+    def enqueue(self, line: bytes) -> None:
+        """Queue one line for the writer; waits while the queue is full, drops it once closed."""
+        while not self.closed.is_set():
+            try:
+                self.outbound.put(line, timeout=0.5)
+                return
+            except queue.Full:
+                continue
 
     def _writer(self) -> None:
         try:
@@ -152,6 +175,9 @@ class _Client:
 class SocketcandServer:
     """A socketcand-protocol server (rawmode) offering the simulated bus as ``channel``."""
 
+    paces_simulation = True
+    """A client that reads slowly holds the simulation back (bounded buffers, no loss)."""
+
     def __init__(self, host: str = "127.0.0.1", port: int = 29536, channel: str = "can0") -> None:
         self.channel = channel
         self.inbound: queue.Queue[tuple[str, int, bytes]] = queue.Queue()
@@ -169,6 +195,7 @@ class SocketcandServer:
             except OSError:
                 return
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_SEND_BUFFER_BYTES)
             with self._lock:
                 self.clients.append(_Client(sock, self.channel, self))
 
@@ -191,12 +218,7 @@ class SocketcandServer:
         for client in clients:
             for frame in frames:
                 if frame.sender != client.name:
-                    while not client.closed.is_set():
-                        try:
-                            client.outbound.put(format_frame(frame), timeout=0.5)
-                            break
-                        except queue.Full:
-                            continue
+                    client.enqueue(format_frame(frame))
 
     def close(self) -> None:
         self._stop.set()
@@ -210,8 +232,15 @@ class PythonCanPort:
     """Attach the simulation to an existing python-can bus (vcan0, can0, virtual, ...)."""
 
     def __init__(self, bus) -> None:
+        from can.interfaces.virtual import VirtualBus
+
         self.bus = bus
         self.name = f"python-can:{bus.channel_info}"
+        self.paces_simulation = isinstance(bus, VirtualBus)
+        """python-can's virtual bus queues every frame for its readers in this process, which
+        share the simulation's interpreter, so nothing is lost however fast it runs. A socket
+        bus (vcan0, can0) drops what a slow reader has no room for, and a real bus cannot carry
+        faster than real time: the runner serves those in real time."""
 
     def drain(self) -> Iterable[tuple[str, int, bytes]]:
         while True:
@@ -243,6 +272,8 @@ class SlcanPtyPort:
     serial link, with the pty standing in for the UART. Connect with python-can's ``slcan``
     interface on :attr:`path`. Standard data frames only; other commands answer BEL."""
 
+    paces_simulation = True
+    """Writes block while the host does not read: the pty's buffer is the only backlog."""
     VERSION = b"V1013\r"
     SERIAL = b"NFCPD\r"
 

@@ -209,8 +209,13 @@ def cmd_sim(args: argparse.Namespace) -> int:
                          "bus (-i/-c), or --duration for a standalone run")
     runner = SimRunner(network, ports, realtime=args.realtime)
     nodes = ", ".join(str(n) for n in network.drives)
-    out.print(f"platform {args.platform or 'reference'}, drive node(s) {nodes}, "
-              f"{'real time' if args.realtime else 'virtual time (paced by attached hosts)'}",
+    if args.realtime:
+        pacing = "real time"
+    elif runner.wall_clock_paced:
+        pacing = "real time (a python-can bus cannot hold the simulation back)"
+    else:
+        pacing = "virtual time (paced by attached hosts)"
+    out.print(f"platform {args.platform or 'reference'}, drive node(s) {nodes}, {pacing}",
               highlight=False)
     previous = signal.getsignal(signal.SIGTERM)
     signal.signal(signal.SIGTERM, lambda *_: setattr(runner, "stop_requested", True))
@@ -758,7 +763,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--serial-pty", action="store_true",
                      help="offer the bus as an SLCAN device on a pseudo-terminal (prints its path)")
     sim.add_argument("--realtime", action="store_true",
-                     help="pace by the wall clock (default: virtual time, paced by hosts)")
+                     help="pace by the wall clock (default: virtual time, paced by hosts; "
+                          "always real time on a python-can bus such as vcan0)")
     sim.add_argument("--duration", type=float, metavar="SECONDS",
                      help="stop after this much simulated time (default: until Ctrl-C)")
     sim.add_argument("--json", metavar="FILE", help="write run statistics as JSON")

@@ -1,0 +1,218 @@
+"""The socketcand server and the ports' pacing: codecs, bad input, and a host that stalls."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Iterator
+
+import can
+import pytest
+from can.interfaces.socketcand.socketcand import (
+    convert_ascii_message_to_can_message,
+    convert_can_message_to_ascii_message,
+)
+from hypothesis import given
+from hypothesis import strategies as st
+
+from firmware_sim.netsim import Network
+from firmware_sim.platform.config import reference_platform
+from firmware_sim.runner import SimRunner
+from firmware_sim.simbus import SimFrame
+from firmware_sim.transport import (
+    OUTBOUND_QUEUE_FRAMES,
+    SOCKET_SEND_BUFFER_BYTES,
+    PythonCanPort,
+    SocketcandServer,
+    format_frame,
+    parse_commands,
+    parse_send,
+)
+from host.client import DriveClient
+from protocol import frames as fr
+from protocol.image import ControllerImage
+
+identifiers = st.integers(0, 0x7FF)
+payloads = st.binary(max_size=8)
+
+
+@given(identifiers, payloads, st.integers(0, 10**15))
+def test_a_served_frame_reads_back_in_python_can(ident: int, data: bytes, ns: int) -> None:
+    msg = convert_ascii_message_to_can_message(format_frame(SimFrame(ident, data, "", ns))
+                                               .decode())
+    assert (msg.arbitration_id, bytes(msg.data)) == (ident, data)
+    assert msg.timestamp == pytest.approx(ns / 1e9, abs=1e-6)
+
+
+@given(identifiers, payloads)
+def test_a_python_can_send_parses_to_the_same_frame(ident: int, data: bytes) -> None:
+    line = convert_can_message_to_ascii_message(
+        can.Message(arbitration_id=ident, data=data, is_extended_id=False))
+    commands, rest = parse_commands(line)
+    assert rest == "" and [parse_send(c) for c in commands] == [(ident, data)]
+
+
+@given(st.lists(st.tuples(identifiers, payloads), max_size=20), st.data())
+def test_commands_split_anywhere_in_the_stream_parse_the_same(frames, data) -> None:
+    stream = "".join(convert_can_message_to_ascii_message(
+        can.Message(arbitration_id=i, data=d, is_extended_id=False)) for i, d in frames)
+    cuts = sorted(data.draw(st.lists(st.integers(0, len(stream)), max_size=6)))
+    parsed, buffer, last = [], "", 0
+    for cut in [*cuts, len(stream)]:
+        commands, buffer = parse_commands(buffer + stream[last:cut])
+        parsed += [parse_send(c) for c in commands]
+        last = cut
+    assert parsed == frames and buffer == ""
+
+
+@pytest.mark.parametrize("command", [
+    "send 123 2 00", "send 123 9 00 01 02 03 04 05 06 07 08", "send 800 0", "send -1 0",
+    "send XYZ 1 00", "send 123 1 1FF", "send", "frame 123 0.0 00"])
+def test_malformed_send_commands_are_refused(command: str) -> None:
+    with pytest.raises(ValueError):
+        parse_send(command)
+
+
+@pytest.fixture()
+def served(fcpid_image: ControllerImage) -> Iterator[tuple[SocketcandServer, SimRunner]]:
+    """The reference drive (no base motion) behind a socketcand server, in virtual time."""
+    server = SocketcandServer("127.0.0.1", 0)
+    runner = SimRunner(Network(reference_platform().with_base("none"), {1: fcpid_image}),
+                       [server])
+    thread = threading.Thread(target=runner.run, daemon=True)
+    thread.start()
+    try:
+        yield server, runner
+    finally:
+        runner.stop_requested = True
+        server.close()  # unblocks a delivery waiting on a client that has gone
+        thread.join(5)
+        assert not thread.is_alive()
+
+
+def _expect(sock: socket.socket, line: bytes) -> None:
+    received = b""
+    while len(received) < len(line):
+        chunk = sock.recv(len(line) - len(received))
+        assert chunk, f"server closed while {line!r} was expected"
+        received += chunk
+    assert received == line
+
+
+def _raw_client(server: SocketcandServer, receive_buffer: int | None = None) -> socket.socket:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    if receive_buffer:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, receive_buffer)
+    sock.settimeout(10)
+    sock.connect(server.address)
+    _expect(sock, b"< hi >")
+    return sock
+
+
+def _read_until_echo(sock: socket.socket) -> None:
+    """Read frame lines until the server's ``< echo >`` (which queues behind them)."""
+    buffer = ""
+    while True:
+        chunk = sock.recv(65536)
+        assert chunk, "server closed before answering echo"
+        commands, buffer = parse_commands(buffer + chunk.decode())
+        for command in commands:
+            if command == "echo":
+                return
+            assert command.startswith("frame "), command
+
+
+def _wait_until_still(runner: SimRunner, seconds: float = 0.5, limit_s: float = 20) -> int:
+    """The runner's tick count once it has not moved for ``seconds``."""
+    deadline = time.monotonic() + limit_s
+    last, since = runner.stats.ticks, time.monotonic()
+    while time.monotonic() < deadline:
+        time.sleep(0.05)
+        if runner.stats.ticks != last:
+            last, since = runner.stats.ticks, time.monotonic()
+        elif last and time.monotonic() - since >= seconds:
+            return last
+    raise AssertionError(f"the simulation never stopped ({runner.stats.ticks} ticks)")
+
+
+def test_a_host_that_stops_reading_holds_the_simulation_close_behind(served) -> None:
+    """Its backlog is what the bounded queue and the small socket buffers hold, a few hundred
+    periods, not the ~15 s of simulated bus the kernel's autotuned buffers kept before; and
+    once it reads again every SYNC arrives, none lost."""
+    server, runner = served
+    sock = _raw_client(server, receive_buffer=4096)
+    sock.sendall(b"< open can0 >")
+    _expect(sock, b"< ok >")
+    sock.sendall(b"< rawmode >")
+    _expect(sock, b"< ok >")
+    stalled_at = _wait_until_still(runner)
+    # every buffer counted at its largest: Linux doubles both socket sizes, the shortest line
+    # (a SYNC) is 28 bytes, and every period puts 7 frames on the bus
+    shortest_line = len(format_frame(SimFrame(fr.SYNC_ID, b"\0\0")))
+    kernel_bytes = 2 * SOCKET_SEND_BUFFER_BYTES + 2 * 4096
+    bound_ticks = (OUTBOUND_QUEUE_FRAMES + kernel_bytes // shortest_line) // 7 + 10
+    assert 0 < stalled_at <= bound_ticks
+
+    ticks: list[int] = []
+    buffer = ""
+    while len(ticks) < stalled_at + 500:
+        commands, buffer = parse_commands(buffer + sock.recv(65536).decode())
+        for command in commands:
+            parts = command.split()
+            if parts[:2] == ["frame", f"{fr.SYNC_ID:03X}"]:
+                ticks.append(fr.SYNC.physical(bytes.fromhex(parts[3]))["tick"])
+    sock.close()
+    assert ticks == [t & 0xFFFF for t in range(ticks[0], ticks[0] + len(ticks))]
+
+
+def test_bad_input_gets_errors_and_the_bus_serves_on(served, fcpid_image) -> None:
+    server, _runner = served
+    sock = _raw_client(server)
+    sock.sendall(b"< open can7 >")
+    _expect(sock, b"< error could not open bus >")
+    sock.sendall(b"< open can0 >")
+    _expect(sock, b"< ok >")
+    sock.sendall(b"< bcmmode >")
+    _expect(sock, b"< error only rawmode is served >")
+    sock.sendall(b"< rawmode >")
+    _expect(sock, b"< ok >")
+    bad = [b"< send 123 9 00 >", b"< send 800 0 >", b"< send XYZ 1 00 >", b"< sen 1 >",
+           b"< send 201 1 \xff\xfe >"]
+    sock.sendall(b"no brackets at all " + b"".join(bad) + b"< echo >")
+    _read_until_echo(sock)  # answered in order: every bad command before it was read
+    assert server.clients[0].malformed == len(bad)
+    sock.close()  # a client that stops reading holds the simulation: this one leaves
+
+    bus = can.Bus(interface="socketcand", host="127.0.0.1", port=server.address[1],
+                  channel="can0")
+    try:
+        with DriveClient(bus, 1, timeout_s=10) as client:
+            assert client.identity()["image_crc32"] == f"0x{fcpid_image.crc32:08x}"
+    finally:
+        bus.shutdown()
+
+
+def test_a_socket_bus_is_served_in_real_time(fcpid_image: ControllerImage) -> None:
+    """Only python-can's in-process virtual bus queues every frame for a slow reader."""
+
+    class SocketBus(can.BusABC):  # what vcan0 or can0 look like to the port
+        channel_info = "socketcan channel 'vcan0'"
+
+        def __init__(self) -> None:
+            super().__init__(channel="vcan0")
+
+        def send(self, msg: can.Message, timeout: float | None = None) -> None:
+            pass
+
+        def _recv_internal(self, timeout: float | None):
+            return None, False
+
+    net = Network(reference_platform().with_base("none"), {1: fcpid_image})
+    virtual = can.Bus(interface="virtual", channel="test-transport-pacing")
+    try:
+        assert not SimRunner(net, [PythonCanPort(virtual)]).wall_clock_paced
+        assert SimRunner(net, [PythonCanPort(SocketBus())]).wall_clock_paced
+        assert SimRunner(net, [PythonCanPort(virtual)], realtime=True).wall_clock_paced
+    finally:
+        virtual.shutdown()
