@@ -30,6 +30,11 @@ class Port(Protocol):
 
     def deliver(self, frames: list[SimFrame]) -> None: ...
 
+    @property
+    def counters(self) -> dict[str, int | str | None]:
+        """What went wrong on the port so far: refused input, failed sends."""
+        ...
+
 
 @dataclass
 class RunnerStats:

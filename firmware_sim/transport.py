@@ -119,15 +119,20 @@ class _Client:
                         try:
                             self.server.inbound.put((self.name, *parse_send(command)))
                         except ValueError:
-                            self.malformed += 1
+                            self._count_malformed()
                     elif command == "echo":
                         self.enqueue(b"< echo >")  # the writer's turn: never mid-batch
                     else:
-                        self.malformed += 1
+                        self._count_malformed()
         except OSError:
             pass
         finally:
             self.close()
+
+    def _count_malformed(self) -> None:
+        self.malformed += 1
+        with self.server._lock:  # the server's total outlives this client
+            self.server.malformed += 1
 
     def enqueue(self, line: bytes) -> None:
         """Queue one line for the writer; waits while the queue is full, drops it once closed."""
@@ -182,9 +187,13 @@ class SocketcandServer:
         self.channel = channel
         self.inbound: queue.Queue[tuple[str, int, bytes]] = queue.Queue()
         self.clients: list[_Client] = []
+        self.clients_served = 0
+        self.malformed = 0
+        """Commands refused from all clients so far (bad syntax, bad frames, wrong state)."""
         self._lock = threading.Lock()
         self._listener = socket.create_server((host, port))
         self.address = self._listener.getsockname()
+        self.name = f"socketcand:{self.address[0]}:{self.address[1]}"
         self._stop = threading.Event()
         threading.Thread(target=self._accept, daemon=True, name="socketcand-accept").start()
 
@@ -198,6 +207,13 @@ class SocketcandServer:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_SEND_BUFFER_BYTES)
             with self._lock:
                 self.clients.append(_Client(sock, self.channel, self))
+                self.clients_served += 1
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """Clients seen and commands refused so far (``fcpid sim --json`` reports them)."""
+        with self._lock:
+            return {"clients": self.clients_served, "malformed_commands": self.malformed}
 
     @property
     def attached(self) -> bool:
@@ -242,9 +258,20 @@ class PythonCanPort:
         bus (vcan0, can0) drops what a slow reader has no room for, and a real bus cannot carry
         faster than real time: the runner serves those in real time."""
 
+        self.send_errors = 0
+        self.receive_errors = 0
+        self.last_error: str | None = None
+
     def drain(self) -> Iterable[tuple[str, int, bytes]]:
+        import can
+
         while True:
-            msg = self.bus.recv(timeout=0)
+            try:
+                msg = self.bus.recv(timeout=0)
+            except can.CanError as exc:  # the interface went down: nothing to read this period
+                self.receive_errors += 1
+                self.last_error = f"receive: {exc}"
+                return
             if msg is None:
                 return
             if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
@@ -256,15 +283,32 @@ class PythonCanPort:
 
         for frame in frames:
             if frame.sender != self.name:
-                self.bus.send(can.Message(arbitration_id=frame.arbitration_id, data=frame.data,
-                                          is_extended_id=False))
+                try:
+                    self.bus.send(can.Message(arbitration_id=frame.arbitration_id,
+                                              data=frame.data, is_extended_id=False))
+                except can.CanError as exc:
+                    # a full transmit queue, bus-off, a serial adapter that stopped reading:
+                    # the frame never reaches the wire, as on a real node; counted, run on
+                    self.send_errors += 1
+                    self.last_error = f"send: {exc}"
+
+    @property
+    def counters(self) -> dict[str, int | str | None]:
+        """What went wrong on this bus so far (``fcpid sim --json`` reports it)."""
+        return {"send_errors": self.send_errors, "receive_errors": self.receive_errors,
+                "last_error": self.last_error}
 
     @property
     def attached(self) -> bool:
         return True
 
     def close(self) -> None:
-        self.bus.shutdown()
+        import can
+
+        try:
+            self.bus.shutdown()
+        except can.CanError as exc:  # e.g. an SLCAN adapter unplugged: its close command fails
+            self.last_error = f"shutdown: {exc}"
 
 
 class SlcanPtyPort:
@@ -352,6 +396,11 @@ class SlcanPtyPort:
     @property
     def attached(self) -> bool:
         return self.is_open
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """Commands refused so far (``fcpid sim --json`` reports them)."""
+        return {"malformed_commands": self.malformed}
 
     def drain(self) -> Iterable[tuple[str, int, bytes]]:
         return _drained(self.inbound)

@@ -217,8 +217,15 @@ def cmd_sim(args: argparse.Namespace) -> int:
         pacing = "virtual time (paced by attached hosts)"
     out.print(f"platform {args.platform or 'reference'}, drive node(s) {nodes}, {pacing}",
               highlight=False)
+    def stop(*_: object) -> None:
+        # Closing the ports also frees a delivery blocked on a host that stopped reading:
+        # without it a stalled client would make the process ignore SIGTERM.
+        runner.stop_requested = True
+        for port in ports:
+            port.close()
+
     previous = signal.getsignal(signal.SIGTERM)
-    signal.signal(signal.SIGTERM, lambda *_: setattr(runner, "stop_requested", True))
+    signal.signal(signal.SIGTERM, stop)
     ticks = None if args.duration is None else round(args.duration / (network.period_ns * 1e-9))
     try:
         with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(),
@@ -243,9 +250,16 @@ def cmd_sim(args: argparse.Namespace) -> int:
               "inbound_rejected": stats.inbound_rejected, "bus_load": network.bus.load,
               "drives": {n: {"state": d.state.name, "ticks": d.counters.ticks,
                              "missed_sensor": d.counters.missed_sensor,
-                             "faults": d.counters.faults} for n, d in network.drives.items()}}
+                             "faults": d.counters.faults} for n, d in network.drives.items()},
+              "ports": {port.name: port.counters for port in ports}}
     out.print(f"stopped after {stats.ticks} ticks ({report['sim_time_s']:.2f} s simulated, "
               f"{stats.wall_s:.2f} s wall, bus load {network.bus.load:.0%})", highlight=False)
+    for name, counters in report["ports"].items():
+        failed = {k: v for k, v in counters.items() if k.endswith("errors") and v}
+        if failed:
+            err.print(f"[yellow]warning[/yellow]: {name}: {failed} (last: "
+                      f"{counters.get('last_error')}); those frames never reached that bus",
+                      highlight=False)
     if args.json:
         write_json(args.json, report)
     return 0

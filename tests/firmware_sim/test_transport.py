@@ -182,6 +182,7 @@ def test_bad_input_gets_errors_and_the_bus_serves_on(served, fcpid_image) -> Non
     sock.sendall(b"no brackets at all " + b"".join(bad) + b"< echo >")
     _read_until_echo(sock)  # answered in order: every bad command before it was read
     assert server.clients[0].malformed == len(bad)
+    assert server.counters == {"clients": 1, "malformed_commands": len(bad)}
     sock.close()  # a client that stops reading holds the simulation: this one leaves
 
     bus = can.Bus(interface="socketcand", host="127.0.0.1", port=server.address[1],
@@ -193,26 +194,47 @@ def test_bad_input_gets_errors_and_the_bus_serves_on(served, fcpid_image) -> Non
         bus.shutdown()
 
 
+class _SocketBus(can.BusABC):
+    """What vcan0 or can0 look like to the port; ``broken`` makes every send and receive fail
+    as a bus-off controller or a vanished interface does."""
+
+    def __init__(self, broken: bool = False) -> None:
+        self.broken = broken
+        self.channel_info = "socketcan channel 'vcan0'"
+        super().__init__(channel="vcan0")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.broken:
+            raise can.CanOperationError("Transmit buffer full")
+
+    def _recv_internal(self, timeout: float | None):
+        if self.broken:
+            raise can.CanOperationError("Network is down")
+        return None, False
+
+
 def test_a_socket_bus_is_served_in_real_time(fcpid_image: ControllerImage) -> None:
     """Only python-can's in-process virtual bus queues every frame for a slow reader."""
-
-    class SocketBus(can.BusABC):  # what vcan0 or can0 look like to the port
-        channel_info = "socketcan channel 'vcan0'"
-
-        def __init__(self) -> None:
-            super().__init__(channel="vcan0")
-
-        def send(self, msg: can.Message, timeout: float | None = None) -> None:
-            pass
-
-        def _recv_internal(self, timeout: float | None):
-            return None, False
-
     net = Network(reference_platform().with_base("none"), {1: fcpid_image})
     virtual = can.Bus(interface="virtual", channel="test-transport-pacing")
     try:
         assert not SimRunner(net, [PythonCanPort(virtual)]).wall_clock_paced
-        assert SimRunner(net, [PythonCanPort(SocketBus())]).wall_clock_paced
+        assert SimRunner(net, [PythonCanPort(_SocketBus())]).wall_clock_paced
         assert SimRunner(net, [PythonCanPort(virtual)], realtime=True).wall_clock_paced
     finally:
         virtual.shutdown()
+
+
+def test_a_failing_bus_is_counted_and_the_simulation_runs_on(fcpid_image) -> None:
+    net = Network(reference_platform().with_base("none"), {1: fcpid_image})
+    on_the_bus: list[SimFrame] = []
+    net.taps.append(on_the_bus.append)
+    port = PythonCanPort(_SocketBus(broken=True))
+    try:
+        stats = SimRunner(net, [port]).run(40)
+    finally:
+        port.close()
+    assert stats.ticks == 40 and net.drives[1].counters.ticks == 40
+    assert len(on_the_bus) >= 40 * 7  # SYNC, sensor, actuator, telemetry ... every period
+    assert port.counters == {"send_errors": len(on_the_bus), "receive_errors": 40,
+                             "last_error": "send: Transmit buffer full"}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import socket
 import time
 from pathlib import Path
 
@@ -80,3 +81,25 @@ def test_an_experiment_over_socketcand_equals_the_embedded_one(tmp_path: Path) -
                      "--out", str(tmp_path / "r"), *simproc.bus_args(port)]) == 0
     a, b = json.loads(embedded.read_text()), json.loads(remote.read_text())
     assert a["square"] == b["square"] and a["square"]["steady_state_error_deg_s"] > 0
+
+
+def test_sigterm_stops_a_sim_whose_host_stopped_reading(tmp_path: Path) -> None:
+    """A host that never reads blocks every delivery; SIGTERM still ends the run cleanly,
+    with its report written."""
+    with simproc.sim_process(tmp_path) as (port, proc, stats):
+        sock = socket.create_connection(("127.0.0.1", port), timeout=10)
+        try:
+            sock.sendall(b"< open can0 >< rawmode >")
+            deadline = time.monotonic() + 20
+            while b"< ok >< ok >" not in sock.recv(64, socket.MSG_PEEK):
+                assert time.monotonic() < deadline
+                time.sleep(0.05)
+            time.sleep(1.0)  # frames flow and back up: the simulation is held
+            proc.terminate()
+            assert proc.wait(timeout=20) == 0, (tmp_path / "sim.stderr").read_text()
+        finally:
+            sock.close()
+    report = json.loads(stats.read_text())
+    assert 0 < report["ticks"] < 2000  # held close behind the host, which read nothing
+    assert report["ports"] == {f"socketcand:127.0.0.1:{port}":
+                               {"clients": 1, "malformed_commands": 0}}
