@@ -17,6 +17,9 @@ import socket
 import threading
 from collections.abc import Iterable
 
+import can
+from can.interfaces.virtual import VirtualBus
+
 from firmware_sim.simbus import SimFrame
 
 log = logging.getLogger(__name__)
@@ -247,9 +250,7 @@ class SocketcandServer:
 class PythonCanPort:
     """Attach the simulation to an existing python-can bus (vcan0, can0, virtual, ...)."""
 
-    def __init__(self, bus) -> None:
-        from can.interfaces.virtual import VirtualBus
-
+    def __init__(self, bus: can.BusABC) -> None:
         self.bus = bus
         self.name = f"python-can:{bus.channel_info}"
         self.paces_simulation = isinstance(bus, VirtualBus)
@@ -263,8 +264,6 @@ class PythonCanPort:
         self.last_error: str | None = None
 
     def drain(self) -> Iterable[tuple[str, int, bytes]]:
-        import can
-
         while True:
             try:
                 msg = self.bus.recv(timeout=0)
@@ -279,8 +278,6 @@ class PythonCanPort:
             yield self.name, msg.arbitration_id, bytes(msg.data)
 
     def deliver(self, frames: list[SimFrame]) -> None:
-        import can
-
         for frame in frames:
             if frame.sender != self.name:
                 try:
@@ -303,8 +300,6 @@ class PythonCanPort:
         return True
 
     def close(self) -> None:
-        import can
-
         try:
             self.bus.shutdown()
         except can.CanError as exc:  # e.g. an SLCAN adapter unplugged: its close command fails
