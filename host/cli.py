@@ -373,7 +373,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
     from firmware_sim.platform.config import load_platform
     from host.client import DriveClient, open_bus
     from host.embedded import EmbeddedEmulator
-    from host.identify import IdentifyOptions, identify
+    from host.identify import IdentifyOptions, identify, parse_omega_s_pair
     from host.identify_report import (
         friction_truth,
         params_toml,
@@ -387,8 +387,11 @@ def cmd_identify(args: argparse.Namespace) -> int:
     from host.tuning import ziegler_nichols
     from protocol.tomlschema import parse_toml_text
 
+    fallback = (parse_omega_s_pair(args.fallback_omega_s) if args.fallback_omega_s is not None
+                else None)
     options = IdentifyOptions(repeats=args.repeats, max_torque_nm=args.max_torque,
-                              max_speed_rad_s=args.max_speed, max_travel_rad=args.max_travel)
+                              max_speed_rad_s=args.max_speed, max_travel_rad=args.max_travel,
+                              fallback_omega_s_rad_s=fallback)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     base = load_params(args.params)
@@ -454,13 +457,15 @@ def cmd_identify(args: argparse.Namespace) -> int:
               + ", ".join(str(p) for p in written), highlight=False)
     if args.json:
         write_json(args.json, document)
+    for warning in result.get("warnings", []):
+        err.print(f"[yellow]warning[/yellow]: {warning}", highlight=False)
     if "error" in result:
         err.print(f"error: {result['error']}. No params.toml or image was written; the "
                   "sweep (sweep.csv, friction_speed.png) shows which points were not steady. "
                   "Either identify again with a speed loop stiff enough to slide steadily at "
-                  "those speeds, or write omega_s by hand into a params TOML with the "
-                  f"measured f_max, f_k and m_v of {out_dir / 'report.json'} and build it "
-                  "with `fcpid image build --params`.", highlight=False)
+                  "those speeds, or give omega_s from elsewhere with --fallback-omega-s "
+                  "RAD_S[,RAD_S] (cw,ccw): the measured f_max, f_k and m_v are kept.",
+                  highlight=False)
         return 1
     if args.build_image:
         params = load_params(params_path)
@@ -722,6 +727,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="largest excursion of any sweep segment, rad")
     ident.add_argument("--seed", type=int, default=1,
                        help="noise seed of the emulator's runs (with its rig: reproducible)")
+    ident.add_argument("--fallback-omega-s", metavar="RAD_S[,RAD_S]",
+                       help="Stribeck speed omega_s (rad/s; one value, or cw,ccw) to use where "
+                            "the sweep cannot identify it; the report marks it as given. "
+                            "Default: such a run fails with exit code 1")
     add_bus_arguments(ident)
     ident.set_defaults(func=cmd_identify)
 

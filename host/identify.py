@@ -103,6 +103,22 @@ class IdentifyOptions:
     One is enough, since the breakaway fixes the top of the curve."""
     rise_fraction: float = 0.1
     startup_s: float = 0.4
+    fallback_omega_s_rad_s: tuple[float, float] | None = None
+    """(cw, ccw) omega_s to use where the sweep cannot identify it, e.g. from a stiffer loop's
+    run or the supplier's data; the report marks it "given". None: such a run fails."""
+
+
+def parse_omega_s_pair(text: str) -> tuple[float, float]:
+    """``RAD_S`` (both directions) or ``CW,CCW`` -> (cw, ccw) in rad/s; ValueError if not
+    positive finite numbers."""
+    parts = [p.strip() for p in text.split(",")]
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise ValueError(f"omega_s {text!r}: expected RAD_S or CW,CCW (rad/s)") from None
+    if len(values) not in (1, 2) or not all(math.isfinite(v) and v > 0 for v in values):
+        raise ValueError(f"omega_s {text!r}: one or two positive speeds in rad/s")
+    return (values[0], values[-1])
 
 
 def ticks_for(scalings: Scalings, seconds: float) -> int:
@@ -423,6 +439,35 @@ def fit_direction(points: list[dict[str, Any]], breakaway: dict[str, Any],
     return friction, details
 
 
+def fit_both_directions(points: dict[str, list[dict[str, Any]]],
+                        breakaways: dict[str, dict[str, Any]], o: IdentifyOptions
+                        ) -> dict[str, Any]:
+    """Both directions' friction (:func:`fit_direction`) as report entries: ``cw``, ``ccw``,
+    ``details``; ``o.fallback_omega_s_rad_s`` fills an unidentified omega_s (``warnings``
+    says so); ``error`` names any omega_s still missing."""
+    report: dict[str, Any] = {"details": {}}
+    warnings = []
+    for direction, fallback in zip(("cw", "ccw"), o.fallback_omega_s_rad_s or (None, None),
+                                   strict=True):
+        friction, details = fit_direction(points[direction], breakaways[direction], o)
+        if friction["omega_s"] is None and fallback is not None:
+            friction["omega_s"] = fallback
+            details["omega_s_method"] = "given"
+            details["omega_s_reason"] = (f"given as {fallback:.6g} rad/s; the sweep's was "
+                                         + details["omega_s_reason"])
+            warnings.append(f"{direction}: omega_s {fallback:.6g} rad/s is given, not "
+                            "identified (the sweep did not see the Stribeck rise)")
+        report[direction], report["details"][direction] = friction, details
+    unidentified = [d for d in ("cw", "ccw") if report[d]["omega_s"] is None]
+    if unidentified:
+        report["error"] = (f"omega_s not identified ({', '.join(unidentified)}): "
+                           + "; ".join(f"{d}: {report['details'][d]['omega_s_reason']}"
+                                       for d in unidentified))
+    if warnings:
+        report["warnings"] = warnings
+    return report
+
+
 def identify(client: DriveClient, options: IdentifyOptions | None = None,
              progress: Callable[[str, float], None] | None = None,
              rig: Rig | None = None) -> dict[str, Any]:
@@ -450,14 +495,7 @@ def identify(client: DriveClient, options: IdentifyOptions | None = None,
         except DriveError:
             pass
     ident.progress("fitting", 4 / steps)
-    for direction in ("cw", "ccw"):
-        report[direction], report["details"][direction] = fit_direction(
-            sweep["points"][direction], results[direction], o)
-    unidentified = [d for d in ("cw", "ccw") if report[d]["omega_s"] is None]
-    if unidentified:
-        report["error"] = (f"omega_s not identified ({', '.join(unidentified)}): "
-                           + "; ".join(f"{d}: {report['details'][d]['omega_s_reason']}"
-                                       for d in unidentified))
+    report.update(fit_both_directions(sweep["points"], results, o))
     report["lambda_j"] = startup["lambda_j"]
     report["details"]["lambda_j_fit"] = {k: startup[k] for k in ("fit", "log_rms",
                                                                  "lambda_j_linear_fit")}

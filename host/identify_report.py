@@ -94,7 +94,9 @@ def write_plots(result: dict[str, Any], out: Path) -> list[Path]:
         r = result[direction]
         if r["omega_s"] is not None:
             ax.semilogx(w, r["f_k"] + (r["f_max"] - r["f_k"]) * np.exp(-(w / r["omega_s"]) ** 2)
-                        + r["m_v"] * w, "-", label="identified eq 7")
+                        + r["m_v"] * w, "-", label=(
+                            "eq 7, ω_s given" if result["details"][direction]["omega_s_method"]
+                            == "given" else "identified eq 7"))
             ax.axvline(r["omega_s"], color="grey", lw=0.8)
         ax.semilogx(w, r["f_k"] + r["m_v"] * w, "--", label="eq 9 line")
         f_ms = math.exp(-1) * r["f_max"] + (1 - math.exp(-1)) * r["f_k"]
@@ -104,6 +106,8 @@ def write_plots(result: dict[str, Any], out: Path) -> list[Path]:
             ax.semilogx(w, t["f_k"] + (t["f_max"] - t["f_k"]) * np.exp(-(w / t["omega_s"]) ** 2)
                         + t["m_v"] * w, color="k", lw=0.8, alpha=0.5, label="emulator truth")
         omega_s = "not identified" if r["omega_s"] is None else f"{r['omega_s']:.4g} rad/s"
+        if result["details"][direction]["omega_s_method"] == "given":
+            omega_s += " (given)"
         ax.set_title(f"{direction}: f_max {r['f_max']:.4f}, f_k {r['f_k']:.4f} N·m, "
                      f"ω_s {omega_s}")
         ax.set_xlabel("speed (rad/s)")

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from firmware_sim.platform.config import platform_from_mapping, reference_platform
 from host.cli import main
@@ -18,9 +20,11 @@ from host.identify import (
     IdentifyOptions,
     _run_through,
     constant_speed_sweep,
+    fit_both_directions,
     fit_direction,
     fit_line,
     identify,
+    parse_omega_s_pair,
     stribeck_by_fit,
     stribeck_by_intersection,
 )
@@ -227,31 +231,87 @@ def test_omega_s_needs_steady_points_on_the_stribeck_rise() -> None:
     assert friction["omega_s"] == pytest.approx(0.002, rel=0.02)
 
 
+def test_a_given_omega_s_fills_only_what_the_sweep_could_not_identify() -> None:
+    unseen = {d: _sweep_points(lambda v: v > 0.007) for d in ("cw", "ccw")}
+    seen = {"cw": _sweep_points(lambda v: True), "ccw": unseen["ccw"]}
+    breakaways = {d: {"f_max": 0.286} for d in ("cw", "ccw")}
+    report = fit_both_directions(unseen, breakaways, IdentifyOptions())
+    assert report["error"].startswith("omega_s not identified (cw, ccw)")
+    assert "warnings" not in report
+    given_options = IdentifyOptions(fallback_omega_s_rad_s=(0.0021, 0.0023))
+    report = fit_both_directions(seen, breakaways, given_options)
+    assert "error" not in report
+    assert report["cw"]["omega_s"] == pytest.approx(0.002, rel=0.02)  # identified: kept
+    assert report["details"]["cw"]["omega_s_method"] != "given"
+    assert report["ccw"]["omega_s"] == 0.0023 and report["ccw"]["f_k"] == pytest.approx(0.107)
+    assert report["details"]["ccw"]["omega_s_method"] == "given"
+    assert report["details"]["ccw"]["omega_s_reason"].startswith(
+        "given as 0.0023 rad/s; the sweep's was not identified: 0 steady sweep point(s)")
+    assert report["warnings"] == ["ccw: omega_s 0.0023 rad/s is given, not identified (the "
+                                  "sweep did not see the Stribeck rise)"]
+
+
+@given(st.floats(1e-6, 10.0), st.floats(1e-6, 10.0))
+def test_omega_s_pairs_parse_back(cw: float, ccw: float) -> None:
+    assert parse_omega_s_pair(repr(cw)) == (cw, cw)
+    assert parse_omega_s_pair(f"{cw!r}, {ccw!r}") == (cw, ccw)
+
+
+@pytest.mark.parametrize("text", ["", "fast", "0", "-0.002", "0.002,0", "nan", "inf",
+                                  "0.001,0.002,0.003", "0.002;0.003"])
+def test_bad_omega_s_pairs_are_refused(text: str) -> None:
+    with pytest.raises(ValueError, match="omega_s"):
+        parse_omega_s_pair(text)
+
+
+def _unidentifiable(client, options, progress=None, rig=None) -> dict:
+    """What identify returns on a plant whose speed loop stick-slips through the Stribeck
+    region (f_max, f_k and m_v measured, the rise never seen), without running it."""
+    sweep = _sweep_points(lambda v: v > 0.007)
+    report = fit_both_directions({"cw": sweep, "ccw": sweep},
+                                 {d: {"f_max": 0.286, "traces": []} for d in ("cw", "ccw")},
+                                 options)
+    points = [{**p, "torque_std_nm": 0.0, "min_speed_rad_s": 0.0} for p in sweep]
+    return {**report, "lambda_j": 0.004, "f_yh": 0.99, "sim_time_s": 1.0, "elapsed_s": 1.0,
+            "_sweep": {"points": {"cw": points, "ccw": points}},
+            "_breakaway_traces": {d: [RunTrace(*np.zeros((4, 10)), 0.001)]
+                                  for d in ("cw", "ccw")}}
+
+
 def test_cli_identify_without_omega_s_writes_the_report_and_no_params(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """A plant whose speed loop stick-slips through the Stribeck region: the measured report
-    and sweep are written, no params.toml or image, and the exit code says it failed."""
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    """The measured report and sweep are written, no params.toml or image, and the exit code
+    says it failed."""
     import host.identify
 
-    def unidentifiable(client, options, progress=None, rig=None) -> dict:
-        sweep = _sweep_points(lambda v: v > 0.007)
-        friction, details = fit_direction(sweep, {"f_max": 0.286, "traces": []}, options)
-        points = [{**p, "torque_std_nm": 0.0, "min_speed_rad_s": 0.0} for p in sweep]
-        return {"cw": friction, "ccw": friction, "details": {"cw": details, "ccw": details},
-                "error": f"omega_s not identified (cw, ccw): {details['omega_s_reason']}",
-                "lambda_j": 0.004, "f_yh": 0.99, "sim_time_s": 1.0, "elapsed_s": 1.0,
-                "_sweep": {"points": {"cw": points, "ccw": points}},
-                "_breakaway_traces": {d: [RunTrace(*np.zeros((4, 10)), 0.001)]
-                                      for d in ("cw", "ccw")}}
-
-    monkeypatch.setattr(host.identify, "identify", unidentifiable)
+    monkeypatch.setattr(host.identify, "identify", _unidentifiable)
     out = tmp_path / "out"
     code = main(["identify", "--out", str(out), "--json", str(tmp_path / "r.json"),
                  "--build-image", str(tmp_path / "x.fcpimg")])
     assert code == 1
+    assert "--fallback-omega-s" in capsys.readouterr().err
     report = json.loads((out / "report.json").read_text())
     assert report["cw"]["omega_s"] is None and "not identified" in report["error"]
     assert report["cw"]["f_k"] == pytest.approx(0.107)
     assert json.loads((tmp_path / "r.json").read_text()) == report
     assert (out / "sweep.csv").stat().st_size > 0 and (out / "friction_speed.png").exists()
     assert not (out / "params.toml").exists() and not (tmp_path / "x.fcpimg").exists()
+
+
+def test_cli_identify_with_a_given_omega_s_builds_the_image(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    import host.identify
+
+    monkeypatch.setattr(host.identify, "identify", _unidentifiable)
+    out = tmp_path / "out"
+    assert main(["identify", "--out", str(out), "--fallback-omega-s", "0.0021,0.0023",
+                 "--build-image", str(tmp_path / "x.fcpimg")]) == 0
+    assert "omega_s 0.0023 rad/s is given" in capsys.readouterr().err
+    params = load_params(out / "params.toml")
+    assert (params.cw.omega_s, params.ccw.omega_s) == (0.0021, 0.0023)
+    assert params.ccw.f_k == pytest.approx(0.107)
+    assert (tmp_path / "x.fcpimg").stat().st_size == 1024
+    report = json.loads((out / "report.json").read_text())
+    assert "error" not in report and len(report["warnings"]) == 2
+    assert main(["identify", "--out", str(out), "--fallback-omega-s", "-1"]) == 2
+    assert "one or two positive speeds" in capsys.readouterr().err
