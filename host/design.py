@@ -48,22 +48,30 @@ class SegmentFrictionModel:
 
     def m_dyna(self, omega: float) -> float:
         """Eq 7: Stribeck friction at speed omega (rad/s), signed like omega, N·m."""
-        f = self.friction
         if omega == 0.0:
             return 0.0
-        w = abs(omega)
-        mag = f.f_k + (f.f_max - f.f_k) * math.exp(-((w / f.omega_s) ** 2)) + f.m_v * w
-        return math.copysign(mag, omega)
+        return math.copysign(stribeck_magnitude(self.friction, abs(omega)), omega)
 
     @property
     def f_ms(self) -> float:
-        """Eq 10 intercept e^-1 f_max + (1 - e^-1) f_k (the paper rounds to 0.3679/0.6321), N·m."""
-        e1 = math.exp(-1.0)
-        return e1 * self.friction.f_max + (1.0 - e1) * self.friction.f_k
+        """Eq 10 intercept of this direction (:func:`eq10_intercept`), N·m."""
+        return eq10_intercept(self.friction.f_max, self.friction.f_k)
 
     def t_yh(self, u_in: float) -> float:
         """Eq 12: transition time lambda_J / sqrt(u_in), s (u_in in N·m, > 0)."""
         return self.lambda_j / math.sqrt(u_in)
+
+
+def eq10_intercept(f_max: float, f_k: float) -> float:
+    """Eq 10: e^-1 f_max + (1 - e^-1) f_k, eq 7 less its viscous term at w = omega_s (the paper
+    rounds to 0.3679/0.6321), N·m."""
+    e1 = math.exp(-1.0)
+    return e1 * f_max + (1.0 - e1) * f_k
+
+
+def stribeck_magnitude(f: FrictionParams, w_abs: float) -> float:
+    """|M_dyna| of eq 7 at speed magnitude w_abs >= 0 (the limit f_max at w -> 0+), N·m."""
+    return f.f_k + (f.f_max - f.f_k) * math.exp(-((w_abs / f.omega_s) ** 2)) + f.m_v * w_abs
 
 
 def m_dyna_slope(friction: FrictionParams, speed: float) -> float:

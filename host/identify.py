@@ -50,8 +50,9 @@ from typing import Any
 import numpy as np
 
 from host.client import DriveClient, DriveError
+from host.design import eq10_intercept, stribeck_magnitude
 from host.sequence import BusSequenceRunner, Rig, RunTrace
-from protocol.image import ImageHeader
+from protocol.image import FrictionParams, ImageHeader
 from protocol.modes import ControlMode
 from protocol.scaling import Scalings
 from protocol.uds import Did, SegmentFlag, SegmentSpec
@@ -355,7 +356,7 @@ def fit_line(points: list[dict[str, float]], from_speed: float) -> dict[str, flo
 def stribeck_by_intersection(points: list[dict[str, float]], f_max: float, f_k: float,
                              m_v: float) -> float | None:
     """Eq 10: where F(w) - m_v·w falls through f_ms (log-linear interpolation)."""
-    f_ms = math.exp(-1.0) * f_max + (1 - math.exp(-1.0)) * f_k
+    f_ms = eq10_intercept(f_max, f_k)
     pts = sorted((p["speed_rad_s"], p["friction_nm"] - m_v * p["speed_rad_s"]) for p in points
                  if p["speed_rad_s"] > 0)
     for (w0, g0), (w1, g1) in itertools.pairwise(pts):
@@ -387,8 +388,8 @@ def stribeck_rms(points: list[dict[str, float]], f_max: float, f_k: float, m_v: 
     sel = [p for p in points if 0 < p["speed_rad_s"] < below]
     if not sel:
         return math.inf
-    err = [p["friction_nm"] - (f_k + (f_max - f_k) * math.exp(-(p["speed_rad_s"] / omega_s) ** 2)
-                               + m_v * p["speed_rad_s"]) for p in sel]
+    model = FrictionParams(f_max=f_max, f_k=f_k, omega_s=omega_s, m_v=m_v)
+    err = [p["friction_nm"] - stribeck_magnitude(model, p["speed_rad_s"]) for p in sel]
     return float(np.sqrt(np.mean(np.square(err))))
 
 

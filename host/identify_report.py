@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import math
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
@@ -11,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from firmware_sim.platform.config import PlatformConfig
+from host.design import eq10_intercept, stribeck_magnitude
 from host.params import ControllerParams
 from protocol.image import FeatureFlag, FrictionParams
 
@@ -93,18 +93,19 @@ def write_plots(result: dict[str, Any], out: Path) -> list[Path]:
             p["reference_rad_s"] for p in pts), 300)
         r = result[direction]
         if r["omega_s"] is not None:
-            ax.semilogx(w, r["f_k"] + (r["f_max"] - r["f_k"]) * np.exp(-(w / r["omega_s"]) ** 2)
-                        + r["m_v"] * w, "-", label=(
+            ax.semilogx(w, [stribeck_magnitude(friction_of(result, direction), v) for v in w],
+                        "-", label=(
                             "eq 7, ω_s given" if result["details"][direction]["omega_s_method"]
                             == "given" else "identified eq 7"))
             ax.axvline(r["omega_s"], color="grey", lw=0.8)
         ax.semilogx(w, r["f_k"] + r["m_v"] * w, "--", label="eq 9 line")
-        f_ms = math.exp(-1) * r["f_max"] + (1 - math.exp(-1)) * r["f_k"]
+        f_ms = eq10_intercept(r["f_max"], r["f_k"])
         ax.semilogx(w, f_ms + r["m_v"] * w, ":", label="eq 10 line")
         if "truth" in result:
             t = result["truth"][direction]
-            ax.semilogx(w, t["f_k"] + (t["f_max"] - t["f_k"]) * np.exp(-(w / t["omega_s"]) ** 2)
-                        + t["m_v"] * w, color="k", lw=0.8, alpha=0.5, label="emulator truth")
+            truth = FrictionParams(**{k: t[k] for k in ("f_max", "f_k", "omega_s", "m_v")})
+            ax.semilogx(w, [stribeck_magnitude(truth, v) for v in w], color="k", lw=0.8,
+                        alpha=0.5, label="emulator truth")
         omega_s = "not identified" if r["omega_s"] is None else f"{r['omega_s']:.4g} rad/s"
         if result["details"][direction]["omega_s_method"] == "given":
             omega_s += " (given)"

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 
-from host.design import models, static_shape
+from host.design import models, static_shape, stribeck_magnitude
 from host.params import ControllerParams, ParamsError
 from protocol.image import (
     ControllerCoefficients,
@@ -32,11 +32,6 @@ from protocol.scaling import (
     Scalings,
     quantize,
 )
-
-
-def stribeck_magnitude(f: FrictionParams, w_abs: float) -> float:
-    """|M_dyna| of eq 7 at speed magnitude w_abs >= 0 (the limit f_max at w -> 0+), N·m."""
-    return f.f_k + (f.f_max - f.f_k) * math.exp(-((w_abs / f.omega_s) ** 2)) + f.m_v * w_abs
 
 
 def stribeck_lut_span_rad_s(f: FrictionParams) -> float:

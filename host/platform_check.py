@@ -19,6 +19,7 @@ import numpy as np
 
 from firmware_sim.platform.config import PlatformConfig
 from firmware_sim.platform.plant import AxisPlant
+from host.design import stribeck_magnitude
 
 PERIOD_S = 1e-3
 STEADY_POINTS = 25
@@ -29,9 +30,9 @@ STEP_DURATION_S = 0.2
 
 
 def _configured(cfg: PlatformConfig, direction: str, speed: float) -> float:
-    f = getattr(cfg.friction, direction)
-    d = cfg.friction.drift
-    return d * (f.f_k + (f.f_max - f.f_k) * math.exp(-((speed / f.omega_s) ** 2)) + f.m_v * speed)
+    """The configured steady-state friction at ``speed`` (rad/s, >= 0): eq 7 scaled by the
+    drift factor, N·m."""
+    return cfg.friction.drift * stribeck_magnitude(getattr(cfg.friction, direction), speed)
 
 
 def base_rate_rad_s(cfg: PlatformConfig) -> float:

@@ -15,8 +15,8 @@ from firmware_sim.controller import (
     transition_ticks_q16,
     variable_integral_alpha,
 )
-from host.design import SegmentFrictionModel
-from host.image_builder import build_controller_image, stribeck_magnitude
+from host.design import SegmentFrictionModel, stribeck_magnitude
+from host.image_builder import build_controller_image
 from host.params import ControllerParams
 from protocol.image import ControllerImage, FeatureFlag
 from protocol.modes import ControlMode
