@@ -134,8 +134,7 @@ class _Client:
 
     def _count_malformed(self) -> None:
         self.malformed += 1
-        with self.server._lock:  # the server's total outlives this client
-            self.server.malformed += 1
+        self.server.count_malformed()  # the server's total outlives this client
 
     def enqueue(self, line: bytes) -> None:
         """Queue one line for the writer; waits while the queue is full, drops it once closed."""
@@ -211,6 +210,10 @@ class SocketcandServer:
             with self._lock:
                 self.clients.append(_Client(sock, self.channel, self))
                 self.clients_served += 1
+
+    def count_malformed(self) -> None:
+        with self._lock:
+            self.malformed += 1
 
     @property
     def counters(self) -> dict[str, int]:

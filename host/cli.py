@@ -217,6 +217,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         pacing = "virtual time (paced by attached hosts)"
     out.print(f"platform {args.platform or 'reference'}, drive node(s) {nodes}, {pacing}",
               highlight=False)
+
     def stop(*_: object) -> None:
         # Closing the ports also frees a delivery blocked on a host that stopped reading:
         # without it a stalled client would make the process ignore SIGTERM.
