@@ -255,7 +255,8 @@ class PythonCanPort:
 
     def __init__(self, bus: can.BusABC) -> None:
         self.bus = bus
-        self.name = f"python-can:{bus.channel_info}"
+        described = bus.channel_info != "unknown"  # python-can's default for "not told"
+        self.name = f"python-can:{bus.channel_info if described else type(bus).__name__}"
         self.paces_simulation = isinstance(bus, VirtualBus)
         """python-can's virtual bus queues every frame for its readers in this process, which
         share the simulation's interpreter, so nothing is lost however fast it runs. A socket

@@ -203,7 +203,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.interface or (not ports and bus_configured(args)):
         bus = open_bus(args)
         ports.append(PythonCanPort(bus))
-        out.print(f"attached to {bus.channel_info}", highlight=False)
+        out.print(f"attached to {ports[-1].name.removeprefix('python-can:')}", highlight=False)
     if not ports and args.duration is None:
         raise ValueError("nothing to serve: give --serve-socketcand, --serial-pty, a python-can "
                          "bus (-i/-c), or --duration for a standalone run")
