@@ -166,6 +166,25 @@ def test_a_host_that_stops_reading_holds_the_simulation_close_behind(served) -> 
     assert ticks == [t & 0xFFFF for t in range(ticks[0], ticks[0] + len(ticks))]
 
 
+def test_a_stalled_host_that_vanishes_releases_the_simulation(served, fcpid_image) -> None:
+    """Closed with unread data (the peer sees a reset): the blocked delivery gives up on it and
+    the next host is served."""
+    server, runner = served
+    sock = _raw_client(server, receive_buffer=4096)
+    sock.sendall(b"< open can0 >< rawmode >")
+    stalled_at = _wait_until_still(runner)
+    sock.close()
+    bus = can.Bus(interface="socketcand", host="127.0.0.1", port=server.address[1],
+                  channel="can0")
+    try:
+        with DriveClient(bus, 1, timeout_s=10) as client:
+            assert client.identity()["node_id"] == 1
+    finally:
+        bus.shutdown()
+    assert runner.stats.ticks > stalled_at
+    assert server.counters == {"clients": 2, "malformed_commands": 0}
+
+
 def test_bad_input_gets_errors_and_the_bus_serves_on(served, fcpid_image) -> None:
     server, _runner = served
     sock = _raw_client(server)
