@@ -35,6 +35,15 @@ _POS_GAIN_SHIFT = Q31_FRAC_BITS - POSITION_ERROR_SHIFT  # 23
 _SPEED = int(ControlMode.SPEED)
 _POSITION = int(ControlMode.POSITION)
 _TORQUE = int(ControlMode.TORQUE)
+# Feature bits as plain ints: '&' with an IntFlag member runs Python-level enum code (~0.7 µs),
+# seven times a tick, more than the rest of the PID arithmetic.
+_VARIABLE_INTEGRAL = int(FeatureFlag.VARIABLE_INTEGRAL)
+_INCOMPLETE_DERIVATIVE = int(FeatureFlag.INCOMPLETE_DERIVATIVE)
+_ACCEL_FEEDBACK = int(FeatureFlag.ACCEL_FEEDBACK)
+_BASE_RELATIVE = int(FeatureFlag.BASE_RELATIVE)
+_FEEDFORWARD = int(FeatureFlag.FEEDFORWARD)
+_STATIC_ZONE = int(FeatureFlag.STATIC_ZONE)
+_ANTI_WINDUP = int(FeatureFlag.ANTI_WINDUP)
 
 
 def stribeck_q15(
@@ -135,7 +144,7 @@ class FcpidController:
     def __init__(self, image: ControllerImage) -> None:
         self.image = image
         c = image.coefficients
-        self._flags = FeatureFlag(c.flags)
+        self._flags = int(c.flags)
         self._kp = c.kp_q23
         self._ki_t = c.ki_t_q23
         self._kd_t = c.kd_t_q23
@@ -159,7 +168,7 @@ class FcpidController:
         self._str_ccw = image.stribeck_ccw
         self._sig = image.sigmoid
         # Without anti-windup the integrator still saturates (at the Q31 output range), never wraps.
-        limit_q31 = c.torque_limit_q31 if self._flags & FeatureFlag.ANTI_WINDUP else INT32_MAX
+        limit_q31 = c.torque_limit_q31 if self._flags & _ANTI_WINDUP else INT32_MAX
         self._ilim = limit_q31 << _INTEG_TO_Q31
         self.theta = 0
         self.reset()
@@ -250,7 +259,7 @@ class FcpidController:
         # Integral, eqs 14-15. Erratum: eq 14 must use |e|. Eq 15 is read as the recursive
         # variable-speed integral S(n) = S(n-1) + alpha_i(n)*e(n): the printed sum gives every
         # past error full weight, which would undo eq 14 one tick later.
-        if flags & FeatureFlag.VARIABLE_INTEGRAL:
+        if flags & _VARIABLE_INTEGRAL:
             alpha = variable_integral_alpha(abs_sat32(e), self._l1, self._l2)
             ie = (alpha * e + (1 << 14)) >> 15
         else:
@@ -269,7 +278,7 @@ class FcpidController:
         de = 0x7FFFFFFF if de > 0x7FFFFFFF else -0x80000000 if de < -0x80000000 else de
         v = (self._kd_t * de + _HALF_GAIN) >> GAIN_FRAC_BITS
         v = 0x7FFFFFFF if v > 0x7FFFFFFF else -0x80000000 if v < -0x80000000 else v
-        if flags & FeatureFlag.INCOMPLETE_DERIVATIVE:
+        if flags & _INCOMPLETE_DERIVATIVE:
             u_d = self.u_d_q31
             u_d += (self._beta_d * (v - u_d) + _HALF_Q31) >> Q31_FRAC_BITS
         else:
@@ -277,7 +286,7 @@ class FcpidController:
 
         # Nonlinear acceleration feedback, eq 17 (erratum: the speed condition is |w| <= w_g).
         u_g = 0
-        if flags & FeatureFlag.ACCEL_FEEDBACK and self.primed:
+        if flags & _ACCEL_FEEDBACK and self.primed:
             dw = sat32(w - self.w_prev_q31)
             tg = sat32((self._tau_g_t * dw + _HALF_GAIN) >> GAIN_FRAC_BITS)
             a_g = self._a_g
@@ -295,7 +304,7 @@ class FcpidController:
         # (``ref``), never the position loop's output, which carries feedback and would turn the
         # friction model into the friction feedback of Fig. 1a.
         ff_ref = ref if mode == _POSITION else r
-        if flags & FeatureFlag.BASE_RELATIVE:
+        if flags & _BASE_RELATIVE:
             # Friction acts on the speed relative to the base, r - w_b. It passes G_q with the
             # reference, which also smooths the encoder's per-tick quantisation.
             ff_ref -= base_rate_q31
@@ -307,8 +316,8 @@ class FcpidController:
         # speed passes zero (paper §3.1), not the instant the reference jumps.
         sign = ((r_est > 0) - (r_est < 0)) if ff_ref else 0
         ff = 0
-        if sign and flags & FeatureFlag.FEEDFORWARD:
-            if sign != self.ref_sign and flags & FeatureFlag.STATIC_ZONE:
+        if sign and flags & _FEEDFORWARD:
+            if sign != self.ref_sign and flags & _STATIC_ZONE:
                 # Start-up or reversal (t_0): restart the static zone, eq 12 from |u_pid| now.
                 self.static_active = True
                 self.static_ticks = 0
@@ -331,7 +340,7 @@ class FcpidController:
 
         u_raw = u_pid + (ff << 16)
         u = tlim if u_raw > tlim else -tlim if u_raw < -tlim else u_raw
-        if flags & FeatureFlag.ANTI_WINDUP and (
+        if flags & _ANTI_WINDUP and (
             (u_raw > tlim and inc > 0) or (u_raw < -tlim and inc < 0)
         ):
             # Conditional integration: the output saturates in the direction the integrator is

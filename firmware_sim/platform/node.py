@@ -23,6 +23,9 @@ from protocol.frames import Function, RigFlag, StatusBit
 Transmit = Callable[[int, bytes, int], None]
 NS = 1e-9
 
+_SENSORS_VALID = int(StatusBit.GYRO_VALID | StatusBit.ENCODER_VALID)
+"""Status of every sensor frame: the emulated gyro and encoder never fail (enum maths once)."""
+
 
 @dataclass(frozen=True)
 class RigRestart:
@@ -82,7 +85,7 @@ class PlatformNode:
             self.transmit(self.sensor_ids[n], fr.SENSOR.encode(
                 _saturate(plant.sample_gyro() / fr.SPEED_LSB_RAD_S, 32),
                 plant.encoder_counts() & 0xFFFF, tick8,
-                int(StatusBit.GYRO_VALID | StatusBit.ENCODER_VALID)), 0)
+                _SENSORS_VALID), 0)
             if n in self.truth_enabled:
                 self.truth_pending[n] = fr.RIG_TRUTH.encode(
                     tick16, _saturate(plant.inertial_angle / fr.ANGLE_TRUTH_LSB_RAD, 32),
