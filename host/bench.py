@@ -10,10 +10,14 @@ from collections.abc import Callable
 from typing import Any
 
 from firmware_sim.controller import FcpidController
+from firmware_sim.netsim import Network
+from firmware_sim.platform.config import reference_platform
 from host.image_builder import build_controller_image
 from host.params import ControllerParams
 from host.simulate import spawned_sim
-from protocol.image import FeatureFlag
+from protocol import frames as fr
+from protocol.frames import Controlword, DriveState
+from protocol.image import ControllerImage, FeatureFlag
 from protocol.modes import ControlMode
 
 SQUARE_AMPLITUDE_RAD_S = math.radians(0.2)
@@ -55,7 +59,6 @@ def controller_ticks_per_second(params: ControllerParams, features: FeatureFlag,
 def cosim_realtime_factor(params: ControllerParams, ticks: int) -> dict[str, Any]:
     """Plant plus FCPID tick in-process at 1 kHz (square wave, not recording): × real time."""
     from firmware_sim.cosim import CoSimulation
-    from firmware_sim.platform.config import reference_platform
 
     image = build_controller_image(params.with_features(FeatureFlag.fcpid()))
     platform = reference_platform().with_base("none")
@@ -73,23 +76,49 @@ def cosim_realtime_factor(params: ControllerParams, ticks: int) -> dict[str, Any
             "realtime_factor": ticks * s.period_s / best}
 
 
+def _enabled_network(image: ControllerImage) -> Network:
+    """The reference axis (still base) and an FCPID drive walked to operation enabled in
+    speed mode by setpoint frames, as a host would."""
+    net = Network(reference_platform().with_base("none"), {1: image})
+    setpoint_id = fr.can_id(fr.Function.SETPOINT, 1)
+    for cw in (Controlword.SHUTDOWN, Controlword.SWITCH_ON, Controlword.ENABLE_OPERATION):
+        net.inject(setpoint_id, fr.SETPOINT.encode(int(cw), int(ControlMode.SPEED), 0, 0))
+        net.run(5)
+    if net.drives[1].state != DriveState.OPERATION_ENABLED:
+        raise RuntimeError(f"bench: the drive did not enable ({net.drives[1].state.name})")
+    return net
+
+
 def network_realtime_factor(params: ControllerParams, ticks: int) -> dict[str, Any]:
     """Drive node + platform node on the simulated bus, every cyclic frame encoded, arbitrated
-    (worst-case stuffing, the simulator's default) and decoded: × real time."""
-    from firmware_sim.netsim import Network
-    from firmware_sim.platform.config import reference_platform
-
+    (worst-case stuffing, the simulator's default) and decoded, × real time: with the drive
+    running FCPID in closed loop on the paper's square wave (its setpoint frames injected as
+    a host sends them), the figure the target applies to; and with the drive idle (disabled,
+    the control law skipped)."""
     image = build_controller_image(params.with_features(FeatureFlag.fcpid()))
-    best = math.inf
+    setpoint_id = fr.can_id(fr.Function.SETPOINT, 1)
+    amplitude = round(SQUARE_AMPLITUDE_RAD_S / fr.SPEED_LSB_RAD_S)
+    square = [fr.SETPOINT.encode(int(Controlword.ENABLE_OPERATION), int(ControlMode.SPEED), 0,
+                                 sign * amplitude) for sign in (1, -1)]
+    best = best_idle = math.inf
     frames = 0
     for _ in range(5):  # best of 5: the figure is the code's speed, not the machine's noise
-        net = Network(reference_platform().with_base("none"), {1: image})
+        net = _enabled_network(image)
         start = time.perf_counter()
-        net.run(ticks)
+        for n in range(ticks):
+            if n % SQUARE_HALF_PERIOD_TICKS == 0:
+                net.inject(setpoint_id, square[(n // SQUARE_HALF_PERIOD_TICKS) % 2])
+            net.step()
         best = min(best, time.perf_counter() - start)
         frames = net.bus.stats.frames
+        idle = Network(reference_platform().with_base("none"), {1: image})
+        start = time.perf_counter()
+        idle.run(ticks)
+        best_idle = min(best_idle, time.perf_counter() - start)
+    period_s = image.header.scalings.period_s
     return {"ticks": ticks, "frames": frames, "bus_load": frames and net.bus.load,
-            "realtime_factor": ticks * image.header.scalings.period_s / best}
+            "realtime_factor": ticks * period_s / best,
+            "idle_realtime_factor": ticks * period_s / best_idle}
 
 
 def socketcand_telemetry(params: ControllerParams, seconds: float) -> dict[str, Any]:
@@ -130,7 +159,6 @@ def flash_throughput(params: ControllerParams, over_socketcand: bool) -> dict[st
     import can
 
     from firmware_sim.flash import Flash
-    from firmware_sim.platform.config import reference_platform
     from host.client import DriveClient
     from host.flash import flash_image
 
@@ -180,7 +208,6 @@ def demo_wall_time(seed: int = 1) -> dict[str, Any]:
     import tempfile
     from pathlib import Path
 
-    from firmware_sim.platform.config import reference_platform
     from host.demo import DemoOptions, run_demo
     from host.params import REFERENCE_PARAMS, load_params
 

@@ -119,8 +119,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     t.add_row(f"plant + controller at 1 kHz ({co['sub_steps']} sub-steps), × real time",
               f"{co['realtime_factor']:.1f}", "≥ 40")
     net = results["network"]
-    t.add_row("drive + platform nodes, all frames on the simulated bus, × real time",
-              f"{net['realtime_factor']:.1f}", "≥ 25")
+    t.add_row("drive + platform nodes, all frames on the simulated bus, FCPID in closed "
+              "loop, × real time", f"{net['realtime_factor']:.1f}", "≥ 25")
+    t.add_row("  the same with the drive idle (control law skipped), × real time",
+              f"{net['idle_realtime_factor']:.1f}", "")
     for where, fl in results.get("flash", {}).items():
         t.add_row(f"flash {fl['image_bytes']} bytes ({where.replace('_', ' ')}), KB/s",
                   f"{fl['bytes_per_s'] / 1e3:.1f}", "≥ 20" if where == "in_process" else "")
