@@ -89,6 +89,19 @@ def _enabled_network(image: ControllerImage) -> Network:
     return net
 
 
+def drive_square_wave(net: Network, ticks: int) -> None:
+    """Run ``ticks`` periods of the paper's ±0.2 °/s, 360 ms square wave on drive 1, its
+    setpoint frames injected at each half period as a host sends them."""
+    setpoint_id = fr.can_id(fr.Function.SETPOINT, 1)
+    amplitude = round(SQUARE_AMPLITUDE_RAD_S / fr.SPEED_LSB_RAD_S)
+    square = [fr.SETPOINT.encode(int(Controlword.ENABLE_OPERATION), int(ControlMode.SPEED), 0,
+                                 sign * amplitude) for sign in (1, -1)]
+    for n in range(ticks):
+        if n % SQUARE_HALF_PERIOD_TICKS == 0:
+            net.inject(setpoint_id, square[(n // SQUARE_HALF_PERIOD_TICKS) % 2])
+        net.step()
+
+
 def network_realtime_factor(params: ControllerParams, ticks: int) -> dict[str, Any]:
     """Drive node + platform node on the simulated bus, every cyclic frame encoded, arbitrated
     (worst-case stuffing, the simulator's default) and decoded, × real time: with the drive
@@ -96,19 +109,12 @@ def network_realtime_factor(params: ControllerParams, ticks: int) -> dict[str, A
     a host sends them), the figure the target applies to; and with the drive idle (disabled,
     the control law skipped)."""
     image = build_controller_image(params.with_features(FeatureFlag.fcpid()))
-    setpoint_id = fr.can_id(fr.Function.SETPOINT, 1)
-    amplitude = round(SQUARE_AMPLITUDE_RAD_S / fr.SPEED_LSB_RAD_S)
-    square = [fr.SETPOINT.encode(int(Controlword.ENABLE_OPERATION), int(ControlMode.SPEED), 0,
-                                 sign * amplitude) for sign in (1, -1)]
     best = best_idle = math.inf
     frames = 0
     for _ in range(5):  # best of 5: the figure is the code's speed, not the machine's noise
         net = _enabled_network(image)
         start = time.perf_counter()
-        for n in range(ticks):
-            if n % SQUARE_HALF_PERIOD_TICKS == 0:
-                net.inject(setpoint_id, square[(n // SQUARE_HALF_PERIOD_TICKS) % 2])
-            net.step()
+        drive_square_wave(net, ticks)
         best = min(best, time.perf_counter() - start)
         frames = net.bus.stats.frames
         idle = Network(reference_platform().with_base("none"), {1: image})
