@@ -39,23 +39,6 @@ class _Port:
         return self.handler
 
 
-class _TapPort:
-    """Outside listeners: sees every frame while a tap is registered, none otherwise."""
-
-    name = "external"
-
-    def __init__(self, taps: list[Tap]) -> None:
-        self.taps = taps
-
-    @property
-    def accepts(self) -> frozenset[int] | None:
-        return None if self.taps else frozenset()
-
-    def on_frame(self, frame: SimFrame, now_ns: int) -> None:
-        for tap in self.taps:
-            tap(frame)
-
-
 class Network:
     """One platform and its drives on a simulated bus."""
 
@@ -82,8 +65,8 @@ class Network:
             self.drives[n] = drive
             # every identifier but the drive's own outputs: it counts frames that claim them
             self.bus.attach(_Port(f"drive{n}", drive.on_frame))
-        self.taps: list[Tap] = []
-        self.bus.attach(_TapPort(self.taps))
+        self.taps: list[Tap] = self.bus.taps
+        """Outside listeners: see every frame but those injected as "external"."""
         self.ticks = 0
 
     def _transmitter(self, name: str) -> Callable[[int, bytes, int], None]:

@@ -73,6 +73,10 @@ class SimBus:
         self.now_ns = 0
         self.nodes: list[SimNode] = []
         self._receivers: list[tuple] = []
+        self.taps: list[Callable[[SimFrame], None]] = []
+        """Observers of every frame on the bus (after the nodes), except frames from
+        :attr:`tap_blind_sender`: checked per frame, so they may come and go at any time."""
+        self.tap_blind_sender = "external"
         self.stats = BusStatistics()
         self._pending: list[tuple[int, int, str, bytes]] = []  # (id, seq, sender, data)
         self._events: list[tuple[int, int, Callable[[], None]]] = []
@@ -184,6 +188,12 @@ class SimBus:
                     if frame is None:
                         frame = SimFrame(ident, data, sender, now)
                     handler(frame, now)
+        taps = self.taps
+        if taps and sender != self.tap_blind_sender:
+            if frame is None:
+                frame = SimFrame(ident, data, sender, now)
+            for tap in taps:
+                tap(frame)
         if self._pending and not self._arbitration_scheduled:
             self._request_arbitration(self.now_ns)
 
