@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import enum
 import struct
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 from construct import Construct, Int8ul, Int16sl, Int16ul, Int32sl, Int32ul, Struct
@@ -95,10 +95,9 @@ class FrameSpec:
         self._codec = struct.Struct("<" + "".join(_STRUCT_CODES[f.kind] for f in fields))
         assert self._codec.size == self.length
         self.names = tuple(f.name for f in fields)
-
-    def encode(self, *values: int) -> bytes:
-        """Raw field values (in order) -> payload; struct.error for out-of-range values."""
-        return self._codec.pack(*values)
+        self.encode: Callable[..., bytes] = self._codec.pack
+        """Raw field values (in order) -> payload; struct.error for out-of-range values. The
+        struct's own ``pack``, called directly: every simulated frame is encoded here."""
 
     def decode(self, payload: bytes) -> tuple[int, ...]:
         """Payload -> raw field values; raises FrameError on a wrong length."""
