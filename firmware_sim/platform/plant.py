@@ -101,12 +101,11 @@ class AxisPlant:
         self.sigma1 = p.damping_nms_per_rad
         self.elastic_fraction = p.elastic_fraction
         f = cfg.friction
-        self.friction = {
-            1: (f.cw.f_k * f.drift, (f.cw.f_max - f.cw.f_k) * f.drift, f.cw.omega_s,
-                f.cw.m_v * f.drift),
-            -1: (f.ccw.f_k * f.drift, (f.ccw.f_max - f.ccw.f_k) * f.drift, f.ccw.omega_s,
-                 f.ccw.m_v * f.drift),
-        }
+        # (f_k, f_max - f_k, omega_s, m_v) per direction, drift applied: N·m, rad/s, N·m·s/rad
+        self.friction_cw = (f.cw.f_k * f.drift, (f.cw.f_max - f.cw.f_k) * f.drift,
+                            f.cw.omega_s, f.cw.m_v * f.drift)
+        self.friction_ccw = (f.ccw.f_k * f.drift, (f.ccw.f_max - f.ccw.f_k) * f.drift,
+                             f.ccw.omega_s, f.ccw.m_v * f.drift)
         self.ripple = f.ripple_fraction
         self.ripple_n = f.ripple_cycles_per_rev
         self.peak = m.peak_torque_nm
@@ -209,7 +208,7 @@ class AxisPlant:
                       ) -> tuple[float, float]:
         """One sub-step of the LuGre element at relative speed ``v`` held for ``h`` seconds:
         returns (new bristle state, friction torque in N·m). The only friction code."""
-        f_k, d_f, w_s, m_v = self.friction[1] if v >= 0.0 else self.friction[-1]
+        f_k, d_f, w_s, m_v = self.friction_cw if v >= 0.0 else self.friction_ccw
         x = v / w_s
         ex = math.exp(-x * x)
         g = f_k + d_f * ex
@@ -220,7 +219,25 @@ class AxisPlant:
         damping = ex
         if v != 0.0:
             z_max = g / s0
-            alpha = self._plastic_fraction(z, v, z_max)
+            # alpha(z, v) of the elasto-plastic model (Dupont et al. 2002): 0 while the bristle
+            # is unloading or within its elastic deflection z_ba, 1 at the steady deflection
+            # z_max, a smooth sine blend between. With elastic_fraction 0 it is LuGre (alpha 1).
+            # Written out here: it runs at every sub-step.
+            elastic = self.elastic_fraction
+            if elastic <= 0.0:
+                alpha = 1.0
+            elif (z > 0.0) != (v > 0.0) or z == 0.0:
+                alpha = 0.0
+            else:
+                z_abs = abs(z)
+                z_ba = elastic * z_max
+                if z_abs <= z_ba:
+                    alpha = 0.0
+                elif z_abs >= z_max:
+                    alpha = 1.0
+                else:
+                    alpha = 0.5 * math.sin(math.pi * (z_abs - 0.5 * (z_max + z_ba))
+                                           / (z_max - z_ba)) + 0.5
             # full sigma_1 while the bristle is elastic (Dupont's model), LuGre's
             # sigma_1·exp(-(v/w_s)^2) as sliding takes over: a stuck axis never rings undamped
             damping = 1.0 - alpha * (1.0 - ex)
@@ -240,22 +257,6 @@ class AxisPlant:
                 elif v < 0.0 and z_new < -z_max:
                     z_new = min(z, -z_max)
         return z_new, s0 * z_new + self.sigma1 * damping * (z_new - z) / h + m_v * v
-
-    def _plastic_fraction(self, z: float, v: float, z_max: float) -> float:
-        """alpha(z, v) of the elasto-plastic model (Dupont et al. 2002): 0 while the bristle
-        is unloading or within its elastic deflection z_ba, 1 at the steady deflection z_max,
-        a smooth sine blend between. With elastic_fraction 0 it is LuGre (alpha = 1)."""
-        if self.elastic_fraction <= 0.0:
-            return 1.0
-        if (z > 0.0) != (v > 0.0) or z == 0.0:
-            return 0.0
-        z_abs = abs(z)
-        z_ba = self.elastic_fraction * z_max
-        if z_abs <= z_ba:
-            return 0.0
-        if z_abs >= z_max:
-            return 1.0
-        return 0.5 * math.sin(math.pi * (z_abs - 0.5 * (z_max + z_ba)) / (z_max - z_ba)) + 0.5
 
     def steady_friction_at(self, speed_rad_s: float, settle_s: float) -> float:
         """Friction torque (N·m) after sliding at a constant relative speed for ``settle_s``,
