@@ -16,7 +16,7 @@ from firmware_sim.drive.node import DriveConfig, DriveNode
 from firmware_sim.flash import Flash
 from firmware_sim.platform.config import PlatformConfig
 from firmware_sim.platform.node import PlatformNode
-from firmware_sim.simbus import SimBus, SimFrame
+from firmware_sim.simbus import EXTERNAL_SENDER, SimBus, SimFrame
 from protocol.image import ControllerImage
 
 Tap = Callable[[SimFrame], None]
@@ -66,7 +66,7 @@ class Network:
             # every identifier but the drive's own outputs: it counts frames that claim them
             self.bus.attach(_Port(f"drive{n}", drive.on_frame))
         self.taps: list[Tap] = self.bus.taps
-        """Outside listeners: see every frame but those injected as "external"."""
+        """Outside listeners: see every frame but those injected as :data:`EXTERNAL_SENDER`."""
         self.ticks = 0
 
     def _transmitter(self, name: str) -> Callable[[int, bytes, int], None]:
@@ -95,7 +95,7 @@ class Network:
     def now_ns(self) -> int:
         return self.bus.now_ns
 
-    def inject(self, arbitration_id: int, data: bytes, sender: str = "external") -> None:
+    def inject(self, arbitration_id: int, data: bytes, sender: str = EXTERNAL_SENDER) -> None:
         """A frame from outside the simulation, sent now; invalid frames raise ValueError."""
         self.bus.send(sender, arbitration_id, bytes(data))
 

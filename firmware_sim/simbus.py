@@ -25,6 +25,9 @@ from typing import Protocol
 from protocol.canbits import check_frame, frame_bits, worst_case_frame_bits
 
 NS_PER_S = 1_000_000_000
+EXTERNAL_SENDER = "external"
+"""Sender name of frames put on the bus from outside by code (tests, benchmarks): the taps
+do not see them, as a listener does not hear its own transmissions."""
 
 
 class SimFrame:
@@ -76,7 +79,7 @@ class SimBus:
         self.taps: list[Callable[[SimFrame], None]] = []
         """Observers of every frame on the bus (after the nodes), except frames from
         :attr:`tap_blind_sender`: checked per frame, so they may come and go at any time."""
-        self.tap_blind_sender = "external"
+        self.tap_blind_sender = EXTERNAL_SENDER
         self.stats = BusStatistics()
         self._pending: list[tuple[int, int, str, bytes]] = []  # (id, seq, sender, data)
         self._events: list[tuple[int, int, Callable[[], None]]] = []
