@@ -81,7 +81,7 @@ def _enabled_network(image: ControllerImage) -> Network:
     speed mode by setpoint frames, as a host would."""
     net = Network(reference_platform().with_base("none"), {1: image})
     setpoint_id = fr.can_id(fr.Function.SETPOINT, 1)
-    for cw in (Controlword.SHUTDOWN, Controlword.SWITCH_ON, Controlword.ENABLE_OPERATION):
+    for cw, _ in fr.ENABLE_SEQUENCE:
         net.inject(setpoint_id, fr.SETPOINT.encode(int(cw), int(ControlMode.SPEED), 0, 0))
         net.run(5)
     if net.drives[1].state != DriveState.OPERATION_ENABLED:

@@ -335,9 +335,7 @@ class DriveClient:
 
     def enable(self, mode: int = 0, value: int = 0) -> None:
         """Walk the CiA 402 state machine to operation enabled (needs SYNC running)."""
-        for cw, state in ((Controlword.SHUTDOWN, DriveState.READY_TO_SWITCH_ON),
-                          (Controlword.SWITCH_ON, DriveState.SWITCHED_ON),
-                          (Controlword.ENABLE_OPERATION, DriveState.OPERATION_ENABLED)):
+        for cw, state in fr.ENABLE_SEQUENCE:
             self.setpoint(cw, mode, value)
             self.wait_state(state)
 

@@ -282,6 +282,15 @@ class Controlword(enum.IntEnum):
     FAULT_RESET = 0x0080
 
 
+ENABLE_SEQUENCE: tuple[tuple[Controlword, DriveState], ...] = (
+    (Controlword.SHUTDOWN, DriveState.READY_TO_SWITCH_ON),
+    (Controlword.SWITCH_ON, DriveState.SWITCHED_ON),
+    (Controlword.ENABLE_OPERATION, DriveState.OPERATION_ENABLED),
+)
+"""CiA 402 from switch-on disabled to operation enabled: each controlword and the state it
+leads to."""
+
+
 class FaultCode(enum.IntEnum):
     """Emergency / fault-log codes (CANopen-style ranges)."""
 

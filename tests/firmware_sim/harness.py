@@ -8,7 +8,7 @@ from firmware_sim.platform.config import reference_platform
 from firmware_sim.simbus import SimFrame
 from protocol import frames as fr
 from protocol import uds
-from protocol.frames import Controlword, Function
+from protocol.frames import Function
 from protocol.image import ControllerImage
 from protocol.isotp import IsoTpEndpoint
 
@@ -49,7 +49,7 @@ class Harness:
         self.net.step()
 
     def enable(self, mode: int = 0, value: int = 0) -> None:
-        for cw in (Controlword.SHUTDOWN, Controlword.SWITCH_ON, Controlword.ENABLE_OPERATION):
+        for cw, _ in fr.ENABLE_SEQUENCE:
             self.setpoint(cw, mode, value)
 
     def uds(self, request: bytes, max_ticks: int = 200) -> bytes | None:
