@@ -30,6 +30,11 @@ class Port(Protocol):
 
     def deliver(self, frames: list[SimFrame]) -> None: ...
 
+    def request_stop(self) -> None:
+        """Make a blocked or coming :meth:`deliver` return soon. Called from a signal handler,
+        so it only sets flags: a lock the interrupted main thread holds would never be freed."""
+        ...
+
     @property
     def counters(self) -> dict[str, int | str | None]:
         """What went wrong on the port so far: refused input, failed sends."""
@@ -62,6 +67,13 @@ class SimRunner:
     def wall_clock_paced(self) -> bool:
         """Real time: asked for, or forced by a port that cannot hold the simulation back."""
         return self.realtime or not all(p.paces_simulation for p in self.ports)
+
+    def request_stop(self) -> None:
+        """End :meth:`run` after the current period, also when a delivery is blocked on a
+        host that stopped reading. Safe in a signal handler and from another thread."""
+        self.stop_requested = True
+        for port in self.ports:
+            port.request_stop()
 
     def _wait_for_clients(self) -> None:
         if self.wall_clock_paced or all(p.attached for p in self.ports):

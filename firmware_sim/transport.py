@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import select
 import socket
 import threading
 from collections.abc import Iterable
@@ -35,6 +36,9 @@ OUTBOUND_QUEUE_FRAMES = 1024
 """Frames queued per socketcand client in this process, beyond the kernel's socket buffers."""
 SOCKET_SEND_BUFFER_BYTES = 16 * 1024
 """SO_SNDBUF asked for each socketcand client (Linux doubles it: 32 KiB, ~800 frame lines)."""
+SLCAN_WRITE_CHUNK_BYTES = 512
+"""Largest single write to the SLCAN pty, well under its buffer, so a write select allowed
+never blocks."""
 
 
 def _drained(inbound: queue.Queue) -> Iterable[tuple[str, int, bytes]]:
@@ -137,10 +141,11 @@ class _Client:
         self.server.count_malformed()  # the server's total outlives this client
 
     def enqueue(self, line: bytes) -> None:
-        """Queue one line for the writer; waits while the queue is full, drops it once closed."""
-        while not self.closed.is_set():
+        """Queue one line for the writer; waits while the queue is full, drops it once closed
+        or once the server was asked to stop."""
+        while not self.closed.is_set() and not self.server.stop_requested:
             try:
-                self.outbound.put(line, timeout=0.5)
+                self.outbound.put(line, timeout=0.2)
                 return
             except queue.Full:
                 continue
@@ -192,6 +197,7 @@ class SocketcandServer:
         self.clients_served = 0
         self.malformed = 0
         """Commands refused from all clients so far (bad syntax, bad frames, wrong state)."""
+        self.stop_requested = False
         self._lock = threading.Lock()
         self._listener = socket.create_server((host, port))
         self.address = self._listener.getsockname()
@@ -242,6 +248,10 @@ class SocketcandServer:
                 if frame.sender != client.name:
                     client.enqueue(format_frame(frame))
 
+    def request_stop(self) -> None:
+        """Deliveries return within 0.2 s and drop their frames (signal-safe: no lock)."""
+        self.stop_requested = True
+
     def close(self) -> None:
         self._stop.set()
         self._listener.close()
@@ -266,6 +276,7 @@ class PythonCanPort:
         self.send_errors = 0
         self.receive_errors = 0
         self.last_error: str | None = None
+        self.stop_requested = False
 
     def drain(self) -> Iterable[tuple[str, int, bytes]]:
         while True:
@@ -283,6 +294,8 @@ class PythonCanPort:
 
     def deliver(self, frames: list[SimFrame]) -> None:
         for frame in frames:
+            if self.stop_requested:
+                return
             if frame.sender != self.name:
                 try:
                     self.bus.send(can.Message(arbitration_id=frame.arbitration_id,
@@ -302,6 +315,10 @@ class PythonCanPort:
     @property
     def attached(self) -> bool:
         return True
+
+    def request_stop(self) -> None:
+        """Frames not yet sent this period are dropped (signal-safe: no lock)."""
+        self.stop_requested = True
 
     def close(self) -> None:
         try:
@@ -332,16 +349,28 @@ class SlcanPtyPort:
         self.inbound: queue.Queue[tuple[str, int, bytes]] = queue.Queue()
         self.is_open = False
         self.malformed = 0
+        self.stop_requested = False
         self._closed = threading.Event()
         self._write_lock = threading.Lock()
         threading.Thread(target=self._reader, daemon=True, name="slcan-rx").start()
 
-    def _reply(self, data: bytes) -> None:
+    def _write_all(self, data: bytes) -> None:
+        """Write ``data`` to the host, waiting while it does not read, until the port closes or
+        is asked to stop. The wait is a select, not a blocked write: a signal ends a select,
+        while a write blocked before its first byte is restarted after the handler."""
+        view = memoryview(data)
         with self._write_lock:
-            try:
-                self._os.write(self.master, data)
-            except OSError:
-                self._closed.set()  # closed while answering: the reader stops
+            while view and not self._closed.is_set() and not self.stop_requested:
+                try:
+                    _, writable, _ = select.select([], [self.master], [], 0.2)
+                    if writable:  # a short write fits the room select reported, so never blocks
+                        view = view[self._os.write(self.master, view[:SLCAN_WRITE_CHUNK_BYTES]):]
+                except (OSError, ValueError):  # closed under us: nothing left to deliver to
+                    self._closed.set()
+                    return
+
+    def _reply(self, data: bytes) -> None:
+        self._write_all(data)
 
     def _command(self, line: str) -> None:
         if not line:
@@ -411,18 +440,18 @@ class SlcanPtyPort:
             b"t%03X%d%s\r" % (f.arbitration_id, len(f.data), f.data.hex().upper().encode())
             for f in frames if f.sender != self.name)
         if lines:
-            with self._write_lock:
-                view = memoryview(lines)
-                while view and not self._closed.is_set():
-                    try:  # blocks while the host does not read: never outrun it
-                        written = self._os.write(self.master, view)
-                    except OSError:
-                        return  # the port was closed under us: nothing left to deliver to
-                    view = view[written:]
+            self._write_all(lines)  # waits while the host does not read: never outrun it
+
+    def request_stop(self) -> None:
+        """A waiting delivery returns within 0.2 s and drops the rest (signal-safe: no lock)."""
+        self.stop_requested = True
 
     def close(self) -> None:
+        if self.master < 0:
+            return  # closed already: the numbers may belong to another file by now
         self._closed.set()
-        for fd in (self.master, self.slave):
+        fds, self.master, self.slave = (self.master, self.slave), -1, -1
+        for fd in fds:
             try:
                 self._os.close(fd)
             except OSError:

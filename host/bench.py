@@ -192,7 +192,7 @@ def flash_throughput(params: ControllerParams, over_socketcand: bool) -> dict[st
                 with DriveClient(bus, 1, timeout_s=5.0) as client:
                     result = flash_image(client, data)
             finally:
-                runner.stop_requested = True
+                runner.request_stop()
                 thread.join(5)
                 bus.shutdown()
                 sim_bus.shutdown()

@@ -221,11 +221,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
               highlight=False)
 
     def stop(*_: object) -> None:
-        # Closing the ports also frees a delivery blocked on a host that stopped reading:
-        # without it a stalled client would make the process ignore SIGTERM.
-        runner.stop_requested = True
-        for port in ports:
-            port.close()
+        # Only flags: the handler runs in the main thread between two bytecodes, possibly
+        # inside a port's lock, so closing the ports here could wait forever. The flags also
+        # free a delivery blocked on a host that stopped reading; the ports close below.
+        runner.request_stop()
 
     previous = signal.getsignal(signal.SIGTERM)
     signal.signal(signal.SIGTERM, stop)

@@ -50,7 +50,7 @@ class EmbeddedEmulator:
         return DriveClient(self.bus, node_id, timeout_s=CLIENT_TIMEOUT_S)
 
     def stop(self) -> None:
-        self.runner.stop_requested = True
+        self.runner.request_stop()
         self._thread.join(10)
         self.bus.shutdown()
         self._sim_bus.shutdown()

@@ -93,4 +93,10 @@ def spawned_sim(*args: str, stderr: IO[str] | int = subprocess.DEVNULL,
     finally:
         if proc.poll() is None:
             proc.terminate()
-            proc.wait(timeout=30)
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()  # never leave a simulation running behind the caller
+                proc.wait()
+                raise RuntimeError("fcpid sim did not stop within 30 s of SIGTERM; "
+                                   "killed") from None

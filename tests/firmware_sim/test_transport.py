@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import os
 import socket
 import threading
 import time
+import tty
 from collections.abc import Iterator
+from contextlib import contextmanager
 
 import can
 import pytest
@@ -24,6 +27,7 @@ from firmware_sim.transport import (
     OUTBOUND_QUEUE_FRAMES,
     SOCKET_SEND_BUFFER_BYTES,
     PythonCanPort,
+    SlcanPtyPort,
     SocketcandServer,
     format_frame,
     parse_commands,
@@ -74,21 +78,27 @@ def test_malformed_send_commands_are_refused(command: str) -> None:
         parse_send(command)
 
 
-@pytest.fixture()
-def served(fcpid_image: ControllerImage) -> Iterator[tuple[SocketcandServer, SimRunner]]:
-    """The reference drive (no base motion) behind a socketcand server, in virtual time."""
-    server = SocketcandServer("127.0.0.1", 0)
-    runner = SimRunner(Network(reference_platform().with_base("none"), {1: fcpid_image}),
-                       [server])
+@contextmanager
+def _running(port, image: ControllerImage) -> Iterator[tuple[SimRunner, threading.Thread]]:
+    """The reference drive (no base motion) served on ``port`` in virtual time, in a thread."""
+    runner = SimRunner(Network(reference_platform().with_base("none"), {1: image}), [port])
     thread = threading.Thread(target=runner.run, daemon=True)
     thread.start()
     try:
-        yield server, runner
+        yield runner, thread
     finally:
-        runner.stop_requested = True
-        server.close()  # unblocks a delivery waiting on a client that has gone
+        runner.request_stop()
+        port.close()
         thread.join(5)
         assert not thread.is_alive()
+
+
+@pytest.fixture()
+def served(fcpid_image: ControllerImage) -> Iterator[tuple[SocketcandServer, SimRunner]]:
+    """The reference drive behind a socketcand server, in virtual time."""
+    server = SocketcandServer("127.0.0.1", 0)
+    with _running(server, fcpid_image) as (runner, _thread):
+        yield server, runner
 
 
 def _expect(sock: socket.socket, line: bytes) -> None:
@@ -183,6 +193,52 @@ def test_a_stalled_host_that_vanishes_releases_the_simulation(served, fcpid_imag
         bus.shutdown()
     assert runner.stats.ticks > stalled_at
     assert server.counters == {"clients": 2, "malformed_commands": 0}
+
+
+def test_a_stop_asked_inside_the_ports_locks_ends_a_stalled_delivery(fcpid_image) -> None:
+    """What SIGTERM does to ``fcpid sim``: its handler runs in the main thread between two
+    bytecodes, possibly while that thread holds the server's lock or a client queue's. Asking
+    to stop must take neither (``fcpid sim`` hung for good when it closed the ports there),
+    and must still end a delivery blocked on a host that stopped reading."""
+    server = SocketcandServer("127.0.0.1", 0)
+    with _running(server, fcpid_image) as (runner, thread):
+        sock = _raw_client(server, receive_buffer=4096)
+        sock.sendall(b"< open can0 >< rawmode >")
+        _wait_until_still(runner)
+        client = server.clients[0]
+
+        def stop_holding_the_locks() -> None:
+            with server._lock, client.outbound.mutex:
+                runner.request_stop()
+
+        asker = threading.Thread(target=stop_holding_the_locks, daemon=True)
+        asker.start()
+        asker.join(5)
+        assert not asker.is_alive(), "request_stop waits for a lock its caller holds"
+        thread.join(5)
+        assert not thread.is_alive(), "the stalled delivery did not end"
+        assert not client.closed.is_set()  # only asked to stop: the ports close afterwards
+        sock.close()
+
+
+def test_a_stop_ends_a_delivery_stalled_on_an_slcan_host(fcpid_image) -> None:
+    """The host opened the channel and never reads: the pty fills and the simulation waits;
+    a stop ends the wait, with the port still open."""
+    port = SlcanPtyPort()
+    host = os.open(port.path, os.O_RDWR | os.O_NOCTTY)
+    tty.setraw(host)
+    try:
+        with _running(port, fcpid_image) as (runner, thread):
+            os.write(host, b"O\r")
+            stalled_at = _wait_until_still(runner)
+            assert stalled_at > 0 and port.attached
+            runner.request_stop()
+            thread.join(5)
+            assert not thread.is_alive(), "the stalled delivery did not end"
+            assert runner.stats.ticks == stalled_at + 1  # the period it was delivering
+            assert os.read(host, 2) == b"\rt"  # the answer to "O", then the frames held back
+    finally:
+        os.close(host)
 
 
 def test_bad_input_gets_errors_and_the_bus_serves_on(served, fcpid_image) -> None:

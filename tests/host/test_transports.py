@@ -46,8 +46,8 @@ def _run_sim(image: ControllerImage, port) -> Iterator[SimRunner]:
     try:
         yield runner
     finally:
-        runner.stop_requested = True
-        port.close()  # unblocks a delivery waiting on a reader that has gone
+        runner.request_stop()  # ends a delivery waiting on a reader that has gone
+        port.close()
         thread.join(5)
         assert not thread.is_alive()
 
