@@ -75,7 +75,8 @@ class SimBus:
         self.bitrate = bitrate
         self.now_ns = 0
         self.nodes: list[SimNode] = []
-        self._receivers: list[tuple] = []
+        self._receivers: list[tuple] = []  # (name, filter or None, handler, raw)
+        self._routes: dict[str, dict[int, tuple[tuple[Callable, bool], ...]]] = {}
         self.taps: list[Callable[[SimFrame], None]] = []
         """Observers of every frame on the bus (after the nodes), except frames from
         :attr:`tap_blind_sender`: checked per frame, so they may come and go at any time."""
@@ -92,16 +93,23 @@ class SimBus:
         self._limit_ns = 0
 
     def attach(self, node: SimNode) -> None:
+        """Connect ``node``; its acceptance filter is read now, as a controller's filter
+        registers are set at initialisation."""
         self.nodes.append(node)
-        # (name, static filter or None, dynamic node or None, handler, raw), resolved once. A
-        # node with ``raw_handler(id, data, now)`` gets that called directly, saving a call
+        # A node with ``raw_handler(id, data, now)`` gets that called directly, saving a call
         # and an attribute lookup per frame on the hot path.
-        accepts = getattr(node, "accepts", None)
-        dynamic = isinstance(type(node).__dict__.get("accepts"), property)
         raw = getattr(node, "raw_handler", None)
-        self._receivers.append((node.name, None if dynamic else accepts,
-                                node if dynamic else None,
+        self._receivers.append((node.name, getattr(node, "accepts", None),
                                 raw if raw is not None else node.on_frame, raw is not None))
+        self._routes.clear()
+
+    def _route(self, sender: str, ident: int) -> tuple[tuple[Callable, bool], ...]:
+        """(handler, raw) of every node that receives ``ident`` from ``sender``, in attach
+        order; worked out once per sender and identifier."""
+        route = tuple((handler, raw) for name, accepts, handler, raw in self._receivers
+                      if name != sender and (accepts is None or ident in accepts))
+        self._routes.setdefault(sender, {})[ident] = route
+        return route
 
     def _bits_to_ns(self, bits: int) -> int:
         if self._ns_per_bit:
@@ -181,16 +189,17 @@ class SimBus:
         Raw handlers take (id, data, now); a SimFrame is built only for the others."""
         now = self.now_ns
         frame = None
-        for name, accepts, dynamic, handler, raw in self._receivers:
-            if dynamic is not None:
-                accepts = dynamic.accepts
-            if name != sender and (accepts is None or ident in accepts):
-                if raw:
-                    handler(ident, data, now)
-                else:
-                    if frame is None:
-                        frame = SimFrame(ident, data, sender, now)
-                    handler(frame, now)
+        by_sender = self._routes.get(sender)
+        route = by_sender.get(ident) if by_sender is not None else None
+        if route is None:
+            route = self._route(sender, ident)
+        for handler, raw in route:
+            if raw:
+                handler(ident, data, now)
+            else:
+                if frame is None:
+                    frame = SimFrame(ident, data, sender, now)
+                handler(frame, now)
         taps = self.taps
         if taps and sender != self.tap_blind_sender:
             if frame is None:

@@ -72,6 +72,33 @@ def test_bus_arbitrates_by_identifier_and_times_frames(exact: bool) -> None:
     assert bus.stats.frames == 3 and bus.load == pytest.approx(bus.stats.busy_ns / 10_000_000)
 
 
+def test_acceptance_filters_route_frames_in_attach_order() -> None:
+    """A filtered node gets only its identifiers, an unfiltered one everything but its own
+    frames; a node attached later is routed from then on."""
+    bus = SimBus()
+    log: list[tuple[str, int]] = []
+
+    class Node:
+        def __init__(self, name: str, accepts: frozenset[int] | None) -> None:
+            self.name, self.accepts = name, accepts
+
+        def on_frame(self, frame: SimFrame, now_ns: int) -> None:
+            log.append((self.name, frame.arbitration_id))
+
+    bus.attach(Node("all", None))
+    bus.attach(Node("some", frozenset({0x100})))
+    for ident in (0x100, 0x200):
+        bus.send("all", ident, b"")
+        bus.send("other", ident, b"")
+    bus.run_until(1_000_000)
+    assert log == [("some", 0x100), ("all", 0x100), ("some", 0x100), ("all", 0x200)]
+    log.clear()
+    bus.attach(Node("late", frozenset({0x200})))
+    bus.send("other", 0x200, b"")
+    bus.run_until(2_000_000)
+    assert log == [("all", 0x200), ("late", 0x200)]
+
+
 def test_frames_queued_while_busy_wait_and_events_interleave() -> None:
     bus = SimBus(500_000, exact_stuffing=True)
     r = Recorder("r")
