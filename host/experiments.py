@@ -59,7 +59,7 @@ class Runner(Protocol):
 def square_segments(scalings: Scalings, periods: int = SQUARE_PERIODS) -> tuple[list[SegmentSpec],
                                                                                  int]:
     """±0.2 °/s speed square wave, 360 ms period: (segments, half-period in ticks)."""
-    half = round(SQUARE_PERIOD_S / 2 / scalings.period_s)
+    half = scalings.ticks(SQUARE_PERIOD_S / 2)
     amp = scalings.speed_to_q31(math.radians(SQUARE_AMPLITUDE_DEG_S))
     return [SegmentSpec(SPEED, half, amp if k % 2 == 0 else -amp) for k in range(2 * periods)
             ], half
@@ -94,12 +94,12 @@ def ramp(runner: Runner, scalings: Scalings, speed_rad_s: float,
          duration_s: float = RAMP_DURATION_S) -> RampResult:
     """Exp. 2 at one speed: position ramp theta_r = v·t on a still base (true angle)."""
     v = scalings.speed_to_q31(speed_rad_s)
-    run = runner.run([SegmentSpec(POSITION, round(duration_s / scalings.period_s), v)])
+    run = runner.run([SegmentSpec(POSITION, scalings.ticks(duration_s), v)])
     if run.inertial_angle_rad is None:
         raise ValueError("slope tracking needs the true angle (the emulator's rig)")
     speed = scalings.speed_from_q31(v)
     err = max_tracking_error_rad(speed * run.t_s, run.inertial_angle_rad,
-                                 round(RAMP_SETTLE_S / scalings.period_s))
+                                 scalings.ticks(RAMP_SETTLE_S))
     return RampResult(speed, err, run)
 
 
@@ -185,8 +185,8 @@ def isolation(runner: Runner, scalings: Scalings, base_hz: float = ISOLATION_BAS
               periods: int = ISOLATION_PERIODS) -> IsolationResult:
     """Exp. 3: hold inertial position 0 while the base moves (the platform's configured
     motion, 10° at 1 Hz by default); the base amplitude is measured from the rig's base angle."""
-    settle = round(ISOLATION_SETTLE_S / scalings.period_s)
-    ticks = settle + round(periods / base_hz / scalings.period_s)
+    settle = scalings.ticks(ISOLATION_SETTLE_S)
+    ticks = settle + scalings.ticks(periods / base_hz)
     run = runner.run([SegmentSpec(POSITION, ticks, 0)], base_motion=True)
     if run.inertial_angle_rad is None or run.base_angle_rad is None:
         raise ValueError("disturbance isolation needs the true angle (the emulator's rig)")

@@ -122,11 +122,6 @@ def parse_omega_s_pair(text: str) -> tuple[float, float]:
     return (values[0], values[-1])
 
 
-def ticks_for(scalings: Scalings, seconds: float) -> int:
-    """Control periods in ``seconds`` (at least one)."""
-    return max(1, round(seconds / scalings.period_s))
-
-
 def limited_speed_q31(scalings: Scalings, options: IdentifyOptions, speed: float) -> int:
     """Speed reference (Q31) within the options' safe speed limit."""
     limit = options.max_speed_rad_s
@@ -154,9 +149,6 @@ class Identifier:
         return self.runner.sim_ticks
 
     # -- plumbing ------------------------------------------------------------------------
-    def ticks(self, seconds: float) -> int:
-        return ticks_for(self.scalings, seconds)
-
     def torque_q15(self, torque_nm: float) -> int:
         limit = self.options.max_torque_nm
         return self.scalings.torque_to_q15(max(-limit, min(limit, torque_nm)))
@@ -192,17 +184,17 @@ class Identifier:
 
     def breakaway_trial(self, sign: int, low_nm: float, high_nm: float, rate_nm_s: float
                         ) -> tuple[float | None, RunTrace]:
-        preload = self.ticks(max(low_nm / self.options.preload_rate_nm_s, 0.05))
-        hold = self.ticks(0.1)  # let the pre-sliding transient of the preload die out
+        preload = self.scalings.ticks(max(low_nm / self.options.preload_rate_nm_s, 0.05))
+        hold = self.scalings.ticks(0.1)  # let the pre-sliding transient of the preload die out
         pre = preload + hold
-        ramp = self.ticks((high_nm - low_nm) / rate_nm_s)
+        ramp = self.scalings.ticks((high_nm - low_nm) / rate_nm_s)
         low_q = self.torque_q15(sign * low_nm)
         segments = [
             SegmentSpec(TORQUE, preload, 0, low_q),
             SegmentSpec(TORQUE, hold, low_q),
             SegmentSpec(TORQUE, ramp, low_q, self.torque_q15(sign * high_nm),
                         SegmentFlag.STOP_ON_MOTION),
-            SegmentSpec(TORQUE, self.ticks(0.3), 0),
+            SegmentSpec(TORQUE, self.scalings.ticks(0.3), 0),
         ]
         trace = self.run(segments)
         k = self._motion_tick(trace, pre, sign)
@@ -237,15 +229,15 @@ class Identifier:
     # -- 4. transition time --------------------------------------------------------------
     def startup(self) -> dict[str, Any]:
         o = self.options
-        n = self.ticks(o.startup_s)
+        n = self.scalings.ticks(o.startup_s)
         rows = []
         for v in o.startup_speeds_rad_s:
             for sign in (1, -1):
-                segments = [SegmentSpec(SPEED, self.ticks(0.3), 0),
+                segments = [SegmentSpec(SPEED, self.scalings.ticks(0.3), 0),
                             SegmentSpec(SPEED, n, self.speed_q31(sign * v)),
-                            SegmentSpec(SPEED, self.ticks(0.3), 0)]
+                            SegmentSpec(SPEED, self.scalings.ticks(0.3), 0)]
                 trace = self.run(segments)
-                start = self.ticks(0.3)
+                start = self.scalings.ticks(0.3)
                 k = self._motion_tick(trace, start, sign)
                 u_in = abs(float(trace.command_nm[start]))
                 if k is not None and u_in > 0:
@@ -276,12 +268,12 @@ def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings:
     o = options
 
     def duration(v: float) -> int:
-        return ticks_for(scalings, min(o.segment_s, o.max_travel_rad / v))
+        return scalings.ticks(min(o.segment_s, o.max_travel_rad / v))
 
     stribeck = sorted((v for v in o.stribeck_speeds_rad_s if v <= o.max_speed_rad_s),
                       reverse=True)
     linear = sorted(v for v in o.linear_speeds_rad_s if v <= o.max_speed_rad_s)
-    if min(duration(v) for v in (*stribeck, *linear)) < ticks_for(scalings, 0.1):
+    if min(duration(v) for v in (*stribeck, *linear)) < scalings.ticks(0.1):
         raise DriveError(f"--max-travel {o.max_travel_rad} rad is too short for "
                          f"{max((*stribeck, *linear))} rad/s (segments under 0.1 s)")
     # Run order. Through the Stribeck region each direction steps *down* in speed, so the
@@ -295,7 +287,7 @@ def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings:
               for direction, sign in (("cw", 1), ("ccw", -1))]
     segments = [SegmentSpec(SPEED, duration(v), limited_speed_q31(scalings, o, sign * v))
                 for _, sign, v in order]
-    segments.append(SegmentSpec(SPEED, ticks_for(scalings, 0.2), 0))
+    segments.append(SegmentSpec(SPEED, scalings.ticks(0.2), 0))
     trace = run(segments)
     points: dict[str, list[dict[str, Any]]] = {"cw": [], "ccw": []}
     at = 0
@@ -304,7 +296,7 @@ def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings:
         window = slice(at + seg // 2, at + seg)
         at += seg
         speeds = trace.measured_rad_s[window] * sign
-        averaging = min(ticks_for(scalings, o.stop_window_s), len(speeds))
+        averaging = min(scalings.ticks(o.stop_window_s), len(speeds))
         slowest = float(np.min(np.convolve(speeds, np.full(averaging, 1.0 / averaging),
                                            mode="valid")))
         speed = float(np.mean(speeds))

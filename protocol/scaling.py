@@ -113,6 +113,10 @@ class Scalings:
         """Q31 torque -> N·m."""
         return raw * self.torque_fs_nm / (1 << Q31_FRAC_BITS)
 
+    def ticks(self, seconds: float) -> int:
+        """Control periods in ``seconds``, rounded to the nearest, at least one."""
+        return max(1, round(seconds / self.period_s))
+
     @property
     def angle_lsb_rad(self) -> float:
         """Radians per unit of the int64 integrated angle (speed LSB times one period)."""

@@ -46,7 +46,6 @@ from host.identify import (  # noqa: E402
     IdentifyOptions,
     constant_speed_sweep,
     fit_direction,
-    ticks_for,
 )
 from host.identify_report import friction_truth  # noqa: E402
 from host.image_builder import build_controller_image  # noqa: E402
@@ -134,7 +133,7 @@ def constant_speed_holds(runner: CosimSequenceRunner, scalings) -> dict:
     many runs end in an oscillation, |measured - reference| beyond Exp. 1's ±0.05 °/s band
     after CONSTANT_SETTLE_S, and the worst error (°/s). Steady sliding and a limit cycle can
     both be stable at one speed; which one a run ends in depends on its start."""
-    hold, settle = (ticks_for(scalings, s) for s in (CONSTANT_HOLD_S, CONSTANT_SETTLE_S))
+    hold, settle = (scalings.ticks(s) for s in (CONSTANT_HOLD_S, CONSTANT_SETTLE_S))
     out: dict = {}
     for direction, sign in (("cw", 1), ("ccw", -1)):
         out[direction] = {}
