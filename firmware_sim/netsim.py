@@ -75,12 +75,11 @@ class Network:
         batches: dict[int, list[tuple[int, bytes]]] = {}
 
         def flush(due: int) -> None:
-            for arbitration_id, data in batches.pop(due):
-                bus.send(name, arbitration_id, data, checked=True)
+            bus.send_encoded(name, batches.pop(due))
 
         def transmit(arbitration_id: int, data: bytes, delay_ns: int) -> None:
             if not delay_ns:
-                bus.send(name, arbitration_id, data, checked=True)
+                bus.send_encoded(name, ((arbitration_id, data),))
                 return
             due = bus.now_ns + delay_ns
             batch = batches.get(due)

@@ -1,16 +1,17 @@
 """A CAN bus in virtual time: arbitration by identifier, frame durations, delivery.
 
-Nodes attach and get :meth:`SimNode.on_frame` calls. Frames go in with :meth:`SimBus.send`.
-When the bus is idle, the lowest identifier among the pending frames wins arbitration and
-occupies the bus for its length at the bitrate. By default that is the worst-case stuffed
-length for its data length (:func:`protocol.canbits.worst_case_frame_bits`): bus timing then
-never depends on frame contents such as the SYNC counter, so an experiment gives the same
-result whatever tick it starts on. ``exact_stuffing=True`` uses each frame's exact stuffed
-length (:func:`protocol.canbits.frame_bits`) instead, for bus-load studies; the difference is
-at most 24 bit times (24 µs at 1 Mbit/s) per 8-byte frame. At the end of transmission every
-node except the sender
-receives it with that timestamp. Timed callbacks (:meth:`SimBus.schedule`) interleave with the
-frames in time order, ties broken by insertion order, so a run is deterministic.
+Nodes attach and get :meth:`SimNode.on_frame` calls. Frames go in with :meth:`SimBus.send`
+(checked) or, a simulated node's own encoded frames, :meth:`SimBus.send_encoded`. When the bus
+is idle, the lowest identifier among the pending frames wins arbitration and occupies the bus
+for its length at the bitrate. By default that is the worst-case stuffed length for its data
+length (:func:`protocol.canbits.worst_case_frame_bits`): bus timing then never depends on frame
+contents such as the SYNC counter, so an experiment gives the same result whatever tick it
+starts on. ``exact_stuffing=True`` uses each frame's exact stuffed length
+(:func:`protocol.canbits.frame_bits`) instead, for bus-load studies; the difference is at most
+24 bit times (24 µs at 1 Mbit/s) per 8-byte frame. At the end of transmission every node except
+the sender receives it with that timestamp. Timed callbacks (:meth:`SimBus.schedule`)
+interleave with the frames in time order, ties broken by insertion order, so a run is
+deterministic.
 Times are integer nanoseconds.
 """
 
@@ -18,7 +19,7 @@ from __future__ import annotations
 
 import heapq
 import itertools
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -128,22 +129,25 @@ class SimBus:
         now = self.now_ns
         heapq.heappush(self._events, (at_ns if at_ns > now else now, next(self._seq), callback))
 
-    def send(self, sender: str, arbitration_id: int, data: bytes, checked: bool = False) -> None:
-        """Queue a frame for transmission now; raises ValueError for an invalid frame.
-        ``checked``: the sender is a simulated node whose frames come from the protocol's own
-        encoders (identifier and length already valid, ``data`` already bytes)."""
-        if not checked:
-            check_frame(arbitration_id, data)
-            data = bytes(data)
-        pending = self._pending
-        heapq.heappush(pending, (arbitration_id, next(self._seq), sender, data))
+    def send(self, sender: str, arbitration_id: int, data: bytes) -> None:
+        """Queue a frame from outside the simulated nodes for transmission now; raises
+        ValueError for an invalid frame (the nodes use :meth:`send_encoded`)."""
+        check_frame(arbitration_id, data)
+        self.send_encoded(sender, ((arbitration_id, bytes(data)),))
+
+    def send_encoded(self, sender: str, frames: Iterable[tuple[int, bytes]]) -> None:
+        """Queue frames a simulated node encoded with the protocol's own encoders (valid
+        identifiers and lengths, ``bytes`` data) for transmission now, unchecked."""
+        pending, seq = self._pending, self._seq
+        for arbitration_id, data in frames:
+            heapq.heappush(pending, (arbitration_id, next(seq), sender, data))
         stats = self.stats
         if len(pending) > stats.max_queue:
             stats.max_queue = len(pending)
         if not self._arbitration_scheduled:
             self._arbitration_scheduled = True
             now, busy = self.now_ns, self._busy_until_ns
-            heapq.heappush(self._events, (busy if busy > now else now, next(self._seq),
+            heapq.heappush(self._events, (busy if busy > now else now, next(seq),
                                           self._arbitrate))
 
     def _request_arbitration(self, at_ns: int) -> None:
