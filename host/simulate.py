@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import ipaddress
+import queue
 import re
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -74,21 +76,37 @@ def build_network(platform: PlatformConfig, nodes: list[int], image_path: str | 
 def spawned_sim(*args: str, stderr: IO[str] | int = subprocess.DEVNULL,
                 start_timeout_s: float = 30.0) -> Iterator[tuple[int, subprocess.Popen]]:
     """``fcpid sim --serve-socketcand 127.0.0.1:0 ARGS`` in its own process: yields (port,
-    process) once it listens, and terminates it on exit."""
+    process) once it listens, and terminates it on exit. Its stdout is read to the end by a
+    thread: a wait for the listening line never outlasts ``start_timeout_s``, and the process
+    never blocks on a full pipe."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "host.cli", "sim", "--serve-socketcand", "127.0.0.1:0", *args],
         stdout=subprocess.PIPE, stderr=stderr, text=True)
+    lines: queue.Queue[str | None] = queue.Queue()
+
+    def read_stdout() -> None:
+        for line in proc.stdout:
+            lines.put(line)
+        lines.put(None)
+
+    threading.Thread(target=read_stdout, daemon=True, name="fcpid-sim-stdout").start()
     try:
         deadline = time.monotonic() + start_timeout_s
         port = None
-        while port is None and time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            if not line:
-                break
+        while port is None:
+            try:
+                line = lines.get(timeout=max(deadline - time.monotonic(), 0.0))
+            except queue.Empty:
+                raise RuntimeError(f"fcpid sim did not start listening within "
+                                   f"{start_timeout_s:g} s") from None
+            if line is None:  # its stdout closed: it is exiting
+                try:
+                    code = proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    code = None
+                raise RuntimeError(f"fcpid sim did not start listening (exit code {code})")
             match = re.search(r"socketcand on 127\.0\.0\.1:(\d+)", line)
             port = int(match.group(1)) if match else None
-        if port is None:
-            raise RuntimeError("fcpid sim did not start")
         yield port, proc
     finally:
         if proc.poll() is None:

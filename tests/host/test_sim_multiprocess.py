@@ -11,6 +11,7 @@ import can
 import pytest
 
 from host.client import DriveClient
+from host.simulate import spawned_sim
 from host.telemetry import record
 from protocol.frames import SequencerState
 from protocol.modes import ControlMode
@@ -103,3 +104,9 @@ def test_sigterm_stops_a_sim_whose_host_stopped_reading(tmp_path: Path) -> None:
     assert 0 < report["ticks"] < 2000  # held close behind the host, which read nothing
     assert report["ports"] == {f"socketcand:127.0.0.1:{port}":
                                {"clients": 1, "malformed_commands": 0}}
+
+
+def test_a_sim_that_cannot_start_is_reported_with_its_exit_code(tmp_path: Path) -> None:
+    with pytest.raises(RuntimeError, match=r"did not start listening \(exit code 2\)"), \
+            spawned_sim("--platform", str(tmp_path / "missing.toml")):
+        pass
