@@ -79,7 +79,11 @@ def open_bus(args: argparse.Namespace) -> can.BusABC:
         kwargs["channel"] = args.channel
     if args.bitrate:
         kwargs["bitrate"] = args.bitrate
-    return can.Bus(**kwargs)
+    try:
+        return can.Bus(**kwargs)
+    except (can.CanError, OSError) as exc:  # no such interface, server, device or channel
+        described = ", ".join(f"{key}={value}" for key, value in kwargs.items()) or "defaults"
+        raise RuntimeError(f"cannot open the CAN bus ({described}): {exc}") from exc
 
 
 @dataclass

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from host.cli import EXIT_IMAGE_REFUSED, EXIT_USAGE, main
+from host.cli import EXIT_FAILED, EXIT_IMAGE_REFUSED, EXIT_USAGE, main
 from host.params import REFERENCE_PARAMS
 
 
@@ -66,6 +66,12 @@ def test_missing_and_invalid_inputs_exit_with_usage_error(tmp_path: Path, capsys
     assert main(["image", "build", "--params", str(bad), "-o", str(tmp_path / "x")]) == EXIT_USAGE
     assert "friction.cw.f_k" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_a_bus_that_cannot_be_opened_is_named_in_the_error(capsys) -> None:
+    assert main(["monitor", "-i", "nosuch", "-c", "x"]) == EXIT_FAILED
+    assert ("cannot open the CAN bus (interface=nosuch, channel=x): Unknown interface type"
+            in capsys.readouterr().err)
 
 
 def test_bench_writes_json(tmp_path: Path) -> None:
