@@ -109,6 +109,7 @@ def spawned_sim(*args: str, stderr: IO[str] | int = subprocess.DEVNULL,
             port = int(match.group(1)) if match else None
         yield port, proc
     finally:
+        failing = sys.exc_info()[1]  # the caller's own error, if any: that is the news
         if proc.poll() is None:
             proc.terminate()
             try:
@@ -116,5 +117,6 @@ def spawned_sim(*args: str, stderr: IO[str] | int = subprocess.DEVNULL,
             except subprocess.TimeoutExpired:
                 proc.kill()  # never leave a simulation running behind the caller
                 proc.wait()
-                raise RuntimeError("fcpid sim did not stop within 30 s of SIGTERM; "
-                                   "killed") from None
+                if failing is None:
+                    raise RuntimeError("fcpid sim did not stop within 30 s of SIGTERM; "
+                                       "killed") from None
