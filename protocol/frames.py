@@ -98,6 +98,9 @@ class FrameSpec:
         self.encode: Callable[..., bytes] = self._codec.pack
         """Raw field values (in order) -> payload; struct.error for out-of-range values. The
         struct's own ``pack``, called directly: every simulated frame is encoded here."""
+        self.unpack: Callable[[bytes], tuple[int, ...]] = self._codec.unpack
+        """Payload of checked length -> raw field values: the struct's own ``unpack``, for the
+        simulated nodes, which check the length as they dispatch (:meth:`decode` checks it)."""
 
     def decode(self, payload: bytes) -> tuple[int, ...]:
         """Payload -> raw field values; raises FrameError on a wrong length."""

@@ -39,6 +39,13 @@ from protocol.uds import Session
 
 Transmit = Callable[[int, bytes, int], None]
 _ENCODER_VALID = int(StatusBit.ENCODER_VALID)
+# Python 3.11 reads an enum member off its class through a descriptor, ~80 ns a time: the
+# once-per-period code reads these module-level names instead.
+_OPERATION_ENABLED = DriveState.OPERATION_ENABLED
+_FAULT = DriveState.FAULT
+_ARMED = SequencerState.ARMED
+_PROGRAMMING = Session.PROGRAMMING
+_DISABLED = int(ControlMode.DISABLED)
 FAULT_LOG_SIZE = 16
 DEFAULT_MOTION_THRESHOLD_RAD_S = 5e-4
 """Stop-on-motion threshold: 14 sigma of the reference gyro's noise, far below the sweep."""
@@ -216,7 +223,7 @@ class DriveNode:
             if len(data) != fr.SYNC.length:
                 self.counters.rejected_length += 1
                 return
-            self._on_sync(fr.SYNC.decode(data)[0], now_ns)
+            self._on_sync(fr.SYNC.unpack(data)[0], now_ns)
         elif arbitration_id == self._sensor_id:
             if len(data) != fr.SENSOR.length:
                 self.counters.rejected_length += 1
@@ -258,7 +265,7 @@ class DriveNode:
         self.sensor_pending = True
 
     def _on_sensor(self, data: bytes, now_ns: int) -> None:
-        gyro, encoder, sync_tick, status = fr.SENSOR.decode(data)
+        gyro, encoder, sync_tick, status = fr.SENSOR.unpack(data)
         if not self.sensor_pending or sync_tick != (self.sync_tick & 0xFF):
             self.counters.rejected_id += 1  # stale or unsolicited sensor frame
             return
@@ -267,7 +274,7 @@ class DriveNode:
         self._tick(self.scaling.speed_to_q31(gyro), encoder, status, now_ns)
 
     def _on_setpoint(self, data: bytes) -> None:
-        controlword, mode, _, value = fr.SETPOINT.decode(data)
+        controlword, mode, _, value = fr.SETPOINT.unpack(data)
         self._controlword(controlword)
         if self.sequencer.running:
             return
@@ -335,8 +342,8 @@ class DriveNode:
 
     # -- the control step -----------------------------------------------------------------
     def reference(self, gyro_q31: int = 0) -> tuple[int, int, int]:
-        if self.state != DriveState.OPERATION_ENABLED:
-            return int(ControlMode.DISABLED), 0, 0
+        if self.state != _OPERATION_ENABLED:
+            return _DISABLED, 0, 0
         if self.sequencer.running:
             return self.sequencer.next_reference(gyro_q31, self.motion_threshold_q31)
         return self.manual
@@ -352,7 +359,7 @@ class DriveNode:
     def _tick(self, gyro_q31: int, encoder: int, status: int, now_ns: int) -> None:
         seq = self.sequencer
         seq_state = seq.state
-        if (seq_state == SequencerState.ARMED
+        if (seq_state == _ARMED
                 and (self.sync_tick & 0xFFFF) == seq.armed_sync_tick):
             self._start_armed()
         if status & _ENCODER_VALID:
@@ -360,14 +367,14 @@ class DriveNode:
         else:
             self.base_rate.reset()
             base_rate = 0
-        if self.state == DriveState.FAULT:
-            mode, ref, pos_ref = int(ControlMode.DISABLED), 0, 0
+        if self.state == _FAULT:
+            mode, ref, pos_ref = _DISABLED, 0, 0
         else:
             mode, ref, pos_ref = self.reference(gyro_q31)
         ctl = self.controller
         cmd = ctl.tick(gyro_q31, mode, ref, pos_ref, base_rate)
         s = self.scaling
-        enabled = int(self.state == DriveState.OPERATION_ENABLED)
+        enabled = int(self.state == _OPERATION_ENABLED)
         slot = self.config.compute_slot_ns
         tick = self.counters.ticks
         self.counters.ticks = tick + 1
@@ -376,7 +383,7 @@ class DriveNode:
                                          self.sync_tick & 0xFF, enabled), slot)
         divider = self.telemetry_divider
         # in the programming session the axis is disabled: its bus time goes to the download
-        if divider and tick % divider == 0 and self.services.session != Session.PROGRAMMING:
+        if divider and tick % divider == 0 and self.services.session != _PROGRAMMING:
             t16 = tick & 0xFFFF
             mask = self.telemetry_mask
             tel_ids = self._telemetry_ids
@@ -407,12 +414,12 @@ class DriveNode:
     def _heartbeat(self, delay_ns: int = 0) -> None:
         self.transmit(self.ids[Function.HEARTBEAT], fr.HEARTBEAT.encode(
             int(self.state), self.reference_mode(), int(self.sequencer.state),
-            int(self.state == DriveState.FAULT)), delay_ns)
+            int(self.state == _FAULT)), delay_ns)
         self.heartbeat_due = self.now_ns + self.config.heartbeat_ticks * self.period_ns
 
     def reference_mode(self) -> int:
-        if self.state != DriveState.OPERATION_ENABLED:
-            return int(ControlMode.DISABLED)
+        if self.state != _OPERATION_ENABLED:
+            return _DISABLED
         if self.sequencer.running:
             return self.sequencer.steps[self.sequencer.index].mode
         return self.manual[0]
@@ -421,12 +428,12 @@ class DriveNode:
     def poll(self, now_ns: int) -> None:
         """Timer interrupt: SYNC watchdog, service timers, paced ISO-TP frames."""
         self.now_ns = now_ns
-        if (self.sync_seen and self.state != DriveState.FAULT
+        if (self.sync_seen and self.state != _FAULT
                 and now_ns - self.last_sync_ns > self.watchdog_ticks * self.period_ns):
             self.fault(FaultCode.SYNC_TIMEOUT)
         self.isotp.poll(now_ns)
         self.services.poll(now_ns)
-        if (self.trial and self.state != DriveState.FAULT
+        if (self.trial and self.state != _FAULT
                 and self.counters.ticks - self.boot_tick >= self.config.confirm_ticks):
             confirm(self.flash)
             self.trial = False

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 from protocol.frames import SequencerState
 from protocol.modes import ControlMode
 
+_RUNNING = SequencerState.RUNNING  # read every period: see drive/node.py on enum members
+
 
 @dataclass(frozen=True)
 class Step:
@@ -68,7 +70,7 @@ class Sequencer:
 
     @property
     def running(self) -> bool:
-        return self.state == SequencerState.RUNNING
+        return self.state == _RUNNING
 
     def next_reference(self, speed_q31: int = 0, motion_threshold_q31: int = 0
                        ) -> tuple[int, int, int]:

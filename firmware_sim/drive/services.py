@@ -31,6 +31,7 @@ if TYPE_CHECKING:
 
 S3_SERVER_NS = 5_000_000_000
 """A non-default session falls back to default after 5 s without requests (ISO 14229 S3)."""
+_DEFAULT_SESSION = Session.DEFAULT  # read every period: see drive/node.py on enum members
 MAX_KEY_ATTEMPTS = 3
 LOCKOUT_NS = 10_000_000_000
 """After three wrong keys, SecurityAccess is refused for 10 s (brute force is slowed)."""
@@ -97,7 +98,7 @@ class UdsServer:
             self.node.reboot()
 
     def poll(self, now_ns: int) -> None:
-        if self.session != Session.DEFAULT and now_ns - self.last_request_ns > S3_SERVER_NS:
+        if self.session != _DEFAULT_SESSION and now_ns - self.last_request_ns > S3_SERVER_NS:
             self.session = Session.DEFAULT
             self.unlocked = False
             self.download = None  # an abandoned transfer never completes

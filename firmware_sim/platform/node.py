@@ -112,7 +112,7 @@ class PlatformNode:
         if len(data) != fr.ACTUATOR.length:
             self.rejected += 1
             return
-        torque, _, enabled = fr.ACTUATOR.decode(data)
+        torque, _, enabled = fr.ACTUATOR.unpack(data)
         plant = self.axes[n]
         plant.advance_to((now_ns - self.origin_ns[n]) * NS)
         plant.set_torque_command(torque * fr.TORQUE_LSB_NM if enabled else 0.0)

@@ -24,7 +24,7 @@ def test_round_trip_and_definition_agree(spec: fr.FrameSpec, data: st.DataObject
     values = data.draw(values_for(spec))
     payload = spec.encode(*values)
     assert len(payload) == spec.length <= 8
-    assert spec.decode(payload) == values
+    assert spec.decode(payload) == values == spec.unpack(payload)
     assert spec.build(dict(zip(spec.names, values, strict=True))) == payload
     assert tuple(spec.parse(payload).values()) == values
 
