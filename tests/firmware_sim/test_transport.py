@@ -214,7 +214,11 @@ def test_a_stop_asked_inside_the_ports_locks_ends_a_stalled_delivery(fcpid_image
         asker = threading.Thread(target=stop_holding_the_locks, daemon=True)
         asker.start()
         asker.join(5)
-        assert not asker.is_alive(), "request_stop waits for a lock its caller holds"
+        deadlocked = asker.is_alive()
+        if deadlocked:  # a plain Lock may be released by any thread: fail, do not hang
+            client.outbound.mutex.release()
+            server._lock.release()
+        assert not deadlocked, "request_stop waits for a lock its caller holds"
         thread.join(5)
         assert not thread.is_alive(), "the stalled delivery did not end"
         assert not client.closed.is_set()  # only asked to stop: the ports close afterwards
