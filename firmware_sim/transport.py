@@ -202,11 +202,11 @@ class SocketcandServer:
         self._listener = socket.create_server((host, port))
         self.address = self._listener.getsockname()
         self.name = f"socketcand:{self.address[0]}:{self.address[1]}"
-        self._stop = threading.Event()
+        self._closed = threading.Event()  # ends the accept loop
         threading.Thread(target=self._accept, daemon=True, name="socketcand-accept").start()
 
     def _accept(self) -> None:
-        while not self._stop.is_set():
+        while not self._closed.is_set():
             try:
                 sock, _ = self._listener.accept()
             except OSError:
@@ -253,7 +253,7 @@ class SocketcandServer:
         self.stop_requested = True
 
     def close(self) -> None:
-        self._stop.set()
+        self._closed.set()
         self._listener.close()
         with self._lock:
             for c in self.clients:
