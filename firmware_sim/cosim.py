@@ -64,7 +64,7 @@ class Timing:
 TRACE_COLUMNS = (
     "t_s", "mode", "ref_raw", "gyro_rad_s", "speed_rad_s", "relative_speed_rad_s",
     "inertial_angle_rad", "relative_angle_rad", "base_angle_rad", "r_rad_s", "cmd_nm",
-    "ff_nm", "u_pid_nm", "motor_torque_nm", "friction_nm", "static_active",
+    "ff_nm", "u_pid_nm", "motor_torque_nm", "friction_nm", "static_active", "encoder_counts",
 )
 """Columns of a recorded trace (units in the names)."""
 
@@ -100,6 +100,9 @@ class CoSimulation:
     image: ControllerImage
     platform: PlatformConfig
     realtime: bool = False
+    oracle: bool = False
+    """The test rig's oracle compensation: the plant's friction of the previous period added
+    to every torque command (:meth:`AxisPlant.set_torque_command`)."""
     controller: FcpidController = field(init=False)
     plant: AxisPlant = field(init=False)
     timing: Timing = field(init=False)
@@ -109,6 +112,7 @@ class CoSimulation:
         scal = self.image.header.scalings
         self.controller = FcpidController(self.image)
         self.plant = AxisPlant(self.platform, scal.period_s)
+        self.plant.oracle = self.oracle
         self.timing = Timing.for_platform(self.platform, scal.period_s)
         self.base_rate = BaseRateEstimator(self.platform.encoder.counts_per_rev,
                                            self.image.header)
@@ -127,6 +131,7 @@ class CoSimulation:
         tick, advance, set_cmd, sample = ctl.tick, plant.advance, plant.set_torque_command, \
             plant.sample_gyro
         base_rate, encoder = self.base_rate.update, plant.encoder_counts
+        end_period = plant.end_period
         rows: list[tuple] = []
         append = rows.append
         missed = 0
@@ -136,10 +141,12 @@ class CoSimulation:
         for i in range(ticks):
             n = n0 + i
             gyro = sample()
+            end_period()
             q = gyro * gyro_to_q31
             q = int(q + 0.5) if q >= 0 else -int(0.5 - q)
             q = INT32_MAX if q > INT32_MAX else INT32_MIN if q < INT32_MIN else q
-            w_b = base_rate(q, encoder() & 0xFFFF)
+            counts = encoder()
+            w_b = base_rate(q, counts & 0xFFFF)
             mode, ref, pos_ref = reference(n)
             cmd = tick(q, mode, ref, pos_ref, w_b)
             advance(delay)
@@ -150,7 +157,7 @@ class CoSimulation:
                         plant.theta_l, plant.relative_angle(), plant.base.angle(t - delay),
                         ctl.r_q31 * q31_to_rad_s, cmd * q15_to_nm, ctl.ff_q15 * q15_to_nm,
                         ctl.u_pid_q31 * q31_to_nm, plant.torque_nm, plant.friction_nm,
-                        int(ctl.static_active)))
+                        int(ctl.static_active), counts))
             advance(rest)
             if self.realtime:
                 deadline = wall_start + (i + 1) * period

@@ -201,7 +201,9 @@ TELEMETRY_D = FrameSpec("TELEMETRY_D", Function.TELEMETRY_D, (
     Field("u_g", Int16sl, TERM_LSB_NM, "N*m", "acceleration feedback (subtracted)"),
     Field("state", Int8ul, 1, "", "CiA 402 state (DriveState)"),
     Field("flags", Int8ul, 1, "", "TelemetryFlag bits | mode << 4"),
-), "Telemetry 4/4: acceleration feedback, state, flags", "drive", "T (divider)")
+    Field("encoder", Int16ul, 1, "count",
+          "relative angle the tick used: low 16 bits of the encoder count"),
+), "Telemetry 4/4: acceleration feedback, state, flags, encoder", "drive", "T (divider)")
 
 HEARTBEAT = FrameSpec("HEARTBEAT", Function.HEARTBEAT, (
     Field("state", Int8ul, 1, "", "CiA 402 state (DriveState)"),
@@ -228,6 +230,10 @@ class RigFlag(enum.IntFlag):
     """After the restart the base runs the platform's configured motion (else it is still)."""
     TRUTH = 0x04
     """Send RIG_TRUTH every period (applies at once)."""
+    ORACLE = 0x08
+    """After the restart the axis adds its own friction torque of the previous control period
+    to every torque command: the oracle compensation, a diagnostic bound for any friction
+    compensator that only an emulator can give (never a controller)."""
 
 
 ANGLE_TRUTH_LSB_RAD = 1e-8

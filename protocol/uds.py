@@ -120,6 +120,8 @@ class Did(enum.IntEnum):
     FAULT_LOG = 0xFD10
     FRAME_COUNTERS = 0xFD11
     TICK_COUNTERS = 0xFD12
+    ENCODER_RESOLUTION = 0xFD13
+    """u32: counts per revolution of the axis encoder (telemetry D carries its low 16 bits)."""
     WATCHDOG_TICKS = 0xFD20
     TELEMETRY_DIVIDER = 0xFD21
     MOTION_THRESHOLD = 0xFD22

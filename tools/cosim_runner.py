@@ -11,6 +11,8 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+import numpy as np  # noqa: E402
+
 from firmware_sim.cosim import CoSimulation  # noqa: E402
 from firmware_sim.drive.sequencer import Sequencer, Step  # noqa: E402
 from firmware_sim.platform.config import PlatformConfig  # noqa: E402
@@ -23,10 +25,10 @@ class CosimSequenceRunner:
     """The drive's sequencer feeding the controller image and plant directly (no bus)."""
 
     def __init__(self, image: ControllerImage, platform: PlatformConfig, seed: int = 0,
-                 friction_scale: float = 1.0) -> None:
+                 friction_scale: float = 1.0, oracle: bool = False) -> None:
         self.image = image
         self.platform = platform
-        self.rig = Rig(seed, friction_scale)
+        self.rig = Rig(seed, friction_scale, oracle=oracle)
         self.period_s = image.header.scalings.period_s
         self.sim_ticks = 0
 
@@ -35,7 +37,7 @@ class CosimSequenceRunner:
         cfg = cfg.with_friction(drift=cfg.friction.drift * self.rig.friction_scale)
         if not base_motion:
             cfg = cfg.with_base("none")
-        sim = CoSimulation(self.image, cfg)
+        sim = CoSimulation(self.image, cfg, oracle=self.rig.oracle)
         seq = Sequencer()
         seq.start(tuple(Step(s.mode, s.duration_ticks, s.start,
                              s.start if s.end is None else s.end,
@@ -52,4 +54,6 @@ class CosimSequenceRunner:
         return RunTrace(reference_rad_s=trace["r_rad_s"], measured_rad_s=trace["gyro_rad_s"],
                         command_nm=trace["cmd_nm"], feedforward_nm=trace["ff_nm"],
                         period_s=scal.period_s, inertial_angle_rad=trace["inertial_angle_rad"],
-                        base_angle_rad=trace["base_angle_rad"])
+                        base_angle_rad=trace["base_angle_rad"],
+                        encoder_counts=(trace["encoder_counts"] - trace["encoder_counts"][0]
+                                        ).astype(np.int64))

@@ -65,6 +65,10 @@ def bus_load_table() -> str:
                         for spec in (fr.TELEMETRY_A, fr.TELEMETRY_B, fr.RIG_TRUTH))
     out.append(f"| one axis during an experiment (telemetry A+B, RIG_TRUTH) | "
                f"{rig + heartbeat:.0f} bits = {(rig + heartbeat) * RATE_HZ / BITRATE:.1%} |")
+    ident = without + sum(worst_case_frame_bits(spec.length)
+                          for spec in (fr.TELEMETRY_A, fr.TELEMETRY_B, fr.TELEMETRY_D))
+    out.append(f"| one axis during identification (telemetry A+B+D: the encoder) | "
+               f"{ident + heartbeat:.0f} bits = {(ident + heartbeat) * RATE_HZ / BITRATE:.1%} |")
     return "\n".join(out)
 
 

@@ -403,7 +403,7 @@ class DriveNode:
                             << 1)
                          | (int(self.sequencer.running) << 2) | (mode << 4))
                 self.transmit(tel_ids[3], fr.TELEMETRY_D.encode(
-                    t16, s.q31_to_term(ctl.u_g_q31), int(self.state), flags), slot)
+                    t16, s.q31_to_term(ctl.u_g_q31), int(self.state), flags, encoder), slot)
         if seq.state != seq_state:
             self.heartbeat_due = 0  # a sequencer state change is reported at once
         if now_ns >= self.heartbeat_due:

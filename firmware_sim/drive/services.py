@@ -205,6 +205,8 @@ class UdsServer:
             return uds.TickCounters.build({"ticks": c.ticks & 0xFFFFFFFF,
                                            "missed_sensor": c.missed_sensor,
                                            "missed_sync": c.missed_sync})
+        if did == Did.ENCODER_RESOLUTION:
+            return struct.pack(">I", node.config.encoder_counts_per_rev)
         if did == Did.WATCHDOG_TICKS:
             return struct.pack(">H", node.watchdog_ticks)
         if did == Did.TELEMETRY_DIVIDER:

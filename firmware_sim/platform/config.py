@@ -90,6 +90,16 @@ SCHEMA: Schema = {
                                 "purely elastic (no creep under held loads below it, as real "
                                 "stiction); 0 gives the LuGre model"),
     },
+    "memory": {
+        "slip_distance_cw_rad": Key(0.0, non_negative, ">= 0",
+                                    "frictional memory (rate-and-state aging law): slip "
+                                    "distance over which the Stribeck excess relaxes after a "
+                                    "speed change, moving cw (0: no memory, the excess follows "
+                                    "the speed at once)"),
+        "slip_distance_ccw_rad": Key(0.0, non_negative, ">= 0",
+                                     "the same moving ccw; steady sliding is eq 7 exactly either "
+                                     "way, and at rest the contact ages back to f_max"),
+    },
     "gyro": {
         "bandwidth_hz": Key(100.0, positive, "> 0",
                             "rate gyro output bandwidth (first-order): a FOG behind its "
@@ -164,6 +174,16 @@ class PreslidingConfig:
 
 
 @dataclass(frozen=True)
+class MemoryConfig:
+    slip_distance_cw_rad: float
+    slip_distance_ccw_rad: float
+
+    @property
+    def enabled(self) -> bool:
+        return self.slip_distance_cw_rad > 0.0 or self.slip_distance_ccw_rad > 0.0
+
+
+@dataclass(frozen=True)
 class GyroConfig:
     bandwidth_hz: float
     noise_rms_rad_s: float
@@ -201,6 +221,7 @@ class PlatformConfig:
     motor: MotorConfig
     friction: FrictionConfig
     presliding: PreslidingConfig
+    memory: MemoryConfig
     gyro: GyroConfig
     encoder: EncoderConfig
     base: BaseConfig
@@ -288,6 +309,7 @@ def platform_from_mapping(doc: Mapping[str, Any], base_dir: Path | None = None,
         friction=FrictionConfig(cw=FrictionParams(**r["friction.cw"]),
                                 ccw=FrictionParams(**r["friction.ccw"]), **r["friction"]),
         presliding=PreslidingConfig(**r["presliding"]),
+        memory=MemoryConfig(**r["memory"]),
         gyro=GyroConfig(**r["gyro"]),
         encoder=EncoderConfig(**r["encoder"]),
         base=BaseConfig(**base, samples=samples),

@@ -35,6 +35,7 @@ class RigRestart:
     seed: int
     friction_scale: float
     base_motion: bool
+    oracle: bool = False
 
 
 def _saturate(value: float, bits: int) -> int:
@@ -82,6 +83,8 @@ class PlatformNode:
             if restart is not None and restart.at_tick == tick16:
                 plant = self._restart(n, restart, now_ns)
             plant.advance_to((now_ns - self.origin_ns[n]) * NS)
+            if plant.oracle:
+                plant.end_period()
             self.transmit(self.sensor_ids[n], fr.SENSOR.encode(
                 _saturate(plant.sample_gyro() / fr.SPEED_LSB_RAD_S, 32),
                 plant.encoder_counts() & 0xFFFF, tick8,
@@ -99,6 +102,7 @@ class PlatformNode:
         if not restart.base_motion:
             cfg = cfg.with_base("none")
         plant = self.axes[n] = AxisPlant(cfg, self.period_ns * NS)
+        plant.oracle = restart.oracle
         self.origin_ns[n] = now_ns
         return plant
 
@@ -125,7 +129,8 @@ class PlatformNode:
             self.rejected += 1
             return
         at_tick, seed, scale, flags, _ = fr.RIG_CONTROL.decode(data)
-        if flags & ~int(RigFlag.RESTART | RigFlag.BASE_MOTION | RigFlag.TRUTH) or (
+        if flags & ~int(RigFlag.RESTART | RigFlag.BASE_MOTION | RigFlag.TRUTH
+                        | RigFlag.ORACLE) or (
                 flags & RigFlag.RESTART and scale == 0):
             self.rejected += 1
             return
@@ -136,6 +141,7 @@ class PlatformNode:
             self.truth_pending.pop(n, None)
         if flags & RigFlag.RESTART:
             self.pending_restart[n] = RigRestart(at_tick, seed, scale * fr.FRICTION_SCALE_LSB,
-                                                 bool(flags & RigFlag.BASE_MOTION))
+                                                 bool(flags & RigFlag.BASE_MOTION),
+                                                 bool(flags & RigFlag.ORACLE))
         else:
             self.pending_restart.pop(n, None)

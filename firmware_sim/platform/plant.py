@@ -11,13 +11,22 @@ Model (inertial frame, SI units):
   is whole while the bristle is elastic and fades as in LuGre once it slides.
   Here ``g(v) = f_k + (f_max - f_k)·e^{-(v/w_s)^2}`` per direction, scaled by drift and ripple.
   Its steady state is exactly the Stribeck curve of the configured truth.
+* Frictional memory (optional, ``[memory]``): the Stribeck excess is evaluated not at the
+  instantaneous speed but through a contact-age state ``a`` (s) following the rate-and-state
+  aging law ``da/dt = 1 - |v|·a/L``, with the slip distance ``L`` of the direction of motion:
+  ``g = f_k + (f_max - f_k)·e^{-(L/(a·w_s))^2}``. At steady sliding ``a = L/|v|``, so the steady
+  state is still eq 7 exactly; after a speed change the excess relaxes over about ``L`` of
+  travel (seals and greased contacts lag); at rest the contact ages (``a`` grows, up to a
+  saturation) back to f_max. The shaft starts fully aged (breakaway from a long rest is
+  f_max).
 * Payload (inertia ``J_l``, where the gyro sits) hangs on the shaft through one lightly damped
   structural mode. With ``resonance_hz = 0`` the axis is one rigid body.
 * Base motion (none, sine, or a time series) moves the bearing's outer race.
 
 Integration: fixed sub-steps inside the control period. Over one sub-step the relative speed is
 held, and the bristle state is advanced by the *exact* solution of its linear ODE
-(``z_ss + (z - z_ss)·e^{-a·h}``), which is stable at any speed. The masses use symplectic
+(``z_ss + (z - z_ss)·e^{-a·h}``), which is stable at any speed; so is the contact age
+(``a·e^{-x} + (L/|v|)·(1 - e^{-x})``, ``x = |v|·h/L``). The masses use symplectic
 Euler, stable because the config refuses sub-steps above the stiffest mode's limit
 (:func:`firmware_sim.platform.config.stability_limit_problems`). The motor lag and the gyro
 filter use exact exponential factors. Everything is deterministic for a given seed.
@@ -33,6 +42,11 @@ from collections import deque
 from firmware_sim.platform.config import PlatformConfig
 
 TWO_PI = 2.0 * math.pi
+AGE_SATURATION = 30.0
+"""A contact stops ageing at AGE_SATURATION·L/w_s: its memory speed is then w_s/30, where the
+Stribeck excess is 99.9 % whole, so breakaway after a long rest is f_max. Ageing without bound
+would make a shaft that rested for a year forget it over ln(year·v/L) slip distances, where
+a real contact's excess has long saturated."""
 
 
 class BaseMotion:
@@ -106,6 +120,9 @@ class AxisPlant:
                             f.cw.omega_s, f.cw.m_v * f.drift)
         self.friction_ccw = (f.ccw.f_k * f.drift, (f.ccw.f_max - f.ccw.f_k) * f.drift,
                              f.ccw.omega_s, f.ccw.m_v * f.drift)
+        mem = cfg.memory
+        self.memory = mem.enabled
+        self.slip_cw, self.slip_ccw = mem.slip_distance_cw_rad, mem.slip_distance_ccw_rad
         self.ripple = f.ripple_fraction
         self.ripple_n = f.ripple_cycles_per_rev
         self.peak = m.peak_torque_nm
@@ -120,6 +137,8 @@ class AxisPlant:
         self.gyro_delay = cfg.gyro.delay_samples
         self.counts_per_rev = cfg.encoder.counts_per_rev
         self._factors: dict[float, tuple[int, float, float, float]] = {}
+        self.oracle = False
+        """Add the previous period's friction to every torque command (:meth:`end_period`)."""
         self.reset()
 
     def reset(self) -> None:
@@ -134,15 +153,34 @@ class AxisPlant:
         self.theta_m = self.theta_l = self.base.angle(0.0)
         self.w_m = self.w_l = 0.0
         self.z = 0.0
+        self.age_s = math.inf  # clamped to the saturated age of the first sub-step's direction
         self.torque_nm = 0.0
         self.torque_cmd_nm = 0.0
         self.gyro_state = 0.0
         self.gyro_fifo: deque[float] = deque([self.gyro_bias] * self.gyro_delay)
         self.friction_nm = 0.0
+        self.friction_impulse_nms = 0.0
+        self._period_mark = (0.0, 0.0)
+        self.period_friction_nm = 0.0
+
+    # -- test rig: the oracle compensation ---------------------------------------------------
+    def end_period(self) -> None:
+        """Mark a control period's sampling instant: :attr:`period_friction_nm` becomes the
+        mean friction torque (N·m) since the previous mark, what :attr:`oracle` feeds back."""
+        t0, impulse0 = self._period_mark
+        if self.t > t0:
+            self.period_friction_nm = (self.friction_impulse_nms - impulse0) / (self.t - t0)
+        self._period_mark = (self.t, self.friction_impulse_nms)
 
     # -- actuation -------------------------------------------------------------------------
     def set_torque_command(self, torque_nm: float) -> None:
-        """New amplifier command (held until the next call): quantised, then limited."""
+        """New amplifier command (held until the next call): quantised, then limited.
+
+        With :attr:`oracle` set (the emulator's diagnostic, never a controller) the plant's own
+        friction of the previous control period is added first: the bound for any friction
+        compensation."""
+        if self.oracle:
+            torque_nm += self.period_friction_nm
         if self.torque_lsb > 0.0:
             torque_nm = math.floor(torque_nm / self.torque_lsb + 0.5) * self.torque_lsb
         self.torque_cmd_nm = min(max(torque_nm, -self.peak), self.peak)
@@ -173,10 +211,11 @@ class AxisPlant:
         friction_step = self.friction_step
         rigid = self.rigid
         j_m, j_l, k_s, c_s = self.j_m, self.j_l, self.k_s, self.c_s
-        t, z = self.t, self.z
+        t, z, age = self.t, self.z, self.age_s
         th_m, w_m, th_l, w_l = self.theta_m, self.w_m, self.theta_l, self.w_l
         tq, tq_cmd, gy = self.torque_nm, self.torque_cmd_nm, self.gyro_state
         f_total = 0.0
+        impulse = self.friction_impulse_nms
         for _ in range(n):
             tm = t + 0.5 * h
             if still:
@@ -185,7 +224,8 @@ class AxisPlant:
                 wb = amp_w * math.cos(w_base * tm)
             else:
                 wb = base.rate(tm)
-            z, f_total = friction_step(w_m - wb, z, h, th_m, tm)
+            z, age, f_total = friction_step(w_m - wb, z, age, h, th_m, tm)
+            impulse += f_total * h
             if rigid:
                 w_m += h * (tq - f_total) / j_m
                 th_m += h * w_m
@@ -199,19 +239,39 @@ class AxisPlant:
             tq += (tq_cmd - tq) * motor_a
             gy += (w_l - gy) * gyro_a
             t += h
-        self.t, self.z = t, z
+        self.t, self.z, self.age_s = t, z, age
         self.theta_m, self.w_m, self.theta_l, self.w_l = th_m, w_m, th_l, w_l
         self.torque_nm, self.gyro_state = tq, gy
         self.friction_nm = f_total
+        self.friction_impulse_nms = impulse
 
-    def friction_step(self, v: float, z: float, h: float, theta_m: float, t: float
-                      ) -> tuple[float, float]:
-        """One sub-step of the LuGre element at relative speed ``v`` held for ``h`` seconds:
-        returns (new bristle state, friction torque in N·m). The only friction code."""
+    def friction_step(self, v: float, z: float, age: float, h: float, theta_m: float,
+                      t: float) -> tuple[float, float, float]:
+        """One sub-step of the friction element at relative speed ``v`` held for ``h`` seconds:
+        returns (new bristle state, new contact age in s, friction torque in N·m). The only
+        friction code."""
         f_k, d_f, w_s, m_v = self.friction_cw if v >= 0.0 else self.friction_ccw
         x = v / w_s
         ex = math.exp(-x * x)
-        g = f_k + d_f * ex
+        if self.memory:
+            slip = self.slip_cw if v >= 0.0 else self.slip_ccw
+            speed = -v if v < 0.0 else v
+            if slip <= 0.0:
+                age = 0.0  # no memory this way: the steady age L/|v| is 0
+                g = f_k + d_f * ex
+            else:
+                saturated = AGE_SATURATION * slip / w_s
+                if age > saturated:
+                    age = saturated
+                decay = speed * h / slip
+                if decay < 1e-12:
+                    age = min(age + h, saturated)
+                else:
+                    age = age * math.exp(-decay) - slip / speed * math.expm1(-decay)
+                m = slip / (age * w_s) if age > 0.0 else math.inf
+                g = f_k + d_f * math.exp(-m * m)
+        else:
+            g = f_k + d_f * ex
         if self.ripple:
             g *= 1.0 + self.ripple * math.sin(self.ripple_n * (theta_m - self.base.angle(t)))
         s0 = self.sigma0
@@ -256,17 +316,21 @@ class AxisPlant:
                     z_new = max(z, z_max)
                 elif v < 0.0 and z_new < -z_max:
                     z_new = min(z, -z_max)
-        return z_new, s0 * z_new + self.sigma1 * damping * (z_new - z) / h + m_v * v
+        return z_new, age, s0 * z_new + self.sigma1 * damping * (z_new - z) / h + m_v * v
 
     def steady_friction_at(self, speed_rad_s: float, settle_s: float) -> float:
         """Friction torque (N·m) after sliding at a constant relative speed for ``settle_s``,
-        through the plant's own friction element and sub-step (the shaft speed is imposed)."""
-        z, f, t = 0.0, 0.0, 0.0
+        through the plant's own friction element (the shaft speed is imposed). Both states
+        have exact updates at a held speed, so long settles take longer steps (at most 20 000
+        of them, never shorter than the plant's sub-step)."""
+        steps = max(1, min(math.ceil(settle_s / self.h_max), 20_000))
+        h = settle_s / steps
+        z, age, f, t = 0.0, math.inf, 0.0, 0.0
         theta = 0.0
-        for _ in range(max(1, math.ceil(settle_s / self.h_max))):
-            z, f = self.friction_step(speed_rad_s, z, self.h_max, theta, t)
-            theta += speed_rad_s * self.h_max
-            t += self.h_max
+        for _ in range(steps):
+            z, age, f = self.friction_step(speed_rad_s, z, age, h, theta, t)
+            theta += speed_rad_s * h
+            t += h
         return f
 
     # -- sensing ---------------------------------------------------------------------------

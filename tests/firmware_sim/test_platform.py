@@ -170,3 +170,111 @@ def test_readme_platform_reference_is_current() -> None:
     from tools.readme_sections import read_section
 
     assert read_section("platform-reference") == platform_table(), "run tools/platform_doc.py"
+
+
+MEMORY = {"memory": {"slip_distance_cw_rad": 1e-3, "slip_distance_ccw_rad": 5e-4}}
+
+
+def test_frictional_memory_keeps_eq7_as_its_steady_state_and_f_max_as_breakaway() -> None:
+    cfg = platform_from_mapping(MEMORY)
+    for direction in ("cw", "ccw"):
+        assert steady_state(cfg)[direction]["max_relative_error"] < 0.005
+    for sign, f in ((1.0, cfg.friction.cw), (-1.0, cfg.friction.ccw)):
+        assert breakaway(cfg, sign) == pytest.approx(f.f_max, rel=0.03)
+
+
+@pytest.mark.parametrize("direction,slip", [("cw", 1e-3), ("ccw", 5e-4)])
+def test_after_a_speed_step_the_friction_relaxes_over_the_slip_distance(direction: str,
+                                                                         slip: float) -> None:
+    """Stepping from omega_s to 2 omega_s, the friction starts near its old value (the memory
+    still holds the slower speed's excess), not the new one, and has covered 1 - 1/e of the
+    way after about L of travel: far slower than the bristle's own g/sigma_0."""
+    cfg = platform_from_mapping(MEMORY).with_base("none")
+    plant = AxisPlant(cfg, 1e-3)
+    f = getattr(cfg.friction, direction)
+    sign = 1.0 if direction == "cw" else -1.0
+    v1, v2 = sign * f.omega_s, 2 * sign * f.omega_s
+    h = plant.h_max
+    z, age, x = 0.0, math.inf, 0.0
+    for _ in range(math.ceil(40 * slip / f.omega_s / h)):
+        z, age, old = plant.friction_step(v1, z, age, h, 0.0, 0.0)
+    new = abs(plant.steady_friction_at(v2, 60 * slip / f.omega_s))
+    at_l = None
+    while x < 5 * slip:
+        z, age, now = plant.friction_step(v2, z, age, h, 0.0, 0.0)
+        x += abs(v2) * h
+        if at_l is None and x >= slip:
+            at_l = abs(now)
+    covered = (abs(old) - at_l) / (abs(old) - new)
+    assert 0.5 < covered < 0.75  # 1 - 1/e = 0.63 for a small step; this one is not small
+    assert abs(now) == pytest.approx(new, rel=0.01)
+
+
+def test_a_resting_contact_ages_back_to_breakaway() -> None:
+    """Slide, stop, and the Stribeck excess comes back with dwell time: a short stop keeps
+    the shaft near kinetic friction, a long one restores f_max."""
+    cfg = platform_from_mapping(MEMORY).with_base("none")
+    plant = AxisPlant(cfg, 1e-3)
+    f = cfg.friction.cw
+    h = plant.h_max
+    z, age = 0.0, math.inf
+    for _ in range(20_000):
+        z, age, _ = plant.friction_step(0.05, z, age, h, 0.0, 0.0)  # 25 omega_s: no excess
+    def excess_after(rest_s: float) -> float:
+        a = age + rest_s
+        m = cfg.memory.slip_distance_cw_rad / (a * f.omega_s)
+        return math.exp(-m * m)
+    assert excess_after(0.01) < 0.01 and excess_after(10.0) > 0.99
+    # through the plant: at rest the age grows by the rest time, up to its saturation
+    _, aged, _ = plant.friction_step(0.0, z, age, 0.01, 0.0, 0.0)
+    assert aged == pytest.approx(age + 0.01)
+
+
+def test_the_platform_check_passes_with_memory_and_names_each_check() -> None:
+    from host.platform_check import memory_relaxation
+
+    relaxation = memory_relaxation(platform_from_mapping(MEMORY))
+    for direction, slip in (("cw", 1e-3), ("ccw", 5e-4)):
+        entry = relaxation[direction]
+        assert entry["slip_distance_rad"] == slip
+        assert entry["relaxation_rad"] == pytest.approx(slip, rel=0.25)
+    assert memory_relaxation(platform_from_mapping({"memory": {
+        "slip_distance_cw_rad": 0.0, "slip_distance_ccw_rad": 0.0}}))["cw"][
+        "relaxation_rad"] is None
+
+
+def test_platform_check_cli_passes_and_fails_by_its_limits(tmp_path: Path, capsys) -> None:
+    from host import platform_check
+    from host.cli import main
+
+    path = tmp_path / "memory.toml"
+    path.write_text("[memory]\nslip_distance_cw_rad = 0.001\nslip_distance_ccw_rad = 0.0005\n")
+    report_path = tmp_path / "check.json"
+    assert main(["platform", "check", "--platform", str(path), "--json",
+                 str(report_path)]) == 0
+    import json
+    checks = json.loads(report_path.read_text())["checks"]
+    assert checks["passed"] and checks["memory"]["configured"]
+    assert checks["steady_state"]["worst_relative_error"] < 0.005
+    assert checks["breakaway"]["worst_relative_error"] < 0.03
+    assert "memory: passed" in capsys.readouterr().out
+    report = json.loads(report_path.read_text())
+    report["memory"]["cw"]["relaxation_rad"] = 2e-3  # twice the slip distance
+    assert not platform_check.checks(report)["passed"]
+
+
+def test_the_oracle_adds_the_previous_periods_friction() -> None:
+    plant = AxisPlant(reference_platform().with_base("none"), 1e-3)
+    plant.oracle = True
+    plant.set_torque_command(0.5)
+    plant.end_period()
+    plant.advance(1e-3)
+    plant.end_period()
+    friction = plant.period_friction_nm  # the bristle's mean resistance over the period
+    impulse = plant.friction_impulse_nms
+    assert friction == pytest.approx(impulse / 1e-3) and friction > 0.01
+    plant.set_torque_command(0.5)
+    assert plant.torque_cmd_nm == pytest.approx(0.5 + friction, abs=plant.torque_lsb)
+    plant.oracle = False
+    plant.set_torque_command(0.5)
+    assert plant.torque_cmd_nm == pytest.approx(0.5, abs=plant.torque_lsb)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import struct
 
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -107,6 +108,34 @@ def test_rig_restart_and_truth_frames(h: Harness) -> None:
     assert not h.of(Function.RIG_TRUTH) and not h.net.platform.pending_restart
 
 
+def test_an_oracle_restart_feeds_the_plants_friction_back(h: Harness) -> None:
+    h.enable(int(ControlMode.TORQUE), 200_000)  # 0.2 N·m: loads the bristles, below breakaway
+    at = _sync_tick(h) + 5
+    _rig(h, at, int(RigFlag.RESTART | RigFlag.ORACLE))
+    h.net.run(40)
+    plant = h.net.platform.axes[1]
+    assert plant.oracle and plant.period_friction_nm > 0.05
+    # the amplifier gets the drive's command plus the friction of the previous period
+    assert plant.torque_cmd_nm == pytest.approx(0.2 + plant.period_friction_nm, abs=3e-3)
+    _rig(h, _sync_tick(h) + 5, int(RigFlag.RESTART))
+    h.net.run(10)
+    plant = h.net.platform.axes[1]
+    assert not plant.oracle and plant.torque_cmd_nm == pytest.approx(0.2, abs=3e-4)
+
+
+def test_telemetry_d_carries_the_encoder_the_tick_used(h: Harness) -> None:
+    h.enable(int(ControlMode.TORQUE), 800_000)  # beyond breakaway: the shaft turns
+    h.frames.clear()
+    h.net.run(200)
+    d = [fr.TELEMETRY_D.decode(f.data) for f in h.of(Function.TELEMETRY_D)]
+    sensors = [fr.SENSOR.decode(f.data) for f in h.of(Function.SENSOR)]
+    assert len(d) >= 190 and d[-1][4] != d[0][4]
+    assert {row[4] for row in d} <= {s[1] for s in sensors}  # the sensor frames' readings
+    answer = h.uds(struct.pack(">BH", 0x22, Did.ENCODER_RESOLUTION))
+    assert answer[:3] == b"\x62" + struct.pack(">H", Did.ENCODER_RESOLUTION)
+    assert int.from_bytes(answer[3:], "big") == h.drive.config.encoder_counts_per_rev
+
+
 def test_malformed_rig_frames_are_counted_not_fatal(h: Harness) -> None:
     platform = h.net.platform
     ident = fr.can_id(Function.RIG_CONTROL, 1)
@@ -125,6 +154,8 @@ def test_same_rig_restart_and_armed_start_give_identical_runs(
     runs = []
     for idle in (40, 137):
         h = Harness(fcpid_image)  # a fresh network each time, with its own history
+        # as experiments run: telemetry A and B beside the truth frame (SPEC, bus load)
+        assert h.uds(struct.pack(">BH", 0x2E, Did.TELEMETRY_FRAMES) + b"\x03")[0] == 0x6E
         h.enable(int(ControlMode.SPEED), 20_000)
         h.net.run(idle)
         at = _sync_tick(h) + 250
