@@ -165,14 +165,30 @@ def cmd_platform_check(args: argparse.Namespace) -> int:
         t.add_row(f"displacement at {p['torque_nm']:.3f} N·m held, µrad",
                   f"{p['displacement_rad'] * 1e6:.1f}", "",
                   f"elastic {p['elastic_estimate_rad'] * 1e6:.1f}")
+    mem = report["memory"]
+
+    def relaxation(d: str) -> str:
+        r = mem[d]["relaxation_rad"]
+        return "no memory" if r is None else f"{r * 1e3:.3f}"
+    t.add_row("friction relaxation after a speed step, mrad of travel", relaxation("cw"),
+              relaxation("ccw"), "slip distance " + " / ".join(
+                  f"{mem[d]['slip_distance_rad'] * 1e3:g}" for d in ("cw", "ccw")))
     ol = report["open_loop_step"]
     t.add_row(f"open-loop {ol['torque_nm']} N·m step, mean accel. rad/s²",
               f"{ol['mean_acceleration_rad_s2']:.2f}", "",
               f"(T-f_k)/J = {ol['coulomb_estimate_rad_s2']:.2f}")
     out.print(t)
+    c = report["checks"]
+    for name, label in (("steady_state", "steady state"), ("breakaway", "breakaway"),
+                        ("memory", "memory")):
+        check = c[name]
+        worst = check["worst_relative_error"]
+        figure = "not configured" if worst is None else f"worst {worst:.2%}"
+        out.print(f"{label}: {'passed' if check['passed'] else 'FAILED'} ({figure}, limit "
+                  f"{check['limit']:.1%})", highlight=False)
     if args.json:
         write_json(args.json, report)
-    return 0
+    return 0 if c["passed"] else 1
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -377,7 +393,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
     from host.embedded import EmbeddedEmulator
     from host.identify import IdentifyOptions, identify, parse_omega_s_pair
     from host.identify_report import (
-        friction_truth,
+        identification_truth,
         params_toml,
         public_report,
         write_plots,
@@ -409,7 +425,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
         image = build_controller_image(base.with_features(FeatureFlag.pid_baseline()))
         embedded = EmbeddedEmulator(platform, {args.node: image}).start()
         bus = embedded.bus
-        truth = friction_truth(platform)
+        truth = identification_truth(platform)
         source = f"embedded emulator ({args.platform or 'reference platform'})"
     try:
         client = embedded.client(args.node) if embedded is not None else DriveClient(
@@ -549,10 +565,11 @@ def cmd_image_read(args: argparse.Namespace) -> int:
 
 
 def _comparison_table(document: dict[str, Any], platform: str | None) -> Table:
-    from host.report import comparison_rows
+    from host.report import comparison_header, comparison_rows
 
-    table = Table(title=f"PID against FCPID (emulated {platform or 'reference platform'})")
-    for col in ("metric", "PID", "FCPID", "paper PID", "paper FCPID", "better"):
+    table = Table(title=f"the controllers against the paper (emulated "
+                        f"{platform or 'reference platform'})")
+    for col in comparison_header(document):
         table.add_column(col)
     for row in comparison_rows(document):
         table.add_row(*row)
@@ -634,9 +651,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     from contextlib import ExitStack
 
     from host.report import study_table, write_plots
-    from host.study import CONTROLLERS
+    from host.study import controller_setup
 
-    features = CONTROLLERS[args.controller]
+    features, oracle = controller_setup(args.controller)
     scales = tuple(float(x) for x in args.drift.split(",")) if args.drift else ()
     if any(s <= 0 for s in scales):
         raise ValueError(f"--drift: scales must be positive, got {args.drift}")
@@ -654,9 +671,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         if args.ablation:
             document["ablation"] = lab.ablation(args.experiment)
         elif scales:
-            document["drift"] = lab.drift(args.experiment, features, scales)
+            document["drift"] = lab.drift(args.experiment, features, scales, oracle)
         else:
-            figures, trace = lab.run(args.experiment, features)
+            figures, trace = lab.run(args.experiment, features, oracle)
             document[args.experiment] = figures
             plots = write_plots({args.experiment: {args.controller: trace}}, out_dir)
         document["sim_time_s"] = lab.sim_time_s
@@ -740,8 +757,11 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("experiment", choices=("square", "ramp", "isolation"),
                             help="square: Exp. 1; ramp: Exp. 2 (lowest smooth speed); "
                                  "isolation: Exp. 3")
-    experiment.add_argument("--controller", choices=("pid", "fcpid"), default="fcpid",
-                            help="the image's controller: FCPID or its PID baseline (eq 13)")
+    experiment.add_argument("--controller", choices=("pid", "fcpid", "oracle"), default="fcpid",
+                            help="the image's controller: FCPID or its PID baseline (eq 13); "
+                                 "oracle: the PID baseline plus the plant's own friction of "
+                                 "the previous period, the bound for any compensation (the "
+                                 "emulator's rig only)")
     experiment.add_argument("--image", help="controller image (embedded: run it; on a bus: "
                             "flash it first). Default: the Table 1 image tuned on the platform")
     experiment.add_argument("--platform", help="platform TOML for the embedded emulator")

@@ -6,7 +6,14 @@
   macroscopic motion is declared when the shaft has moved twice the pre-sliding deflection at
   breakaway (2·f_max/sigma_0) from rest: beyond anything the bristles can take elastically;
 * pre-sliding displacement at 25, 50 and 75 % of f_max (slow ramp, then held; full plant);
+* frictional memory: after a small speed step the friction relaxes to its new steady value
+  exponentially in travel; the relaxation length is fitted and compared with the slip
+  distance (the plant's friction element at imposed speeds);
 * open-loop torque step: acceleration against (T - f_k)/J.
+
+The checks, with the limits a platform must meet (``checks`` in the JSON; ``fcpid platform
+check`` exits 1 when one fails): steady state within 0.5 % of eq 7, breakaway within 3 % of
+f_max, memory relaxation length within 25 % of the slip distance.
 """
 
 from __future__ import annotations
@@ -27,6 +34,15 @@ RAMP_RATE_NM_S = 0.01
 """Slow enough that plastic creep near f_max stays far below the Stribeck speed."""
 STEP_TORQUE_NM = 0.6
 STEP_DURATION_S = 0.2
+STEADY_LIMIT = 0.005
+BREAKAWAY_LIMIT = 0.03
+MEMORY_LIMIT = 0.25
+MEMORY_STEP = 1.25
+"""The memory check's speed step: from omega_s to 1.25 omega_s (small, so the relaxation is
+the aging law's linear one, exponential in travel with length L)."""
+MEMORY_FIT_RAD = (0.3, 2.5)
+"""...fitted between these multiples of L of travel: after the bristle's own transient
+(g/sigma_0 of travel), while the remaining deviation still stands far above rounding."""
 
 
 def _configured(cfg: PlatformConfig, direction: str, speed: float) -> float:
@@ -47,8 +63,11 @@ def steady_state(cfg: PlatformConfig) -> dict[str, dict[str, list[float] | float
     for direction, sign in (("cw", 1.0), ("ccw", -1.0)):
         measured, configured = [], []
         for v in speeds:
-            # settle for many bristle time constants g/(sigma0·v) plus a floor
-            settle = max(0.2, 20.0 * 0.5 / (cfg.presliding.stiffness_nm_per_rad * v))
+            # settle for many bristle time constants g/(sigma0·v), and for many slip distances
+            # of frictional memory, plus a floor
+            slip = max(cfg.memory.slip_distance_cw_rad, cfg.memory.slip_distance_ccw_rad)
+            settle = max(0.2, 20.0 * 0.5 / (cfg.presliding.stiffness_nm_per_rad * v),
+                         20.0 * slip / v)
             measured.append(abs(plant.steady_friction_at(sign * float(v), settle)))
             configured.append(_configured(cfg, direction, float(v)))
         errors = [abs(m - c) / c for m, c in zip(measured, configured, strict=True)]
@@ -91,6 +110,63 @@ def presliding(cfg: PlatformConfig) -> list[dict[str, float]]:
     return out
 
 
+def memory_relaxation(cfg: PlatformConfig) -> dict[str, dict[str, float | None]]:
+    """Per direction: the configured slip distance and the relaxation length (rad) of the
+    friction after a speed step from omega_s to MEMORY_STEP·omega_s, fitted as an exponential
+    in travel (None without memory)."""
+    plant = AxisPlant(cfg.with_base("none"), PERIOD_S)
+    out: dict[str, dict[str, float | None]] = {}
+    for direction, sign in (("cw", 1.0), ("ccw", -1.0)):
+        slip = getattr(cfg.memory, f"slip_distance_{direction}_rad")
+        if slip <= 0.0:
+            out[direction] = {"slip_distance_rad": 0.0, "relaxation_rad": None}
+            continue
+        w_s = getattr(cfg.friction, direction).omega_s
+        v1, v2 = sign * w_s, sign * MEMORY_STEP * w_s
+        h = plant.h_max
+        z, age, t, x = 0.0, math.inf, 0.0, 0.0
+        for _ in range(math.ceil(40.0 * slip / w_s / h)):
+            z, age, _ = plant.friction_step(v1, z, age, h, x, t)
+        steady = _configured(cfg, direction, abs(v2))
+        travel, deviation = [], []
+        for _ in range(math.ceil(MEMORY_FIT_RAD[1] * slip / abs(v2) / h)):
+            z, age, f = plant.friction_step(v2, z, age, h, x, t)
+            x += abs(v2) * h
+            t += h
+            travel.append(x)
+            deviation.append(abs(f) - steady)
+        travel_a, dev = np.array(travel), np.abs(np.array(deviation))
+        fit = (travel_a >= MEMORY_FIT_RAD[0] * slip) & (dev > 0.0)
+        slope = float(np.polyfit(travel_a[fit], np.log(dev[fit]), 1)[0])
+        out[direction] = {"slip_distance_rad": slip,
+                          "relaxation_rad": -1.0 / slope if slope < 0 else None}
+    return out
+
+
+def checks(report: dict[str, Any]) -> dict[str, Any]:
+    """The pass/fail of each check against its limit (module docstring)."""
+    steady = max(report["steady_state"][d]["max_relative_error"] for d in ("cw", "ccw"))
+    breakaway = max(report["breakaway_relative_error"].values())
+    memory_errors = []
+    for entry in report["memory"].values():
+        if entry["slip_distance_rad"] > 0.0:
+            r = entry["relaxation_rad"]
+            memory_errors.append(math.inf if r is None else
+                                 abs(r / entry["slip_distance_rad"] - 1.0))
+    memory = max(memory_errors) if memory_errors else None
+    out = {
+        "steady_state": {"worst_relative_error": steady, "limit": STEADY_LIMIT,
+                         "passed": steady <= STEADY_LIMIT},
+        "breakaway": {"worst_relative_error": breakaway, "limit": BREAKAWAY_LIMIT,
+                      "passed": breakaway <= BREAKAWAY_LIMIT},
+        "memory": {"worst_relative_error": memory, "limit": MEMORY_LIMIT,
+                   "passed": memory is None or memory <= MEMORY_LIMIT,
+                   "configured": memory is not None},
+    }
+    out["passed"] = all(c["passed"] for c in out.values())
+    return out
+
+
 def open_loop_step(cfg: PlatformConfig) -> dict[str, float]:
     plant = AxisPlant(cfg.with_base("none"), PERIOD_S)
     plant.set_torque_command(STEP_TORQUE_NM)
@@ -117,14 +193,19 @@ def platform_check(cfg: PlatformConfig,
                   "ccw": cfg.friction.ccw.f_max * cfg.friction.drift}
     step("pre-sliding")
     pre = presliding(cfg)
+    step("frictional memory")
+    memory = memory_relaxation(cfg)
     step("open-loop step")
     ol = open_loop_step(cfg)
-    return {
+    report = {
         "steady_state": steady,
         "breakaway_nm": measured,
         "breakaway_configured_nm": configured,
         "breakaway_relative_error": {k: abs(measured[k] - configured[k]) / configured[k]
                                      for k in measured},
         "presliding": pre,
+        "memory": memory,
         "open_loop_step": ol,
     }
+    report["checks"] = checks(report)
+    return report

@@ -54,9 +54,12 @@ K_u by less than that."""
 def _growth(deviation: np.ndarray) -> float:
     """RMS deviation long after the disturbance over RMS deviation just after it: small, it
     decays; near or above 1, the oscillation is sustained or growing. The disturbance is ~1000
-    gyro noise levels, so noise does not decide."""
+    gyro noise levels, so noise does not decide. A response of zeros (no valid test at this
+    gain) counts as decaying."""
     early = _rms(deviation[EARLY_WINDOW[0]:EARLY_WINDOW[1]])
     late = _rms(deviation[LATE_WINDOW[0]:LATE_WINDOW[1]])
+    if early == 0.0 and late == 0.0:
+        return 0.0
     return late / early if early > 0 else math.inf
 
 
@@ -69,9 +72,17 @@ def _period(deviation: np.ndarray, period_s: float) -> float:
     return float(np.mean(np.diff(crossings))) * period_s
 
 
+SLIDING_TOLERANCE = 0.1
+"""A P-only gain takes part in the search only if its loop slides within this fraction of
+SLIDING_SPEED_RAD_S before the bump. Below that the proportional error cannot carry the
+friction, the shaft crawls or sticks, and whatever it does is no measure of the loop's
+stability margin: such a gain counts as below K_u."""
+
+
 def _speed_loop_response(params: ControllerParams, platform: PlatformConfig,
                          kp: float) -> np.ndarray:
-    """Speed deviation after a one-tick reference bump, P-only loop sliding at 0.3 rad/s."""
+    """Speed deviation after a one-tick reference bump, P-only loop sliding at 0.3 rad/s;
+    all zeros when the loop does not slide near that speed (see SLIDING_TOLERANCE)."""
     trial = replace(params.with_features(FeatureFlag(0)), kp=kp, ki=0.0, kd=0.0)
     image = build_controller_image(trial)
     s = image.header.scalings
@@ -83,6 +94,8 @@ def _speed_loop_response(params: ControllerParams, platform: PlatformConfig,
                     lambda n: (mode, bump if n == SETTLE_TICKS else base, 0))
     w = trace["gyro_rad_s"]
     steady = float(np.mean(w[SETTLE_TICKS - 100:SETTLE_TICKS]))
+    if abs(steady - SLIDING_SPEED_RAD_S) > SLIDING_TOLERANCE * SLIDING_SPEED_RAD_S:
+        return np.zeros(len(w) - SETTLE_TICKS)
     return w[SETTLE_TICKS:] - steady
 
 
@@ -132,7 +145,7 @@ def speed_loop_ultimate(params: ControllerParams, platform: PlatformConfig) -> U
     """K_u in N·m/(rad/s) and T_u of the P-only speed loop on ``platform``."""
     ceiling = 250.0 / params.speed_fs_rad_s * params.torque_fs_nm  # Q8.23 range
     return _bisect_ultimate(lambda kp: _speed_loop_response(params, platform, kp),
-                            0.05, 1.0, params.period_s, ceiling)
+                            0.5, 1.0, params.period_s, ceiling)
 
 
 def position_loop_ultimate(params: ControllerParams, platform: PlatformConfig) -> UltimateGain:
