@@ -163,7 +163,7 @@ class CyclicReader(can.Listener):
 TELEMETRY_COLUMNS = {
     "reference": "reference_rad_s", "feedforward": "feedforward_nm", "measured": "measured_rad_s",
     "command": "command_nm", "u_p": "u_p_nm", "u_i": "u_i_nm", "u_d": "u_d_nm",
-    "u_g": "u_g_nm", "state": "state", "flags": "flags",
+    "u_g": "u_g_nm", "state": "state", "flags": "flags", "encoder": "encoder_counts",
 }
 """Telemetry field -> CSV column (units in the names)."""
 

@@ -26,13 +26,13 @@ from host.client import DriveError
 from host.embedded import EmbeddedEmulator
 from host.flash import flash_image
 from host.identify import IdentifyOptions, identify
-from host.identify_report import friction_truth, params_toml, public_report
+from host.identify_report import identification_truth, params_toml, public_report
 from host.image_builder import build_controller_image
 from host.jsonio import write_json
 from host.params import ControllerParams, params_from_mapping
 from host.report import report_html, report_markdown, write_plots
 from host.sequence import Rig
-from host.study import CONTROLLERS, EXPERIMENTS, DriveLab, Plan
+from host.study import CONTROLLERS, EXPERIMENTS, ORACLE, DriveLab, Plan
 from host.tuning import ziegler_nichols
 from protocol.image import FeatureFlag
 from protocol.tomlschema import parse_toml_text
@@ -91,7 +91,7 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
             tell = step("identify")
             ident = identify(client, options.identify,
                              progress=lambda text, fraction: tell(text), rig=rig)
-            ident["truth"] = friction_truth(platform)
+            ident["truth"] = identification_truth(platform)
             ident["source"] = "embedded emulator"
             ident["options"] = asdict(options.identify)
             document["identification"] = {k: v for k, v in public_report(ident).items()
@@ -113,10 +113,10 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
             for experiment in EXPERIMENTS:
                 tell = step(experiment)
                 document[experiment], traces[experiment] = {}, {}
-                for controller, features in CONTROLLERS.items():
+                for controller in (*CONTROLLERS, ORACLE):
                     lab.progress = lambda text, c=controller, t=tell: t(f"{c} {text}")
                     tell(controller)
-                    figures, trace = lab.run(experiment, features)
+                    figures, trace = lab.run_controller(experiment, controller)
                     document[experiment][controller] = figures
                     traces[experiment][controller] = trace
             lab.close()

@@ -2,7 +2,7 @@
 
 Every test runs on the drive as a sequencer programme, so nothing depends on host timing.
 The host only uploads segments, waits for the sequence to finish and reads the telemetry of
-exactly those ticks (tick counters).
+exactly those ticks (tick counters), with the encoder reading each tick used (telemetry D).
 
 1. **Breakaway** (f_max, per direction). An open-loop torque ramp stops on the drive at the
    first tick |gyro| exceeds the motion threshold (5e-4 rad/s, 14 sigma of the reference
@@ -12,30 +12,45 @@ exactly those ticks (tick counters).
    detection (no noise does that at 7 sigma). Both count motion in the direction of the
    applied torque only, and only up to the tick the drive cut the torque: the shaft springs
    back when the torque is cut, and that rebound is neither the breakaway nor in its
-   direction. (Before this rule the rebound was what confirmed the breakaway.)
-   f_max is the torque commanded on the last tick before motion. A coarse fast ramp first
-   finds the range; then ``repeats`` slow ramps (0.02 N·m/s) measure, reported as mean ± spread.
-2. **Constant-speed sweep** in the closed speed loop: log-spaced speeds across the Stribeck
+   direction. f_max is the torque commanded on the last tick before motion. A coarse fast
+   ramp first finds the range; then ``repeats`` slow ramps (0.02 N·m/s) measure, reported as
+   mean ± spread. The encoder's travel from rest to that tick is the **breakaway
+   displacement**: the pre-sliding range the shaft crosses before it slides.
+2. **Pre-sliding** (per direction): a slow torque ramp from zero to 80 % of f_max and back.
+   The stiffness is the slope of torque against the encoder angle on the loading branch
+   (and, separately, the unloading one). An encoder count quantises the angle, so the fit
+   uses the instants the count changes, where the angle is known exactly (a multiple of the
+   count), not every sample: two counts of travel already give the slope. ``range_rad`` is
+   f_max/stiffness, the deflection of that spring at breakaway; the breakaway displacement
+   beside it includes the creep of the last few per cent before sliding.
+3. **Constant-speed sweep** in the closed speed loop: log-spaced speeds across the Stribeck
    region, stepping down in speed one direction at a time, and linear ones above with
    alternating direction so that net travel stays small; no segment travels further than
    ``max_travel_rad``. The steady torque is averaged over the second half of each segment; a
    point counts as steady sliding when its mean speed is within 10 % of the reference, its
-   torque varies by at most a quarter of its mean, and the shaft never stops (its speed
-   averaged over 5 ms stays above zero). A least-squares line over
-   the points above ``linear_from_rad_s`` gives f_k (intercept) and m_v (slope), eq 9, with
-   residuals and 95 % intervals.
-3. **Stribeck speed** by two methods: the intersection of eq 10's line f_ms + m_v·w with the
+   torque varies by at most a quarter of its mean, the shaft never stops (its speed averaged
+   over 5 ms stays above zero), and the torque has **settled**: its two quarters differ by
+   no more than 0.5 % plus three standard errors. Friction with memory relaxes over a slip
+   distance after every speed change; a point that has not settled is run again, longer (to
+   travel eight of its measured relaxation lengths before the window), and the median of
+   those lengths is reported. A least-squares line over the points above
+   ``linear_from_rad_s`` gives f_k (intercept) and m_v (slope), eq 9, with residuals and 95 %
+   intervals.
+4. **Stribeck speed** by two methods: the intersection of eq 10's line f_ms + m_v·w with the
    measured curve (log-linear interpolation), and a direct least-squares fit of eq 7 (grid on
    omega_s, linear in the rest). The one whose eq 7 curve, with the identified f_max, f_k and
    m_v, fits the Stribeck-region points with the smaller RMS residual is used. Neither is
    tried, and omega_s is reported as not identified (the report's ``error``), unless a
    steady point stands a tenth of f_max - f_k above the eq 9 line: a sweep that only slid
    steadily on the flat tail says nothing about where the curve rises.
-4. **Transition time**: speed steps from rest; t_yh is the time from the step to the first
-   macroscopic motion and u_in the controller output on the step's first tick. λ_J is the
+5. **Transition time** (paper §3.1): speed steps from rest; t_yh is the time from the step to
+   *macroscopic* motion: the encoder's travel beyond the measured breakaway displacement,
+   confirmed by continued motion (it stays beyond for 50 ms and travels on). Elastic
+   pre-sliding crosses any speed threshold within milliseconds and is not the end of the
+   static zone. u_in is the controller output on the step's first tick. λ_J is the
    least-squares fit of eq 12, t_yh = λ_J/√u_in, in log space (a power law with
-   multiplicative scatter). f_yh is set to 0.99, so the sigmoid reaches
-   99 % of f_max at t_yh (a choice, not a measurement).
+   multiplicative scatter); the free exponent is reported beside it. f_yh is set to 0.99,
+   so the sigmoid reaches 99 % of f_max at t_yh (a choice, not a measurement).
 """
 
 from __future__ import annotations
@@ -61,6 +76,11 @@ MOTION_THRESHOLD_RAD_S = 5e-4
 CONFIRM_TICKS = 50
 CONFIRM_DISPLACEMENT_RAD = 5e-5
 CONFIRM_SAMPLES = 3
+MACRO_CONFIRM_TICKS = 50
+"""Macroscopic motion (t_yh) is confirmed when the travel stays beyond the pre-sliding range
+for this many ticks and grows meanwhile by MACRO_CONFIRM_GROWTH of the range (at least two
+encoder counts)."""
+MACRO_CONFIRM_GROWTH = 0.1
 F_YH = 0.99
 TORQUE, SPEED, DISABLED = int(ControlMode.TORQUE), int(ControlMode.SPEED), int(
     ControlMode.DISABLED)
@@ -86,6 +106,17 @@ class IdentifyOptions:
     linear_from_rad_s: float = 0.08
     segment_s: float = 0.8
     startup_speeds_rad_s: tuple[float, ...] = (0.0005, 0.001, 0.002, 0.004)
+    presliding_fraction: float = 0.8
+    """The pre-sliding test ramps to this fraction of the measured f_max, and back: below
+    breakaway, where the bristles hold."""
+    presliding_rate_nm_s: float = 0.2
+    """...at this rate: quasi-static (the elastic speed rate/stiffness stays far below any
+    Stribeck speed), and a 14-bit torque step per 1.2 ms at the reference's scaling."""
+    settle_fraction: float = 0.005
+    """A sweep point has settled when its torque's two window quarters differ by no more than
+    this fraction of the mean, plus three standard errors."""
+    max_segment_s: float = 6.0
+    """Longest re-run of a sweep point that had not settled (s)."""
     steady_tolerance: float = 0.1
     """A sweep point counts when its mean speed is within 10 % of the reference (steady
     sliding); stick-slip points are reported but left out of the fits."""
@@ -103,7 +134,9 @@ class IdentifyOptions:
     points, per direction, standing above the eq 9 line by ``rise_fraction`` of f_max - f_k.
     One is enough, since the breakaway fixes the top of the curve."""
     rise_fraction: float = 0.1
-    startup_s: float = 0.4
+    startup_s: float = 0.8
+    """Each start-up step: long enough for the slowest to leave the pre-sliding range (the
+    integrator has to reach f_max first) and confirm."""
     fallback_omega_s_rad_s: tuple[float, float] | None = None
     """(cw, ccw) omega_s to use where the sweep cannot identify it, e.g. from a stiffer loop's
     run or the supplier's data; the report marks it "given". None: such a run fails."""
@@ -140,9 +173,12 @@ class Identifier:
         header: ImageHeader = client.image_header()
         self.scalings = header.scalings
         self.period_s = self.scalings.period_s
-        self.runner = BusSequenceRunner(client, rig)
+        self.runner = BusSequenceRunner(client, rig, encoder=True)
         client.write(Did.MOTION_THRESHOLD, int(self.scalings.speed_to_q31(
             MOTION_THRESHOLD_RAD_S)).to_bytes(4, "big", signed=True))
+        counts_per_rev = int.from_bytes(client.read(Did.ENCODER_RESOLUTION), "big")
+        self.rad_per_count = 2.0 * math.pi / counts_per_rev
+        """Encoder resolution (rad per count), from the drive."""
 
     @property
     def sim_ticks(self) -> int:
@@ -182,8 +218,17 @@ class Identifier:
                     return k
         return None
 
+    def travel_rad(self, trace: RunTrace, start: int, sign: int) -> np.ndarray:
+        """Encoder travel in direction ``sign`` from tick ``start`` (rad, one per tick)."""
+        counts = trace.encoder_counts
+        if counts is None:
+            raise DriveError("the drive sent no encoder telemetry (telemetry D)")
+        return (counts - counts[start]) * (sign * self.rad_per_count)
+
     def breakaway_trial(self, sign: int, low_nm: float, high_nm: float, rate_nm_s: float
-                        ) -> tuple[float | None, RunTrace]:
+                        ) -> tuple[float | None, float | None, RunTrace]:
+        """One ramp: (f_max, the encoder travel from rest to it in rad, the trace); (None,
+        None, trace) if no confirmed motion."""
         preload = self.scalings.ticks(max(low_nm / self.options.preload_rate_nm_s, 0.05))
         hold = self.scalings.ticks(0.1)  # let the pre-sliding transient of the preload die out
         pre = preload + hold
@@ -199,52 +244,91 @@ class Identifier:
         trace = self.run(segments)
         k = self._motion_tick(trace, pre, sign)
         if k is None or k <= pre:
-            return None, trace
-        return float(abs(trace.command_nm[k - 1])), trace
+            return None, None, trace
+        return (float(abs(trace.command_nm[k - 1])), float(self.travel_rad(trace, 0, sign)[k - 1]),
+                trace)
 
     def breakaway(self, sign: int) -> dict[str, Any]:
         o = self.options
-        coarse, _ = self.breakaway_trial(sign, 0.0, o.max_torque_nm, o.coarse_rate_nm_s)
+        coarse, _, _ = self.breakaway_trial(sign, 0.0, o.max_torque_nm, o.coarse_rate_nm_s)
         if coarse is None:
             raise DriveError(f"no breakaway below {o.max_torque_nm} N·m "
                              f"({'cw' if sign > 0 else 'ccw'})")
-        values, traces = [], []
+        values, displacements, traces = [], [], []
         for _ in range(o.repeats):
-            value, trace = self.breakaway_trial(sign, 0.85 * coarse,
-                                                min(1.3 * coarse, o.max_torque_nm),
-                                                o.ramp_rate_nm_s)
+            value, displacement, trace = self.breakaway_trial(
+                sign, 0.85 * coarse, min(1.3 * coarse, o.max_torque_nm), o.ramp_rate_nm_s)
             traces.append(trace)
             if value is not None:
                 values.append(value)
-            # return towards where we started, so repeated trials do not walk off
+                displacements.append(displacement)
         if not values:
             raise DriveError("no breakaway in the slow ramps")
         return {"f_max": float(np.mean(values)), "spread": float(np.ptp(values)),
-                "trials": values, "coarse": coarse, "traces": traces}
+                "trials": values, "coarse": coarse,
+                "displacement_rad": float(np.mean(displacements)),
+                "displacement_trials_rad": displacements, "traces": traces}
 
-    # -- 2./3. constant-speed sweep and Stribeck speed ---------------------------------
+    # -- 2. pre-sliding ------------------------------------------------------------------
+    def presliding(self, sign: int, f_max: float, breakaway_displacement_rad: float
+                   ) -> dict[str, Any]:
+        """The slow torque ramp below breakaway and back (see the module docstring)."""
+        o = self.options
+        peak = o.presliding_fraction * f_max
+        rest, ramp = self.scalings.ticks(0.2), self.scalings.ticks(peak / o.presliding_rate_nm_s)
+        peak_q = self.torque_q15(sign * peak)
+        segments = [SegmentSpec(TORQUE, rest, 0), SegmentSpec(TORQUE, ramp, 0, peak_q),
+                    SegmentSpec(TORQUE, rest, peak_q), SegmentSpec(TORQUE, ramp, peak_q, 0),
+                    SegmentSpec(TORQUE, rest, 0)]
+        trace = self.run(segments)
+        travel = self.travel_rad(trace, rest, sign)
+        torque = trace.command_nm * sign
+        loading = presliding_stiffness(torque[rest:rest + ramp + 1],
+                                       travel[rest:rest + ramp + 1], self.rad_per_count)
+        down = 2 * rest + ramp
+        unloading = presliding_stiffness(torque[down:down + ramp + 1],
+                                         travel[down:down + ramp + 1], self.rad_per_count)
+        stiffness = loading["stiffness_nm_per_rad"]
+        return {
+            "stiffness_nm_per_rad": stiffness,
+            "range_rad": f_max / stiffness if stiffness else None,
+            "breakaway_displacement_rad": breakaway_displacement_rad,
+            "unloading_stiffness_nm_per_rad": unloading["stiffness_nm_per_rad"],
+            "residual_deflection_rad": float(travel[-1]),
+            "peak_torque_nm": peak,
+            "loading": loading, "unloading": unloading,
+            "curve": {"torque_nm": [float(t) for t in torque[rest:rest + ramp + 1:10]],
+                      "deflection_rad": [float(x) for x in travel[rest:rest + ramp + 1:10]]},
+        }
+
+    # -- 3./4. constant-speed sweep and Stribeck speed ---------------------------------
     def sweep(self) -> dict[str, Any]:
         return constant_speed_sweep(self.run, self.scalings, self.options)
 
-    # -- 4. transition time --------------------------------------------------------------
-    def startup(self) -> dict[str, Any]:
+    # -- 5. transition time --------------------------------------------------------------
+    def startup(self, ranges_rad: dict[int, float]) -> dict[str, Any]:
+        """Speed steps from rest; ``ranges_rad`` is the pre-sliding range by direction sign."""
         o = self.options
         n = self.scalings.ticks(o.startup_s)
-        rows = []
+        rest = self.scalings.ticks(0.3)
+        rows, missed = [], []
         for v in o.startup_speeds_rad_s:
             for sign in (1, -1):
-                segments = [SegmentSpec(SPEED, self.scalings.ticks(0.3), 0),
+                segments = [SegmentSpec(SPEED, rest, 0),
                             SegmentSpec(SPEED, n, self.speed_q31(sign * v)),
-                            SegmentSpec(SPEED, self.scalings.ticks(0.3), 0)]
+                            SegmentSpec(SPEED, rest, 0)]
                 trace = self.run(segments)
-                start = self.scalings.ticks(0.3)
-                k = self._motion_tick(trace, start, sign)
-                u_in = abs(float(trace.command_nm[start]))
-                if k is not None and u_in > 0:
+                k = macroscopic_motion_tick(self.travel_rad(trace, rest, sign), rest,
+                                            ranges_rad[sign], self.rad_per_count)
+                u_in = abs(float(trace.command_nm[rest]))
+                if k is not None and k < rest + n and u_in > 0:
                     rows.append({"speed_rad_s": sign * v, "u_in_nm": u_in,
-                                 "t_yh_s": (k - start) * self.period_s})
-        if not rows:
-            raise DriveError("no start-up produced motion")
+                                 "t_yh_s": (k - rest) * self.period_s})
+                else:
+                    missed.append(sign * v)
+        if len(rows) < 2:
+            raise DriveError(f"no macroscopic motion within {o.startup_s} s of the start-up "
+                             f"steps at {', '.join(f'{v:g}' for v in missed)} rad/s")
         u = np.array([r["u_in_nm"] for r in rows])
         # one period is the measurement's resolution: a start-up within it counts as one
         t = np.maximum(np.array([r["t_yh_s"] for r in rows]), self.period_s)
@@ -254,17 +338,71 @@ class Identifier:
         log_lambda = float(np.mean(np.log(t) + 0.5 * np.log(u)))
         residual = np.log(t) - (log_lambda - 0.5 * np.log(u))
         x = u ** -0.5
+        exponent = (float(np.polyfit(np.log(u), np.log(t), 1)[0]) if np.ptp(np.log(u)) > 0
+                    else None)
         return {"lambda_j": math.exp(log_lambda),
                 "lambda_j_linear_fit": float(np.sum(t * x) / np.sum(x * x)),
                 "fit": "least squares of log t_yh = log lambda_J - log(u_in)/2",
-                "log_rms": float(np.sqrt(np.mean(residual ** 2))), "runs": rows}
+                "log_rms": float(np.sqrt(np.mean(residual ** 2))),
+                "free_exponent": exponent, "runs": rows,
+                "no_macroscopic_motion_rad_s": missed,
+                "t_yh_longest_s": float(np.max(t))}
+
+
+def macroscopic_motion_tick(travel_rad: np.ndarray, start: int, range_rad: float,
+                            count_rad: float) -> int | None:
+    """First tick from ``start`` at which the shaft has travelled beyond ``range_rad`` (the
+    pre-sliding range; ``travel_rad`` counts in the direction of motion) and goes on: it stays
+    beyond for MACRO_CONFIRM_TICKS and travels MACRO_CONFIRM_GROWTH of the range further (at
+    least two encoder counts) meanwhile. None if it never does."""
+    growth = max(MACRO_CONFIRM_GROWTH * range_rad, 2.0 * count_rad)
+    beyond = travel_rad > range_rad
+    for k in np.flatnonzero(beyond[start:]) + start:
+        end = k + MACRO_CONFIRM_TICKS
+        if end >= len(travel_rad):
+            return None
+        if beyond[k:end + 1].all() and travel_rad[end] - travel_rad[k] >= growth:
+            return int(k)
+    return None
+
+
+def presliding_stiffness(torque_nm: np.ndarray, travel_rad: np.ndarray, count_rad: float
+                         ) -> dict[str, Any]:
+    """Stiffness (N·m/rad) of one monotonic branch of a slow torque ramp.
+
+    A quantised encoder knows the angle exactly only where its count changes: there the angle
+    crossed a count boundary. Each change to a count not seen before on this branch gives one
+    (torque, count) point, the torque taken halfway between the two ticks; a least-squares line
+    through those between 5 % and 95 % of the branch's torque span gives the slope. Where in
+    its count the shaft started, and which boundary a change marks in each direction, is an
+    offset common to every point of the branch: it drops out of the slope.
+    ``stiffness_nm_per_rad`` is None with fewer than two such points."""
+    direction = 1 if torque_nm[-1] > torque_nm[0] else -1  # loading or unloading
+    counts = np.rint(travel_rad / count_rad).astype(np.int64)
+    extreme = np.maximum.accumulate(counts * direction)
+    changes = np.flatnonzero(extreme[1:] > extreme[:-1]) + 1  # a count not seen before
+    t = 0.5 * (torque_nm[changes - 1] + torque_nm[changes])
+    x = counts[changes] * count_rad
+    lo, hi = sorted((float(torque_nm[0]), float(torque_nm[-1])))
+    span = hi - lo
+    used = (t >= lo + 0.05 * span) & (t <= lo + 0.95 * span)
+    t, x = t[used], x[used]
+    out: dict[str, Any] = {"points": len(t), "stiffness_nm_per_rad": None}
+    if len(t) >= 2:
+        slope = float(np.polyfit(t, x, 1)[0])  # rad per N·m
+        if slope > 0:
+            out["stiffness_nm_per_rad"] = 1.0 / slope
+            if len(used) > 2:
+                out["residual_rms_rad"] = float(np.std(x - np.polyval(np.polyfit(t, x, 1), t)))
+    return out
 
 
 def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings: Scalings,
                          options: IdentifyOptions) -> dict[str, Any]:
-    """The closed-loop constant-speed sweep as one sequence through ``run`` (the drive over the
-    bus, or the co-simulation's runner): per direction, the mean speed and torque over the
-    second half of each segment, and whether that point slid steadily."""
+    """The closed-loop constant-speed sweep through ``run`` (the drive over the bus, or the
+    co-simulation's runner): per direction, the mean speed and torque over the second half of
+    each segment, and whether that point slid steadily. Points whose torque had not settled
+    are run again, longer, in a second sequence (module docstring, step 3)."""
     o = options
 
     def duration(v: float) -> int:
@@ -285,35 +423,134 @@ def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings:
              for v in stribeck]
     order += [(direction, sign, v) for v in linear
               for direction, sign in (("cw", 1), ("ccw", -1))]
-    segments = [SegmentSpec(SPEED, duration(v), limited_speed_q31(scalings, o, sign * v))
-                for _, sign, v in order]
+    first = _sweep_run(run, scalings, o, [(d, sign, v, duration(v)) for d, sign, v in order])
+    points: dict[str, list[dict[str, Any]]] = {"cw": [], "ccw": []}
+    again = []
+    for (direction, sign, v), point in zip(order, first["points"], strict=True):
+        longer = _longer_duration(point, v, scalings, o)
+        if point["settled"] or longer is None:
+            points[direction].append(point)
+        else:
+            again.append((direction, sign, v, longer))
+    traces = [first["trace"]]
+    if again:
+        second = _sweep_run(run, scalings, o, again)
+        traces.append(second["trace"])
+        for (direction, *_), point in zip(again, second["points"], strict=True):
+            points[direction].append({**point, "rerun": True})
+    relaxation: dict[str, float | None] = {}
+    for direction, direction_points in points.items():
+        direction_points.sort(key=lambda p: p["reference_rad_s"])
+        lengths = [p["relaxation_rad"] for p in direction_points
+                   if p.get("relaxation_rad") is not None]
+        relaxation[direction] = float(np.median(lengths)) if lengths else None
+    return {"points": points, "trace": traces[0], "traces": traces,
+            "rerun_points": len(again), "relaxation_rad": relaxation}
+
+
+def _longer_duration(point: dict[str, Any], v: float, scalings: Scalings,
+                     o: IdentifyOptions) -> int | None:
+    """Ticks for a re-run of a point that had not settled: its second half starts after
+    eight measured relaxation lengths of travel (three times as long when none was
+    measured), within ``max_segment_s`` and the travel limit; None if that is no longer."""
+    ticks = point["duration_ticks"]
+    relaxation = point.get("relaxation_rad")
+    wanted = (2.0 * 8.0 * relaxation / v if relaxation is not None
+              else 3.0 * ticks * scalings.period_s)
+    longer = scalings.ticks(min(max(wanted, 2.0 * ticks * scalings.period_s), o.max_segment_s,
+                                o.max_travel_rad / v))
+    return longer if longer > ticks else None
+
+
+def _sweep_run(run: Callable[[list[SegmentSpec]], RunTrace], scalings: Scalings,
+               o: IdentifyOptions, plan: list[tuple[str, int, float, int]]) -> dict[str, Any]:
+    """One sweep sequence: ``plan`` is (direction, sign, speed, ticks) per point, after a
+    run-in at the first point's speed (so that no point starts from rest: breakaway and a
+    rested contact's memory are not the curve), then 0.2 s at rest. Returns the trace and
+    each point's figures in plan order."""
+    segments = [SegmentSpec(SPEED, ticks, limited_speed_q31(scalings, o, sign * v))
+                for _, sign, v, ticks in plan]
+    run_in = scalings.ticks(min(SWEEP_RUN_IN_S, o.max_travel_rad / plan[0][2]))
+    segments.insert(0, SegmentSpec(SPEED, run_in, segments[0].start))
     segments.append(SegmentSpec(SPEED, scalings.ticks(0.2), 0))
     trace = run(segments)
-    points: dict[str, list[dict[str, Any]]] = {"cw": [], "ccw": []}
-    at = 0
-    for (direction, sign, v), segment in zip(order, segments[:-1], strict=True):
-        seg = segment.duration_ticks
-        window = slice(at + seg // 2, at + seg)
+    points = []
+    at = run_in
+    for _, sign, v, seg in plan:
+        points.append(_sweep_point(trace, slice(at + seg // 2, at + seg), sign, v, seg,
+                                   scalings, o))
         at += seg
-        speeds = trace.measured_rad_s[window] * sign
-        averaging = min(scalings.ticks(o.stop_window_s), len(speeds))
-        slowest = float(np.min(np.convolve(speeds, np.full(averaging, 1.0 / averaging),
-                                           mode="valid")))
-        speed = float(np.mean(speeds))
-        friction = float(np.mean(trace.command_nm[window])) * sign
-        spread = float(np.std(trace.command_nm[window]))
-        points[direction].append({
-            "speed_rad_s": speed,
-            "reference_rad_s": v,
-            "friction_nm": friction,
-            "torque_std_nm": spread,
-            "min_speed_rad_s": slowest,
-            "steady": abs(speed - v) <= o.steady_tolerance * v
-            and spread <= o.steady_torque_spread * abs(friction) and slowest > 0.0,
-        })
-    for direction_points in points.values():
-        direction_points.sort(key=lambda p: p["reference_rad_s"])
-    return {"points": points, "trace": trace}
+    return {"trace": trace, "points": points}
+
+
+def _sweep_point(trace: RunTrace, window: slice, sign: int, v: float, ticks: int,
+                 scalings: Scalings, o: IdentifyOptions) -> dict[str, Any]:
+    """One point's figures from its window (the second half of its segment)."""
+    speeds = trace.measured_rad_s[window] * sign
+    torque = trace.command_nm[window] * sign
+    averaging = min(scalings.ticks(o.stop_window_s), len(speeds))
+    slowest = float(np.min(np.convolve(speeds, np.full(averaging, 1.0 / averaging),
+                                       mode="valid")))
+    speed = float(np.mean(speeds))
+    friction = float(np.mean(torque))
+    spread = float(np.std(torque))
+    drift, tolerance, relaxation = torque_settling(torque, speed * scalings.period_s,
+                                                   o.settle_fraction)
+    settled = abs(drift) <= tolerance
+    return {
+        "speed_rad_s": speed,
+        "reference_rad_s": v,
+        "friction_nm": friction,
+        "torque_std_nm": spread,
+        "min_speed_rad_s": slowest,
+        "torque_drift_nm": drift,
+        "settle_tolerance_nm": tolerance,
+        "settled": settled,
+        "relaxation_rad": relaxation,
+        "duration_ticks": ticks,
+        "steady": abs(speed - v) <= o.steady_tolerance * v
+        and spread <= o.steady_torque_spread * abs(friction) and slowest > 0.0 and settled,
+    }
+
+
+SWEEP_RUN_IN_S = 0.5
+"""Run-in of every sweep sequence at its first speed (s)."""
+SETTLE_BLOCKS = 8
+"""A point's window is cut into this many blocks to estimate the noise of its torque mean."""
+
+
+def torque_settling(torque_nm: np.ndarray, travel_per_tick_rad: float, fraction: float
+                    ) -> tuple[float, float, float | None]:
+    """Has a sweep point's torque settled? (drift, tolerance, relaxation length).
+
+    ``drift`` is the mean of the window's second half minus that of its first (N·m);
+    ``tolerance`` is ``fraction`` of the mean plus three standard errors of that difference,
+    the errors from the scatter of SETTLE_BLOCKS block means about their straight line (so
+    that a trend does not pass for noise). ``relaxation`` is the travel (rad) over which the
+    torque relaxes, from the ratio of the steps between the window's thirds of an exponential
+    approach, when both steps go the same way, shrink, and stand clear of the noise; else
+    None."""
+    n = len(torque_nm) // SETTLE_BLOCKS * SETTLE_BLOCKS
+    if n < SETTLE_BLOCKS:
+        return 0.0, math.inf, None
+    blocks = torque_nm[len(torque_nm) - n:].reshape(SETTLE_BLOCKS, -1).mean(axis=1)
+    x = np.arange(SETTLE_BLOCKS)
+    residual = blocks - np.polyval(np.polyfit(x, blocks, 1), x)
+    block_sd = float(np.sqrt(np.sum(residual ** 2) / (SETTLE_BLOCKS - 2)))
+    half = SETTLE_BLOCKS // 2
+    drift = float(np.mean(blocks[half:]) - np.mean(blocks[:half]))
+    standard_error = block_sd * math.sqrt(2.0 / half)
+    tolerance = fraction * abs(float(np.mean(torque_nm))) + 3.0 * standard_error
+    third = len(torque_nm) // 3
+    m1, m2, m3 = (float(np.mean(torque_nm[k * third:(k + 1) * third])) for k in range(3))
+    d1, d2 = m2 - m1, m3 - m2
+    relaxation = None
+    # a third holds SETTLE_BLOCKS/3 blocks: three standard errors of a difference of two
+    noise = 3.0 * block_sd * math.sqrt(2.0 * 3.0 / SETTLE_BLOCKS)
+    if d1 * d2 > 0 and abs(d2) < abs(d1) and abs(d1) > max(noise, 1e-12) and (
+            travel_per_tick_rad > 0):
+        relaxation = -third * travel_per_tick_rad / math.log(d2 / d1)
+    return drift, tolerance, relaxation
 
 
 def _run_through(flags: np.ndarray, k: int) -> int:
@@ -470,30 +707,45 @@ def identify(client: DriveClient, options: IdentifyOptions | None = None,
     ident = Identifier(client, o, progress, rig)
     start = time.monotonic()
     report: dict[str, Any] = {"details": {}}
-    steps = 5
+    steps = 7
+    directions = (("cw", 1), ("ccw", -1))
     client.enable()
     try:
-        results = {}
-        for i, (direction, sign) in enumerate((("cw", 1), ("ccw", -1))):
+        results, presliding = {}, {}
+        for i, (direction, sign) in enumerate(directions):
             ident.progress(f"breakaway {direction}", i / steps)
             results[direction] = ident.breakaway(sign)
-        ident.progress("constant-speed sweep", 2 / steps)
+        for i, (direction, sign) in enumerate(directions):
+            ident.progress(f"pre-sliding {direction}", (2 + i) / steps)
+            presliding[direction] = ident.presliding(sign, results[direction]["f_max"],
+                                                     results[direction]["displacement_rad"])
+        ident.progress("constant-speed sweep", 4 / steps)
         sweep = ident.sweep()
-        ident.progress("start-up transition time", 3 / steps)
-        startup = ident.startup()
+        ident.progress("start-up transition time", 5 / steps)
+        startup = ident.startup({sign: presliding[direction]["breakaway_displacement_rad"]
+                                 for direction, sign in directions})
     finally:
         try:
             client.disable()
             ident.runner.close()
         except DriveError:
             pass
-    ident.progress("fitting", 4 / steps)
+    ident.progress("fitting", 6 / steps)
     report.update(fit_both_directions(sweep["points"], results, o))
+    report["presliding"] = {d: {k: v for k, v in presliding[d].items()
+                                if k not in ("loading", "unloading", "curve")}
+                            for d, _ in directions}
+    report["memory_relaxation_rad"] = sweep["relaxation_rad"]
     report["lambda_j"] = startup["lambda_j"]
-    report["details"]["lambda_j_fit"] = {k: startup[k] for k in ("fit", "log_rms",
-                                                                 "lambda_j_linear_fit")}
+    report["t_yh_longest_s"] = startup["t_yh_longest_s"]
+    report["details"]["lambda_j_fit"] = {k: startup[k] for k in (
+        "fit", "log_rms", "lambda_j_linear_fit", "free_exponent", "no_macroscopic_motion_rad_s")}
     report["f_yh"] = F_YH
     report["details"]["startup"] = startup["runs"]
+    report["details"]["sweep_reruns"] = sweep["rerun_points"]
+    for d, _ in directions:
+        report["details"][d]["presliding"] = {k: presliding[d][k] for k in (
+            "loading", "unloading", "curve")}
     report["sim_time_s"] = ident.sim_ticks * ident.period_s
     report["elapsed_s"] = time.monotonic() - start
     report["_sweep"] = sweep

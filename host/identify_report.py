@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import math
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
@@ -22,6 +23,25 @@ def friction_truth(platform: PlatformConfig) -> dict[str, dict[str, float]]:
                 for k in ("f_max", "f_k", "omega_s", "m_v")} for d in ("cw", "ccw")}
 
 
+def presliding_truth(platform: PlatformConfig) -> dict[str, dict[str, float]]:
+    """The emulator's configured pre-sliding and memory, as identification reports them:
+    the bristle stiffness, its deflection at breakaway f_max/stiffness (drift applied) and the
+    memory's slip distance, per direction."""
+    stiffness = platform.presliding.stiffness_nm_per_rad
+    friction = friction_truth(platform)
+    memory = platform.memory
+    return {d: {"stiffness_nm_per_rad": stiffness,
+                "range_rad": friction[d]["f_max"] / stiffness,
+                "memory_slip_rad": getattr(memory, f"slip_distance_{d}_rad")}
+            for d in ("cw", "ccw")}
+
+
+def identification_truth(platform: PlatformConfig) -> dict[str, Any]:
+    """What ``report.json`` holds as ``truth`` on an emulator: the friction per direction,
+    and the pre-sliding and memory under ``presliding``."""
+    return {**friction_truth(platform), "presliding": presliding_truth(platform)}
+
+
 def public_report(result: dict[str, Any]) -> dict[str, Any]:
     """The JSON document (drops the raw traces)."""
     return {k: v for k, v in result.items() if not k.startswith("_")}
@@ -30,6 +50,19 @@ def public_report(result: dict[str, Any]) -> dict[str, Any]:
 def friction_of(result: dict[str, Any], direction: str) -> FrictionParams:
     r = result[direction]
     return FrictionParams(f_max=r["f_max"], f_k=r["f_k"], omega_s=r["omega_s"], m_v=r["m_v"])
+
+
+T_YH_MAX_STEP_S = 0.01
+
+
+def t_yh_max_s(result: dict[str, Any], base: ControllerParams) -> float:
+    """The static zone's upper clamp for an identified image: the base's, raised (to the next
+    10 ms) to cover the longest start-up the identification measured, so the clamp never
+    cuts a transition time eq 12 was fitted to."""
+    longest = result.get("t_yh_longest_s")
+    if longest is None:
+        return base.t_yh_max_s
+    return max(base.t_yh_max_s, math.ceil(longest / T_YH_MAX_STEP_S - 1e-9) * T_YH_MAX_STEP_S)
 
 
 def params_toml(result: dict[str, Any], base: ControllerParams) -> str:
@@ -41,7 +74,8 @@ def params_toml(result: dict[str, Any], base: ControllerParams) -> str:
         lines += [f"[friction.{direction}]"] + [f"{k.name} = {getattr(f, k.name)!r}"
                                                 for k in fields(FrictionParams)] + [""]
     lines += ["[static_zone]", f"f_yh = {result['f_yh']!r}", f"lambda_j = {result['lambda_j']!r}",
-              f"t_yh_min_s = {base.t_yh_min_s!r}", f"t_yh_max_s = {base.t_yh_max_s!r}", "",
+              f"t_yh_min_s = {base.t_yh_min_s!r}", f"t_yh_max_s = {t_yh_max_s(result, base)!r}",
+              "",
               "[pid]", f"kp = {base.kp!r}", f"ki = {base.ki!r}", f"kd = {base.kd!r}",
               f"t_f = {base.t_f!r}", f"lambda1 = {base.lambda1!r}",
               f"lambda2 = {base.lambda2!r}", "",

@@ -23,7 +23,10 @@ from host.metrics import RESPONSE_BAND_RAD_S, SMOOTH_LIMIT_RAD
 from host.sequence import RunTrace
 
 ARCSEC_PER_RAD = 180.0 / math.pi * 3600.0
-LABELS = {"pid": "PID", "fcpid": "FCPID"}
+LABELS = {"pid": "PID", "fcpid": "FCPID", "oracle": "oracle (bound)"}
+"""Every controller a report can show, in table order; the bound last."""
+BOUND = "oracle"
+"""The emulator's oracle compensation: reported beside the controllers, never ranked."""
 
 PAPER: dict[str, dict[str, dict[str, Any]]] = {
     "square": {
@@ -79,34 +82,54 @@ def figure_value(results: dict[str, Any], experiment: str, key: str, controller:
     return float(value), f"{value:.4g}"
 
 
-def better(results: dict[str, Any], experiment: str, key: str) -> str:
-    """'FCPID', 'PID', 'tie' or '?' for one table row (lower is better for every row)."""
-    pid, _ = figure_value(results, experiment, key, "pid")
-    fcpid, _ = figure_value(results, experiment, key, "fcpid")
+def controllers_in(results: dict[str, Any]) -> list[str]:
+    """The controllers the results hold, in the order of :data:`LABELS` (the bound last)."""
+    present = {c for experiment, _, _, _ in ROWS
+               for c in results.get(experiment, {}) if c in LABELS}
+    return [c for c in LABELS if c in present]
+
+
+def best(results: dict[str, Any], experiment: str, key: str,
+         controllers: list[str] | None = None) -> str:
+    """The label of the controller with the lowest figure (lower is better in every row),
+    'tie', or '?' when a figure is missing. The oracle is a bound, not a contender. A bound
+    at the search floor beats any measured figure above it; two such bounds cannot be told
+    apart ('?')."""
+    names = [c for c in (controllers or controllers_in(results)) if c != BOUND]
     bound_key = key.replace("_deg_s", "_at_most_deg_s")
-    entries = results.get(experiment, {})
-    pid_b = entries.get("pid", {}).get(bound_key) if bound_key != key else None
-    fc_b = entries.get("fcpid", {}).get(bound_key) if bound_key != key else None
-    if pid_b is not None and fc_b is not None:
-        return "?"  # both below the search range
-    # a bound at the search floor beats any measured figure above it
-    pid = pid if pid is not None else pid_b
-    fcpid = fcpid if fcpid is not None else fc_b
-    if pid is None or fcpid is None:
+    values = []
+    for name in names:
+        value, _ = figure_value(results, experiment, key, name)
+        at_most = (results.get(experiment, {}).get(name, {}).get(bound_key)
+                   if bound_key != key else None)
+        if value is None and at_most is None:
+            return "?"
+        values.append((value if value is not None else at_most, value is None, name))
+    if not values:
         return "?"
-    if math.isclose(pid, fcpid, rel_tol=1e-9):
-        return "tie"
-    return "FCPID" if fcpid < pid else "PID"
+    lowest = min(v for v, _, _ in values)
+    winners = [(bound, name) for v, bound, name in values
+               if math.isclose(v, lowest, rel_tol=1e-9)]
+    if len(winners) > 1:
+        return "?" if all(bound for bound, _ in winners) else "tie"
+    return LABELS[winners[0][1]]
 
 
-def comparison_rows(results: dict[str, Any]) -> list[tuple[str, str, str, str, str, str]]:
-    """(label, PID, FCPID, paper PID, paper FCPID, better) for every metric."""
+def comparison_header(results: dict[str, Any]) -> tuple[str, ...]:
+    """Column titles of :func:`comparison_rows`."""
+    return ("metric", *(LABELS[c] for c in controllers_in(results)), "paper PID",
+            "paper FCPID", "best")
+
+
+def comparison_rows(results: dict[str, Any]) -> list[tuple[str, ...]]:
+    """(label, each controller's figure, paper PID, paper FCPID, best) for every metric."""
+    controllers = controllers_in(results)
     rows = []
     for experiment, key, label, _ in ROWS:
         paper = PAPER[experiment][key]
-        rows.append((label, figure_value(results, experiment, key, "pid")[1],
-                     figure_value(results, experiment, key, "fcpid")[1],
-                     str(paper["pid"]), str(paper["fcpid"]), better(results, experiment, key)))
+        rows.append((label, *(figure_value(results, experiment, key, c)[1] for c in controllers),
+                     str(paper["pid"]), str(paper["fcpid"]),
+                     best(results, experiment, key, controllers)))
     return rows
 
 
@@ -254,11 +277,16 @@ def report_markdown(results: dict[str, Any], plots: list[Path]) -> str:
                              "ω_s rad/s (truth)", "m_v N·m·s/rad (truth)"), rows))
         if "lambda_j" in ident:
             parts.append(f"\nλ_J = {ident['lambda_j']:.4g} s·√(N·m), f_yh = {ident.get('f_yh')}")
-    parts += ["", "## PID against FCPID (paper §5)", "",
-              _table(("metric", "PID", "FCPID", "paper PID", "paper FCPID", "better"),
-                     comparison_rows(results))]
+    parts += ["", "## The controllers against the paper (§5)", "",
+              _table(comparison_header(results), comparison_rows(results))]
     parts += ["", "The paper's FCPID isolation figures disagree with each other: 0.08° of 10° "
               "is −41.9 dB, not −44.7 dB. Lower is better in every row."]
+    if BOUND in controllers_in(results):
+        parts += ["", "The oracle is not a controller: the PID baseline with the emulator "
+                  "adding the plant's own friction torque of the previous control period to "
+                  "every command. It is the bound for any friction compensation on this "
+                  "plant, so each controller's figures can be read against what perfect "
+                  "friction knowledge gets."]
     if plots:
         parts += ["", "## Plots", ""]
         parts += [f"![{p.stem}]({p.name})" for p in plots]

@@ -26,6 +26,9 @@ from protocol.uds import Did, Nrc, SegmentSpec
 
 EXPERIMENT_TELEMETRY_MASK = 0x03
 """Telemetry A and B: reference, feed-forward, measured speed and command (DID 0xFD23)."""
+ENCODER_TELEMETRY_MASK = 0x0B
+"""Telemetry A, B and D: the experiment's columns plus the encoder (identification's torque
+tests measure angle against torque; they need no truth frame)."""
 FIRST_ARM_MARGIN_TICKS = 400
 MAX_ARM_MARGIN_TICKS = 25_000
 
@@ -42,6 +45,8 @@ class RunTrace:
     period_s: float
     inertial_angle_rad: np.ndarray | None = None
     base_angle_rad: np.ndarray | None = None
+    encoder_counts: np.ndarray | None = None
+    """The encoder reading each tick used, unwrapped (counts; None unless telemetry D ran)."""
 
     def __len__(self) -> int:
         return len(self.measured_rad_s)
@@ -58,6 +63,8 @@ class Rig:
     seed: int = 0
     friction_scale: float = 1.0
     runs: int = 0
+    oracle: bool = False
+    """Restarted axes run the oracle compensation (RigFlag.ORACLE)."""
 
     def next_seed(self) -> int:
         self.runs += 1
@@ -67,14 +74,19 @@ class Rig:
 class BusSequenceRunner:
     """Runs sequences on a drive through :class:`DriveClient`."""
 
-    def __init__(self, client: DriveClient, rig: Rig | None = None) -> None:
+    def __init__(self, client: DriveClient, rig: Rig | None = None,
+                 encoder: bool = False) -> None:
+        """``encoder``: collect the encoder column (telemetry D) instead of the rig's truth."""
         self.client = client
         self.rig = rig
+        self.encoder = encoder
         header = client.image_header()
         self.period_s = header.scalings.period_s
         self.margin = FIRST_ARM_MARGIN_TICKS
         self.sim_ticks = 0
-        if rig is not None:
+        if encoder:
+            client.write(Did.TELEMETRY_FRAMES, bytes((ENCODER_TELEMETRY_MASK,)))
+        elif rig is not None:
             client.write(Did.TELEMETRY_FRAMES, bytes((EXPERIMENT_TELEMETRY_MASK,)))
 
     def close(self) -> None:
@@ -114,8 +126,9 @@ class BusSequenceRunner:
         rig = self.rig
         assert rig is not None
         seed = rig.next_seed()
-        flags = int(RigFlag.RESTART | RigFlag.TRUTH | (RigFlag.BASE_MOTION if base_motion
-                                                       else 0))
+        flags = int(RigFlag.RESTART | (0 if self.encoder else RigFlag.TRUTH)
+                    | (RigFlag.BASE_MOTION if base_motion else 0)
+                    | (RigFlag.ORACLE if rig.oracle else 0))
         while True:
             start = self._sync_now() + self.margin
             self.client.rig_control(start, seed, rig.friction_scale, flags)
@@ -151,8 +164,10 @@ class BusSequenceRunner:
         reader = self.client.reader
         first, count = results["first_tick"], results["ticks_run"]
         wanted = {(first + k) & 0xFFFF: k for k in range(count)}
-        columns = {name: np.full(count, np.nan) for name in (
-            "reference_rad_s", "measured_rad_s", "command_nm", "feedforward_nm")}
+        names = ["reference_rad_s", "measured_rad_s", "command_nm", "feedforward_nm"]
+        if self.encoder:
+            names.append("encoder_counts")
+        columns = {name: np.full(count, np.nan) for name in names}
         deadline = time.monotonic() + 10.0
         while True:
             with reader.lock:
@@ -162,14 +177,17 @@ class BusSequenceRunner:
                 if k is not None and "command_nm" in row and "reference_rad_s" in row:
                     for name, column in columns.items():
                         column[k] = row.get(name, np.nan)
-            if not np.isnan(columns["measured_rad_s"]).any() or time.monotonic() > deadline:
+            if not any(np.isnan(c).any() for c in columns.values()) or (
+                    time.monotonic() > deadline):
                 break
             time.sleep(0.02)
-        lost = int(np.isnan(columns["measured_rad_s"]).sum())
+        lost = max(int(np.isnan(c).sum()) for c in columns.values())
         if lost:
             raise DriveError(f"{lost} of {count} telemetry ticks lost")
+        if self.encoder:
+            columns["encoder_counts"] = unwrap_counts(columns["encoder_counts"])
         angle = base = None
-        if start is not None:
+        if start is not None and not self.encoder:
             with reader.lock:
                 truth = dict(reader.truth)
             pairs = [truth.get(start + k) for k in range(count)]
@@ -181,6 +199,13 @@ class BusSequenceRunner:
         self.sim_ticks += count
         return RunTrace(period_s=self.period_s, inertial_angle_rad=angle, base_angle_rad=base,
                         **columns)
+
+
+def unwrap_counts(low16: np.ndarray) -> np.ndarray:
+    """Low 16 bits of an encoder count, tick by tick -> the count unwrapped from the first
+    reading (int64): a real axis moves far less than 32768 counts per period."""
+    steps = (np.diff(low16.astype(np.int64)) + 32768) % 65536 - 32768
+    return np.concatenate(([0], np.cumsum(steps))).astype(np.int64)
 
 
 def detect_rig(client: DriveClient, timeout_s: float = 1.0) -> bool:

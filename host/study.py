@@ -23,6 +23,21 @@ CONTROLLERS: dict[str, FeatureFlag] = {
     "pid": FeatureFlag.pid_baseline(),
     "fcpid": FeatureFlag.fcpid(),
 }
+ORACLE = "oracle"
+"""Not a controller: the PID baseline with the emulator's rig adding the plant's own friction
+of the previous control period to every command (RigFlag.ORACLE). The bound for any friction
+compensation; only the emulator can give it."""
+ORACLE_FEATURES = FeatureFlag.pid_baseline()
+
+
+def controller_setup(name: str) -> tuple[FeatureFlag, bool]:
+    """A ``--controller`` name -> (the image flags it runs, whether the rig's oracle runs)."""
+    if name == ORACLE:
+        return ORACLE_FEATURES, True
+    if name not in CONTROLLERS:
+        raise ValueError(f"unknown controller {name!r} (one of "
+                         f"{', '.join([*CONTROLLERS, ORACLE])})")
+    return CONTROLLERS[name], False
 ABLATIONS: dict[str, FeatureFlag] = {
     "feed-forward": FeatureFlag.FEEDFORWARD,
     "static zone": FeatureFlag.STATIC_ZONE,
@@ -114,8 +129,10 @@ class DriveLab:
                 "isolation_db": result.isolation_db,
                 "base_amplitude_deg": math.degrees(result.base_amplitude_rad)}, result
 
-    def run(self, experiment: str, features: FeatureFlag) -> tuple[dict[str, Any], Any]:
-        """One experiment with one controller: (JSON figures, traces for the plots)."""
+    def run(self, experiment: str, features: FeatureFlag, oracle: bool = False
+            ) -> tuple[dict[str, Any], Any]:
+        """One experiment with one controller: (JSON figures, traces for the plots).
+        ``oracle``: the rig adds the plant's friction to the commands (emulator only)."""
         if experiment not in EXPERIMENTS:
             raise ValueError(f"unknown experiment {experiment!r} (one of "
                              f"{', '.join(EXPERIMENTS)})")
@@ -123,12 +140,27 @@ class DriveLab:
             raise ValueError(f"{experiment} is judged on the true inertial angle, which only "
                              "the emulator's rig provides (RIG_TRUTH); on this bus only "
                              "'square' can run")
+        if oracle and self.rig is None:
+            raise ValueError("the oracle compensation adds the plant's own friction, which "
+                             "only the emulator knows: it needs the emulator's rig, and this "
+                             "bus has none")
         self.use_features(features)
-        if experiment == "square":
-            return self.square()
-        if experiment == "ramp":
-            return self.ramp()
-        return self.isolation()
+        if self.rig is not None:
+            self.rig.oracle = oracle
+        try:
+            if experiment == "square":
+                return self.square()
+            if experiment == "ramp":
+                return self.ramp()
+            return self.isolation()
+        finally:
+            if self.rig is not None:
+                self.rig.oracle = False
+
+    def run_controller(self, experiment: str, name: str) -> tuple[dict[str, Any], Any]:
+        """One experiment with a named controller (``pid``, ``fcpid`` or ``oracle``)."""
+        features, oracle = controller_setup(name)
+        return self.run(experiment, features, oracle)
 
     # -- studies --------------------------------------------------------------------------
     def ablation(self, experiment: str) -> dict[str, dict[str, Any]]:
@@ -140,7 +172,8 @@ class DriveLab:
         return rows
 
     def drift(self, experiment: str, features: FeatureFlag,
-              scales: tuple[float, ...] = DRIFT_SCALES) -> dict[str, dict[str, Any]]:
+              scales: tuple[float, ...] = DRIFT_SCALES, oracle: bool = False
+              ) -> dict[str, dict[str, Any]]:
         """The emulator's friction scaled against an unchanged image (needs the rig)."""
         if self.rig is None:
             raise ValueError("--drift scales the emulator's friction: it needs the emulator")
@@ -150,7 +183,7 @@ class DriveLab:
             for scale in scales:
                 self.progress(f"drift: {experiment} with friction × {scale}")
                 self.rig.friction_scale = nominal * scale
-                rows[f"{scale:g}"], _ = self.run(experiment, features)
+                rows[f"{scale:g}"], _ = self.run(experiment, features, oracle)
         finally:
             self.rig.friction_scale = nominal
         return rows

@@ -1,15 +1,26 @@
-"""Calibrate and report the reference platform against the paper's PID figures.
+"""Calibrate the reference platform: the owner's targets in their order of priority.
 
     python tools/calibrate.py [--platform FILE] [--rule classic] [--json FILE]
-    python tools/calibrate.py --search [--json FILE]
+    python tools/calibrate.py --search [--workers N] [--json FILE]
 
-Procedure (ARCHITECTURE.md §6): the friction is Table 1 and is never touched. For a platform,
-the gains come from critical proportioning on that platform (host/tuning.py), and then the
-**PID baseline** runs the paper's three experiments. ``--search`` evaluates a documented grid
-of the *unknown* plant parameters (gyro bandwidth and delay, pre-sliding stiffness) and ranks
-them by distance to the paper's PID figures only. FCPID figures are printed as the prediction
-and play no part in the ranking. The figures are printed beside the paper's as Markdown;
-``--json`` also writes every figure (the ramp profile, the identification sweep's steadiness).
+Procedure (docs/calibration.md): the steady-state friction is Table 1's eq 7 and breakaway is
+f_max; only the plant's unknowns are chosen. For a platform, the gains come from critical
+proportioning on that platform (host/tuning.py); then, in the co-simulation, the targets are
+judged in this order when they cannot all be met:
+
+1. identification: the sweep of ``fcpid identify`` (its own code, on the factory PID) gives
+   f_k and m_v within 5 % and omega_s within 25 % of the truth, both directions;
+2. the **oracle** compensation (the plant's own friction of the previous period added to the
+   PID command, the bound for any compensator) reaches the paper's FCPID Exp. 1 figures:
+   steady-state error <= 0.05 °/s, response <= 20 ms, overshoot <= 30 %;
+3. the PID baseline crawls in Exp. 1: error >= 0.1 °/s and overshoot >= 20 %;
+4. PID isolation in Exp. 3 is -38.1 ± 2 dB, or as close as (1)-(3) allow;
+5. PID ramps are smooth (<= 10") at 0.0328, 0.05 and 0.1 °/s.
+
+``--search`` evaluates a documented grid of the unknowns and ranks it by that order (each
+plant's first three targets met or not, then its distance to the isolation band, then the
+ramps). FCPID never takes part in choosing: its figures are printed, for the chosen plant
+only, as the prediction. The figures are printed as Markdown; ``--json`` writes them all.
 """
 
 from __future__ import annotations
@@ -18,6 +29,8 @@ import argparse
 import itertools
 import json
 import math
+import multiprocessing
+import re
 import sys
 from dataclasses import asdict
 from pathlib import Path
@@ -61,18 +74,48 @@ from tools.cosim_runner import CosimSequenceRunner  # noqa: E402
 PAPER_PID = {"lowest_smooth_speed_deg_s": 0.0328, "isolation_db": -38.1}
 PAPER_FCPID = {"steady_state_error_deg_s": 0.05, "response_time_ms": 15.0,
                "lowest_smooth_speed_deg_s": 0.0043, "isolation_db": -44.7}
-OSCILLATING_ERROR = 5.0
-"""Square-wave error, in amplitudes, above which a tuned PID counts as oscillating."""
+ORACLE_TARGET = {"steady_state_error_deg_s": 0.05, "response_time_ms": 20.0,
+                 "overshoot_pct": 30.0}
+"""Target 2: what perfect friction knowledge must reach on the paper's plant (its FCPID did)."""
+CRAWL_TARGET = {"steady_state_error_deg_s": 0.1, "overshoot_pct": 20.0}
+"""Target 3: the PID baseline's visible crawl and overshoot in Exp. 1 (at least these)."""
+ISOLATION_BAND_DB = 2.0
+SMOOTH_SPEEDS_DEG_S = (0.0328, 0.05, 0.1)
+"""Target 5: the PID ramps that must be smooth."""
+IDENTIFICATION_TOLERANCE = {"f_k": 0.05, "m_v": 0.05, "omega_s": 0.25}
 PROFILE_SPEEDS_DEG_S = tuple(float(v) for v in np.geomspace(0.001, 0.3, 10))
 
 SEARCH_GRID = {
-    "gyro.bandwidth_hz": (100.0, 60.0, 40.0, 30.0),
-    "gyro.delay_samples": (0, 1, 2, 3),
+    "axis.inertia_scale": (1.0, 0.5, 0.25, 0.125),
+    "gyro.bandwidth_hz": (100.0, 80.0, 60.0),
+    "gyro.delay_samples": (0, 2, 4),
     "presliding.stiffness_nm_per_rad": (1.5e3, 1.5e4),
+    "presliding.damping_nms_per_rad": (3.0, 18.0),
+    "memory.slip_distance_rad": (0.0, 5e-4, 1e-3, 2e-3),
 }
-"""Unknown plant parameters searched: the gyro's output lag, which sets the loop's softness,
-and the bristle stiffness; everything else stays at the reference defaults. Structural modes
-and heavier payloads were tried before (docs/calibration.md)."""
+"""Unknown plant parameters searched. ``axis.inertia_scale`` scales both inertias of the
+reference (payload 0.018, shaft 0.004 kg·m²): critical proportioning scales every gain with
+the inertia, so a lighter axis has a softer loop against the same friction at the same
+bandwidth. ``memory.slip_distance_rad`` sets both directions. The gyro's output lag and
+delay set the loop's bandwidth; the bearing's pre-sliding stiffness and damping, and the
+frictional memory, the friction's dynamics. Everything else stays at the defaults.
+Structural modes were tried in earlier rounds (docs/calibration.md)."""
+REFERENCE_INERTIA_KG_M2 = {"load_inertia_kg_m2": 0.018, "motor_inertia_kg_m2": 0.004}
+
+REFINE_STEPS: dict[str, tuple[str, float, float, float]] = {
+    "axis.inertia_scale": ("times", 0.85, 0.05, 4.0),
+    "gyro.bandwidth_hz": ("times", 0.85, 20.0, 400.0),
+    "gyro.delay_samples": ("plus", 1, 0, 8),
+    "presliding.stiffness_nm_per_rad": ("times", 1.5, 300.0, 1e5),
+    "presliding.damping_nms_per_rad": ("times", 2.0, 0.1, 50.0),
+    "presliding.elastic_fraction": ("plus", 0.1, 0.0, 0.9),
+    "memory.slip_distance_rad": ("times", 2.0, 1.25e-4, 8e-3),
+}
+"""``--refine``: the moves of the local search from the grid's best plant (kind, step, lowest,
+highest): a factor or an increment each way, within physical bounds."""
+REFINE_MIN_GAIN_DB = 0.1
+"""A move is taken only if it brings the isolation at least this much closer (or meets a
+higher-priority target it did not): below that, differences are the seeds' spread."""
 
 
 STABILITY_GRID_RAD_S = np.geomspace(1e-6, 1.0, 6001)
@@ -150,115 +193,316 @@ def constant_speed_holds(runner: CosimSequenceRunner, scalings) -> dict:
     return out
 
 
+def _runners(platform, params) -> dict:
+    """The PID baseline image, its runner and the oracle's (the same image plus the rig's
+    friction of the previous period)."""
+    image = build_controller_image(params.with_features(FeatureFlag.pid_baseline()))
+    return {"image": image, "pid": CosimSequenceRunner(image, platform, seed=platform.seed),
+            "oracle": CosimSequenceRunner(image, platform, seed=platform.seed, oracle=True)}
+
+
+def _tuning(platform, rule: str) -> tuple[dict, object]:
+    tuning = ziegler_nichols(load_params(REFERENCE_PARAMS), platform, rule)
+    return ({"rule": rule, "speed_ku": tuning.speed.gain, "speed_tu_s": tuning.speed.period_s,
+             "position_ku": tuning.position.gain, "kp": tuning.params.kp,
+             "ki": tuning.params.ki, "kd": tuning.params.kd, "kpos": tuning.params.kpos,
+             "loop_bandwidth_hz": tuning.loop_bandwidth_hz}, tuning.params)
+
+
+def screen(platform, rule: str = DEFAULT_RULE) -> dict:
+    """Targets 2-4 (cheap): tuning, the PID's and the oracle's square wave, PID isolation."""
+    tuning, params = _tuning(platform, rule)
+    runners = _runners(platform, params)
+    scal = runners["image"].header.scalings
+    pid_square, _ = square_wave(runners["pid"], scal)
+    oracle_square, _ = square_wave(runners["oracle"], scal)
+    iso = isolation(runners["pid"], scal, platform.base.frequency_hz)
+    return {"tuning": tuning,
+            "pid": {"square": pid_square.as_json(), "isolation_db": iso.isolation_db,
+                    "isolation_max_error_deg": math.degrees(iso.max_error_rad)},
+            "oracle": {"square": oracle_square.as_json()}}
+
+
+def complete(platform, result: dict, rule: str = DEFAULT_RULE) -> dict:
+    """Targets 1 and 5 for a screened plant: the identification sweep and the PID ramps."""
+    _, params = _tuning(platform, rule)
+    runners = _runners(platform, params)
+    scal = runners["image"].header.scalings
+    pid = result["pid"]
+    pid["identification_sweep"] = sweep_steadiness(runners["pid"], scal, platform)
+    pid["ramp_max_error_arcsec"] = {
+        f"{v:g}": ramp(runners["pid"], scal, math.radians(v)).max_error_rad / ARCSEC
+        for v in SMOOTH_SPEEDS_DEG_S}
+    return result
+
+
+def targets(result: dict) -> dict:
+    """Each of the five targets: met or not, with the figure it was judged on."""
+    pid, oracle = result["pid"], result["oracle"]
+    out: dict = {}
+    sweep = pid.get("identification_sweep")
+    if sweep is not None:
+        errors = sweep["errors_pct"]
+        worst = {k: max((abs(errors[d][k]) if errors[d][k] is not None else math.inf)
+                        for d in ("cw", "ccw")) for k in IDENTIFICATION_TOLERANCE}
+        out["identification"] = {"met": all(worst[k] <= 100 * tol for k, tol in
+                                            IDENTIFICATION_TOLERANCE.items()),
+                                 "worst_error_pct": worst}
+    sq = oracle["square"]
+    response = sq["response_time_ms"]
+    out["oracle"] = {"met": sq["steady_state_error_deg_s"] <= ORACLE_TARGET[
+        "steady_state_error_deg_s"] and response is not None and response <= ORACLE_TARGET[
+        "response_time_ms"] and (sq["overshoot_pct"] or 0.0) <= ORACLE_TARGET["overshoot_pct"],
+                     **{k: sq[k] for k in ORACLE_TARGET}}
+    psq = pid["square"]
+    out["pid_crawl"] = {"met": psq["steady_state_error_deg_s"] >= CRAWL_TARGET[
+        "steady_state_error_deg_s"] and (psq["overshoot_pct"] or 0.0) >= CRAWL_TARGET[
+        "overshoot_pct"], **{k: psq[k] for k in CRAWL_TARGET}}
+    excess = max(0.0, abs(pid["isolation_db"] - PAPER_PID["isolation_db"]) - ISOLATION_BAND_DB)
+    out["pid_isolation"] = {"met": excess == 0.0, "isolation_db": pid["isolation_db"],
+                            "beyond_band_db": excess}
+    ramps = pid.get("ramp_max_error_arcsec")
+    if ramps is not None:
+        out["pid_ramps"] = {"met": all(e <= SMOOTH_LIMIT_RAD / ARCSEC for e in ramps.values()),
+                            "max_error_arcsec": ramps}
+    return out
+
+
+def rank_key(result: dict) -> tuple:
+    """The owner's order of priority: identification, oracle, PID crawl (met first), then the
+    distance beyond the isolation band, then the ramps. A target not evaluated counts as
+    not met."""
+    t = result["targets"]
+
+    def unmet(name: str) -> bool:
+        return not t.get(name, {}).get("met", False)
+
+    return (unmet("identification"), unmet("oracle"), unmet("pid_crawl"),
+            round(t["pid_isolation"]["beyond_band_db"], 3), unmet("pid_ramps"))
+
+
 def evaluate(platform, rule: str = DEFAULT_RULE, profile: bool = True) -> dict:
-    """Tune on ``platform``, then run both controllers through the three experiments."""
-    params = load_params(REFERENCE_PARAMS)
-    tuning = ziegler_nichols(params, platform, rule)
-    out: dict = {"tuning": {"rule": rule, "speed_ku": tuning.speed.gain,
-                            "speed_tu_s": tuning.speed.period_s,
-                            "position_ku": tuning.position.gain,
-                            "kp": tuning.params.kp, "ki": tuning.params.ki,
-                            "kd": tuning.params.kd, "kpos": tuning.params.kpos},
-                           "sliding_stability": sliding_stability(platform, tuning.params.kp)}
-    for name, features in (("pid", FeatureFlag.pid_baseline()), ("fcpid", FeatureFlag.fcpid())):
-        image = build_controller_image(tuning.params.with_features(features))
-        runner = CosimSequenceRunner(image, platform, seed=platform.seed)
-        scal = image.header.scalings
-        sq, _ = square_wave(runner, scal)
-        search = lowest_smooth_speed(runner, scal)
-        iso = isolation(runner, scal, platform.base.frequency_hz)
-        entry = {"square": sq.as_json(), "lowest_smooth_speed_deg_s": search.lowest_deg_s,
-                 "isolation_db": iso.isolation_db,
-                 "isolation_max_error_deg": math.degrees(iso.max_error_rad)}
-        if search.reason:
-            entry["lowest_smooth_speed_reason"] = search.reason
-        if profile:
-            errors = {v: ramp(runner, scal, math.radians(v)).max_error_rad
-                      for v in PROFILE_SPEEDS_DEG_S}
-            entry["ramp_max_error_arcsec"] = {f"{v:.4g}": e / ARCSEC for v, e in errors.items()}
-            entry["ramp_rough_deg_s"] = [v for v, e in errors.items() if e > SMOOTH_LIMIT_RAD]
-        if profile:
-            entry["constant_speed"] = constant_speed_holds(runner, scal)
-        if name == "pid":
-            entry["identification_sweep"] = sweep_steadiness(runner, scal, platform)
-        out[name] = entry
+    """Every target for one platform, then (the prediction, never used to choose) the paper's
+    FCPID; with ``profile`` the lowest smooth speed of PID, oracle and FCPID, the ramp profile
+    and the constant-speed holds."""
+    out = complete(platform, screen(platform, rule), rule)
+    tuning = out["tuning"]
+    _, params = _tuning(platform, rule)
+    out["sliding_stability"] = sliding_stability(platform, tuning["kp"])
+    out["targets"] = targets(out)
+    runners = _runners(platform, params)
+    fcpid_image = build_controller_image(params.with_features(FeatureFlag.fcpid()))
+    runners["fcpid"] = CosimSequenceRunner(fcpid_image, platform, seed=platform.seed)
+    scal = fcpid_image.header.scalings
+    sq, _ = square_wave(runners["fcpid"], scal)
+    iso = isolation(runners["fcpid"], scal, platform.base.frequency_hz)
+    out["fcpid"] = {"square": sq.as_json(), "isolation_db": iso.isolation_db,
+                    "isolation_max_error_deg": math.degrees(iso.max_error_rad)}
+    if profile:
+        for name in ("pid", "oracle", "fcpid"):
+            search = lowest_smooth_speed(runners[name], scal)
+            out[name]["lowest_smooth_speed_deg_s"] = search.lowest_deg_s
+            if search.reason:
+                out[name]["lowest_smooth_speed_reason"] = search.reason
+        errors = {v: ramp(runners["pid"], scal, math.radians(v)).max_error_rad
+                  for v in PROFILE_SPEEDS_DEG_S}
+        out["pid"]["ramp_profile_arcsec"] = {f"{v:.4g}": e / ARCSEC for v, e in errors.items()}
+        out["pid"]["constant_speed"] = constant_speed_holds(runners["pid"], scal)
     return out
 
 
 def sweep_steadiness(runner: CosimSequenceRunner, scalings, platform) -> dict:
-    """Can ``fcpid identify`` measure the Stribeck region on this plant? Its own constant-speed
-    sweep, run on the factory PID in the co-simulation: the Stribeck-region speeds where the
-    loop slid steadily, per direction, and the omega_s identification's own fit makes of the
-    sweep (with the true f_max standing in for the breakaway test): its error against the
-    truth in %, or None when it finds no steady point on the curve's rise."""
+    """Can ``fcpid identify`` measure the friction on this plant? Its own constant-speed
+    sweep (re-runs included), on the factory PID in the co-simulation: the Stribeck-region
+    speeds where the loop slid steadily, per direction, and what the identification's own
+    fits make of the sweep (with the true f_max standing in for the breakaway test): f_k,
+    m_v and omega_s errors against the truth in %, omega_s None when no steady point shows
+    the curve's rise."""
     options = IdentifyOptions()
-    points = constant_speed_sweep(runner.run, scalings, options)["points"]
+    sweep = constant_speed_sweep(runner.run, scalings, options)
+    points = sweep["points"]
     region = set(options.stribeck_speeds_rad_s)
     steady = {d: [p["reference_rad_s"] for p in pts if p["reference_rad_s"] in region
                   and p["steady"]] for d, pts in points.items()}
     truth = friction_truth(platform)
-    omega_s_error = {}
+    errors: dict = {}
     for direction, pts in points.items():
-        friction, _ = fit_direction(pts, {"f_max": truth[direction]["f_max"]}, options)
-        omega_s_error[direction] = (None if friction["omega_s"] is None else
-                                    (friction["omega_s"] / truth[direction]["omega_s"] - 1)
-                                    * 100.0)
+        try:
+            friction, _ = fit_direction(pts, {"f_max": truth[direction]["f_max"]}, options)
+        except RuntimeError:  # fewer than three steady points for the line
+            errors[direction] = dict.fromkeys(IDENTIFICATION_TOLERANCE)
+            continue
+        errors[direction] = {k: None if friction[k] is None else
+                             (friction[k] / truth[direction][k] - 1) * 100.0
+                             for k in IDENTIFICATION_TOLERANCE}
     return {"stribeck_speeds_rad_s": sorted(region), "steady_rad_s": steady,
             "steady_points": sum(len(v) for v in steady.values()),
-            "of": 2 * len(region), "omega_s_error_pct": omega_s_error}
-
-
-def pid_distance(result: dict) -> float:
-    """Distance of the PID figures to the paper's, in units of the issue's tolerances.
-
-    A lowest smooth speed outside the search range counts as its bound (≤ the floor, or
-    > the ceiling). A PID baseline whose square-wave error exceeds five times the amplitude
-    is disqualified (infinite distance): that tuning oscillates, while the paper's PID crawls
-    and spikes."""
-    pid = result["pid"]
-    if pid["square"]["steady_state_error_deg_s"] > OSCILLATING_ERROR * SQUARE_AMPLITUDE_DEG_S:
-        return math.inf
-    d_iso = abs(pid["isolation_db"] - PAPER_PID["isolation_db"]) / 2.0
-    lss = pid["lowest_smooth_speed_deg_s"]
-    if lss is None:
-        lss = RAMP_SEARCH_DEG_S[1]  # not smooth even at the ceiling
-    d_lss = abs(math.log(lss / PAPER_PID["lowest_smooth_speed_deg_s"])) / math.log(1.25)
-    return math.hypot(d_iso, d_lss)
+            "of": 2 * len(region), "reruns": sweep["rerun_points"],
+            "relaxation_rad": sweep["relaxation_rad"], "errors_pct": errors,
+            "omega_s_error_pct": {d: errors[d]["omega_s"] for d in errors}}
 
 
 def _nest(flat: dict[str, float]) -> dict:
     doc: dict = {}
     for key, value in flat.items():
+        if key == "memory.slip_distance_rad":
+            doc.setdefault("memory", {}).update(slip_distance_cw_rad=value,
+                                                slip_distance_ccw_rad=value)
+            continue
+        if key == "axis.inertia_scale":
+            doc.setdefault("axis", {}).update({k: v * value for k, v in
+                                               REFERENCE_INERTIA_KG_M2.items()})
+            continue
         section, name = key.rsplit(".", 1)
         doc.setdefault(section, {})[name] = value
     return doc
 
 
-def search(rule: str) -> list[dict]:
-    """Evaluate every grid point; returns them ranked by PID distance."""
-    rows = []
-    names = list(SEARCH_GRID)
-    for values in itertools.product(*SEARCH_GRID.values()):
-        flat = dict(zip(names, values, strict=True))
-        if flat["presliding.stiffness_nm_per_rad"] < 5e3:
-            flat["presliding.damping_nms_per_rad"] = 3.0
+def grid_platform(flat: dict[str, float]):
+    """The platform of one grid point, with as many sub-steps as its stiffest dynamics need
+    (the config refuses too few and names the count)."""
+    doc = _nest(flat)
+    while True:
         try:
-            platform = platform_from_mapping(_nest(flat))
-            result = evaluate(platform, rule, profile=False)
-        except (ConfigError, RuntimeError) as exc:
-            print(f"skip {flat}: {exc}", file=sys.stderr)
-            continue
-        row = {"overrides": flat, "pid_distance": pid_distance(result), **result}
-        rows.append(row)
-        pid = result["pid"]
-        print(f"{pid_distance(result):6.2f}  {flat}  PID lss {pid['lowest_smooth_speed_deg_s']}"
-              f"  iso {pid['isolation_db']:.1f} dB", file=sys.stderr)
-    rows.sort(key=lambda r: r["pid_distance"])
-    return rows
+            return platform_from_mapping(doc)
+        except ConfigError as exc:
+            needed = [int(n) for n in re.findall(r"needs axis\.sub_steps >= (\d+)", str(exc))]
+            if not needed or doc.get("axis", {}).get("sub_steps", 0) >= max(needed):
+                raise
+            doc.setdefault("axis", {})["sub_steps"] = max(needed)
+
+
+def _grid() -> list[dict[str, float]]:
+    names = list(SEARCH_GRID)
+    return [dict(zip(names, values, strict=True))
+            for values in itertools.product(*SEARCH_GRID.values())]
+
+
+def _screen_one(args: tuple[dict[str, float], str]) -> dict:
+    flat, rule = args
+    try:
+        platform = grid_platform(flat)
+        result = screen(platform, rule)
+    except (ConfigError, RuntimeError, ValueError) as exc:  # ScalingError: gains out of range
+        return {"overrides": flat, "skipped": str(exc)}
+    result["overrides"] = flat
+    result["targets"] = targets(result)
+    return result
+
+
+def _complete_one(args: tuple[dict, str]) -> dict:
+    result, rule = args
+    platform = grid_platform(result["overrides"])
+    result = complete(platform, result, rule)
+    result["targets"] = targets(result)
+    return result
+
+
+def search(rule: str, workers: int = 2) -> list[dict]:
+    """Rank every grid plant (see :func:`rank_key`). Stage one screens every plant on
+    targets 2-4; stage two measures targets 1 and 5 on the plants that met 2 and 3 (if one of
+    them meets target 1 it outranks every plant that did not meet 2 and 3), or on every plant
+    when none of them does. Returns the ranked plants, skipped ones last with the reason."""
+    grid = _grid()
+    with multiprocessing.Pool(workers) as pool:
+        screened = []
+        for i, row in enumerate(pool.imap(_screen_one, [(flat, rule) for flat in grid]), 1):
+            screened.append(row)
+            _progress(f"screen {i}/{len(grid)}", row)
+        rows = [r for r in screened if "skipped" not in r]
+        first = [r for r in rows if r["targets"]["oracle"]["met"]
+                 and r["targets"]["pid_crawl"]["met"]]
+        rest = [r for r in rows if r not in first]
+        batches = [first, rest] if first else [rows]
+        completed: list[dict] = []
+        for batch in batches:
+            for i, row in enumerate(pool.imap(_complete_one, [(r, rule) for r in batch]), 1):
+                completed.append(row)
+                _progress(f"complete {i}/{len(batch)}", row)
+            if any(r["targets"]["identification"]["met"] for r in completed):
+                break
+    keys = {json.dumps(r["overrides"], sort_keys=True) for r in completed}
+    ranked = completed + [r for r in rows if json.dumps(r["overrides"], sort_keys=True)
+                          not in keys]
+    ranked.sort(key=rank_key)
+    return ranked + [r for r in screened if "skipped" in r]
+
+
+def _moves(flat: dict[str, float]) -> list[dict[str, float]]:
+    """The plants one REFINE_STEPS move away from ``flat``."""
+    out = []
+    for key, (kind, step, lo, hi) in REFINE_STEPS.items():
+        value = flat.get(key, _default(key))
+        for new in ((value * step, value / step) if kind == "times"
+                    else (value + step, value - step)):
+            new = round(new, 10) if kind == "plus" else new
+            if lo <= new <= hi and not math.isclose(new, value):
+                out.append({**flat, key: int(new) if isinstance(step, int) else new})
+    return out
+
+
+def _default(key: str) -> float:
+    """A search key's value on the default platform."""
+    if key == "axis.inertia_scale":
+        return 1.0
+    platform = platform_from_mapping({})
+    if key == "memory.slip_distance_rad":
+        return platform.memory.slip_distance_cw_rad
+    section, name = key.split(".")
+    return getattr(getattr(platform, section), name)
+
+
+def _better(new: dict, old: dict) -> bool:
+    """Does ``new`` outrank ``old`` by more than the noise (REFINE_MIN_GAIN_DB)?"""
+    a, b = rank_key(new), rank_key(old)
+    if a[:3] != b[:3]:
+        return a[:3] < b[:3]
+    return a[3] < b[3] - REFINE_MIN_GAIN_DB
+
+
+def refine(start: dict, rule: str, workers: int = 2, max_steps: int = 20) -> list[dict]:
+    """Steepest-descent local search from a grid plant: every REFINE_STEPS move is evaluated
+    (targets 1-5), the best move that outranks the current plant is taken, until none does.
+    Returns the path, the final plant last."""
+    path = [start]
+    with multiprocessing.Pool(workers) as pool:
+        for _ in range(max_steps):
+            current = path[-1]
+            candidates = [r for r in pool.map(_evaluate_one, [(m, rule) for m in
+                                                           _moves(current["overrides"])])
+                          if "skipped" not in r]
+            for row in candidates:
+                _progress("refine", row)
+            better = [r for r in candidates if _better(r, current)]
+            if not better:
+                break
+            path.append(min(better, key=rank_key))
+            _progress("refine: taken", path[-1])
+    return path
+
+
+def _evaluate_one(args: tuple[dict[str, float], str]) -> dict:
+    flat, rule = args
+    row = _screen_one((flat, rule))
+    return row if "skipped" in row else _complete_one((row, rule))
+
+
+def _progress(stage: str, row: dict) -> None:
+    if "skipped" in row:
+        print(f"{stage}: skip {row['overrides']}: {row['skipped']}", file=sys.stderr)
+        return
+    t = row["targets"]
+    marks = "".join("+" if t.get(k, {}).get("met") else ("-" if k in t else "?")
+                    for k in ("identification", "oracle", "pid_crawl", "pid_isolation",
+                              "pid_ramps"))
+    print(f"{stage}: {marks} iso {row['pid']['isolation_db']:.1f} dB  {row['overrides']}",
+          file=sys.stderr)
 
 
 def _speed(entry: dict) -> str:
-    lss = entry["lowest_smooth_speed_deg_s"]
+    lss = entry.get("lowest_smooth_speed_deg_s", math.nan)
+    if lss is not None and math.isnan(lss):
+        return "—"
     if lss is None:
         return f"> {RAMP_SEARCH_DEG_S[1]:g} °/s"
     return f"≤ {lss:g} °/s" if lss <= RAMP_SEARCH_DEG_S[0] else f"{lss:.3g} °/s"
@@ -266,62 +510,95 @@ def _speed(entry: dict) -> str:
 
 def _square(entry: dict) -> str:
     sq = entry["square"]
-    return f"{sq['steady_state_error_deg_s']:.3g} °/s / {sq['overshoot_pct'] or 0:.0f} %"
+    response = ("never" if sq["response_time_ms"] is None
+                else f"{sq['response_time_ms']:.0f} ms")
+    return (f"{sq['steady_state_error_deg_s']:.3g} °/s, {response}, "
+            f"{sq['overshoot_pct'] or 0:.0f} %")
 
 
-def _omega_s(sweep: dict) -> str:
-    errors = sweep["omega_s_error_pct"]
-    return " / ".join("not identified" if errors[d] is None else f"{errors[d]:+.0f} %"
-                      for d in ("cw", "ccw"))
+def _errors(sweep: dict) -> str:
+    errors = sweep["errors_pct"]
+
+    def cell(value: float | None) -> str:
+        return "—" if value is None else f"{value:+.0f} %"
+
+    return " / ".join(cell(errors[d]["omega_s"]) for d in ("cw", "ccw"))
+
+
+def _marks(t: dict) -> str:
+    return " ".join(f"{k}: {'met' if t[k]['met'] else 'no'}" for k in (
+        "identification", "oracle", "pid_crawl", "pid_isolation", "pid_ramps") if k in t)
+
+
+def _plant(overrides: dict) -> str:
+    return ", ".join(f"{k} {v:g}" for k, v in overrides.items())
 
 
 def summary(document: dict) -> str:
     """The figures beside the paper's, as Markdown (the JSON holds everything)."""
     if "ranked" in document:
-        lines = ["| plant | PID isolation | PID lowest smooth speed | PID square error / "
-                 "overshoot | steady sweep points | ω_s from the sweep | distance |",
-                 "|---|---|---|---|---|---|---|"]
-        for row in document["ranked"]:
-            pid = row["pid"]
-            plant = ", ".join(f"{k} {v:g}" for k, v in row["overrides"].items())
-            sweep = pid["identification_sweep"]
-            lines.append(f"| {plant} | {pid['isolation_db']:.1f} dB | {_speed(pid)} | "
-                         f"{_square(pid)} | {sweep['steady_points']}/{sweep['of']} | "
-                         f"{_omega_s(sweep)} | {row['pid_distance']:.1f} |")
+        lines = ["| rank | plant | 1 ω_s cw / ccw | 2 oracle Exp. 1 | 3 PID Exp. 1 | "
+                 "4 PID isolation | 5 PID ramps |", "|---|---|---|---|---|---|---|"]
+        for i, row in enumerate(r for r in document["ranked"] if "skipped" not in r):
+            if i >= document.get("rows", 15):
+                break
+            t, pid = row["targets"], row["pid"]
+            sweep = pid.get("identification_sweep")
+            ramps = t.get("pid_ramps")
+            lines.append(
+                f"| {i + 1} | {_plant(row['overrides'])} | "
+                f"{_errors(sweep) if sweep else '—'} | {_square(row['oracle'])} | "
+                f"{_square(pid)} | {pid['isolation_db']:.1f} dB | "
+                + ("—" if ramps is None else ("smooth" if ramps["met"] else "rough")) + " |")
         return "\n".join(lines)
-    t, pid, fcpid = document["tuning"], document["pid"], document["fcpid"]
+    t, pid, oracle, fcpid = (document[k] for k in ("tuning", "pid", "oracle", "fcpid"))
     sweep = pid["identification_sweep"]
+    ramps = pid["ramp_max_error_arcsec"]
     return "\n".join([
         f"{document['platform']}: K_u {t['speed_ku']:.3g} N·m/(rad/s), T_u "
         f"{t['speed_tu_s'] * 1e3:.3g} ms; Kp {t['kp']:.3g}, Ki {t['ki']:.4g}, Kd {t['kd']:.3g}, "
         f"kpos {t['kpos']:.3g} /s; {sweep['steady_points']} of {sweep['of']} Stribeck-region "
-        f"sweep points steady; omega_s from the sweep {_omega_s(sweep)}",
+        f"sweep points steady ({sweep['reruns']} re-run); omega_s from the sweep "
+        f"{_errors(sweep)}",
         "",
-        "| figure | PID | paper PID | FCPID (prediction) | paper FCPID |",
-        "|---|---|---|---|---|",
-        f"| isolation | {pid['isolation_db']:.1f} dB | {PAPER_PID['isolation_db']} dB | "
-        f"{fcpid['isolation_db']:.1f} dB | {PAPER_FCPID['isolation_db']} dB |",
-        f"| lowest smooth speed | {_speed(pid)} | {PAPER_PID['lowest_smooth_speed_deg_s']} °/s | "
-        f"{_speed(fcpid)} | {PAPER_FCPID['lowest_smooth_speed_deg_s']} °/s |",
-        f"| square: error / overshoot | {_square(pid)} | crawl, large | {_square(fcpid)} | "
-        f"≤ {PAPER_FCPID['steady_state_error_deg_s']} °/s, no big overshoot |",
-        *([_constant(pid, fcpid)] if "constant_speed" in pid else []),
+        "| target | figure | met |",
+        "|---|---|---|",
+        f"| 1 identification (f_k, m_v 5 %, ω_s 25 %) | ω_s {_errors(sweep)} | "
+        f"{document['targets']['identification']['met']} |",
+        f"| 2 oracle Exp. 1 (≤ 0.05 °/s, ≤ 20 ms, ≤ 30 %) | {_square(oracle)} | "
+        f"{document['targets']['oracle']['met']} |",
+        f"| 3 PID Exp. 1 crawl (≥ 0.1 °/s, ≥ 20 %) | {_square(pid)} | "
+        f"{document['targets']['pid_crawl']['met']} |",
+        f"| 4 PID isolation (−38.1 ± 2 dB) | {pid['isolation_db']:.1f} dB | "
+        f"{document['targets']['pid_isolation']['met']} |",
+        "| 5 PID ramps smooth at 0.0328, 0.05, 0.1 °/s | "
+        + ", ".join(f"{e:.2g}″" for e in ramps.values())
+        + f" | {document['targets']['pid_ramps']['met']} |",
+        "",
+        "| figure | PID | oracle | FCPID (prediction) | paper PID | paper FCPID |",
+        "|---|---|---|---|---|---|",
+        f"| Exp. 1 error, response, overshoot | {_square(pid)} | {_square(oracle)} | "
+        f"{_square(fcpid)} | crawl, large | ≤ {PAPER_FCPID['steady_state_error_deg_s']} °/s, "
+        f"< {PAPER_FCPID['response_time_ms']:g} ms, no big overshoot |",
+        f"| Exp. 2 lowest smooth speed | {_speed(pid)} | {_speed(oracle)} | {_speed(fcpid)} | "
+        f"{PAPER_PID['lowest_smooth_speed_deg_s']} °/s | "
+        f"{PAPER_FCPID['lowest_smooth_speed_deg_s']} °/s |",
+        f"| Exp. 3 isolation | {pid['isolation_db']:.1f} dB | — | "
+        f"{fcpid['isolation_db']:.1f} dB | {PAPER_PID['isolation_db']} dB | "
+        f"{PAPER_FCPID['isolation_db']} dB |",
+        *([_constant(pid)] if "constant_speed" in pid else []),
         "",
         _stability(document["sliding_stability"]),
-        "",
-        f"distance to the paper's PID figures: {document['pid_distance']:.1f}",
     ])
 
 
-def _constant(pid: dict, fcpid: dict) -> str:
+def _constant(pid: dict) -> str:
     """The constant-speed holds as a table row: oscillating runs cw/ccw at each speed."""
-    def cell(entry: dict) -> str:
-        holds = entry["constant_speed"]
-        return " · ".join(f"{v}: {holds['cw'][v]['oscillating_runs']}/"
-                          f"{holds['ccw'][v]['oscillating_runs']}" for v in holds["cw"])
-    runs = pid["constant_speed"]["cw"][f"{SQUARE_AMPLITUDE_DEG_S:g}"]["runs"]
-    return (f"| held at °/s: runs of {runs} oscillating cw/ccw | {cell(pid)} | — | "
-            f"{cell(fcpid)} | within ±0.05 °/s at 0.2 (Exp. 1) |")
+    holds = pid["constant_speed"]
+    runs = holds["cw"][f"{SQUARE_AMPLITUDE_DEG_S:g}"]["runs"]
+    cell = " · ".join(f"{v}: {holds['cw'][v]['oscillating_runs']}/"
+                      f"{holds['ccw'][v]['oscillating_runs']}" for v in holds["cw"])
+    return f"| PID held at °/s: runs of {runs} oscillating cw/ccw | {cell} | | | | |"
 
 
 def _stability(stability: dict) -> str:
@@ -337,7 +614,8 @@ def _stability(stability: dict) -> str:
         parts.append(f"{direction}: {where} (Exp. 1's {SQUARE_AMPLITUDE_DEG_S} °/s {level}); "
                      f"smooth from {PAPER_PID['lowest_smooth_speed_deg_s']} °/s up needs Kp ≥ "
                      f"{d['kp_needed_above_paper_lss']:.3g}")
-    return f"steady sliding under Kp {kp:.3g} N·m·s/rad — " + "; ".join(parts)
+    return (f"memory-less steady sliding under Kp {kp:.3g} N·m·s/rad — " + "; ".join(parts)
+            + " (frictional memory stabilises sliding inside such a band)")
 
 
 def main() -> int:
@@ -345,19 +623,26 @@ def main() -> int:
     parser.add_argument("--platform", help="platform TOML (default: the reference platform)")
     parser.add_argument("--rule", default=DEFAULT_RULE, help="ZN rule (see host/tuning.py RULES)")
     parser.add_argument("--search", action="store_true", help="rank the SEARCH_GRID plants")
+    parser.add_argument("--refine", action="store_true",
+                        help="with --search: then a local search (REFINE_STEPS) from the best")
+    parser.add_argument("--workers", type=int, default=2, help="processes for --search")
     parser.add_argument("--json", type=Path, help="also write every figure as JSON")
     args = parser.parse_args()
     try:
         if args.search:
             document: dict = {"grid": {k: list(v) for k, v in SEARCH_GRID.items()},
-                              "ranked": search(args.rule)}
+                              "ranked": search(args.rule, max(1, args.workers))}
+            if args.refine:
+                path = refine(document["ranked"][0], args.rule, max(1, args.workers))
+                document["refined"] = path
+                document["ranked"] = [path[-1], *document["ranked"]]
         else:
             platform = load_platform(args.platform)
             document = {"platform": args.platform or "reference",
                         "axis": asdict(platform.axis), "presliding": asdict(platform.presliding),
+                        "memory": asdict(platform.memory), "gyro": asdict(platform.gyro),
                         **evaluate(platform, args.rule),
                         "paper": {"pid": PAPER_PID, "fcpid": PAPER_FCPID}}
-            document["pid_distance"] = pid_distance(document)
     except (ConfigError, OSError, RuntimeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

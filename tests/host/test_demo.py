@@ -13,7 +13,7 @@ from host.cli import EXIT_USAGE, main
 from host.embedded import EmbeddedEmulator
 from host.image_builder import build_controller_image
 from host.params import REFERENCE_PARAMS, load_params
-from host.report import better, comparison_rows
+from host.report import best, comparison_header, comparison_rows
 from host.sequence import Rig
 from host.study import CONTROLLERS, DriveLab, Plan
 
@@ -35,7 +35,7 @@ def test_shortened_demo_end_to_end(tmp_path: Path) -> None:
     for d, truth in (("cw", 0.286), ("ccw", 0.359)):  # identified over the bus, near truth
         assert ident[d]["f_max"] == pytest.approx(truth, rel=0.05)
     for experiment, keys in CONTRACT.items():
-        for controller in ("pid", "fcpid"):
+        for controller in ("pid", "fcpid", "oracle"):
             entry = doc[experiment][controller]
             for key in keys:
                 assert key in entry
@@ -47,13 +47,14 @@ def test_shortened_demo_end_to_end(tmp_path: Path) -> None:
     assert doc["isolation"]["pid"]["base_amplitude_deg"] == pytest.approx(10.0, abs=0.01)
     assert doc["flash"]["trial"] is True and doc["flash"]["crc32"].startswith("0x")
     for name in ("report.md", "report.html", "params.toml", "fcpid.fcpimg",
-                 *(f"{e}_{c}.png" for e in CONTRACT for c in ("pid", "fcpid"))):
+                 *(f"{e}_{c}.png" for e in CONTRACT for c in ("pid", "fcpid", "oracle"))):
         assert (out / name).stat().st_size > 0, name
     md = (out / "report.md").read_text()
-    assert "| metric | PID | FCPID | paper PID | paper FCPID | better |" in md
-    assert "0.0328" in md and "-38.1" in md
+    assert ("| metric | PID | FCPID | oracle (bound) | paper PID | paper FCPID | best |"
+            in md)
+    assert "0.0328" in md and "-38.1" in md and "The oracle is not a controller" in md
     html = (out / "report.html").read_text()
-    assert html.count("data:image/png;base64,") == 6 and "<table>" in html
+    assert html.count("data:image/png;base64,") == 9 and "<table>" in html
 
 
 def _square_figures(seed: int) -> dict:
@@ -100,16 +101,25 @@ def test_comparison_table_treats_missing_figures_honestly() -> None:
         "isolation": {"pid": {"max_error_deg": 0.1, "isolation_db": -40.0},
                       "fcpid": {"max_error_deg": 0.2, "isolation_db": -34.0}},
     }
-    assert better(doc, "square", "steady_state_error_deg_s") == "FCPID"
-    assert better(doc, "square", "response_time_ms") == "?"
-    assert better(doc, "square", "overshoot_pct") == "tie"
-    assert better(doc, "ramp", "lowest_smooth_speed_deg_s") == "FCPID"  # bound below 0.03
-    assert better(doc, "isolation", "isolation_db") == "PID"
+    assert best(doc, "square", "steady_state_error_deg_s") == "FCPID"
+    assert best(doc, "square", "response_time_ms") == "?"
+    assert best(doc, "square", "overshoot_pct") == "tie"
+    assert best(doc, "ramp", "lowest_smooth_speed_deg_s") == "FCPID"  # bound below 0.03
+    assert best(doc, "isolation", "isolation_db") == "PID"
+    assert comparison_header(doc) == ("metric", "PID", "FCPID", "paper PID", "paper FCPID",
+                                      "best")
+    # the oracle is shown as the bound, never ranked
+    doc["isolation"]["oracle"] = {"max_error_deg": 0.01, "isolation_db": -90.0}
+    assert best(doc, "isolation", "isolation_db") == "PID"
+    assert comparison_header(doc)[3] == "oracle (bound)"
+    assert {r[0]: r for r in comparison_rows(doc)}["Exp. 3 isolation (dB)"][3] == "-90"
+    del doc["isolation"]["oracle"]
     rows = {r[0]: r for r in comparison_rows(doc)}
     assert rows["Exp. 1 response time (ms)"][1] == "n/a (never settled)"
     assert rows["Exp. 2 lowest smooth speed (°/s)"][2] == "≤ 0.001 (search floor)"
     from host.cli import _comparison_table
-    assert _comparison_table(doc, None).title == "PID against FCPID (emulated reference platform)"
+    assert _comparison_table(doc, None).title == ("the controllers against the paper (emulated "
+                                                  "reference platform)")
     assert "emulated docs/cand.toml" in _comparison_table(doc, "docs/cand.toml").title
 
 
@@ -123,6 +133,8 @@ def test_experiments_needing_the_truth_refuse_a_bus_without_the_rig() -> None:
                 lab.run(experiment, CONTROLLERS["fcpid"])
         with pytest.raises(ValueError, match="unknown experiment"):
             lab.run("sine", CONTROLLERS["fcpid"])
+        with pytest.raises(ValueError, match="only the emulator knows"):
+            lab.run_controller("square", "oracle")
         figures, run = lab.run("square", CONTROLLERS["pid"])  # telemetry alone suffices
         assert run.inertial_angle_rad is None and figures["steady_state_error_deg_s"] > 0
         lab.close()
@@ -183,3 +195,17 @@ def test_a_slow_host_rearms_later_and_gets_the_same_run() -> None:
                 assert lab.runner.margin > 1  # it had to re-arm
             lab.close()
     assert results[0] == results[1]
+
+
+def test_the_oracle_runs_through_the_rig_and_bounds_the_pid() -> None:
+    """The oracle is the PID baseline plus the plant's own friction (the rig adds it): on the
+    same image and seed it crawls far less than the PID alone."""
+    image = build_controller_image(load_params(REFERENCE_PARAMS))
+    with EmbeddedEmulator(reference_platform(), {1: image}) as emulator, \
+            emulator.client(1) as client:
+        lab = DriveLab(client, Rig(seed=2), Plan(square_periods=2))
+        pid, _ = lab.run_controller("square", "pid")
+        oracle, _ = lab.run_controller("square", "oracle")
+        assert lab.rig.oracle is False  # the rig is left as it was
+        lab.close()
+    assert oracle["steady_state_error_deg_s"] < 0.5 * pid["steady_state_error_deg_s"]

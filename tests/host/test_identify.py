@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_sim.platform.config import platform_from_mapping, reference_platform
@@ -24,9 +24,12 @@ from host.identify import (
     fit_direction,
     fit_line,
     identify,
+    macroscopic_motion_tick,
     parse_omega_s_pair,
+    presliding_stiffness,
     stribeck_by_fit,
     stribeck_by_intersection,
+    torque_settling,
 )
 from host.image_builder import build_controller_image
 from host.params import ControllerParams, load_params
@@ -143,8 +146,12 @@ def test_sweep_steps_down_through_the_stribeck_region_per_direction(
     scalings = pid_image.header.scalings
     runner = _EchoRunner(scalings)
     options = IdentifyOptions()
-    points = constant_speed_sweep(runner.run, scalings, options)["points"]
-    refs = [scalings.speed_from_q31(s.start) for s in runner.segments[:-1]]
+    sweep = constant_speed_sweep(runner.run, scalings, options)
+    points = sweep["points"]
+    assert sweep["rerun_points"] == 0  # every torque settled: one sequence
+    run_in, *segments, rest = runner.segments
+    assert run_in.start == segments[0].start and rest.start == 0  # no point starts from rest
+    refs = [scalings.speed_from_q31(s.start) for s in segments]
     n = len(options.stribeck_speeds_rad_s)
     assert refs[:n] == pytest.approx(sorted(options.stribeck_speeds_rad_s, reverse=True),
                                      rel=1e-5)  # cw, stepping down
@@ -315,3 +322,105 @@ def test_cli_identify_with_a_given_omega_s_builds_the_image(
     assert "error" not in report and len(report["warnings"]) == 2
     assert main(["identify", "--out", str(out), "--fallback-omega-s", "-1"]) == 2
     assert "one or two positive speeds" in capsys.readouterr().err
+
+
+COUNT_RAD = 2 * math.pi / (1 << 20)
+
+
+@settings(deadline=None)
+@given(st.floats(500.0, 50_000.0), st.floats(0.0, 1.0), st.sampled_from([1, -1]))
+def test_presliding_stiffness_from_a_quantised_encoder(stiffness: float, phase: float,
+                                                       sign: int) -> None:
+    """The slope comes from the instants the count changes, so an encoder whose count the
+    whole branch spans only a few times still gives the stiffness: within 2 % from 3 counts,
+    wherever in its count the shaft starts, loading or unloading, either direction."""
+    peak = 3.5 * COUNT_RAD * stiffness  # 3.5 counts of deflection at the top
+    up = np.linspace(0.0, peak, 2000)
+    for torque in (up, up[::-1]):
+        angle = sign * torque / stiffness + phase * COUNT_RAD
+        travel = (np.floor(angle / COUNT_RAD) - math.floor(angle[0] / COUNT_RAD)) * (
+            sign * COUNT_RAD)
+        result = presliding_stiffness(torque, travel, COUNT_RAD)
+        assert result["points"] >= 2
+        assert result["stiffness_nm_per_rad"] == pytest.approx(stiffness, rel=0.02)
+
+
+def test_presliding_stiffness_needs_two_count_changes() -> None:
+    torque = np.linspace(0.0, 0.1, 500)
+    travel = np.where(torque > 0.05, COUNT_RAD, 0.0)  # one count change only
+    assert presliding_stiffness(torque, travel, COUNT_RAD)["stiffness_nm_per_rad"] is None
+
+
+def test_a_relaxing_torque_has_not_settled_and_shows_its_relaxation_length() -> None:
+    rng = np.random.default_rng(2)
+    ticks, speed = 4000, 0.0005
+    travel = np.arange(ticks) * speed * 1e-3
+    noise = rng.normal(0.0, 0.5e-3, ticks)
+    relaxing = 0.2 + 0.02 * np.exp(-travel / 1e-3) + noise  # L = 1 mrad: the window 1-2 mrad
+    drift, tolerance, relaxation = torque_settling(relaxing[ticks // 2:], speed * 1e-3, 0.005)
+    assert abs(drift) > tolerance
+    assert relaxation == pytest.approx(1e-3, rel=0.2)
+    flat = 0.2 + noise
+    drift, tolerance, relaxation = torque_settling(flat[ticks // 2:], speed * 1e-3, 0.005)
+    assert abs(drift) <= tolerance and relaxation is None
+    trend = 0.2 + np.linspace(0.0, 0.01, ticks // 2)  # a trend is not noise
+    drift, tolerance, _ = torque_settling(trend, speed * 1e-3, 0.005)
+    assert abs(drift) > tolerance
+
+
+class _MemoryRunner(_EchoRunner):
+    """Every speed is met at once; the torque relaxes from the previous segment's steady
+    value to this one's over RELAXATION_RAD of travel, as friction with memory does."""
+
+    RELAXATION_RAD = 1e-3
+
+    def run(self, segments: list) -> RunTrace:
+        self.segments = segments
+        speed = np.concatenate([np.full(s.duration_ticks, self.scalings.speed_from_q31(s.start))
+                                for s in segments])
+        steady = 0.1 + 0.05 * np.exp(-np.abs(speed) / 0.002)
+        torque = np.empty_like(speed)
+        value, at = 0.15, 0
+        for s in segments:
+            n = s.duration_ticks
+            travel = np.arange(1, n + 1) * abs(speed[at]) * self.scalings.period_s
+            target = steady[at]
+            torque[at:at + n] = target + (value - target) * np.exp(-travel / self.RELAXATION_RAD)
+            value = torque[at + n - 1]
+            at += n
+        torque *= np.sign(speed)
+        return RunTrace(speed, speed, torque, np.zeros_like(speed), self.scalings.period_s)
+
+
+def test_points_that_have_not_settled_are_run_again_longer(pid_image: ControllerImage) -> None:
+    scalings = pid_image.header.scalings
+    runner = _MemoryRunner(scalings)
+    sweep = constant_speed_sweep(runner.run, scalings, IdentifyOptions())
+    assert sweep["rerun_points"] > 0
+    assert sweep["relaxation_rad"]["cw"] == pytest.approx(1e-3, rel=0.1)
+    for direction in ("cw", "ccw"):
+        for p in sweep["points"][direction]:
+            v = p["reference_rad_s"]
+            assert p["settled"], (direction, v)
+            steady = 0.1 + 0.05 * math.exp(-v / 0.002)
+            assert abs(p["friction_nm"]) == pytest.approx(steady, rel=0.01), (direction, v)
+            if p.get("rerun"):
+                assert p["duration_ticks"] > scalings.ticks(IdentifyOptions().segment_s)
+
+
+def test_the_transition_time_ends_at_macroscopic_motion_not_at_elastic_deflection() -> None:
+    """A start-up: the bristles deflect elastically at once (fast enough to cross any speed
+    threshold), creep to the range, spring back once, then the shaft slides away. t_yh ends
+    when it travels beyond the range and goes on, never at the elastic jump or the one
+    excursion beyond the range that springs back."""
+    range_rad = 190e-6
+    travel = np.zeros(1000)
+    travel[10:20] = np.linspace(0.0, 150e-6, 10)  # elastic: 15 µrad per tick
+    travel[20:300] = np.linspace(150e-6, 185e-6, 280)  # creep below the range
+    travel[300:330] = 200e-6  # beyond it for 30 ticks...
+    travel[330:400] = 185e-6  # ...and back
+    travel[400:] = 185e-6 + np.arange(600) * 2e-6  # sliding
+    k = macroscopic_motion_tick(travel, 5, range_rad, COUNT_RAD)
+    assert k is not None and travel[k - 1] <= range_rad < travel[k] and k > 400
+    assert macroscopic_motion_tick(travel[:k + 20], 5, range_rad, COUNT_RAD) is None
+    assert macroscopic_motion_tick(np.minimum(travel, 180e-6), 5, range_rad, COUNT_RAD) is None
