@@ -5,10 +5,11 @@ old & data), in aligned units of ``write_unit`` bytes. Every byte erased or prog
 through to the backing file at once, so after a power cut the file holds exactly what the flash
 held. A power cut can be injected after any number of bytes (:meth:`Flash.power_cut_after`).
 
-Layout: sectors 0 and 1 hold the boot record in ping-pong; slot A and slot B follow. The boot
-record is written last and atomically: the new record goes to the sector not holding the
-current one, and the valid record with the higher sequence number wins. A cut while writing it
-leaves the old record in charge.
+Layout: sectors 0 and 1 hold the boot record in ping-pong; slot A and slot B follow; the last
+sector is the provisioning area (the drive's keys, written at the factory). The boot record is
+written last and atomically: the new record goes to the sector not holding the current one, and
+the valid record with the higher sequence number wins. A cut while writing it leaves the old
+record in charge.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
+from protocol.image import TRAILER_MAGIC
+
 SECTOR_SIZE = 4096
 WRITE_UNIT = 8
 SLOT_SECTORS = 4
@@ -25,7 +28,10 @@ SLOT_SECTORS = 4
 BOOT_SECTORS = (0, 1)
 SLOT_BASE = {0: 2 * SECTOR_SIZE, 1: (2 + SLOT_SECTORS) * SECTOR_SIZE}
 SLOT_SIZE = SLOT_SECTORS * SECTOR_SIZE
-FLASH_SIZE = (2 + 2 * SLOT_SECTORS) * SECTOR_SIZE
+PROVISIONING_SECTOR = 2 + 2 * SLOT_SECTORS
+"""After the slots, so their addresses stay where they were. A real drive keeps this in a
+write-protected, read-out-protected sector (or OTP); no service reads it back."""
+FLASH_SIZE = (PROVISIONING_SECTOR + 1) * SECTOR_SIZE
 SLOT_NAMES = ("A", "B")
 
 
@@ -146,11 +152,64 @@ def write_boot_record(flash: Flash, record: BootRecord) -> None:
 
 
 def slot_bytes(flash: Flash, slot: int) -> bytes:
-    """The image stored in ``slot``, cut to the length its header declares (or raw if that
-    cannot be read)."""
+    """The image stored in ``slot`` with its signature trailer, cut to the length the header
+    declares plus the trailer's total (or raw if that cannot be read). Knows only the two
+    length fields: what they delimit is checked by the image parser."""
     raw = flash.read(SLOT_BASE[slot], SLOT_SIZE)
-    if len(raw) >= 16:
-        length = struct.unpack_from("<I", raw, 12)[0]
-        if 0 < length <= SLOT_SIZE:
-            return raw[:length]
-    return raw
+    length = struct.unpack_from("<I", raw, 12)[0]
+    if not 0 < length <= SLOT_SIZE:
+        return raw
+    if length + 4 <= SLOT_SIZE:
+        magic, total = struct.unpack_from("<HH", raw, length)
+        if magic == TRAILER_MAGIC and length + total <= SLOT_SIZE:
+            return raw[:length + total]
+    return raw[:length]
+
+
+PROVISIONING_MAGIC = b"FCPV"
+ProvisioningStruct = struct.Struct("<4sHH32s32sI")
+"""magic, version u16, flags u16, Ed25519 public key (32), access secret (32), CRC-32."""
+PROVISIONING_VERSION = 1
+ALLOW_LOWER_SECURITY_COUNTER = 0x0001
+
+
+@dataclass(frozen=True)
+class Provisioning:
+    """What a drive is given at the factory: the key that signs its images (public half), its
+    own security-access secret, and whether it may take an image with a lower security
+    counter than the one it runs."""
+
+    signing_public_key: bytes
+    access_secret: bytes
+    allow_lower_security_counter: bool = False
+
+    def __post_init__(self) -> None:
+        if len(self.signing_public_key) != 32 or len(self.access_secret) != 32:
+            raise ValueError("provisioning needs a 32-byte public key and a 32-byte secret")
+
+    def encode(self) -> bytes:
+        flags = ALLOW_LOWER_SECURITY_COUNTER if self.allow_lower_security_counter else 0
+        body = ProvisioningStruct.pack(PROVISIONING_MAGIC, PROVISIONING_VERSION, flags,
+                                       self.signing_public_key, self.access_secret, 0)[:-4]
+        return body + struct.pack("<I", zlib.crc32(body))
+
+    @classmethod
+    def decode(cls, data: bytes) -> Provisioning | None:
+        raw = data[:ProvisioningStruct.size]
+        magic, version, flags, public, secret, crc = ProvisioningStruct.unpack(raw)
+        if magic != PROVISIONING_MAGIC or version != PROVISIONING_VERSION \
+                or zlib.crc32(raw[:-4]) != crc:
+            return None
+        return cls(public, secret, bool(flags & ALLOW_LOWER_SECURITY_COUNTER))
+
+
+def read_provisioning(flash: Flash) -> Provisioning | None:
+    """The drive's provisioning (None: never provisioned, or the record is damaged)."""
+    return Provisioning.decode(flash.read(PROVISIONING_SECTOR * SECTOR_SIZE,
+                                          ProvisioningStruct.size))
+
+
+def write_provisioning(flash: Flash, provisioning: Provisioning) -> None:
+    """Factory step: (re)write the provisioning area."""
+    flash.erase_sector(PROVISIONING_SECTOR)
+    flash.program(PROVISIONING_SECTOR * SECTOR_SIZE, provisioning.encode())

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from firmware_sim.drive.node import DriveConfig, DriveNode
-from firmware_sim.flash import Flash
+from firmware_sim.flash import Flash, Provisioning
 from firmware_sim.platform.config import PlatformConfig
 from firmware_sim.platform.node import PlatformNode
 from firmware_sim.simbus import EXTERNAL_SENDER, SimBus, SimFrame
@@ -44,7 +44,11 @@ class Network:
 
     def __init__(self, platform: PlatformConfig, images: dict[int, ControllerImage],
                  configs: dict[int, DriveConfig] | None = None,
-                 flashes: dict[int, Flash] | None = None) -> None:
+                 flashes: dict[int, Flash] | None = None,
+                 provisioning: dict[int, Provisioning] | None = None,
+                 random_bytes: Callable[[int], bytes] | None = None) -> None:
+        """``provisioning``, ``random_bytes``: the keys and random source of the drives built
+        here (not of those given in ``configs``); see :class:`DriveConfig`."""
         periods = {img.header.period_ns for img in images.values()}
         if len(periods) != 1:
             raise ValueError("all drives on one bus must share the control period")
@@ -59,7 +63,9 @@ class Network:
         for n, image in sorted(images.items()):
             cfg = (configs or {}).get(n) or DriveConfig(
                 node_id=n, compute_slot_ns=compute_ns,
-                encoder_counts_per_rev=platform.encoder.counts_per_rev)
+                encoder_counts_per_rev=platform.encoder.counts_per_rev,
+                provisioning=(provisioning or {}).get(n),
+                **({"random_bytes": random_bytes} if random_bytes is not None else {}))
             drive = DriveNode(image, cfg, self._transmitter(f"drive{n}"),
                               flash=(flashes or {}).get(n))
             self.drives[n] = drive

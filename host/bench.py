@@ -156,20 +156,24 @@ def socketcand_telemetry(params: ControllerParams, seconds: float) -> dict[str, 
 
 
 def flash_throughput(params: ControllerParams, over_socketcand: bool) -> dict[str, Any]:
-    """fcpid flash's transfer rate for an image with 1025-point LUTs (7 KiB), in process on the
-    virtual bus, or to ``fcpid sim --flash`` in another process over socketcand."""
+    """fcpid flash's transfer rate for a signed image with 1025-point LUTs (7 KiB), in process
+    on the virtual bus, or to ``fcpid sim --flash --provision`` in another process over
+    socketcand (fresh keys for the run)."""
     import tempfile
     from dataclasses import replace
     from pathlib import Path
 
     import can
 
-    from firmware_sim.flash import Flash
+    from firmware_sim.flash import Flash, Provisioning
     from host.client import DriveClient
     from host.flash import flash_image
+    from host.keys import KeyMaterial, write_keys
+    from protocol.signing import sign_image
 
+    keys = KeyMaterial.generate()
     big = build_controller_image(replace(params, kp=params.kp * 1.01), lut_points=1025)
-    data = big.to_bytes()
+    data = sign_image(big.to_bytes(), keys.signing_key)
     with tempfile.TemporaryDirectory() as tmp:
         flash_path = Path(tmp) / "bench.flash"
         if not over_socketcand:
@@ -181,7 +185,8 @@ def flash_throughput(params: ControllerParams, over_socketcand: bool) -> dict[st
 
             platform = reference_platform().with_base("none")
             net = Network(platform, {1: build_controller_image(params)},
-                          flashes={1: Flash(flash_path)})
+                          flashes={1: Flash(flash_path)},
+                          provisioning={1: Provisioning(keys.public_key, keys.access_secret)})
             channel = "fcpid-bench-flash"
             sim_bus = can.Bus(interface="virtual", channel=channel)
             runner = SimRunner(net, [PythonCanPort(sim_bus)])
@@ -189,7 +194,8 @@ def flash_throughput(params: ControllerParams, over_socketcand: bool) -> dict[st
             thread.start()
             bus = can.Bus(interface="virtual", channel=channel)
             try:
-                with DriveClient(bus, 1, timeout_s=5.0) as client:
+                with DriveClient(bus, 1, access_secret=keys.access_secret,
+                                 timeout_s=5.0) as client:
                     result = flash_image(client, data)
             finally:
                 runner.request_stop()
@@ -197,11 +203,14 @@ def flash_throughput(params: ControllerParams, over_socketcand: bool) -> dict[st
                 bus.shutdown()
                 sim_bus.shutdown()
         else:
-            with spawned_sim("--flash", str(flash_path)) as (port, _proc):
+            write_keys(Path(tmp) / "keys", keys)
+            with spawned_sim("--flash", str(flash_path), "--provision",
+                             str(Path(tmp) / "keys")) as (port, _proc):
                 bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port,
                               channel="can0")
                 try:
-                    with DriveClient(bus, 1, timeout_s=5.0) as client:
+                    with DriveClient(bus, 1, access_secret=keys.access_secret,
+                                     timeout_s=5.0) as client:
                         result = flash_image(client, data)
                 finally:
                     bus.shutdown()

@@ -28,14 +28,23 @@ out = Console()
 err = Console(stderr=True, soft_wrap=True)
 
 
-def _read_image(path: str):
+def _read_image_file(path: str) -> bytes:
+    """The bytes of an image file, verified as an image (a signature trailer in form only)."""
     try:
         data = Path(path).read_bytes()
     except FileNotFoundError:
         raise ParamsError(f"{path}: no such file") from None
     except OSError as exc:
         raise ParamsError(f"{path}: cannot read ({exc.strerror})") from None
-    return parse_image(data)
+    parse_image(data)
+    return data
+
+
+def _write_atomically(target: Path, data: bytes) -> None:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(target.name + ".tmp")
+    tmp.write_bytes(data)
+    tmp.replace(target)
 
 
 def cmd_image_build(args: argparse.Namespace) -> int:
@@ -51,10 +60,7 @@ def cmd_image_build(args: argparse.Namespace) -> int:
     data = image.to_bytes()
     parse_image(data)  # never write an image the drive would refuse
     target = Path(args.output)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(target.name + ".tmp")
-    tmp.write_bytes(data)
-    tmp.replace(target)
+    _write_atomically(target, data)
     names = ", ".join(f.name.lower() for f in FeatureFlag if image.flags & f)
     out.print(f"wrote {target} ({len(data)} bytes, CRC-32 0x{image.crc32:08x}, "
               f"features: {names or 'none (PID baseline)'})")
@@ -68,8 +74,13 @@ def cmd_image_build(args: argparse.Namespace) -> int:
 def _print_report(report: dict[str, Any]) -> None:
     t = Table(title="controller image", show_header=False)
     for key in ("format_version", "crc32", "size_bytes", "hardware_id", "axis_id", "period_s",
-                "speed_fs_rad_s", "torque_fs_nm", "lut_points"):
+                "speed_fs_rad_s", "torque_fs_nm", "lut_points", "security_counter"):
         t.add_row(key, str(report[key]))
+    signature = report["signature"]
+    t.add_row("signature", f"Ed25519, key {signature['key_fingerprint']}" if signature["signed"]
+              else "none (unsigned: a drive refuses it)")
+    if "check" in signature:
+        t.add_row("signature check", f"{signature['check']} against {signature['checked_with']}")
     t.add_row("features", ", ".join(report["features"]) or "none (PID baseline)")
     t.add_row("f_yh / lambda_j", f"{report['f_yh']} / {report['lambda_j']} s·√(N·m)")
     out.print(t)
@@ -87,14 +98,82 @@ def _print_report(report: dict[str, Any]) -> None:
     out.print(c)
 
 
+def signature_report(data: bytes, public_key_path: str | None = None) -> dict[str, Any]:
+    """Whether an image file is signed and by which key; checked against a public key file
+    when one is given."""
+    from host.keys import load_public_key
+    from protocol.image import image_trailer
+    from protocol.signing import check_signature, fingerprint, key_hash
+
+    trailer = image_trailer(data)
+    signed = trailer is not None and trailer.signature is not None
+    report: dict[str, Any] = {
+        "signed": signed,
+        "key_fingerprint": fingerprint(trailer.key_hash) if signed else None,
+        "key_hash": trailer.key_hash.hex() if signed else None,
+        "trailer_bytes": trailer.size if trailer is not None else 0,
+    }
+    if public_key_path is not None:
+        public = load_public_key(Path(public_key_path))
+        report["check"] = check_signature(data, public).value
+        report["checked_with"] = f"{public_key_path} ({fingerprint(key_hash(public))})"
+    return report
+
+
 def cmd_image_inspect(args: argparse.Namespace) -> int:
     from host.inspect import image_report
 
-    image = _read_image(args.image)
-    report = image_report(image, t_yh_s=args.t_yh)
+    data = _read_image_file(args.image)
+    report = image_report(parse_image(data), t_yh_s=args.t_yh)
+    report["signature"] = signature_report(data, args.verify)
     _print_report(report)
     if args.json:
         write_json(args.json, report)
+    if args.verify and report["signature"]["check"] != "valid":
+        err.print(f"[red]error[/red]: signature {report['signature']['check']}: a drive "
+                  f"provisioned with {args.verify} refuses this image", highlight=False)
+        return EXIT_IMAGE_REFUSED
+    return 0
+
+
+def cmd_image_sign(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from host.keys import load_signing_key
+    from protocol.image import MAX_SECURITY_COUNTER
+    from protocol.signing import sign_image
+
+    data = _read_image_file(args.image)
+    key = load_signing_key(Path(args.key))
+    image = parse_image(data)
+    if args.security_counter is not None:
+        if not 0 <= args.security_counter <= MAX_SECURITY_COUNTER:
+            raise ValueError(f"--security-counter {args.security_counter}: must be "
+                             f"0..{MAX_SECURITY_COUNTER}")
+        image = replace(image, header=replace(image.header,
+                                              security_counter=args.security_counter),
+                        _encoded=b"")
+        data = image.to_bytes()  # a new header: new CRCs, the same controller
+    signed = sign_image(data, key)
+    target = Path(args.output)
+    _write_atomically(target, signed)
+    signature = signature_report(signed)
+    out.print(f"wrote {target} ({len(signed)} bytes, CRC-32 0x{parse_image(signed).crc32:08x}, "
+              f"security counter {image.header.security_counter}, signed by key "
+              f"{signature['key_fingerprint']})", highlight=False)
+    return 0
+
+
+def cmd_keys_generate(args: argparse.Namespace) -> int:
+    from host.keys import KeyMaterial, write_keys
+
+    keys = KeyMaterial.generate()
+    paths = write_keys(Path(args.directory), keys)
+    out.print(f"wrote {', '.join(str(p) for p in paths.values())} (mode 0600); signing key "
+              f"{keys.fingerprint}", highlight=False)
+    out.print(f"provision a drive: fcpid sim --provision {args.directory} …; flash it: "
+              f"fcpid flash IMAGE --keys {args.directory} … (or FCPID_KEYS={args.directory})",
+              highlight=False)
     return 0
 
 
@@ -182,10 +261,16 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from firmware_sim.runner import SimRunner
     from firmware_sim.transport import PythonCanPort, SlcanPtyPort, SocketcandServer
     from host.client import bus_configured, open_bus
-    from host.simulate import build_network, is_loopback, parse_endpoint
+    from host.simulate import build_network, is_loopback, load_provisioning, parse_endpoint
 
     platform = load_platform(args.platform)
-    network = build_network(platform, args.node or [1], args.image, args.params, args.flash)
+    if args.allow_lower_security_counter and not args.provision:
+        raise ValueError("--allow-lower-security-counter is part of the provisioning: give "
+                         "--provision DIR too")
+    provisioning = (load_provisioning(args.provision, args.allow_lower_security_counter)
+                    if args.provision else None)
+    network = build_network(platform, args.node or [1], args.image, args.params, args.flash,
+                            provisioning)
     ports = []
     if args.serve_socketcand:
         host, port = parse_endpoint(args.serve_socketcand)
@@ -480,18 +565,16 @@ def cmd_identify(args: argparse.Namespace) -> int:
 
 def cmd_flash(args: argparse.Namespace) -> int:
     from host.client import DriveClient, open_bus
-    from host.flash import check_compatible, flash_image
+    from host.flash import ImageRefused, check_compatible, flash_image
 
-    data = Path(args.image).read_bytes() if Path(args.image).exists() else None
-    if data is None:
-        raise ParamsError(f"{args.image}: no such file")
-    parse_image(data)
+    data = _read_image_file(args.image)
     if not args.interface:
         raise ValueError("fcpid flash needs the drive's bus: give -i/-c (e.g. -i socketcand "
                          "--bus-kwargs host=127.0.0.1 port=29536 -c can0)")
+    secret = None if args.dry_run else _access_secret(args.keys, "fcpid flash")
     bus = open_bus(args)
     try:
-        with DriveClient(bus, args.node, secret=args.secret.encode(), timeout_s=5.0) as client:
+        with DriveClient(bus, args.node, access_secret=secret, timeout_s=5.0) as client:
             if args.dry_run:
                 result = check_compatible(client, data)
                 out.print("compatible" if result["compatible"] else
@@ -506,7 +589,11 @@ def cmd_flash(args: argparse.Namespace) -> int:
                     def show(sent: int, total: int) -> None:
                         dt = max(time.monotonic() - t0, 1e-6)
                         progress.update(task, completed=sent, rate=f"{sent / dt / 1e3:.1f} KB/s")
-                    result = flash_image(client, data, progress=show)
+                    try:
+                        result = flash_image(client, data, progress=show)
+                    except ImageRefused as exc:
+                        err.print(f"[red]error[/red]: {exc}", highlight=False)
+                        return EXIT_IMAGE_REFUSED
                 state = "trial" if result["trial"] else "confirmed"
                 out.print(f"flashed {result['bytes']} bytes into slot {result['written_slot']} "
                           f"at {result['bytes_per_s'] / 1e3:.1f} KB/s; running "
@@ -517,6 +604,13 @@ def cmd_flash(args: argparse.Namespace) -> int:
     if args.json:
         write_json(args.json, result)
     return 0 if result.get("compatible", True) else EXIT_IMAGE_REFUSED
+
+
+def _access_secret(keys_option: str | None, purpose: str) -> bytes:
+    """The access secret of the key directory named by ``--keys`` or ``FCPID_KEYS``."""
+    from host.keys import ACCESS_SECRET, keys_directory, load_access_secret
+
+    return load_access_secret(keys_directory(keys_option, purpose) / ACCESS_SECRET)
 
 
 def cmd_image_read(args: argparse.Namespace) -> int:
@@ -537,10 +631,12 @@ def cmd_image_read(args: argparse.Namespace) -> int:
     report = {"format_version": header.format_version, "crc32": identity["image_crc32"],
               "hardware_id": header.hardware_id, "axis_id": header.axis_id,
               "period_s": header.period_ns * 1e-9, "speed_fs_rad_s": header.speed_fs_urad_s * 1e-6,
-              "torque_fs_nm": header.torque_fs_unm * 1e-6, "slot": "AB"[slot],
+              "torque_fs_nm": header.torque_fs_unm * 1e-6,
+              "security_counter": header.security_counter, "slot": "AB"[slot],
               "trial": bool(trial), "raw": parameters}
     t = Table(title=f"image on drive {args.node}", show_header=False)
-    for key in ("format_version", "crc32", "hardware_id", "axis_id", "period_s", "slot", "trial"):
+    for key in ("format_version", "crc32", "hardware_id", "axis_id", "period_s",
+                "security_counter", "slot", "trial"):
         t.add_row(key, str(report[key]))
     out.print(t)
     if args.json:
@@ -601,8 +697,9 @@ def _experiment_lab(args: argparse.Namespace, stack: Any) -> Any:
 
         bus = open_bus(args)
         stack.callback(bus.shutdown)
-        client = stack.enter_context(DriveClient(bus, args.node, secret=args.secret.encode(),
-                                                 timeout_s=5.0))
+        client = stack.enter_context(DriveClient(
+            bus, args.node, access_secret=_access_secret(args.keys, "fcpid experiment on a bus"),
+            timeout_s=5.0))
         if image_bytes is not None:
             err.print(f"flashing {args.image}…")
             flash_image(client, image_bytes)
@@ -702,8 +799,28 @@ def build_parser() -> argparse.ArgumentParser:
     inspect.add_argument("image", help="image file")
     inspect.add_argument("--t-yh", type=float, default=None, metavar="SECONDS",
                          help="t_yh at which k3 is stated (default: eq 12 with u_in = f_max)")
+    inspect.add_argument("--verify", metavar="PUBLIC_KEY",
+                         help="also check the signature against this public key file "
+                              "(DIR/signing.pub); exit code 3 unless it verifies")
     inspect.add_argument("--json", metavar="FILE", help="write the report as JSON ('-': stdout)")
     inspect.set_defaults(func=cmd_image_inspect)
+
+    sign = image_verbs.add_parser("sign", help="sign an image (Ed25519 trailer, MCUboot-style)")
+    sign.add_argument("image", help="image file (signed or not: an old signature is replaced)")
+    sign.add_argument("--key", required=True, metavar="FILE",
+                      help="the signing key, DIR/signing.key of fcpid keys generate")
+    sign.add_argument("-o", "--output", required=True, help="signed image file to write")
+    sign.add_argument("--security-counter", type=int, metavar="N",
+                      help="set the header's security counter first (0..65535; default: keep "
+                           "the image's). Drives refuse an image below the one they run")
+    sign.set_defaults(func=cmd_image_sign)
+
+    keys = verbs.add_parser("keys", help="deployment keys (image signing, security access)")
+    keys_verbs = keys.add_subparsers(dest="keys_verb", required=True, metavar="ACTION")
+    generate = keys_verbs.add_parser("generate", help="new keys: DIR/signing.key, "
+                                     "DIR/signing.pub, DIR/access.secret (mode 0600)")
+    generate.add_argument("directory", help="directory to create them in (never overwritten)")
+    generate.set_defaults(func=cmd_keys_generate)
 
     platform = verbs.add_parser("platform", help="the platform emulator")
     platform_verbs = platform.add_subparsers(dest="platform_verb", required=True, metavar="ACTION")
@@ -754,9 +871,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="scale the emulator's friction (default 0.7,1.0,1.3) against the "
                             "unchanged image (a table)")
     experiment.add_argument("--seed", type=int, default=1, help="noise seed of the runs")
-    experiment.add_argument("--secret", default="fcpid-demo-secret",
-                            help="the drive's security secret (switching the controller "
-                                 "writes a parameter)")
+    experiment.add_argument("--keys", metavar="DIR",
+                            help="on a bus: the drive's key directory (switching the controller "
+                                 "writes a parameter, which needs security access); default "
+                                 "$FCPID_KEYS. The embedded emulator provisions itself")
     experiment.add_argument("--json", metavar="FILE", help="also write the results here")
     experiment.add_argument("--out", default="experiment-out",
                             help="directory for the JSON and the plots")
@@ -796,6 +914,13 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--flash", metavar="FILE",
                      help="keep the drive's flash in FILE (created with the image if missing); "
                           "a restarted sim boots what was flashed. Several nodes: FILE.nodeN")
+    sim.add_argument("--provision", metavar="DIR",
+                     help="give the drive(s) DIR/signing.pub (images must be signed by its key) "
+                          "and DIR/access.secret (security access). Without: unprovisioned "
+                          "drives, which nothing can unlock")
+    sim.add_argument("--allow-lower-security-counter", action="store_true",
+                     help="provision the drive(s) to accept an image with a lower security "
+                          "counter than the one they run (a deliberate downgrade)")
     add_bus_arguments(sim, node=False)
     sim.set_defaults(func=cmd_sim)
 
@@ -831,8 +956,9 @@ def build_parser() -> argparse.ArgumentParser:
     fl = verbs.add_parser("flash", help="deploy an image to a drive (verified, A/B, trial boot)")
     fl.add_argument("image", help="controller image file")
     fl.add_argument("--dry-run", action="store_true", help="only check compatibility")
-    fl.add_argument("--secret", default="fcpid-demo-secret",
-                    help="the drive's security secret (default: the emulator's)")
+    fl.add_argument("--keys", metavar="DIR",
+                    help="the drive's key directory (its access.secret unlocks it); default "
+                         "$FCPID_KEYS. The image itself must be signed (fcpid image sign)")
     fl.add_argument("--json", metavar="FILE", help="write the result as JSON")
     _bus_args(fl)
     fl.set_defaults(func=cmd_flash)

@@ -198,10 +198,12 @@ class DriveClient:
     """Services and setpoints of one drive node over a python-can bus."""
 
     def __init__(self, bus: can.BusABC, node_id: int = 1,
-                 secret: bytes = b"fcpid-demo-secret", timeout_s: float = 2.0) -> None:
+                 access_secret: bytes | None = None, timeout_s: float = 2.0) -> None:
+        """``access_secret``: the drive's security-access secret (``host.keys``); without
+        it everything but the services that need security access works."""
         self.bus = bus
         self.node_id = node_id
-        self.secret = secret
+        self.access_secret = access_secret
         self.reader = CyclicReader(node_id)
         self.notifier = can.Notifier(bus, [self.reader], timeout=0.05)
         address = isotp.Address(isotp.AddressingMode.Normal_11bits,
@@ -220,7 +222,8 @@ class DriveClient:
         config = dict(udsoncan.configs.default_client_config)
         config.update({
             "data_identifiers": {"default": _RawCodec},
-            "security_algo": lambda level, seed, params: uds.security_key(seed, self.secret),
+            "security_algo": lambda level, seed, params: uds.security_key(
+                seed, self._require_secret()),
             "request_timeout": timeout_s, "p2_timeout": timeout_s, "p2_star_timeout": timeout_s,
             "use_server_timing": False,  # over a host-paced bus, the client's timeouts rule
             "exception_on_negative_response": True, "exception_on_invalid_response": True,
@@ -288,10 +291,21 @@ class DriveClient:
         return {k: c[k] for k in ("received", "rejected_length", "rejected_id",
                                   "rejected_service", "isotp_errors")}
 
+    def _require_secret(self) -> bytes:
+        if self.access_secret is None:
+            raise DriveError(f"drive {self.node_id} needs security access: give its keys "
+                             "(--keys DIR or FCPID_KEYS=DIR)")
+        return self.access_secret
+
+    def unlock(self) -> None:
+        """SecurityAccess level 1 with the access secret (DriveError when refused)."""
+        self._require_secret()
+        self._call(self.uds.unlock_security_access, 1)
+
     def extended_session(self, unlock: bool = False) -> None:
         self._call(self.uds.change_session, uds.Session.EXTENDED)
         if unlock:
-            self._call(self.uds.unlock_security_access, 1)
+            self.unlock()
 
     def run_sequence(self, segments: list[SegmentSpec]) -> None:
         self._call(self.uds.start_routine, Routine.SEQUENCER, encode_segments(segments))

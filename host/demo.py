@@ -3,7 +3,8 @@
 1. The drive boots a factory image: the PID baseline with gains from critical proportioning
    on the platform (``host.tuning``), as a servo engineer would commission it.
 2. Identification over the bus (``host.identify``) gives the friction and the static zone.
-3. The FCPID image built from it is flashed over the bus (``host.flash``).
+3. The FCPID image built from it is signed with the emulator's fresh key and flashed over the
+   bus (``host.flash``).
 4. The three experiments of §5 run for PID and FCPID (same image, ``flags`` switched).
 5. ``report.md``, ``report.html``, ``report.json`` and the plots go to the output directory.
    If anything fails, what was measured until then goes to ``partial.json`` with the error.
@@ -107,7 +108,8 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
             (out_dir / "fcpid.fcpimg").write_bytes(image_bytes)
             tell = step("flash")
             tell(f"{len(image_bytes)} bytes")
-            flashed = flash_image(client, image_bytes)
+            # signed with the emulator's own fresh key: the drive takes signed images only
+            flashed = flash_image(client, emulator.sign(image_bytes))
             document["flash"] = {k: flashed[k] for k in ("bytes", "crc32", "slot", "trial")}
             lab = DriveLab(client, rig, options.plan)
             for experiment in EXPERIMENTS:

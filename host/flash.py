@@ -1,6 +1,7 @@
 """``fcpid flash``: deploy a controller image to a drive over CAN (udsoncan), verified,
-atomic and reversible: erase the inactive slot, download, check, reset into a trial boot,
-and read back the running image's CRC."""
+atomic and reversible: unlock with the drive's access secret, erase the inactive slot,
+download the signed image, have the drive check it (CRCs, target, signature, security counter),
+reset into a trial boot, and read back the running image's CRC."""
 
 from __future__ import annotations
 
@@ -13,9 +14,49 @@ from udsoncan import MemoryLocation
 
 from host.client import DriveClient, DriveError
 from protocol.image import FORMAT_VERSION, parse_image
-from protocol.uds import CheckStatus, Did, Routine, Session
+from protocol.uds import IMAGE_REFUSALS, CheckStatus, Did, Nrc, Routine, Session
 
 SLOT_NAMES = ("A", "B")
+
+
+class ImageRefused(DriveError):  # noqa: N818 - the drive's verdict, not a fault of the tool
+    """The drive took the whole transfer and refused the image; it runs what it ran."""
+
+
+def unlock_for_programming(client: DriveClient) -> None:
+    """SecurityAccess with the drive's access secret (HMAC seed/key), in plain words when the
+    drive says no: these are not its keys, or it is locked out after wrong keys."""
+    try:
+        client.unlock()
+    except DriveError as exc:
+        reasons = {
+            Nrc.INVALID_KEY: "the drive refused the key: these are not this drive's keys",
+            Nrc.EXCEEDED_NUMBER_OF_ATTEMPTS: "the drive refused the key and now locks "
+                                             "security access for 10 s (too many wrong keys)",
+            Nrc.REQUIRED_TIME_DELAY_NOT_EXPIRED: "the drive's security access is locked "
+                                                 "after wrong keys: try again in 10 s",
+            Nrc.CONDITIONS_NOT_CORRECT: "the drive is not provisioned with keys "
+                                        "(fcpid sim --provision DIR)",
+        }
+        if exc.nrc in reasons:
+            raise DriveError(f"{reasons[exc.nrc]} (NRC 0x{exc.nrc:02x})", exc.nrc) from None
+        raise
+
+
+def check_downloaded_slot(client: DriveClient) -> None:
+    """Have the drive verify the slot it received: a CheckStatus for a broken or foreign image,
+    a negative response for an image that is not authentic (:data:`IMAGE_REFUSALS`)."""
+    try:
+        checked = client._call(client.uds.start_routine, Routine.CHECK_SLOT)
+    except DriveError as exc:
+        if exc.nrc in IMAGE_REFUSALS:
+            raise ImageRefused(f"the drive refused the image: {IMAGE_REFUSALS[Nrc(exc.nrc)]} "
+                               f"(NRC 0x{exc.nrc:02x}); it keeps running its image",
+                               exc.nrc) from None
+        raise
+    status = CheckStatus(checked.service_data.routine_status_record[0])
+    if status != CheckStatus.OK:
+        raise ImageRefused(f"the drive refused the downloaded image: {status.name}")
 
 
 def check_compatible(client: DriveClient, image_bytes: bytes) -> dict[str, Any]:
@@ -45,7 +86,7 @@ def flash_image(client: DriveClient, image_bytes: bytes,
         raise DriveError("; ".join(compat["problems"]))
     start = time.monotonic()
     client._call(client.uds.change_session, Session.PROGRAMMING)
-    client._call(client.uds.unlock_security_access, 1)
+    unlock_for_programming(client)
     erased = client._call(client.uds.start_routine, Routine.ERASE_SLOT)
     slot, address, _size = struct.unpack(">BII", erased.service_data.routine_status_record)
     response = client._call(client.uds.request_download,
@@ -63,10 +104,7 @@ def flash_image(client: DriveClient, image_bytes: bytes,
             progress(sent, len(image_bytes))
     transfer_s = time.monotonic() - transfer_start
     client._call(client.uds.request_transfer_exit)
-    checked = client._call(client.uds.start_routine, Routine.CHECK_SLOT)
-    status = CheckStatus(checked.service_data.routine_status_record[0])
-    if status != CheckStatus.OK:
-        raise DriveError(f"the drive refused the downloaded image: {status.name}")
+    check_downloaded_slot(client)
     with client.reader.lock:
         heartbeats = client.reader.counts["HEARTBEAT"]
     client._call(client.uds.ecu_reset, 1)

@@ -85,6 +85,7 @@ def image_report(image: ControllerImage, t_yh_s: float | None = None) -> dict[st
         "torque_fs_nm": s.torque_fs_nm,
         "features": sorted(f.name.lower() for f in FeatureFlag if c.flags & f),
         "lut_points": c.lut_points,
+        "security_counter": h.security_counter,
         "friction": friction,
         "f_yh": design.f_yh,
         "lambda_j": design.lambda_j,

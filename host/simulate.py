@@ -15,9 +15,11 @@ from dataclasses import replace
 from pathlib import Path
 from typing import IO
 
+from firmware_sim.flash import Flash, Provisioning
 from firmware_sim.netsim import Network
 from firmware_sim.platform.config import PlatformConfig
 from host.image_builder import build_controller_image
+from host.keys import ACCESS_SECRET, SIGNING_PUB, KeyFileError, load_access_secret, load_public_key
 from host.params import REFERENCE_PARAMS, load_params
 from protocol.image import ControllerImage, parse_image
 
@@ -56,10 +58,24 @@ def node_images(nodes: list[int], image_path: str | None, params_path: str | Non
     return {n: build_controller_image(replace(params, axis_id=n)) for n in nodes}
 
 
-def build_network(platform: PlatformConfig, nodes: list[int], image_path: str | None = None,
-                  params_path: str | None = None, flash_path: str | None = None) -> Network:
-    from firmware_sim.flash import Flash
+def load_provisioning(directory: str | Path, allow_lower_security_counter: bool = False
+                      ) -> Provisioning:
+    """What ``fcpid sim --provision DIR`` gives its drives: ``signing.pub`` and
+    ``access.secret`` of a key directory (never ``signing.key``: a drive only verifies)."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise KeyFileError(f"--provision {directory}: no such key directory (fcpid keys "
+                           "generate DIR makes one)")
+    return Provisioning(load_public_key(directory / SIGNING_PUB),
+                        load_access_secret(directory / ACCESS_SECRET),
+                        allow_lower_security_counter)
 
+
+def build_network(platform: PlatformConfig, nodes: list[int], image_path: str | None = None,
+                  params_path: str | None = None, flash_path: str | None = None,
+                  provisioning: Provisioning | None = None) -> Network:
+    """The drives of ``fcpid sim``; with ``provisioning`` every one gets those keys (without,
+    they are unprovisioned: no security access, so no flashing and no parameter writes)."""
     if len(set(nodes)) != len(nodes):
         raise ValueError(f"--node given twice: {nodes}")
     for n in nodes:
@@ -69,7 +85,8 @@ def build_network(platform: PlatformConfig, nodes: list[int], image_path: str | 
     if flash_path:
         flashes = {n: Flash(flash_path if len(nodes) == 1 else f"{flash_path}.node{n}")
                    for n in nodes}
-    return Network(platform, node_images(nodes, image_path, params_path), flashes=flashes)
+    return Network(platform, node_images(nodes, image_path, params_path), flashes=flashes,
+                   provisioning={n: provisioning for n in nodes} if provisioning else None)
 
 
 @contextmanager

@@ -1,10 +1,18 @@
-"""Controller image format: header, fixed-point parameter block, Q15 LUT sections, CRC-32.
+"""Controller image format: header, fixed-point parameter block, Q15 LUT sections, CRC-32,
+and an optional signature trailer.
 
 Layout (all little-endian; see ``protocol/SPEC.md`` for the field-by-field table)::
 
     header (36 bytes, ends with a CRC-32 of its first 32 bytes)
     section* : kind u16, length u32, payload[length]
     crc32 u32 : CRC-32 (IEEE 802.3, as zlib.crc32) of every preceding byte
+    -- image_length (header) ends here; the image proper is what its CRC covers --
+    trailer (optional, MCUboot-style TLV area): magic u16, total u16, then
+        type u16, length u16, value[length] ...  (key hash, Ed25519 signature)
+
+The trailer follows the image CRC, so signing appends bytes without changing one byte of the
+image (nor its CRC, the identity the drive reports), and a parser that checks only the CRCs
+finds the end of the whole thing from ``image_length`` and the trailer's ``total``.
 
 Checks are ordered so that each failure class gets its own error: a short buffer or a header
 that declares more bytes than present is *truncated*; any flipped bit is caught by the header CRC
@@ -16,6 +24,7 @@ are *value*. Pure: no I/O.
 from __future__ import annotations
 
 import enum
+import struct
 import zlib
 from dataclasses import dataclass, field
 
@@ -36,10 +45,29 @@ from construct import (
 from protocol.scaling import INT32_MAX, Q15_FRAC_BITS, Scalings
 
 IMAGE_MAGIC = b"FCPI"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""2: the header's former reserved u16 at offset 30 holds ``security_counter``, and a signature
+trailer may follow the image CRC. Version 1 had neither."""
 HEADER_SIZE = 36
 CRC_SIZE = 4
 MAX_LUT_POINTS = 1025
+MAX_SECURITY_COUNTER = 0xFFFF
+TRAILER_MAGIC = 0x6907
+"""MCUboot's IMAGE_TLV_INFO_MAGIC: the unprotected TLV area that follows the image."""
+TRAILER_INFO_SIZE = 4
+TLV_HEADER_SIZE = 4
+
+
+class TlvType(enum.IntEnum):
+    """Trailer entries (MCUboot's type numbers); each may appear once, others are refused."""
+
+    KEYHASH = 0x01
+    """SHA-256 of the signer's raw 32-byte Ed25519 public key (names the key)."""
+    ED25519 = 0x24
+    """Ed25519 signature (64 bytes) of SHA-256(image bytes 0 .. image_length-1)."""
+
+
+TLV_LENGTHS = {TlvType.KEYHASH: 32, TlvType.ED25519: 64}
 
 
 class FeatureFlag(enum.IntFlag):
@@ -136,7 +164,7 @@ HeaderStruct = Struct(
     "speed_fs_urad_s" / Int32ul,
     "torque_fs_unm" / Int32ul,
     "section_count" / Int16ul,
-    Padding(2),
+    "security_counter" / Int16ul,
     "header_crc32" / Int32ul,
 )
 assert HeaderStruct.sizeof() == HEADER_SIZE
@@ -192,7 +220,8 @@ class ImageHeader:
     """Identity and physical scalings of an image (integers, so host and drive agree exactly).
 
     ``period_ns``: control period T in ns. ``speed_fs_urad_s``: full-scale speed in µrad/s.
-    ``torque_fs_unm``: full-scale (peak) torque in µN·m.
+    ``torque_fs_unm``: full-scale (peak) torque in µN·m. ``security_counter``: the image's
+    security release (0..65535); a drive refuses a download below the one it runs.
     """
 
     hardware_id: int
@@ -201,6 +230,7 @@ class ImageHeader:
     speed_fs_urad_s: int
     torque_fs_unm: int
     format_version: int = FORMAT_VERSION
+    security_counter: int = 0
 
     @property
     def scalings(self) -> Scalings:
@@ -362,6 +392,7 @@ def build_image(image: ControllerImage) -> bytes:
         "speed_fs_urad_s": h.speed_fs_urad_s,
         "torque_fs_unm": h.torque_fs_unm,
         "section_count": len(SectionKind),
+        "security_counter": h.security_counter,
         "header_crc32": 0,
     }
     try:
@@ -403,6 +434,7 @@ def parse_header(data: bytes) -> ImageHeader:
         speed_fs_urad_s=hdr.speed_fs_urad_s,
         torque_fs_unm=hdr.torque_fs_unm,
         format_version=hdr.format_version,
+        security_counter=hdr.security_counter,
     )
 
 
@@ -472,26 +504,102 @@ def validate_coefficients(c: ControllerCoefficients, tables: dict[str, tuple[int
         raise ImageValueError("; ".join(problems))
 
 
-def parse_image(data: bytes) -> ControllerImage:
-    """Decode and verify a complete image; raises a specific :class:`ImageError` subclass."""
+@dataclass(frozen=True)
+class ImageTrailer:
+    """The signature trailer after the image CRC (see :class:`TlvType`)."""
+
+    key_hash: bytes | None
+    signature: bytes | None
+    size: int
+    """Bytes of the trailer, its 4-byte info header included."""
+
+
+def parse_trailer(trailer: bytes) -> ImageTrailer:
+    """Decode the bytes after the image CRC (exactly those bytes); ImageTruncatedError when
+    they stop short of what they declare, ImageLayoutError for anything malformed."""
+    magic = TRAILER_MAGIC.to_bytes(2, "little")
+    if len(trailer) < TRAILER_INFO_SIZE:
+        if trailer[:2] == magic[:len(trailer)]:  # the start of a trailer, cut short
+            raise ImageTruncatedError(f"signature trailer cut after {len(trailer)} bytes")
+        raise ImageLayoutError(f"{len(trailer)} bytes beyond the declared image length are not "
+                               "a signature trailer")
+    found, total = struct.unpack_from("<HH", trailer)
+    if found != TRAILER_MAGIC:
+        raise ImageLayoutError(f"{len(trailer)} bytes beyond the declared image length are not "
+                               f"a signature trailer (magic 0x{found:04x})")
+    if total < TRAILER_INFO_SIZE:
+        raise ImageLayoutError(f"signature trailer total {total} is too small")
+    if total > len(trailer):
+        raise ImageTruncatedError(f"signature trailer declares {total} bytes, only "
+                                  f"{len(trailer)} present")
+    if total < len(trailer):
+        raise ImageLayoutError(f"{len(trailer) - total} bytes after the signature trailer")
+    entries: dict[TlvType, bytes] = {}
+    offset = TRAILER_INFO_SIZE
+    while offset < total:
+        if offset + TLV_HEADER_SIZE > total:
+            raise ImageLayoutError("trailer entry header runs past the trailer")
+        kind_raw, length = struct.unpack_from("<HH", trailer, offset)
+        offset += TLV_HEADER_SIZE
+        try:
+            kind = TlvType(kind_raw)
+        except ValueError:
+            raise ImageLayoutError(f"unknown trailer entry type 0x{kind_raw:02x}") from None
+        if kind in entries:
+            raise ImageLayoutError(f"trailer entry {kind.name} appears twice")
+        if length != TLV_LENGTHS[kind]:
+            raise ImageLayoutError(f"trailer entry {kind.name} is {length} bytes, expected "
+                                   f"{TLV_LENGTHS[kind]}")
+        if offset + length > total:
+            raise ImageLayoutError(f"trailer entry {kind.name} runs past the trailer")
+        entries[kind] = trailer[offset:offset + length]
+        offset += length
+    if TlvType.ED25519 in entries and TlvType.KEYHASH not in entries:
+        raise ImageLayoutError("a signature without the key hash that names its key")
+    return ImageTrailer(entries.get(TlvType.KEYHASH), entries.get(TlvType.ED25519), total)
+
+
+def build_trailer(key_hash: bytes, signature: bytes) -> bytes:
+    """The trailer of a signed image: KEYHASH then ED25519."""
+    entries = ((TlvType.KEYHASH, key_hash), (TlvType.ED25519, signature))
+    for kind, value in entries:
+        if len(value) != TLV_LENGTHS[kind]:
+            raise ImageValueError(f"{kind.name} must be {TLV_LENGTHS[kind]} bytes")
+    body = b"".join(struct.pack("<HH", kind, len(value)) + value for kind, value in entries)
+    return struct.pack("<HH", TRAILER_MAGIC, TRAILER_INFO_SIZE + len(body)) + body
+
+
+def split_image(data: bytes) -> tuple[bytes, bytes]:
+    """(the image proper, the bytes after its CRC), cut where the header's ``image_length``
+    says. Checks only what the cut needs: the header (:func:`parse_header`) and the length."""
     data = bytes(data)
+    parse_header(data)
+    length = HeaderStruct.parse(data[:HEADER_SIZE]).image_length
+    if length > len(data):
+        raise ImageTruncatedError(f"header declares {length} bytes, only {len(data)} present")
+    if length < HEADER_SIZE + CRC_SIZE:
+        raise ImageLayoutError(f"declared image length {length} is too small")
+    return data[:length], data[length:]
+
+
+def image_trailer(data: bytes) -> ImageTrailer | None:
+    """The signature trailer of an image file or slot (None when there is none)."""
+    _, trailer = split_image(data)
+    return parse_trailer(trailer) if trailer else None
+
+
+def parse_image(data: bytes) -> ControllerImage:
+    """Decode and verify a complete image (a signature trailer after it is checked for form
+    only: :mod:`protocol.signing` verifies it); raises a specific :class:`ImageError`."""
+    data, trailer = split_image(data)
     hdr = parse_header(data)
-    raw_hdr = HeaderStruct.parse(data[:HEADER_SIZE])
-    if raw_hdr.image_length > len(data):
-        raise ImageTruncatedError(
-            f"header declares {raw_hdr.image_length} bytes, only {len(data)} present"
-        )
-    if raw_hdr.image_length < len(data):
-        raise ImageLayoutError(
-            f"{len(data) - raw_hdr.image_length} bytes beyond the declared image length "
-            f"{raw_hdr.image_length}"
-        )
-    if raw_hdr.image_length < HEADER_SIZE + CRC_SIZE:
-        raise ImageLayoutError(f"declared image length {raw_hdr.image_length} is too small")
     stored = int.from_bytes(data[-CRC_SIZE:], "little")
     computed = zlib.crc32(data[:-CRC_SIZE])
     if stored != computed:
         raise ImageCrcError(f"image CRC mismatch: stored 0x{stored:08x}, computed 0x{computed:08x}")
+    if trailer:
+        parse_trailer(trailer)
+    raw_hdr = HeaderStruct.parse(data[:HEADER_SIZE])
     sections = _split_sections(data[HEADER_SIZE:-CRC_SIZE], raw_hdr.section_count)
     _expect_length(SectionKind.PARAMS, sections[SectionKind.PARAMS], ParamsStruct.sizeof())
     _expect_length(SectionKind.DESIGN, sections[SectionKind.DESIGN], DesignStruct.sizeof())

@@ -9,8 +9,9 @@ All multi-byte values in service data are big-endian (ISO 14229 convention). The
 from __future__ import annotations
 
 import enum
+import hashlib
+import hmac
 import struct
-import zlib
 from dataclasses import dataclass
 
 from construct import Array, Int8ub, Int32sb, Int32ub, Struct
@@ -49,6 +50,18 @@ class Nrc(enum.IntEnum):
     INVALID_KEY = 0x35
     EXCEEDED_NUMBER_OF_ATTEMPTS = 0x36
     REQUIRED_TIME_DELAY_NOT_EXPIRED = 0x37
+    SECURITY_COUNTER_TOO_LOW = 0x50
+    """The downloaded image's security counter is below the running image's (ISO 14229-1:2020
+    name: certificateVerificationFailed - invalidTimePeriod: the image is from an older time)."""
+    INVALID_SIGNATURE = 0x51
+    """The image's Ed25519 signature does not verify with the drive's provisioned key: the
+    bytes were altered after signing (ISO: certificateVerificationFailed - invalidSignature)."""
+    UNTRUSTED_KEY = 0x52
+    """The image is signed, but by a key other than the drive's provisioned one (ISO:
+    certificateVerificationFailed - invalidChainOfTrust)."""
+    IMAGE_NOT_SIGNED = 0x54
+    """The image has no signature trailer (ISO: certificateVerificationFailed -
+    invalidFormat)."""
     UPLOAD_DOWNLOAD_NOT_ACCEPTED = 0x70
     GENERAL_PROGRAMMING_FAILURE = 0x72
     WRONG_BLOCK_SEQUENCE_COUNTER = 0x73
@@ -85,8 +98,9 @@ class Routine(enum.IntEnum):
     """Erase the inactive image slot (programming session, unlocked); result: slot u8,
     address u32, size u32."""
     CHECK_SLOT = 0xFF01
-    """Verify the downloaded slot (CRC, header, version, hardware/axis); on success the next
-    reset boots it on trial. Result: CheckStatus u8."""
+    """Verify the downloaded slot (CRC, header, version, hardware/axis: result CheckStatus u8;
+    then signature and security counter: a negative response, :data:`IMAGE_REFUSALS`); on
+    success the next reset boots it on trial."""
 
 
 class CheckStatus(enum.IntEnum):
@@ -207,13 +221,30 @@ def encode_armed_segments(start_sync_tick: int, segments: list[SegmentSpec]) -> 
     return struct.pack(">H", start_sync_tick & 0xFFFF) + encode_segments(segments)
 
 
-SEED_SIZE = 4
+SEED_SIZE = 16
+"""SecurityAccess seed bytes: 128 random bits, fresh for every request."""
+KEY_SIZE = 16
+"""SecurityAccess key bytes: HMAC-SHA256 truncated to its first 128 bits. ISO 14229 leaves the
+key length to the server and ISO-TP carries up to 4095 bytes, so the frame budget does not
+force a shorter key; 128 bits keeps the sendKey request (2 + 16 bytes) to three CAN frames
+(five for the full 32 bytes) at a forgery chance of 2^-128 per attempt."""
 
 
-def security_key(seed: bytes, secret: bytes) -> bytes:
-    """Key for a seed: CRC-32 of seed || secret, big-endian (the per-drive secret is in its
-    configuration). Deliberately simple; what matters here is the protocol and the lockout."""
-    return zlib.crc32(seed + secret).to_bytes(4, "big")
+def security_key(seed: bytes, access_secret: bytes) -> bytes:
+    """Key for a seed: HMAC-SHA256(access_secret, seed), first :data:`KEY_SIZE` bytes.
+
+    A MAC, not a checksum: without the per-drive secret, no observed (seed, key) pair helps
+    compute the key of another seed (a CRC is affine, so one pair gave away every key)."""
+    return hmac.new(access_secret, seed, hashlib.sha256).digest()[:KEY_SIZE]
+
+
+IMAGE_REFUSALS: dict[Nrc, str] = {
+    Nrc.IMAGE_NOT_SIGNED: "the image is not signed",
+    Nrc.UNTRUSTED_KEY: "the image is signed by another key than the drive's",
+    Nrc.INVALID_SIGNATURE: "the image's signature does not verify (altered after signing)",
+    Nrc.SECURITY_COUNTER_TOO_LOW: "the image's security counter is below the running image's",
+}
+"""The negative responses of CHECK_SLOT after a complete transfer, and what each means."""
 
 
 def negative_response(service: int, nrc: Nrc) -> bytes:

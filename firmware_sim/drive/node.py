@@ -13,6 +13,7 @@ its telemetry. A sensor frame from another period is counted and ignored.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -20,7 +21,13 @@ from firmware_sim.controller import FcpidController
 from firmware_sim.drive.boot import boot, confirm, install
 from firmware_sim.drive.sequencer import Sequencer
 from firmware_sim.drive.services import UdsServer
-from firmware_sim.flash import Flash, read_boot_record
+from firmware_sim.flash import (
+    Flash,
+    Provisioning,
+    read_boot_record,
+    read_provisioning,
+    write_provisioning,
+)
 from firmware_sim.sensing import BaseRateEstimator
 from protocol import frames as fr
 from protocol.frames import (
@@ -56,7 +63,12 @@ class DriveConfig:
     """Per-drive configuration (what a real drive keeps in its non-volatile settings)."""
 
     node_id: int = 1
-    secret: bytes = b"fcpid-demo-secret"
+    provisioning: Provisioning | None = None
+    """The drive's keys. With flash they are written to its provisioning area (the factory
+    step) and read back from there at every boot; without, the drive holds them as given.
+    None: an unprovisioned drive, which refuses security access (nothing can unlock it)."""
+    random_bytes: Callable[[int], bytes] = os.urandom
+    """The drive's random source (security-access seeds): injected so tests are repeatable."""
     watchdog_ticks: int = 10
     heartbeat_ticks: int = 100
     """Heartbeat period in control periods (and at once on every state change)."""
@@ -149,6 +161,10 @@ class DriveNode:
         self.isotp = IsoTpEndpoint(self._send_isotp)
         self.services = UdsServer(self)
         self.flash = flash
+        self.provisioning = config.provisioning
+        if flash is not None and config.provisioning is not None \
+                and read_provisioning(flash) != config.provisioning:
+            write_provisioning(flash, config.provisioning)
         self.trial = False
         self.boot_slot = 0
         self.boot_note = ""
@@ -171,6 +187,7 @@ class DriveNode:
                                          else self.node_id)
 
     def _boot(self) -> None:
+        self.provisioning = read_provisioning(self.flash)
         result = boot(self.flash, *self.identity)
         self.load_image(result.image)
         self.trial, self.boot_slot, self.boot_note = result.trial, result.slot, result.note

@@ -7,7 +7,7 @@ state between ticks.
 
 from __future__ import annotations
 
-import os
+import hmac
 import struct
 from dataclasses import replace
 from typing import TYPE_CHECKING
@@ -20,10 +20,12 @@ from protocol.frames import DriveState, SequencerState
 from protocol.image import (
     FORMAT_VERSION,
     HEADER_SIZE,
+    ControllerImage,
     ImageValueError,
     validate_coefficients,
 )
 from protocol.modes import ControlMode
+from protocol.signing import SignatureCheck, check_signature
 from protocol.uds import Did, Nrc, Routine, RoutineControlType, Service, Session
 
 if TYPE_CHECKING:
@@ -36,6 +38,9 @@ MAX_KEY_ATTEMPTS = 3
 LOCKOUT_NS = 10_000_000_000
 """After three wrong keys, SecurityAccess is refused for 10 s (brute force is slowed)."""
 P2_MS, P2_STAR_10MS = 50, 500
+_SIGNATURE_NRC = {SignatureCheck.UNSIGNED: Nrc.IMAGE_NOT_SIGNED,
+                  SignatureCheck.OTHER_KEY: Nrc.UNTRUSTED_KEY,
+                  SignatureCheck.INVALID: Nrc.INVALID_SIGNATURE}
 
 
 class ServiceError(Exception):
@@ -138,27 +143,33 @@ class UdsServer:
         return b"" if suppress else b"\x7e\x00"
 
     def _security(self, request: bytes, now_ns: int) -> bytes:
+        """Seed/key with a MAC: a fresh random seed per request, answered by exactly one key,
+        HMAC-SHA256(access secret, seed) truncated (:func:`protocol.uds.security_key`)."""
         sub, _ = self._sub(request)
         if self.session == Session.DEFAULT:
             raise ServiceError(Nrc.SERVICE_NOT_SUPPORTED_IN_SESSION)
+        provisioning = self.node.provisioning
         if sub == 0x01:
             if len(request) != 2:
                 raise ServiceError(Nrc.INCORRECT_LENGTH)
+            if provisioning is None:
+                raise ServiceError(Nrc.CONDITIONS_NOT_CORRECT)  # no secret: nothing unlocks
             if now_ns < self.locked_until_ns:
                 raise ServiceError(Nrc.REQUIRED_TIME_DELAY_NOT_EXPIRED)
             if self.unlocked:
                 return b"\x67\x01" + bytes(uds.SEED_SIZE)
-            self.seed = os.urandom(uds.SEED_SIZE)
+            self.seed = self.node.config.random_bytes(uds.SEED_SIZE)
             return b"\x67\x01" + self.seed
         if sub == 0x02:
-            if len(request) != 2 + 4:
+            if len(request) != 2 + uds.KEY_SIZE:
                 raise ServiceError(Nrc.INCORRECT_LENGTH)
             if now_ns < self.locked_until_ns:
                 raise ServiceError(Nrc.REQUIRED_TIME_DELAY_NOT_EXPIRED)
-            if self.seed is None:
+            if self.seed is None or provisioning is None:
                 raise ServiceError(Nrc.REQUEST_SEQUENCE_ERROR)
-            seed, self.seed = self.seed, None
-            if request[2:] != uds.security_key(seed, self.node.config.secret):
+            seed, self.seed = self.seed, None  # one key per seed: a replayed key finds none
+            expected = uds.security_key(seed, provisioning.access_secret)
+            if not hmac.compare_digest(request[2:], expected):
                 self.attempts += 1
                 if self.attempts >= MAX_KEY_ATTEMPTS:
                     self.attempts = 0
@@ -368,7 +379,7 @@ class UdsServer:
 
     def _programming_routine(self, routine: int, control: int, record: bytes) -> bytes:
         from firmware_sim.drive import boot as bootmod
-        from firmware_sim.flash import SECTOR_SIZE, SLOT_BASE, SLOT_SECTORS, SLOT_SIZE
+        from firmware_sim.flash import SECTOR_SIZE, SLOT_BASE, SLOT_SECTORS, SLOT_SIZE, slot_bytes
 
         self._require_programming()
         if control != RoutineControlType.START or record:
@@ -395,11 +406,27 @@ class UdsServer:
             if "image is for hardware" in why:
                 status = uds.CheckStatus.WRONG_TARGET
             return bytes((status,))
-        if len(image.to_bytes()) != self.downloaded[1]:
+        stored = slot_bytes(flash, inactive)
+        if len(stored) != self.downloaded[1]:
             return bytes((uds.CheckStatus.INVALID,))
+        self._authenticate(stored, image)
         bootmod.arm_trial(flash, inactive)
         self.downloaded = None
         return bytes((uds.CheckStatus.OK,))
+
+    def _authenticate(self, data: bytes, image: ControllerImage) -> None:
+        """After the transfer, before the slot is marked bootable: the image must be signed by
+        the provisioned key and not older (security counter) than the running one."""
+        provisioning = self.node.provisioning
+        if provisioning is None:  # unreachable while unlocking needs provisioning
+            raise ServiceError(Nrc.CONDITIONS_NOT_CORRECT)
+        verdict = check_signature(data, provisioning.signing_public_key)
+        if verdict is not SignatureCheck.VALID:
+            raise ServiceError(_SIGNATURE_NRC[verdict])
+        running = self.node.image.header.security_counter
+        if image.header.security_counter < running \
+                and not provisioning.allow_lower_security_counter:
+            raise ServiceError(Nrc.SECURITY_COUNTER_TOO_LOW)
 
     def _request_download(self, request: bytes, now_ns: int) -> bytes:
         from firmware_sim.flash import SLOT_BASE, SLOT_SIZE

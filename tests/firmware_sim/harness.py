@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from firmware_sim.flash import Flash
+from collections.abc import Callable
+
+from firmware_sim.flash import Flash, Provisioning
 from firmware_sim.netsim import Network
 from firmware_sim.platform.config import reference_platform
 from firmware_sim.simbus import SimFrame
@@ -11,14 +13,20 @@ from protocol import uds
 from protocol.frames import Function
 from protocol.image import ControllerImage
 from protocol.isotp import IsoTpEndpoint
+from tests.keys import PROVISIONING, seeded_random
 
 
 class Harness:
     def __init__(self, image: ControllerImage, node: int = 1, flash: Flash | None = None,
-                 frame_filter=None) -> None:
+                 frame_filter=None, provisioning: Provisioning | None = PROVISIONING,
+                 random_bytes: Callable[[int], bytes] | None = None) -> None:
+        """The drive gets the tests' keys (``provisioning=None``: an unprovisioned drive) and
+        a seeded random source (``random_bytes``, default seed 0)."""
         self.node = node
         self.net = Network(reference_platform().with_base("none"), {node: image},
-                           flashes={node: flash} if flash is not None else None)
+                           flashes={node: flash} if flash is not None else None,
+                           provisioning={node: provisioning} if provisioning else None,
+                           random_bytes=random_bytes or seeded_random(0))
         self.drive = self.net.drives[node]
         self.frames: list[SimFrame] = []
         self.net.taps.append(self._tap)
@@ -66,5 +74,5 @@ class Harness:
     def unlock(self, session: bytes = b"\x10\x03") -> None:
         assert self.uds(session)[0] == 0x50
         seed = self.uds(b"\x27\x01")[2:]
-        assert self.uds(b"\x27\x02" + uds.security_key(seed, self.drive.config.secret)) == \
-            b"\x67\x02"
+        key = uds.security_key(seed, self.drive.provisioning.access_secret)
+        assert self.uds(b"\x27\x02" + key) == b"\x67\x02"

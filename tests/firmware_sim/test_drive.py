@@ -142,7 +142,7 @@ def test_security_lockout_slows_brute_force(h: Harness) -> None:
     codes = []
     for _ in range(4):
         h.uds(b"\x27\x01")
-        codes.append(h.uds(b"\x27\x02" + b"\x00\x00\x00\x00")[2])
+        codes.append(h.uds(b"\x27\x02" + bytes(uds.KEY_SIZE))[2])
     assert codes[:3] == [Nrc.INVALID_KEY, Nrc.INVALID_KEY, Nrc.EXCEEDED_NUMBER_OF_ATTEMPTS]
     assert codes[3] == Nrc.REQUIRED_TIME_DELAY_NOT_EXPIRED
     assert h.uds(b"\x27\x01")[2] == Nrc.REQUIRED_TIME_DELAY_NOT_EXPIRED

@@ -22,7 +22,9 @@ def test_build_then_inspect_json_contract(built: Path, tmp_path: Path) -> None:
     report_path = tmp_path / "inspect.json"
     assert main(["image", "inspect", str(built), "--json", str(report_path)]) == 0
     r = json.loads(report_path.read_text())
-    assert r["format_version"] == 1
+    assert r["format_version"] == 2 and r["security_counter"] == 0
+    assert r["signature"] == {"signed": False, "key_fingerprint": None, "key_hash": None,
+                              "trailer_bytes": 0}
     assert r["crc32"].startswith("0x") and r["period_s"] == 0.001
     for d, f_max in (("cw", 0.286), ("ccw", 0.359)):
         assert r["friction"][d]["f_max"] == f_max

@@ -1,41 +1,129 @@
-"""fcpid flash and fcpid image read against fcpid sim --flash in another process."""
+"""fcpid flash and fcpid image read against fcpid sim --flash --provision in another process:
+a signed image flashes, is confirmed and survives a restart; unauthentic ones are refused
+after the transfer and the drive keeps what it ran."""
 
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import replace
 from pathlib import Path
 
-from host.cli import EXIT_IMAGE_REFUSED, main
+import can
+
+from host.cli import EXIT_FAILED, EXIT_IMAGE_REFUSED, EXIT_USAGE, main
+from host.client import DriveClient
 from host.image_builder import build_controller_image
+from host.keys import load_access_secret
 from host.params import ControllerParams
+from protocol.image import CRC_SIZE
+from protocol.uds import Did
 from tests.host import simproc
+from tests.keys import altered_after_signing
 
 
-def test_flash_restart_and_the_drive_runs_the_new_image(tmp_path: Path,
-                                                        reference_params: ControllerParams
-                                                        ) -> None:
-    flash_file = tmp_path / "drive.flash"
+def read_image(bus: list[str], path: Path) -> dict:
+    assert main(["image", "read", *bus, "--json", str(path)]) == 0
+    return json.loads(path.read_text())
+
+
+def wait_confirmed(port: int, keys: Path, timeout_s: float = 60.0) -> None:
+    """Stay on the bus (the sim runs while a host is attached) until the drive has run its
+    healthy periods and confirmed the trial image."""
+    bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="can0")
+    try:
+        with DriveClient(bus, 1, access_secret=load_access_secret(keys / "access.secret"),
+                         timeout_s=5.0) as client:
+            deadline = time.monotonic() + timeout_s
+            while client.read(Did.BOOT_STATE)[1]:
+                assert time.monotonic() < deadline, "the trial image was never confirmed"
+                time.sleep(0.05)
+    finally:
+        bus.shutdown()
+
+
+def test_signed_flash_confirm_restart_and_unauthentic_images_refused(
+        tmp_path: Path, reference_params: ControllerParams, capsys, monkeypatch) -> None:
+    monkeypatch.delenv("FCPID_KEYS", raising=False)
+    keys, other = tmp_path / "keys", tmp_path / "other"
+    assert main(["keys", "generate", str(keys)]) == 0
+    assert main(["keys", "generate", str(other)]) == 0
     new = build_controller_image(replace(reference_params, kp=6.25))
-    image_file = tmp_path / "new.fcpimg"
-    image_file.write_bytes(new.to_bytes())
-    foreign = tmp_path / "foreign.fcpimg"
-    foreign.write_bytes(build_controller_image(replace(reference_params, axis_id=9)).to_bytes())
-    with simproc.sim_process(tmp_path, "--flash", str(flash_file), name="first") as (port, *_):
+    files = {name: tmp_path / f"{name}.fcpimg" for name in (
+        "unsigned", "signed", "other key", "altered", "lower counter", "foreign")}
+    files["unsigned"].write_bytes(new.to_bytes())
+
+    def sign(source: Path, target: Path, key_dir: Path, counter: int) -> None:
+        assert main(["image", "sign", str(source), "--key", str(key_dir / "signing.key"),
+                     "-o", str(target), "--security-counter", str(counter)]) == 0
+
+    sign(files["unsigned"], files["signed"], keys, 3)
+    sign(files["unsigned"], files["other key"], other, 3)
+    sign(files["unsigned"], files["lower counter"], keys, 2)
+    files["altered"].write_bytes(altered_after_signing(
+        files["signed"].read_bytes(), len(new.to_bytes()) - CRC_SIZE - 8))
+    files["foreign"].write_bytes(build_controller_image(
+        replace(reference_params, axis_id=9)).to_bytes())
+    flash_file = tmp_path / "drive.flash"
+    provision = ["--flash", str(flash_file), "--provision", str(keys)]
+    with simproc.sim_process(tmp_path, *provision, name="first") as (port, *_):
         bus = simproc.bus_args(port)
-        assert main(["flash", str(foreign), "--dry-run", *bus]) == EXIT_IMAGE_REFUSED
+        factory = read_image(bus, tmp_path / "factory.json")
+        assert main(["flash", str(files["foreign"]), "--dry-run", *bus]) == EXIT_IMAGE_REFUSED
+        capsys.readouterr()
+        assert main(["flash", str(files["signed"]), *bus]) == EXIT_USAGE  # no keys given
+        assert "needs the drive's keys" in capsys.readouterr().err
+        assert main(["flash", str(files["signed"]), "--keys", str(other), *bus]) == EXIT_FAILED
+        assert "not this drive's keys" in capsys.readouterr().err
         result_file = tmp_path / "flash.json"
-        assert main(["flash", str(image_file), *bus, "--json", str(result_file)]) == 0
+        monkeypatch.setenv("FCPID_KEYS", str(keys))  # the other way to name the keys
+        assert main(["flash", str(files["signed"]), *bus, "--json", str(result_file)]) == 0
+        monkeypatch.delenv("FCPID_KEYS")
         result = json.loads(result_file.read_text())
         assert {"bytes", "seconds", "bytes_per_s", "crc32", "slot"} <= set(result)
-        assert result["crc32"] == f"0x{new.crc32:08x}" and result["slot"] == "B"
-        read_file = tmp_path / "read.json"
-        assert main(["image", "read", *bus, "--json", str(read_file)]) == 0
-        read = json.loads(read_file.read_text())
-        assert read["crc32"] == result["crc32"] and read["format_version"] == 1
-        assert read["raw"]["kp_q23"] == new.coefficients.kp_q23
+        assert result["crc32"] == f"0x{new.crc32:08x}"
+        assert result["slot"] == "B" and result["trial"]
+        assert result["bytes"] == files["signed"].stat().st_size
+        wait_confirmed(port, keys)
+        running = read_image(bus, tmp_path / "read.json")
+        assert running["trial"] is False and running["security_counter"] == 3
+        flashed_crc = running["crc32"]
+        assert flashed_crc == f"0x{new.crc32:08x}" != factory["crc32"]
+        assert running["raw"]["kp_q23"] == new.coefficients.kp_q23
+        for name, says in (("unsigned", "not signed (NRC 0x54)"),
+                           ("other key", "signed by another key than the drive's (NRC 0x52)"),
+                           ("altered", "does not verify (altered after signing) (NRC 0x51)"),
+                           ("lower counter", "below the running image's (NRC 0x50)")):
+            capsys.readouterr()
+            assert main(["flash", str(files[name]), "--keys", str(keys), *bus]) == \
+                EXIT_IMAGE_REFUSED, name
+            assert says in capsys.readouterr().err, name
+            after = read_image(bus, tmp_path / f"after-{name}.json")
+            # the image CRC does not cover the header's counter (the header carries its own
+            # CRC, and a CRC over data followed by its CRC is a constant): compare it too
+            assert (after["crc32"], after["security_counter"], after["slot"], after["trial"]) \
+                == (flashed_crc, 3, "B", False), name
     # a new emulator process from the same flash file boots what was flashed
-    with simproc.sim_process(tmp_path, "--flash", str(flash_file), name="second") as (port, *_):
-        read_file = tmp_path / "read2.json"
-        assert main(["image", "read", *simproc.bus_args(port), "--json", str(read_file)]) == 0
-        assert json.loads(read_file.read_text())["crc32"] == f"0x{new.crc32:08x}"
+    with simproc.sim_process(tmp_path, *provision, name="second") as (port, *_):
+        again = read_image(simproc.bus_args(port), tmp_path / "read2.json")
+        assert (again["crc32"], again["slot"]) == (flashed_crc, "B")
+
+
+def test_an_unprovisioned_sim_cannot_be_flashed(tmp_path: Path, capsys,
+                                                reference_params: ControllerParams) -> None:
+    keys = tmp_path / "keys"
+    assert main(["keys", "generate", str(keys)]) == 0
+    image = tmp_path / "i.fcpimg"
+    image.write_bytes(build_controller_image(reference_params).to_bytes())
+    signed = tmp_path / "s.fcpimg"
+    assert main(["image", "sign", str(image), "--key", str(keys / "signing.key"),
+                 "-o", str(signed)]) == 0
+    with simproc.sim_process(tmp_path, "--flash", str(tmp_path / "d.flash")) as (port, *_):
+        capsys.readouterr()
+        assert main(["flash", str(signed), "--keys", str(keys),
+                     *simproc.bus_args(port)]) == EXIT_FAILED
+        assert "not provisioned" in capsys.readouterr().err
+    assert main(["sim", "--provision", str(tmp_path / "nowhere"), "--duration", "0.01"]) == \
+        EXIT_USAGE
+    assert main(["sim", "--allow-lower-security-counter", "--duration", "0.01"]) == EXIT_USAGE
+

@@ -77,9 +77,13 @@ def test_an_experiment_over_socketcand_equals_the_embedded_one(tmp_path: Path) -
     assert main(["experiment", "square", "--image", str(image), "--platform", str(simproc.STILL),
                  "--seed", "7", "--json", str(embedded), "--out", str(tmp_path / "e")]) == 0
     remote = tmp_path / "remote.json"
-    with simproc.sim_process(tmp_path, "--image", str(image)) as (port, _proc, _stats):
+    keys = tmp_path / "keys"  # switching the controller writes a parameter: security access
+    assert main(["keys", "generate", str(keys)]) == 0
+    with simproc.sim_process(tmp_path, "--image", str(image), "--provision", str(keys)) as \
+            (port, _proc, _stats):
         assert main(["experiment", "square", "--seed", "7", "--json", str(remote),
-                     "--out", str(tmp_path / "r"), *simproc.bus_args(port)]) == 0
+                     "--out", str(tmp_path / "r"), "--keys", str(keys),
+                     *simproc.bus_args(port)]) == 0
     a, b = json.loads(embedded.read_text()), json.loads(remote.read_text())
     assert a["square"] == b["square"] and a["square"]["steady_state_error_deg_s"] > 0
 

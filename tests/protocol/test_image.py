@@ -59,10 +59,11 @@ def _reseal(data: bytearray) -> bytes:
 
 
 def test_wrong_version_is_refused_as_version(fcpid_image: ControllerImage) -> None:
-    header = replace(fcpid_image.header, format_version=2)
-    data = build_image(replace(fcpid_image, header=header))
-    with pytest.raises(ImageVersionError, match="format version 2"):
-        parse_image(data)
+    for version in (1, 3):  # version 1 had no security counter and no trailer
+        header = replace(fcpid_image.header, format_version=version)
+        data = build_image(replace(fcpid_image, header=header))
+        with pytest.raises(ImageVersionError, match=f"format version {version}"):
+            parse_image(data)
 
 
 def test_wrong_magic(fcpid_image: ControllerImage) -> None:

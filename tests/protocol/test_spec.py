@@ -48,3 +48,12 @@ def test_every_frame_field_and_service_is_documented() -> None:
         assert f"0x{int(service):02X} " in SPEC, service.name
     for nrc in Nrc:
         assert f"0x{int(nrc):02X}" in SPEC, nrc.name
+
+
+def test_trailer_entries_and_format_version_are_documented() -> None:
+    from protocol.image import FORMAT_VERSION, TRAILER_MAGIC, TlvType
+
+    for kind in TlvType:
+        assert f"| 0x{int(kind):02X} | `{kind.name}` |" in SPEC, kind.name
+    assert f"0x{TRAILER_MAGIC:04X}" in SPEC
+    assert f"| 4 | `format_version` | u16 | {FORMAT_VERSION} |" in SPEC

@@ -1,0 +1,161 @@
+"""fcpid keys generate, fcpid image sign and what fcpid image inspect says about signatures."""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+from pathlib import Path
+
+import pytest
+
+from host.cli import EXIT_IMAGE_REFUSED, EXIT_USAGE, main
+from host.keys import (
+    KeyFileError,
+    KeyMaterial,
+    keys_directory,
+    load_access_secret,
+    load_public_key,
+    load_signing_key,
+)
+from host.params import REFERENCE_PARAMS
+from protocol.image import image_trailer, parse_image
+from protocol.signing import SignatureCheck, check_signature, fingerprint, key_hash
+from tests.keys import seeded_random
+
+
+@pytest.fixture()
+def keys(tmp_path: Path) -> Path:
+    directory = tmp_path / "keys"
+    assert main(["keys", "generate", str(directory)]) == 0
+    return directory
+
+
+@pytest.fixture()
+def unsigned(tmp_path: Path) -> Path:
+    out = tmp_path / "table1.fcpimg"
+    assert main(["image", "build", "--params", str(REFERENCE_PARAMS), "-o", str(out)]) == 0
+    return out
+
+
+def test_generate_writes_three_private_files_and_never_overwrites(tmp_path: Path,
+                                                                   capsys) -> None:
+    keys = tmp_path / "new" / "keys"
+    assert main(["keys", "generate", str(keys)]) == 0
+    assert stat.S_IMODE(keys.stat().st_mode) == 0o700
+    for name in ("signing.key", "signing.pub", "access.secret"):
+        assert stat.S_IMODE((keys / name).stat().st_mode) == 0o600, name
+    assert len(load_access_secret(keys / "access.secret")) == 32
+    public = load_public_key(keys / "signing.pub")
+    assert public == KeyMaterial(load_signing_key(keys / "signing.key"), b"").public_key
+    printed = capsys.readouterr().out
+    assert fingerprint(key_hash(public)) in printed
+    before = {p.name: p.read_bytes() for p in keys.iterdir()}
+    assert main(["keys", "generate", str(keys)]) == EXIT_USAGE
+    assert "never overwritten" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in keys.iterdir()} == before
+
+
+def test_fresh_keys_differ_and_seeded_ones_repeat() -> None:
+    assert KeyMaterial.generate().access_secret != KeyMaterial.generate().access_secret
+    a, b = KeyMaterial.generate(seeded_random(4)), KeyMaterial.generate(seeded_random(4))
+    assert (a.public_key, a.access_secret) == (b.public_key, b.access_secret)
+
+
+def test_sign_then_inspect_shows_the_key(keys: Path, unsigned: Path, tmp_path: Path,
+                                         capsys) -> None:
+    signed = tmp_path / "signed.fcpimg"
+    assert main(["image", "sign", str(unsigned), "--key", str(keys / "signing.key"),
+                 "-o", str(signed), "--security-counter", "7"]) == 0
+    data = signed.read_bytes()
+    public = load_public_key(keys / "signing.pub")
+    assert check_signature(data, public) is SignatureCheck.VALID
+    assert parse_image(data).header.security_counter == 7
+    assert image_trailer(data).key_hash == key_hash(public)
+    report = tmp_path / "inspect.json"
+    capsys.readouterr()
+    assert main(["image", "inspect", str(signed), "--verify", str(keys / "signing.pub"),
+                 "--json", str(report)]) == 0
+    shown = capsys.readouterr().out
+    r = json.loads(report.read_text())
+    assert r["signature"]["signed"] and r["signature"]["check"] == "valid"
+    assert r["signature"]["key_fingerprint"] == fingerprint(key_hash(public))
+    assert r["signature"]["key_fingerprint"] in shown and r["security_counter"] == 7
+    # the image proper is unchanged by signing (the counter left as it was)
+    again = tmp_path / "again.fcpimg"
+    assert main(["image", "sign", str(unsigned), "--key", str(keys / "signing.key"),
+                 "-o", str(again)]) == 0
+    assert again.read_bytes()[:unsigned.stat().st_size] == unsigned.read_bytes()
+
+
+def test_inspect_verify_refuses_other_keys_and_unsigned_images(keys: Path, unsigned: Path,
+                                                               tmp_path: Path, capsys) -> None:
+    other = tmp_path / "other"
+    assert main(["keys", "generate", str(other)]) == 0
+    signed = tmp_path / "signed.fcpimg"
+    assert main(["image", "sign", str(unsigned), "--key", str(other / "signing.key"),
+                 "-o", str(signed)]) == 0
+    capsys.readouterr()
+    assert main(["image", "inspect", str(signed), "--verify",
+                 str(keys / "signing.pub")]) == EXIT_IMAGE_REFUSED
+    assert "signature other key" in capsys.readouterr().err
+    assert main(["image", "inspect", str(unsigned), "--verify",
+                 str(keys / "signing.pub")]) == EXIT_IMAGE_REFUSED
+    assert main(["image", "inspect", str(unsigned)]) == 0
+    assert "unsigned" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("problem", ["missing", "world-readable", "garbage", "public as key"])
+def test_bad_key_files_get_one_line_errors(keys: Path, unsigned: Path, tmp_path: Path,
+                                           capsys, problem: str) -> None:
+    key = keys / "signing.key"
+    if problem == "missing":
+        key.unlink()
+    elif problem == "world-readable":
+        os.chmod(key, 0o644)
+    elif problem == "garbage":
+        key.write_bytes(b"not a key")
+    else:
+        key = keys / "signing.pub"
+    assert main(["image", "sign", str(unsigned), "--key", str(key),
+                 "-o", str(tmp_path / "out.fcpimg")]) == EXIT_USAGE
+    message = capsys.readouterr().err.strip()
+    assert message.startswith("error:") and "Traceback" not in message
+    assert {"missing": "no such file", "world-readable": "chmod 600",
+            "garbage": "not an unencrypted PEM", "public as key": "PEM"}[problem] in message
+    assert not (tmp_path / "out.fcpimg").exists()
+
+
+def test_sign_refuses_bad_counters_and_damaged_images(keys: Path, unsigned: Path,
+                                                      tmp_path: Path) -> None:
+    key = str(keys / "signing.key")
+    out = str(tmp_path / "o.fcpimg")
+    assert main(["image", "sign", str(unsigned), "--key", key, "-o", out,
+                 "--security-counter", "70000"]) == EXIT_USAGE
+    damaged = tmp_path / "damaged.fcpimg"
+    data = bytearray(unsigned.read_bytes())
+    data[300] ^= 1
+    damaged.write_bytes(bytes(data))
+    assert main(["image", "sign", str(damaged), "--key", key, "-o", out]) == EXIT_IMAGE_REFUSED
+    assert not Path(out).exists()
+
+
+def test_the_key_directory_comes_from_the_option_or_the_environment(
+        keys: Path, tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.delenv("FCPID_KEYS", raising=False)
+    with pytest.raises(KeyFileError, match="--keys DIR or set FCPID_KEYS"):
+        keys_directory(None, "fcpid flash")
+    assert keys_directory(str(keys), "fcpid flash") == keys
+    monkeypatch.setenv("FCPID_KEYS", str(keys))
+    assert keys_directory(None, "fcpid flash") == keys
+    with pytest.raises(KeyFileError, match="no such key directory"):
+        keys_directory(str(tmp_path / "nowhere"), "fcpid flash")
+
+
+def test_no_secret_on_the_command_line(capsys) -> None:
+    for argv in (["flash", "x.fcpimg", "--secret", "s", "-i", "virtual"],
+                 ["experiment", "square", "--secret", "s"]):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+    assert "unrecognized arguments: --secret" in capsys.readouterr().err
