@@ -153,7 +153,7 @@ def cmd_image_sign(args: argparse.Namespace) -> int:
         image = replace(image, header=replace(image.header,
                                               security_counter=args.security_counter),
                         _encoded=b"")
-        data = image.to_bytes()  # a new header: new CRCs, the same controller
+        data = image.to_bytes()  # a new header and header CRC, the same controller
     signed = sign_image(data, key)
     target = Path(args.output)
     _write_atomically(target, signed)

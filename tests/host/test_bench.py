@@ -9,6 +9,7 @@ from host.bench import (
     SQUARE_HALF_PERIOD_TICKS,
     _enabled_network,
     drive_square_wave,
+    flash_throughput,
     network_realtime_factor,
 )
 from host.image_builder import build_controller_image
@@ -32,3 +33,9 @@ def test_the_network_benchmark_runs_the_control_law(reference_params: Controller
     figures = network_realtime_factor(reference_params, 400)
     assert figures["ticks"] == 400 and figures["frames"] >= 400 * 7
     assert figures["realtime_factor"] > 0 and figures["idle_realtime_factor"] > 0
+
+
+def test_the_flash_benchmark_flashes_a_signed_image(reference_params: ControllerParams) -> None:
+    result = flash_throughput(reference_params, over_socketcand=False)
+    assert result["image_bytes"] == 6400 + 108  # the 1025-point image and its trailer
+    assert result["slot"] == "B" and result["bytes_per_s"] > 0
