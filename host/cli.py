@@ -1,6 +1,8 @@
 """The ``fcpid`` command line: thin wrappers over the host modules.
 
-Exit codes: 0 success, 1 an operation failed, 2 bad usage or bad input file, 3 image refused.
+Exit codes: 0 success, 1 an operation failed, 2 bad usage or bad input file (keys included),
+3 image refused (by the tool, or by the drive after the transfer: unsigned, other key, altered,
+lower security counter).
 """
 
 from __future__ import annotations
