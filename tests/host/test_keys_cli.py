@@ -159,3 +159,26 @@ def test_no_secret_on_the_command_line(capsys) -> None:
             main(argv)
         assert exc.value.code == 2
     assert "unrecognized arguments: --secret" in capsys.readouterr().err
+
+
+def test_the_embedded_emulator_provisions_itself_with_fresh_keys(fcpid_image) -> None:
+    """Its own client unlocks it; the keys of another run (another emulator) do not."""
+    from firmware_sim.platform.config import reference_platform
+    from host.client import DriveClient, DriveError
+    from host.embedded import EmbeddedEmulator
+    from protocol.uds import Nrc
+
+    platform = reference_platform().with_base("none")
+    with EmbeddedEmulator(platform, {1: fcpid_image}) as first, \
+            EmbeddedEmulator(platform, {1: fcpid_image}) as second:
+        foreign = second._access_secrets[1]
+        with DriveClient(first.bus, 1, access_secret=foreign, timeout_s=10.0) as client, \
+                pytest.raises(DriveError) as refused:
+            client.extended_session(unlock=True)
+        assert refused.value.nrc == Nrc.INVALID_KEY
+        with DriveClient(first.bus, 1, timeout_s=10.0) as client, \
+                pytest.raises(DriveError, match="needs security access"):
+            client.extended_session(unlock=True)
+        with first.client(1) as client:
+            client.extended_session(unlock=True)
+            client.write_parameter("kp_q23", client.read_parameter("kp_q23"))  # unlocked
