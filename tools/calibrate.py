@@ -86,12 +86,13 @@ IDENTIFICATION_TOLERANCE = {"f_k": 0.05, "m_v": 0.05, "omega_s": 0.25}
 PROFILE_SPEEDS_DEG_S = tuple(float(v) for v in np.geomspace(0.001, 0.3, 10))
 
 SEARCH_GRID = {
-    "axis.inertia_scale": (1.0, 0.5, 0.25, 0.125),
-    "gyro.bandwidth_hz": (100.0, 80.0, 60.0),
-    "gyro.delay_samples": (0, 2, 4),
+    "axis.inertia_scale": (1.0, 0.7, 0.5),
+    "gyro.bandwidth_hz": (100.0, 70.0),
+    "gyro.delay_samples": (0, 4),
     "presliding.stiffness_nm_per_rad": (1.5e3, 1.5e4),
-    "presliding.damping_nms_per_rad": (3.0, 18.0),
-    "memory.slip_distance_rad": (0.0, 5e-4, 1e-3, 2e-3),
+    "presliding.damping_nms_per_rad": (0.5, 3.0, 18.0),
+    "presliding.elastic_fraction": (0.9, 0.5),
+    "memory.slip_distance_rad": (0.0, 5e-4, 2e-3),
 }
 """Unknown plant parameters searched. ``axis.inertia_scale`` scales both inertias of the
 reference (payload 0.018, shaft 0.004 kg·m²): critical proportioning scales every gain with
@@ -209,18 +210,47 @@ def _tuning(platform, rule: str) -> tuple[dict, object]:
              "loop_bandwidth_hz": tuning.loop_bandwidth_hz}, tuning.params)
 
 
+SQUARE_SEEDS = 5
+"""Targets 2 and 3 are judged on Exp. 1 over this many noise seeds, each by its worst seed:
+a plant at the edge of a target for one seed would miss it on the next."""
+
+
+def worst_square(runs: list[dict], bound: bool) -> dict:
+    """One Exp. 1 figure set from several seeds' (``as_json``): for a bound (the oracle) the
+    worst of each figure (largest error, response and overshoot; a response that never
+    settles in one seed is missing); for a crawl (the PID) the mildest (smallest error and
+    overshoot), since the crawl must show in every seed."""
+    pick = max if bound else min
+    out = {"steady_state_error_deg_s": pick(r["steady_state_error_deg_s"] for r in runs),
+           "overshoot_pct": pick((r["overshoot_pct"] or 0.0) for r in runs),
+           "seeds": len(runs)}
+    responses = [r["response_time_ms"] for r in runs]
+    out["response_time_ms"] = (None if any(v is None for v in responses)
+                               else pick(responses)) if bound else None
+    if out["response_time_ms"] is None:
+        out["response_time_reason"] = ("never settles in at least one seed" if bound
+                                       else "not judged for the PID")
+    return out
+
+
 def screen(platform, rule: str = DEFAULT_RULE) -> dict:
-    """Targets 2-4 (cheap): tuning, the PID's and the oracle's square wave, PID isolation."""
+    """Targets 2-4 (cheap): tuning, the PID's and the oracle's square wave over SQUARE_SEEDS
+    seeds, PID isolation."""
     tuning, params = _tuning(platform, rule)
     runners = _runners(platform, params)
     scal = runners["image"].header.scalings
-    pid_square, _ = square_wave(runners["pid"], scal)
-    oracle_square, _ = square_wave(runners["oracle"], scal)
+    squares: dict[str, list[dict]] = {"pid": [], "oracle": []}
+    for _ in range(SQUARE_SEEDS):  # each run draws the runner's next seed
+        for name in squares:
+            metrics, _ = square_wave(runners[name], scal)
+            squares[name].append(metrics.as_json())
     iso = isolation(runners["pid"], scal, platform.base.frequency_hz)
     return {"tuning": tuning,
-            "pid": {"square": pid_square.as_json(), "isolation_db": iso.isolation_db,
+            "pid": {"square": worst_square(squares["pid"], bound=False),
+                    "square_seeds": squares["pid"], "isolation_db": iso.isolation_db,
                     "isolation_max_error_deg": math.degrees(iso.max_error_rad)},
-            "oracle": {"square": oracle_square.as_json()}}
+            "oracle": {"square": worst_square(squares["oracle"], bound=True),
+                       "square_seeds": squares["oracle"]}}
 
 
 def complete(platform, result: dict, rule: str = DEFAULT_RULE) -> dict:
