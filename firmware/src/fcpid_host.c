@@ -1,0 +1,43 @@
+/* fcpid_host.c: what a host needs beside the core to drive it (not needed on a drive).
+ *
+ * A field table of fcpid_controller_t and of fcpid_tick_input_t (name, offset, size,
+ * signedness) generated from FCPID_CONTROLLER_VARS, so a host reading the struct out of a
+ * shared library or out of an emulated target's memory takes the layout from the compiler
+ * that built it; and fcpid_run, many ticks in one call, for replaying a file.
+ */
+#include <stddef.h>
+
+#include "fcpid_host.h"
+
+#define FCPID_FIELD(type, name) \
+    {#name, (uint16_t)offsetof(fcpid_controller_t, name), (uint8_t)sizeof(type), \
+     (uint8_t)((type)-1 < 0)},
+const fcpid_field_t fcpid_controller_fields[] = {FCPID_CONTROLLER_VARS(FCPID_FIELD)};
+#undef FCPID_FIELD
+const uint32_t fcpid_controller_field_count =
+    sizeof fcpid_controller_fields / sizeof fcpid_controller_fields[0];
+
+#define FCPID_FIELD(type, name) \
+    {#name, (uint16_t)offsetof(fcpid_tick_input_t, name), (uint8_t)sizeof(type), \
+     (uint8_t)((type)-1 < 0)},
+const fcpid_field_t fcpid_tick_input_fields[] = {FCPID_TICK_INPUT_FIELDS(FCPID_FIELD)};
+#undef FCPID_FIELD
+const uint32_t fcpid_tick_input_field_count =
+    sizeof fcpid_tick_input_fields / sizeof fcpid_tick_input_fields[0];
+
+const uint32_t fcpid_controller_size = sizeof(fcpid_controller_t);
+const uint32_t fcpid_image_size = sizeof(fcpid_image_t);
+const uint32_t fcpid_tick_input_size = sizeof(fcpid_tick_input_t);
+
+void fcpid_run(fcpid_controller_t *c, const fcpid_tick_input_t *inputs, uint32_t count,
+               fcpid_controller_t *after)
+{
+    uint32_t n;
+    for (n = 0; n < count; n++) {
+        const fcpid_tick_input_t *in = &inputs[n];
+        fcpid_tick(c, in->gyro_q31, in->mode, in->ref, in->pos_ref, in->base_rate_q31);
+        if (after != NULL) {
+            after[n] = *c;
+        }
+    }
+}

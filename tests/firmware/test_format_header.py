@@ -1,0 +1,50 @@
+"""The C port's view of the image format is generated from protocol/image.py and in step."""
+
+from __future__ import annotations
+
+import re
+
+from protocol import image as fmt
+from tools.gen_firmware_header import HEADER_PATH, header_text
+
+
+def test_committed_header_is_what_the_generator_writes() -> None:
+    assert HEADER_PATH.read_text(encoding="utf-8") == header_text(), (
+        "firmware/include/fcpid_format.h is stale: run python tools/gen_firmware_header.py")
+
+
+def _macros(text: str) -> dict[str, str]:
+    return dict(re.findall(r"^#define (FCPID_\w+) (.+)$", text, flags=re.MULTILINE))
+
+
+def test_header_carries_the_python_definitions() -> None:
+    m = _macros(header_text())
+    assert m["FCPID_FORMAT_VERSION"] == f"{fmt.FORMAT_VERSION}u"
+    assert m["FCPID_HEADER_SIZE"] == f"{fmt.HEADER_SIZE}u"
+    assert m["FCPID_PARAMS_SIZE"] == f"{fmt.ParamsStruct.sizeof()}u"
+    assert m["FCPID_FLAGS_KNOWN"] == f"0x{int(fmt.FeatureFlag.fcpid()):04X}u"
+    assert m["FCPID_HEADER_OFF_HEADER_CRC32"] == f"{fmt.HEADER_SIZE - fmt.CRC_SIZE}u"
+    codes = [cls.code for cls in fmt.ImageError.__subclasses__()]
+    assert [m[f"FCPID_IMAGE_{c.upper()}"] for c in codes] == [str(i) for i in
+                                                              range(1, len(codes) + 1)]
+    for kind in fmt.SectionKind:
+        assert m[f"FCPID_SECTION_{kind.name}"] == f"{int(kind)}u"
+
+
+def test_a_new_params_field_is_a_regeneration(monkeypatch) -> None:
+    """What issue 14 will do: a field appended to the PARAMS struct appears in the C struct,
+    its offset macro and its decoder without a hand edit."""
+    from construct import Int32sl, Struct
+
+    grown = Struct(*fmt.ParamsStruct.subcons, "presliding_k_q23" / Int32sl)
+    monkeypatch.setattr(fmt, "ParamsStruct", grown)
+    import tools.gen_firmware_header as gen
+
+    monkeypatch.setattr(gen, "STRUCTS", tuple((n, grown if s is not None and n == "params"
+                                               else s, d) for n, s, d in gen.STRUCTS))
+    text = gen.header_text()
+    assert "#define FCPID_PARAMS_OFF_PRESLIDING_K_Q23 100u" in text
+    assert "    int32_t presliding_k_q23;" in text
+    assert ("out->presliding_k_q23 = fcpid_rd_i32(p + FCPID_PARAMS_OFF_PRESLIDING_K_Q23);"
+            in text)
+    assert "#define FCPID_PARAMS_SIZE 104u" in text

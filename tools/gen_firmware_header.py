@@ -1,0 +1,227 @@
+"""Generate firmware/include/fcpid_format.h from the one definition of the image format.
+
+    python tools/gen_firmware_header.py          # rewrite the header
+    python tools/gen_firmware_header.py --check  # exit 1 if the header is out of date
+
+Everything the C port knows about the image layout comes from here: the construct structs of
+``protocol/image.py`` (field offsets, wire types, decoders into C structs), its constants,
+section kinds, feature flags and refusal classes, the Q formats of ``protocol/scaling.py`` and
+the control modes of ``protocol/modes.py``. A format change (a new field, a new section, a new
+flag, a version bump) is a change to ``protocol/image.py`` and a regeneration; only the code
+that *uses* a new field is written by hand. ``tests/firmware/test_format_header.py`` fails when
+the committed header differs from what this script writes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from construct import Bytes, FormatField, Padded, Renamed, Struct  # noqa: E402
+
+from protocol import image as fmt  # noqa: E402
+from protocol import scaling  # noqa: E402
+from protocol.modes import ControlMode  # noqa: E402
+
+HEADER_PATH = ROOT / "firmware" / "include" / "fcpid_format.h"
+
+STRUCTS = (
+    ("header", fmt.HeaderStruct, "image header (HEADER_SIZE bytes, ends with its CRC-32)"),
+    ("section_header", fmt.SectionHeaderStruct, "section table entry before each payload"),
+    ("direction", fmt.DirectionStruct, "per-direction friction coefficients"),
+    ("params", fmt.ParamsStruct, "the PARAMS section: every number the tick uses but the LUTs"),
+)
+"""(C name, construct struct, what it is): each becomes ``fcpid_NAME_t``, offset macros and a
+decoder ``fcpid_decode_NAME``. Nested structs must come after the structs they contain."""
+
+_C_TYPES = {"<B": "uint8_t", "<H": "uint16_t", "<L": "uint32_t", "<b": "int8_t",
+            "<h": "int16_t", "<l": "int32_t", "<Q": "uint64_t", "<q": "int64_t"}
+_READERS = {"uint8_t": "fcpid_rd_u8", "uint16_t": "fcpid_rd_u16", "uint32_t": "fcpid_rd_u32",
+            "int8_t": "fcpid_rd_i8", "int16_t": "fcpid_rd_i16", "int32_t": "fcpid_rd_i32"}
+
+SCALING_CONSTANTS = ("Q15_FRAC_BITS", "Q31_FRAC_BITS", "GAIN_FRAC_BITS", "TICK_FRAC_BITS",
+                     "INTEGRATOR_FRAC_BITS", "ALPHA_ONE", "POSITION_ERROR_SHIFT")
+
+PRELUDE = """\
+/* Little-endian field readers: byte loads, so the image may sit at any address of any
+   target (a compiler for a little-endian core that allows unaligned access fuses them). */
+static inline uint8_t fcpid_rd_u8(const uint8_t *p) { return p[0]; }
+static inline uint16_t fcpid_rd_u16(const uint8_t *p)
+{
+    return (uint16_t)(p[0] | ((uint16_t)p[1] << 8));
+}
+static inline uint32_t fcpid_rd_u32(const uint8_t *p)
+{
+    return (uint32_t)p[0] | ((uint32_t)p[1] << 8) | ((uint32_t)p[2] << 16)
+        | ((uint32_t)p[3] << 24);
+}
+/* Two's complement reinterpretation through the unsigned value (no implementation-defined
+   narrowing conversion). */
+static inline int8_t fcpid_rd_i8(const uint8_t *p)
+{
+    uint8_t u = fcpid_rd_u8(p);
+    return u < 0x80u ? (int8_t)u : (int8_t)((int)u - 0x100);
+}
+static inline int16_t fcpid_rd_i16(const uint8_t *p)
+{
+    uint16_t u = fcpid_rd_u16(p);
+    return u < 0x8000u ? (int16_t)u : (int16_t)((int32_t)u - 0x10000);
+}
+static inline int32_t fcpid_rd_i32(const uint8_t *p)
+{
+    uint32_t u = fcpid_rd_u32(p);
+    return u < 0x80000000u ? (int32_t)u : (int32_t)(u - 0x80000000u) - INT32_C(0x7FFFFFFF) - 1;
+}
+"""
+
+
+def _macro(name: str) -> str:
+    return "FCPID_" + name.upper()
+
+
+def struct_fields(struct: Struct) -> list[tuple[str, int, object]]:
+    """(name, offset, construct) of every named field; padding only advances the offset."""
+    out, offset = [], 0
+    for sc in struct.subcons:
+        if isinstance(sc, Renamed) and sc.name:
+            out.append((sc.name, offset, sc.subcon))
+        elif not isinstance(sc, Padded):
+            raise TypeError(f"unnamed field {sc!r} in {struct!r}: not a padding")
+        offset += sc.sizeof()
+    if offset != struct.sizeof():
+        raise AssertionError("field sizes do not add up to the struct size")
+    return out
+
+
+def _c_field(subcon: object, nested: dict[int, str]) -> tuple[str, str, str]:
+    """(C type, array suffix, decoder statement template with {dst} and {src})."""
+    if isinstance(subcon, FormatField):
+        ctype = _C_TYPES[subcon.fmtstr]
+        return ctype, "", f"{{dst}} = {_READERS[ctype]}({{src}});"
+    if isinstance(subcon, Struct) and id(subcon) in nested:
+        name = nested[id(subcon)]
+        return f"fcpid_{name}_t", "", f"fcpid_decode_{name}({{src}}, &{{dst}});"
+    if isinstance(subcon, Bytes):
+        n = subcon.length
+        return "uint8_t", f"[{n}]", (f"for (i = 0; i < {n}u; i++) {{{{ {{dst}}[i] = ({{src}})[i]; "
+                                     "}}")
+    raise TypeError(f"no C mapping for {subcon!r}")
+
+
+def struct_block(name: str, struct: Struct, doc: str, nested: dict[int, str]) -> str:
+    fields = struct_fields(struct)
+    lines = [f"/* {doc}: {struct.sizeof()} bytes on the wire. */",
+             f"#define {_macro(name)}_SIZE {struct.sizeof()}u"]
+    lines += [f"#define {_macro(name)}_OFF_{field.upper()} {offset}u"
+              for field, offset, _ in fields]
+    lines.append(f"typedef struct fcpid_{name} {{")
+    decode = []
+    needs_index = False
+    for field, _offset, subcon in fields:
+        ctype, suffix, stmt = _c_field(subcon, nested)
+        lines.append(f"    {ctype} {field}{suffix};")
+        needs_index |= "for (i" in stmt
+        decode.append("    " + stmt.format(dst=f"out->{field}",
+                                           src=f"p + {_macro(name)}_OFF_{field.upper()}"))
+    lines.append(f"}} fcpid_{name}_t;")
+    lines.append(f"static inline void fcpid_decode_{name}(const uint8_t *p, "
+                 f"fcpid_{name}_t *out)")
+    lines.append("{")
+    if needs_index:
+        lines.append("    uint32_t i;")
+    lines += decode
+    lines.append("}")
+    return "\n".join(lines)
+
+
+def _constants() -> str:
+    magic = fmt.IMAGE_MAGIC
+    if fmt.HeaderStruct.sizeof() != fmt.HEADER_SIZE:  # FCPID_HEADER_SIZE is the struct's size
+        raise ValueError("HEADER_SIZE differs from HeaderStruct's size")
+    lines = [
+        "/* Image constants (protocol/image.py). */",
+        f"#define FCPID_FORMAT_VERSION {fmt.FORMAT_VERSION}u",
+        f"#define FCPID_MAGIC_0 0x{magic[0]:02X}u /* {magic.decode()!r} */",
+        *(f"#define FCPID_MAGIC_{i} 0x{b:02X}u" for i, b in enumerate(magic) if i),
+        f"#define FCPID_CRC_SIZE {fmt.CRC_SIZE}u",
+        f"#define FCPID_MAX_LUT_POINTS {fmt.MAX_LUT_POINTS}u",
+        f"#define FCPID_DESIGN_SIZE {fmt.DesignStruct.sizeof()}u /* informational: length "
+        "checked, never read */",
+        "",
+        "/* Section kinds: each appears exactly once; kinds are 1..FCPID_SECTION_KIND_LAST. */",
+    ]
+    kinds = sorted(int(k) for k in fmt.SectionKind)
+    if kinds != list(range(1, len(kinds) + 1)):
+        raise ValueError("the C parser's section mask needs kinds numbered 1..N")
+    lines += [f"#define FCPID_SECTION_{k.name} {int(k)}u" for k in fmt.SectionKind]
+    lines.append(f"#define FCPID_SECTION_KIND_LAST {len(kinds)}u")
+    lines += ["", "/* Feature flags (the PARAMS flags field). */"]
+    lines += [f"#define FCPID_FLAG_{f.name} 0x{int(f):04X}u" for f in fmt.FeatureFlag]
+    lines.append(f"#define FCPID_FLAGS_KNOWN 0x{int(fmt.FeatureFlag.fcpid()):04X}u")
+    lines += ["", "/* Image refusal classes, in the order protocol/image.py declares them "
+              "(ImageError.code). */", "#define FCPID_IMAGE_OK 0"]
+    names = ['"ok"']
+    for n, cls in enumerate(fmt.ImageError.__subclasses__(), start=1):
+        lines.append(f"#define FCPID_IMAGE_{cls.code.upper()} {n}")
+        names.append(f'"{cls.code}"')
+    lines.append(f"#define FCPID_IMAGE_STATUS_NAMES {{ {', '.join(names)} }}")
+    lines += ["", "/* Control modes (protocol/modes.py). */"]
+    lines += [f"#define FCPID_MODE_{m.name} {int(m)}" for m in ControlMode]
+    lines += ["", "/* Fixed-point formats (protocol/scaling.py). */"]
+    lines += [f"#define FCPID_{name} {getattr(scaling, name)}" for name in SCALING_CONSTANTS]
+    return "\n".join(lines)
+
+
+def header_text() -> str:
+    """The complete text of fcpid_format.h."""
+    nested: dict[int, str] = {}
+    blocks = []
+    for name, struct, doc in STRUCTS:
+        blocks.append(struct_block(name, struct, doc, nested))
+        nested[id(struct)] = name
+    return "\n".join([
+        "/* fcpid_format.h: the controller image format, for the C port.",
+        " *",
+        " * GENERATED by tools/gen_firmware_header.py from protocol/image.py,",
+        " * protocol/scaling.py and protocol/modes.py. Do not edit: change the Python",
+        " * definition and regenerate (tests/firmware/test_format_header.py checks it).",
+        " * All multi-byte fields are little-endian. */",
+        "#ifndef FCPID_FORMAT_H",
+        "#define FCPID_FORMAT_H",
+        "",
+        "#include <stdint.h>",
+        "",
+        _constants(),
+        "",
+        PRELUDE,
+        "\n\n".join(blocks),
+        "",
+        "#endif /* FCPID_FORMAT_H */",
+        "",
+    ])
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--check", action="store_true", help="only compare, exit 1 if stale")
+    args = parser.parse_args()
+    text = header_text()
+    current = HEADER_PATH.read_text(encoding="utf-8") if HEADER_PATH.exists() else ""
+    if args.check:
+        if current != text:
+            print(f"{HEADER_PATH} is out of date: run python tools/gen_firmware_header.py")
+            return 1
+        return 0
+    HEADER_PATH.parent.mkdir(parents=True, exist_ok=True)
+    HEADER_PATH.write_text(text, encoding="utf-8")
+    print(f"wrote {HEADER_PATH}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
