@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from firmware_sim.controller import FcpidController
+from firmware_sim.engines import TickEngine, new_controller
 from firmware_sim.platform.config import PlatformConfig
 from firmware_sim.platform.plant import AxisPlant
 from firmware_sim.sensing import BaseRateEstimator
@@ -95,19 +95,21 @@ class Trace:
 @dataclass
 class CoSimulation:
     """The controller image and the plant in lockstep. Reusable: :meth:`run` continues from
-    where the previous call stopped (virtual time and tick count carry on)."""
+    where the previous call stopped (virtual time and tick count carry on). ``engine``: which
+    implementation of the tick runs (:mod:`firmware_sim.engines`; None: the process default)."""
 
     image: ControllerImage
     platform: PlatformConfig
     realtime: bool = False
-    controller: FcpidController = field(init=False)
+    engine: str | None = None
+    controller: TickEngine = field(init=False)
     plant: AxisPlant = field(init=False)
     timing: Timing = field(init=False)
     tick_count: int = field(init=False, default=0)
 
     def __post_init__(self) -> None:
         scal = self.image.header.scalings
-        self.controller = FcpidController(self.image)
+        self.controller = new_controller(self.image, self.engine)
         self.plant = AxisPlant(self.platform, scal.period_s)
         self.timing = Timing.for_platform(self.platform, scal.period_s)
         self.base_rate = BaseRateEstimator(self.platform.encoder.counts_per_rev,

@@ -44,7 +44,9 @@ class Network:
 
     def __init__(self, platform: PlatformConfig, images: dict[int, ControllerImage],
                  configs: dict[int, DriveConfig] | None = None,
-                 flashes: dict[int, Flash] | None = None) -> None:
+                 flashes: dict[int, Flash] | None = None, engine: str | None = None) -> None:
+        """``engine``: the tick implementation of drives without a config of their own
+        (:mod:`firmware_sim.engines`; None: the process default)."""
         periods = {img.header.period_ns for img in images.values()}
         if len(periods) != 1:
             raise ValueError("all drives on one bus must share the control period")
@@ -59,7 +61,7 @@ class Network:
         for n, image in sorted(images.items()):
             cfg = (configs or {}).get(n) or DriveConfig(
                 node_id=n, compute_slot_ns=compute_ns,
-                encoder_counts_per_rev=platform.encoder.counts_per_rev)
+                encoder_counts_per_rev=platform.encoder.counts_per_rev, engine=engine)
             drive = DriveNode(image, cfg, self._transmitter(f"drive{n}"),
                               flash=(flashes or {}).get(n))
             self.drives[n] = drive

@@ -16,10 +16,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from firmware_sim.controller import FcpidController
 from firmware_sim.drive.boot import boot, confirm, install
 from firmware_sim.drive.sequencer import Sequencer
 from firmware_sim.drive.services import UdsServer
+from firmware_sim.engines import default_engine, new_controller
 from firmware_sim.flash import Flash, read_boot_record
 from firmware_sim.sensing import BaseRateEstimator
 from protocol import frames as fr
@@ -73,6 +73,9 @@ class DriveConfig:
     """Resolution of the axis encoder the drive is wired to (the base-rate estimate needs it)."""
     telemetry_mask: int = 0x0F
     """Telemetry frames sent (bit 0 = A ... bit 3 = D); DID TELEMETRY_FRAMES."""
+    engine: str | None = None
+    """Simulation only: which implementation of the tick runs (:mod:`firmware_sim.engines`);
+    None: the process default when the node is made."""
 
 
 class FrameScaling:
@@ -136,6 +139,7 @@ class DriveNode:
         """With ``flash`` the drive boots from it (``image`` is then only the factory image
         installed into a blank flash); without, it runs ``image``."""
         self.config = config
+        self.engine = config.engine or default_engine()
         self.node_id = config.node_id
         self.transmit = transmit
         self.counters = Counters()
@@ -186,14 +190,14 @@ class DriveNode:
     def load_image(self, image: ControllerImage) -> None:
         self.image = image
         self.scaling = FrameScaling(image)
-        self.controller = FcpidController(image)
+        self.controller = new_controller(image, self.engine)
         self.base_rate = BaseRateEstimator(self.config.encoder_counts_per_rev, image.header)
         self.period_ns = image.header.period_ns
 
     def reset(self) -> None:
         """Power-on state (ECUReset): switch-on disabled, manual reference off, timers clear."""
         self.state = DriveState.SWITCH_ON_DISABLED
-        self.controller = FcpidController(self.image)
+        self.controller = new_controller(self.image, self.engine)
         self.base_rate.reset()
         self.sequencer = Sequencer()
         self.manual = (int(ControlMode.DISABLED), 0, 0)

@@ -1,0 +1,99 @@
+"""Which implementation of the controller image's tick runs: the engines.
+
+* ``python``: :class:`firmware_sim.controller.FcpidController`, the reference;
+* ``c``: the C99 port built as a shared library for this machine (``firmware.host``);
+* ``cortex-m4``: the same C built for a Cortex-M4 and executed under an instruction-set
+  emulator (``firmware.cortex_m4``): exact, but tens of microseconds a tick.
+
+All three are bit-exact (tests/vectors); they differ in speed and in what they prove.
+:class:`firmware_sim.cosim.CoSimulation` and the drive node take an ``engine`` argument; where
+none is given, the process default applies: ``FCPID_ENGINE`` in the environment, else
+``python``, changed for a block of code with :func:`engine_selected` (``--engine`` of the CLI).
+The C engines are imported only when chosen (they need the ``c`` / ``cortex-m4`` extras).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any, Protocol
+
+from firmware_sim.controller import FcpidController
+from protocol.image import ControllerImage
+
+ENGINES = ("python", "c", "cortex-m4")
+_EXTRAS = {"c": "c", "cortex-m4": "cortex-m4"}
+
+
+class EngineUnavailableError(RuntimeError):
+    """The chosen engine cannot run here (a package of its extra is missing)."""
+
+
+class TickEngine(Protocol):
+    """What the simulation uses of a controller: FcpidController's interface."""
+
+    image: ControllerImage
+    theta: int
+    r_q31: int
+    ff_q15: int
+    u_pid_q31: int
+    static_active: Any
+    cmd_q15: int
+
+    def tick(self, gyro_q31: int, mode: int, ref: int, pos_ref: int = 0,
+             base_rate_q31: int = 0) -> int: ...
+
+    def reset(self) -> None: ...
+
+    def telemetry(self) -> dict[str, int]: ...
+
+    def state(self) -> dict[str, int]: ...
+
+
+def check_engine(name: str) -> str:
+    """``name`` if it is an engine, else ValueError naming the choices."""
+    if name not in ENGINES:
+        raise ValueError(f"unknown engine {name!r}: choose one of {', '.join(ENGINES)}")
+    return name
+
+
+_default = check_engine(os.environ.get("FCPID_ENGINE") or "python")
+
+
+def default_engine() -> str:
+    """The engine used where none is named."""
+    return _default
+
+
+@contextmanager
+def engine_selected(name: str | None) -> Iterator[str]:
+    """Make ``name`` the process default inside the block (None: leave it)."""
+    global _default
+    previous = _default
+    if name is not None:
+        _default = check_engine(name)
+    try:
+        yield _default
+    finally:
+        _default = previous
+
+
+def new_controller(image: ControllerImage, engine: str | None = None,
+                   **options: Any) -> TickEngine:
+    """A fresh controller on ``image`` running on ``engine`` (None: the process default);
+    ``options`` go to the engine's constructor (cortex-m4: ``count_instructions``)."""
+    name = check_engine(engine or _default)
+    if name == "python":
+        return FcpidController(image, **options)
+    try:
+        if name == "c":
+            from firmware.host import HostController
+
+            return HostController(image, **options)
+        from firmware.cortex_m4 import CortexM4Controller
+
+        return CortexM4Controller(image, **options)
+    except ImportError as exc:
+        raise EngineUnavailableError(f"the {name} engine needs the package {exc.name}: "
+                                f"pip install -e '.[{_EXTRAS[name]}]'") from None

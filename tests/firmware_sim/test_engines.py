@@ -1,0 +1,87 @@
+"""Engine choice: the C port runs in the co-simulation and in the drive node, bit for bit."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from firmware_sim.cosim import CoSimulation
+from firmware_sim.engines import (
+    ENGINES,
+    check_engine,
+    default_engine,
+    engine_selected,
+    new_controller,
+)
+from firmware_sim.netsim import Network
+from firmware_sim.platform.config import reference_platform
+from protocol import frames as fr
+from protocol.frames import Controlword, Function
+from protocol.image import ControllerImage
+from protocol.modes import ControlMode
+
+
+def _square(image: ControllerImage):
+    amp = image.header.scalings.speed_to_q31(math.radians(0.2))
+    speed = int(ControlMode.SPEED)
+    return lambda n: (speed, amp if (n // 90) % 2 == 0 else -amp, 0)
+
+
+@pytest.mark.parametrize("engine,ticks", [("c", 600), ("cortex-m4", 250)])
+def test_cosimulation_trace_is_identical_on_every_engine(engine: str, ticks: int,
+                                                         fcpid_image: ControllerImage) -> None:
+    platform = reference_platform()  # the base moves: the base-rate input is exercised too
+    runs = {e: CoSimulation(fcpid_image, platform, engine=e).run(ticks, _square(fcpid_image))
+            for e in ("python", engine)}
+    assert any(runs["python"]["ff_nm"])  # the feed-forward acted
+    for name in runs["python"].columns:
+        assert np.array_equal(runs["python"][name], runs[engine][name]), name
+
+
+def _drive_frames(image: ControllerImage, engine: str,
+                  ticks: int) -> list[tuple[int, bytes, int]]:
+    """Every frame on the bus while a host enables drive 1 and runs a square wave."""
+    net = Network(reference_platform(), {1: image}, engine=engine)
+    frames: list[tuple[int, bytes, int]] = []
+    net.taps.append(lambda f: frames.append((f.arbitration_id, bytes(f.data), f.timestamp_ns)))
+    setpoint = fr.can_id(Function.SETPOINT, 1)
+    for cw, _ in fr.ENABLE_SEQUENCE:
+        net.inject(setpoint, fr.SETPOINT.encode(int(cw), int(ControlMode.SPEED), 0, 0))
+        net.run(3)
+    amp = round(math.radians(0.2) / fr.SPEED_LSB_RAD_S)
+    for n in range(ticks):
+        if n % 90 == 0:
+            net.inject(setpoint, fr.SETPOINT.encode(int(Controlword.ENABLE_OPERATION),
+                                                    int(ControlMode.SPEED), 0,
+                                                    amp if n % 180 == 0 else -amp))
+        net.step()
+    assert net.drives[1].controller.cmd_q15 != 0
+    return frames
+
+
+def test_drive_node_sends_the_same_frames_on_the_c_engine(fcpid_image: ControllerImage) -> None:
+    python = _drive_frames(fcpid_image, "python", 400)
+    c = _drive_frames(fcpid_image, "c", 400)
+    telemetry = fr.can_id(Function.TELEMETRY_A, 1)
+    assert sum(1 for f in c if f[0] == telemetry) >= 400
+    assert c == python
+
+
+def test_process_default_applies_where_no_engine_is_named(fcpid_image: ControllerImage) -> None:
+    assert default_engine() in ENGINES
+    with engine_selected("c"):
+        assert type(new_controller(fcpid_image)).__name__ == "HostController"
+        net = Network(reference_platform().with_base("none"), {1: fcpid_image})
+        assert type(net.drives[1].controller).__name__ == "HostController"
+        net.drives[1].reset()  # a reset keeps the engine the node was made with
+        assert type(net.drives[1].controller).__name__ == "HostController"
+    assert type(new_controller(fcpid_image, "python")).__name__ == "FcpidController"
+
+
+def test_unknown_engine_is_refused_with_the_choices() -> None:
+    with pytest.raises(ValueError, match="choose one of python, c, cortex-m4"):
+        check_engine("verilog")
+    with pytest.raises(ValueError, match="unknown engine"), engine_selected("fortran"):
+        pass
