@@ -98,6 +98,39 @@ def cmd_image_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_image_replay(args: argparse.Namespace) -> int:
+    from host.replay import output_text, read_inputs, replay
+
+    image = _read_image(args.image)
+    inputs = read_inputs(Path(args.inputs))
+    result = replay(image, inputs, args.engine)
+    text = output_text(Path(args.image).name, image, Path(args.inputs).name, result.rows)
+    console = err if "-" in (args.output, args.json) else out
+    if args.output == "-":
+        sys.stdout.write(text)
+    elif args.output:
+        target = Path(args.output)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_name(target.name + ".tmp")
+        tmp.write_text(text, encoding="utf-8")
+        tmp.replace(target)
+    summary: dict[str, Any] = {"engine": result.engine, "ticks": len(result.rows),
+                               "image": args.image, "inputs": args.inputs,
+                               "output": args.output, **result.measurements}
+    console.print(f"replayed {len(result.rows)} ticks of {args.inputs} on the {result.engine} "
+                  "engine" + (f"; wrote {args.output}" if args.output not in (None, "-") else ""),
+                  highlight=False)
+    if "instructions_per_tick" in summary:
+        ipt = summary["instructions_per_tick"]
+        console.print(f"Cortex-M4: {ipt['max']} instructions per tick at most, {ipt['mean']:.1f} "
+                      f"on average; .text {summary['text_bytes']} bytes, RAM "
+                      f"{summary['ram_bytes']} bytes (data {summary['data_bytes']} + bss "
+                      f"{summary['bss_bytes']} + stack {summary['stack_bytes']})", highlight=False)
+    if args.json:
+        write_json(args.json, summary)
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from host.bench import run_benchmarks
 
@@ -679,6 +712,14 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_engine_argument(parser: argparse.ArgumentParser) -> None:
+    from firmware_sim.engines import ENGINES
+
+    parser.add_argument("--engine", dest="sim_engine", choices=ENGINES, default=None,
+                        help="the simulated drive's tick: python (default, or $FCPID_ENGINE), "
+                             "c (the C port) or cortex-m4 (the C port emulated: slow)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="fcpid",
@@ -704,6 +745,23 @@ def build_parser() -> argparse.ArgumentParser:
                          help="t_yh at which k3 is stated (default: eq 12 with u_in = f_max)")
     inspect.add_argument("--json", metavar="FILE", help="write the report as JSON ('-': stdout)")
     inspect.set_defaults(func=cmd_image_inspect)
+
+    from firmware_sim.engines import ENGINES
+
+    rp = image_verbs.add_parser("replay", help="run an image over a file of tick inputs on "
+                                "an engine (Python, the C port, or the C port on a Cortex-M4)")
+    rp.add_argument("image", help="image file")
+    rp.add_argument("--inputs", required=True, metavar="IN.csv",
+                    help="tick inputs: columns tick,gyro_q31,mode,ref,pos_ref[,base_rate_q31] "
+                         "(tests/vectors/README.md; a vector file will do)")
+    rp.add_argument("--engine", choices=ENGINES, default="python",
+                    help="python (the reference), c (the C port on this machine) or cortex-m4 "
+                         "(the C port on an emulated Cortex-M4, which also measures its cost)")
+    rp.add_argument("-o", "--output", metavar="OUT.csv",
+                    help="write every tick in the vector format ('-': stdout)")
+    rp.add_argument("--json", metavar="FILE", help="write engine, ticks (and the Cortex-M4's "
+                    "costs) as JSON ('-': stdout)")
+    rp.set_defaults(func=cmd_image_replay)
 
     platform = verbs.add_parser("platform", help="the platform emulator")
     platform_verbs = platform.add_subparsers(dest="platform_verb", required=True, metavar="ACTION")
@@ -760,6 +818,7 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--json", metavar="FILE", help="also write the results here")
     experiment.add_argument("--out", default="experiment-out",
                             help="directory for the JSON and the plots")
+    _add_engine_argument(experiment)
     add_bus_arguments(experiment)
     experiment.set_defaults(func=cmd_experiment)
 
@@ -773,6 +832,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="params TOML for everything identification does not measure")
     demo.add_argument("--quick", action="store_true",
                       help="a shortened run (fewer points, coarse searches), for smoke tests")
+    _add_engine_argument(demo)
     demo.set_defaults(func=cmd_demo)
 
     sim = verbs.add_parser("sim", help="run the platform emulator and drive node(s) on a bus")
@@ -793,6 +853,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--duration", type=float, metavar="SECONDS",
                      help="stop after this much simulated time (default: until Ctrl-C)")
     sim.add_argument("--json", metavar="FILE", help="write run statistics as JSON")
+    _add_engine_argument(sim)
     sim.add_argument("--flash", metavar="FILE",
                      help="keep the drive's flash in FILE (created with the image if missing); "
                           "a restarted sim boots what was flashed. Several nodes: FILE.nodeN")
@@ -858,8 +919,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from firmware_sim.engines import engine_selected
+
     try:
-        return int(args.func(args))
+        with engine_selected(getattr(args, "sim_engine", None)):
+            return int(args.func(args))
     except ImageError as exc:
         err.print(f"[red]error[/red] image refused ({exc.code}): {exc}", highlight=False)
         return EXIT_IMAGE_REFUSED
