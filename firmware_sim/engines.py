@@ -14,9 +14,11 @@ The C engines are imported only when chosen (they need the ``c`` / ``cortex-m4``
 
 from __future__ import annotations
 
+import importlib
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
+from types import ModuleType
 from typing import Any, Protocol
 
 from firmware_sim.controller import FcpidController
@@ -79,6 +81,19 @@ def engine_selected(name: str | None) -> Iterator[str]:
         _default = previous
 
 
+def engine_module(name: str) -> ModuleType:
+    """The module of a C engine (``firmware.host`` for c, ``firmware.cortex_m4``), imported
+    now; :class:`EngineUnavailableError` names the extra to install if a package is missing."""
+    check_engine(name)
+    if name == "python":
+        raise ValueError("the python engine is firmware_sim.controller")
+    try:
+        return importlib.import_module("firmware.host" if name == "c" else "firmware.cortex_m4")
+    except ImportError as exc:
+        raise EngineUnavailableError(f"the {name} engine needs the package {exc.name}: "
+                                     f"pip install -e '.[{_EXTRAS[name]}]'") from None
+
+
 def new_controller(image: ControllerImage, engine: str | None = None,
                    **options: Any) -> TickEngine:
     """A fresh controller on ``image`` running on ``engine`` (None: the process default);
@@ -86,14 +101,6 @@ def new_controller(image: ControllerImage, engine: str | None = None,
     name = check_engine(engine or _default)
     if name == "python":
         return FcpidController(image, **options)
-    try:
-        if name == "c":
-            from firmware.host import HostController
-
-            return HostController(image, **options)
-        from firmware.cortex_m4 import CortexM4Controller
-
-        return CortexM4Controller(image, **options)
-    except ImportError as exc:
-        raise EngineUnavailableError(f"the {name} engine needs the package {exc.name}: "
-                                f"pip install -e '.[{_EXTRAS[name]}]'") from None
+    module = engine_module(name)
+    controller = module.HostController if name == "c" else module.CortexM4Controller
+    return controller(image, **options)

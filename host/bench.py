@@ -10,6 +10,7 @@ from collections.abc import Callable
 from typing import Any
 
 from firmware_sim.controller import FcpidController
+from firmware_sim.engines import new_controller
 from firmware_sim.netsim import Network
 from firmware_sim.platform.config import reference_platform
 from host.image_builder import build_controller_image
@@ -40,14 +41,16 @@ def square_wave_inputs(params: ControllerParams, ticks: int,
 
 
 def controller_ticks_per_second(params: ControllerParams, features: FeatureFlag,
-                                ticks: int = 200_000, repeats: int = 3) -> float:
-    """Best-of-``repeats`` rate of the controller tick alone (inputs precomputed)."""
+                                ticks: int = 200_000, repeats: int = 3,
+                                engine: str = "python") -> float:
+    """Best-of-``repeats`` rate of the controller tick alone (inputs precomputed), one call
+    from Python per tick, on ``engine`` (:mod:`firmware_sim.engines`)."""
     image = build_controller_image(params.with_features(features))
     inputs = square_wave_inputs(params, ticks)
     mode = int(ControlMode.SPEED)
     best = math.inf
     for _ in range(repeats):
-        ctl = FcpidController(image)
+        ctl = FcpidController(image) if engine == "python" else new_controller(image, engine)
         tick = ctl.tick
         start = time.perf_counter()
         for gyro, ref in inputs:
@@ -56,8 +59,55 @@ def controller_ticks_per_second(params: ControllerParams, features: FeatureFlag,
     return ticks / best
 
 
-def cosim_realtime_factor(params: ControllerParams, ticks: int) -> dict[str, Any]:
-    """Plant plus FCPID tick in-process at 1 kHz (square wave, not recording): × real time."""
+def c_replay_ticks_per_second(params: ControllerParams, ticks: int = 200_000,
+                              repeats: int = 3) -> float:
+    """Best-of-``repeats`` rate of the C tick replaying a file: many ticks per call, the
+    controller's telemetry and state kept after every tick (as ``fcpid image replay --engine
+    c`` runs; the CSV text around it is not counted)."""
+    import numpy as np
+
+    from firmware.host import HostController, input_dtype, run_ticks
+
+    image = build_controller_image(params.with_features(FeatureFlag.fcpid()))
+    pairs = np.array(square_wave_inputs(params, ticks), dtype=np.int64)
+    inputs = np.zeros(ticks, dtype=input_dtype())
+    inputs["gyro_q31"], inputs["ref"] = pairs[:, 0], pairs[:, 1]
+    inputs["mode"] = int(ControlMode.SPEED)
+    best = math.inf
+    for _ in range(repeats):
+        ctl = HostController(image)
+        start = time.perf_counter()
+        for _after in run_ticks(ctl, inputs):
+            pass
+        best = min(best, time.perf_counter() - start)
+    return ticks / best
+
+
+def cortex_m4_tick_costs(params: ControllerParams, ticks: int) -> dict[str, Any]:
+    """Instructions per tick (max, mean) of the FCPID and PID images on the emulated
+    Cortex-M4 over the square wave, and the program's flash and RAM."""
+    from firmware.cortex_m4 import CortexM4Controller
+
+    out: dict[str, Any] = {"ticks": ticks}
+    mode = int(ControlMode.SPEED)
+    memory = []
+    for name, features in (("fcpid", FeatureFlag.fcpid()), ("pid", FeatureFlag.pid_baseline())):
+        ctl = CortexM4Controller(build_controller_image(params.with_features(features)),
+                                 count_instructions=True)
+        for gyro, ref in square_wave_inputs(params, ticks):
+            ctl.tick(gyro, mode, ref)
+        out[name] = {"max": ctl.costs.max, "mean": ctl.costs.mean}
+        memory.append(ctl.cpu.memory())
+    deepest = max(memory, key=lambda m: m.ram_bytes)
+    out.update(text_bytes=deepest.text_bytes, ram_bytes=deepest.ram_bytes,
+               stack_bytes=deepest.stack_bytes)
+    return out
+
+
+def cosim_realtime_factor(params: ControllerParams, ticks: int,
+                          engine: str = "python") -> dict[str, Any]:
+    """Plant plus FCPID tick in-process at 1 kHz (square wave, not recording), the tick on
+    ``engine``: × real time."""
     from firmware_sim.cosim import CoSimulation
 
     image = build_controller_image(params.with_features(FeatureFlag.fcpid()))
@@ -68,7 +118,7 @@ def cosim_realtime_factor(params: ControllerParams, ticks: int) -> dict[str, Any
     half = SQUARE_HALF_PERIOD_TICKS
     best = math.inf
     for _ in range(2):
-        sim = CoSimulation(image, platform)
+        sim = CoSimulation(image, platform, engine=engine)
         start = time.perf_counter()
         sim.run(ticks, lambda n: (mode, amp if (n // half) % 2 == 0 else -amp, 0), record=False)
         best = min(best, time.perf_counter() - start)
@@ -224,6 +274,36 @@ def demo_wall_time(seed: int = 1) -> dict[str, Any]:
             "realtime_factor": document["sim_time_s"] / document["elapsed_s"]}
 
 
+def c_engine_figures(params: ControllerParams, ticks: int,
+                     progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """The C port's figures: tick rates from Python (per call, and replaying many ticks per
+    call), the co-simulation on each engine, and the Cortex-M4's cost per tick. Without the
+    ``c``/``cortex-m4`` extras, the reason instead."""
+    from firmware.build import BuildError
+    from firmware_sim.engines import EngineUnavailableError
+
+    out: dict[str, Any] = {}
+    try:
+        if progress:
+            progress("C tick (per call, replay)")
+        out["ticks_per_s_per_call"] = {
+            name: controller_ticks_per_second(params, features, ticks, engine="c")
+            for name, features in (("fcpid", FeatureFlag.fcpid()),
+                                   ("pid", FeatureFlag.pid_baseline()))}
+        out["ticks_per_s_replay"] = c_replay_ticks_per_second(params, ticks)
+        out["cosim"] = {}
+        for engine, n in (("c", max(ticks // 4, 1000)), ("cortex-m4", max(ticks // 40, 500))):
+            if progress:
+                progress(f"co-simulation, {engine} engine")
+            out["cosim"][engine] = cosim_realtime_factor(params, n, engine=engine)
+        if progress:
+            progress("Cortex-M4 instructions per tick")
+        out["cortex_m4"] = cortex_m4_tick_costs(params, max(ticks // 40, 500))
+    except (BuildError, EngineUnavailableError, ImportError) as exc:
+        out["unavailable"] = str(exc)
+    return out
+
+
 def run_benchmarks(params: ControllerParams, ticks: int,
                    progress: Callable[[str], None] | None = None,
                    socketcand_seconds: float = 5.0, demo: bool = True) -> dict[str, Any]:
@@ -242,6 +322,7 @@ def run_benchmarks(params: ControllerParams, ticks: int,
     if progress:
         progress("co-simulation")
     results["cosim"] = cosim_realtime_factor(params, max(ticks // 4, 1000))
+    results["c_engine"] = c_engine_figures(params, ticks, progress)
     if progress:
         progress("network (drive + platform nodes, all frames)")
     results["network"] = network_realtime_factor(params, max(ticks // 20, 1000))

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
@@ -148,9 +149,29 @@ def cmd_bench(args: argparse.Namespace) -> int:
     for name, rate in results["controller_ticks_per_s"].items():
         t.add_row(f"controller tick ({name}), ticks/s", f"{rate:,.0f}",
                   "≥ 100,000" if name == "fcpid" else "")
+    c = results.get("c_engine", {})
+    python_rate = results["controller_ticks_per_s"]["fcpid"]
+    for name, rate in c.get("ticks_per_s_per_call", {}).items():
+        t.add_row(f"C tick ({name}), one call from Python per tick, ticks/s", f"{rate:,.0f}", "")
+    if "ticks_per_s_replay" in c:
+        rate = c["ticks_per_s_replay"]
+        t.add_row("C tick (fcpid) replaying a file, many ticks per call, ticks/s "
+                  f"(× Python: {rate / python_rate:.0f})", f"{rate:,.0f}", "≥ 20 × Python")
     co = results["cosim"]
     t.add_row(f"plant + controller at 1 kHz ({co['sub_steps']} sub-steps), × real time",
               f"{co['realtime_factor']:.1f}", "≥ 40")
+    for engine, figure in c.get("cosim", {}).items():
+        t.add_row(f"  the same on the {engine} engine, × real time",
+                  f"{figure['realtime_factor']:.1f}", "")
+    if "cortex_m4" in c:
+        m4 = c["cortex_m4"]
+        t.add_row("Cortex-M4 tick (square wave), instructions max / mean: fcpid; pid",
+                  f"{m4['fcpid']['max']} / {m4['fcpid']['mean']:.0f}; "
+                  f"{m4['pid']['max']} / {m4['pid']['mean']:.0f}", "≤ 3,000")
+        t.add_row("Cortex-M4 program: .text / RAM (data + bss + stack), bytes",
+                  f"{m4['text_bytes']:,} / {m4['ram_bytes']:,}", "")
+    if "unavailable" in c:
+        t.add_row("C engine", "not installed", c["unavailable"])
     net = results["network"]
     t.add_row("drive + platform nodes, all frames on the simulated bus, FCPID in closed "
               "loop, × real time", f"{net['realtime_factor']:.1f}", "≥ 25")
@@ -919,22 +940,26 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from firmware_sim.engines import engine_selected
+    from firmware_sim.engines import engine_module, engine_selected
 
     try:
-        with engine_selected(getattr(args, "sim_engine", None)):
+        engine = getattr(args, "sim_engine", None)
+        if engine not in (None, "python"):
+            engine_module(engine)  # a missing extra is said before any work starts
+        with engine_selected(engine):
             return int(args.func(args))
     except ImageError as exc:
-        err.print(f"[red]error[/red] image refused ({exc.code}): {exc}", highlight=False)
+        err.print(f"[red]error[/red] image refused ({exc.code}): {escape(str(exc))}",
+                  highlight=False)
         return EXIT_IMAGE_REFUSED
     except (ParamsError, ValueError, OSError) as exc:
-        err.print(f"[red]error[/red]: {exc}", highlight=False)
+        err.print(f"[red]error[/red]: {escape(str(exc))}", highlight=False)
         return EXIT_USAGE
     except KeyboardInterrupt:
         err.print("interrupted")
         return EXIT_FAILED
     except RuntimeError as exc:  # a drive refused, timed out, or a test found nothing
-        err.print(f"[red]error[/red]: {exc}", highlight=False)
+        err.print(f"[red]error[/red]: {escape(str(exc))}", highlight=False)
         return EXIT_FAILED
 
 

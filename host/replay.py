@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from firmware_sim.engines import check_engine, new_controller
+from firmware_sim.engines import check_engine, engine_module, new_controller
 from firmware_sim.vectors import COLUMNS, INPUT_COLUMNS, OUTPUT_COLUMNS, STATE_COLUMNS
 from protocol.image import ControllerImage
 from protocol.scaling import INT32_MAX, INT32_MIN, INT64_MAX, INT64_MIN
@@ -111,14 +111,13 @@ def _rows_ticking(ctl: Any, inputs: ReplayInputs) -> Iterator[tuple[int, ...]]:
 def _replay_host_c(image: ControllerImage, inputs: ReplayInputs) -> Iterator[tuple[int, ...]]:
     import numpy as np
 
-    from firmware.host import HostController, input_dtype, run_ticks
-
+    host = engine_module("c")
     table = np.array(inputs.ticks, dtype=np.int64).reshape(-1, len(TICK_ARGUMENTS))
-    arr = np.zeros(len(table), dtype=input_dtype())
+    arr = np.zeros(len(table), dtype=host.input_dtype())
     for j, name in enumerate(TICK_ARGUMENTS):
         arr[name] = table[:, j]
     n = 0
-    for after in run_ticks(HostController(image), arr):
+    for after in host.run_ticks(host.HostController(image), arr):
         cols = [after[f].astype(np.int64) for f in _CONTROLLER_FIELDS]
         for k, values in enumerate(zip(*(c.tolist() for c in cols), strict=True)):
             yield (*_input_row(n + k, inputs.ticks[n + k]), *values)

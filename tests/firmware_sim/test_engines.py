@@ -85,3 +85,17 @@ def test_unknown_engine_is_refused_with_the_choices() -> None:
         check_engine("verilog")
     with pytest.raises(ValueError, match="unknown engine"), engine_selected("fortran"):
         pass
+
+
+def test_a_missing_extra_is_named_before_any_work(monkeypatch, capsys) -> None:
+    import firmware_sim.engines as engines
+    from host.cli import EXIT_FAILED, main
+
+    def no_cffi(name: str):
+        raise ModuleNotFoundError("No module named 'cffi'", name="cffi")
+
+    monkeypatch.setattr(engines.importlib, "import_module", no_cffi)
+    with pytest.raises(engines.EngineUnavailableError, match=r"pip install -e '\.\[c\]'"):
+        engines.new_controller(None, "c")  # type: ignore[arg-type]
+    assert main(["sim", "--engine", "c", "--duration", "0.1"]) == EXIT_FAILED
+    assert "the c engine needs the package cffi: pip install -e '.[c]'" in capsys.readouterr().err

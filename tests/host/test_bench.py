@@ -8,6 +8,7 @@ from host.bench import (
     SQUARE_AMPLITUDE_RAD_S,
     SQUARE_HALF_PERIOD_TICKS,
     _enabled_network,
+    c_engine_figures,
     drive_square_wave,
     network_realtime_factor,
 )
@@ -32,3 +33,14 @@ def test_the_network_benchmark_runs_the_control_law(reference_params: Controller
     figures = network_realtime_factor(reference_params, 400)
     assert figures["ticks"] == 400 and figures["frames"] >= 400 * 7
     assert figures["realtime_factor"] > 0 and figures["idle_realtime_factor"] > 0
+
+
+def test_the_c_engine_figures_cover_every_engine(reference_params: ControllerParams) -> None:
+    figures = c_engine_figures(reference_params, 2000)
+    assert "unavailable" not in figures, figures.get("unavailable")
+    assert set(figures["ticks_per_s_per_call"]) == {"fcpid", "pid"}
+    assert figures["ticks_per_s_replay"] > 0
+    assert set(figures["cosim"]) == {"c", "cortex-m4"}
+    m4 = figures["cortex_m4"]
+    assert 0 < m4["pid"]["mean"] < m4["fcpid"]["mean"] <= m4["fcpid"]["max"]
+    assert m4["ram_bytes"] > m4["stack_bytes"] > 0

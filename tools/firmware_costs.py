@@ -1,0 +1,105 @@
+"""The C port's cost on a Cortex-M4, over every conformance vector: the README's table.
+
+    python tools/firmware_costs.py [--json FILE]
+
+Replays each ``tests/vectors/IMAGE__SEQUENCE.csv`` on the emulated Cortex-M4 (as ``fcpid image
+replay --engine cortex-m4`` does) and reports, per image, the instructions per tick (worst and
+mean over all its sequences' ticks) and the program's flash and RAM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from host.replay import read_inputs, replay  # noqa: E402
+from protocol.image import parse_image  # noqa: E402
+from tools.gen_vectors import DEFAULT_OUT  # noqa: E402
+
+IMAGES = ("fcpid", "pid", "tight")
+PERIOD_CYCLES = 168_000
+"""A 1 ms period at 168 MHz."""
+
+
+def costs(vectors: Path = DEFAULT_OUT) -> dict[str, dict]:
+    out = {}
+    for name in IMAGES:
+        image = parse_image((vectors / f"{name}.fcpimg").read_bytes())
+        worst, total, ticks, figures = 0, 0.0, 0, {}
+        for path in sorted(vectors.glob(f"{name}__*.csv")):
+            result = replay(image, read_inputs(path), "cortex-m4")
+            m = result.measurements
+            worst = max(worst, m["instructions_per_tick"]["max"])
+            total += m["instructions_per_tick"]["mean"] * len(result.rows)
+            ticks += len(result.rows)
+            figures = {k: max(figures.get(k, 0), v) for k, v in m.items()
+                       if k.endswith("_bytes")}
+        figures["ram_bytes"] = figures["data_bytes"] + figures["bss_bytes"] + \
+            figures["stack_bytes"]
+        out[name] = {"ticks": ticks, "instructions_max": worst,
+                     "instructions_mean": total / ticks, **figures}
+    return out
+
+
+PARSER_SYMBOLS = ("fcpid_image_", "fcpid_decode_", "fcpid_crc32", "coefficients_ok",
+                  "direction_ok", "magnitudes_ok")
+
+
+def code_breakdown() -> dict[str, int]:
+    """Bytes of code per part of the Cortex-M4 program (by function symbol)."""
+    from firmware.build import artefact
+    from firmware.cortex_m4 import ElfInfo
+
+    parts = {"tick": 0, "image parser": 0, "compiler runtime (64-bit division)": 0,
+             "start-up and vectors": 0}
+    seen = set()
+    for name, (value, size, is_function) in ElfInfo.read(artefact("cortex-m4")).symbols.items():
+        if not is_function or not size or value in seen:
+            continue  # aliases (compiler_rt.int.__udivmoddi4 and __udivmoddi4) counted once
+        seen.add(value)
+        if name.startswith(("__", "compiler_rt.")):
+            parts["compiler runtime (64-bit division)"] += size
+        elif name.startswith(("fcpid_m4_", "Reset_Handler")):
+            parts["start-up and vectors"] += size
+        elif name.startswith(PARSER_SYMBOLS):
+            parts["image parser"] += size
+        else:
+            parts["tick"] += size
+    return parts
+
+
+def table(figures: dict[str, dict]) -> str:
+    lines = ["| image | ticks | instructions per tick, max / mean | max at 1.5 cycles/instr., "
+             "% of 1 ms at 168 MHz | .text | .rodata | RAM: data + bss + tick stack |",
+             "|---|---|---|---|---|---|---|"]
+    for name, f in figures.items():
+        share = f["instructions_max"] * 1.5 / PERIOD_CYCLES
+        lines.append(
+            f"| {name} | {f['ticks']} | {f['instructions_max']} / {f['instructions_mean']:.0f} "
+            f"| {share:.2%} | {f['text_bytes']} | {f['rodata_bytes']} | {f['data_bytes']} + "
+            f"{f['bss_bytes']} + {f['stack_bytes']} = {f['ram_bytes']} |")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+    args = parser.parse_args()
+    figures = costs()
+    print(table(figures))
+    parts = code_breakdown()
+    print("\ncode: " + ", ".join(f"{name} {size} bytes" for name, size in parts.items()))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"images": figures, "code_bytes": parts},
+                                              indent=2) + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
