@@ -22,7 +22,6 @@ tick is an emulator run; use it to check, not to simulate long runs).
 from __future__ import annotations
 
 import struct
-from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,9 +31,10 @@ from elftools.elf.elffile import ELFFile
 from unicorn import UC_ARCH_ARM, UC_HOOK_BLOCK, UC_MODE_MCLASS, UC_MODE_THUMB, Uc, UcError
 from unicorn import arm_const as arm
 
+from firmware import refusal
 from firmware.build import artefact
 from firmware_sim.controller import FcpidController
-from protocol.image import ControllerImage, ImageError
+from protocol.image import ControllerImage
 
 STACK_PAINT = 0xA5
 """Byte the unused stack is filled with before the first call."""
@@ -45,6 +45,11 @@ RUN_TIMEOUT_INSTRUCTIONS = 1_000_000
 """A call that runs longer than this is a hang (a tick is a few hundred instructions)."""
 
 _ARG_REGS = (arm.UC_ARM_REG_R0, arm.UC_ARM_REG_R1, arm.UC_ARM_REG_R2, arm.UC_ARM_REG_R3)
+
+
+def _signed32(r0: int) -> int:
+    """r0 as the int32 the AAPCS returns there (narrower types come sign-extended)."""
+    return r0 - (1 << 32) if r0 & 0x80000000 else r0
 
 
 class EmulationError(RuntimeError):
@@ -183,7 +188,7 @@ class CortexM4:
         status = self.call("fcpid_m4_boot", len(data))
         self.boot_stack_bytes = max(self.boot_stack_bytes, self.stack_bytes())
         self.paint_stack()  # from now on the stack figure is the tick's alone
-        return status - (1 << 32) if status & 0x80000000 else status
+        return _signed32(status)
 
     def stack_bytes(self) -> int:
         """Deepest stack use below the call's stack pointer since the last painting (after
@@ -243,8 +248,7 @@ class CortexM4Controller:
         self.cpu = CortexM4(count_instructions=count_instructions)
         status = self.cpu.load_image(image._encoded or image.to_bytes())
         if status != 0:
-            raise ImageError(f"the Cortex-M4 parser refused an image Python accepted "
-                             f"(status {status})")
+            raise refusal(status, "the Cortex-M4 parser")
         self._axis = self.cpu.info.address("fcpid_m4_axis")
         fields = self.cpu.field_table("controller")
         size = struct.unpack("<I", self.cpu.read(
@@ -295,7 +299,7 @@ class CortexM4Controller:
         cmd = self.cpu.call("fcpid_tick", self._axis, gyro_q31, mode, ref, stack=stack)
         self.costs.per_tick.append(self.cpu.instructions - before)
         self._refresh()
-        return cmd - (1 << 32) if cmd & 0x80000000 else cmd
+        return _signed32(cmd)
 
     def reset(self) -> None:
         self.cpu.call("fcpid_reset", self._axis)
@@ -308,7 +312,7 @@ class CortexM4Controller:
         ticks = -1 if static_ticks is None else static_ticks
         r = self.cpu.call("fcpid_feedforward_q15", self._axis, sign, speed_est_q31, ticks,
                           stack=struct.pack("<i12x", t_yh_q16))
-        return r - (1 << 32) if r & 0x80000000 else r
+        return _signed32(r)
 
     def telemetry(self) -> dict[str, int]:
         return {name: int(self._values[name]) for name in self.TELEMETRY_FIELDS}
@@ -316,12 +320,3 @@ class CortexM4Controller:
     def state(self) -> dict[str, int]:
         return {name: int(self._values[name]) for name in self.STATE_FIELDS}
 
-
-def run_inputs(image: ControllerImage, inputs: Iterable[tuple[int, int, int, int, int]],
-               count_instructions: bool = True) -> Iterator[CortexM4Controller]:
-    """Tick a fresh Cortex-M4 controller through ``inputs`` (gyro, mode, ref, pos_ref,
-    base_rate); yields the controller after each tick (its attributes are that tick's)."""
-    ctl = CortexM4Controller(image, count_instructions=count_instructions)
-    for gyro, mode, ref, pos_ref, base_rate in inputs:
-        ctl.tick(gyro, mode, ref, pos_ref, base_rate)
-        yield ctl

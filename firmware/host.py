@@ -17,9 +17,10 @@ from typing import Any
 import cffi
 import numpy as np
 
+from firmware import refusal
 from firmware.build import BuildError, artefact
 from firmware_sim.controller import FcpidController
-from protocol.image import ControllerImage, ImageError
+from protocol.image import ControllerImage
 
 _CTYPES = {(1, True): ctypes.c_int8, (1, False): ctypes.c_uint8, (2, True): ctypes.c_int16,
            (2, False): ctypes.c_uint16, (4, True): ctypes.c_int32, (4, False): ctypes.c_uint32,
@@ -75,8 +76,7 @@ class HostController(ctypes.Structure):
         self._decoded = ctypes.create_string_buffer(_layout["image_size"])
         status = lib.fcpid_image_parse(self._bytes, len(data), self._decoded)
         if status != 0:
-            raise ImageError(f"the C parser refused an image Python accepted "
-                             f"({lib.fcpid_image_status_name(status).decode()})")
+            raise refusal(status, "the C parser")
         lib.fcpid_init(self, self._decoded)
         self._self = _ffi.cast("void *", ctypes.addressof(self))
         self._tick = _calls.fcpid_tick

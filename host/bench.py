@@ -9,7 +9,6 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from firmware_sim.controller import FcpidController
 from firmware_sim.engines import new_controller
 from firmware_sim.netsim import Network
 from firmware_sim.platform.config import reference_platform
@@ -50,7 +49,7 @@ def controller_ticks_per_second(params: ControllerParams, features: FeatureFlag,
     mode = int(ControlMode.SPEED)
     best = math.inf
     for _ in range(repeats):
-        ctl = FcpidController(image) if engine == "python" else new_controller(image, engine)
+        ctl = new_controller(image, engine)
         tick = ctl.tick
         start = time.perf_counter()
         for gyro, ref in inputs:

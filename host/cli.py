@@ -17,6 +17,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from firmware_sim.engines import ENGINES, engine_module, engine_selected
 from host.jsonio import write_json
 from host.params import REFERENCE_PARAMS, ParamsError, load_params
 from protocol.image import FeatureFlag, ImageError, parse_image
@@ -734,8 +735,6 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def _add_engine_argument(parser: argparse.ArgumentParser) -> None:
-    from firmware_sim.engines import ENGINES
-
     parser.add_argument("--engine", dest="sim_engine", choices=ENGINES, default=None,
                         help="the simulated drive's tick: python (default, or $FCPID_ENGINE), "
                              "c (the C port) or cortex-m4 (the C port emulated: slow)")
@@ -766,8 +765,6 @@ def build_parser() -> argparse.ArgumentParser:
                          help="t_yh at which k3 is stated (default: eq 12 with u_in = f_max)")
     inspect.add_argument("--json", metavar="FILE", help="write the report as JSON ('-': stdout)")
     inspect.set_defaults(func=cmd_image_inspect)
-
-    from firmware_sim.engines import ENGINES
 
     rp = image_verbs.add_parser("replay", help="run an image over a file of tick inputs on "
                                 "an engine (Python, the C port, or the C port on a Cortex-M4)")
@@ -940,8 +937,6 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from firmware_sim.engines import engine_module, engine_selected
-
     try:
         engine = getattr(args, "sim_engine", None)
         if engine not in (None, "python"):

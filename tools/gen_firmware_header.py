@@ -24,6 +24,7 @@ if str(ROOT) not in sys.path:
 
 from construct import Bytes, FormatField, Padded, Renamed, Struct  # noqa: E402
 
+from firmware import IMAGE_REFUSALS  # noqa: E402
 from protocol import image as fmt  # noqa: E402
 from protocol import scaling  # noqa: E402
 from protocol.modes import ControlMode  # noqa: E402
@@ -166,7 +167,7 @@ def _constants() -> str:
     lines += ["", "/* Image refusal classes, in the order protocol/image.py declares them "
               "(ImageError.code). */", "#define FCPID_IMAGE_OK 0"]
     names = ['"ok"']
-    for n, cls in enumerate(fmt.ImageError.__subclasses__(), start=1):
+    for n, cls in enumerate(IMAGE_REFUSALS, start=1):
         lines.append(f"#define FCPID_IMAGE_{cls.code.upper()} {n}")
         names.append(f'"{cls.code}"')
     lines.append(f"#define FCPID_IMAGE_STATUS_NAMES {{ {', '.join(names)} }}")

@@ -11,15 +11,15 @@ from capstone import CS_ARCH_ARM, CS_MODE_MCLASS, CS_MODE_THUMB, Cs
 from capstone.arm import ARM_CC_AL, ARM_CC_INVALID
 from unicorn import UC_HOOK_BLOCK, UC_HOOK_CODE
 
+from firmware import IMAGE_STATUS_CODES
 from firmware.cortex_m4 import CortexM4, CortexM4Controller
 from firmware_sim.controller import FcpidController
 from firmware_sim.vectors import COLUMNS, read_vector
-from protocol.image import ControllerImage, ImageError, parse_image
+from protocol.image import ControllerImage, parse_image
 from tests.firmware.imagefuzz import mutate, python_class
 from tools.gen_vectors import DEFAULT_OUT
 
 VECTOR_FILES = sorted(DEFAULT_OUT.glob("*.csv"))
-STATUS_NAMES = ("ok", *(cls.code for cls in ImageError.__subclasses__()))
 BUDGET_INSTRUCTIONS = 3000
 """Issue 16: a tick within 2 % of a 1 ms period at 168 MHz, even at 1.5 cycles an instruction."""
 
@@ -97,6 +97,6 @@ def test_target_parser_refuses_as_python() -> None:
         damaged = mutate(data, rng)
         expected = python_class(damaged)
         seen.add(expected)
-        assert STATUS_NAMES[cpu.load_image(damaged)] == expected
+        assert IMAGE_STATUS_CODES[cpu.load_image(damaged)] == expected
     assert cpu.load_image(data) == 0
     assert len(seen) >= 5

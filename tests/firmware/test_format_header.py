@@ -36,12 +36,12 @@ def test_a_new_params_field_is_a_regeneration(monkeypatch) -> None:
     its offset macro and its decoder without a hand edit."""
     from construct import Int32sl, Struct
 
-    grown = Struct(*fmt.ParamsStruct.subcons, "presliding_k_q23" / Int32sl)
-    monkeypatch.setattr(fmt, "ParamsStruct", grown)
     import tools.gen_firmware_header as gen
 
-    monkeypatch.setattr(gen, "STRUCTS", tuple((n, grown if s is not None and n == "params"
-                                               else s, d) for n, s, d in gen.STRUCTS))
+    grown = Struct(*fmt.ParamsStruct.subcons, "presliding_k_q23" / Int32sl)
+
+    monkeypatch.setattr(gen, "STRUCTS", tuple((n, grown if n == "params" else s, d)
+                                              for n, s, d in gen.STRUCTS))
     text = gen.header_text()
     assert "#define FCPID_PARAMS_OFF_PRESLIDING_K_Q23 100u" in text
     assert "    int32_t presliding_k_q23;" in text

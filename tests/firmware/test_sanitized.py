@@ -16,17 +16,16 @@ from pathlib import Path
 
 import pytest
 
+from firmware import IMAGE_STATUS_CODES
 from firmware_sim.controller import FcpidController
 from host.image_builder import build_controller_image
-from protocol.image import ControllerImage, ImageError, parse_image
+from protocol.image import ControllerImage, parse_image
 from protocol.scaling import INT64_MAX, INT64_MIN
 from tests.firmware.imagefuzz import mutate, python_class
 from tests.firmware.randomized import random_image, random_inputs
 from tools.gen_vectors import DEFAULT_OUT
 
 ROOT = Path(__file__).resolve().parents[2]
-STATUS_NAMES = ("ok", *(cls.code for cls in ImageError.__subclasses__()))
-"""C status number -> refusal class (the generated FCPID_IMAGE_* order)."""
 
 
 def _parse_corpus(images: list[bytes], rng: random.Random) -> list[bytes]:
@@ -65,8 +64,9 @@ def test_parser_never_misbehaves_and_refuses_as_python(vector_images: list[bytes
     for data, (at_end, at_start) in zip(corpus, results, strict=True):
         expected = python_class(data)
         seen.add(expected)
-        assert STATUS_NAMES[at_end] == STATUS_NAMES[at_start] == expected, data.hex()[:200]
-    assert seen == set(STATUS_NAMES)  # the corpus reaches every refusal class
+        codes = (IMAGE_STATUS_CODES[at_end], IMAGE_STATUS_CODES[at_start])
+        assert codes == (expected, expected), data.hex()[:200]
+    assert seen == set(IMAGE_STATUS_CODES)  # the corpus reaches every refusal class
 
 
 def test_ticks_of_random_images_never_misbehave(fcpid_image: ControllerImage) -> None:
