@@ -46,9 +46,12 @@ class Network:
                  configs: dict[int, DriveConfig] | None = None,
                  flashes: dict[int, Flash] | None = None,
                  provisioning: dict[int, Provisioning] | None = None,
-                 random_bytes: Callable[[int], bytes] | None = None) -> None:
+                 random_bytes: Callable[[int], bytes] | None = None,
+                 engine: str | None = None) -> None:
         """``provisioning``, ``random_bytes``: the keys and random source of the drives built
-        here (not of those given in ``configs``); see :class:`DriveConfig`."""
+        here (not of those given in ``configs``); see :class:`DriveConfig`. ``engine``: the
+        tick implementation of drives without a config of their own
+        (:mod:`firmware_sim.engines`; None: the process default)."""
         periods = {img.header.period_ns for img in images.values()}
         if len(periods) != 1:
             raise ValueError("all drives on one bus must share the control period")
@@ -64,7 +67,7 @@ class Network:
             cfg = (configs or {}).get(n) or DriveConfig(
                 node_id=n, compute_slot_ns=compute_ns,
                 encoder_counts_per_rev=platform.encoder.counts_per_rev,
-                provisioning=(provisioning or {}).get(n),
+                provisioning=(provisioning or {}).get(n), engine=engine,
                 **({"random_bytes": random_bytes} if random_bytes is not None else {}))
             drive = DriveNode(image, cfg, self._transmitter(f"drive{n}"),
                               flash=(flashes or {}).get(n))

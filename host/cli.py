@@ -15,9 +15,11 @@ from pathlib import Path
 from typing import Any
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from firmware_sim.engines import ENGINES, engine_module, engine_selected
 from host.jsonio import write_json
 from host.params import REFERENCE_PARAMS, ParamsError, load_params
 from protocol.image import FeatureFlag, ImageError, parse_image
@@ -179,6 +181,39 @@ def cmd_keys_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_image_replay(args: argparse.Namespace) -> int:
+    from host.replay import output_text, read_inputs, replay
+
+    image = parse_image(_read_image_file(args.image))
+    inputs = read_inputs(Path(args.inputs))
+    result = replay(image, inputs, args.engine)
+    text = output_text(Path(args.image).name, image, Path(args.inputs).name, result.rows)
+    console = err if "-" in (args.output, args.json) else out
+    if args.output == "-":
+        sys.stdout.write(text)
+    elif args.output:
+        target = Path(args.output)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_name(target.name + ".tmp")
+        tmp.write_text(text, encoding="utf-8")
+        tmp.replace(target)
+    summary: dict[str, Any] = {"engine": result.engine, "ticks": len(result.rows),
+                               "image": args.image, "inputs": args.inputs,
+                               "output": args.output, **result.measurements}
+    console.print(f"replayed {len(result.rows)} ticks of {args.inputs} on the {result.engine} "
+                  "engine" + (f"; wrote {args.output}" if args.output not in (None, "-") else ""),
+                  highlight=False)
+    if "instructions_per_tick" in summary:
+        ipt = summary["instructions_per_tick"]
+        console.print(f"Cortex-M4: {ipt['max']} instructions per tick at most, {ipt['mean']:.1f} "
+                      f"on average; .text {summary['text_bytes']} bytes, RAM "
+                      f"{summary['ram_bytes']} bytes (data {summary['data_bytes']} + bss "
+                      f"{summary['bss_bytes']} + stack {summary['stack_bytes']})", highlight=False)
+    if args.json:
+        write_json(args.json, summary)
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from host.bench import run_benchmarks
 
@@ -196,9 +231,29 @@ def cmd_bench(args: argparse.Namespace) -> int:
     for name, rate in results["controller_ticks_per_s"].items():
         t.add_row(f"controller tick ({name}), ticks/s", f"{rate:,.0f}",
                   "≥ 100,000" if name == "fcpid" else "")
+    c = results.get("c_engine", {})
+    python_rate = results["controller_ticks_per_s"]["fcpid"]
+    for name, rate in c.get("ticks_per_s_per_call", {}).items():
+        t.add_row(f"C tick ({name}), one call from Python per tick, ticks/s", f"{rate:,.0f}", "")
+    if "ticks_per_s_replay" in c:
+        rate = c["ticks_per_s_replay"]
+        t.add_row("C tick (fcpid) replaying a file, many ticks per call, ticks/s "
+                  f"(× Python: {rate / python_rate:.0f})", f"{rate:,.0f}", "≥ 20 × Python")
     co = results["cosim"]
     t.add_row(f"plant + controller at 1 kHz ({co['sub_steps']} sub-steps), × real time",
               f"{co['realtime_factor']:.1f}", "≥ 40")
+    for engine, figure in c.get("cosim", {}).items():
+        t.add_row(f"  the same on the {engine} engine, × real time",
+                  f"{figure['realtime_factor']:.1f}", "")
+    if "cortex_m4" in c:
+        m4 = c["cortex_m4"]
+        t.add_row("Cortex-M4 tick (square wave), instructions max / mean: fcpid; pid",
+                  f"{m4['fcpid']['max']} / {m4['fcpid']['mean']:.0f}; "
+                  f"{m4['pid']['max']} / {m4['pid']['mean']:.0f}", "≤ 3,000")
+        t.add_row("Cortex-M4 program: .text / RAM (data + bss + stack), bytes",
+                  f"{m4['text_bytes']:,} / {m4['ram_bytes']:,}", "")
+    if "unavailable" in c:
+        t.add_row("C engine", "not installed", c["unavailable"])
     net = results["network"]
     t.add_row("drive + platform nodes, all frames on the simulated bus, FCPID in closed "
               "loop, × real time", f"{net['realtime_factor']:.1f}", "≥ 25")
@@ -795,6 +850,12 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_engine_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--engine", dest="sim_engine", choices=ENGINES, default=None,
+                        help="the simulated drive's tick: python (default, or $FCPID_ENGINE), "
+                             "c (the C port) or cortex-m4 (the C port emulated: slow)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="fcpid",
@@ -823,6 +884,21 @@ def build_parser() -> argparse.ArgumentParser:
                               "(DIR/signing.pub); exit code 3 unless it verifies")
     inspect.add_argument("--json", metavar="FILE", help="write the report as JSON ('-': stdout)")
     inspect.set_defaults(func=cmd_image_inspect)
+
+    rp = image_verbs.add_parser("replay", help="run an image over a file of tick inputs on "
+                                "an engine (Python, the C port, or the C port on a Cortex-M4)")
+    rp.add_argument("image", help="image file")
+    rp.add_argument("--inputs", required=True, metavar="IN.csv",
+                    help="tick inputs: columns tick,gyro_q31,mode,ref,pos_ref[,base_rate_q31] "
+                         "(tests/vectors/README.md; a vector file will do)")
+    rp.add_argument("--engine", choices=ENGINES, default="python",
+                    help="python (the reference), c (the C port on this machine) or cortex-m4 "
+                         "(the C port on an emulated Cortex-M4, which also measures its cost)")
+    rp.add_argument("-o", "--output", metavar="OUT.csv",
+                    help="write every tick in the vector format ('-': stdout)")
+    rp.add_argument("--json", metavar="FILE", help="write engine, ticks (and the Cortex-M4's "
+                    "costs) as JSON ('-': stdout)")
+    rp.set_defaults(func=cmd_image_replay)
 
     sign = image_verbs.add_parser("sign", help="sign an image (Ed25519 trailer, MCUboot-style)")
     sign.add_argument("image", help="image file (signed or not: an old signature is replaced)")
@@ -900,6 +976,7 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--json", metavar="FILE", help="also write the results here")
     experiment.add_argument("--out", default="experiment-out",
                             help="directory for the JSON and the plots")
+    _add_engine_argument(experiment)
     add_bus_arguments(experiment)
     experiment.set_defaults(func=cmd_experiment)
 
@@ -913,6 +990,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="params TOML for everything identification does not measure")
     demo.add_argument("--quick", action="store_true",
                       help="a shortened run (fewer points, coarse searches), for smoke tests")
+    _add_engine_argument(demo)
     demo.set_defaults(func=cmd_demo)
 
     sim = verbs.add_parser("sim", help="run the platform emulator and drive node(s) on a bus")
@@ -933,6 +1011,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--duration", type=float, metavar="SECONDS",
                      help="stop after this much simulated time (default: until Ctrl-C)")
     sim.add_argument("--json", metavar="FILE", help="write run statistics as JSON")
+    _add_engine_argument(sim)
     sim.add_argument("--flash", metavar="FILE",
                      help="keep the drive's flash in FILE (created with the image if missing); "
                           "a restarted sim boots what was flashed. Several nodes: FILE.nodeN")
@@ -1007,18 +1086,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args))
+        engine = getattr(args, "sim_engine", None)
+        if engine not in (None, "python"):
+            engine_module(engine)  # a missing extra is said before any work starts
+        with engine_selected(engine):
+            return int(args.func(args))
     except ImageError as exc:
-        err.print(f"[red]error[/red] image refused ({exc.code}): {exc}", highlight=False)
+        err.print(f"[red]error[/red] image refused ({exc.code}): {escape(str(exc))}",
+                  highlight=False)
         return EXIT_IMAGE_REFUSED
     except (ParamsError, ValueError, OSError) as exc:
-        err.print(f"[red]error[/red]: {exc}", highlight=False)
+        err.print(f"[red]error[/red]: {escape(str(exc))}", highlight=False)
         return EXIT_USAGE
     except KeyboardInterrupt:
         err.print("interrupted")
         return EXIT_FAILED
     except RuntimeError as exc:  # a drive refused, timed out, or a test found nothing
-        err.print(f"[red]error[/red]: {exc}", highlight=False)
+        err.print(f"[red]error[/red]: {escape(str(exc))}", highlight=False)
         return EXIT_FAILED
 
 

@@ -8,6 +8,7 @@ from host.bench import (
     SQUARE_AMPLITUDE_RAD_S,
     SQUARE_HALF_PERIOD_TICKS,
     _enabled_network,
+    c_engine_figures,
     drive_square_wave,
     flash_throughput,
     network_realtime_factor,
@@ -39,3 +40,14 @@ def test_the_flash_benchmark_flashes_a_signed_image(reference_params: Controller
     result = flash_throughput(reference_params, over_socketcand=False)
     assert result["image_bytes"] == 6400 + 108  # the 1025-point image and its trailer
     assert result["slot"] == "B" and result["bytes_per_s"] > 0
+
+
+def test_the_c_engine_figures_cover_every_engine(reference_params: ControllerParams) -> None:
+    figures = c_engine_figures(reference_params, 2000)
+    assert "unavailable" not in figures, figures.get("unavailable")
+    assert set(figures["ticks_per_s_per_call"]) == {"fcpid", "pid"}
+    assert figures["ticks_per_s_replay"] > 0
+    assert set(figures["cosim"]) == {"c", "cortex-m4"}
+    m4 = figures["cortex_m4"]
+    assert 0 < m4["pid"]["mean"] < m4["fcpid"]["mean"] <= m4["fcpid"]["max"]
+    assert m4["ram_bytes"] > m4["stack_bytes"] > 0
