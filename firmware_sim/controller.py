@@ -44,6 +44,8 @@ _BASE_RELATIVE = int(FeatureFlag.BASE_RELATIVE)
 _FEEDFORWARD = int(FeatureFlag.FEEDFORWARD)
 _STATIC_ZONE = int(FeatureFlag.STATIC_ZONE)
 _ANTI_WINDUP = int(FeatureFlag.ANTI_WINDUP)
+_PRESLIDING = int(FeatureFlag.PRESLIDING)
+_BASE_DIRECT = int(FeatureFlag.BASE_DIRECT)
 
 
 def stribeck_q15(
@@ -101,6 +103,45 @@ def transition_ticks_q16(
     return clamp((lambda_j_q16 << 31) // root_q31, t_min_q16, t_max_q16)
 
 
+def presliding_step_q31(
+    state_q31: int, dx_q31: int, bound_q31: int, k_q23: int, shape: tuple[int, ...]
+) -> int:
+    """One tick of the pre-sliding state (Dahl's law), returns the new state (signed Q31).
+
+    ``dx_q31``: travel this tick (the estimated speed in Q31: one tick of it is the travel, in
+    the integrated angle's unit); ``bound_q31`` > 0: eq 7 at that speed in the direction of
+    travel; ``k_q23``: that direction's gain (Q8.23). With s = sign(dx), the state is first
+    clamped to [-bound, bound]; v = (bound - s*state) / (2*bound), in [0, 1], is Q16
+    (``((bound - s*state) << 15) // bound``, non-negative operands, truncating); the shape
+    h(v) = v**i is the LUT, interpolated at the Q16 position ``v*(N-1)``; the step
+    ``(k * |dx| >> 23) * h >> 15`` (both rounded half up, 64-bit products) moves the state in
+    the direction of travel, and the result is clamped to [-bound, bound] again, so a step
+    longer than what is left ends on the bound: stable at any speed.
+    """
+    if state_q31 > bound_q31:
+        state_q31 = bound_q31
+    elif state_q31 < -bound_q31:
+        state_q31 = -bound_q31
+    if dx_q31 > 0:
+        left = bound_q31 - state_q31
+        travel = dx_q31
+    else:
+        left = bound_q31 + state_q31
+        travel = -dx_q31
+    v_q16 = (left << 15) // bound_q31
+    last = len(shape) - 1
+    pos = v_q16 * last
+    i = pos >> 16
+    h = shape[last] if i >= last else interp_q15(shape[i], shape[i + 1], pos & 0xFFFF)
+    step = (k_q23 * travel + _HALF_GAIN) >> GAIN_FRAC_BITS
+    step = (step * h + (1 << 14)) >> 15
+    if dx_q31 > 0:
+        state_q31 += step
+        return bound_q31 if state_q31 > bound_q31 else state_q31
+    state_q31 -= step
+    return -bound_q31 if state_q31 < -bound_q31 else state_q31
+
+
 def variable_integral_alpha(e_abs_q31: int, lambda1_q31: int, lambda2_q31: int) -> int:
     """Variable-speed integral coefficient alpha_i (eq 14, erratum fixed: uses |e|).
 
@@ -128,15 +169,15 @@ class FcpidController:
     )
     STATE_FIELDS = (
         "theta", "integ_q47", "u_d_q31", "e_prev_q31", "w_prev_q31", "primed", "r_est_q31",
-        "ref_sign", "static_active", "static_ticks", "t_yh_q16",
+        "ref_sign", "static_active", "static_ticks", "t_yh_q16", "ps_q31",
     )
 
     __slots__ = (
         "_a_g", "_beta_d", "_ccw", "_cw", "_flags", "_gq_beta", "_ilim", "_kd_t", "_ki_t",
-        "_kp", "_kpos_t", "_l1", "_l2", "_lambda_j", "_omega_g", "_sig", "_slim", "_str_ccw",
-        "_str_cw", "_tau_g_t", "_tlim", "_tlim_q15", "_tmax", "_tmin",
+        "_kp", "_kpos_t", "_l1", "_l2", "_lambda_j", "_omega_g", "_shape", "_sig", "_slim",
+        "_str_ccw", "_str_cw", "_tau_g_t", "_tlim", "_tlim_q15", "_tmax", "_tmin",
         "alpha_q15", "cmd_q15", "e_prev_q31", "e_q31", "ff_q15", "image", "integ_q47",
-        "primed", "r_est_q31", "r_q31", "ref_sign", "static_active", "static_ticks",
+        "primed", "ps_q31", "r_est_q31", "r_q31", "ref_sign", "static_active", "static_ticks",
         "t_yh_q16", "theta", "u_d_q31", "u_g_q31", "u_i_q31", "u_p_q31", "u_pid_q31",
         "w_prev_q31",
     )
@@ -167,6 +208,7 @@ class FcpidController:
         self._str_cw = image.stribeck_cw
         self._str_ccw = image.stribeck_ccw
         self._sig = image.sigmoid
+        self._shape = image.presliding_shape
         # Without anti-windup the integrator still saturates (at the Q31 output range), never wraps.
         limit_q31 = c.torque_limit_q31 if self._flags & _ANTI_WINDUP else INT32_MAX
         self._ilim = limit_q31 << _INTEG_TO_Q31
@@ -185,6 +227,7 @@ class FcpidController:
         self.static_active = False
         self.static_ticks = 0
         self.t_yh_q16 = 0
+        self.ps_q31 = 0
         self.r_q31 = self.e_q31 = 0
         self.alpha_q15 = ALPHA_ONE
         self.u_p_q31 = self.u_i_q31 = self.u_g_q31 = self.u_pid_q31 = 0
@@ -304,7 +347,8 @@ class FcpidController:
         # (``ref``), never the position loop's output, which carries feedback and would turn the
         # friction model into the friction feedback of Fig. 1a.
         ff_ref = ref if mode == _POSITION else r
-        if flags & _BASE_RELATIVE:
+        direct = flags & _BASE_DIRECT and flags & _BASE_RELATIVE
+        if flags & _BASE_RELATIVE and not direct:
             # Friction acts on the speed relative to the base, r - w_b. It passes G_q with the
             # reference, which also smooths the encoder's per-tick quantisation.
             ff_ref -= base_rate_q31
@@ -312,11 +356,31 @@ class FcpidController:
         r_est = self.r_est_q31
         r_est += (self._gq_beta * (ff_ref - r_est) + _HALF_Q31) >> Q31_FRAC_BITS
         self.r_est_q31 = r_est
+        w_ff = r_est
+        if direct:
+            # BASE_DIRECT: the base rate is a measurement; only the reference passes G_q.
+            w_ff = r_est - base_rate_q31
+            w_ff = slim if w_ff > slim else -slim if w_ff < -slim else w_ff
+            moving = ff_ref != 0 or base_rate_q31 != 0
+        else:
+            moving = ff_ref != 0
         # The direction is that of the estimated motion: t_0 of a reversal is when the estimated
         # speed passes zero (paper §3.1), not the instant the reference jumps.
-        sign = ((r_est > 0) - (r_est < 0)) if ff_ref else 0
+        sign = ((w_ff > 0) - (w_ff < 0)) if moving else 0
         ff = 0
-        if sign and flags & _FEEDFORWARD:
+        if flags & _FEEDFORWARD and flags & _PRESLIDING:
+            # Beyond the paper: the pre-sliding state follows the estimated travel (one tick of
+            # w_ff), bounded by eq 7 at the estimated speed; it replaces the static zone.
+            if w_ff:
+                d = self._cw if w_ff > 0 else self._ccw
+                bound = stribeck_q15(self._str_cw if w_ff > 0 else self._str_ccw, d,
+                                     w_ff if w_ff > 0 else -w_ff) << 16
+                if bound > 0:
+                    self.ps_q31 = presliding_step_q31(self.ps_q31, w_ff, bound,
+                                                      d.presliding_k_q23, self._shape)
+            ff = (self.ps_q31 + (1 << 15)) >> 16
+            self.static_active = False
+        elif sign and flags & _FEEDFORWARD:
             if sign != self.ref_sign and flags & _STATIC_ZONE:
                 # Start-up or reversal (t_0): restart the static zone, eq 12 from |u_pid| now.
                 self.static_active = True
@@ -333,7 +397,7 @@ class FcpidController:
                     self.static_ticks += 1
                     ff = mag if sign > 0 else -mag
             if not self.static_active:
-                ff = self.feedforward_q15(sign, r_est, None, 0)
+                ff = self.feedforward_q15(sign, w_ff, None, 0)
         else:
             self.static_active = False
         self.ref_sign = sign

@@ -116,8 +116,8 @@ class CoSimulation:
         self.plant = AxisPlant(self.platform, scal.period_s)
         self.plant.oracle = self.oracle
         self.timing = Timing.for_platform(self.platform, scal.period_s)
-        self.base_rate = BaseRateEstimator(self.platform.encoder.counts_per_rev,
-                                           self.image.header)
+        self.base_rate = BaseRateEstimator.for_image(self.platform.encoder.counts_per_rev,
+                                                     self.image)
 
     def run(self, ticks: int, reference: Reference, record: bool = True,
             progress: Callable[[int], None] | None = None) -> Trace:

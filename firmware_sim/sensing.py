@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 
 from firmware_sim.fixedpoint import sat32
-from protocol.image import ImageHeader
+from protocol.image import ControllerImage, FeatureFlag, ImageHeader
 
 ENCODER_WRAP = 1 << 16
 """The sensor frame carries the low 16 bits of the encoder count."""
@@ -45,18 +45,30 @@ whole square wave. Inside the band the base counts as still (estimate 0)."""
 
 class BaseRateEstimator:
     """w_b = gyro - (encoder difference per tick), both Q31 of full-scale speed, low-passed
-    (:data:`FILTER_SHIFT`) and with a deadband (:data:`DEADBAND_COUNTS_PER_TICK`).
+    (:data:`FILTER_SHIFT`) and with a deadband (:data:`DEADBAND_COUNTS_PER_TICK`). With
+    ``low_pass`` off (for images with BASE_DIRECT) the one-period estimate goes through the
+    deadband alone: half a period of lag instead of four. Its quantisation, ±half a count per
+    tick, then reaches the feed-forward only outside the deadband, where it is a few per cent
+    of the speed and never reverses its sign.
 
     The first update after :meth:`reset` has no previous count and returns 0 (still base
     assumed), so a restart never sees a jump from an earlier encoder position.
     """
 
-    __slots__ = ("_deadband_q31", "_k_q24", "filtered_q31", "last_count")
+    __slots__ = ("_deadband_q31", "_k_q24", "filtered_q31", "last_count", "low_pass")
 
-    def __init__(self, counts_per_rev: int, header: ImageHeader) -> None:
+    def __init__(self, counts_per_rev: int, header: ImageHeader, low_pass: bool = True
+                 ) -> None:
         self._k_q24 = counts_to_speed_q24(counts_per_rev, header)
         self._deadband_q31 = round(DEADBAND_COUNTS_PER_TICK * self._k_q24 / (1 << RATE_SHIFT))
+        self.low_pass = low_pass
         self.reset()
+
+    @classmethod
+    def for_image(cls, counts_per_rev: int, image: ControllerImage) -> BaseRateEstimator:
+        """The estimator an image's flags ask for (BASE_DIRECT: no low-pass)."""
+        return cls(counts_per_rev, image.header,
+                   low_pass=not image.coefficients.flags & FeatureFlag.BASE_DIRECT)
 
     def reset(self) -> None:
         self.last_count: int | None = None
@@ -71,8 +83,11 @@ class BaseRateEstimator:
             - (ENCODER_WRAP >> 1)
         relative = (delta * self._k_q24 + (1 << (RATE_SHIFT - 1))) >> RATE_SHIFT
         raw = sat32(gyro_q31 - relative)
-        y = self.filtered_q31
-        y += (raw - y + (1 << (FILTER_SHIFT - 1))) >> FILTER_SHIFT
+        if self.low_pass:
+            y = self.filtered_q31
+            y += (raw - y + (1 << (FILTER_SHIFT - 1))) >> FILTER_SHIFT
+        else:
+            y = raw
         self.filtered_q31 = y
         band = self._deadband_q31
         return 0 if -band <= y <= band else y

@@ -18,7 +18,7 @@ from pathlib import Path
 from firmware_sim.controller import FcpidController
 from protocol.image import ControllerImage
 
-INPUT_COLUMNS = ("tick", "gyro_q31", "mode", "ref", "pos_ref")
+INPUT_COLUMNS = ("tick", "gyro_q31", "mode", "ref", "pos_ref", "base_rate_q31")
 OUTPUT_COLUMNS = tuple(FcpidController.TELEMETRY_FIELDS)
 STATE_COLUMNS = tuple(
     f"state_{name}" for name in FcpidController.STATE_FIELDS
@@ -35,6 +35,7 @@ class TickInput:
     mode: int
     ref: int
     pos_ref: int = 0
+    base_rate_q31: int = 0
 
 
 def record_row(tick: int, inp: TickInput, ctl: FcpidController) -> tuple[int, ...]:
@@ -42,7 +43,7 @@ def record_row(tick: int, inp: TickInput, ctl: FcpidController) -> tuple[int, ..
     telemetry = ctl.telemetry()
     state = ctl.state()
     return (
-        tick, inp.gyro_q31, inp.mode, inp.ref, inp.pos_ref,
+        tick, inp.gyro_q31, inp.mode, inp.ref, inp.pos_ref, inp.base_rate_q31,
         *(telemetry[c] for c in OUTPUT_COLUMNS),
         *(state[c.removeprefix("state_")] for c in STATE_COLUMNS),
     )
@@ -52,7 +53,7 @@ def run_vector(image: ControllerImage, inputs: Iterable[TickInput]) -> Iterator[
     """Run a fresh controller over ``inputs``, yielding every tick's row."""
     ctl = FcpidController(image)
     for n, inp in enumerate(inputs):
-        ctl.tick(inp.gyro_q31, inp.mode, inp.ref, inp.pos_ref)
+        ctl.tick(inp.gyro_q31, inp.mode, inp.ref, inp.pos_ref, inp.base_rate_q31)
         yield record_row(n, inp, ctl)
 
 
@@ -80,7 +81,7 @@ class VectorFile:
     @property
     def inputs(self) -> list[TickInput]:
         """The input columns as TickInput records."""
-        return [TickInput(r[1], r[2], r[3], r[4]) for r in self.rows]
+        return [TickInput(*r[1:len(INPUT_COLUMNS)]) for r in self.rows]
 
 
 class VectorFormatError(ValueError):

@@ -58,6 +58,21 @@ def sigmoid_table(f_yh: float, points: int) -> tuple[int, ...]:
     )
 
 
+def presliding_shape_table(exponent: float, points: int) -> tuple[int, ...]:
+    """Q15 samples of Dahl's shape h(v) = v**i over v in [0, 1] (v = (F_c - s·F)/(2·F_c): half
+    the distance left to the bound, normalised); 1.0 -> 32767."""
+    return tuple(min(math.floor((i / (points - 1)) ** exponent * (1 << Q15_FRAC_BITS) + 0.5),
+                     INT16_MAX) for i in range(points))
+
+
+def presliding_gain(stiffness_nm_per_rad: float, exponent: float, scalings: Scalings) -> float:
+    """PRESLIDING's Dahl gain (the image's ``presliding_k_q23`` before quantisation): Dahl's
+    dF/dx = stiffness·(1 - s·F/F_c)**i = stiffness·2**i·h(v) in the tick's units (Q31 torque
+    per Q31 speed-tick of travel): 2**i · stiffness · speed_fs · T / torque_fs."""
+    return (2.0 ** exponent * stiffness_nm_per_rad * scalings.speed_fs_rad_s
+            * scalings.period_s / scalings.torque_fs_nm)
+
+
 def lut_index_scale(span_rad_s: float, scalings: Scalings, points: int) -> tuple[int, int]:
     """(inv_step, shift) with ``(|w_q31| * inv_step) >> shift`` = LUT position in Q16.
 
@@ -102,7 +117,7 @@ def build_controller_image(params: ControllerParams,
     def fraction_q31(value: float, name: str) -> int:
         return min(quantize(value, Q31_FRAC_BITS, 33, name), INT32_MAX)
 
-    def direction(f: FrictionParams, label: str) -> DirectionCoefficients:
+    def direction(f: FrictionParams, stiffness: float, label: str) -> DirectionCoefficients:
         inv_step, shift = lut_index_scale(stribeck_lut_span_rad_s(f), s, lut_points)
         return DirectionCoefficients(
             f_max_q15=s.torque_to_q15(f.f_max, f"friction.{label}.f_max"),
@@ -110,6 +125,8 @@ def build_controller_image(params: ControllerParams,
             m_v_q23=gain(f.m_v * g, f"friction.{label}.m_v"),
             lut_inv_step=inv_step,
             lut_inv_shift=shift,
+            presliding_k_q23=gain(presliding_gain(stiffness, params.dahl_exponent, s),
+                                  f"presliding.stiffness_{label}_nm_per_rad"),
         )
 
     try:
@@ -139,8 +156,8 @@ def build_controller_image(params: ControllerParams,
                                   "static_zone.t_yh_min_s"),
             t_yh_max_q16=quantize(params.t_yh_max_s / period, TICK_FRAC_BITS, 32,
                                   "static_zone.t_yh_max_s"),
-            cw=direction(params.cw, "cw"),
-            ccw=direction(params.ccw, "ccw"),
+            cw=direction(params.cw, params.presliding_stiffness_cw, "cw"),
+            ccw=direction(params.ccw, params.presliding_stiffness_ccw, "ccw"),
         )
     except ScalingError as exc:
         raise ParamsError(str(exc)) from None
@@ -152,5 +169,9 @@ def build_controller_image(params: ControllerParams,
         stribeck_ccw=stribeck_table(ccw_model.friction, s, lut_points),
         sigmoid=sigmoid_table(params.f_yh, lut_points),
         design=DesignRecord(cw=params.cw, ccw=params.ccw, f_yh=params.f_yh,
-                            lambda_j=params.lambda_j),
+                            lambda_j=params.lambda_j,
+                            presliding_stiffness_cw=params.presliding_stiffness_cw,
+                            presliding_stiffness_ccw=params.presliding_stiffness_ccw,
+                            dahl_exponent=params.dahl_exponent),
+        presliding_shape=presliding_shape_table(params.dahl_exponent, lut_points),
     )

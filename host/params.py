@@ -42,6 +42,17 @@ SCHEMA: Schema = {
         "t_yh_max_s": Key(0.1, positive, "> 0",
                           "s; a tiny start-up output must not hold the static zone for ever"),
     },
+    "presliding": {
+        "stiffness_cw_nm_per_rad": Key(1500.0, positive, "> 0",
+                                       "N·m/rad, PRESLIDING's initial stiffness moving cw: "
+                                       "the identified pre-sliding stiffness (fcpid identify); "
+                                       "default: the reference emulator's bristles"),
+        "stiffness_ccw_nm_per_rad": Key(1500.0, positive, "> 0",
+                                        "N·m/rad, the same moving ccw"),
+        "dahl_exponent": Key(1.0, lambda x: 0.1 <= x <= 4.0, "0.1 <= i <= 4",
+                             "Dahl's exponent i: dF/dx = stiffness·(1 - F/F_c)^i; 1 is "
+                             "Dahl's classical law"),
+    },
     "pid": {
         "kp": Key(5.0, non_negative, ">= 0", "N·m/(rad/s), proportional gain (eq 13)"),
         "ki": Key(100.0, non_negative, ">= 0", "N·m/rad, integral gain (eq 13)"),
@@ -92,7 +103,7 @@ SCHEMA: Schema = {
         "axis_id": Key(1, lambda x: 0 <= x <= 0xFF, "0..255", "axis the image is for", int),
     },
     "features": {
-        flag.name.lower(): Key(True, anything, "true/false",
+        flag.name.lower(): Key(flag in FeatureFlag.fcpid(), anything, "true/false",
                                f"switch for {flag.__doc__ or flag.name}", bool)
         for flag in FeatureFlag
     },
@@ -111,6 +122,9 @@ class ControllerParams:
     ccw: FrictionParams
     f_yh: float
     lambda_j: float
+    presliding_stiffness_cw: float
+    presliding_stiffness_ccw: float
+    dahl_exponent: float
     t_yh_min_s: float
     t_yh_max_s: float
     kp: float
@@ -172,6 +186,9 @@ def params_from_mapping(doc: Mapping[str, Any]) -> ControllerParams:
         cw=FrictionParams(**resolved["friction.cw"]),
         ccw=FrictionParams(**resolved["friction.ccw"]),
         f_yh=sz["f_yh"], lambda_j=sz["lambda_j"],
+        presliding_stiffness_cw=resolved["presliding"]["stiffness_cw_nm_per_rad"],
+        presliding_stiffness_ccw=resolved["presliding"]["stiffness_ccw_nm_per_rad"],
+        dahl_exponent=resolved["presliding"]["dahl_exponent"],
         t_yh_min_s=sz["t_yh_min_s"], t_yh_max_s=sz["t_yh_max_s"],
         kp=pid["kp"], ki=pid["ki"], kd=pid["kd"], t_f=pid["t_f"],
         lambda1=pid["lambda1"], lambda2=pid["lambda2"],

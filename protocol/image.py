@@ -5,7 +5,7 @@ Layout (all little-endian; see ``protocol/SPEC.md`` for the field-by-field table
 
     header (36 bytes, ends with a CRC-32 of its first 32 bytes)
     section* : kind u16, length u32, payload[length]
-    crc32 u32 : CRC-32 (IEEE 802.3, as zlib.crc32) of every preceding byte
+    crc32 u32 : CRC-32 (IEEE 802.3, as zlib.crc32) of every preceding byte but the header CRC
     -- image_length (header) ends here; the image proper is what its CRC covers --
     trailer (optional, MCUboot-style TLV area): magic u16, total u16, then
         type u16, length u16, value[length] ...  (key hash, Ed25519 signature)
@@ -45,9 +45,13 @@ from construct import (
 from protocol.scaling import INT32_MAX, Q15_FRAC_BITS, Scalings
 
 IMAGE_MAGIC = b"FCPI"
-FORMAT_VERSION = 2
-"""2: the header's former reserved u16 at offset 30 holds ``security_counter``, and a signature
-trailer may follow the image CRC. Version 1 had neither."""
+FORMAT_VERSION = 3
+"""3: the pre-sliding feed-forward (flag PRESLIDING, per-direction ``presliding_k_q23``, the
+LUT_PRESLIDING section) and the base-rate path BASE_DIRECT; the image CRC leaves out the header
+CRC field (version 2's covered it, and a CRC over a block and its own CRC is a constant, so it
+could not see header fields). 2: the header's former reserved u16 at offset 30 holds
+``security_counter``, and a signature trailer may follow the image CRC. A drive runs one
+version and refuses every other (ImageVersionError): rebuild older images from their params."""
 HEADER_SIZE = 36
 CRC_SIZE = 4
 MAX_LUT_POINTS = 1025
@@ -88,10 +92,32 @@ class FeatureFlag(enum.IntFlag):
     BASE_RELATIVE = 0x0040
     """Feed-forward on the speed relative to the base: the reference minus the base rate the
     drive estimates from gyro and encoder (friction acts on the relative speed; Exp. 3)."""
+    PRESLIDING = 0x0080
+    """Beyond the paper: in place of the static zone, a pre-sliding state driven by the
+    estimated speed's travel (a Dahl law bounded by eq 7 at the estimated speed), continuous
+    through reversals."""
+    BASE_DIRECT = 0x0100
+    """With BASE_RELATIVE: the base-rate estimate is subtracted after G_q, not passed through
+    it: it is a measurement, not a command the closed loop still has to follow, so G_q's lag
+    is not added to the estimator's own."""
 
     @classmethod
     def fcpid(cls) -> FeatureFlag:
-        """Every addition on: the paper's FCPID."""
+        """The paper's FCPID: every addition of eqs 2-18, with the static zone (eqs 11-12)
+        and the base-relative feed-forward speed."""
+        return (cls.FEEDFORWARD | cls.STATIC_ZONE | cls.VARIABLE_INTEGRAL
+                | cls.INCOMPLETE_DERIVATIVE | cls.ACCEL_FEEDBACK | cls.ANTI_WINDUP
+                | cls.BASE_RELATIVE)
+
+    @classmethod
+    def fcpid_presliding(cls) -> FeatureFlag:
+        """The paper's design with the pre-sliding feed-forward in place of the static zone,
+        and the direct base-rate path."""
+        return (cls.fcpid() & ~cls.STATIC_ZONE) | cls.PRESLIDING | cls.BASE_DIRECT
+
+    @classmethod
+    def every(cls) -> FeatureFlag:
+        """Every defined bit (what an image may set)."""
         return cls(sum(cls))
 
     @classmethod
@@ -108,6 +134,8 @@ class SectionKind(enum.IntEnum):
     LUT_STRIBECK_CCW = 3
     LUT_SIGMOID = 4
     DESIGN = 5
+    LUT_PRESLIDING = 6
+    """The Dahl shape h(v) = v**i over v in [0, 1], Q15 (see PRESLIDING)."""
 
 
 class ImageError(ValueError):
@@ -179,6 +207,7 @@ DirectionStruct = Struct(
     "lut_inv_step" / Int32sl,
     "lut_inv_shift" / Int8ul,
     Padding(3),
+    "presliding_k_q23" / Int32sl,
 )
 
 ParamsStruct = Struct(
@@ -212,6 +241,9 @@ DesignStruct = Struct(
     "ccw" / FrictionDesignStruct,
     "f_yh" / Float64l,
     "lambda_j" / Float64l,
+    "presliding_stiffness_cw" / Float64l,
+    "presliding_stiffness_ccw" / Float64l,
+    "dahl_exponent" / Float64l,
 )
 
 
@@ -250,6 +282,9 @@ class DirectionCoefficients:
     ``m_v_q23``: viscous slope, Q8.23 torque-fraction per speed-fraction.
     ``lut_inv_step``, ``lut_inv_shift``: ``(|w_q31| * lut_inv_step) >> lut_inv_shift`` is the
     Stribeck LUT position in Q16 (index in the high bits, fraction in the low 16).
+    ``presliding_k_q23``: PRESLIDING's Dahl gain, Q8.23: the Q31 torque step per tick is
+    ``presliding_k_q23 * |dx_q31| >> 23`` times the shape (dx: the estimated speed, Q31, one
+    tick of travel); ``2**i * stiffness * speed_fs * T / torque_fs``.
     """
 
     f_max_q15: int
@@ -257,6 +292,7 @@ class DirectionCoefficients:
     m_v_q23: int
     lut_inv_step: int
     lut_inv_shift: int
+    presliding_k_q23: int = 0
 
 
 @dataclass(frozen=True)
@@ -304,6 +340,11 @@ class DesignRecord:
     ccw: FrictionParams
     f_yh: float
     lambda_j: float
+    presliding_stiffness_cw: float
+    """N·m/rad, PRESLIDING's initial stiffness moving cw (and ccw below)."""
+    presliding_stiffness_ccw: float
+    dahl_exponent: float
+    """PRESLIDING's Dahl exponent i (the shape table is v**i)."""
 
 
 @dataclass(frozen=True)
@@ -316,6 +357,8 @@ class ControllerImage:
     stribeck_ccw: tuple[int, ...]
     sigmoid: tuple[int, ...]
     design: DesignRecord
+    presliding_shape: tuple[int, ...]
+    """PRESLIDING's Dahl shape h(v) = v**i over v in [0, 1], lut_points entries, Q15."""
     _encoded: bytes = field(default=b"", compare=False, repr=False)
 
     def to_bytes(self) -> bytes:
@@ -341,6 +384,7 @@ def _direction_dict(d: DirectionCoefficients) -> dict[str, int]:
         "m_v_q23": d.m_v_q23,
         "lut_inv_step": d.lut_inv_step,
         "lut_inv_shift": d.lut_inv_shift,
+        "presliding_k_q23": d.presliding_k_q23,
     }
 
 
@@ -352,22 +396,20 @@ def build_image(image: ControllerImage) -> bytes:
     """Encode ``image``; raises :class:`ImageValueError` if a field cannot be represented."""
     c = image.coefficients
     n = c.lut_points
+    shape = image.presliding_shape
     for name, table in (
         ("stribeck_cw", image.stribeck_cw),
         ("stribeck_ccw", image.stribeck_ccw),
         ("sigmoid", image.sigmoid),
+        ("presliding_shape", shape),
     ):
         if len(table) != n:
             raise ImageValueError(f"{name} has {len(table)} entries, lut_points is {n}")
     params = dict(vars(c))
     params["cw"] = _direction_dict(c.cw)
     params["ccw"] = _direction_dict(c.ccw)
-    design = {
-        "cw": vars(image.design.cw),
-        "ccw": vars(image.design.ccw),
-        "f_yh": image.design.f_yh,
-        "lambda_j": image.design.lambda_j,
-    }
+    design = {**vars(image.design), "cw": vars(image.design.cw),
+              "ccw": vars(image.design.ccw)}
     try:
         body = b"".join(
             (
@@ -376,6 +418,7 @@ def build_image(image: ControllerImage) -> bytes:
                 _section(SectionKind.LUT_STRIBECK_CCW, Array(n, Int16sl).build(image.stribeck_ccw)),
                 _section(SectionKind.LUT_SIGMOID, Array(n, Int16sl).build(image.sigmoid)),
                 _section(SectionKind.DESIGN, DesignStruct.build(design)),
+                _section(SectionKind.LUT_PRESLIDING, Array(n, Int16sl).build(shape)),
             )
         )
     except ConstructError as exc:
@@ -401,7 +444,15 @@ def build_image(image: ControllerImage) -> bytes:
         raise ImageValueError(f"header field out of range: {exc}") from exc
     header_fields["header_crc32"] = zlib.crc32(provisional[: HEADER_SIZE - CRC_SIZE])
     data = HeaderStruct.build(header_fields) + body
-    return data + zlib.crc32(data).to_bytes(CRC_SIZE, "little")
+    return data + image_crc32(data).to_bytes(CRC_SIZE, "little")
+
+
+def image_crc32(data: bytes) -> int:
+    """The image CRC of ``data`` (an image up to, not including, its last four bytes): CRC-32
+    of the header's first 32 bytes and then every byte after the header. The header CRC field
+    stays out, so the image CRC sees every header field (a CRC over a block followed by that
+    block's own CRC would be the same constant for any block)."""
+    return zlib.crc32(data[HEADER_SIZE:], zlib.crc32(data[:HEADER_SIZE - CRC_SIZE]))
 
 
 def parse_header(data: bytes) -> ImageHeader:
@@ -473,8 +524,8 @@ def validate_coefficients(c: ControllerCoefficients, tables: dict[str, tuple[int
     """Refuse (ImageValueError) coefficients and tables the tick cannot run with."""
     q31_one = INT32_MAX
     problems = []
-    if c.flags & ~int(FeatureFlag.fcpid()):
-        problems.append(f"unknown feature flag bits 0x{c.flags & ~int(FeatureFlag.fcpid()):04x}")
+    if c.flags & ~int(FeatureFlag.every()):
+        problems.append(f"unknown feature flag bits 0x{c.flags & ~int(FeatureFlag.every()):04x}")
     if not 0 < c.torque_limit_q31 <= q31_one:
         problems.append("torque_limit_q31 must be in (0, 1]")
     if not 0 < c.speed_limit_q31 <= q31_one:
@@ -495,11 +546,14 @@ def validate_coefficients(c: ControllerCoefficients, tables: dict[str, tuple[int
             problems.append(f"{label}: need 0 <= f_k <= f_max")
         if d.m_v_q23 < 0 or d.lut_inv_step <= 0 or not 0 <= d.lut_inv_shift <= 62:
             problems.append(f"{label}: bad viscous slope or LUT index scale")
+        if d.presliding_k_q23 < 0:
+            problems.append(f"{label}: presliding_k_q23 must not be negative")
     for name, table in tables.items():
         if any(v < 0 for v in table):
             problems.append(f"{name} LUT holds negative entries (tables are magnitudes)")
-    if any(v > (1 << Q15_FRAC_BITS) - 1 for v in tables["sigmoid"]):
-        problems.append("sigmoid LUT exceeds 1.0")
+    for name in ("sigmoid", "presliding_shape"):
+        if any(v > (1 << Q15_FRAC_BITS) - 1 for v in tables[name]):
+            problems.append(f"{name} LUT exceeds 1.0")
     if problems:
         raise ImageValueError("; ".join(problems))
 
@@ -594,7 +648,7 @@ def parse_image(data: bytes) -> ControllerImage:
     data, trailer = split_image(data)
     hdr = parse_header(data)
     stored = int.from_bytes(data[-CRC_SIZE:], "little")
-    computed = zlib.crc32(data[:-CRC_SIZE])
+    computed = image_crc32(data[:-CRC_SIZE])
     if stored != computed:
         raise ImageCrcError(f"image CRC mismatch: stored 0x{stored:08x}, computed 0x{computed:08x}")
     if trailer:
@@ -612,6 +666,7 @@ def parse_image(data: bytes) -> ControllerImage:
         (SectionKind.LUT_STRIBECK_CW, "stribeck_cw"),
         (SectionKind.LUT_STRIBECK_CCW, "stribeck_ccw"),
         (SectionKind.LUT_SIGMOID, "sigmoid"),
+        (SectionKind.LUT_PRESLIDING, "presliding_shape"),
     ):
         _expect_length(kind, sections[kind], 2 * n)
         tables[name] = tuple(Array(n, Int16sl).parse(sections[kind]))
@@ -633,8 +688,8 @@ def parse_image(data: bytes) -> ControllerImage:
             **{k: getattr(container, k) for k in FrictionParams.__dataclass_fields__}
         )
 
-    design = DesignRecord(cw=friction(d.cw), ccw=friction(d.ccw), f_yh=d.f_yh,
-                          lambda_j=d.lambda_j)
+    design = DesignRecord(cw=friction(d.cw), ccw=friction(d.ccw), **{
+        k: getattr(d, k) for k in DesignRecord.__dataclass_fields__ if k not in ("cw", "ccw")})
     return ControllerImage(
         header=hdr,
         coefficients=coefficients,
@@ -642,5 +697,6 @@ def parse_image(data: bytes) -> ControllerImage:
         stribeck_ccw=tables["stribeck_ccw"],
         sigmoid=tables["sigmoid"],
         design=design,
+        presliding_shape=tables["presliding_shape"],
         _encoded=data,
     )

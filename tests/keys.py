@@ -12,7 +12,7 @@ from collections.abc import Callable
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from firmware_sim.flash import Provisioning
-from protocol.image import CRC_SIZE, HEADER_SIZE, split_image
+from protocol.image import CRC_SIZE, HEADER_SIZE, image_crc32, split_image
 from protocol.signing import raw_public_key, sign_image
 
 
@@ -44,5 +44,5 @@ def altered_after_signing(data: bytes, offset: int) -> bytes:
     altered[offset] ^= 0x01
     altered[HEADER_SIZE - CRC_SIZE:HEADER_SIZE] = struct.pack(
         "<I", zlib.crc32(bytes(altered[:HEADER_SIZE - CRC_SIZE])))
-    altered[-CRC_SIZE:] = struct.pack("<I", zlib.crc32(bytes(altered[:-CRC_SIZE])))
+    altered[-CRC_SIZE:] = struct.pack("<I", image_crc32(bytes(altered[:-CRC_SIZE])))
     return bytes(altered) + trailer

@@ -147,6 +147,45 @@ def _modes(s: Scalings) -> Reference:
     return ref
 
 
+def _speeds(s: Scalings) -> Reference:
+    """Square waves at several speeds, half-periods shortening: reversals at 0.05 to 2 deg/s,
+    the last ones before the pre-sliding range is crossed."""
+    plan = ((0.05, 120), (0.2, 90), (1.0, 60), (2.0, 30), (0.2, 12), (0.05, 8))
+    edges, at = [], 0
+    for deg_s, half in plan:
+        for k in range(4):
+            edges.append((at, _speed(s, math.radians(deg_s)) * (1 if k % 2 == 0 else -1)))
+            at += half
+
+    def ref(n: int) -> tuple[int, int, int]:
+        value = 0
+        for start, v in edges:
+            if n >= start:
+                value = v
+        return SPEED, value, 0
+
+    return ref
+
+
+def _base(s: Scalings) -> Reference:
+    """Position hold while the base moves: a triangle wave of the base rate (integer, ±0.6 rad/s,
+    0.25 s per ramp) reaches the tick as its base_rate_q31 input (BASE_RELATIVE)."""
+    return lambda n: (POSITION, 0, 0)
+
+
+def base_rate_input(s: Scalings, seq_name: str, n: int) -> int:
+    """The base_rate_q31 input of tick ``n`` (0 but for the base sequence)."""
+    if seq_name != "base":
+        return 0
+    peak, quarter = _speed(s, 0.6), 250
+    phase = n % (4 * quarter)
+    if phase < quarter:
+        return peak * phase // quarter
+    if phase < 3 * quarter:
+        return peak - 2 * peak * (phase - quarter) // (2 * quarter)
+    return -peak + peak * (phase - 3 * quarter) // quarter
+
+
 def _extremes(s: Scalings) -> Reference:
     rng = Lcg(7)
     values = (INT32_MAX, INT32_MIN, 0, 1, -1, INT32_MAX // 2, INT32_MIN // 2)
@@ -172,12 +211,16 @@ SEQUENCES = (
     Sequence("modes", 600, _modes, description="torque, speed, disabled, position mode changes"),
     Sequence("extremes", 400, _extremes, closed_loop=False,
              description="int32 extremes and random values in every input (open loop)"),
+    Sequence("speeds", 1300, _speeds, description="square waves at 0.05-2 deg/s with shorter "
+             "and shorter half-periods: reversals from every state of the pre-sliding range"),
+    Sequence("base", 1200, _base, description="position hold under a triangle-wave base rate "
+             "(base_rate_q31 input)"),
 )
 
 
 def vector_images(base: ControllerParams) -> dict[str, tuple[ControllerImage, tuple[str, ...]]]:
     """The fixed images and which sequences each one runs."""
-    every = tuple(seq.name for seq in SEQUENCES)
+    every = tuple(seq.name for seq in SEQUENCES if seq.name not in ("speeds", "base"))
     tight = replace(base, torque_fs_nm=1.0, torque_limit_nm=0.4, t_f=0.0, lambda1=0.0,
                     kp=8.0, ki=300.0, kd=0.004, tau_g=1e-3, loop_bandwidth_hz=80.0,
                     t_yh_min_s=0.001)
@@ -186,6 +229,13 @@ def vector_images(base: ControllerParams) -> dict[str, tuple[ControllerImage, tu
         "pid": (build_controller_image(base.with_features(FeatureFlag.pid_baseline())), every),
         "tight": (build_controller_image(tight.with_features(FeatureFlag.fcpid()), lut_points=33),
                   ("square", "reversals", "saturation", "extremes")),
+        "presliding": (build_controller_image(
+            base.with_features(FeatureFlag.fcpid_presliding())),
+            ("step", "square", "reversals", "saturation", "speeds", "base", "extremes")),
+        "presliding_tight": (build_controller_image(replace(
+            tight, presliding_stiffness_cw=15000.0, presliding_stiffness_ccw=6000.0,
+            dahl_exponent=0.5).with_features(FeatureFlag.fcpid_presliding()), lut_points=33),
+            ("speeds", "saturation", "extremes")),
     }
 
 
@@ -203,10 +253,12 @@ def generate(image: ControllerImage, seq: Sequence, seed: int) -> Iterator[tuple
     gyro = 0
     for n in range(seq.ticks):
         mode, ref, pos_ref = reference(n)
+        base_rate = base_rate_input(s, seq.name, n)
         if not seq.closed_loop:
             gyro = rng.next_signed(INT32_MAX) if n % 3 else (INT32_MAX, INT32_MIN)[n % 2]
-        inp = TickInput(gyro, mode, ref, pos_ref)
-        cmd = ctl.tick(inp.gyro_q31, inp.mode, inp.ref, inp.pos_ref)
+            base_rate = rng.next_signed(INT32_MAX) if n % 7 else (INT32_MIN, INT32_MAX)[n % 2]
+        inp = TickInput(gyro, mode, ref, pos_ref, base_rate)
+        cmd = ctl.tick(inp.gyro_q31, inp.mode, inp.ref, inp.pos_ref, inp.base_rate_q31)
         yield record_row(n, inp, ctl)
         if seq.closed_loop:
             gyro = plant.step(cmd)

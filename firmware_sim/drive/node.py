@@ -208,7 +208,7 @@ class DriveNode:
         self.image = image
         self.scaling = FrameScaling(image)
         self.controller = new_controller(image, self.engine)
-        self.base_rate = BaseRateEstimator(self.config.encoder_counts_per_rev, image.header)
+        self.base_rate = BaseRateEstimator.for_image(self.config.encoder_counts_per_rev, image)
         self.period_ns = image.header.period_ns
 
     def reset(self) -> None:

@@ -311,8 +311,9 @@ class UdsServer:
             raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)  # layout, not a tunable
         try:
             validate_coefficients(coefficients, {"stribeck_cw": image.stribeck_cw,
-                                     "stribeck_ccw": image.stribeck_ccw,
-                                     "sigmoid": image.sigmoid})
+                                                 "stribeck_ccw": image.stribeck_ccw,
+                                                 "sigmoid": image.sigmoid,
+                                                 "presliding_shape": image.presliding_shape})
             new_image = replace(image, coefficients=coefficients, _encoded=b"")
             new_image.to_bytes()
         except ImageValueError:

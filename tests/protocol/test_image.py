@@ -22,6 +22,7 @@ from protocol.image import (
     ImageValueError,
     ImageVersionError,
     build_image,
+    image_crc32,
     parse_image,
 )
 
@@ -31,7 +32,18 @@ def test_round_trip_is_identity(fcpid_image: ControllerImage) -> None:
     parsed = parse_image(data)
     assert parsed == fcpid_image
     assert parsed.to_bytes() == data
-    assert parsed.crc32 == zlib.crc32(data[:-CRC_SIZE])
+    assert parsed.crc32 == image_crc32(data[:-CRC_SIZE])
+
+
+def test_the_image_crc_sees_every_header_field(fcpid_image: ControllerImage) -> None:
+    """A CRC over a block followed by that block's own CRC is one constant for any block:
+    the image CRC leaves the header CRC out, so it changes with every header field."""
+    crcs = {replace(fcpid_image, header=replace(fcpid_image.header, security_counter=n),
+                    _encoded=b"").crc32 for n in range(4)}
+    assert len(crcs) == 4
+    data = fcpid_image.to_bytes()
+    assert image_crc32(data[:-CRC_SIZE]) == zlib.crc32(
+        data[:HEADER_SIZE - CRC_SIZE] + data[HEADER_SIZE:-CRC_SIZE])
 
 
 def test_every_single_bit_flip_is_refused_as_crc(fcpid_image: ControllerImage) -> None:
@@ -54,12 +66,12 @@ def _reseal(data: bytearray) -> bytes:
     """Recompute both CRCs so only the intended inconsistency remains."""
     data[HEADER_SIZE - CRC_SIZE:HEADER_SIZE] = struct.pack(
         "<I", zlib.crc32(bytes(data[:HEADER_SIZE - CRC_SIZE])))
-    data[-CRC_SIZE:] = struct.pack("<I", zlib.crc32(bytes(data[:-CRC_SIZE])))
+    data[-CRC_SIZE:] = struct.pack("<I", image_crc32(bytes(data[:-CRC_SIZE])))
     return bytes(data)
 
 
 def test_wrong_version_is_refused_as_version(fcpid_image: ControllerImage) -> None:
-    for version in (1, 3):  # version 1 had no security counter and no trailer
+    for version in (1, 2, 4):  # 1: no security counter or trailer; 2: no pre-sliding
         header = replace(fcpid_image.header, format_version=version)
         data = build_image(replace(fcpid_image, header=header))
         with pytest.raises(ImageVersionError, match=f"format version {version}"):

@@ -22,6 +22,7 @@ from protocol.image import (
     ImageTruncatedError,
     TlvType,
     build_trailer,
+    image_crc32,
     image_trailer,
     parse_header,
     parse_image,
@@ -67,7 +68,7 @@ def test_the_end_of_a_signed_image_is_found_from_two_length_fields(signed_bytes:
     """What a parser that checks only the CRCs does: image_length from the header, the image
     CRC before it, the trailer's total after it."""
     image_length = struct.unpack_from("<I", signed_bytes, 12)[0]
-    assert zlib.crc32(signed_bytes[:image_length - 4]) == \
+    assert image_crc32(signed_bytes[:image_length - 4]) == \
         struct.unpack_from("<I", signed_bytes, image_length - 4)[0]
     magic, total = struct.unpack_from("<HH", signed_bytes, image_length)
     assert magic == TRAILER_MAGIC and image_length + total == len(signed_bytes)
