@@ -2,9 +2,11 @@
 
 * steady-state friction vs relative speed, both directions, 1e-4 rad/s to the base rate
   (the plant's own friction element, sliding at an imposed speed until steady);
-* breakaway torque under a slow open-loop torque ramp (full dynamic plant, still base);
-  macroscopic motion is declared when the shaft has moved twice the pre-sliding deflection at
-  breakaway (2·f_max/sigma_0) from rest: beyond anything the bristles can take elastically;
+* breakaway torque under a slow open-loop torque ramp (full dynamic plant, still base): the
+  torque when the shaft first slides faster than identification's motion threshold
+  (5e-4 rad/s). Travel alone is no criterion: where much of the deflection is plastic, the
+  bristles creep well beyond twice f_max/sigma_0 before the shaft breaks away (at 0.01 N·m/s,
+  creep stays below 1e-4 rad/s);
 * pre-sliding displacement at 25, 50 and 75 % of f_max (slow ramp, then held; full plant);
 * frictional memory: after a small speed step the friction relaxes to its new steady value
   exponentially in travel; the relaxation length is fitted and compared with the slip
@@ -27,6 +29,7 @@ import numpy as np
 from firmware_sim.platform.config import PlatformConfig
 from firmware_sim.platform.plant import AxisPlant
 from host.design import stribeck_magnitude
+from host.identify import MOTION_THRESHOLD_RAD_S
 
 PERIOD_S = 1e-3
 STEADY_POINTS = 25
@@ -77,10 +80,9 @@ def steady_state(cfg: PlatformConfig) -> dict[str, dict[str, list[float] | float
 
 
 def breakaway(cfg: PlatformConfig, sign: float) -> float:
-    """Torque (N·m) at which a slow ramp first produces macroscopic motion."""
+    """Torque (N·m) at which a slow ramp first makes the shaft slide (module docstring)."""
     plant = AxisPlant(cfg.with_base("none"), PERIOD_S)
     f = cfg.friction.cw if sign > 0 else cfg.friction.ccw
-    threshold = 2.0 * f.f_max * cfg.friction.drift / cfg.presliding.stiffness_nm_per_rad
     limit = 2.0 * f.f_max * cfg.friction.drift
     t = 0.0
     while True:
@@ -90,7 +92,7 @@ def breakaway(cfg: PlatformConfig, sign: float) -> float:
         plant.set_torque_command(sign * torque)
         plant.advance(PERIOD_S)
         t += PERIOD_S
-        if abs(plant.relative_angle()) > threshold:
+        if plant.relative_speed * sign > MOTION_THRESHOLD_RAD_S:
             return plant.torque_nm * sign
 
 

@@ -101,7 +101,9 @@ bandwidth. ``memory.slip_distance_rad`` sets both directions. The gyro's output 
 delay set the loop's bandwidth; the bearing's pre-sliding stiffness and damping, and the
 frictional memory, the friction's dynamics. Everything else stays at the defaults.
 Structural modes were tried in earlier rounds (docs/calibration.md)."""
-REFERENCE_INERTIA_KG_M2 = {"load_inertia_kg_m2": 0.018, "motor_inertia_kg_m2": 0.004}
+SCALED_INERTIA_KG_M2 = {"load_inertia_kg_m2": 0.018, "motor_inertia_kg_m2": 0.004}
+"""What ``axis.inertia_scale`` multiplies: the axis the search started from (the reference
+before this calibration), so the grid means the same whatever the defaults are now."""
 
 REFINE_STEPS: dict[str, tuple[str, float, float, float]] = {
     "axis.inertia_scale": ("times", 0.85, 0.05, 4.0),
@@ -381,7 +383,7 @@ def _nest(flat: dict[str, float]) -> dict:
             continue
         if key == "axis.inertia_scale":
             doc.setdefault("axis", {}).update({k: v * value for k, v in
-                                               REFERENCE_INERTIA_KG_M2.items()})
+                                               SCALED_INERTIA_KG_M2.items()})
             continue
         section, name = key.rsplit(".", 1)
         doc.setdefault(section, {})[name] = value
@@ -473,9 +475,9 @@ def _moves(flat: dict[str, float]) -> list[dict[str, float]]:
 
 def _default(key: str) -> float:
     """A search key's value on the default platform."""
-    if key == "axis.inertia_scale":
-        return 1.0
     platform = platform_from_mapping({})
+    if key == "axis.inertia_scale":
+        return platform.axis.load_inertia_kg_m2 / SCALED_INERTIA_KG_M2["load_inertia_kg_m2"]
     if key == "memory.slip_distance_rad":
         return platform.memory.slip_distance_cw_rad
     section, name = key.split(".")

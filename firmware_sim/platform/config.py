@@ -42,11 +42,13 @@ def _friction_keys(truth: FrictionParams) -> dict[str, Key]:
 
 SCHEMA: Schema = {
     "axis": {
-        "load_inertia_kg_m2": Key(0.018, positive, "> 0",
-                                  "payload (gyro side) inertia; a small EO turret elevation "
-                                  "axis with its sensor package"),
-        "motor_inertia_kg_m2": Key(0.004, positive, "> 0",
-                                   "rotor, shaft and bearing-side inertia, where friction acts"),
+        "load_inertia_kg_m2": Key(0.009, positive, "> 0",
+                                  "payload (gyro side) inertia: a compact EO turret's elevation "
+                                  "axis with a small sensor package (calibrated: "
+                                  "docs/calibration.md)"),
+        "motor_inertia_kg_m2": Key(0.002, positive, "> 0",
+                                   "rotor, shaft and bearing-side inertia, where friction acts "
+                                   "(a frameless torque motor's rotor)"),
         "resonance_hz": Key(0.0, non_negative, ">= 0",
                             "first structural mode between shaft and payload (0: rigid). The "
                             "reference is rigid: a lightly damped mode under the eq 13 baseline's "
@@ -82,26 +84,30 @@ SCHEMA: Schema = {
                                     "bristle stiffness sigma_0: pre-sliding displacement at "
                                     "breakaway f_max/sigma_0 ≈ 190 µrad (bearings plus dynamic "
                                     "seals and cable wrap; calibrated: docs/calibration.md)"),
-        "damping_nms_per_rad": Key(3.0, non_negative, ">= 0",
+        "damping_nms_per_rad": Key(0.5, non_negative, ">= 0",
                                    "bristle damping sigma_1: whole while elastic, fading as "
-                                   "sigma_1·exp(-(v/w_s)^2) once sliding (passive at any speed)"),
-        "elastic_fraction": Key(0.9, lambda x: 0.0 <= x < 1.0, "0 <= x < 1",
+                                   "sigma_1·exp(-(v/w_s)^2) once sliding (passive at any "
+                                   "speed); 0.5 damps the pre-sliding mode at 6 % of critical "
+                                   "(ball bearings ring lightly; calibrated)"),
+        "elastic_fraction": Key(0.5, lambda x: 0.0 <= x < 1.0, "0 <= x < 1",
                                 "elasto-plastic model: share of the breakaway deflection that is "
                                 "purely elastic (no creep under held loads below it, as real "
-                                "stiction); 0 gives the LuGre model"),
+                                "stiction); the rest creeps as the load nears breakaway "
+                                "(greased seals; calibrated); 0 gives the LuGre model"),
     },
     "memory": {
-        "slip_distance_cw_rad": Key(0.0, non_negative, ">= 0",
+        "slip_distance_cw_rad": Key(0.002, non_negative, ">= 0",
                                     "frictional memory (rate-and-state aging law): slip "
                                     "distance over which the Stribeck excess relaxes after a "
                                     "speed change, moving cw (0: no memory, the excess follows "
-                                    "the speed at once)"),
-        "slip_distance_ccw_rad": Key(0.0, non_negative, ">= 0",
+                                    "the speed at once). 2 mrad: 0.2 mm of slip at a 0.1 m "
+                                    "seal radius (calibrated)"),
+        "slip_distance_ccw_rad": Key(0.002, non_negative, ">= 0",
                                      "the same moving ccw; steady sliding is eq 7 exactly either "
                                      "way, and at rest the contact ages back to f_max"),
     },
     "gyro": {
-        "bandwidth_hz": Key(100.0, positive, "> 0",
+        "bandwidth_hz": Key(59.5, positive, "> 0",
                             "rate gyro output bandwidth (first-order): a FOG behind its "
                             "decimation filter; the loop's dominant lag (calibrated)"),
         "noise_rms_rad_s": Key(3.5e-5, non_negative, ">= 0",
