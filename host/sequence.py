@@ -163,22 +163,34 @@ class BusSequenceRunner:
     def _collect(self, results: dict[str, int], start: int | None) -> RunTrace:
         reader = self.client.reader
         first, count = results["first_tick"], results["ticks_run"]
-        wanted = {(first + k) & 0xFFFF: k for k in range(count)}
         names = ["reference_rad_s", "measured_rad_s", "command_nm", "feedforward_nm"]
         if self.encoder:
             names.append("encoder_counts")
         columns = {name: np.full(count, np.nan) for name in names}
         deadline = time.monotonic() + 10.0
+        # Rows carry the reader's unwrapped tick; the sequence's first tick is the first row
+        # with the same low 16 bits (rows were cleared before the run, which starts within
+        # 65536 ticks of that), so a run longer than the 16-bit counter still lines up.
+        origin: int | None = None
+        done = 0
         while True:
+            last_call = time.monotonic() > deadline
             with reader.lock:
-                rows = list(reader.rows)
+                rows = reader.rows[done:]
+            if not last_call:
+                rows = rows[:-1]  # the newest row may still wait for its B and D frames
+            done += len(rows)
             for row in rows:
-                k = wanted.get(int(row["tick"]) & 0xFFFF)
-                if k is not None and "command_nm" in row and "reference_rad_s" in row:
+                tick = int(row["tick"])
+                if origin is None:
+                    if (tick - first) & 0xFFFF:
+                        continue
+                    origin = tick
+                k = tick - origin
+                if 0 <= k < count and "command_nm" in row and "reference_rad_s" in row:
                     for name, column in columns.items():
                         column[k] = row.get(name, np.nan)
-            if not any(np.isnan(c).any() for c in columns.values()) or (
-                    time.monotonic() > deadline):
+            if last_call or not any(np.isnan(c).any() for c in columns.values()):
                 break
             time.sleep(0.02)
         lost = max(int(np.isnan(c).sum()) for c in columns.values())
