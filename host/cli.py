@@ -22,8 +22,9 @@ from rich.table import Table
 from firmware_sim.engines import ENGINES, engine_module, engine_selected
 from host.jsonio import write_json
 from host.params import REFERENCE_PARAMS, ParamsError, load_params
-from protocol.image import FeatureFlag, ImageError, parse_image
+from protocol.image import FEATURE_PRESETS, FeatureFlag, ImageError, parse_image
 
+CONTROLLER_NAMES = tuple(FEATURE_PRESETS)
 EXIT_FAILED = 1
 EXIT_USAGE = 2
 EXIT_IMAGE_REFUSED = 3
@@ -56,10 +57,8 @@ def cmd_image_build(args: argparse.Namespace) -> int:
     from host.inspect import image_report
 
     params = load_params(args.params)
-    if args.controller == "pid":
-        params = params.with_features(FeatureFlag.pid_baseline())
-    elif args.controller == "fcpid":
-        params = params.with_features(FeatureFlag.fcpid())
+    if args.controller != "asgiven":
+        params = params.with_features(FEATURE_PRESETS[args.controller])
     image = build_controller_image(params, lut_points=args.lut_points)
     data = image.to_bytes()
     parse_image(data)  # never write an image the drive would refuse
@@ -628,7 +627,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
                   highlight=False)
         return 1
     if args.build_image:
-        params = load_params(params_path)
+        params = load_params(params_path).with_features(FEATURE_PRESETS[args.controller])
         image_bytes = build_controller_image(params).to_bytes()
         Path(args.build_image).parent.mkdir(parents=True, exist_ok=True)
         Path(args.build_image).write_bytes(image_bytes)
@@ -823,7 +822,10 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         lab = _experiment_lab(args, stack)
         lab.progress = lambda text: progress.update(task, description=text)
         if args.ablation:
-            document["ablation"] = lab.ablation(args.experiment)
+            if args.controller not in ("fcpid", "fcpid-presliding"):
+                raise ValueError("--ablation removes FCPID's additions: use it with "
+                                 "--controller fcpid or fcpid-presliding")
+            document["ablation"] = lab.ablation(args.experiment, args.controller)
         elif scales:
             document["drift"] = lab.drift(args.experiment, features, scales, oracle)
         else:
@@ -867,9 +869,12 @@ def build_parser() -> argparse.ArgumentParser:
     build = image_verbs.add_parser("build", help="build an image from a params TOML")
     build.add_argument("--params", required=True, help="controller parameters TOML")
     build.add_argument("-o", "--output", required=True, help="image file to write")
-    build.add_argument("--controller", choices=("asgiven", "fcpid", "pid"), default="asgiven",
-                       help="feature preset: the file's [features] (default), every addition "
-                            "on (fcpid), or the eq 13 baseline with the same gains (pid)")
+    build.add_argument("--controller", choices=("asgiven", *CONTROLLER_NAMES),
+                       default="asgiven",
+                       help="feature preset: the file's [features] (default), the paper's "
+                            "FCPID (fcpid), the eq 13 baseline with the same gains (pid), or "
+                            "the paper's design with the pre-sliding feed-forward in place of "
+                            "the static zone (fcpid-presliding)")
     build.add_argument("--lut-points", type=int, default=129,
                        help="entries per look-up table (default 129)")
     build.add_argument("--json", metavar="FILE", help="also write a JSON summary ('-': stdout)")
@@ -933,7 +938,11 @@ def build_parser() -> argparse.ArgumentParser:
                        help="params TOML for everything but friction (default Table 1 file)")
     ident.add_argument("--out", default="identify-out", help="output directory")
     ident.add_argument("--json", metavar="FILE", help="also write the JSON report here")
-    ident.add_argument("--build-image", metavar="IMAGE", help="build the FCPID image too")
+    ident.add_argument("--build-image", metavar="IMAGE",
+                       help="build an image from the identified params too")
+    ident.add_argument("--controller", choices=CONTROLLER_NAMES, default="fcpid",
+                       help="with --build-image: its preset (default fcpid, the paper's; "
+                            "fcpid-presliding uses the identified pre-sliding curve)")
     ident.add_argument("--repeats", type=int, default=3, help="breakaway ramps per direction")
     ident.add_argument("--max-torque", type=float, default=1.0, help="torque limit, N·m")
     ident.add_argument("--max-speed", type=float, default=1.0, help="speed limit, rad/s")
@@ -952,11 +961,13 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("experiment", choices=("square", "ramp", "isolation"),
                             help="square: Exp. 1; ramp: Exp. 2 (lowest smooth speed); "
                                  "isolation: Exp. 3")
-    experiment.add_argument("--controller", choices=("pid", "fcpid", "oracle"), default="fcpid",
-                            help="the image's controller: FCPID or its PID baseline (eq 13); "
-                                 "oracle: the PID baseline plus the plant's own friction of "
-                                 "the previous period, the bound for any compensation (the "
-                                 "emulator's rig only)")
+    experiment.add_argument("--controller", choices=(*CONTROLLER_NAMES, "oracle"),
+                            default="fcpid",
+                            help="the image's controller: the paper's FCPID, its PID baseline "
+                                 "(eq 13), or FCPID with the pre-sliding feed-forward "
+                                 "(fcpid-presliding); oracle: the PID baseline plus the "
+                                 "plant's own friction of the previous period, the bound for "
+                                 "any compensation (the emulator's rig only)")
     experiment.add_argument("--image", help="controller image (embedded: run it; on a bus: "
                             "flash it first). Default: the Table 1 image tuned on the platform")
     experiment.add_argument("--platform", help="platform TOML for the embedded emulator")
@@ -964,7 +975,8 @@ def build_parser() -> argparse.ArgumentParser:
                             help="params TOML for the default image")
     study = experiment.add_mutually_exclusive_group()
     study.add_argument("--ablation", action="store_true",
-                       help="FCPID with each addition removed in turn (a table)")
+                       help="the --controller preset (fcpid or fcpid-presliding) with each "
+                            "addition removed in turn (a table)")
     study.add_argument("--drift", nargs="?", const="0.7,1.0,1.3", metavar="SCALES",
                        help="scale the emulator's friction (default 0.7,1.0,1.3) against the "
                             "unchanged image (a table)")

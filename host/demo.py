@@ -33,7 +33,7 @@ from host.jsonio import write_json
 from host.params import ControllerParams, params_from_mapping
 from host.report import report_html, report_markdown, write_plots
 from host.sequence import Rig
-from host.study import CONTROLLERS, EXPERIMENTS, ORACLE, DriveLab, Plan
+from host.study import CONTROLLERS, EXPERIMENTS, ORACLE, DriveLab, Plan, result_key
 from host.tuning import ziegler_nichols
 from protocol.image import FeatureFlag
 from protocol.tomlschema import parse_toml_text
@@ -119,8 +119,8 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
                     lab.progress = lambda text, c=controller, t=tell: t(f"{c} {text}")
                     tell(controller)
                     figures, trace = lab.run_controller(experiment, controller)
-                    document[experiment][controller] = figures
-                    traces[experiment][controller] = trace
+                    document[experiment][result_key(controller)] = figures
+                    traces[experiment][result_key(controller)] = trace
             lab.close()
             sim_s += lab.sim_time_s
     except BaseException as exc:

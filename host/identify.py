@@ -105,7 +105,7 @@ class IdentifyOptions:
     linear_speeds_rad_s: tuple[float, ...] = (0.1, 0.2, 0.35, 0.5, 0.7, 1.0)
     linear_from_rad_s: float = 0.08
     segment_s: float = 0.8
-    startup_speeds_rad_s: tuple[float, ...] = (0.0005, 0.001, 0.002, 0.004)
+    startup_speeds_rad_s: tuple[float, ...] = (0.002, 0.004, 0.008, 0.016)
     presliding_fraction: float = 0.8
     """The pre-sliding test ramps to this fraction of the measured f_max, and back: below
     breakaway, where the bristles hold."""
@@ -289,8 +289,10 @@ class Identifier:
         unloading = presliding_stiffness(torque[down:down + ramp + 1],
                                          travel[down:down + ramp + 1], self.rad_per_count)
         stiffness = loading["stiffness_nm_per_rad"]
+        dahl = dahl_fit(loading["torque_nm"], loading["deflection_rad"], f_max)
         return {
             "stiffness_nm_per_rad": stiffness,
+            "dahl": dahl,
             "range_rad": f_max / stiffness if stiffness else None,
             "breakaway_displacement_rad": breakaway_displacement_rad,
             "unloading_stiffness_nm_per_rad": unloading["stiffness_nm_per_rad"],
@@ -387,7 +389,8 @@ def presliding_stiffness(torque_nm: np.ndarray, travel_rad: np.ndarray, count_ra
     span = hi - lo
     used = (t >= lo + 0.05 * span) & (t <= lo + 0.95 * span)
     t, x = t[used], x[used]
-    out: dict[str, Any] = {"points": len(t), "stiffness_nm_per_rad": None}
+    out: dict[str, Any] = {"points": len(t), "stiffness_nm_per_rad": None,
+                           "torque_nm": t.tolist(), "deflection_rad": x.tolist()}
     if len(t) >= 2:
         slope = float(np.polyfit(t, x, 1)[0])  # rad per N·m
         if slope > 0:
@@ -395,6 +398,43 @@ def presliding_stiffness(torque_nm: np.ndarray, travel_rad: np.ndarray, count_ra
             if len(used) > 2:
                 out["residual_rms_rad"] = float(np.std(x - np.polyval(np.polyfit(t, x, 1), t)))
     return out
+
+
+DAHL_EXPONENTS = np.round(np.arange(0.1, 4.0001, 0.05), 2)
+"""Exponents tried by :func:`dahl_fit` (the image's range, 0.05 apart)."""
+
+
+def dahl_deflection(torque_nm: np.ndarray, f_c: float, exponent: float) -> np.ndarray:
+    """Deflection per unit compliance of Dahl's law from rest, dF/dx = k·(1 - F/F_c)^i, at the
+    torques given (below F_c): x·k = F_c/(1-i)·(1 - (1 - F/F_c)^(1-i)), or -F_c·ln(1 - F/F_c)
+    for i = 1 (rad·N·m/rad)."""
+    u = np.clip(torque_nm / f_c, 0.0, 1.0 - 1e-9)
+    if abs(exponent - 1.0) < 1e-9:
+        return -f_c * np.log1p(-u)
+    return f_c / (1.0 - exponent) * (1.0 - (1.0 - u) ** (1.0 - exponent))
+
+
+def dahl_fit(torque_nm: list[float], deflection_rad: list[float], f_c: float
+             ) -> dict[str, float] | None:
+    """Dahl's law fitted to a loading branch from rest (the count-change points of
+    :func:`presliding_stiffness`): for each exponent of DAHL_EXPONENTS, least squares of the
+    deflection as an offset plus the compliance 1/k times :func:`dahl_deflection` (both linear),
+    and the exponent with the smallest residual. None with fewer than three points."""
+    t, x = np.asarray(torque_nm), np.asarray(deflection_rad)
+    if len(t) < 3 or f_c <= 0:
+        return None
+    best = None
+    for exponent in DAHL_EXPONENTS:
+        a = np.column_stack([np.ones_like(t), dahl_deflection(t, f_c, float(exponent))])
+        coef, *_ = np.linalg.lstsq(a, x, rcond=None)
+        if coef[1] <= 0:
+            continue
+        rms = float(np.sqrt(np.mean((x - a @ coef) ** 2)))
+        if best is None or rms < best[0]:
+            best = (rms, float(exponent), 1.0 / float(coef[1]))
+    if best is None:
+        return None
+    return {"exponent": best[1], "stiffness_nm_per_rad": best[2], "residual_rms_rad": best[0]}
 
 
 def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings: Scalings,

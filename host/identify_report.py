@@ -65,9 +65,33 @@ def t_yh_max_s(result: dict[str, Any], base: ControllerParams) -> float:
     return max(base.t_yh_max_s, math.ceil(longest / T_YH_MAX_STEP_S - 1e-9) * T_YH_MAX_STEP_S)
 
 
+def presliding_design(result: dict[str, Any], base: ControllerParams
+                      ) -> tuple[float, float, float]:
+    """(cw stiffness, ccw stiffness in N·m/rad, Dahl exponent) for the pre-sliding
+    feed-forward, from the identification's pre-sliding test: per direction the Dahl fit of
+    the loading branch (its initial stiffness), the exponent the mean of both directions'
+    fits. A direction without a fit takes its linear stiffness; with no fit at all the
+    exponent is Dahl's classical 1; with no test at all, ``base``'s values."""
+    tests = result.get("presliding")
+    if not tests:
+        return (base.presliding_stiffness_cw, base.presliding_stiffness_ccw, base.dahl_exponent)
+    stiffness, exponents = [], []
+    for direction in ("cw", "ccw"):
+        test = tests[direction]
+        dahl = test.get("dahl")
+        if dahl is not None:
+            stiffness.append(dahl["stiffness_nm_per_rad"])
+            exponents.append(dahl["exponent"])
+        else:
+            stiffness.append(test["stiffness_nm_per_rad"]
+                             or getattr(base, f"presliding_stiffness_{direction}"))
+    exponent = float(sum(exponents) / len(exponents)) if exponents else 1.0
+    return stiffness[0], stiffness[1], exponent
+
+
 def params_toml(result: dict[str, Any], base: ControllerParams) -> str:
-    """A params TOML ready for ``fcpid image build``: identified friction and static zone,
-    the rest (gains, limits, scalings) from ``base``."""
+    """A params TOML ready for ``fcpid image build``: identified friction, static zone and
+    pre-sliding, the rest (gains, limits, scalings) from ``base``."""
     lines = ["# Identified by fcpid identify. Friction: magnitudes, SI units.", ""]
     for direction in ("cw", "ccw"):
         f = friction_of(result, direction)
@@ -75,6 +99,10 @@ def params_toml(result: dict[str, Any], base: ControllerParams) -> str:
                                                 for k in fields(FrictionParams)] + [""]
     lines += ["[static_zone]", f"f_yh = {result['f_yh']!r}", f"lambda_j = {result['lambda_j']!r}",
               f"t_yh_min_s = {base.t_yh_min_s!r}", f"t_yh_max_s = {t_yh_max_s(result, base)!r}",
+              "", "[presliding]",
+              *(f"{key} = {value!r}" for key, value in zip(
+                  ("stiffness_cw_nm_per_rad", "stiffness_ccw_nm_per_rad", "dahl_exponent"),
+                  presliding_design(result, base), strict=True)),
               "",
               "[pid]", f"kp = {base.kp!r}", f"ki = {base.ki!r}", f"kd = {base.kd!r}",
               f"t_f = {base.t_f!r}", f"lambda1 = {base.lambda1!r}",
@@ -90,7 +118,8 @@ def params_toml(result: dict[str, Any], base: ControllerParams) -> str:
               "[timing]", f"period_s = {base.period_s!r}", "",
               "[identity]", f"hardware_id = {base.hardware_id!r}", f"axis_id = {base.axis_id!r}",
               "", "[features]"]
-    lines += [f"{flag.name.lower()} = true" for flag in FeatureFlag]
+    lines += [f"{flag.name.lower()} = {str(flag in base.features).lower()}"
+              for flag in FeatureFlag]
     return "\n".join(lines) + "\n"
 
 

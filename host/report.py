@@ -23,7 +23,8 @@ from host.metrics import RESPONSE_BAND_RAD_S, SMOOTH_LIMIT_RAD
 from host.sequence import RunTrace
 
 ARCSEC_PER_RAD = 180.0 / math.pi * 3600.0
-LABELS = {"pid": "PID", "fcpid": "FCPID", "oracle": "oracle (bound)"}
+LABELS = {"pid": "PID", "fcpid": "FCPID", "fcpid_presliding": "FCPID + pre-sliding",
+          "oracle": "oracle (bound)"}
 """Every controller a report can show, in table order; the bound last."""
 BOUND = "oracle"
 """The emulator's oracle compensation: reported beside the controllers, never ranked."""

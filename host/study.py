@@ -17,12 +17,14 @@ from typing import Any
 from host import experiments as ex
 from host.client import DriveClient
 from host.sequence import BusSequenceRunner, Rig
-from protocol.image import FeatureFlag
+from protocol.image import FEATURE_PRESETS, FeatureFlag
 
-CONTROLLERS: dict[str, FeatureFlag] = {
-    "pid": FeatureFlag.pid_baseline(),
-    "fcpid": FeatureFlag.fcpid(),
-}
+CONTROLLERS = FEATURE_PRESETS
+
+
+def result_key(name: str) -> str:
+    """The JSON key of a controller's results: its name with ``_`` for ``-``."""
+    return name.replace("-", "_")
 ORACLE = "oracle"
 """Not a controller: the PID baseline with the emulator's rig adding the plant's own friction
 of the previous control period to every command (RigFlag.ORACLE). The bound for any friction
@@ -41,6 +43,8 @@ def controller_setup(name: str) -> tuple[FeatureFlag, bool]:
 ABLATIONS: dict[str, FeatureFlag] = {
     "feed-forward": FeatureFlag.FEEDFORWARD,
     "static zone": FeatureFlag.STATIC_ZONE,
+    "pre-sliding feed-forward": FeatureFlag.PRESLIDING,
+    "base rate after G_q": FeatureFlag.BASE_DIRECT,
     "variable integral": FeatureFlag.VARIABLE_INTEGRAL,
     "incomplete derivative": FeatureFlag.INCOMPLETE_DERIVATIVE,
     "acceleration feedback": FeatureFlag.ACCEL_FEEDBACK,
@@ -162,15 +166,19 @@ class DriveLab:
         features, oracle = controller_setup(name)
         return self.run(experiment, features, oracle)
 
-    # -- studies --------------------------------------------------------------------------
-    def ablation(self, experiment: str) -> dict[str, dict[str, Any]]:
-        """FCPID, then FCPID with each addition removed in turn."""
+    def ablation(self, experiment: str, preset: str = "fcpid") -> dict[str, dict[str, Any]]:
+        """A preset (``fcpid`` or ``fcpid-presliding``), then the preset with each of its
+        additions removed in turn (the rows of ABLATIONS it has)."""
+        features = CONTROLLERS[preset]
         rows = {}
-        for name, flag in (("none (FCPID)", FeatureFlag(0)), *ABLATIONS.items()):
-            self.progress(f"ablation: {experiment} without {name}")
-            rows[name], _ = self.run(experiment, FeatureFlag.fcpid() & ~flag)
+        for name, flag in ((f"none ({preset})", FeatureFlag(0)), *ABLATIONS.items()):
+            if flag and not features & flag:
+                continue
+            self.progress(f"ablation: {preset} {experiment} without {name}")
+            rows[name], _ = self.run(experiment, features & ~flag)
         return rows
 
+    # -- studies --------------------------------------------------------------------------
     def drift(self, experiment: str, features: FeatureFlag,
               scales: tuple[float, ...] = DRIFT_SCALES, oracle: bool = False
               ) -> dict[str, dict[str, Any]]:

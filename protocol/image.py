@@ -126,6 +126,17 @@ class FeatureFlag(enum.IntFlag):
         return cls(0)
 
 
+FEATURE_PRESETS: dict[str, FeatureFlag] = {
+    "pid": FeatureFlag.pid_baseline(),
+    "fcpid": FeatureFlag.fcpid(),
+    "fcpid-presliding": FeatureFlag.fcpid_presliding(),
+}
+"""The controller presets by the name a user gives (``--controller``): the eq 13 baseline,
+the paper's FCPID as printed, and the paper's design with the pre-sliding feed-forward in
+place of the static zone (beyond the paper). One image holds what all three need; they
+differ only in its ``flags``."""
+
+
 class SectionKind(enum.IntEnum):
     """Kinds of image sections; each must appear exactly once."""
 

@@ -1,4 +1,4 @@
-"""Spread of the Exp. 1 and Exp. 3 figures over noise seeds, PID against FCPID.
+"""Spread of the Exp. 1 and Exp. 3 figures over noise seeds: every controller and the oracle.
 
     python tools/seed_spread.py out/demo/params.toml [--platform FILE] [--seeds 10]
 
@@ -21,7 +21,7 @@ from firmware_sim.platform.config import load_platform  # noqa: E402
 from host import experiments as ex  # noqa: E402
 from host.image_builder import build_controller_image  # noqa: E402
 from host.params import load_params  # noqa: E402
-from host.study import CONTROLLERS  # noqa: E402
+from host.study import CONTROLLERS, ORACLE, controller_setup  # noqa: E402
 from tools.cosim_runner import CosimSequenceRunner  # noqa: E402
 
 
@@ -33,12 +33,13 @@ def main() -> int:
     args = parser.parse_args()
     platform = load_platform(args.platform)
     params = load_params(args.params)
-    for name, features in CONTROLLERS.items():
+    for name in (*CONTROLLERS, ORACLE):
+        features, oracle = controller_setup(name)
         image = build_controller_image(params.with_features(features))
         scalings = image.header.scalings
         rows = []
         for k in range(1, args.seeds + 1):
-            runner = CosimSequenceRunner(image, platform, seed=100 * k)
+            runner = CosimSequenceRunner(image, platform, seed=100 * k, oracle=oracle)
             square, _ = ex.square_wave(runner, scalings)
             iso = ex.isolation(runner, scalings, platform.base.frequency_hz)
             rows.append((math.degrees(square.steady_state_error_rad_s), square.response_time_s,
@@ -50,7 +51,7 @@ def main() -> int:
                 ("Exp. 1 overshoot %", [r[2] for r in rows]),
                 ("Exp. 3 isolation dB", [r[3] for r in rows])):
             text = ", ".join("never" if math.isinf(v) else f"{v:.4g}" for v in values)
-            print(f"{name:5s} {label:20s} {text}")
+            print(f"{name:16s} {label:20s} {text}")
     return 0
 
 

@@ -20,6 +20,8 @@ from host.identify import (
     IdentifyOptions,
     _run_through,
     constant_speed_sweep,
+    dahl_deflection,
+    dahl_fit,
     fit_both_directions,
     fit_direction,
     fit_line,
@@ -31,6 +33,7 @@ from host.identify import (
     stribeck_by_intersection,
     torque_settling,
 )
+from host.identify_report import presliding_truth
 from host.image_builder import build_controller_image
 from host.params import ControllerParams, load_params
 from host.sequence import Rig, RunTrace
@@ -76,6 +79,19 @@ def test_reference_platform_within_tolerance(reference_params: ControllerParams)
     _check(result, truth)
     assert result["lambda_j"] > 0 and result["f_yh"] == 0.99
     assert result["sim_time_s"] > 30
+    truth_ps = presliding_truth(cfg)
+    for d in ("cw", "ccw"):
+        ps = result["presliding"][d]
+        assert ps["stiffness_nm_per_rad"] == pytest.approx(
+            truth_ps[d]["stiffness_nm_per_rad"], rel=0.25)
+        assert ps["range_rad"] == pytest.approx(truth_ps[d]["range_rad"], rel=0.25)
+        # the shaft crosses the range and creeps before it slides: beyond f_max/stiffness
+        assert ps["breakaway_displacement_rad"] > ps["range_rad"]
+        assert result["memory_relaxation_rad"][d] == pytest.approx(
+            cfg.memory.slip_distance_cw_rad, rel=0.3)
+    # t_yh ends at macroscopic motion, far beyond the ~2 ms an elastic deflection takes to
+    # cross the speed threshold
+    assert min(run["t_yh_s"] for run in result["details"]["startup"]) > 0.02
 
 
 def test_cli_identify_asymmetric_platform_contract_and_outputs(tmp_path: Path) -> None:
@@ -424,3 +440,14 @@ def test_the_transition_time_ends_at_macroscopic_motion_not_at_elastic_deflectio
     assert k is not None and travel[k - 1] <= range_rad < travel[k] and k > 400
     assert macroscopic_motion_tick(travel[:k + 20], 5, range_rad, COUNT_RAD) is None
     assert macroscopic_motion_tick(np.minimum(travel, 180e-6), 5, range_rad, COUNT_RAD) is None
+
+
+@pytest.mark.parametrize("exponent", [0.3, 1.0, 2.0])
+def test_dahl_fit_recovers_the_exponent_and_initial_stiffness(exponent: float) -> None:
+    f_c, stiffness = 0.3, 2000.0
+    torque = np.linspace(0.0, 0.8 * f_c, 40)
+    deflection = 5e-6 + dahl_deflection(torque, f_c, exponent) / stiffness  # an offset
+    fit = dahl_fit(torque.tolist(), deflection.tolist(), f_c)
+    assert fit["exponent"] == pytest.approx(exponent, abs=0.05)
+    assert fit["stiffness_nm_per_rad"] == pytest.approx(stiffness, rel=0.02)
+    assert dahl_fit([0.1, 0.2], [1e-4, 2e-4], f_c) is None  # two points say nothing of shape

@@ -50,6 +50,10 @@ def test_negative_value_is_named() -> None:
     (lambda d: d["friction"]["cw"].__setitem__("f_max", "big"), "friction.cw.f_max"),
     (lambda d: d.setdefault("limits", {}).__setitem__("torque_nm", 9.0), "limits.torque_nm"),
     (lambda d: d.setdefault("features", {}).__setitem__("feedforward", 1), "features.feedforward"),
+    (lambda d: d.setdefault("presliding", {}).__setitem__("dahl_exponent", 5.0),
+     "presliding.dahl_exponent"),
+    (lambda d: d.setdefault("presliding", {}).__setitem__("stiffness_cw_nm_per_rad", 0.0),
+     "presliding.stiffness_cw_nm_per_rad"),
 ])
 def test_invalid_documents_name_the_key(mutate, match: str) -> None:
     doc = _reference()
@@ -80,3 +84,17 @@ def test_readme_params_reference_is_current() -> None:
     from tools.readme_sections import read_section
 
     assert read_section("params-reference") == params_table(), "run tools/params_doc.py"
+
+
+def test_the_presliding_preset_and_its_defaults() -> None:
+    p = load_params(REFERENCE_PARAMS)
+    assert (p.presliding_stiffness_cw, p.presliding_stiffness_ccw, p.dahl_exponent) == \
+        (1500.0, 1500.0, 1.0)
+    assert not p.features & (FeatureFlag.PRESLIDING | FeatureFlag.BASE_DIRECT)  # the paper's
+    doc = _reference()
+    doc["presliding"] = {"stiffness_cw_nm_per_rad": 900.0, "dahl_exponent": 0.5}
+    doc["features"] = {"static_zone": False, "presliding": True}
+    q = params_from_mapping(doc)
+    assert (q.presliding_stiffness_cw, q.presliding_stiffness_ccw, q.dahl_exponent) == \
+        (900.0, 1500.0, 0.5)
+    assert q.features == (FeatureFlag.fcpid() & ~FeatureFlag.STATIC_ZONE) | FeatureFlag.PRESLIDING
