@@ -82,6 +82,22 @@ def m_dyna_slope(friction: FrictionParams, speed: float) -> float:
             - 2.0 * (friction.f_max - friction.f_k) * x / friction.omega_s * math.exp(-x * x))
 
 
+def dahl_step(state: float, travel: float, bound: float, stiffness: float,
+              exponent: float) -> float:
+    """One step of the pre-sliding feed-forward (PRESLIDING), float: Dahl's law
+    dF/dx = stiffness·(1 - s·F/bound)**i over the signed ``travel`` (rad), the state first
+    clamped to [-bound, bound] and the step ending on the bound at most (N·m, N·m/rad).
+    Written as the image computes it: v = (bound - s·F)/(2·bound) in [0, 1] and a step of
+    2**i·stiffness·|travel|·v**i."""
+    state = min(max(state, -bound), bound)
+    if travel == 0.0 or bound <= 0.0:
+        return state
+    sign = 1.0 if travel > 0 else -1.0
+    v = (bound - sign * state) / (2.0 * bound)
+    state += sign * (2.0 ** exponent) * stiffness * abs(travel) * v ** exponent
+    return min(max(state, -bound), bound)
+
+
 def static_shape(tau: float, f_yh: float) -> float:
     """M_sta / f_max as a function of tau = t / t_yh in [0, 1] (independent of t_yh, f_max)."""
     big_l = math.log(f_yh / (1.0 - f_yh))
@@ -129,6 +145,7 @@ class FloatFcpid:
         self.static_ticks = 0
         self.t_yh = 0.0
         self.ff = 0.0
+        self.ps = 0.0
         self.u_g = 0.0
         self.u_pid = 0.0
         self.cmd = 0.0
@@ -197,13 +214,27 @@ class FloatFcpid:
         lim = p.torque_limit_nm
         u_pid = min(max(u_p + integ + u_d - u_g, -lim), lim)
         ff_ref = ref if mode == ControlMode.POSITION else r
-        if self.flags & FeatureFlag.BASE_RELATIVE:
+        direct = self.flags & FeatureFlag.BASE_DIRECT and self.flags & FeatureFlag.BASE_RELATIVE
+        if self.flags & FeatureFlag.BASE_RELATIVE and not direct:
             ff_ref -= base_rate  # rad/s, as the image (BASE_RELATIVE)
-        ff_ref = min(max(ff_ref, -p.speed_limit_rad_s), p.speed_limit_rad_s)
+        slim = p.speed_limit_rad_s
+        ff_ref = min(max(ff_ref, -slim), slim)
         self.r_est += self.gq_beta * (ff_ref - self.r_est)
-        sign = ((self.r_est > 0) - (self.r_est < 0)) if ff_ref else 0
+        w_ff = min(max(self.r_est - base_rate, -slim), slim) if direct else self.r_est
+        moving = ff_ref != 0.0 or (direct and base_rate != 0.0)
+        sign = ((w_ff > 0) - (w_ff < 0)) if moving else 0
         ff = 0.0
-        if sign and self.flags & FeatureFlag.FEEDFORWARD:
+        if self.flags & FeatureFlag.FEEDFORWARD and self.flags & FeatureFlag.PRESLIDING:
+            if w_ff:
+                model = self.cw if w_ff > 0 else self.ccw
+                stiffness = (p.presliding_stiffness_cw if w_ff > 0
+                             else p.presliding_stiffness_ccw)
+                self.ps = dahl_step(self.ps, w_ff * self.period,
+                                    stribeck_magnitude(model.friction, abs(w_ff)), stiffness,
+                                    p.dahl_exponent)
+            ff = self.ps
+            self.static_active = False
+        elif sign and self.flags & FeatureFlag.FEEDFORWARD:
             if sign != self.ref_sign and self.flags & FeatureFlag.STATIC_ZONE:
                 self.static_active = True
                 self.static_ticks = 0
@@ -216,7 +247,7 @@ class FloatFcpid:
                     self.static_ticks += 1
                     ff = self.feedforward(sign, self.r_est, t, self.t_yh)
             if not self.static_active:
-                ff = self.feedforward(sign, self.r_est, None, 0.0)
+                ff = self.feedforward(sign, w_ff, None, 0.0)
         else:
             self.static_active = False
         self.ref_sign = sign

@@ -8,7 +8,12 @@ from typing import Any
 
 import numpy as np
 
-from firmware_sim.controller import FcpidController, static_zone_q15
+from firmware_sim.controller import (
+    FcpidController,
+    presliding_step_q31,
+    static_zone_q15,
+    stribeck_q15,
+)
 from host.design import SegmentFrictionModel
 from protocol.image import ControllerImage, FeatureFlag
 from protocol.scaling import GAIN_FRAC_BITS, Q31_FRAC_BITS, TICK_FRAC_BITS, dequantize
@@ -55,6 +60,49 @@ def feedforward_curves(image: ControllerImage) -> dict[str, Any]:
     return {"speed_rad_s": speeds, "torque_nm": torque, **static}
 
 
+PRESLIDING_GRID_POINTS = 121
+PRESLIDING_SPEED_OMEGA_S = 1.0
+"""The pre-sliding curves are evaluated at the estimated speed omega_s of each direction."""
+
+
+def presliding_curves(image: ControllerImage) -> dict[str, Any]:
+    """The PRESLIDING feed-forward state through the integer path (``presliding_step_q31``),
+    per direction: from rest over three pre-sliding ranges of travel, then the reversal from
+    that state back over six, at the estimated speed omega_s (where eq 7's bound is
+    e^-1 of the Stribeck excess above f_k). Travel in rad, torque in N·m (signed)."""
+    s = image.header.scalings
+    c = image.coefficients
+    out: dict[str, Any] = {"speed_omega_s": PRESLIDING_SPEED_OMEGA_S}
+    for label, sign in (("cw", 1), ("ccw", -1)):
+        d, table, back_d, back_table = ((c.cw, image.stribeck_cw, c.ccw, image.stribeck_ccw)
+                                        if sign > 0 else
+                                        (c.ccw, image.stribeck_ccw, c.cw, image.stribeck_cw))
+        f = getattr(image.design, label)
+        stiffness = getattr(image.design, f"presliding_stiffness_{label}")
+        w = PRESLIDING_SPEED_OMEGA_S * f.omega_s
+        w_q31 = s.speed_to_q31(w)
+        per_tick = s.speed_from_q31(w_q31) * s.period_s
+        span = 3.0 * f.f_max / stiffness if stiffness > 0 else 0.0
+        ticks = max(1, round(span / per_tick / (PRESLIDING_GRID_POINTS - 1)))
+        state, travel, torque = 0, [0.0], [0.0]
+        bound = stribeck_q15(table, d, w_q31) << 16
+        back_bound = stribeck_q15(back_table, back_d, w_q31) << 16
+        for k in range(1, 3 * PRESLIDING_GRID_POINTS - 2):
+            for _ in range(ticks):
+                if k < PRESLIDING_GRID_POINTS:
+                    state = presliding_step_q31(state, sign * w_q31, bound, d.presliding_k_q23,
+                                                image.presliding_shape)
+                else:
+                    state = presliding_step_q31(state, -sign * w_q31, back_bound,
+                                                back_d.presliding_k_q23, image.presliding_shape)
+            x = k if k < PRESLIDING_GRID_POINTS else 2 * (PRESLIDING_GRID_POINTS - 1) - k
+            travel.append(sign * x * ticks * per_tick)
+            torque.append(s.torque_from_q31(state))
+        out[label] = {"stiffness_nm_per_rad": stiffness, "travel_rad": travel,
+                      "torque_nm": torque}
+    return out
+
+
 def image_report(image: ControllerImage, t_yh_s: float | None = None) -> dict[str, Any]:
     """The JSON document of ``fcpid image inspect`` (SI units; raw integers under ``raw``)."""
     h, c, design = image.header, image.coefficients, image.design
@@ -89,6 +137,12 @@ def image_report(image: ControllerImage, t_yh_s: float | None = None) -> dict[st
         "friction": friction,
         "f_yh": design.f_yh,
         "lambda_j": design.lambda_j,
+        "presliding": {"stiffness_cw_nm_per_rad": design.presliding_stiffness_cw,
+                       "stiffness_ccw_nm_per_rad": design.presliding_stiffness_ccw,
+                       "dahl_exponent": design.dahl_exponent,
+                       "gain_cw": dequantize(c.cw.presliding_k_q23, GAIN_FRAC_BITS),
+                       "gain_ccw": dequantize(c.ccw.presliding_k_q23, GAIN_FRAC_BITS),
+                       "curves": presliding_curves(image)},
         "controller": {
             "kp": gain(c.kp_q23),
             "ki": gain(c.ki_t_q23) / period,
@@ -106,5 +160,7 @@ def image_report(image: ControllerImage, t_yh_s: float | None = None) -> dict[st
             "t_yh_max_s": dequantize(c.t_yh_max_q16, TICK_FRAC_BITS) * period,
         },
         "feedforward": feedforward_curves(image),
-        "raw": {k: v for k, v in vars(c).items() if isinstance(v, int)},
+        "raw": {**{k: v for k, v in vars(c).items() if isinstance(v, int)},
+                **{f"{label}.{k}": v for label in ("cw", "ccw")
+                   for k, v in vars(getattr(c, label)).items()}},
     }

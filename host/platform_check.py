@@ -2,11 +2,13 @@
 
 * steady-state friction vs relative speed, both directions, 1e-4 rad/s to the base rate
   (the plant's own friction element, sliding at an imposed speed until steady);
-* breakaway torque under a slow open-loop torque ramp (full dynamic plant, still base): the
-  torque when the shaft first slides faster than identification's motion threshold
-  (5e-4 rad/s). Travel alone is no criterion: where much of the deflection is plastic, the
-  bristles creep well beyond twice f_max/sigma_0 before the shaft breaks away (at 0.01 N·m/s,
-  creep stays below 1e-4 rad/s);
+* breakaway under a slow open-loop torque ramp (full dynamic plant, still base): the largest
+  friction torque the shaft meets before it slides away (to twice the Stribeck speed). At a
+  slow ramp the friction carries the applied torque until it breaks away, then falls along
+  the Stribeck curve. No travel or speed threshold decides it: where much of the deflection
+  is plastic the bristles creep well beyond twice f_max/sigma_0 before breakaway (at
+  0.01 N·m/s, at up to 1e-4 rad/s), which on a low-Stribeck axis is already a fifth of
+  omega_s;
 * pre-sliding displacement at 25, 50 and 75 % of f_max (slow ramp, then held; full plant);
 * frictional memory: after a small speed step the friction relaxes to its new steady value
   exponentially in travel; the relaxation length is fitted and compared with the slip
@@ -29,7 +31,6 @@ import numpy as np
 from firmware_sim.platform.config import PlatformConfig
 from firmware_sim.platform.plant import AxisPlant
 from host.design import stribeck_magnitude
-from host.identify import MOTION_THRESHOLD_RAD_S
 
 PERIOD_S = 1e-3
 STEADY_POINTS = 25
@@ -80,11 +81,12 @@ def steady_state(cfg: PlatformConfig) -> dict[str, dict[str, list[float] | float
 
 
 def breakaway(cfg: PlatformConfig, sign: float) -> float:
-    """Torque (N·m) at which a slow ramp first makes the shaft slide (module docstring)."""
+    """The largest friction (N·m, magnitude) before a slow ramp makes the shaft slide away
+    (module docstring)."""
     plant = AxisPlant(cfg.with_base("none"), PERIOD_S)
     f = cfg.friction.cw if sign > 0 else cfg.friction.ccw
     limit = 2.0 * f.f_max * cfg.friction.drift
-    t = 0.0
+    t, peak = 0.0, 0.0
     while True:
         torque = RAMP_RATE_NM_S * t
         if torque > limit:
@@ -92,8 +94,9 @@ def breakaway(cfg: PlatformConfig, sign: float) -> float:
         plant.set_torque_command(sign * torque)
         plant.advance(PERIOD_S)
         t += PERIOD_S
-        if plant.relative_speed * sign > MOTION_THRESHOLD_RAD_S:
-            return plant.torque_nm * sign
+        peak = max(peak, plant.friction_nm * sign)
+        if plant.relative_speed * sign > 2.0 * f.omega_s:
+            return peak
 
 
 def presliding(cfg: PlatformConfig) -> list[dict[str, float]]:

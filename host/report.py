@@ -136,10 +136,12 @@ def comparison_rows(results: dict[str, Any]) -> list[tuple[str, ...]]:
 
 # -- plots ---------------------------------------------------------------------------------
 def plot_square(run: RunTrace, controller: str, path: Path) -> Path:
-    """Fig. 3/4: speed output against the square-wave reference, with a zoomed panel."""
+    """Fig. 3/4: speed output against the square-wave reference; (b) one reversal; (c) the
+    same half-period scaled to the ±0.05 °/s band, with the window the steady-state error is
+    taken over (its second half) marked, so the band stays readable whatever the overshoot."""
     t = run.t_s
-    fig, (ax, zoom) = plt.subplots(2, 1, figsize=(9, 6.5), constrained_layout=True)
-    for a in (ax, zoom):
+    fig, (ax, zoom, band_ax) = plt.subplots(3, 1, figsize=(9, 9), constrained_layout=True)
+    for a in (ax, zoom, band_ax):
         a.plot(t, np.degrees(run.reference_rad_s), "k--", lw=1, label="reference")
         a.plot(t, np.degrees(run.measured_rad_s), lw=0.8, label="gyro speed")
         a.set_xlabel("time (s)")
@@ -149,12 +151,20 @@ def plot_square(run: RunTrace, controller: str, path: Path) -> Path:
                  f"{ex.SQUARE_PERIOD_S * 1e3:.0f} ms")
     ax.legend(loc="upper right")
     edge = 2 * ex.SQUARE_PERIOD_S  # a rising edge after the excluded first period
-    zoom.set_xlim(edge - 0.03, edge + 0.15)
+    half = ex.SQUARE_PERIOD_S / 2
     band = math.degrees(RESPONSE_BAND_RAD_S)
-    zoom.axhspan(ex.SQUARE_AMPLITUDE_DEG_S - band, ex.SQUARE_AMPLITUDE_DEG_S + band,
-                 color="g", alpha=0.12, label="±0.05 °/s")
+    amp = ex.SQUARE_AMPLITUDE_DEG_S
+    zoom.set_xlim(edge - 0.03, edge + 0.15)
+    band_ax.set_xlim(edge - 0.01, edge + half + 0.01)
+    band_ax.set_ylim(amp - 4 * band, amp + 4 * band)
+    for a in (zoom, band_ax):
+        a.axhspan(amp - band, amp + band, color="g", alpha=0.12, label="±0.05 °/s")
+    band_ax.axvspan(edge + half / 2, edge + half, color="tab:orange", alpha=0.12,
+                    label="steady-state error window")
     zoom.set_title("(b) partial enlarged picture: one reversal")
+    band_ax.set_title("(c) the same half-period at the scale of the ±0.05 °/s band")
     zoom.legend(loc="lower right")
+    band_ax.legend(loc="lower right", fontsize=8)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
@@ -203,9 +213,15 @@ def plot_isolation(result: ex.IsolationResult, controller: str, path: Path) -> P
     ax.plot(t, angle, lw=0.8, label="inertial angle")
     ax.set_ylabel("inertial angle (°)")
     twin = ax.twinx()
-    twin.plot(t, np.degrees(run.base_angle_rad), color="grey", lw=0.6, alpha=0.6)
+    twin.plot(t, np.degrees(run.base_angle_rad), color="grey", lw=0.6, alpha=0.6,
+              label="base angle (right axis)")
     twin.set_ylabel("base angle (°)", color="grey")
-    ax.axvline(result.settle_ticks * run.period_s, color="grey", lw=0.8, ls="--")
+    ax.axvline(result.settle_ticks * run.period_s, color="grey", lw=0.8, ls="--",
+               label="end of settling: the max error is taken after it")
+    handles = ax.get_legend_handles_labels()
+    twin_handles = twin.get_legend_handles_labels()
+    ax.legend(handles[0] + twin_handles[0], handles[1] + twin_handles[1], loc="upper right",
+              fontsize=8)
     ax.set_title(f"{LABELS[controller]} disturbance isolation: max "
                  f"{math.degrees(result.max_error_rad):.4g}° → {result.isolation_db:.1f} dB")
     settle = result.settle_ticks
@@ -260,7 +276,7 @@ def study_table(study: str, rows: dict[str, dict[str, Any]]) -> str:
 def report_markdown(results: dict[str, Any], plots: list[Path]) -> str:
     """The demo report: identification, the comparison table, notes, plots."""
     ident = results.get("identification", {})
-    parts = ["# fcpid demo: PID against FCPID on the emulated platform", ""]
+    parts = ["# fcpid demo: PID, FCPID and FCPID with pre-sliding on the emulated platform", ""]
     parts.append(f"Seed {results.get('seed')}; {results.get('sim_time_s', 0):.1f} s simulated in "
                  f"{results.get('elapsed_s', 0):.1f} s. Every experiment ran on the drive as a "
                  "sequencer programme over the bus; metrics come from the drive's telemetry and "
@@ -278,6 +294,29 @@ def report_markdown(results: dict[str, Any], plots: list[Path]) -> str:
                              "ω_s rad/s (truth)", "m_v N·m·s/rad (truth)"), rows))
         if "lambda_j" in ident:
             parts.append(f"\nλ_J = {ident['lambda_j']:.4g} s·√(N·m), f_yh = {ident.get('f_yh')}")
+        presliding = ident.get("presliding")
+        if presliding:
+            truth = ident.get("truth", {}).get("presliding", {})
+            rows = []
+            for d in ("cw", "ccw"):
+                p, t = presliding[d], truth.get(d, {})
+                dahl = p.get("dahl") or {}
+
+                def cell(value: float | None, true: float | None, scale: float = 1.0) -> str:
+                    if value is None:
+                        return "n/a"
+                    return f"{value * scale:.4g}" + (f" ({true * scale:.4g})"
+                                                     if true is not None else "")
+                rows.append((d, cell(p["stiffness_nm_per_rad"], t.get("stiffness_nm_per_rad")),
+                             cell(p["range_rad"], t.get("range_rad"), 1e6),
+                             cell(p["breakaway_displacement_rad"], None, 1e6),
+                             f"{dahl['exponent']:.2f}" if dahl else "n/a",
+                             cell(ident.get("memory_relaxation_rad", {}).get(d),
+                                  t.get("memory_slip_rad"), 1e3)))
+            parts += ["", "Pre-sliding and memory (the pre-sliding feed-forward's design):", "",
+                      _table(("direction", "stiffness N·m/rad (truth)", "range µrad (truth)",
+                              "breakaway travel µrad", "Dahl exponent",
+                              "memory mrad (truth)"), rows)]
     parts += ["", "## The controllers against the paper (§5)", "",
               _table(comparison_header(results), comparison_rows(results))]
     parts += ["", "The paper's FCPID isolation figures disagree with each other: 0.08° of 10° "

@@ -6,9 +6,10 @@
    path (``FcpidController.feedforward_q15``) against the float model (eqs 2-12). Tolerance:
    2 Q15 LSB + 0.1 % of f_max of that direction.
 2. Whole controller: every closed-loop conformance sequence (tests/vectors) replayed through the
-   fixed tick and the float reference with identical inputs; the command difference is checked
-   against the derived bound (README "Fixed vs float") on ticks where both took the same
-   discrete decisions; ticks where a threshold decision differs are counted and reported.
+   fixed tick and the float reference with identical inputs (the pre-sliding images too); the
+   command difference is checked against the derived bound (README "Fixed vs float") on ticks
+   where both took the same discrete decisions; ticks where a threshold decision differs are
+   counted and reported.
 """
 
 from __future__ import annotations
@@ -32,10 +33,11 @@ from host.params import REFERENCE_PARAMS, ControllerParams, load_params  # noqa:
 from protocol.image import ControllerImage, FeatureFlag, parse_image  # noqa: E402
 from protocol.modes import ControlMode  # noqa: E402
 from protocol.scaling import TICK_FRAC_BITS  # noqa: E402
+from tools.gen_vectors import vector_params  # noqa: E402
 
 VECTORS = ROOT / "tests" / "vectors"
 FLOAT_COMPARABLE = ("step", "square", "ramp", "reversals", "saturation", "noise", "position",
-                    "modes")
+                    "modes", "speeds", "base")
 """Sequences whose inputs stay in range; 'extremes' saturates int32 inputs on purpose, which the
 float model (unbounded) does not imitate."""
 
@@ -101,12 +103,28 @@ def compare_feedforward(image: ControllerImage, params: ControllerParams, sample
     return FeedforwardResult(samples, worst_excess, worst_err, worst_err / lsb, worst_case)
 
 
+def presliding_lag_nm(image: ControllerImage) -> float:
+    """How far the fixed pre-sliding state may trail the float one (N·m): its shape table is
+    interpolated linearly, exact between samples for Dahl's exponent 1 but not for v**i with
+    i < 1, whose slope is infinite at v = 0. Away from the bound (v above one table step) both
+    move alike; the float state can reach the bound (in finite travel, for i < 1) while the
+    fixed one is still inside the first step, v < 1/(N-1), which is at most 2·f_max/(N-1) of
+    torque from the bound; from there the fixed state closes in exponentially. 0 without
+    PRESLIDING."""
+    if not image.flags & FeatureFlag.PRESLIDING:
+        return 0.0
+    f_max = max(image.design.cw.f_max, image.design.ccw.f_max)
+    return 2.0 * f_max / (image.coefficients.lut_points - 1)
+
+
 def output_bound_nm(image: ControllerImage) -> float:
     """The derived bound on |command_fixed - command_float| with matching decisions (N·m):
-    feed-forward tolerance (largest direction) + 1 Q15 LSB for the PID terms and the final
-    Q31 -> Q15 rounding (README "Fixed vs float" derives the PID share as < 0.5 LSB)."""
+    feed-forward tolerance (largest direction), the pre-sliding state's lag
+    (:func:`presliding_lag_nm`), and 1 Q15 LSB for the PID terms and the final Q31 -> Q15
+    rounding (README "Fixed vs float" derives the PID share as < 0.5 LSB)."""
     lsb = image.header.scalings.torque_fs_nm / (1 << 15)
-    return max(feedforward_tolerance_nm(image, 1), feedforward_tolerance_nm(image, -1)) + lsb
+    return (max(feedforward_tolerance_nm(image, 1), feedforward_tolerance_nm(image, -1))
+            + presliding_lag_nm(image) + lsb)
 
 
 @dataclass(frozen=True)
@@ -131,7 +149,8 @@ def _inputs_to_float(image: ControllerImage, inp: TickInput) -> tuple[float, int
     s = image.header.scalings
     ref = (s.torque_from_q15(inp.ref) if inp.mode == ControlMode.TORQUE
            else s.speed_from_q31(inp.ref))
-    return s.speed_from_q31(inp.gyro_q31), inp.mode, ref, s.angle_from_units(inp.pos_ref)
+    return (s.speed_from_q31(inp.gyro_q31), inp.mode, ref, s.angle_from_units(inp.pos_ref),
+            s.speed_from_q31(inp.base_rate_q31))
 
 
 def compare_controller(image: ControllerImage, params: ControllerParams,
@@ -145,7 +164,7 @@ def compare_controller(image: ControllerImage, params: ControllerParams,
         fixed = FcpidController(image)
         ref = FloatFcpid(params, period_s=s.period_s)
         for n, inp in enumerate(inputs):
-            cmd = fixed.tick(inp.gyro_q31, inp.mode, inp.ref, inp.pos_ref)
+            cmd = fixed.tick(inp.gyro_q31, inp.mode, inp.ref, inp.pos_ref, inp.base_rate_q31)
             u = ref.tick(*_inputs_to_float(image, inp))
             ticks += 1
             same_branch = (fixed.static_active == ref.static_active
@@ -163,7 +182,8 @@ def compare_controller(image: ControllerImage, params: ControllerParams,
     return ControllerResult(ticks, compared, mismatched, worst, worst / lsb,
                             output_bound_nm(image), worst_at, worst_ff,
                             min(feedforward_tolerance_nm(image, 1),
-                                feedforward_tolerance_nm(image, -1)))
+                                feedforward_tolerance_nm(image, -1))
+                            + presliding_lag_nm(image))
 
 
 def vector_runs(image_name: str) -> dict[str, list[TickInput]]:
@@ -181,12 +201,12 @@ def main() -> int:
     parser.add_argument("--random-ticks", type=int, default=1_000_000)
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
-    base = load_params(REFERENCE_PARAMS)
+    designs = vector_params(load_params(REFERENCE_PARAMS))
     report: dict = {}
     ok = True
-    for name, features in (("fcpid", FeatureFlag.fcpid()), ("pid", FeatureFlag.pid_baseline())):
+    for name in ("fcpid", "pid", "presliding", "presliding_tight"):
         image = parse_image((VECTORS / f"{name}.fcpimg").read_bytes())
-        params = base.with_features(features)
+        params = designs[name][0]
         entry: dict = {}
         if name == "fcpid":
             ff = compare_feedforward(image, params, args.random_ticks)

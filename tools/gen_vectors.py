@@ -28,7 +28,7 @@ from host.image_builder import build_controller_image  # noqa: E402
 from host.params import REFERENCE_PARAMS, ControllerParams, load_params  # noqa: E402
 from protocol.image import ControllerImage, FeatureFlag  # noqa: E402
 from protocol.modes import ControlMode  # noqa: E402
-from protocol.scaling import INT32_MAX, INT32_MIN, Scalings  # noqa: E402
+from protocol.scaling import INT32_MAX, INT32_MIN, LUT_POINTS_DEFAULT, Scalings  # noqa: E402
 
 DEFAULT_OUT = ROOT / "tests" / "vectors"
 SPEED, POSITION, TORQUE, DISABLED = (int(m) for m in (ControlMode.SPEED, ControlMode.POSITION,
@@ -218,25 +218,33 @@ SEQUENCES = (
 )
 
 
-def vector_images(base: ControllerParams) -> dict[str, tuple[ControllerImage, tuple[str, ...]]]:
-    """The fixed images and which sequences each one runs."""
+def vector_params(base: ControllerParams
+                  ) -> dict[str, tuple[ControllerParams, int, tuple[str, ...]]]:
+    """The fixed images' designs: (params, LUT points, the sequences each one runs)."""
     every = tuple(seq.name for seq in SEQUENCES if seq.name not in ("speeds", "base"))
     tight = replace(base, torque_fs_nm=1.0, torque_limit_nm=0.4, t_f=0.0, lambda1=0.0,
                     kp=8.0, ki=300.0, kd=0.004, tau_g=1e-3, loop_bandwidth_hz=80.0,
                     t_yh_min_s=0.001)
+    default = LUT_POINTS_DEFAULT
     return {
-        "fcpid": (build_controller_image(base.with_features(FeatureFlag.fcpid())), every),
-        "pid": (build_controller_image(base.with_features(FeatureFlag.pid_baseline())), every),
-        "tight": (build_controller_image(tight.with_features(FeatureFlag.fcpid()), lut_points=33),
+        "fcpid": (base.with_features(FeatureFlag.fcpid()), default, every),
+        "pid": (base.with_features(FeatureFlag.pid_baseline()), default, every),
+        "tight": (tight.with_features(FeatureFlag.fcpid()), 33,
                   ("square", "reversals", "saturation", "extremes")),
-        "presliding": (build_controller_image(
-            base.with_features(FeatureFlag.fcpid_presliding())),
-            ("step", "square", "reversals", "saturation", "speeds", "base", "extremes")),
-        "presliding_tight": (build_controller_image(replace(
-            tight, presliding_stiffness_cw=15000.0, presliding_stiffness_ccw=6000.0,
-            dahl_exponent=0.5).with_features(FeatureFlag.fcpid_presliding()), lut_points=33),
-            ("speeds", "saturation", "extremes")),
+        "presliding": (base.with_features(FeatureFlag.fcpid_presliding()), default,
+                       ("step", "square", "reversals", "saturation", "speeds", "base",
+                        "extremes")),
+        "presliding_tight": (replace(tight, presliding_stiffness_cw=15000.0,
+                                     presliding_stiffness_ccw=6000.0, dahl_exponent=0.5
+                                     ).with_features(FeatureFlag.fcpid_presliding()), 33,
+                             ("speeds", "saturation", "extremes")),
     }
+
+
+def vector_images(base: ControllerParams) -> dict[str, tuple[ControllerImage, tuple[str, ...]]]:
+    """The fixed images and which sequences each one runs."""
+    return {name: (build_controller_image(params, lut_points=points), sequences)
+            for name, (params, points, sequences) in vector_params(base).items()}
 
 
 def generate(image: ControllerImage, seq: Sequence, seed: int) -> Iterator[tuple[int, ...]]:

@@ -243,16 +243,16 @@ def test_feedforward_matches_float_model(fcpid_image: ControllerImage,
     assert result.within_tolerance, result.worst_case
 
 
-@pytest.mark.parametrize("name", ["fcpid", "pid"])
+@pytest.mark.parametrize("name", ["fcpid", "pid", "presliding", "presliding_tight"])
 def test_whole_controller_within_derived_bound_of_float(name: str,
                                                         reference_params: ControllerParams
                                                         ) -> None:
     from protocol.image import parse_image
     from tools.fixed_vs_float import VECTORS
+    from tools.gen_vectors import vector_params
 
     image = parse_image((VECTORS / f"{name}.fcpimg").read_bytes())
-    features = FeatureFlag.fcpid() if name == "fcpid" else FeatureFlag.pid_baseline()
-    result = compare_controller(image, reference_params.with_features(features),
+    result = compare_controller(image, vector_params(reference_params)[name][0],
                                 vector_runs(name))
     assert result.compared_ticks > 0.99 * result.ticks
     assert result.within_bound, result
@@ -284,3 +284,95 @@ def test_position_mode_feedforward_follows_the_trajectory_speed(
         if n > 10:
             assert ctl.ff_q15 > 0
     assert signs >= {1, -1}  # r did change sign; the feed-forward did not follow it
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.integers(-(1 << 26), 1 << 26), min_size=1, max_size=200),
+       st.integers(1 << 20, INT32_MAX >> 2), st.integers(0, 300 << 23))
+def test_presliding_step_stays_bounded_and_moves_with_the_travel(travel: list[int],
+                                                                  bound: int, k: int) -> None:
+    from firmware_sim.controller import presliding_step_q31
+    from host.image_builder import presliding_shape_table
+
+    shape = presliding_shape_table(1.0, 129)
+    state = 0
+    for dx in travel:
+        new = presliding_step_q31(state, dx, bound, k, shape)
+        assert -bound <= new <= bound
+        # the state never moves against the travel (Dahl's law is monotonic in x)
+        assert (new - max(-bound, min(bound, state))) * dx >= 0
+        state = new
+
+
+def test_presliding_matches_dahls_law_in_float(reference_params: ControllerParams) -> None:
+    """The integer step against host.design.dahl_step over a reversal, exponent 1: the
+    shape table is exact there, so they agree to the rounding of the bound's Q15 LUT."""
+    from firmware_sim.controller import presliding_step_q31, stribeck_q15
+    from host.design import dahl_step
+
+    image = image_with(reference_params, FeatureFlag.fcpid_presliding())
+    s = image.header.scalings
+    c = image.coefficients
+    fixed, floating = 0, 0.0
+    lsb = s.torque_fs_nm / (1 << 15)
+    for n in range(600):
+        w = 0.004 if n < 300 else -0.004  # rad/s: a reversal halfway
+        w_q31 = s.speed_to_q31(w)
+        d, table, friction = ((c.cw, image.stribeck_cw, reference_params.cw) if w > 0 else
+                              (c.ccw, image.stribeck_ccw, reference_params.ccw))
+        bound = stribeck_q15(table, d, abs(w_q31)) << 16
+        fixed = presliding_step_q31(fixed, w_q31, bound, d.presliding_k_q23,
+                                    image.presliding_shape)
+        stiffness = (reference_params.presliding_stiffness_cw if w > 0
+                     else reference_params.presliding_stiffness_ccw)
+        floating = dahl_step(floating, s.speed_from_q31(w_q31) * s.period_s,
+                             stribeck_magnitude(friction, abs(w)), stiffness, 1.0)
+        assert abs(fixed / (1 << 31) * s.torque_fs_nm - floating) < 3 * lsb, n
+
+
+def test_presliding_replaces_the_static_zone_and_is_continuous_through_reversals(
+        reference_params: ControllerParams) -> None:
+    """The paper's static zone restarts the feed-forward from 0 at every reversal; this state
+    moves on from where it is: no tick moves it further than Dahl's law allows for that
+    tick's travel (the gain times the estimated speed, at full shape) plus what the bound
+    itself moved (eq 7 at the estimated speed), at any speed."""
+    from firmware_sim.vectors import read_vector
+    from tools.fixed_vs_float import VECTORS
+
+    image = image_with(reference_params, FeatureFlag.fcpid_presliding())
+    c = image.coefficients
+    k = max(c.cw.presliding_k_q23, c.ccw.presliding_k_q23)
+    ctl = FcpidController(image)
+    last, moved, last_bound = 0, 0, 0
+    for inp in read_vector(VECTORS / "presliding__speeds.csv").inputs:
+        ctl.tick(inp.gyro_q31, inp.mode, inp.ref, inp.pos_ref)
+        assert not ctl.static_active
+        w = ctl.r_est_q31
+        bound = abs(ctl.feedforward_q15(1 if w >= 0 else -1, w, None, 0))
+        allowed = ((k * abs(w)) >> 23 >> 16) + abs(bound - last_bound) + 1
+        last_bound = bound
+        assert abs(ctl.ff_q15 - last) <= allowed
+        moved = max(moved, abs(ctl.ff_q15 - last))
+        last = ctl.ff_q15
+    assert moved > 0
+
+
+def test_presliding_reaches_full_friction_in_a_time_that_scales_as_a_to_the_minus_half(
+        reference_params: ControllerParams) -> None:
+    """From rest under a constant reference acceleration a, the state has travelled the
+    pre-sliding range when x = a·t²/2 reaches it: the time to 90 % of the bound scales as
+    a**-1/2 (eq 12's law, with lambda_J = sqrt(2·J·x_90) for u_in = J·a)."""
+    image = image_with(reference_params, FeatureFlag.fcpid_presliding(),
+                       loop_bandwidth_hz=1e3)  # G_q as good as instant: the travel is the ref's
+    s = image.header.scalings
+    times = {}
+    for accel in (0.05, 0.2):  # rad/s²
+        ctl = FcpidController(image)
+        for n in range(1, 20_000):
+            w = accel * n * s.period_s
+            ctl.tick(s.speed_to_q31(w), SPEED, s.speed_to_q31(w))
+            bound = stribeck_magnitude(reference_params.cw, w)
+            if s.torque_from_q15(ctl.ff_q15) >= 0.9 * bound:
+                times[accel] = n * s.period_s
+                break
+    assert times[0.05] / times[0.2] == pytest.approx(2.0, rel=0.1)

@@ -259,7 +259,7 @@ def test_equal_counter_flashes_and_a_provisioned_downgrade_is_allowed(tmp_path: 
     assert program(h, signed(with_counter(new, 2).to_bytes()))["check"][4] == CheckStatus.OK
     assert h.drive.image == with_counter(new, 2) and h.drive.trial
     h.net.run(1100)  # healthy periods: confirmed
-    assert not h.drive.trial and boot_crc(path) == new.crc32
+    assert not h.drive.trial and boot_crc(path) == with_counter(new, 2).crc32
     lenient = replace(PROVISIONING, allow_lower_security_counter=True)
     _, flash2 = fresh(tmp_path, running)
     h2 = Harness(running, flash=flash2, provisioning=lenient)

@@ -38,7 +38,8 @@ def test_the_network_benchmark_runs_the_control_law(reference_params: Controller
 
 def test_the_flash_benchmark_flashes_a_signed_image(reference_params: ControllerParams) -> None:
     result = flash_throughput(reference_params, over_socketcand=False)
-    assert result["image_bytes"] == 6400 + 108  # the 1025-point image and its trailer
+    full = build_controller_image(reference_params, lut_points=1025).to_bytes()
+    assert result["image_bytes"] == len(full) + 108  # the 1025-point image and its trailer
     assert result["slot"] == "B" and result["bytes_per_s"] > 0
 
 

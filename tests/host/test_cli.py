@@ -22,7 +22,7 @@ def test_build_then_inspect_json_contract(built: Path, tmp_path: Path) -> None:
     report_path = tmp_path / "inspect.json"
     assert main(["image", "inspect", str(built), "--json", str(report_path)]) == 0
     r = json.loads(report_path.read_text())
-    assert r["format_version"] == 2 and r["security_counter"] == 0
+    assert r["format_version"] == 3 and r["security_counter"] == 0
     assert r["signature"] == {"signed": False, "key_fingerprint": None, "key_hash": None,
                               "trailer_bytes": 0}
     assert r["crc32"].startswith("0x") and r["period_s"] == 0.001
@@ -40,6 +40,18 @@ def test_build_then_inspect_json_contract(built: Path, tmp_path: Path) -> None:
     assert ff["torque_nm_cw"][0] == 0.0
     assert ff["torque_nm_cw"][-1] == pytest.approx(0.286, abs=1e-4)
     assert ff["torque_nm_ccw"][-1] == pytest.approx(-0.359, abs=1e-4)
+    ps = r["presliding"]
+    assert ps["dahl_exponent"] == 1.0 and ps["gain_cw"] == pytest.approx(6.0)  # 2·1500·4e-3/2
+    for d, sign in (("cw", 1), ("ccw", -1)):
+        curve = ps["curves"][d]
+        torque, travel = curve["torque_nm"], curve["travel_rad"]
+        top = len(travel) // 3
+        # from rest the state rises towards eq 7 at omega_s, then falls back through zero
+        # on the reversal and ends near the other direction's bound
+        assert torque[0] == 0.0 and sign * torque[top] > 0.9 * sign * torque[top - 10] > 0
+        assert sign * torque[-1] < 0 and abs(travel[-1]) == pytest.approx(travel[top] * sign,
+                                                                         rel=0.01)
+    assert r["raw"]["cw.presliding_k_q23"] == 6 << 23
 
 
 def test_pid_preset_builds_baseline(tmp_path: Path) -> None:

@@ -17,6 +17,8 @@ from host.report import best, comparison_header, comparison_rows
 from host.sequence import Rig
 from host.study import CONTROLLERS, DriveLab, Plan
 
+RESULT_KEYS = ("pid", "fcpid", "fcpid_presliding", "oracle")
+"""The demo's controllers and the bound, by JSON key."""
 CONTRACT = {
     "square": ("steady_state_error_deg_s", "response_time_ms", "overshoot_pct"),
     "ramp": ("lowest_smooth_speed_deg_s",),
@@ -35,7 +37,7 @@ def test_shortened_demo_end_to_end(tmp_path: Path) -> None:
     for d, truth in (("cw", 0.286), ("ccw", 0.359)):  # identified over the bus, near truth
         assert ident[d]["f_max"] == pytest.approx(truth, rel=0.05)
     for experiment, keys in CONTRACT.items():
-        for controller in ("pid", "fcpid", "oracle"):
+        for controller in RESULT_KEYS:
             entry = doc[experiment][controller]
             for key in keys:
                 assert key in entry
@@ -47,14 +49,14 @@ def test_shortened_demo_end_to_end(tmp_path: Path) -> None:
     assert doc["isolation"]["pid"]["base_amplitude_deg"] == pytest.approx(10.0, abs=0.01)
     assert doc["flash"]["trial"] is True and doc["flash"]["crc32"].startswith("0x")
     for name in ("report.md", "report.html", "params.toml", "fcpid.fcpimg",
-                 *(f"{e}_{c}.png" for e in CONTRACT for c in ("pid", "fcpid", "oracle"))):
+                 *(f"{e}_{c}.png" for e in CONTRACT for c in RESULT_KEYS)):
         assert (out / name).stat().st_size > 0, name
     md = (out / "report.md").read_text()
-    assert ("| metric | PID | FCPID | oracle (bound) | paper PID | paper FCPID | best |"
-            in md)
+    assert ("| metric | PID | FCPID | FCPID + pre-sliding | oracle (bound) | paper PID | "
+            "paper FCPID | best |" in md)
     assert "0.0328" in md and "-38.1" in md and "The oracle is not a controller" in md
     html = (out / "report.html").read_text()
-    assert html.count("data:image/png;base64,") == 9 and "<table>" in html
+    assert html.count("data:image/png;base64,") == 12 and "<table>" in html
 
 
 def _square_figures(seed: int) -> dict:

@@ -16,7 +16,7 @@ from host.client import DriveClient
 from host.image_builder import build_controller_image
 from host.keys import load_access_secret
 from host.params import ControllerParams
-from protocol.image import CRC_SIZE
+from protocol.image import CRC_SIZE, parse_image
 from protocol.uds import Did
 from tests.host import simproc
 from tests.keys import altered_after_signing
@@ -81,7 +81,8 @@ def test_signed_flash_confirm_restart_and_unauthentic_images_refused(
         monkeypatch.delenv("FCPID_KEYS")
         result = json.loads(result_file.read_text())
         assert {"bytes", "seconds", "bytes_per_s", "crc32", "slot"} <= set(result)
-        assert result["crc32"] == f"0x{new.crc32:08x}"
+        # the image CRC covers the header: the counter the signing set is in it
+        assert result["crc32"] == f"0x{parse_image(files['signed'].read_bytes()).crc32:08x}"
         assert result["slot"] == "B" and result["trial"]
         assert result["bytes"] == files["signed"].stat().st_size
         wait_confirmed(port, keys)

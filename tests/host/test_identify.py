@@ -38,7 +38,7 @@ from host.image_builder import build_controller_image
 from host.params import ControllerParams, load_params
 from host.sequence import Rig, RunTrace
 from host.tuning import ziegler_nichols
-from protocol.image import ControllerImage, FeatureFlag
+from protocol.image import ControllerImage, FeatureFlag, parse_image
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 TOLERANCE = {"f_max": 0.05, "f_k": 0.05, "m_v": 0.05, "omega_s": 0.25}
@@ -333,7 +333,9 @@ def test_cli_identify_with_a_given_omega_s_builds_the_image(
     params = load_params(out / "params.toml")
     assert (params.cw.omega_s, params.ccw.omega_s) == (0.0021, 0.0023)
     assert params.ccw.f_k == pytest.approx(0.107)
-    assert (tmp_path / "x.fcpimg").stat().st_size == 1024
+    image = parse_image((tmp_path / "x.fcpimg").read_bytes())
+    assert image.flags == FeatureFlag.fcpid()  # the default preset: the paper's
+    assert image.design.presliding_stiffness_cw > 0
     report = json.loads((out / "report.json").read_text())
     assert "error" not in report and len(report["warnings"]) == 2
     assert main(["identify", "--out", str(out), "--fallback-omega-s", "-1"]) == 2

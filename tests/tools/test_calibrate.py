@@ -128,8 +128,13 @@ def test_a_loop_damping_the_whole_curve_has_no_unstable_band() -> None:
     assert not stability["ccw"]["square_level_unstable"]
 
 
-def test_the_reference_pid_slides_steadily_at_0_3_and_oscillates_at_0_2_deg_s_ccw() -> None:
-    """Exp. 1's 0.2 °/s lies in the band where Table 1's curve falls faster than Kp damps."""
+def test_frictional_memory_keeps_the_reference_pid_sliding_where_the_curve_falls() -> None:
+    """Exp. 1's 0.2 °/s lies in the band where Table 1's curve falls faster than Kp damps: the
+    reference's PID, without its frictional memory, ends in a limit cycle there (ccw); with
+    the memory it slides steadily at 0.1, 0.2 and 0.3 °/s both ways."""
+    from dataclasses import replace
+
+    from firmware_sim.platform.config import MemoryConfig
     from firmware_sim.platform.config import reference_platform as ref
     from host.image_builder import build_controller_image
     from host.params import REFERENCE_PARAMS, load_params
@@ -140,10 +145,13 @@ def test_the_reference_pid_slides_steadily_at_0_3_and_oscillates_at_0_2_deg_s_cc
     platform = ref()
     tuned = ziegler_nichols(load_params(REFERENCE_PARAMS), platform).params
     image = build_controller_image(tuned.with_features(FeatureFlag.pid_baseline()))
-    holds = constant_speed_holds(CosimSequenceRunner(image, platform, seed=1),
-                                 image.header.scalings)
+    memoryless = replace(platform, memory=MemoryConfig(0.0, 0.0))
+    holds = {name: constant_speed_holds(CosimSequenceRunner(image, p, seed=1),
+                                        image.header.scalings)
+             for name, p in (("reference", platform), ("memoryless", memoryless))}
     for direction in ("cw", "ccw"):
-        assert holds[direction]["0.3"]["oscillating_runs"] == 0
-        assert holds[direction]["0.3"]["max_error_deg_s"] < 0.05
-    assert holds["ccw"]["0.2"]["oscillating_runs"] >= 1
-    assert holds["ccw"]["0.2"]["max_error_deg_s"] > 0.1
+        for speed, entry in holds["reference"][direction].items():
+            assert entry["oscillating_runs"] == 0, (direction, speed)
+            assert entry["max_error_deg_s"] < 0.05
+    assert holds["memoryless"]["ccw"]["0.2"]["oscillating_runs"] >= 1
+    assert holds["memoryless"]["ccw"]["0.2"]["max_error_deg_s"] > 0.1
