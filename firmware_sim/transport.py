@@ -36,6 +36,9 @@ OUTBOUND_QUEUE_FRAMES = 1024
 """Frames queued per socketcand client in this process, beyond the kernel's socket buffers."""
 SOCKET_SEND_BUFFER_BYTES = 16 * 1024
 """SO_SNDBUF asked for each socketcand client (Linux doubles it: 32 KiB, ~800 frame lines)."""
+RAWMODE_GRACE_S = 0.1
+"""After "< ok >" to rawmode, frames start this late for a client that sends nothing: python-can
+reads that "< ok >" with a single recv, which frames right behind it would corrupt."""
 SLCAN_WRITE_CHUNK_BYTES = 512
 """Largest single write to the SLCAN pty, well under its buffer, so a write select allowed
 never blocks."""
@@ -118,23 +121,35 @@ class _Client:
                         if command == "rawmode":
                             self.sock.sendall(b"< ok >")
                             state = "raw"
-                            # let the client read its "< ok >" on its own before frames flow
-                            threading.Timer(0.1, self.ready.set).start()
+                            # python-can's client reads its "< ok >" with one recv and wants
+                            # nothing after it: frames flow at its first command, or after
+                            # 0.1 s for a client that only listens
+                            threading.Timer(RAWMODE_GRACE_S, self._ready_if_open).start()
                         else:
                             self.sock.sendall(b"< error only rawmode is served >")
-                    elif command.startswith("send "):
-                        try:
-                            self.server.inbound.put((self.name, *parse_send(command)))
-                        except ValueError:
-                            self._count_malformed()
-                    elif command == "echo":
-                        self.enqueue(b"< echo >")  # the writer's turn: never mid-batch
                     else:
-                        self._count_malformed()
+                        # A command in rawmode proves the client has read its "< ok >":
+                        # frames may flow now. Before this, the answer to a request sent at
+                        # once was dropped for the first 0.1 s (services failed against a
+                        # drive that was already running).
+                        self.ready.set()
+                        if command.startswith("send "):
+                            try:
+                                self.server.inbound.put((self.name, *parse_send(command)))
+                            except ValueError:
+                                self._count_malformed()
+                        elif command == "echo":
+                            self.enqueue(b"< echo >")  # the writer's turn: never mid-batch
+                        else:
+                            self._count_malformed()
         except OSError:
             pass
         finally:
             self.close()
+
+    def _ready_if_open(self) -> None:
+        if not self.closed.is_set():
+            self.ready.set()
 
     def _count_malformed(self) -> None:
         self.malformed += 1
