@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 import ast
 import logging
+import select
+import socket
 import struct
 import threading
 import time
@@ -21,8 +23,9 @@ from dataclasses import dataclass, field
 import can
 import isotp
 import udsoncan
+from can.interfaces.socketcand import SocketCanDaemonBus
 from udsoncan.client import Client
-from udsoncan.connections import PythonIsoTpConnection
+from udsoncan.connections import BaseConnection
 
 from protocol import frames as fr
 from protocol import uds
@@ -31,6 +34,10 @@ from protocol.image import HEADER_SIZE, ImageHeader, parse_header
 from protocol.uds import Did, Routine, SegmentSpec, encode_segments
 
 logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
+# udsoncan and can-isotp log every timeout and failure they raise; the raised error is what the
+# user sees (one line, DriveError), so their log records would only repeat it
+for _name in ("UdsClient", "isotp", "Connection"):
+    logging.getLogger(_name).setLevel(logging.CRITICAL)
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser, node: bool = True) -> None:
@@ -80,10 +87,89 @@ def open_bus(args: argparse.Namespace) -> can.BusABC:
     if args.bitrate:
         kwargs["bitrate"] = args.bitrate
     try:
-        return can.Bus(**kwargs)
+        bus = can.Bus(**kwargs)
     except (can.CanError, OSError) as exc:  # no such interface, server, device or channel
         described = ", ".join(f"{key}={value}" for key, value in kwargs.items()) or "defaults"
         raise RuntimeError(f"cannot open the CAN bus ({described}): {exc}") from exc
+    if type(bus) is SocketCanDaemonBus:
+        bus.__class__ = WatchedSocketcandBus  # python-can built it; this adds what it lacks
+    return bus
+
+
+class WatchedSocketcandBus(SocketCanDaemonBus):
+    """python-can's socketcand client, which reads a connection the server closed as "no
+    frame" for ever (and spins on it), and raises OSError from a send into it. This one
+    raises :class:`can.CanOperationError` on both, once, and is silent after: python-can's
+    notifier hands the error to its listeners (:class:`BusLink`)."""
+
+    closed_by_server: str | None = None
+
+    def _socket(self) -> socket.socket | None:
+        return getattr(self, "_SocketCanDaemonBus__socket", None)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self.closed_by_server is not None:
+            time.sleep(timeout or 0.0)
+            return None, False
+        sock = self._socket()
+        buffered = getattr(self, "_SocketCanDaemonBus__message_buffer", None)
+        if sock is not None and not buffered:
+            try:
+                readable, _, _ = select.select([sock], [], [], timeout)
+                closed = bool(readable) and sock.recv(1, socket.MSG_PEEK) == b""
+            except OSError as exc:
+                closed, timeout = True, 0.0
+                self.closed_by_server = f"socketcand connection failed: {exc}"
+            if closed:
+                self.closed_by_server = (self.closed_by_server
+                                         or "the socketcand server closed the connection")
+                raise can.CanOperationError(self.closed_by_server)
+            if not readable:
+                return None, False
+            timeout = 0.0
+        return super()._recv_internal(timeout)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.closed_by_server is not None:
+            raise can.CanOperationError(self.closed_by_server)
+        try:
+            super().send(msg, timeout)
+        except OSError as exc:
+            self.closed_by_server = f"socketcand connection lost: {exc}"
+            raise can.CanOperationError(self.closed_by_server) from None
+
+
+class BusLinkError(RuntimeError):
+    """The bus stopped working under us: the socketcand server closed the connection, the
+    interface went down."""
+
+
+class BusLink(can.Listener):
+    """Whether the bus still works. python-can's notifier gives every listener the error its
+    receive thread met; ``on_lost`` callbacks then run in a thread of their own (the one that
+    noticed may be one they wait for)."""
+
+    def __init__(self) -> None:
+        self.error: str | None = None
+        self.on_lost: list[Callable[[], None]] = []
+
+    def on_message_received(self, msg: can.Message) -> None:
+        pass
+
+    def on_error(self, exc: Exception) -> None:
+        if self.error is None:
+            self.error = str(exc) or type(exc).__name__
+            for callback in self.on_lost:
+                threading.Thread(target=callback, daemon=True, name="bus-lost").start()
+
+    def check(self) -> None:
+        """Raise :class:`BusLinkError` once the bus has failed."""
+        if self.error is not None:
+            raise BusLinkError(f"lost the CAN bus: {self.error}")
+
+    def check_as_drive_error(self) -> None:
+        if self.error is not None:
+            raise DriveError(f"lost the CAN bus: {self.error}")
 
 
 @dataclass
@@ -192,6 +278,74 @@ class _RawCodec(udsoncan.DidCodec):
 
 ISO_TP_RX_TIMEOUT_MS = 1000
 """ISO 15765-2's N_Bs and N_Cr (ms): the floor of the client's transport receive timeouts."""
+LINK_POLL_S = 0.05
+"""A service waiting for its answer looks at the bus this often: a bus that failed ends the
+wait at once, not after the request's timeout."""
+
+
+class IsoTpConnection(BaseConnection):
+    """udsoncan's connection over a can-isotp transport layer, as udsoncan's own
+    ``PythonIsoTpConnection``, but it waits for an answer in slices of :data:`LINK_POLL_S` and
+    gives up as soon as ``link`` reports the bus lost (a blocked send is released by
+    :meth:`abort`)."""
+
+    def __init__(self, layer: isotp.TransportLayer, link: BusLink) -> None:
+        super().__init__("fcpid")
+        self.layer = layer
+        self.link = link
+        self.opened = False
+
+    def open(self) -> IsoTpConnection:
+        self.layer.start()
+        self.opened = True
+        return self
+
+    def __enter__(self) -> IsoTpConnection:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def is_open(self) -> bool:
+        return self.opened
+
+    def close(self) -> None:
+        self.layer.stop()
+        self.opened = False
+
+    def abort(self) -> None:
+        """End a blocked send now (it raises BlockingSendFailure); safe from any thread."""
+        if self.opened:
+            self.layer.stop_sending()
+
+    def specific_send(self, payload: bytes, timeout: float | None = None) -> None:
+        self.link.check()
+        try:
+            self.layer.send(payload, send_timeout=timeout)
+        except isotp.errors.BlockingSendFailure:
+            self.link.check()  # a send that failed because the bus went is that news
+            raise
+
+    def specific_wait_frame(self, timeout: float | None = None) -> bytes | None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            self.link.check()
+            left = LINK_POLL_S if deadline is None else min(LINK_POLL_S,
+                                                            deadline - time.monotonic())
+            frame = self.layer.recv(block=True, timeout=max(left, 0.0))
+            if frame is not None:
+                return bytes(frame)
+            if deadline is not None and time.monotonic() >= deadline:
+                raise udsoncan.exceptions.TimeoutException(
+                    f"no ISO-TP frame within {timeout:.3f} s")
+
+    def empty_rxqueue(self) -> None:
+        self.layer.stop_receiving()
+        self.layer.clear_rx_queue()
+
+    def empty_txqueue(self) -> None:
+        self.layer.stop_sending()
+        self.layer.clear_tx_queue()
 
 
 class DriveClient:
@@ -203,7 +357,8 @@ class DriveClient:
         self.node_id = node_id
         self.secret = secret
         self.reader = CyclicReader(node_id)
-        self.notifier = can.Notifier(bus, [self.reader], timeout=0.05)
+        self.link = BusLink()
+        self.notifier = can.Notifier(bus, [self.reader, self.link], timeout=0.05)
         address = isotp.Address(isotp.AddressingMode.Normal_11bits,
                                 txid=fr.can_id(Function.SERVICE_REQUEST, node_id),
                                 rxid=fr.can_id(Function.SERVICE_RESPONSE, node_id))
@@ -216,7 +371,11 @@ class DriveClient:
             bus, self.notifier, address=address,
             params={"blocking_send": True, "rx_flowcontrol_timeout": n_ms,
                     "rx_consecutive_frame_timeout": n_ms})
-        self.connection = PythonIsoTpConnection(self.stack)
+        self.stack.txfn = self._guarded(self.stack.txfn)
+        self.connection = IsoTpConnection(self.stack, self.link)
+        self.link.on_lost.append(self.connection.abort)
+        self.service_latencies_s: list[float] = []
+        """Wall time of every service exchange so far (request sent to answer read)."""
         config = dict(udsoncan.configs.default_client_config)
         config.update({
             "data_identifiers": {"default": _RawCodec},
@@ -228,6 +387,17 @@ class DriveClient:
         })
         self.uds = Client(self.connection, config=config)
         self.uds.open()
+
+    def _guarded(self, transmit: Callable[[isotp.CanMessage], None]
+                 ) -> Callable[[isotp.CanMessage], None]:
+        """can-isotp's transmit, which runs in its own thread: an exception there would kill
+        that thread with a traceback, so a failing bus is reported to :attr:`link` instead."""
+        def send(msg: isotp.CanMessage) -> None:
+            try:
+                transmit(msg)
+            except (can.CanError, OSError) as exc:
+                self.link.on_error(exc)
+        return send
 
     def close(self) -> None:
         try:
@@ -242,13 +412,43 @@ class DriveClient:
         self.close()
 
     def _call(self, fn: Callable, *args: object):
+        """One service exchange; every way it can fail is a one-line :class:`DriveError`."""
+        start = time.monotonic()
         try:
-            return fn(*args)
+            result = fn(*args)
         except udsoncan.exceptions.NegativeResponseException as exc:
             raise DriveError(f"drive {self.node_id} refused: {exc.response.code_name} "
                              f"(NRC 0x{exc.response.code:02x})", exc.response.code) from None
+        except BusLinkError as exc:
+            raise DriveError(str(exc)) from None
         except udsoncan.exceptions.TimeoutException:
+            self.link.check_as_drive_error()
             raise DriveError(f"drive {self.node_id} did not answer (timeout)") from None
+        except isotp.errors.BlockingSendFailure:
+            self.link.check_as_drive_error()
+            raise DriveError(f"drive {self.node_id} stopped answering in the middle of a "
+                             "request (no ISO-TP flow control)") from None
+        except (udsoncan.exceptions.InvalidResponseException,
+                udsoncan.exceptions.UnexpectedResponseException) as exc:
+            raise DriveError(f"drive {self.node_id} gave an invalid answer: {exc}") from None
+        except can.CanError as exc:
+            raise DriveError(f"CAN bus error: {exc}") from None
+        self.service_latencies_s.append(time.monotonic() - start)
+        return result
+
+    def send_frame(self, arbitration_id: int, data: bytes) -> None:
+        """One cyclic frame from the host (setpoint, rig control); DriveError if the bus
+        fails."""
+        self.link.check_as_drive_error()
+        try:
+            self.bus.send(can.Message(arbitration_id=arbitration_id, data=data,
+                                      is_extended_id=False))
+        except (can.CanError, OSError) as exc:
+            raise DriveError(f"CAN bus error: {exc}") from None
+
+    def check_link(self) -> None:
+        """DriveError once the bus has failed (for waits that send nothing)."""
+        self.link.check_as_drive_error()
 
     # -- services ------------------------------------------------------------------------
     def read(self, did: int) -> bytes:
@@ -308,10 +508,9 @@ class DriveClient:
         scale = round(friction_scale / fr.FRICTION_SCALE_LSB)
         if not 1 <= scale <= 0xFFFF:
             raise ValueError(f"friction scale {friction_scale} outside 1e-4..6.55")
-        self.bus.send(can.Message(
-            arbitration_id=fr.can_id(Function.RIG_CONTROL, self.node_id),
-            data=fr.RIG_CONTROL.encode(at_sync_tick & 0xFFFF, seed & 0xFFFF, scale, flags, 0),
-            is_extended_id=False))
+        self.send_frame(fr.can_id(Function.RIG_CONTROL, self.node_id),
+                        fr.RIG_CONTROL.encode(at_sync_tick & 0xFFFF, seed & 0xFFFF, scale,
+                                              flags, 0))
 
     def stop_sequence(self) -> None:
         self._call(self.uds.stop_routine, Routine.SEQUENCER)
@@ -323,9 +522,8 @@ class DriveClient:
 
     # -- cyclic --------------------------------------------------------------------------
     def setpoint(self, controlword: int, mode: int = 0, value: int = 0) -> None:
-        self.bus.send(can.Message(arbitration_id=fr.can_id(Function.SETPOINT, self.node_id),
-                                  data=fr.SETPOINT.encode(controlword, mode, 0, value),
-                                  is_extended_id=False))
+        self.send_frame(fr.can_id(Function.SETPOINT, self.node_id),
+                        fr.SETPOINT.encode(controlword, mode, 0, value))
 
     def state(self) -> DriveState:
         return DriveState(self.read(Did.DRIVE_STATE)[0])

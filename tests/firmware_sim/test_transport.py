@@ -317,3 +317,75 @@ def test_a_failing_bus_is_counted_and_the_simulation_runs_on(fcpid_image) -> Non
     assert len(on_the_bus) >= 40 * 7  # SYNC, sensor, actuator, telemetry ... every period
     assert port.counters == {"send_errors": len(on_the_bus), "receive_errors": 40,
                              "last_error": "send: Transmit buffer full"}
+
+
+def _listening_host(server: SocketcandServer, stop: threading.Event) -> threading.Thread:
+    """A host that reads everything (as ``fcpid monitor``), so the simulation runs on."""
+    sock = _raw_client(server)
+    sock.sendall(b"< open can0 >< rawmode >")
+
+    def read() -> None:
+        with sock:
+            while not stop.is_set():
+                try:
+                    if not sock.recv(65536):
+                        return
+                except OSError:
+                    return
+    thread = threading.Thread(target=read, daemon=True)
+    thread.start()
+    return thread
+
+
+def test_a_host_joining_a_running_bus_gets_its_first_answer(served) -> None:
+    """With a monitor attached the simulation runs on; a new client's first request, sent as
+    soon as python-can is connected, must be answered (its answer was dropped while the
+    server still held frames back from the newcomer, and the request timed out)."""
+    server, runner = served
+    stop = threading.Event()
+    monitor = _listening_host(server, stop)
+    try:
+        _wait_for_ticks(runner, 50)
+        for _ in range(3):
+            bus = can.Bus(interface="socketcand", host="127.0.0.1", port=server.address[1],
+                          channel="can0")
+            try:
+                with DriveClient(bus, 1, timeout_s=2.0) as client:
+                    assert client.read(0xFD00) == b"\x01"  # NODE_ID
+            finally:
+                bus.shutdown()
+    finally:
+        stop.set()
+        monitor.join(5)
+
+
+def _wait_for_ticks(runner: SimRunner, ticks: int, limit_s: float = 20) -> None:
+    deadline = time.monotonic() + limit_s
+    while runner.stats.ticks < ticks:
+        assert time.monotonic() < deadline, "the simulation does not run"
+        time.sleep(0.01)
+
+
+def test_a_server_that_goes_away_is_a_lost_bus_not_a_timeout(fcpid_image) -> None:
+    """The connection closes under a waiting request (the simulation died): the client says
+    the bus is lost instead of waiting out its timeout."""
+    import argparse
+
+    from host.client import DriveError, open_bus
+
+    server = SocketcandServer("127.0.0.1", 0)
+    with _running(server, fcpid_image):
+        args = argparse.Namespace(interface="socketcand", channel="can0", bitrate=None,
+                                  bus_kwargs=["host=127.0.0.1", f"port={server.address[1]}"])
+        bus = open_bus(args)
+        try:
+            with DriveClient(bus, 1, timeout_s=30.0) as client:
+                assert client.read(0xFD00) == b"\x01"
+                server.close()
+                with pytest.raises(DriveError, match="lost the CAN bus: the socketcand server "
+                                                     "closed the connection"):
+                    client.read(0xFD00)
+                with pytest.raises(DriveError, match="lost the CAN bus"):
+                    client.setpoint(0)
+        finally:
+            bus.shutdown()
