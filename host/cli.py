@@ -15,6 +15,7 @@ from typing import Any
 from rich.console import Console
 from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
+from rich.text import Text
 
 from host.jsonio import write_json
 from host.params import REFERENCE_PARAMS, ParamsError, load_params
@@ -24,8 +25,35 @@ EXIT_FAILED = 1
 EXIT_USAGE = 2
 EXIT_IMAGE_REFUSED = 3
 
-out = Console()
-err = Console(stderr=True, soft_wrap=True)
+PIPED_WIDTH = 1000
+"""Columns of output that goes to a file or a pipe: as wide as its widest table, never cut
+(rich would fit it into 80 columns and cut numbers)."""
+
+
+def _console(stderr: bool = False) -> Console:
+    """Human output. Never markup: paths, TOML section names and drive texts are printed as
+    they are (``[...]`` in them was eaten or raised rich's MarkupError)."""
+    stream = sys.stderr if stderr else sys.stdout
+    piped = not stream.isatty()
+    return Console(stderr=stderr, markup=False, highlight=False, soft_wrap=stderr or piped,
+                   width=PIPED_WIDTH if piped else None)
+
+
+out = _console()
+err = _console(stderr=True)
+
+
+def _tagged(tag: str, style: str, message: str) -> Text:
+    """``tag: message`` with the tag styled and the message as it is."""
+    return Text.assemble((tag, style), message)
+
+
+def warn(message: str) -> None:
+    err.print(_tagged("warning", "yellow", f": {message}"))
+
+
+def error(message: str) -> None:
+    err.print(_tagged("error", "red", f": {message}"))
 
 
 def _read_image(path: str):
@@ -190,22 +218,21 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.serve_socketcand:
         host, port = parse_endpoint(args.serve_socketcand)
         if not is_loopback(host):
-            err.print(f"[yellow]warning[/yellow]: serving on {host}, not loopback: other machines "
-                      "can reach this bus", highlight=False)
+            warn(f"serving on {host}, not loopback: other machines can reach this bus")
         server = SocketcandServer(host, port, channel="can0")
         ports.append(server)
         out.print(f"socketcand on {server.address[0]}:{server.address[1]}, channel can0 "
                   f"(python-can: -i socketcand --bus-kwargs host={server.address[0]} "
-                  f"port={server.address[1]} -c can0)", highlight=False)
+                  f"port={server.address[1]} -c can0)")
     if args.serial_pty:
         pty_port = SlcanPtyPort()
         ports.append(pty_port)
         out.print(f"SLCAN serial device on {pty_port.path} (python-can: -i slcan "
-                  f"-c {pty_port.path} -b 1000000)", highlight=False)
+                  f"-c {pty_port.path} -b 1000000)")
     if args.interface or (not ports and bus_configured(args)):
         bus = open_bus(args)
         ports.append(PythonCanPort(bus))
-        out.print(f"attached to {ports[-1].name.removeprefix('python-can:')}", highlight=False)
+        out.print(f"attached to {ports[-1].name.removeprefix('python-can:')}")
     if not ports and args.duration is None:
         raise ValueError("nothing to serve: give --serve-socketcand, --serial-pty, a python-can "
                          "bus (-i/-c), or --duration for a standalone run")
@@ -217,8 +244,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         pacing = "real time (a python-can bus cannot hold the simulation back)"
     else:
         pacing = "virtual time (paced by attached hosts)"
-    out.print(f"platform {args.platform or 'reference'}, drive node(s) {nodes}, {pacing}",
-              highlight=False)
+    out.print(f"platform {args.platform or 'reference'}, drive node(s) {nodes}, {pacing}")
 
     def stop(*_: object) -> None:
         # Only flags: the handler runs in the main thread between two bytecodes, possibly
@@ -255,26 +281,26 @@ def cmd_sim(args: argparse.Namespace) -> int:
                              "faults": d.counters.faults} for n, d in network.drives.items()},
               "ports": {port.name: port.counters for port in ports}}
     out.print(f"stopped after {stats.ticks} ticks ({report['sim_time_s']:.2f} s simulated, "
-              f"{stats.wall_s:.2f} s wall, bus load {network.bus.load:.0%})", highlight=False)
+              f"{stats.wall_s:.2f} s wall, bus load {network.bus.load:.0%})")
     for name, counters in report["ports"].items():
         failed = {k: v for k, v in counters.items() if k.endswith("errors") and v}
         if failed:
-            err.print(f"[yellow]warning[/yellow]: {name}: {failed} (last: "
-                      f"{counters.get('last_error')}); those frames never reached that bus",
-                      highlight=False)
+            warn(f"{name}: {failed} (last: {counters.get('last_error')}); those frames never "
+                 "reached that bus")
     if args.json:
         write_json(args.json, report)
     return 0
 
 
 def cmd_protocol_dbc(args: argparse.Namespace) -> int:
-    from host.dbc import dbc_text
+    from host.dbc import build_database
 
-    text = dbc_text(args.node or [1])
+    database = build_database(args.node or [1])
+    text = database.as_dbc_string()
     target = Path(args.output)
     target.parent.mkdir(parents=True, exist_ok=True)
     target.write_text(text, encoding="utf-8")
-    out.print(f"wrote {target} ({text.count('BO_ ')} messages)")
+    out.print(f"wrote {target} ({len(database.messages)} messages)")
     return 0
 
 
@@ -294,12 +320,12 @@ def cmd_telemetry_record(args: argparse.Namespace) -> int:
     finally:
         bus.shutdown()
     out.print(f"{result['ticks']} ticks to {result['trace']} and {result['csv']}; "
-              f"lost ticks: {result['lost_ticks']}", highlight=False)
+              f"lost ticks: {result['lost_ticks']}")
     if args.json:
         write_json(args.json, result)
     if not result["complete"]:
-        err.print(f"[red]error[/red]: incomplete recording ({result['ticks']} of "
-                  f"{result['ticks_requested']} ticks, {result['lost_ticks']} lost)")
+        error(f"incomplete recording ({result['ticks']} of {result['ticks_requested']} ticks, "
+              f"{result['lost_ticks']} lost)")
         return EXIT_FAILED
     return 0
 
@@ -456,18 +482,17 @@ def cmd_identify(args: argparse.Namespace) -> int:
     out.print(t)
     out.print(f"λ_J {result['lambda_j']:.5g} s·√(N·m), f_yh {result['f_yh']}; "
               f"{result['sim_time_s']:.1f} s simulated in {result['elapsed_s']:.1f} s; wrote "
-              + ", ".join(str(p) for p in written), highlight=False)
+              + ", ".join(str(p) for p in written))
     if args.json:
         write_json(args.json, document)
     for warning in result.get("warnings", []):
-        err.print(f"[yellow]warning[/yellow]: {warning}", highlight=False)
+        warn(warning)
     if "error" in result:
         err.print(f"error: {result['error']}. No params.toml or image was written; the "
                   "sweep (sweep.csv, friction_speed.png) shows which points were not steady. "
                   "Either identify again with a speed loop stiff enough to slide steadily at "
                   "those speeds, or give omega_s from elsewhere with --fallback-omega-s "
-                  "RAD_S[,RAD_S] (cw,ccw): the measured f_max, f_k and m_v are kept.",
-                  highlight=False)
+                  "RAD_S[,RAD_S] (cw,ccw): the measured f_max, f_k and m_v are kept.")
         return 1
     if args.build_image:
         params = load_params(params_path)
@@ -479,8 +504,8 @@ def cmd_identify(args: argparse.Namespace) -> int:
 
 
 def cmd_flash(args: argparse.Namespace) -> int:
-    from host.client import DriveClient, open_bus
-    from host.flash import check_compatible, flash_image
+    from host.client import DriveClient, DriveError, open_bus
+    from host.flash import await_confirmation, check_compatible, flash_image
 
     data = Path(args.image).read_bytes() if Path(args.image).exists() else None
     if data is None:
@@ -495,28 +520,51 @@ def cmd_flash(args: argparse.Namespace) -> int:
             if args.dry_run:
                 result = check_compatible(client, data)
                 out.print("compatible" if result["compatible"] else
-                          "[red]not compatible[/red]: " + "; ".join(result["problems"]))
+                          _tagged("not compatible", "red", ": " + "; ".join(result["problems"])))
             else:
                 with Progress(TextColumn("{task.description}"), BarColumn(),
                               TextColumn("{task.fields[rate]}"), console=err,
                               transient=True) as progress:
                     task = progress.add_task("flashing", total=len(data), rate="")
                     t0 = time.monotonic()
+                    sent_bytes = 0
 
                     def show(sent: int, total: int) -> None:
+                        nonlocal sent_bytes
+                        sent_bytes = sent
                         dt = max(time.monotonic() - t0, 1e-6)
                         progress.update(task, completed=sent, rate=f"{sent / dt / 1e3:.1f} KB/s")
-                    result = flash_image(client, data, progress=show)
-                state = "trial" if result["trial"] else "confirmed"
-                out.print(f"flashed {result['bytes']} bytes into slot {result['written_slot']} "
-                          f"at {result['bytes_per_s'] / 1e3:.1f} KB/s; running "
-                          f"{result['crc32']} from slot {result['slot']} ({state})",
-                          highlight=False)
+                    try:
+                        result = flash_image(client, data, progress=show)
+                    except DriveError as exc:
+                        if 0 < sent_bytes < len(data):
+                            raise DriveError(f"{exc} (after {sent_bytes} of {len(data)} bytes; "
+                                             "the drive keeps its running image)") from None
+                        raise
+                    if not args.no_wait:
+                        progress.update(task, description="waiting for the drive to confirm")
+                        result = await_confirmation(client, result)
+                _print_flash_result(result)
     finally:
         bus.shutdown()
     if args.json:
         write_json(args.json, result)
-    return 0 if result.get("compatible", True) else EXIT_IMAGE_REFUSED
+    if not result.get("compatible", True):
+        return EXIT_IMAGE_REFUSED
+    if result.get("state", "confirmed") != "confirmed":
+        error(f"the drive did not confirm the new image: {result['state']}")
+        return EXIT_FAILED
+    return 0
+
+
+def _print_flash_result(result: dict[str, Any]) -> None:
+    state = result.get("state", "trial: not confirmed yet (--no-wait)")
+    if state == "confirmed":
+        state = f"confirmed after {result['confirm_seconds']:.2f} s"
+    running = result.get("running_crc32", result["crc32"])
+    out.print(f"flashed {result['bytes']} bytes into slot {result['written_slot']} at "
+              f"{result['bytes_per_s'] / 1e3:.1f} KB/s; running {running} from slot "
+              f"{result['slot']} ({state})")
 
 
 def cmd_image_read(args: argparse.Namespace) -> int:
@@ -578,8 +626,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     out.print(_comparison_table(document, args.platform))
     out.print(f"{document['sim_time_s']:.1f} s simulated in {document['elapsed_s']:.1f} s "
               f"(seed {document['seed']}); wrote {out_dir / 'report.md'}, "
-              f"{out_dir / 'report.html'}, {out_dir / 'report.json'} and the plots",
-              highlight=False)
+              f"{out_dir / 'report.html'}, {out_dir / 'report.json'} and the plots")
     return 0
 
 
@@ -671,11 +718,10 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if args.experiment in document:
         for key, value in document[args.experiment].items():
             if not isinstance(value, dict):
-                out.print(f"{key}: {value if not isinstance(value, float) else f'{value:.4g}'}",
-                          highlight=False)
+                out.print(f"{key}: {value if not isinstance(value, float) else f'{value:.4g}'}")
     out.print(f"{document['sim_time_s']:.1f} s simulated in {document['elapsed_s']:.1f} s; "
               f"wrote {out_dir / (args.experiment + '.json')}"
-              + "".join(f", {p}" for p in plots), highlight=False)
+              + "".join(f", {p}" for p in plots))
     return 0
 
 
@@ -831,6 +877,10 @@ def build_parser() -> argparse.ArgumentParser:
     fl = verbs.add_parser("flash", help="deploy an image to a drive (verified, A/B, trial boot)")
     fl.add_argument("image", help="controller image file")
     fl.add_argument("--dry-run", action="store_true", help="only check compatibility")
+    fl.add_argument("--no-wait", action="store_true",
+                    help="return once the drive runs the new image on trial (default: wait "
+                         "until it has confirmed it, or rolled back, and exit 0 only when "
+                         "confirmed)")
     fl.add_argument("--secret", default="fcpid-demo-secret",
                     help="the drive's security secret (default: the emulator's)")
     fl.add_argument("--json", metavar="FILE", help="write the result as JSON")
@@ -858,20 +908,24 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if getattr(args, "json", None) == "-":
+        out.file = sys.stderr  # standard output carries the JSON document alone
     try:
         return int(args.func(args))
     except ImageError as exc:
-        err.print(f"[red]error[/red] image refused ({exc.code}): {exc}", highlight=False)
+        err.print(_tagged("error", "red", f" image refused ({exc.code}): {exc}"))
         return EXIT_IMAGE_REFUSED
     except (ParamsError, ValueError, OSError) as exc:
-        err.print(f"[red]error[/red]: {exc}", highlight=False)
+        error(str(exc))
         return EXIT_USAGE
     except KeyboardInterrupt:
         err.print("interrupted")
         return EXIT_FAILED
     except RuntimeError as exc:  # a drive refused, timed out, or a test found nothing
-        err.print(f"[red]error[/red]: {exc}", highlight=False)
+        error(str(exc))
         return EXIT_FAILED
+    finally:
+        out.file = None  # back to standard output (main may run again in this process)
 
 
 if __name__ == "__main__":

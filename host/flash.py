@@ -12,6 +12,7 @@ from typing import Any
 from udsoncan import MemoryLocation
 
 from host.client import DriveClient, DriveError
+from protocol.frames import DriveState
 from protocol.image import FORMAT_VERSION, parse_image
 from protocol.uds import CheckStatus, Did, Routine, Session
 
@@ -75,6 +76,7 @@ def flash_image(client: DriveClient, image_bytes: bytes,
         with client.reader.lock:
             if client.reader.counts["HEARTBEAT"] > heartbeats:
                 break
+        client.check_link()
         if time.monotonic() > deadline:
             raise DriveError("no heartbeat from the drive after the reset")
         time.sleep(0.01)
@@ -90,3 +92,41 @@ def flash_image(client: DriveClient, image_bytes: bytes,
             "transfer_seconds": transfer_s, "crc32": f"0x{image.crc32:08x}",
             "slot": SLOT_NAMES[boot_slot], "written_slot": SLOT_NAMES[slot],
             "trial": bool(trial), "format_version": version}
+
+
+CONFIRM_TIMEOUT_S = 30.0
+"""How long :func:`await_confirmation` waits, wall time. The drive confirms a trial image
+after 1000 healthy periods (1 s of drive time); a host-paced simulation may run slower."""
+CONFIRM_POLL_S = 0.05
+
+
+def await_confirmation(client: DriveClient, flashed: dict[str, Any],
+                       timeout_s: float = CONFIRM_TIMEOUT_S) -> dict[str, Any]:
+    """After :func:`flash_image`: wait until the drive has confirmed the trial image (it then
+    boots it on every reset) or rolled back, and say which. Returns ``flashed`` with
+    ``state`` ("confirmed", "rolled back" or "faulted on trial"), ``trial`` and
+    ``confirm_seconds``; :class:`DriveError` if neither happened within ``timeout_s``.
+
+    A host that leaves before the confirmation may leave the drive on trial: a reset then
+    rolls back (and a simulation in virtual time pauses as the last host goes)."""
+    start = time.monotonic()
+    expected = int(flashed["crc32"], 16)
+    while True:
+        running = struct.unpack(">I", client.read(Did.ACTIVE_IMAGE_CRC))[0]
+        slot, trial = client.read(Did.BOOT_STATE)
+        if running != expected:
+            state = "rolled back"
+        elif not trial:
+            state = "confirmed"
+        elif client.state() == DriveState.FAULT:
+            state = "faulted on trial"  # never confirmed: the next reset rolls back
+        else:
+            state = None
+        if state is not None:
+            return {**flashed, "state": state, "trial": bool(trial),
+                    "slot": SLOT_NAMES[slot], "running_crc32": f"0x{running:08x}",
+                    "confirm_seconds": time.monotonic() - start}
+        if time.monotonic() - start > timeout_s:
+            raise DriveError(f"the drive runs the new image on trial and did not confirm it "
+                             f"within {timeout_s:g} s")
+        time.sleep(CONFIRM_POLL_S)

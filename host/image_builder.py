@@ -12,6 +12,7 @@ import math
 from host.design import models, static_shape, stribeck_magnitude
 from host.params import ControllerParams, ParamsError
 from protocol.image import (
+    MAX_LUT_POINTS,
     ControllerCoefficients,
     ControllerImage,
     DesignRecord,
@@ -88,6 +89,9 @@ def quantized_header(params: ControllerParams) -> ImageHeader:
 def build_controller_image(params: ControllerParams,
                            lut_points: int = LUT_POINTS_DEFAULT) -> ControllerImage:
     """Quantise ``params`` into an image; raises ParamsError naming any unrepresentable value."""
+    if not 2 <= lut_points <= MAX_LUT_POINTS:
+        raise ParamsError(f"lut_points {lut_points}: a look-up table has 2..{MAX_LUT_POINTS} "
+                          "entries")
     if params.t_yh_min_s < params.period_s:
         raise ParamsError(f"static_zone.t_yh_min_s: {params.t_yh_min_s} is shorter than one "
                           f"period ({params.period_s} s)")

@@ -58,8 +58,6 @@ def node_images(nodes: list[int], image_path: str | None, params_path: str | Non
 
 def build_network(platform: PlatformConfig, nodes: list[int], image_path: str | None = None,
                   params_path: str | None = None, flash_path: str | None = None) -> Network:
-    from firmware_sim.flash import Flash
-
     if len(set(nodes)) != len(nodes):
         raise ValueError(f"--node given twice: {nodes}")
     for n in nodes:
@@ -67,9 +65,24 @@ def build_network(platform: PlatformConfig, nodes: list[int], image_path: str | 
             raise ValueError(f"--node {n}: node ids are 1..127")
     flashes = None
     if flash_path:
-        flashes = {n: Flash(flash_path if len(nodes) == 1 else f"{flash_path}.node{n}")
+        flashes = {n: _flash_file(flash_path if len(nodes) == 1 else f"{flash_path}.node{n}")
                    for n in nodes}
     return Network(platform, node_images(nodes, image_path, params_path), flashes=flashes)
+
+
+def _flash_file(path: str):
+    """The drive's flash kept in ``path``: created erased when missing (the drive then gets the
+    factory image); ValueError for a file that is not a drive's flash, which is never
+    overwritten."""
+    from firmware_sim.flash import Flash, read_boot_record
+
+    existed = Path(path).exists()
+    flash = Flash(path)  # ValueError for a file of the wrong size
+    if existed and read_boot_record(flash)[0] is None and any(b != 0xFF for b in flash.data):
+        raise ValueError(f"{path}: not a drive's flash file (no valid boot record, and not "
+                         "erased); it was left as it is. Give another file, or remove this one "
+                         "to start from the factory image")
+    return flash
 
 
 @contextmanager

@@ -151,3 +151,64 @@ def test_monitor_reports_state_and_rates(tmp_path: Path, fcpid_image) -> None:
     assert report["frames"]["SYNC"] > 100 and report["frames"]["TELEMETRY_A"] > 100
     assert report["heartbeat"]["state"] == 1  # switch-on disabled
     assert report["lost_ticks"] == 0 and report["emergencies"] == []
+
+
+# -- "Measured failures" 6 of issue 15: each a clear one-line error or correct output ---------
+def test_a_lut_of_one_point_is_a_usage_error(tmp_path: Path, capsys) -> None:
+    target = tmp_path / "x.fcpimg"
+    assert main(["image", "build", "--params", str(REFERENCE_PARAMS), "-o", str(target),
+                 "--lut-points", "1"]) == EXIT_USAGE
+    err = capsys.readouterr().err
+    assert err.strip() == "error: lut_points 1: a look-up table has 2..1025 entries"
+    assert not target.exists()
+
+
+def test_paths_and_section_names_with_brackets_are_printed_as_they_are(tmp_path: Path,
+                                                                       capsys) -> None:
+    odd = tmp_path / "run[/b]" / "x[red].fcpimg"  # rich read "[/b]" as markup and raised
+    assert main(["image", "build", "--params", str(REFERENCE_PARAMS), "-o", str(odd)]) == 0
+    assert f"wrote {odd} (" in capsys.readouterr().out and odd.exists()
+    bad = tmp_path / "p.toml"
+    bad.write_text("[foo]\nx = 1\n")
+    assert main(["image", "build", "--params", str(bad), "-o", str(tmp_path / "y")]) == EXIT_USAGE
+    assert "unknown section [foo]" in capsys.readouterr().err  # the name was eaten
+
+
+def test_json_to_standard_output_is_the_document_alone(tmp_path: Path, capsys) -> None:
+    assert main(["image", "build", "--params", str(REFERENCE_PARAMS), "-o",
+                 str(tmp_path / "x.fcpimg"), "--json", "-"]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["format_version"] == 1  # nothing else on stdout
+    assert "wrote" in captured.err
+
+
+def test_dbc_says_how_many_messages_it_wrote(tmp_path: Path, capsys) -> None:
+    import cantools
+
+    out = tmp_path / "fcpid.dbc"
+    assert main(["protocol", "dbc", "-o", str(out), "--node", "1", "--node", "2"]) == 0
+    count = len(cantools.database.load_file(str(out)).messages)
+    assert f"({count} messages)" in capsys.readouterr().out
+
+
+def test_sim_refuses_a_flash_file_that_is_not_one_and_leaves_it(tmp_path: Path,
+                                                               capsys) -> None:
+    from firmware_sim.flash import FLASH_SIZE
+
+    noise = tmp_path / "noise.flash"
+    content = bytes((i * 151 + 7) % 251 for i in range(FLASH_SIZE))
+    noise.write_bytes(content)
+    assert main(["sim", "--flash", str(noise), "--duration", "0.01"]) == EXIT_USAGE
+    assert "not a drive's flash file" in capsys.readouterr().err
+    assert noise.read_bytes() == content
+
+
+def test_piped_output_is_not_cut_to_80_columns(built: Path) -> None:
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "host.cli", "image", "inspect", str(built)],
+                          capture_output=True, text=True, check=True, timeout=60)
+    features = next(line for line in done.stdout.splitlines() if "features" in line)
+    assert "static_zone" in features and "variable_integral" in features  # one row, whole
+    assert "…" not in done.stdout and max(map(len, done.stdout.splitlines())) > 80
