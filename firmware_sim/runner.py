@@ -16,12 +16,15 @@ from typing import Protocol
 
 from firmware_sim.netsim import Network
 from firmware_sim.simbus import SimFrame
+from protocol.frames import HOST_BUS
 
 
 class Port(Protocol):
     name: str
     paces_simulation: bool
     """True when a slow receiver blocks :meth:`deliver` instead of losing frames."""
+    network_channel: str
+    """The network channel it serves (:data:`protocol.frames.HOST_BUS` if absent)."""
 
     @property
     def attached(self) -> bool: ...
@@ -60,8 +63,18 @@ class SimRunner:
     stop_requested: bool = False
 
     def __post_init__(self) -> None:
-        self._period_frames: list[SimFrame] = []
-        self.network.taps.append(self._period_frames.append)
+        self._period_frames: dict[str, list[SimFrame]] = {}
+        for name, bus in self.network.channels.items():
+            collected: list[SimFrame] = []
+            self._period_frames[name] = collected
+            bus.taps.append(collected.append)
+        self._served: list[tuple[Port, str]] = []
+        """Each port with the network channel it serves."""
+        for port in self.ports:
+            channel = getattr(port, "network_channel", HOST_BUS)
+            if channel not in self.network.channels:
+                raise ValueError(f"{port.name}: this network has no {channel} channel")
+            self._served.append((port, channel))
 
     @property
     def wall_clock_paced(self) -> bool:
@@ -92,17 +105,19 @@ class SimRunner:
         n = 0
         while not self.stop_requested and (ticks is None or n < ticks):
             self._wait_for_clients()
-            for port in self.ports:
+            for port, channel in self._served:
                 for sender, ident, data in port.drain():
                     self.stats.inbound_frames += 1
                     try:
-                        self.network.inject(ident, data, sender)
+                        self.network.inject(ident, data, sender, channel)
                     except ValueError:
                         self.stats.inbound_rejected += 1
             self.network.step()
-            frames, self._period_frames[:] = list(self._period_frames), []
-            for port in self.ports:
-                port.deliver(frames)
+            frames = {}
+            for name, collected in self._period_frames.items():
+                frames[name], collected[:] = list(collected), []
+            for port, channel in self._served:
+                port.deliver(frames[channel])
             n += 1
             self.stats.ticks += 1
             if realtime:

@@ -227,3 +227,35 @@ class SimBus:
     def load(self) -> float:
         """Fraction of elapsed virtual time the bus was busy."""
         return self.stats.busy_ns / self.now_ns if self.now_ns else 0.0
+
+
+class SimChannel(SimBus):
+    """A further CAN channel of the same simulation (the emulator's rig bus): arbitration,
+    pending frames, taps and statistics of its own, on the clock and the event queue of
+    ``first``. Events of both channels interleave in time order, and ``first.run_until`` runs
+    them all, so a frame on one channel that causes one on the other is never out of order.
+    ``first`` keeps plain attributes: the single-channel hot path is unchanged."""
+
+    def __init__(self, first: SimBus, bitrate: int | None = None) -> None:
+        self._first = first
+        now, limit = first.now_ns, first._limit_ns
+        super().__init__(bitrate or first.bitrate, first.exact_stuffing)
+        first.now_ns, first._limit_ns = now, limit  # SimBus.__init__ zeroed the shared clock
+        self._events = first._events
+        self._seq = first._seq
+
+    @property  # type: ignore[override]
+    def now_ns(self) -> int:
+        return self._first.now_ns
+
+    @now_ns.setter
+    def now_ns(self, value: int) -> None:
+        self._first.now_ns = value
+
+    @property
+    def _limit_ns(self) -> int:  # type: ignore[override]
+        return self._first._limit_ns
+
+    @_limit_ns.setter
+    def _limit_ns(self, value: int) -> None:
+        self._first._limit_ns = value

@@ -22,6 +22,7 @@ import can
 from can.interfaces.virtual import VirtualBus
 
 from firmware_sim.simbus import SimFrame
+from protocol.frames import HOST_BUS
 
 log = logging.getLogger(__name__)
 
@@ -88,9 +89,10 @@ def parse_send(command: str) -> tuple[int, bytes]:
 
 
 class _Client:
-    def __init__(self, sock: socket.socket, channel: str, server: SocketcandServer) -> None:
+    def __init__(self, sock: socket.socket, server: SocketcandServer) -> None:
         self.sock = sock
-        self.channel = channel
+        self.channel: str | None = None
+        """The channel it opened (one of the server's)."""
         self.server = server
         self.name = f"socketcand:{sock.getpeername()}"
         self.outbound: queue.Queue[bytes | None] = queue.Queue(OUTBOUND_QUEUE_FRAMES)
@@ -112,7 +114,10 @@ class _Client:
                 commands, buffer = parse_commands(buffer + chunk.decode("ascii", "replace"))
                 for command in commands:
                     if state == "open":
-                        if command.split()[:2] == ["open", self.channel]:
+                        words = command.split()
+                        if len(words) == 2 and words[0] == "open" and words[1] in \
+                                self.server.inbound_of:
+                            self.channel = words[1]
                             self.sock.sendall(b"< ok >")
                             state = "mode"
                         else:
@@ -135,7 +140,8 @@ class _Client:
                         self.ready.set()
                         if command.startswith("send "):
                             try:
-                                self.server.inbound.put((self.name, *parse_send(command)))
+                                self.server.inbound_of[self.channel].put(
+                                    (self.name, *parse_send(command)))
                             except ValueError:
                                 self._count_malformed()
                         elif command == "echo":
@@ -200,14 +206,26 @@ class _Client:
 
 
 class SocketcandServer:
-    """A socketcand-protocol server (rawmode) offering the simulated bus as ``channel``."""
+    """A socketcand-protocol server (rawmode) offering the simulated host bus as ``channel``
+    and each of ``more_channels`` (network channels such as the rig links ``rig1``, served
+    under their own names; :attr:`channel_ports` are their ports for the runner). The server
+    itself is the host bus's port."""
 
     paces_simulation = True
     """A client that reads slowly holds the simulation back (bounded buffers, no loss)."""
+    network_channel = HOST_BUS
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 29536, channel: str = "can0") -> None:
+    def __init__(self, host: str = "127.0.0.1", port: int = 29536, channel: str = "can0",
+                 more_channels: tuple[str, ...] = ()) -> None:
+        if channel in more_channels or len(set(more_channels)) != len(more_channels):
+            raise ValueError(f"socketcand channels must have distinct names: {channel!r}, "
+                             f"{', '.join(more_channels)}")
         self.channel = channel
         self.inbound: queue.Queue[tuple[str, int, bytes]] = queue.Queue()
+        self.inbound_of = {channel: self.inbound}
+        """Frames from the clients of each served channel."""
+        for name in more_channels:
+            self.inbound_of[name] = queue.Queue()
         self.clients: list[_Client] = []
         self.clients_served = 0
         self.malformed = 0
@@ -217,6 +235,8 @@ class SocketcandServer:
         self._listener = socket.create_server((host, port))
         self.address = self._listener.getsockname()
         self.name = f"socketcand:{self.address[0]}:{self.address[1]}"
+        self.channel_ports = [_ChannelPort(self, name) for name in more_channels]
+        """The ports of ``more_channels``, for the runner."""
         self._closed = threading.Event()  # ends the accept loop
         threading.Thread(target=self._accept, daemon=True, name="socketcand-accept").start()
 
@@ -229,7 +249,7 @@ class SocketcandServer:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_SEND_BUFFER_BYTES)
             with self._lock:
-                self.clients.append(_Client(sock, self.channel, self))
+                self.clients.append(_Client(sock, self))
                 self.clients_served += 1
 
     def count_malformed(self) -> None:
@@ -252,12 +272,15 @@ class SocketcandServer:
     def drain(self) -> Iterable[tuple[str, int, bytes]]:
         return _drained(self.inbound)
 
-    def deliver(self, frames: list[SimFrame]) -> None:
-        """Queue frames to every rawmode client but their sender (blocks while one is full)."""
+    def deliver(self, frames: list[SimFrame], channel: str | None = None) -> None:
+        """Queue frames to every rawmode client of ``channel`` (default: the host bus's) but
+        their sender (blocks while one is full)."""
         if not frames:
             return
+        channel = channel or self.channel
         with self._lock:
-            clients = [c for c in self.clients if c.ready.is_set() and not c.closed.is_set()]
+            clients = [c for c in self.clients if c.ready.is_set() and not c.closed.is_set()
+                       and c.channel == channel]
         for client in clients:
             for frame in frames:
                 if frame.sender != client.name:
@@ -273,6 +296,40 @@ class SocketcandServer:
         with self._lock:
             for c in self.clients:
                 c.close()
+
+
+class _ChannelPort:
+    """A further channel of a :class:`SocketcandServer` (a rig link): its port for the runner,
+    serving the network channel of the same name. The server decides whether hosts are
+    attached (on any channel) and is the one to close."""
+
+    paces_simulation = True
+
+    def __init__(self, server: SocketcandServer, channel: str) -> None:
+        self.server = server
+        self.channel = channel
+        self.network_channel = channel
+        self.name = f"{server.name}/{channel}"
+
+    @property
+    def attached(self) -> bool:
+        return self.server.attached
+
+    @property
+    def counters(self) -> dict[str, int]:
+        return {}
+
+    def drain(self) -> Iterable[tuple[str, int, bytes]]:
+        return _drained(self.server.inbound_of[self.channel])
+
+    def deliver(self, frames: list[SimFrame]) -> None:
+        self.server.deliver(frames, self.channel)
+
+    def request_stop(self) -> None:
+        self.server.request_stop()
+
+    def close(self) -> None:
+        pass
 
 
 class PythonCanPort:

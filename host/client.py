@@ -191,8 +191,15 @@ class CyclicReader(can.Listener):
         self.rows: list[dict[str, float | int]] = []
         self.keep_samples = False
         self.lost_ticks = 0
+        """Telemetry samples missing from the stream, at the drive's announced stride."""
         self.telemetry_ticks = 0
+        """Telemetry samples received (one per sending period, whatever the mask)."""
+        self.telemetry_stride: int | None = None
+        """The drive's telemetry divider, from its heartbeat (None until the first one)."""
+        self._unaccounted_steps: list[int] = []
         self.last_tick: int | None = None
+        self.first_tick: int | None = None
+        """The drive tick of the first sample, unwrapped as :attr:`rows` are."""
         self._unwrapped = -1
         self.emergencies: list[tuple[int, int]] = []
         self.sync_tick: int | None = None
@@ -226,15 +233,25 @@ class CyclicReader(can.Listener):
                     self.truth[tick] = (values["inertial_angle"], values["base_angle"])
             elif spec is fr.EMERGENCY:
                 self.emergencies.append((int(values["error_code"]), int(values["tick"])))
+            elif spec is fr.HEARTBEAT:
+                stride = int(values["telemetry_divider"])
+                if stride:
+                    self.telemetry_stride = stride
+                    for step in self._unaccounted_steps:  # seen before the stride was known
+                        self.lost_ticks += (step - 1) // stride
+                    self._unaccounted_steps.clear()
             if spec in fr.TELEMETRY_FRAMES:
                 tick = int(values["tick"])
-                if spec is fr.TELEMETRY_A:
+                if tick != self.last_tick:  # the first frame of a sample, whatever the mask
                     if self.last_tick is not None:
                         step = (tick - self.last_tick) & 0xFFFF
-                        self.lost_ticks += step - 1 if step else 0
+                        if self.telemetry_stride is None:
+                            self._unaccounted_steps.append(step)
+                        else:  # a step up to the stride is none lost (a change of stride)
+                            self.lost_ticks += (step - 1) // self.telemetry_stride
                         self._unwrapped += step
                     else:
-                        self._unwrapped = tick
+                        self._unwrapped = self.first_tick = tick
                     self.last_tick = tick
                     self.telemetry_ticks += 1
                     if self.keep_samples:
@@ -244,6 +261,12 @@ class CyclicReader(can.Listener):
                     for name, value in values.items():
                         if name != "tick":
                             row[TELEMETRY_COLUMNS.get(name, name)] = value
+
+
+    @property
+    def span_ticks(self) -> int:
+        """Drive ticks from the first sample to the latest, both included (0 before any)."""
+        return 0 if self.first_tick is None else self._unwrapped - self.first_tick + 1
 
 
 TELEMETRY_COLUMNS = {

@@ -15,17 +15,19 @@ control loop's frames on the bus.
 
 from __future__ import annotations
 
+import struct
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from host.client import DriveClient, DriveError
-from protocol.frames import RigFlag, SequencerState
+from protocol.frames import TELEMETRY_TRACKING, RigFlag, SequencerState
 from protocol.uds import Did, Nrc, SegmentSpec
 
-EXPERIMENT_TELEMETRY_MASK = 0x03
-"""Telemetry A and B: reference, feed-forward, measured speed and command (DID 0xFD23)."""
+EXPERIMENT_TELEMETRY_MASK = TELEMETRY_TRACKING
+"""Telemetry A and B: reference, feed-forward, measured speed and command (DID 0xFD23), every
+tick while the runner holds the axis: the axis under investigation gets full-rate telemetry."""
 FIRST_ARM_MARGIN_TICKS = 400
 MAX_ARM_MARGIN_TICKS = 25_000
 
@@ -74,14 +76,18 @@ class BusSequenceRunner:
         self.period_s = header.scalings.period_s
         self.margin = FIRST_ARM_MARGIN_TICKS
         self.sim_ticks = 0
-        if rig is not None:
-            client.write(Did.TELEMETRY_FRAMES, bytes((EXPERIMENT_TELEMETRY_MASK,)))
+        self._schedule = (client.read(Did.TELEMETRY_DIVIDER), client.read(Did.TELEMETRY_FRAMES))
+        client.write(Did.TELEMETRY_DIVIDER, struct.pack(">H", 1))
+        client.write(Did.TELEMETRY_FRAMES, bytes((EXPERIMENT_TELEMETRY_MASK,)))
 
     def close(self) -> None:
-        """Leave the rig idle (no truth frames, nothing pending) and telemetry complete."""
+        """Leave the rig idle (no truth frames, nothing pending) and the drive's telemetry
+        schedule as it was."""
         if self.rig is not None:
             self.client.rig_control(0, 0, 1.0, 0)
-            self.client.write(Did.TELEMETRY_FRAMES, b"\x0f")
+        divider, frames = self._schedule
+        self.client.write(Did.TELEMETRY_DIVIDER, divider)
+        self.client.write(Did.TELEMETRY_FRAMES, frames)
 
     def run(self, segments: list[SegmentSpec], base_motion: bool = False) -> RunTrace:
         """Run ``segments`` and return their telemetry (and truth, with a rig)."""
@@ -107,6 +113,7 @@ class BusSequenceRunner:
         while self.client.reader.sync_tick is None:
             if time.monotonic() > deadline:
                 raise DriveError("no SYNC on the bus")
+            self.client.check_link()
             time.sleep(0.005)
         return self.client.reader.sync_tick
 
@@ -135,6 +142,7 @@ class BusSequenceRunner:
             while self.client.reader.sync_tick < start + total + 2:
                 if time.monotonic() > deadline:
                     raise DriveError("sequence did not finish")
+                self.client.check_link()
                 time.sleep(0.01)
         while True:
             results = self.client.sequence_results()

@@ -57,7 +57,10 @@ def node_images(nodes: list[int], image_path: str | None, params_path: str | Non
 
 
 def build_network(platform: PlatformConfig, nodes: list[int], image_path: str | None = None,
-                  params_path: str | None = None, flash_path: str | None = None) -> Network:
+                  params_path: str | None = None, flash_path: str | None = None,
+                  rig_links: bool | None = None) -> Network:
+    """The network ``fcpid sim`` runs; ``rig_links``: each axis's plant frames on a link of
+    its own, off the host bus (None: for more than one axis)."""
     if len(set(nodes)) != len(nodes):
         raise ValueError(f"--node given twice: {nodes}")
     for n in nodes:
@@ -67,7 +70,8 @@ def build_network(platform: PlatformConfig, nodes: list[int], image_path: str | 
     if flash_path:
         flashes = {n: _flash_file(flash_path if len(nodes) == 1 else f"{flash_path}.node{n}")
                    for n in nodes}
-    return Network(platform, node_images(nodes, image_path, params_path), flashes=flashes)
+    return Network(platform, node_images(nodes, image_path, params_path), flashes=flashes,
+                   rig_bus=rig_links)
 
 
 def _flash_file(path: str):

@@ -1,12 +1,15 @@
 """``fcpid telemetry record`` and ``fcpid monitor``: capture and watch a drive's cyclic frames.
 
-Durations are counted in telemetry ticks (the drive's tick counter), never by the host clock;
-the wall clock only bounds how long we wait for them.
+Durations are counted in the drive's ticks (the tick counter its telemetry carries), never by
+the host clock; the wall clock only bounds how long we wait for them. The drive sends a sample
+every ``divider`` ticks (4 by default, announced in its heartbeat); ``--full-rate`` asks it for
+every tick while recording (:func:`recording_schedule`).
 """
 
 from __future__ import annotations
 
 import csv
+import struct
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -14,7 +17,8 @@ from typing import Any
 
 import can
 
-from host.client import TELEMETRY_COLUMNS, CyclicReader
+from host.client import TELEMETRY_COLUMNS, BusLink, CyclicReader, DriveClient
+from protocol.uds import Did
 
 TRACE_SUFFIXES = (".blf", ".asc", ".log")
 
@@ -23,9 +27,10 @@ def record(bus: can.BusABC, node_id: int, ticks: int, trace_path: Path,
            period_s: float = 1e-3, progress: Callable[[int], None] | None = None,
            wall_timeout_s: float | None = None,
            notifier: can.Notifier | None = None) -> dict[str, Any]:
-    """Record every frame to ``trace_path`` (python-can format by suffix) until ``ticks``
-    telemetry ticks of ``node_id`` arrived; write the decoded CSV beside it. ``notifier``: the
-    bus's existing notifier (python-can allows one per bus), e.g. a DriveClient's."""
+    """Record every frame to ``trace_path`` (python-can format by suffix) until the telemetry
+    of ``node_id`` spans ``ticks`` drive ticks; write the decoded CSV (one row per sample)
+    beside it. ``notifier``: the bus's existing notifier (python-can allows one per bus), e.g.
+    a DriveClient's."""
     if trace_path.suffix not in TRACE_SUFFIXES:
         raise ValueError(f"{trace_path}: trace format by suffix, one of {TRACE_SUFFIXES}")
     trace_path.parent.mkdir(parents=True, exist_ok=True)
@@ -40,24 +45,30 @@ def record(bus: can.BusABC, node_id: int, ticks: int, trace_path: Path,
         notifier.add_listener(reader)
     timeout = wall_timeout_s if wall_timeout_s is not None else 10.0 + 20 * ticks * period_s
     start = time.monotonic()
+    link = BusLink()
+    notifier.add_listener(link)
     try:
-        while reader.telemetry_ticks < ticks:
+        while reader.span_ticks < ticks:
             if time.monotonic() - start > timeout:
                 break
+            link.check()
             time.sleep(0.02)
             if progress:
-                progress(min(reader.telemetry_ticks, ticks))
+                progress(min(reader.span_ticks, ticks))
     finally:
         if own:
             notifier.stop()  # also stops (flushes and closes) the logger, as python-can does
         else:
-            notifier.remove_listener(logger)
-            notifier.remove_listener(reader)
+            for listener in (logger, reader, link):
+                notifier.remove_listener(listener)
             logger.stop()
     with reader.lock:
-        rows = reader.rows[:ticks]
+        end = (reader.first_tick or 0) + ticks
+        rows = [row for row in reader.rows if row["tick"] < end]
         lost = reader.lost_ticks
         counts = dict(reader.counts)
+        span = min(reader.span_ticks, ticks)
+        stride = reader.telemetry_stride
     csv_path = trace_path.with_suffix(".csv")
     columns = ["tick", *TELEMETRY_COLUMNS.values()]
     with csv_path.open("w", newline="", encoding="utf-8") as fh:
@@ -65,7 +76,20 @@ def record(bus: can.BusABC, node_id: int, ticks: int, trace_path: Path,
         writer.writeheader()
         for row in rows:
             writer.writerow({k: row.get(k, "") for k in columns})
-    return {"trace": str(trace_path), "csv": str(csv_path), "ticks": len(rows),
-            "ticks_requested": ticks, "lost_ticks": lost, "frames": counts,
-            "complete": len(rows) >= ticks and lost == 0,
+    return {"trace": str(trace_path), "csv": str(csv_path), "ticks": span,
+            "ticks_requested": ticks, "samples": len(rows), "telemetry_divider": stride,
+            "lost_ticks": lost, "frames": counts, "complete": span >= ticks and lost == 0,
             "wall_s": time.monotonic() - start}
+
+
+def recording_schedule(client: DriveClient, divider: int | None, mask: int | None
+                       ) -> tuple[int, int]:
+    """Set the drive's telemetry schedule for a recording (None: keep); returns the schedule
+    it had, to restore with the same call."""
+    before = (struct.unpack(">H", client.read(Did.TELEMETRY_DIVIDER))[0],
+              client.read(Did.TELEMETRY_FRAMES)[0])
+    if divider is not None:
+        client.write(Did.TELEMETRY_DIVIDER, struct.pack(">H", divider))
+    if mask is not None:
+        client.write(Did.TELEMETRY_FRAMES, bytes((mask,)))
+    return before

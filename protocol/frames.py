@@ -79,17 +79,30 @@ class Field:
         return 0, (1 << self.bits) - 1
 
 
+HOST_BUS = "host"
+"""The bus a real installation has: hosts, drives, the SYNC master."""
+RIG_BUS = "rig"
+"""The emulator's plant wiring: on a real drive the gyro and the motor are wired to the drive
+itself, so these frames exist only in the emulator. With several axes they run on a channel of
+their own (the rig bus), with one axis on the host's bus by default."""
+
+
 class FrameSpec:
-    """A cyclic frame: function code, fields, the construct Struct and a struct codec."""
+    """A cyclic frame: function code, fields, the construct Struct and a struct codec, and
+    where it travels: ``buses`` (:data:`HOST_BUS`, :data:`RIG_BUS`) and ``emulator_only``
+    (no real drive or host sends or needs it)."""
 
     def __init__(self, name: str, function: Function | None, fields: tuple[Field, ...],
-                 doc: str, sender: str, period: str) -> None:
+                 doc: str, sender: str, period: str, buses: tuple[str, ...] = (HOST_BUS,),
+                 emulator_only: bool = False) -> None:
         self.name = name
         self.function = function
         self.fields = fields
         self.doc = doc
         self.sender = sender
         self.period = period
+        self.buses = buses
+        self.emulator_only = emulator_only
         self.struct = Struct(*(f.name / f.kind for f in fields))
         self.length = self.struct.sizeof()
         self._codec = struct.Struct("<" + "".join(_STRUCT_CODES[f.kind] for f in fields))
@@ -154,20 +167,22 @@ class TelemetryFlag(enum.IntFlag):
 
 SYNC = FrameSpec("SYNC", None, (
     Field("tick", Int16ul, 1, "", "SYNC counter (wraps at 65536)"),
-), "Start of a control period; the platform samples its sensors on it", "platform", "T")
+), "Start of a control period; the platform samples its sensors on it", "platform", "T",
+    buses=(HOST_BUS, RIG_BUS))
 
 SENSOR = FrameSpec("SENSOR", Function.SENSOR, (
     Field("gyro_rate", Int32sl, SPEED_LSB_RAD_S, "rad/s", "inertial rate of the payload"),
     Field("encoder", Int16ul, 1, "count", "relative angle, low 16 bits of the encoder count"),
     Field("sync_tick", Int8ul, 1, "", "low byte of the SYNC counter it was sampled on"),
     Field("status", Int8ul, 1, "", "StatusBit flags"),
-), "Gyro and encoder sampled at SYNC", "platform", "T")
+), "Gyro and encoder sampled at SYNC", "platform", "T", buses=(RIG_BUS,), emulator_only=True)
 
 ACTUATOR = FrameSpec("ACTUATOR", Function.ACTUATOR, (
     Field("torque", Int32sl, TORQUE_LSB_NM, "N*m", "motor torque command"),
     Field("sync_tick", Int8ul, 1, "", "low byte of the SYNC counter it answers"),
     Field("enabled", Int8ul, 1, "", "1 when the drive is in operation enabled"),
-), "Torque command computed from the sensor frame of the same period", "drive", "T")
+), "Torque command computed from the sensor frame of the same period", "drive", "T",
+    buses=(RIG_BUS,), emulator_only=True)
 
 SETPOINT = FrameSpec("SETPOINT", Function.SETPOINT, (
     Field("controlword", Int16ul, 1, "", "CiA 402 controlword"),
@@ -181,34 +196,38 @@ TELEMETRY_A = FrameSpec("TELEMETRY_A", Function.TELEMETRY_A, (
     Field("tick", Int16ul, 1, "", "drive tick counter (low 16 bits)"),
     Field("reference", Int32sl, SPEED_LSB_RAD_S, "rad/s", "speed reference r"),
     Field("feedforward", Int16sl, TERM_LSB_NM, "N*m", "friction feed-forward"),
-), "Telemetry 1/4: reference and feed-forward", "drive", "T (divider)")
+), "Telemetry 1/4: reference and feed-forward", "drive", "T × divider")
 
 TELEMETRY_B = FrameSpec("TELEMETRY_B", Function.TELEMETRY_B, (
     Field("tick", Int16ul, 1, "", "drive tick counter (low 16 bits)"),
     Field("measured", Int32sl, SPEED_LSB_RAD_S, "rad/s", "measured speed the tick used"),
     Field("command", Int16sl, TERM_LSB_NM, "N*m", "torque command"),
-), "Telemetry 2/4: measured speed and command", "drive", "T (divider)")
+), "Telemetry 2/4: measured speed and command", "drive", "T × divider")
 
 TELEMETRY_C = FrameSpec("TELEMETRY_C", Function.TELEMETRY_C, (
     Field("tick", Int16ul, 1, "", "drive tick counter (low 16 bits)"),
     Field("u_p", Int16sl, TERM_LSB_NM, "N*m", "proportional term"),
     Field("u_i", Int16sl, TERM_LSB_NM, "N*m", "integral term"),
     Field("u_d", Int16sl, TERM_LSB_NM, "N*m", "derivative term"),
-), "Telemetry 3/4: PID terms", "drive", "T (divider)")
+), "Telemetry 3/4: PID terms", "drive", "T × divider")
 
 TELEMETRY_D = FrameSpec("TELEMETRY_D", Function.TELEMETRY_D, (
     Field("tick", Int16ul, 1, "", "drive tick counter (low 16 bits)"),
     Field("u_g", Int16sl, TERM_LSB_NM, "N*m", "acceleration feedback (subtracted)"),
     Field("state", Int8ul, 1, "", "CiA 402 state (DriveState)"),
     Field("flags", Int8ul, 1, "", "TelemetryFlag bits | mode << 4"),
-), "Telemetry 4/4: acceleration feedback, state, flags", "drive", "T (divider)")
+), "Telemetry 4/4: acceleration feedback, state, flags", "drive", "T × divider")
 
 HEARTBEAT = FrameSpec("HEARTBEAT", Function.HEARTBEAT, (
     Field("state", Int8ul, 1, "", "CiA 402 state (DriveState)"),
     Field("mode", Int8ul, 1, "", "ControlMode"),
     Field("sequencer", Int8ul, 1, "", "SequencerState"),
     Field("error_register", Int8ul, 1, "", "CANopen error register (bit 0: generic)"),
-), "Liveness and state", "drive", "100 ms")
+    Field("telemetry_divider", Int16ul, 1, "", "telemetry every this many SYNCs (0: off)"),
+    Field("telemetry_frames", Int8ul, 1, "", "telemetry frames sent: bit 0 = A ... bit 3 = D"),
+), "Liveness, state and the telemetry schedule (sent at once when any of them changes, so a "
+   "listener knows the telemetry stride before the first frame at the new rate)", "drive",
+   "100 ms")
 
 EMERGENCY = FrameSpec("EMERGENCY", Function.EMERGENCY, (
     Field("error_code", Int16ul, 1, "", "FaultCode"),
@@ -246,7 +265,7 @@ RIG_CONTROL = FrameSpec("RIG_CONTROL", Function.RIG_CONTROL, (
     Field("reserved", Int8ul, 1, "", "0"),
 ), "Emulator test rig only (no drive uses it): restart an axis in a defined state at a "
    "given SYNC, so that an experiment armed for the same tick is reproducible", "host",
-   "event")
+   "event", emulator_only=True)
 
 RIG_TRUTH = FrameSpec("RIG_TRUTH", Function.RIG_TRUTH, (
     Field("tick", Int16ul, 1, "", "SYNC counter of the sampling instant"),
@@ -255,12 +274,51 @@ RIG_TRUTH = FrameSpec("RIG_TRUTH", Function.RIG_TRUTH, (
     Field("base_angle", Int16sl, BASE_ANGLE_LSB_RAD, "rad", "base angle"),
 ), "Emulator test rig only: ground truth sampled at SYNC (the reference sensor of a real "
    "rig), sent after the period's actuator frame so it never delays the control loop",
-   "platform", "T (RigFlag.TRUTH)")
+   "platform", "T (RigFlag.TRUTH)", emulator_only=True)
 
 CYCLIC_FRAMES: tuple[FrameSpec, ...] = (SYNC, SENSOR, ACTUATOR, SETPOINT, TELEMETRY_A,
                                         TELEMETRY_B, TELEMETRY_C, TELEMETRY_D, HEARTBEAT,
                                         EMERGENCY, RIG_CONTROL, RIG_TRUTH)
 TELEMETRY_FRAMES = (TELEMETRY_A, TELEMETRY_B, TELEMETRY_C, TELEMETRY_D)
+
+# -- the telemetry schedule -------------------------------------------------------------------
+TELEMETRY_ALL = 0x0F
+"""Telemetry frame mask with every frame (bit 0 = A ... bit 3 = D)."""
+TELEMETRY_TRACKING = 0x03
+"""A and B: reference, feed-forward, measured speed and command; what the experiments and
+identification read, and the default stream."""
+TELEMETRY_DIVIDER_DEFAULT = 4
+"""Telemetry every 4th SYNC by default: reference, measured speed and command at 250 Hz per
+axis, so three axes and their services fit on one 1 Mbit/s bus (SPEC.md, "Worst-case bus
+load"). One axis under investigation runs divider 1: every tick."""
+TELEMETRY_MASK_DEFAULT = TELEMETRY_TRACKING
+
+
+def telemetry_phase(node_id: int, divider: int) -> int:
+    """The SYNC counter phase (0..divider-1) of node ``node_id``'s telemetry: axes take turns,
+    so at divider 4 nodes 1, 2 and 3 never send in the same period."""
+    return (node_id - 1) % divider if divider else 0
+
+
+def telemetry_due(sync_counter: int, node_id: int, divider: int) -> bool:
+    """Whether node ``node_id`` sends telemetry in the period of SYNC ``sync_counter`` (16-bit).
+    A divider that does not divide 65536 has one shorter interval where the counter wraps."""
+    return divider > 0 and (sync_counter - telemetry_phase(node_id, divider)) % divider == 0
+
+
+def heartbeat_phase(node_id: int, heartbeat_ticks: int) -> int:
+    """The period (0..heartbeat_ticks-1) of each heartbeat interval in which node ``node_id``
+    sends its periodic heartbeat: one the default telemetry schedule leaves free (the last of
+    every :data:`TELEMETRY_DIVIDER_DEFAULT` periods), a different one per node, so no period
+    carries two heartbeats or a heartbeat and telemetry."""
+    d = TELEMETRY_DIVIDER_DEFAULT
+    return (d * (node_id - 1) + d - 1) % heartbeat_ticks
+
+
+def buses_of(arbitration_id: int) -> tuple[str, ...]:
+    """The buses a frame with this identifier travels on (services: the host bus)."""
+    known = frame_for_id(arbitration_id)
+    return known[0].buses if known is not None else (HOST_BUS,)
 
 
 class DriveState(enum.IntEnum):

@@ -7,6 +7,7 @@ definitions in ``protocol`` (one definition per fact).
 from __future__ import annotations
 
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -23,12 +24,14 @@ RATE_HZ = 1000
 
 
 def frame_tables() -> str:
-    out = ["| frame | identifier | bytes | sender | period | meaning |",
-           "|---|---|---|---|---|---|"]
+    out = ["| frame | identifier | bytes | sender | period | bus | on a real drive's bus | "
+           "meaning |", "|---|---|---|---|---|---|---|---|"]
     for spec in fr.CYCLIC_FRAMES:
         ident = "0x080" if spec.function is None else f"0x{int(spec.function):03X} + node"
+        buses = " and ".join("rig links" if b == fr.RIG_BUS else "host" for b in spec.buses)
+        real = "no (emulator only)" if spec.emulator_only else "yes"
         out.append(f"| {spec.name} | {ident} | {spec.length} | {spec.sender} | {spec.period} "
-                   f"| {spec.doc} |")
+                   f"| {buses} | {real} | {spec.doc} |")
     for spec in fr.CYCLIC_FRAMES:
         out += ["", f"**{spec.name}** (little-endian)", "",
                 "| byte | field | type | scale | unit | meaning |", "|---|---|---|---|---|---|"]
@@ -41,30 +44,76 @@ def frame_tables() -> str:
     return "\n".join(out)
 
 
+def _bits(*specs: fr.FrameSpec) -> int:
+    return sum(worst_case_frame_bits(spec.length) for spec in specs)
+
+
+HEARTBEAT_PERIODS = 100
+"""A drive's heartbeat interval in periods (firmware_sim's DriveConfig default)."""
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """One bus configuration: frames every period; ``streaming`` axes with the default
+    telemetry (A and B every :data:`protocol.frames.TELEMETRY_DIVIDER_DEFAULT` periods, the
+    axes' phases distinct); ``heartbeats`` drives (each in a period of its own)."""
+
+    label: str
+    every_period: tuple[fr.FrameSpec, ...]
+    streaming: int
+    heartbeats: int
+
+    def mean_bits(self) -> float:
+        return (_bits(*self.every_period)
+                + self.streaming * _bits(fr.TELEMETRY_A, fr.TELEMETRY_B)
+                / fr.TELEMETRY_DIVIDER_DEFAULT
+                + self.heartbeats * _bits(fr.HEARTBEAT) / HEARTBEAT_PERIODS)
+
+    def busiest_bits(self) -> int:
+        """The every-period frames and one axis's decimated telemetry, or a heartbeat."""
+        streamed = _bits(fr.TELEMETRY_A, fr.TELEMETRY_B) if self.streaming else 0
+        beat = _bits(fr.HEARTBEAT) if self.heartbeats else 0
+        return _bits(*self.every_period) + max(streamed, beat)
+
+
+def _share(bits: float) -> str:
+    return f"{bits * RATE_HZ / BITRATE:.1%}"
+
+
+INVESTIGATED = (fr.TELEMETRY_A, fr.TELEMETRY_B)
+SCHEDULES = (
+    Schedule("three axes, host bus (plant frames on the rig links): telemetry A+B at 250 Hz "
+             "per axis", (fr.SYNC,), 3, 3),
+    Schedule("three axes, host bus, one axis under investigation: its A+B every period",
+             (fr.SYNC, *INVESTIGATED), 2, 3),
+    Schedule("... and the emulator's RIG_TRUTH for it (experiments)",
+             (fr.SYNC, *INVESTIGATED, fr.RIG_TRUTH), 2, 3),
+    Schedule("... the axis under investigation with all four telemetry frames every period, "
+             "no RIG_TRUTH (over budget: a bench with fewer axes)",
+             (fr.SYNC, *fr.TELEMETRY_FRAMES), 2, 3),
+    Schedule("one rig link (emulator only): SYNC, sensor, actuator",
+             (fr.SYNC, fr.SENSOR, fr.ACTUATOR), 0, 0),
+    Schedule("one axis, one bus (the default for one axis: plant frames on the host bus)",
+             (fr.SYNC, fr.SENSOR, fr.ACTUATOR), 1, 1),
+    Schedule("one axis, one bus, during an experiment (A+B every period, RIG_TRUTH)",
+             (fr.SYNC, fr.SENSOR, fr.ACTUATOR, *INVESTIGATED, fr.RIG_TRUTH), 0, 1),
+    Schedule("one axis, one bus, every frame every period (the schedule before issue 15)",
+             (fr.SYNC, fr.SENSOR, fr.ACTUATOR, *fr.TELEMETRY_FRAMES), 0, 1),
+)
+"""The configurations SPEC.md states (the default heartbeat phases keep at most one frame of
+telemetry or one heartbeat of the decimated axes in any period)."""
+
+
 def bus_load_table() -> str:
-    per_period = [(fr.SYNC, 1), (fr.SENSOR, 1), (fr.ACTUATOR, 1), *((t, 1) for t in
-                                                                  fr.TELEMETRY_FRAMES)]
-    out = ["| frame (per axis, every period) | worst-case bits incl. stuffing and intermission |",
-           "|---|---|"]
-    total = 0
-    for spec, n in per_period:
-        bits = worst_case_frame_bits(spec.length) * n
-        total += bits
-        out.append(f"| {spec.name} | {bits} |")
-    heartbeat = worst_case_frame_bits(fr.HEARTBEAT.length) / 100
-    total_axis = total - worst_case_frame_bits(fr.SYNC.length)
-    out.append(f"| HEARTBEAT (every 100 periods) | {heartbeat:.2f} |")
-    out.append(f"| **one axis** | **{total + heartbeat:.0f} bits = "
-               f"{(total + heartbeat) * RATE_HZ / BITRATE:.1%} of 1 Mbit/s at 1 kHz** |")
-    without = total - sum(worst_case_frame_bits(t.length) for t in fr.TELEMETRY_FRAMES)
-    out.append(f"| one axis, telemetry off (divider 0) | {without + heartbeat:.0f} bits = "
-               f"{(without + heartbeat) * RATE_HZ / BITRATE:.1%} |")
-    out.append(f"| each further axis (SYNC is shared) | {total_axis + heartbeat:.0f} bits = "
-               f"{(total_axis + heartbeat) * RATE_HZ / BITRATE:.1%} |")
-    rig = without + sum(worst_case_frame_bits(spec.length)
-                        for spec in (fr.TELEMETRY_A, fr.TELEMETRY_B, fr.RIG_TRUTH))
-    out.append(f"| one axis during an experiment (telemetry A+B, RIG_TRUTH) | "
-               f"{rig + heartbeat:.0f} bits = {(rig + heartbeat) * RATE_HZ / BITRATE:.1%} |")
+    out = ["| frame | worst-case bits incl. stuffing and intermission |", "|---|---|"]
+    for spec in fr.CYCLIC_FRAMES:
+        out.append(f"| {spec.name} | {worst_case_frame_bits(spec.length)} |")
+    out += ["", "| configuration (1 Mbit/s, T = 1 ms, worst-case stuffing) | mean bits per "
+            "period | mean load | busiest period |", "|---|---|---|---|"]
+    for schedule in SCHEDULES:
+        mean = schedule.mean_bits()
+        out.append(f"| {schedule.label} | {mean:.1f} | {_share(mean)} | "
+                   f"{_share(schedule.busiest_bits())} |")
     return "\n".join(out)
 
 

@@ -59,8 +59,10 @@ class DriveConfig:
     secret: bytes = b"fcpid-demo-secret"
     watchdog_ticks: int = 10
     heartbeat_ticks: int = 100
-    """Heartbeat period in control periods (and at once on every state change)."""
-    telemetry_divider: int = 1
+    """Heartbeat period in control periods, at the node's phase (``fr.heartbeat_phase``), and
+    at once on every change of state or telemetry schedule."""
+    telemetry_divider: int = fr.TELEMETRY_DIVIDER_DEFAULT
+    """Telemetry every this many SYNCs, at the node's phase (DID TELEMETRY_DIVIDER)."""
     compute_slot_ns: int = 100_000
     serial_number: str = "SIM-0001"
     firmware_version: str = "fcpid-drive-sim 0.1.0"
@@ -71,7 +73,7 @@ class DriveConfig:
     """A trial image is confirmed after this many healthy control periods."""
     encoder_counts_per_rev: int = 1 << 20
     """Resolution of the axis encoder the drive is wired to (the base-rate estimate needs it)."""
-    telemetry_mask: int = 0x0F
+    telemetry_mask: int = fr.TELEMETRY_MASK_DEFAULT
     """Telemetry frames sent (bit 0 = A ... bit 3 = D); DID TELEMETRY_FRAMES."""
 
 
@@ -208,6 +210,7 @@ class DriveNode:
         self.encoder_last: int | None = None
         self.telemetry_divider = self.config.telemetry_divider
         self.telemetry_mask = self.config.telemetry_mask
+        self._telemetry_phase = fr.telemetry_phase(self.node_id, self.telemetry_divider)
         self.watchdog_ticks = self.config.watchdog_ticks
         self.motion_threshold_q31 = self.image.header.scalings.speed_to_q31(
             DEFAULT_MOTION_THRESHOLD_RAD_S)
@@ -323,7 +326,9 @@ class DriveNode:
             self.sequencer.abort()
         if state != self.state:
             self.state = state
-            self.heartbeat_due = 0
+            # due now: the next tick sends it after its own frames. (Due at 0, the timer sent
+            # it at the period's end, where on a shared bus it delayed the next SYNC.)
+            self.heartbeat_due = self.now_ns
 
     def fault(self, code: FaultCode) -> None:
         """Enter FAULT: torque zero, sequence aborted, emergency frame, fault logged."""
@@ -382,8 +387,10 @@ class DriveNode:
                       fr.ACTUATOR.encode(s.q15_to_unm(cmd) if enabled else 0,
                                          self.sync_tick & 0xFF, enabled), slot)
         divider = self.telemetry_divider
-        # in the programming session the axis is disabled: its bus time goes to the download
-        if divider and tick % divider == 0 and self.services.session != _PROGRAMMING:
+        # every divider-th SYNC at this node's phase (axes take turns); in the programming
+        # session the axis is disabled: its bus time goes to the download
+        if (divider and (self.sync_tick - self._telemetry_phase) % divider == 0
+                and self.services.session != _PROGRAMMING):
             t16 = tick & 0xFFFF
             mask = self.telemetry_mask
             tel_ids = self._telemetry_ids
@@ -414,8 +421,24 @@ class DriveNode:
     def _heartbeat(self, delay_ns: int = 0) -> None:
         self.transmit(self.ids[Function.HEARTBEAT], fr.HEARTBEAT.encode(
             int(self.state), self.reference_mode(), int(self.sequencer.state),
-            int(self.state == _FAULT)), delay_ns)
-        self.heartbeat_due = self.now_ns + self.config.heartbeat_ticks * self.period_ns
+            int(self.state == _FAULT), self.telemetry_divider, self.telemetry_mask), delay_ns)
+        # The next one is due at the node's phase of the heartbeat interval (a period of its
+        # own, free of telemetry: fr.heartbeat_phase). Axes that boot together stay apart;
+        # after an event heartbeat the next periodic one comes at that phase.
+        ticks = self.config.heartbeat_ticks
+        interval = ticks * self.period_ns
+        offset = fr.heartbeat_phase(self.node_id, ticks) * self.period_ns
+        self.heartbeat_due = self.now_ns - (self.now_ns - offset) % interval + interval
+
+    def set_telemetry(self, divider: int | None = None, mask: int | None = None) -> None:
+        """A new telemetry schedule (DIDs TELEMETRY_DIVIDER, TELEMETRY_FRAMES), announced by a
+        heartbeat at once: listeners learn the stride before the first frame at it."""
+        if divider is not None:
+            self.telemetry_divider = divider
+            self._telemetry_phase = fr.telemetry_phase(self.node_id, divider)
+        if mask is not None:
+            self.telemetry_mask = mask
+        self._heartbeat()
 
     def reference_mode(self) -> int:
         if self.state != _OPERATION_ENABLED:

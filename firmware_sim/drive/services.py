@@ -16,7 +16,7 @@ from construct import ConstructError
 
 from firmware_sim.drive.sequencer import Step
 from protocol import uds
-from protocol.frames import DriveState, SequencerState
+from protocol.frames import TELEMETRY_ALL, DriveState, SequencerState
 from protocol.image import (
     FORMAT_VERSION,
     HEADER_SIZE,
@@ -253,14 +253,14 @@ class UdsServer:
                     raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
                 node.watchdog_ticks = value
             else:
-                node.telemetry_divider = value
+                node.set_telemetry(divider=value)
             return b"\x6e" + request[1:3]
         if did == Did.TELEMETRY_FRAMES:
             if len(data) != 1:
                 raise ServiceError(Nrc.INCORRECT_LENGTH)
-            if data[0] > 0x0F:
+            if data[0] > TELEMETRY_ALL:
                 raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
-            node.telemetry_mask = data[0]
+            node.set_telemetry(mask=data[0])
             return b"\x6e" + request[1:3]
         if did == Did.MOTION_THRESHOLD:
             if len(data) != 4:

@@ -75,6 +75,8 @@ def test_missing_sensor_frames_fault_too(h: Harness) -> None:
 
 def test_sequencer_runs_tick_exactly(h: Harness) -> None:
     s = h.drive.image.header.scalings
+    divider = struct.pack(">BHH", 0x2E, uds.Did.TELEMETRY_DIVIDER, 1)  # every tick, as hosts do
+    assert h.uds(divider) == b"\x6e" + divider[1:3]
     h.enable()
     speed = s.speed_to_q31(0.01)
     segments = [SegmentSpec(int(ControlMode.SPEED), 300, speed),

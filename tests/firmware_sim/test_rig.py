@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import math
 import struct
+from dataclasses import replace
 
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -64,14 +66,61 @@ def test_arming_for_a_past_or_far_sync_is_refused(h: Harness) -> None:
 
 def test_telemetry_mask_selects_frames_and_rejects_bad_values(h: Harness) -> None:
     write = struct.pack(">BH", 0x2E, Did.TELEMETRY_FRAMES)
-    assert h.uds(write + b"\x03") == b"\x6e" + struct.pack(">H", Did.TELEMETRY_FRAMES)
-    assert h.uds(struct.pack(">BH", 0x22, Did.TELEMETRY_FRAMES))[3:] == b"\x03"
+    assert h.uds(write + b"\x0c") == b"\x6e" + struct.pack(">H", Did.TELEMETRY_FRAMES)
+    assert h.uds(struct.pack(">BH", 0x22, Did.TELEMETRY_FRAMES))[3:] == b"\x0c"
     h.frames.clear()
     h.net.run(20)
-    assert len(h.of(Function.TELEMETRY_A)) == 20 and len(h.of(Function.TELEMETRY_B)) == 20
-    assert not h.of(Function.TELEMETRY_C) and not h.of(Function.TELEMETRY_D)
+    assert len(h.of(Function.TELEMETRY_C)) == 5 and len(h.of(Function.TELEMETRY_D)) == 5
+    assert not h.of(Function.TELEMETRY_A) and not h.of(Function.TELEMETRY_B)
     assert h.uds(write + b"\x10") == bytes((0x7F, 0x2E, Nrc.REQUEST_OUT_OF_RANGE))
     assert h.uds(write + b"\x03\x00") == bytes((0x7F, 0x2E, Nrc.INCORRECT_LENGTH))
+
+
+def test_telemetry_runs_at_its_divider_on_the_nodes_phase_and_says_so(h: Harness) -> None:
+    """By default A and B every 4th SYNC at the node's phase; a new schedule is announced by a
+    heartbeat before the first frame at it, so a listener knows the stride."""
+    h.frames.clear()
+    h.net.run(40)
+    sync = {f.timestamp_ns // h.net.period_ns: fr.SYNC.decode(f.data)[0]
+            for f in h.frames if f.arbitration_id == fr.SYNC_ID}
+    sent = [sync[f.timestamp_ns // h.net.period_ns] for f in h.of(Function.TELEMETRY_A)]
+    assert len(sent) == 10 and all(fr.telemetry_due(t, h.node, 4) for t in sent)
+    assert len(h.of(Function.TELEMETRY_B)) == 10 and not h.of(Function.TELEMETRY_C)
+    h.frames.clear()
+    write = struct.pack(">BHH", 0x2E, Did.TELEMETRY_DIVIDER, 1)
+    assert h.uds(write) == b"\x6e" + write[1:3]
+    first_a = next(i for i, f in enumerate(h.frames)
+                   if f.arbitration_id == fr.can_id(Function.TELEMETRY_A, h.node))
+    beats = [i for i, f in enumerate(h.frames[:first_a])
+             if f.arbitration_id == fr.can_id(Function.HEARTBEAT, h.node)]
+    assert beats and fr.HEARTBEAT.parse(h.frames[beats[-1]].data)["telemetry_divider"] == 1
+    h.frames.clear()
+    h.net.run(20)
+    assert len(h.of(Function.TELEMETRY_A)) == 20
+    ticks = [fr.TELEMETRY_A.decode(f.data)[0] for f in h.of(Function.TELEMETRY_A)]
+    assert ticks == list(range(ticks[0], ticks[0] + 20))
+
+
+def test_three_axes_take_turns_on_the_bus() -> None:
+    from firmware_sim.netsim import Network
+    from firmware_sim.platform.config import reference_platform
+    from host.image_builder import build_controller_image
+    from host.params import REFERENCE_PARAMS, load_params
+
+    params = load_params(REFERENCE_PARAMS)
+    images = {n: build_controller_image(replace(params, axis_id=n)) for n in (1, 2, 3)}
+    net = Network(reference_platform().with_base("none"), images)
+    frames: list = []
+    net.taps.append(frames.append)
+    net.run(40)
+    periods: dict[int, set[int]] = {}
+    for f in frames:
+        spec = fr.frame_for_id(f.arbitration_id)
+        if spec is not None and spec[0] is fr.TELEMETRY_A:
+            periods.setdefault(f.timestamp_ns // net.period_ns, set()).add(spec[1])
+    assert all(len(nodes) == 1 for nodes in periods.values())  # one axis per period
+    assert sorted(len([p for p, n in periods.items() if node in n]) for node in (1, 2, 3)) \
+        == [10, 10, 10]
 
 
 def _rig(h: Harness, at: int, flags: int, seed: int = 5, scale: int = 10_000) -> None:
@@ -172,3 +221,53 @@ def _header():
     from host.params import REFERENCE_PARAMS, load_params
 
     return build_controller_image(load_params(REFERENCE_PARAMS)).header
+
+
+def _enabled(net, node: int, speed: int) -> None:
+    """Walk drive ``node`` to operation enabled in speed mode. Each setpoint goes on the bus
+    0.6 ms into a period, after the loop's frames: on one shared bus a host frame at the
+    period's start delays that period's SYNC, which no test of the loop wants."""
+    for cw, _ in fr.ENABLE_SEQUENCE:
+        data = fr.SETPOINT.encode(int(cw), int(ControlMode.SPEED), 0, speed)
+        net.bus.schedule(net.ticks * net.period_ns + 600_000, lambda d=data: net.inject(
+            fr.can_id(Function.SETPOINT, node), d))
+        net.run(3)
+
+
+def test_with_rig_links_an_axis_runs_as_it_does_alone() -> None:
+    """Three axes: each axis's sensor and actuator frames leave the host bus for a link of
+    its own, and axis 1's loop (the torque it commands, the speed it measures) is the one it
+    has when alone on one bus, to the last bit."""
+    from firmware_sim.netsim import Network, rig_channel
+    from firmware_sim.platform.config import reference_platform
+    from host.image_builder import build_controller_image
+    from host.params import REFERENCE_PARAMS, load_params
+
+    params = load_params(REFERENCE_PARAMS)
+    images = {n: build_controller_image(replace(params, axis_id=n)) for n in (1, 2, 3)}
+    alone = Network(reference_platform().with_base("none"), {1: images[1]})
+    three = Network(reference_platform().with_base("none"), images)
+    assert set(three.channels) == {"host", "rig1", "rig2", "rig3"} and len(alone.channels) == 1
+    host_frames: list = []
+    link_frames: list = []
+    three.taps.append(host_frames.append)
+    three.channels[rig_channel(2)].taps.append(link_frames.append)
+    commanded: dict[str, list[bytes]] = {"alone": [], "three": []}
+    actuator = fr.can_id(Function.ACTUATOR, 1)
+
+    def recorder(out: list[bytes]):
+        return lambda f: out.append(f.data) if f.arbitration_id == actuator else None
+
+    for name, net in (("alone", alone), ("three", three)):
+        _enabled(net, 1, 2_000_000)  # 0.02 rad/s
+        net.channels["host" if name == "alone" else "rig1"].taps.append(
+            recorder(commanded[name]))
+        net.run(300)
+    assert commanded["alone"] == commanded["three"] and len(commanded["alone"]) == 300
+    assert alone.platform.axes[1].w_m == three.platform.axes[1].w_m != 0
+    plant_ids = {fr.can_id(f, n) for f in (Function.SENSOR, Function.ACTUATOR) for n in (1, 2, 3)}
+    assert not plant_ids & {f.arbitration_id for f in host_frames}
+    assert {f.arbitration_id for f in link_frames} == {
+        fr.SYNC_ID, fr.can_id(Function.SENSOR, 2), fr.can_id(Function.ACTUATOR, 2)}
+    loads = three.load()
+    assert loads["host"]["mean"] < 0.7 and loads["rig2"]["mean"] == pytest.approx(0.325, abs=1e-3)

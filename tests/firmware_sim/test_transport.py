@@ -158,10 +158,11 @@ def test_a_host_that_stops_reading_holds_the_simulation_close_behind(served) -> 
     _expect(sock, b"< ok >")
     stalled_at = _wait_until_still(runner)
     # every buffer counted at its largest: Linux doubles both socket sizes, the shortest line
-    # (a SYNC) is 28 bytes, and every period puts 7 frames on the bus
+    # (a SYNC) is 28 bytes, and every period puts at least 3 frames on this bus (SYNC,
+    # sensor, actuator; telemetry every 4th period and heartbeats come on top)
     shortest_line = len(format_frame(SimFrame(fr.SYNC_ID, b"\0\0")))
     kernel_bytes = 2 * SOCKET_SEND_BUFFER_BYTES + 2 * 4096
-    bound_ticks = (OUTBOUND_QUEUE_FRAMES + kernel_bytes // shortest_line) // 7 + 10
+    bound_ticks = (OUTBOUND_QUEUE_FRAMES + kernel_bytes // shortest_line) // 3 + 10
     assert 0 < stalled_at <= bound_ticks
 
     ticks: list[int] = []
@@ -314,7 +315,7 @@ def test_a_failing_bus_is_counted_and_the_simulation_runs_on(fcpid_image) -> Non
     finally:
         port.close()
     assert stats.ticks == 40 and net.drives[1].counters.ticks == 40
-    assert len(on_the_bus) >= 40 * 7  # SYNC, sensor, actuator, telemetry ... every period
+    assert len(on_the_bus) >= 40 * 3  # SYNC, sensor, actuator every period, and telemetry
     assert port.counters == {"send_errors": len(on_the_bus), "receive_errors": 40,
                              "last_error": "send: Transmit buffer full"}
 
@@ -389,3 +390,49 @@ def test_a_server_that_goes_away_is_a_lost_bus_not_a_timeout(fcpid_image) -> Non
                     client.setpoint(0)
         finally:
             bus.shutdown()
+
+
+def _frame_ids(sock: socket.socket, count: int) -> set[int]:
+    buffer, ids = "", set()
+    while count > 0:
+        chunk = sock.recv(65536)
+        assert chunk, "server closed"
+        commands, buffer = parse_commands(buffer + chunk.decode())
+        for command in commands:
+            if command.startswith("frame "):
+                ids.add(int(command.split()[1], 16))
+                count -= 1
+    return ids
+
+
+def test_the_rig_links_are_served_as_channels_of_their_own(reference_params) -> None:
+    """Two axes: can0 carries the host bus without the plant's frames; rig2 carries axis 2's
+    SYNC, sensor and actuator frames only."""
+    from dataclasses import replace
+
+    from host.image_builder import build_controller_image
+
+    images = {n: build_controller_image(replace(reference_params, axis_id=n)) for n in (1, 2)}
+    network = Network(reference_platform().with_base("none"), images)
+    server = SocketcandServer("127.0.0.1", 0, more_channels=("rig1", "rig2"))
+    runner = SimRunner(network, [server, *server.channel_ports])
+    thread = threading.Thread(target=runner.run, daemon=True)
+    thread.start()
+    host, link = _raw_client(server), _raw_client(server)
+    try:
+        host.sendall(b"< open can0 >< rawmode >< echo >")
+        link.sendall(b"< open rig2 >< rawmode >< echo >")
+        _expect(host, b"< ok >< ok >")
+        _expect(link, b"< ok >< ok >")
+        on_host, on_link = _frame_ids(host, 400), _frame_ids(link, 400)
+    finally:
+        runner.request_stop()
+        server.close()
+        thread.join(5)
+    plant = {fr.can_id(f, n) for f in (fr.Function.SENSOR, fr.Function.ACTUATOR) for n in (1, 2)}
+    assert fr.SYNC_ID in on_host and fr.can_id(fr.Function.TELEMETRY_A, 2) in on_host
+    assert not plant & on_host
+    assert on_link == {fr.SYNC_ID, fr.can_id(fr.Function.SENSOR, 2),
+                       fr.can_id(fr.Function.ACTUATOR, 2)}
+    with pytest.raises(ValueError, match="distinct names"):
+        SocketcandServer("127.0.0.1", 0, more_channels=("can0",))

@@ -30,5 +30,5 @@ def test_the_network_benchmark_runs_the_control_law(reference_params: Controller
     assert drive.controller.cmd_q15 != 0 and plant.w_m != 0  # the loop drives the axis
     assert drive.counters.missed_sensor == 0
     figures = network_realtime_factor(reference_params, 400)
-    assert figures["ticks"] == 400 and figures["frames"] >= 400 * 7
+    assert figures["ticks"] == 400 and figures["frames"] >= 400 * 3  # SYNC, sensor, actuator
     assert figures["realtime_factor"] > 0 and figures["idle_realtime_factor"] > 0

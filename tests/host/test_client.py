@@ -70,3 +70,34 @@ def test_a_client_at_the_standard_timeout_gives_up_with_a_clear_error(
     with DriveClient(slow_drive_bus, 1, timeout_s=1.0) as client, \
             pytest.raises(DriveError, match="did not answer"):
         client.read(DID)
+
+
+def _telemetry(tick: int) -> can.Message:
+    return can.Message(arbitration_id=fr.can_id(Function.TELEMETRY_A, 1), is_extended_id=False,
+                       data=fr.TELEMETRY_A.encode(tick & 0xFFFF, 0, 0))
+
+
+def _heartbeat(divider: int) -> can.Message:
+    return can.Message(arbitration_id=fr.can_id(Function.HEARTBEAT, 1), is_extended_id=False,
+                       data=fr.HEARTBEAT.encode(1, 0, 0, 0, divider, 0x03))
+
+
+def test_lost_samples_are_counted_at_the_announced_stride() -> None:
+    """Telemetry every 4th tick is no loss; the stride comes from the heartbeat, also for
+    samples that came before it; a change of stride loses nothing."""
+    from host.client import CyclicReader
+
+    reader = CyclicReader(1)
+    for tick in (65530, 65534, 2, 10):  # across the 16-bit wrap; 6 is missing
+        reader.on_message_received(_telemetry(tick))
+    assert reader.lost_ticks == 0 and reader.telemetry_stride is None  # not known yet
+    reader.on_message_received(_heartbeat(4))
+    assert reader.lost_ticks == 1
+    reader.on_message_received(_heartbeat(1))  # the runner asks for every tick
+    for tick in (11, 12, 13, 15):  # 14 is missing
+        reader.on_message_received(_telemetry(tick))
+    reader.on_message_received(_heartbeat(4))
+    for tick in (16, 20, 24):  # back to every 4th: the first step is a phase change
+        reader.on_message_received(_telemetry(tick))
+    assert reader.lost_ticks == 2 and reader.telemetry_ticks == 11
+    assert reader.span_ticks == 24 + 65536 - 65530 + 1

@@ -12,7 +12,8 @@ import pytest
 
 from host.client import DriveClient
 from host.simulate import spawned_sim
-from host.telemetry import record
+from host.telemetry import record, recording_schedule
+from protocol import frames as fr
 from protocol.frames import SequencerState
 from protocol.modes import ControlMode
 from protocol.scaling import Scalings
@@ -41,10 +42,13 @@ def test_host_process_reads_runs_a_sequence_and_records_without_loss(sim_process
             speed = s.speed_to_q31(0.02)
             segments = [SegmentSpec(int(ControlMode.SPEED), 6000, speed),
                         SegmentSpec(int(ControlMode.SPEED), 6000, -speed)]
+            before = recording_schedule(client, 1, None)  # every tick, as --full-rate
+            assert before == (fr.TELEMETRY_DIVIDER_DEFAULT, fr.TELEMETRY_MASK_DEFAULT)
             client.run_sequence(segments)
             result = record(bus, 1, 10_000, tmp_path / "telemetry.log", wall_timeout_s=120,
                             notifier=client.notifier)
-            assert result["ticks"] == 10_000 and result["lost_ticks"] == 0
+            assert result["ticks"] == result["samples"] == 10_000
+            assert result["lost_ticks"] == 0 and result["telemetry_divider"] == 1
             deadline = time.monotonic() + 60
             while client.sequence_results()["state"] == SequencerState.RUNNING:
                 assert time.monotonic() < deadline
