@@ -211,19 +211,28 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from firmware_sim.transport import PythonCanPort, SlcanPtyPort, SocketcandServer
     from host.client import bus_configured, open_bus
     from host.simulate import build_network, is_loopback, parse_endpoint
+    from protocol.frames import HOST_BUS
 
     platform = load_platform(args.platform)
-    network = build_network(platform, args.node or [1], args.image, args.params, args.flash)
+    network = build_network(platform, args.node or [1], args.image, args.params, args.flash,
+                            args.rig_links)
+    links = tuple(name for name in network.channels if name != HOST_BUS)
     ports = []
     if args.serve_socketcand:
         host, port = parse_endpoint(args.serve_socketcand)
         if not is_loopback(host):
             warn(f"serving on {host}, not loopback: other machines can reach this bus")
-        server = SocketcandServer(host, port, channel="can0")
-        ports.append(server)
+        server = SocketcandServer(host, port, channel="can0", more_channels=links)
+        ports += [server, *server.channel_ports]
         out.print(f"socketcand on {server.address[0]}:{server.address[1]}, channel can0 "
                   f"(python-can: -i socketcand --bus-kwargs host={server.address[0]} "
                   f"port={server.address[1]} -c can0)")
+        if links:
+            out.print(f"the axes' sensor and actuator frames (emulator only) on channels "
+                      f"{', '.join(links)}")
+    elif links:
+        out.print("the axes' sensor and actuator frames (emulator only) run on links of their "
+                  "own inside the emulator, off the host bus")
     if args.serial_pty:
         pty_port = SlcanPtyPort()
         ports.append(pty_port)
@@ -276,12 +285,17 @@ def cmd_sim(args: argparse.Namespace) -> int:
               "wall_s": stats.wall_s, "paused_s": stats.paused_s,
               "missed_deadlines": stats.missed_deadlines, "inbound_frames": stats.inbound_frames,
               "inbound_rejected": stats.inbound_rejected, "bus_load": network.bus.load,
+              "bus_load_peak_period": network.load()[HOST_BUS]["peak_period"],
+              "channels": network.load(),
               "drives": {n: {"state": d.state.name, "ticks": d.counters.ticks,
                              "missed_sensor": d.counters.missed_sensor,
                              "faults": d.counters.faults} for n, d in network.drives.items()},
               "ports": {port.name: port.counters for port in ports}}
+    links_load = (f"; rig links {max(report['channels'][n]['mean'] for n in links):.0%}"
+                  if links else "")
     out.print(f"stopped after {stats.ticks} ticks ({report['sim_time_s']:.2f} s simulated, "
-              f"{stats.wall_s:.2f} s wall, bus load {network.bus.load:.0%})")
+              f"{stats.wall_s:.2f} s wall, host bus load {network.bus.load:.1%}, busiest "
+              f"period {report['bus_load_peak_period']:.1%}{links_load})")
     for name, counters in report["ports"].items():
         failed = {k: v for k, v in counters.items() if k.endswith("errors") and v}
         if failed:
@@ -295,7 +309,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 def cmd_protocol_dbc(args: argparse.Namespace) -> int:
     from host.dbc import build_database
 
-    database = build_database(args.node or [1])
+    database = build_database(args.node or [1], args.bus)
     text = database.as_dbc_string()
     target = Path(args.output)
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -304,23 +318,41 @@ def cmd_protocol_dbc(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_telemetry_record(args: argparse.Namespace) -> int:
-    from host.client import open_bus
-    from host.telemetry import record
+def _telemetry_mask(letters: str) -> int:
+    """``ABCD`` (any subset, any order) -> the TELEMETRY_FRAMES mask."""
+    bits = {"A": 1, "B": 2, "C": 4, "D": 8}
+    if not letters or any(c not in bits for c in letters.upper()):
+        raise ValueError(f"--frames {letters!r}: telemetry frames are letters of ABCD")
+    return sum(bits[c] for c in set(letters.upper()))
 
+
+def cmd_telemetry_record(args: argparse.Namespace) -> int:
+    from contextlib import ExitStack
+
+    from host.client import DriveClient, open_bus
+    from host.telemetry import record, recording_schedule
+
+    mask = _telemetry_mask(args.frames) if args.frames else None
     bus = open_bus(args)
-    try:
+    with ExitStack() as stack:
+        stack.callback(bus.shutdown)
+        notifier = None
+        if args.full_rate or mask is not None:  # the drive's schedule, for this recording
+            client = stack.enter_context(DriveClient(bus, args.node))
+            notifier = client.notifier
+            before = recording_schedule(client, 1 if args.full_rate else None, mask)
+            stack.callback(lambda: recording_schedule(client, *before))
         ticks = round(args.duration / args.period)
         with Progress(SpinnerColumn(), TextColumn("{task.description}"), console=err,
                       transient=True) as progress:
             task = progress.add_task("recording", total=ticks)
             result = record(bus, args.node, ticks, Path(args.output), args.period,
                             progress=lambda n: progress.update(task, completed=n,
-                                                               description=f"{n}/{ticks} ticks"))
-    finally:
-        bus.shutdown()
-    out.print(f"{result['ticks']} ticks to {result['trace']} and {result['csv']}; "
-              f"lost ticks: {result['lost_ticks']}")
+                                                               description=f"{n}/{ticks} ticks"),
+                            notifier=notifier)
+    out.print(f"{result['ticks']} ticks ({result['samples']} samples, every "
+              f"{result['telemetry_divider'] or '?'} ticks) to {result['trace']} and "
+              f"{result['csv']}; lost samples: {result['lost_ticks']}")
     if args.json:
         write_json(args.json, result)
     if not result["complete"]:
@@ -392,6 +424,88 @@ def cmd_monitor(args: argparse.Namespace) -> int:
                                    "lost_ticks": reader.lost_ticks,
                                    "emergencies": reader.emergencies,
                                    "heartbeat": reader.last.get("HEARTBEAT")})
+    return 0
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    from contextlib import ExitStack
+
+    from host.client import DriveClient, open_bus
+    from host.params import params_to_toml
+    from host.sequence import Rig, detect_rig
+    from host.tune import compare, tune_drive
+
+    params = load_params(args.params)
+    in_process = None
+    with ExitStack() as stack:
+        if args.interface:
+            bus = open_bus(args)
+            stack.callback(bus.shutdown)
+            client = stack.enter_context(DriveClient(bus, args.node, secret=args.secret.encode(),
+                                                     timeout_s=5.0))
+            rig = Rig(seed=args.seed) if detect_rig(client) else None
+            source = f"drive {args.node} on {bus.channel_info}"
+        else:
+            from firmware_sim.platform.config import load_platform
+            from host.embedded import EmbeddedEmulator
+            from host.image_builder import build_controller_image
+            from host.tuning import ziegler_nichols
+
+            platform = load_platform(args.platform)
+            in_process = ziegler_nichols(params, platform, args.rule)  # the same steps: 14
+            emulator = stack.enter_context(EmbeddedEmulator(
+                platform, {args.node: build_controller_image(params)}))
+            client = stack.enter_context(emulator.client(args.node))
+            rig = Rig(seed=args.seed)
+            source = f"embedded emulator ({args.platform or 'reference platform'})"
+        with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(),
+                      console=err, transient=True) as progress:
+            task = progress.add_task("critical proportioning")
+            result, document = tune_drive(
+                client, params, rig, args.rule, write=args.write,
+                progress=lambda text: progress.update(task, description=text),
+                iterations=args.steps)
+    document["source"] = source
+    document["rig"] = rig is not None
+    if in_process is not None:
+        document["difference_from_in_process_pct"] = compare(document, in_process)
+    t = Table(title=f"critical proportioning ({source}, rule {args.rule})")
+    for col in ("figure", "tuned over the bus", *(("in process", "difference")
+                                                  if in_process else ())):
+        t.add_column(col)
+    rows = (("K_u, N·m·s/rad", "speed_ultimate_gain_nm_s_per_rad", result.speed.gain, None),
+            ("T_u, ms", "speed_ultimate_period_s", result.speed.period_s * 1e3, 1e3),
+            ("G_q bandwidth, Hz", "loop_bandwidth_hz", result.loop_bandwidth_hz, None),
+            ("Kp, N·m·s/rad", "kp", result.params.kp, None),
+            ("Ki, N·m/rad", "ki", result.params.ki, None),
+            ("Kd, N·m·s²/rad", "kd", result.params.kd, None),
+            ("kpos, 1/s", "kpos", result.params.kpos, None))
+    for label, key, value, scale in rows:
+        row = [label, f"{value:.5g}"]
+        if in_process is not None:
+            reference = {"speed_ultimate_gain_nm_s_per_rad": in_process.speed.gain,
+                         "speed_ultimate_period_s": in_process.speed.period_s,
+                         "loop_bandwidth_hz": in_process.loop_bandwidth_hz}.get(
+                key, getattr(in_process.params, key, None))
+            row += [f"{reference * (scale or 1):.5g}",
+                    f"{document['difference_from_in_process_pct'][key]:+.1f} %"]
+        t.add_row(*row)
+    out.print(t)
+    written = []
+    if args.output:
+        target = Path(args.output)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_text(params_to_toml(result.params, f"Tuned by fcpid tune (critical "
+                                         f"proportioning, rule {args.rule}) on {source}."),
+                          encoding="utf-8")
+        load_params(target)  # ready for fcpid image build and fcpid identify --params
+        written.append(str(target))
+    out.print(f"{document['trials']} trials, {document['sim_time_s']:.1f} s of drive time in "
+              f"{document['elapsed_s']:.1f} s"
+              + ("; the tuned gains are in the drive (until it resets)" if args.write else "")
+              + ("; wrote " + ", ".join(written) if written else ""))
+    if args.json:
+        write_json(args.json, document)
     return 0
 
 
@@ -609,17 +723,24 @@ def _comparison_table(document: dict[str, Any], platform: str | None) -> Table:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from firmware_sim.platform.config import load_platform
+    from host.client import open_bus
     from host.demo import DemoOptions, quick_options, run_demo
 
     platform = load_platform(args.platform)
     params = load_params(args.params)
     options = quick_options(args.seed) if args.quick else DemoOptions(seed=args.seed)
+    options.node = args.node
     out_dir = Path(args.out)
-    with Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
-                  TimeElapsedColumn(), console=err, transient=True) as progress:
-        task = progress.add_task("demo", total=1.0)
-        document = run_demo(platform, params, options, out_dir, progress=lambda text, f:
-                            progress.update(task, completed=f, description=text))
+    bus = open_bus(args) if args.interface else None
+    try:
+        with Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
+                      TimeElapsedColumn(), console=err, transient=True) as progress:
+            task = progress.add_task("demo", total=1.0)
+            document = run_demo(platform, params, options, out_dir, progress=lambda text, f:
+                                progress.update(task, completed=f, description=text), bus=bus)
+    finally:
+        if bus is not None:
+            bus.shutdown()
     write_json(str(out_dir / "report.json"), document)
     if args.json:
         write_json(args.json, document)
@@ -760,6 +881,33 @@ def build_parser() -> argparse.ArgumentParser:
 
     from host.client import add_bus_arguments
 
+    tune = verbs.add_parser("tune", help="tune the speed loop by critical proportioning, over "
+                            "the drive's services and telemetry")
+    tune.add_argument("--params", default=str(REFERENCE_PARAMS),
+                      help="params TOML the drive's image was built from: scalings, limits and "
+                           "friction (default Table 1 file); the tuned gains replace its own")
+    tune.add_argument("--platform", help="platform TOML for the embedded emulator (default: the "
+                      "reference platform); ignored with -i")
+    tune.add_argument("--rule", default="some-overshoot",
+                      choices=("classic", "some-overshoot", "no-overshoot"),
+                      help="Ziegler-Nichols rule (default some-overshoot)")
+    tune.add_argument("-o", "--output", metavar="TOML",
+                      help="write the params TOML with the tuned gains (for image build, "
+                           "identify --params)")
+    tune.add_argument("--write", action="store_true",
+                      help="leave the tuned gains in the drive (live until it resets); default: "
+                           "the drive gets its own coefficients back")
+    tune.add_argument("--seed", type=int, default=1,
+                      help="noise seed of the emulator's runs (with its rig: reproducible)")
+    tune.add_argument("--steps", type=int, default=14,
+                      help="bisection steps of the ultimate-gain search (default 14; each "
+                           "halves the bracket's log-range: 6 give about 1 %%)")
+    tune.add_argument("--secret", default="fcpid-demo-secret",
+                      help="the drive's security secret (trials write parameters)")
+    tune.add_argument("--json", metavar="FILE", help="write the result as JSON ('-': stdout)")
+    add_bus_arguments(tune)
+    tune.set_defaults(func=cmd_tune)
+
     ident = verbs.add_parser("identify", help="identify the axis friction (paper §3.2)")
     ident.add_argument("--platform", help="platform TOML for the embedded emulator (default: "
                        "the reference platform); ignored with -i")
@@ -809,8 +957,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_bus_arguments(experiment)
     experiment.set_defaults(func=cmd_experiment)
 
-    demo = verbs.add_parser("demo", help="identify, build, flash and compare PID with FCPID "
-                            "on the embedded emulator (the paper's §5)")
+    demo = verbs.add_parser("demo", help="tune, identify, build, flash and compare PID with "
+                            "FCPID (the paper's §5) on the embedded emulator, or with -i on "
+                            "fcpid sim over a bus")
     demo.add_argument("--out", default="demo-out", help="output directory (report, plots)")
     demo.add_argument("--json", metavar="FILE", help="also write the JSON here")
     demo.add_argument("--seed", type=int, default=1, help="noise seed (same seed, same JSON)")
@@ -819,6 +968,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="params TOML for everything identification does not measure")
     demo.add_argument("--quick", action="store_true",
                       help="a shortened run (fewer points, coarse searches), for smoke tests")
+    add_bus_arguments(demo)
     demo.set_defaults(func=cmd_demo)
 
     sim = verbs.add_parser("sim", help="run the platform emulator and drive node(s) on a bus")
@@ -839,6 +989,11 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--duration", type=float, metavar="SECONDS",
                      help="stop after this much simulated time (default: until Ctrl-C)")
     sim.add_argument("--json", metavar="FILE", help="write run statistics as JSON")
+    sim.add_argument("--rig-links", action=argparse.BooleanOptionalAction, default=None,
+                     help="each axis's sensor and actuator frames (the emulated plant's, which a "
+                          "real drive keeps to itself) on a link of its own, served over "
+                          "socketcand as channels rig1, rig2, ...; default: with more than one "
+                          "axis (--no-rig-links puts them on the host bus)")
     sim.add_argument("--flash", metavar="FILE",
                      help="keep the drive's flash in FILE (created with the image if missing); "
                           "a restarted sim boots what was flashed. Several nodes: FILE.nodeN")
@@ -859,6 +1014,13 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--duration", type=float, required=True,
                      help="seconds of drive time, counted in telemetry ticks")
     rec.add_argument("--period", type=float, default=1e-3, help="control period, s (1e-3)")
+    rec.add_argument("--full-rate", action="store_true",
+                     help="ask the drive for telemetry every tick while recording (services; "
+                          "its schedule is restored after). Default: the drive's schedule, "
+                          "every 4th tick")
+    rec.add_argument("--frames", metavar="LETTERS",
+                     help="telemetry frames to ask for while recording, e.g. ABCD (default: the "
+                          "drive's, A and B)")
     rec.add_argument("-o", "--output", required=True,
                      help="trace file (.blf, .asc or .log); the CSV goes beside it")
     rec.add_argument("--json", metavar="FILE", help="write the recording summary as JSON")
@@ -870,6 +1032,10 @@ def build_parser() -> argparse.ArgumentParser:
     dbc = protocol_verbs.add_parser("dbc", help="export the cyclic frames as a DBC file")
     dbc.add_argument("-o", "--output", required=True, help="DBC file to write")
     dbc.add_argument("--node", type=int, action="append", help="node ids (default 1)")
+    dbc.add_argument("--bus", choices=("all", "drive", "host", "rig"), default="all",
+                     help="which frames: all (default); drive: what a real drive's bus carries; "
+                          "host: the emulator's host bus (with its test-rig frames); rig: an "
+                          "emulated axis's rig link (SYNC, sensor, actuator)")
     dbc.set_defaults(func=cmd_protocol_dbc)
 
     from host.client import add_bus_arguments as _bus_args

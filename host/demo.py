@@ -1,7 +1,9 @@
-"""``fcpid demo``: the whole job on the embedded emulator, from an unknown axis to the report.
+"""``fcpid demo``: the whole job, from an unknown axis to the report, on the embedded emulator
+or on a drive reached over a bus (``fcpid demo -i socketcand ...`` against ``fcpid sim``).
 
-1. The drive boots a factory image: the PID baseline with gains from critical proportioning
-   on the platform (``host.tuning``), as a servo engineer would commission it.
+1. The drive runs a factory image (the Table 1 file's placeholder gains); critical
+   proportioning over the bus (``host.tune``, as ``fcpid tune --write``) commissions its
+   speed loop and leaves the PID baseline with the tuned gains in it.
 2. Identification over the bus (``host.identify``) gives the friction and the static zone.
 3. The FCPID image built from it is flashed over the bus (``host.flash``).
 4. The three experiments of §5 run for PID and FCPID (same image, ``flags`` switched).
@@ -16,32 +18,36 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import can
+
 from firmware_sim.flash import Flash
 from firmware_sim.platform.config import PlatformConfig
-from host.client import DriveError
-from host.embedded import EmbeddedEmulator
-from host.flash import flash_image
+from host.client import DriveClient, DriveError
+from host.embedded import CLIENT_TIMEOUT_S, EmbeddedEmulator
+from host.flash import await_confirmation, flash_image
 from host.identify import IdentifyOptions, identify
 from host.identify_report import friction_truth, params_toml, public_report
 from host.image_builder import build_controller_image
 from host.jsonio import write_json
 from host.params import ControllerParams, params_from_mapping
 from host.report import report_html, report_markdown, write_plots
-from host.sequence import Rig
+from host.sequence import Rig, detect_rig
 from host.study import CONTROLLERS, EXPERIMENTS, DriveLab, Plan
-from host.tuning import ziegler_nichols
+from host.tune import tune_drive
+from host.tuning import BISECTION_STEPS
 from protocol.image import FeatureFlag
 from protocol.tomlschema import parse_toml_text
 
 Progress = Callable[[str, float], None]
 """(what is running, overall fraction done 0..1)."""
 
-STEP_WEIGHTS = {"identify": 0.25, "flash": 0.02, "square": 0.05, "ramp": 0.53,
-                "isolation": 0.12, "report": 0.03}
+STEP_WEIGHTS = {"tune": 0.12, "identify": 0.22, "flash": 0.02, "square": 0.05, "ramp": 0.46,
+                "isolation": 0.10, "report": 0.03}
 """Share of the demo's wall time per step (measured), for the progress bar."""
 
 
@@ -51,23 +57,29 @@ class DemoOptions:
     node: int = 1
     identify: IdentifyOptions = field(default_factory=IdentifyOptions)
     plan: Plan = field(default_factory=Plan)
+    tuning_steps: int = BISECTION_STEPS
+    """Bisection steps of the ultimate-gain search (host.tuning)."""
 
 
 def quick_options(seed: int = 1) -> DemoOptions:
-    """A shortened demo (for the test suite): one breakaway ramp per direction, fewer sweep
-    points, a coarse ramp search, two square periods, a short isolation run."""
+    """A shortened demo (for the test suite): a coarser ultimate-gain search (1 %), one
+    breakaway ramp per direction, fewer sweep points, a coarse ramp search, two square
+    periods, a short isolation run."""
     ident = IdentifyOptions(repeats=1, segment_s=0.5,
                             stribeck_speeds_rad_s=(5e-4, 1.5e-3, 4e-3, 1e-2, 3e-2),
                             linear_speeds_rad_s=(0.1, 0.3, 0.6, 1.0),
                             startup_speeds_rad_s=(0.001, 0.004))
     return DemoOptions(seed=seed, identify=ident,
                        plan=Plan(square_periods=3, ramp_resolution=1.0, ramp_duration_s=3.0,
-                                 isolation_periods=2))
+                                 isolation_periods=2), tuning_steps=6)
 
 
 def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: DemoOptions,
-             out_dir: Path, progress: Progress | None = None) -> dict[str, Any]:
-    """Run everything; writes the report files into ``out_dir`` and returns the JSON."""
+             out_dir: Path, progress: Progress | None = None,
+             bus: can.BusABC | None = None) -> dict[str, Any]:
+    """Run everything; writes the report files into ``out_dir`` and returns the JSON. With
+    ``bus``, on drive ``options.node`` there (it needs flash, and the emulator's rig for the
+    experiments judged on the true angle) instead of the embedded emulator."""
     say = progress or (lambda text, fraction: None)
     start = time.monotonic()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -78,21 +90,29 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
         base, done = done, done + STEP_WEIGHTS[name]
         return lambda text: say(f"{name}: {text}", base)
 
-    say("tuning the factory PID by critical proportioning", 0.0)
-    tuned = ziegler_nichols(base_params, platform).params
-    factory = build_controller_image(tuned.with_features(FeatureFlag.pid_baseline()))
-    node = options.node
-    rig = Rig(seed=options.seed)
     document: dict[str, Any] = {"seed": options.seed}
     traces: dict[str, dict[str, Any]] = {}
     try:
-        with EmbeddedEmulator(platform, {node: factory}, flashes={node: Flash()}) as emulator, \
-                emulator.client(node) as client:
+        with ExitStack() as stack:
+            client, rig = _drive(stack, platform, base_params, options, bus)
+            if rig is None:
+                raise DriveError("no emulator rig on this bus: the demo's slope tracking and "
+                                 "isolation are judged on the true angle only it provides "
+                                 "(use fcpid tune, identify, flash and experiment square)")
+            tell = step("tune")
+            tell("critical proportioning")
+            tuned, document["tuning"] = tune_drive(client, base_params, rig, write=True,
+                                                   flags=FeatureFlag.pid_baseline(),
+                                                   progress=tell,
+                                                   iterations=options.tuning_steps)
+            tuned = tuned.params
+            document["tuning"].pop("elapsed_s")
             tell = step("identify")
             ident = identify(client, options.identify,
                              progress=lambda text, fraction: tell(text), rig=rig)
-            ident["truth"] = friction_truth(platform)
-            ident["source"] = "embedded emulator"
+            if bus is None:
+                ident["truth"] = friction_truth(platform)
+            ident["source"] = "embedded emulator" if bus is None else client.bus.channel_info
             ident["options"] = asdict(options.identify)
             document["identification"] = {k: v for k, v in public_report(ident).items()
                                           if k != "elapsed_s"}
@@ -107,8 +127,11 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
             (out_dir / "fcpid.fcpimg").write_bytes(image_bytes)
             tell = step("flash")
             tell(f"{len(image_bytes)} bytes")
-            flashed = flash_image(client, image_bytes)
-            document["flash"] = {k: flashed[k] for k in ("bytes", "crc32", "slot", "trial")}
+            flashed = await_confirmation(client, flash_image(client, image_bytes))
+            if flashed["state"] != "confirmed":
+                raise DriveError(f"the drive did not confirm the new image: {flashed['state']}")
+            document["flash"] = {k: flashed[k] for k in ("bytes", "crc32", "slot", "trial",
+                                                         "state")}
             lab = DriveLab(client, rig, options.plan)
             for experiment in EXPERIMENTS:
                 tell = step(experiment)
@@ -120,7 +143,7 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
                     document[experiment][controller] = figures
                     traces[experiment][controller] = trace
             lab.close()
-            sim_s += lab.sim_time_s
+            sim_s += lab.sim_time_s + document["tuning"]["sim_time_s"]
     except BaseException as exc:
         # nothing measured is lost: what finished goes to partial.json with the error
         document["error"] = f"{type(exc).__name__}: {exc}"
@@ -129,8 +152,8 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
         raise
     document["sim_time_s"] = sim_s
     step("report")("plots")
-    document = {key: document[key] for key in ("identification", *EXPERIMENTS, "flash", "seed",
-                                               "sim_time_s")}
+    document = {key: document[key] for key in ("tuning", "identification", *EXPERIMENTS,
+                                               "flash", "seed", "sim_time_s")}
     plots = write_plots(traces, out_dir)
     document["elapsed_s"] = time.monotonic() - start
     markdown = report_markdown(document, plots)
@@ -138,3 +161,17 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
     (out_dir / "report.html").write_text(report_html(markdown, out_dir), encoding="utf-8")
     say("done", 1.0)
     return document
+
+
+def _drive(stack: ExitStack, platform: PlatformConfig, params: ControllerParams,
+           options: DemoOptions, bus: can.BusABC | None) -> tuple[DriveClient, Rig | None]:
+    """The demo's drive client and the emulator's rig: the embedded emulator's (its factory
+    image built from ``params``, flash in memory), or drive ``options.node`` on ``bus``."""
+    node = options.node
+    if bus is None:
+        factory = build_controller_image(params)
+        emulator = stack.enter_context(EmbeddedEmulator(platform, {node: factory},
+                                                        flashes={node: Flash()}))
+        return stack.enter_context(emulator.client(node)), Rig(seed=options.seed)
+    client = stack.enter_context(DriveClient(bus, node, timeout_s=CLIENT_TIMEOUT_S))
+    return client, (Rig(seed=options.seed) if detect_rig(client) else None)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import csv
-from dataclasses import fields
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -11,7 +11,7 @@ import numpy as np
 
 from firmware_sim.platform.config import PlatformConfig
 from host.design import eq10_intercept, stribeck_magnitude
-from host.params import ControllerParams
+from host.params import ControllerParams, params_to_toml
 from protocol.image import FeatureFlag, FrictionParams
 
 
@@ -34,30 +34,15 @@ def friction_of(result: dict[str, Any], direction: str) -> FrictionParams:
 
 def params_toml(result: dict[str, Any], base: ControllerParams) -> str:
     """A params TOML ready for ``fcpid image build``: identified friction and static zone,
-    the rest (gains, limits, scalings) from ``base``."""
-    lines = ["# Identified by fcpid identify. Friction: magnitudes, SI units.", ""]
-    for direction in ("cw", "ccw"):
-        f = friction_of(result, direction)
-        lines += [f"[friction.{direction}]"] + [f"{k.name} = {getattr(f, k.name)!r}"
-                                                for k in fields(FrictionParams)] + [""]
-    lines += ["[static_zone]", f"f_yh = {result['f_yh']!r}", f"lambda_j = {result['lambda_j']!r}",
-              f"t_yh_min_s = {base.t_yh_min_s!r}", f"t_yh_max_s = {base.t_yh_max_s!r}", "",
-              "[pid]", f"kp = {base.kp!r}", f"ki = {base.ki!r}", f"kd = {base.kd!r}",
-              f"t_f = {base.t_f!r}", f"lambda1 = {base.lambda1!r}",
-              f"lambda2 = {base.lambda2!r}", "",
-              "[accel_feedback]", f"tau_g = {base.tau_g!r}", f"a_g = {base.a_g!r}",
-              f"omega_g = {base.omega_g!r}", "",
-              "[feedforward]", f"loop_bandwidth_hz = {base.loop_bandwidth_hz!r}", "",
-              "[position]", f"kpos = {base.kpos!r}", "",
-              "[limits]", f"torque_nm = {base.torque_limit_nm!r}",
-              f"speed_rad_s = {base.speed_limit_rad_s!r}", "",
-              "[scaling]", f"speed_fs_rad_s = {base.speed_fs_rad_s!r}",
-              f"torque_fs_nm = {base.torque_fs_nm!r}", "",
-              "[timing]", f"period_s = {base.period_s!r}", "",
-              "[identity]", f"hardware_id = {base.hardware_id!r}", f"axis_id = {base.axis_id!r}",
-              "", "[features]"]
-    lines += [f"{flag.name.lower()} = true" for flag in FeatureFlag]
-    return "\n".join(lines) + "\n"
+    every addition on, the rest (gains, limits, scalings) from ``base``."""
+    every_addition = FeatureFlag(0)
+    for flag in FeatureFlag:
+        every_addition |= flag
+    identified = replace(base, cw=friction_of(result, "cw"), ccw=friction_of(result, "ccw"),
+                         f_yh=result["f_yh"], lambda_j=result["lambda_j"],
+                         features=every_addition)
+    return params_to_toml(identified, "Identified by fcpid identify. Friction: magnitudes, "
+                                      "SI units.")
 
 
 def write_sweep_csv(result: dict[str, Any], path: Path) -> None:

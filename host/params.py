@@ -202,3 +202,32 @@ def load_params(path: str | Path) -> ControllerParams:
 
 REFERENCE_PARAMS = Path(__file__).with_name("data") / "params_table1.toml"
 """The paper's Table 1 friction with the default controller settings."""
+
+
+def params_to_toml(params: ControllerParams, comment: str) -> str:
+    """``params`` as a params TOML that :func:`load_params` reads back to the same values
+    (``comment`` heads it, a line of its own)."""
+    def direction(name: str, f: FrictionParams) -> list[str]:
+        return [f"[friction.{name}]", f"f_max = {f.f_max!r}", f"f_k = {f.f_k!r}",
+                f"omega_s = {f.omega_s!r}", f"m_v = {f.m_v!r}", ""]
+
+    p = params
+    lines = [f"# {comment}", "", *direction("cw", p.cw), *direction("ccw", p.ccw),
+             "[static_zone]", f"f_yh = {p.f_yh!r}", f"lambda_j = {p.lambda_j!r}",
+             f"t_yh_min_s = {p.t_yh_min_s!r}", f"t_yh_max_s = {p.t_yh_max_s!r}", "",
+             "[pid]", f"kp = {p.kp!r}", f"ki = {p.ki!r}", f"kd = {p.kd!r}",
+             f"t_f = {p.t_f!r}", f"lambda1 = {p.lambda1!r}", f"lambda2 = {p.lambda2!r}", "",
+             "[accel_feedback]", f"tau_g = {p.tau_g!r}", f"a_g = {p.a_g!r}",
+             f"omega_g = {p.omega_g!r}", "",
+             "[feedforward]", f"loop_bandwidth_hz = {p.loop_bandwidth_hz!r}", "",
+             "[position]", f"kpos = {p.kpos!r}", "",
+             "[limits]", f"torque_nm = {p.torque_limit_nm!r}",
+             f"speed_rad_s = {p.speed_limit_rad_s!r}", "",
+             "[scaling]", f"speed_fs_rad_s = {p.speed_fs_rad_s!r}",
+             f"torque_fs_nm = {p.torque_fs_nm!r}", "",
+             "[timing]", f"period_s = {p.period_s!r}", "",
+             "[identity]", f"hardware_id = {p.hardware_id!r}", f"axis_id = {p.axis_id!r}", "",
+             "[features]"]
+    lines += [f"{flag.name.lower()} = {'true' if p.features & flag else 'false'}"
+              for flag in FeatureFlag]
+    return "\n".join(lines) + "\n"

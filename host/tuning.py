@@ -1,27 +1,40 @@
-"""Critical-proportioning (Ziegler–Nichols ultimate-gain) tuning on the platform, as the paper;
-plus identification of G_q, the closed speed loop model that the feed-forward runs through.
+"""Critical-proportioning (Ziegler–Nichols ultimate-gain) tuning, as the paper does it on the
+platform; plus identification of G_q, the closed speed loop model the feed-forward runs through.
 
 The speed loop runs P-only (every addition off) at a sliding speed well above the Stribeck
 region, so friction is nearly constant. The gain is raised until a small disturbance neither
 decays nor grows: that is the ultimate gain ``K_u``, and ``T_u`` is the period of the
 oscillation. The classic rules give the PID gains (Kp = 0.6 K_u, Ti = T_u/2, Td = T_u/8). The
-outer position loop gets the same treatment with the tuned speed loop inside, and the P-only rule
-(0.5 K_u). Both controllers (PID and FCPID) share these gains.
+outer position loop gets the cascade rule (a fifth of the speed loop's bandwidth) or, in
+process, the same treatment with the tuned speed loop inside and the P-only rule (0.5 K_u).
+Both controllers (PID and FCPID) share these gains.
+
+The method needs only a way to run a speed programme with a given image and see the measured
+speed, tick by tick (:class:`Trials`): :func:`critical_proportioning` runs it on any. On a
+drive that is its sequencer over the bus (:mod:`host.tune`, ``fcpid tune``); in process it is
+the lockstep co-simulation of the image and the platform (:class:`CoSimTrials`,
+:func:`ziegler_nichols`), which starts an emulator of its own and is what the bus tuning is
+checked against.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from firmware_sim.cosim import CoSimulation
-from firmware_sim.platform.config import PlatformConfig
 from host.image_builder import build_controller_image
 from host.params import ControllerParams
 from protocol.image import FeatureFlag
 from protocol.modes import ControlMode
+from protocol.scaling import Scalings
+from protocol.uds import SegmentSpec
+
+if TYPE_CHECKING:
+    from firmware_sim.platform.config import PlatformConfig
 
 SLIDING_SPEED_RAD_S = 0.3
 SPEED_BUMP_RAD_S = 0.03
@@ -29,6 +42,7 @@ POSITION_STEP_RAD = 2e-4
 SETTLE_TICKS = 300
 EARLY_WINDOW = (5, 60)
 LATE_WINDOW = (200, 300)
+SPEED = int(ControlMode.SPEED)
 
 
 @dataclass(frozen=True)
@@ -37,6 +51,14 @@ class UltimateGain:
 
     gain: float
     period_s: float
+
+
+class Trials(Protocol):
+    """Runs a tuning trial: a speed programme from rest, with the image ``params`` build."""
+
+    def run(self, params: ControllerParams, segments: list[SegmentSpec]) -> np.ndarray:
+        """The measured speed (rad/s), one entry per tick of ``segments``."""
+        ...
 
 
 def _rms(x: np.ndarray) -> float:
@@ -69,43 +91,45 @@ def _period(deviation: np.ndarray, period_s: float) -> float:
     return float(np.mean(np.diff(crossings))) * period_s
 
 
-def _speed_loop_response(params: ControllerParams, platform: PlatformConfig,
-                         kp: float) -> np.ndarray:
-    """Speed deviation after a one-tick reference bump, P-only loop sliding at 0.3 rad/s."""
-    trial = replace(params.with_features(FeatureFlag(0)), kp=kp, ki=0.0, kd=0.0)
-    image = build_controller_image(trial)
-    s = image.header.scalings
-    base = s.speed_to_q31(SLIDING_SPEED_RAD_S)
-    bump = s.speed_to_q31(SLIDING_SPEED_RAD_S + SPEED_BUMP_RAD_S / max(kp, 1e-9) * 10)
-    sim = CoSimulation(image, platform)
-    mode = int(ControlMode.SPEED)
-    trace = sim.run(SETTLE_TICKS + LATE_WINDOW[1],
-                    lambda n: (mode, bump if n == SETTLE_TICKS else base, 0))
-    w = trace["gyro_rad_s"]
-    steady = float(np.mean(w[SETTLE_TICKS - 100:SETTLE_TICKS]))
-    return w[SETTLE_TICKS:] - steady
+def _scalings(params: ControllerParams) -> Scalings:
+    return build_controller_image(params).header.scalings
 
 
-def _position_loop_response(params: ControllerParams, platform: PlatformConfig,
-                            kpos: float) -> np.ndarray:
-    """Position error after a small target step, P-only position loop around the speed loop."""
-    trial = replace(params.with_features(FeatureFlag(0)), kpos=kpos)
-    image = build_controller_image(trial)
-    s = image.header.scalings
-    v = s.speed_to_q31(SLIDING_SPEED_RAD_S)
-    step = s.angle_to_units(POSITION_STEP_RAD)
-    sim = CoSimulation(image, platform)
-    mode = int(ControlMode.POSITION)
-    trace = sim.run(SETTLE_TICKS + LATE_WINDOW[1], lambda n: (
-        mode, v, v * n + (step if n >= SETTLE_TICKS else 0)))
-    target = s.speed_from_q31(v) * trace["t_s"] + np.where(
-        np.arange(len(trace)) >= SETTLE_TICKS, s.angle_from_units(step), 0.0)
-    err = (trace["inertial_angle_rad"] - target)[SETTLE_TICKS:]
-    return err - float(np.mean(err[-50:]))
+def p_only(params: ControllerParams, kp: float) -> ControllerParams:
+    """The P-only speed loop of the ultimate-gain search: every addition off, Ki = Kd = 0."""
+    return replace(params.with_features(FeatureFlag(0)), kp=kp, ki=0.0, kd=0.0)
 
 
-def _bisect_ultimate(response, lo: float, hi: float, period_s: float, ceiling: float,
-                     iterations: int = 14) -> UltimateGain:
+def bump_segments(scalings: Scalings, kp: float) -> list[SegmentSpec]:
+    """Slide at 0.3 rad/s, bump the reference for one tick, slide on: the disturbance is
+    scaled by 1/kp so that the loop's first swing is about the same at every gain."""
+    base = scalings.speed_to_q31(SLIDING_SPEED_RAD_S)
+    bump = scalings.speed_to_q31(SLIDING_SPEED_RAD_S + SPEED_BUMP_RAD_S / max(kp, 1e-9) * 10)
+    return [SegmentSpec(SPEED, SETTLE_TICKS, base), SegmentSpec(SPEED, 1, bump),
+            SegmentSpec(SPEED, LATE_WINDOW[1] - 1, base)]
+
+
+def step_segments(scalings: Scalings) -> list[SegmentSpec]:
+    """Slide at 0.3 rad/s, then a 0.03 rad/s step of the reference."""
+    base = scalings.speed_to_q31(SLIDING_SPEED_RAD_S)
+    step = scalings.speed_to_q31(SLIDING_SPEED_RAD_S + SPEED_BUMP_RAD_S)
+    return [SegmentSpec(SPEED, SETTLE_TICKS, base), SegmentSpec(SPEED, LATE_WINDOW[1], step)]
+
+
+def deviation_after(measured: np.ndarray) -> np.ndarray:
+    """Speed deviation from the steady sliding speed before the disturbance at SETTLE_TICKS."""
+    steady = float(np.mean(measured[SETTLE_TICKS - 100:SETTLE_TICKS]))
+    return measured[SETTLE_TICKS:] - steady
+
+
+BISECTION_STEPS = 14
+"""Bisection steps of the ultimate-gain search after bracketing (each halves log K_u's
+interval: 14 pin it far below the 4 % the growth threshold itself allows)."""
+
+
+def _bisect_ultimate(response: Callable[[float], np.ndarray], lo: float, hi: float,
+                     period_s: float, ceiling: float,
+                     iterations: int = BISECTION_STEPS) -> UltimateGain:
     """Geometric bisection of the gain at which the oscillation neither grows nor decays.
 
     ``ceiling`` is the largest gain the image can represent; a loop still stable there reports
@@ -128,31 +152,21 @@ def _bisect_ultimate(response, lo: float, hi: float, period_s: float, ceiling: f
     return UltimateGain(k_u, _period(response(k_u), period_s))
 
 
-def speed_loop_ultimate(params: ControllerParams, platform: PlatformConfig) -> UltimateGain:
-    """K_u in N·m/(rad/s) and T_u of the P-only speed loop on ``platform``."""
+def speed_ultimate_on(trials: Trials, params: ControllerParams,
+                      iterations: int = BISECTION_STEPS) -> UltimateGain:
+    """K_u in N·m/(rad/s) and T_u of the P-only speed loop that ``trials`` runs."""
     ceiling = 250.0 / params.speed_fs_rad_s * params.torque_fs_nm  # Q8.23 range
-    return _bisect_ultimate(lambda kp: _speed_loop_response(params, platform, kp),
-                            0.05, 1.0, params.period_s, ceiling)
+    scalings = _scalings(params)
+    return _bisect_ultimate(
+        lambda kp: deviation_after(trials.run(p_only(params, kp), bump_segments(scalings, kp))),
+        0.05, 1.0, params.period_s, ceiling, iterations)
 
 
-def position_loop_ultimate(params: ControllerParams, platform: PlatformConfig) -> UltimateGain:
-    """K_u in 1/s and T_u of the P-only position loop around the tuned speed loop."""
-    ceiling = 0.5 / params.period_s  # kpos·T must stay well inside Q0.31
-    return _bisect_ultimate(lambda k: _position_loop_response(params, platform, k),
-                            1.0, 20.0, params.period_s, ceiling)
-
-
-def closed_loop_bandwidth_hz(params: ControllerParams, platform: PlatformConfig) -> float:
-    """Bandwidth of the tuned PID speed loop (first-order fit: 63 % rise of a small step while
-    sliding), the G_q model of Fig. 1b. Identified on the PID baseline, never on FCPID."""
-    image = build_controller_image(params.with_features(FeatureFlag.pid_baseline()))
-    s = image.header.scalings
-    base = s.speed_to_q31(SLIDING_SPEED_RAD_S)
-    step = s.speed_to_q31(SLIDING_SPEED_RAD_S + SPEED_BUMP_RAD_S)
-    mode = int(ControlMode.SPEED)
-    trace = CoSimulation(image, platform).run(
-        SETTLE_TICKS + LATE_WINDOW[1], lambda n: (mode, step if n >= SETTLE_TICKS else base, 0))
-    w = trace["gyro_rad_s"]
+def bandwidth_on(trials: Trials, params: ControllerParams) -> float:
+    """Bandwidth (Hz) of the tuned PID speed loop (first-order fit: 63 % rise of a small step
+    while sliding), the G_q model of Fig. 1b. Identified on the PID baseline, never on FCPID."""
+    w = trials.run(params.with_features(FeatureFlag.pid_baseline()),
+                   step_segments(_scalings(params)))
     before = float(np.mean(w[SETTLE_TICKS - 100:SETTLE_TICKS]))
     after = float(np.mean(w[-100:]))
     if abs(after - before) < 0.5 * SPEED_BUMP_RAD_S:
@@ -191,29 +205,109 @@ CASCADE_RATIO = 5.0
 """Position-loop bandwidth = speed-loop bandwidth / this (the usual cascade separation)."""
 
 
+def pid_from_ultimate(params: ControllerParams, speed: UltimateGain,
+                      rule: str = DEFAULT_RULE) -> ControllerParams:
+    """``params`` with the speed PID of ``rule`` (ZN, derivative filter T_d/N)."""
+    kp_ratio, ti_ratio, td_ratio = RULES[rule]
+    kp = kp_ratio * speed.gain
+    t_u = speed.period_s if math.isfinite(speed.period_s) else 10 * params.period_s
+    t_d = td_ratio * t_u
+    return replace(params, kp=kp, ki=kp / (ti_ratio * t_u), kd=kp * t_d,
+                   t_f=t_d / DERIVATIVE_FILTER_N)
+
+
+def cascade_kpos(params: ControllerParams, bandwidth_hz: float) -> float:
+    """Position gain (1/s) of the cascade rule: 2π·f_speed/5, within Q0.31 for kpos·T."""
+    return min(2.0 * math.pi * bandwidth_hz / CASCADE_RATIO, 0.5 / params.period_s)
+
+
+def critical_proportioning(trials: Trials, params: ControllerParams,
+                           rule: str = DEFAULT_RULE,
+                           iterations: int = BISECTION_STEPS) -> TuningResult:
+    """The whole tuning on ``trials``: K_u and T_u of the P-only speed loop, the PID of
+    ``rule``, G_q's bandwidth from the tuned loop's step, the cascade position gain."""
+    if rule not in RULES:
+        raise ValueError(f"unknown tuning rule {rule!r} (one of {', '.join(RULES)})")
+    speed = speed_ultimate_on(trials, params, iterations)
+    tuned = pid_from_ultimate(params, speed, rule)
+    bandwidth = bandwidth_on(trials, tuned)
+    tuned = replace(tuned, loop_bandwidth_hz=bandwidth)
+    tuned = replace(tuned, kpos=cascade_kpos(params, bandwidth))
+    return TuningResult(speed, UltimateGain(math.nan, math.nan), bandwidth, tuned)
+
+
+# -- in process: the lockstep co-simulation --------------------------------------------------
+class CoSimTrials:
+    """Trials on the image and ``platform`` in lockstep (an emulator of its own, fresh and at
+    rest for every trial)."""
+
+    def __init__(self, platform: PlatformConfig) -> None:
+        self.platform = platform
+
+    def run(self, params: ControllerParams, segments: list[SegmentSpec]) -> np.ndarray:
+        from firmware_sim.cosim import CoSimulation
+
+        references = [(s.mode, s.start) for s in segments for _ in range(s.duration_ticks)]
+        trace = CoSimulation(build_controller_image(params), self.platform).run(
+            len(references), lambda n: (*references[n], 0))
+        return trace["gyro_rad_s"]
+
+
+def _speed_loop_response(params: ControllerParams, platform: PlatformConfig,
+                         kp: float) -> np.ndarray:
+    """Speed deviation after a one-tick reference bump, P-only loop sliding at 0.3 rad/s."""
+    trials = CoSimTrials(platform)
+    return deviation_after(trials.run(p_only(params, kp), bump_segments(_scalings(params), kp)))
+
+
+def _position_loop_response(params: ControllerParams, platform: PlatformConfig,
+                            kpos: float) -> np.ndarray:
+    """Position error after a small target step, P-only position loop around the speed loop."""
+    from firmware_sim.cosim import CoSimulation
+
+    trial = replace(params.with_features(FeatureFlag(0)), kpos=kpos)
+    image = build_controller_image(trial)
+    s = image.header.scalings
+    v = s.speed_to_q31(SLIDING_SPEED_RAD_S)
+    step = s.angle_to_units(POSITION_STEP_RAD)
+    sim = CoSimulation(image, platform)
+    mode = int(ControlMode.POSITION)
+    trace = sim.run(SETTLE_TICKS + LATE_WINDOW[1], lambda n: (
+        mode, v, v * n + (step if n >= SETTLE_TICKS else 0)))
+    target = s.speed_from_q31(v) * trace["t_s"] + np.where(
+        np.arange(len(trace)) >= SETTLE_TICKS, s.angle_from_units(step), 0.0)
+    err = (trace["inertial_angle_rad"] - target)[SETTLE_TICKS:]
+    return err - float(np.mean(err[-50:]))
+
+
+def speed_loop_ultimate(params: ControllerParams, platform: PlatformConfig) -> UltimateGain:
+    """K_u in N·m/(rad/s) and T_u of the P-only speed loop on ``platform`` (in process)."""
+    return speed_ultimate_on(CoSimTrials(platform), params)
+
+
+def position_loop_ultimate(params: ControllerParams, platform: PlatformConfig) -> UltimateGain:
+    """K_u in 1/s and T_u of the P-only position loop around the tuned speed loop."""
+    ceiling = 0.5 / params.period_s  # kpos·T must stay well inside Q0.31
+    return _bisect_ultimate(lambda k: _position_loop_response(params, platform, k),
+                            1.0, 20.0, params.period_s, ceiling)
+
+
+def closed_loop_bandwidth_hz(params: ControllerParams, platform: PlatformConfig) -> float:
+    """:func:`bandwidth_on` in process."""
+    return bandwidth_on(CoSimTrials(platform), params)
+
+
 def ziegler_nichols(params: ControllerParams, platform: PlatformConfig,
                     rule: str = DEFAULT_RULE, position_rule: str = "cascade") -> TuningResult:
-    """Tune the speed PID (ZN ``rule``, derivative filter T_d/N), identify G_q, then the
-    position gain.
+    """:func:`critical_proportioning` in process, on ``platform`` with its base still.
 
     ``position_rule``: "cascade" sets kpos = 2π·f_speed/5 from the identified speed-loop
     bandwidth; "zn" uses the ZN P rule (0.5·K_u) on the outer loop.
     """
     still = platform.with_base("none")
-    speed = speed_loop_ultimate(params, still)
-    kp_ratio, ti_ratio, td_ratio = RULES[rule]
-    kp = kp_ratio * speed.gain
-    t_u = speed.period_s if math.isfinite(speed.period_s) else 10 * params.period_s
-    t_d = td_ratio * t_u
-    tuned = replace(params, kp=kp, ki=kp / (ti_ratio * t_u), kd=kp * t_d,
-                    t_f=t_d / DERIVATIVE_FILTER_N)
-    bandwidth = closed_loop_bandwidth_hz(tuned, still)
-    tuned = replace(tuned, loop_bandwidth_hz=bandwidth)
-    if position_rule == "zn":
-        position = position_loop_ultimate(tuned, still)
-        kpos = 0.5 * position.gain
-    else:
-        kpos = min(2.0 * math.pi * bandwidth / CASCADE_RATIO, 0.5 / params.period_s)
-        position = UltimateGain(math.nan, math.nan)
-    tuned = replace(tuned, kpos=kpos)
-    return TuningResult(speed, position, bandwidth, tuned)
+    result = critical_proportioning(CoSimTrials(still), params, rule)
+    if position_rule != "zn":
+        return result
+    position = position_loop_ultimate(result.params, still)
+    return replace(result, position=position,
+                   params=replace(result.params, kpos=0.5 * position.gain))

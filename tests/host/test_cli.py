@@ -212,3 +212,33 @@ def test_piped_output_is_not_cut_to_80_columns(built: Path) -> None:
     features = next(line for line in done.stdout.splitlines() if "features" in line)
     assert "static_zone" in features and "variable_integral" in features  # one row, whole
     assert "…" not in done.stdout and max(map(len, done.stdout.splitlines())) > 80
+
+
+def test_three_axes_fit_the_bus_with_the_plant_frames_on_their_links(tmp_path: Path) -> None:
+    out = tmp_path / "three.json"
+    platform = Path(__file__).resolve().parents[1] / "data" / "still_platform.toml"
+    assert main(["sim", "--platform", str(platform), "--duration", "0.4", "--node", "1",
+                 "--node", "2", "--node", "3", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert set(report["channels"]) == {"host", "rig1", "rig2", "rig3"}
+    assert report["bus_load"] == pytest.approx(0.281, abs=0.002)  # worst-case stuffing
+    assert report["bus_load_peak_period"] <= 0.7
+    assert all(d["missed_sensor"] == 0 and d["ticks"] == 400 for d in report["drives"].values())
+    shared = tmp_path / "shared.json"
+    assert main(["sim", "--platform", str(platform), "--duration", "0.4", "--node", "1",
+                 "--node", "2", "--node", "3", "--no-rig-links", "--json", str(shared)]) == 0
+    assert json.loads(shared.read_text())["bus_load"] > 0.9  # the plant frames do not fit
+
+
+@pytest.mark.parametrize("bus,present,absent", [
+    ("drive", {"SYNC", "TELEMETRY_A_1", "HEARTBEAT_1"}, {"SENSOR_1", "ACTUATOR_1", "RIG_TRUTH_1"}),
+    ("rig", {"SYNC", "SENSOR_1", "ACTUATOR_1"}, {"TELEMETRY_A_1", "RIG_TRUTH_1"}),
+    ("host", {"SYNC", "TELEMETRY_A_1", "RIG_TRUTH_1"}, {"SENSOR_1", "ACTUATOR_1"}),
+])
+def test_dbc_of_one_bus(tmp_path: Path, bus: str, present: set, absent: set) -> None:
+    import cantools
+
+    out = tmp_path / f"{bus}.dbc"
+    assert main(["protocol", "dbc", "-o", str(out), "--bus", bus]) == 0
+    names = {m.name for m in cantools.database.load_file(str(out)).messages}
+    assert present <= names and not absent & names

@@ -45,7 +45,11 @@ def test_shortened_demo_end_to_end(tmp_path: Path) -> None:
                 else:
                     assert math.isfinite(value)
     assert doc["isolation"]["pid"]["base_amplitude_deg"] == pytest.approx(10.0, abs=0.01)
-    assert doc["flash"]["trial"] is True and doc["flash"]["crc32"].startswith("0x")
+    assert doc["flash"]["state"] == "confirmed" and doc["flash"]["trial"] is False
+    assert doc["flash"]["crc32"].startswith("0x")
+    tuning = doc["tuning"]  # over the bus, as fcpid tune: the factory gains are placeholders
+    assert tuning["written"] is True and tuning["trials"] > 10
+    assert 2e-3 < tuning["speed_ultimate_period_s"] < 20e-3 and tuning["kp"] > 1.0
     for name in ("report.md", "report.html", "params.toml", "fcpid.fcpimg",
                  *(f"{e}_{c}.png" for e in CONTRACT for c in ("pid", "fcpid"))):
         assert (out / name).stat().st_size > 0, name
