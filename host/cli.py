@@ -363,16 +363,19 @@ def cmd_telemetry_record(args: argparse.Namespace) -> int:
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:
+    import signal
+
     import can
     from rich.live import Live
 
-    from host.client import CyclicReader, open_bus
+    from host.client import BusLink, CyclicReader, open_bus
     from protocol.frames import DriveState, FaultCode, SequencerState
     from protocol.modes import ControlMode
 
     bus = open_bus(args)
     reader = CyclicReader(args.node)
-    notifier = can.Notifier(bus, [reader], timeout=0.05)
+    link = BusLink()
+    notifier = can.Notifier(bus, [reader, link], timeout=0.05)
     start = time.monotonic()
 
     def table() -> Table:
@@ -406,14 +409,21 @@ def cmd_monitor(args: argparse.Namespace) -> int:
             t.add_row("emergency", f"{name} at tick {tick}")
         return t
 
+    def interrupted(*_: object) -> None:
+        raise KeyboardInterrupt  # SIGTERM ends the watch as Ctrl-C does: with the report
+
+    previous = signal.signal(signal.SIGTERM, interrupted)
     try:
         with Live(table(), console=out, refresh_per_second=4, transient=False) as live:
             while args.duration is None or time.monotonic() - start < args.duration:
                 time.sleep(0.25)
                 live.update(table())
+                if link.error is not None:  # the bus went away: an error, after the report
+                    break
     except KeyboardInterrupt:
         pass
     finally:
+        signal.signal(signal.SIGTERM, previous)
         notifier.stop()
         bus.shutdown()
     if args.json:
@@ -423,7 +433,9 @@ def cmd_monitor(args: argparse.Namespace) -> int:
                                    "frames": dict(reader.counts),
                                    "lost_ticks": reader.lost_ticks,
                                    "emergencies": reader.emergencies,
-                                   "heartbeat": reader.last.get("HEARTBEAT")})
+                                   "heartbeat": reader.last.get("HEARTBEAT"),
+                                   "bus_error": link.error})
+    link.check()
     return 0
 
 
@@ -696,14 +708,19 @@ def cmd_image_read(args: argparse.Namespace) -> int:
             slot, trial = client.read(uds.Did.BOOT_STATE)
     finally:
         bus.shutdown()
+    latencies = client.service_latencies_s
     report = {"format_version": header.format_version, "crc32": identity["image_crc32"],
               "hardware_id": header.hardware_id, "axis_id": header.axis_id,
               "period_s": header.period_ns * 1e-9, "speed_fs_rad_s": header.speed_fs_urad_s * 1e-6,
               "torque_fs_nm": header.torque_fs_unm * 1e-6, "slot": "AB"[slot],
-              "trial": bool(trial), "raw": parameters}
+              "trial": bool(trial), "raw": parameters,
+              "services": {"requests": len(latencies), "max_ms": 1e3 * max(latencies),
+                           "mean_ms": 1e3 * sum(latencies) / len(latencies)}}
     t = Table(title=f"image on drive {args.node}", show_header=False)
     for key in ("format_version", "crc32", "hardware_id", "axis_id", "period_s", "slot", "trial"):
         t.add_row(key, str(report[key]))
+    t.add_row("service answers", f"{len(latencies)} in {report['services']['mean_ms']:.1f} ms "
+              f"mean, {report['services']['max_ms']:.1f} ms at most")
     out.print(t)
     if args.json:
         write_json(args.json, report)
