@@ -905,9 +905,10 @@ def build_parser() -> argparse.ArgumentParser:
                            "friction (default Table 1 file); the tuned gains replace its own")
     tune.add_argument("--platform", help="platform TOML for the embedded emulator (default: the "
                       "reference platform); ignored with -i")
-    tune.add_argument("--rule", default="some-overshoot",
-                      choices=("classic", "some-overshoot", "no-overshoot"),
-                      help="Ziegler-Nichols rule (default some-overshoot)")
+    from host.tuning import DEFAULT_RULE, RULES
+
+    tune.add_argument("--rule", default=DEFAULT_RULE, choices=tuple(RULES),
+                      help=f"Ziegler-Nichols rule (default {DEFAULT_RULE})")
     tune.add_argument("-o", "--output", metavar="TOML",
                       help="write the params TOML with the tuned gains (for image build, "
                            "identify --params)")

@@ -197,6 +197,7 @@ class CyclicReader(can.Listener):
         self.telemetry_stride: int | None = None
         """The drive's telemetry divider, from its heartbeat (None until the first one)."""
         self._unaccounted_steps: list[int] = []
+        self._paused = False
         self.last_tick: int | None = None
         self.first_tick: int | None = None
         """The drive tick of the first sample, unwrapped as :attr:`rows` are."""
@@ -240,12 +241,16 @@ class CyclicReader(can.Listener):
                     for step in self._unaccounted_steps:  # seen before the stride was known
                         self.lost_ticks += (step - 1) // stride
                     self._unaccounted_steps.clear()
+                else:  # telemetry off or held back: the gap until it resumes is no loss
+                    self._paused = True
             if spec in fr.TELEMETRY_FRAMES:
                 tick = int(values["tick"])
                 if tick != self.last_tick:  # the first frame of a sample, whatever the mask
                     if self.last_tick is not None:
                         step = (tick - self.last_tick) & 0xFFFF
-                        if self.telemetry_stride is None:
+                        if self._paused:
+                            self._paused = False
+                        elif self.telemetry_stride is None:
                             self._unaccounted_steps.append(step)
                         else:  # a step up to the stride is none lost (a change of stride)
                             self.lost_ticks += (step - 1) // self.telemetry_stride

@@ -223,7 +223,8 @@ HEARTBEAT = FrameSpec("HEARTBEAT", Function.HEARTBEAT, (
     Field("mode", Int8ul, 1, "", "ControlMode"),
     Field("sequencer", Int8ul, 1, "", "SequencerState"),
     Field("error_register", Int8ul, 1, "", "CANopen error register (bit 0: generic)"),
-    Field("telemetry_divider", Int16ul, 1, "", "telemetry every this many SYNCs (0: off)"),
+    Field("telemetry_divider", Int16ul, 1, "",
+          "telemetry every this many SYNCs (0: off, or held back by the programming session)"),
     Field("telemetry_frames", Int8ul, 1, "", "telemetry frames sent: bit 0 = A ... bit 3 = D"),
 ), "Liveness, state and the telemetry schedule (sent at once when any of them changes, so a "
    "listener knows the telemetry stride before the first frame at the new rate)", "drive",

@@ -419,9 +419,11 @@ class DriveNode:
             self._heartbeat(slot)
 
     def _heartbeat(self, delay_ns: int = 0) -> None:
+        # the divider in force: 0 while the programming session holds telemetry back
+        divider = 0 if self.services.session == _PROGRAMMING else self.telemetry_divider
         self.transmit(self.ids[Function.HEARTBEAT], fr.HEARTBEAT.encode(
             int(self.state), self.reference_mode(), int(self.sequencer.state),
-            int(self.state == _FAULT), self.telemetry_divider, self.telemetry_mask), delay_ns)
+            int(self.state == _FAULT), divider, self.telemetry_mask), delay_ns)
         # The next one is due at the node's phase of the heartbeat interval (a period of its
         # own, free of telemetry: fr.heartbeat_phase). Axes that boot together stay apart;
         # after an event heartbeat the next periodic one comes at that phase.
@@ -438,6 +440,10 @@ class DriveNode:
             self._telemetry_phase = fr.telemetry_phase(self.node_id, divider)
         if mask is not None:
             self.telemetry_mask = mask
+        self.announce()
+
+    def announce(self) -> None:
+        """A heartbeat now: the telemetry schedule changed (or telemetry paused/resumed)."""
         self._heartbeat()
 
     def reference_mode(self) -> int:

@@ -99,9 +99,17 @@ class UdsServer:
 
     def poll(self, now_ns: int) -> None:
         if self.session != _DEFAULT_SESSION and now_ns - self.last_request_ns > S3_SERVER_NS:
-            self.session = Session.DEFAULT
+            self._enter(Session.DEFAULT)
             self.unlocked = False
             self.download = None  # an abandoned transfer never completes
+
+    def _enter(self, session: Session) -> None:
+        """Change the session; entering or leaving programming pauses or resumes telemetry,
+        which the node's heartbeat announces at once."""
+        programming = (self.session == Session.PROGRAMMING, session == Session.PROGRAMMING)
+        self.session = session
+        if programming[0] != programming[1]:
+            self.node.announce()
 
     # -- services --------------------------------------------------------------------------
     @staticmethod
@@ -119,7 +127,7 @@ class UdsServer:
             raise ServiceError(Nrc.CONDITIONS_NOT_CORRECT)  # only disabled at zero torque
         if sub != self.session:
             self.unlocked = False
-        self.session = Session(sub)
+        self._enter(Session(sub))
         if suppress:
             return b""
         return bytes((0x50, sub)) + struct.pack(">HH", P2_MS, P2_STAR_10MS)

@@ -271,3 +271,18 @@ def test_with_rig_links_an_axis_runs_as_it_does_alone() -> None:
         fr.SYNC_ID, fr.can_id(Function.SENSOR, 2), fr.can_id(Function.ACTUATOR, 2)}
     loads = three.load()
     assert loads["host"]["mean"] < 0.7 and loads["rig2"]["mean"] == pytest.approx(0.325, abs=1e-3)
+
+
+def test_the_programming_session_pauses_telemetry_and_says_so(h: Harness) -> None:
+    h.frames.clear()
+    assert h.uds(b"\x10\x02")[0] == 0x50  # programming session
+    h.net.run(20)
+    beats = [fr.HEARTBEAT.parse(f.data) for f in h.of(Function.HEARTBEAT)]
+    assert beats and beats[0]["telemetry_divider"] == 0
+    sent_after = [f for f in h.of(Function.TELEMETRY_A)
+                  if f.timestamp_ns > h.of(Function.HEARTBEAT)[0].timestamp_ns]
+    assert not sent_after
+    assert h.uds(b"\x10\x01")[0] == 0x50  # back to default: announced, and telemetry again
+    assert fr.HEARTBEAT.parse(h.of(Function.HEARTBEAT)[-1].data)["telemetry_divider"] == 4
+    h.net.run(8)
+    assert h.of(Function.TELEMETRY_A)

@@ -101,3 +101,19 @@ def test_lost_samples_are_counted_at_the_announced_stride() -> None:
         reader.on_message_received(_telemetry(tick))
     assert reader.lost_ticks == 2 and reader.telemetry_ticks == 11
     assert reader.span_ticks == 24 + 65536 - 65530 + 1
+
+
+def test_a_pause_the_drive_announces_is_no_loss() -> None:
+    """The programming session holds telemetry back (its heartbeat says divider 0): the gap
+    until telemetry resumes is not counted as lost."""
+    from host.client import CyclicReader
+
+    reader = CyclicReader(1)
+    reader.on_message_received(_heartbeat(4))
+    for tick in (100, 104):
+        reader.on_message_received(_telemetry(tick))
+    reader.on_message_received(_heartbeat(0))  # programming session
+    reader.on_message_received(_heartbeat(4))  # the rebooted drive
+    for tick in (5000, 5004, 5012):  # 5008 is missing
+        reader.on_message_received(_telemetry(tick))
+    assert reader.lost_ticks == 1
