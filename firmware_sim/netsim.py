@@ -1,12 +1,12 @@
 """The simulated CAN network: platform node, drive nodes and outside listeners on one
-virtual-time bus (:class:`firmware_sim.simbus.SimBus`), or on two.
+virtual-time bus (:class:`firmware_sim.simbus.SimBus`), with a rig link per axis beside it.
 
 :meth:`Network.step` runs one control period: the platform's SYNC at its instant, every frame
 the nodes send in answer (with the drives' compute slot), the drives' timers. Frames from
 outside (a host over socketcand, a python-can bus, a test) enter with :meth:`Network.inject`
 at the current virtual time; every frame on a bus is offered to its registered taps.
 
-With ``rig_bus=True`` the emulated plant's own frames (sensor and actuator, see
+With ``rig_links=True`` the emulated plant's own frames (sensor and actuator, see
 :data:`protocol.frames.RIG_BUS`) leave the host's bus: each axis gets a link of its own to the
 platform (channel ``rig<node>``, its SYNC at the same instant as the host bus's), as a real
 drive has its gyro and motor wired to itself. The host's bus then carries what a real
@@ -68,13 +68,13 @@ def rig_channel(node_id: int) -> str:
 
 
 class Network:
-    """One platform and its drives on a simulated bus (and a rig bus, see the module)."""
+    """One platform and its drives on a simulated bus (and rig links, see the module)."""
 
     def __init__(self, platform: PlatformConfig, images: dict[int, ControllerImage],
                  configs: dict[int, DriveConfig] | None = None,
                  flashes: dict[int, Flash] | None = None,
-                 rig_bus: bool | None = None) -> None:
-        """``rig_bus``: each axis's plant frames on a link of its own (None: when there is
+                 rig_links: bool | None = None) -> None:
+        """``rig_links``: each axis's plant frames on a link of its own (None: when there is
         more than one drive)."""
         periods = {img.header.period_ns for img in images.values()}
         if len(periods) != 1:
@@ -82,20 +82,20 @@ class Network:
         self.period_ns = periods.pop()
         self.bus = SimBus(platform.timing.bitrate)
         """The host's bus (the only one without rig links)."""
-        separate = len(images) > 1 if rig_bus is None else rig_bus
-        self.rig_buses: dict[int, SimBus] = {
+        separate = len(images) > 1 if rig_links is None else rig_links
+        self.rig_links: dict[int, SimBus] = {
             n: SimChannel(self.bus) if separate else self.bus for n in sorted(images)}
         """Per axis, the channel of its plant frames: :attr:`bus` itself unless separate."""
         self.channels: dict[str, SimBus] = {HOST_BUS: self.bus}
         if separate:
-            self.channels.update({rig_channel(n): b for n, b in self.rig_buses.items()})
+            self.channels.update({rig_channel(n): b for n, b in self.rig_links.items()})
         self._channels = tuple(self.channels.items())
         self._routes: dict[int, tuple[SimBus, ...]] = {}
         self.platform = PlatformNode(platform, self.period_ns, sorted(images),
                                      self._transmitter("platform"))
         rig_controls = frozenset(self.platform.rig_ids)
         if separate:
-            for n, link in self.rig_buses.items():
+            for n, link in self.rig_links.items():
                 link.attach(_Port("platform", self.platform.on_frame,
                                   _ids((Function.ACTUATOR,), n)))
             self.bus.attach(_Port("platform", self.platform.on_frame, rig_controls))
@@ -115,7 +115,7 @@ class Network:
                 # the drive's tick follows its link's SYNC (its own sampling, on a real
                 # drive); on the host bus it takes setpoints and services
                 outputs = _ids(_DRIVE_OUTPUTS, n)
-                self.rig_buses[n].attach(_Port(f"drive{n}", drive.on_frame, frozenset(
+                self.rig_links[n].attach(_Port(f"drive{n}", drive.on_frame, frozenset(
                     {fr.SYNC_ID, fr.can_id(Function.SENSOR, n)}) | outputs))
                 self.bus.attach(_Port(f"drive{n}", drive.on_frame,
                                       _ids(_DRIVE_HOST_INPUTS, n) | outputs))
@@ -139,10 +139,10 @@ class Network:
             for name in fr.buses_of(arbitration_id):
                 if name == HOST_BUS:
                     buses.append(self.bus)
-                elif node in self.rig_buses:  # an axis's plant frame: its own link
-                    buses.append(self.rig_buses[node])
+                elif node in self.rig_links:  # an axis's plant frame: its own link
+                    buses.append(self.rig_links[node])
                 elif node == 0:  # SYNC: every link
-                    buses.extend(self.rig_buses.values())
+                    buses.extend(self.rig_links.values())
             route = tuple(dict.fromkeys(buses))
             self._routes[arbitration_id] = route
         return route

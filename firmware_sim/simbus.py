@@ -230,7 +230,7 @@ class SimBus:
 
 
 class SimChannel(SimBus):
-    """A further CAN channel of the same simulation (the emulator's rig bus): arbitration,
+    """A further CAN channel of the same simulation (an emulated axis's rig link): arbitration,
     pending frames, taps and statistics of its own, on the clock and the event queue of
     ``first``. Events of both channels interleave in time order, and ``first.run_until`` runs
     them all, so a frame on one channel that causes one on the other is never out of order.

@@ -71,7 +71,7 @@ def build_network(platform: PlatformConfig, nodes: list[int], image_path: str | 
         flashes = {n: _flash_file(flash_path if len(nodes) == 1 else f"{flash_path}.node{n}")
                    for n in nodes}
     return Network(platform, node_images(nodes, image_path, params_path), flashes=flashes,
-                   rig_bus=rig_links)
+                   rig_links=rig_links)
 
 
 def _flash_file(path: str):
