@@ -62,3 +62,24 @@ def test_identifiers() -> None:
     ids = [int(s.function) for s in fr.CYCLIC_FRAMES if s.function is not None]
     services = {fr.Function.SERVICE_REQUEST, fr.Function.SERVICE_RESPONSE}
     assert set(ids) == {int(f) for f in fr.Function} - services and len(ids) == len(set(ids))
+
+
+@given(st.integers(1, 64), st.integers(0, 65535 - 64), st.integers(1, 127))
+def test_a_node_sends_telemetry_once_in_every_divider_syncs(divider: int, start: int,
+                                                            node: int) -> None:
+    due = [t for t in range(start, start + divider) if fr.telemetry_due(t, node, divider)]
+    assert len(due) == 1 and (due[0] - fr.telemetry_phase(node, divider)) % divider == 0
+
+
+@given(st.integers(4, 64), st.integers(0, 65535))
+def test_the_axes_of_a_platform_never_share_a_telemetry_period(divider: int, sync: int) -> None:
+    assert sum(fr.telemetry_due(sync, node, divider) for node in (1, 2, 3)) <= 1
+    assert not fr.telemetry_due(sync, 1, 0)  # divider 0: off
+
+
+def test_heartbeats_take_periods_the_default_telemetry_leaves_free() -> None:
+    phases = [fr.heartbeat_phase(node, 100) for node in (1, 2, 3)]
+    assert len(set(phases)) == 3
+    for phase in phases:
+        assert not any(fr.telemetry_due(phase, node, fr.TELEMETRY_DIVIDER_DEFAULT)
+                       for node in (1, 2, 3))
