@@ -15,9 +15,9 @@ from pathlib import Path
 from typing import Any
 
 from rich.console import Console
-from rich.markup import escape
 from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
+from rich.text import Text
 
 from firmware_sim.engines import ENGINES, engine_module, engine_selected
 from host.jsonio import write_json
@@ -29,8 +29,35 @@ EXIT_FAILED = 1
 EXIT_USAGE = 2
 EXIT_IMAGE_REFUSED = 3
 
-out = Console()
-err = Console(stderr=True, soft_wrap=True)
+PIPED_WIDTH = 1000
+"""Columns of output that goes to a file or a pipe: as wide as its widest table, never cut
+(rich would fit it into 80 columns and cut numbers)."""
+
+
+def _console(stderr: bool = False) -> Console:
+    """Human output. Never markup: paths, TOML section names and drive texts are printed as
+    they are (``[...]`` in them was eaten or raised rich's MarkupError)."""
+    stream = sys.stderr if stderr else sys.stdout
+    piped = not stream.isatty()
+    return Console(stderr=stderr, markup=False, highlight=False, soft_wrap=stderr or piped,
+                   width=PIPED_WIDTH if piped else None)
+
+
+out = _console()
+err = _console(stderr=True)
+
+
+def _tagged(tag: str, style: str, message: str) -> Text:
+    """``tag: message`` with the tag styled and the message as it is."""
+    return Text.assemble((tag, style), message)
+
+
+def warn(message: str) -> None:
+    err.print(_tagged("warning", "yellow", f": {message}"))
+
+
+def error(message: str) -> None:
+    err.print(_tagged("error", "red", f": {message}"))
 
 
 def _read_image_file(path: str) -> bytes:
@@ -133,8 +160,8 @@ def cmd_image_inspect(args: argparse.Namespace) -> int:
     if args.json:
         write_json(args.json, report)
     if args.verify and report["signature"]["check"] != "valid":
-        err.print(f"[red]error[/red]: signature {report['signature']['check']}: a drive "
-                  f"provisioned with {args.verify} refuses this image", highlight=False)
+        error(f"signature {report['signature']['check']}: a drive provisioned with "
+              f"{args.verify} refuses this image")
         return EXIT_IMAGE_REFUSED
     return 0
 
@@ -163,7 +190,7 @@ def cmd_image_sign(args: argparse.Namespace) -> int:
     signature = signature_report(signed)
     out.print(f"wrote {target} ({len(signed)} bytes, CRC-32 0x{parse_image(signed).crc32:08x}, "
               f"security counter {image.header.security_counter}, signed by key "
-              f"{signature['key_fingerprint']})", highlight=False)
+              f"{signature['key_fingerprint']})")
     return 0
 
 
@@ -173,10 +200,9 @@ def cmd_keys_generate(args: argparse.Namespace) -> int:
     keys = KeyMaterial.generate()
     paths = write_keys(Path(args.directory), keys)
     out.print(f"wrote {', '.join(str(p) for p in paths.values())} (mode 0600); signing key "
-              f"{keys.fingerprint}", highlight=False)
+              f"{keys.fingerprint}")
     out.print(f"provision a drive: fcpid sim --provision {args.directory} …; flash it: "
-              f"fcpid flash IMAGE --keys {args.directory} … (or FCPID_KEYS={args.directory})",
-              highlight=False)
+              f"fcpid flash IMAGE --keys {args.directory} … (or FCPID_KEYS={args.directory})")
     return 0
 
 
@@ -200,14 +226,13 @@ def cmd_image_replay(args: argparse.Namespace) -> int:
                                "image": args.image, "inputs": args.inputs,
                                "output": args.output, **result.measurements}
     console.print(f"replayed {len(result.rows)} ticks of {args.inputs} on the {result.engine} "
-                  "engine" + (f"; wrote {args.output}" if args.output not in (None, "-") else ""),
-                  highlight=False)
+                  "engine" + (f"; wrote {args.output}" if args.output not in (None, "-") else ""))
     if "instructions_per_tick" in summary:
         ipt = summary["instructions_per_tick"]
         console.print(f"Cortex-M4: {ipt['max']} instructions per tick at most, {ipt['mean']:.1f} "
                       f"on average; .text {summary['text_bytes']} bytes, RAM "
                       f"{summary['ram_bytes']} bytes (data {summary['data_bytes']} + bss "
-                      f"{summary['bss_bytes']} + stack {summary['stack_bytes']})", highlight=False)
+                      f"{summary['bss_bytes']} + stack {summary['stack_bytes']})")
     if args.json:
         write_json(args.json, summary)
     return 0
@@ -320,7 +345,7 @@ def cmd_platform_check(args: argparse.Namespace) -> int:
         worst = check["worst_relative_error"]
         figure = "not configured" if worst is None else f"worst {worst:.2%}"
         out.print(f"{label}: {'passed' if check['passed'] else 'FAILED'} ({figure}, limit "
-                  f"{check['limit']:.1%})", highlight=False)
+                  f"{check['limit']:.1%})")
     if args.json:
         write_json(args.json, report)
     return 0 if c["passed"] else 1
@@ -334,6 +359,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from firmware_sim.transport import PythonCanPort, SlcanPtyPort, SocketcandServer
     from host.client import bus_configured, open_bus
     from host.simulate import build_network, is_loopback, load_provisioning, parse_endpoint
+    from protocol.frames import HOST_BUS
 
     platform = load_platform(args.platform)
     if args.allow_lower_security_counter and not args.provision:
@@ -342,27 +368,33 @@ def cmd_sim(args: argparse.Namespace) -> int:
     provisioning = (load_provisioning(args.provision, args.allow_lower_security_counter)
                     if args.provision else None)
     network = build_network(platform, args.node or [1], args.image, args.params, args.flash,
-                            provisioning)
+                            provisioning, args.rig_links)
+    links = tuple(name for name in network.channels if name != HOST_BUS)
     ports = []
     if args.serve_socketcand:
         host, port = parse_endpoint(args.serve_socketcand)
         if not is_loopback(host):
-            err.print(f"[yellow]warning[/yellow]: serving on {host}, not loopback: other machines "
-                      "can reach this bus", highlight=False)
-        server = SocketcandServer(host, port, channel="can0")
-        ports.append(server)
+            warn(f"serving on {host}, not loopback: other machines can reach this bus")
+        server = SocketcandServer(host, port, channel="can0", more_channels=links)
+        ports += [server, *server.channel_ports]
         out.print(f"socketcand on {server.address[0]}:{server.address[1]}, channel can0 "
                   f"(python-can: -i socketcand --bus-kwargs host={server.address[0]} "
-                  f"port={server.address[1]} -c can0)", highlight=False)
+                  f"port={server.address[1]} -c can0)")
+        if links:
+            out.print(f"the axes' sensor and actuator frames (emulator only) on channels "
+                      f"{', '.join(links)}")
+    elif links:
+        out.print("the axes' sensor and actuator frames (emulator only) run on links of their "
+                  "own inside the emulator, off the host bus")
     if args.serial_pty:
         pty_port = SlcanPtyPort()
         ports.append(pty_port)
         out.print(f"SLCAN serial device on {pty_port.path} (python-can: -i slcan "
-                  f"-c {pty_port.path} -b 1000000)", highlight=False)
+                  f"-c {pty_port.path} -b 1000000)")
     if args.interface or (not ports and bus_configured(args)):
         bus = open_bus(args)
         ports.append(PythonCanPort(bus))
-        out.print(f"attached to {ports[-1].name.removeprefix('python-can:')}", highlight=False)
+        out.print(f"attached to {ports[-1].name.removeprefix('python-can:')}")
     if not ports and args.duration is None:
         raise ValueError("nothing to serve: give --serve-socketcand, --serial-pty, a python-can "
                          "bus (-i/-c), or --duration for a standalone run")
@@ -374,8 +406,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         pacing = "real time (a python-can bus cannot hold the simulation back)"
     else:
         pacing = "virtual time (paced by attached hosts)"
-    out.print(f"platform {args.platform or 'reference'}, drive node(s) {nodes}, {pacing}",
-              highlight=False)
+    out.print(f"platform {args.platform or 'reference'}, drive node(s) {nodes}, {pacing}")
 
     def stop(*_: object) -> None:
         # Only flags: the handler runs in the main thread between two bytecodes, possibly
@@ -407,71 +438,97 @@ def cmd_sim(args: argparse.Namespace) -> int:
               "wall_s": stats.wall_s, "paused_s": stats.paused_s,
               "missed_deadlines": stats.missed_deadlines, "inbound_frames": stats.inbound_frames,
               "inbound_rejected": stats.inbound_rejected, "bus_load": network.bus.load,
+              "bus_load_peak_period": network.load()[HOST_BUS]["peak_period"],
+              "channels": network.load(),
               "drives": {n: {"state": d.state.name, "ticks": d.counters.ticks,
                              "missed_sensor": d.counters.missed_sensor,
                              "faults": d.counters.faults} for n, d in network.drives.items()},
               "ports": {port.name: port.counters for port in ports}}
+    links_load = (f"; rig links {max(report['channels'][n]['mean'] for n in links):.0%}"
+                  if links else "")
     out.print(f"stopped after {stats.ticks} ticks ({report['sim_time_s']:.2f} s simulated, "
-              f"{stats.wall_s:.2f} s wall, bus load {network.bus.load:.0%})", highlight=False)
+              f"{stats.wall_s:.2f} s wall, host bus load {network.bus.load:.1%}, busiest "
+              f"period {report['bus_load_peak_period']:.1%}{links_load})")
     for name, counters in report["ports"].items():
         failed = {k: v for k, v in counters.items() if k.endswith("errors") and v}
         if failed:
-            err.print(f"[yellow]warning[/yellow]: {name}: {failed} (last: "
-                      f"{counters.get('last_error')}); those frames never reached that bus",
-                      highlight=False)
+            warn(f"{name}: {failed} (last: {counters.get('last_error')}); those frames never "
+                 "reached that bus")
     if args.json:
         write_json(args.json, report)
     return 0
 
 
 def cmd_protocol_dbc(args: argparse.Namespace) -> int:
-    from host.dbc import dbc_text
+    from host.dbc import build_database
 
-    text = dbc_text(args.node or [1])
+    database = build_database(args.node or [1], args.bus)
+    text = database.as_dbc_string()
     target = Path(args.output)
     target.parent.mkdir(parents=True, exist_ok=True)
     target.write_text(text, encoding="utf-8")
-    out.print(f"wrote {target} ({text.count('BO_ ')} messages)")
+    out.print(f"wrote {target} ({len(database.messages)} messages)")
     return 0
 
 
-def cmd_telemetry_record(args: argparse.Namespace) -> int:
-    from host.client import open_bus
-    from host.telemetry import record
+def _telemetry_mask(letters: str) -> int:
+    """``ABCD`` (any subset, any order) -> the TELEMETRY_FRAMES mask."""
+    bits = {"A": 1, "B": 2, "C": 4, "D": 8}
+    if not letters or any(c not in bits for c in letters.upper()):
+        raise ValueError(f"--frames {letters!r}: telemetry frames are letters of ABCD")
+    return sum(bits[c] for c in set(letters.upper()))
 
+
+def cmd_telemetry_record(args: argparse.Namespace) -> int:
+    from contextlib import ExitStack
+
+    from host.client import DriveClient, open_bus
+    from host.telemetry import record, recording_schedule
+
+    mask = _telemetry_mask(args.frames) if args.frames else None
     bus = open_bus(args)
-    try:
+    with ExitStack() as stack:
+        stack.callback(bus.shutdown)
+        notifier = None
+        if args.full_rate or mask is not None:  # the drive's schedule, for this recording
+            client = stack.enter_context(DriveClient(bus, args.node))
+            notifier = client.notifier
+            before = recording_schedule(client, 1 if args.full_rate else None, mask)
+            stack.callback(lambda: recording_schedule(client, *before))
         ticks = round(args.duration / args.period)
         with Progress(SpinnerColumn(), TextColumn("{task.description}"), console=err,
                       transient=True) as progress:
             task = progress.add_task("recording", total=ticks)
             result = record(bus, args.node, ticks, Path(args.output), args.period,
                             progress=lambda n: progress.update(task, completed=n,
-                                                               description=f"{n}/{ticks} ticks"))
-    finally:
-        bus.shutdown()
-    out.print(f"{result['ticks']} ticks to {result['trace']} and {result['csv']}; "
-              f"lost ticks: {result['lost_ticks']}", highlight=False)
+                                                               description=f"{n}/{ticks} ticks"),
+                            notifier=notifier)
+    out.print(f"{result['ticks']} ticks ({result['samples']} samples, every "
+              f"{result['telemetry_divider'] or '?'} ticks) to {result['trace']} and "
+              f"{result['csv']}; lost samples: {result['lost_ticks']}")
     if args.json:
         write_json(args.json, result)
     if not result["complete"]:
-        err.print(f"[red]error[/red]: incomplete recording ({result['ticks']} of "
-                  f"{result['ticks_requested']} ticks, {result['lost_ticks']} lost)")
+        error(f"incomplete recording ({result['ticks']} of {result['ticks_requested']} ticks, "
+              f"{result['lost_ticks']} lost)")
         return EXIT_FAILED
     return 0
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:
+    import signal
+
     import can
     from rich.live import Live
 
-    from host.client import CyclicReader, open_bus
+    from host.client import BusLink, CyclicReader, open_bus
     from protocol.frames import DriveState, FaultCode, SequencerState
     from protocol.modes import ControlMode
 
     bus = open_bus(args)
     reader = CyclicReader(args.node)
-    notifier = can.Notifier(bus, [reader], timeout=0.05)
+    link = BusLink()
+    notifier = can.Notifier(bus, [reader, link], timeout=0.05)
     start = time.monotonic()
 
     def table() -> Table:
@@ -505,14 +562,21 @@ def cmd_monitor(args: argparse.Namespace) -> int:
             t.add_row("emergency", f"{name} at tick {tick}")
         return t
 
+    def interrupted(*_: object) -> None:
+        raise KeyboardInterrupt  # SIGTERM ends the watch as Ctrl-C does: with the report
+
+    previous = signal.signal(signal.SIGTERM, interrupted)
     try:
         with Live(table(), console=out, refresh_per_second=4, transient=False) as live:
             while args.duration is None or time.monotonic() - start < args.duration:
                 time.sleep(0.25)
                 live.update(table())
+                if link.error is not None:  # the bus went away: an error, after the report
+                    break
     except KeyboardInterrupt:
         pass
     finally:
+        signal.signal(signal.SIGTERM, previous)
         notifier.stop()
         bus.shutdown()
     if args.json:
@@ -522,7 +586,91 @@ def cmd_monitor(args: argparse.Namespace) -> int:
                                    "frames": dict(reader.counts),
                                    "lost_ticks": reader.lost_ticks,
                                    "emergencies": reader.emergencies,
-                                   "heartbeat": reader.last.get("HEARTBEAT")})
+                                   "heartbeat": reader.last.get("HEARTBEAT"),
+                                   "bus_error": link.error})
+    link.check()
+    return 0
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    from contextlib import ExitStack
+
+    from host.client import DriveClient, open_bus
+    from host.params import params_to_toml
+    from host.sequence import Rig, detect_rig
+    from host.tune import compare, tune_drive
+
+    params = load_params(args.params)
+    in_process = None
+    with ExitStack() as stack:
+        if args.interface:
+            bus = open_bus(args)
+            stack.callback(bus.shutdown)
+            client = stack.enter_context(DriveClient(bus, args.node, secret=args.secret.encode(),
+                                                     timeout_s=5.0))
+            rig = Rig(seed=args.seed) if detect_rig(client) else None
+            source = f"drive {args.node} on {bus.channel_info}"
+        else:
+            from firmware_sim.platform.config import load_platform
+            from host.embedded import EmbeddedEmulator
+            from host.image_builder import build_controller_image
+            from host.tuning import ziegler_nichols
+
+            platform = load_platform(args.platform)
+            in_process = ziegler_nichols(params, platform, args.rule)  # the same steps: 14
+            emulator = stack.enter_context(EmbeddedEmulator(
+                platform, {args.node: build_controller_image(params)}))
+            client = stack.enter_context(emulator.client(args.node))
+            rig = Rig(seed=args.seed)
+            source = f"embedded emulator ({args.platform or 'reference platform'})"
+        with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(),
+                      console=err, transient=True) as progress:
+            task = progress.add_task("critical proportioning")
+            result, document = tune_drive(
+                client, params, rig, args.rule, write=args.write,
+                progress=lambda text: progress.update(task, description=text),
+                iterations=args.steps)
+    document["source"] = source
+    document["rig"] = rig is not None
+    if in_process is not None:
+        document["difference_from_in_process_pct"] = compare(document, in_process)
+    t = Table(title=f"critical proportioning ({source}, rule {args.rule})")
+    for col in ("figure", "tuned over the bus", *(("in process", "difference")
+                                                  if in_process else ())):
+        t.add_column(col)
+    rows = (("K_u, N·m·s/rad", "speed_ultimate_gain_nm_s_per_rad", result.speed.gain, None),
+            ("T_u, ms", "speed_ultimate_period_s", result.speed.period_s * 1e3, 1e3),
+            ("G_q bandwidth, Hz", "loop_bandwidth_hz", result.loop_bandwidth_hz, None),
+            ("Kp, N·m·s/rad", "kp", result.params.kp, None),
+            ("Ki, N·m/rad", "ki", result.params.ki, None),
+            ("Kd, N·m·s²/rad", "kd", result.params.kd, None),
+            ("kpos, 1/s", "kpos", result.params.kpos, None))
+    for label, key, value, scale in rows:
+        row = [label, f"{value:.5g}"]
+        if in_process is not None:
+            reference = {"speed_ultimate_gain_nm_s_per_rad": in_process.speed.gain,
+                         "speed_ultimate_period_s": in_process.speed.period_s,
+                         "loop_bandwidth_hz": in_process.loop_bandwidth_hz}.get(
+                key, getattr(in_process.params, key, None))
+            row += [f"{reference * (scale or 1):.5g}",
+                    f"{document['difference_from_in_process_pct'][key]:+.1f} %"]
+        t.add_row(*row)
+    out.print(t)
+    written = []
+    if args.output:
+        target = Path(args.output)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_text(params_to_toml(result.params, f"Tuned by fcpid tune (critical "
+                                         f"proportioning, rule {args.rule}) on {source}."),
+                          encoding="utf-8")
+        load_params(target)  # ready for fcpid image build and fcpid identify --params
+        written.append(str(target))
+    out.print(f"{document['trials']} trials, {document['sim_time_s']:.1f} s of drive time in "
+              f"{document['elapsed_s']:.1f} s"
+              + ("; the tuned gains are in the drive (until it resets)" if args.write else "")
+              + ("; wrote " + ", ".join(written) if written else ""))
+    if args.json:
+        write_json(args.json, document)
     return 0
 
 
@@ -613,18 +761,17 @@ def cmd_identify(args: argparse.Namespace) -> int:
     out.print(t)
     out.print(f"λ_J {result['lambda_j']:.5g} s·√(N·m), f_yh {result['f_yh']}; "
               f"{result['sim_time_s']:.1f} s simulated in {result['elapsed_s']:.1f} s; wrote "
-              + ", ".join(str(p) for p in written), highlight=False)
+              + ", ".join(str(p) for p in written))
     if args.json:
         write_json(args.json, document)
     for warning in result.get("warnings", []):
-        err.print(f"[yellow]warning[/yellow]: {warning}", highlight=False)
+        warn(warning)
     if "error" in result:
         err.print(f"error: {result['error']}. No params.toml or image was written; the "
                   "sweep (sweep.csv, friction_speed.png) shows which points were not steady. "
                   "Either identify again with a speed loop stiff enough to slide steadily at "
                   "those speeds, or give omega_s from elsewhere with --fallback-omega-s "
-                  "RAD_S[,RAD_S] (cw,ccw): the measured f_max, f_k and m_v are kept.",
-                  highlight=False)
+                  "RAD_S[,RAD_S] (cw,ccw): the measured f_max, f_k and m_v are kept.")
         return 1
     if args.build_image:
         params = load_params(params_path).with_features(FEATURE_PRESETS[args.controller])
@@ -636,8 +783,8 @@ def cmd_identify(args: argparse.Namespace) -> int:
 
 
 def cmd_flash(args: argparse.Namespace) -> int:
-    from host.client import DriveClient, open_bus
-    from host.flash import ImageRefused, check_compatible, flash_image
+    from host.client import DriveClient, DriveError, open_bus
+    from host.flash import ImageRefused, await_confirmation, check_compatible, flash_image
 
     data = _read_image_file(args.image)
     if not args.interface:
@@ -650,32 +797,54 @@ def cmd_flash(args: argparse.Namespace) -> int:
             if args.dry_run:
                 result = check_compatible(client, data)
                 out.print("compatible" if result["compatible"] else
-                          "[red]not compatible[/red]: " + "; ".join(result["problems"]))
+                          _tagged("not compatible", "red", ": " + "; ".join(result["problems"])))
             else:
                 with Progress(TextColumn("{task.description}"), BarColumn(),
                               TextColumn("{task.fields[rate]}"), console=err,
                               transient=True) as progress:
                     task = progress.add_task("flashing", total=len(data), rate="")
                     t0 = time.monotonic()
+                    sent_bytes = 0
 
                     def show(sent: int, total: int) -> None:
+                        nonlocal sent_bytes
+                        sent_bytes = sent
                         dt = max(time.monotonic() - t0, 1e-6)
                         progress.update(task, completed=sent, rate=f"{sent / dt / 1e3:.1f} KB/s")
                     try:
                         result = flash_image(client, data, progress=show)
                     except ImageRefused as exc:
-                        err.print(f"[red]error[/red]: {exc}", highlight=False)
+                        error(str(exc))
                         return EXIT_IMAGE_REFUSED
-                state = "trial" if result["trial"] else "confirmed"
-                out.print(f"flashed {result['bytes']} bytes into slot {result['written_slot']} "
-                          f"at {result['bytes_per_s'] / 1e3:.1f} KB/s; running "
-                          f"{result['crc32']} from slot {result['slot']} ({state})",
-                          highlight=False)
+                    except DriveError as exc:
+                        if 0 < sent_bytes < len(data):
+                            raise DriveError(f"{exc} (after {sent_bytes} of {len(data)} bytes; "
+                                             "the drive keeps its running image)") from None
+                        raise
+                    if not args.no_wait:
+                        progress.update(task, description="waiting for the drive to confirm")
+                        result = await_confirmation(client, result)
+                _print_flash_result(result)
     finally:
         bus.shutdown()
     if args.json:
         write_json(args.json, result)
-    return 0 if result.get("compatible", True) else EXIT_IMAGE_REFUSED
+    if not result.get("compatible", True):
+        return EXIT_IMAGE_REFUSED
+    if result.get("state", "confirmed") != "confirmed":
+        error(f"the drive did not confirm the new image: {result['state']}")
+        return EXIT_FAILED
+    return 0
+
+
+def _print_flash_result(result: dict[str, Any]) -> None:
+    state = result.get("state", "trial: not confirmed yet (--no-wait)")
+    if state == "confirmed":
+        state = f"confirmed after {result['confirm_seconds']:.2f} s"
+    running = result.get("running_crc32", result["crc32"])
+    out.print(f"flashed {result['bytes']} bytes into slot {result['written_slot']} at "
+              f"{result['bytes_per_s'] / 1e3:.1f} KB/s; running {running} from slot "
+              f"{result['slot']} ({state})")
 
 
 def _access_secret(keys_option: str | None, purpose: str) -> bytes:
@@ -700,16 +869,21 @@ def cmd_image_read(args: argparse.Namespace) -> int:
             slot, trial = client.read(uds.Did.BOOT_STATE)
     finally:
         bus.shutdown()
+    latencies = client.service_latencies_s
     report = {"format_version": header.format_version, "crc32": identity["image_crc32"],
               "hardware_id": header.hardware_id, "axis_id": header.axis_id,
               "period_s": header.period_ns * 1e-9, "speed_fs_rad_s": header.speed_fs_urad_s * 1e-6,
               "torque_fs_nm": header.torque_fs_unm * 1e-6,
               "security_counter": header.security_counter, "slot": "AB"[slot],
-              "trial": bool(trial), "raw": parameters}
+              "trial": bool(trial), "raw": parameters,
+              "services": {"requests": len(latencies), "max_ms": 1e3 * max(latencies),
+                           "mean_ms": 1e3 * sum(latencies) / len(latencies)}}
     t = Table(title=f"image on drive {args.node}", show_header=False)
     for key in ("format_version", "crc32", "hardware_id", "axis_id", "period_s",
                 "security_counter", "slot", "trial"):
         t.add_row(key, str(report[key]))
+    t.add_row("service answers", f"{len(latencies)} in {report['services']['mean_ms']:.1f} ms "
+              f"mean, {report['services']['max_ms']:.1f} ms at most")
     out.print(t)
     if args.json:
         write_json(args.json, report)
@@ -730,25 +904,32 @@ def _comparison_table(document: dict[str, Any], platform: str | None) -> Table:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from firmware_sim.platform.config import load_platform
+    from host.client import open_bus
     from host.demo import DemoOptions, quick_options, run_demo
 
     platform = load_platform(args.platform)
     params = load_params(args.params)
     options = quick_options(args.seed) if args.quick else DemoOptions(seed=args.seed)
+    options.node = args.node
     out_dir = Path(args.out)
-    with Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
-                  TimeElapsedColumn(), console=err, transient=True) as progress:
-        task = progress.add_task("demo", total=1.0)
-        document = run_demo(platform, params, options, out_dir, progress=lambda text, f:
-                            progress.update(task, completed=f, description=text))
+    bus = open_bus(args) if args.interface else None
+    try:
+        with Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
+                      TimeElapsedColumn(), console=err, transient=True) as progress:
+            task = progress.add_task("demo", total=1.0)
+            document = run_demo(platform, params, options, out_dir, progress=lambda text, f:
+                                progress.update(task, completed=f, description=text), bus=bus,
+                                keys=args.keys)
+    finally:
+        if bus is not None:
+            bus.shutdown()
     write_json(str(out_dir / "report.json"), document)
     if args.json:
         write_json(args.json, document)
     out.print(_comparison_table(document, args.platform))
     out.print(f"{document['sim_time_s']:.1f} s simulated in {document['elapsed_s']:.1f} s "
               f"(seed {document['seed']}); wrote {out_dir / 'report.md'}, "
-              f"{out_dir / 'report.html'}, {out_dir / 'report.json'} and the plots",
-              highlight=False)
+              f"{out_dir / 'report.html'}, {out_dir / 'report.json'} and the plots")
     return 0
 
 
@@ -844,11 +1025,10 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if args.experiment in document:
         for key, value in document[args.experiment].items():
             if not isinstance(value, dict):
-                out.print(f"{key}: {value if not isinstance(value, float) else f'{value:.4g}'}",
-                          highlight=False)
+                out.print(f"{key}: {value if not isinstance(value, float) else f'{value:.4g}'}")
     out.print(f"{document['sim_time_s']:.1f} s simulated in {document['elapsed_s']:.1f} s; "
               f"wrote {out_dir / (args.experiment + '.json')}"
-              + "".join(f", {p}" for p in plots), highlight=False)
+              + "".join(f", {p}" for p in plots))
     return 0
 
 
@@ -931,6 +1111,34 @@ def build_parser() -> argparse.ArgumentParser:
 
     from host.client import add_bus_arguments
 
+    tune = verbs.add_parser("tune", help="tune the speed loop by critical proportioning, over "
+                            "the drive's services and telemetry")
+    tune.add_argument("--params", default=str(REFERENCE_PARAMS),
+                      help="params TOML the drive's image was built from: scalings, limits and "
+                           "friction (default Table 1 file); the tuned gains replace its own")
+    tune.add_argument("--platform", help="platform TOML for the embedded emulator (default: the "
+                      "reference platform); ignored with -i")
+    from host.tuning import DEFAULT_RULE, RULES
+
+    tune.add_argument("--rule", default=DEFAULT_RULE, choices=tuple(RULES),
+                      help=f"Ziegler-Nichols rule (default {DEFAULT_RULE})")
+    tune.add_argument("-o", "--output", metavar="TOML",
+                      help="write the params TOML with the tuned gains (for image build, "
+                           "identify --params)")
+    tune.add_argument("--write", action="store_true",
+                      help="leave the tuned gains in the drive (live until it resets); default: "
+                           "the drive gets its own coefficients back")
+    tune.add_argument("--seed", type=int, default=1,
+                      help="noise seed of the emulator's runs (with its rig: reproducible)")
+    tune.add_argument("--steps", type=int, default=14,
+                      help="bisection steps of the ultimate-gain search (default 14; each "
+                           "halves the bracket's log-range: 6 give about 1 %%)")
+    tune.add_argument("--secret", default="fcpid-demo-secret",
+                      help="the drive's security secret (trials write parameters)")
+    tune.add_argument("--json", metavar="FILE", help="write the result as JSON ('-': stdout)")
+    add_bus_arguments(tune)
+    tune.set_defaults(func=cmd_tune)
+
     ident = verbs.add_parser("identify", help="identify the axis friction (paper §3.2)")
     ident.add_argument("--platform", help="platform TOML for the embedded emulator (default: "
                        "the reference platform); ignored with -i")
@@ -992,8 +1200,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_bus_arguments(experiment)
     experiment.set_defaults(func=cmd_experiment)
 
-    demo = verbs.add_parser("demo", help="identify, build, flash and compare PID with FCPID "
-                            "on the embedded emulator (the paper's §5)")
+    demo = verbs.add_parser("demo", help="tune, identify, build, flash and compare PID with "
+                            "FCPID (the paper's §5) on the embedded emulator, or with -i on "
+                            "fcpid sim over a bus")
     demo.add_argument("--out", default="demo-out", help="output directory (report, plots)")
     demo.add_argument("--json", metavar="FILE", help="also write the JSON here")
     demo.add_argument("--seed", type=int, default=1, help="noise seed (same seed, same JSON)")
@@ -1003,6 +1212,11 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--quick", action="store_true",
                       help="a shortened run (fewer points, coarse searches), for smoke tests")
     _add_engine_argument(demo)
+    add_bus_arguments(demo)
+    demo.add_argument("--keys", metavar="DIR",
+                      help="with -i: the drive's key directory (its access.secret unlocks it, "
+                           "its signing.key signs the image flashed); default $FCPID_KEYS. "
+                           "The embedded emulator provisions itself with fresh keys")
     demo.set_defaults(func=cmd_demo)
 
     sim = verbs.add_parser("sim", help="run the platform emulator and drive node(s) on a bus")
@@ -1024,6 +1238,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="stop after this much simulated time (default: until Ctrl-C)")
     sim.add_argument("--json", metavar="FILE", help="write run statistics as JSON")
     _add_engine_argument(sim)
+    sim.add_argument("--rig-links", action=argparse.BooleanOptionalAction, default=None,
+                     help="each axis's sensor and actuator frames (the emulated plant's, which a "
+                          "real drive keeps to itself) on a link of its own, served over "
+                          "socketcand as channels rig1, rig2, ...; default: with more than one "
+                          "axis (--no-rig-links puts them on the host bus)")
     sim.add_argument("--flash", metavar="FILE",
                      help="keep the drive's flash in FILE (created with the image if missing); "
                           "a restarted sim boots what was flashed. Several nodes: FILE.nodeN")
@@ -1051,6 +1270,13 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--duration", type=float, required=True,
                      help="seconds of drive time, counted in telemetry ticks")
     rec.add_argument("--period", type=float, default=1e-3, help="control period, s (1e-3)")
+    rec.add_argument("--full-rate", action="store_true",
+                     help="ask the drive for telemetry every tick while recording (services; "
+                          "its schedule is restored after). Default: the drive's schedule, "
+                          "every 4th tick")
+    rec.add_argument("--frames", metavar="LETTERS",
+                     help="telemetry frames to ask for while recording, e.g. ABCD (default: the "
+                          "drive's, A and B)")
     rec.add_argument("-o", "--output", required=True,
                      help="trace file (.blf, .asc or .log); the CSV goes beside it")
     rec.add_argument("--json", metavar="FILE", help="write the recording summary as JSON")
@@ -1062,6 +1288,10 @@ def build_parser() -> argparse.ArgumentParser:
     dbc = protocol_verbs.add_parser("dbc", help="export the cyclic frames as a DBC file")
     dbc.add_argument("-o", "--output", required=True, help="DBC file to write")
     dbc.add_argument("--node", type=int, action="append", help="node ids (default 1)")
+    dbc.add_argument("--bus", choices=("all", "drive", "host", "rig"), default="all",
+                     help="which frames: all (default); drive: what a real drive's bus carries; "
+                          "host: the emulator's host bus (with its test-rig frames); rig: an "
+                          "emulated axis's rig link (SYNC, sensor, actuator)")
     dbc.set_defaults(func=cmd_protocol_dbc)
 
     from host.client import add_bus_arguments as _bus_args
@@ -1072,6 +1302,10 @@ def build_parser() -> argparse.ArgumentParser:
     fl.add_argument("--keys", metavar="DIR",
                     help="the drive's key directory (its access.secret unlocks it); default "
                          "$FCPID_KEYS. The image itself must be signed (fcpid image sign)")
+    fl.add_argument("--no-wait", action="store_true",
+                    help="return once the drive runs the new image on trial (default: wait "
+                         "until it has confirmed it, or rolled back, and exit 0 only when "
+                         "confirmed)")
     fl.add_argument("--json", metavar="FILE", help="write the result as JSON")
     _bus_args(fl)
     fl.set_defaults(func=cmd_flash)
@@ -1097,6 +1331,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if getattr(args, "json", None) == "-":
+        out.file = sys.stderr  # standard output carries the JSON document alone
     try:
         engine = getattr(args, "sim_engine", None)
         if engine not in (None, "python"):
@@ -1104,18 +1340,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         with engine_selected(engine):
             return int(args.func(args))
     except ImageError as exc:
-        err.print(f"[red]error[/red] image refused ({exc.code}): {escape(str(exc))}",
-                  highlight=False)
+        err.print(_tagged("error", "red", f" image refused ({exc.code}): {exc}"))
         return EXIT_IMAGE_REFUSED
     except (ParamsError, ValueError, OSError) as exc:
-        err.print(f"[red]error[/red]: {escape(str(exc))}", highlight=False)
+        error(str(exc))
         return EXIT_USAGE
     except KeyboardInterrupt:
         err.print("interrupted")
         return EXIT_FAILED
     except RuntimeError as exc:  # a drive refused, timed out, or a test found nothing
-        err.print(f"[red]error[/red]: {escape(str(exc))}", highlight=False)
+        error(str(exc))
         return EXIT_FAILED
+    finally:
+        out.file = None  # back to standard output (main may run again in this process)
 
 
 if __name__ == "__main__":

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import csv
 import math
-from dataclasses import fields
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -12,8 +12,8 @@ import numpy as np
 
 from firmware_sim.platform.config import PlatformConfig
 from host.design import eq10_intercept, stribeck_magnitude
-from host.params import ControllerParams
-from protocol.image import FeatureFlag, FrictionParams
+from host.params import ControllerParams, params_to_toml
+from protocol.image import FrictionParams
 
 
 def friction_truth(platform: PlatformConfig) -> dict[str, dict[str, float]]:
@@ -90,37 +90,17 @@ def presliding_design(result: dict[str, Any], base: ControllerParams
 
 
 def params_toml(result: dict[str, Any], base: ControllerParams) -> str:
-    """A params TOML ready for ``fcpid image build``: identified friction, static zone and
-    pre-sliding, the rest (gains, limits, scalings) from ``base``."""
-    lines = ["# Identified by fcpid identify. Friction: magnitudes, SI units.", ""]
-    for direction in ("cw", "ccw"):
-        f = friction_of(result, direction)
-        lines += [f"[friction.{direction}]"] + [f"{k.name} = {getattr(f, k.name)!r}"
-                                                for k in fields(FrictionParams)] + [""]
-    lines += ["[static_zone]", f"f_yh = {result['f_yh']!r}", f"lambda_j = {result['lambda_j']!r}",
-              f"t_yh_min_s = {base.t_yh_min_s!r}", f"t_yh_max_s = {t_yh_max_s(result, base)!r}",
-              "", "[presliding]",
-              *(f"{key} = {value!r}" for key, value in zip(
-                  ("stiffness_cw_nm_per_rad", "stiffness_ccw_nm_per_rad", "dahl_exponent"),
-                  presliding_design(result, base), strict=True)),
-              "",
-              "[pid]", f"kp = {base.kp!r}", f"ki = {base.ki!r}", f"kd = {base.kd!r}",
-              f"t_f = {base.t_f!r}", f"lambda1 = {base.lambda1!r}",
-              f"lambda2 = {base.lambda2!r}", "",
-              "[accel_feedback]", f"tau_g = {base.tau_g!r}", f"a_g = {base.a_g!r}",
-              f"omega_g = {base.omega_g!r}", "",
-              "[feedforward]", f"loop_bandwidth_hz = {base.loop_bandwidth_hz!r}", "",
-              "[position]", f"kpos = {base.kpos!r}", "",
-              "[limits]", f"torque_nm = {base.torque_limit_nm!r}",
-              f"speed_rad_s = {base.speed_limit_rad_s!r}", "",
-              "[scaling]", f"speed_fs_rad_s = {base.speed_fs_rad_s!r}",
-              f"torque_fs_nm = {base.torque_fs_nm!r}", "",
-              "[timing]", f"period_s = {base.period_s!r}", "",
-              "[identity]", f"hardware_id = {base.hardware_id!r}", f"axis_id = {base.axis_id!r}",
-              "", "[features]"]
-    lines += [f"{flag.name.lower()} = {str(flag in base.features).lower()}"
-              for flag in FeatureFlag]
-    return "\n".join(lines) + "\n"
+    """A params TOML ready for ``fcpid image build``: identified friction, static zone
+    (its upper clamp raised to cover every measured start-up) and pre-sliding design, the rest
+    (gains, limits, scalings and the features) from ``base``."""
+    stiffness_cw, stiffness_ccw, exponent = presliding_design(result, base)
+    identified = replace(base, cw=friction_of(result, "cw"), ccw=friction_of(result, "ccw"),
+                         f_yh=result["f_yh"], lambda_j=result["lambda_j"],
+                         t_yh_max_s=t_yh_max_s(result, base),
+                         presliding_stiffness_cw=stiffness_cw,
+                         presliding_stiffness_ccw=stiffness_ccw, dahl_exponent=exponent)
+    return params_to_toml(identified, "Identified by fcpid identify. Friction: magnitudes, "
+                                      "SI units.")
 
 
 def write_sweep_csv(result: dict[str, Any], path: Path) -> None:

@@ -15,18 +15,20 @@ control loop's frames on the bus.
 
 from __future__ import annotations
 
+import struct
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from host.client import DriveClient, DriveError
-from protocol.frames import RigFlag, SequencerState
+from protocol.frames import TELEMETRY_TRACKING, RigFlag, SequencerState
 from protocol.uds import Did, Nrc, SegmentSpec
 
-EXPERIMENT_TELEMETRY_MASK = 0x03
-"""Telemetry A and B: reference, feed-forward, measured speed and command (DID 0xFD23)."""
-ENCODER_TELEMETRY_MASK = 0x0B
+EXPERIMENT_TELEMETRY_MASK = TELEMETRY_TRACKING
+"""Telemetry A and B: reference, feed-forward, measured speed and command (DID 0xFD23), every
+tick while the runner holds the axis: the axis under investigation gets full-rate telemetry."""
+ENCODER_TELEMETRY_MASK = TELEMETRY_TRACKING | 0x08
 """Telemetry A, B and D: the experiment's columns plus the encoder (identification's torque
 tests measure angle against torque; they need no truth frame)."""
 FIRST_ARM_MARGIN_TICKS = 400
@@ -84,16 +86,19 @@ class BusSequenceRunner:
         self.period_s = header.scalings.period_s
         self.margin = FIRST_ARM_MARGIN_TICKS
         self.sim_ticks = 0
-        if encoder:
-            client.write(Did.TELEMETRY_FRAMES, bytes((ENCODER_TELEMETRY_MASK,)))
-        elif rig is not None:
-            client.write(Did.TELEMETRY_FRAMES, bytes((EXPERIMENT_TELEMETRY_MASK,)))
+        self._schedule = (client.read(Did.TELEMETRY_DIVIDER), client.read(Did.TELEMETRY_FRAMES))
+        client.write(Did.TELEMETRY_DIVIDER, struct.pack(">H", 1))
+        client.write(Did.TELEMETRY_FRAMES, bytes((ENCODER_TELEMETRY_MASK if encoder
+                                                  else EXPERIMENT_TELEMETRY_MASK,)))
 
     def close(self) -> None:
-        """Leave the rig idle (no truth frames, nothing pending) and telemetry complete."""
+        """Leave the rig idle (no truth frames, nothing pending) and the drive's telemetry
+        schedule as it was."""
         if self.rig is not None:
             self.client.rig_control(0, 0, 1.0, 0)
-            self.client.write(Did.TELEMETRY_FRAMES, b"\x0f")
+        divider, frames = self._schedule
+        self.client.write(Did.TELEMETRY_DIVIDER, divider)
+        self.client.write(Did.TELEMETRY_FRAMES, frames)
 
     def run(self, segments: list[SegmentSpec], base_motion: bool = False) -> RunTrace:
         """Run ``segments`` and return their telemetry (and truth, with a rig)."""
@@ -119,6 +124,7 @@ class BusSequenceRunner:
         while self.client.reader.sync_tick is None:
             if time.monotonic() > deadline:
                 raise DriveError("no SYNC on the bus")
+            self.client.check_link()
             time.sleep(0.005)
         return self.client.reader.sync_tick
 
@@ -148,6 +154,7 @@ class BusSequenceRunner:
             while self.client.reader.sync_tick < start + total + 2:
                 if time.monotonic() > deadline:
                     raise DriveError("sequence did not finish")
+                self.client.check_link()
                 time.sleep(0.01)
         while True:
             results = self.client.sequence_results()

@@ -73,9 +73,12 @@ def load_provisioning(directory: str | Path, allow_lower_security_counter: bool 
 
 def build_network(platform: PlatformConfig, nodes: list[int], image_path: str | None = None,
                   params_path: str | None = None, flash_path: str | None = None,
-                  provisioning: Provisioning | None = None) -> Network:
-    """The drives of ``fcpid sim``; with ``provisioning`` every one gets those keys (without,
-    they are unprovisioned: no security access, so no flashing and no parameter writes)."""
+                  provisioning: Provisioning | None = None,
+                  rig_links: bool | None = None) -> Network:
+    """The network ``fcpid sim`` runs; with ``provisioning`` every drive gets those keys
+    (without, they are unprovisioned: no security access, so no flashing and no parameter
+    writes); ``rig_links``: each axis's plant frames on a link of its own, off the host bus
+    (None: for more than one axis)."""
     if len(set(nodes)) != len(nodes):
         raise ValueError(f"--node given twice: {nodes}")
     for n in nodes:
@@ -83,10 +86,26 @@ def build_network(platform: PlatformConfig, nodes: list[int], image_path: str | 
             raise ValueError(f"--node {n}: node ids are 1..127")
     flashes = None
     if flash_path:
-        flashes = {n: Flash(flash_path if len(nodes) == 1 else f"{flash_path}.node{n}")
+        flashes = {n: _flash_file(flash_path if len(nodes) == 1 else f"{flash_path}.node{n}")
                    for n in nodes}
     return Network(platform, node_images(nodes, image_path, params_path), flashes=flashes,
-                   provisioning={n: provisioning for n in nodes} if provisioning else None)
+                   provisioning={n: provisioning for n in nodes} if provisioning else None,
+                   rig_links=rig_links)
+
+
+def _flash_file(path: str):
+    """The drive's flash kept in ``path``: created erased when missing (the drive then gets the
+    factory image); ValueError for a file that is not a drive's flash, which is never
+    overwritten."""
+    from firmware_sim.flash import read_boot_record
+
+    existed = Path(path).exists()
+    flash = Flash(path)  # ValueError for a file of the wrong size
+    if existed and read_boot_record(flash)[0] is None and any(b != 0xFF for b in flash.data):
+        raise ValueError(f"{path}: not a drive's flash file (no valid boot record, and not "
+                         "erased); it was left as it is. Give another file, or remove this one "
+                         "to start from the factory image")
+    return flash
 
 
 @contextmanager

@@ -16,7 +16,7 @@ from construct import ConstructError
 
 from firmware_sim.drive.sequencer import Step
 from protocol import uds
-from protocol.frames import DriveState, SequencerState
+from protocol.frames import TELEMETRY_ALL, DriveState, SequencerState
 from protocol.image import (
     FORMAT_VERSION,
     HEADER_SIZE,
@@ -104,9 +104,17 @@ class UdsServer:
 
     def poll(self, now_ns: int) -> None:
         if self.session != _DEFAULT_SESSION and now_ns - self.last_request_ns > S3_SERVER_NS:
-            self.session = Session.DEFAULT
+            self._enter(Session.DEFAULT)
             self.unlocked = False
             self.download = None  # an abandoned transfer never completes
+
+    def _enter(self, session: Session) -> None:
+        """Change the session; entering or leaving programming pauses or resumes telemetry,
+        which the node's heartbeat announces at once."""
+        programming = (self.session == Session.PROGRAMMING, session == Session.PROGRAMMING)
+        self.session = session
+        if programming[0] != programming[1]:
+            self.node.announce()
 
     # -- services --------------------------------------------------------------------------
     @staticmethod
@@ -124,7 +132,7 @@ class UdsServer:
             raise ServiceError(Nrc.CONDITIONS_NOT_CORRECT)  # only disabled at zero torque
         if sub != self.session:
             self.unlocked = False
-        self.session = Session(sub)
+        self._enter(Session(sub))
         if suppress:
             return b""
         return bytes((0x50, sub)) + struct.pack(">HH", P2_MS, P2_STAR_10MS)
@@ -266,14 +274,14 @@ class UdsServer:
                     raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
                 node.watchdog_ticks = value
             else:
-                node.telemetry_divider = value
+                node.set_telemetry(divider=value)
             return b"\x6e" + request[1:3]
         if did == Did.TELEMETRY_FRAMES:
             if len(data) != 1:
                 raise ServiceError(Nrc.INCORRECT_LENGTH)
-            if data[0] > 0x0F:
+            if data[0] > TELEMETRY_ALL:
                 raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
-            node.telemetry_mask = data[0]
+            node.set_telemetry(mask=data[0])
             return b"\x6e" + request[1:3]
         if did == Did.MOTION_THRESHOLD:
             if len(data) != 4:

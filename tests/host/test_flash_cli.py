@@ -5,17 +5,18 @@ after the transfer and the drive keeps what it ran."""
 from __future__ import annotations
 
 import json
-import time
+import struct
 from dataclasses import replace
 from pathlib import Path
 
-import can
+import pytest
 
 from host.cli import EXIT_FAILED, EXIT_IMAGE_REFUSED, EXIT_USAGE, main
-from host.client import DriveClient
+from host.client import DriveError
+from host.flash import await_confirmation
 from host.image_builder import build_controller_image
-from host.keys import load_access_secret
 from host.params import ControllerParams
+from protocol.frames import DriveState
 from protocol.image import CRC_SIZE, parse_image
 from protocol.uds import Did
 from tests.host import simproc
@@ -25,21 +26,6 @@ from tests.keys import altered_after_signing
 def read_image(bus: list[str], path: Path) -> dict:
     assert main(["image", "read", *bus, "--json", str(path)]) == 0
     return json.loads(path.read_text())
-
-
-def wait_confirmed(port: int, keys: Path, timeout_s: float = 60.0) -> None:
-    """Stay on the bus (the sim runs while a host is attached) until the drive has run its
-    healthy periods and confirmed the trial image."""
-    bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="can0")
-    try:
-        with DriveClient(bus, 1, access_secret=load_access_secret(keys / "access.secret"),
-                         timeout_s=5.0) as client:
-            deadline = time.monotonic() + timeout_s
-            while client.read(Did.BOOT_STATE)[1]:
-                assert time.monotonic() < deadline, "the trial image was never confirmed"
-                time.sleep(0.05)
-    finally:
-        bus.shutdown()
 
 
 def test_signed_flash_confirm_restart_and_unauthentic_images_refused(
@@ -83,13 +69,15 @@ def test_signed_flash_confirm_restart_and_unauthentic_images_refused(
         assert {"bytes", "seconds", "bytes_per_s", "crc32", "slot"} <= set(result)
         # the image CRC covers the header: the counter the signing set is in it
         assert result["crc32"] == f"0x{parse_image(files['signed'].read_bytes()).crc32:08x}"
-        assert result["slot"] == "B" and result["trial"]
+        # fcpid flash waited until the drive confirmed the trial image (in virtual time the
+        # sim pauses once the last host leaves: a trial left behind would never run its
+        # healthy periods and a restart would roll it back)
+        assert result["slot"] == "B" and result["state"] == "confirmed"
         assert result["bytes"] == files["signed"].stat().st_size
-        wait_confirmed(port, keys)
         running = read_image(bus, tmp_path / "read.json")
         assert running["trial"] is False and running["security_counter"] == 3
         flashed_crc = running["crc32"]
-        assert flashed_crc == f"0x{new.crc32:08x}" != factory["crc32"]
+        assert flashed_crc == result["crc32"] != factory["crc32"]
         assert running["raw"]["kp_q23"] == new.coefficients.kp_q23
         for name, says in (("unsigned", "not signed (NRC 0x54)"),
                            ("other key", "signed by another key than the drive's (NRC 0x52)"),
@@ -128,3 +116,39 @@ def test_an_unprovisioned_sim_cannot_be_flashed(tmp_path: Path, capsys,
         EXIT_USAGE
     assert main(["sim", "--allow-lower-security-counter", "--duration", "0.01"]) == EXIT_USAGE
 
+
+class _ScriptedDrive:
+    """What await_confirmation reads, answer by answer: (running CRC, slot, trial, state)."""
+
+    def __init__(self, answers: list[tuple[int, int, int, DriveState]]) -> None:
+        self.answers = answers
+        self.now = answers[0]
+
+    def read(self, did: int) -> bytes:
+        if did == Did.ACTIVE_IMAGE_CRC:
+            self.now = self.answers.pop(0) if len(self.answers) > 1 else self.answers[0]
+            return struct.pack(">I", self.now[0])
+        return bytes(self.now[1:3])
+
+    def state(self) -> DriveState:
+        return self.now[3]
+
+
+@pytest.mark.parametrize("answers,state", [
+    ([(0xA, 1, 1, DriveState.SWITCH_ON_DISABLED), (0xA, 1, 0, DriveState.SWITCH_ON_DISABLED)],
+     "confirmed"),
+    ([(0xA, 1, 1, DriveState.SWITCH_ON_DISABLED), (0xB, 0, 0, DriveState.SWITCH_ON_DISABLED)],
+     "rolled back"),
+    ([(0xA, 1, 1, DriveState.SWITCH_ON_DISABLED), (0xA, 1, 1, DriveState.FAULT)],
+     "faulted on trial"),
+])
+def test_flash_says_how_the_trial_ended(answers, state: str) -> None:
+    flashed = {"crc32": "0x0000000a", "bytes": 100}
+    result = await_confirmation(_ScriptedDrive(answers), flashed)
+    assert result["state"] == state and result["bytes"] == 100
+
+
+def test_a_trial_that_never_ends_is_an_error() -> None:
+    drive = _ScriptedDrive([(0xA, 1, 1, DriveState.SWITCH_ON_DISABLED)])
+    with pytest.raises(DriveError, match=r"did not confirm it within 0\.1 s"):
+        await_confirmation(drive, {"crc32": "0x0000000a"}, timeout_s=0.1)
