@@ -9,6 +9,7 @@ import pytest
 
 from host.cli import EXIT_FAILED, EXIT_IMAGE_REFUSED, EXIT_USAGE, main
 from host.params import REFERENCE_PARAMS
+from protocol.image import FORMAT_VERSION
 
 
 @pytest.fixture()
@@ -192,7 +193,7 @@ def test_json_to_standard_output_is_the_document_alone(tmp_path: Path, capsys) -
     assert main(["image", "build", "--params", str(REFERENCE_PARAMS), "-o",
                  str(tmp_path / "x.fcpimg"), "--json", "-"]) == 0
     captured = capsys.readouterr()
-    assert json.loads(captured.out)["format_version"] == 1  # nothing else on stdout
+    assert json.loads(captured.out)["format_version"] == FORMAT_VERSION  # nothing else on stdout
     assert "wrote" in captured.err
 
 
