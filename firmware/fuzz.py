@@ -12,8 +12,9 @@ stdin: a JSON list of cases, each ``{"parse": HEX}`` (image bytes) or
 ``{"tick": HEX, "theta": INT, "inputs": [[gyro, mode, ref, pos_ref, base_rate], ...]}``
 (``theta``: the integrated angle to start from, as a drive node sets it). stdout: one JSON
 line per case, written and flushed before the next starts (a crash names its case by the
-count of lines): for ``parse`` the two statuses (end-aligned, start-aligned), for ``tick``
-the controller's fields after each tick.
+count of lines): for ``parse`` the two statuses (end-aligned, start-aligned) of
+``fcpid_image_parse`` and the two lengths ``fcpid_image_slot_length`` finds in the same
+bytes taken as a slot, for ``tick`` the controller's fields after each tick.
 """
 
 from __future__ import annotations
@@ -61,6 +62,8 @@ def _bind(lib: ctypes.CDLL) -> None:
     p, i32, i64, u32 = ctypes.c_void_p, ctypes.c_int32, ctypes.c_int64, ctypes.c_uint32
     lib.fcpid_image_parse.argtypes = [p, u32, p]
     lib.fcpid_image_parse.restype = i32
+    lib.fcpid_image_slot_length.argtypes = [p, u32]
+    lib.fcpid_image_slot_length.restype = u32
     lib.fcpid_init.argtypes = [p, p]
     lib.fcpid_init.restype = None
     lib.fcpid_tick.argtypes = [p, i32, i32, i32, i64, i32]
@@ -83,9 +86,10 @@ def run(cases: list[dict[str, Any]], out: Any) -> None:
     for case in cases:
         if "parse" in case:
             data = bytes.fromhex(case["parse"])
-            verdicts = [lib.fcpid_image_parse(place(data), len(data), image)
-                        for place in (buffer.at_end, buffer.at_start)]
-            result: Any = verdicts
+            places = (buffer.at_end, buffer.at_start)
+            result: Any = [lib.fcpid_image_parse(place(data), len(data), image)
+                           for place in places]
+            result += [lib.fcpid_image_slot_length(place(data), len(data)) for place in places]
         else:
             data = bytes.fromhex(case["tick"])
             status = lib.fcpid_image_parse(tick_buffer.at_end(data), len(data), image)

@@ -11,6 +11,7 @@ so its telemetry and state attributes read the C struct directly. The tick is ca
 from __future__ import annotations
 
 import ctypes
+import sys
 from collections.abc import Iterator
 from typing import Any
 
@@ -157,6 +158,14 @@ def _bind(lib: ctypes.CDLL) -> None:
     lib.fcpid_image_status_name.restype = ctypes.c_char_p
     lib.fcpid_crc32.argtypes = [ctypes.c_char_p, u32]
     lib.fcpid_crc32.restype = u32
+    lib.fcpid_crc32_continue.argtypes = [u32, ctypes.c_char_p, u32]
+    lib.fcpid_crc32_continue.restype = u32
+    lib.fcpid_image_crc32.argtypes = [ctypes.c_char_p, u32]
+    lib.fcpid_image_crc32.restype = u32
+    lib.fcpid_image_slot_length.argtypes = [ctypes.c_char_p, u32]
+    lib.fcpid_image_slot_length.restype = u32
+    lib.fcpid_presliding_step_q31.argtypes = [i32, i32, i32, i32, ctypes.c_char_p, u32]
+    lib.fcpid_presliding_step_q31.restype = i32
     lib.fcpid_init.argtypes = [ctl, ptr]
     lib.fcpid_init.restype = None
     lib.fcpid_reset.argtypes = [ctl]
@@ -166,8 +175,35 @@ def _bind(lib: ctypes.CDLL) -> None:
     inputs = read_field_table(lib, "tick_input")
     _layout.update(
         image_size=ctypes.c_uint32.in_dll(lib, "fcpid_image_size").value,
+        image_fields=read_field_table(lib, "image"),
         controller=numpy_dtype(fields, size),
         inputs=numpy_dtype(inputs, ctypes.c_uint32.in_dll(lib, "fcpid_tick_input_size").value))
+
+
+IMAGE_POINTER_FIELDS = ("key_hash", "signature", "presliding_shape")
+"""The entries of ``fcpid_image_fields`` that are addresses into the image bytes."""
+
+
+def parse_in_c(data: bytes) -> tuple[str, dict[str, int]]:
+    """The host C parser's verdict on ``data``: the refusal code (``ImageError.code``, "ok"),
+    and when ok what it decoded beside the parameters (``fcpid_image_fields``: lengths, the
+    security counter, the flags, the image CRC), the pointers as offsets into ``data`` (-1 for
+    NULL)."""
+    lib = library()
+    buffer = ctypes.create_string_buffer(data, len(data))
+    decoded = ctypes.create_string_buffer(_layout["image_size"])
+    status = lib.fcpid_image_parse(buffer, len(data), decoded)
+    code = lib.fcpid_image_status_name(status).decode()
+    if code != "ok":
+        return code, {}
+    base = ctypes.addressof(buffer)
+    fields = {}
+    for name, (offset, size, signed) in _layout["image_fields"].items():
+        value = int.from_bytes(decoded.raw[offset:offset + size], sys.byteorder, signed=signed)
+        if name in IMAGE_POINTER_FIELDS:
+            value = value - base if value else -1
+        fields[name] = value
+    return code, fields
 
 
 def input_dtype() -> np.dtype:

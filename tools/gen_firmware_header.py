@@ -163,7 +163,22 @@ def _constants() -> str:
     lines.append(f"#define FCPID_SECTION_KIND_LAST {len(kinds)}u")
     lines += ["", "/* Feature flags (the PARAMS flags field). */"]
     lines += [f"#define FCPID_FLAG_{f.name} 0x{int(f):04X}u" for f in fmt.FeatureFlag]
-    lines.append(f"#define FCPID_FLAGS_KNOWN 0x{int(fmt.FeatureFlag.fcpid()):04X}u")
+    lines.append(f"#define FCPID_FLAGS_KNOWN 0x{int(fmt.FeatureFlag.every()):04X}u")
+    lines += [
+        "",
+        "/* Signature trailer after the image CRC (MCUboot-style TLV area): magic u16, total u16,",
+        "   then entries type u16, length u16, value[length], each type at most once. */",
+        f"#define FCPID_TRAILER_MAGIC 0x{fmt.TRAILER_MAGIC:04X}u",
+        f"#define FCPID_TRAILER_INFO_SIZE {fmt.TRAILER_INFO_SIZE}u",
+        f"#define FCPID_TLV_HEADER_SIZE {fmt.TLV_HEADER_SIZE}u",
+    ]
+    for kind in fmt.TlvType:
+        lines.append(f"#define FCPID_TLV_{kind.name} 0x{int(kind):02X}u")
+        lines.append(f"#define FCPID_TLV_{kind.name}_SIZE {fmt.TLV_LENGTHS[kind]}u")
+    lines.append("/* Every entry type the trailer may hold: X(name, type, value length). */")
+    lines.append("#define FCPID_TLV_KINDS(X)" + "".join(
+        f" \\\n    X({k.name}, FCPID_TLV_{k.name}, FCPID_TLV_{k.name}_SIZE)"
+        for k in fmt.TlvType))
     lines += ["", "/* Image refusal classes, in the order protocol/image.py declares them "
               "(ImageError.code). */", "#define FCPID_IMAGE_OK 0"]
     names = ['"ok"']

@@ -1,15 +1,17 @@
 /* fcpid.h: the FCPID controller image in C99, the one header a drive project includes.
  *
  * A bit-exact port of firmware_sim/controller.py (the tick) and protocol/image.py (the image
- * parser and verifier); tests/vectors/ is the contract. Integers only (stdint.h), no heap, no
- * floats, no library calls: it builds freestanding (Cortex-M4: thumb-freestanding-eabihf).
+ * parser and verifier, format version FCPID_FORMAT_VERSION); tests/vectors/ is the contract.
+ * Integers only (stdint.h), no heap, no floats, no library calls: it builds freestanding
+ * (Cortex-M4: thumb-freestanding-eabihf).
  *
  * Use (one axis):
  *
  *     static fcpid_image_t image;          // decoded parameters; LUTs stay in the image bytes
  *     static fcpid_controller_t axis;      // loop state and this period's telemetry
  *
- *     if (fcpid_image_parse(slot, slot_length, &image) != FCPID_IMAGE_OK) { refuse; }
+ *     length = fcpid_image_slot_length(slot, SLOT_SIZE);   // image + its signature trailer
+ *     if (fcpid_image_parse(slot, length, &image) != FCPID_IMAGE_OK) { refuse; }
  *     fcpid_init(&axis, &image);
  *     ...
  *     every period:  cmd_q15 = fcpid_tick(&axis, gyro_q31, mode, ref, pos_ref, base_rate_q31);
@@ -40,31 +42,59 @@ typedef char fcpid_requires_arithmetic_right_shift[
 /* ---- the image --------------------------------------------------------------------------- */
 
 /* A verified image, decoded. The LUT pointers address little-endian int16 entries inside the
- * image bytes given to fcpid_image_parse (lut_points entries each; Q15 magnitudes). */
+ * image bytes given to fcpid_image_parse (lut_points entries each; Q15 magnitudes), the
+ * trailer pointers the values of its entries there.
+ *
+ * The signature trailer (MCUboot-style TLV area after the image CRC) is checked for its form
+ * only, as protocol/image.py's parse_image does: the Ed25519 signature itself is verified by
+ * the bootloader before it hands the slot over (protocol/signing.py on the emulated drive),
+ * over SHA-256 of image bytes 0 .. header.image_length - 1. The core has no SHA-256 nor
+ * Ed25519: a drive has them in its bootloader or crypto block. */
 typedef struct fcpid_image {
-    fcpid_header_t header;      /* identity and physical scalings */
+    fcpid_header_t header;      /* identity and physical scalings, security counter */
     fcpid_params_t params;      /* the parameter block: gains, limits, friction coefficients */
     const uint8_t *stribeck_cw; /* eq 7 magnitude over |w|, clockwise (Q15) */
     const uint8_t *stribeck_ccw;
     const uint8_t *sigmoid;     /* eq 2 normalised: M_sta/f_max over t/t_yh in [0, 1] (Q15) */
-    uint32_t crc32;             /* the image CRC-32 (its last four bytes) */
+    const uint8_t *presliding_shape; /* PRESLIDING's Dahl shape h(v) = v**i, v in [0, 1] (Q15) */
+    const uint8_t *key_hash;    /* trailer KEYHASH: SHA-256 of the signer's public key
+                                   (FCPID_TLV_KEYHASH_SIZE bytes), or NULL when absent */
+    const uint8_t *signature;   /* trailer ED25519 signature (FCPID_TLV_ED25519_SIZE bytes),
+                                   or NULL: an unsigned image */
+    uint32_t trailer_size;      /* bytes of the trailer after the image CRC (0: none) */
+    uint32_t crc32;             /* the image CRC-32 (the image proper's last four bytes) */
 } fcpid_image_t;
 
 /* Verify and decode the header only (a compatibility check before a transfer). Returns
  * FCPID_IMAGE_OK or the refusal class of protocol/image.py's parse_header. */
 int32_t fcpid_image_parse_header(const uint8_t *data, uint32_t length, fcpid_header_t *out);
 
-/* Verify and decode a complete image: header CRC, image CRC, version, layout, values, in the
- * order protocol/image.py checks them, so each defect gets the same refusal class
- * (FCPID_IMAGE_TRUNCATED, _CRC, _MAGIC, _VERSION, _LAYOUT, _VALUE). *out is valid only when
- * FCPID_IMAGE_OK is returned. */
+/* Verify and decode a complete image of length bytes, its signature trailer included if it
+ * has one: header CRC, version, the declared image length, image CRC, the trailer's form,
+ * layout, values, in the order protocol/image.py checks them, so each defect gets the same
+ * refusal class (FCPID_IMAGE_TRUNCATED, _CRC, _MAGIC, _VERSION, _LAYOUT, _VALUE). *out is
+ * valid only when FCPID_IMAGE_OK is returned. */
 int32_t fcpid_image_parse(const uint8_t *data, uint32_t length, fcpid_image_t *out);
+
+/* How many bytes of a flash slot of slot_size bytes to give fcpid_image_parse: the header's
+ * image_length, plus the trailer's total when a trailer's magic follows and its total fits;
+ * slot_size when the image length cannot be read or does not fit (the parser then refuses).
+ * Reads only the two length fields, as firmware_sim/flash.py's slot_bytes: what they
+ * delimit is checked by fcpid_image_parse. */
+uint32_t fcpid_image_slot_length(const uint8_t *slot, uint32_t slot_size);
 
 /* "ok", "truncated", "crc", ...: ImageError.code of the class; "?" for anything else. */
 const char *fcpid_image_status_name(int32_t status);
 
 /* CRC-32 (IEEE 802.3, as zlib.crc32) of length bytes. */
 uint32_t fcpid_crc32(const uint8_t *data, uint32_t length);
+
+/* The CRC-32 continued over more bytes: zlib.crc32(data, crc). */
+uint32_t fcpid_crc32_continue(uint32_t crc, const uint8_t *data, uint32_t length);
+
+/* The image CRC of an image's first length bytes (all but its last four): CRC-32 of header
+ * bytes 0..31, continued over every byte from offset 36 (protocol/image.py's image_crc32). */
+uint32_t fcpid_image_crc32(const uint8_t *data, uint32_t length);
 
 /* ---- the controller ---------------------------------------------------------------------- */
 
@@ -85,6 +115,7 @@ uint32_t fcpid_crc32(const uint8_t *data, uint32_t length);
     X(int32_t, t_yh_q16)       /* state: transition time of this start-up (eq 12), Q16.16 */  \
     X(int32_t, e_prev_q31)     /* state: error kept for the next derivative */                \
     X(int32_t, w_prev_q31)     /* state: speed kept for the next acceleration */              \
+    X(int32_t, ps_q31)         /* state: pre-sliding friction, signed Q31 (PRESLIDING) */     \
     X(uint32_t, static_ticks)  /* state: ticks elapsed in the current static zone */          \
     X(uint16_t, alpha_q15)     /* variable-integral coefficient (eq 14), 32768 = 1.0 */       \
     X(int16_t, ff_q15)         /* friction feed-forward, signed Q15 */                        \
@@ -116,7 +147,8 @@ void fcpid_reset(fcpid_controller_t *c);
  *                  command (Q15); DISABLED: ignored
  *   pos_ref        POSITION only: target integrated angle (int64 angle units)
  *   base_rate_q31  the base's inertial rate as the drive estimates it (Q31), used by the
- *                  feed-forward when FCPID_FLAG_BASE_RELATIVE is set; else ignored
+ *                  feed-forward when FCPID_FLAG_BASE_RELATIVE is set (before G_q, or after
+ *                  it with FCPID_FLAG_BASE_DIRECT); else ignored
  * After the call, the fields of *c hold this tick's telemetry and the carried state. */
 int16_t fcpid_tick(fcpid_controller_t *c, int32_t gyro_q31, int32_t mode, int32_t ref,
                    int64_t pos_ref, int32_t base_rate_q31);
@@ -127,6 +159,15 @@ int16_t fcpid_tick(fcpid_controller_t *c, int32_t gyro_q31, int32_t mode, int32_
  * feedforward_q15 (used by fcpid image inspect). */
 int16_t fcpid_feedforward_q15(const fcpid_controller_t *c, int32_t sign, int32_t speed_est_q31,
                               int32_t static_ticks, int32_t t_yh_q16);
+
+/* One tick of the pre-sliding state (Dahl's law), the tick's own step; returns the new state
+ * (signed Q31 torque). dx_q31: this tick's travel (the estimated speed, Q31; one tick of it is
+ * the travel); bound_q31 > 0: eq 7 at that speed in the direction of travel; k_q23 >= 0 that
+ * direction's gain (Q8.23); shape: the Q15 table h(v) = v**i of points entries in [0, 32767].
+ * On that domain every intermediate fits int64 and the result lies in [-bound, bound].
+ * firmware_sim/controller.py's presliding_step_q31. */
+int32_t fcpid_presliding_step_q31(int32_t state_q31, int32_t dx_q31, int32_t bound_q31,
+                                  int32_t k_q23, const uint8_t *shape, uint32_t points);
 
 #ifdef __cplusplus
 }

@@ -10,14 +10,14 @@
 #include <stdint.h>
 
 /* Image constants (protocol/image.py). */
-#define FCPID_FORMAT_VERSION 1u
+#define FCPID_FORMAT_VERSION 3u
 #define FCPID_MAGIC_0 0x46u /* 'FCPI' */
 #define FCPID_MAGIC_1 0x43u
 #define FCPID_MAGIC_2 0x50u
 #define FCPID_MAGIC_3 0x49u
 #define FCPID_CRC_SIZE 4u
 #define FCPID_MAX_LUT_POINTS 1025u
-#define FCPID_DESIGN_SIZE 80u /* informational: length checked, never read */
+#define FCPID_DESIGN_SIZE 104u /* informational: length checked, never read */
 
 /* Section kinds: each appears exactly once; kinds are 1..FCPID_SECTION_KIND_LAST. */
 #define FCPID_SECTION_PARAMS 1u
@@ -25,7 +25,8 @@
 #define FCPID_SECTION_LUT_STRIBECK_CCW 3u
 #define FCPID_SECTION_LUT_SIGMOID 4u
 #define FCPID_SECTION_DESIGN 5u
-#define FCPID_SECTION_KIND_LAST 5u
+#define FCPID_SECTION_LUT_PRESLIDING 6u
+#define FCPID_SECTION_KIND_LAST 6u
 
 /* Feature flags (the PARAMS flags field). */
 #define FCPID_FLAG_FEEDFORWARD 0x0001u
@@ -35,7 +36,23 @@
 #define FCPID_FLAG_ACCEL_FEEDBACK 0x0010u
 #define FCPID_FLAG_ANTI_WINDUP 0x0020u
 #define FCPID_FLAG_BASE_RELATIVE 0x0040u
-#define FCPID_FLAGS_KNOWN 0x007Fu
+#define FCPID_FLAG_PRESLIDING 0x0080u
+#define FCPID_FLAG_BASE_DIRECT 0x0100u
+#define FCPID_FLAGS_KNOWN 0x01FFu
+
+/* Signature trailer after the image CRC (MCUboot-style TLV area): magic u16, total u16,
+   then entries type u16, length u16, value[length], each type at most once. */
+#define FCPID_TRAILER_MAGIC 0x6907u
+#define FCPID_TRAILER_INFO_SIZE 4u
+#define FCPID_TLV_HEADER_SIZE 4u
+#define FCPID_TLV_KEYHASH 0x01u
+#define FCPID_TLV_KEYHASH_SIZE 32u
+#define FCPID_TLV_ED25519 0x24u
+#define FCPID_TLV_ED25519_SIZE 64u
+/* Every entry type the trailer may hold: X(name, type, value length). */
+#define FCPID_TLV_KINDS(X) \
+    X(KEYHASH, FCPID_TLV_KEYHASH, FCPID_TLV_KEYHASH_SIZE) \
+    X(ED25519, FCPID_TLV_ED25519, FCPID_TLV_ED25519_SIZE)
 
 /* Image refusal classes, in the order protocol/image.py declares them (ImageError.code). */
 #define FCPID_IMAGE_OK 0
@@ -104,6 +121,7 @@ static inline int32_t fcpid_rd_i32(const uint8_t *p)
 #define FCPID_HEADER_OFF_SPEED_FS_URAD_S 20u
 #define FCPID_HEADER_OFF_TORQUE_FS_UNM 24u
 #define FCPID_HEADER_OFF_SECTION_COUNT 28u
+#define FCPID_HEADER_OFF_SECURITY_COUNTER 30u
 #define FCPID_HEADER_OFF_HEADER_CRC32 32u
 typedef struct fcpid_header {
     uint8_t magic[4];
@@ -116,6 +134,7 @@ typedef struct fcpid_header {
     uint32_t speed_fs_urad_s;
     uint32_t torque_fs_unm;
     uint16_t section_count;
+    uint16_t security_counter;
     uint32_t header_crc32;
 } fcpid_header_t;
 static inline void fcpid_decode_header(const uint8_t *p, fcpid_header_t *out)
@@ -131,6 +150,7 @@ static inline void fcpid_decode_header(const uint8_t *p, fcpid_header_t *out)
     out->speed_fs_urad_s = fcpid_rd_u32(p + FCPID_HEADER_OFF_SPEED_FS_URAD_S);
     out->torque_fs_unm = fcpid_rd_u32(p + FCPID_HEADER_OFF_TORQUE_FS_UNM);
     out->section_count = fcpid_rd_u16(p + FCPID_HEADER_OFF_SECTION_COUNT);
+    out->security_counter = fcpid_rd_u16(p + FCPID_HEADER_OFF_SECURITY_COUNTER);
     out->header_crc32 = fcpid_rd_u32(p + FCPID_HEADER_OFF_HEADER_CRC32);
 }
 
@@ -148,19 +168,21 @@ static inline void fcpid_decode_section_header(const uint8_t *p, fcpid_section_h
     out->length = fcpid_rd_u32(p + FCPID_SECTION_HEADER_OFF_LENGTH);
 }
 
-/* per-direction friction coefficients: 16 bytes on the wire. */
-#define FCPID_DIRECTION_SIZE 16u
+/* per-direction friction coefficients: 20 bytes on the wire. */
+#define FCPID_DIRECTION_SIZE 20u
 #define FCPID_DIRECTION_OFF_F_MAX_Q15 0u
 #define FCPID_DIRECTION_OFF_F_K_Q15 2u
 #define FCPID_DIRECTION_OFF_M_V_Q23 4u
 #define FCPID_DIRECTION_OFF_LUT_INV_STEP 8u
 #define FCPID_DIRECTION_OFF_LUT_INV_SHIFT 12u
+#define FCPID_DIRECTION_OFF_PRESLIDING_K_Q23 16u
 typedef struct fcpid_direction {
     int16_t f_max_q15;
     int16_t f_k_q15;
     int32_t m_v_q23;
     int32_t lut_inv_step;
     uint8_t lut_inv_shift;
+    int32_t presliding_k_q23;
 } fcpid_direction_t;
 static inline void fcpid_decode_direction(const uint8_t *p, fcpid_direction_t *out)
 {
@@ -169,10 +191,11 @@ static inline void fcpid_decode_direction(const uint8_t *p, fcpid_direction_t *o
     out->m_v_q23 = fcpid_rd_i32(p + FCPID_DIRECTION_OFF_M_V_Q23);
     out->lut_inv_step = fcpid_rd_i32(p + FCPID_DIRECTION_OFF_LUT_INV_STEP);
     out->lut_inv_shift = fcpid_rd_u8(p + FCPID_DIRECTION_OFF_LUT_INV_SHIFT);
+    out->presliding_k_q23 = fcpid_rd_i32(p + FCPID_DIRECTION_OFF_PRESLIDING_K_Q23);
 }
 
-/* the PARAMS section: every number the tick uses but the LUTs: 100 bytes on the wire. */
-#define FCPID_PARAMS_SIZE 100u
+/* the PARAMS section: every number the tick uses but the LUTs: 108 bytes on the wire. */
+#define FCPID_PARAMS_SIZE 108u
 #define FCPID_PARAMS_OFF_FLAGS 0u
 #define FCPID_PARAMS_OFF_LUT_POINTS 2u
 #define FCPID_PARAMS_OFF_KP_Q23 4u
@@ -192,7 +215,7 @@ static inline void fcpid_decode_direction(const uint8_t *p, fcpid_direction_t *o
 #define FCPID_PARAMS_OFF_T_YH_MIN_Q16 60u
 #define FCPID_PARAMS_OFF_T_YH_MAX_Q16 64u
 #define FCPID_PARAMS_OFF_CW 68u
-#define FCPID_PARAMS_OFF_CCW 84u
+#define FCPID_PARAMS_OFF_CCW 88u
 typedef struct fcpid_params {
     uint16_t flags;
     uint16_t lut_points;

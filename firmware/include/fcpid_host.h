@@ -34,6 +34,8 @@ extern const fcpid_field_t fcpid_controller_fields[];
 extern const uint32_t fcpid_controller_field_count;
 extern const fcpid_field_t fcpid_tick_input_fields[];
 extern const uint32_t fcpid_tick_input_field_count;
+extern const fcpid_field_t fcpid_image_fields[]; /* identity, lengths, trailer entries */
+extern const uint32_t fcpid_image_field_count;
 extern const uint32_t fcpid_controller_size;
 extern const uint32_t fcpid_image_size;
 extern const uint32_t fcpid_tick_input_size;

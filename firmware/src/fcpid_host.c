@@ -3,7 +3,9 @@
  * A field table of fcpid_controller_t and of fcpid_tick_input_t (name, offset, size,
  * signedness) generated from FCPID_CONTROLLER_VARS, so a host reading the struct out of a
  * shared library or out of an emulated target's memory takes the layout from the compiler
- * that built it; and fcpid_run, many ticks in one call, for replaying a file.
+ * that built it; one of what fcpid_image_parse found beyond the parameters (identity,
+ * lengths, where the trailer's entries are); and fcpid_run, many ticks in one call, for
+ * replaying a file.
  */
 #include <stddef.h>
 
@@ -24,6 +26,24 @@ const fcpid_field_t fcpid_tick_input_fields[] = {FCPID_TICK_INPUT_FIELDS(FCPID_F
 #undef FCPID_FIELD
 const uint32_t fcpid_tick_input_field_count =
     sizeof fcpid_tick_input_fields / sizeof fcpid_tick_input_fields[0];
+
+/* member: a member designator of fcpid_image_t (nested ones included). Pointers are listed
+ * as unsigned integers of their size (the address). */
+#define FCPID_IMAGE_FIELD(name, member, is_signed) \
+    {name, (uint16_t)offsetof(fcpid_image_t, member), \
+     (uint8_t)sizeof(((const fcpid_image_t *)0)->member), is_signed},
+const fcpid_field_t fcpid_image_fields[] = {
+    FCPID_IMAGE_FIELD("image_length", header.image_length, 0)
+    FCPID_IMAGE_FIELD("security_counter", header.security_counter, 0)
+    FCPID_IMAGE_FIELD("flags", params.flags, 0)
+    FCPID_IMAGE_FIELD("crc32", crc32, 0)
+    FCPID_IMAGE_FIELD("trailer_size", trailer_size, 0)
+    FCPID_IMAGE_FIELD("key_hash", key_hash, 0)
+    FCPID_IMAGE_FIELD("signature", signature, 0)
+    FCPID_IMAGE_FIELD("presliding_shape", presliding_shape, 0)
+};
+#undef FCPID_IMAGE_FIELD
+const uint32_t fcpid_image_field_count = sizeof fcpid_image_fields / sizeof fcpid_image_fields[0];
 
 const uint32_t fcpid_controller_size = sizeof(fcpid_controller_t);
 const uint32_t fcpid_image_size = sizeof(fcpid_image_t);

@@ -1,10 +1,12 @@
 /* fcpid_image.c: the image parser and verifier, check for check as protocol/image.py.
  *
  * The order of the checks is the Python's, so a defective image gets the same refusal class
- * from both: a short buffer or a header that declares more bytes than present is TRUNCATED;
- * a flipped bit is caught by the header CRC or the image CRC (CRC); a well-formed image of
- * another format version is VERSION; declared lengths that disagree are LAYOUT; values the
- * tick cannot run with are VALUE. Every length is checked before the bytes it covers are read,
+ * from both: a short buffer, a header that declares more bytes than present or a signature
+ * trailer cut short is TRUNCATED; a flipped bit in the image proper is caught by the header
+ * CRC or the image CRC (CRC); a well-formed image of another format version is VERSION;
+ * declared lengths that disagree and a malformed trailer are LAYOUT; values the tick cannot
+ * run with are VALUE. The trailer lies outside both CRCs: its form is checked here, its
+ * signature by the bootloader (see fcpid.h). Every length is checked before the bytes it covers are read,
  * and no sum of lengths can wrap (comparisons are written as differences from what is left).
  * Layout, offsets and constants come from fcpid_format.h, generated from protocol/image.py.
  */
@@ -18,15 +20,33 @@ static const uint32_t crc_nibble[16] = {
     0x9B64C2B0u, 0x86D3D2D4u, 0xA00AE278u, 0xBDBDF21Cu,
 };
 
-uint32_t fcpid_crc32(const uint8_t *data, uint32_t length)
+uint32_t fcpid_crc32_continue(uint32_t crc, const uint8_t *data, uint32_t length)
 {
-    uint32_t crc = 0xFFFFFFFFu, i;
+    uint32_t i;
+    crc = ~crc;
     for (i = 0; i < length; i++) {
         crc ^= data[i];
         crc = (crc >> 4) ^ crc_nibble[crc & 0x0Fu];
         crc = (crc >> 4) ^ crc_nibble[crc & 0x0Fu];
     }
     return ~crc;
+}
+
+uint32_t fcpid_crc32(const uint8_t *data, uint32_t length)
+{
+    return fcpid_crc32_continue(0u, data, length);
+}
+
+uint32_t fcpid_image_crc32(const uint8_t *data, uint32_t length)
+{
+    /* The header CRC field stays out: a CRC over a block followed by that block's own CRC is
+     * one constant for every block, so it would not see a single header field. */
+    uint32_t crc = fcpid_crc32(data, length < FCPID_HEADER_OFF_HEADER_CRC32
+                                         ? length : FCPID_HEADER_OFF_HEADER_CRC32);
+    if (length > FCPID_HEADER_SIZE) {
+        crc = fcpid_crc32_continue(crc, data + FCPID_HEADER_SIZE, length - FCPID_HEADER_SIZE);
+    }
+    return crc;
 }
 
 const char *fcpid_image_status_name(int32_t status)
@@ -67,7 +87,7 @@ int32_t fcpid_image_parse_header(const uint8_t *data, uint32_t length, fcpid_hea
 static int direction_ok(const fcpid_direction_t *d)
 {
     return 0 <= d->f_k_q15 && d->f_k_q15 <= d->f_max_q15 && d->m_v_q23 >= 0
-        && d->lut_inv_step > 0 && d->lut_inv_shift <= 62u;
+        && d->lut_inv_step > 0 && d->lut_inv_shift <= 62u && d->presliding_k_q23 >= 0;
 }
 
 static int magnitudes_ok(const uint8_t *table, uint32_t points)
@@ -75,7 +95,7 @@ static int magnitudes_ok(const uint8_t *table, uint32_t points)
     uint32_t i;
     for (i = 0; i < points; i++) {
         if (fcpid_rd_i16(table + 2u * i) < 0) {
-            return 0; /* tables are magnitudes; a sigmoid above 1.0 cannot be held in Q15 */
+            return 0; /* tables are magnitudes; a fraction above 1.0 cannot be held in Q15 */
         }
     }
     return 1;
@@ -94,7 +114,100 @@ static int coefficients_ok(const fcpid_params_t *c, const fcpid_image_t *img)
         && c->lambda_j_q16 >= 0
         && direction_ok(&c->cw) && direction_ok(&c->ccw)
         && magnitudes_ok(img->stribeck_cw, n) && magnitudes_ok(img->stribeck_ccw, n)
-        && magnitudes_ok(img->sigmoid, n);
+        && magnitudes_ok(img->sigmoid, n) && magnitudes_ok(img->presliding_shape, n);
+}
+
+/* The trailer's entry kinds, by position in FCPID_TLV_KINDS. */
+#define FCPID_TLV_POSITION(name, type, size) TLV_AT_##name,
+enum { FCPID_TLV_KINDS(FCPID_TLV_POSITION) TLV_KIND_COUNT };
+#undef FCPID_TLV_POSITION
+
+/* parse_trailer of protocol/image.py, for its form only (the signature is verified by the
+ * bootloader or protocol/signing.py, not here): the n bytes after the image CRC. A trailer
+ * cut short is TRUNCATED; anything else malformed is LAYOUT. */
+static int32_t parse_trailer(const uint8_t *t, uint32_t n, fcpid_image_t *out)
+{
+#define FCPID_TLV_TYPE(name, type, size) type,
+#define FCPID_TLV_SIZE(name, type, size) size,
+    static const uint16_t types[TLV_KIND_COUNT] = {FCPID_TLV_KINDS(FCPID_TLV_TYPE)};
+    static const uint16_t sizes[TLV_KIND_COUNT] = {FCPID_TLV_KINDS(FCPID_TLV_SIZE)};
+#undef FCPID_TLV_TYPE
+#undef FCPID_TLV_SIZE
+    const uint8_t *values[TLV_KIND_COUNT] = {0};
+    uint32_t total, offset, k;
+    out->trailer_size = 0;
+    out->key_hash = 0;
+    out->signature = 0;
+    if (n == 0) {
+        return FCPID_IMAGE_OK; /* unsigned */
+    }
+    if (n < FCPID_TRAILER_INFO_SIZE) {
+        /* the start of a trailer's magic, cut short, or not a trailer at all */
+        if (t[0] == (FCPID_TRAILER_MAGIC & 0xFFu)
+            && (n < 2u || t[1] == (FCPID_TRAILER_MAGIC >> 8))) {
+            return FCPID_IMAGE_TRUNCATED;
+        }
+        return FCPID_IMAGE_LAYOUT;
+    }
+    if (fcpid_rd_u16(t) != FCPID_TRAILER_MAGIC) {
+        return FCPID_IMAGE_LAYOUT; /* bytes beyond the declared image length, not a trailer */
+    }
+    total = fcpid_rd_u16(t + 2);
+    if (total < FCPID_TRAILER_INFO_SIZE) {
+        return FCPID_IMAGE_LAYOUT;
+    }
+    if (total > n) {
+        return FCPID_IMAGE_TRUNCATED;
+    }
+    if (total < n) {
+        return FCPID_IMAGE_LAYOUT; /* bytes after the trailer */
+    }
+    offset = FCPID_TRAILER_INFO_SIZE;
+    while (offset < total) {
+        uint32_t type, size;
+        if (total - offset < FCPID_TLV_HEADER_SIZE) {
+            return FCPID_IMAGE_LAYOUT; /* an entry header runs past the trailer */
+        }
+        type = fcpid_rd_u16(t + offset);
+        size = fcpid_rd_u16(t + offset + 2u);
+        offset += FCPID_TLV_HEADER_SIZE;
+        for (k = 0; k < TLV_KIND_COUNT; k++) {
+            if (types[k] == type) {
+                break;
+            }
+        }
+        if (k == TLV_KIND_COUNT || values[k] != 0 || size != sizes[k]
+            || size > total - offset) {
+            return FCPID_IMAGE_LAYOUT; /* unknown, twice, wrong length, past the trailer */
+        }
+        values[k] = t + offset;
+        offset += size;
+    }
+    if (values[TLV_AT_ED25519] != 0 && values[TLV_AT_KEYHASH] == 0) {
+        return FCPID_IMAGE_LAYOUT; /* a signature without the key hash that names its key */
+    }
+    out->trailer_size = total;
+    out->key_hash = values[TLV_AT_KEYHASH];
+    out->signature = values[TLV_AT_ED25519];
+    return FCPID_IMAGE_OK;
+}
+
+uint32_t fcpid_image_slot_length(const uint8_t *slot, uint32_t slot_size)
+{
+    uint32_t length;
+    if (slot_size < FCPID_HEADER_OFF_IMAGE_LENGTH + 4u) {
+        return slot_size;
+    }
+    length = fcpid_rd_u32(slot + FCPID_HEADER_OFF_IMAGE_LENGTH);
+    if (length == 0u || length > slot_size) {
+        return slot_size;
+    }
+    if (slot_size - length >= FCPID_TRAILER_INFO_SIZE
+        && fcpid_rd_u16(slot + length) == FCPID_TRAILER_MAGIC
+        && fcpid_rd_u16(slot + length + 2u) <= slot_size - length) {
+        return length + fcpid_rd_u16(slot + length + 2u);
+    }
+    return length;
 }
 
 int32_t fcpid_image_parse(const uint8_t *data, uint32_t length, fcpid_image_t *out)
@@ -103,28 +216,31 @@ int32_t fcpid_image_parse(const uint8_t *data, uint32_t length, fcpid_image_t *o
     uint32_t payload_length[FCPID_SECTION_KIND_LAST + 1u] = {0};
     const uint32_t all_kinds = ((1u << FCPID_SECTION_KIND_LAST) - 1u) << 1;
     const uint8_t *body;
-    uint32_t body_length, offset = 0, seen = 0, k, lut_bytes;
+    uint32_t image_length, body_length, offset = 0, seen = 0, k, lut_bytes;
     int32_t status = fcpid_image_parse_header(data, length, &out->header);
     if (status != FCPID_IMAGE_OK) {
         return status;
     }
-    if (out->header.image_length > length) {
+    /* split_image: the image proper ends where the header says; a trailer may follow. */
+    image_length = out->header.image_length;
+    if (image_length > length) {
         return FCPID_IMAGE_TRUNCATED;
     }
-    if (out->header.image_length < length) {
-        return FCPID_IMAGE_LAYOUT; /* bytes beyond the declared image length */
-    }
-    if (length < FCPID_HEADER_SIZE + FCPID_CRC_SIZE) {
+    if (image_length < FCPID_HEADER_SIZE + FCPID_CRC_SIZE) {
         return FCPID_IMAGE_LAYOUT;
     }
-    out->crc32 = fcpid_rd_u32(data + length - FCPID_CRC_SIZE);
-    if (fcpid_crc32(data, length - FCPID_CRC_SIZE) != out->crc32) {
+    out->crc32 = fcpid_rd_u32(data + image_length - FCPID_CRC_SIZE);
+    if (fcpid_image_crc32(data, image_length - FCPID_CRC_SIZE) != out->crc32) {
         return FCPID_IMAGE_CRC;
+    }
+    status = parse_trailer(data + image_length, length - image_length, out);
+    if (status != FCPID_IMAGE_OK) {
+        return status;
     }
 
     /* The section table: kind u16, length u32, payload; each kind exactly once. */
     body = data + FCPID_HEADER_SIZE;
-    body_length = length - FCPID_HEADER_SIZE - FCPID_CRC_SIZE;
+    body_length = image_length - FCPID_HEADER_SIZE - FCPID_CRC_SIZE;
     for (k = 0; k < out->header.section_count; k++) {
         fcpid_section_header_t sh;
         if (body_length - offset < FCPID_SECTION_HEADER_SIZE) {
@@ -160,12 +276,14 @@ int32_t fcpid_image_parse(const uint8_t *data, uint32_t length, fcpid_image_t *o
     lut_bytes = 2u * out->params.lut_points;
     if (payload_length[FCPID_SECTION_LUT_STRIBECK_CW] != lut_bytes
         || payload_length[FCPID_SECTION_LUT_STRIBECK_CCW] != lut_bytes
-        || payload_length[FCPID_SECTION_LUT_SIGMOID] != lut_bytes) {
+        || payload_length[FCPID_SECTION_LUT_SIGMOID] != lut_bytes
+        || payload_length[FCPID_SECTION_LUT_PRESLIDING] != lut_bytes) {
         return FCPID_IMAGE_LAYOUT;
     }
     out->stribeck_cw = payload[FCPID_SECTION_LUT_STRIBECK_CW];
     out->stribeck_ccw = payload[FCPID_SECTION_LUT_STRIBECK_CCW];
     out->sigmoid = payload[FCPID_SECTION_LUT_SIGMOID];
+    out->presliding_shape = payload[FCPID_SECTION_LUT_PRESLIDING];
     if (!coefficients_ok(&out->params, out)) {
         return FCPID_IMAGE_VALUE;
     }

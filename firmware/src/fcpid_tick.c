@@ -173,6 +173,45 @@ static int32_t transition_ticks_q16(int64_t u_abs_q31, int32_t lambda_j_q16, int
                             t_max_q16);
 }
 
+int32_t fcpid_presliding_step_q31(int32_t state_q31, int32_t dx_q31, int32_t bound_q31,
+                                  int32_t k_q23, const uint8_t *shape, uint32_t points)
+{
+    /* With s = sign(dx), the state is first clamped to [-bound, bound]; v = (bound -
+     * s*state) / (2*bound), in [0, 1], is Q16 ((bound - s*state) << 15 over bound: below
+     * 2**32 << 15 over a positive int32, non-negative operands, truncating); the shape h(v) =
+     * v**i is the LUT, interpolated at the Q16 position v*(N-1) (at most 2**16 * 1024); the
+     * step (k * |dx| >> 23) * h >> 15, both rounded half up (k < 2**31, |dx| <= 2**31: the
+     * first product is below 2**62, the step below 2**39 and the second product below 2**54),
+     * moves the state in the direction of travel, and the result is clamped to [-bound, bound]
+     * again, so a step longer than what is left ends on the bound: stable at any speed. */
+    const int64_t bound = bound_q31;
+    const uint32_t last = points - 1u;
+    int64_t state = clamp64(state_q31, -bound, bound), travel, step;
+    uint64_t left;
+    uint32_t v_q16, pos, i;
+    int32_t h;
+    if (dx_q31 > 0) {
+        left = (uint64_t)(bound - state);
+        travel = dx_q31;
+    } else {
+        left = (uint64_t)(bound + state);
+        travel = -(int64_t)dx_q31;
+    }
+    v_q16 = (uint32_t)((left << 15) / (uint32_t)bound_q31);
+    pos = v_q16 * last;
+    i = pos >> 16;
+    h = i >= last ? lut(shape, last)
+                  : interp_q15(lut(shape, i), lut(shape, i + 1u), pos & 0xFFFFu);
+    step = ((int64_t)k_q23 * travel + HALF_GAIN) >> FCPID_GAIN_FRAC_BITS;
+    step = (step * h + (1 << 14)) >> 15;
+    if (dx_q31 > 0) {
+        state += step;
+        return (int32_t)(state > bound ? bound : state);
+    }
+    state -= step;
+    return (int32_t)(state < -bound ? -bound : state);
+}
+
 /* Variable-speed integral coefficient alpha_i (eq 14, erratum fixed: uses |e|), unsigned Q15
  * with 1.0 == 32768 exactly. The middle branch divides non-negative operands and rounds half
  * up, so the integral is not biased by a truncating division tick after tick. */
@@ -226,6 +265,7 @@ void fcpid_reset(fcpid_controller_t *c)
     c->static_active = 0;
     c->static_ticks = 0;
     c->t_yh_q16 = 0;
+    c->ps_q31 = 0;
     c->r_q31 = 0;
     c->e_q31 = 0;
     c->alpha_q15 = FCPID_ALPHA_ONE;
@@ -258,8 +298,9 @@ int16_t fcpid_tick(fcpid_controller_t *c, int32_t gyro_q31, int32_t mode, int32_
     const int32_t w = gyro_q31;
     uint32_t flags, alpha;
     int64_t slim, tlim, r, ie, inc, ilim, integ_old, integ, u_pid, ff_ref, u_raw, u, cmd;
-    int32_t e, u_p, u_i, de, v, u_d, u_g, r_est, sign;
+    int32_t e, u_p, u_i, de, v, u_d, u_g, r_est, w_ff, sign;
     int16_t ff;
+    int direct, moving;
 
     c->theta = add_sat64(c->theta, w);
 
@@ -347,7 +388,8 @@ int16_t fcpid_tick(fcpid_controller_t *c, int32_t gyro_q31, int32_t mode, int32_
      * never the position loop's output, which carries feedback and would turn the friction
      * model into the friction feedback of Fig. 1a. */
     ff_ref = mode == FCPID_MODE_POSITION ? (int64_t)ref : r;
-    if (flags & FCPID_FLAG_BASE_RELATIVE) {
+    direct = (flags & FCPID_FLAG_BASE_DIRECT) && (flags & FCPID_FLAG_BASE_RELATIVE);
+    if ((flags & FCPID_FLAG_BASE_RELATIVE) && !direct) {
         /* Friction acts on the speed relative to the base, r - w_b. It passes G_q with the
          * reference, which also smooths the encoder's per-tick quantisation. */
         ff_ref -= base_rate_q31;
@@ -358,11 +400,38 @@ int16_t fcpid_tick(fcpid_controller_t *c, int32_t gyro_q31, int32_t mode, int32_
     r_est = (int32_t)(r_est + (((int64_t)p->gq_beta_q31 * (ff_ref - r_est) + HALF_Q31)
                                >> FCPID_Q31_FRAC_BITS));
     c->r_est_q31 = r_est;
+    w_ff = r_est;
+    if (direct) {
+        /* BASE_DIRECT: the base rate is a measurement; only the reference passes G_q. */
+        w_ff = (int32_t)clamp64((int64_t)r_est - base_rate_q31, -slim, slim);
+        moving = ff_ref != 0 || base_rate_q31 != 0;
+    } else {
+        moving = ff_ref != 0;
+    }
     /* The direction is that of the estimated motion: t_0 of a reversal is when the estimated
      * speed passes zero (paper §3.1), not the instant the reference jumps. */
-    sign = ff_ref != 0 ? (r_est > 0) - (r_est < 0) : 0;
+    sign = moving ? (w_ff > 0) - (w_ff < 0) : 0;
     ff = 0;
-    if (sign != 0 && (flags & FCPID_FLAG_FEEDFORWARD)) {
+    if ((flags & FCPID_FLAG_FEEDFORWARD) && (flags & FCPID_FLAG_PRESLIDING)) {
+        /* Beyond the paper: the pre-sliding state follows the estimated travel (one tick of
+         * w_ff), bounded by eq 7 at the estimated speed; it replaces the static zone.
+         * |w_ff| <= speed_limit <= INT32_MAX, so its negation is an int32. */
+        if (w_ff != 0) {
+            const int cw = w_ff > 0;
+            const fcpid_direction_t *d = cw ? &p->cw : &p->ccw;
+            /* eq 7 is a Q15 magnitude in [0, 32767]: in Q31 below 2**31 */
+            int32_t bound = stribeck_q15(cw ? img->stribeck_cw : img->stribeck_ccw,
+                                         p->lut_points, d, cw ? w_ff : -w_ff)
+                            * (int32_t)Q15_TO_Q31;
+            if (bound > 0) {
+                c->ps_q31 = fcpid_presliding_step_q31(c->ps_q31, w_ff, bound,
+                                                      d->presliding_k_q23,
+                                                      img->presliding_shape, p->lut_points);
+            }
+        }
+        ff = (int16_t)(((int64_t)c->ps_q31 + (1 << 15)) >> 16);
+        c->static_active = 0;
+    } else if (sign != 0 && (flags & FCPID_FLAG_FEEDFORWARD)) {
         if (sign != c->ref_sign && (flags & FCPID_FLAG_STATIC_ZONE)) {
             /* Start-up or reversal (t_0): restart the static zone, eq 12 from |u_pid| now. */
             c->static_active = 1;
@@ -382,7 +451,7 @@ int16_t fcpid_tick(fcpid_controller_t *c, int32_t gyro_q31, int32_t mode, int32_
             }
         }
         if (!c->static_active) {
-            ff = fcpid_feedforward_q15(c, sign, r_est, -1, 0);
+            ff = fcpid_feedforward_q15(c, sign, w_ff, -1, 0);
         }
     } else {
         c->static_active = 0;

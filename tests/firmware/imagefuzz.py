@@ -1,8 +1,10 @@
-"""Hostile images for the parser tests: mutations of a valid image, driven by a random.Random.
+"""Hostile images for the parser tests: mutations of a valid image, signed or not, driven by a
+random.Random.
 
 Random damage is almost always caught by a CRC; to reach the later checks (version, magic,
 layout, values) most mutations rewrite a field and then repair both CRCs, as a buggy or
-malicious image builder would.
+malicious image builder would. The signature trailer after the image CRC is outside both CRCs,
+so its mutations (cut, magic, total, entries) reach the trailer checks directly.
 """
 
 from __future__ import annotations
@@ -16,17 +18,25 @@ from protocol.image import (
     CRC_SIZE,
     HEADER_SIZE,
     SECTION_HEADER_SIZE,
+    TLV_HEADER_SIZE,
+    TRAILER_INFO_SIZE,
+    TRAILER_MAGIC,
     DirectionStruct,
     HeaderStruct,
     ImageError,
     ParamsStruct,
+    SectionKind,
+    TlvType,
+    image_crc32,
     parse_image,
+    split_image,
 )
 from tools.gen_firmware_header import struct_fields
 
 _FMT = {"<B": "<B", "<H": "<H", "<L": "<I", "<b": "<b", "<h": "<h", "<l": "<i"}
 PARAMS_AT = HEADER_SIZE + SECTION_HEADER_SIZE
 """The PARAMS payload is the first section of every image ``build_image`` writes."""
+
 
 
 def _spans() -> list[tuple[int, str]]:
@@ -54,14 +64,21 @@ def python_class(data: bytes) -> str:
     return "ok"
 
 
-def fix_crcs(data: bytearray) -> bytearray:
-    """Repair the header CRC and the image CRC (where the buffer is long enough to hold them)."""
+def fix_crcs(data: bytearray, trailer: bytes = b"") -> bytearray:
+    """Repair the header CRC and the image CRC (where the buffer is long enough to hold them)
+    of an image proper ``data``, then append ``trailer``."""
     if len(data) >= HEADER_SIZE:
         data[HEADER_SIZE - CRC_SIZE:HEADER_SIZE] = struct.pack(
             "<I", zlib.crc32(bytes(data[:HEADER_SIZE - CRC_SIZE])))
     if len(data) >= HEADER_SIZE + CRC_SIZE:
-        data[-CRC_SIZE:] = struct.pack("<I", zlib.crc32(bytes(data[:-CRC_SIZE])))
-    return data
+        data[-CRC_SIZE:] = struct.pack("<I", image_crc32(bytes(data[:-CRC_SIZE])))
+    return data + trailer
+
+
+def _parts(data: bytes) -> tuple[bytearray, bytes]:
+    """(the image proper, its trailer) of a valid image."""
+    image, trailer = split_image(data)
+    return bytearray(image), trailer
 
 
 def _value(rng: random.Random, fmt: str, old: int) -> int:
@@ -74,42 +91,97 @@ def _value(rng: random.Random, fmt: str, old: int) -> int:
 
 def set_field(data: bytes, rng: random.Random) -> bytes:
     offset, fmt = rng.choice(SPANS)
-    out = bytearray(data)
+    out, trailer = _parts(data)
     old = struct.unpack_from(fmt, out, offset)[0]
     struct.pack_into(fmt, out, offset, _value(rng, fmt, old))
-    return bytes(fix_crcs(out))
+    return bytes(fix_crcs(out, trailer))
+
+
+def _section_entries(image: bytes) -> list[tuple[int, int, int]]:
+    """(offset, kind, length) of every section entry of a valid image proper."""
+    entries, offset = [], HEADER_SIZE
+    while offset + SECTION_HEADER_SIZE <= len(image) - CRC_SIZE:
+        kind, length = struct.unpack_from("<HI", image, offset)
+        entries.append((offset, kind, length))
+        offset += SECTION_HEADER_SIZE + length
+    return entries
 
 
 def section_table(data: bytes, rng: random.Random) -> bytes:
     """Rewrite the kind or length of a random section entry (then repair the CRCs)."""
-    out = bytearray(data)
-    entries, offset = [], HEADER_SIZE
-    while offset + SECTION_HEADER_SIZE <= len(out) - CRC_SIZE:
-        entries.append(offset)
-        offset += SECTION_HEADER_SIZE + struct.unpack_from("<I", out, offset + 2)[0]
-    at = rng.choice(entries)
+    out, trailer = _parts(data)
+    at = rng.choice(_section_entries(out))[0]
     if rng.random() < 0.5:
-        struct.pack_into("<H", out, at, rng.choice((0, 1, 2, 3, 4, 5, 6, 0xFFFF)))
+        struct.pack_into("<H", out, at, rng.choice((0, *map(int, SectionKind),
+                                                    len(SectionKind) + 1, 0xFFFF)))
     else:
         old = struct.unpack_from("<I", out, at + 2)[0]
         struct.pack_into("<I", out, at + 2, _value(rng, "<I", old))
-    return bytes(fix_crcs(out))
+    return bytes(fix_crcs(out, trailer))
+
+
+LUT_KINDS = tuple(k for k in SectionKind if k.name.startswith("LUT_"))
 
 
 def lut_entry(data: bytes, rng: random.Random) -> bytes:
-    """A random int16 in a random LUT entry (negative ones are refused as values)."""
-    image = parse_image(data)
-    n = image.coefficients.lut_points
-    out = bytearray(data)
-    table = rng.randrange(3)
-    start = PARAMS_AT + ParamsStruct.sizeof() + table * (SECTION_HEADER_SIZE + 2 * n) \
-        + SECTION_HEADER_SIZE
-    struct.pack_into("<h", out, start + 2 * rng.randrange(n), rng.randint(-32768, 32767))
-    return bytes(fix_crcs(out))
+    """A random int16 in a random entry of a random LUT (negative ones are refused as
+    values)."""
+    out, trailer = _parts(data)
+    kind = rng.choice(LUT_KINDS)
+    at, _kind, length = next(e for e in _section_entries(out) if e[1] == kind)
+    struct.pack_into("<h", out, at + SECTION_HEADER_SIZE + 2 * rng.randrange(length // 2),
+                     rng.randint(-32768, 32767))
+    return bytes(fix_crcs(out, trailer))
 
 
 def magic(data: bytes, rng: random.Random) -> bytes:
-    return bytes(fix_crcs(bytearray(rng.randbytes(4) + data[4:])))
+    out, trailer = _parts(data)
+    return bytes(fix_crcs(bytearray(rng.randbytes(4)) + out[4:], trailer))
+
+
+def _tlv(kind: int, value: bytes) -> bytes:
+    return struct.pack("<HH", kind, len(value)) + value
+
+
+def trailer(data: bytes, rng: random.Random) -> bytes:
+    """A new trailer after the image (CRCs untouched: the trailer is outside them): well
+    formed, or with one defect of form: cut, wrong magic or total, an unknown, repeated,
+    wrongly sized or overlong entry, a signature without the key hash, bytes after it."""
+    image, _old = split_image(data)
+    key_hash, signature = rng.randbytes(32), rng.randbytes(64)
+    entries = [_tlv(TlvType.KEYHASH, key_hash), _tlv(TlvType.ED25519, signature)]
+    defect = rng.choice(("none", "none", "cut", "magic", "total", "unknown", "twice", "size",
+                         "overlong", "no key hash", "after", "only key hash", "empty",
+                         "entry header"))
+    if defect == "unknown":
+        entries.insert(rng.randrange(3), _tlv(rng.choice((0, 2, 0x10, 0x20, 0x25, 0xFFFF)),
+                                              rng.randbytes(rng.randint(0, 40))))
+    elif defect == "twice":
+        entries.append(entries[rng.randrange(2)])
+    elif defect == "size":
+        kind = rng.choice(list(TlvType))
+        entries[list(TlvType).index(kind)] = _tlv(kind, rng.randbytes(rng.randint(0, 80)))
+    elif defect == "no key hash":
+        entries = entries[1:]
+    elif defect == "only key hash":
+        entries = entries[:1]
+    elif defect == "empty":
+        entries = []
+    elif defect == "entry header":
+        entries.append(rng.randbytes(rng.randint(1, TLV_HEADER_SIZE - 1)))
+    body = b"".join(entries)
+    if defect == "overlong":  # the last entry's value runs past the trailer's total
+        body = body[:-rng.randint(1, 20)]
+    total = TRAILER_INFO_SIZE + len(body)
+    if defect == "total":
+        total = rng.choice((0, 1, 3, total - 1, total + 1, rng.randrange(1 << 16)))
+    out = struct.pack("<HH", TRAILER_MAGIC if defect != "magic" else rng.randrange(1 << 16),
+                      total) + body
+    if defect == "cut":
+        out = out[:rng.randrange(len(out))]
+    elif defect == "after":
+        out += rng.randbytes(rng.randint(1, 8))
+    return image + out
 
 
 def flip_bits(data: bytes, rng: random.Random) -> bytes:
@@ -126,19 +198,23 @@ def truncate(data: bytes, rng: random.Random) -> bytes:
 def extend(data: bytes, rng: random.Random) -> bytes:
     tail = rng.randbytes(rng.randint(1, 8))
     if rng.random() < 0.5:
-        return data + tail
-    out = bytearray(data[:-CRC_SIZE] + tail + data[-CRC_SIZE:])  # declared length kept
-    return bytes(fix_crcs(out))
+        return data + tail  # after the image (or its trailer): not a trailer, or a cut one
+    image, trailer = _parts(data)
+    out = bytearray(image[:-CRC_SIZE] + tail + image[-CRC_SIZE:])  # declared length kept
+    return bytes(fix_crcs(out, trailer))
 
 
 def resize(data: bytes, rng: random.Random) -> bytes:
-    """Declare another image length, optionally cutting the bytes to match (CRCs repaired)."""
+    """Declare another image length, optionally cutting the bytes to match (CRCs repaired
+    over the new length where it fits, so the cut lands in the image or its trailer)."""
     out = bytearray(data)
-    new = _value(rng, "<I", len(data))
+    new = _value(rng, "<I", len(split_image(data)[0]))
     struct.pack_into("<I", out, 12, new)
     if rng.random() < 0.5 and 0 < new < len(out):
         out = out[:new]
-    return bytes(fix_crcs(out))
+    if HEADER_SIZE + CRC_SIZE <= new <= len(out):
+        return bytes(fix_crcs(out[:new], bytes(out[new:])))
+    return bytes(fix_crcs(out[:HEADER_SIZE], bytes(out[HEADER_SIZE:])))
 
 
 def random_bytes(data: bytes, rng: random.Random) -> bytes:
@@ -151,7 +227,7 @@ def random_bytes(data: bytes, rng: random.Random) -> bytes:
 
 MUTATIONS: tuple[Callable[[bytes, random.Random], bytes], ...] = (
     set_field, set_field, set_field, section_table, lut_entry, magic, flip_bits, truncate,
-    extend, resize, random_bytes)
+    extend, resize, random_bytes, trailer, trailer)
 
 
 def mutate(data: bytes, rng: random.Random) -> bytes:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import random
 from dataclasses import replace
 
-from protocol.image import ControllerImage, DirectionCoefficients, parse_image
+from protocol.image import ControllerImage, DirectionCoefficients, FeatureFlag, parse_image
 from protocol.modes import ControlMode
 from protocol.scaling import INT32_MAX, INT32_MIN, INT64_MAX, INT64_MIN
 
@@ -33,17 +33,20 @@ def _direction(rng: random.Random, d: DirectionCoefficients) -> DirectionCoeffic
     return DirectionCoefficients(
         f_max_q15=f_max, f_k_q15=rng.randint(0, f_max), m_v_q23=_nonneg(rng, d.m_v_q23),
         lut_inv_step=_positive(rng, d.lut_inv_step),
-        lut_inv_shift=rng.choice((0, 62, rng.randint(0, 62), d.lut_inv_shift)))
+        lut_inv_shift=rng.choice((0, 62, rng.randint(0, 62), d.lut_inv_shift)),
+        presliding_k_q23=_nonneg(rng, d.presliding_k_q23))
 
 
-def random_image(rng: random.Random, base: ControllerImage) -> ControllerImage:
-    """A valid image with random coefficients and tables (``base`` gives typical values)."""
+def random_image(rng: random.Random, base: ControllerImage,
+                 flags_set: int = 0) -> ControllerImage:
+    """A valid image with random coefficients and tables (``base`` gives typical values);
+    random feature flags, with those of ``flags_set`` always on."""
     c = base.coefficients
     n = rng.choice((2, 3, 17, c.lut_points))
     lambda2 = _positive(rng, c.lambda2_q31)
     t_min = rng.choice((1 << 16, _positive(rng, c.t_yh_min_q16) | (1 << 16)))
     coefficients = replace(
-        c, flags=rng.randrange(0x80), lut_points=n,
+        c, flags=rng.randrange(int(FeatureFlag.every()) + 1) | flags_set, lut_points=n,
         kp_q23=_nonneg(rng, c.kp_q23), ki_t_q23=_nonneg(rng, c.ki_t_q23),
         kd_t_q23=_nonneg(rng, c.kd_t_q23), deriv_beta_q31=_positive(rng, c.deriv_beta_q31),
         lambda1_q31=rng.randrange(lambda2), lambda2_q31=lambda2,
@@ -59,7 +62,25 @@ def random_image(rng: random.Random, base: ControllerImage) -> ControllerImage:
         return tuple(rng.randint(0, 32767) for _ in range(n))
 
     image = replace(base, coefficients=coefficients, stribeck_cw=table(), stribeck_ccw=table(),
-                    sigmoid=tuple(sorted(table())), _encoded=b"")
+                    sigmoid=tuple(sorted(table())), presliding_shape=tuple(sorted(table())),
+                    _encoded=b"")
+    return parse_image(image.to_bytes())
+
+
+def extreme_presliding_image(base: ControllerImage, flags: int) -> ControllerImage:
+    """PRESLIDING at the ends of its domain: the largest gain, eq 7 at full scale in both
+    directions (the largest bound), a shape of ones, no speed limit and an estimate that
+    follows the reference at once: every tick's step is as large as the format allows."""
+    c = base.coefficients
+    n = c.lut_points
+    full = DirectionCoefficients(f_max_q15=32767, f_k_q15=32767, m_v_q23=INT32_MAX,
+                                 lut_inv_step=INT32_MAX, lut_inv_shift=0,
+                                 presliding_k_q23=INT32_MAX)
+    coefficients = replace(c, flags=flags, speed_limit_q31=INT32_MAX,
+                           torque_limit_q31=INT32_MAX, gq_beta_q31=INT32_MAX, cw=full,
+                           ccw=replace(full, presliding_k_q23=INT32_MAX // 3))
+    image = replace(base, coefficients=coefficients, stribeck_cw=(32767,) * n,
+                    stribeck_ccw=(32767,) * n, presliding_shape=(32767,) * n, _encoded=b"")
     return parse_image(image.to_bytes())
 
 

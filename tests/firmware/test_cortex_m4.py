@@ -14,12 +14,14 @@ from unicorn import UC_HOOK_BLOCK, UC_HOOK_CODE
 from firmware import IMAGE_STATUS_CODES
 from firmware.cortex_m4 import CortexM4, CortexM4Controller
 from firmware_sim.controller import FcpidController
-from firmware_sim.vectors import COLUMNS, read_vector
+from firmware_sim.vectors import COLUMNS, INPUT_COLUMNS, read_vector
 from protocol.image import ControllerImage, parse_image
 from tests.firmware.imagefuzz import mutate, python_class
+from tests.keys import signed
 from tools.gen_vectors import DEFAULT_OUT
 
 VECTOR_FILES = sorted(DEFAULT_OUT.glob("*.csv"))
+N_IN = len(INPUT_COLUMNS)
 BUDGET_INSTRUCTIONS = 3000
 """Issue 16: a tick within 2 % of a 1 ms period at 168 MHz, even at 1.5 cycles an instruction."""
 
@@ -30,8 +32,9 @@ def test_every_vector_is_bit_exact_on_the_target(path: Path) -> None:
     image = parse_image((path.parent / vec.image_name).read_bytes())
     ctl = CortexM4Controller(image, count_instructions=True)
     for row in vec.rows:
-        ctl.tick(row[1], row[2], row[3], row[4])
-        got = (*row[:5], *(int(getattr(ctl, c.removeprefix("state_"))) for c in COLUMNS[5:]))
+        ctl.tick(*row[1:N_IN])
+        got = (*row[:N_IN],
+               *(int(getattr(ctl, c.removeprefix("state_"))) for c in COLUMNS[N_IN:]))
         assert got == row, f"{path.name} tick {row[0]}: " + ", ".join(
             f"{c}: {e} != {g}" for c, e, g in zip(COLUMNS, row, got, strict=True) if e != g)
     assert 100 < ctl.costs.max <= BUDGET_INSTRUCTIONS
@@ -60,7 +63,7 @@ def test_block_counts_equal_the_instructions_executed_plus_skipped_it_slots(
     for row in vec.rows[:120]:
         executed.clear()
         blocks.clear()
-        ctl.tick(row[1], row[2], row[3], row[4])
+        ctl.tick(*row[1:N_IN])
         issued = [i for a, s in blocks for i in cs.disasm(cpu.read(a, s), a)]
         assert ctl.costs.per_tick[-1] == len(issued)
         remaining = list(executed)
@@ -91,12 +94,24 @@ def test_drop_in_interface_on_the_target(fcpid_image: ControllerImage) -> None:
 def test_target_parser_refuses_as_python() -> None:
     cpu = CortexM4(count_instructions=False)
     rng = random.Random(4)
-    data = (DEFAULT_OUT / "tight.fcpimg").read_bytes()
     seen = set()
-    for _ in range(60):
-        damaged = mutate(data, rng)
-        expected = python_class(damaged)
-        seen.add(expected)
-        assert IMAGE_STATUS_CODES[cpu.load_image(damaged)] == expected
-    assert cpu.load_image(data) == 0
+    for name in ("tight", "presliding_tight"):
+        unsigned = (DEFAULT_OUT / f"{name}.fcpimg").read_bytes()
+        for data in (unsigned, signed(unsigned)):
+            for _ in range(30):
+                damaged = mutate(data, rng)
+                expected = python_class(damaged)
+                seen.add(expected)
+                assert IMAGE_STATUS_CODES[cpu.load_image(damaged)] == expected
+            assert cpu.load_image(data) == 0
     assert len(seen) >= 5
+
+
+def test_the_cost_table_covers_every_image_and_all_of_the_code() -> None:
+    """tools/firmware_costs.py: one row per vector image; its code breakdown leaves out
+    nothing of .text but the vector table and alignment."""
+    from tools.firmware_costs import IMAGES, code_breakdown
+
+    assert set(IMAGES) == {p.stem for p in DEFAULT_OUT.glob("*.fcpimg")}
+    text = CortexM4(count_instructions=False).memory().text_bytes
+    assert 0 <= text - sum(code_breakdown().values()) <= 64

@@ -22,7 +22,15 @@ def test_header_carries_the_python_definitions() -> None:
     assert m["FCPID_FORMAT_VERSION"] == f"{fmt.FORMAT_VERSION}u"
     assert m["FCPID_HEADER_SIZE"] == f"{fmt.HEADER_SIZE}u"
     assert m["FCPID_PARAMS_SIZE"] == f"{fmt.ParamsStruct.sizeof()}u"
-    assert m["FCPID_FLAGS_KNOWN"] == f"0x{int(fmt.FeatureFlag.fcpid()):04X}u"
+    assert m["FCPID_FLAGS_KNOWN"] == f"0x{int(fmt.FeatureFlag.every()):04X}u"
+    for flag in fmt.FeatureFlag:
+        assert m[f"FCPID_FLAG_{flag.name}"] == f"0x{int(flag):04X}u"
+    assert m["FCPID_TRAILER_MAGIC"] == f"0x{fmt.TRAILER_MAGIC:04X}u"
+    for kind in fmt.TlvType:
+        assert m[f"FCPID_TLV_{kind.name}"] == f"0x{int(kind):02X}u"
+        assert m[f"FCPID_TLV_{kind.name}_SIZE"] == f"{fmt.TLV_LENGTHS[kind]}u"
+    assert m["FCPID_HEADER_OFF_SECURITY_COUNTER"] == "30u"
+    assert m["FCPID_DIRECTION_SIZE"] == f"{fmt.DirectionStruct.sizeof()}u"
     assert m["FCPID_HEADER_OFF_HEADER_CRC32"] == f"{fmt.HEADER_SIZE - fmt.CRC_SIZE}u"
     codes = [cls.code for cls in fmt.ImageError.__subclasses__()]
     assert [m[f"FCPID_IMAGE_{c.upper()}"] for c in codes] == [str(i) for i in
@@ -32,19 +40,19 @@ def test_header_carries_the_python_definitions() -> None:
 
 
 def test_a_new_params_field_is_a_regeneration(monkeypatch) -> None:
-    """What issue 14 will do: a field appended to the PARAMS struct appears in the C struct,
-    its offset macro and its decoder without a hand edit."""
+    """What issue 14 did with presliding_k_q23: a field appended to the PARAMS struct appears
+    in the C struct, its offset macro and its decoder without a hand edit."""
     from construct import Int32sl, Struct
 
     import tools.gen_firmware_header as gen
 
-    grown = Struct(*fmt.ParamsStruct.subcons, "presliding_k_q23" / Int32sl)
+    grown = Struct(*fmt.ParamsStruct.subcons, "next_gain_q23" / Int32sl)
 
     monkeypatch.setattr(gen, "STRUCTS", tuple((n, grown if n == "params" else s, d)
                                               for n, s, d in gen.STRUCTS))
     text = gen.header_text()
-    assert "#define FCPID_PARAMS_OFF_PRESLIDING_K_Q23 100u" in text
-    assert "    int32_t presliding_k_q23;" in text
-    assert ("out->presliding_k_q23 = fcpid_rd_i32(p + FCPID_PARAMS_OFF_PRESLIDING_K_Q23);"
-            in text)
-    assert "#define FCPID_PARAMS_SIZE 104u" in text
+    size = fmt.ParamsStruct.sizeof()
+    assert f"#define FCPID_PARAMS_OFF_NEXT_GAIN_Q23 {size}u" in text
+    assert "    int32_t next_gain_q23;" in text
+    assert "out->next_gain_q23 = fcpid_rd_i32(p + FCPID_PARAMS_OFF_NEXT_GAIN_Q23);" in text
+    assert f"#define FCPID_PARAMS_SIZE {size + 4}u" in text

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-import ctypes
 import random
+import struct
 import zlib
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -12,15 +13,26 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware.host import HostController, input_dtype, library, run_ticks
-from firmware_sim.controller import FcpidController
-from firmware_sim.vectors import COLUMNS, read_vector
-from protocol.image import ControllerImage, parse_image
+from firmware.host import HostController, input_dtype, library, parse_in_c, run_ticks
+from firmware_sim.controller import FcpidController, presliding_step_q31
+from firmware_sim.flash import SLOT_BASE, SLOT_SIZE, Flash, slot_bytes
+from firmware_sim.vectors import COLUMNS, INPUT_COLUMNS, read_vector
+from protocol.image import (
+    TRAILER_MAGIC,
+    ControllerImage,
+    image_crc32,
+    image_trailer,
+    parse_image,
+)
+from protocol.scaling import INT32_MAX, INT32_MIN
+from tests import keys
 from tests.firmware.imagefuzz import mutate, python_class
 from tests.firmware.randomized import random_image, random_inputs
 from tools.gen_vectors import DEFAULT_OUT
 
 VECTOR_FILES = sorted(DEFAULT_OUT.glob("*.csv"))
+N_IN = len(INPUT_COLUMNS)
+"""tick and the tick's arguments: the first columns of a vector row."""
 FIELDS = FcpidController.TELEMETRY_FIELDS + tuple(
     f for f in FcpidController.STATE_FIELDS if f not in FcpidController.TELEMETRY_FIELDS)
 
@@ -30,7 +42,7 @@ def _image_of(path: Path) -> ControllerImage:
 
 
 def _row(ctl: object, inputs: tuple[int, ...]) -> tuple[int, ...]:
-    return (*inputs, *(int(getattr(ctl, c.removeprefix("state_"))) for c in COLUMNS[5:]))
+    return (*inputs, *(int(getattr(ctl, c.removeprefix("state_"))) for c in COLUMNS[N_IN:]))
 
 
 def _mismatch(path: Path, expected: tuple[int, ...], got: tuple[int, ...]) -> str:
@@ -43,8 +55,8 @@ def test_every_vector_is_bit_exact_tick_by_tick(path: Path) -> None:
     vec = read_vector(path)
     ctl = HostController(_image_of(path))
     for row in vec.rows:
-        ctl.tick(row[1], row[2], row[3], row[4])
-        got = _row(ctl, row[:5])
+        ctl.tick(*row[1:N_IN])
+        got = _row(ctl, row[:N_IN])
         assert got == row, _mismatch(path, row, got)
 
 
@@ -52,12 +64,12 @@ def test_every_vector_is_bit_exact_tick_by_tick(path: Path) -> None:
 def test_vectors_are_bit_exact_many_ticks_per_call(path: Path) -> None:
     vec = read_vector(path)
     inputs = np.zeros(len(vec.rows), dtype=input_dtype())
-    for j, name in enumerate(("gyro_q31", "mode", "ref", "pos_ref"), start=1):
+    for j, name in enumerate(INPUT_COLUMNS[1:], start=1):
         inputs[name] = [r[j] for r in vec.rows]
     chunks = [c.copy() for c in run_ticks(HostController(_image_of(path)), inputs, chunk=97)]
     after = np.concatenate(chunks)
     for n, row in enumerate(vec.rows):
-        got = (*row[:5], *(int(after[c.removeprefix("state_")][n]) for c in COLUMNS[5:]))
+        got = (*row[:N_IN], *(int(after[c.removeprefix("state_")][n]) for c in COLUMNS[N_IN:]))
         assert got == row, _mismatch(path, row, got)
 
 
@@ -99,28 +111,102 @@ def test_inputs_outside_the_c_types_are_refused_not_wrapped(fcpid_image: Control
     assert ctl.theta == 0  # nothing ran
 
 
-def test_crc32_is_zlibs() -> None:
+def test_crc32_and_the_image_crc_are_pythons() -> None:
     lib = library()
     rng = random.Random(3)
-    for n in (0, 1, 2, 31, 1000):
+    for n in (0, 1, 2, 31, 32, 33, 35, 36, 37, 40, 1000):
         data = rng.randbytes(n)
         assert lib.fcpid_crc32(data, n) == zlib.crc32(data)
+        start = rng.getrandbits(32)
+        assert lib.fcpid_crc32_continue(start, data, n) == zlib.crc32(data, start)
+        assert lib.fcpid_image_crc32(data, n) == image_crc32(data), n
 
 
-def _c_class(data: bytes) -> str:
-    lib = library()
-    buf = ctypes.create_string_buffer(4096)
-    status = lib.fcpid_image_parse(data, len(data), buf)
-    return lib.fcpid_image_status_name(status).decode()
+IMAGE_FILES = sorted(DEFAULT_OUT.glob("*.fcpimg"))
+IMAGE_NAMES = [p.stem for p in IMAGE_FILES]
 
 
-@pytest.mark.parametrize("name", ["fcpid", "pid", "tight"])
-def test_vector_images_parse_in_c(name: str) -> None:
-    assert _c_class((DEFAULT_OUT / f"{name}.fcpimg").read_bytes()) == "ok"
+def _image_bytes(name: str, signed: bool) -> bytes:
+    data = (DEFAULT_OUT / f"{name}.fcpimg").read_bytes()
+    return keys.signed(data) if signed else data
+
+
+@pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "signed"])
+@pytest.mark.parametrize("name", IMAGE_NAMES)
+def test_vector_images_parse_in_c_and_the_trailer_is_found(name: str, signed: bool) -> None:
+    data = _image_bytes(name, signed)
+    image = parse_image(data)
+    code, fields = parse_in_c(data)
+    assert code == "ok"
+    length = len(image.to_bytes())
+    assert fields["image_length"] == length and fields["crc32"] == image.crc32
+    assert fields["flags"] == image.coefficients.flags
+    assert fields["security_counter"] == image.header.security_counter
+    shape_at = fields["presliding_shape"]
+    assert struct.unpack_from(f"<{len(image.presliding_shape)}h", data, shape_at) == \
+        image.presliding_shape
+    trailer = image_trailer(data)
+    if trailer is None:
+        assert (fields["trailer_size"], fields["key_hash"], fields["signature"]) == (0, -1, -1)
+    else:  # where the bootloader finds what it verifies
+        assert fields["trailer_size"] == trailer.size == len(data) - length
+        assert data[fields["key_hash"]:fields["key_hash"] + 32] == trailer.key_hash
+        assert data[fields["signature"]:fields["signature"] + 64] == trailer.signature
+
+
+def test_the_security_counter_is_decoded(fcpid_image: ControllerImage) -> None:
+    image = replace(fcpid_image, header=replace(fcpid_image.header, security_counter=54321),
+                    _encoded=b"")
+    assert parse_in_c(image.to_bytes())[1]["security_counter"] == 54321
+
+
+def _slot_length_in_python(slot: bytes) -> int:
+    flash = Flash()
+    flash.data[SLOT_BASE[0]:SLOT_BASE[0] + SLOT_SIZE] = slot
+    return len(slot_bytes(flash, 0))
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**64), name=st.sampled_from(IMAGE_NAMES), signed=st.booleans())
+def test_the_end_of_an_image_in_its_slot_is_found_as_the_drive_does(seed: int, name: str,
+                                                                     signed: bool) -> None:
+    """fcpid_image_slot_length against firmware_sim/flash.py's slot_bytes: erased flash or
+    junk after the image, damaged length fields, trailer totals that do and do not fit."""
+    rng = random.Random(seed)
+    data = bytearray(_image_bytes(name, signed))
+    if rng.random() < 0.3:
+        struct.pack_into("<I", data, 12, rng.choice((0, 1, SLOT_SIZE, SLOT_SIZE + 1, 2**32 - 1,
+                                                     rng.getrandbits(32))))
+    length = struct.unpack_from("<I", data, 12)[0]
+    if rng.random() < 0.3 and 0 < length <= SLOT_SIZE - 4:
+        data[length:length + 4] = struct.pack("<HH", TRAILER_MAGIC, rng.choice(
+            (0, 4, SLOT_SIZE - length, SLOT_SIZE - length + 1, rng.getrandbits(16))))
+    damaged = data != _image_bytes(name, signed)
+    filler = b"\xff" if rng.random() < 0.5 else rng.randbytes(1)
+    slot = bytes(data[:SLOT_SIZE]) + filler * (SLOT_SIZE - min(len(data), SLOT_SIZE))
+    found = library().fcpid_image_slot_length(slot, SLOT_SIZE)
+    assert found == _slot_length_in_python(slot)
+    assert damaged or found == len(data)
+    assert library().fcpid_image_slot_length(slot, 15) == 15  # no length field to read
+
+
+INT32 = st.integers(INT32_MIN, INT32_MAX)
+
+
+@settings(max_examples=300, deadline=None)
+@given(state=INT32, dx=INT32, bound=st.integers(1, INT32_MAX), k=st.integers(0, INT32_MAX),
+       shape=st.lists(st.integers(0, 32767), min_size=2, max_size=40))
+def test_presliding_step_is_pythons_over_its_whole_domain(state: int, dx: int, bound: int,
+                                                          k: int, shape: list[int]) -> None:
+    packed = struct.pack(f"<{len(shape)}h", *shape)
+    got = library().fcpid_presliding_step_q31(state, dx, bound, k, packed, len(shape))
+    assert got == presliding_step_q31(state, dx, bound, k, tuple(shape))
+    assert -bound <= got <= bound
 
 
 @settings(max_examples=400, deadline=None)
-@given(seed=st.integers(0, 2**64), name=st.sampled_from(["fcpid", "pid", "tight"]))
-def test_damaged_images_get_the_python_refusal_class(seed: int, name: str) -> None:
-    data = mutate((DEFAULT_OUT / f"{name}.fcpimg").read_bytes(), random.Random(seed))
-    assert _c_class(data) == python_class(data)
+@given(seed=st.integers(0, 2**64), name=st.sampled_from(IMAGE_NAMES), signed=st.booleans())
+def test_damaged_images_get_the_python_refusal_class(seed: int, name: str,
+                                                     signed: bool) -> None:
+    data = mutate(_image_bytes(name, signed), random.Random(seed))
+    assert parse_in_c(data)[0] == python_class(data)

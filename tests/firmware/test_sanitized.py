@@ -19,10 +19,11 @@ import pytest
 from firmware import IMAGE_STATUS_CODES
 from firmware_sim.controller import FcpidController
 from host.image_builder import build_controller_image
-from protocol.image import ControllerImage, parse_image
+from protocol.image import ControllerImage, FeatureFlag, parse_image
 from protocol.scaling import INT64_MAX, INT64_MIN
 from tests.firmware.imagefuzz import mutate, python_class
-from tests.firmware.randomized import random_image, random_inputs
+from tests.firmware.randomized import extreme_presliding_image, random_image, random_inputs
+from tests.keys import signed
 from tools.gen_vectors import DEFAULT_OUT
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -52,7 +53,10 @@ def _run_child(cases: list[dict]) -> list:
 
 @pytest.fixture(scope="module")
 def vector_images() -> list[bytes]:
-    return [(DEFAULT_OUT / f"{n}.fcpimg").read_bytes() for n in ("fcpid", "pid", "tight")]
+    """Every vector image, and the small ones signed too (the trailer checks)."""
+    images = [(DEFAULT_OUT / f"{n}.fcpimg").read_bytes()
+              for n in ("fcpid", "pid", "tight", "presliding", "presliding_tight")]
+    return [*images, signed(images[2]), signed(images[4])]
 
 
 def test_parser_never_misbehaves_and_refuses_as_python(vector_images: list[bytes],
@@ -61,17 +65,22 @@ def test_parser_never_misbehaves_and_refuses_as_python(vector_images: list[bytes
     corpus = _parse_corpus([*vector_images, big], random.Random(16))
     results = _run_child([{"parse": data.hex()} for data in corpus])
     seen = set()
-    for data, (at_end, at_start) in zip(corpus, results, strict=True):
+    for data, (at_end, at_start, slot_end, slot_start) in zip(corpus, results, strict=True):
         expected = python_class(data)
         seen.add(expected)
         codes = (IMAGE_STATUS_CODES[at_end], IMAGE_STATUS_CODES[at_start])
         assert codes == (expected, expected), data.hex()[:200]
+        assert slot_end == slot_start <= len(data)
     assert seen == set(IMAGE_STATUS_CODES)  # the corpus reaches every refusal class
 
 
 def test_ticks_of_random_images_never_misbehave(fcpid_image: ControllerImage) -> None:
     rng = random.Random(14)
-    images = [random_image(rng, fcpid_image) for _ in range(12)]
+    presliding = int(FeatureFlag.FEEDFORWARD | FeatureFlag.PRESLIDING)
+    images = [random_image(rng, fcpid_image, presliding if n % 2 else 0) for n in range(16)]
+    images += [extreme_presliding_image(fcpid_image, presliding | extra)
+               for extra in (0, int(FeatureFlag.BASE_RELATIVE),
+                             int(FeatureFlag.BASE_RELATIVE | FeatureFlag.BASE_DIRECT))]
     runs = [random_inputs(rng, image, 150) for image in images]
     # the integrated angle starts anywhere, its int64 ends included (saturation, not overflow)
     thetas = [rng.choice((0, INT64_MAX - (1 << 33), INT64_MIN + (1 << 33),
