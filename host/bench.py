@@ -82,15 +82,21 @@ def c_replay_ticks_per_second(params: ControllerParams, ticks: int = 200_000,
     return ticks / best
 
 
+C_ENGINE_IMAGES = (("fcpid", FeatureFlag.fcpid()), ("pid", FeatureFlag.pid_baseline()),
+                   ("presliding", FeatureFlag.fcpid_presliding()))
+"""The images the C engine figures are measured on: the paper's FCPID, the eq 13 PID and the
+FCPID with the pre-sliding feed-forward in place of the static zone."""
+
+
 def cortex_m4_tick_costs(params: ControllerParams, ticks: int) -> dict[str, Any]:
-    """Instructions per tick (max, mean) of the FCPID and PID images on the emulated
+    """Instructions per tick (max, mean) of the :data:`C_ENGINE_IMAGES` on the emulated
     Cortex-M4 over the square wave, and the program's flash and RAM."""
     from firmware.cortex_m4 import CortexM4Controller
 
     out: dict[str, Any] = {"ticks": ticks}
     mode = int(ControlMode.SPEED)
     memory = []
-    for name, features in (("fcpid", FeatureFlag.fcpid()), ("pid", FeatureFlag.pid_baseline())):
+    for name, features in C_ENGINE_IMAGES:
         ctl = CortexM4Controller(build_controller_image(params.with_features(features)),
                                  count_instructions=True)
         for gyro, ref in square_wave_inputs(params, ticks):
@@ -296,8 +302,7 @@ def c_engine_figures(params: ControllerParams, ticks: int,
             progress("C tick (per call, replay)")
         out["ticks_per_s_per_call"] = {
             name: controller_ticks_per_second(params, features, ticks, engine="c")
-            for name, features in (("fcpid", FeatureFlag.fcpid()),
-                                   ("pid", FeatureFlag.pid_baseline()))}
+            for name, features in C_ENGINE_IMAGES}
         out["ticks_per_s_replay"] = c_replay_ticks_per_second(params, ticks)
         out["cosim"] = {}
         for engine, n in (("c", max(ticks // 4, 1000)), ("cortex-m4", max(ticks // 40, 500))):

@@ -247,9 +247,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
                   f"{figure['realtime_factor']:.1f}", "")
     if "cortex_m4" in c:
         m4 = c["cortex_m4"]
-        t.add_row("Cortex-M4 tick (square wave), instructions max / mean: fcpid; pid",
-                  f"{m4['fcpid']['max']} / {m4['fcpid']['mean']:.0f}; "
-                  f"{m4['pid']['max']} / {m4['pid']['mean']:.0f}", "≤ 3,000")
+        images = [k for k, v in m4.items() if isinstance(v, dict)]
+        t.add_row("Cortex-M4 tick (square wave), instructions max / mean: " + "; ".join(images),
+                  "; ".join(f"{m4[k]['max']} / {m4[k]['mean']:.0f}" for k in images), "≤ 3,000")
         t.add_row("Cortex-M4 program: .text / RAM (data + bss + stack), bytes",
                   f"{m4['text_bytes']:,} / {m4['ram_bytes']:,}", "")
     if "unavailable" in c:

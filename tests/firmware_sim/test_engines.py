@@ -17,9 +17,10 @@ from firmware_sim.engines import (
 )
 from firmware_sim.netsim import Network
 from firmware_sim.platform.config import reference_platform
+from host.image_builder import build_controller_image
 from protocol import frames as fr
 from protocol.frames import Controlword, Function
-from protocol.image import ControllerImage
+from protocol.image import ControllerImage, FeatureFlag
 from protocol.modes import ControlMode
 
 
@@ -29,11 +30,15 @@ def _square(image: ControllerImage):
     return lambda n: (speed, amp if (n // 90) % 2 == 0 else -amp, 0)
 
 
+@pytest.mark.parametrize("features", [FeatureFlag.fcpid(), FeatureFlag.fcpid_presliding()],
+                         ids=["fcpid", "presliding"])
 @pytest.mark.parametrize("engine,ticks", [("c", 600), ("cortex-m4", 250)])
 def test_cosimulation_trace_is_identical_on_every_engine(engine: str, ticks: int,
-                                                         fcpid_image: ControllerImage) -> None:
+                                                         features: FeatureFlag,
+                                                         reference_params) -> None:
+    image = build_controller_image(reference_params.with_features(features))
     platform = reference_platform()  # the base moves: the base-rate input is exercised too
-    runs = {e: CoSimulation(fcpid_image, platform, engine=e).run(ticks, _square(fcpid_image))
+    runs = {e: CoSimulation(image, platform, engine=e).run(ticks, _square(image))
             for e in ("python", engine)}
     assert any(runs["python"]["ff_nm"])  # the feed-forward acted
     for name in runs["python"].columns:

@@ -45,9 +45,10 @@ def test_the_flash_benchmark_flashes_a_signed_image(reference_params: Controller
 def test_the_c_engine_figures_cover_every_engine(reference_params: ControllerParams) -> None:
     figures = c_engine_figures(reference_params, 2000)
     assert "unavailable" not in figures, figures.get("unavailable")
-    assert set(figures["ticks_per_s_per_call"]) == {"fcpid", "pid"}
+    assert set(figures["ticks_per_s_per_call"]) == {"fcpid", "pid", "presliding"}
     assert figures["ticks_per_s_replay"] > 0
     assert set(figures["cosim"]) == {"c", "cortex-m4"}
     m4 = figures["cortex_m4"]
     assert 0 < m4["pid"]["mean"] < m4["fcpid"]["mean"] <= m4["fcpid"]["max"]
+    assert m4["pid"]["mean"] < m4["presliding"]["mean"] <= m4["presliding"]["max"] <= 3000
     assert m4["ram_bytes"] > m4["stack_bytes"] > 0

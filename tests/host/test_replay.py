@@ -8,16 +8,19 @@ from pathlib import Path
 import pytest
 
 from firmware_sim.controller import FcpidController
+from firmware_sim.vectors import COLUMNS
 from host.cli import EXIT_IMAGE_REFUSED, EXIT_USAGE, main
 from protocol.image import parse_image
+from tests.keys import signed
 from tools.gen_vectors import DEFAULT_OUT
 
 IMAGE = DEFAULT_OUT / "tight.fcpimg"
 
 
-def _replay(tmp_path: Path, engine: str, inputs: Path, *extra: str) -> Path:
+def _replay(tmp_path: Path, engine: str, inputs: Path, *extra: str,
+            image: Path = IMAGE) -> Path:
     out = tmp_path / f"out-{engine}.csv"
-    assert main(["image", "replay", str(IMAGE), "--inputs", str(inputs), "--engine", engine,
+    assert main(["image", "replay", str(image), "--inputs", str(inputs), "--engine", engine,
                  "-o", str(out), *extra]) == 0
     return out
 
@@ -39,6 +42,18 @@ def test_three_engines_write_byte_identical_vector_files(tmp_path: Path) -> None
     assert doc["text_bytes"] > 1000
 
 
+def test_a_signed_presliding_image_replays_identically_on_every_engine(tmp_path: Path) -> None:
+    """The base sequence (base_rate_q31 input, BASE_DIRECT, PRESLIDING state) from a signed
+    image file: each engine's parser takes the trailer, and every row is the vector's."""
+    image = tmp_path / "signed.fcpimg"
+    image.write_bytes(signed((DEFAULT_OUT / "presliding.fcpimg").read_bytes()))
+    vector = DEFAULT_OUT / "presliding__base.csv"
+    outs = {e: _replay(tmp_path, e, vector, image=image).read_bytes()
+            for e in ("python", "c", "cortex-m4")}
+    assert outs["python"] == outs["c"] == outs["cortex-m4"]
+    assert outs["c"].splitlines()[2:] == vector.read_bytes().splitlines()[2:]
+
+
 def test_base_rate_column_reaches_the_tick(tmp_path: Path) -> None:
     image = parse_image(IMAGE.read_bytes())
     ref = image.header.scalings.speed_to_q31(0.01)
@@ -53,7 +68,8 @@ def test_base_rate_column_reaches_the_tick(tmp_path: Path) -> None:
         py.tick(g, m, r, p, b)
         without.tick(g, m, r, p)
     last = outs["c"].splitlines()[-1].split(",")
-    assert int(last[6]) == py.r_est_q31 != without.r_est_q31  # r_est follows r - base rate
+    assert int(last[COLUMNS.index("r_est_q31")]) == py.r_est_q31 != without.r_est_q31
+    assert int(last[COLUMNS.index("base_rate_q31")]) == rows[-1][5]  # r_est follows r - w_b
 
 
 @pytest.mark.parametrize("content,message", [
