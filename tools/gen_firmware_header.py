@@ -5,11 +5,12 @@
 
 Everything the C port knows about the image layout comes from here: the construct structs of
 ``protocol/image.py`` (field offsets, wire types, decoders into C structs), its constants,
-section kinds, feature flags and refusal classes, the Q formats of ``protocol/scaling.py`` and
-the control modes of ``protocol/modes.py``. A format change (a new field, a new section, a new
-flag, a version bump) is a change to ``protocol/image.py`` and a regeneration; only the code
-that *uses* a new field is written by hand. ``tests/firmware/test_format_header.py`` fails when
-the committed header differs from what this script writes.
+section kinds, feature flags, signature-trailer entries and refusal classes, the Q formats
+of ``protocol/scaling.py`` and the control modes of ``protocol/modes.py``. A format change
+(a new field, a new section, a new flag, a version bump) is a change to ``protocol/image.py``
+and a regeneration; only the code that *uses* a new field is written by hand.
+``tests/firmware/test_format_header.py`` fails when the committed header differs from what
+this script writes.
 """
 
 from __future__ import annotations
