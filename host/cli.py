@@ -606,8 +606,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
         if args.interface:
             bus = open_bus(args)
             stack.callback(bus.shutdown)
-            client = stack.enter_context(DriveClient(bus, args.node, secret=args.secret.encode(),
-                                                     timeout_s=5.0))
+            client = stack.enter_context(DriveClient(
+                bus, args.node, access_secret=_access_secret(args.keys, "fcpid tune"),
+                timeout_s=5.0))
             rig = Rig(seed=args.seed) if detect_rig(client) else None
             source = f"drive {args.node} on {bus.channel_info}"
         else:
@@ -1133,8 +1134,10 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--steps", type=int, default=14,
                       help="bisection steps of the ultimate-gain search (default 14; each "
                            "halves the bracket's log-range: 6 give about 1 %%)")
-    tune.add_argument("--secret", default="fcpid-demo-secret",
-                      help="the drive's security secret (trials write parameters)")
+    tune.add_argument("--keys", metavar="DIR",
+                      help="on a bus: the drive's key directory (every trial writes parameters, "
+                           "which needs security access); default $FCPID_KEYS. The embedded "
+                           "emulator provisions itself")
     tune.add_argument("--json", metavar="FILE", help="write the result as JSON ('-': stdout)")
     add_bus_arguments(tune)
     tune.set_defaults(func=cmd_tune)

@@ -70,7 +70,8 @@ def test_drive_node_sends_the_same_frames_on_the_c_engine(fcpid_image: Controlle
     python = _drive_frames(fcpid_image, "python", 400)
     c = _drive_frames(fcpid_image, "c", 400)
     telemetry = fr.can_id(Function.TELEMETRY_A, 1)
-    assert sum(1 for f in c if f[0] == telemetry) >= 400
+    # the default telemetry runs at every TELEMETRY_DIVIDER_DEFAULT-th SYNC
+    assert sum(1 for f in c if f[0] == telemetry) >= 400 // fr.TELEMETRY_DIVIDER_DEFAULT - 1
     assert c == python
 
 

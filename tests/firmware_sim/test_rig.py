@@ -172,6 +172,8 @@ def test_an_oracle_restart_feeds_the_plants_friction_back(h: Harness) -> None:
 
 
 def test_telemetry_d_carries_the_encoder_the_tick_used(h: Harness) -> None:
+    assert h.uds(struct.pack(">BH", 0x2E, Did.TELEMETRY_DIVIDER) + b"\x00\x01")[0] == 0x6E
+    assert h.uds(struct.pack(">BH", 0x2E, Did.TELEMETRY_FRAMES) + b"\x0f")[0] == 0x6E
     h.enable(int(ControlMode.TORQUE), 800_000)  # beyond breakaway: the shaft turns
     h.frames.clear()
     h.net.run(200)

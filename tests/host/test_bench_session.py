@@ -25,6 +25,18 @@ def _monitor(port: int, report: Path, log: Path) -> subprocess.Popen:
          str(report)], stdout=subprocess.DEVNULL, stderr=log.open("w"), text=True)
 
 
+def _signed_image(tmp_path: Path, image, name: str = "new") -> tuple[Path, Path]:
+    """(the key directory, the image signed with its key): what a provisioned drive takes."""
+    keys = tmp_path / "keys"
+    if not keys.exists():
+        assert main(["keys", "generate", str(keys)]) == 0
+    unsigned, signed = tmp_path / f"{name}.unsigned.fcpimg", tmp_path / f"{name}.fcpimg"
+    unsigned.write_bytes(image.to_bytes())
+    assert main(["image", "sign", str(unsigned), "--key", str(keys / "signing.key"), "-o",
+                 str(signed)]) == 0
+    return keys, signed
+
+
 def _read(port: int, out: Path) -> dict:
     assert main(["image", "read", *simproc.bus_args(port), "--json", str(out)]) == 0
     return json.loads(out.read_text())
@@ -38,10 +50,10 @@ def test_services_telemetry_and_a_flash_against_a_running_real_time_drive(
     time again, boots the new image (failure 2)."""
     flash_file = tmp_path / "drive.flash"
     new = build_controller_image(replace(reference_params, kp=6.5))
-    image = tmp_path / "new.fcpimg"
-    image.write_bytes(new.to_bytes())
+    keys, image = _signed_image(tmp_path, new)
+    provision = ("--flash", str(flash_file), "--provision", str(keys))
     monitor_report, monitor_log = tmp_path / "monitor.json", tmp_path / "monitor.stderr"
-    with simproc.sim_process(tmp_path, "--realtime", "--flash", str(flash_file),
+    with simproc.sim_process(tmp_path, "--realtime", *provision,
                              name="first") as (port, _proc, _stats):
         monitor = _monitor(port, monitor_report, monitor_log)
         try:
@@ -54,12 +66,12 @@ def test_services_telemetry_and_a_flash_against_a_running_real_time_drive(
             recorded = json.loads((tmp_path / "rec.json").read_text())
             assert recorded["complete"] and recorded["samples"] == recorded["ticks"] == 500
             flashed = tmp_path / "flash.json"
-            assert main(["flash", str(image), *simproc.bus_args(port), "--json",
-                         str(flashed)]) == 0
+            assert main(["flash", str(image), *simproc.bus_args(port), "--keys", str(keys),
+                         "--json", str(flashed)]) == 0
             result = json.loads(flashed.read_text())
             assert result["state"] == "confirmed" and result["trial"] is False
             after = _read(port, tmp_path / "after.json")
-            assert after["crc32"] == f"0x{new.crc32:08x}" and after["slot"] == "B"
+            assert after["crc32"] == result["crc32"] and after["slot"] == "B"
             assert after["trial"] is False
         finally:
             monitor.terminate()  # SIGTERM: it stops with its report
@@ -67,10 +79,10 @@ def test_services_telemetry_and_a_flash_against_a_running_real_time_drive(
     watched = json.loads(monitor_report.read_text())
     assert watched["frames"]["TELEMETRY_A"] > 0 and watched["emergencies"] == []
     assert watched["bus_error"] is None, monitor_log.read_text()
-    with simproc.sim_process(tmp_path, "--realtime", "--flash", str(flash_file),
+    with simproc.sim_process(tmp_path, "--realtime", *provision,
                              name="second") as (port, _proc, _stats):
         restarted = _read(port, tmp_path / "restarted.json")
-    assert restarted["crc32"] == f"0x{new.crc32:08x}" and restarted["trial"] is False
+    assert restarted["crc32"] == after["crc32"] and restarted["trial"] is False
 
 
 def test_a_drive_that_dies_mid_flash_is_one_line_of_error(tmp_path: Path, capsys,
@@ -83,11 +95,11 @@ def test_a_drive_that_dies_mid_flash_is_one_line_of_error(tmp_path: Path, capsys
     import host.flash
 
     real_flash = host.flash.flash_image
-    image = tmp_path / "new.fcpimg"  # 6 KiB, as the images of the report: six transfer blocks
-    image.write_bytes(build_controller_image(replace(reference_params, kp=6.5),
-                                             lut_points=1025).to_bytes())
-    with simproc.sim_process(tmp_path, "--flash", str(tmp_path / "drive.flash")) as (
-            port, proc, _stats):
+    # 8 KiB, as the images of the report: several transfer blocks
+    keys, image = _signed_image(tmp_path, build_controller_image(
+        replace(reference_params, kp=6.5), lut_points=1025))
+    with simproc.sim_process(tmp_path, "--flash", str(tmp_path / "drive.flash"),
+                             "--provision", str(keys)) as (port, proc, _stats):
         def dying(client, data, progress=None, **kwargs):
             def kill_at_2048(sent: int, total: int) -> None:
                 if progress is not None:
@@ -98,7 +110,8 @@ def test_a_drive_that_dies_mid_flash_is_one_line_of_error(tmp_path: Path, capsys
             return real_flash(client, data, progress=kill_at_2048, **kwargs)
 
         monkeypatch.setattr(host.flash, "flash_image", dying)
-        assert main(["flash", str(image), *simproc.bus_args(port)]) == EXIT_FAILED
+        assert main(["flash", str(image), *simproc.bus_args(port), "--keys", str(keys)]) == \
+            EXIT_FAILED
     err = capsys.readouterr().err.strip()
     assert "Traceback" not in err and len(err.splitlines()) == 1
     assert err.startswith("error: lost the CAN bus: the socketcand server closed the "

@@ -37,9 +37,12 @@ def test_tune_writes_its_gains_into_a_running_drive(tmp_path: Path,
     from host.image_builder import build_controller_image
 
     doc_file = tmp_path / "tune.json"
-    with simproc.sim_process(tmp_path) as (port, _proc, _stats):
+    keys = tmp_path / "keys"
+    assert main(["keys", "generate", str(keys)]) == 0
+    with simproc.sim_process(tmp_path, "--provision", str(keys)) as (port, _proc, _stats):
         bus = simproc.bus_args(port)
-        assert main(["tune", "--steps", "4", "--write", "--json", str(doc_file), *bus]) == 0
+        assert main(["tune", "--steps", "4", "--write", "--json", str(doc_file),
+                     "--keys", str(keys), *bus]) == 0
         doc = json.loads(doc_file.read_text())
         tuned = build_controller_image(replace(reference_params, kp=doc["kp"], ki=doc["ki"],
                                                kd=doc["kd"], t_f=doc["t_f"],
@@ -63,6 +66,9 @@ def test_a_params_file_that_disagrees_with_the_drive_is_refused(tmp_path: Path,
                                                                 capsys) -> None:
     other = tmp_path / "other.toml"  # the Table 1 file with another full-scale speed
     other.write_text(REFERENCE_PARAMS.read_text() + "\n[scaling]\nspeed_fs_rad_s = 8.0\n")
-    with simproc.sim_process(tmp_path) as (port, _proc, _stats):
-        assert main(["tune", "--params", str(other), *simproc.bus_args(port)]) == EXIT_USAGE
+    keys = tmp_path / "keys"
+    assert main(["keys", "generate", str(keys)]) == 0
+    with simproc.sim_process(tmp_path, "--provision", str(keys)) as (port, _proc, _stats):
+        assert main(["tune", "--params", str(other), "--keys", str(keys),
+                     *simproc.bus_args(port)]) == EXIT_USAGE
     assert "give the params the drive's image was built from" in capsys.readouterr().err
