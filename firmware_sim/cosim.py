@@ -32,8 +32,12 @@ from protocol.image import ControllerImage
 from protocol.modes import ControlMode
 from protocol.scaling import INT32_MAX, INT32_MIN, Q15_FRAC_BITS, Q31_FRAC_BITS
 
-Reference = Callable[[int], tuple[int, int, int]]
-"""tick -> (mode, ref, pos_ref): the reference programme in the image's integer formats."""
+Reference = Callable[[int], tuple[int, int, int] | None]
+"""tick -> (mode, ref, pos_ref): the reference programme in the image's integer formats; None
+ends the run before that tick (a drive-side sequence that has finished; the plant was already
+sampled for it, so such a run is not continued). The programme may read
+:attr:`CoSimulation.gyro_q31`, the tick's gyro sample as the controller gets it (a sequencer's
+stop-on-motion looks at it, as on the drive)."""
 
 
 @dataclass(frozen=True)
@@ -109,6 +113,8 @@ class CoSimulation:
     plant: AxisPlant = field(init=False)
     timing: Timing = field(init=False)
     tick_count: int = field(init=False, default=0)
+    gyro_q31: int = field(init=False, default=0)
+    """The current tick's gyro sample, Q31 of the image's full-scale speed."""
 
     def __post_init__(self) -> None:
         scal = self.image.header.scalings
@@ -121,7 +127,8 @@ class CoSimulation:
 
     def run(self, ticks: int, reference: Reference, record: bool = True,
             progress: Callable[[int], None] | None = None) -> Trace:
-        """Run ``ticks`` control periods; returns the trace (empty columns if not recording)."""
+        """Run ``ticks`` control periods, or until the reference programme ends; returns the
+        trace (empty columns if not recording)."""
         scal = self.image.header.scalings
         gyro_to_q31 = (1 << Q31_FRAC_BITS) / scal.speed_fs_rad_s
         q15_to_nm = scal.torque_fs_nm / (1 << Q15_FRAC_BITS)
@@ -140,6 +147,7 @@ class CoSimulation:
         wall_start = time.perf_counter()
         period = self.timing.period_s
         n0 = self.tick_count
+        ran = 0
         for i in range(ticks):
             n = n0 + i
             gyro = sample()
@@ -149,7 +157,11 @@ class CoSimulation:
             q = INT32_MAX if q > INT32_MAX else INT32_MIN if q < INT32_MIN else q
             counts = encoder()
             w_b = base_rate(q, counts & 0xFFFF)
-            mode, ref, pos_ref = reference(n)
+            self.gyro_q31 = q
+            step = reference(n)
+            if step is None:
+                break
+            mode, ref, pos_ref = step
             cmd = tick(q, mode, ref, pos_ref, w_b)
             advance(delay)
             set_cmd(cmd * q15_to_nm)
@@ -170,7 +182,8 @@ class CoSimulation:
                     missed += 1
             if progress is not None and (i & 1023) == 0:
                 progress(i)
-        self.tick_count = n0 + ticks
+            ran = i + 1
+        self.tick_count = n0 + ran
         wall = time.perf_counter() - wall_start
         if rows:
             arr = np.array(rows, dtype=float)

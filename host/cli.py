@@ -807,9 +807,6 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     from host.study import controller_setup
 
     features, oracle = controller_setup(args.controller)
-    scales = tuple(float(x) for x in args.drift.split(",")) if args.drift else ()
-    if any(s <= 0 for s in scales):
-        raise ValueError(f"--drift: scales must be positive, got {args.drift}")
     start = time.monotonic()
     document: dict[str, Any] = {"experiment": args.experiment, "controller": args.controller,
                                 "seed": args.seed}
@@ -826,8 +823,6 @@ def cmd_experiment(args: argparse.Namespace) -> int:
                 raise ValueError("--ablation removes FCPID's additions: use it with "
                                  "--controller fcpid or fcpid-presliding")
             document["ablation"] = lab.ablation(args.experiment, args.controller)
-        elif scales:
-            document["drift"] = lab.drift(args.experiment, features, scales, oracle)
         else:
             figures, trace = lab.run(args.experiment, features, oracle)
             document[args.experiment] = figures
@@ -838,9 +833,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     write_json(str(out_dir / f"{args.experiment}.json"), document)
     if args.json:
         write_json(args.json, document)
-    for name in ("ablation", "drift"):
-        if name in document:
-            out.print(study_table(name, document[name]))
+    if "ablation" in document:
+        out.print(study_table("ablation", document["ablation"]))
     if args.experiment in document:
         for key, value in document[args.experiment].items():
             if not isinstance(value, dict):
@@ -849,6 +843,64 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     out.print(f"{document['sim_time_s']:.1f} s simulated in {document['elapsed_s']:.1f} s; "
               f"wrote {out_dir / (args.experiment + '.json')}"
               + "".join(f", {p}" for p in plots), highlight=False)
+    return 0
+
+
+def cmd_campaign(args: argparse.Namespace) -> int:
+    from rich.progress import MofNCompleteColumn, TimeRemainingColumn
+
+    from host.campaign import (
+        dask_client,
+        default_workers,
+        load_spec,
+        run_campaign,
+        write_results,
+    )
+    from host.campaign_report import ROBUSTNESS_HEADER, robustness_rows
+
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers: at least 1, got {args.workers}")
+    spec = load_spec(args.spec)
+    out_dir = Path(args.out)
+    where = (f"the cluster at {args.scheduler}" if args.scheduler else
+             f"{args.workers or default_workers()} local worker processes")
+    total = len(spec.cases)
+    recorded = 0
+    with Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
+                  MofNCompleteColumn(), TextColumn("[red]{task.fields[failed]} failed"),
+                  TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(),
+                  console=err, transient=True) as progress:
+        task = progress.add_task(f"{spec.name}: starting {where}", total=total, failed=0)
+
+        def update(done: int, failed: int, total: int) -> None:
+            nonlocal recorded
+            recorded = done
+            progress.update(task, completed=done, failed=failed,
+                            description=f"{spec.name} ({where})")
+
+        try:
+            with dask_client(args.workers, args.scheduler) as client:
+                outcome = run_campaign(spec, out_dir, client, update, args.retry_failed)
+        except KeyboardInterrupt:
+            err.print(f"interrupted: {recorded} of {total} cases are in "
+                      f"{out_dir / 'cases.csv'}; the same command runs the rest")
+            return EXIT_FAILED
+    summary = write_results(spec, outcome, out_dir, where)
+    if args.json:
+        write_json(args.json, summary)
+    table = Table(title=f"{spec.name}: robustness over {summary['plants']} plants × "
+                        f"{summary['seeds']} seeds")
+    for col in ROBUSTNESS_HEADER:
+        table.add_column(col)
+    for row in robustness_rows(summary["statistics"], spec.controllers, spec.experiments):
+        table.add_row(*row)
+    out.print(table)
+    failed = f"[red]{summary['failed']} failed[/red]" if summary["failed"] else "none failed"
+    out.print(f"{summary['cases']} cases ({failed}); this run: {outcome.ran} in "
+              f"{outcome.elapsed_s:.1f} s on {where}"
+              + (f", {outcome.reused} already recorded" if outcome.reused else "")
+              + f"; wrote {out_dir / 'cases.csv'}, {out_dir / 'report.md'}, "
+              f"{out_dir / 'report.html'}, {out_dir / 'campaign.json'}", highlight=False)
     return 0
 
 
@@ -973,13 +1025,10 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--platform", help="platform TOML for the embedded emulator")
     experiment.add_argument("--params", default=str(REFERENCE_PARAMS),
                             help="params TOML for the default image")
-    study = experiment.add_mutually_exclusive_group()
-    study.add_argument("--ablation", action="store_true",
-                       help="the --controller preset (fcpid or fcpid-presliding) with each "
-                            "addition removed in turn (a table)")
-    study.add_argument("--drift", nargs="?", const="0.7,1.0,1.3", metavar="SCALES",
-                       help="scale the emulator's friction (default 0.7,1.0,1.3) against the "
-                            "unchanged image (a table)")
+    experiment.add_argument("--ablation", action="store_true",
+                            help="the --controller preset (fcpid or fcpid-presliding) with "
+                                 "each addition removed in turn (a table). Friction drift, "
+                                 "seeds and plants: fcpid campaign")
     experiment.add_argument("--seed", type=int, default=1, help="noise seed of the runs")
     experiment.add_argument("--keys", metavar="DIR",
                             help="on a bus: the drive's key directory (switching the controller "
@@ -991,6 +1040,24 @@ def build_parser() -> argparse.ArgumentParser:
     _add_engine_argument(experiment)
     add_bus_arguments(experiment)
     experiment.set_defaults(func=cmd_experiment)
+
+    campaign = verbs.add_parser("campaign", help="robustness: the experiments over many "
+                                "plants, seeds and controllers, on Dask")
+    campaign.add_argument("spec", help="campaign spec TOML (README \"Campaigns\"; "
+                          "docs/campaigns/)")
+    campaign.add_argument("--out", default="campaign-out",
+                          help="output directory: cases.csv (streamed as cases finish; a "
+                               "rerun runs only the cases it lacks), the report and plots")
+    campaign.add_argument("--json", metavar="FILE", help="also write campaign.json here")
+    where = campaign.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int, metavar="N",
+                       help="local worker processes (default: one per core)")
+    where.add_argument("--scheduler", metavar="ADDRESS",
+                       help="run on an existing Dask cluster (e.g. tcp://127.0.0.1:8786); its "
+                            "workers need fcpid installed")
+    campaign.add_argument("--retry-failed", action="store_true",
+                          help="run the recorded failed cases again")
+    campaign.set_defaults(func=cmd_campaign)
 
     demo = verbs.add_parser("demo", help="identify, build, flash and compare PID with FCPID "
                             "on the embedded emulator (the paper's §5)")

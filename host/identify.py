@@ -60,7 +60,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -161,24 +161,41 @@ def limited_speed_q31(scalings: Scalings, options: IdentifyOptions, speed: float
     return scalings.speed_to_q31(max(-limit, min(limit, speed)))
 
 
-class Identifier:
-    """Runs the tests through a DriveClient (embedded emulator or a real drive)."""
+class SequenceRunner(Protocol):
+    """What the tests run on: a drive over the bus (:class:`BusSequenceRunner` with the encoder
+    column) or the co-simulation (:class:`host.cosim_runner.CosimSequenceRunner`)."""
 
-    def __init__(self, client: DriveClient, options: IdentifyOptions,
-                 progress: Callable[[str, float], None] | None = None,
-                 rig: Rig | None = None) -> None:
-        self.client = client
+    sim_ticks: int
+
+    def run(self, segments: list[SegmentSpec], base_motion: bool = False) -> RunTrace: ...
+
+
+class Identifier:
+    """Runs the tests as sequences on ``runner``, whose traces carry the encoder column, with
+    stop-on-motion at MOTION_THRESHOLD_RAD_S; ``rad_per_count``: the encoder's resolution."""
+
+    def __init__(self, runner: SequenceRunner, scalings: Scalings, rad_per_count: float,
+                 options: IdentifyOptions,
+                 progress: Callable[[str, float], None] | None = None) -> None:
+        self.runner = runner
+        self.scalings = scalings
+        self.period_s = scalings.period_s
+        self.rad_per_count = rad_per_count
         self.options = options
         self.progress = progress or (lambda step, fraction: None)
+
+    @classmethod
+    def on_drive(cls, client: DriveClient, options: IdentifyOptions,
+                 progress: Callable[[str, float], None] | None = None,
+                 rig: Rig | None = None) -> Identifier:
+        """The tests on a drive (embedded emulator or a real one): its scalings and encoder
+        resolution read from it, its motion threshold set."""
         header: ImageHeader = client.image_header()
-        self.scalings = header.scalings
-        self.period_s = self.scalings.period_s
-        self.runner = BusSequenceRunner(client, rig, encoder=True)
-        client.write(Did.MOTION_THRESHOLD, int(self.scalings.speed_to_q31(
+        runner = BusSequenceRunner(client, rig, encoder=True)
+        client.write(Did.MOTION_THRESHOLD, int(header.scalings.speed_to_q31(
             MOTION_THRESHOLD_RAD_S)).to_bytes(4, "big", signed=True))
         counts_per_rev = int.from_bytes(client.read(Did.ENCODER_RESOLUTION), "big")
-        self.rad_per_count = 2.0 * math.pi / counts_per_rev
-        """Encoder resolution (rad per count), from the drive."""
+        return cls(runner, header.scalings, 2.0 * math.pi / counts_per_rev, options, progress)
 
     @property
     def sim_ticks(self) -> int:
@@ -349,6 +366,61 @@ class Identifier:
                 "free_exponent": exponent, "runs": rows,
                 "no_macroscopic_motion_rad_s": missed,
                 "t_yh_longest_s": float(np.max(t))}
+
+    # -- the whole identification ------------------------------------------------------
+    def measure(self) -> dict[str, Any]:
+        """Every test, in order (the axis must be enabled): the raw results for
+        :meth:`report`."""
+        start = time.monotonic()
+        directions = (("cw", 1), ("ccw", -1))
+        steps = 7
+        breakaways, presliding = {}, {}
+        for i, (direction, sign) in enumerate(directions):
+            self.progress(f"breakaway {direction}", i / steps)
+            breakaways[direction] = self.breakaway(sign)
+        for i, (direction, sign) in enumerate(directions):
+            self.progress(f"pre-sliding {direction}", (2 + i) / steps)
+            presliding[direction] = self.presliding(sign, breakaways[direction]["f_max"],
+                                                    breakaways[direction]["displacement_rad"])
+        self.progress("constant-speed sweep", 4 / steps)
+        sweep = self.sweep()
+        self.progress("start-up transition time", 5 / steps)
+        startup = self.startup({sign: presliding[direction]["breakaway_displacement_rad"]
+                                for direction, sign in directions})
+        return {"breakaways": breakaways, "presliding": presliding, "sweep": sweep,
+                "startup": startup, "start": start}
+
+    def report(self, measured: dict[str, Any]) -> dict[str, Any]:
+        """The fits of :meth:`measure`'s results: the JSON-ready report (SI units,
+        magnitudes)."""
+        o = self.options
+        results, presliding = measured["breakaways"], measured["presliding"]
+        sweep, startup = measured["sweep"], measured["startup"]
+        directions = ("cw", "ccw")
+        self.progress("fitting", 6 / 7)
+        report: dict[str, Any] = {"details": {}}
+        report.update(fit_both_directions(sweep["points"], results, o))
+        report["presliding"] = {d: {k: v for k, v in presliding[d].items()
+                                    if k not in ("loading", "unloading", "curve")}
+                                for d in directions}
+        report["memory_relaxation_rad"] = sweep["relaxation_rad"]
+        report["lambda_j"] = startup["lambda_j"]
+        report["t_yh_longest_s"] = startup["t_yh_longest_s"]
+        report["details"]["lambda_j_fit"] = {k: startup[k] for k in (
+            "fit", "log_rms", "lambda_j_linear_fit", "free_exponent",
+            "no_macroscopic_motion_rad_s")}
+        report["f_yh"] = F_YH
+        report["details"]["startup"] = startup["runs"]
+        report["details"]["sweep_reruns"] = sweep["rerun_points"]
+        for d in directions:
+            report["details"][d]["presliding"] = {k: presliding[d][k] for k in (
+                "loading", "unloading", "curve")}
+        report["sim_time_s"] = self.sim_ticks * self.period_s
+        report["elapsed_s"] = time.monotonic() - measured["start"]
+        report["_sweep"] = sweep
+        report["_breakaway_traces"] = {d: results[d]["traces"] for d in directions}
+        self.progress("done", 1.0)
+        return report
 
 
 def macroscopic_motion_tick(travel_rad: np.ndarray, start: int, range_rad: float,
@@ -741,54 +813,17 @@ def fit_both_directions(points: dict[str, list[dict[str, Any]]],
 def identify(client: DriveClient, options: IdentifyOptions | None = None,
              progress: Callable[[str, float], None] | None = None,
              rig: Rig | None = None) -> dict[str, Any]:
-    """The whole identification; returns the JSON-ready result (SI units, magnitudes).
-    With ``rig`` (the emulator) every test starts from a restarted axis: reproducible."""
-    o = options or IdentifyOptions()
-    ident = Identifier(client, o, progress, rig)
-    start = time.monotonic()
-    report: dict[str, Any] = {"details": {}}
-    steps = 7
-    directions = (("cw", 1), ("ccw", -1))
+    """The whole identification on a drive; returns the JSON-ready result (SI units,
+    magnitudes). With ``rig`` (the emulator) every test starts from a restarted axis:
+    reproducible. The co-simulation's is :func:`host.cosim_runner.identify_on_cosim`."""
+    ident = Identifier.on_drive(client, options or IdentifyOptions(), progress, rig)
     client.enable()
     try:
-        results, presliding = {}, {}
-        for i, (direction, sign) in enumerate(directions):
-            ident.progress(f"breakaway {direction}", i / steps)
-            results[direction] = ident.breakaway(sign)
-        for i, (direction, sign) in enumerate(directions):
-            ident.progress(f"pre-sliding {direction}", (2 + i) / steps)
-            presliding[direction] = ident.presliding(sign, results[direction]["f_max"],
-                                                     results[direction]["displacement_rad"])
-        ident.progress("constant-speed sweep", 4 / steps)
-        sweep = ident.sweep()
-        ident.progress("start-up transition time", 5 / steps)
-        startup = ident.startup({sign: presliding[direction]["breakaway_displacement_rad"]
-                                 for direction, sign in directions})
+        measured = ident.measure()
     finally:
         try:
             client.disable()
             ident.runner.close()
         except DriveError:
             pass
-    ident.progress("fitting", 6 / steps)
-    report.update(fit_both_directions(sweep["points"], results, o))
-    report["presliding"] = {d: {k: v for k, v in presliding[d].items()
-                                if k not in ("loading", "unloading", "curve")}
-                            for d, _ in directions}
-    report["memory_relaxation_rad"] = sweep["relaxation_rad"]
-    report["lambda_j"] = startup["lambda_j"]
-    report["t_yh_longest_s"] = startup["t_yh_longest_s"]
-    report["details"]["lambda_j_fit"] = {k: startup[k] for k in (
-        "fit", "log_rms", "lambda_j_linear_fit", "free_exponent", "no_macroscopic_motion_rad_s")}
-    report["f_yh"] = F_YH
-    report["details"]["startup"] = startup["runs"]
-    report["details"]["sweep_reruns"] = sweep["rerun_points"]
-    for d, _ in directions:
-        report["details"][d]["presliding"] = {k: presliding[d][k] for k in (
-            "loading", "unloading", "curve")}
-    report["sim_time_s"] = ident.sim_ticks * ident.period_s
-    report["elapsed_s"] = time.monotonic() - start
-    report["_sweep"] = sweep
-    report["_breakaway_traces"] = {d: results[d]["traces"] for d in ("cw", "ccw")}
-    ident.progress("done", 1.0)
-    return report
+    return ident.report(measured)

@@ -7,6 +7,7 @@ files into the output directory it is given.
 from __future__ import annotations
 
 import base64
+import html
 import math
 import re
 from pathlib import Path
@@ -241,12 +242,12 @@ def _table(header: tuple[str, ...], rows: list[tuple[str, ...]]) -> str:
     return "\n".join(lines)
 
 
-STUDY_FIRST_COLUMN = {"ablation": "removed", "drift": "friction scale"}
+STUDY_FIRST_COLUMN = {"ablation": "removed"}
 
 
 def study_table(study: str, rows: dict[str, dict[str, Any]]) -> str:
-    """A Markdown table of one experiment's figures per variant of ``study`` (ablation or
-    drift): every numeric (or missing) figure is a column."""
+    """A Markdown table of one experiment's figures per variant of ``study`` (the ablation):
+    every numeric (or missing) figure is a column."""
     first = next(iter(rows.values()))
     keys = tuple(k for k, v in first.items() if v is None or isinstance(v, (int, float)))
 
@@ -294,7 +295,7 @@ def report_markdown(results: dict[str, Any], plots: list[Path]) -> str:
     return "\n".join(parts) + "\n"
 
 
-def report_html(markdown: str, out_dir: Path) -> str:
+def report_html(markdown: str, out_dir: Path, title: str = "fcpid demo report") -> str:
     """The Markdown report as one self-contained HTML page (plots inline)."""
     from markdown_it import MarkdownIt
 
@@ -311,5 +312,5 @@ def report_html(markdown: str, out_dir: Path) -> str:
     style = ("body{font-family:sans-serif;max-width:60em;margin:2em auto;padding:0 1em}"
              "table{border-collapse:collapse}td,th{border:1px solid #bbb;padding:.25em .6em}"
              "img{max-width:100%}")
-    return (f"<!doctype html><html><head><meta charset='utf-8'><title>fcpid demo report"
+    return (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}"
             f"</title><style>{style}</style></head><body>{body}</body></html>\n")

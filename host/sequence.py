@@ -3,8 +3,9 @@
 :class:`BusSequenceRunner` runs it on the drive's sequencer over CAN (embedded emulator,
 ``fcpid sim`` or a real drive). Telemetry comes from the drive's frames; the true inertial
 angle from the emulator's RIG_TRUTH frames when a :class:`Rig` is present. For calibration
-and batch studies, ``tools/cosim_runner.py`` gives the same :class:`RunTrace` from the lockstep
-co-simulation (the host never imports the simulator for that).
+and batch studies (``fcpid campaign``), :mod:`host.cosim_runner` gives the same
+:class:`RunTrace` from the lockstep co-simulation, the one host module besides
+:mod:`host.embedded` that starts an emulator.
 
 Reproducibility over the bus: with a rig, every run is *armed* for a SYNC a little ahead
 (routine SEQUENCER_AT) and the rig restarts the axis at that same SYNC (RIG_CONTROL). From

@@ -1,10 +1,11 @@
-"""The paper's experiments against a drive over the bus: PID against FCPID, ablation, drift.
+"""The paper's experiments against a drive over the bus: PID against FCPID, ablation.
 
 A :class:`DriveLab` holds one drive session. It switches the controller by writing the image's
 ``flags`` coefficient (extended session, security access, with the axis disabled), so PID,
 FCPID and every ablation run the same gains and friction tables, and it runs each experiment
 as a drive-side sequence (:mod:`host.experiments`). Results are JSON-ready dicts in the units
 their keys name; a figure that cannot be determined is ``None`` with a ``…_reason`` beside it.
+:func:`run_experiment` gives them on any runner (the co-simulation's too: ``fcpid campaign``).
 """
 
 from __future__ import annotations
@@ -16,8 +17,9 @@ from typing import Any
 
 from host import experiments as ex
 from host.client import DriveClient
-from host.sequence import BusSequenceRunner, Rig
+from host.sequence import BusSequenceRunner, Rig, RunTrace
 from protocol.image import FEATURE_PRESETS, FeatureFlag
+from protocol.scaling import Scalings
 
 CONTROLLERS = FEATURE_PRESETS
 
@@ -52,7 +54,6 @@ ABLATIONS: dict[str, FeatureFlag] = {
 }
 """FCPID with each addition removed in turn (removing the feed-forward removes the static
 zone and the base-relative speed with it: both act only through it)."""
-DRIFT_SCALES = (0.7, 1.0, 1.3)
 EXPERIMENTS = ("square", "ramp", "isolation")
 
 Progress = Callable[[str], None]
@@ -67,6 +68,59 @@ class Plan:
     ramp_duration_s: float = ex.RAMP_DURATION_S
     isolation_base_hz: float = ex.ISOLATION_BASE_HZ
     isolation_periods: int = ex.ISOLATION_PERIODS
+
+
+def square_figures(runner: ex.Runner, scalings: Scalings, plan: Plan
+                   ) -> tuple[dict[str, Any], RunTrace]:
+    """Exp. 1: (figures, trace)."""
+    metrics, run = ex.square_wave(runner, scalings, plan.square_periods)
+    return metrics.as_json(), run
+
+
+def ramp_figures(runner: ex.Runner, scalings: Scalings, plan: Plan,
+                 progress: Progress = lambda text: None
+                 ) -> tuple[dict[str, Any], ex.SmoothSpeedSearch]:
+    """Exp. 2: (figures, the search). A search smooth down to its floor gives no figure but
+    ``lowest_smooth_speed_at_most_deg_s``, the floor."""
+    search = ex.lowest_smooth_speed(
+        runner, scalings, resolution=plan.ramp_resolution, duration_s=plan.ramp_duration_s,
+        on_try=lambda v: progress(f"slope tracking at {v:.4g} °/s"))
+    doc: dict[str, Any] = {"lowest_smooth_speed_deg_s": None}
+    floor = ex.RAMP_SEARCH_DEG_S[0]
+    if search.lowest_deg_s is not None and search.lowest_deg_s > floor:
+        doc["lowest_smooth_speed_deg_s"] = search.lowest_deg_s
+    elif search.lowest_deg_s is not None:
+        doc["lowest_smooth_speed_reason"] = (
+            f"smooth at every speed tried, down to the search floor {floor} °/s: the "
+            f"lowest smooth speed is at most {floor} °/s, below the range searched")
+        doc["lowest_smooth_speed_at_most_deg_s"] = floor
+    else:
+        doc["lowest_smooth_speed_reason"] = search.reason
+    doc["max_error_arcsec_by_speed_deg_s"] = {f"{v:.5g}": e for v, e in
+                                              sorted(search.tried.items())}
+    doc["rough_speeds_deg_s"] = search.rough_deg_s
+    return doc, search
+
+
+def isolation_figures(runner: ex.Runner, scalings: Scalings, plan: Plan
+                      ) -> tuple[dict[str, Any], ex.IsolationResult]:
+    """Exp. 3: (figures, result)."""
+    result = ex.isolation(runner, scalings, plan.isolation_base_hz, plan.isolation_periods)
+    return {"max_error_deg": math.degrees(result.max_error_rad),
+            "isolation_db": result.isolation_db,
+            "base_amplitude_deg": math.degrees(result.base_amplitude_rad)}, result
+
+
+def run_experiment(experiment: str, runner: ex.Runner, scalings: Scalings, plan: Plan,
+                   progress: Progress = lambda text: None) -> tuple[dict[str, Any], Any]:
+    """One of :data:`EXPERIMENTS` on ``runner``: (JSON figures, traces for the plots)."""
+    if experiment == "square":
+        return square_figures(runner, scalings, plan)
+    if experiment == "ramp":
+        return ramp_figures(runner, scalings, plan, progress)
+    if experiment == "isolation":
+        return isolation_figures(runner, scalings, plan)
+    raise ValueError(f"unknown experiment {experiment!r} (one of {', '.join(EXPERIMENTS)})")
 
 
 @dataclass
@@ -100,39 +154,6 @@ class DriveLab:
             self.features = features
         self.client.enable()
 
-    # -- the three experiments -------------------------------------------------------------
-    def square(self) -> tuple[dict[str, Any], Any]:
-        metrics, run = ex.square_wave(self.runner, self.scalings, self.plan.square_periods)
-        return metrics.as_json(), run
-
-    def ramp(self) -> tuple[dict[str, Any], ex.SmoothSpeedSearch]:
-        search = ex.lowest_smooth_speed(
-            self.runner, self.scalings, resolution=self.plan.ramp_resolution,
-            duration_s=self.plan.ramp_duration_s,
-            on_try=lambda v: self.progress(f"slope tracking at {v:.4g} °/s"))
-        doc: dict[str, Any] = {"lowest_smooth_speed_deg_s": None}
-        floor = ex.RAMP_SEARCH_DEG_S[0]
-        if search.lowest_deg_s is not None and search.lowest_deg_s > floor:
-            doc["lowest_smooth_speed_deg_s"] = search.lowest_deg_s
-        elif search.lowest_deg_s is not None:
-            doc["lowest_smooth_speed_reason"] = (
-                f"smooth at every speed tried, down to the search floor {floor} °/s: the "
-                f"lowest smooth speed is at most {floor} °/s, below the range searched")
-            doc["lowest_smooth_speed_at_most_deg_s"] = floor
-        else:
-            doc["lowest_smooth_speed_reason"] = search.reason
-        doc["max_error_arcsec_by_speed_deg_s"] = {f"{v:.5g}": e for v, e in
-                                                  sorted(search.tried.items())}
-        doc["rough_speeds_deg_s"] = search.rough_deg_s
-        return doc, search
-
-    def isolation(self) -> tuple[dict[str, Any], ex.IsolationResult]:
-        result = ex.isolation(self.runner, self.scalings, self.plan.isolation_base_hz,
-                              self.plan.isolation_periods)
-        return {"max_error_deg": math.degrees(result.max_error_rad),
-                "isolation_db": result.isolation_db,
-                "base_amplitude_deg": math.degrees(result.base_amplitude_rad)}, result
-
     def run(self, experiment: str, features: FeatureFlag, oracle: bool = False
             ) -> tuple[dict[str, Any], Any]:
         """One experiment with one controller: (JSON figures, traces for the plots).
@@ -152,11 +173,8 @@ class DriveLab:
         if self.rig is not None:
             self.rig.oracle = oracle
         try:
-            if experiment == "square":
-                return self.square()
-            if experiment == "ramp":
-                return self.ramp()
-            return self.isolation()
+            return run_experiment(experiment, self.runner, self.scalings, self.plan,
+                                  self.progress)
         finally:
             if self.rig is not None:
                 self.rig.oracle = False
@@ -176,22 +194,4 @@ class DriveLab:
                 continue
             self.progress(f"ablation: {preset} {experiment} without {name}")
             rows[name], _ = self.run(experiment, features & ~flag)
-        return rows
-
-    # -- studies --------------------------------------------------------------------------
-    def drift(self, experiment: str, features: FeatureFlag,
-              scales: tuple[float, ...] = DRIFT_SCALES, oracle: bool = False
-              ) -> dict[str, dict[str, Any]]:
-        """The emulator's friction scaled against an unchanged image (needs the rig)."""
-        if self.rig is None:
-            raise ValueError("--drift scales the emulator's friction: it needs the emulator")
-        rows = {}
-        nominal = self.rig.friction_scale
-        try:
-            for scale in scales:
-                self.progress(f"drift: {experiment} with friction × {scale}")
-                self.rig.friction_scale = nominal * scale
-                rows[f"{scale:g}"], _ = self.run(experiment, features, oracle)
-        finally:
-            self.rig.friction_scale = nominal
         return rows

@@ -45,6 +45,7 @@ from firmware_sim.platform.config import (  # noqa: E402
     load_platform,
     platform_from_mapping,
 )
+from host.cosim_runner import CosimSequenceRunner  # noqa: E402
 from host.design import m_dyna_slope  # noqa: E402
 from host.experiments import (  # noqa: E402
     RAMP_SEARCH_DEG_S,
@@ -69,7 +70,6 @@ from host.tuning import DEFAULT_RULE, ziegler_nichols  # noqa: E402
 from protocol.image import FeatureFlag, FrictionParams  # noqa: E402
 from protocol.tomlschema import ConfigError  # noqa: E402
 from protocol.uds import SegmentSpec  # noqa: E402
-from tools.cosim_runner import CosimSequenceRunner  # noqa: E402
 
 PAPER_PID = {"lowest_smooth_speed_deg_s": 0.0328, "isolation_db": -38.1}
 PAPER_FCPID = {"steady_state_error_deg_s": 0.05, "response_time_ms": 15.0,

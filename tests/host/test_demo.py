@@ -74,18 +74,12 @@ def test_same_seed_same_figures_over_the_bus() -> None:
     assert json.dumps(first) != json.dumps(other)  # the seed reaches the gyro noise
 
 
-def test_experiment_cli_with_drift_table(tmp_path: Path) -> None:
+def test_experiment_cli(tmp_path: Path) -> None:
     out = tmp_path / "exp"
     assert main(["experiment", "square", "--controller", "pid", "--out", str(out)]) == 0
     single = json.loads((out / "square.json").read_text())
     assert set(CONTRACT["square"]) <= set(single["square"])
     assert (out / "square_pid.png").stat().st_size > 0
-    assert main(["experiment", "square", "--drift", "0.7,1.3", "--out", str(out),
-                 "--json", str(tmp_path / "drift.json")]) == 0
-    drift = json.loads((tmp_path / "drift.json").read_text())["drift"]
-    assert list(drift) == ["0.7", "1.3"]
-    assert drift["0.7"]["steady_state_error_deg_s"] != drift["1.3"]["steady_state_error_deg_s"]
-    assert main(["experiment", "square", "--drift", "0,1"]) == EXIT_USAGE
     assert main(["experiment", "square", "--image", str(tmp_path / "none.fcpimg")]) == EXIT_USAGE
 
 

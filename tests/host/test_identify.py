@@ -132,7 +132,7 @@ def test_breakaway_on_stiff_bristles_ignores_the_spring_back(
     tuned = ziegler_nichols(reference_params, cfg).params
     image = build_controller_image(tuned.with_features(FeatureFlag.pid_baseline()))
     with EmbeddedEmulator(cfg, {1: image}) as emu, emu.client(1) as client:
-        ident = Identifier(client, IdentifyOptions(repeats=2), rig=Rig(seed=1))
+        ident = Identifier.on_drive(client, IdentifyOptions(repeats=2), rig=Rig(seed=1))
         client.enable()
         for sign, truth in ((1, cfg.friction.cw.f_max), (-1, cfg.friction.ccw.f_max)):
             result = ident.breakaway(sign)

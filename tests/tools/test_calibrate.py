@@ -131,11 +131,11 @@ def test_a_loop_damping_the_whole_curve_has_no_unstable_band() -> None:
 def test_the_reference_pid_slides_steadily_at_0_3_and_oscillates_at_0_2_deg_s_ccw() -> None:
     """Exp. 1's 0.2 °/s lies in the band where Table 1's curve falls faster than Kp damps."""
     from firmware_sim.platform.config import reference_platform as ref
+    from host.cosim_runner import CosimSequenceRunner
     from host.image_builder import build_controller_image
     from host.params import REFERENCE_PARAMS, load_params
     from host.tuning import ziegler_nichols
     from protocol.image import FeatureFlag
-    from tools.cosim_runner import CosimSequenceRunner
 
     platform = ref()
     tuned = ziegler_nichols(load_params(REFERENCE_PARAMS), platform).params
