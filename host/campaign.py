@@ -34,7 +34,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Iterator, Mapping
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -694,12 +694,12 @@ def _save_prepared(directory: Path, key: str, prepared: Mapping[str, Any]) -> No
     write_json(str(directory / f"{key}.json"), dict(prepared["info"]))
 
 
-def run_campaign(spec: CampaignSpec, out_dir: Path, client: Any,
+def run_campaign(spec: CampaignSpec, out_dir: Path,
+                 connect: Callable[[], AbstractContextManager[Any]],
                  progress: Progress | None = None, retry_failed: bool = False) -> Outcome:
-    """Run every case of ``spec`` not yet in ``out_dir``'s table on the Dask ``client``,
+    """Run every case of ``spec`` not yet in ``out_dir``'s table on the Dask client that
+    ``connect()`` opens (only if a case is missing; e.g. ``lambda: dask_client(2)``),
     recording each as it finishes; returns the complete table (rewritten in case order)."""
-    from distributed import as_completed
-
     start = time.monotonic()
     table = open_output(spec, out_dir)
     rows = table.load()
@@ -716,32 +716,47 @@ def run_campaign(spec: CampaignSpec, out_dir: Path, client: Any,
         key = _image_key(spec, plant)
         if key not in prepared and (found := _load_prepared(images_dir, key)) is not None:
             prepared[key] = found
-    futures: dict[Any, tuple[str, Any]] = {}
-    image_futures: dict[str, Any] = {}
-    case_futures = []
     for case in pending:
         plant = spec.plants[case.plant]
-        if plant.config is None:
-            result = {"error": plant.error}
-            rows[case.index] = case_row(spec, case, result)
+        if plant.config is None:  # not a valid platform: recorded without a worker
+            rows[case.index] = case_row(spec, case, {"error": plant.error})
             table.append(rows[case.index])
             failed += 1
-            continue
-        key = _image_key(spec, plant)
-        if key not in image_futures:
-            if key in prepared:
-                [image_futures[key]] = client.scatter([prepared[key]], hash=False)
-            else:
-                platform = _image_platform(spec, plant)
-                image_futures[key] = client.submit(prepare_image, spec.image, platform,
-                                                   pure=False, key=f"prepare-{key}-{_nonce()}")
-                futures[image_futures[key]] = ("image", key)
-        future = client.submit(run_case, case, plant.config, image_futures[key],
-                               spec.experiments, spec.plan, pure=False,
-                               key=f"case-{case.index}-{_nonce()}")
-        futures[future] = ("case", case)
-        case_futures.append(future)
+    pending = [c for c in pending if spec.plants[c.plant].config is not None]
     say(len(rows), failed, len(spec.cases))
+    if pending:
+        with connect() as client:
+            failed = _run_on(client, spec, pending, table, rows, prepared, images_dir,
+                             failed, say)
+    table.rewrite(rows)
+    return Outcome(rows, len(spec.cases) - reused, reused,
+                   {k: v["info"] for k, v in prepared.items()},
+                   time.monotonic() - start)
+
+
+def _run_on(client: Any, spec: CampaignSpec, pending: list[Case], table: CaseTable,
+            rows: dict[int, dict[str, str]], prepared: dict[str, dict[str, Any]],
+            images_dir: Path, failed: int, say: Progress) -> int:
+    """Submit the images still to make and the pending cases; record each case as it
+    finishes (``rows``, ``table``). Returns the count of failed cases."""
+    from distributed import as_completed
+
+    futures: dict[Any, tuple[str, Any]] = {}
+    images: dict[str, Any] = {}
+    for case in pending:
+        plant = spec.plants[case.plant]
+        key = _image_key(spec, plant)
+        if key not in images:
+            if key in prepared:
+                [images[key]] = client.scatter([prepared[key]], hash=False)
+            else:
+                images[key] = client.submit(prepare_image, spec.image,
+                                            _image_platform(spec, plant), pure=False,
+                                            key=f"prepare-{key}-{_nonce()}")
+                futures[images[key]] = ("image", key)
+        future = client.submit(run_case, case, plant.config, images[key], spec.experiments,
+                               spec.plan, pure=False, key=f"case-{case.index}-{_nonce()}")
+        futures[future] = ("case", case)
     for future in as_completed(list(futures)):
         kind, what = futures.pop(future)
         try:
@@ -757,9 +772,7 @@ def run_campaign(spec: CampaignSpec, out_dir: Path, client: Any,
         table.append(rows[what.index])
         failed += bool(rows[what.index]["error"])
         say(len(rows), failed, len(spec.cases))
-    table.rewrite(rows)
-    return Outcome(rows, len(pending), reused, {k: v["info"] for k, v in prepared.items()},
-                   time.monotonic() - start)
+    return failed
 
 
 def _nonce() -> str:

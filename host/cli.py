@@ -879,8 +879,9 @@ def cmd_campaign(args: argparse.Namespace) -> int:
                             description=f"{spec.name} ({where})")
 
         try:
-            with dask_client(args.workers, args.scheduler) as client:
-                outcome = run_campaign(spec, out_dir, client, update, args.retry_failed)
+            outcome = run_campaign(spec, out_dir,
+                                   lambda: dask_client(args.workers, args.scheduler), update,
+                                   args.retry_failed)
         except KeyboardInterrupt:
             err.print(f"interrupted: {recorded} of {total} cases are in "
                       f"{out_dir / 'cases.csv'}; the same command runs the rest")

@@ -1,9 +1,13 @@
 """Spread of the Exp. 1 and Exp. 3 figures over noise seeds: every controller and the oracle.
 
     python tools/seed_spread.py out/demo/params.toml [--platform FILE] [--seeds 10]
+        [--workers N] [--out DIR]
 
-One demo run is one noise sample; this runs the same image through the drive's sequencer code
-on the lockstep co-simulation (``tools/cosim_runner.py``) for several seeds.
+One demo run is one noise sample. This is a one-plant campaign (``fcpid campaign``,
+host/campaign.py): the image built from the params as they are (no tuning: a demo's
+params.toml already holds its tuned gains), every controller and the oracle, seeds 100, 200, …
+(each case's Exp. 1 runs on its seed and Exp. 3 on the next), on a local Dask cluster. It
+prints each figure seed by seed; the campaign's report and table go to ``--out``.
 """
 
 from __future__ import annotations
@@ -17,12 +21,20 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from firmware_sim.platform.config import load_platform  # noqa: E402
-from host import experiments as ex  # noqa: E402
-from host.image_builder import build_controller_image  # noqa: E402
-from host.params import load_params  # noqa: E402
-from host.study import CONTROLLERS, ORACLE, controller_setup  # noqa: E402
-from tools.cosim_runner import CosimSequenceRunner  # noqa: E402
+from host.campaign import (  # noqa: E402
+    dask_client,
+    default_workers,
+    parse_spec,
+    run_campaign,
+    write_results,
+)
+from host.campaign_report import metric_value  # noqa: E402
+from host.study import CONTROLLERS, ORACLE  # noqa: E402
+
+FIGURES = (("square", "steady_state_error_deg_s", "Exp. 1 error °/s"),
+           ("square", "response_time_ms", "Exp. 1 response ms"),
+           ("square", "overshoot_pct", "Exp. 1 overshoot %"),
+           ("isolation", "isolation_db", "Exp. 3 isolation dB"))
 
 
 def main() -> int:
@@ -30,28 +42,29 @@ def main() -> int:
     parser.add_argument("params", help="params TOML (e.g. the demo's out/demo/params.toml)")
     parser.add_argument("--platform", help="platform TOML (default: the reference platform)")
     parser.add_argument("--seeds", type=int, default=10, help="how many seeds (100, 200, …)")
+    parser.add_argument("--workers", type=int, help="worker processes (default: one per core)")
+    parser.add_argument("--out", default="seed-spread-out", help="the campaign's directory")
     args = parser.parse_args()
-    platform = load_platform(args.platform)
-    params = load_params(args.params)
-    for name in (*CONTROLLERS, ORACLE):
-        features, oracle = controller_setup(name)
-        image = build_controller_image(params.with_features(features))
-        scalings = image.header.scalings
-        rows = []
-        for k in range(1, args.seeds + 1):
-            runner = CosimSequenceRunner(image, platform, seed=100 * k, oracle=oracle)
-            square, _ = ex.square_wave(runner, scalings)
-            iso = ex.isolation(runner, scalings, platform.base.frequency_hz)
-            rows.append((math.degrees(square.steady_state_error_rad_s), square.response_time_s,
-                         square.overshoot_pct, iso.isolation_db))
-        for label, values in (
-                ("Exp. 1 error °/s", [r[0] for r in rows]),
-                ("Exp. 1 response ms", [r[1] * 1e3 if r[1] is not None else math.inf
-                                        for r in rows]),
-                ("Exp. 1 overshoot %", [r[2] for r in rows]),
-                ("Exp. 3 isolation dB", [r[3] for r in rows])):
+    doc = {"campaign": {"name": "seed spread", "controllers": [*CONTROLLERS, ORACLE],
+                        "experiments": ["square", "isolation"],
+                        "seeds": [100 * k for k in range(1, args.seeds + 1)]},
+           "image": {"params": str(Path(args.params).resolve()), "tune": False},
+           "plants": {"platforms": [str(Path(args.platform).resolve()) if args.platform
+                                    else "reference"]}}
+    spec = parse_spec(doc, "seed_spread", Path.cwd())
+    outcome = run_campaign(spec, Path(args.out), lambda: dask_client(args.workers))
+    write_results(spec, outcome, Path(args.out),
+                  f"{args.workers or default_workers()} local worker processes")
+    rows = [outcome.rows[i] for i in sorted(outcome.rows)]
+    for name in spec.controllers:
+        own = [r for r in rows if r["controller"] == name]
+        for experiment, key, label in FIGURES:
+            values = [math.nan if r["error"] else metric_value(r, experiment, key) for r in own]
             text = ", ".join("never" if math.isinf(v) else f"{v:.4g}" for v in values)
             print(f"{name:16s} {label:20s} {text}")
+        for r in own:
+            if r["error"]:
+                print(f"{name:16s} seed {r['seed']}: {r['error']}")
     return 0
 
 
