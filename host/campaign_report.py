@@ -149,7 +149,7 @@ def plot_against(rows: Sequence[Mapping[str, str]], parameter: str, controllers:
     ok = [r for r in rows if not r["error"] and r.get(parameter, "") != ""]
     xs = sorted({float(r[parameter]) for r in ok})
     for ax, (experiment, key, label, _) in zip(axes[:, 0], metrics, strict=True):
-        for controller in controllers:
+        for number, controller in enumerate(controllers):
             med, lo, hi, x_used = [], [], [], []
             for x in xs:
                 values = _finite([metric_value(r, experiment, key) for r in ok
@@ -161,12 +161,14 @@ def plot_against(rows: Sequence[Mapping[str, str]], parameter: str, controllers:
                     hi.append(float(np.percentile(values, PERCENTILES[1])))
             if x_used:
                 name = LABELS[result_key(controller)]
-                line, = ax.plot(x_used, med, marker="o", ms=3, lw=1.2, label=name,
-                                ls=":" if result_key(controller) == BOUND else "-")
-                ax.fill_between(x_used, lo, hi, color=line.get_color(), alpha=0.15)
+                colour = f"C{number}"  # one colour per controller in every panel
+                ax.plot(x_used, med, marker="o", ms=3, lw=1.2, label=name, color=colour,
+                        ls=":" if result_key(controller) == BOUND else "-")
+                ax.fill_between(x_used, lo, hi, color=colour, alpha=0.15)
         ax.set_ylabel(label, fontsize=8)
         ax.grid(alpha=0.3)
-    axes[0, 0].legend(fontsize=8)
+        if ax.lines:
+            ax.legend(fontsize=7)
     axes[-1, 0].set_xlabel(parameter)
     fig.suptitle(f"median and 10–90 % of the cases against {parameter} (figures never reached "
                  "left out)", fontsize=9)
@@ -187,10 +189,11 @@ def plot_histograms(rows: Sequence[Mapping[str, str]], controllers: Sequence[str
                for c in controllers}
         finite = _finite([v for values in per.values() for v in values])
         bins = np.histogram_bin_edges(finite, bins=30) if finite else 10
-        for controller, values in per.items():
+        for number, (controller, values) in enumerate(per.items()):
             never = sum(math.isinf(v) for v in values)
             name = LABELS[result_key(controller)] + (f" ({never} never)" if never else "")
-            ax.hist(_finite(values), bins=bins, histtype="step", lw=1.3, label=name)
+            ax.hist(_finite(values), bins=bins, histtype="step", lw=1.3, label=name,
+                    color=f"C{number}")
         ax.set_xlabel(label, fontsize=8)
         ax.set_ylabel("cases", fontsize=8)
         ax.grid(alpha=0.3)
