@@ -145,7 +145,7 @@ def plot_against(rows: Sequence[Mapping[str, str]], parameter: str, controllers:
     cases at each value, with the 10-90 % band."""
     metrics = metrics_of(experiments)
     fig, axes = plt.subplots(len(metrics), 1, figsize=(8, 2.6 * len(metrics)),
-                             constrained_layout=True, squeeze=False)
+                             constrained_layout=True, squeeze=False, sharex=True)
     ok = [r for r in rows if not r["error"] and r.get(parameter, "") != ""]
     xs = sorted({float(r[parameter]) for r in ok})
     for ax, (experiment, key, label, _) in zip(axes[:, 0], metrics, strict=True):
