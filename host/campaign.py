@@ -597,6 +597,12 @@ def default_workers() -> int:
         os.cpu_count() or 1)
 
 
+def local_workers(workers: int | None) -> str:
+    """How many local workers run, in words."""
+    count = workers or default_workers()
+    return f"{count} local worker process{'es' if count != 1 else ''}"
+
+
 def dask_available() -> bool:
     try:
         import distributed  # noqa: F401

@@ -851,8 +851,8 @@ def cmd_campaign(args: argparse.Namespace) -> int:
 
     from host.campaign import (
         dask_client,
-        default_workers,
         load_spec,
+        local_workers,
         run_campaign,
         write_results,
     )
@@ -863,7 +863,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     spec = load_spec(args.spec)
     out_dir = Path(args.out)
     where = (f"the cluster at {args.scheduler}" if args.scheduler else
-             f"{args.workers or default_workers()} local worker processes")
+             local_workers(args.workers))
     total = len(spec.cases)
     recorded = 0
     with Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),

@@ -23,7 +23,7 @@ if str(ROOT) not in sys.path:
 
 from host.campaign import (  # noqa: E402
     dask_client,
-    default_workers,
+    local_workers,
     parse_spec,
     run_campaign,
     write_results,
@@ -54,7 +54,7 @@ def main() -> int:
     spec = parse_spec(doc, "seed_spread", Path.cwd())
     outcome = run_campaign(spec, Path(args.out), lambda: dask_client(args.workers))
     write_results(spec, outcome, Path(args.out),
-                  f"{args.workers or default_workers()} local worker processes")
+                  local_workers(args.workers))
     rows = [outcome.rows[i] for i in sorted(outcome.rows)]
     for name in spec.controllers:
         own = [r for r in rows if r["controller"] == name]
