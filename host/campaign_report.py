@@ -251,12 +251,16 @@ def report_markdown(summary: Mapping[str, Any], rows: Sequence[Mapping[str, str]
                           for name, info in identified.items() for d in ("cw", "ccw")])]
     failures = [r for r in rows if r["error"]]
     if failures:
+        by_error: dict[str, list[Mapping[str, str]]] = {}
+        for r in failures:
+            by_error.setdefault(r["error"], []).append(r)
         parts += ["", f"## Failed cases ({len(failures)})", "",
-                  _table(("case", "plant", "controller", "seed", "error"),
-                         [(r["case"], r["plant"], r["controller"], r["seed"],
-                           r["error"].replace("|", "/")) for r in failures[:50]])]
-        if len(failures) > 50:
-            parts.append(f"\n… and {len(failures) - 50} more (cases.csv)")
+                  _table(("error", "cases", "plants", "controllers"),
+                         [(error.replace("|", "/"), str(len(group)),
+                           ", ".join(dict.fromkeys(r["plant"] for r in group)),
+                           ", ".join(dict.fromkeys(r["controller"] for r in group)))
+                          for error, group in by_error.items()]),
+                  "", "Every failed case is in cases.csv with its error."]
     if plots:
         parts += ["", "## Plots", ""]
         parts += [f"![{p.stem}]({p.name})" for p in plots]
