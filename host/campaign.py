@@ -124,6 +124,8 @@ class Plant:
 
 @dataclass(frozen=True)
 class Case:
+    """One co-simulation: plant (an index into the spec's plants), controller, noise seed."""
+
     index: int
     plant: int
     controller: str
@@ -132,6 +134,8 @@ class Case:
 
 @dataclass
 class CampaignSpec:
+    """A validated spec and its cases, in table order (plant, then controller, then seed)."""
+
     name: str
     origin: str
     controllers: tuple[str, ...]
