@@ -26,7 +26,7 @@ Model (inertial frame, SI units):
 Integration: fixed sub-steps inside the control period. Over one sub-step the relative speed is
 held, and the bristle state is advanced by the *exact* solution of its linear ODE
 (``z_ss + (z - z_ss)·e^{-a·h}``), which is stable at any speed; so is the contact age
-(``a·e^{-x} + (L/|v|)·(1 - e^{-x})``, ``x = |v|·h/L``). The masses use symplectic
+(``L/|v| + (a - L/|v|)·e^{-x}``, ``x = |v|·h/L``). The masses use symplectic
 Euler, stable because the config refuses sub-steps above the stiffest mode's limit
 (:func:`firmware_sim.platform.config.stability_limit_problems`). The motor lag and the gyro
 filter use exact exponential factors. Everything is deterministic for a given seed.
@@ -267,7 +267,8 @@ class AxisPlant:
                 if decay < 1e-12:
                     age = min(age + h, saturated)
                 else:
-                    age = age * math.exp(-decay) - slip / speed * math.expm1(-decay)
+                    steady_age = slip / speed
+                    age = steady_age + (age - steady_age) * math.exp(-decay)
                 m = slip / (age * w_s) if age > 0.0 else math.inf
                 g = f_k + d_f * math.exp(-m * m)
         else:
