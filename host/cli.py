@@ -1077,12 +1077,14 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     for row in robustness_rows(summary["statistics"], spec.controllers, spec.experiments):
         table.add_row(*row)
     out.print(table)
-    failed = f"[red]{summary['failed']} failed[/red]" if summary["failed"] else "none failed"
-    out.print(f"{summary['cases']} cases ({failed}); this run: {outcome.ran} in "
-              f"{outcome.elapsed_s:.1f} s on {where}"
-              + (f", {outcome.reused} already recorded" if outcome.reused else "")
-              + f"; wrote {out_dir / 'cases.csv'}, {out_dir / 'report.md'}, "
-              f"{out_dir / 'report.html'}, {out_dir / 'campaign.json'}", highlight=False)
+    failed = (Text(f"{summary['failed']} failed", style="red") if summary["failed"]
+              else Text("none failed"))
+    out.print(Text.assemble(
+        f"{summary['cases']} cases (", failed, f"); this run: {outcome.ran} in "
+        f"{outcome.elapsed_s:.1f} s on {where}"
+        + (f", {outcome.reused} already recorded" if outcome.reused else "")
+        + f"; wrote {out_dir / 'cases.csv'}, {out_dir / 'report.md'}, "
+        f"{out_dir / 'report.html'}, {out_dir / 'campaign.json'}"))
     return 0
 
 

@@ -304,13 +304,17 @@ def test_the_campaign_streams_a_table_and_reports(campaign_dir: Path) -> None:
     assert (out / "against_friction_scale.png").stat().st_size > 0
 
 
-def test_one_worker_gives_the_same_table_and_a_rerun_runs_nothing(campaign_dir: Path) -> None:
+def test_one_worker_gives_the_same_table_and_a_rerun_runs_nothing(
+        campaign_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
     spec = campaign_dir / "spec.toml"
     out = campaign_dir / "one"
     assert main(["campaign", str(spec), "--out", str(out), "--workers", "1"]) == 0
     assert (out / "cases.csv").read_bytes() == (campaign_dir / "two" / "cases.csv").read_bytes()
+    capsys.readouterr()
     assert main(["campaign", str(spec), "--out", str(out), "--json",
                  str(campaign_dir / "again.json")]) == 0
+    summary = capsys.readouterr().out
+    assert "16 cases (8 failed); this run: 0 in" in summary and "[red]" not in summary
     again = json.loads((campaign_dir / "again.json").read_text())
     assert (again["ran"], again["reused"]) == (0, 16)
     other = _spec(campaign_dir / "one", campaign={"seeds": 3})
