@@ -412,3 +412,15 @@ def test_the_shipped_spec_is_valid_and_has_200_cases() -> None:
     assert (scales[0], scales[-1]) == (0.7, 1.3)
     sample = load_spec(root / "docs" / "campaigns" / "plant_sample.toml")
     assert sample.image.mode == PER_PLANT and all(p.config for p in sample.plants)
+
+
+def test_the_platform_file_specs_cover_every_platform_file_in_the_repository() -> None:
+    root = Path(__file__).resolve().parents[2]
+    with_base = load_spec(root / "docs" / "campaigns" / "platform_files.toml")
+    still = load_spec(root / "docs" / "campaigns" / "platform_files_still.toml")
+    assert (len(with_base.cases), len(still.cases)) == (120, 40)
+    assert with_base.image.mode == still.image.mode == PER_PLANT
+    assert "isolation" in with_base.experiments and "isolation" not in still.experiments
+    files = {Path(p.platform_name).name for spec in (with_base, still) for p in spec.plants}
+    shipped = {p.name for p in (root / "tests" / "data").glob("*_platform.toml")}
+    assert files == {"reference"} | shipped
