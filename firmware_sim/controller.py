@@ -106,28 +106,34 @@ def transition_ticks_q16(
 def presliding_step_q31(
     state_q31: int, dx_q31: int, bound_q31: int, k_q23: int, shape: tuple[int, ...]
 ) -> int:
-    """One tick of the pre-sliding state (Dahl's law), returns the new state (signed Q31).
+    """One tick of the pre-sliding state (Dahl's law), returns the new state (signed Q31 of
+    full-scale torque).
 
     ``dx_q31``: travel this tick (the estimated speed in Q31: one tick of it is the travel, in
     the integrated angle's unit); ``bound_q31`` > 0: eq 7 at that speed in the direction of
-    travel; ``k_q23``: that direction's gain (Q8.23). With s = sign(dx), the state is first
-    clamped to [-bound, bound]; v = (bound - s*state) / (2*bound), in [0, 1], is Q16
-    (``((bound - s*state) << 15) // bound``, non-negative operands, truncating); the shape
-    h(v) = v**i is the LUT, interpolated at the Q16 position ``v*(N-1)``; the step
-    ``(k * |dx| >> 23) * h >> 15`` (both rounded half up, 64-bit products) moves the state in
-    the direction of travel, and the result is clamped to [-bound, bound] again, so a step
-    longer than what is left ends on the bound: stable at any speed.
+    travel (Q31 of full-scale torque); ``k_q23``: that direction's gain (Q8.23); ``shape``: h(v)
+    = v**i, Q15. With s = sign(dx), the state is first clamped on the side of travel only
+    (s*state <= bound): the trailing side keeps what the other direction's bound allowed, so a
+    reversal between directions of unequal friction is continuous. v = min(bound - s*state,
+    2*bound) / (2*bound), in [0, 1], is Q16 (``(left << 15) // bound``, non-negative operands,
+    truncating): beyond -bound on the trailing side the slope is Dahl's largest, 2**i. The shape
+    is interpolated at the Q16 position ``v*(N-1)``; the step ``(k * |dx| >> 23) * h >> 15``
+    (both rounded half up, 64-bit products) moves the state in the direction of travel, and
+    the result is clamped on that side again, so a step longer than what is left ends on the
+    bound: stable at any speed.
     """
-    if state_q31 > bound_q31:
-        state_q31 = bound_q31
-    elif state_q31 < -bound_q31:
-        state_q31 = -bound_q31
     if dx_q31 > 0:
+        if state_q31 > bound_q31:
+            state_q31 = bound_q31
         left = bound_q31 - state_q31
         travel = dx_q31
     else:
+        if state_q31 < -bound_q31:
+            state_q31 = -bound_q31
         left = bound_q31 + state_q31
         travel = -dx_q31
+    if left > 2 * bound_q31:
+        left = 2 * bound_q31
     v_q16 = (left << 15) // bound_q31
     last = len(shape) - 1
     pos = v_q16 * last
@@ -370,11 +376,14 @@ class FcpidController:
         ff = 0
         if flags & _FEEDFORWARD and flags & _PRESLIDING:
             # Beyond the paper: the pre-sliding state follows the estimated travel (one tick of
-            # w_ff), bounded by eq 7 at the estimated speed; it replaces the static zone.
-            if w_ff:
+            # w_ff), bounded by eq 7 at the estimated speed; it replaces the static zone. The
+            # G_q lag's rounding stalls a few LSB from zero (beta*|r_est| <= 2**30); that is no
+            # travel, or the state would creep towards the bound while the axis holds still.
+            w_abs = w_ff if w_ff > 0 else -w_ff
+            if self._gq_beta * w_abs > _HALF_Q31:
                 d = self._cw if w_ff > 0 else self._ccw
                 bound = stribeck_q15(self._str_cw if w_ff > 0 else self._str_ccw, d,
-                                     w_ff if w_ff > 0 else -w_ff) << 16
+                                     w_abs) << 16
                 if bound > 0:
                     self.ps_q31 = presliding_step_q31(self.ps_q31, w_ff, bound,
                                                       d.presliding_k_q23, self._shape)

@@ -86,16 +86,19 @@ def dahl_step(state: float, travel: float, bound: float, stiffness: float,
               exponent: float) -> float:
     """One step of the pre-sliding feed-forward (PRESLIDING), float: Dahl's law
     dF/dx = stiffness·(1 - s·F/bound)**i over the signed ``travel`` (rad), the state first
-    clamped to [-bound, bound] and the step ending on the bound at most (N·m, N·m/rad).
-    Written as the image computes it: v = (bound - s·F)/(2·bound) in [0, 1] and a step of
-    2**i·stiffness·|travel|·v**i."""
-    state = min(max(state, -bound), bound)
+    clamped on the side of travel (s·F <= bound; the trailing side keeps what the other
+    direction's bound allowed) and the step ending on the bound at most (N·m, N·m/rad).
+    Written as the image computes it: v = min(bound - s·F, 2·bound)/(2·bound) in [0, 1] and a
+    step of 2**i·stiffness·|travel|·v**i. A bound <= 0 (no friction) leaves the state as it
+    is, as the image does."""
     if travel == 0.0 or bound <= 0.0:
         return state
     sign = 1.0 if travel > 0 else -1.0
-    v = (bound - sign * state) / (2.0 * bound)
+    if sign * state > bound:
+        state = sign * bound
+    v = min(bound - sign * state, 2.0 * bound) / (2.0 * bound)
     state += sign * (2.0 ** exponent) * stiffness * abs(travel) * v ** exponent
-    return min(max(state, -bound), bound)
+    return sign * bound if sign * state > bound else state
 
 
 def static_shape(tau: float, f_yh: float) -> float:

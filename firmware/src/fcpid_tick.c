@@ -176,26 +176,37 @@ static int32_t transition_ticks_q16(int64_t u_abs_q31, int32_t lambda_j_q16, int
 int32_t fcpid_presliding_step_q31(int32_t state_q31, int32_t dx_q31, int32_t bound_q31,
                                   int32_t k_q23, const uint8_t *shape, uint32_t points)
 {
-    /* With s = sign(dx), the state is first clamped to [-bound, bound]; v = (bound -
-     * s*state) / (2*bound), in [0, 1], is Q16 ((bound - s*state) << 15 over bound: below
-     * 2**32 << 15 over a positive int32, non-negative operands, truncating); the shape h(v) =
-     * v**i is the LUT, interpolated at the Q16 position v*(N-1) (at most 2**16 * 1024); the
-     * step (k * |dx| >> 23) * h >> 15, both rounded half up (k < 2**31, |dx| <= 2**31: the
-     * first product is below 2**62, the step below 2**39 and the second product below 2**54),
-     * moves the state in the direction of travel, and the result is clamped to [-bound, bound]
-     * again, so a step longer than what is left ends on the bound: stable at any speed. */
+    /* With s = sign(dx), the state is first clamped on the side of travel only (s*state <=
+     * bound): the trailing side keeps what the other direction's bound allowed, so a reversal
+     * between directions of unequal friction is continuous. v = min(bound - s*state, 2*bound)
+     * / (2*bound), in [0, 1], is Q16 (left << 15 over bound: at most 2**32 << 15 over a
+     * positive int32, non-negative operands, truncating); the shape h(v) = v**i is the LUT,
+     * interpolated at the Q16 position v*(N-1) (at most 2**16 * 1024); the step (k * |dx| >>
+     * 23) * h >> 15, both rounded half up (k < 2**31, |dx| <= 2**31: the first product is
+     * below 2**62, the step below 2**39 and the second product below 2**54), moves the state
+     * in the direction of travel, and the result is clamped on that side again, so a step
+     * longer than what is left ends on the bound: stable at any speed. */
     const int64_t bound = bound_q31;
     const uint32_t last = points - 1u;
-    int64_t state = clamp64(state_q31, -bound, bound), travel, step;
+    int64_t state = state_q31, travel, step;
     uint64_t left;
     uint32_t v_q16, pos, i;
     int32_t h;
     if (dx_q31 > 0) {
+        if (state > bound) {
+            state = bound;
+        }
         left = (uint64_t)(bound - state);
         travel = dx_q31;
     } else {
+        if (state < -bound) {
+            state = -bound;
+        }
         left = (uint64_t)(bound + state);
         travel = -(int64_t)dx_q31;
+    }
+    if (left > (uint64_t)(2 * bound)) {
+        left = (uint64_t)(2 * bound);
     }
     v_q16 = (uint32_t)((left << 15) / (uint32_t)bound_q31);
     pos = v_q16 * last;
@@ -414,14 +425,18 @@ int16_t fcpid_tick(fcpid_controller_t *c, int32_t gyro_q31, int32_t mode, int32_
     ff = 0;
     if ((flags & FCPID_FLAG_FEEDFORWARD) && (flags & FCPID_FLAG_PRESLIDING)) {
         /* Beyond the paper: the pre-sliding state follows the estimated travel (one tick of
-         * w_ff), bounded by eq 7 at the estimated speed; it replaces the static zone.
-         * |w_ff| <= speed_limit <= INT32_MAX, so its negation is an int32. */
-        if (w_ff != 0) {
+         * w_ff), bounded by eq 7 at the estimated speed; it replaces the static zone. The
+         * G_q lag's rounding stalls a few LSB from zero (beta*|r_est| <= 2**30); that is no
+         * travel, or the state would creep towards the bound while the axis holds still.
+         * |w_ff| <= speed_limit <= INT32_MAX, so its negation is an int32, and beta < 2**31
+         * makes the product below 2**62. */
+        const int32_t w_abs = w_ff > 0 ? w_ff : -w_ff;
+        if ((int64_t)p->gq_beta_q31 * w_abs > HALF_Q31) {
             const int cw = w_ff > 0;
             const fcpid_direction_t *d = cw ? &p->cw : &p->ccw;
             /* eq 7 is a Q15 magnitude in [0, 32767]: in Q31 below 2**31 */
             int32_t bound = stribeck_q15(cw ? img->stribeck_cw : img->stribeck_ccw,
-                                         p->lut_points, d, cw ? w_ff : -w_ff)
+                                         p->lut_points, d, w_abs)
                             * (int32_t)Q15_TO_Q31;
             if (bound > 0) {
                 c->ps_q31 = fcpid_presliding_step_q31(c->ps_q31, w_ff, bound,

@@ -201,7 +201,11 @@ def test_presliding_step_is_pythons_over_its_whole_domain(state: int, dx: int, b
     packed = struct.pack(f"<{len(shape)}h", *shape)
     got = library().fcpid_presliding_step_q31(state, dx, bound, k, packed, len(shape))
     assert got == presliding_step_q31(state, dx, bound, k, tuple(shape))
-    assert -bound <= got <= bound
+    # bounded on the side of travel, never moved against it (dx 0 counts as ccw)
+    if dx > 0:
+        assert min(state, bound) <= got <= bound
+    else:
+        assert -bound <= got <= max(state, -bound)
 
 
 @settings(max_examples=400, deadline=None)

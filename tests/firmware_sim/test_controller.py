@@ -357,6 +357,53 @@ def test_presliding_replaces_the_static_zone_and_is_continuous_through_reversals
     assert moved > 0
 
 
+@pytest.mark.parametrize("speed_rad_s", [0.0005, 0.001, 0.004])
+def test_presliding_reverses_without_a_jump_between_unequal_directions(
+        reference_params: ControllerParams, speed_rad_s: float) -> None:
+    """Table 1's ccw friction is higher than its cw friction: a state resting on the ccw bound
+    is beyond the cw one. At the reversal it must move on from there by Dahl's law, never be
+    clamped to the new direction's bound in one tick. Only while the state rides the bound of
+    its direction of travel may it follow the bound's own change."""
+    image = image_with(reference_params, FeatureFlag.fcpid_presliding())
+    s = image.header.scalings
+    c = image.coefficients
+    k = max(c.cw.presliding_k_q23, c.ccw.presliding_k_q23)
+    ctl = FcpidController(image)
+    last_ff, last_w, last_bound = 0, 0, 0
+    reversal_moves = []
+    for n in range(16_000):
+        ref = s.speed_to_q31(-speed_rad_s if n < 8000 else speed_rad_s)
+        ctl.tick(ref, SPEED, ref)
+        w = ctl.r_est_q31
+        bound = abs(ctl.feedforward_q15(1 if w >= 0 else -1, w, None, 0))
+        step = ((k * abs(w)) >> 23 >> 16) + 1
+        same_way = (w > 0) == (last_w > 0)
+        allowed = step + (abs(bound - last_bound) if same_way else 0)
+        assert abs(ctl.ff_q15 - last_ff) <= allowed, n
+        if 8000 <= n < 8400:
+            reversal_moves.append(ctl.ff_q15 - last_ff)
+        last_ff, last_w, last_bound = ctl.ff_q15, w, bound
+    assert max(reversal_moves) > 0  # the state did move towards cw through the reversal
+    assert ctl.ff_q15 > 0  # it did reach the cw side
+
+
+def test_presliding_holds_still_once_the_reference_is_zero(
+        reference_params: ControllerParams) -> None:
+    """The G_q lag's integer rounding stalls r_est a few LSB from zero after a move; that is no
+    travel, so the state stays where the move left it however long the axis holds."""
+    image = image_with(reference_params, FeatureFlag.fcpid_presliding())
+    s = image.header.scalings
+    ctl = FcpidController(image)
+    for n in range(3000):
+        ref = s.speed_to_q31(0.002) if n < 1000 else 0
+        ctl.tick(ref, SPEED, ref)
+    held = ctl.ps_q31
+    assert ctl.r_est_q31 != 0  # the lag did stall short of zero
+    for _ in range(20_000):
+        ctl.tick(0, SPEED, 0)
+    assert ctl.ps_q31 == held
+
+
 def test_presliding_reaches_full_friction_in_a_time_that_scales_as_a_to_the_minus_half(
         reference_params: ControllerParams) -> None:
     """From rest under a constant reference acceleration a, the state has travelled the
