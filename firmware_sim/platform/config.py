@@ -104,7 +104,11 @@ SCHEMA: Schema = {
                                     "seal radius (calibrated)"),
         "slip_distance_ccw_rad": Key(0.002, non_negative, ">= 0",
                                      "the same moving ccw; steady sliding is eq 7 exactly either "
-                                     "way, and at rest the contact ages back to f_max"),
+                                     "way, and at rest the contact ages back to f_max. The "
+                                     "contact's age is one: motion renews it over that way's "
+                                     "slip distance (a distance far below the pre-sliding "
+                                     "range forgets a rest at the first tremor), 0 leaves it "
+                                     "to the other way"),
     },
     "gyro": {
         "bandwidth_hz": Key(59.5, positive, "> 0",

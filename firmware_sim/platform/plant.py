@@ -43,8 +43,9 @@ from firmware_sim.platform.config import PlatformConfig
 
 TWO_PI = 2.0 * math.pi
 AGE_SATURATION = 30.0
-"""A contact stops ageing at AGE_SATURATION·L/w_s: its memory speed is then w_s/30, where the
-Stribeck excess is 99.9 % whole, so breakaway after a long rest is f_max. Ageing without bound
+"""A contact stops ageing at AGE_SATURATION·L/w_s, the larger of the two directions': its memory
+speed is then at most w_s/30, where the Stribeck excess is 99.9 % whole, so breakaway after a
+long rest is f_max either way. Ageing without bound
 would make a shaft that rested for a year forget it over ln(year·v/L) slip distances, where
 a real contact's excess has long saturated."""
 
@@ -123,6 +124,12 @@ class AxisPlant:
         mem = cfg.memory
         self.memory = mem.enabled
         self.slip_cw, self.slip_ccw = mem.slip_distance_cw_rad, mem.slip_distance_ccw_rad
+        # One saturation for the contact, not one per direction: a shaft at rest has no
+        # direction, and each direction's excess is whole at the larger of the two ages.
+        self.age_cap_s = AGE_SATURATION * max(
+            (slip / w_s for slip, w_s in ((self.slip_cw, f.cw.omega_s),
+                                          (self.slip_ccw, f.ccw.omega_s)) if slip > 0.0),
+            default=0.0)
         self.ripple = f.ripple_fraction
         self.ripple_n = f.ripple_cycles_per_rev
         self.peak = m.peak_torque_nm
@@ -153,7 +160,7 @@ class AxisPlant:
         self.theta_m = self.theta_l = self.base.angle(0.0)
         self.w_m = self.w_l = 0.0
         self.z = 0.0
-        self.age_s = math.inf  # clamped to the saturated age of the first sub-step's direction
+        self.age_s = math.inf  # a long rest: the first sub-step clamps it to age_cap_s
         self.torque_nm = 0.0
         self.torque_cmd_nm = 0.0
         self.gyro_state = 0.0
@@ -257,24 +264,25 @@ class AxisPlant:
             slip = self.slip_cw if v >= 0.0 else self.slip_ccw
             speed = -v if v < 0.0 else v
             if slip <= 0.0:
-                age = 0.0  # no memory this way: the steady age L/|v| is 0
-                g = f_k + d_f * ex
+                g = f_k + d_f * ex  # no memory this way; the contact's age is left as it is
             else:
-                saturated = AGE_SATURATION * slip / w_s
-                if age > saturated:
-                    age = saturated
                 decay = speed * h / slip
                 if decay < 1e-12:
-                    age = min(age + h, saturated)
+                    age += h  # at rest (or as good as): the contact ages
                 else:
                     steady_age = slip / speed
                     age = steady_age + (age - steady_age) * math.exp(-decay)
+                if age > self.age_cap_s:
+                    age = self.age_cap_s
                 m = slip / (age * w_s) if age > 0.0 else math.inf
                 g = f_k + d_f * math.exp(-m * m)
         else:
             g = f_k + d_f * ex
         if self.ripple:
             g *= 1.0 + self.ripple * math.sin(self.ripple_n * (theta_m - self.base.angle(t)))
+        if g <= 0.0:
+            # no Coulomb or Stribeck part left (f_k = 0 beyond the Stribeck region): no bristle
+            return 0.0, age, m_v * v
         s0 = self.sigma0
         z_new = z
         damping = ex
@@ -321,9 +329,10 @@ class AxisPlant:
 
     def steady_friction_at(self, speed_rad_s: float, settle_s: float) -> float:
         """Friction torque (N·m) after sliding at a constant relative speed for ``settle_s``,
-        through the plant's own friction element (the shaft speed is imposed). Both states
-        have exact updates at a held speed, so long settles take longer steps (at most 20 000
-        of them, never shorter than the plant's sub-step)."""
+        through the plant's own friction element (the shaft speed is imposed). The contact age
+        has an exact update at a held speed, and so has the bristle once it slides (alpha 1),
+        so long settles take longer steps (at most 20 000 of them, never shorter than the
+        plant's sub-step)."""
         steps = max(1, min(math.ceil(settle_s / self.h_max), 20_000))
         h = settle_s / steps
         z, age, f, t = 0.0, math.inf, 0.0, 0.0

@@ -183,6 +183,28 @@ def test_frictional_memory_keeps_eq7_as_its_steady_state_and_f_max_as_breakaway(
         assert breakaway(cfg, sign) == pytest.approx(f.f_max, rel=0.03)
 
 
+@pytest.mark.parametrize("slips", [(0.0, 2e-3), (2e-3, 0.0), (5e-4, 4e-3), (4e-3, 5e-4)])
+def test_a_rested_contact_breaks_away_at_f_max_whichever_way_has_the_memory(
+        slips: tuple[float, float]) -> None:
+    """A shaft at rest has no direction: its contact ages the same whichever way the
+    structural mode's ringing last moved it, so a direction with memory breaks away at f_max
+    (within 1 %; before, 0.208 N·m of 0.359 where the other way had none, and 1.7 % low where
+    its saturation was the other way's) also where the other direction has no memory or a far
+    shorter one. Without memory a direction keeps the 3 % of the memory-less model."""
+    cfg = platform_from_mapping({"memory": {"slip_distance_cw_rad": slips[0],
+                                            "slip_distance_ccw_rad": slips[1]}})
+    for sign, f, slip in ((1.0, cfg.friction.cw, slips[0]), (-1.0, cfg.friction.ccw, slips[1])):
+        assert breakaway(cfg, sign) == pytest.approx(f.f_max, rel=0.01 if slip else 0.03)
+
+
+def test_no_coulomb_friction_leaves_only_the_viscous_part() -> None:
+    """f_k = 0: beyond the Stribeck region nothing is left for the bristle to carry (and
+    nothing to divide by)."""
+    cfg = platform_from_mapping({"friction": {"cw": {"f_k": 0.0}}})
+    plant = AxisPlant(cfg, 1e-3)
+    assert plant.steady_friction_at(0.06, 1.0) == pytest.approx(cfg.friction.cw.m_v * 0.06)
+
+
 @pytest.mark.parametrize("direction,slip", [("cw", 1e-3), ("ccw", 5e-4)])
 def test_after_a_speed_step_the_friction_relaxes_over_the_slip_distance(direction: str,
                                                                          slip: float) -> None:
