@@ -64,10 +64,12 @@ class DemoOptions:
 
 def quick_options(seed: int = 1) -> DemoOptions:
     """A shortened demo (for the test suite): a coarser ultimate-gain search (1 %), one
-    breakaway ramp per direction, fewer sweep points, a coarse ramp search, two square
-    periods, a short isolation run."""
+    breakaway ramp per direction, fewer sweep points (none below 1 mrad/s, where the
+    reference's memory needs the most time; one pass, each point long enough for its 2 mrad,
+    no re-runs), a coarse ramp search, two square periods, a short isolation run."""
     ident = IdentifyOptions(repeats=1, segment_s=0.5,
-                            stribeck_speeds_rad_s=(5e-4, 1.5e-3, 4e-3, 1e-2, 3e-2),
+                            stribeck_speeds_rad_s=(1e-3, 2e-3, 4e-3, 1e-2, 3e-2),
+                            segment_travel_rad=0.008, sweep_rounds=0,
                             linear_speeds_rad_s=(0.1, 0.3, 0.6, 1.0),
                             startup_speeds_rad_s=(0.001, 0.004))
     return DemoOptions(seed=seed, identify=ident,

@@ -26,16 +26,56 @@ exactly those ticks (tick counters), with the encoder reading each tick used (te
 3. **Constant-speed sweep** in the closed speed loop: log-spaced speeds across the Stribeck
    region, stepping down in speed one direction at a time, and linear ones above with
    alternating direction so that net travel stays small; no segment travels further than
-   ``max_travel_rad``. The steady torque is averaged over the second half of each segment; a
-   point counts as steady sliding when its mean speed is within 10 % of the reference, its
-   torque varies by at most a quarter of its mean, the shaft never stops (its speed averaged
-   over 5 ms stays above zero), and the torque has **settled**: its two quarters differ by
-   no more than 0.5 % plus three standard errors. Friction with memory relaxes over a slip
-   distance after every speed change; a point that has not settled is run again, longer (to
-   travel eight of its measured relaxation lengths before the window), and the median of
-   those lengths is reported. A least-squares line over the points above
-   ``linear_from_rad_s`` gives f_k (intercept) and m_v (slope), eq 9, with residuals and 95 %
-   intervals.
+   ``max_travel_rad``. Each point's torque is averaged over a window at the end of its
+   segment; a point counts as steady sliding when its mean speed is within 10 % of the
+   reference, its torque varies by at most a quarter of its mean, the shaft never stops (its
+   speed averaged over 5 ms stays above zero), and its torque has **settled** (below). A
+   least-squares line over the points above ``linear_from_rad_s`` gives f_k (intercept) and
+   m_v (slope), eq 9, with residuals and 95 % intervals.
+
+   *Settling with frictional memory.* After a speed change a friction with memory relaxes
+   over a slip distance L of *travel*, so a slow point needs seconds where a fast one needs
+   milliseconds, and the torque alone cannot say whether it has settled: the memory's
+   effect depends steeply on its state (the Stribeck excess of a rate-and-state contact
+   only appears once the contact is nearly as old as its steady age), so a state still far
+   from its steady value can leave the torque flat at f_k, drifting by less than its noise.
+   A step-down chain of short points then compounds the lag point after point and shows a
+   flat curve where the steady one rises (that hid omega_s on a low-Stribeck plant). So the
+   decision is made in units of travel, with L measured on the same sweep:
+
+   - *L* is fitted per point (:func:`relaxation_fit`) as a first-order memory: a state that
+     relaxes over travel towards its steady value at the *measured* speed, starting from the
+     speed step the point was reached by, and a torque smooth in that state. The measured
+     speed is needed because the speed loop takes part: a friction rising as the contact ages
+     slows the shaft until the integrator catches up, the slower shaft ages the contact
+     faster, and the closed-loop torque relaxes over noticeably less than L (by about the
+     torque's sensitivity over the integral gain: 30 % at L = 0.5 mrad on the reference
+     loop). A direction's L is the median of its accepted fits, reported as
+     ``memory_relaxation_rad``; none is accepted where no torque relaxed measurably (no
+     memory, or one shorter than the loop's own transient), and then no travel is required.
+   - A point has settled only when (a) its contact state had come within
+     ``settle_state_fraction`` of its steady value before the window: the log-speed step it
+     was reached by, |ln(v_before/v)|, times e^(-travel/L) (a start from rest or through a
+     reversal counts as a step of 1000×), so that the torque in the window depends on the
+     state almost linearly and a lag can no longer hide; and (b) the relaxation its window
+     still holds, the drift between the window's halves extrapolated with L (for a window of
+     travel W, (1 + q)/(2(1 - q)) times the drift, q = e^(-W/2L), never less than the drift),
+     is within 0.5 % of the mean plus three standard errors (from block means about their
+     trend, so that a trend does not pass for noise).
+   - The first pass runs every point at least ``segment_travel_rad`` (two thirds before the
+     window, a third in it) and half of ``segment_s`` in each part: a guess that settles a
+     2 mrad memory at once. Points that have not settled are run again, in up to
+     ``sweep_rounds`` further sequences, each direction stepping down after a run-in at its
+     fastest Stribeck speed, each point long enough from the point before it in that
+     sequence for (a), and for its left-over relaxation to shrink (one e-fold per L) to a
+     half the 0.5 % of (b), all planned with L a quarter longer than measured (the
+     estimate moves as points are added), within ``max_segment_s`` and the travel limit. A
+     longer memory than the guess, or a steeper curve, so costs time only where the data
+     shows it. A point still unsettled is left out of the fits with the reason.
+
+   Rejected alternatives: a fixed number of relaxation lengths at every point (the slow,
+   flat top of the curve would cost as much as its steep part) and approaching each point
+   from both sides (twice the travel everywhere).
 4. **Stribeck speed** by two methods: the intersection of eq 10's line f_ms + m_v·w with the
    measured curve (log-linear interpolation), and a direct least-squares fit of eq 7 (grid on
    omega_s, linear in the rest). The one whose eq 7 curve, with the identified f_max, f_k and
@@ -105,6 +145,12 @@ class IdentifyOptions:
     linear_speeds_rad_s: tuple[float, ...] = (0.1, 0.2, 0.35, 0.5, 0.7, 1.0)
     linear_from_rad_s: float = 0.08
     segment_s: float = 0.8
+    """Shortest sweep segment (s); the first pass averages each point over its second half."""
+    segment_travel_rad: float = 0.006
+    """...and the first pass runs each point at least this far (rad): a slow point needs
+    travel, not time, for a friction with memory to catch up. 6 mrad is three slip
+    distances of a 2 mrad memory; a longer memory shows in the data and is run again
+    longer (the first guess only sets how often that happens)."""
     startup_speeds_rad_s: tuple[float, ...] = (0.002, 0.004, 0.008, 0.016)
     presliding_fraction: float = 0.8
     """The pre-sliding test ramps to this fraction of the measured f_max, and back: below
@@ -113,10 +159,17 @@ class IdentifyOptions:
     """...at this rate: quasi-static (the elastic speed rate/stiffness stays far below any
     Stribeck speed), and a 14-bit torque step per 1.2 ms at the reference's scaling."""
     settle_fraction: float = 0.005
-    """A sweep point has settled when its torque's two window quarters differ by no more than
-    this fraction of the mean, plus three standard errors."""
-    max_segment_s: float = 6.0
-    """Longest re-run of a sweep point that had not settled (s)."""
+    """A sweep point has settled when the relaxation its window's torque still holds (its
+    drift, extrapolated with the measured relaxation length) is within this fraction of the
+    mean, plus three standard errors..."""
+    settle_state_fraction: float = 0.1
+    """...and its friction's memory had caught up before the window: the contact state
+    within this fraction (in log speed) of its steady value, from the speed step it was
+    reached by, at one e-fold per measured relaxation length of travel."""
+    max_segment_s: float = 30.0
+    """Longest sweep segment (s), re-runs included."""
+    sweep_rounds: int = 2
+    """Sequences of re-runs at most, after the first pass."""
     steady_tolerance: float = 0.1
     """A sweep point counts when its mean speed is within 10 % of the reference (steady
     sliding); stick-slip points are reported but left out of the fits."""
@@ -412,6 +465,8 @@ class Identifier:
         report["f_yh"] = F_YH
         report["details"]["startup"] = startup["runs"]
         report["details"]["sweep_reruns"] = sweep["rerun_points"]
+        report["details"]["sweep_rounds"] = sweep["rounds"]
+        report["details"]["memory_relaxation_fits_rad"] = sweep["relaxation_fits_rad"]
         for d in directions:
             report["details"][d]["presliding"] = {k: presliding[d][k] for k in (
                 "loading", "unloading", "curve")}
@@ -512,18 +567,31 @@ def dahl_fit(torque_nm: list[float], deflection_rad: list[float], f_c: float
 def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings: Scalings,
                          options: IdentifyOptions) -> dict[str, Any]:
     """The closed-loop constant-speed sweep through ``run`` (the drive over the bus, or the
-    co-simulation's runner): per direction, the mean speed and torque over the second half of
-    each segment, and whether that point slid steadily. Points whose torque had not settled
-    are run again, longer, in a second sequence (module docstring, step 3)."""
+    co-simulation's runner): per direction, the mean speed and torque over each point's
+    window, and whether that point slid steadily with its torque settled. Points that had
+    not settled are run again, longer, in further sequences (module docstring, step 3).
+
+    Returns ``points`` (per direction, by speed: each point's latest run), ``traces`` (one
+    per sequence), ``rerun_points`` (re-runs, all rounds), ``rounds``, ``relaxation_rad``
+    (the measured relaxation length per direction, None where none was resolved) and
+    ``relaxation_fits_rad`` (every per-point length that went into it)."""
     o = options
 
-    def duration(v: float) -> int:
-        return scalings.ticks(min(o.segment_s, o.max_travel_rad / v))
+    def first_segment(direction: str, sign: int, v: float) -> SweepSegment:
+        # two thirds of the first-pass travel before the window, a third in it; half of
+        # segment_s at least in each; within max_segment_s and the travel limit
+        half = 0.5 * o.segment_s
+        lead = max(half, 2.0 * o.segment_travel_rad / (3.0 * v))
+        window = max(half, o.segment_travel_rad / (3.0 * v))
+        longest = min(o.max_segment_s, o.max_travel_rad / v)
+        if lead + window > longest:
+            lead, window = (longest * lead / (lead + window), longest * window / (lead + window))
+        return SweepSegment(direction, sign, v, scalings.ticks(lead), scalings.ticks(window))
 
     stribeck = sorted((v for v in o.stribeck_speeds_rad_s if v <= o.max_speed_rad_s),
                       reverse=True)
     linear = sorted(v for v in o.linear_speeds_rad_s if v <= o.max_speed_rad_s)
-    if min(duration(v) for v in (*stribeck, *linear)) < scalings.ticks(0.1):
+    if min(first_segment("cw", 1, v).ticks for v in (*stribeck, *linear)) < scalings.ticks(0.1):
         raise DriveError(f"--max-travel {o.max_travel_rad} rad is too short for "
                          f"{max((*stribeck, *linear))} rad/s (segments under 0.1 s)")
     # Run order. Through the Stribeck region each direction steps *down* in speed, so the
@@ -535,134 +603,384 @@ def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings:
              for v in stribeck]
     order += [(direction, sign, v) for v in linear
               for direction, sign in (("cw", 1), ("ccw", -1))]
-    first = _sweep_run(run, scalings, o, [(d, sign, v, duration(v)) for d, sign, v in order])
-    points: dict[str, list[dict[str, Any]]] = {"cw": [], "ccw": []}
-    again = []
-    for (direction, sign, v), point in zip(order, first["points"], strict=True):
-        longer = _longer_duration(point, v, scalings, o)
-        if point["settled"] or longer is None:
-            points[direction].append(point)
-        else:
-            again.append((direction, sign, v, longer))
-    traces = [first["trace"]]
-    if again:
-        second = _sweep_run(run, scalings, o, again)
-        traces.append(second["trace"])
-        for (direction, *_), point in zip(again, second["points"], strict=True):
-            points[direction].append({**point, "rerun": True})
-    relaxation: dict[str, float | None] = {}
-    for direction, direction_points in points.items():
-        direction_points.sort(key=lambda p: p["reference_rad_s"])
-        lengths = [p["relaxation_rad"] for p in direction_points
-                   if p.get("relaxation_rad") is not None]
-        relaxation[direction] = float(np.median(lengths)) if lengths else None
-    return {"points": points, "trace": traces[0], "traces": traces,
-            "rerun_points": len(again), "relaxation_rad": relaxation}
+    plan = [first_segment(d, sign, v) for d, sign, v in order]
+    head = plan[0]
+    plan.insert(0, SweepSegment(head.direction, head.sign, head.speed_rad_s, scalings.ticks(
+        min(SWEEP_RUN_IN_S, o.max_travel_rad / head.speed_rad_s)), 0, measured=False))
+    latest: dict[tuple[str, float], dict[str, Any]] = {}
+    history: dict[str, list[dict[str, Any]]] = {"cw": [], "ccw": []}
+    traces = []
+    reruns = 0
+    relaxation: dict[str, float | None] = {"cw": None, "ccw": None}
+    for round_ in range(o.sweep_rounds + 1):
+        if round_ > 0:
+            plan = _rerun_plan(list(latest.values()), relaxation, scalings, o, stribeck)
+            if not any(s.measured for s in plan):
+                break
+            reruns += sum(s.measured for s in plan)
+        result = _sweep_run(run, scalings, o, plan)
+        traces.append(result["trace"])
+        for point in result["points"]:
+            point["round"] = round_
+            latest[(point["direction"], point["reference_rad_s"])] = point
+            history[point["direction"]].append(point)
+        relaxation = {d: relaxation_length(history[d]) for d in history}
+        for point in latest.values():
+            judge_sweep_point(point, relaxation[point["direction"]], o)
+    else:  # the rounds are used up: would any point still have run longer?
+        _rerun_plan(list(latest.values()), relaxation, scalings, o, stribeck)
+    for point in latest.values():
+        if not point["settled"]:
+            point["reason"] += ("; it could not run longer (max_segment_s, the travel limit)"
+                                if point.get("longest") else
+                                f"; no re-run left (sweep_rounds {o.sweep_rounds})")
+    points = {d: sorted((p for p in latest.values() if p["direction"] == d),
+                        key=lambda p: p["reference_rad_s"]) for d in ("cw", "ccw")}
+    fits = {d: [p["relaxation_rad"] for p in history[d] if p["relaxation_rad"] is not None]
+            for d in history}
+    return {"points": points, "trace": traces[0], "traces": traces, "rerun_points": reruns,
+            "rounds": len(traces) - 1, "relaxation_rad": relaxation,
+            "relaxation_fits_rad": fits}
 
 
-def _longer_duration(point: dict[str, Any], v: float, scalings: Scalings,
-                     o: IdentifyOptions) -> int | None:
-    """Ticks for a re-run of a point that had not settled: its second half starts after
-    eight measured relaxation lengths of travel (three times as long when none was
-    measured), within ``max_segment_s`` and the travel limit; None if that is no longer."""
-    ticks = point["duration_ticks"]
-    relaxation = point.get("relaxation_rad")
-    wanted = (2.0 * 8.0 * relaxation / v if relaxation is not None
-              else 3.0 * ticks * scalings.period_s)
-    longer = scalings.ticks(min(max(wanted, 2.0 * ticks * scalings.period_s), o.max_segment_s,
-                                o.max_travel_rad / v))
-    return longer if longer > ticks else None
+@dataclass(frozen=True)
+class SweepSegment:
+    """One constant-speed segment of a sweep sequence (magnitude ``speed_rad_s``, direction
+    ``sign``): ``lead_ticks`` at that speed before its averaging window of ``window_ticks``.
+    A run-in (``measured`` False) is not a point."""
+
+    direction: str
+    sign: int
+    speed_rad_s: float
+    lead_ticks: int
+    window_ticks: int
+    measured: bool = True
+
+    @property
+    def ticks(self) -> int:
+        return self.lead_ticks + self.window_ticks
+
+
+SWEEP_RUN_IN_S = 0.5
+"""Run-in of every sweep sequence at its first speed (s), before the first point."""
+REST_LOG_STEP = math.log(1000.0)
+"""A point reached from rest or through a reversal counts as a step of 1000 times in
+speed: a contact that rested is far older than its steady state at any sweep speed."""
+SETTLE_BLOCKS = 8
+"""A point's window is cut into this many blocks to estimate the noise of its torque mean."""
+RERUN_LENGTH_MARGIN = 1.25
+"""Re-runs are planned for a relaxation length this much longer than the one measured so
+far: the estimate moves as points are added, and a re-run that misses by a few per cent
+would be lost."""
+RELAXATION_SKIP_S = 0.05
+"""The relaxation fit skips each segment's first 50 ms: the speed loop's own step response
+(a few milliseconds at the reference's 76 Hz loop), not the friction's memory."""
+RELAXATION_MIN_S = 0.1
+"""...and accepts only relaxations slower than this at the point's speed (length/speed, s):
+twice the skipped start, so what it fitted is not the tail of the loop's transient."""
+RELAXATION_SAMPLES = 400
+"""The fit runs on block means of the torque, at most this many per segment."""
+RELAXATION_FIT_FROM = 0.5
+"""...from this many fitted lengths into the segment (refitted until that holds): the
+first, most non-linear part of a large step is left out."""
+RELAXATION_GRID = np.geomspace(0.01, 3.0, 120)
+"""Relaxation lengths tried, as fractions of the fitted travel."""
 
 
 def _sweep_run(run: Callable[[list[SegmentSpec]], RunTrace], scalings: Scalings,
-               o: IdentifyOptions, plan: list[tuple[str, int, float, int]]) -> dict[str, Any]:
-    """One sweep sequence: ``plan`` is (direction, sign, speed, ticks) per point, after a
-    run-in at the first point's speed (so that no point starts from rest: breakaway and a
-    rested contact's memory are not the curve), then 0.2 s at rest. Returns the trace and
-    each point's figures in plan order."""
-    segments = [SegmentSpec(SPEED, ticks, limited_speed_q31(scalings, o, sign * v))
-                for _, sign, v, ticks in plan]
-    run_in = scalings.ticks(min(SWEEP_RUN_IN_S, o.max_travel_rad / plan[0][2]))
-    segments.insert(0, SegmentSpec(SPEED, run_in, segments[0].start))
+               o: IdentifyOptions, plan: list[SweepSegment]) -> dict[str, Any]:
+    """One sweep sequence: the segments of ``plan`` (the first a run-in, so that no point
+    starts from rest: breakaway and a rested contact's memory are not the curve), then
+    0.2 s at rest. Returns the trace and each measured segment's point in plan order."""
+    segments = [SegmentSpec(SPEED, s.ticks, limited_speed_q31(scalings, o,
+                                                              s.sign * s.speed_rad_s))
+                for s in plan]
     segments.append(SegmentSpec(SPEED, scalings.ticks(0.2), 0))
     trace = run(segments)
     points = []
-    at = run_in
-    for _, sign, v, seg in plan:
-        points.append(_sweep_point(trace, slice(at + seg // 2, at + seg), sign, v, seg,
-                                   scalings, o))
-        at += seg
+    at = 0
+    previous: float | None = None  # signed speed of the segment before; None: rest
+    reached_from: float | None = None  # ...of the last one at another speed
+    carried = 0.0  # travel (rad) at this speed in the segments just before
+    for s in plan:
+        signed = s.sign * s.speed_rad_s
+        if previous is None or not math.isclose(previous, signed):
+            reached_from, carried = previous, 0.0
+        if s.measured:
+            points.append(_sweep_point(trace, at, s, scalings, o, reached_from, carried))
+        carried += s.ticks * scalings.period_s * s.speed_rad_s
+        at += s.ticks
+        previous = signed
     return {"trace": trace, "points": points}
 
 
-def _sweep_point(trace: RunTrace, window: slice, sign: int, v: float, ticks: int,
-                 scalings: Scalings, o: IdentifyOptions) -> dict[str, Any]:
-    """One point's figures from its window (the second half of its segment)."""
+def start_log_step(reached_from_rad_s: float | None, sign: int, speed_rad_s: float) -> float:
+    """How far a point's contact state starts from its own steady state, as the step in
+    log speed it was reached by: |ln(v_before/v)| from the same direction, REST_LOG_STEP
+    from rest or through a reversal."""
+    if reached_from_rad_s is None or reached_from_rad_s * sign <= 0.0:
+        return REST_LOG_STEP
+    return abs(math.log(abs(reached_from_rad_s) / speed_rad_s))
+
+
+def _sweep_point(trace: RunTrace, at: int, segment: SweepSegment, scalings: Scalings,
+                 o: IdentifyOptions, reached_from_rad_s: float | None, carried_rad: float
+                 ) -> dict[str, Any]:
+    """One point's measured figures from its segment (starting at tick ``at``): the means
+    over its window, the window's drift, the travel before the window (``carried_rad`` of
+    it in the segments just before at the same speed) and the torque's relaxation. Whether
+    it settled is :func:`judge_sweep_point`'s."""
+    sign, v = segment.sign, segment.speed_rad_s
+    window = slice(at + segment.lead_ticks, at + segment.ticks)
     speeds = trace.measured_rad_s[window] * sign
     torque = trace.command_nm[window] * sign
     averaging = min(scalings.ticks(o.stop_window_s), len(speeds))
     slowest = float(np.min(np.convolve(speeds, np.full(averaging, 1.0 / averaging),
                                        mode="valid")))
-    speed = float(np.mean(speeds))
     friction = float(np.mean(torque))
-    spread = float(np.std(torque))
-    drift, tolerance, relaxation = torque_settling(torque, speed * scalings.period_s,
-                                                   o.settle_fraction)
-    settled = abs(drift) <= tolerance
+    drift, standard_error = torque_settling(torque)
+    step = v * scalings.period_s
+    whole = slice(at, at + segment.ticks)
+    log_step = start_log_step(reached_from_rad_s, sign, v)
+    fit = relaxation_fit(trace.command_nm[whole] * sign, trace.measured_rad_s[whole] * sign / v,
+                         log_step if carried_rad == 0.0 else math.nan, step,
+                         scalings.ticks(RELAXATION_SKIP_S),
+                         o.settle_fraction * abs(friction))
+    if fit is not None and fit["length_rad"] < v * RELAXATION_MIN_S:
+        fit = None
     return {
-        "speed_rad_s": speed,
+        "direction": segment.direction,
+        "speed_rad_s": float(np.mean(speeds)),
         "reference_rad_s": v,
         "friction_nm": friction,
-        "torque_std_nm": spread,
+        "torque_std_nm": float(np.std(torque)),
         "min_speed_rad_s": slowest,
         "torque_drift_nm": drift,
-        "settle_tolerance_nm": tolerance,
-        "settled": settled,
-        "relaxation_rad": relaxation,
-        "duration_ticks": ticks,
-        "steady": abs(speed - v) <= o.steady_tolerance * v
-        and spread <= o.steady_torque_spread * abs(friction) and slowest > 0.0 and settled,
+        "drift_standard_error_nm": standard_error,
+        "reached_from_rad_s": reached_from_rad_s,
+        "start_log_step": log_step,
+        "lead_travel_rad": carried_rad + segment.lead_ticks * step,
+        "window_travel_rad": segment.window_ticks * step,
+        "relaxation_rad": None if fit is None else fit["length_rad"],
+        "relaxation_fit": fit,
+        "duration_ticks": segment.ticks,
+        "lead_ticks": segment.lead_ticks,
     }
 
 
-SWEEP_RUN_IN_S = 0.5
-"""Run-in of every sweep sequence at its first speed (s)."""
-SETTLE_BLOCKS = 8
-"""A point's window is cut into this many blocks to estimate the noise of its torque mean."""
+def residual_factor(window_travel_rad: float, relaxation_rad: float | None) -> float:
+    """What multiplies a window's drift (second half's mean minus the first's) to give the
+    relaxation its mean still holds, for a torque relaxing as e^(-s/L) over travel s:
+    (1 + q)/(2(1 - q)), q = e^(-W/2L) for a window of travel W. Never below 1 (a long
+    window's drift is not allowed to excuse more than itself); 1 without a memory."""
+    if not relaxation_rad or window_travel_rad <= 0.0:
+        return 1.0
+    q = math.exp(-window_travel_rad / (2.0 * relaxation_rad))
+    return max(1.0, (1.0 + q) / (2.0 * (1.0 - q)))
 
 
-def torque_settling(torque_nm: np.ndarray, travel_per_tick_rad: float, fraction: float
-                    ) -> tuple[float, float, float | None]:
-    """Has a sweep point's torque settled? (drift, tolerance, relaxation length).
+def judge_sweep_point(point: dict[str, Any], relaxation_rad: float | None,
+                      o: IdentifyOptions) -> dict[str, Any]:
+    """Sets (and returns) a point's ``settled``, ``steady`` and ``reason`` given its
+    direction's measured relaxation length (None: no memory resolved).
 
-    ``drift`` is the mean of the window's second half minus that of its first (N·m);
-    ``tolerance`` is ``fraction`` of the mean plus three standard errors of that difference,
-    the errors from the scatter of SETTLE_BLOCKS block means about their straight line (so
-    that a trend does not pass for noise). ``relaxation`` is the travel (rad) over which the
-    torque relaxes, from the ratio of the steps between the window's thirds of an exponential
-    approach, when both steps go the same way, shrink, and stand clear of the noise; else
-    None."""
+    Settled: the contact state had come within ``settle_state_fraction`` of its steady value
+    (in log speed) before the window, |ln(v_before/v)|·e^(-lead/L) <= the fraction, and the
+    relaxation the window still holds (its drift times :func:`residual_factor`) is within
+    ``settle_fraction`` of the mean plus three standard errors. Steady: settled, and slid
+    steadily (mean speed, torque spread, never stopped: the options' limits)."""
+    v, friction = point["reference_rad_s"], point["friction_nm"]
+    needed = (relaxation_rad * math.log(max(point["start_log_step"] / o.settle_state_fraction,
+                                            1.0)) if relaxation_rad else 0.0)
+    factor = residual_factor(point["window_travel_rad"], relaxation_rad)
+    residual = factor * abs(point["torque_drift_nm"])
+    tolerance = (o.settle_fraction * abs(friction)
+                 + 3.0 * factor * point["drift_standard_error_nm"])
+    reasons = []
+    if point["lead_travel_rad"] < needed:
+        reasons.append(f"travelled {point['lead_travel_rad'] / relaxation_rad:.1f} of the "
+                       f"{needed / relaxation_rad:.1f} relaxation lengths it needs before its "
+                       "window (the friction's memory had not caught up)")
+    elif residual > tolerance:
+        reasons.append(f"its torque was still relaxing ({residual * 1e3:.2f} mN·m left, "
+                       f"{tolerance * 1e3:.2f} allowed)")
+    settled = not reasons
+    if point["min_speed_rad_s"] <= 0.0:
+        reasons.append("the shaft stopped (stick-slip)")
+    elif point["torque_std_nm"] > o.steady_torque_spread * abs(friction):
+        reasons.append(f"its torque swung by {point['torque_std_nm'] / abs(friction):.0%} "
+                       "of its mean (the loop rings)")
+    if abs(point["speed_rad_s"] - v) > o.steady_tolerance * v:
+        reasons.append(f"its mean speed was {point['speed_rad_s'] / v - 1.0:+.0%} off")
+    point.update({"lead_needed_rad": needed, "residual_nm": residual,
+                  "settle_tolerance_nm": tolerance, "settled": settled,
+                  "steady": not reasons, "reason": "; ".join(reasons) or None})
+    return point
+
+
+def _rerun_plan(points: list[dict[str, Any]], relaxation: dict[str, float | None],
+                scalings: Scalings, o: IdentifyOptions, stribeck: list[float]
+                ) -> list[SweepSegment]:
+    """The next sequence: each direction's unsettled points that can run longer, stepping
+    down in speed after a run-in at that direction's fastest Stribeck speed (where the
+    memory forgets quickest), each long enough (:func:`_longer_segment`) from the point
+    before it in this sequence. Empty when none can."""
+    plan: list[SweepSegment] = []
+    for direction, sign in (("cw", 1), ("ccw", -1)):
+        todo = sorted((p for p in points if p["direction"] == direction and not p["settled"]),
+                      key=lambda p: -p["reference_rad_s"])
+        length = relaxation[direction]
+        chain: list[SweepSegment] = []
+        top = max(stribeck[0], todo[0]["reference_rad_s"]) if todo else 0.0
+        before: float | None = None  # the run-in, from rest
+        for point in todo:
+            if before is None and point["reference_rad_s"] != top:
+                before = sign * top
+            segment = _longer_segment(point, before, length, scalings, o)
+            point["longest"] = segment is None
+            if segment is not None:
+                chain.append(segment)
+                before = sign * point["reference_rad_s"]
+        if chain:
+            run_in = max(SWEEP_RUN_IN_S, REST_LOG_STEP * (length or 0.0) / top)
+            plan.append(SweepSegment(direction, sign, top, scalings.ticks(
+                min(run_in, o.max_segment_s, o.max_travel_rad / top)), 0, measured=False))
+            plan += chain
+    return plan
+
+
+def _longer_segment(point: dict[str, Any], before_rad_s: float | None,
+                    relaxation_rad: float | None,
+                    scalings: Scalings, o: IdentifyOptions) -> SweepSegment | None:
+    """A re-run of an unsettled point reached from ``before_rad_s`` (signed; None: from rest,
+    through the run-in at its own speed), or None if it cannot run longer than it did
+    (``max_segment_s``, the travel limit).
+
+    With a measured relaxation length L: a lead that brings the contact state within
+    ``settle_state_fraction`` from this predecessor, and at least the lead it had plus what
+    its left-over relaxation needs to fall to half the settle fraction (it shrinks by e per
+    L); a window of at least L and of half ``segment_s``. Without one: three times as long
+    (more averaging for a torque that swung)."""
+    v = point["reference_rad_s"]
+    sign = 1 if point["direction"] == "cw" else -1
+    step = v * scalings.period_s
+    longest = min(scalings.ticks(o.max_segment_s), int(o.max_travel_rad / step))
+    half = scalings.ticks(0.5 * o.segment_s)
+    if relaxation_rad:
+        length = RERUN_LENGTH_MARGIN * relaxation_rad
+        log_step = start_log_step(before_rad_s, sign, v)
+        lead = length * math.log(max(log_step / o.settle_state_fraction, 1.0))
+        if point["lead_travel_rad"] >= point["lead_needed_rad"]:
+            target = 0.5 * o.settle_fraction * abs(point["friction_nm"])
+            left = max(point["residual_nm"], target)
+            lead = max(lead, point["lead_travel_rad"] + length * (
+                math.log(left / target) + math.log(max(log_step / point["start_log_step"],
+                                                       1.0))))
+        lead_ticks = max(half, math.ceil(lead / step))
+        window_ticks = max(half, math.ceil(length / step))
+    else:
+        lead_ticks = window_ticks = 3 * point["duration_ticks"] // 2
+    if lead_ticks + window_ticks > longest:
+        lead_ticks = longest - window_ticks
+    if lead_ticks < half or lead_ticks + window_ticks <= point["duration_ticks"]:
+        return None
+    return SweepSegment(point["direction"], sign, v, lead_ticks, window_ticks)
+
+
+def torque_settling(torque_nm: np.ndarray) -> tuple[float, float]:
+    """A window's torque drift and its noise: (the mean of the window's second half minus
+    that of its first, the standard error of that difference), both N·m. The error comes
+    from the scatter of SETTLE_BLOCKS block means about their straight line, so that a trend
+    does not pass for noise; (0, inf) for a window too short to tell."""
     n = len(torque_nm) // SETTLE_BLOCKS * SETTLE_BLOCKS
     if n < SETTLE_BLOCKS:
-        return 0.0, math.inf, None
+        return 0.0, math.inf
     blocks = torque_nm[len(torque_nm) - n:].reshape(SETTLE_BLOCKS, -1).mean(axis=1)
     x = np.arange(SETTLE_BLOCKS)
     residual = blocks - np.polyval(np.polyfit(x, blocks, 1), x)
     block_sd = float(np.sqrt(np.sum(residual ** 2) / (SETTLE_BLOCKS - 2)))
     half = SETTLE_BLOCKS // 2
     drift = float(np.mean(blocks[half:]) - np.mean(blocks[:half]))
-    standard_error = block_sd * math.sqrt(2.0 / half)
-    tolerance = fraction * abs(float(np.mean(torque_nm))) + 3.0 * standard_error
-    third = len(torque_nm) // 3
-    m1, m2, m3 = (float(np.mean(torque_nm[k * third:(k + 1) * third])) for k in range(3))
-    d1, d2 = m2 - m1, m3 - m2
-    relaxation = None
-    # a third holds SETTLE_BLOCKS/3 blocks: three standard errors of a difference of two
-    noise = 3.0 * block_sd * math.sqrt(2.0 * 3.0 / SETTLE_BLOCKS)
-    if d1 * d2 > 0 and abs(d2) < abs(d1) and abs(d1) > max(noise, 1e-12) and (
-            travel_per_tick_rad > 0):
-        relaxation = -third * travel_per_tick_rad / math.log(d2 / d1)
-    return drift, tolerance, relaxation
+    return drift, block_sd * math.sqrt(2.0 / half)
+
+
+def relaxation_fit(torque_nm: np.ndarray, speed_ratio: np.ndarray, log_step: float,
+                   travel_per_tick_rad: float, skip_ticks: int, relevant_nm: float
+                   ) -> dict[str, float] | None:
+    """The relaxation length (rad) of one segment's torque, or None if it shows none.
+
+    The model is a first-order memory: a state x (in log speed) that relaxes over travel s,
+    with length L, towards its steady value at the *measured* speed, dx/ds = -(x + r - 1)/L
+    where r is ``speed_ratio`` (measured over reference speed, tick by tick), starting at
+    x(0) = -``log_step`` (the speed step the segment was reached by, from a settled
+    state), and a torque smooth in it: F = F_inf + S·x + B·x² (least squares: grid on L,
+    linear in the rest; block means after ``skip_ticks``). Any smooth such memory relaxes
+    so, whatever its law. The measured speed matters: a friction that rises as the contact
+    ages slows the shaft until the speed loop catches up, and the slower shaft ages its
+    contact faster, so that in closed loop the torque relaxes over less than L (by about
+    S over the loop's integral gain). Accepted when the length lies inside the grid and
+    within the segment's travel, and the fitted change is both relevant (at least
+    ``relevant_nm``) and ten times the scatter of the residual's block means."""
+    if travel_per_tick_rad <= 0.0 or not math.isfinite(log_step) or log_step <= 0.0:
+        return None
+    block = max(1, len(torque_nm) // RELAXATION_SAMPLES)
+    n = len(torque_nm) // block
+    first = -(-skip_ticks // block)
+    if n - first < 4 * SETTLE_BLOCKS:
+        return None
+    means = torque_nm[:n * block].reshape(n, block).mean(axis=1)
+    slip = speed_ratio[:n * block].reshape(n, block).mean(axis=1) - 1.0
+    step = block * travel_per_tick_rad
+    span = n * step
+    lengths = RELAXATION_GRID * span
+    q = np.exp(-step / lengths)
+    state = np.empty((len(lengths), n))
+    state[:, 0] = -log_step * np.sqrt(q)  # at the first block's middle
+    for k in range(1, n):  # exact for a speed held over each block, vectorised over L
+        state[:, k] = q * state[:, k - 1] - (1.0 - q) * slip[k - 1]
+    start = first
+    for _ in range(5):
+        f = means[start:]
+        costs, fits = [], []
+        for k in range(len(lengths)):
+            x = state[k, start:]
+            a = np.column_stack([np.ones_like(x), x, x * x])
+            coef, *_ = np.linalg.lstsq(a, f, rcond=None)
+            costs.append(float(np.sum((f - a @ coef) ** 2)))
+            fits.append((coef, a))
+        k = int(np.argmin(costs))
+        coef, a = fits[k]
+        length = float(lengths[k])
+        if 0 < k < len(lengths) - 1:  # the vertex of a parabola through the three, in log L
+            c0, c1, c2 = costs[k - 1:k + 2]
+            curvature = c0 - 2.0 * c1 + c2
+            if curvature > 0.0:
+                ratio = float(lengths[k + 1] / lengths[k])
+                length *= ratio ** (0.5 * (c0 - c2) / curvature)
+        moved = max(first, int(RELAXATION_FIT_FROM * length / step))
+        if moved > n // 2:
+            return None
+        if moved == start:
+            break
+        start = moved
+    if k < 2 or k > len(lengths) - 3 or length > span:
+        return None
+    model = a @ coef
+    m = len(f) // SETTLE_BLOCKS * SETTLE_BLOCKS
+    scatter = float(np.std((f - model)[len(f) - m:].reshape(SETTLE_BLOCKS, -1).mean(axis=1)))
+    change = abs(float(model[0] - model[-1]))
+    if change < max(relevant_nm, 10.0 * scatter):
+        return None
+    return {"length_rad": length, "change_nm": change, "scatter_nm": scatter,
+            "sensitivity_nm": float(coef[1])}
+
+
+def relaxation_length(points: list[dict[str, Any]]) -> float | None:
+    """A direction's relaxation length (rad): the median of its points' accepted fits, None
+    if there is none (no memory resolved: shorter than the loop's own transient, or no
+    point where the torque depends on it)."""
+    lengths = [p["relaxation_rad"] for p in points if p["relaxation_rad"] is not None]
+    return float(np.median(lengths)) if lengths else None
 
 
 def _run_through(flags: np.ndarray, k: int) -> int:
@@ -755,14 +1073,10 @@ def fit_direction(points: list[dict[str, Any]], breakaway: dict[str, Any],
              if p["friction_nm"] - line["f_k"] - line["m_v"] * p["speed_rad_s"] >= rise]
     if len(risen) < o.min_rise_points:
         details["omega_s_method"] = None
-        unsteady = details["unsteady_points"]
         details["omega_s_reason"] = (
             f"not identified: {len(risen)} steady sweep point(s) above the eq 9 line by "
             f"{o.rise_fraction:.0%} of f_max - f_k, {o.min_rise_points} needed, so the "
-            "Stribeck rise was not seen; "
-            + (f"not sliding steadily at {', '.join(f'{v:.2g}' for v in unsteady)} rad/s (the "
-               "speed loop stick-slips or rings there)" if unsteady
-               else "every point slid steadily: omega_s may lie below the slowest sweep speed"))
+            f"Stribeck rise was not seen; {_unsteady_summary(points)}")
         return friction, details
     inter = stribeck_by_intersection(pts, f_max, line["f_k"], line["m_v"])
     fit = stribeck_by_fit(pts)
@@ -779,6 +1093,24 @@ def fit_direction(points: list[dict[str, Any]], breakaway: dict[str, Any],
                            f"({scores[chosen] * 1e3:.3f} mN·m)"),
     })
     return friction, details
+
+
+def _unsteady_summary(points: list[dict[str, Any]]) -> str:
+    """Why the sweep points that were left out of the fits were, in a sentence."""
+    unsteady = [p for p in points if not p["steady"]]
+    if not unsteady:
+        return "every point slid steadily: omega_s may lie below the slowest sweep speed"
+    speeds = ", ".join(f"{p['reference_rad_s']:.2g}" for p in unsteady)
+    reasons = [f"{p['reference_rad_s']:.2g} rad/s: {p['reason']}" for p in unsteady
+               if p.get("reason")]
+    text = f"not sliding steadily at {speeds} rad/s"
+    if not reasons:
+        return text + " (the speed loop stick-slips or rings there)"
+    text += f" ({'; '.join(reasons)})"
+    if any("stick-slip" in r for r in reasons):
+        text += ("; the speed loop stick-slips on this curve: a stiffer loop, or a given "
+                 "omega_s")
+    return text
 
 
 def fit_both_directions(points: dict[str, list[dict[str, Any]]],

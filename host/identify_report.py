@@ -107,12 +107,15 @@ def write_sweep_csv(result: dict[str, Any], path: Path) -> None:
     with path.open("w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
         w.writerow(["direction", "reference_rad_s", "speed_rad_s", "friction_nm",
-                    "torque_std_nm", "min_speed_rad_s", "steady"])
+                    "torque_std_nm", "min_speed_rad_s", "steady", "settled",
+                    "lead_travel_rad", "relaxation_rad", "reason"])
         for direction in ("cw", "ccw"):
             for p in result["_sweep"]["points"][direction]:
                 w.writerow([direction, p["reference_rad_s"], p["speed_rad_s"],
                             p["friction_nm"], p["torque_std_nm"], p["min_speed_rad_s"],
-                            int(p["steady"])])
+                            int(p["steady"]), int(p.get("settled", p["steady"])),
+                            p.get("lead_travel_rad", ""), p.get("relaxation_rad") or "",
+                            p.get("reason") or ""])
 
 
 def write_plots(result: dict[str, Any], out: Path) -> list[Path]:
