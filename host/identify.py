@@ -168,7 +168,7 @@ class IdentifyOptions:
     reached by, at one e-fold per measured relaxation length of travel."""
     max_segment_s: float = 30.0
     """Longest sweep segment (s), re-runs included."""
-    sweep_rounds: int = 2
+    sweep_rounds: int = 3
     """Sequences of re-runs at most, after the first pass."""
     steady_tolerance: float = 0.1
     """A sweep point counts when its mean speed is within 10 % of the reference (steady
@@ -467,6 +467,7 @@ class Identifier:
         report["details"]["sweep_reruns"] = sweep["rerun_points"]
         report["details"]["sweep_rounds"] = sweep["rounds"]
         report["details"]["memory_relaxation_fits_rad"] = sweep["relaxation_fits_rad"]
+        report["details"]["memory_relaxation_at_least_rad"] = sweep["relaxation_at_least_rad"]
         for d in directions:
             report["details"][d]["presliding"] = {k: presliding[d][k] for k in (
                 "loading", "unloading", "curve")}
@@ -573,8 +574,9 @@ def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings:
 
     Returns ``points`` (per direction, by speed: each point's latest run), ``traces`` (one
     per sequence), ``rerun_points`` (re-runs, all rounds), ``rounds``, ``relaxation_rad``
-    (the measured relaxation length per direction, None where none was resolved) and
-    ``relaxation_fits_rad`` (every per-point length that went into it)."""
+    (the measured relaxation length per direction, None where none was resolved),
+    ``relaxation_at_least_rad`` (where only a lower bound was: a memory longer than every
+    segment) and ``relaxation_fits_rad`` (every per-point length)."""
     o = options
 
     def first_segment(direction: str, sign: int, v: float) -> SweepSegment:
@@ -612,9 +614,11 @@ def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings:
     traces = []
     reruns = 0
     relaxation: dict[str, float | None] = {"cw": None, "ccw": None}
+    bounded = {"cw": True, "ccw": True}
     for round_ in range(o.sweep_rounds + 1):
         if round_ > 0:
-            plan = _rerun_plan(list(latest.values()), relaxation, scalings, o, stribeck)
+            plan = _rerun_plan(list(latest.values()), relaxation, bounded, scalings, o,
+                               stribeck)
             if not any(s.measured for s in plan):
                 break
             reruns += sum(s.measured for s in plan)
@@ -625,21 +629,24 @@ def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings:
             latest[(point["direction"], point["reference_rad_s"])] = point
             history[point["direction"]].append(point)
         relaxation = {d: relaxation_length(history[d]) for d in history}
+        bounded = {d: not any(p["relaxation_rad"] for p in history[d]) for d in history}
         for point in latest.values():
             judge_sweep_point(point, relaxation[point["direction"]], o)
     else:  # the rounds are used up: would any point still have run longer?
-        _rerun_plan(list(latest.values()), relaxation, scalings, o, stribeck)
+        _rerun_plan(list(latest.values()), relaxation, bounded, scalings, o, stribeck)
     for point in latest.values():
         if not point["settled"]:
-            point["reason"] += ("; it could not run longer (max_segment_s, the travel limit)"
-                                if point.get("longest") else
-                                f"; no re-run left (sweep_rounds {o.sweep_rounds})")
+            point["reason"] += (", at the longest segment allowed" if point.get("longest")
+                                else ", no re-run left")
     points = {d: sorted((p for p in latest.values() if p["direction"] == d),
                         key=lambda p: p["reference_rad_s"]) for d in ("cw", "ccw")}
     fits = {d: [p["relaxation_rad"] for p in history[d] if p["relaxation_rad"] is not None]
             for d in history}
+    resolved = {d: relaxation[d] if fits[d] else None for d in history}
     return {"points": points, "trace": traces[0], "traces": traces, "rerun_points": reruns,
-            "rounds": len(traces) - 1, "relaxation_rad": relaxation,
+            "rounds": len(traces) - 1, "relaxation_rad": resolved,
+            "relaxation_at_least_rad": {d: None if fits[d] else relaxation[d]
+                                        for d in history},
             "relaxation_fits_rad": fits}
 
 
@@ -669,9 +676,13 @@ speed: a contact that rested is far older than its steady state at any sweep spe
 SETTLE_BLOCKS = 8
 """A point's window is cut into this many blocks to estimate the noise of its torque mean."""
 RERUN_LENGTH_MARGIN = 1.25
-"""Re-runs are planned for a relaxation length this much longer than the one measured so
-far: the estimate moves as points are added, and a re-run that misses by a few per cent
-would be lost."""
+"""A re-run's travel before its window (the contact state's part) and its window are
+planned for a relaxation length this much longer than the one measured so far: the
+estimate moves as points are added, and a re-run that misses the criterion by a few per
+cent would be lost..."""
+RERUN_BOUND_MARGIN = 2.0
+"""...and twice the lower bound where only one is known (a memory longer than every
+segment so far): each round then doubles the travel until the relaxation is resolved."""
 RELAXATION_SKIP_S = 0.05
 """The relaxation fit skips each segment's first 50 ms: the speed loop's own step response
 (a few milliseconds at the reference's 76 Hz loop), not the friction's memory."""
@@ -748,6 +759,7 @@ def _sweep_point(trace: RunTrace, at: int, segment: SweepSegment, scalings: Scal
                          o.settle_fraction * abs(friction))
     if fit is not None and fit["length_rad"] < v * RELAXATION_MIN_S:
         fit = None
+    exact = fit is not None and not fit["at_least"]
     return {
         "direction": segment.direction,
         "speed_rad_s": float(np.mean(speeds)),
@@ -761,7 +773,8 @@ def _sweep_point(trace: RunTrace, at: int, segment: SweepSegment, scalings: Scal
         "start_log_step": log_step,
         "lead_travel_rad": carried_rad + segment.lead_ticks * step,
         "window_travel_rad": segment.window_ticks * step,
-        "relaxation_rad": None if fit is None else fit["length_rad"],
+        "relaxation_rad": fit["length_rad"] if exact else None,
+        "relaxation_at_least_rad": fit["length_rad"] if fit and not exact else None,
         "relaxation_fit": fit,
         "duration_ticks": segment.ticks,
         "lead_ticks": segment.lead_ticks,
@@ -798,20 +811,19 @@ def judge_sweep_point(point: dict[str, Any], relaxation_rad: float | None,
                  + 3.0 * factor * point["drift_standard_error_nm"])
     reasons = []
     if point["lead_travel_rad"] < needed:
-        reasons.append(f"travelled {point['lead_travel_rad'] / relaxation_rad:.1f} of the "
-                       f"{needed / relaxation_rad:.1f} relaxation lengths it needs before its "
-                       "window (the friction's memory had not caught up)")
+        reasons.append(f"memory not caught up ({point['lead_travel_rad'] / relaxation_rad:.1f}"
+                       f" of {needed / relaxation_rad:.1f} relaxation lengths before the window)")
     elif residual > tolerance:
-        reasons.append(f"its torque was still relaxing ({residual * 1e3:.2f} mN·m left, "
+        reasons.append(f"torque still relaxing ({residual * 1e3:.2f} mN·m left, "
                        f"{tolerance * 1e3:.2f} allowed)")
     settled = not reasons
     if point["min_speed_rad_s"] <= 0.0:
         reasons.append("the shaft stopped (stick-slip)")
     elif point["torque_std_nm"] > o.steady_torque_spread * abs(friction):
-        reasons.append(f"its torque swung by {point['torque_std_nm'] / abs(friction):.0%} "
-                       "of its mean (the loop rings)")
+        reasons.append(f"torque swung {point['torque_std_nm'] / abs(friction):.0%} of its "
+                       "mean (the loop rings)")
     if abs(point["speed_rad_s"] - v) > o.steady_tolerance * v:
-        reasons.append(f"its mean speed was {point['speed_rad_s'] / v - 1.0:+.0%} off")
+        reasons.append(f"mean speed {point['speed_rad_s'] / v - 1.0:+.0%} off")
     point.update({"lead_needed_rad": needed, "residual_nm": residual,
                   "settle_tolerance_nm": tolerance, "settled": settled,
                   "steady": not reasons, "reason": "; ".join(reasons) or None})
@@ -819,8 +831,8 @@ def judge_sweep_point(point: dict[str, Any], relaxation_rad: float | None,
 
 
 def _rerun_plan(points: list[dict[str, Any]], relaxation: dict[str, float | None],
-                scalings: Scalings, o: IdentifyOptions, stribeck: list[float]
-                ) -> list[SweepSegment]:
+                bounded: dict[str, bool], scalings: Scalings, o: IdentifyOptions,
+                stribeck: list[float]) -> list[SweepSegment]:
     """The next sequence: each direction's unsettled points that can run longer, stepping
     down in speed after a run-in at that direction's fastest Stribeck speed (where the
     memory forgets quickest), each long enough (:func:`_longer_segment`) from the point
@@ -830,6 +842,8 @@ def _rerun_plan(points: list[dict[str, Any]], relaxation: dict[str, float | None
         todo = sorted((p for p in points if p["direction"] == direction and not p["settled"]),
                       key=lambda p: -p["reference_rad_s"])
         length = relaxation[direction]
+        if length is not None and bounded[direction]:  # only a lower bound: twice it
+            length *= RERUN_BOUND_MARGIN
         chain: list[SweepSegment] = []
         top = max(stribeck[0], todo[0]["reference_rad_s"]) if todo else 0.0
         before: float | None = None  # the run-in, from rest
@@ -856,10 +870,13 @@ def _longer_segment(point: dict[str, Any], before_rad_s: float | None,
     through the run-in at its own speed), or None if it cannot run longer than it did
     (``max_segment_s``, the travel limit).
 
-    With a measured relaxation length L: a lead that brings the contact state within
-    ``settle_state_fraction`` from this predecessor, and at least the lead it had plus what
-    its left-over relaxation needs to fall to half the settle fraction (it shrinks by e per
-    L); a window of at least L and of half ``segment_s``. Without one: three times as long
+    With a relaxation length L: a lead that brings the contact state within
+    ``settle_state_fraction`` from this predecessor (planned for RERUN_LENGTH_MARGIN·L), and
+    long enough for the torque's whole relaxation (the change its fit saw plus the
+    residual) to fall to half the settle fraction (it shrinks by e per L; more if this
+    predecessor is a bigger step away), or, if its residual was sound, at least the lead it
+    had plus what that residual needs; a window of RERUN_LENGTH_MARGIN·L and at least half
+    ``segment_s``. Without one: three times as long
     (more averaging for a torque that swung)."""
     v = point["reference_rad_s"]
     sign = 1 if point["direction"] == "cw" else -1
@@ -867,17 +884,21 @@ def _longer_segment(point: dict[str, Any], before_rad_s: float | None,
     longest = min(scalings.ticks(o.max_segment_s), int(o.max_travel_rad / step))
     half = scalings.ticks(0.5 * o.segment_s)
     if relaxation_rad:
-        length = RERUN_LENGTH_MARGIN * relaxation_rad
+        length = relaxation_rad
         log_step = start_log_step(before_rad_s, sign, v)
-        lead = length * math.log(max(log_step / o.settle_state_fraction, 1.0))
-        if point["lead_travel_rad"] >= point["lead_needed_rad"]:
-            target = 0.5 * o.settle_fraction * abs(point["friction_nm"])
-            left = max(point["residual_nm"], target)
+        gate = RERUN_LENGTH_MARGIN * length * math.log(max(log_step / o.settle_state_fraction,
+                                                           1.0))
+        further = math.log(max(log_step / point["start_log_step"], 1.0))  # a bigger step
+        target = 0.5 * o.settle_fraction * abs(point["friction_nm"])
+        # the torque's whole relaxation: what the segment showed plus what was left
+        fit = point["relaxation_fit"]
+        relaxing = (fit["change_nm"] if fit else 0.0) + point["residual_nm"]
+        lead = max(gate, length * (math.log(max(relaxing, target) / target) + further))
+        if point["lead_travel_rad"] >= point["lead_needed_rad"]:  # its residual is sound
             lead = max(lead, point["lead_travel_rad"] + length * (
-                math.log(left / target) + math.log(max(log_step / point["start_log_step"],
-                                                       1.0))))
+                math.log(max(point["residual_nm"], target) / target) + further))
         lead_ticks = max(half, math.ceil(lead / step))
-        window_ticks = max(half, math.ceil(length / step))
+        window_ticks = max(half, math.ceil(RERUN_LENGTH_MARGIN * length / step))
     else:
         lead_ticks = window_ticks = 3 * point["duration_ticks"] // 2
     if lead_ticks + window_ticks > longest:
@@ -918,9 +939,11 @@ def relaxation_fit(torque_nm: np.ndarray, speed_ratio: np.ndarray, log_step: flo
     so, whatever its law. The measured speed matters: a friction that rises as the contact
     ages slows the shaft until the speed loop catches up, and the slower shaft ages its
     contact faster, so that in closed loop the torque relaxes over less than L (by about
-    S over the loop's integral gain). Accepted when the length lies inside the grid and
-    within the segment's travel, and the fitted change is both relevant (at least
-    ``relevant_nm``) and ten times the scatter of the residual's block means."""
+    S over the loop's integral gain). Accepted when the fitted change is both relevant (at
+    least ``relevant_nm``) and ten times the scatter of the residual's block means, and the
+    length is not at the grid's short end; a length beyond the segment's travel is
+    reported as that travel with ``at_least`` set: a memory longer than the segment, still
+    relaxing at its end."""
     if travel_per_tick_rad <= 0.0 or not math.isfinite(log_step) or log_step <= 0.0:
         return None
     block = max(1, len(torque_nm) // RELAXATION_SAMPLES)
@@ -951,6 +974,8 @@ def relaxation_fit(torque_nm: np.ndarray, speed_ratio: np.ndarray, log_step: flo
         k = int(np.argmin(costs))
         coef, a = fits[k]
         length = float(lengths[k])
+        if k > len(lengths) - 3 or length > span:
+            break  # longer than the segment: fitted from its start, a lower bound
         if 0 < k < len(lengths) - 1:  # the vertex of a parabola through the three, in log L
             c0, c1, c2 = costs[k - 1:k + 2]
             curvature = c0 - 2.0 * c1 + c2
@@ -963,24 +988,30 @@ def relaxation_fit(torque_nm: np.ndarray, speed_ratio: np.ndarray, log_step: flo
         if moved == start:
             break
         start = moved
-    if k < 2 or k > len(lengths) - 3 or length > span:
+    if k < 2:
         return None
+    bound = k > len(lengths) - 3 or length > span
     model = a @ coef
     m = len(f) // SETTLE_BLOCKS * SETTLE_BLOCKS
     scatter = float(np.std((f - model)[len(f) - m:].reshape(SETTLE_BLOCKS, -1).mean(axis=1)))
     change = abs(float(model[0] - model[-1]))
     if change < max(relevant_nm, 10.0 * scatter):
         return None
-    return {"length_rad": length, "change_nm": change, "scatter_nm": scatter,
-            "sensitivity_nm": float(coef[1])}
+    return {"length_rad": span if bound else length, "at_least": bound, "change_nm": change,
+            "scatter_nm": scatter, "sensitivity_nm": float(coef[1])}
 
 
 def relaxation_length(points: list[dict[str, Any]]) -> float | None:
-    """A direction's relaxation length (rad): the median of its points' accepted fits, None
-    if there is none (no memory resolved: shorter than the loop's own transient, or no
-    point where the torque depends on it)."""
-    lengths = [p["relaxation_rad"] for p in points if p["relaxation_rad"] is not None]
-    return float(np.median(lengths)) if lengths else None
+    """A direction's relaxation length (rad): the median of its points' fitted lengths; if
+    none was resolved, the median of the lower bounds (points still relaxing at the end
+    of their segment: the memory is at least that long); None if neither (no memory
+    resolved: shorter than the loop's own transient, or no point whose torque depends on
+    it)."""
+    for key in ("relaxation_rad", "relaxation_at_least_rad"):
+        lengths = [p[key] for p in points if p[key] is not None]
+        if lengths:
+            return float(np.median(lengths))
+    return None
 
 
 def _run_through(flags: np.ndarray, k: int) -> int:

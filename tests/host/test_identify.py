@@ -12,10 +12,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware_sim.platform.config import platform_from_mapping, reference_platform
+from firmware_sim.platform.config import load_platform, platform_from_mapping, reference_platform
 from host.cli import main
+from host.cosim_runner import identify_on_cosim
 from host.embedded import EmbeddedEmulator
 from host.identify import (
+    REST_LOG_STEP,
     Identifier,
     IdentifyOptions,
     _run_through,
@@ -25,15 +27,17 @@ from host.identify import (
     fit_both_directions,
     fit_direction,
     fit_line,
-    identify,
+    judge_sweep_point,
     macroscopic_motion_tick,
     parse_omega_s_pair,
     presliding_stiffness,
+    relaxation_fit,
+    residual_factor,
     stribeck_by_fit,
     stribeck_by_intersection,
     torque_settling,
 )
-from host.identify_report import presliding_truth
+from host.identify_report import friction_truth, presliding_truth
 from host.image_builder import build_controller_image
 from host.params import ControllerParams, load_params
 from host.sequence import Rig, RunTrace
@@ -69,16 +73,33 @@ def _check(result: dict, truth: dict) -> None:
             assert result[d][key] == pytest.approx(truth[d][key], rel=tol), (d, key)
 
 
-def test_reference_platform_within_tolerance(reference_params: ControllerParams) -> None:
-    cfg = reference_platform().with_base("none")
+LOW_STRIBECK = {"friction": {"cw": {"omega_s": 0.0005}, "ccw": {"omega_s": 0.0008}}}
+"""The low-Stribeck platform: its excess only shows below 1 mrad/s, where a memory of 2 mrad
+takes seconds to catch up (ω_s was not identified cw when points lasted 0.8 s)."""
+
+
+def _platform(name: str):
+    if name == "reference":
+        return reference_platform()
+    if name == "low Stribeck":
+        return platform_from_mapping(LOW_STRIBECK)
+    return load_platform(DATA / f"{name}_platform.toml")
+
+
+@pytest.mark.parametrize("name", ["reference", "low Stribeck", "memory"])
+def test_identification_on_the_cosimulation_within_tolerance(
+        name: str, reference_params: ControllerParams) -> None:
+    """``fcpid identify``'s tests and fits on the co-simulation (the bus carries the same
+    values at telemetry resolution): the friction within tolerance, the pre-sliding, the
+    memory's slip distance per direction (0.5 and 4 mrad on the memory platform) within
+    10 %, and t_yh from macroscopic motion."""
+    cfg = _platform(name).with_base("none")
     tuned = ziegler_nichols(reference_params, cfg).params
-    image = build_controller_image(tuned.with_features(FeatureFlag.pid_baseline()))
-    with EmbeddedEmulator(cfg, {1: image}) as emu, emu.client(1) as client:
-        result = identify(client)
-    truth = {d: vars(getattr(cfg.friction, d)) for d in ("cw", "ccw")}
-    _check(result, truth)
+    factory = build_controller_image(tuned.with_features(FeatureFlag.pid_baseline()))
+    result = identify_on_cosim(factory, cfg)
+    assert "error" not in result
+    _check(result, friction_truth(cfg))
     assert result["lambda_j"] > 0 and result["f_yh"] == 0.99
-    assert result["sim_time_s"] > 30
     truth_ps = presliding_truth(cfg)
     for d in ("cw", "ccw"):
         ps = result["presliding"][d]
@@ -88,7 +109,10 @@ def test_reference_platform_within_tolerance(reference_params: ControllerParams)
         # the shaft crosses the range and creeps before it slides: beyond f_max/stiffness
         assert ps["breakaway_displacement_rad"] > ps["range_rad"]
         assert result["memory_relaxation_rad"][d] == pytest.approx(
-            cfg.memory.slip_distance_cw_rad, rel=0.3)
+            truth_ps[d]["memory_slip_rad"], rel=0.1), d
+        stribeck = [p for p in result["_sweep"]["points"][d]
+                    if p["reference_rad_s"] < IdentifyOptions().linear_from_rad_s]
+        assert all(p["steady"] for p in stribeck), [p["reason"] for p in stribeck]
     # t_yh ends at macroscopic motion, far beyond the ~2 ms an elastic deflection takes to
     # cross the speed threshold
     assert min(run["t_yh_s"] for run in result["details"]["startup"]) > 0.02
@@ -223,6 +247,11 @@ def test_a_point_that_sticks_and_surges_is_not_steady(pid_image: ControllerImage
             assert p["steady"] is not surges, (direction, p["reference_rad_s"])
             assert p["speed_rad_s"] == pytest.approx(p["reference_rad_s"], rel=0.1)
             assert (p["min_speed_rad_s"] <= 0.0) is surges
+            assert p["settled"]  # its torque held: it is the motion that fails
+    _, details = fit_direction(points["cw"], {"f_max": 0.3}, options)
+    for v in sorted(surging):
+        assert f"{v:.2g} rad/s: the shaft stopped (stick-slip)" in details["omega_s_reason"]
+    assert "the speed loop stick-slips on this curve" in details["omega_s_reason"]
 
 
 def _sweep_points(steady: Callable[[float], bool]) -> list[dict]:
@@ -369,61 +398,183 @@ def test_presliding_stiffness_needs_two_count_changes() -> None:
     assert presliding_stiffness(torque, travel, COUNT_RAD)["stiffness_nm_per_rad"] is None
 
 
-def test_a_relaxing_torque_has_not_settled_and_shows_its_relaxation_length() -> None:
+@pytest.mark.parametrize("lengths", [0.5, 1.0, 2.0])
+def test_a_window_s_drift_extrapolates_to_the_relaxation_it_still_holds(lengths: float) -> None:
+    """A torque relaxing as e^(-s/L) over a window of travel W: the drift between its halves
+    times residual_factor is the relaxation its mean still holds, for any W up to 2 L."""
+    relaxation, ticks = 1e-3, 4000
+    travel = np.arange(ticks) * (lengths * relaxation / ticks)
+    window = 0.2 + 0.01 * np.exp(-travel / relaxation)
+    drift, _ = torque_settling(window)
+    factor = residual_factor(lengths * relaxation, relaxation)
+    assert -factor * drift == pytest.approx(np.mean(window) - 0.2, rel=0.01)  # decaying
+    assert factor >= 1.0
+    # a long window's drift excuses no more than itself; without a memory nothing to add
+    assert residual_factor(8 * relaxation, relaxation) == 1.0
+    assert residual_factor(relaxation, None) == 1.0
+
+
+def test_a_window_s_drift_is_judged_against_its_own_noise() -> None:
     rng = np.random.default_rng(2)
-    ticks, speed = 4000, 0.0005
-    travel = np.arange(ticks) * speed * 1e-3
-    noise = rng.normal(0.0, 0.5e-3, ticks)
-    relaxing = 0.2 + 0.02 * np.exp(-travel / 1e-3) + noise  # L = 1 mrad: the window 1-2 mrad
-    drift, tolerance, relaxation = torque_settling(relaxing[ticks // 2:], speed * 1e-3, 0.005)
-    assert abs(drift) > tolerance
-    assert relaxation == pytest.approx(1e-3, rel=0.2)
-    flat = 0.2 + noise
-    drift, tolerance, relaxation = torque_settling(flat[ticks // 2:], speed * 1e-3, 0.005)
-    assert abs(drift) <= tolerance and relaxation is None
-    trend = 0.2 + np.linspace(0.0, 0.01, ticks // 2)  # a trend is not noise
-    drift, tolerance, _ = torque_settling(trend, speed * 1e-3, 0.005)
-    assert abs(drift) > tolerance
+    flat = 0.2 + rng.normal(0.0, 0.5e-3, 2000)
+    drift, standard_error = torque_settling(flat)
+    assert abs(drift) <= 3.0 * standard_error
+    trend = 0.2 + np.linspace(0.0, 0.01, 2000)  # a trend is not noise
+    drift, standard_error = torque_settling(trend)
+    assert drift == pytest.approx(0.005, rel=0.01) and standard_error < 1e-4
 
 
-class _MemoryRunner(_EchoRunner):
-    """Every speed is met at once; the torque relaxes from the previous segment's steady
-    value to this one's over RELAXATION_RAD of travel, as friction with memory does."""
+def _judged(lead_rad: float, relaxation_rad: float | None, log_step: float = math.log(1.6),
+            drift_nm: float = 0.0) -> dict:
+    """A point that slid steadily at 1 mrad/s, 0.2 N·m, judged with ``relaxation_rad``."""
+    point = {"reference_rad_s": 1e-3, "speed_rad_s": 1e-3, "min_speed_rad_s": 8e-4,
+             "friction_nm": 0.2, "torque_std_nm": 1e-3, "torque_drift_nm": drift_nm,
+             "drift_standard_error_nm": 1e-4, "start_log_step": log_step,
+             "lead_travel_rad": lead_rad, "window_travel_rad": 2e-3}
+    return judge_sweep_point(point, relaxation_rad, IdentifyOptions())
 
-    RELAXATION_RAD = 1e-3
+
+def test_a_point_settles_only_once_its_memory_has_caught_up() -> None:
+    """However flat its torque, a point has not settled before it travelled far enough for
+    the contact state to come within 10 % of its steady value from the speed step it was
+    reached by: ln(ln 1.6 / 0.1) = 1.55 relaxation lengths, 4.2 from rest."""
+    early = _judged(2e-3, 2e-3)
+    assert not early["settled"] and not early["steady"]
+    assert early["reason"] == ("memory not caught up (1.0 of 1.5 relaxation lengths before "
+                               "the window)")
+    assert _judged(3.2e-3, 2e-3)["steady"]
+    assert not _judged(3.2e-3, 2e-3, log_step=REST_LOG_STEP)["settled"]
+    assert _judged(8.5e-3, 2e-3, log_step=REST_LOG_STEP)["settled"]
+    assert _judged(2e-3, None)["steady"]  # no memory resolved: no travel asked for
+    # a drift of 1 mN·m over a window of one relaxation length leaves about twice that
+    relaxing = _judged(4e-3, 2e-3, drift_nm=1e-3)
+    assert not relaxing["settled"]
+    assert relaxing["residual_nm"] == pytest.approx(residual_factor(2e-3, 2e-3) * 1e-3)
+    assert relaxing["reason"].startswith("torque still relaxing (2.04 mN·m left")
+
+
+def _aging_torque(speed_rad_s: float, start_age_s: float, ticks: int, slip_rad: float,
+                  omega_s: float, f_k: float = 0.107, excess: float = 0.179,
+                  m_v: float = 0.025, period_s: float = 1e-3) -> tuple[np.ndarray, float]:
+    """The emulator's memory law at a held speed: the contact age relaxes over travel,
+    a(s) = L/v + (a0 - L/v)·e^(-s/L), the Stribeck excess seen through it (torque, end age)."""
+    travel = np.arange(1, ticks + 1) * speed_rad_s * period_s
+    age = slip_rad / speed_rad_s + (start_age_s - slip_rad / speed_rad_s) * np.exp(
+        -travel / slip_rad)
+    torque = f_k + excess * np.exp(-(slip_rad / (age * omega_s)) ** 2) + m_v * speed_rad_s
+    return torque, float(age[-1])
+
+
+@pytest.mark.parametrize("slip", [0.5e-3, 2e-3])
+def test_the_relaxation_length_of_speed_steps_across_the_curve(slip: float) -> None:
+    """Steps down in speed by 1.6 on the memory law at a held speed, with the reference
+    loop's torque noise, from the top of the curve to its tail (v/omega_s 0.2 to 2): one
+    fit is within 15 % of the slip distance at most speeds (the curve's inflection can pull
+    one off), their median, which is what a direction reports, within 8 %."""
+    omega_s = 2e-3
+    lengths = []
+    for ratio in (0.2, 0.35, 0.5, 0.7, 1.0, 1.4, 2.0):
+        v = ratio * omega_s
+        ticks = int(min(30.0, max(0.8, 6e-3 / v)) * 1000)
+        torque, _ = _aging_torque(v, slip / (1.6 * v), ticks, slip, omega_s)
+        torque += np.random.default_rng(1).normal(0.0, 0.85e-3, ticks)
+        fit = relaxation_fit(torque, np.ones(ticks), math.log(1.6), v * 1e-3, 50, 1e-3)
+        assert fit is not None and not fit["at_least"]
+        lengths.append(fit["length_rad"])
+    assert sum(abs(x / slip - 1.0) < 0.15 for x in lengths) >= 6, lengths
+    assert float(np.median(lengths)) == pytest.approx(slip, rel=0.08)
+
+
+def test_the_relaxation_length_sees_through_the_speed_loop() -> None:
+    """A PI speed loop holds 1 mrad/s against a friction whose memory state relaxes over
+    0.5 mrad towards its steady value at the *shaft's* speed. The rising friction slows the
+    shaft, the slow shaft ages the contact faster, and the torque relaxes over about a third
+    less; with the measured speed the fit finds the slip distance again."""
+    slip, v, sensitivity, kp, ki, inertia = 0.5e-3, 1e-3, 0.12, 3.6, 630.0, 0.022
+    period, sub, ticks = 1e-3, 10, 3000
+    state = -math.log(1.6)
+    speed, integral = v, 0.2 + sensitivity * state
+    torque, measured = np.empty(ticks), np.empty(ticks)
+    for k in range(ticks):
+        error = v - speed
+        integral += ki * error * period
+        command = kp * error + integral
+        for _ in range(sub):
+            h = period / sub
+            friction = 0.2 + sensitivity * state
+            speed += h * (command - friction) / inertia
+            state -= speed * h / slip * (state + speed / v - 1.0)
+        torque[k], measured[k] = command, speed
+    with_speed = relaxation_fit(torque, measured / v, math.log(1.6), v * period, 50, 1e-3)
+    without = relaxation_fit(torque, np.ones(ticks), math.log(1.6), v * period, 50, 1e-3)
+    assert with_speed["length_rad"] == pytest.approx(slip, rel=0.1)
+    assert without["length_rad"] < 0.8 * slip
+
+
+def test_a_flat_torque_shows_no_relaxation_and_a_slow_one_a_lower_bound() -> None:
+    ticks, v = 4000, 1e-3
+    noise = np.random.default_rng(3).normal(0.0, 0.85e-3, ticks)
+    assert relaxation_fit(0.2 + noise, np.ones(ticks), math.log(1.6), v * 1e-3, 50,
+                          1e-3) is None
+    travel = np.arange(ticks) * v * 1e-3  # 4 mrad of a 40 mrad relaxation
+    slow = relaxation_fit(0.2 + 0.05 * (1.0 - np.exp(-travel / 0.04)) + noise, np.ones(ticks),
+                          math.log(1.6), v * 1e-3, 50, 1e-3)
+    assert slow["at_least"] and slow["length_rad"] == pytest.approx(4e-3, rel=0.01)
+
+
+class _AgingRunner(_EchoRunner):
+    """Every speed held exactly; the friction is the emulator's memory law (2 mrad, from
+    a rested, fully aged contact) on the low-Stribeck curve (omega_s 0.5 mrad/s), with the
+    reference loop's torque noise. Its excess only shows once the contact is nearly as old
+    as its steady age: a short point leaves the torque flat at f_k."""
+
+    SLIP_RAD, OMEGA_S = 2e-3, 5e-4
 
     def run(self, segments: list) -> RunTrace:
         self.segments = segments
-        speed = np.concatenate([np.full(s.duration_ticks, self.scalings.speed_from_q31(s.start))
-                                for s in segments])
-        steady = 0.1 + 0.05 * np.exp(-np.abs(speed) / 0.002)
-        torque = np.empty_like(speed)
-        value, at = 0.15, 0
+        period = self.scalings.period_s
+        age = 30.0 * self.SLIP_RAD / self.OMEGA_S
+        speeds, torques = [], []
         for s in segments:
-            n = s.duration_ticks
-            travel = np.arange(1, n + 1) * abs(speed[at]) * self.scalings.period_s
-            target = steady[at]
-            torque[at:at + n] = target + (value - target) * np.exp(-travel / self.RELAXATION_RAD)
-            value = torque[at + n - 1]
-            at += n
-        torque *= np.sign(speed)
-        return RunTrace(speed, speed, torque, np.zeros_like(speed), self.scalings.period_s)
+            v = self.scalings.speed_from_q31(s.start)
+            speeds.append(np.full(s.duration_ticks, v))
+            if v == 0.0:
+                age += s.duration_ticks * period
+                torques.append(np.zeros(s.duration_ticks))
+                continue
+            torque, age = _aging_torque(abs(v), age, s.duration_ticks, self.SLIP_RAD,
+                                        self.OMEGA_S, period_s=period)
+            torques.append(math.copysign(1.0, v) * torque)
+        speed = np.concatenate(speeds)
+        torque = np.concatenate(torques) + np.random.default_rng(1).normal(
+            0.0, 0.85e-3, len(speed))
+        return RunTrace(speed, speed, torque, np.zeros_like(speed), period)
 
 
-def test_points_that_have_not_settled_are_run_again_longer(pid_image: ControllerImage) -> None:
+@pytest.mark.parametrize("first_travel", [IdentifyOptions().segment_travel_rad, 0.0])
+def test_a_friction_with_memory_is_swept_until_its_torque_settled(
+        pid_image: ControllerImage, first_travel: float) -> None:
+    """On the memory law every Stribeck point ends within 0.6 % of eq 7 and omega_s is
+    found, the memory measured; also from a first pass of 0.8 s points (what hid omega_s
+    before), whose lagging points are run again, longer: there the memory is first seen as
+    a lower bound and the estimate moves as rounds add points, so it takes a round more."""
     scalings = pid_image.header.scalings
-    runner = _MemoryRunner(scalings)
-    sweep = constant_speed_sweep(runner.run, scalings, IdentifyOptions())
-    assert sweep["rerun_points"] > 0
-    assert sweep["relaxation_rad"]["cw"] == pytest.approx(1e-3, rel=0.1)
+    options = IdentifyOptions(segment_travel_rad=first_travel,
+                              sweep_rounds=4 if first_travel == 0.0 else 3)
+    sweep = constant_speed_sweep(_AgingRunner(scalings).run, scalings, options)
     for direction in ("cw", "ccw"):
+        assert sweep["relaxation_rad"][direction] == pytest.approx(2e-3, rel=0.05)
         for p in sweep["points"][direction]:
             v = p["reference_rad_s"]
-            assert p["settled"], (direction, v)
-            steady = 0.1 + 0.05 * math.exp(-v / 0.002)
-            assert abs(p["friction_nm"]) == pytest.approx(steady, rel=0.01), (direction, v)
-            if p.get("rerun"):
-                assert p["duration_ticks"] > scalings.ticks(IdentifyOptions().segment_s)
+            eq7 = 0.107 + 0.179 * math.exp(-(v / 5e-4) ** 2) + 0.025 * v
+            assert p["steady"], (direction, v, p["reason"])
+            assert abs(p["friction_nm"]) == pytest.approx(eq7, rel=0.006), (direction, v)
+        friction, _ = fit_direction(sweep["points"][direction], {"f_max": 0.286}, options)
+        assert friction["omega_s"] == pytest.approx(5e-4, rel=0.05)
+    slow = min(sweep["points"]["cw"], key=lambda p: p["reference_rad_s"])
+    if first_travel == 0.0:
+        assert sweep["rerun_points"] > 0 and slow["round"] > 0
+        assert slow["duration_ticks"] > scalings.ticks(options.segment_s)
 
 
 def test_the_transition_time_ends_at_macroscopic_motion_not_at_elastic_deflection() -> None:
