@@ -73,27 +73,17 @@ def _check(result: dict, truth: dict) -> None:
             assert result[d][key] == pytest.approx(truth[d][key], rel=tol), (d, key)
 
 
-LOW_STRIBECK = {"friction": {"cw": {"omega_s": 0.0005}, "ccw": {"omega_s": 0.0008}}}
-"""The low-Stribeck platform: its excess only shows below 1 mrad/s, where a memory of 2 mrad
-takes seconds to catch up (ω_s was not identified cw when points lasted 0.8 s)."""
-
-
-def _platform(name: str):
-    if name == "reference":
-        return reference_platform()
-    if name == "low Stribeck":
-        return platform_from_mapping(LOW_STRIBECK)
-    return load_platform(DATA / f"{name}_platform.toml")
-
-
-@pytest.mark.parametrize("name", ["reference", "low Stribeck", "memory"])
+@pytest.mark.parametrize("name", ["reference", "low_stribeck", "memory"])
 def test_identification_on_the_cosimulation_within_tolerance(
         name: str, reference_params: ControllerParams) -> None:
     """``fcpid identify``'s tests and fits on the co-simulation (the bus carries the same
     values at telemetry resolution): the friction within tolerance, the pre-sliding, the
     memory's slip distance per direction (0.5 and 4 mrad on the memory platform) within
-    10 %, and t_yh from macroscopic motion."""
-    cfg = _platform(name).with_base("none")
+    10 %, and t_yh from macroscopic motion. On the low-Stribeck platform the excess only
+    shows below 1 mrad/s, where the 2 mrad memory takes seconds to catch up: cw omega_s was
+    not identified while the sweep's points lasted 0.8 s."""
+    cfg = (reference_platform() if name == "reference"
+           else load_platform(DATA / f"{name}_platform.toml")).with_base("none")
     tuned = ziegler_nichols(reference_params, cfg).params
     factory = build_controller_image(tuned.with_features(FeatureFlag.pid_baseline()))
     result = identify_on_cosim(factory, cfg)
