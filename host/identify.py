@@ -53,6 +53,9 @@ exactly those ticks (tick counters), with the encoder reading each tick used (te
      loop). A direction's L is the median of its accepted fits, reported as
      ``memory_relaxation_rad``; none is accepted where no torque relaxed measurably (no
      memory, or one shorter than the loop's own transient), and then no travel is required.
+     A torque still relaxing at the end of its segment only bounds L from below (the
+     segment's travel); with nothing better that bound serves, and re-runs are planned for
+     twice it, so that a memory longer than the first pass cannot pass for none.
    - A point has settled only when (a) its contact state had come within
      ``settle_state_fraction`` of its steady value before the window: the log-speed step it
      was reached by, |ln(v_before/v)|, times e^(-travel/L) (a start from rest or through a
@@ -67,11 +70,12 @@ exactly those ticks (tick counters), with the encoder reading each tick used (te
      2 mrad memory at once. Points that have not settled are run again, in up to
      ``sweep_rounds`` further sequences, each direction stepping down after a run-in at its
      fastest Stribeck speed, each point long enough from the point before it in that
-     sequence for (a), and for its left-over relaxation to shrink (one e-fold per L) to a
-     half the 0.5 % of (b), all planned with L a quarter longer than measured (the
-     estimate moves as points are added), within ``max_segment_s`` and the travel limit. A
-     longer memory than the guess, or a steeper curve, so costs time only where the data
-     shows it. A point still unsettled is left out of the fits with the reason.
+     sequence for (a) (planned with L a quarter longer than measured: the estimate moves as
+     points are added), and for the torque's whole relaxation (what its run showed plus
+     what was left) to shrink, one e-fold per L, to half the 0.5 % of (b); within
+     ``max_segment_s`` and the travel limit. A longer memory than the guess, or a steeper
+     curve, so costs time only where the data shows it. A point still unsettled is left
+     out of the fits with the reason.
 
    Rejected alternatives: a fixed number of relaxation lengths at every point (the slow,
    flat top of the curve would cost as much as its steep part) and approaching each point
@@ -145,7 +149,8 @@ class IdentifyOptions:
     linear_speeds_rad_s: tuple[float, ...] = (0.1, 0.2, 0.35, 0.5, 0.7, 1.0)
     linear_from_rad_s: float = 0.08
     segment_s: float = 0.8
-    """Shortest sweep segment (s); the first pass averages each point over its second half."""
+    """Shortest sweep segment (s): half of it at least before a point's averaging window,
+    half in it."""
     segment_travel_rad: float = 0.006
     """...and the first pass runs each point at least this far (rad): a slow point needs
     travel, not time, for a friction with memory to catch up. 6 mrad is three slip
@@ -845,7 +850,7 @@ def _rerun_plan(points: list[dict[str, Any]], relaxation: dict[str, float | None
         if length is not None and bounded[direction]:  # only a lower bound: twice it
             length *= RERUN_BOUND_MARGIN
         chain: list[SweepSegment] = []
-        top = max(stribeck[0], todo[0]["reference_rad_s"]) if todo else 0.0
+        top = max([*stribeck[:1], todo[0]["reference_rad_s"]]) if todo else 0.0
         before: float | None = None  # the run-in, from rest
         for point in todo:
             if before is None and point["reference_rad_s"] != top:
@@ -876,8 +881,8 @@ def _longer_segment(point: dict[str, Any], before_rad_s: float | None,
     residual) to fall to half the settle fraction (it shrinks by e per L; more if this
     predecessor is a bigger step away), or, if its residual was sound, at least the lead it
     had plus what that residual needs; a window of RERUN_LENGTH_MARGIN·L and at least half
-    ``segment_s``. Without one: three times as long
-    (more averaging for a torque that swung)."""
+    ``segment_s``. Without one: three times as long (more averaging for a torque that
+    swung)."""
     v = point["reference_rad_s"]
     sign = 1 if point["direction"] == "cw" else -1
     step = v * scalings.period_s
