@@ -525,11 +525,11 @@ def presliding_stiffness(torque_nm: np.ndarray, travel_rad: np.ndarray, count_ra
     out: dict[str, Any] = {"points": len(t), "stiffness_nm_per_rad": None,
                            "torque_nm": t.tolist(), "deflection_rad": x.tolist()}
     if len(t) >= 2:
-        slope = float(np.polyfit(t, x, 1)[0])  # rad per N·m
-        if slope > 0:
-            out["stiffness_nm_per_rad"] = 1.0 / slope
-            if len(used) > 2:
-                out["residual_rms_rad"] = float(np.std(x - np.polyval(np.polyfit(t, x, 1), t)))
+        line = np.polyfit(t, x, 1)  # rad per N·m, rad
+        if line[0] > 0:
+            out["stiffness_nm_per_rad"] = 1.0 / float(line[0])
+            if len(t) > 2:  # two points always lie on their line: no residual to report
+                out["residual_rms_rad"] = float(np.std(x - np.polyval(line, t)))
     return out
 
 

@@ -388,6 +388,17 @@ def test_presliding_stiffness_needs_two_count_changes() -> None:
     assert presliding_stiffness(torque, travel, COUNT_RAD)["stiffness_nm_per_rad"] is None
 
 
+def test_a_two_point_stiffness_reports_no_residual() -> None:
+    """Two count changes inside the fitted span give a slope, but no residual: two points
+    always lie on their line."""
+    torque = np.linspace(0.0, 0.1, 1000)
+    travel = np.where(torque > 0.06, 2 * COUNT_RAD, np.where(torque > 0.03, COUNT_RAD, 0.0))
+    result = presliding_stiffness(torque, travel, COUNT_RAD)
+    assert result["points"] == 2 and result["stiffness_nm_per_rad"] == pytest.approx(
+        0.03 / COUNT_RAD, rel=0.01)
+    assert "residual_rms_rad" not in result
+
+
 @pytest.mark.parametrize("lengths", [0.5, 1.0, 2.0])
 def test_a_window_s_drift_extrapolates_to_the_relaxation_it_still_holds(lengths: float) -> None:
     """A torque relaxing as e^(-s/L) over a window of travel W: the drift between its halves
