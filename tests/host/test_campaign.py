@@ -418,7 +418,7 @@ def test_the_platform_file_specs_cover_every_platform_file_in_the_repository() -
     root = Path(__file__).resolve().parents[2]
     with_base = load_spec(root / "docs" / "campaigns" / "platform_files.toml")
     still = load_spec(root / "docs" / "campaigns" / "platform_files_still.toml")
-    assert (len(with_base.cases), len(still.cases)) == (120, 40)
+    assert (len(with_base.cases), len(still.cases)) == (200, 40)
     assert with_base.image.mode == still.image.mode == PER_PLANT
     assert "isolation" in with_base.experiments and "isolation" not in still.experiments
     files = {Path(p.platform_name).name for spec in (with_base, still) for p in spec.plants}

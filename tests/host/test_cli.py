@@ -90,10 +90,19 @@ def test_a_bus_that_cannot_be_opened_is_named_in_the_error(capsys) -> None:
 
 
 def test_bench_writes_json(tmp_path: Path) -> None:
+    """Every figure the README's benchmark table quotes is in the JSON. The full demo it can
+    time is left out (``test_demo`` runs the demo; here it would cost 90 s of suite)."""
     out = tmp_path / "bench.json"
-    assert main(["bench", "--ticks", "2000", "--json", str(out)]) == 0
+    assert main(["bench", "--ticks", "2000", "--skip-demo", "--socketcand-seconds", "0.5",
+                 "--json", str(out)]) == 0
     figures = json.loads(out.read_text())
+    assert figures["ticks"] == 2000 and "demo" not in figures
     assert figures["controller_ticks_per_s"]["fcpid"] > 0
+    assert figures["controller_ticks_per_s"]["pid"] > 0
+    assert figures["cosim"]["realtime_factor"] > 0
+    assert figures["network"]["realtime_factor"] > 0 and 0 < figures["network"]["bus_load"] < 1
+    assert figures["socketcand"]["lost_ticks"] == 0
+    assert {"in_process", "socketcand"} <= set(figures["flash"])
 
 
 def test_platform_check_json_contract(tmp_path: Path) -> None:
