@@ -352,3 +352,64 @@ def run_benchmarks(params: ControllerParams, ticks: int,
             progress("fcpid demo (full, reference platform)")
         results["demo"] = demo_wall_time()
     return results
+
+
+def benchmark_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
+    """(figure, measured value, target) for every figure of a :func:`run_benchmarks`
+    document, in the order ``fcpid bench`` prints them and docs/benchmarks.md lists them."""
+    rows: list[tuple[str, str, str]] = []
+    for name, rate in results["controller_ticks_per_s"].items():
+        rows.append((f"controller tick ({name}), ticks/s", f"{rate:,.0f}",
+                     "≥ 100,000" if name == "fcpid" else ""))
+    c = results.get("c_engine", {})
+    python_rate = results["controller_ticks_per_s"]["fcpid"]
+    for name, rate in c.get("ticks_per_s_per_call", {}).items():
+        rows.append((f"C tick ({name}), one call from Python per tick, ticks/s",
+                     f"{rate:,.0f}", ""))
+    if "ticks_per_s_replay" in c:
+        rate = c["ticks_per_s_replay"]
+        rows.append(("C tick (fcpid) replaying a file, many ticks per call, ticks/s "
+                     f"(× Python: {rate / python_rate:.0f})", f"{rate:,.0f}", "≥ 20 × Python"))
+    co = results["cosim"]
+    rows.append((f"plant + controller at 1 kHz ({co['sub_steps']} sub-steps), × real time",
+                 f"{co['realtime_factor']:.1f}", "≥ 40"))
+    for engine, figure in c.get("cosim", {}).items():
+        rows.append((f"  the same on the {engine} engine, × real time",
+                     f"{figure['realtime_factor']:.1f}", ""))
+    if "cortex_m4" in c:
+        m4 = c["cortex_m4"]
+        images = [k for k, v in m4.items() if isinstance(v, dict)]
+        rows.append(("Cortex-M4 tick (square wave), instructions max / mean: "
+                     + "; ".join(images),
+                     "; ".join(f"{m4[k]['max']} / {m4[k]['mean']:.0f}" for k in images),
+                     "≤ 3,000"))
+        rows.append(("Cortex-M4 program: .text / RAM (data + bss + stack), bytes",
+                     f"{m4['text_bytes']:,} / {m4['ram_bytes']:,}", ""))
+    if "unavailable" in c:
+        rows.append(("C engine", "not installed", c["unavailable"]))
+    net = results["network"]
+    rows.append(("drive + platform nodes, all frames on the simulated bus, FCPID in closed "
+                 "loop, × real time", f"{net['realtime_factor']:.1f}", "≥ 25"))
+    rows.append(("  the same with the drive idle (control law skipped), × real time",
+                 f"{net['idle_realtime_factor']:.1f}", ""))
+    for where, fl in results.get("flash", {}).items():
+        rows.append((f"flash {fl['image_bytes']} bytes ({where.replace('_', ' ')}), KB/s",
+                     f"{fl['bytes_per_s'] / 1e3:.1f}", "≥ 20" if where == "in_process" else ""))
+    if "socketcand" in results:
+        sc = results["socketcand"]
+        rows.append((f"socketcand telemetry, {sc['seconds']:g} s real time: lost ticks / "
+                     "missed deadlines", f"{sc['lost_ticks']} / {sc['missed_deadlines']}", "0"))
+    if "demo" in results:
+        d = results["demo"]
+        rows.append((f"fcpid demo wall time ({d['sim_time_s']:.0f} s simulated), s",
+                     f"{d['elapsed_s']:.1f}", "≤ 120"))
+    return rows
+
+
+def benchmarks_markdown(results: dict[str, Any]) -> str:
+    """The figures of a :func:`run_benchmarks` document as docs/benchmarks.md's table."""
+    lines = [f"Python {results['python']} on {results['machine']}, {results['ticks']:,} ticks "
+             "per tick-rate figure.", "", "| figure | measured | target |", "|---|---|---|"]
+    lines += [f"| {figure.strip()} | {value} | {target} |"
+              for figure, value, target in benchmark_rows(results)]
+    return "\n".join(lines)

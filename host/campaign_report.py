@@ -134,6 +134,13 @@ ROBUSTNESS_HEADER = ("metric", "controller", "median", "p10", "p90", "worst",
                      "better than PID (ties)", "cases")
 
 
+def robustness_table(summary: Mapping[str, Any]) -> str:
+    """The robustness table of a campaign summary (``campaign.json``) in Markdown."""
+    return _table(ROBUSTNESS_HEADER, robustness_rows(summary["statistics"],
+                                                     summary["controllers"],
+                                                     summary["experiments"]))
+
+
 # -- plots ---------------------------------------------------------------------------------
 def _finite(values: Sequence[float]) -> list[float]:
     return [v for v in values if math.isfinite(v)]
@@ -235,8 +242,7 @@ def report_markdown(summary: Mapping[str, Any], rows: Sequence[Mapping[str, str]
               "case are over the plants and seeds. \"Better than PID\" compares each case "
               "with the PID case of the same plant and seed."]
     parts += ["", "## Robustness", "",
-              _table(ROBUSTNESS_HEADER, robustness_rows(summary["statistics"], controllers,
-                                                        experiments))]
+              robustness_table(summary)]
     if result_key(BOUND) in summary["statistics"]:
         parts += ["", "The oracle is not a controller: the PID baseline plus the plant's own "
                   "friction of the previous control period, the bound for any compensation."]

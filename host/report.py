@@ -274,6 +274,12 @@ def study_table(study: str, rows: dict[str, dict[str, Any]]) -> str:
                   [(name, *(cell(e, k) for k in keys)) for name, e in rows.items()])
 
 
+def comparison_markdown(results: dict[str, Any]) -> str:
+    """The controllers against the paper as a Markdown table: the demo report's, and the
+    README's (generated from a recorded demo document)."""
+    return _table(comparison_header(results), comparison_rows(results))
+
+
 def report_markdown(results: dict[str, Any], plots: list[Path]) -> str:
     """The demo report: identification, the comparison table, notes, plots."""
     ident = results.get("identification", {})
@@ -319,7 +325,7 @@ def report_markdown(results: dict[str, Any], plots: list[Path]) -> str:
                               "breakaway travel µrad", "Dahl exponent",
                               "memory mrad (truth)"), rows)]
     parts += ["", "## The controllers against the paper (§5)", "",
-              _table(comparison_header(results), comparison_rows(results))]
+              comparison_markdown(results)]
     parts += ["", "The paper's FCPID isolation figures disagree with each other: 0.08° of 10° "
               "is −41.9 dB, not −44.7 dB. Lower is better in every row."]
     if BOUND in controllers_in(results):
