@@ -1,6 +1,6 @@
 """``fcpid campaign``: robustness over many plants, seeds and controllers, on Dask.
 
-A campaign spec (TOML, see README "Campaigns") names the controllers, the experiments, the
+A campaign spec (TOML, see docs/campaigns.md) names the controllers, the experiments, the
 noise seeds and the plants: platform files, and a grid or a seeded random sample over platform
 parameters (:data:`SCALE_PARAMETERS`, or any key of the platform schema set outright). Every
 case (plant, controller, seed) is one independent co-simulation (:mod:`host.cosim_runner`)

@@ -1,4 +1,4 @@
-"""The C port's cost on a Cortex-M4, over every conformance vector: the README's table.
+"""The C port's cost on a Cortex-M4, over every conformance vector: docs/benchmarks.md's table.
 
     python tools/firmware_costs.py [--json FILE]
 

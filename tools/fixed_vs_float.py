@@ -7,9 +7,9 @@
    2 Q15 LSB + 0.1 % of f_max of that direction.
 2. Whole controller: every closed-loop conformance sequence (tests/vectors) replayed through the
    fixed tick and the float reference with identical inputs (the pre-sliding images too); the
-   command difference is checked against the derived bound (README "Fixed vs float") on ticks
-   where both took the same discrete decisions; ticks where a threshold decision differs are
-   counted and reported.
+   command difference is checked against the derived bound (docs/controller.md, "Fixed vs
+   float") on ticks where both took the same discrete decisions; ticks where a threshold
+   decision differs are counted and reported.
 """
 
 from __future__ import annotations
@@ -121,7 +121,8 @@ def output_bound_nm(image: ControllerImage) -> float:
     """The derived bound on |command_fixed - command_float| with matching decisions (N·m):
     feed-forward tolerance (largest direction), the pre-sliding state's lag
     (:func:`presliding_lag_nm`), and 1 Q15 LSB for the PID terms and the final Q31 -> Q15
-    rounding (README "Fixed vs float" derives the PID share as < 0.5 LSB)."""
+    rounding (docs/controller.md, "Fixed vs float", derives the PID share as < 0.5 LSB).
+    """
     lsb = image.header.scalings.torque_fs_nm / (1 << 15)
     return (max(feedforward_tolerance_nm(image, 1), feedforward_tolerance_nm(image, -1))
             + presliding_lag_nm(image) + lsb)

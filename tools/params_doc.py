@@ -2,7 +2,8 @@
 
     python tools/params_doc.py
 
-Rewrites the README section between the ``params-reference`` markers; a test keeps them equal.
+Rewrites the docs/controller.md section between the ``params-reference`` markers; a test
+keeps them equal.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ def params_table() -> str:
 
 
 if __name__ == "__main__":
-    from tools.readme_sections import write_section
+    from tools import readme_sections
 
-    write_section("params-reference", params_table())
+    readme_sections.write_section("params-reference", params_table(),
+                                  readme_sections.section("params-reference").path)

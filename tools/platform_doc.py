@@ -1,7 +1,7 @@
-"""Generate ``firmware_sim/platform/reference.toml`` and the README platform table from the
-platform schema (the one place the defaults live).
+"""Generate ``firmware_sim/platform/reference.toml`` and the platform table of docs/platform.md
+from the platform schema (the one place the defaults live).
 
-    python tools/platform_doc.py            # rewrite reference.toml and the README table
+    python tools/platform_doc.py            # rewrite reference.toml and the docs/platform.md table
 """
 
 from __future__ import annotations
@@ -43,7 +43,8 @@ def platform_table() -> str:
 
 
 if __name__ == "__main__":
-    from tools.readme_sections import write_section
+    from tools import readme_sections
 
     REFERENCE_PLATFORM_TOML.write_text(reference_toml(), encoding="utf-8")
-    write_section("platform-reference", platform_table())
+    readme_sections.write_section("platform-reference", platform_table(),
+                                  readme_sections.section("platform-reference").path)

@@ -1,11 +1,28 @@
-"""Replace a generated section of a Markdown file (README.md by default) between its
-begin/end markers."""
+"""The generated sections of the project's Markdown files, and their generators.
+
+A generated section lies between ``<!-- NAME:begin ... -->`` and ``<!-- NAME:end -->``. Its
+body comes from the code (a schema, a table function) and, for measured figures, from a
+recorded document in ``docs/results/`` written by the command the section names. A test
+(``tests/test_docs.py``) checks that every section equals its generator's output, so a table
+cannot drift from the code or from the recorded run.
+
+    python tools/readme_sections.py              # rewrite every generated section
+    python tools/readme_sections.py --check      # exit 1 if one is stale
+"""
 
 from __future__ import annotations
 
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-README = Path(__file__).resolve().parent.parent / "README.md"
+ROOT = Path(__file__).resolve().parent.parent
+README = ROOT / "README.md"
+RESULTS = ROOT / "docs" / "results"
 
 
 def generated_section(text: str, name: str) -> tuple[int, int]:
@@ -16,14 +33,145 @@ def generated_section(text: str, name: str) -> tuple[int, int]:
 
 
 def write_section(name: str, body: str, path: Path = README) -> None:
-    """Rewrite the README section ``name`` with ``body``."""
+    """Rewrite the section ``name`` of ``path`` with ``body``."""
     text = path.read_text(encoding="utf-8")
     start, end = generated_section(text, name)
     path.write_text(text[:start] + body.strip() + "\n" + text[end:], encoding="utf-8")
 
 
 def read_section(name: str, path: Path = README) -> str:
-    """The current body of the README section ``name``."""
+    """The current body of the section ``name`` of ``path``."""
     text = path.read_text(encoding="utf-8")
     start, end = generated_section(text, name)
     return text[start:end].strip()
+
+
+def recorded(name: str) -> dict[str, Any]:
+    """A recorded document of ``docs/results/`` (JSON)."""
+    return json.loads((RESULTS / name).read_text(encoding="utf-8"))
+
+
+def _demo_table() -> str:
+    from host.report import comparison_markdown
+
+    return comparison_markdown(recorded("demo.json"))
+
+
+def _friction_drift_table() -> str:
+    from host.campaign_report import robustness_table
+
+    return robustness_table(recorded("friction_drift.json"))
+
+
+def _plant_sample_table() -> str:
+    from host.campaign_report import robustness_table
+
+    return robustness_table(recorded("plant_sample.json"))
+
+
+def _benchmarks_table() -> str:
+    from host.bench import benchmarks_markdown
+
+    return benchmarks_markdown(recorded("bench.json"))
+
+
+def _firmware_costs_table() -> str:
+    from tools.firmware_costs import table
+
+    document = recorded("firmware_costs.json")
+    parts = ", ".join(f"{name} {size}" for name, size in document["code_bytes"].items())
+    return table(document["images"]) + f"\n\n.text by part, bytes: {parts}."
+
+
+def _platform_table() -> str:
+    from tools.platform_doc import platform_table
+
+    return platform_table()
+
+
+def _params_table() -> str:
+    from tools.params_doc import params_table
+
+    return params_table()
+
+
+def _protocol_tables() -> str:
+    from tools.spec_tables import generated
+
+    return generated()
+
+
+@dataclass(frozen=True)
+class Section:
+    """One generated section: where it lives and what writes its body."""
+
+    name: str
+    path: Path
+    body: Callable[[], str]
+    source: str  # what a reader runs to refresh what the body is made from
+
+
+SECTIONS = (
+    Section("demo-results", README, _demo_table,
+            "fcpid demo --out out/demo; cp out/demo/report.json docs/results/demo.json"),
+    Section("friction-drift", ROOT / "docs" / "campaigns.md", _friction_drift_table,
+            "fcpid campaign docs/campaigns/friction_drift.toml --out w; "
+            "cp w/campaign.json docs/results/friction_drift.json"),
+    Section("plant-sample", ROOT / "docs" / "campaigns.md", _plant_sample_table,
+            "fcpid campaign docs/campaigns/plant_sample.toml --out w; "
+            "cp w/campaign.json docs/results/plant_sample.json"),
+    Section("benchmarks", ROOT / "docs" / "benchmarks.md", _benchmarks_table,
+            "fcpid bench --json docs/results/bench.json"),
+    Section("firmware-costs", ROOT / "docs" / "benchmarks.md", _firmware_costs_table,
+            "python tools/firmware_costs.py --json docs/results/firmware_costs.json"),
+    Section("platform-reference", ROOT / "docs" / "platform.md", _platform_table,
+            "the platform schema (firmware_sim/platform/config.py)"),
+    Section("params-reference", ROOT / "docs" / "controller.md", _params_table,
+            "the params schema (host/params.py)"),
+    Section("protocol-tables", ROOT / "protocol" / "SPEC.md", _protocol_tables,
+            "the frame and service definitions (protocol/)"),
+)
+
+
+def section(name: str) -> Section:
+    """The registered section called ``name``."""
+    for s in SECTIONS:
+        if s.name == name:
+            return s
+    raise KeyError(name)
+
+
+def section_problem(s: Section) -> str | None:
+    """Why section ``s`` is not current (its markers or its recorded document missing, or its
+    body stale), or None."""
+    try:
+        current = read_section(s.name, s.path)
+    except (OSError, ValueError):
+        return f"no {s.name} markers in {s.path.relative_to(ROOT)}"
+    try:
+        body = s.body().strip()
+    except OSError as exc:
+        return f"cannot generate {s.name}: {exc} (from {s.source})"
+    if current != body:
+        return f"stale: {s.name} in {s.path.relative_to(ROOT)} (from {s.source})"
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--check", action="store_true",
+                        help="report stale sections (exit 1) instead of rewriting them")
+    args = parser.parse_args(argv)
+    if args.check:
+        problems = [p for p in map(section_problem, SECTIONS) if p]
+        for problem in problems:
+            print(problem)
+        return 1 if problems else 0
+    for s in SECTIONS:
+        write_section(s.name, s.body(), s.path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(ROOT))
+    sys.exit(main())

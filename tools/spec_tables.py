@@ -140,6 +140,7 @@ def generated() -> str:
 
 
 if __name__ == "__main__":
-    from tools.readme_sections import write_section
+    from tools import readme_sections
 
-    write_section("protocol-tables", generated(), SPEC)
+    readme_sections.write_section("protocol-tables", generated(),
+                                  readme_sections.section("protocol-tables").path)

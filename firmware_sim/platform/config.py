@@ -1,9 +1,9 @@
 """Platform TOML: every parameter of the emulated axis, with defaults and their rationale.
 
 The defaults *are* the reference platform. ``firmware_sim/platform/reference.toml`` is generated
-from :data:`SCHEMA` (``python tools/platform_doc.py``), and so is the README table; a test keeps
-both current. A file may give any subset of keys; the rest take these defaults. Friction keys and
-units are those of the params TOML (magnitudes, SI).
+from :data:`SCHEMA` (``python tools/platform_doc.py``), and so is docs/platform.md's table; a
+test keeps both current. A file may give any subset of keys; the rest take these defaults.
+Friction keys and units are those of the params TOML (magnitudes, SI).
 """
 
 from __future__ import annotations

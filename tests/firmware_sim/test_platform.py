@@ -165,13 +165,6 @@ def test_seed_changes_the_noise_only() -> None:
     assert np.std(sa) == pytest.approx(reference_platform().gyro.noise_rms_rad_s, rel=0.3)
 
 
-def test_readme_platform_reference_is_current() -> None:
-    from tools.platform_doc import platform_table
-    from tools.readme_sections import read_section
-
-    assert read_section("platform-reference") == platform_table(), "run tools/platform_doc.py"
-
-
 MEMORY = {"memory": {"slip_distance_cw_rad": 1e-3, "slip_distance_ccw_rad": 5e-4}}
 
 

@@ -90,7 +90,7 @@ def test_a_bus_that_cannot_be_opened_is_named_in_the_error(capsys) -> None:
 
 
 def test_bench_writes_json(tmp_path: Path) -> None:
-    """Every figure the README's benchmark table quotes is in the JSON. The full demo it can
+    """Every figure docs/benchmarks.md's table quotes is in the JSON. The full demo it can
     time is left out (``test_demo`` runs the demo; here it would cost 90 s of suite)."""
     out = tmp_path / "bench.json"
     assert main(["bench", "--ticks", "2000", "--skip-demo", "--socketcand-seconds", "0.5",

@@ -79,13 +79,6 @@ def test_features_can_be_switched_off_individually() -> None:
     assert p.features == FeatureFlag.fcpid() & ~off
 
 
-def test_readme_params_reference_is_current() -> None:
-    from tools.params_doc import params_table
-    from tools.readme_sections import read_section
-
-    assert read_section("params-reference") == params_table(), "run tools/params_doc.py"
-
-
 def test_the_presliding_preset_and_its_defaults() -> None:
     p = load_params(REFERENCE_PARAMS)
     assert (p.presliding_stiffness_cw, p.presliding_stiffness_ccw, p.dahl_exponent) == \

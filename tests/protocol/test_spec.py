@@ -27,15 +27,6 @@ def test_documented_sizes_match() -> None:
     assert f"{ParamsStruct.sizeof()} bytes" in SPEC
 
 
-def test_generated_bus_tables_are_current() -> None:
-    from tools.readme_sections import read_section
-    from tools.spec_tables import SPEC as SPEC_PATH
-    from tools.spec_tables import generated
-
-    assert read_section("protocol-tables", SPEC_PATH) == generated(), \
-        "run python tools/spec_tables.py"
-
-
 def test_every_frame_field_and_service_is_documented() -> None:
     from protocol.frames import CYCLIC_FRAMES
     from protocol.uds import Nrc, Service
