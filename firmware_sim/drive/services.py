@@ -2,7 +2,8 @@
 
 Every request gets a positive response or a negative response with a specific code; nothing
 raises out of :meth:`UdsServer.handle`. Runs beside the tick: it only reads and writes node
-state between ticks.
+state between ticks. It knows the drive only as :class:`DriveServicesHost`, what it reads and
+changes of it: the node imports the services, never the other way round.
 """
 
 from __future__ import annotations
@@ -10,11 +11,23 @@ from __future__ import annotations
 import hmac
 import struct
 from dataclasses import replace
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 from construct import ConstructError
 
-from firmware_sim.drive.sequencer import Step
+from firmware_sim.drive import boot as bootmod
+from firmware_sim.drive.config import Counters, DriveConfig
+from firmware_sim.drive.sequencer import Sequencer, Step
+from firmware_sim.engines import TickEngine
+from firmware_sim.flash import (
+    SECTOR_SIZE,
+    SLOT_BASE,
+    SLOT_SECTORS,
+    SLOT_SIZE,
+    Flash,
+    Provisioning,
+    slot_bytes,
+)
 from protocol import uds
 from protocol.frames import TELEMETRY_ALL, DriveState, SequencerState
 from protocol.image import (
@@ -24,12 +37,59 @@ from protocol.image import (
     ImageValueError,
     validate_coefficients,
 )
+from protocol.isotp import IsoTpEndpoint
 from protocol.modes import ControlMode
 from protocol.signing import SignatureCheck, check_signature
 from protocol.uds import Did, Nrc, Routine, RoutineControlType, Service, Session
 
-if TYPE_CHECKING:
-    from firmware_sim.drive.node import DriveNode
+
+class DriveServicesHost(Protocol):
+    """What the UDS server reads and changes of the drive it serves, and nothing more
+    (:class:`firmware_sim.drive.node.DriveNode` is one; tests/firmware_sim checks that the
+    list is exactly what this module uses)."""
+
+    config: DriveConfig
+    """Serial number, firmware version, encoder resolution, the security-access seed source."""
+    counters: Counters
+    """Read by the counter and fault-log DIDs; rejected requests are counted into it."""
+    node_id: int
+    state: DriveState
+    """Programming, parameter writes and sequences are refused in some states."""
+    image: ControllerImage
+    """The running image: read by DIDs, replaced (with new coefficients) by parameter writes."""
+    controller: TickEngine
+    """Its integrated angle (``theta``) survives a parameter write and anchors a sequence."""
+    sequencer: Sequencer
+    isotp: IsoTpEndpoint
+    flash: Flash | None
+    """None: a drive without flash, which refuses the programming services."""
+    provisioning: Provisioning | None
+    boot_slot: int
+    trial: bool
+    sync_tick: int
+    """The last SYNC's tick number (an armed sequence starts at one)."""
+    watchdog_ticks: int
+    telemetry_divider: int
+    telemetry_mask: int
+    motion_threshold_q31: int
+    """Stop-on-motion threshold, speed Q31."""
+
+    @property
+    def identity(self) -> tuple[int, int]:
+        """(hardware id, axis id) an image must carry to boot on the drive."""
+
+    def load_image(self, image: ControllerImage) -> None:
+        """Run ``image`` from the next tick on (a fresh controller state)."""
+
+    def reboot(self) -> None:
+        """ECUReset: boot again (from flash when there is one) into switch-on disabled."""
+
+    def announce(self) -> None:
+        """A heartbeat now: the telemetry schedule changed, paused or resumed."""
+
+    def set_telemetry(self, divider: int | None = None, mask: int | None = None) -> None:
+        """A new telemetry schedule, announced at once."""
+
 
 S3_SERVER_NS = 5_000_000_000
 """A non-default session falls back to default after 5 s without requests (ISO 14229 S3)."""
@@ -49,7 +109,7 @@ class ServiceError(Exception):
 
 
 class UdsServer:
-    def __init__(self, node: DriveNode) -> None:
+    def __init__(self, node: DriveServicesHost) -> None:
         self.node = node
         self.attempts = 0
         self.locked_until_ns = 0
@@ -389,9 +449,6 @@ class UdsServer:
             raise ServiceError(Nrc.SECURITY_ACCESS_DENIED)
 
     def _programming_routine(self, routine: int, control: int, record: bytes) -> bytes:
-        from firmware_sim.drive import boot as bootmod
-        from firmware_sim.flash import SECTOR_SIZE, SLOT_BASE, SLOT_SECTORS, SLOT_SIZE, slot_bytes
-
         self._require_programming()
         if control != RoutineControlType.START or record:
             raise ServiceError(Nrc.SUB_FUNCTION_NOT_SUPPORTED if record == b"" else
@@ -440,8 +497,6 @@ class UdsServer:
             raise ServiceError(Nrc.SECURITY_COUNTER_TOO_LOW)
 
     def _request_download(self, request: bytes, now_ns: int) -> bytes:
-        from firmware_sim.flash import SLOT_BASE, SLOT_SIZE
-
         self._require_programming()
         if len(request) != 11 or request[1] != 0x00 or request[2] != 0x44:
             raise ServiceError(Nrc.INCORRECT_LENGTH if len(request) != 11 else
@@ -505,4 +560,4 @@ class UdsServer:
         return tuple(steps)
 
 
-__all__ = ["SequencerState", "UdsServer"]
+__all__ = ["DriveServicesHost", "SequencerState", "UdsServer"]
