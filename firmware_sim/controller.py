@@ -1,8 +1,9 @@
 """The FCPID controller image's tick: integers only, bit-exact, one call per control period.
 
 The state after N ticks is a pure function of the image and the N input tuples
-``(gyro_q31, mode, ref, pos_ref)``. Paper equations are cited where they are implemented;
-the seed errata (ARCHITECTURE.md §4) are noted where the code departs from the printed text.
+``(gyro_q31, mode, ref, pos_ref, base_rate_q31)`` (the contract: docs/architecture.md §5).
+Paper equations are cited where they are implemented; the paper's errata
+(docs/architecture.md §10) are noted where the code departs from the printed text.
 
 Formats (see ``protocol.scaling``): speeds Q31 of full-scale speed, torque terms Q31 of
 full-scale torque, command and LUTs Q15, gains Q8.23, integrator Q16.47 in int64, integrated

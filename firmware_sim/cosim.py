@@ -1,6 +1,6 @@
 """Cycle-accurate co-simulation of the controller image and the platform, in virtual time.
 
-Per control period n (ARCHITECTURE.md §5), starting at ``t_n = n·T``:
+Per control period n (docs/architecture.md §7), starting at ``t_n = n·T``:
 
 1. the gyro is sampled at ``t_n``;
 2. the sensor frame crosses the bus (worst-case stuffed 8-byte frame at the bitrate);

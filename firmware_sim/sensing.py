@@ -3,7 +3,8 @@
 The gyro measures the payload's inertial rate w; the encoder the shaft angle relative to the
 base, whose per-tick difference is the relative rate w - w_b. Their difference is the base rate
 w_b (Q31 of full-scale speed), the input FCPID's feed-forward needs when the base moves
-(ARCHITECTURE.md §4, Exp. 3): friction acts on the relative speed ``r - w_b``, not on ``r``.
+(docs/architecture.md §5; the paper's Exp. 3): friction acts on the relative speed
+``r - w_b``, not on ``r``.
 Integers only in :meth:`BaseRateEstimator.update`; the count-to-speed multiplier is computed
 once at configuration time.
 """

@@ -1,15 +1,16 @@
 """Drive-side sequences on the lockstep co-simulation: experiments, identification, campaigns.
 
-Layering (ARCHITECTURE.md §2): the host reaches a drive through its services, and imports
-``firmware_sim`` only to start an emulator. This module is the second such place, beside
-:mod:`host.embedded`: it starts the *co-simulation* (:mod:`firmware_sim.cosim`), the same
-controller image and plant in lockstep without the bus, for batch work that would take hours
-over the bus (``fcpid campaign``, ``tools/calibrate.py``, ``tools/seed_spread.py``). The
-drive's own sequencer code (:mod:`firmware_sim.drive.sequencer`) feeds it, stop-on-motion
-included, so a segment list runs as on the drive and gives the same :class:`RunTrace` as the
-bus runner (:class:`host.sequence.BusSequenceRunner`): the exact values the drive computed,
-where the bus carries them at telemetry resolution. Every :meth:`CosimSequenceRunner.run`
-starts from a restarted axis with the rig's next seed, as the emulator's rig does.
+Layering (docs/architecture.md §2): the host reaches a drive through its services, and
+imports ``firmware_sim`` only where it starts an emulator or runs the tick in-process (the
+modules listed there). This module is one of them: it starts the *co-simulation*
+(:mod:`firmware_sim.cosim`), the same controller image and plant in lockstep without the bus,
+for batch work that would take hours over the bus (``fcpid campaign``,
+``tools/calibrate.py``, ``tools/seed_spread.py``). The drive's own sequencer code
+(:mod:`firmware_sim.drive.sequencer`) feeds it, stop-on-motion included, so a segment list
+runs as on the drive and gives the same :class:`RunTrace` as the bus runner
+(:class:`host.sequence.BusSequenceRunner`): the exact values the drive computed, where the bus
+carries them at telemetry resolution. Every :meth:`CosimSequenceRunner.run` starts from a
+restarted axis with the rig's next seed, as the emulator's rig does.
 """
 
 from __future__ import annotations

@@ -4,8 +4,8 @@
 ``fcpid sim`` or a real drive). Telemetry comes from the drive's frames; the true inertial
 angle from the emulator's RIG_TRUTH frames when a :class:`Rig` is present. For calibration
 and batch studies (``fcpid campaign``), :mod:`host.cosim_runner` gives the same
-:class:`RunTrace` from the lockstep co-simulation, the one host module besides
-:mod:`host.embedded` that starts an emulator.
+:class:`RunTrace` from the lockstep co-simulation (one of the host modules that may start
+an emulator: docs/architecture.md §2).
 
 Reproducibility over the bus: with a rig, every run is *armed* for a SYNC a little ahead
 (routine SEQUENCER_AT) and the rig restarts the axis at that same SYNC (RIG_CONTROL). From

@@ -2,7 +2,7 @@
  *
  * Same structure, same names, same order of operations as the Python; paper equations are
  * cited where they are implemented and the seed errata noted where the code departs from the
- * printed text (ARCHITECTURE.md §4). Formats: speeds Q31, torque terms Q31, command and LUTs
+ * printed text (docs/architecture.md §10). Formats: speeds Q31, torque terms Q31, command and LUTs
  * Q15, gains Q8.23, integrator Q16.47 in int64.
  *
  * Rounding: every right shift rounds half up (add 1 << (n-1), then shift arithmetically),
