@@ -3,6 +3,7 @@ read statically by tools/import_graph.py: function-level and TYPE_CHECKING impor
 
 from __future__ import annotations
 
+import re
 import textwrap
 from pathlib import Path
 
@@ -158,3 +159,14 @@ def test_the_layer_rule_flags_arrows_up_and_unlisted_emulator_imports(tmp_path: 
     starters["host.tool"] = frozenset({"firmware_sim"})
     assert [str(a) for a in layer_violations(graph, rules, starters)] == [
         "protocol.wire -> host.tool (line 1)"]
+
+
+def test_the_architecture_page_lists_the_same_exceptions() -> None:
+    """docs/architecture.md §2 names the host modules that may import firmware_sim: the same
+    list as EMULATOR_STARTERS, so the page cannot drift from what the test enforces."""
+    text = (ROOT / "docs" / "architecture.md").read_text(encoding="utf-8")
+    section = text.split("## 2.", 1)[1].split("\n## 3.", 1)[0]
+    listed = set(re.findall(r"^\| `(host\.[a-z_.]+)`", section, flags=re.MULTILINE))
+    assert listed == set(EMULATOR_STARTERS)
+    for package in ALLOWED:
+        assert f"| `{package}` |" in section
