@@ -1,9 +1,7 @@
 """Print the params TOML reference (keys, defaults, rules, rationale) as a Markdown table.
 
-    python tools/params_doc.py
-
-Rewrites the docs/controller.md section between the ``params-reference`` markers; a test
-keeps them equal.
+    python tools/params_doc.py              # print it
+    python tools/readme_sections.py         # rewrite docs/controller.md's table with it
 """
 
 from __future__ import annotations
@@ -25,7 +23,4 @@ def params_table() -> str:
 
 
 if __name__ == "__main__":
-    from tools import readme_sections
-
-    readme_sections.write_section("params-reference", params_table(),
-                                  readme_sections.section("params-reference").path)
+    print(params_table())

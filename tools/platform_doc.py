@@ -1,7 +1,8 @@
 """Generate ``firmware_sim/platform/reference.toml`` and the platform table of docs/platform.md
 from the platform schema (the one place the defaults live).
 
-    python tools/platform_doc.py            # rewrite reference.toml and the docs/platform.md table
+    python tools/platform_doc.py            # rewrite reference.toml
+    python tools/readme_sections.py         # rewrite the table (with every generated section)
 """
 
 from __future__ import annotations
@@ -43,8 +44,4 @@ def platform_table() -> str:
 
 
 if __name__ == "__main__":
-    from tools import readme_sections
-
     REFERENCE_PLATFORM_TOML.write_text(reference_toml(), encoding="utf-8")
-    readme_sections.write_section("platform-reference", platform_table(),
-                                  readme_sections.section("platform-reference").path)

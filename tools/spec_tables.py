@@ -1,7 +1,8 @@
 """Generate the frame, identifier, DID and bus-load tables of protocol/SPEC.md from the
 definitions in ``protocol`` (one definition per fact).
 
-    python tools/spec_tables.py       # rewrite the generated section of protocol/SPEC.md
+    python tools/spec_tables.py       # print them
+    python tools/readme_sections.py   # rewrite protocol/SPEC.md's generated section with them
 """
 
 from __future__ import annotations
@@ -140,7 +141,4 @@ def generated() -> str:
 
 
 if __name__ == "__main__":
-    from tools import readme_sections
-
-    readme_sections.write_section("protocol-tables", generated(),
-                                  readme_sections.section("protocol-tables").path)
+    print(generated())
