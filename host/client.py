@@ -1,9 +1,10 @@
 """Host side of the drive protocol: the python-can bus, the cyclic-frame reader, and a drive
 client that speaks the services with udsoncan over can-isotp.
 
-Bus options follow python-can's own tools: ``-i/--interface``, ``-c/--channel``,
-``-b/--bitrate``, ``--bus-kwargs KEY=VALUE ...``, and otherwise python-can's configuration
-file and ``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_BITRATE``.
+:func:`open_bus` reads the bus options, named as python-can's own tools name them
+(``-i/--interface``, ``-c/--channel``, ``-b/--bitrate``, ``--bus-kwargs KEY=VALUE ...``; the
+CLI adds them with :func:`host.cli.common.add_bus_options`), and otherwise python-can's
+configuration file and ``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_BITRATE``.
 """
 
 from __future__ import annotations
@@ -38,19 +39,6 @@ logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR
 # user sees (one line, DriveError), so their log records would only repeat it
 for _name in ("UdsClient", "isotp", "Connection"):
     logging.getLogger(_name).setLevel(logging.CRITICAL)
-
-
-def add_bus_arguments(parser: argparse.ArgumentParser, node: bool = True) -> None:
-    """The python-can command-line options (and ``--node``)."""
-    group = parser.add_argument_group("CAN bus (python-can)")
-    group.add_argument("-i", "--interface", help="python-can interface (socketcand, socketcan, "
-                       "slcan, virtual, ...); default: python-can configuration")
-    group.add_argument("-c", "--channel", help="channel (can0, vcan0, a serial port, ...)")
-    group.add_argument("-b", "--bitrate", type=int, help="bitrate in bit/s")
-    group.add_argument("--bus-kwargs", nargs="+", default=[], metavar="KEY=VALUE",
-                       help="extra python-can bus arguments, e.g. host=127.0.0.1 port=29536")
-    if node:
-        parser.add_argument("--node", type=int, default=1, help="drive node id (default 1)")
 
 
 def parse_bus_kwargs(items: list[str]) -> dict[str, object]:

@@ -15,7 +15,7 @@ from udsoncan import MemoryLocation
 from host.client import DriveClient, DriveError
 from protocol.frames import DriveState
 from protocol.image import FORMAT_VERSION, parse_image
-from protocol.uds import IMAGE_REFUSALS, CheckStatus, Did, Nrc, Routine, Session
+from protocol.uds import IMAGE_REFUSALS, PARAMETER_NAMES, CheckStatus, Did, Nrc, Routine, Session
 
 SLOT_NAMES = ("A", "B")
 
@@ -168,3 +168,22 @@ def await_confirmation(client: DriveClient, flashed: dict[str, Any],
             raise DriveError(f"the drive runs the new image on trial and did not confirm it "
                              f"within {timeout_s:g} s")
         time.sleep(CONFIRM_POLL_S)
+
+
+def running_image_report(client: DriveClient) -> dict[str, Any]:
+    """What ``fcpid image read`` reports of the image a drive runs: its header (SI units),
+    CRC, boot slot and trial state, every raw parameter, and how fast the drive answered the
+    services these readings took (ms)."""
+    header = client.image_header()
+    identity = client.identity()
+    parameters = {name: client.read_parameter(name) for name in PARAMETER_NAMES}
+    slot, trial = client.read(Did.BOOT_STATE)
+    latencies = client.service_latencies_s
+    return {"format_version": header.format_version, "crc32": identity["image_crc32"],
+            "hardware_id": header.hardware_id, "axis_id": header.axis_id,
+            "period_s": header.period_ns * 1e-9, "speed_fs_rad_s": header.speed_fs_urad_s * 1e-6,
+            "torque_fs_nm": header.torque_fs_unm * 1e-6,
+            "security_counter": header.security_counter, "slot": SLOT_NAMES[slot],
+            "trial": bool(trial), "raw": parameters,
+            "services": {"requests": len(latencies), "max_ms": 1e3 * max(latencies),
+                         "mean_ms": 1e3 * sum(latencies) / len(latencies)}}

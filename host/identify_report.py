@@ -103,6 +103,29 @@ def params_toml(result: dict[str, Any], base: ControllerParams) -> str:
                                       "SI units.")
 
 
+def write_outputs(result: dict[str, Any], base: ControllerParams, out_dir: Path
+                  ) -> tuple[dict[str, Any], list[Path]]:
+    """Write what ``fcpid identify`` leaves in ``out_dir``: ``params.toml`` (only when the
+    friction was identified; checked to load as params), ``report.json``, ``sweep.csv`` and the
+    plots. Returns the report document and the files written, ``params.toml`` first."""
+    from host.jsonio import write_json
+    from host.params import params_from_mapping
+    from protocol.tomlschema import parse_toml_text
+
+    written = []
+    if "error" not in result:
+        toml_text = params_toml(result, base)
+        params_path = out_dir / "params.toml"
+        params_path.write_text(toml_text, encoding="utf-8")
+        params_from_mapping(parse_toml_text(toml_text, str(params_path)))  # ready to build
+        written.append(params_path)
+    write_sweep_csv(result, out_dir / "sweep.csv")
+    plots = write_plots(result, out_dir)
+    document = public_report(result)
+    write_json(str(out_dir / "report.json"), document)
+    return document, [*written, out_dir / "report.json", out_dir / "sweep.csv", *plots]
+
+
 def write_sweep_csv(result: dict[str, Any], path: Path) -> None:
     with path.open("w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)

@@ -1,9 +1,11 @@
-"""What ``fcpid image inspect`` reports: header, parameters, segment-model constants, and the
-feed-forward curves evaluated through the fixed-point tick path (not the float model)."""
+"""What ``fcpid image inspect`` reports: header, parameters, segment-model constants, the
+feed-forward curves evaluated through the fixed-point tick path (not the float model), and the
+signature; and the reading of an image file every command that takes one does."""
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -15,7 +17,8 @@ from firmware_sim.controller import (
     stribeck_q15,
 )
 from host.design import SegmentFrictionModel
-from protocol.image import ControllerImage, FeatureFlag
+from host.params import ParamsError
+from protocol.image import ControllerImage, FeatureFlag, image_trailer, parse_image
 from protocol.scaling import GAIN_FRAC_BITS, Q31_FRAC_BITS, TICK_FRAC_BITS, dequantize
 
 STATIC_GRID_POINTS = 101
@@ -164,3 +167,39 @@ def image_report(image: ControllerImage, t_yh_s: float | None = None) -> dict[st
                 **{f"{label}.{k}": v for label in ("cw", "ccw")
                    for k, v in vars(getattr(c, label)).items()}},
     }
+
+
+def read_image_file(path: str | Path) -> bytes:
+    """The bytes of an image file, verified as an image (a signature trailer in form only).
+
+    A missing or unreadable file is a :class:`ParamsError` (a one-line usage error); a corrupt
+    one raises :class:`protocol.image.ImageError` from :func:`parse_image`."""
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        raise ParamsError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise ParamsError(f"{path}: cannot read ({exc.strerror})") from None
+    parse_image(data)
+    return data
+
+
+def signature_report(data: bytes, public_key_path: str | None = None) -> dict[str, Any]:
+    """Whether an image file is signed and by which key; checked against a public key file
+    when one is given (``check``: a :class:`protocol.signing.SignatureCheck` value)."""
+    from host.keys import load_public_key
+    from protocol.signing import check_signature, fingerprint, key_hash
+
+    trailer = image_trailer(data)
+    signed = trailer is not None and trailer.signature is not None
+    report: dict[str, Any] = {
+        "signed": signed,
+        "key_fingerprint": fingerprint(trailer.key_hash) if signed else None,
+        "key_hash": trailer.key_hash.hex() if signed else None,
+        "trailer_bytes": trailer.size if trailer is not None else 0,
+    }
+    if public_key_path is not None:
+        public = load_public_key(Path(public_key_path))
+        report["check"] = check_signature(data, public).value
+        report["checked_with"] = f"{public_key_path} ({fingerprint(key_hash(public))})"
+    return report

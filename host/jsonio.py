@@ -1,4 +1,5 @@
-"""Strict JSON output for every host document (reports, benchmarks, results)."""
+"""Strict JSON output for every host document (reports, benchmarks, results), and the atomic
+file write every output file goes through."""
 
 from __future__ import annotations
 
@@ -29,8 +30,16 @@ def write_json(path: str, document: dict[str, Any]) -> None:
     if path == "-":
         sys.stdout.write(text)
         return
-    target = Path(path)
+    write_atomically(Path(path), text)
+
+
+def write_atomically(target: Path, data: bytes | str) -> None:
+    """Write ``data`` (text as UTF-8) to ``target`` through a temporary file beside it, creating
+    parent dirs: a reader never sees half a file, an interrupted write leaves the old one."""
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = target.with_name(target.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
+    if isinstance(data, str):
+        tmp.write_text(data, encoding="utf-8")
+    else:
+        tmp.write_bytes(data)
     tmp.replace(target)

@@ -164,3 +164,9 @@ def keys_directory(option: str | None, purpose: str) -> Path:
     if not directory.is_dir():
         raise KeyFileError(f"{directory}: no such key directory")
     return directory
+
+
+def access_secret(option: str | None, purpose: str) -> bytes:
+    """The access secret of the key directory named by ``--keys`` (``option``) or else
+    ``FCPID_KEYS``; ``purpose`` names the command in the error when neither is given."""
+    return load_access_secret(keys_directory(option, purpose) / ACCESS_SECRET)

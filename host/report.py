@@ -18,6 +18,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from rich.table import Table
 
 from host import experiments as ex
 from host.metrics import RESPONSE_BAND_RAD_S, SMOOTH_LIMIT_RAD
@@ -133,6 +134,18 @@ def comparison_rows(results: dict[str, Any]) -> list[tuple[str, ...]]:
                      str(paper["pid"]), str(paper["fcpid"]),
                      best(results, experiment, key, controllers)))
     return rows
+
+
+def comparison_table(results: dict[str, Any], platform: str | None = None) -> Table:
+    """:func:`comparison_rows` as the table ``fcpid demo`` prints; ``platform``: the platform
+    TOML the results were measured on (None: the reference platform)."""
+    table = Table(title=f"the controllers against the paper (emulated "
+                        f"{platform or 'reference platform'})")
+    for col in comparison_header(results):
+        table.add_column(col)
+    for row in comparison_rows(results):
+        table.add_row(*row)
+    return table
 
 
 # -- plots ---------------------------------------------------------------------------------

@@ -13,14 +13,16 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 from firmware_sim.flash import Flash, Provisioning
 from firmware_sim.netsim import Network
 from firmware_sim.platform.config import PlatformConfig
+from firmware_sim.runner import Port, RunnerStats
 from host.image_builder import build_controller_image
 from host.keys import ACCESS_SECRET, SIGNING_PUB, KeyFileError, load_access_secret, load_public_key
 from host.params import REFERENCE_PARAMS, load_params
+from protocol.frames import HOST_BUS
 from protocol.image import ControllerImage, parse_image
 
 DEFAULT_SOCKETCAND_PORT = 29536
@@ -91,6 +93,22 @@ def build_network(platform: PlatformConfig, nodes: list[int], image_path: str | 
     return Network(platform, node_images(nodes, image_path, params_path), flashes=flashes,
                    provisioning={n: provisioning for n in nodes} if provisioning else None,
                    rig_links=rig_links)
+
+
+def run_report(network: Network, stats: RunnerStats, ports: list[Port]) -> dict[str, Any]:
+    """What a finished ``fcpid sim`` run reports (its ``--json`` document): ticks and times,
+    bus loads (mean, and the busiest period on the host bus), each drive's state and
+    counters, each port's counters."""
+    return {"ticks": stats.ticks, "sim_time_s": stats.ticks * network.period_ns * 1e-9,
+            "wall_s": stats.wall_s, "paused_s": stats.paused_s,
+            "missed_deadlines": stats.missed_deadlines, "inbound_frames": stats.inbound_frames,
+            "inbound_rejected": stats.inbound_rejected, "bus_load": network.bus.load,
+            "bus_load_peak_period": network.load()[HOST_BUS]["peak_period"],
+            "channels": network.load(),
+            "drives": {n: {"state": d.state.name, "ticks": d.counters.ticks,
+                           "missed_sensor": d.counters.missed_sensor,
+                           "faults": d.counters.faults} for n, d in network.drives.items()},
+            "ports": {port.name: port.counters for port in ports}}
 
 
 def _flash_file(path: str):

@@ -6,20 +6,28 @@ FCPID and every ablation run the same gains and friction tables, and it runs eac
 as a drive-side sequence (:mod:`host.experiments`). Results are JSON-ready dicts in the units
 their keys name; a figure that cannot be determined is ``None`` with a ``…_reason`` beside it.
 :func:`run_experiment` gives them on any runner (the co-simulation's too: ``fcpid campaign``).
+:func:`lab_on_bus` and :func:`lab_on_emulator` set a lab up the way ``fcpid experiment`` does.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from contextlib import ExitStack
 from dataclasses import dataclass, field
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from host import experiments as ex
 from host.client import DriveClient
-from host.sequence import BusSequenceRunner, Rig, RunTrace
+from host.sequence import BusSequenceRunner, Rig, RunTrace, detect_rig
 from protocol.image import FEATURE_PRESETS, FeatureFlag
 from protocol.scaling import Scalings
+
+if TYPE_CHECKING:
+    import can
+
+    from firmware_sim.platform.config import PlatformConfig
 
 CONTROLLERS = FEATURE_PRESETS
 
@@ -195,3 +203,49 @@ class DriveLab:
             self.progress(f"ablation: {preset} {experiment} without {name}")
             rows[name], _ = self.run(experiment, features & ~flag)
         return rows
+
+
+def lab_on_bus(stack: ExitStack, bus: can.BusABC, node: int, access_secret: bytes,
+               image: bytes | None = None, image_name: str = "the image", seed: int = 1,
+               say: Callable[[str], None] = print) -> DriveLab:
+    """A lab on drive ``node`` of ``bus``, after flashing ``image`` into it when one is given;
+    with the emulator's rig when the bus carries one (else runs start at once, without the
+    true angle). ``stack`` closes the lab and the drive session; ``say`` gets progress lines."""
+    from host.flash import flash_image
+
+    client = stack.enter_context(DriveClient(bus, node, access_secret=access_secret,
+                                             timeout_s=5.0))
+    if image is not None:
+        say(f"flashing {image_name}…")
+        flash_image(client, image)
+    rig = Rig(seed=seed) if detect_rig(client) else None
+    if rig is None:
+        say("no emulator rig on this bus: runs start at once, no true angle")
+    lab = DriveLab(client, rig)
+    stack.callback(lab.close)
+    return lab
+
+
+def lab_on_emulator(stack: ExitStack, platform: PlatformConfig, node: int,
+                    image: bytes | None = None, params_path: str | Path | None = None,
+                    seed: int = 1, say: Callable[[str], None] = print) -> DriveLab:
+    """A lab on an embedded emulator of ``platform`` running ``image``, or by default the
+    image of ``params_path`` (the Table 1 file by default) with its speed loop tuned on the
+    platform by critical proportioning. ``stack`` stops the emulator and closes the lab."""
+    from host.embedded import EmbeddedEmulator
+    from host.image_builder import build_controller_image
+    from host.params import REFERENCE_PARAMS, load_params
+    from host.tuning import ziegler_nichols
+    from protocol.image import parse_image
+
+    if image is not None:
+        controller = parse_image(image)
+    else:
+        say("tuning the embedded emulator's speed loop (critical proportioning)…")
+        params = load_params(params_path if params_path is not None else REFERENCE_PARAMS)
+        controller = build_controller_image(ziegler_nichols(params, platform).params)
+    emulator = stack.enter_context(EmbeddedEmulator(platform, {node: controller}))
+    client = stack.enter_context(emulator.client(node))
+    lab = DriveLab(client, Rig(seed=seed))
+    stack.callback(lab.close)
+    return lab

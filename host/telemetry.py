@@ -18,7 +18,13 @@ from typing import Any
 import can
 
 from host.client import TELEMETRY_COLUMNS, BusLink, CyclicReader, DriveClient
+from protocol.frames import TELEMETRY_FRAMES
 from protocol.uds import Did
+
+FRAME_LETTERS = "ABCD"
+"""Telemetry frames A..D, in the order of :data:`protocol.frames.TELEMETRY_FRAMES`: frame i is
+bit i of the DID TELEMETRY_FRAMES mask."""
+assert len(FRAME_LETTERS) == len(TELEMETRY_FRAMES)
 
 TRACE_SUFFIXES = (".blf", ".asc", ".log")
 
@@ -80,6 +86,14 @@ def record(bus: can.BusABC, node_id: int, ticks: int, trace_path: Path,
             "ticks_requested": ticks, "samples": len(rows), "telemetry_divider": stride,
             "lost_ticks": lost, "frames": counts, "complete": span >= ticks and lost == 0,
             "wall_s": time.monotonic() - start}
+
+
+def frames_mask(letters: str) -> int:
+    """``ABCD`` (any subset, any order, either case) -> the DID TELEMETRY_FRAMES mask."""
+    chosen = set(letters.upper())
+    if not letters or not chosen <= set(FRAME_LETTERS):
+        raise ValueError(f"--frames {letters!r}: telemetry frames are letters of ABCD")
+    return sum(1 << FRAME_LETTERS.index(c) for c in chosen)
 
 
 def recording_schedule(client: DriveClient, divider: int | None, mask: int | None

@@ -154,11 +154,17 @@ def tuning_document(result: TuningResult, rule: str, trials: int, sim_time_s: fl
             "written": written}
 
 
+def tuning_figures(result: TuningResult) -> dict[str, float]:
+    """The figures a tuning is compared by, under the keys of its JSON document: ultimate
+    gain (N·m·s/rad) and period (s), loop bandwidth (Hz), and the gains (SI units)."""
+    p = result.params
+    return {"speed_ultimate_gain_nm_s_per_rad": result.speed.gain,
+            "speed_ultimate_period_s": result.speed.period_s,
+            "loop_bandwidth_hz": result.loop_bandwidth_hz,
+            "kp": p.kp, "ki": p.ki, "kd": p.kd, "kpos": p.kpos}
+
+
 def compare(tuned: dict[str, Any], reference: TuningResult) -> dict[str, float]:
     """Relative difference (%) of each tuned figure from ``reference`` (in-process tuning)."""
-    p = reference.params
-    figures = {"speed_ultimate_gain_nm_s_per_rad": reference.speed.gain,
-               "speed_ultimate_period_s": reference.speed.period_s,
-               "loop_bandwidth_hz": reference.loop_bandwidth_hz,
-               "kp": p.kp, "ki": p.ki, "kd": p.kd, "kpos": p.kpos}
-    return {key: 100.0 * (tuned[key] - value) / value for key, value in figures.items()}
+    return {key: 100.0 * (tuned[key] - value) / value
+            for key, value in tuning_figures(reference).items()}

@@ -13,7 +13,7 @@ from host.cli import EXIT_USAGE, main
 from host.embedded import EmbeddedEmulator
 from host.image_builder import build_controller_image
 from host.params import REFERENCE_PARAMS, load_params
-from host.report import best, comparison_header, comparison_rows
+from host.report import best, comparison_header, comparison_rows, comparison_table
 from host.sequence import Rig
 from host.study import CONTROLLERS, DriveLab, Plan
 
@@ -117,10 +117,12 @@ def test_comparison_table_treats_missing_figures_honestly() -> None:
     rows = {r[0]: r for r in comparison_rows(doc)}
     assert rows["Exp. 1 response time (ms)"][1] == "n/a (never settled)"
     assert rows["Exp. 2 lowest smooth speed (°/s)"][2] == "≤ 0.001 (search floor)"
-    from host.cli import _comparison_table
-    assert _comparison_table(doc, None).title == ("the controllers against the paper (emulated "
-                                                  "reference platform)")
-    assert "emulated docs/cand.toml" in _comparison_table(doc, "docs/cand.toml").title
+    assert comparison_table(doc, None).title == ("the controllers against the paper (emulated "
+                                                 "reference platform)")
+    assert "emulated docs/cand.toml" in comparison_table(doc, "docs/cand.toml").title
+    table = comparison_table(doc)
+    assert [c.header for c in table.columns] == list(comparison_header(doc))
+    assert table.row_count == len(comparison_rows(doc))
 
 
 def test_experiments_needing_the_truth_refuse_a_bus_without_the_rig() -> None:

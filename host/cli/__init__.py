@@ -1,0 +1,56 @@
+"""The ``fcpid`` command line: one module per command group, each only parsing its arguments
+and calling the host library (as python-can keeps one module per tool).
+
+- :mod:`host.cli.common`: consoles, warnings and errors, exit codes, the shared bus and engine
+  options, and the error handling every command runs under (:func:`host.cli.common.run`).
+- :mod:`host.cli.image` (build, inspect, replay, sign, read), :mod:`host.cli.keys`,
+  :mod:`host.cli.platform`, :mod:`host.cli.tune`, :mod:`host.cli.identify`,
+  :mod:`host.cli.experiment` (experiment, demo), :mod:`host.cli.campaign`, :mod:`host.cli.sim`,
+  :mod:`host.cli.bustools` (monitor, telemetry record, protocol dbc), :mod:`host.cli.flash`,
+  :mod:`host.cli.bench`.
+
+Handlers import what they run inside themselves, so ``fcpid --help`` loads no more than the
+parsers need.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+
+from host.cli import (
+    bench,
+    bustools,
+    campaign,
+    experiment,
+    flash,
+    identify,
+    image,
+    keys,
+    platform,
+    sim,
+    tune,
+)
+from host.cli.common import EXIT_FAILED, EXIT_IMAGE_REFUSED, EXIT_USAGE, run
+
+__all__ = ["EXIT_FAILED", "EXIT_IMAGE_REFUSED", "EXIT_USAGE", "build_parser", "main"]
+
+COMMANDS = (image.add_parser, keys.add_parser, platform.add_parser, tune.add_parser,
+            identify.add_parser, experiment.add_experiment_parser, campaign.add_parser,
+            experiment.add_demo_parser, sim.add_parser, bustools.add_parser, flash.add_parser,
+            bench.add_parser)
+"""Each adds its command(s) to ``fcpid``; in this order ``fcpid --help`` lists them."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="fcpid",
+        description="Friction-compensated PID servo toolkit (segment friction model).")
+    verbs = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
+    for add in COMMANDS:
+        add(verbs)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run(build_parser().parse_args(argv))
