@@ -85,3 +85,19 @@ def test_a_difference_is_shown_as_a_readable_diff() -> None:
     added = [line for line in shown.splitlines() if line.startswith("+  ")]
     assert [line.strip("- ") for line in removed] == ['"help": "controller image file",']
     assert [line.strip("+ ") for line in added] == ['"help": "something else",']
+
+
+def test_the_help_loads_no_bus_plotting_signing_or_cluster_library() -> None:
+    """The handlers import what they run inside themselves: ``fcpid --help`` (and a usage
+    error) builds the parsers only, without python-can, udsoncan, matplotlib, cryptography or
+    Dask, the slow imports of the commands."""
+    probe = ("import sys\nfrom host.cli import main\ntry:\n    main(['--help'])\n"
+             "except SystemExit:\n    pass\n"
+             "print(sorted({m.split('.')[0] for m in sys.modules}))")
+    done = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    loaded = set(json.loads(done.stdout.splitlines()[-1].replace("'", '"')))
+    assert "host" in loaded  # the probe saw the modules
+    assert loaded.isdisjoint({"can", "udsoncan", "isotp", "matplotlib", "cryptography",
+                              "distributed", "dask", "cantools"}), loaded
