@@ -21,10 +21,9 @@ from host.client import TELEMETRY_COLUMNS, BusLink, CyclicReader, DriveClient
 from protocol.frames import TELEMETRY_FRAMES
 from protocol.uds import Did
 
-FRAME_LETTERS = "ABCD"
-"""Telemetry frames A..D, in the order of :data:`protocol.frames.TELEMETRY_FRAMES`: frame i is
-bit i of the DID TELEMETRY_FRAMES mask."""
-assert len(FRAME_LETTERS) == len(TELEMETRY_FRAMES)
+FRAME_LETTERS = "".join(frame.name.removeprefix("TELEMETRY_") for frame in TELEMETRY_FRAMES)
+"""``ABCD``: the letter of frame i of :data:`protocol.frames.TELEMETRY_FRAMES`, which is bit i
+of the DID TELEMETRY_FRAMES mask."""
 
 TRACE_SUFFIXES = (".blf", ".asc", ".log")
 
@@ -92,7 +91,8 @@ def frames_mask(letters: str) -> int:
     """``ABCD`` (any subset, any order, either case) -> the DID TELEMETRY_FRAMES mask."""
     chosen = set(letters.upper())
     if not letters or not chosen <= set(FRAME_LETTERS):
-        raise ValueError(f"--frames {letters!r}: telemetry frames are letters of ABCD")
+        raise ValueError(f"--frames {letters!r}: telemetry frames are letters of "
+                         f"{FRAME_LETTERS}")
     return sum(1 << FRAME_LETTERS.index(c) for c in chosen)
 
 

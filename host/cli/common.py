@@ -59,9 +59,9 @@ def error(message: str) -> None:
 def spinner(bar: bool = False) -> Progress:
     """The transient progress line on standard error: a spinner, the task's description,
     (a bar,) the time elapsed."""
-    columns = (SpinnerColumn(), TextColumn("{task.description}"), *((BarColumn(),) if bar
-                                                                    else ()), TimeElapsedColumn())
-    return Progress(*columns, console=err, transient=True)
+    bar_column = (BarColumn(),) if bar else ()
+    return Progress(SpinnerColumn(), TextColumn("{task.description}"), *bar_column,
+                    TimeElapsedColumn(), console=err, transient=True)
 
 
 def add_bus_options(parser: argparse.ArgumentParser, node: bool = True) -> None:

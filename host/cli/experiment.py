@@ -6,12 +6,16 @@ from __future__ import annotations
 
 import argparse
 import time
+from contextlib import ExitStack
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from host.cli.common import CONTROLLER_NAMES, add_bus_options, add_engine_option, err, out, spinner
 from host.jsonio import write_json
 from host.params import REFERENCE_PARAMS
+
+if TYPE_CHECKING:
+    from host.study import DriveLab
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -46,7 +50,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _lab(args: argparse.Namespace, stack: Any) -> Any:
+def _lab(args: argparse.Namespace, stack: ExitStack) -> DriveLab:
     """The lab ``fcpid experiment`` runs in: on the bus the options name, else the embedded
     emulator."""
     from host.inspect import read_image_file
@@ -69,8 +73,6 @@ def _lab(args: argparse.Namespace, stack: Any) -> Any:
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    from contextlib import ExitStack
-
     from host.report import study_table, write_plots
     from host.study import controller_setup
 
