@@ -52,6 +52,7 @@ EMULATOR_STARTERS: Mapping[str, frozenset[str]] = {
     "host.bench": frozenset({"firmware_sim", "firmware"}),  # times every engine and the nodes
     "host.replay": frozenset({"firmware_sim"}),  # conformance vectors through a chosen engine
     "host.inspect": frozenset({"firmware_sim"}),  # an image's LUTs through the reference tick
+    "host.study": frozenset({"firmware_sim"}),  # lab_on_emulator: the platform it starts
 }
 """The host modules that may import ``firmware_sim`` (and what else beyond ``protocol``):
 those that start an embedded emulator or run the image's tick in-process. A key names a
