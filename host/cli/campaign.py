@@ -85,7 +85,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
 def add_parser(verbs: argparse._SubParsersAction) -> None:
     campaign = verbs.add_parser("campaign", help="robustness: the experiments over many "
                                 "plants, seeds and controllers, on Dask")
-    campaign.add_argument("spec", help="campaign spec TOML (README \"Campaigns\"; "
+    campaign.add_argument("spec", help="campaign spec TOML (docs/campaigns.md; examples in "
                           "docs/campaigns/)")
     campaign.add_argument("--out", default="campaign-out",
                           help="output directory: cases.csv (streamed as cases finish; a "
