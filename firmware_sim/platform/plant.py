@@ -38,6 +38,7 @@ import bisect
 import math
 import random
 from collections import deque
+from collections.abc import Callable
 
 from firmware_sim.platform.config import PlatformConfig
 
@@ -144,6 +145,7 @@ class AxisPlant:
         self.gyro_delay = cfg.gyro.delay_samples
         self.counts_per_rev = cfg.encoder.counts_per_rev
         self._factors: dict[float, tuple[int, float, float, float]] = {}
+        self.friction_step = self._friction_element()
         self.oracle = False
         """Add the previous period's friction to every torque command (:meth:`end_period`)."""
         self.reset()
@@ -252,80 +254,94 @@ class AxisPlant:
         self.friction_nm = f_total
         self.friction_impulse_nms = impulse
 
-    def friction_step(self, v: float, z: float, age: float, h: float, theta_m: float,
-                      t: float) -> tuple[float, float, float]:
-        """One sub-step of the friction element at relative speed ``v`` held for ``h`` seconds:
-        returns (new bristle state, new contact age in s, friction torque in N·m). The only
-        friction code."""
-        f_k, d_f, w_s, m_v = self.friction_cw if v >= 0.0 else self.friction_ccw
-        x = v / w_s
-        ex = math.exp(-x * x)
-        if self.memory:
-            slip = self.slip_cw if v >= 0.0 else self.slip_ccw
-            speed = -v if v < 0.0 else v
-            if slip <= 0.0:
-                g = f_k + d_f * ex  # no memory this way; the contact's age is left as it is
-            else:
-                decay = speed * h / slip
-                if decay < 1e-12:
-                    age += h  # at rest (or as good as): the contact ages
+    def _friction_element(self) -> Callable[[float, float, float, float, float, float],
+                                            tuple[float, float, float]]:
+        """The friction element as a function with this plant's constants bound once: it runs
+        at every sub-step, where looking each constant up on the plant costs more than its
+        arithmetic. Built by ``__init__`` as :attr:`friction_step`."""
+        cw = (*self.friction_cw, self.slip_cw)
+        ccw = (*self.friction_ccw, self.slip_ccw)
+        memory, age_cap = self.memory, self.age_cap_s
+        ripple, ripple_n, base_angle = self.ripple, self.ripple_n, self.base.angle
+        s0, s1, elastic = self.sigma0, self.sigma1, self.elastic_fraction
+        exp, expm1, sin, pi = math.exp, math.expm1, math.sin, math.pi
+
+        def friction_step(v: float, z: float, age: float, h: float, theta_m: float,
+                          t: float) -> tuple[float, float, float]:
+            """One sub-step of the friction element at relative speed ``v`` held for ``h``
+            seconds: returns (new bristle state, new contact age in s, friction torque in
+            N·m). The only friction code."""
+            f_k, d_f, w_s, m_v, slip = cw if v >= 0.0 else ccw
+            x = v / w_s
+            ex = exp(-x * x)
+            if memory:
+                speed = -v if v < 0.0 else v
+                if slip <= 0.0:
+                    g = f_k + d_f * ex  # no memory this way; the contact's age is left as it is
                 else:
-                    steady_age = slip / speed
-                    age = steady_age + (age - steady_age) * math.exp(-decay)
-                if age > self.age_cap_s:
-                    age = self.age_cap_s
-                m = slip / (age * w_s) if age > 0.0 else math.inf
-                g = f_k + d_f * math.exp(-m * m)
-        else:
-            g = f_k + d_f * ex
-        if self.ripple:
-            g *= 1.0 + self.ripple * math.sin(self.ripple_n * (theta_m - self.base.angle(t)))
-        if g <= 0.0:
-            # no Coulomb or Stribeck part left (f_k = 0 beyond the Stribeck region): no bristle
-            return 0.0, age, m_v * v
-        s0 = self.sigma0
-        z_new = z
-        damping = ex
-        if v != 0.0:
-            z_max = g / s0
-            # alpha(z, v) of the elasto-plastic model (Dupont et al. 2002): 0 while the bristle
-            # is unloading or within its elastic deflection z_ba, 1 at the steady deflection
-            # z_max, a smooth sine blend between. With elastic_fraction 0 it is LuGre (alpha 1).
-            # Written out here: it runs at every sub-step.
-            elastic = self.elastic_fraction
-            if elastic <= 0.0:
-                alpha = 1.0
-            elif (z > 0.0) != (v > 0.0) or z == 0.0:
-                alpha = 0.0
+                    decay = speed * h / slip
+                    if decay < 1e-12:
+                        age += h  # at rest (or as good as): the contact ages
+                    else:
+                        steady_age = slip / speed
+                        age = steady_age + (age - steady_age) * exp(-decay)
+                    if age > age_cap:
+                        age = age_cap
+                    m = slip / (age * w_s) if age > 0.0 else math.inf
+                    g = f_k + d_f * exp(-m * m)
             else:
-                z_abs = abs(z)
-                z_ba = elastic * z_max
-                if z_abs <= z_ba:
-                    alpha = 0.0
-                elif z_abs >= z_max:
+                g = f_k + d_f * ex
+            if ripple:
+                g *= 1.0 + ripple * sin(ripple_n * (theta_m - base_angle(t)))
+            if g <= 0.0:
+                # no Coulomb or Stribeck part left (f_k = 0 beyond the Stribeck region): no
+                # bristle
+                return 0.0, age, m_v * v
+            z_new = z
+            damping = ex
+            if v != 0.0:
+                z_max = g / s0
+                # alpha(z, v) of the elasto-plastic model (Dupont et al. 2002): 0 while the
+                # bristle is unloading or within its elastic deflection z_ba, 1 at the steady
+                # deflection z_max, a smooth sine blend between. With elastic_fraction 0 it is
+                # LuGre (alpha 1).
+                if elastic <= 0.0:
                     alpha = 1.0
+                elif (z > 0.0) != (v > 0.0) or z == 0.0:
+                    alpha = 0.0
                 else:
-                    alpha = 0.5 * math.sin(math.pi * (z_abs - 0.5 * (z_max + z_ba))
-                                           / (z_max - z_ba)) + 0.5
-            # full sigma_1 while the bristle is elastic (Dupont's model), LuGre's
-            # sigma_1·exp(-(v/w_s)^2) as sliding takes over: a stuck axis never rings undamped
-            damping = 1.0 - alpha * (1.0 - ex)
-            if alpha >= 1.0:
-                # dz/dt = v - a z with a constant over the sub-step: exact exponential solution.
-                z_ss = z_max if v > 0.0 else -z_max
-                ah = s0 * abs(v) * h / g
-                z_new = z_ss if ah > 40.0 else z_ss + (z - z_ss) * math.exp(-ah)
-            else:
-                a = alpha * s0 * abs(v) / g
-                ah = a * h
-                phi = 1.0 if ah < 1e-12 else -math.expm1(-ah) / ah  # (1 - e^-ah)/ah
-                z_new = z + (v - a * z) * h * phi
-                # a loading bristle never passes its steady deflection within one sub-step
-                if v > 0.0 and z_new > z_max:
-                    z_new = max(z, z_max)
-                elif v < 0.0 and z_new < -z_max:
-                    z_new = min(z, -z_max)
-        return z_new, age, s0 * z_new + self.sigma1 * damping * (z_new - z) / h + m_v * v
+                    z_abs = abs(z)
+                    z_ba = elastic * z_max
+                    if z_abs <= z_ba:
+                        alpha = 0.0
+                    elif z_abs >= z_max:
+                        alpha = 1.0
+                    else:
+                        alpha = 0.5 * sin(pi * (z_abs - 0.5 * (z_max + z_ba))
+                                          / (z_max - z_ba)) + 0.5
+                # full sigma_1 while the bristle is elastic (Dupont's model), LuGre's
+                # sigma_1·exp(-(v/w_s)^2) as sliding takes over: a stuck axis never rings
+                # undamped
+                damping = 1.0 - alpha * (1.0 - ex)
+                if alpha >= 1.0:
+                    # dz/dt = v - a z with a constant over the sub-step: exact exponential
+                    # solution.
+                    z_ss = z_max if v > 0.0 else -z_max
+                    ah = s0 * abs(v) * h / g
+                    z_new = z_ss if ah > 40.0 else z_ss + (z - z_ss) * exp(-ah)
+                else:
+                    a = alpha * s0 * abs(v) / g
+                    ah = a * h
+                    phi = 1.0 if ah < 1e-12 else -expm1(-ah) / ah  # (1 - e^-ah)/ah
+                    z_new = z + (v - a * z) * h * phi
+                    # a loading bristle never passes its steady deflection within one sub-step
+                    if v > 0.0 and z_new > z_max:
+                        z_new = max(z, z_max)
+                    elif v < 0.0 and z_new < -z_max:
+                        z_new = min(z, -z_max)
+            return z_new, age, s0 * z_new + s1 * damping * (z_new - z) / h + m_v * v
+
+        return friction_step
 
     def steady_friction_at(self, speed_rad_s: float, settle_s: float) -> float:
         """Friction torque (N·m) after sliding at a constant relative speed for ``settle_s``,
