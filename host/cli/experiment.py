@@ -74,7 +74,7 @@ def _lab(args: argparse.Namespace, stack: ExitStack) -> DriveLab:
 
 def cmd_experiment(args: argparse.Namespace) -> int:
     from host.report import study_table, write_plots
-    from host.study import controller_setup
+    from host.study import controller_setup, result_key
 
     features, oracle = controller_setup(args.controller)
     start = time.monotonic()
@@ -94,7 +94,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         else:
             figures, trace = lab.run(args.experiment, features, oracle)
             document[args.experiment] = figures
-            plots = write_plots({args.experiment: {args.controller: trace}}, out_dir)
+            plots = write_plots({args.experiment: {result_key(args.controller): trace}},
+                                out_dir)
         document["sim_time_s"] = lab.sim_time_s
     document["elapsed_s"] = time.monotonic() - start
     out_dir.mkdir(parents=True, exist_ok=True)

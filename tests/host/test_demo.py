@@ -89,6 +89,17 @@ def test_experiment_cli(tmp_path: Path) -> None:
     assert main(["experiment", "square", "--image", str(tmp_path / "none.fcpimg")]) == EXIT_USAGE
 
 
+def test_experiment_cli_with_a_preset_whose_name_has_a_dash(tmp_path: Path) -> None:
+    """``fcpid-presliding`` is ``fcpid_presliding`` in documents and plots (it crashed the
+    plots with a KeyError, after the experiment, so no JSON was written)."""
+    out = tmp_path / "exp"
+    assert main(["experiment", "square", "--controller", "fcpid-presliding", "--out", str(out),
+                 "--json", str(tmp_path / "sq.json")]) == 0
+    document = json.loads((tmp_path / "sq.json").read_text())
+    assert document["square"]["overshoot_pct"] > 0
+    assert (out / "square_fcpid_presliding.png").stat().st_size > 0
+
+
 def test_comparison_table_treats_missing_figures_honestly() -> None:
     doc = {
         "square": {"pid": {"steady_state_error_deg_s": 0.09, "response_time_ms": None,
