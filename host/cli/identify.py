@@ -55,8 +55,9 @@ def cmd_identify(args: argparse.Namespace) -> int:
         source = f"drive {args.node} on {bus.channel_info}"
     else:
         platform = load_platform(args.platform).with_base("none")
-        err.print("tuning the embedded emulator's speed loop (critical proportioning)…")
-        base = ziegler_nichols(base, platform).params
+        if not args.keep_gains:
+            err.print("tuning the embedded emulator's speed loop (critical proportioning)…")
+            base = ziegler_nichols(base, platform).params
         image = build_controller_image(base.with_features(FeatureFlag.pid_baseline()))
         embedded = EmbeddedEmulator(platform, {args.node: image}).start()
         bus = embedded.bus
@@ -118,6 +119,10 @@ def add_parser(verbs: argparse._SubParsersAction) -> None:
                        "the reference platform); ignored with -i")
     ident.add_argument("--params", default=str(REFERENCE_PARAMS),
                        help="params TOML for everything but friction (default Table 1 file)")
+    ident.add_argument("--keep-gains", action="store_true",
+                       help="on the embedded emulator: run the speed loop with --params' gains "
+                            "as they are (a file from fcpid tune -o) instead of tuning it "
+                            "first; a drive on a bus always runs its own")
     ident.add_argument("--out", default="identify-out", help="output directory")
     ident.add_argument("--json", metavar="FILE", help="also write the JSON report here")
     ident.add_argument("--build-image", metavar="IMAGE",

@@ -605,3 +605,31 @@ def test_dahl_fit_recovers_the_exponent_and_initial_stiffness(exponent: float) -
     assert fit["exponent"] == pytest.approx(exponent, abs=0.05)
     assert fit["stiffness_nm_per_rad"] == pytest.approx(stiffness, rel=0.02)
     assert dahl_fit([0.1, 0.2], [1e-4, 2e-4], f_c) is None  # two points say nothing of shape
+
+
+@pytest.mark.parametrize("keep", [True, False])
+def test_identify_keeps_the_params_gains_only_when_asked(tmp_path: Path, monkeypatch,
+                                                         keep: bool) -> None:
+    """``--keep-gains`` runs the embedded emulator's speed loop with the file's gains (from
+    ``fcpid tune -o``); without it identification tunes first, as the demo's drive is tuned."""
+    from dataclasses import replace
+
+    import host.identify
+    from host.client import DriveError
+    from host.image_builder import build_controller_image
+    from host.params import REFERENCE_PARAMS, load_params, params_to_toml
+
+    tuned = replace(load_params(REFERENCE_PARAMS), kp=2.5, ki=300.0, kd=0.01)
+    params_file = tmp_path / "tuned.toml"
+    params_file.write_text(params_to_toml(tuned, "the gains of a tuning"))
+    seen: dict[str, int] = {}
+
+    def drive_gain(client, options, progress=None, rig=None):  # stands in for the tests
+        seen["kp_q23"] = client.read_parameter("kp_q23")
+        raise DriveError("stopped by the test")
+
+    monkeypatch.setattr(host.identify, "identify", drive_gain)
+    argv = ["identify", "--params", str(params_file), "--out", str(tmp_path / "out")]
+    assert main([*argv, "--keep-gains"] if keep else argv) == 1  # the stand-in's error
+    file_gain = build_controller_image(tuned).coefficients.kp_q23
+    assert (seen["kp_q23"] == file_gain) is keep
