@@ -10,7 +10,7 @@ from pathlib import Path
 from rich.progress import Progress, SpinnerColumn, TextColumn
 from rich.table import Table
 
-from host.cli.common import EXIT_FAILED, add_bus_options, err, error, out
+from host.cli.common import EXIT_FAILED, add_bus_options, err, error, out, require_bus
 from host.jsonio import write_json
 
 
@@ -32,6 +32,7 @@ def cmd_telemetry_record(args: argparse.Namespace) -> int:
     from host.client import DriveClient, open_bus
     from host.telemetry import frames_mask, record, recording_schedule
 
+    require_bus(args, "fcpid telemetry record")
     mask = frames_mask(args.frames) if args.frames else None
     bus = open_bus(args)
     with ExitStack() as stack:
@@ -72,6 +73,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     from protocol.frames import DriveState, FaultCode, SequencerState
     from protocol.modes import ControlMode
 
+    require_bus(args, "fcpid monitor")
     bus = open_bus(args)
     reader = CyclicReader(args.node)
     link = BusLink()

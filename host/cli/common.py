@@ -79,6 +79,16 @@ def add_bus_options(parser: argparse.ArgumentParser, node: bool = True) -> None:
         parser.add_argument("--node", type=int, default=1, help="drive node id (default 1)")
 
 
+def require_bus(args: argparse.Namespace, command: str) -> None:
+    """Refuse (ValueError: exit 2) a command that talks to a drive when neither the options
+    nor python-can's configuration name a bus: these have no embedded emulator."""
+    from host.client import bus_configured
+
+    if not bus_configured(args):
+        raise ValueError(f"{command} needs the drive's bus: give -i/-c (e.g. -i socketcand -c "
+                         "can0 --bus-kwargs host=127.0.0.1 port=29536) or configure python-can")
+
+
 def add_engine_option(parser: argparse.ArgumentParser) -> None:
     """``--engine`` of the commands that simulate a drive (read by :func:`run`)."""
     parser.add_argument("--engine", dest="sim_engine", choices=ENGINES, default=None,

@@ -15,6 +15,7 @@ from host.cli.common import (
     err,
     error,
     out,
+    require_bus,
     tagged,
 )
 from host.jsonio import write_json
@@ -27,9 +28,7 @@ def cmd_flash(args: argparse.Namespace) -> int:
     from host.keys import access_secret
 
     data = read_image_file(args.image)
-    if not args.interface:
-        raise ValueError("fcpid flash needs the drive's bus: give -i/-c (e.g. -i socketcand "
-                         "--bus-kwargs host=127.0.0.1 port=29536 -c can0)")
+    require_bus(args, "fcpid flash")
     secret = None if args.dry_run else access_secret(args.keys, "fcpid flash")
     bus = open_bus(args)
     try:

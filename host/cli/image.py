@@ -17,6 +17,7 @@ from host.cli.common import (
     err,
     error,
     out,
+    require_bus,
 )
 from host.jsonio import write_atomically, write_json
 
@@ -152,8 +153,7 @@ def cmd_image_read(args: argparse.Namespace) -> int:
     from host.client import DriveClient, open_bus
     from host.flash import running_image_report
 
-    if not args.interface:
-        raise ValueError("fcpid image read needs the drive's bus: give -i/-c")
+    require_bus(args, "fcpid image read")
     bus = open_bus(args)
     try:
         with DriveClient(bus, args.node) as client:

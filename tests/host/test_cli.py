@@ -89,6 +89,19 @@ def test_a_bus_that_cannot_be_opened_is_named_in_the_error(capsys) -> None:
             in capsys.readouterr().err)
 
 
+@pytest.mark.parametrize("argv", [["monitor", "--duration", "1"],
+                                  ["telemetry", "record", "--duration", "1", "-o", "t.blf"],
+                                  ["image", "read"],
+                                  ["flash", "tests/vectors/fcpid.fcpimg", "--dry-run"]])
+def test_commands_without_an_embedded_emulator_ask_for_a_bus(argv: list[str], capsys,
+                                                              monkeypatch) -> None:
+    monkeypatch.delenv("CAN_INTERFACE", raising=False)
+    monkeypatch.chdir(Path(__file__).resolve().parents[2])
+    assert main(argv) == EXIT_USAGE
+    message = capsys.readouterr().err
+    assert message.startswith("error: fcpid ") and "needs the drive's bus: give -i/-c" in message
+
+
 def test_bench_writes_json(tmp_path: Path) -> None:
     """Every figure docs/benchmarks.md's table quotes is in the JSON. The full demo it can
     time is left out (``test_demo`` runs the demo; here it would cost 90 s of suite)."""
