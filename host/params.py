@@ -13,7 +13,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from protocol.image import FeatureFlag, FrictionParams
+from protocol.image import FEATURE_DOCS, FeatureFlag, FrictionParams
 from protocol.tomlschema import (
     FRICTION_KEYS,
     REQUIRED,
@@ -104,7 +104,7 @@ SCHEMA: Schema = {
     },
     "features": {
         flag.name.lower(): Key(flag in FeatureFlag.fcpid(), anything, "true/false",
-                               f"switch for {flag.__doc__ or flag.name}", bool)
+                               FEATURE_DOCS[flag], bool)
         for flag in FeatureFlag
     },
 }

@@ -75,31 +75,18 @@ TLV_LENGTHS = {TlvType.KEYHASH: 32, TlvType.ED25519: 64}
 
 
 class FeatureFlag(enum.IntFlag):
-    """Independently switchable additions to the eq 13 PID (image ``flags`` field)."""
+    """Independently switchable additions to the eq 13 PID (image ``flags`` field); what each
+    does: :data:`FEATURE_DOCS`."""
 
     FEEDFORWARD = 0x0001
-    """Friction feed-forward from the reference (Fig. 1b), dynamic zone eq 7."""
     STATIC_ZONE = 0x0002
-    """Static-zone sigmoid (eqs 2-6) for t <= t_yh after start-up (eqs 11-12)."""
     VARIABLE_INTEGRAL = 0x0004
-    """Variable-speed integral (eqs 14-15)."""
     INCOMPLETE_DERIVATIVE = 0x0008
-    """First-order filtered derivative (eq 16, recursive form)."""
     ACCEL_FEEDBACK = 0x0010
-    """Nonlinear acceleration negative feedback (eq 17)."""
     ANTI_WINDUP = 0x0020
-    """Integrator clamped to the torque limit and frozen while the output saturates."""
     BASE_RELATIVE = 0x0040
-    """Feed-forward on the speed relative to the base: the reference minus the base rate the
-    drive estimates from gyro and encoder (friction acts on the relative speed; Exp. 3)."""
     PRESLIDING = 0x0080
-    """Beyond the paper: in place of the static zone, a pre-sliding state driven by the
-    estimated speed's travel (a Dahl law bounded by eq 7 at the estimated speed), continuous
-    through reversals."""
     BASE_DIRECT = 0x0100
-    """With BASE_RELATIVE: the base-rate estimate is subtracted after G_q, not passed through
-    it: it is a measurement, not a command the closed loop still has to follow, so G_q's lag
-    is not added to the estimator's own."""
 
     @classmethod
     def fcpid(cls) -> FeatureFlag:
@@ -125,6 +112,29 @@ class FeatureFlag(enum.IntFlag):
         """Every addition off: the traditional PID of eq 13."""
         return cls(0)
 
+
+FEATURE_DOCS: dict[FeatureFlag, str] = {
+    FeatureFlag.FEEDFORWARD: "friction feed-forward from the reference (Fig. 1b), dynamic zone "
+                             "eq 7",
+    FeatureFlag.STATIC_ZONE: "static-zone sigmoid (eqs 2-6) for t <= t_yh after start-up "
+                             "(eqs 11-12)",
+    FeatureFlag.VARIABLE_INTEGRAL: "variable-speed integral (eqs 14-15)",
+    FeatureFlag.INCOMPLETE_DERIVATIVE: "first-order filtered derivative (eq 16, recursive form)",
+    FeatureFlag.ACCEL_FEEDBACK: "nonlinear acceleration negative feedback (eq 17)",
+    FeatureFlag.ANTI_WINDUP: "integrator clamped to the torque limit and frozen while the "
+                             "output saturates",
+    FeatureFlag.BASE_RELATIVE: "feed-forward on the speed relative to the base: the reference "
+                               "minus the base rate the drive estimates from gyro and encoder "
+                               "(friction acts on the relative speed; Exp. 3)",
+    FeatureFlag.PRESLIDING: "beyond the paper: in place of the static zone, a pre-sliding state "
+                            "driven by the estimated speed's travel (a Dahl law bounded by eq 7 "
+                            "at the estimated speed), continuous through reversals",
+    FeatureFlag.BASE_DIRECT: "with base_relative: the base-rate estimate is subtracted after "
+                             "G_q, not passed through it (a measurement, not a command the "
+                             "closed loop still has to follow, so G_q's lag is not added to "
+                             "the estimator's own)",
+}
+"""What each feature flag does (the params reference, docs/controller.md, quotes it)."""
 
 FEATURE_PRESETS: dict[str, FeatureFlag] = {
     "pid": FeatureFlag.pid_baseline(),

@@ -154,5 +154,6 @@ def schema_table(schema: Schema) -> str:
                 default = f'"{spec.default}"'
             else:
                 default = str(spec.default)
-            lines.append(f"| `{section}.{key}` | {default} | {spec.rule} | {spec.doc} |")
+            rule, doc = (text.replace("|", "\\|") for text in (spec.rule, spec.doc))
+            lines.append(f"| `{section}.{key}` | {default} | {rule} | {doc} |")
     return "\n".join(lines)

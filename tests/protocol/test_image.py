@@ -128,3 +128,9 @@ def test_random_corruption_is_always_refused_cleanly(fcpid_image: ControllerImag
         return
     with pytest.raises(ImageError):
         parse_image(candidate)
+
+
+def test_every_feature_flag_says_what_it_does() -> None:
+    from protocol.image import FEATURE_DOCS, FeatureFlag
+
+    assert set(FEATURE_DOCS) == set(FeatureFlag) and all(FEATURE_DOCS.values())
