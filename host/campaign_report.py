@@ -110,6 +110,15 @@ def figure_text(value: float | None, key: str) -> str:
     return f"{value:.4g}"
 
 
+def _unreached_as_inf(stats: Mapping[str, Any], key: str) -> float | None:
+    """A statistic as :func:`statistics` made it: strict JSON (campaign.json) carries a figure
+    never reached (+inf) as null, which the count of unreached cases tells from no figure."""
+    value = stats.get(key)
+    if value is None and stats.get("unreached"):
+        return math.inf
+    return value
+
+
 def robustness_rows(stats: Mapping[str, Mapping[str, Mapping[str, Any]]],
                     controllers: Sequence[str], experiments: Sequence[str]
                     ) -> list[tuple[str, ...]]:
@@ -124,8 +133,8 @@ def robustness_rows(stats: Mapping[str, Mapping[str, Mapping[str, Any]]],
             else:
                 versus = "—"
             rows.append((label, LABELS[result_key(controller)],
-                         *(figure_text(s.get(k), key) for k in ("median", "p10", "p90",
-                                                                 "worst")),
+                         *(figure_text(_unreached_as_inf(s, k), key)
+                           for k in ("median", "p10", "p90", "worst")),
                          versus, str(s["cases"])))
     return rows
 

@@ -293,6 +293,25 @@ def comparison_markdown(results: dict[str, Any]) -> str:
     return _table(comparison_header(results), comparison_rows(results))
 
 
+def ablation_markdown(square: dict[str, Any], isolation: dict[str, Any]) -> str:
+    """The ablation of one preset as a Markdown table, from the documents of ``fcpid
+    experiment square --ablation`` and ``... isolation --ablation``: per variant (the preset
+    whole, then without each addition) the Exp. 1 error (°/s) and overshoot (%) and the Exp. 3
+    isolation (dB)."""
+    rows = []
+    for variant, figures in square["ablation"].items():
+        removed = "nothing" if variant.startswith("none") else variant
+        iso = isolation["ablation"].get(variant, {})
+
+        def number(value: float | None, digits: str) -> str:
+            return "n/a" if value is None else format(value, digits)
+        rows.append((removed, number(figures.get("steady_state_error_deg_s"), ".3f"),
+                     number(figures.get("overshoot_pct"), ".1f"),
+                     number(iso.get("isolation_db"), ".1f")))
+    name = LABELS[square["controller"].replace("-", "_")]
+    return _table((f"{name} without", "Exp. 1 error °/s", "overshoot %", "Exp. 3 dB"), rows)
+
+
 def report_markdown(results: dict[str, Any], plots: list[Path]) -> str:
     """The demo report: identification, the comparison table, notes, plots."""
     ident = results.get("identification", {})

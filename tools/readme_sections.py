@@ -63,10 +63,25 @@ def _friction_drift_table() -> str:
     return robustness_table(recorded("friction_drift.json"))
 
 
+def _seed_spread_table() -> str:
+    from host.campaign_report import robustness_table
+
+    return robustness_table(recorded("seed_spread.json"))
+
+
 def _plant_sample_table() -> str:
     from host.campaign_report import robustness_table
 
     return robustness_table(recorded("plant_sample.json"))
+
+
+def _ablation_table(preset: str) -> Callable[[], str]:
+    def body() -> str:
+        from host.report import ablation_markdown
+
+        document = recorded(f"ablation_{preset}.json")
+        return ablation_markdown(document["square"], document["isolation"])
+    return body
 
 
 def _benchmarks_table() -> str:
@@ -120,6 +135,16 @@ SECTIONS = (
     Section("plant-sample", ROOT / "docs" / "campaigns.md", _plant_sample_table,
             "fcpid campaign docs/campaigns/plant_sample.toml --out w; "
             "cp w/campaign.json docs/results/plant_sample.json"),
+    Section("seed-spread", ROOT / "docs" / "experiments.md", _seed_spread_table,
+            "python tools/seed_spread.py out/demo/params.toml --seeds 10 --out w; "
+            "cp w/campaign.json docs/results/seed_spread.json"),
+    Section("ablation-fcpid", ROOT / "docs" / "experiments.md", _ablation_table("fcpid"),
+            "fcpid experiment square|isolation --ablation --controller fcpid "
+            "--image out/demo/fcpid.fcpimg --json F; both in docs/results/ablation_fcpid.json"),
+    Section("ablation-fcpid-presliding", ROOT / "docs" / "experiments.md",
+            _ablation_table("fcpid_presliding"),
+            "the same with --controller fcpid-presliding: docs/results/"
+            "ablation_fcpid_presliding.json"),
     Section("benchmarks", ROOT / "docs" / "benchmarks.md", _benchmarks_table,
             "fcpid bench --json docs/results/bench.json"),
     Section("firmware-costs", ROOT / "docs" / "benchmarks.md", _firmware_costs_table,
