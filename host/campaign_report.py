@@ -143,6 +143,41 @@ ROBUSTNESS_HEADER = ("metric", "controller", "median", "p10", "p90", "worst",
                      "better than PID (ties)", "cases")
 
 
+def _range_text(values: Sequence[float], key: str) -> str:
+    """``lowest–highest`` of one figure over cases, with how many never reached it."""
+    reached = sorted(v for v in values if math.isfinite(v))
+    never = len(values) - len(reached)
+    if never and key not in UNREACHED_TEXT:
+        # a figure that cannot be "never reached" is missing: its experiment did not run
+        return "—" if not reached else _range_text(reached, key)
+    if not reached:
+        return figure_text(math.inf, key) if never else "—"
+    low, high = (figure_text(v, key) for v in (reached[0], reached[-1]))
+    text = low if low == high else f"{low} to {high}" if low.startswith("-") else f"{low}–{high}"
+    if never:
+        text += f" in {len(reached)}, {figure_text(math.inf, key)} in {never}"
+    return text
+
+
+def platform_ranges_table(rows: Sequence[Mapping[str, str]], controllers: Sequence[str],
+                          experiments: Sequence[str]) -> str:
+    """Per platform file and controller, the range of every figure over the seeds (and the
+    plants drawn on that file): a campaign over several platform files, file by file."""
+    metrics = metrics_of(experiments)
+    ok = [r for r in rows if not r["error"]]
+    platforms = list(dict.fromkeys(r["platform"] for r in ok))
+    table_rows = []
+    for platform in platforms:
+        for controller in controllers:
+            own = [r for r in ok if r["platform"] == platform and r["controller"] == controller]
+            if own:
+                table_rows.append((Path(platform).stem, LABELS[result_key(controller)],
+                                   *(_range_text([metric_value(r, e, k) for r in own], k)
+                                     for e, k, _, _ in metrics), str(len(own))))
+    return _table(("platform", "controller", *(label for _, _, label, _ in metrics), "cases"),
+                  table_rows)
+
+
 def robustness_table(summary: Mapping[str, Any]) -> str:
     """The robustness table of a campaign summary (``campaign.json``) in Markdown."""
     return _table(ROBUSTNESS_HEADER, robustness_rows(summary["statistics"],
@@ -252,6 +287,9 @@ def report_markdown(summary: Mapping[str, Any], rows: Sequence[Mapping[str, str]
               "with the PID case of the same plant and seed."]
     parts += ["", "## Robustness", "",
               robustness_table(summary)]
+    if len({r["platform"] for r in rows}) > 1:
+        parts += ["", "## Per platform file (ranges over the seeds)", "",
+                  platform_ranges_table(rows, controllers, experiments)]
     if result_key(BOUND) in summary["statistics"]:
         parts += ["", "The oracle is not a controller: the PID baseline plus the plant's own "
                   "friction of the previous control period, the bound for any compensation."]

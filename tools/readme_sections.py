@@ -84,6 +84,19 @@ def _ablation_table(preset: str) -> Callable[[], str]:
     return body
 
 
+def _platform_files_table() -> str:
+    import csv
+
+    from host.campaign_report import platform_ranges_table
+    from host.study import CONTROLLERS, ORACLE
+
+    rows = []
+    for name in ("platform_files_cases.csv", "platform_files_still_cases.csv"):
+        with (RESULTS / name).open(encoding="utf-8", newline="") as f:
+            rows += list(csv.DictReader(f))
+    return platform_ranges_table(rows, [*CONTROLLERS, ORACLE], ["square", "ramp", "isolation"])
+
+
 def _benchmarks_table() -> str:
     from host.bench import benchmarks_markdown
 
@@ -138,6 +151,9 @@ SECTIONS = (
     Section("seed-spread", ROOT / "docs" / "experiments.md", _seed_spread_table,
             "python tools/seed_spread.py out/demo/params.toml --seeds 10 --out w; "
             "cp w/campaign.json docs/results/seed_spread.json"),
+    Section("platform-files", ROOT / "docs" / "experiments.md", _platform_files_table,
+            "fcpid campaign docs/campaigns/platform_files.toml (and platform_files_still.toml) "
+            "--out w; cp w/cases.csv docs/results/platform_files_cases.csv (…_still_cases.csv)"),
     Section("ablation-fcpid", ROOT / "docs" / "experiments.md", _ablation_table("fcpid"),
             "fcpid experiment square|isolation --ablation --controller fcpid "
             "--image out/demo/fcpid.fcpimg --json F; both in docs/results/ablation_fcpid.json"),

@@ -34,3 +34,18 @@ def test_a_figure_never_reached_reads_never_from_campaign_json_too() -> None:
         fcpid_row = next(line for line in table.splitlines()
                          if line.startswith("| Exp. 1 response time (ms) | FCPID |"))
         assert fcpid_row.split(" | ")[2] == "12"
+
+
+def test_the_per_platform_table_gives_each_files_ranges() -> None:
+    from host.campaign_report import platform_ranges_table
+
+    rows = _rows()
+    for r in rows[:2]:
+        r["platform"] = "reference"
+    for r, error in zip(rows[2:], ("0.25", "0.3", "0.1", "0.2"), strict=True):
+        r["platform"] = "../../tests/data/memory_platform.toml"
+        r["square.steady_state_error_deg_s"] = error
+    table = platform_ranges_table(rows, ["pid", "fcpid"], ["square"]).splitlines()
+    assert table[2].startswith("| reference | PID | 0.15 | never | 20 |")
+    assert table[4] == "| memory_platform | PID | 0.1–0.25 | never | 20 | 2 |"
+    assert table[5].startswith("| memory_platform | FCPID | 0.2–0.3 | 12 |")
