@@ -97,6 +97,28 @@ def _platform_files_table() -> str:
     return platform_ranges_table(rows, [*CONTROLLERS, ORACLE], ["square", "ramp", "isolation"])
 
 
+TUNED_PLATFORMS = ("reference", "asymmetric", "memory")
+
+
+def _tuning_table() -> str:
+    """``fcpid tune`` on the embedded emulator of each platform: the figures, each with its
+    difference from the in-process tuning of the same platform."""
+    columns = (("speed_ultimate_gain_nm_s_per_rad", "K_u N·m·s/rad", ".4g"),
+               ("speed_ultimate_period_s", "T_u ms", ".4g"), ("kp", "Kp", ".4g"),
+               ("ki", "Ki", ".4g"), ("kd", "Kd", ".4g"), ("kpos", "kpos 1/s", ".4g"))
+    lines = ["| platform | " + " | ".join(label for _, label, _ in columns)
+             + " | wall s (drive s) |", "|---|" + "---|" * (len(columns) + 1)]
+    for name in TUNED_PLATFORMS:
+        doc = recorded(f"tune_{name}.json")
+        cells = []
+        for key, _, digits in columns:
+            value = doc[key] * (1e3 if key.endswith("_period_s") else 1.0)
+            cells.append(f"{value:{digits}} ({doc['difference_from_in_process_pct'][key]:+.1f} %)")
+        lines.append(f"| {name} | " + " | ".join(cells)
+                     + f" | {doc['elapsed_s']:.1f} ({doc['sim_time_s']:.1f}) |")
+    return "\n".join(lines)
+
+
 def _benchmarks_table() -> str:
     from host.bench import benchmarks_markdown
 
@@ -151,6 +173,9 @@ SECTIONS = (
     Section("seed-spread", ROOT / "docs" / "experiments.md", _seed_spread_table,
             "python tools/seed_spread.py out/demo/params.toml --seeds 10 --out w; "
             "cp w/campaign.json docs/results/seed_spread.json"),
+    Section("tuning", ROOT / "docs" / "identification.md", _tuning_table,
+            "fcpid tune [--platform tests/data/P_platform.toml] --json "
+            "docs/results/tune_P.json, for P in reference, asymmetric, memory"),
     Section("platform-files", ROOT / "docs" / "experiments.md", _platform_files_table,
             "fcpid campaign docs/campaigns/platform_files.toml (and platform_files_still.toml) "
             "--out w; cp w/cases.csv docs/results/platform_files_cases.csv (…_still_cases.csv)"),
