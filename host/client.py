@@ -364,6 +364,17 @@ class IsoTpConnection(BaseConnection):
         self.layer.clear_tx_queue()
 
 
+FIRST_CONTACT_ATTEMPTS = 2
+"""Tries of a client's first service exchange. A drive that has just started, or a bus just
+joined, can let the very first request go unanswered (seen once in a full test run, a fresh
+``fcpid sim`` in virtual time and ``fcpid image read`` at once); every later exchange gets
+one try and its timeout."""
+
+
+class _NoAnswerError(Exception):
+    """A service exchange timed out (turned into DriveError by DriveClient._call)."""
+
+
 class DriveClient:
     """Services and setpoints of one drive node over a python-can bus."""
 
@@ -431,7 +442,19 @@ class DriveClient:
         self.close()
 
     def _call(self, fn: Callable, *args: object):
-        """One service exchange; every way it can fail is a one-line :class:`DriveError`."""
+        """One service exchange; every way it can fail is a one-line :class:`DriveError`. The
+        first exchange is tried FIRST_CONTACT_ATTEMPTS times before it counts as no answer."""
+        attempts = 1 if self.service_latencies_s else FIRST_CONTACT_ATTEMPTS
+        for attempt in range(1, attempts + 1):
+            try:
+                return self._exchange(fn, *args)
+            except _NoAnswerError:
+                if attempt == attempts:
+                    self.link.check_as_drive_error()
+                    raise DriveError(f"drive {self.node_id} did not answer (timeout)") from None
+        raise AssertionError("unreachable")
+
+    def _exchange(self, fn: Callable, *args: object):
         start = time.monotonic()
         try:
             result = fn(*args)
@@ -442,7 +465,7 @@ class DriveClient:
             raise DriveError(str(exc)) from None
         except udsoncan.exceptions.TimeoutException:
             self.link.check_as_drive_error()
-            raise DriveError(f"drive {self.node_id} did not answer (timeout)") from None
+            raise _NoAnswerError from None
         except isotp.errors.BlockingSendFailure:
             self.link.check_as_drive_error()
             raise DriveError(f"drive {self.node_id} stopped answering in the middle of a "

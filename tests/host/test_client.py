@@ -117,3 +117,42 @@ def test_a_pause_the_drive_announces_is_no_loss() -> None:
     for tick in (5000, 5004, 5012):  # 5008 is missing
         reader.on_message_received(_telemetry(tick))
     assert reader.lost_ticks == 1
+
+
+def _deaf_once_drive(channel: str, stop: threading.Event, ignored: list[int]) -> None:
+    """Answers ReadDataByIdentifier (single frame), but lets the very first request go."""
+    request_id = fr.can_id(Function.SERVICE_REQUEST, 1)
+    response_id = fr.can_id(Function.SERVICE_RESPONSE, 1)
+    payload = bytes([0x62, DID >> 8, DID & 0xFF, 0x2A])
+    with can.Bus(interface="virtual", channel=channel) as bus:
+        while not stop.is_set():
+            msg = bus.recv(0.05)
+            if msg is None or msg.arbitration_id != request_id or msg.data[1] != 0x22:
+                continue
+            if not ignored:
+                ignored.append(1)
+                continue
+            bus.send(can.Message(arbitration_id=response_id, is_extended_id=False,
+                                 data=bytes([len(payload)]) + payload))
+
+
+def test_the_first_request_is_tried_again_but_later_ones_are_not() -> None:
+    """A drive (or bus) that has just started may miss the first request: the client asks
+    once more before it reports no answer; a later unanswered request fails at once."""
+    channel = "fcpid-test-client-deaf-once"
+    stop, ignored = threading.Event(), []
+    with can.Bus(interface="virtual", channel=channel) as host_bus:
+        thread = threading.Thread(target=_deaf_once_drive, args=(channel, stop, ignored),
+                                  daemon=True)
+        thread.start()
+        time.sleep(0.05)
+        try:
+            with DriveClient(host_bus, 1, timeout_s=0.3) as client:
+                assert client.read(DID) == b"\x2a" and ignored == [1]
+                assert len(client.service_latencies_s) == 1
+                ignored.clear()  # the drive misses one request again: no second chance
+                with pytest.raises(DriveError, match="did not answer"):
+                    client.read(DID)
+        finally:
+            stop.set()
+            thread.join(5)
