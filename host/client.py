@@ -444,15 +444,16 @@ class DriveClient:
     def _call(self, fn: Callable, *args: object):
         """One service exchange; every way it can fail is a one-line :class:`DriveError`. The
         first exchange is tried FIRST_CONTACT_ATTEMPTS times before it counts as no answer."""
-        attempts = 1 if self.service_latencies_s else FIRST_CONTACT_ATTEMPTS
-        for attempt in range(1, attempts + 1):
+        retries = 0 if self.service_latencies_s else FIRST_CONTACT_ATTEMPTS - 1
+        for _ in range(retries):
             try:
                 return self._exchange(fn, *args)
             except _NoAnswerError:
-                if attempt == attempts:
-                    self.link.check_as_drive_error()
-                    raise DriveError(f"drive {self.node_id} did not answer (timeout)") from None
-        raise AssertionError("unreachable")
+                pass
+        try:
+            return self._exchange(fn, *args)
+        except _NoAnswerError:
+            raise DriveError(f"drive {self.node_id} did not answer (timeout)") from None
 
     def _exchange(self, fn: Callable, *args: object):
         start = time.monotonic()

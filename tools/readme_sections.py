@@ -57,22 +57,13 @@ def _demo_table() -> str:
     return comparison_markdown(recorded("demo.json"))
 
 
-def _friction_drift_table() -> str:
-    from host.campaign_report import robustness_table
+def _robustness_table(name: str) -> Callable[[], str]:
+    """The robustness table of a recorded campaign summary (``campaign.json``)."""
+    def body() -> str:
+        from host.campaign_report import robustness_table
 
-    return robustness_table(recorded("friction_drift.json"))
-
-
-def _seed_spread_table() -> str:
-    from host.campaign_report import robustness_table
-
-    return robustness_table(recorded("seed_spread.json"))
-
-
-def _plant_sample_table() -> str:
-    from host.campaign_report import robustness_table
-
-    return robustness_table(recorded("plant_sample.json"))
+        return robustness_table(recorded(name))
+    return body
 
 
 def _ablation_table(preset: str) -> Callable[[], str]:
@@ -164,13 +155,14 @@ class Section:
 SECTIONS = (
     Section("demo-results", README, _demo_table,
             "fcpid demo --out out/demo; cp out/demo/report.json docs/results/demo.json"),
-    Section("friction-drift", ROOT / "docs" / "campaigns.md", _friction_drift_table,
+    Section("friction-drift", ROOT / "docs" / "campaigns.md",
+            _robustness_table("friction_drift.json"),
             "fcpid campaign docs/campaigns/friction_drift.toml --out w; "
             "cp w/campaign.json docs/results/friction_drift.json"),
-    Section("plant-sample", ROOT / "docs" / "campaigns.md", _plant_sample_table,
+    Section("plant-sample", ROOT / "docs" / "campaigns.md", _robustness_table("plant_sample.json"),
             "fcpid campaign docs/campaigns/plant_sample.toml --out w; "
             "cp w/campaign.json docs/results/plant_sample.json"),
-    Section("seed-spread", ROOT / "docs" / "experiments.md", _seed_spread_table,
+    Section("seed-spread", ROOT / "docs" / "experiments.md", _robustness_table("seed_spread.json"),
             "python tools/seed_spread.py out/demo/params.toml --seeds 10 --out w; "
             "cp w/campaign.json docs/results/seed_spread.json"),
     Section("tuning", ROOT / "docs" / "identification.md", _tuning_table,
