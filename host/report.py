@@ -298,13 +298,13 @@ def ablation_markdown(square: dict[str, Any], isolation: dict[str, Any]) -> str:
     experiment square --ablation`` and ``... isolation --ablation``: per variant (the preset
     whole, then without each addition) the Exp. 1 error (°/s) and overshoot (%) and the Exp. 3
     isolation (dB)."""
+    def number(value: float | None, digits: str) -> str:
+        return "n/a" if value is None else format(value, digits)
+
     rows = []
     for variant, figures in square["ablation"].items():
         removed = "nothing" if variant.startswith("none") else variant
         iso = isolation["ablation"].get(variant, {})
-
-        def number(value: float | None, digits: str) -> str:
-            return "n/a" if value is None else format(value, digits)
         rows.append((removed, number(figures.get("steady_state_error_deg_s"), ".3f"),
                      number(figures.get("overshoot_pct"), ".1f"),
                      number(iso.get("isolation_db"), ".1f")))
