@@ -14,6 +14,8 @@ record in charge.
 
 from __future__ import annotations
 
+import hashlib
+import os
 import struct
 import zlib
 from dataclasses import dataclass
@@ -43,6 +45,9 @@ class Flash:
     """NOR flash backed by a file (or only memory when ``path`` is None)."""
 
     def __init__(self, path: str | Path | None = None) -> None:
+        """A file that exists is used as it is (ValueError if it has not a flash's size); a
+        missing one is created erased, with mode 0600: it will hold the drive's access
+        secret."""
         self.path = Path(path) if path is not None else None
         if self.path is not None and self.path.exists():
             data = self.path.read_bytes()
@@ -52,6 +57,8 @@ class Flash:
             self.data = bytearray(data)
         else:
             self.data = bytearray(b"\xff" * FLASH_SIZE)
+            if self.path is not None:
+                os.close(os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
             self._flush(0, FLASH_SIZE)
         self._budget: int | None = None
         self.bytes_written = 0
@@ -70,8 +77,7 @@ class Flash:
     def _flush(self, start: int, end: int) -> None:
         if self.path is None:
             return
-        mode = "r+b" if self.path.exists() else "wb"
-        with self.path.open(mode) as fh:
+        with self.path.open("r+b") as fh:
             fh.seek(start)
             fh.write(self.data[start:end])
 
@@ -103,34 +109,70 @@ class Flash:
             self._flush(address, address + len(padded))
 
 
-BOOT_MAGIC = b"FCBR"
-BootRecordStruct = struct.Struct("<4sIBBBBI")  # magic, sequence, slot, state, trials, previous
+BOOT_MAGIC = b"FCB2"
+LEGACY_BOOT_MAGIC = b"FCBR"
+"""The boot record of fcpid before verified digests: recognised only to say so."""
+BootRecordStruct = struct.Struct("<4sIBBBBI32s32sI")
+"""magic, sequence u32, active slot u8, state u8, trial boots u8, previous slot u8, security
+floor u32, verified digest of slot A (32), of slot B (32), CRC-32 of everything before."""
 CONFIRMED, TRIAL = 1, 2
 MAX_TRIAL_BOOTS = 1
 """A trial image gets one boot to prove itself; the next boot without confirmation rolls back."""
+NO_DIGEST = bytes(32)
+"""A slot's digest entry when nothing in it may boot (erased, refused, or never verified)."""
+
+
+def image_digest(stored: bytes) -> bytes:
+    """SHA-256 of a slot's stored bytes (image and signature trailer, as downloaded): what the
+    boot record binds a verified slot to."""
+    return hashlib.sha256(stored).digest()
 
 
 @dataclass(frozen=True)
 class BootRecord:
+    """Which slot runs, whether on trial, and what may boot at all.
+
+    ``digests[slot]`` is the SHA-256 of the bytes that passed the signature and counter
+    checks in that slot (or that the factory installed); a slot whose bytes do not hash to
+    it never boots. ``security_floor`` is the highest security counter ever confirmed: no
+    image below it is accepted or booted (unless the provisioning allows lower counters)."""
+
     sequence: int
     active_slot: int
     state: int
     trial_boots: int
     previous_slot: int
+    security_floor: int = 0
+    digests: tuple[bytes, bytes] = (NO_DIGEST, NO_DIGEST)
 
     def encode(self) -> bytes:
         body = BootRecordStruct.pack(BOOT_MAGIC, self.sequence, self.active_slot, self.state,
-                                     self.trial_boots, self.previous_slot, 0)[:-4]
+                                     self.trial_boots, self.previous_slot, self.security_floor,
+                                     *self.digests, 0)[:-4]
         return body + struct.pack("<I", zlib.crc32(body))
 
     @classmethod
     def decode(cls, data: bytes) -> BootRecord | None:
         raw = data[:BootRecordStruct.size]
-        magic, seq, slot, state, trials, previous, crc = BootRecordStruct.unpack(raw)
+        magic, seq, slot, state, trials, previous, floor, digest_a, digest_b, crc = \
+            BootRecordStruct.unpack(raw)
         if magic != BOOT_MAGIC or zlib.crc32(raw[:-4]) != crc or slot not in (0, 1) \
                 or state not in (CONFIRMED, TRIAL) or previous not in (0, 1):
             return None
-        return cls(seq, slot, state, trials, previous)
+        return cls(seq, slot, state, trials, previous, floor, (digest_a, digest_b))
+
+    def verified(self, slot: int) -> bool:
+        return self.digests[slot] != NO_DIGEST
+
+    def with_digest(self, slot: int, digest: bytes) -> tuple[bytes, bytes]:
+        """The digest pair with ``slot``'s entry replaced."""
+        return (digest, self.digests[1]) if slot == 0 else (self.digests[0], digest)
+
+
+def legacy_boot_record(flash: Flash) -> bool:
+    """A sector of the boot-record pair starts with an older fcpid's magic."""
+    return any(flash.read(sector * SECTOR_SIZE, 4) == LEGACY_BOOT_MAGIC
+               for sector in BOOT_SECTORS)
 
 
 def read_boot_record(flash: Flash) -> tuple[BootRecord | None, int]:

@@ -51,8 +51,8 @@ class Nrc(enum.IntEnum):
     EXCEEDED_NUMBER_OF_ATTEMPTS = 0x36
     REQUIRED_TIME_DELAY_NOT_EXPIRED = 0x37
     SECURITY_COUNTER_TOO_LOW = 0x50
-    """The downloaded image's security counter is below the running image's (ISO 14229-1:2020
-    name: certificateVerificationFailed - invalidTimePeriod: the image is from an older time)."""
+    """The downloaded image's security counter is below the running image's or below the
+    highest one the drive ever confirmed (ISO 14229-1:2020 name: certificateVerificationFailed - invalidTimePeriod: the image is from an older time)."""
     INVALID_SIGNATURE = 0x51
     """The image's Ed25519 signature does not verify with the drive's provisioned key: the
     bytes were altered after signing (ISO: certificateVerificationFailed - invalidSignature)."""
@@ -244,7 +244,8 @@ IMAGE_REFUSALS: dict[Nrc, str] = {
     Nrc.IMAGE_NOT_SIGNED: "the image is not signed",
     Nrc.UNTRUSTED_KEY: "the image is signed by another key than the drive's",
     Nrc.INVALID_SIGNATURE: "the image's signature does not verify (altered after signing)",
-    Nrc.SECURITY_COUNTER_TOO_LOW: "the image's security counter is below the running image's",
+    Nrc.SECURITY_COUNTER_TOO_LOW: ("the image's security counter is below the running "
+                                   "image's or the highest the drive confirmed"),
 }
 """The negative responses of CHECK_SLOT after a complete transfer, and what each means."""
 

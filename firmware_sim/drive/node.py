@@ -146,10 +146,13 @@ class DriveNode:
 
     def _boot(self) -> None:
         self.provisioning = read_provisioning(self.flash)
-        result = boot(self.flash, *self.identity)
+        result = boot(self.flash, self.identity, self._lower_counters_allowed())
         self.load_image(result.image)
         self.trial, self.boot_slot, self.boot_note = result.trial, result.slot, result.note
         self.boot_tick = self.counters.ticks
+
+    def _lower_counters_allowed(self) -> bool:
+        return self.provisioning is not None and self.provisioning.allow_lower_security_counter
 
     def reboot(self) -> None:
         """ECUReset: boot again (from flash when there is one) into switch-on disabled."""
@@ -437,7 +440,8 @@ class DriveNode:
         self.services.poll(now_ns)
         if (self.trial and self.state != _FAULT
                 and self.counters.ticks - self.boot_tick >= self.config.confirm_ticks):
-            confirm(self.flash)
+            confirm(self.flash, self.image.header.security_counter,
+                    self._lower_counters_allowed())
             self.trial = False
         # without ticks (no SYNC, a fault) the timer keeps the heartbeat alive; while ticks
         # run they send it (one period of grace)

@@ -20,12 +20,12 @@ from firmware_sim.drive.config import Counters, DriveConfig
 from firmware_sim.drive.sequencer import Sequencer, Step
 from firmware_sim.engines import TickEngine
 from firmware_sim.flash import (
-    SECTOR_SIZE,
     SLOT_BASE,
-    SLOT_SECTORS,
     SLOT_SIZE,
     Flash,
     Provisioning,
+    image_digest,
+    read_boot_record,
     slot_bytes,
 )
 from protocol import uds
@@ -98,6 +98,11 @@ MAX_KEY_ATTEMPTS = 3
 LOCKOUT_NS = 10_000_000_000
 """After three wrong keys, SecurityAccess is refused for 10 s (brute force is slowed)."""
 P2_MS, P2_STAR_10MS = 50, 500
+_CHECK_STATUS = {"truncated": uds.CheckStatus.TRUNCATED, "crc": uds.CheckStatus.CRC,
+                 "version": uds.CheckStatus.VERSION,
+                 "wrong target": uds.CheckStatus.WRONG_TARGET}
+"""CHECK_SLOT's status for each :class:`~firmware_sim.drive.boot.SlotRefusal` code; any other
+refusal of the parser is INVALID."""
 _SIGNATURE_NRC = {SignatureCheck.UNSIGNED: Nrc.IMAGE_NOT_SIGNED,
                   SignatureCheck.OTHER_KEY: Nrc.UNTRUSTED_KEY,
                   SignatureCheck.INVALID: Nrc.INVALID_SIGNATURE}
@@ -165,8 +170,16 @@ class UdsServer:
     def poll(self, now_ns: int) -> None:
         if self.session != _DEFAULT_SESSION and now_ns - self.last_request_ns > S3_SERVER_NS:
             self._enter(Session.DEFAULT)
-            self.unlocked = False
-            self.download = None  # an abandoned transfer never completes
+            self._relock()
+
+    def _relock(self) -> None:
+        """End what an unlock allowed: security access, the seed on offer, an erased slot
+        waiting for its download, a transfer under way and a finished one not yet checked."""
+        self.unlocked = False
+        self.seed = None
+        self.erased_slot = None
+        self.download = None
+        self.downloaded = None
 
     def _enter(self, session: Session) -> None:
         """Change the session; entering or leaving programming pauses or resumes telemetry,
@@ -190,8 +203,7 @@ class UdsServer:
         if sub == Session.PROGRAMMING and self.node.state in (DriveState.SWITCHED_ON,
                                                                 DriveState.OPERATION_ENABLED):
             raise ServiceError(Nrc.CONDITIONS_NOT_CORRECT)  # only disabled at zero torque
-        if sub != self.session:
-            self.unlocked = False
+        self._relock()  # ISO 14229-1: every session transition locks security access
         self._enter(Session(sub))
         if suppress:
             return b""
@@ -224,8 +236,10 @@ class UdsServer:
                 raise ServiceError(Nrc.CONDITIONS_NOT_CORRECT)  # no secret: nothing unlocks
             if now_ns < self.locked_until_ns:
                 raise ServiceError(Nrc.REQUIRED_TIME_DELAY_NOT_EXPIRED)
-            if self.unlocked:
-                return b"\x67\x01" + bytes(uds.SEED_SIZE)
+            # A seed request starts a new unlock, whoever sends it: it locks what was
+            # unlocked (never the all-zero "already unlocked" seed, which would hand the
+            # unlocked state to any node that asks).
+            self._relock()
             self.seed = self.node.config.random_bytes(uds.SEED_SIZE)
             return b"\x67\x01" + self.seed
         if sub == 0x02:
@@ -454,45 +468,54 @@ class UdsServer:
             raise ServiceError(Nrc.SUB_FUNCTION_NOT_SUPPORTED if record == b"" else
                                Nrc.INCORRECT_LENGTH)
         flash = self.node.flash
-        inactive = 1 - bootmod.active_slot(flash)
+        node = self.node
+        target = 1 - node.boot_slot  # never the slot that runs
         if routine == Routine.ERASE_SLOT:
+            if node.trial:
+                # the other slot holds the confirmed image, the trial's rollback target
+                raise ServiceError(Nrc.CONDITIONS_NOT_CORRECT)
             self.download = None
             self.downloaded = None
-            first = SLOT_BASE[inactive] // SECTOR_SIZE
-            for sector in range(first, first + SLOT_SECTORS):
-                flash.erase_sector(sector)
-            self.erased_slot = inactive
-            return struct.pack(">BII", inactive, SLOT_BASE[inactive], SLOT_SIZE)
-        # CHECK_SLOT
-        if self.downloaded is None or self.downloaded[0] != inactive:
+            bootmod.erase_slot(flash, target, node.boot_slot)
+            self.erased_slot = target
+            return struct.pack(">BII", target, SLOT_BASE[target], SLOT_SIZE)
+        # CHECK_SLOT: one verdict per unlock, whatever it is
+        if self.downloaded is None or self.downloaded[0] != target:
             return bytes((uds.CheckStatus.INCOMPLETE,))
-        image, why = bootmod.slot_image(flash, inactive, *self.node.identity)
-        if image is None:
-            status = {"truncated": uds.CheckStatus.TRUNCATED, "crc": uds.CheckStatus.CRC,
-                      "version": uds.CheckStatus.VERSION}.get(why.split(":")[1].strip(),
-                                                              uds.CheckStatus.INVALID)
-            if "image is for hardware" in why:
-                status = uds.CheckStatus.WRONG_TARGET
-            return bytes((status,))
-        stored = slot_bytes(flash, inactive)
+        try:
+            return bytes((self._check_and_arm(target),))
+        finally:
+            self._relock()
+
+    def _check_and_arm(self, target: int) -> uds.CheckStatus:
+        """Verify the downloaded slot and, only if it passes every check, arm it for a trial
+        boot (its digest goes into the boot record). A CheckStatus for a broken or foreign
+        image; ServiceError for one that is not authentic."""
+        flash = self.node.flash
+        image = bootmod.parse_slot(flash, target, self.node.identity)
+        if isinstance(image, bootmod.SlotRefusal):
+            return _CHECK_STATUS.get(image.code, uds.CheckStatus.INVALID)
+        stored = slot_bytes(flash, target)
         if len(stored) != self.downloaded[1]:
-            return bytes((uds.CheckStatus.INVALID,))
+            return uds.CheckStatus.INVALID
         self._authenticate(stored, image)
-        bootmod.arm_trial(flash, inactive)
-        self.downloaded = None
-        return bytes((uds.CheckStatus.OK,))
+        bootmod.arm_trial(flash, target, self.node.boot_slot, image_digest(stored))
+        return uds.CheckStatus.OK
 
     def _authenticate(self, data: bytes, image: ControllerImage) -> None:
         """After the transfer, before the slot is marked bootable: the image must be signed by
-        the provisioned key and not older (security counter) than the running one."""
+        the provisioned key, and its security counter not below the running image's nor the
+        highest ever confirmed (the boot record's floor)."""
         provisioning = self.node.provisioning
         if provisioning is None:  # unreachable while unlocking needs provisioning
             raise ServiceError(Nrc.CONDITIONS_NOT_CORRECT)
         verdict = check_signature(data, provisioning.signing_public_key)
         if verdict is not SignatureCheck.VALID:
             raise ServiceError(_SIGNATURE_NRC[verdict])
-        running = self.node.image.header.security_counter
-        if image.header.security_counter < running \
+        record, _ = read_boot_record(self.node.flash)
+        floor = max(self.node.image.header.security_counter,
+                    record.security_floor if record is not None else 0)
+        if image.header.security_counter < floor \
                 and not provisioning.allow_lower_security_counter:
             raise ServiceError(Nrc.SECURITY_COUNTER_TOO_LOW)
 

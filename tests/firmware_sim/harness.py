@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Callable
 
 from firmware_sim.flash import Flash, Provisioning
@@ -76,3 +77,26 @@ class Harness:
         seed = self.uds(b"\x27\x01")[2:]
         key = uds.security_key(seed, self.drive.provisioning.access_secret)
         assert self.uds(b"\x27\x02" + key) == b"\x67\x02"
+
+
+def deploy(h: Harness, data: bytes, *, corrupt_at: int | None = None,
+           counters: list[int] | None = None, reset: bool = True) -> dict:
+    """The deployment a host performs (unlock in the programming session, erase, download,
+    check, and with ``reset`` an ECUReset); returns what each step answered."""
+    h.unlock(b"\x10\x02")
+    erased = h.uds(b"\x31\x01\xff\x00")
+    assert erased[:4] == b"\x71\x01\xff\x00", erased
+    _slot, address, _size = struct.unpack(">BII", erased[4:])
+    steps = {"download": h.uds(b"\x34\x00\x44" + struct.pack(">II", address, len(data)))}
+    payload = bytearray(data)
+    if corrupt_at is not None:
+        payload[corrupt_at] ^= 0x10
+    blocks = [bytes(payload[i:i + 1024]) for i in range(0, len(payload), 1024)]
+    counters = counters or [(i + 1) & 0xFF for i in range(len(blocks))]
+    steps["transfer"] = [h.uds(bytes((0x36, c)) + b)
+                         for c, b in zip(counters, blocks, strict=False)]
+    steps["exit"] = h.uds(b"\x37")
+    steps["check"] = h.uds(b"\x31\x01\xff\x01")
+    if reset:
+        steps["reset"] = h.uds(b"\x11\x01")
+    return steps

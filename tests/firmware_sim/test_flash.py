@@ -21,7 +21,7 @@ from host.image_builder import build_controller_image
 from host.params import ControllerParams
 from protocol.image import CRC_SIZE, ControllerImage
 from protocol.uds import CheckStatus, Nrc
-from tests.firmware_sim.harness import Harness
+from tests.firmware_sim.harness import Harness, deploy
 from tests.keys import OTHER_SIGNING_KEY, PROVISIONING, altered_after_signing, signed
 
 
@@ -41,27 +41,6 @@ def boot_crc(path: Path) -> int:
     return drive.image.crc32
 
 
-def program(h: Harness, data: bytes, *, corrupt_at: int | None = None,
-            counters: list[int] | None = None) -> dict:
-    """The deployment a host performs; returns what each step answered."""
-    h.unlock(b"\x10\x02")
-    erased = h.uds(b"\x31\x01\xff\x00")
-    assert erased[:4] == b"\x71\x01\xff\x00", erased
-    _slot, address, _size = struct.unpack(">BII", erased[4:])
-    steps = {"download": h.uds(b"\x34\x00\x44" + struct.pack(">II", address, len(data)))}
-    payload = bytearray(data)
-    if corrupt_at is not None:
-        payload[corrupt_at] ^= 0x10
-    blocks = [bytes(payload[i:i + 1024]) for i in range(0, len(payload), 1024)]
-    counters = counters or [(i + 1) & 0xFF for i in range(len(blocks))]
-    steps["transfer"] = [h.uds(bytes((0x36, c)) + b)
-                         for c, b in zip(counters, blocks, strict=False)]
-    steps["exit"] = h.uds(b"\x37")
-    steps["check"] = h.uds(b"\x31\x01\xff\x01")
-    steps["reset"] = h.uds(b"\x11\x01")
-    return steps
-
-
 def fresh(tmp_path: Path, image: ControllerImage) -> tuple[Path, Flash]:
     path = tmp_path / "flash.bin"
     path.unlink(missing_ok=True)
@@ -73,7 +52,7 @@ def test_complete_deployment_boots_the_new_image_on_trial_then_confirms(
     old, new = images
     path, flash = fresh(tmp_path, old)
     h = Harness(old, flash=flash)
-    steps = program(h, signed(new.to_bytes()))
+    steps = deploy(h, signed(new.to_bytes()))
     assert steps["download"][:2] == b"\x74\x20"
     assert steps["check"][4] == CheckStatus.OK
     assert h.drive.image.crc32 == new.crc32 and h.drive.trial
@@ -86,7 +65,7 @@ def test_unconfirmed_trial_image_rolls_back(tmp_path: Path, images) -> None:
     old, new = images
     path, flash = fresh(tmp_path, old)
     h = Harness(old, flash=flash)
-    program(h, signed(new.to_bytes()))
+    deploy(h, signed(new.to_bytes()))
     assert h.drive.image.crc32 == new.crc32 and h.drive.trial
     assert boot_crc(path) == old.crc32  # the next boot, without confirmation, rolls back
 
@@ -111,7 +90,7 @@ def test_power_cut_at_any_point_leaves_a_valid_image(tmp_path: Path, images, pha
         h = Harness(old, flash=flash)
         flash.power_cut_after(cut)
         with pytest.raises(PowerLoss):
-            program(h, signed(new.to_bytes()))
+            deploy(h, signed(new.to_bytes()))
         assert len(path.read_bytes()) == FLASH_SIZE
         crc = boot_crc(path)
         assert crc in (old.crc32, new.crc32), (phase, cut)
@@ -123,7 +102,7 @@ def test_power_cut_during_trial_bookkeeping_still_boots(tmp_path: Path, images) 
     old, new = images
     path, flash = fresh(tmp_path, old)
     h = Harness(old, flash=flash)
-    program(h, signed(new.to_bytes()))
+    deploy(h, signed(new.to_bytes()))
     for cut in (0, 1, 100, 4095, 4100):  # the boot-record write of the next power-up
         flash2 = Flash(path)
         flash2.power_cut_after(cut)
@@ -138,11 +117,11 @@ def test_corrupted_or_foreign_images_are_never_booted(tmp_path: Path, images,
     old, new = images
     path, flash = fresh(tmp_path, old)
     h = Harness(old, flash=flash)
-    steps = program(h, signed(new.to_bytes()), corrupt_at=500)
+    steps = deploy(h, signed(new.to_bytes()), corrupt_at=500)
     assert steps["check"][4] == CheckStatus.CRC
     assert h.drive.image.crc32 == old.crc32
     foreign = build_controller_image(replace(reference_params, axis_id=7))
-    steps = program(h, signed(foreign.to_bytes()))
+    steps = deploy(h, signed(foreign.to_bytes()))
     assert steps["check"][4] == CheckStatus.WRONG_TARGET
     assert boot_crc(path) == old.crc32
 
@@ -173,7 +152,7 @@ def test_wrong_sequence_duplicates_and_dropped_frames(tmp_path: Path, images) ->
         return [frame]
 
     h2 = Harness(old, flash=Flash(path), frame_filter=lossy)
-    steps = program(h2, data)
+    steps = deploy(h2, data)
     assert steps["check"] is None or steps["check"][4] != CheckStatus.OK
     assert boot_crc(path) == old.crc32
 
@@ -242,7 +221,7 @@ def test_unauthentic_images_are_refused_after_the_transfer(tmp_path: Path, image
     path, flash = fresh(tmp_path, running)
     h = Harness(running, flash=flash)
     record = read_boot_record(flash)[0]
-    steps = program(h, data)
+    steps = deploy(h, data)
     assert all(t[:1] == b"\x76" for t in steps["transfer"]) and steps["exit"] == b"\x77"
     assert steps["check"] == refused(nrc)
     assert read_boot_record(flash)[0] == record  # nothing marked bootable
@@ -256,7 +235,7 @@ def test_equal_counter_flashes_and_a_provisioned_downgrade_is_allowed(tmp_path: 
     running = with_counter(old, 2)
     path, flash = fresh(tmp_path, running)
     h = Harness(running, flash=flash)
-    assert program(h, signed(with_counter(new, 2).to_bytes()))["check"][4] == CheckStatus.OK
+    assert deploy(h, signed(with_counter(new, 2).to_bytes()))["check"][4] == CheckStatus.OK
     assert h.drive.image == with_counter(new, 2) and h.drive.trial
     h.net.run(1100)  # healthy periods: confirmed
     assert not h.drive.trial and boot_crc(path) == with_counter(new, 2).crc32
@@ -264,7 +243,7 @@ def test_equal_counter_flashes_and_a_provisioned_downgrade_is_allowed(tmp_path: 
     _, flash2 = fresh(tmp_path, running)
     h2 = Harness(running, flash=flash2, provisioning=lenient)
     downgrade = with_counter(new, 0)
-    assert program(h2, signed(downgrade.to_bytes()))["check"][4] == CheckStatus.OK
+    assert deploy(h2, signed(downgrade.to_bytes()))["check"][4] == CheckStatus.OK
     assert h2.drive.image == downgrade and h2.drive.trial
 
 
@@ -277,4 +256,4 @@ def test_provisioning_lives_in_the_flash_and_survives_a_restart(tmp_path: Path, 
     assert drive.provisioning == PROVISIONING
     h = Harness(old, flash=Flash(path), provisioning=None)
     assert h.drive.provisioning == PROVISIONING
-    assert program(h, signed(new.to_bytes()))["check"][4] == CheckStatus.OK
+    assert deploy(h, signed(new.to_bytes()))["check"][4] == CheckStatus.OK

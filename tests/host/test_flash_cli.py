@@ -82,7 +82,7 @@ def test_signed_flash_confirm_restart_and_unauthentic_images_refused(
         for name, says in (("unsigned", "not signed (NRC 0x54)"),
                            ("other key", "signed by another key than the drive's (NRC 0x52)"),
                            ("altered", "does not verify (altered after signing) (NRC 0x51)"),
-                           ("lower counter", "below the running image's (NRC 0x50)")):
+                           ("lower counter", "the highest the drive confirmed (NRC 0x50)")):
             capsys.readouterr()
             assert main(["flash", str(files[name]), "--keys", str(keys), *bus]) == \
                 EXIT_IMAGE_REFUSED, name
