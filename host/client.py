@@ -74,11 +74,14 @@ def open_bus(args: argparse.Namespace) -> can.BusABC:
         kwargs["channel"] = args.channel
     if args.bitrate:
         kwargs["bitrate"] = args.bitrate
+    described = ", ".join(f"{key}={value}" for key, value in kwargs.items()) or "defaults"
     try:
         bus = can.Bus(**kwargs)
     except (can.CanError, OSError) as exc:  # no such interface, server, device or channel
-        described = ", ".join(f"{key}={value}" for key, value in kwargs.items()) or "defaults"
         raise RuntimeError(f"cannot open the CAN bus ({described}): {exc}") from exc
+    except (TypeError, ValueError) as exc:  # a misspelt or missing --bus-kwargs key, a bad value
+        raise ValueError(f"cannot open the CAN bus ({described}): {exc} (check -i/-c/-b and "
+                         "--bus-kwargs)") from None
     if type(bus) is SocketCanDaemonBus:
         bus.__class__ = WatchedSocketcandBus  # python-can built it; this adds what it lacks
     return bus
@@ -191,6 +194,9 @@ class CyclicReader(can.Listener):
         """The drive tick of the first sample, unwrapped as :attr:`rows` are."""
         self._unwrapped = -1
         self.emergencies: list[tuple[int, int]] = []
+        self.unknown_values: dict[str, int] = defaultdict(int)
+        """Frames whose enumerated field held a value the protocol does not define, by
+        ``FRAME.field`` (a newer or faulty drive): counted, the frame kept as it came."""
         self.sync_tick: int | None = None
         """The latest SYNC counter, unwrapped (None before the first SYNC)."""
         self.truth: dict[int, tuple[float, float]] = {}
@@ -208,9 +214,12 @@ class CyclicReader(can.Listener):
             values = spec.physical(bytes(msg.data))
         except fr.FrameError:
             return
+        unknown = spec.unknown_values(values)
         with self.lock:
             self.counts[spec.name] += 1
             self.last[spec.name] = values
+            for name in unknown:
+                self.unknown_values[f"{spec.name}.{name}"] += 1
             if spec is fr.SYNC:
                 tick = int(values["tick"])
                 self.sync_tick = tick if self.sync_tick is None else (
@@ -417,6 +426,10 @@ class DriveClient:
         })
         self.uds = Client(self.connection, config=config)
         self.uds.open()
+        self.session = uds.Session.DEFAULT
+        """The diagnostic session this client last put the drive in: :meth:`close` takes a
+        drive it left in another one back to the default session, which locks security
+        access, so no unlock outlives the tool that made it."""
 
     def _guarded(self, transmit: Callable[[isotp.CanMessage], None]
                  ) -> Callable[[isotp.CanMessage], None]:
@@ -431,9 +444,36 @@ class DriveClient:
 
     def close(self) -> None:
         try:
-            self.uds.close()
+            self.leave_session()
         finally:
-            self.notifier.stop()
+            try:
+                self.uds.close()
+            finally:
+                self.notifier.stop()
+
+    def enter_session(self, session: uds.Session) -> None:
+        """DiagnosticSessionControl (the drive locks security access at every change)."""
+        self._call(self.uds.change_session, session)
+        self.session = session
+
+    def leave_session(self) -> None:
+        """Back to the default session if this client left the drive in another one, so what
+        it unlocked is locked again; best effort (a drive that is gone is already locked by
+        its S3 timeout or its restart), one try, never raises."""
+        if self.session == uds.Session.DEFAULT:
+            return
+        self.session = uds.Session.DEFAULT
+        if self.link.error is not None:
+            return
+        try:
+            self._exchange(self.uds.change_session, uds.Session.DEFAULT)
+        except (DriveError, _NoAnswerError):
+            pass
+
+    def reset_drive(self) -> None:
+        """ECUReset (hard): the drive answers, then boots again into the default session."""
+        self._call(self.uds.ecu_reset, 1)
+        self.session = uds.Session.DEFAULT
 
     def __enter__(self) -> DriveClient:
         return self
@@ -543,7 +583,7 @@ class DriveClient:
         self._call(self.uds.unlock_security_access, 1)
 
     def extended_session(self, unlock: bool = False) -> None:
-        self._call(self.uds.change_session, uds.Session.EXTENDED)
+        self.enter_session(uds.Session.EXTENDED)
         if unlock:
             self.unlock()
 
@@ -580,7 +620,11 @@ class DriveClient:
                         fr.SETPOINT.encode(controlword, mode, 0, value))
 
     def state(self) -> DriveState:
-        return DriveState(self.read(Did.DRIVE_STATE)[0])
+        value = self.read(Did.DRIVE_STATE)[0]
+        if not fr.is_member(DriveState, value):
+            raise DriveError(f"the drive reports state {value}, which the protocol does not "
+                             "define")
+        return DriveState(value)
 
     def wait_state(self, state: DriveState, timeout_s: float = 2.0) -> None:
         deadline = time.monotonic() + timeout_s

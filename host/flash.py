@@ -80,35 +80,23 @@ def check_compatible(client: DriveClient, image_bytes: bytes) -> dict[str, Any]:
 def flash_image(client: DriveClient, image_bytes: bytes,
                 progress: Callable[[int, int], None] | None = None,
                 reset_timeout_s: float = 10.0) -> dict[str, Any]:
-    """Deploy ``image_bytes``; returns bytes, seconds, bytes_per_s, crc32, slot, trial."""
+    """Deploy ``image_bytes``; returns bytes, seconds, bytes_per_s, crc32, slot, trial.
+    Whatever fails after the programming session was entered, the drive is taken back to the
+    default session (which locks it) before the error goes on."""
     image = parse_image(image_bytes)  # never send what the drive would refuse
     compat = check_compatible(client, image_bytes)
-    if not compat["compatible"]:
-        raise DriveError("; ".join(compat["problems"]))
+    if not compat["compatible"]:  # what the drive's check would refuse: nothing is sent
+        raise ImageRefused("the drive would refuse the image: " + "; ".join(compat["problems"]))
     start = time.monotonic()
-    client._call(client.uds.change_session, Session.PROGRAMMING)
-    unlock_for_programming(client)
-    erased = client._call(client.uds.start_routine, Routine.ERASE_SLOT)
-    slot, address, _size = struct.unpack(">BII", erased.service_data.routine_status_record)
-    response = client._call(client.uds.request_download,
-                            MemoryLocation(address, len(image_bytes), 32, 32))
-    block = response.service_data.max_length - 2
-    counter = 0
-    sent = 0
-    transfer_start = time.monotonic()
-    while sent < len(image_bytes):
-        counter = (counter + 1) & 0xFF
-        chunk = image_bytes[sent:sent + block]
-        client._call(client.uds.transfer_data, counter, chunk)
-        sent += len(chunk)
-        if progress:
-            progress(sent, len(image_bytes))
-    transfer_s = time.monotonic() - transfer_start
-    client._call(client.uds.request_transfer_exit)
-    check_downloaded_slot(client)
+    client.enter_session(Session.PROGRAMMING)
+    try:
+        slot, transfer_s = _download(client, image_bytes, progress)
+    except BaseException:
+        client.leave_session()  # now, not at the drive's S3 timeout
+        raise
     with client.reader.lock:
         heartbeats = client.reader.counts["HEARTBEAT"]
-    client._call(client.uds.ecu_reset, 1)
+    client.reset_drive()
     deadline = time.monotonic() + reset_timeout_s
     while True:  # the rebooted drive announces itself with a heartbeat
         with client.reader.lock:
@@ -130,6 +118,32 @@ def flash_image(client: DriveClient, image_bytes: bytes,
             "transfer_seconds": transfer_s, "crc32": f"0x{image.crc32:08x}",
             "slot": SLOT_NAMES[boot_slot], "written_slot": SLOT_NAMES[slot],
             "trial": bool(trial), "format_version": version}
+
+
+def _download(client: DriveClient, image_bytes: bytes,
+              progress: Callable[[int, int], None] | None) -> tuple[int, float]:
+    """In the programming session: unlock, erase the inactive slot, transfer, have the drive
+    check it. Returns (slot written, transfer seconds)."""
+    unlock_for_programming(client)
+    erased = client._call(client.uds.start_routine, Routine.ERASE_SLOT)
+    slot, address, _size = struct.unpack(">BII", erased.service_data.routine_status_record)
+    response = client._call(client.uds.request_download,
+                            MemoryLocation(address, len(image_bytes), 32, 32))
+    block = response.service_data.max_length - 2
+    counter = 0
+    sent = 0
+    transfer_start = time.monotonic()
+    while sent < len(image_bytes):
+        counter = (counter + 1) & 0xFF
+        chunk = image_bytes[sent:sent + block]
+        client._call(client.uds.transfer_data, counter, chunk)
+        sent += len(chunk)
+        if progress:
+            progress(sent, len(image_bytes))
+    transfer_s = time.monotonic() - transfer_start
+    client._call(client.uds.request_transfer_exit)
+    check_downloaded_slot(client)
+    return slot, transfer_s
 
 
 CONFIRM_TIMEOUT_S = 30.0
