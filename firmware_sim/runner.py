@@ -33,6 +33,9 @@ class Port(Protocol):
 
     def deliver(self, frames: list[SimFrame]) -> None: ...
 
+    # Optional: ``serve_in_real_time()``, called when the run keeps the wall clock's pace, for
+    # a port that would otherwise let a slow receiver hold the simulation back.
+
     def request_stop(self) -> None:
         """Make a blocked or coming :meth:`deliver` return soon. Called from a signal handler,
         so it only sets flags: a lock the interrupted main thread holds would never be freed."""
@@ -75,6 +78,11 @@ class SimRunner:
             if channel not in self.network.channels:
                 raise ValueError(f"{port.name}: this network has no {channel} channel")
             self._served.append((port, channel))
+        if self.wall_clock_paced:
+            for port in self.ports:
+                serve_in_real_time = getattr(port, "serve_in_real_time", None)
+                if serve_in_real_time is not None:
+                    serve_in_real_time()
 
     @property
     def wall_clock_paced(self) -> bool:

@@ -16,6 +16,7 @@ import queue
 import select
 import socket
 import threading
+import time
 from collections.abc import Iterable
 
 import can
@@ -40,6 +41,11 @@ SOCKET_SEND_BUFFER_BYTES = 16 * 1024
 RAWMODE_GRACE_S = 0.1
 """After "< ok >" to rawmode, frames start this late for a client that sends nothing: python-can
 reads that "< ok >" with a single recv, which frames right behind it would corrupt."""
+STALLED_CLIENT_S = 5.0
+"""A socketcand client that has taken no frame for this long (its queue full all the while) has
+stopped reading: it is disconnected, so it cannot hold the drive and the other hosts back.
+Until then, in virtual time a full client holds the simulation back (no frame lost); in real
+time its frames are dropped and counted."""
 SLCAN_WRITE_CHUNK_BYTES = 512
 """Largest single write to the SLCAN pty, well under its buffer, so a write select allowed
 never blocks."""
@@ -99,6 +105,9 @@ class _Client:
         self.ready = threading.Event()
         self.closed = threading.Event()
         self.malformed = 0
+        self.dropped = 0
+        """Frames not queued for it because its queue was full (real time only)."""
+        self._full_since: float | None = None
         threading.Thread(target=self._reader, daemon=True, name=f"{self.name}-rx").start()
         threading.Thread(target=self._writer, daemon=True, name=f"{self.name}-tx").start()
 
@@ -162,14 +171,37 @@ class _Client:
         self.server.count_malformed()  # the server's total outlives this client
 
     def enqueue(self, line: bytes) -> None:
-        """Queue one line for the writer; waits while the queue is full, drops it once closed
-        or once the server was asked to stop."""
+        """Queue one line for the writer. While the queue is full: in virtual time wait, in
+        real time drop the line and count it; either way a client whose queue has stayed full
+        for :data:`STALLED_CLIENT_S` is disconnected. Drops the line once closed or once the
+        server was asked to stop."""
+        if self.server.drop_when_full:
+            try:
+                self.outbound.put_nowait(line)
+                self._full_since = None
+            except queue.Full:
+                self.dropped += 1
+                self.server.count_dropped()
+                now = time.monotonic()
+                if self._full_since is None:
+                    self._full_since = now
+                elif now - self._full_since > STALLED_CLIENT_S:
+                    self._disconnect_stalled()
+            return
+        deadline = time.monotonic() + STALLED_CLIENT_S
         while not self.closed.is_set() and not self.server.stop_requested:
             try:
                 self.outbound.put(line, timeout=0.2)
                 return
             except queue.Full:
-                continue
+                if time.monotonic() > deadline:
+                    self._disconnect_stalled()
+                    return
+
+    def _disconnect_stalled(self) -> None:
+        log.warning("%s took no frame for %.0f s: disconnected", self.name, STALLED_CLIENT_S)
+        self.server.count_stalled()
+        self.close()
 
     def _writer(self) -> None:
         try:
@@ -198,6 +230,10 @@ class _Client:
             try:
                 self.outbound.put_nowait(None)
             except queue.Full:
+                pass
+            try:
+                self.sock.shutdown(socket.SHUT_RDWR)  # wakes a writer blocked in sendall
+            except OSError:
                 pass
             try:
                 self.sock.close()
@@ -230,6 +266,13 @@ class SocketcandServer:
         self.clients_served = 0
         self.malformed = 0
         """Commands refused from all clients so far (bad syntax, bad frames, wrong state)."""
+        self.dropped = 0
+        """Frames dropped for full clients so far (real time)."""
+        self.stalled = 0
+        """Clients disconnected for not reading."""
+        self.drop_when_full = False
+        """Real time: a full client loses frames instead of holding the simulation back (the
+        runner sets it, :meth:`serve_in_real_time`)."""
         self.stop_requested = False
         self._lock = threading.Lock()
         self._listener = socket.create_server((host, port))
@@ -256,11 +299,25 @@ class SocketcandServer:
         with self._lock:
             self.malformed += 1
 
+    def count_dropped(self) -> None:
+        with self._lock:
+            self.dropped += 1
+
+    def count_stalled(self) -> None:
+        with self._lock:
+            self.stalled += 1
+
+    def serve_in_real_time(self) -> None:
+        """The simulation keeps the wall clock's pace: no client may hold it back."""
+        self.drop_when_full = True
+
     @property
     def counters(self) -> dict[str, int]:
-        """Clients seen and commands refused so far (``fcpid sim --json`` reports them)."""
+        """Clients seen, commands refused, frames dropped for full clients and clients
+        disconnected for not reading, so far (``fcpid sim --json`` reports them)."""
         with self._lock:
-            return {"clients": self.clients_served, "malformed_commands": self.malformed}
+            return {"clients": self.clients_served, "malformed_commands": self.malformed,
+                    "dropped_frames": self.dropped, "stalled_clients": self.stalled}
 
     @property
     def attached(self) -> bool:

@@ -19,6 +19,7 @@ from can.interfaces.socketcand.socketcand import (
 from hypothesis import given
 from hypothesis import strategies as st
 
+from firmware_sim import transport
 from firmware_sim.netsim import Network
 from firmware_sim.platform.config import reference_platform
 from firmware_sim.runner import SimRunner
@@ -193,7 +194,8 @@ def test_a_stalled_host_that_vanishes_releases_the_simulation(served, fcpid_imag
     finally:
         bus.shutdown()
     assert runner.stats.ticks > stalled_at
-    assert server.counters == {"clients": 2, "malformed_commands": 0}
+    assert server.counters == {"clients": 2, "malformed_commands": 0,
+                               "dropped_frames": 0, "stalled_clients": 0}
 
 
 def test_a_stop_asked_inside_the_ports_locks_ends_a_stalled_delivery(fcpid_image) -> None:
@@ -262,7 +264,8 @@ def test_bad_input_gets_errors_and_the_bus_serves_on(served, fcpid_image) -> Non
     sock.sendall(b"no brackets at all " + b"".join(bad) + b"< echo >")
     _read_until_echo(sock)  # answered in order: every bad command before it was read
     assert server.clients[0].malformed == len(bad)
-    assert server.counters == {"clients": 1, "malformed_commands": len(bad)}
+    assert server.counters == {"clients": 1, "malformed_commands": len(bad),
+                               "dropped_frames": 0, "stalled_clients": 0}
     sock.close()  # a client that stops reading holds the simulation: this one leaves
 
     bus = can.Bus(interface="socketcand", host="127.0.0.1", port=server.address[1],
@@ -436,3 +439,74 @@ def test_the_rig_links_are_served_as_channels_of_their_own(reference_params) -> 
                        fr.can_id(fr.Function.ACTUATOR, 2)}
     with pytest.raises(ValueError, match="distinct names"):
         SocketcandServer("127.0.0.1", 0, more_channels=("can0",))
+
+
+def _stalled_client(server: SocketcandServer) -> socket.socket:
+    """A client in rawmode that never reads: its queue and socket buffers fill."""
+    sock = _raw_client(server, receive_buffer=4096)
+    sock.sendall(b"< open can0 >< rawmode >< echo >")
+    return sock
+
+
+def test_a_client_that_stops_reading_is_disconnected_and_the_others_go_on(
+        served, monkeypatch) -> None:
+    """Virtual time: the stalled client holds the simulation for STALLED_CLIENT_S at most, then
+    is dropped and counted; the drive and another host go on."""
+    monkeypatch.setattr(transport, "STALLED_CLIENT_S", 0.5)
+    server, runner = served
+    stalled = _stalled_client(server)
+    try:
+        held_at = _wait_until_still(runner, seconds=0.2)
+        deadline = time.monotonic() + 20
+        while server.counters["stalled_clients"] == 0:
+            assert time.monotonic() < deadline, "the stalled client was never dropped"
+            time.sleep(0.05)
+        bus = can.Bus(interface="socketcand", host="127.0.0.1", port=server.address[1],
+                      channel="can0")
+        try:
+            with DriveClient(bus, 1, timeout_s=10) as client:
+                assert client.identity()["node_id"] == 1
+        finally:
+            bus.shutdown()
+        assert runner.stats.ticks > held_at + 100
+        assert server.counters["stalled_clients"] == 1
+    finally:
+        stalled.close()
+
+
+def test_in_real_time_a_stalled_client_loses_frames_not_the_drive(fcpid_image,
+                                                                   monkeypatch) -> None:
+    """Real time: a full client's frames are dropped and counted at once, so the drive keeps
+    its period and a second host is served while the first one stalls."""
+    monkeypatch.setattr(transport, "STALLED_CLIENT_S", 30.0)  # keep it attached throughout
+    server = SocketcandServer("127.0.0.1", 0)
+    runner = SimRunner(Network(reference_platform().with_base("none"), {1: fcpid_image}),
+                       [server], realtime=True)
+    assert server.drop_when_full
+    thread = threading.Thread(target=runner.run, daemon=True)
+    thread.start()
+    stalled = _stalled_client(server)
+    try:
+        deadline = time.monotonic() + 20
+        while server.counters["dropped_frames"] == 0:
+            assert time.monotonic() < deadline, "the stalled client's queue never filled"
+            time.sleep(0.05)
+        before = runner.stats.ticks
+        bus = can.Bus(interface="socketcand", host="127.0.0.1", port=server.address[1],
+                      channel="can0")
+        try:
+            with DriveClient(bus, 1, timeout_s=5) as client:
+                t0 = time.monotonic()
+                for _ in range(5):
+                    assert client.identity()["node_id"] == 1
+                elapsed = time.monotonic() - t0
+        finally:
+            bus.shutdown()
+        assert elapsed < 5
+        assert runner.stats.ticks > before  # the period went on while one client stalled
+        assert server.counters["stalled_clients"] == 0
+    finally:
+        stalled.close()
+        runner.request_stop()
+        server.close()
+        thread.join(5)

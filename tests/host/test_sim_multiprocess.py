@@ -111,7 +111,8 @@ def test_sigterm_stops_a_sim_whose_host_stopped_reading(tmp_path: Path) -> None:
     report = json.loads(stats.read_text())
     assert 0 < report["ticks"] < 2000  # held close behind the host, which read nothing
     assert report["ports"] == {f"socketcand:127.0.0.1:{port}":
-                               {"clients": 1, "malformed_commands": 0}}
+                               {"clients": 1, "malformed_commands": 0,
+                                "dropped_frames": 0, "stalled_clients": 0}}
 
 
 def test_a_sim_that_cannot_start_is_reported_with_its_exit_code(tmp_path: Path) -> None:
