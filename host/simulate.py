@@ -5,11 +5,12 @@ from __future__ import annotations
 import ipaddress
 import queue
 import re
+import stat
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
@@ -24,6 +25,7 @@ from host.keys import ACCESS_SECRET, SIGNING_PUB, KeyFileError, load_access_secr
 from host.params import REFERENCE_PARAMS, load_params
 from protocol.frames import HOST_BUS
 from protocol.image import ControllerImage, parse_image
+from protocol.signing import fingerprint, key_hash
 
 DEFAULT_SOCKETCAND_PORT = 29536
 
@@ -76,11 +78,13 @@ def load_provisioning(directory: str | Path, allow_lower_security_counter: bool 
 def build_network(platform: PlatformConfig, nodes: list[int], image_path: str | None = None,
                   params_path: str | None = None, flash_path: str | None = None,
                   provisioning: Provisioning | None = None,
-                  rig_links: bool | None = None) -> Network:
+                  rig_links: bool | None = None,
+                  note: Callable[[str], None] = lambda _text: None) -> Network:
     """The network ``fcpid sim`` runs; with ``provisioning`` every drive gets those keys
     (without, they are unprovisioned: no security access, so no flashing and no parameter
     writes); ``rig_links``: each axis's plant frames on a link of its own, off the host bus
-    (None: for more than one axis)."""
+    (None: for more than one axis); ``note`` hears what was changed on the way (a flash file's
+    mode narrowed)."""
     if len(set(nodes)) != len(nodes):
         raise ValueError(f"--node given twice: {nodes}")
     for n in nodes:
@@ -88,7 +92,8 @@ def build_network(platform: PlatformConfig, nodes: list[int], image_path: str | 
             raise ValueError(f"--node {n}: node ids are 1..127")
     flashes = None
     if flash_path:
-        flashes = {n: _flash_file(flash_path if len(nodes) == 1 else f"{flash_path}.node{n}")
+        flashes = {n: _flash_file(flash_path if len(nodes) == 1 else f"{flash_path}.node{n}",
+                                  provisioning, note)
                    for n in nodes}
     return Network(platform, node_images(nodes, image_path, params_path), flashes=flashes,
                    provisioning={n: provisioning for n in nodes} if provisioning else None,
@@ -111,19 +116,45 @@ def run_report(network: Network, stats: RunnerStats, ports: list[Port]) -> dict[
             "ports": {port.name: port.counters for port in ports}}
 
 
-def _flash_file(path: str):
-    """The drive's flash kept in ``path``: created erased when missing (the drive then gets the
-    factory image); ValueError for a file that is not a drive's flash, which is never
-    overwritten."""
-    from firmware_sim.flash import read_boot_record
+def _flash_file(path: str, provisioning: Provisioning | None,
+                note: Callable[[str], None]) -> Flash:
+    """The drive's flash kept in ``path``: created erased (mode 0600) when missing, and the
+    drive then gets the factory image. ValueError, the file left as it is, for a file that is
+    not a drive's flash, and for a provisioned flash without ``provisioning``: the keys a
+    drive runs with are always the command line's (a drive it provisions is rewritten with
+    them). An existing file readable by others is narrowed to 0600: it holds the access
+    secret (``note`` is told)."""
+    from firmware_sim.flash import legacy_boot_record, read_boot_record, read_provisioning
 
     existed = Path(path).exists()
     flash = Flash(path)  # ValueError for a file of the wrong size
     if existed and read_boot_record(flash)[0] is None and any(b != 0xFF for b in flash.data):
-        raise ValueError(f"{path}: not a drive's flash file (no valid boot record, and not "
-                         "erased); it was left as it is. Give another file, or remove this one "
-                         "to start from the factory image")
+        what = ("a flash file of an older fcpid (its boot record has no verified digests, so "
+                "nothing in it may boot)" if legacy_boot_record(flash)
+                else "not a drive's flash file (no valid boot record, and not erased)")
+        raise ValueError(f"{path}: {what}; it was left as it is. Give another file, or remove "
+                         "this one to start from the factory image")
+    held = read_provisioning(flash)
+    if held is not None and provisioning is None:
+        raise ValueError(f"{path} is a provisioned drive's flash ({describe_provisioning(held)})"
+                         ": start it with --provision DIR (its keys, or new ones that replace "
+                         "them); it was left as it is")
+    mode = stat.S_IMODE(Path(path).stat().st_mode)
+    if mode & 0o077:
+        Path(path).chmod(0o600)
+        note(f"{path}: mode {mode:04o} narrowed to 0600 (it holds the drive's access secret)")
     return flash
+
+
+def describe_provisioning(provisioning: Provisioning | None) -> str:
+    """One line for people: which key a drive's images must be signed by, and whether it takes
+    a lower security counter."""
+    if provisioning is None:
+        return "unprovisioned: nothing can unlock it, so nothing can flash it or write to it"
+    lower = ("lower security counters ALLOWED (deliberate downgrades)"
+             if provisioning.allow_lower_security_counter else "lower security counters refused")
+    return (f"images signed by key {fingerprint(key_hash(provisioning.signing_public_key))}, "
+            f"{lower}")
 
 
 @contextmanager

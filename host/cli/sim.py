@@ -18,6 +18,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from host.client import bus_configured, open_bus
     from host.simulate import (
         build_network,
+        describe_provisioning,
         is_loopback,
         load_provisioning,
         parse_endpoint,
@@ -32,7 +33,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     provisioning = (load_provisioning(args.provision, args.allow_lower_security_counter)
                     if args.provision else None)
     network = build_network(platform, args.node or [1], args.image, args.params, args.flash,
-                            provisioning, args.rig_links)
+                            provisioning, args.rig_links, note=warn)
     links = tuple(name for name in network.channels if name != HOST_BUS)
     ports = []
     if args.serve_socketcand:
@@ -71,6 +72,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
     else:
         pacing = "virtual time (paced by attached hosts)"
     out.print(f"platform {args.platform or 'reference'}, drive node(s) {nodes}, {pacing}")
+    for n, drive in network.drives.items():
+        out.print(f"drive {n}: {describe_provisioning(drive.provisioning)}"
+                  + (f" (keys from {args.provision})" if drive.provisioning else ""))
 
     def stop(*_: object) -> None:
         # Only flags: the handler runs in the main thread between two bytecodes, possibly
@@ -108,6 +112,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
         if failed:
             warn(f"{name}: {failed} (last: {counters.get('last_error')}); those frames never "
                  "reached that bus")
+        if counters.get("stalled_clients") or counters.get("dropped_frames"):
+            warn(f"{name}: {counters.get('stalled_clients', 0)} client(s) disconnected for not "
+                 f"reading, {counters.get('dropped_frames', 0)} frame(s) dropped for full "
+                 "clients")
     if args.json:
         write_json(args.json, report)
     return 0
