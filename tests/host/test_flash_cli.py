@@ -56,6 +56,10 @@ def test_signed_flash_confirm_restart_and_unauthentic_images_refused(
         bus = simproc.bus_args(port)
         factory = read_image(bus, tmp_path / "factory.json")
         assert main(["flash", str(files["foreign"]), "--dry-run", *bus]) == EXIT_IMAGE_REFUSED
+        # the same verdict without --dry-run, before anything is sent
+        assert main(["flash", str(files["foreign"]), "--keys", str(keys), *bus]) == \
+            EXIT_IMAGE_REFUSED
+        assert "would refuse the image: image is for axis 9" in capsys.readouterr().err
         capsys.readouterr()
         assert main(["flash", str(files["signed"]), *bus]) == EXIT_USAGE  # no keys given
         assert "needs the drive's keys" in capsys.readouterr().err
@@ -152,3 +156,26 @@ def test_a_trial_that_never_ends_is_an_error() -> None:
     drive = _ScriptedDrive([(0xA, 1, 1, DriveState.SWITCH_ON_DISABLED)])
     with pytest.raises(DriveError, match=r"did not confirm it within 0\.1 s"):
         await_confirmation(drive, {"crc32": "0x0000000a"}, timeout_s=0.1)
+
+
+def test_an_image_for_another_axis_is_refused_with_exit_3_flashed_or_dry_run(
+        tmp_path: Path, reference_params: ControllerParams, capsys) -> None:
+    """``fcpid flash`` said exit 1 (a failure) where ``--dry-run`` and the docs say 3 (an
+    image the drive refuses), and nothing reaches the slot either way."""
+    keys = tmp_path / "keys"
+    assert main(["keys", "generate", str(keys)]) == 0
+    foreign = tmp_path / "axis9.fcpimg"
+    foreign.write_bytes(build_controller_image(replace(reference_params, axis_id=9)).to_bytes())
+    signed = tmp_path / "axis9-signed.fcpimg"
+    assert main(["image", "sign", str(foreign), "--key", str(keys / "signing.key"),
+                 "-o", str(signed)]) == 0
+    with simproc.sim_process(tmp_path, "--provision", str(keys)) as (port, *_):
+        bus = simproc.bus_args(port)
+        before = read_image(bus, tmp_path / "before.json")
+        capsys.readouterr()
+        assert main(["flash", str(signed), "--dry-run", *bus]) == EXIT_IMAGE_REFUSED
+        assert "image is for axis 9, drive is node 1" in capsys.readouterr().out
+        assert main(["flash", str(signed), "--keys", str(keys), *bus]) == EXIT_IMAGE_REFUSED
+        assert "image is for axis 9, drive is node 1" in capsys.readouterr().err
+        after = read_image(bus, tmp_path / "after.json")
+        assert (after["crc32"], after["slot"]) == (before["crc32"], before["slot"])
