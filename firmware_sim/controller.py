@@ -16,7 +16,12 @@ the primitives of :mod:`firmware_sim.fixedpoint` by hand for speed; the conforma
 from __future__ import annotations
 
 from firmware_sim.fixedpoint import abs_sat32, clamp, interp_q15, isqrt_u64, sat16, sat32, sat64
-from protocol.image import ControllerImage, DirectionCoefficients, FeatureFlag
+from protocol.image import (
+    OBSERVER_MAX_STATES,
+    ControllerImage,
+    DirectionCoefficients,
+    FeatureFlag,
+)
 from protocol.modes import ControlMode
 from protocol.scaling import (
     ALPHA_ONE,
@@ -47,6 +52,7 @@ _STATIC_ZONE = int(FeatureFlag.STATIC_ZONE)
 _ANTI_WINDUP = int(FeatureFlag.ANTI_WINDUP)
 _PRESLIDING = int(FeatureFlag.PRESLIDING)
 _BASE_DIRECT = int(FeatureFlag.BASE_DIRECT)
+_OBSERVER = int(FeatureFlag.OBSERVER)
 
 
 def stribeck_q15(
@@ -172,21 +178,23 @@ class FcpidController:
 
     TELEMETRY_FIELDS = (
         "r_q31", "r_est_q31", "e_q31", "alpha_q15", "u_p_q31", "u_i_q31", "u_d_q31",
-        "u_g_q31", "u_pid_q31", "ff_q15", "static_active", "t_yh_q16", "cmd_q15",
+        "u_g_q31", "u_pid_q31", "ff_q15", "static_active", "t_yh_q16", "cmd_q15", "obs_q31",
     )
     STATE_FIELDS = (
         "theta", "integ_q47", "u_d_q31", "e_prev_q31", "w_prev_q31", "primed", "r_est_q31",
-        "ref_sign", "static_active", "static_ticks", "t_yh_q16", "ps_q31",
+        "ref_sign", "static_active", "static_ticks", "t_yh_q16", "ps_q31", "obs_u_prev_q31",
     )
+    """With the observer, its states ``obs_x`` follow these (:meth:`state`)."""
 
     __slots__ = (
         "_a_g", "_beta_d", "_ccw", "_cw", "_flags", "_gq_beta", "_ilim", "_kd_t", "_ki_t",
-        "_kp", "_kpos_t", "_l1", "_l2", "_lambda_j", "_omega_g", "_shape", "_sig", "_slim",
+        "_kp", "_kpos_t", "_l1", "_l2", "_lambda_j", "_obs_bound", "_obs_f", "_obs_gain",
+        "_obs_rows", "_obs_start", "_obs_y", "_omega_g", "_shape", "_sig", "_slim",
         "_str_ccw", "_str_cw", "_tau_g_t", "_tlim", "_tlim_q15", "_tmax", "_tmin",
         "alpha_q15", "cmd_q15", "e_prev_q31", "e_q31", "ff_q15", "image", "integ_q47",
-        "primed", "ps_q31", "r_est_q31", "r_q31", "ref_sign", "static_active", "static_ticks",
-        "t_yh_q16", "theta", "u_d_q31", "u_g_q31", "u_i_q31", "u_p_q31", "u_pid_q31",
-        "w_prev_q31",
+        "obs_q31", "obs_u_prev_q31", "obs_x", "primed", "ps_q31", "r_est_q31", "r_q31",
+        "ref_sign", "static_active", "static_ticks", "t_yh_q16", "theta", "u_d_q31",
+        "u_g_q31", "u_i_q31", "u_p_q31", "u_pid_q31", "w_prev_q31",
     )
 
     def __init__(self, image: ControllerImage) -> None:
@@ -219,6 +227,18 @@ class FcpidController:
         # Without anti-windup the integrator still saturates (at the Q31 output range), never wraps.
         limit_q31 = c.torque_limit_q31 if self._flags & _ANTI_WINDUP else INT32_MAX
         self._ilim = limit_q31 << _INTEG_TO_Q31
+        o = image.observer
+        n = o.states if self._flags & _OBSERVER else 0
+        m = OBSERVER_MAX_STATES
+        # The model's rows with their non-zero entries only, each row ending with the two
+        # input coefficients (the previous and this tick's model input): the same sums in the
+        # same order as the C loop over every entry, since zero terms add nothing.
+        self._obs_rows = tuple(
+            (tuple((j, o.phi_q23[i * m + j]) for j in range(n) if o.phi_q23[i * m + j]),
+             o.gamma_prev_q23[i], o.gamma_new_q23[i]) for i in range(n))
+        self._obs_gain = tuple(o.gain_q23[:n])
+        self._obs_start = tuple((o.start_mask >> i) & 1 for i in range(n))
+        self._obs_y, self._obs_f, self._obs_bound = o.measured, o.disturbance, o.bound_q31
         self.theta = 0
         self.reset()
 
@@ -235,6 +255,9 @@ class FcpidController:
         self.static_ticks = 0
         self.t_yh_q16 = 0
         self.ps_q31 = 0
+        self.obs_x = [0] * len(self._obs_gain)
+        self.obs_u_prev_q31 = 0
+        self.obs_q31 = 0
         self.r_q31 = self.e_q31 = 0
         self.alpha_q15 = ALPHA_ONE
         self.u_p_q31 = self.u_i_q31 = self.u_g_q31 = self.u_pid_q31 = 0
@@ -349,6 +372,10 @@ class FcpidController:
         u_pid = u_p + u_i + u_d - u_g
         u_pid = tlim if u_pid > tlim else -tlim if u_pid < -tlim else u_pid
 
+        obs = 0
+        if self._obs_gain:
+            obs = self._observer_correct(w)
+
         # Friction feed-forward from the reference through G_q (Fig. 1b), segment model eq 11.
         # Its input is the *reference* speed: in position mode the trajectory's own speed
         # (``ref``), never the position loop's output, which carries feedback and would turn the
@@ -412,7 +439,7 @@ class FcpidController:
             self.static_active = False
         self.ref_sign = sign
 
-        u_raw = u_pid + (ff << 16)
+        u_raw = u_pid + (ff << 16) + obs
         u = tlim if u_raw > tlim else -tlim if u_raw < -tlim else u_raw
         if flags & _ANTI_WINDUP and (
             (u_raw > tlim and inc > 0) or (u_raw < -tlim and inc < 0)
@@ -423,11 +450,15 @@ class FcpidController:
             u_i = (integ + (1 << (_INTEG_TO_Q31 - 1))) >> _INTEG_TO_Q31
             u_pid = u_p + u_i + u_d - u_g
             u_pid = tlim if u_pid > tlim else -tlim if u_pid < -tlim else u_pid
-            u_raw = u_pid + (ff << 16)
+            u_raw = u_pid + (ff << 16) + obs
             u = tlim if u_raw > tlim else -tlim if u_raw < -tlim else u_raw
         self.integ_q47 = integ
         cmd = (u + (1 << 15)) >> 16
         cmd = 32767 if cmd > 32767 else cmd
+        if self._obs_gain:
+            # The model's input is the torque commanded less the look-up feed-forward: the
+            # observer estimates the friction the look-up leaves, never counts it twice.
+            self._observer_predict((cmd - ff) << 16)
 
         self.u_d_q31 = u_d
         self.e_prev_q31 = e
@@ -441,14 +472,49 @@ class FcpidController:
         self.u_g_q31 = u_g
         self.u_pid_q31 = u_pid
         self.ff_q15 = ff
+        self.obs_q31 = obs
         self.cmd_q15 = cmd
         return cmd
+
+    def _observer_correct(self, gyro_q31: int) -> int:
+        """The observer's correction with this tick's gyro sample (Q31 speed): every state moves
+        by its gain times the innovation (gyro minus the measured state, saturated to int32;
+        the products Q8.23 x Q31 rounded half up to Q31, the sums saturated to int32). On the
+        loop's first tick the states start as ``start_mask`` says. Returns the friction
+        estimate, clamped to ±bound (Q31 of full-scale torque)."""
+        x = self.obs_x
+        if not self.primed:
+            for i, starts in enumerate(self._obs_start):
+                x[i] = gyro_q31 if starts else 0
+            self.obs_u_prev_q31 = 0
+        innovation = sat32(gyro_q31 - x[self._obs_y])
+        for i, k in enumerate(self._obs_gain):
+            x[i] = sat32(x[i] + ((k * innovation + _HALF_GAIN) >> GAIN_FRAC_BITS))
+        bound = self._obs_bound
+        f = x[self._obs_f]
+        return bound if f > bound else -bound if f < -bound else f
+
+    def _observer_predict(self, u_model_q31: int) -> None:
+        """The observer's prediction to the next tick: x <- phi x + gamma_prev u(n-1) + gamma_new
+        u(n), ``u_model_q31`` this tick's model input (Q31 torque). Each product is rounded
+        half up to Q31 on its own (so a row's sum stays far inside int64), the row saturated
+        to int32."""
+        x = self.obs_x
+        u_prev = self.obs_u_prev_q31
+        self.obs_x = [sat32(sum((c * x[j] + _HALF_GAIN) >> GAIN_FRAC_BITS for j, c in row)
+                            + ((g_prev * u_prev + _HALF_GAIN) >> GAIN_FRAC_BITS)
+                            + ((g_new * u_model_q31 + _HALF_GAIN) >> GAIN_FRAC_BITS))
+                      for row, g_prev, g_new in self._obs_rows]
+        self.obs_u_prev_q31 = u_model_q31
 
     def telemetry(self) -> dict[str, int]:
         """This tick's intermediate values, by :data:`TELEMETRY_FIELDS` name."""
         return {name: int(getattr(self, name)) for name in self.TELEMETRY_FIELDS}
 
     def state(self) -> dict[str, int]:
-        """The loop state carried to the next tick, by :data:`STATE_FIELDS` name."""
-        return {name: int(getattr(self, name)) for name in self.STATE_FIELDS}
+        """The loop state carried to the next tick, by :data:`STATE_FIELDS` name, then the
+        observer's states as ``obs_x0``, ``obs_x1``, ... (none without the observer)."""
+        state = {name: int(getattr(self, name)) for name in self.STATE_FIELDS}
+        state.update({f"obs_x{i}": v for i, v in enumerate(self.obs_x)})
+        return state
 

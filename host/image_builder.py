@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 from host.design import models, static_shape, stribeck_magnitude
+from host.observer_design import observer_coefficients
 from host.params import ControllerParams, ParamsError
 from protocol.image import (
     MAX_LUT_POINTS,
@@ -166,6 +167,7 @@ def build_controller_image(params: ControllerParams,
     except ScalingError as exc:
         raise ParamsError(str(exc)) from None
     cw_model, ccw_model = models(params)
+    observer, observer_design = observer_coefficients(params, s)
     return ControllerImage(
         header=header,
         coefficients=coefficients,
@@ -176,6 +178,8 @@ def build_controller_image(params: ControllerParams,
                             lambda_j=params.lambda_j,
                             presliding_stiffness_cw=params.presliding_stiffness_cw,
                             presliding_stiffness_ccw=params.presliding_stiffness_ccw,
-                            dahl_exponent=params.dahl_exponent),
+                            dahl_exponent=params.dahl_exponent,
+                            observer=observer_design),
         presliding_shape=presliding_shape_table(params.dahl_exponent, lut_points),
+        observer=observer,
     )

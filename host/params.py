@@ -102,6 +102,38 @@ SCHEMA: Schema = {
                            "drive hardware id the image is for", int),
         "axis_id": Key(1, lambda x: 0 <= x <= 0xFF, "0..255", "axis the image is for", int),
     },
+    "observer": {
+        "inertia_kg_m2": Key(0.011, positive, "> 0",
+                             "kg·m², the axis's inertia as the observer's model has it "
+                             "(fcpid identify measures it); default: the reference axis"),
+        "gyro_bandwidth_hz": Key(59.5, positive, "> 0",
+                                 "Hz, the rate gyro's bandwidth (first-order lag; fcpid "
+                                 "identify measures it); default: the reference gyro"),
+        "gyro_delay_samples": Key(0, lambda x: 0 <= x <= 2, "0..2",
+                                  "the gyro's output delay in control periods (fcpid identify "
+                                  "measures it)", int),
+        "actuation_delay_s": Key(0.00037, non_negative, ">= 0 and below the period",
+                                 "s, from the gyro sample to the new torque taking effect: "
+                                 "sensor frame, compute slot, actuator frame (two 8-byte "
+                                 "frames at 1 Mbit/s and 0.1 ms)"),
+        "motor_bandwidth_hz": Key(800.0, non_negative, ">= 0",
+                                  "Hz, the current loop's bandwidth (first-order lag; 0: "
+                                  "torque follows at once)"),
+        "process_noise": Key(1e4, positive, "> 0",
+                             "N²·m²/s³, spectral density of the friction's rate of change "
+                             "the Kalman gain assumes: the observer's speed against its "
+                             "noise"),
+        "gyro_noise_rad_s": Key(3.5e-5, positive, "> 0",
+                                "rad/s rms per sample, the gyro's noise (the Kalman gain's "
+                                "measurement noise)"),
+        "bound_margin": Key(0.25, non_negative, ">= 0",
+                            "the estimate is clamped to (1 + margin) times the largest eq 7 "
+                            "friction up to the speed limit"),
+        "model": Key("forward", lambda x: x in ("forward", "zoh"), "forward | zoh",
+                     "the observer's discrete model: forward (Euler steps of the rigid axis "
+                     "and the gyro lag, the command acting at once) or zoh (the exact "
+                     "discretisation with actuation delay and motor lag)", str),
+    },
     "features": {
         flag.name.lower(): Key(flag in FeatureFlag.fcpid(), anything, "true/false",
                                FEATURE_DOCS[flag], bool)
@@ -112,6 +144,21 @@ SCHEMA: Schema = {
 
 ParamsError = ConfigError
 """The parameters file is unreadable, incomplete or inconsistent; the message names the key."""
+
+
+@dataclass(frozen=True)
+class ObserverParams:
+    """The friction observer's design (SI units; see :data:`SCHEMA` ``[observer]``)."""
+
+    inertia_kg_m2: float = 0.011
+    gyro_bandwidth_hz: float = 59.5
+    gyro_delay_samples: int = 0
+    actuation_delay_s: float = 0.00037
+    motor_bandwidth_hz: float = 800.0
+    process_noise: float = 1e4
+    gyro_noise_rad_s: float = 3.5e-5
+    bound_margin: float = 0.25
+    model: str = "forward"
 
 
 @dataclass(frozen=True)
@@ -146,6 +193,7 @@ class ControllerParams:
     hardware_id: int
     axis_id: int
     features: FeatureFlag
+    observer: ObserverParams = ObserverParams()
 
     def with_features(self, features: FeatureFlag) -> ControllerParams:
         """The same parameters with another feature set (e.g. the PID baseline)."""
@@ -181,6 +229,8 @@ def params_from_mapping(doc: Mapping[str, Any]) -> ControllerParams:
     for flag in FeatureFlag:
         if resolved["features"][flag.name.lower()]:
             features |= flag
+    if resolved["observer"]["actuation_delay_s"] >= resolved["timing"]["period_s"]:
+        raise ParamsError("observer.actuation_delay_s: must be shorter than timing.period_s")
     acc, ff = resolved["accel_feedback"], resolved["feedforward"]
     return ControllerParams(
         cw=FrictionParams(**resolved["friction.cw"]),
@@ -201,6 +251,7 @@ def params_from_mapping(doc: Mapping[str, Any]) -> ControllerParams:
         hardware_id=resolved["identity"]["hardware_id"],
         axis_id=resolved["identity"]["axis_id"],
         features=features,
+        observer=ObserverParams(**resolved["observer"]),
     )
 
 
@@ -247,6 +298,8 @@ def params_to_toml(params: ControllerParams, comment: str) -> str:
              f"torque_fs_nm = {p.torque_fs_nm!r}", "",
              "[timing]", f"period_s = {p.period_s!r}", "",
              "[identity]", f"hardware_id = {p.hardware_id!r}", f"axis_id = {p.axis_id!r}", "",
+             "[observer]", *(f"{name} = {getattr(p.observer, name)!r}"
+                             for name in ObserverParams.__dataclass_fields__), "",
              "[features]"]
     lines += [f"{flag.name.lower()} = {'true' if p.features & flag else 'false'}"
               for flag in FeatureFlag]

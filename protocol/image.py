@@ -45,13 +45,15 @@ from construct import (
 from protocol.scaling import INT32_MAX, Q15_FRAC_BITS, Scalings
 
 IMAGE_MAGIC = b"FCPI"
-FORMAT_VERSION = 3
-"""3: the pre-sliding feed-forward (flag PRESLIDING, per-direction ``presliding_k_q23``, the
-LUT_PRESLIDING section) and the base-rate path BASE_DIRECT; the image CRC leaves out the header
-CRC field (version 2's covered it, and a CRC over a block and its own CRC is a constant, so it
-could not see header fields). 2: the header's former reserved u16 at offset 30 holds
-``security_counter``, and a signature trailer may follow the image CRC. A drive runs one
-version and refuses every other (ImageVersionError): rebuild older images from their params."""
+FORMAT_VERSION = 4
+"""4: the friction observer (flag OBSERVER, the OBSERVER section with its discrete model and
+gain, the observer's design values in DESIGN). 3: the pre-sliding feed-forward (flag
+PRESLIDING, per-direction ``presliding_k_q23``, the LUT_PRESLIDING section) and the base-rate
+path BASE_DIRECT; the image CRC leaves out the header CRC field (version 2's covered it, and a
+CRC over a block and its own CRC is a constant, so it could not see header fields). 2: the
+header's former reserved u16 at offset 30 holds ``security_counter``, and a signature trailer
+may follow the image CRC. A drive runs one version and refuses every other
+(ImageVersionError): rebuild older images from their params."""
 HEADER_SIZE = 36
 CRC_SIZE = 4
 MAX_LUT_POINTS = 1025
@@ -87,6 +89,7 @@ class FeatureFlag(enum.IntFlag):
     BASE_RELATIVE = 0x0040
     PRESLIDING = 0x0080
     BASE_DIRECT = 0x0100
+    OBSERVER = 0x0200
 
     @classmethod
     def fcpid(cls) -> FeatureFlag:
@@ -101,6 +104,12 @@ class FeatureFlag(enum.IntFlag):
         """The paper's design with the pre-sliding feed-forward in place of the static zone,
         and the direct base-rate path."""
         return (cls.fcpid() & ~cls.STATIC_ZONE) | cls.PRESLIDING | cls.BASE_DIRECT
+
+    @classmethod
+    def fcpid_observer(cls) -> FeatureFlag:
+        """Beyond the paper: the eq 13 PID with the friction observer's estimate added to its
+        command (docs/controller.md, "The friction observer", says why nothing else)."""
+        return cls.OBSERVER | cls.ANTI_WINDUP
 
     @classmethod
     def every(cls) -> FeatureFlag:
@@ -133,6 +142,11 @@ FEATURE_DOCS: dict[FeatureFlag, str] = {
                              "G_q, not passed through it (a measurement, not a command the "
                              "closed loop still has to follow, so G_q's lag is not added to "
                              "the estimator's own)",
+    FeatureFlag.OBSERVER: "beyond the paper: a discrete disturbance observer (the axis's "
+                          "inertia, motor, actuation delay and gyro in its model, a "
+                          "steady-state Kalman gain) estimates the friction the look-up "
+                          "feed-forward leaves, and its bounded estimate is added to the "
+                          "command in speed and position mode",
 }
 """What each feature flag does (the params reference, docs/controller.md, quotes it)."""
 
@@ -140,6 +154,7 @@ FEATURE_PRESETS: dict[str, FeatureFlag] = {
     "pid": FeatureFlag.pid_baseline(),
     "fcpid": FeatureFlag.fcpid(),
     "fcpid-presliding": FeatureFlag.fcpid_presliding(),
+    "fcpid-observer": FeatureFlag.fcpid_observer(),
 }
 """The controller presets by the name a user gives (``--controller``): the eq 13 baseline,
 the paper's FCPID as printed, and the paper's design with the pre-sliding feed-forward in
@@ -157,6 +172,8 @@ class SectionKind(enum.IntEnum):
     DESIGN = 5
     LUT_PRESLIDING = 6
     """The Dahl shape h(v) = v**i over v in [0, 1], Q15 (see PRESLIDING)."""
+    OBSERVER = 7
+    """The friction observer's discrete model and gain (see OBSERVER)."""
 
 
 class ImageError(ValueError):
@@ -254,6 +271,20 @@ ParamsStruct = Struct(
     "ccw" / DirectionStruct,
 )
 
+OBSERVER_MAX_STATES = 6
+"""States the observer section has room for (the C drive's arrays are this size)."""
+ObserverStruct = Struct(
+    "states" / Int8ul,
+    "measured" / Int8ul,
+    "disturbance" / Int8ul,
+    "start_mask" / Int8ul,
+    "bound_q31" / Int32sl,
+    "phi_q23" / Array(OBSERVER_MAX_STATES * OBSERVER_MAX_STATES, Int32sl),
+    "gamma_prev_q23" / Array(OBSERVER_MAX_STATES, Int32sl),
+    "gamma_new_q23" / Array(OBSERVER_MAX_STATES, Int32sl),
+    "gain_q23" / Array(OBSERVER_MAX_STATES, Int32sl),
+)
+
 FrictionDesignStruct = Struct(
     "f_max" / Float64l, "f_k" / Float64l, "omega_s" / Float64l, "m_v" / Float64l
 )
@@ -265,6 +296,16 @@ DesignStruct = Struct(
     "presliding_stiffness_cw" / Float64l,
     "presliding_stiffness_ccw" / Float64l,
     "dahl_exponent" / Float64l,
+    "observer" / Struct(
+        "inertia_kg_m2" / Float64l,
+        "gyro_bandwidth_hz" / Float64l,
+        "gyro_delay_samples" / Float64l,
+        "actuation_delay_s" / Float64l,
+        "motor_bandwidth_hz" / Float64l,
+        "process_noise" / Float64l,
+        "gyro_noise_rad_s" / Float64l,
+        "bound_nm" / Float64l,
+    ),
 )
 
 
@@ -343,6 +384,48 @@ class ControllerCoefficients:
 
 
 @dataclass(frozen=True)
+class ObserverCoefficients:
+    """The friction observer as the tick runs it: a discrete linear model of ``states`` states
+    (each a signed Q31 of its unit: speeds of full-scale speed, torques of full-scale torque, a
+    torque rate of full-scale torque per tick), corrected once per tick with the gyro sample
+    and predicted with the command.
+
+    ``measured``: the state the gyro reads; ``disturbance``: the friction estimate's state;
+    ``start_mask``: bit i set, state i starts at the gyro's reading when the loop closes (the
+    rest at zero). ``bound_q31``: the estimate added to the command is clamped to
+    ±bound (Q31 of full-scale torque). ``phi_q23`` (row-major, ``OBSERVER_MAX_STATES`` square),
+    ``gamma_prev_q23``, ``gamma_new_q23`` (the previous and this tick's model input, the
+    command less the look-up feed-forward) and ``gain_q23`` (per unit of the gyro's
+    innovation) are Q8.23; entries past ``states`` are zero. ``states`` 0: no observer."""
+
+    states: int = 0
+    measured: int = 0
+    disturbance: int = 0
+    start_mask: int = 0
+    bound_q31: int = 0
+    phi_q23: tuple[int, ...] = (0,) * (OBSERVER_MAX_STATES * OBSERVER_MAX_STATES)
+    gamma_prev_q23: tuple[int, ...] = (0,) * OBSERVER_MAX_STATES
+    gamma_new_q23: tuple[int, ...] = (0,) * OBSERVER_MAX_STATES
+    gain_q23: tuple[int, ...] = (0,) * OBSERVER_MAX_STATES
+
+
+@dataclass(frozen=True)
+class ObserverDesign:
+    """What the observer's model was designed from (informational, as the rest of the design
+    record): SI units; ``process_noise`` is the spectral density of the friction's rate of
+    change (N²·m²/s³), ``bound_nm`` the estimate's clamp. All zero: no observer designed."""
+
+    inertia_kg_m2: float = 0.0
+    gyro_bandwidth_hz: float = 0.0
+    gyro_delay_samples: float = 0.0
+    actuation_delay_s: float = 0.0
+    motor_bandwidth_hz: float = 0.0
+    process_noise: float = 0.0
+    gyro_noise_rad_s: float = 0.0
+    bound_nm: float = 0.0
+
+
+@dataclass(frozen=True)
 class FrictionParams:
     """Segment-model friction of one direction as designed: magnitudes in SI units."""
 
@@ -366,6 +449,7 @@ class DesignRecord:
     presliding_stiffness_ccw: float
     dahl_exponent: float
     """PRESLIDING's Dahl exponent i (the shape table is v**i)."""
+    observer: ObserverDesign = field(default_factory=ObserverDesign)
 
 
 @dataclass(frozen=True)
@@ -380,6 +464,7 @@ class ControllerImage:
     design: DesignRecord
     presliding_shape: tuple[int, ...]
     """PRESLIDING's Dahl shape h(v) = v**i over v in [0, 1], lut_points entries, Q15."""
+    observer: ObserverCoefficients = field(default_factory=ObserverCoefficients)
     _encoded: bytes = field(default=b"", compare=False, repr=False)
 
     def to_bytes(self) -> bytes:
@@ -430,7 +515,8 @@ def build_image(image: ControllerImage) -> bytes:
     params["cw"] = _direction_dict(c.cw)
     params["ccw"] = _direction_dict(c.ccw)
     design = {**vars(image.design), "cw": vars(image.design.cw),
-              "ccw": vars(image.design.ccw)}
+              "ccw": vars(image.design.ccw), "observer": vars(image.design.observer)}
+    observer = vars(image.observer)
     try:
         body = b"".join(
             (
@@ -440,6 +526,7 @@ def build_image(image: ControllerImage) -> bytes:
                 _section(SectionKind.LUT_SIGMOID, Array(n, Int16sl).build(image.sigmoid)),
                 _section(SectionKind.DESIGN, DesignStruct.build(design)),
                 _section(SectionKind.LUT_PRESLIDING, Array(n, Int16sl).build(shape)),
+                _section(SectionKind.OBSERVER, ObserverStruct.build(observer)),
             )
         )
     except ConstructError as exc:
@@ -579,6 +666,45 @@ def validate_coefficients(c: ControllerCoefficients, tables: dict[str, tuple[int
         raise ImageValueError("; ".join(problems))
 
 
+OBSERVER_COEFFICIENT_LIMIT_Q23 = 1 << 31
+"""Every observer coefficient fits int32; with states of at most 2**31 each product term,
+rounded to Q31, is below 2**39, and a row's sum of at most 2*OBSERVER_MAX_STATES terms fits
+int64 with room to spare."""
+
+
+def validate_observer(o: ObserverCoefficients, c: ControllerCoefficients) -> None:
+    """Refuse (ImageValueError) an observer section the tick cannot run: its layout must name
+    states it has, every entry past ``states`` must be zero, and an image with the OBSERVER
+    flag needs an observer of at least two states and a bound in (0, 1]."""
+    n, m = o.states, OBSERVER_MAX_STATES
+    problems = []
+    if not 0 <= n <= m:
+        problems.append(f"observer states {n} outside 0..{m}")
+        n = m
+    lengths = {"phi_q23": m * m, "gamma_prev_q23": m, "gamma_new_q23": m, "gain_q23": m}
+    for name, length in lengths.items():
+        if len(getattr(o, name)) != length:
+            problems.append(f"observer {name} has {len(getattr(o, name))} entries, not {length}")
+    if problems:
+        raise ImageValueError("; ".join(problems))
+    used = [(i, j) for i in range(n) for j in range(n)]
+    if any(o.phi_q23[i * m + j] for i in range(m) for j in range(m) if (i, j) not in used) or \
+            any(v for name in ("gamma_prev_q23", "gamma_new_q23", "gain_q23")
+                for v in getattr(o, name)[n:]):
+        problems.append("observer entries past its states must be zero")
+    if o.start_mask >> n:
+        problems.append("observer start_mask names states it does not have")
+    if n and not (o.measured < n and o.disturbance < n and o.measured != o.disturbance):
+        problems.append("observer measured and disturbance states must be two of its states")
+    if not 0 <= o.bound_q31 <= INT32_MAX:
+        problems.append("observer bound must be in [0, 1]")
+    if c.flags & FeatureFlag.OBSERVER and (n < 2 or o.bound_q31 == 0):
+        problems.append("the OBSERVER flag needs an observer of two states or more and a "
+                        "non-zero bound")
+    if problems:
+        raise ImageValueError("; ".join(problems))
+
+
 @dataclass(frozen=True)
 class ImageTrailer:
     """The signature trailer after the image CRC (see :class:`TlvType`)."""
@@ -678,6 +804,7 @@ def parse_image(data: bytes) -> ControllerImage:
     sections = _split_sections(data[HEADER_SIZE:-CRC_SIZE], raw_hdr.section_count)
     _expect_length(SectionKind.PARAMS, sections[SectionKind.PARAMS], ParamsStruct.sizeof())
     _expect_length(SectionKind.DESIGN, sections[SectionKind.DESIGN], DesignStruct.sizeof())
+    _expect_length(SectionKind.OBSERVER, sections[SectionKind.OBSERVER], ObserverStruct.sizeof())
     p = ParamsStruct.parse(sections[SectionKind.PARAMS])
     n = p.lut_points
     if not 2 <= n <= MAX_LUT_POINTS:
@@ -702,6 +829,11 @@ def parse_image(data: bytes) -> ControllerImage:
     fields["ccw"] = direction(p.ccw)
     coefficients = ControllerCoefficients(**fields)
     validate_coefficients(coefficients, tables)
+    raw_observer = ObserverStruct.parse(sections[SectionKind.OBSERVER])
+    observer = ObserverCoefficients(**{
+        k: (tuple(v) if isinstance(v, list) else v) for k, v in raw_observer.items()
+        if k in ObserverCoefficients.__dataclass_fields__})
+    validate_observer(observer, coefficients)
     d = DesignStruct.parse(sections[SectionKind.DESIGN])
 
     def friction(container: object) -> FrictionParams:
@@ -709,8 +841,12 @@ def parse_image(data: bytes) -> ControllerImage:
             **{k: getattr(container, k) for k in FrictionParams.__dataclass_fields__}
         )
 
-    design = DesignRecord(cw=friction(d.cw), ccw=friction(d.ccw), **{
-        k: getattr(d, k) for k in DesignRecord.__dataclass_fields__ if k not in ("cw", "ccw")})
+    design = DesignRecord(
+        cw=friction(d.cw), ccw=friction(d.ccw),
+        observer=ObserverDesign(**{k: getattr(d.observer, k)
+                                   for k in ObserverDesign.__dataclass_fields__}),
+        **{k: getattr(d, k) for k in DesignRecord.__dataclass_fields__
+           if k not in ("cw", "ccw", "observer")})
     return ControllerImage(
         header=hdr,
         coefficients=coefficients,
@@ -719,5 +855,6 @@ def parse_image(data: bytes) -> ControllerImage:
         sigmoid=tables["sigmoid"],
         design=design,
         presliding_shape=tables["presliding_shape"],
+        observer=observer,
         _encoded=data,
     )
