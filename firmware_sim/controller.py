@@ -202,7 +202,10 @@ class FcpidController:
         c = image.coefficients
         self._flags = int(c.flags)
         self._kp = c.kp_q23
-        self._ki_t = c.ki_t_q23
+        # With the observer its friction estimate is the loop's integral action: the integral
+        # of eq 13 would integrate the same residual a second time, and two integrators in one
+        # loop overshoot (docs/controller.md, "The friction observer").
+        self._ki_t = 0 if self._flags & _OBSERVER else c.ki_t_q23
         self._kd_t = c.kd_t_q23
         self._beta_d = c.deriv_beta_q31
         self._l1 = c.lambda1_q31

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from host.params import ControllerParams, ObserverParams, ParamsError
-from protocol.image import OBSERVER_MAX_STATES, ObserverCoefficients, ObserverDesign
+from protocol.image import OBSERVER_MAX_STATES, FeatureFlag, ObserverCoefficients, ObserverDesign
 from protocol.scaling import GAIN_FRAC_BITS, INT32_MAX, Q31_FRAC_BITS, Scalings
 
 SPEED_STATE_PROCESS_NOISE = 1e-12
@@ -208,3 +208,177 @@ def observer_coefficients(params: ControllerParams, scalings: Scalings
         motor_bandwidth_hz=o.motor_bandwidth_hz, process_noise=o.process_noise,
         gyro_noise_rad_s=o.gyro_noise_rad_s, bound_nm=bound_nm)
     return coefficients, design
+
+
+# -- the loop with the observer: stability margins and the rule for the process noise ------
+
+MARGIN_GAIN_DB = 6.0
+MARGIN_PHASE_DEG = 30.0
+INERTIA_ERROR = 0.3
+"""The rule's robustness: the margins must hold with the axis's true inertia 30 % above or
+below the model's."""
+PROCESS_NOISE_GRID = tuple(10.0 ** (e / 4) for e in range(8, 25))
+"""Candidates for the rule, N²·m²/s³: 1e2 to 1e6 in quarter decades."""
+
+
+@dataclass(frozen=True)
+class LoopMargins:
+    """The speed loop's margins, broken at the torque command (float design model)."""
+
+    gain_margin_db: float
+    phase_margin_deg: float
+    crossover_hz: float
+    stable: bool
+    """The closed loop's eigenvalues are all inside the unit circle."""
+
+    def meets(self, gain_db: float = MARGIN_GAIN_DB, phase_deg: float = MARGIN_PHASE_DEG
+              ) -> bool:
+        return self.stable and self.gain_margin_db >= gain_db \
+            and self.phase_margin_deg >= phase_deg
+
+
+def _linear_map(step, n_state: int, n_in: int) -> tuple[np.ndarray, ...]:
+    """(A, B, C, D) of a linear one-period update ``step(state, inputs) -> (state, outputs)``,
+    read off its response to unit vectors."""
+    zero_x, zero_u = np.zeros(n_state), np.zeros(n_in)
+    x0, y0 = step(zero_x, zero_u)
+    a = np.column_stack([step(e, zero_u)[0] - x0 for e in np.eye(n_state)]) \
+        if n_state else np.zeros((0, 0))
+    c = np.column_stack([step(e, zero_u)[1] - y0 for e in np.eye(n_state)]) \
+        if n_state else np.zeros((len(y0), 0))
+    b = np.column_stack([step(zero_x, e)[0] - x0 for e in np.eye(n_in)])
+    d = np.column_stack([step(zero_x, e)[1] - y0 for e in np.eye(n_in)])
+    return a, b, c, d
+
+
+def open_loop(params: ControllerParams, scalings: Scalings, observer: bool = True,
+              process_noise: float | None = None, inertia_scale: float = 1.0,
+              plant_model: str = "zoh") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A, B, C) of the speed loop broken at the torque command: the axis's input to the
+    controller's output, one period per step (the loop closes as u_in = C·x); the axis as
+    ``plant_model`` has it, its inertia ``inertia_scale`` times the observer's model's."""
+    o = params.observer
+    if process_noise is not None:
+        o = ObserverParams(**{**vars(o), "process_noise": process_noise})
+    t = scalings.period_s
+    plant_params = ObserverParams(**{**vars(o), "model": plant_model,
+                                     "inertia_kg_m2": o.inertia_kg_m2 * inertia_scale})
+    plant = observer_model(plant_params, scalings)
+    keep = [k for k, name in enumerate(plant.names) if name not in ("f", "r")]
+    p_phi = plant.phi[np.ix_(keep, keep)]
+    p_prev, p_new = plant.gamma_prev[keep], plant.gamma_new[keep]
+    p_c = plant.c[keep]
+    model = observer_model(o, scalings)
+    gain = kalman_gain(model, o, scalings)
+    g = scalings.speed_fs_rad_s / scalings.torque_fs_nm  # gains in normalised units
+    kp, kd_t, ki_t = params.kp * g, params.kd / t * g, params.ki * t * g
+    filtered = bool(params.features & FeatureFlag.INCOMPLETE_DERIVATIVE)
+    beta = t / (params.t_f + t)
+    n_obs = len(model.names) if observer else 0
+    # controller state: [observer x..., its previous input] (with the observer), e_prev,
+    # [u_d] (filtered derivative), [integral] (without the observer): only states that are
+    # there, so no unused state sits on the unit circle
+    n_c = (n_obs + 1 if observer else 0) + 1 + int(filtered) + int(not observer)
+
+    def controller(state: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        rest = list(state[n_obs + 1:] if observer else state)
+        e_prev = rest.pop(0)
+        u_d_prev = rest.pop(0) if filtered else 0.0
+        integral = rest.pop(0) if not observer else 0.0
+        e = -y[0]
+        v = kd_t * (e - e_prev)
+        u_d = u_d_prev + beta * (v - u_d_prev) if filtered else v
+        estimate = 0.0
+        nxt: list[float] = []
+        if observer:
+            x = state[:n_obs] + gain * (y[0] - state[model.measured])
+            estimate = x[model.disturbance]
+        else:
+            integral = integral + ki_t * e
+        u = kp * e + u_d + integral + estimate
+        if observer:
+            nxt += list(model.phi @ x + model.gamma_prev * state[n_obs] + model.gamma_new * u)
+            nxt.append(u)
+        nxt.append(e)
+        if filtered:
+            nxt.append(u_d)
+        if not observer:
+            nxt.append(integral)
+        return np.array(nxt), np.array([u])
+
+    a_c, b_c, c_c, d_c = _linear_map(controller, n_c, 1)
+    n_p = len(keep)
+    # open loop from the plant's input u_in to the controller's output; plant states plus
+    # the held previous input
+    a = np.zeros((n_p + 1 + n_c, n_p + 1 + n_c))
+    b = np.zeros(n_p + 1 + n_c)
+    a[:n_p, :n_p] = p_phi
+    a[:n_p, n_p] = p_prev
+    b[:n_p] = p_new
+    b[n_p] = 1.0
+    a[n_p + 1:, :n_p] = np.outer(b_c[:, 0], p_c)
+    a[n_p + 1:, n_p + 1:] = a_c
+    c = np.concatenate([d_c[0, 0] * p_c, [0.0], c_c[0]])
+    return a, b, c
+
+
+def loop_response(params: ControllerParams, scalings: Scalings, freqs_hz: np.ndarray,
+                  **options: object) -> np.ndarray:
+    """The loop gain L(e^{j·2π·f·T}) (negative-feedback convention: the loop closes at
+    L = -1) at each of ``freqs_hz``; ``options`` as :func:`open_loop`."""
+    a, b, c = open_loop(params, scalings, **options)
+    t = scalings.period_s
+    identity = np.eye(len(a))
+    return np.array([-(c @ np.linalg.solve(np.exp(2j * math.pi * f * t) * identity - a, b))
+                     for f in freqs_hz])
+
+
+def loop_margins(params: ControllerParams, scalings: Scalings, observer: bool = True,
+                 process_noise: float | None = None, inertia_scale: float = 1.0,
+                 plant_model: str = "zoh") -> LoopMargins:
+    """Margins of the speed loop (the image's PID, with or without the observer) on the
+    axis as the ``zoh`` model has it (``plant_model``), its inertia ``inertia_scale`` times
+    the observer's model's. Linear: no friction, no clamp, no saturation; the derivative as
+    the image's INCOMPLETE_DERIVATIVE flag says; the PID's integral only without the
+    observer. The gain margin is the smallest factor, up or down, that would close the loop
+    at -1 (in dB, positive); the phase margin the smallest angle from -1 at a gain
+    crossover."""
+    options = {"observer": observer, "process_noise": process_noise,
+               "inertia_scale": inertia_scale, "plant_model": plant_model}
+    a, b, c = open_loop(params, scalings, **options)
+    t = scalings.period_s
+    closed = a + np.outer(b, c)
+    stable = bool(np.max(np.abs(np.linalg.eigvals(closed))) < 1.0)
+    freqs = np.geomspace(0.05, 0.5 / t * 0.999, 4000)
+    loop = loop_response(params, scalings, freqs, **options)
+    gm, pm, crossover = math.inf, math.inf, 0.0
+    for k in range(len(freqs) - 1):
+        l0, l1 = loop[k], loop[k + 1]
+        if l0.imag * l1.imag <= 0.0 and l0.imag != l1.imag:
+            # a crossing of the real axis: where on it (linear between the two samples)
+            real = l0.real + (l1.real - l0.real) * l0.imag / (l0.imag - l1.imag)
+            if real < 0.0:
+                gm = min(gm, abs(20.0 * math.log10(-real)))
+        if (abs(l0) - 1.0) * (abs(l1) - 1.0) <= 0.0:
+            margin = abs(math.degrees(math.pi - abs(np.angle(l0))))
+            if margin < pm:
+                pm, crossover = margin, float(freqs[k])
+    return LoopMargins(gm, pm, crossover, stable)
+
+
+def choose_process_noise(params: ControllerParams, scalings: Scalings) -> float:
+    """The rule for the observer's one tuning knob, from the axis's figures alone (inertia,
+    gyro lag, actuation delay, motor lag, gains): one grid step (a quarter decade) below the
+    largest :data:`PROCESS_NOISE_GRID` value whose linear loop stays stable with the axis's
+    inertia :data:`INERTIA_ERROR` above and below the model's. The step back is what the
+    friction's nonlinearity costs: on the reference the linear boundary (1.8e4 at inertia
+    -30 %) limit-cycles in the co-simulation, the step below (1e4) does not. ParamsError if
+    even the smallest value is unstable."""
+    scales = (1.0 / (1.0 + INERTIA_ERROR), 1.0, 1.0 / (1.0 - INERTIA_ERROR))
+    stable = [all(loop_margins(params, scalings, True, q, s).stable for s in scales)
+              for q in PROCESS_NOISE_GRID]
+    if not stable[0]:
+        raise ParamsError("no observer process noise keeps the loop stable with the inertia "
+                          "30 % off: check the identified inertia and gyro lag")
+    edge = stable.index(False) - 1 if False in stable else len(stable) - 1
+    return PROCESS_NOISE_GRID[max(edge - 1, 0)]

@@ -107,9 +107,12 @@ class FeatureFlag(enum.IntFlag):
 
     @classmethod
     def fcpid_observer(cls) -> FeatureFlag:
-        """Beyond the paper: the eq 13 PID with the friction observer's estimate added to its
-        command (docs/controller.md, "The friction observer", says why nothing else)."""
-        return cls.OBSERVER | cls.ANTI_WINDUP
+        """Beyond the paper: the eq 13 PID (its integral replaced by the observer's estimate)
+        with the friction observer, and of the look-up feed-forward the parts an ablation
+        keeps: the pre-sliding state on the base-relative speed, the base rate subtracted
+        after G_q (docs/controller.md, "The friction observer")."""
+        return (cls.OBSERVER | cls.FEEDFORWARD | cls.PRESLIDING | cls.BASE_RELATIVE
+                | cls.BASE_DIRECT)
 
     @classmethod
     def every(cls) -> FeatureFlag:
