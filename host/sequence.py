@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from host.client import DriveClient, DriveError
-from protocol.frames import TELEMETRY_TRACKING, RigFlag, SequencerState
+from protocol.frames import TELEMETRY_TRACKING, RigFlag, SequencerState, member_name
 from protocol.uds import Did, Nrc, SegmentSpec
 
 EXPERIMENT_TELEMETRY_MASK = TELEMETRY_TRACKING
@@ -165,7 +165,8 @@ class BusSequenceRunner:
                 raise DriveError("sequence did not finish")
             time.sleep(0.02)
         if results["state"] != SequencerState.DONE:
-            raise DriveError(f"sequence ended in state {SequencerState(results['state']).name}")
+            raise DriveError("sequence ended in state "
+                             f"{member_name(SequencerState, results['state'])}")
         return results
 
     def _collect(self, results: dict[str, int], start: int | None) -> RunTrace:

@@ -72,6 +72,7 @@ def record(bus: can.BusABC, node_id: int, ticks: int, trace_path: Path,
         rows = [row for row in reader.rows if row["tick"] < end]
         lost = reader.lost_ticks
         counts = dict(reader.counts)
+        unknown = dict(reader.unknown_values)
         span = min(reader.span_ticks, ticks)
         stride = reader.telemetry_stride
     csv_path = trace_path.with_suffix(".csv")
@@ -83,8 +84,8 @@ def record(bus: can.BusABC, node_id: int, ticks: int, trace_path: Path,
             writer.writerow({k: row.get(k, "") for k in columns})
     return {"trace": str(trace_path), "csv": str(csv_path), "ticks": span,
             "ticks_requested": ticks, "samples": len(rows), "telemetry_divider": stride,
-            "lost_ticks": lost, "frames": counts, "complete": span >= ticks and lost == 0,
-            "wall_s": time.monotonic() - start}
+            "lost_ticks": lost, "frames": counts, "unknown_values": unknown,
+            "complete": span >= ticks and lost == 0, "wall_s": time.monotonic() - start}
 
 
 def frames_mask(letters: str) -> int:

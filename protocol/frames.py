@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 from construct import Construct, Int8ul, Int16sl, Int16ul, Int32sl, Int32ul, Struct
 
+from protocol.modes import ControlMode
+
 NODE_ID_MIN = 1
 NODE_ID_MAX = 127
 
@@ -63,6 +65,10 @@ class Field:
     scale: float = 1.0
     unit: str = ""
     doc: str = ""
+    values: type[enum.IntEnum] | None = None
+    """The enumeration the raw value is a member of (None: a number). A frame from the bus
+    may carry any value: :meth:`FrameSpec.unknown_values` names the fields whose value is
+    not a member."""
 
     @property
     def signed(self) -> bool:
@@ -130,10 +136,28 @@ class FrameSpec:
         container = self.struct.parse(payload)
         return {name: container[name] for name in self.names}
 
+    def unknown_values(self, values: Mapping[str, float]) -> tuple[str, ...]:
+        """The enumerated fields of decoded ``values`` whose value is no member of its
+        enumeration (a newer or a faulty sender): to count and show, never to fail on."""
+        return tuple(f.name for f in self.fields
+                     if f.values is not None and not is_member(f.values, values[f.name]))
+
     def physical(self, payload: bytes) -> dict[str, float]:
         """Decoded values in physical units (raw · scale)."""
         return {f.name: v * f.scale for f, v in zip(self.fields, self.decode(payload),
                                                     strict=True)}
+
+
+def is_member(kind: type[enum.IntEnum], value: float) -> bool:
+    """Whether ``value`` (as decoded: an int, or a float of an integer) is a member of
+    ``kind``."""
+    return value == int(value) and int(value) in kind._value2member_map_
+
+
+def member_name(kind: type[enum.IntEnum], value: float) -> str:
+    """The member's name, or ``unknown N`` for a value ``kind`` does not have: what a
+    display shows of a value from the bus."""
+    return kind(int(value)).name if is_member(kind, value) else f"unknown {int(value)}"
 
 
 class FrameError(ValueError):
@@ -165,6 +189,38 @@ class TelemetryFlag(enum.IntFlag):
     SEQUENCER = 0x04
 
 
+class DriveState(enum.IntEnum):
+    """CiA 402 power drive states (statusword semantics, compact codes)."""
+
+    NOT_READY_TO_SWITCH_ON = 0
+    SWITCH_ON_DISABLED = 1
+    READY_TO_SWITCH_ON = 2
+    SWITCHED_ON = 3
+    OPERATION_ENABLED = 4
+    FAULT_REACTION_ACTIVE = 5
+    FAULT = 6
+
+
+class FaultCode(enum.IntEnum):
+    """Emergency / fault-log codes (CANopen-style ranges)."""
+
+    NONE = 0x0000
+    SYNC_TIMEOUT = 0x8130
+    SENSOR_TIMEOUT = 0x8131
+    SETPOINT_INVALID = 0x8600
+    IMAGE_INVALID = 0x6310
+    SEQUENCE_ABORTED = 0x8700
+
+
+class SequencerState(enum.IntEnum):
+    IDLE = 0
+    RUNNING = 1
+    DONE = 2
+    ABORTED = 3
+    ARMED = 4
+    """Uploaded with a start tick (routine SEQUENCER_AT); starts on that SYNC."""
+
+
 SYNC = FrameSpec("SYNC", None, (
     Field("tick", Int16ul, 1, "", "SYNC counter (wraps at 65536)"),
 ), "Start of a control period; the platform samples its sensors on it", "platform", "T",
@@ -186,7 +242,7 @@ ACTUATOR = FrameSpec("ACTUATOR", Function.ACTUATOR, (
 
 SETPOINT = FrameSpec("SETPOINT", Function.SETPOINT, (
     Field("controlword", Int16ul, 1, "", "CiA 402 controlword"),
-    Field("mode", Int8ul, 1, "", "ControlMode"),
+    Field("mode", Int8ul, 1, "", "ControlMode", ControlMode),
     Field("reserved", Int8ul, 1, "", "0"),
     Field("value", Int32sl, 1, "", "speed 1e-8 rad/s, torque 1e-6 N*m, or position 1e-8 rad "
           "(relative to the angle on entering position mode), by mode"),
@@ -214,16 +270,16 @@ TELEMETRY_C = FrameSpec("TELEMETRY_C", Function.TELEMETRY_C, (
 TELEMETRY_D = FrameSpec("TELEMETRY_D", Function.TELEMETRY_D, (
     Field("tick", Int16ul, 1, "", "drive tick counter (low 16 bits)"),
     Field("u_g", Int16sl, TERM_LSB_NM, "N*m", "acceleration feedback (subtracted)"),
-    Field("state", Int8ul, 1, "", "CiA 402 state (DriveState)"),
+    Field("state", Int8ul, 1, "", "CiA 402 state (DriveState)", DriveState),
     Field("flags", Int8ul, 1, "", "TelemetryFlag bits | mode << 4"),
     Field("encoder", Int16ul, 1, "count",
           "relative angle the tick used: low 16 bits of the encoder count"),
 ), "Telemetry 4/4: acceleration feedback, state, flags, encoder", "drive", "T × divider")
 
 HEARTBEAT = FrameSpec("HEARTBEAT", Function.HEARTBEAT, (
-    Field("state", Int8ul, 1, "", "CiA 402 state (DriveState)"),
-    Field("mode", Int8ul, 1, "", "ControlMode"),
-    Field("sequencer", Int8ul, 1, "", "SequencerState"),
+    Field("state", Int8ul, 1, "", "CiA 402 state (DriveState)", DriveState),
+    Field("mode", Int8ul, 1, "", "ControlMode", ControlMode),
+    Field("sequencer", Int8ul, 1, "", "SequencerState", SequencerState),
     Field("error_register", Int8ul, 1, "", "CANopen error register (bit 0: generic)"),
     Field("telemetry_divider", Int16ul, 1, "",
           "telemetry every this many SYNCs (0: off, or held back by the programming session)"),
@@ -233,7 +289,7 @@ HEARTBEAT = FrameSpec("HEARTBEAT", Function.HEARTBEAT, (
    "100 ms")
 
 EMERGENCY = FrameSpec("EMERGENCY", Function.EMERGENCY, (
-    Field("error_code", Int16ul, 1, "", "FaultCode"),
+    Field("error_code", Int16ul, 1, "", "FaultCode", FaultCode),
     Field("error_register", Int8ul, 1, "", "CANopen error register"),
     Field("tick", Int32ul, 1, "", "drive tick of the fault"),
     Field("reserved", Int8ul, 1, "", "0"),
@@ -328,18 +384,6 @@ def buses_of(arbitration_id: int) -> tuple[str, ...]:
     return known[0].buses if known is not None else (HOST_BUS,)
 
 
-class DriveState(enum.IntEnum):
-    """CiA 402 power drive states (statusword semantics, compact codes)."""
-
-    NOT_READY_TO_SWITCH_ON = 0
-    SWITCH_ON_DISABLED = 1
-    READY_TO_SWITCH_ON = 2
-    SWITCHED_ON = 3
-    OPERATION_ENABLED = 4
-    FAULT_REACTION_ACTIVE = 5
-    FAULT = 6
-
-
 class Controlword(enum.IntEnum):
     """CiA 402 controlword commands (the bit patterns that select a transition)."""
 
@@ -357,26 +401,6 @@ ENABLE_SEQUENCE: tuple[tuple[Controlword, DriveState], ...] = (
 )
 """CiA 402 from switch-on disabled to operation enabled: each controlword and the state it
 leads to."""
-
-
-class FaultCode(enum.IntEnum):
-    """Emergency / fault-log codes (CANopen-style ranges)."""
-
-    NONE = 0x0000
-    SYNC_TIMEOUT = 0x8130
-    SENSOR_TIMEOUT = 0x8131
-    SETPOINT_INVALID = 0x8600
-    IMAGE_INVALID = 0x6310
-    SEQUENCE_ABORTED = 0x8700
-
-
-class SequencerState(enum.IntEnum):
-    IDLE = 0
-    RUNNING = 1
-    DONE = 2
-    ABORTED = 3
-    ARMED = 4
-    """Uploaded with a start tick (routine SEQUENCER_AT); starts on that SYNC."""
 
 
 def frame_for_id(arbitration_id: int) -> tuple[FrameSpec, int] | None:

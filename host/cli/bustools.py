@@ -10,7 +10,7 @@ from pathlib import Path
 from rich.progress import Progress, SpinnerColumn, TextColumn
 from rich.table import Table
 
-from host.cli.common import EXIT_FAILED, add_bus_options, err, error, out, require_bus
+from host.cli.common import EXIT_FAILED, add_bus_options, err, error, out, require_bus, warn
 from host.jsonio import write_json
 
 
@@ -54,6 +54,8 @@ def cmd_telemetry_record(args: argparse.Namespace) -> int:
     out.print(f"{result['ticks']} ticks ({result['samples']} samples, every "
               f"{result['telemetry_divider'] or '?'} ticks) to {result['trace']} and "
               f"{result['csv']}; lost samples: {result['lost_ticks']}")
+    for name, n in sorted(result["unknown_values"].items()):
+        warn(f"{n} frames with a {name} the protocol does not define (recorded as they came)")
     if args.json:
         write_json(args.json, result)
     if not result["complete"]:
@@ -70,8 +72,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     from rich.live import Live
 
     from host.client import BusLink, CyclicReader, open_bus
-    from protocol.frames import DriveState, FaultCode, SequencerState
-    from protocol.modes import ControlMode
+    from protocol.frames import HEARTBEAT, FaultCode, member_name
 
     require_bus(args, "fcpid monitor")
     bus = open_bus(args)
@@ -92,10 +93,12 @@ def cmd_monitor(args: argparse.Namespace) -> int:
             emcy = list(reader.emergencies)
             last_d = reader.last.get("TELEMETRY_D")
             last_b = reader.last.get("TELEMETRY_B")
+            unknown = dict(reader.unknown_values)
         if hb:
-            t.add_row("state", DriveState(int(hb["state"])).name)
-            t.add_row("mode", ControlMode(int(hb["mode"])).name)
-            t.add_row("sequencer", SequencerState(int(hb["sequencer"])).name)
+            # a value the protocol lacks is shown as a number: one odd frame ends no watch
+            for field in HEARTBEAT.fields:
+                if field.values is not None:
+                    t.add_row(field.name, member_name(field.values, hb[field.name]))
         else:
             t.add_row("state", "no heartbeat yet")
         if last_b:
@@ -109,6 +112,8 @@ def cmd_monitor(args: argparse.Namespace) -> int:
         for code, tick in emcy[-3:]:
             name = FaultCode(code).name if code in FaultCode._value2member_map_ else hex(code)
             t.add_row("emergency", f"{name} at tick {tick}")
+        for name, n in sorted(unknown.items()):
+            t.add_row(f"unknown {name} values", str(n))
         return t
 
     def interrupted(*_: object) -> None:
@@ -135,6 +140,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
                                    "frames": dict(reader.counts),
                                    "lost_ticks": reader.lost_ticks,
                                    "emergencies": reader.emergencies,
+                                   "unknown_values": dict(reader.unknown_values),
                                    "heartbeat": reader.last.get("HEARTBEAT"),
                                    "bus_error": link.error})
     link.check()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import pytest
@@ -188,6 +189,50 @@ def test_monitor_reports_state_and_rates(tmp_path: Path, fcpid_image) -> None:
     assert report["frames"]["SYNC"] > 100 and report["frames"]["TELEMETRY_A"] > 100
     assert report["heartbeat"]["state"] == 1  # switch-on disabled
     assert report["lost_ticks"] == 0 and report["emergencies"] == []
+
+
+def test_monitor_counts_and_shows_values_the_protocol_lacks(tmp_path: Path, capsys) -> None:
+    """A heartbeat with a state no drive defines (a newer drive, a faulty node) once ended
+    the watch with exit 2 and no --json: it is counted and shown as a number instead."""
+    import threading
+    import uuid
+
+    import can
+
+    from protocol.frames import EMERGENCY, HEARTBEAT, Function, can_id
+
+    channel = f"fcpid-monitor-{uuid.uuid4().hex}"
+    out = tmp_path / "monitor.json"
+    done = threading.Event()
+
+    def odd_drive() -> None:
+        with can.Bus(interface="virtual", channel=channel) as bus:
+            while not done.is_set():
+                bus.send(can.Message(arbitration_id=can_id(Function.HEARTBEAT, 1),
+                                     data=HEARTBEAT.encode(99, 7, 42, 0, 4, 3),
+                                     is_extended_id=False))
+                bus.send(can.Message(arbitration_id=can_id(Function.EMERGENCY, 1),
+                                     data=EMERGENCY.encode(0x1234, 1, 5, 0),
+                                     is_extended_id=False))
+                time.sleep(0.02)
+
+    sender = threading.Thread(target=odd_drive, daemon=True)
+    sender.start()
+    try:
+        assert main(["monitor", "-i", "virtual", "-c", channel, "--duration", "0.5",
+                     "--json", str(out)]) == 0
+    finally:
+        done.set()
+        sender.join(2)
+    report = json.loads(out.read_text())
+    assert report["heartbeat"]["state"] == 99
+    unknown = report["unknown_values"]
+    assert set(unknown) == {"HEARTBEAT.state", "HEARTBEAT.mode", "HEARTBEAT.sequencer",
+                            "EMERGENCY.error_code"}
+    assert unknown["HEARTBEAT.state"] == report["frames"]["HEARTBEAT"] > 5
+    shown = capsys.readouterr().out
+    assert "unknown 99" in shown and "unknown 7" in shown and "unknown 42" in shown
+    assert "0x1234" in shown and "unknown HEARTBEAT.state values" in shown
 
 
 # -- "Measured failures" 6 of issue 15: each a clear one-line error or correct output ---------

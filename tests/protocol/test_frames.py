@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from host.dbc import dbc_text
 from protocol import frames as fr
+from protocol.modes import ControlMode
 
 DB = cantools.database.load_string(dbc_text([1, 5, 127]), "dbc")
 
@@ -83,3 +84,24 @@ def test_heartbeats_take_periods_the_default_telemetry_leaves_free() -> None:
     for phase in phases:
         assert not any(fr.telemetry_due(phase, node, fr.TELEMETRY_DIVIDER_DEFAULT)
                        for node in (1, 2, 3))
+
+
+def test_enumerated_fields_name_their_enumeration() -> None:
+    named = {(spec.name, f.name): f.values for spec in fr.CYCLIC_FRAMES for f in spec.fields
+             if f.values is not None}
+    assert named == {("SETPOINT", "mode"): ControlMode,
+                     ("TELEMETRY_D", "state"): fr.DriveState,
+                     ("HEARTBEAT", "state"): fr.DriveState,
+                     ("HEARTBEAT", "mode"): ControlMode,
+                     ("HEARTBEAT", "sequencer"): fr.SequencerState,
+                     ("EMERGENCY", "error_code"): fr.FaultCode}
+
+
+def test_values_an_enumeration_lacks_are_named_not_raised() -> None:
+    good = fr.HEARTBEAT.physical(fr.HEARTBEAT.encode(1, 1, 0, 0, 4, 3))
+    odd = fr.HEARTBEAT.physical(fr.HEARTBEAT.encode(99, 1, 200, 0, 4, 3))
+    assert fr.HEARTBEAT.unknown_values(good) == ()
+    assert fr.HEARTBEAT.unknown_values(odd) == ("state", "sequencer")
+    assert fr.member_name(fr.DriveState, good["state"]) == "SWITCH_ON_DISABLED"
+    assert fr.member_name(fr.DriveState, odd["state"]) == "unknown 99"
+    assert not fr.is_member(fr.DriveState, 1.5)
