@@ -47,7 +47,7 @@ from host.cosim_runner import CosimSequenceRunner, identify_on_cosim
 from host.identify import IdentifyOptions
 from host.identify_report import friction_truth, params_toml
 from host.image_builder import build_controller_image
-from host.jsonio import write_json
+from host.jsonio import write_atomically, write_json
 from host.params import REFERENCE_PARAMS, params_from_mapping
 from host.study import CONTROLLERS, EXPERIMENTS, ORACLE, Plan, controller_setup, run_experiment
 from host.tuning import ziegler_nichols
@@ -585,13 +585,12 @@ class CaseTable:
 
     def rewrite(self, rows: Mapping[int, Mapping[str, str]]) -> None:
         """The finished table: every row in case order (atomically replaced)."""
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with tmp.open("w", encoding="utf-8", newline="") as fh:
-            writer = csv.writer(fh, lineterminator="\n")
-            writer.writerow(self.header)
-            for index in sorted(rows):
-                writer.writerow([rows[index][c] for c in self.header])
-        tmp.replace(self.path)
+        buffer = io.StringIO(newline="")
+        writer = csv.writer(buffer, lineterminator="\n")
+        writer.writerow(self.header)
+        for index in sorted(rows):
+            writer.writerow([rows[index][c] for c in self.header])
+        write_atomically(self.path, buffer.getvalue())
 
 
 # -- running it on Dask --------------------------------------------------------------------
@@ -683,9 +682,8 @@ def open_output(spec: CampaignSpec, out_dir: Path) -> CaseTable:
             raise CampaignError(f"{out_dir} holds the results of another campaign spec (or "
                                 "another version of this one): use another --out, or remove it")
     else:
-        marker.write_text(json.dumps({"fingerprint": fingerprint, "spec": spec.origin,
-                                      "format": FORMAT_VERSION}, indent=2) + "\n",
-                          encoding="utf-8")
+        write_atomically(marker, json.dumps({"fingerprint": fingerprint, "spec": spec.origin,
+                                             "format": FORMAT_VERSION}, indent=2) + "\n")
     return CaseTable(out_dir / "cases.csv", spec.header)
 
 
@@ -697,10 +695,7 @@ def _load_prepared(directory: Path, key: str) -> dict[str, Any] | None:
 
 
 def _save_prepared(directory: Path, key: str, prepared: Mapping[str, Any]) -> None:
-    directory.mkdir(parents=True, exist_ok=True)
-    tmp = directory / f"{key}.fcpimg.tmp"
-    tmp.write_bytes(prepared["image"])
-    tmp.replace(directory / f"{key}.fcpimg")
+    write_atomically(directory / f"{key}.fcpimg", prepared["image"])
     write_json(str(directory / f"{key}.json"), dict(prepared["info"]))
 
 

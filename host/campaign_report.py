@@ -18,6 +18,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from host import experiments as ex
+from host.jsonio import write_atomically
 from host.report import BOUND, LABELS, ROWS, _table, report_html
 from host.study import result_key
 
@@ -326,8 +327,7 @@ def write_report(summary: Mapping[str, Any], rows: Sequence[Mapping[str, str]],
     plots = write_plots(rows, parameters, summary["controllers"], summary["experiments"],
                         out_dir)
     markdown = report_markdown(summary, rows, plots)
-    (out_dir / "report.md").write_text(markdown, encoding="utf-8")
-    (out_dir / "report.html").write_text(
-        report_html(markdown, out_dir, title=f"fcpid campaign: {summary['name']}"),
-        encoding="utf-8")
+    write_atomically(out_dir / "report.md", markdown)
+    write_atomically(out_dir / "report.html",
+                     report_html(markdown, out_dir, title=f"fcpid campaign: {summary['name']}"))
     return plots

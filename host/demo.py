@@ -34,7 +34,7 @@ from host.flash import await_confirmation, flash_image
 from host.identify import IdentifyOptions, identify
 from host.identify_report import identification_truth, params_toml, public_report
 from host.image_builder import build_controller_image
-from host.jsonio import write_json
+from host.jsonio import write_atomically, write_json
 from host.params import ControllerParams, params_from_mapping
 from host.report import report_html, report_markdown, write_plots
 from host.sequence import Rig, detect_rig
@@ -124,11 +124,11 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
             if "error" in ident:
                 raise DriveError(f"identification: {ident['error']}")
             toml_text = params_toml(ident, tuned)
-            (out_dir / "params.toml").write_text(toml_text, encoding="utf-8")
+            write_atomically(out_dir / "params.toml", toml_text)
             params = params_from_mapping(parse_toml_text(toml_text,
                                                          str(out_dir / "params.toml")))
             image_bytes = build_controller_image(params).to_bytes()
-            (out_dir / "fcpid.fcpimg").write_bytes(image_bytes)
+            write_atomically(out_dir / "fcpid.fcpimg", image_bytes)
             tell = step("flash")
             tell(f"{len(image_bytes)} bytes")
             flashed = await_confirmation(client, flash_image(client, sign(image_bytes)))
@@ -161,8 +161,8 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
     plots = write_plots(traces, out_dir)
     document["elapsed_s"] = time.monotonic() - start
     markdown = report_markdown(document, plots)
-    (out_dir / "report.md").write_text(markdown, encoding="utf-8")
-    (out_dir / "report.html").write_text(report_html(markdown, out_dir), encoding="utf-8")
+    write_atomically(out_dir / "report.md", markdown)
+    write_atomically(out_dir / "report.html", report_html(markdown, out_dir))
     say("done", 1.0)
     return document
 

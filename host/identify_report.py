@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import io
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -108,7 +109,7 @@ def write_outputs(result: dict[str, Any], base: ControllerParams, out_dir: Path
     """Write what ``fcpid identify`` leaves in ``out_dir``: ``params.toml`` (only when the
     friction was identified; checked to load as params), ``report.json``, ``sweep.csv`` and the
     plots. Returns the report document and the files written, ``params.toml`` first."""
-    from host.jsonio import write_json
+    from host.jsonio import write_atomically, write_json
     from host.params import params_from_mapping
     from protocol.tomlschema import parse_toml_text
 
@@ -116,7 +117,7 @@ def write_outputs(result: dict[str, Any], base: ControllerParams, out_dir: Path
     if "error" not in result:
         toml_text = params_toml(result, base)
         params_path = out_dir / "params.toml"
-        params_path.write_text(toml_text, encoding="utf-8")
+        write_atomically(params_path, toml_text)
         params_from_mapping(parse_toml_text(toml_text, str(params_path)))  # ready to build
         written.append(params_path)
     write_sweep_csv(result, out_dir / "sweep.csv")
@@ -127,7 +128,9 @@ def write_outputs(result: dict[str, Any], base: ControllerParams, out_dir: Path
 
 
 def write_sweep_csv(result: dict[str, Any], path: Path) -> None:
-    with path.open("w", newline="", encoding="utf-8") as fh:
+    from host.jsonio import write_atomically
+
+    with io.StringIO(newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["direction", "reference_rad_s", "speed_rad_s", "friction_nm",
                     "torque_std_nm", "min_speed_rad_s", "steady", "settled",
@@ -139,6 +142,7 @@ def write_sweep_csv(result: dict[str, Any], path: Path) -> None:
                             int(p["steady"]), int(p.get("settled", p["steady"])),
                             p.get("lead_travel_rad", ""), p.get("relaxation_rad") or "",
                             p.get("reason") or ""])
+        write_atomically(path, fh.getvalue())
 
 
 def write_plots(result: dict[str, Any], out: Path) -> list[Path]:

@@ -3,9 +3,12 @@ file write every output file goes through."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -33,13 +36,42 @@ def write_json(path: str, document: dict[str, Any]) -> None:
     write_atomically(Path(path), text)
 
 
-def write_atomically(target: Path, data: bytes | str) -> None:
-    """Write ``data`` (text as UTF-8) to ``target`` through a temporary file beside it, creating
-    parent dirs: a reader never sees half a file, an interrupted write leaves the old one."""
+def write_atomically(target: Path, data: bytes | str, mode: int | None = None) -> None:
+    """Write ``data`` (text as UTF-8) to ``target`` through a fresh temporary file beside it,
+    creating parent dirs: a reader never sees half a file, an interrupted write leaves the old
+    one and no temporary file. ``mode``: the file's permissions (default: what the umask
+    leaves of 0666, as for any file the user creates).
+
+    The temporary file gets a new random name, created exclusively without following links
+    (:func:`tempfile.mkstemp`), so nothing planted beside the target can redirect the write;
+    the rename replaces ``target`` itself, a link there included, never what a link points
+    to."""
+    target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(target.name + ".tmp")
-    if isinstance(data, str):
-        tmp.write_text(data, encoding="utf-8")
-    else:
-        tmp.write_bytes(data)
-    tmp.replace(target)
+    payload = data.encode("utf-8") if isinstance(data, str) else bytes(data)
+    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(payload)
+            fh.flush()
+            os.fchmod(fh.fileno(), _default_mode() if mode is None else mode)
+            os.fsync(fh.fileno())  # the data on disk before the name points at it
+        os.replace(tmp, target)
+    except BaseException:  # KeyboardInterrupt and SystemExit too: never leave the temp file
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def _default_mode() -> int:
+    """0666 less the process's umask: the mode ``open()`` would have given a new file."""
+    try:  # Linux states it without changing it (os.umask would, for every thread)
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return 0o666 & ~int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return 0o666 & ~mask

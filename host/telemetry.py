@@ -9,6 +9,7 @@ every tick while recording (:func:`recording_schedule`).
 from __future__ import annotations
 
 import csv
+import io
 import struct
 import time
 from collections.abc import Callable
@@ -18,6 +19,7 @@ from typing import Any
 import can
 
 from host.client import TELEMETRY_COLUMNS, BusLink, CyclicReader, DriveClient
+from host.jsonio import write_atomically
 from protocol.frames import TELEMETRY_FRAMES
 from protocol.uds import Did
 
@@ -77,11 +79,12 @@ def record(bus: can.BusABC, node_id: int, ticks: int, trace_path: Path,
         stride = reader.telemetry_stride
     csv_path = trace_path.with_suffix(".csv")
     columns = ["tick", *TELEMETRY_COLUMNS.values()]
-    with csv_path.open("w", newline="", encoding="utf-8") as fh:
+    with io.StringIO(newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
         writer.writeheader()
         for row in rows:
             writer.writerow({k: row.get(k, "") for k in columns})
+        write_atomically(csv_path, fh.getvalue())
     return {"trace": str(trace_path), "csv": str(csv_path), "ticks": span,
             "ticks_requested": ticks, "samples": len(rows), "telemetry_divider": stride,
             "lost_ticks": lost, "frames": counts, "unknown_values": unknown,

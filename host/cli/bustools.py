@@ -11,7 +11,7 @@ from rich.progress import Progress, SpinnerColumn, TextColumn
 from rich.table import Table
 
 from host.cli.common import EXIT_FAILED, add_bus_options, err, error, out, require_bus, warn
-from host.jsonio import write_json
+from host.jsonio import write_atomically, write_json
 
 
 def cmd_protocol_dbc(args: argparse.Namespace) -> int:
@@ -20,8 +20,7 @@ def cmd_protocol_dbc(args: argparse.Namespace) -> int:
     database = build_database(args.node or [1], args.bus)
     text = database.as_dbc_string()
     target = Path(args.output)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    target.write_text(text, encoding="utf-8")
+    write_atomically(target, text)
     out.print(f"wrote {target} ({len(database.messages)} messages)")
     return 0
 

@@ -17,7 +17,7 @@ from host.cli.common import (
     spinner,
     warn,
 )
-from host.jsonio import write_json
+from host.jsonio import write_atomically, write_json
 from host.params import REFERENCE_PARAMS, load_params
 
 UNIDENTIFIED = ("No params.toml or image was written; the sweep (sweep.csv, "
@@ -107,8 +107,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
         params = load_params(out_dir / "params.toml")
         params = params.with_features(FEATURE_PRESETS[args.controller])
         image_bytes = build_controller_image(params).to_bytes()
-        Path(args.build_image).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.build_image).write_bytes(image_bytes)
+        write_atomically(Path(args.build_image), image_bytes)
         out.print(f"built {args.build_image} ({len(image_bytes)} bytes)")
     return 0
 

@@ -9,7 +9,7 @@ from pathlib import Path
 from rich.table import Table
 
 from host.cli.common import add_bus_options, out, spinner
-from host.jsonio import write_json
+from host.jsonio import write_atomically, write_json
 from host.params import REFERENCE_PARAMS, load_params
 from host.tuning import DEFAULT_RULE, RULES
 
@@ -82,10 +82,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
     written = []
     if args.output:
         target = Path(args.output)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        target.write_text(params_to_toml(result.params, f"Tuned by fcpid tune (critical "
-                                         f"proportioning, rule {args.rule}) on {source}."),
-                          encoding="utf-8")
+        write_atomically(target, params_to_toml(result.params, f"Tuned by fcpid tune (critical "
+                                                f"proportioning, rule {args.rule}) on {source}."))
         load_params(target)  # ready for fcpid image build and fcpid identify --params
         written.append(str(target))
     out.print(f"{document['trials']} trials, {document['sim_time_s']:.1f} s of drive time in "

@@ -236,6 +236,25 @@ def test_the_table_keeps_whole_rows_and_the_last_of_a_case(tmp_path: Path) -> No
         CaseTable(table.path, ["case", "other", "error"]).load()
 
 
+def test_the_table_and_the_images_are_not_written_through_planted_links(
+        tmp_path: Path) -> None:
+    from host.campaign import _save_prepared
+
+    victim = tmp_path / "victim"
+    victim.write_text("precious\n")
+    out = tmp_path / "out"
+    (out / "images").mkdir(parents=True)
+    for planted in (out / "cases.csv.tmp", out / "images" / "shared.fcpimg.tmp"):
+        planted.symlink_to(victim)  # the fixed names the writes once went through
+    table = CaseTable(out / "cases.csv", ["case", "value", "error"])
+    table.rewrite({0: {"case": "0", "value": "1.5", "error": ""}})
+    _save_prepared(out / "images", "shared", {"image": b"\x01\x02", "info": {"source": "x"}})
+    assert victim.read_text() == "precious\n"
+    assert table.path.read_text(encoding="utf-8") == "case,value,error\n0,1.5,\n"
+    assert (out / "images" / "shared.fcpimg").read_bytes() == b"\x01\x02"
+    assert {p.name for p in out.iterdir()} == {"cases.csv", "cases.csv.tmp", "images"}
+
+
 def test_quantiles_stay_never_where_they_touch_never() -> None:
     assert quantile([1.0, 2.0, 3.0, 4.0], 0.5) == 2.5
     assert quantile([1.0, 2.0, 3.0, 4.0], 0.1) == pytest.approx(1.3)
