@@ -31,7 +31,13 @@ from host.cli import (
     sim,
     tune,
 )
-from host.cli.common import EXIT_FAILED, EXIT_IMAGE_REFUSED, EXIT_USAGE, run
+from host.cli.common import (
+    EXIT_FAILED,
+    EXIT_IMAGE_REFUSED,
+    EXIT_USAGE,
+    CommandLineParser,
+    run,
+)
 
 __all__ = ["EXIT_FAILED", "EXIT_IMAGE_REFUSED", "EXIT_USAGE", "build_parser", "main"]
 
@@ -43,7 +49,7 @@ COMMANDS = (image.add_parser, keys.add_parser, platform.add_parser, tune.add_par
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = CommandLineParser(
         prog="fcpid",
         description="Friction-compensated PID servo toolkit (segment friction model).")
     verbs = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
@@ -53,4 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run(build_parser().parse_args(argv))
+    """Run ``fcpid`` with ``argv``; returns the exit code, a usage error's (2) included."""
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help (0), or a usage error said in one line (2)
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else EXIT_USAGE)
+    return run(args)

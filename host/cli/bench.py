@@ -7,7 +7,7 @@ from typing import Any
 
 from rich.table import Table
 
-from host.cli.common import out, spinner
+from host.cli.common import non_negative_float, out, output_file, positive_int, spinner
 from host.jsonio import write_json
 from host.params import REFERENCE_PARAMS
 
@@ -45,10 +45,12 @@ def add_parser(verbs: argparse._SubParsersAction) -> None:
     bench = verbs.add_parser("bench", help="measure performance figures")
     bench.add_argument("--params", default=str(REFERENCE_PARAMS),
                        help="controller parameters TOML (default: the paper's Table 1)")
-    bench.add_argument("--ticks", type=int, default=200_000, help="ticks per measurement")
-    bench.add_argument("--socketcand-seconds", type=float, default=5.0,
+    bench.add_argument("--ticks", type=positive_int, default=200_000,
+                       help="ticks per measurement")
+    bench.add_argument("--socketcand-seconds", type=non_negative_float, default=5.0,
                        help="real-time socketcand telemetry run (0: skip; 60 for acceptance)")
-    bench.add_argument("--json", metavar="FILE", help="write the figures as JSON ('-': stdout)")
+    bench.add_argument("--json", metavar="FILE", type=output_file,
+                       help="write the figures as JSON ('-': stdout)")
     bench.add_argument("--skip-demo", action="store_true",
                        help="leave out the full demo run (about a minute)")
     bench.set_defaults(func=cmd_bench)

@@ -10,7 +10,18 @@ from pathlib import Path
 from rich.progress import Progress, SpinnerColumn, TextColumn
 from rich.table import Table
 
-from host.cli.common import EXIT_FAILED, add_bus_options, err, error, out, require_bus, warn
+from host.cli.common import (
+    EXIT_FAILED,
+    add_bus_options,
+    err,
+    error,
+    node_id,
+    out,
+    output_file,
+    positive_float,
+    require_bus,
+    warn,
+)
 from host.jsonio import write_atomically, write_json
 
 
@@ -42,7 +53,7 @@ def cmd_telemetry_record(args: argparse.Namespace) -> int:
             notifier = client.notifier
             before = recording_schedule(client, 1 if args.full_rate else None, mask)
             stack.callback(lambda: recording_schedule(client, *before))
-        ticks = round(args.duration / args.period)
+        ticks = max(1, round(args.duration / args.period))
         with Progress(SpinnerColumn(), TextColumn("{task.description}"), console=err,
                       transient=True) as progress:
             task = progress.add_task("recording", total=ticks)
@@ -149,8 +160,10 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 def add_parser(verbs: argparse._SubParsersAction) -> None:
     monitor = verbs.add_parser("monitor", help="live state, rates and faults of a drive")
     add_bus_options(monitor)
-    monitor.add_argument("--duration", type=float, help="seconds to watch (default: Ctrl-C)")
-    monitor.add_argument("--json", metavar="FILE", help="write the final counts as JSON")
+    monitor.add_argument("--duration", type=positive_float,
+                         help="seconds to watch (default: Ctrl-C)")
+    monitor.add_argument("--json", metavar="FILE", type=output_file,
+                         help="write the final counts as JSON")
     monitor.set_defaults(func=cmd_monitor)
 
     telemetry = verbs.add_parser("telemetry", help="record telemetry")
@@ -158,9 +171,10 @@ def add_parser(verbs: argparse._SubParsersAction) -> None:
                                                metavar="ACTION")
     rec = telemetry_verbs.add_parser("record", help="record a trace and a decoded CSV")
     add_bus_options(rec)
-    rec.add_argument("--duration", type=float, required=True,
+    rec.add_argument("--duration", type=positive_float, required=True,
                      help="seconds of drive time, counted in telemetry ticks")
-    rec.add_argument("--period", type=float, default=1e-3, help="control period, s (1e-3)")
+    rec.add_argument("--period", type=positive_float, default=1e-3,
+                     help="control period, s (1e-3)")
     rec.add_argument("--full-rate", action="store_true",
                      help="ask the drive for telemetry every tick while recording (services; "
                           "its schedule is restored after). Default: the drive's schedule, "
@@ -168,17 +182,19 @@ def add_parser(verbs: argparse._SubParsersAction) -> None:
     rec.add_argument("--frames", metavar="LETTERS",
                      help="telemetry frames to ask for while recording, e.g. ABCD (default: the "
                           "drive's, A and B)")
-    rec.add_argument("-o", "--output", required=True,
+    rec.add_argument("-o", "--output", required=True, type=output_file,
                      help="trace file (.blf, .asc or .log); the CSV goes beside it")
-    rec.add_argument("--json", metavar="FILE", help="write the recording summary as JSON")
+    rec.add_argument("--json", metavar="FILE", type=output_file,
+                     help="write the recording summary as JSON")
     rec.set_defaults(func=cmd_telemetry_record)
 
     protocol_parser = verbs.add_parser("protocol", help="protocol artefacts")
     protocol_verbs = protocol_parser.add_subparsers(dest="protocol_verb", required=True,
                                                     metavar="ACTION")
     dbc = protocol_verbs.add_parser("dbc", help="export the cyclic frames as a DBC file")
-    dbc.add_argument("-o", "--output", required=True, help="DBC file to write")
-    dbc.add_argument("--node", type=int, action="append", help="node ids (default 1)")
+    dbc.add_argument("-o", "--output", required=True, type=output_file,
+                     help="DBC file to write")
+    dbc.add_argument("--node", type=node_id, action="append", help="node ids (default 1)")
     dbc.add_argument("--bus", choices=("all", "drive", "host", "rig"), default="all",
                      help="which frames: all (default); drive: what a real drive's bus carries; "
                           "host: the emulator's host bus (with its test-rig frames); rig: an "

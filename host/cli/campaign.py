@@ -9,7 +9,7 @@ from pathlib import Path
 from rich.table import Table
 from rich.text import Text
 
-from host.cli.common import EXIT_FAILED, err, out
+from host.cli.common import EXIT_FAILED, err, out, output_directory, output_file, positive_int
 from host.jsonio import write_json
 
 
@@ -33,8 +33,6 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     )
     from host.campaign_report import ROBUSTNESS_HEADER, robustness_rows
 
-    if args.workers is not None and args.workers < 1:
-        raise ValueError(f"--workers: at least 1, got {args.workers}")
     spec = load_spec(args.spec)
     out_dir = Path(args.out)
     where = (f"the cluster at {args.scheduler}" if args.scheduler else
@@ -87,12 +85,13 @@ def add_parser(verbs: argparse._SubParsersAction) -> None:
                                 "plants, seeds and controllers, on Dask")
     campaign.add_argument("spec", help="campaign spec TOML (docs/campaigns.md; examples in "
                           "docs/campaigns/)")
-    campaign.add_argument("--out", default="campaign-out",
+    campaign.add_argument("--out", default="campaign-out", type=output_directory,
                           help="output directory: cases.csv (streamed as cases finish; a "
                                "rerun runs only the cases it lacks), the report and plots")
-    campaign.add_argument("--json", metavar="FILE", help="also write campaign.json here")
+    campaign.add_argument("--json", metavar="FILE", type=output_file,
+                          help="also write campaign.json here")
     where = campaign.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=int, metavar="N",
+    where.add_argument("--workers", type=positive_int, metavar="N",
                        help="local worker processes (default: one per core)")
     where.add_argument("--scheduler", metavar="ADDRESS",
                        help="run on an existing Dask cluster (e.g. tcp://127.0.0.1:8786); its "

@@ -10,7 +10,12 @@ lower security counter).
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import NoReturn
 
 from rich.console import Console
 from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
@@ -18,6 +23,7 @@ from rich.text import Text
 
 from firmware_sim.engines import ENGINES, engine_module, engine_selected
 from host.params import ParamsError
+from protocol.frames import NODE_ID_MAX, NODE_ID_MIN, RIG_CONTROL
 from protocol.image import FEATURE_PRESETS, ImageError
 
 CONTROLLER_NAMES = tuple(FEATURE_PRESETS)
@@ -56,6 +62,116 @@ def error(message: str) -> None:
     err.print(tagged("error", "red", f": {message}"))
 
 
+class CommandLineParser(argparse.ArgumentParser):
+    """argparse with its usage errors as every other error of the tool: one line, ``error:
+    ...``, exit code 2 (argparse prints the usage and ``PROG: error: ...``). Subcommands'
+    parsers are of the same class (argparse makes them of their parent's)."""
+
+    def error(self, message: str) -> NoReturn:
+        error(f"{self.prog}: {message} (see {self.prog} --help)")
+        self.exit(EXIT_USAGE)
+
+
+# -- option types: checked as the command line is parsed, before any work --------------------
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+
+
+def finite_float(text: str) -> float:
+    """A finite number (no nan, no inf)."""
+    value = _number(text)
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """A finite number > 0: durations, periods, limits."""
+    value = finite_float(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return value
+
+
+def non_negative_float(text: str) -> float:
+    """A finite number >= 0 (where 0 means "none", as the option's help says)."""
+    value = finite_float(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return value
+
+
+def int_in(low: int, high: int | None = None) -> Callable[[str], int]:
+    """The type of an integer option in ``low..high`` (no upper bound: None)."""
+    def check(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < low or (high is not None and value > high):
+            bounds = f"{low}..{high}" if high is not None else f">= {low}"
+            raise argparse.ArgumentTypeError(f"expected an integer {bounds}, got {text!r}")
+        return value
+    check.__name__ = f"int {low}..{high if high is not None else ''}"
+    return check
+
+
+positive_int = int_in(1)
+positive_int.__name__ = "positive_int"
+node_id = int_in(NODE_ID_MIN, NODE_ID_MAX)
+node_id.__name__ = "node_id"
+seed = int_in(0, RIG_CONTROL.fields[RIG_CONTROL.names.index("seed")].raw_range[1])
+"""A noise seed: what the emulator's rig frame carries (16 bits), so no two seeds alias."""
+seed.__name__ = "seed"
+
+
+def _writable_directory(directory: Path) -> str | None:
+    """Why files cannot be created in ``directory`` (created first if missing), or None."""
+    existing = directory
+    while not existing.exists():  # the nearest ancestor that exists is where mkdir starts
+        if existing.parent == existing:
+            break
+        existing = existing.parent
+    if not existing.is_dir():
+        return f"{existing} is not a directory"
+    if not os.access(existing, os.W_OK | os.X_OK):
+        return f"{existing} is not writable"
+    return None
+
+
+def output_file(text: str) -> str:
+    """A file the command will write ('-': standard output): refused before any work when it
+    is a directory or its directory cannot be created or written."""
+    if text == "-":
+        return text
+    if not text:
+        raise argparse.ArgumentTypeError("expected a file name, got ''")
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a directory, not a file")
+    problem = _writable_directory(path.absolute().parent)
+    if problem is not None:
+        raise argparse.ArgumentTypeError(f"cannot write {text}: {problem}")
+    return text
+
+
+def output_directory(text: str) -> str:
+    """A directory the command will write into (created if missing): refused before any work
+    when it is a file or cannot be created or written."""
+    if not text:
+        raise argparse.ArgumentTypeError("expected a directory name, got ''")
+    path = Path(text).absolute()
+    if path.exists() and not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is not a directory")
+    problem = _writable_directory(path)
+    if problem is not None:
+        raise argparse.ArgumentTypeError(f"cannot write into {text}: {problem}")
+    return text
+
+
 def spinner(bar: bool = False) -> Progress:
     """The transient progress line on standard error: a spinner, the task's description,
     (a bar,) the time elapsed."""
@@ -72,11 +188,12 @@ def add_bus_options(parser: argparse.ArgumentParser, node: bool = True) -> None:
     group.add_argument("-i", "--interface", help="python-can interface (socketcand, socketcan, "
                        "slcan, virtual, ...); default: python-can configuration")
     group.add_argument("-c", "--channel", help="channel (can0, vcan0, a serial port, ...)")
-    group.add_argument("-b", "--bitrate", type=int, help="bitrate in bit/s")
+    group.add_argument("-b", "--bitrate", type=positive_int, help="bitrate in bit/s")
     group.add_argument("--bus-kwargs", nargs="+", default=[], metavar="KEY=VALUE",
                        help="extra python-can bus arguments, e.g. host=127.0.0.1 port=29536")
     if node:
-        parser.add_argument("--node", type=int, default=1, help="drive node id (default 1)")
+        parser.add_argument("--node", type=node_id, default=1,
+                            help="drive node id (default 1)")
 
 
 def require_bus(args: argparse.Namespace, command: str) -> None:

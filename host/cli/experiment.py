@@ -10,7 +10,17 @@ from contextlib import ExitStack
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from host.cli.common import CONTROLLER_NAMES, add_bus_options, add_engine_option, err, out, spinner
+from host.cli.common import (
+    CONTROLLER_NAMES,
+    add_bus_options,
+    add_engine_option,
+    err,
+    out,
+    output_directory,
+    output_file,
+    seed,
+    spinner,
+)
 from host.jsonio import write_json
 from host.params import REFERENCE_PARAMS
 
@@ -135,13 +145,14 @@ def add_experiment_parser(verbs: argparse._SubParsersAction) -> None:
                             help="the --controller preset (fcpid or fcpid-presliding) with "
                                  "each addition removed in turn (a table). Friction drift, "
                                  "seeds and plants: fcpid campaign")
-    experiment.add_argument("--seed", type=int, default=1, help="noise seed of the runs")
+    experiment.add_argument("--seed", type=seed, default=1, help="noise seed of the runs")
     experiment.add_argument("--keys", metavar="DIR",
                             help="on a bus: the drive's key directory (switching the controller "
                                  "writes a parameter, which needs security access); default "
                                  "$FCPID_KEYS. The embedded emulator provisions itself")
-    experiment.add_argument("--json", metavar="FILE", help="also write the results here")
-    experiment.add_argument("--out", default="experiment-out",
+    experiment.add_argument("--json", metavar="FILE", type=output_file,
+                            help="also write the results here")
+    experiment.add_argument("--out", default="experiment-out", type=output_directory,
                             help="directory for the JSON and the plots")
     add_engine_option(experiment)
     add_bus_options(experiment)
@@ -152,9 +163,11 @@ def add_demo_parser(verbs: argparse._SubParsersAction) -> None:
     demo = verbs.add_parser("demo", help="tune, identify, build, flash and compare PID with "
                             "FCPID (the paper's §5) on the embedded emulator, or with -i on "
                             "fcpid sim over a bus")
-    demo.add_argument("--out", default="demo-out", help="output directory (report, plots)")
-    demo.add_argument("--json", metavar="FILE", help="also write the JSON here")
-    demo.add_argument("--seed", type=int, default=1, help="noise seed (same seed, same JSON)")
+    demo.add_argument("--out", default="demo-out", type=output_directory,
+                      help="output directory (report, plots)")
+    demo.add_argument("--json", metavar="FILE", type=output_file,
+                      help="also write the JSON here")
+    demo.add_argument("--seed", type=seed, default=1, help="noise seed (same seed, same JSON)")
     demo.add_argument("--platform", help="platform TOML (default: the reference platform)")
     demo.add_argument("--params", default=str(REFERENCE_PARAMS),
                       help="params TOML for everything identification does not measure")

@@ -15,6 +15,7 @@ from host.cli.common import (
     err,
     error,
     out,
+    output_file,
     require_bus,
     tagged,
 )
@@ -97,6 +98,7 @@ def add_parser(verbs: argparse._SubParsersAction) -> None:
                     help="return once the drive runs the new image on trial (default: wait "
                          "until it has confirmed it, or rolled back, and exit 0 only when "
                          "confirmed)")
-    fl.add_argument("--json", metavar="FILE", help="write the result as JSON")
+    fl.add_argument("--json", metavar="FILE", type=output_file,
+                    help="write the result as JSON")
     add_bus_options(fl)
     fl.set_defaults(func=cmd_flash)

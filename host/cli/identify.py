@@ -14,6 +14,11 @@ from host.cli.common import (
     add_bus_options,
     err,
     out,
+    output_directory,
+    output_file,
+    positive_float,
+    positive_int,
+    seed,
     spinner,
     warn,
 )
@@ -122,19 +127,24 @@ def add_parser(verbs: argparse._SubParsersAction) -> None:
                        help="on the embedded emulator: run the speed loop with --params' gains "
                             "as they are (a file from fcpid tune -o) instead of tuning it "
                             "first; a drive on a bus always runs its own")
-    ident.add_argument("--out", default="identify-out", help="output directory")
-    ident.add_argument("--json", metavar="FILE", help="also write the JSON report here")
-    ident.add_argument("--build-image", metavar="IMAGE",
+    ident.add_argument("--out", default="identify-out", type=output_directory,
+                       help="output directory")
+    ident.add_argument("--json", metavar="FILE", type=output_file,
+                       help="also write the JSON report here")
+    ident.add_argument("--build-image", metavar="IMAGE", type=output_file,
                        help="build an image from the identified params too")
     ident.add_argument("--controller", choices=CONTROLLER_NAMES, default="fcpid",
                        help="with --build-image: its preset (default fcpid, the paper's; "
                             "fcpid-presliding uses the identified pre-sliding curve)")
-    ident.add_argument("--repeats", type=int, default=3, help="breakaway ramps per direction")
-    ident.add_argument("--max-torque", type=float, default=1.0, help="torque limit, N·m")
-    ident.add_argument("--max-speed", type=float, default=1.0, help="speed limit, rad/s")
-    ident.add_argument("--max-travel", type=float, default=1.0,
+    ident.add_argument("--repeats", type=positive_int, default=3,
+                       help="breakaway ramps per direction")
+    ident.add_argument("--max-torque", type=positive_float, default=1.0,
+                       help="torque limit, N·m")
+    ident.add_argument("--max-speed", type=positive_float, default=1.0,
+                       help="speed limit, rad/s")
+    ident.add_argument("--max-travel", type=positive_float, default=1.0,
                        help="largest excursion of any sweep segment, rad")
-    ident.add_argument("--seed", type=int, default=1,
+    ident.add_argument("--seed", type=seed, default=1,
                        help="noise seed of the emulator's runs (with its rig: reproducible)")
     ident.add_argument("--fallback-omega-s", metavar="RAD_S[,RAD_S]",
                        help="Stribeck speed omega_s (rad/s; one value, or cw,ccw) to use where "

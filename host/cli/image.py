@@ -16,10 +16,14 @@ from host.cli.common import (
     add_bus_options,
     err,
     error,
+    int_in,
     out,
+    output_file,
+    positive_float,
     require_bus,
 )
 from host.jsonio import write_atomically, write_json
+from protocol.image import MAX_LUT_POINTS, MAX_SECURITY_COUNTER
 
 
 def cmd_image_build(args: argparse.Namespace) -> int:
@@ -95,16 +99,13 @@ def cmd_image_sign(args: argparse.Namespace) -> int:
 
     from host.inspect import read_image_file, signature_report
     from host.keys import load_signing_key
-    from protocol.image import MAX_SECURITY_COUNTER, parse_image
+    from protocol.image import parse_image
     from protocol.signing import sign_image
 
     data = read_image_file(args.image)
     key = load_signing_key(Path(args.key))
     image = parse_image(data)
     if args.security_counter is not None:
-        if not 0 <= args.security_counter <= MAX_SECURITY_COUNTER:
-            raise ValueError(f"--security-counter {args.security_counter}: must be "
-                             f"0..{MAX_SECURITY_COUNTER}")
         image = replace(image, header=replace(image.header,
                                               security_counter=args.security_counter),
                         _encoded=b"")
@@ -178,26 +179,29 @@ def add_parser(verbs: argparse._SubParsersAction) -> None:
     image_verbs = image.add_subparsers(dest="image_verb", required=True, metavar="ACTION")
     build = image_verbs.add_parser("build", help="build an image from a params TOML")
     build.add_argument("--params", required=True, help="controller parameters TOML")
-    build.add_argument("-o", "--output", required=True, help="image file to write")
+    build.add_argument("-o", "--output", required=True, type=output_file,
+                       help="image file to write")
     build.add_argument("--controller", choices=("asgiven", *CONTROLLER_NAMES),
                        default="asgiven",
                        help="feature preset: the file's [features] (default), the paper's "
                             "FCPID (fcpid), the eq 13 baseline with the same gains (pid), or "
                             "the paper's design with the pre-sliding feed-forward in place of "
                             "the static zone (fcpid-presliding)")
-    build.add_argument("--lut-points", type=int, default=129,
+    build.add_argument("--lut-points", type=int_in(2, MAX_LUT_POINTS), default=129,
                        help="entries per look-up table (default 129)")
-    build.add_argument("--json", metavar="FILE", help="also write a JSON summary ('-': stdout)")
+    build.add_argument("--json", metavar="FILE", type=output_file,
+                       help="also write a JSON summary ('-': stdout)")
     build.set_defaults(func=cmd_image_build)
 
     inspect = image_verbs.add_parser("inspect", help="verify and describe an image")
     inspect.add_argument("image", help="image file")
-    inspect.add_argument("--t-yh", type=float, default=None, metavar="SECONDS",
+    inspect.add_argument("--t-yh", type=positive_float, default=None, metavar="SECONDS",
                          help="t_yh at which k3 is stated (default: eq 12 with u_in = f_max)")
     inspect.add_argument("--verify", metavar="PUBLIC_KEY",
                          help="also check the signature against this public key file "
                               "(DIR/signing.pub); exit code 3 unless it verifies")
-    inspect.add_argument("--json", metavar="FILE", help="write the report as JSON ('-': stdout)")
+    inspect.add_argument("--json", metavar="FILE", type=output_file,
+                         help="write the report as JSON ('-': stdout)")
     inspect.set_defaults(func=cmd_image_inspect)
 
     rp = image_verbs.add_parser("replay", help="run an image over a file of tick inputs on "
@@ -209,9 +213,10 @@ def add_parser(verbs: argparse._SubParsersAction) -> None:
     rp.add_argument("--engine", choices=ENGINES, default="python",
                     help="python (the reference), c (the C port on this machine) or cortex-m4 "
                          "(the C port on an emulated Cortex-M4, which also measures its cost)")
-    rp.add_argument("-o", "--output", metavar="OUT.csv",
+    rp.add_argument("-o", "--output", metavar="OUT.csv", type=output_file,
                     help="write every tick in the vector format ('-': stdout)")
-    rp.add_argument("--json", metavar="FILE", help="write engine, ticks (and the Cortex-M4's "
+    rp.add_argument("--json", metavar="FILE", type=output_file,
+                    help="write engine, ticks (and the Cortex-M4's "
                     "costs) as JSON ('-': stdout)")
     rp.set_defaults(func=cmd_image_replay)
 
@@ -219,13 +224,15 @@ def add_parser(verbs: argparse._SubParsersAction) -> None:
     sign.add_argument("image", help="image file (signed or not: an old signature is replaced)")
     sign.add_argument("--key", required=True, metavar="FILE",
                       help="the signing key, DIR/signing.key of fcpid keys generate")
-    sign.add_argument("-o", "--output", required=True, help="signed image file to write")
-    sign.add_argument("--security-counter", type=int, metavar="N",
+    sign.add_argument("-o", "--output", required=True, type=output_file,
+                      help="signed image file to write")
+    sign.add_argument("--security-counter", type=int_in(0, MAX_SECURITY_COUNTER), metavar="N",
                       help="set the header's security counter first (0..65535; default: keep "
                            "the image's). Drives refuse an image below the one they run")
     sign.set_defaults(func=cmd_image_sign)
 
     read = image_verbs.add_parser("read", help="read the running image from a drive")
-    read.add_argument("--json", metavar="FILE", help="write the report as JSON")
+    read.add_argument("--json", metavar="FILE", type=output_file,
+                      help="write the report as JSON")
     add_bus_options(read)
     read.set_defaults(func=cmd_image_read)

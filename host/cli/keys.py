@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from host.cli.common import out
+from host.cli.common import out, output_directory
 
 
 def cmd_keys_generate(args: argparse.Namespace) -> int:
@@ -25,5 +25,6 @@ def add_parser(verbs: argparse._SubParsersAction) -> None:
     keys_verbs = keys.add_subparsers(dest="keys_verb", required=True, metavar="ACTION")
     generate = keys_verbs.add_parser("generate", help="new keys: DIR/signing.key, "
                                      "DIR/signing.pub, DIR/access.secret (mode 0600)")
-    generate.add_argument("directory", help="directory to create them in (never overwritten)")
+    generate.add_argument("directory", type=output_directory,
+                          help="directory to create them in (never overwritten)")
     generate.set_defaults(func=cmd_keys_generate)

@@ -6,7 +6,7 @@ import argparse
 
 from rich.table import Table
 
-from host.cli.common import EXIT_FAILED, out, spinner
+from host.cli.common import EXIT_FAILED, out, output_file, spinner
 from host.jsonio import write_json
 
 
@@ -65,5 +65,6 @@ def add_parser(verbs: argparse._SubParsersAction) -> None:
     platform_verbs = platform.add_subparsers(dest="platform_verb", required=True, metavar="ACTION")
     check = platform_verbs.add_parser("check", help="self-characterise the emulated axis")
     check.add_argument("--platform", help="platform TOML (default: the reference platform)")
-    check.add_argument("--json", metavar="FILE", help="write the report as JSON ('-': stdout)")
+    check.add_argument("--json", metavar="FILE", type=output_file,
+                       help="write the report as JSON ('-': stdout)")
     check.set_defaults(func=cmd_platform_check)

@@ -8,7 +8,14 @@ from pathlib import Path
 
 from rich.table import Table
 
-from host.cli.common import add_bus_options, out, spinner
+from host.cli.common import (
+    add_bus_options,
+    out,
+    output_file,
+    positive_int,
+    seed,
+    spinner,
+)
 from host.jsonio import write_atomically, write_json
 from host.params import REFERENCE_PARAMS, load_params
 from host.tuning import DEFAULT_RULE, RULES
@@ -105,21 +112,22 @@ def add_parser(verbs: argparse._SubParsersAction) -> None:
                       "reference platform); ignored with -i")
     tune.add_argument("--rule", default=DEFAULT_RULE, choices=tuple(RULES),
                       help=f"Ziegler-Nichols rule (default {DEFAULT_RULE})")
-    tune.add_argument("-o", "--output", metavar="TOML",
+    tune.add_argument("-o", "--output", metavar="TOML", type=output_file,
                       help="write the params TOML with the tuned gains (for image build, "
                            "identify --params)")
     tune.add_argument("--write", action="store_true",
                       help="leave the tuned gains in the drive (live until it resets); default: "
                            "the drive gets its own coefficients back")
-    tune.add_argument("--seed", type=int, default=1,
+    tune.add_argument("--seed", type=seed, default=1,
                       help="noise seed of the emulator's runs (with its rig: reproducible)")
-    tune.add_argument("--steps", type=int, default=14,
+    tune.add_argument("--steps", type=positive_int, default=14,
                       help="bisection steps of the ultimate-gain search (default 14; each "
                            "halves the bracket's log-range: 6 give about 1 %%)")
     tune.add_argument("--keys", metavar="DIR",
                       help="on a bus: the drive's key directory (every trial writes parameters, "
                            "which needs security access); default $FCPID_KEYS. The embedded "
                            "emulator provisions itself")
-    tune.add_argument("--json", metavar="FILE", help="write the result as JSON ('-': stdout)")
+    tune.add_argument("--json", metavar="FILE", type=output_file,
+                      help="write the result as JSON ('-': stdout)")
     add_bus_options(tune)
     tune.set_defaults(func=cmd_tune)

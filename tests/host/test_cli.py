@@ -241,7 +241,8 @@ def test_a_lut_of_one_point_is_a_usage_error(tmp_path: Path, capsys) -> None:
     assert main(["image", "build", "--params", str(REFERENCE_PARAMS), "-o", str(target),
                  "--lut-points", "1"]) == EXIT_USAGE
     err = capsys.readouterr().err
-    assert err.strip() == "error: lut_points 1: a look-up table has 2..1025 entries"
+    assert err.strip() == ("error: fcpid image build: argument --lut-points: expected an "
+                           "integer 2..1025, got '1' (see fcpid image build --help)")
     assert not target.exists()
 
 

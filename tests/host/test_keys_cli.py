@@ -155,9 +155,7 @@ def test_the_key_directory_comes_from_the_option_or_the_environment(
 def test_no_secret_on_the_command_line(capsys) -> None:
     for argv in (["flash", "x.fcpimg", "--secret", "s", "-i", "virtual"],
                  ["experiment", "square", "--secret", "s"]):
-        with pytest.raises(SystemExit) as exc:
-            main(argv)
-        assert exc.value.code == 2
+        assert main(argv) == EXIT_USAGE
     assert "unrecognized arguments: --secret" in capsys.readouterr().err
 
 
