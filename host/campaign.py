@@ -52,7 +52,13 @@ from host.params import REFERENCE_PARAMS, params_from_mapping
 from host.study import CONTROLLERS, EXPERIMENTS, ORACLE, Plan, controller_setup, run_experiment
 from host.tuning import ziegler_nichols
 from protocol.image import FeatureFlag, parse_image
-from protocol.tomlschema import ConfigError, file_error, parse_toml_text
+from protocol.tomlschema import (
+    ConfigError,
+    file_error,
+    parse_toml_bytes,
+    parse_toml_text,
+    toml_text,
+)
 
 FORMAT_VERSION = 1
 """Bumped when a case's figures or the table's layout change meaning: a rerun into an
@@ -200,7 +206,7 @@ def _names(value: Any, where: str, known: tuple[str, ...]) -> tuple[str, ...]:
 
 
 def _seeds(value: Any) -> tuple[int, ...]:
-    if isinstance(value, int) and not isinstance(value, bool) and value >= 1:
+    if isinstance(value, int) and not isinstance(value, bool) and 1 <= value < 0xFFFF:
         seeds = tuple(range(1, value + 1))
     elif isinstance(value, list) and value and all(
             isinstance(v, int) and not isinstance(v, bool) for v in value):
@@ -279,7 +285,7 @@ def _image(table: Mapping[str, Any], base: Path, platforms: int) -> ImageSpec:
         return ImageSpec(mode, image_bytes=data, tune=False, platform=platform,
                          params_origin=str(path))
     params_path = base / str(table["params"]) if "params" in table else REFERENCE_PARAMS
-    text = _read(params_path).decode("utf-8")
+    text = toml_text(_read(params_path), str(params_path))
     params_from_mapping(parse_toml_text(text, str(params_path)))  # refused here, not per case
     return ImageSpec(mode, text, str(params_path), tune=table.get("tune", True),
                      identify=table.get("identify", False), identify_seed=seed,
@@ -397,7 +403,7 @@ def _platform_file(name: Any, base: Path) -> tuple[str, dict[str, Any], Path | N
     if name == REFERENCE:
         return name, {}, None
     path = base / name
-    doc = parse_toml_text(_read(path).decode("utf-8"), str(path))
+    doc = parse_toml_bytes(_read(path), str(path))
     try:
         platform_from_mapping(doc, path.resolve().parent)
     except ConfigError as exc:
@@ -449,9 +455,9 @@ def parse_spec(doc: Mapping[str, Any], origin: str, base: Path) -> CampaignSpec:
 def load_spec(path: str | Path) -> CampaignSpec:
     """Read and validate a campaign spec file (ConfigError naming the key if it is wrong)."""
     path = Path(path)
-    text = _read(path).decode("utf-8")
+    doc = parse_toml_bytes(_read(path), str(path))
     try:
-        return parse_spec(parse_toml_text(text, str(path)), str(path), path.resolve().parent)
+        return parse_spec(doc, str(path), path.resolve().parent)
     except ConfigError as exc:
         message = str(exc)
         raise ConfigError(message if message.startswith(str(path)) else f"{path}: {message}"

@@ -23,7 +23,7 @@ from protocol.tomlschema import (
     anything,
     file_error,
     non_negative,
-    parse_toml_text,
+    parse_toml_bytes,
     positive,
     resolve,
 )
@@ -207,10 +207,10 @@ def params_from_mapping(doc: Mapping[str, Any]) -> ControllerParams:
 def load_params(path: str | Path) -> ControllerParams:
     """Read and validate a params TOML file."""
     try:
-        text = Path(path).read_text(encoding="utf-8")
+        data = Path(path).read_bytes()
     except OSError as exc:
         raise file_error(path, exc) from None
-    doc = parse_toml_text(text, str(path))
+    doc = parse_toml_bytes(data, str(path))
     try:
         return params_from_mapping(doc)
     except ParamsError as exc:

@@ -17,6 +17,9 @@ from typing import Any
 
 REQUIRED = object()
 """Marker: the key has no default."""
+TOML_INT_RANGE = (-(1 << 63), (1 << 63) - 1)
+"""The integers TOML defines (64-bit signed); Python's tomllib reads any size, and a larger
+one overflows the float or the fixed-point field it becomes."""
 
 Check = Callable[[Any], bool]
 
@@ -82,6 +85,27 @@ def _flatten(doc: Mapping[str, Any], schema: Schema, prefix: str = "") -> dict[s
     return out
 
 
+def _check_integer(where: str, value: int) -> None:
+    if not TOML_INT_RANGE[0] <= value <= TOML_INT_RANGE[1]:
+        digits = len(str(abs(value)))
+        shown = str(value) if digits <= 24 else f"an integer of {digits} digits"
+        raise ConfigError(f"{where}: {shown} is outside TOML's 64-bit integers")
+
+
+def _check_integers(value: Any, where: str) -> None:
+    """Every integer of a parsed document within :data:`TOML_INT_RANGE` (``where``: its key)."""
+    if isinstance(value, bool):
+        return
+    if isinstance(value, int):
+        _check_integer(where, value)
+    elif isinstance(value, Mapping):
+        for key, item in value.items():
+            _check_integers(item, f"{where}.{key}" if where else str(key))
+    elif isinstance(value, list):
+        for index, item in enumerate(value):
+            _check_integers(item, f"{where}[{index}]")
+
+
 def _value(where: str, spec: Key, raw: Any) -> Any:
     if spec.kind is bool:
         if not isinstance(raw, bool):
@@ -97,6 +121,8 @@ def _value(where: str, spec: Key, raw: Any) -> Any:
         raise ConfigError(f"{where}: expected a number, got {raw!r}")
     if spec.kind is int and not isinstance(raw, int):
         raise ConfigError(f"{where}: expected an integer, got {raw!r}")
+    if isinstance(raw, int):
+        _check_integer(where, raw)
     value = spec.kind(raw)
     if isinstance(value, float) and not math.isfinite(value):
         raise ConfigError(f"{where}: {raw!r} is not finite")
@@ -125,12 +151,32 @@ def resolve(doc: Mapping[str, Any], schema: Schema) -> dict[str, dict[str, Any]]
     return resolved
 
 
-def parse_toml_text(text: str, origin: str) -> dict[str, Any]:
-    """Parse TOML text; syntax errors become ConfigError naming ``origin``."""
+def toml_text(data: bytes, origin: str) -> str:
+    """The text of a TOML file's bytes (TOML is UTF-8); ConfigError naming ``origin``."""
     try:
-        return tomllib.loads(text)
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{origin}: not valid TOML (not UTF-8: byte 0x{data[exc.start]:02x} "
+                          f"at offset {exc.start})") from None
+
+
+def parse_toml_bytes(data: bytes, origin: str) -> dict[str, Any]:
+    """Decode and parse a TOML file's bytes; ConfigError naming ``origin`` for either."""
+    return parse_toml_text(toml_text(data, origin), origin)
+
+
+def parse_toml_text(text: str, origin: str) -> dict[str, Any]:
+    """Parse TOML text; syntax errors, and integers beyond TOML's 64 bits (which tomllib
+    reads, of any size), become ConfigError naming ``origin``."""
+    try:
+        doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{origin}: not valid TOML ({exc})") from None
+    try:
+        _check_integers(doc, "")
+    except ConfigError as exc:
+        raise ConfigError(f"{origin}: {exc}") from None
+    return doc
 
 
 def file_error(path: str | Path, exc: OSError) -> ConfigError:

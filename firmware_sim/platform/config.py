@@ -22,7 +22,7 @@ from protocol.tomlschema import (
     Schema,
     file_error,
     non_negative,
-    parse_toml_text,
+    parse_toml_bytes,
     positive,
     resolve,
 )
@@ -279,6 +279,8 @@ def _load_base_samples(path: Path) -> tuple[tuple[float, float], ...]:
         lines = path.read_text(encoding="utf-8").splitlines()
     except OSError as exc:
         raise ConfigError(f"base.file: cannot read {path} ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"base.file: {path}: not UTF-8 text") from None
     samples = []
     for lineno, line in enumerate(lines, 1):
         line = line.strip()
@@ -288,6 +290,8 @@ def _load_base_samples(path: Path) -> tuple[tuple[float, float], ...]:
             t, angle = (float(x) for x in line.split(","))
         except ValueError:
             raise ConfigError(f"base.file: {path}:{lineno}: expected 'time_s,angle_rad'") from None
+        if not (math.isfinite(t) and math.isfinite(angle)):
+            raise ConfigError(f"base.file: {path}:{lineno}: {line!r} is not finite")
         if samples and t <= samples[-1][0]:
             raise ConfigError(f"base.file: {path}:{lineno}: time must increase")
         samples.append((t, angle))
@@ -337,10 +341,10 @@ def load_platform(path: str | Path | None = None) -> PlatformConfig:
     if path is None:
         return reference_platform()
     try:
-        text = Path(path).read_text(encoding="utf-8")
+        data = Path(path).read_bytes()
     except OSError as exc:
         raise file_error(path, exc) from None
-    doc = parse_toml_text(text, str(path))
+    doc = parse_toml_bytes(data, str(path))
     try:
         return platform_from_mapping(doc, base_dir=Path(path).resolve().parent)
     except ConfigError as exc:

@@ -29,13 +29,17 @@ from protocol.image import MAX_LUT_POINTS, MAX_SECURITY_COUNTER
 def cmd_image_build(args: argparse.Namespace) -> int:
     from host.image_builder import build_controller_image
     from host.inspect import image_report
-    from host.params import load_params
+    from host.params import ParamsError, load_params
     from protocol.image import FEATURE_PRESETS, FeatureFlag, parse_image
+    from protocol.scaling import ScalingError
 
     params = load_params(args.params)
     if args.controller != "asgiven":
         params = params.with_features(FEATURE_PRESETS[args.controller])
-    image = build_controller_image(params, lut_points=args.lut_points)
+    try:
+        image = build_controller_image(params, lut_points=args.lut_points)
+    except (ParamsError, ScalingError) as exc:  # it names the key: say which file holds it
+        raise ParamsError(f"{args.params}: {exc}") from None
     data = image.to_bytes()
     parse_image(data)  # never write an image the drive would refuse
     target = Path(args.output)

@@ -161,6 +161,48 @@ def test_sim_usage_errors(argv: list[str], message: str, capsys) -> None:
     assert message in capsys.readouterr().err
 
 
+NOT_UTF8 = (b"[pid]\nkp = 1.0 # \xff\xfe\n", "not valid TOML (not UTF-8: byte 0xff at offset 17)")
+HUGE = b"1" + b"0" * 40
+TOO_LONG = "an integer of 41 digits is outside TOML's 64-bit integers"
+
+
+@pytest.mark.parametrize("command,content,says", [
+    (["image", "build", "-o", "x.fcpimg", "--params"], *NOT_UTF8),
+    (["image", "build", "-o", "x.fcpimg", "--params"],
+     REFERENCE_PARAMS.read_bytes().replace(b"kp = ", b"kp = " + HUGE + b" #"),
+     f"pid.kp: {TOO_LONG}"),
+    (["platform", "check", "--platform"], *NOT_UTF8),
+    (["platform", "check", "--platform"], b"[gyro]\ndelay_samples = " + HUGE + b"\n",
+     f"gyro.delay_samples: {TOO_LONG}"),
+    (["campaign", "--out", "c", "--"], *NOT_UTF8),
+    (["campaign", "--out", "c", "--"], b"[campaign]\nseeds = " + HUGE + b"\n",
+     f"campaign.seeds: {TOO_LONG}"),
+], ids=[f"{kind} {problem}" for kind in ("params", "platform", "campaign")
+       for problem in ("not UTF-8", "overflow")])
+def test_a_toml_file_that_is_not_utf8_or_overflows_is_named(
+        tmp_path: Path, capsys, monkeypatch, command: list[str], content: bytes,
+        says: str) -> None:
+    """The file name was lost (a bare codec error), or a traceback (an integer too large
+    for a float, or for a range)."""
+    monkeypatch.chdir(tmp_path)
+    bad = tmp_path / "odd.toml"
+    bad.write_bytes(content)
+    assert main([*command, str(bad)]) == EXIT_USAGE
+    message = capsys.readouterr().err
+    assert message.startswith(f"error: {bad}: ") and message.count("\n") == 1, message
+    assert says in message
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["odd.toml"]
+
+
+def test_a_value_too_large_for_the_image_names_the_params_file(tmp_path: Path,
+                                                               capsys) -> None:
+    bad = tmp_path / "p.toml"
+    bad.write_bytes(REFERENCE_PARAMS.read_bytes().replace(b"kp = ", b"kp = 1e300 #"))
+    assert main(["image", "build", "--params", str(bad), "-o", str(tmp_path / "x")]) == EXIT_USAGE
+    assert capsys.readouterr().err.startswith(f"error: {bad}: pid.kp: ")
+    assert not (tmp_path / "x").exists()
+
+
 def test_protocol_dbc_writes_a_loadable_file(tmp_path: Path) -> None:
     import cantools
 
