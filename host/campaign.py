@@ -417,6 +417,11 @@ def parse_spec(doc: Mapping[str, Any], origin: str, base: Path) -> CampaignSpec:
     if top:
         raise ConfigError(f"unknown table or key {sorted(top)[0]!r} (known: campaign, image, "
                           "plants, plan)")
+    if "campaign" not in doc:  # or an empty file would run 30 default cases nobody asked for
+        raise ConfigError(("an empty spec" if not doc else "no [campaign] table") +
+                          ": a spec has at least a [campaign] table, what runs (controllers, "
+                          "experiments, seeds); [image], [plants] and [plan] have defaults "
+                          "(docs/campaigns.md)")
     campaign = _table(doc, "campaign", {"name", "controllers", "experiments", "seeds"})
     names = (*CONTROLLERS, ORACLE)
     controllers = _names(campaign.get("controllers", list(CONTROLLERS)),

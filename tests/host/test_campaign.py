@@ -140,6 +140,22 @@ def test_the_cli_refuses_a_bad_spec_in_one_line(tmp_path: Path, capsys) -> None:
     assert main(["campaign", str(_spec(tmp_path)), "--workers", "0"]) == EXIT_USAGE
 
 
+@pytest.mark.parametrize("content", ["", "# nothing but a comment\n",
+                                     '[plants]\nplatforms = ["reference"]\n'])
+def test_a_spec_without_its_campaign_table_runs_nothing(tmp_path: Path, capsys,
+                                                        content: str) -> None:
+    """An empty spec ran 30 cases of defaults nobody asked for."""
+    path = tmp_path / "spec.toml"
+    path.write_text(content, encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"a spec has at least a \[campaign\] table"):
+        load_spec(path)
+    assert main(["campaign", str(path), "--out", str(tmp_path / "out")]) == EXIT_USAGE
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {path}: ") and err.count("\n") == 1
+    assert ("an empty spec" if "plants" not in content else "no [campaign] table") in err
+    assert "docs/campaigns.md" in err and not (tmp_path / "out").exists()
+
+
 # -- what runs on a worker -----------------------------------------------------------------
 def test_a_case_is_a_pure_function_of_its_spec(tmp_path: Path) -> None:
     spec = load_spec(_spec(tmp_path))
