@@ -15,8 +15,10 @@ holding private material that others may read are refused, as ssh refuses such a
 
 from __future__ import annotations
 
+import contextlib
 import os
 import stat
+import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -70,33 +72,65 @@ class KeyMaterial:
         return fingerprint(key_hash(self.public_key))
 
 
-def _write_private(path: Path, data: bytes) -> None:
-    """Create ``path`` with mode 0600 from the start (never briefly world-readable), refusing
-    to replace an existing file: overwriting keys would lock out every drive they serve."""
-    try:
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    except FileExistsError:
-        raise KeyFileError(f"{path} exists: keys are never overwritten (choose another "
-                           "directory, or remove the old keys yourself)") from None
-    with os.fdopen(fd, "wb") as fh:
-        fh.write(data)
+def _refuse_existing(paths: list[Path]) -> KeyFileError:
+    return KeyFileError(f"{', '.join(str(p) for p in paths)} exist(s): keys are never "
+                        "overwritten (choose another directory, or remove the old keys "
+                        "yourself)")
 
 
 def write_keys(directory: Path, keys: KeyMaterial) -> dict[str, Path]:
     """Write ``signing.key``, ``signing.pub`` and ``access.secret`` (0600) into ``directory``
-    (created 0700 if missing). Nothing is written if any of them exists already."""
+    (created 0700 if missing): all three or none. Nothing is written, and nothing replaced,
+    if any of them exists already: overwriting keys would lock out every drive they serve.
+
+    Each file is written in full under a fresh temporary name (created 0600 and exclusively,
+    so never briefly readable by others), then linked to its name, which fails rather than
+    replace a file that appeared meanwhile. Any failure removes what this call created."""
     directory = Path(directory)
-    paths = {name: directory / name for name in (SIGNING_KEY, SIGNING_PUB, ACCESS_SECRET)}
-    existing = [str(p) for p in paths.values() if p.exists()]
+    contents = {
+        SIGNING_KEY: keys.signing_key.private_bytes(Encoding.PEM, PrivateFormat.PKCS8,
+                                                    NoEncryption()),
+        SIGNING_PUB: keys.signing_key.public_key().public_bytes(
+            Encoding.PEM, PublicFormat.SubjectPublicKeyInfo),
+        ACCESS_SECRET: keys.access_secret.hex().encode() + b"\n",
+    }
+    paths = {name: directory / name for name in contents}
+    existing = [p for p in paths.values() if p.exists() or p.is_symlink()]
     if existing:
-        raise KeyFileError(f"{', '.join(existing)} exist(s): keys are never overwritten "
-                           "(choose another directory, or remove the old keys yourself)")
+        raise _refuse_existing(existing)
+    created_dirs = [parent for parent in (directory, *directory.parents) if not parent.exists()]
     directory.mkdir(mode=0o700, parents=True, exist_ok=True)
-    _write_private(paths[SIGNING_KEY], keys.signing_key.private_bytes(
-        Encoding.PEM, PrivateFormat.PKCS8, NoEncryption()))
-    _write_private(paths[SIGNING_PUB], keys.signing_key.public_key().public_bytes(
-        Encoding.PEM, PublicFormat.SubjectPublicKeyInfo))
-    _write_private(paths[ACCESS_SECRET], keys.access_secret.hex().encode() + b"\n")
+    temporary: list[str] = []
+    linked: list[Path] = []
+
+    def remove_temporary() -> None:
+        for tmp in temporary:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+
+    try:
+        for name, data in contents.items():
+            fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{name}.", suffix=".tmp")
+            temporary.append(tmp)
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
+        for name, tmp in zip(contents, temporary, strict=True):
+            try:
+                os.link(tmp, paths[name])  # unlike a rename, never replaces what is there
+            except FileExistsError:
+                raise _refuse_existing([paths[name]]) from None
+            linked.append(paths[name])
+    except BaseException:  # an interrupt too: a partial key set is worse than none
+        remove_temporary()
+        for path in linked:
+            path.unlink(missing_ok=True)
+        for parent in created_dirs:  # the deepest first
+            with contextlib.suppress(OSError):
+                parent.rmdir()
+        raise
+    remove_temporary()
     return paths
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import stat
@@ -17,6 +18,7 @@ from host.keys import (
     load_access_secret,
     load_public_key,
     load_signing_key,
+    write_keys,
 )
 from host.params import REFERENCE_PARAMS
 from protocol.image import image_trailer, parse_image
@@ -54,6 +56,69 @@ def test_generate_writes_three_private_files_and_never_overwrites(tmp_path: Path
     assert main(["keys", "generate", str(keys)]) == EXIT_USAGE
     assert "never overwritten" in capsys.readouterr().err
     assert {p.name: p.read_bytes() for p in keys.iterdir()} == before
+
+
+def _disk_full_at(name: str, monkeypatch) -> None:
+    """Every file created whose name holds ``name`` fails as on a full disk."""
+    real_open = os.open
+
+    def full(path, flags, *rest):
+        if name in os.fspath(path) and flags & os.O_CREAT:
+            raise OSError(errno.ENOSPC, "No space left on device", os.fspath(path))
+        return real_open(path, flags, *rest)
+
+    monkeypatch.setattr(os, "open", full)
+
+
+@pytest.mark.parametrize("existing", [False, True])
+def test_generate_writes_all_three_keys_or_none(tmp_path: Path, monkeypatch, capsys,
+                                                existing: bool) -> None:
+    """The disk fills up at the third file: the first two are gone too (a set without its
+    access secret serves nothing, and blocks the next attempt as "never overwritten")."""
+    keys = tmp_path / "keys"
+    if existing:
+        keys.mkdir()
+    _disk_full_at("access.secret", monkeypatch)
+    assert main(["keys", "generate", str(keys)]) == EXIT_USAGE
+    assert "No space left on device" in capsys.readouterr().err
+    assert keys.exists() is existing and (not existing or list(keys.iterdir()) == [])
+    monkeypatch.undo()
+    assert main(["keys", "generate", str(keys)]) == 0  # nothing left in the way
+    assert sorted(p.name for p in keys.iterdir()) == ["access.secret", "signing.key",
+                                                      "signing.pub"]
+
+
+def test_generate_never_replaces_a_key_that_appears_meanwhile(tmp_path: Path,
+                                                              monkeypatch) -> None:
+    keys = tmp_path / "keys"
+    real_link = os.link
+
+    def raced(source, target):
+        if os.fspath(target).endswith("access.secret"):  # another generate got there first
+            Path(target).write_text("theirs\n")
+        return real_link(source, target)
+
+    monkeypatch.setattr(os, "link", raced)
+    with pytest.raises(KeyFileError, match="never overwritten"):
+        write_keys(keys, KeyMaterial.generate(seeded_random(1)))
+    assert [(p.name, p.read_text()) for p in keys.iterdir()] == [("access.secret", "theirs\n")]
+
+
+def test_an_interrupted_generate_leaves_nothing(tmp_path: Path, monkeypatch) -> None:
+    keys = tmp_path / "deeper" / "keys"
+    real_link = os.link
+    calls = []
+
+    def interrupted(source, target):
+        calls.append(target)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real_link(source, target)
+
+    monkeypatch.setattr(os, "link", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        write_keys(keys, KeyMaterial.generate(seeded_random(2)))
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_fresh_keys_differ_and_seeded_ones_repeat() -> None:
