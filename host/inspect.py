@@ -185,10 +185,12 @@ def read_image_file(path: str | Path) -> bytes:
 
 
 def signature_report(data: bytes, public_key_path: str | None = None) -> dict[str, Any]:
-    """Whether an image file is signed and by which key; checked against a public key file
-    when one is given (``check``: a :class:`protocol.signing.SignatureCheck` value)."""
+    """Whether an image file is signed and by which key; for a signed one, ``defect``: why
+    its signature can verify under no key (None when its form is sound: only a key can tell
+    more); checked against a public key file when one is given (``check``: a
+    :class:`protocol.signing.SignatureCheck` value)."""
     from host.keys import load_public_key
-    from protocol.signing import check_signature, fingerprint, key_hash
+    from protocol.signing import check_signature, fingerprint, key_hash, signature_defect
 
     trailer = image_trailer(data)
     signed = trailer is not None and trailer.signature is not None
@@ -198,6 +200,8 @@ def signature_report(data: bytes, public_key_path: str | None = None) -> dict[st
         "key_hash": trailer.key_hash.hex() if signed else None,
         "trailer_bytes": trailer.size if trailer is not None else 0,
     }
+    if signed:
+        report["defect"] = signature_defect(trailer.signature)
     if public_key_path is not None:
         public = load_public_key(Path(public_key_path))
         report["check"] = check_signature(data, public).value

@@ -22,6 +22,10 @@ from protocol.image import build_trailer, parse_image, parse_trailer, split_imag
 PUBLIC_KEY_SIZE = 32
 FINGERPRINT_BYTES = 8
 """A key's fingerprint, as shown to people: the first 8 bytes of its key hash, in hex."""
+ED25519_ORDER = (1 << 252) + 27742317777372353535851937790883648493
+"""L, the order of Ed25519's base point: a signature's S is below it (RFC 8032)."""
+_FIELD = (1 << 255) - 19
+_CURVE_D = -121665 * pow(121666, -1, _FIELD) % _FIELD
 
 
 class SignatureCheck(enum.Enum):
@@ -65,6 +69,26 @@ def sign_image(data: bytes, private_key: Ed25519PrivateKey) -> bytes:
     image, _old_trailer = split_image(data)
     signature = private_key.sign(image_digest(image))
     return image + build_trailer(key_hash(raw_public_key(private_key)), signature)
+
+
+def signature_defect(signature: bytes) -> str | None:
+    """Why a 64-byte Ed25519 signature can verify under no key at all, or None when its form
+    is sound; needs no key. The trailer holds no digest of the image (the signature covers
+    it), so without the key this is all that can be told: R must be the canonical encoding of
+    a curve point and S a reduced scalar, as verifiers require (RFC 8032 section 5.1.7; a
+    verifier compares R with a point it computes, so any other R never matches)."""
+    r, s = signature[:32], signature[32:]
+    if int.from_bytes(s, "little") >= ED25519_ORDER:
+        return "its S half is not below the group order"
+    y = int.from_bytes(r, "little") & ((1 << 255) - 1)
+    if y >= _FIELD:
+        return "its R half is not a canonical point encoding"
+    x2 = (y * y - 1) * pow(_CURVE_D * y * y + 1, -1, _FIELD) % _FIELD
+    if x2 == 0 and r[31] >> 7:
+        return "its R half is not a canonical point encoding"
+    if x2 and pow(x2, (_FIELD - 1) // 2, _FIELD) != 1:
+        return "its R half is not a point of the curve"
+    return None
 
 
 def check_signature(data: bytes, public_key: bytes) -> SignatureCheck:

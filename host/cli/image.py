@@ -60,8 +60,17 @@ def _print_report(report: dict[str, Any]) -> None:
                 "speed_fs_rad_s", "torque_fs_nm", "lut_points", "security_counter"):
         t.add_row(key, str(report[key]))
     signature = report["signature"]
-    t.add_row("signature", f"Ed25519, key {signature['key_fingerprint']}" if signature["signed"]
-              else "none (unsigned: a drive refuses it)")
+    if not signature["signed"]:
+        shown = "none (unsigned: a drive refuses it)"
+    elif signature["defect"] is not None:
+        shown = (f"Ed25519, key {signature['key_fingerprint']}: damaged, {signature['defect']} "
+                 "(valid under no key: every drive refuses it)")
+    elif "check" not in signature:
+        shown = (f"Ed25519, key {signature['key_fingerprint']}: not verified (its form is "
+                 "sound; --verify DIR/signing.pub checks it)")
+    else:
+        shown = f"Ed25519, key {signature['key_fingerprint']}"
+    t.add_row("signature", shown)
     if "check" in signature:
         t.add_row("signature check", f"{signature['check']} against {signature['checked_with']}")
     t.add_row("features", ", ".join(report["features"]) or "none (PID baseline)")

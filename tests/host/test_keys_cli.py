@@ -22,7 +22,13 @@ from host.keys import (
 )
 from host.params import REFERENCE_PARAMS
 from protocol.image import image_trailer, parse_image
-from protocol.signing import SignatureCheck, check_signature, fingerprint, key_hash
+from protocol.signing import (
+    SignatureCheck,
+    check_signature,
+    fingerprint,
+    key_hash,
+    signature_defect,
+)
 from tests.keys import seeded_random
 
 
@@ -151,6 +157,44 @@ def test_sign_then_inspect_shows_the_key(keys: Path, unsigned: Path, tmp_path: P
     assert main(["image", "sign", str(unsigned), "--key", str(keys / "signing.key"),
                  "-o", str(again)]) == 0
     assert again.read_bytes()[:unsigned.stat().st_size] == unsigned.read_bytes()
+
+
+@pytest.mark.parametrize("damage,says", [
+    (lambda sig: sig[:32] + bytes(31) + b"\xf0", "S half is not below the group order"),
+    (lambda sig: b"\xff" * 31 + b"\x7f" + sig[32:], "R half is not a canonical point"),
+    (lambda sig: (2).to_bytes(32, "little") + sig[32:], "R half is not a point of the curve"),
+])
+def test_inspect_without_a_key_shows_a_damaged_signature_as_damaged(
+        keys: Path, unsigned: Path, tmp_path: Path, capsys, damage, says: str) -> None:
+    """Without --verify, a signature no key can verify was shown as "Ed25519, key ..." as
+    if it were fine; what can be told without the key is said, and that it was not
+    verified."""
+    signed = tmp_path / "signed.fcpimg"
+    assert main(["image", "sign", str(unsigned), "--key", str(keys / "signing.key"),
+                 "-o", str(signed)]) == 0
+    data = signed.read_bytes()
+    trailer = image_trailer(data)
+    damaged = tmp_path / "damaged.fcpimg"
+    damaged.write_bytes(data[:-64] + damage(trailer.signature))
+    public = load_public_key(keys / "signing.pub")
+    assert check_signature(damaged.read_bytes(), public) is SignatureCheck.INVALID  # the truth
+    capsys.readouterr()
+    report = tmp_path / "inspect.json"
+    assert main(["image", "inspect", str(damaged), "--json", str(report)]) == 0
+    shown = capsys.readouterr().out
+    assert "damaged" in shown and says in shown and "every drive refuses it" in shown
+    assert says in json.loads(report.read_text())["signature"]["defect"]
+    assert main(["image", "inspect", str(signed), "--json", str(report)]) == 0
+    shown = capsys.readouterr().out
+    assert "not verified" in shown and "--verify" in shown and "damaged" not in shown
+    assert json.loads(report.read_text())["signature"]["defect"] is None
+
+
+def test_the_form_check_passes_every_genuine_signature() -> None:
+    from tests.keys import SIGNING_KEY
+
+    for n in range(64):
+        assert signature_defect(SIGNING_KEY.sign(bytes([n]) * n)) is None, n
 
 
 def test_inspect_verify_refuses_other_keys_and_unsigned_images(keys: Path, unsigned: Path,
