@@ -52,7 +52,8 @@ class Nrc(enum.IntEnum):
     REQUIRED_TIME_DELAY_NOT_EXPIRED = 0x37
     SECURITY_COUNTER_TOO_LOW = 0x50
     """The downloaded image's security counter is below the running image's or below the
-    highest one the drive ever confirmed (ISO 14229-1:2020 name: certificateVerificationFailed - invalidTimePeriod: the image is from an older time)."""
+    highest one the drive ever confirmed (ISO 14229-1:2020 name: certificateVerificationFailed
+    - invalidTimePeriod: the image is from an older time)."""
     INVALID_SIGNATURE = 0x51
     """The image's Ed25519 signature does not verify with the drive's provisioned key: the
     bytes were altered after signing (ISO: certificateVerificationFailed - invalidSignature)."""

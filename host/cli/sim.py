@@ -5,7 +5,16 @@ from __future__ import annotations
 
 import argparse
 
-from host.cli.common import add_bus_options, add_engine_option, out, spinner, warn
+from host.cli.common import (
+    add_bus_options,
+    add_engine_option,
+    node_id,
+    out,
+    output_file,
+    positive_float,
+    spinner,
+    warn,
+)
 from host.jsonio import write_json
 
 
@@ -127,7 +136,7 @@ def add_parser(verbs: argparse._SubParsersAction) -> None:
     source = sim.add_mutually_exclusive_group()
     source.add_argument("--image", help="controller image for the drive(s)")
     source.add_argument("--params", help="params TOML to build the image from (default Table 1)")
-    sim.add_argument("--node", type=int, action="append",
+    sim.add_argument("--node", type=node_id, action="append",
                      help="drive node id, repeatable for several axes (default 1)")
     sim.add_argument("--serve-socketcand", metavar="[HOST:]PORT",
                      help="serve the bus over the socketcand protocol (binds 127.0.0.1 unless a "
@@ -137,16 +146,17 @@ def add_parser(verbs: argparse._SubParsersAction) -> None:
     sim.add_argument("--realtime", action="store_true",
                      help="pace by the wall clock (default: virtual time, paced by hosts; "
                           "always real time on a python-can bus such as vcan0)")
-    sim.add_argument("--duration", type=float, metavar="SECONDS",
+    sim.add_argument("--duration", type=positive_float, metavar="SECONDS",
                      help="stop after this much simulated time (default: until Ctrl-C)")
-    sim.add_argument("--json", metavar="FILE", help="write run statistics as JSON")
+    sim.add_argument("--json", metavar="FILE", type=output_file,
+                     help="write run statistics as JSON")
     add_engine_option(sim)
     sim.add_argument("--rig-links", action=argparse.BooleanOptionalAction, default=None,
                      help="each axis's sensor and actuator frames (the emulated plant's, which a "
                           "real drive keeps to itself) on a link of its own, served over "
                           "socketcand as channels rig1, rig2, ...; default: with more than one "
                           "axis (--no-rig-links puts them on the host bus)")
-    sim.add_argument("--flash", metavar="FILE",
+    sim.add_argument("--flash", metavar="FILE", type=output_file,
                      help="keep the drive's flash in FILE (created with the image if missing); "
                           "a restarted sim boots what was flashed. Several nodes: FILE.nodeN")
     sim.add_argument("--provision", metavar="DIR",

@@ -152,7 +152,7 @@ def test_sim_standalone_run_reports_json(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("argv,message", [
     (["sim"], "nothing to serve"),
-    (["sim", "--node", "0", "--duration", "1"], "node ids are 1..127"),
+    (["sim", "--node", "0", "--duration", "1"], "expected an integer 1..127"),
     (["sim", "--node", "2", "--node", "2", "--duration", "1"], "--node given twice"),
     (["sim", "--serve-socketcand", "127.0.0.1:notaport"], "is not [HOST:]PORT"),
 ])

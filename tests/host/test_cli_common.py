@@ -33,9 +33,6 @@ VIRTUAL = ["-i", "virtual", "-c", "fcpid-test-nobody"]
 OUTPUT_TYPES = {output_file, output_directory}
 OUTPUT_DESTS = {"json", "output", "out", "build_image"}
 """The destinations of every option naming a file or directory a command writes."""
-NOT_YET = {"fcpid sim"}
-"""Commands whose parser lives in a module changed elsewhere at the moment (host/cli/sim.py):
-the checks below are expected to fail for them until it takes the shared option types."""
 
 
 def _one_line_usage_error(capsys, *names: str) -> str:
@@ -47,9 +44,7 @@ def _one_line_usage_error(capsys, *names: str) -> str:
 
 
 def _commands() -> list:
-    return [pytest.param(path, parser, id=path,
-                         marks=[pytest.mark.xfail(strict=True, reason="host/cli/sim.py")]
-                         if path in NOT_YET else [])
+    return [pytest.param(path, parser, id=path)
             for path, parser, _ in walk(build_parser()) if parser._defaults.get("func")]
 
 
@@ -86,12 +81,9 @@ def _commands() -> list:
     (["flash", IMAGE, "--dry-run", *VIRTUAL, "--node", "128"], "--node"),
     (["protocol", "dbc", "-o", "x.dbc", "--node", "200"], "--node"),
     (["monitor", "-i", "virtual", "-b", "0"], "-b/--bitrate"),
-    pytest.param(["sim", "--duration", "inf"], "--duration",
-                 marks=pytest.mark.xfail(strict=True, reason="host/cli/sim.py")),
-    pytest.param(["sim", "--duration", "-1"], "--duration",
-                 marks=pytest.mark.xfail(strict=True, reason="host/cli/sim.py")),
-    pytest.param(["sim", "--node", "0", "--duration", "1"], "--node",
-                 marks=pytest.mark.xfail(strict=True, reason="host/cli/sim.py")),
+    (["sim", "--duration", "inf"], "--duration"),
+    (["sim", "--duration", "-1"], "--duration"),
+    (["sim", "--node", "0", "--duration", "1"], "--node"),
 ])
 def test_a_number_out_of_range_is_refused_as_the_line_is_parsed(argv: list[str], option: str,
                                                                  capsys, tmp_path: Path,
