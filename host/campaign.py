@@ -47,12 +47,18 @@ from host.cosim_runner import CosimSequenceRunner, identify_on_cosim
 from host.identify import IdentifyOptions
 from host.identify_report import friction_truth, params_toml
 from host.image_builder import build_controller_image
-from host.jsonio import write_json
+from host.jsonio import write_atomically, write_json
 from host.params import REFERENCE_PARAMS, params_from_mapping
 from host.study import CONTROLLERS, EXPERIMENTS, ORACLE, Plan, controller_setup, run_experiment
 from host.tuning import ziegler_nichols
 from protocol.image import FeatureFlag, parse_image
-from protocol.tomlschema import ConfigError, file_error, parse_toml_text
+from protocol.tomlschema import (
+    ConfigError,
+    file_error,
+    parse_toml_bytes,
+    parse_toml_text,
+    toml_text,
+)
 
 FORMAT_VERSION = 1
 """Bumped when a case's figures or the table's layout change meaning: a rerun into an
@@ -200,7 +206,7 @@ def _names(value: Any, where: str, known: tuple[str, ...]) -> tuple[str, ...]:
 
 
 def _seeds(value: Any) -> tuple[int, ...]:
-    if isinstance(value, int) and not isinstance(value, bool) and value >= 1:
+    if isinstance(value, int) and not isinstance(value, bool) and 1 <= value < 0xFFFF:
         seeds = tuple(range(1, value + 1))
     elif isinstance(value, list) and value and all(
             isinstance(v, int) and not isinstance(v, bool) for v in value):
@@ -279,7 +285,7 @@ def _image(table: Mapping[str, Any], base: Path, platforms: int) -> ImageSpec:
         return ImageSpec(mode, image_bytes=data, tune=False, platform=platform,
                          params_origin=str(path))
     params_path = base / str(table["params"]) if "params" in table else REFERENCE_PARAMS
-    text = _read(params_path).decode("utf-8")
+    text = toml_text(_read(params_path), str(params_path))
     params_from_mapping(parse_toml_text(text, str(params_path)))  # refused here, not per case
     return ImageSpec(mode, text, str(params_path), tune=table.get("tune", True),
                      identify=table.get("identify", False), identify_seed=seed,
@@ -397,7 +403,7 @@ def _platform_file(name: Any, base: Path) -> tuple[str, dict[str, Any], Path | N
     if name == REFERENCE:
         return name, {}, None
     path = base / name
-    doc = parse_toml_text(_read(path).decode("utf-8"), str(path))
+    doc = parse_toml_bytes(_read(path), str(path))
     try:
         platform_from_mapping(doc, path.resolve().parent)
     except ConfigError as exc:
@@ -411,6 +417,11 @@ def parse_spec(doc: Mapping[str, Any], origin: str, base: Path) -> CampaignSpec:
     if top:
         raise ConfigError(f"unknown table or key {sorted(top)[0]!r} (known: campaign, image, "
                           "plants, plan)")
+    if "campaign" not in doc:  # or an empty file would run 30 default cases nobody asked for
+        raise ConfigError(("an empty spec" if not doc else "no [campaign] table") +
+                          ": a spec has at least a [campaign] table, what runs (controllers, "
+                          "experiments, seeds); [image], [plants] and [plan] have defaults "
+                          "(docs/campaigns.md)")
     campaign = _table(doc, "campaign", {"name", "controllers", "experiments", "seeds"})
     names = (*CONTROLLERS, ORACLE)
     controllers = _names(campaign.get("controllers", list(CONTROLLERS)),
@@ -449,9 +460,9 @@ def parse_spec(doc: Mapping[str, Any], origin: str, base: Path) -> CampaignSpec:
 def load_spec(path: str | Path) -> CampaignSpec:
     """Read and validate a campaign spec file (ConfigError naming the key if it is wrong)."""
     path = Path(path)
-    text = _read(path).decode("utf-8")
+    doc = parse_toml_bytes(_read(path), str(path))
     try:
-        return parse_spec(parse_toml_text(text, str(path)), str(path), path.resolve().parent)
+        return parse_spec(doc, str(path), path.resolve().parent)
     except ConfigError as exc:
         message = str(exc)
         raise ConfigError(message if message.startswith(str(path)) else f"{path}: {message}"
@@ -585,13 +596,12 @@ class CaseTable:
 
     def rewrite(self, rows: Mapping[int, Mapping[str, str]]) -> None:
         """The finished table: every row in case order (atomically replaced)."""
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with tmp.open("w", encoding="utf-8", newline="") as fh:
-            writer = csv.writer(fh, lineterminator="\n")
-            writer.writerow(self.header)
-            for index in sorted(rows):
-                writer.writerow([rows[index][c] for c in self.header])
-        tmp.replace(self.path)
+        buffer = io.StringIO(newline="")
+        writer = csv.writer(buffer, lineterminator="\n")
+        writer.writerow(self.header)
+        for index in sorted(rows):
+            writer.writerow([rows[index][c] for c in self.header])
+        write_atomically(self.path, buffer.getvalue())
 
 
 # -- running it on Dask --------------------------------------------------------------------
@@ -683,9 +693,8 @@ def open_output(spec: CampaignSpec, out_dir: Path) -> CaseTable:
             raise CampaignError(f"{out_dir} holds the results of another campaign spec (or "
                                 "another version of this one): use another --out, or remove it")
     else:
-        marker.write_text(json.dumps({"fingerprint": fingerprint, "spec": spec.origin,
-                                      "format": FORMAT_VERSION}, indent=2) + "\n",
-                          encoding="utf-8")
+        write_atomically(marker, json.dumps({"fingerprint": fingerprint, "spec": spec.origin,
+                                             "format": FORMAT_VERSION}, indent=2) + "\n")
     return CaseTable(out_dir / "cases.csv", spec.header)
 
 
@@ -697,10 +706,7 @@ def _load_prepared(directory: Path, key: str) -> dict[str, Any] | None:
 
 
 def _save_prepared(directory: Path, key: str, prepared: Mapping[str, Any]) -> None:
-    directory.mkdir(parents=True, exist_ok=True)
-    tmp = directory / f"{key}.fcpimg.tmp"
-    tmp.write_bytes(prepared["image"])
-    tmp.replace(directory / f"{key}.fcpimg")
+    write_atomically(directory / f"{key}.fcpimg", prepared["image"])
     write_json(str(directory / f"{key}.json"), dict(prepared["info"]))
 
 

@@ -140,6 +140,22 @@ def test_the_cli_refuses_a_bad_spec_in_one_line(tmp_path: Path, capsys) -> None:
     assert main(["campaign", str(_spec(tmp_path)), "--workers", "0"]) == EXIT_USAGE
 
 
+@pytest.mark.parametrize("content", ["", "# nothing but a comment\n",
+                                     '[plants]\nplatforms = ["reference"]\n'])
+def test_a_spec_without_its_campaign_table_runs_nothing(tmp_path: Path, capsys,
+                                                        content: str) -> None:
+    """An empty spec ran 30 cases of defaults nobody asked for."""
+    path = tmp_path / "spec.toml"
+    path.write_text(content, encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"a spec has at least a \[campaign\] table"):
+        load_spec(path)
+    assert main(["campaign", str(path), "--out", str(tmp_path / "out")]) == EXIT_USAGE
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {path}: ") and err.count("\n") == 1
+    assert ("an empty spec" if "plants" not in content else "no [campaign] table") in err
+    assert "docs/campaigns.md" in err and not (tmp_path / "out").exists()
+
+
 # -- what runs on a worker -----------------------------------------------------------------
 def test_a_case_is_a_pure_function_of_its_spec(tmp_path: Path) -> None:
     spec = load_spec(_spec(tmp_path))
@@ -234,6 +250,25 @@ def test_the_table_keeps_whole_rows_and_the_last_of_a_case(tmp_path: Path) -> No
         "case,value,error", "0,2.5,", '1,,"ValueError: a, b"']
     with pytest.raises(ValueError, match="columns"):
         CaseTable(table.path, ["case", "other", "error"]).load()
+
+
+def test_the_table_and_the_images_are_not_written_through_planted_links(
+        tmp_path: Path) -> None:
+    from host.campaign import _save_prepared
+
+    victim = tmp_path / "victim"
+    victim.write_text("precious\n")
+    out = tmp_path / "out"
+    (out / "images").mkdir(parents=True)
+    for planted in (out / "cases.csv.tmp", out / "images" / "shared.fcpimg.tmp"):
+        planted.symlink_to(victim)  # the fixed names the writes once went through
+    table = CaseTable(out / "cases.csv", ["case", "value", "error"])
+    table.rewrite({0: {"case": "0", "value": "1.5", "error": ""}})
+    _save_prepared(out / "images", "shared", {"image": b"\x01\x02", "info": {"source": "x"}})
+    assert victim.read_text() == "precious\n"
+    assert table.path.read_text(encoding="utf-8") == "case,value,error\n0,1.5,\n"
+    assert (out / "images" / "shared.fcpimg").read_bytes() == b"\x01\x02"
+    assert {p.name for p in out.iterdir()} == {"cases.csv", "cases.csv.tmp", "images"}
 
 
 def test_quantiles_stay_never_where_they_touch_never() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import pytest
@@ -151,13 +152,55 @@ def test_sim_standalone_run_reports_json(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("argv,message", [
     (["sim"], "nothing to serve"),
-    (["sim", "--node", "0", "--duration", "1"], "node ids are 1..127"),
+    (["sim", "--node", "0", "--duration", "1"], "expected an integer 1..127"),
     (["sim", "--node", "2", "--node", "2", "--duration", "1"], "--node given twice"),
     (["sim", "--serve-socketcand", "127.0.0.1:notaport"], "is not [HOST:]PORT"),
 ])
 def test_sim_usage_errors(argv: list[str], message: str, capsys) -> None:
     assert main(argv) == EXIT_USAGE
     assert message in capsys.readouterr().err
+
+
+NOT_UTF8 = (b"[pid]\nkp = 1.0 # \xff\xfe\n", "not valid TOML (not UTF-8: byte 0xff at offset 17)")
+HUGE = b"1" + b"0" * 40
+TOO_LONG = "an integer of 41 digits is outside TOML's 64-bit integers"
+
+
+@pytest.mark.parametrize("command,content,says", [
+    (["image", "build", "-o", "x.fcpimg", "--params"], *NOT_UTF8),
+    (["image", "build", "-o", "x.fcpimg", "--params"],
+     REFERENCE_PARAMS.read_bytes().replace(b"kp = ", b"kp = " + HUGE + b" #"),
+     f"pid.kp: {TOO_LONG}"),
+    (["platform", "check", "--platform"], *NOT_UTF8),
+    (["platform", "check", "--platform"], b"[gyro]\ndelay_samples = " + HUGE + b"\n",
+     f"gyro.delay_samples: {TOO_LONG}"),
+    (["campaign", "--out", "c", "--"], *NOT_UTF8),
+    (["campaign", "--out", "c", "--"], b"[campaign]\nseeds = " + HUGE + b"\n",
+     f"campaign.seeds: {TOO_LONG}"),
+], ids=[f"{kind} {problem}" for kind in ("params", "platform", "campaign")
+       for problem in ("not UTF-8", "overflow")])
+def test_a_toml_file_that_is_not_utf8_or_overflows_is_named(
+        tmp_path: Path, capsys, monkeypatch, command: list[str], content: bytes,
+        says: str) -> None:
+    """The file name was lost (a bare codec error), or a traceback (an integer too large
+    for a float, or for a range)."""
+    monkeypatch.chdir(tmp_path)
+    bad = tmp_path / "odd.toml"
+    bad.write_bytes(content)
+    assert main([*command, str(bad)]) == EXIT_USAGE
+    message = capsys.readouterr().err
+    assert message.startswith(f"error: {bad}: ") and message.count("\n") == 1, message
+    assert says in message
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["odd.toml"]
+
+
+def test_a_value_too_large_for_the_image_names_the_params_file(tmp_path: Path,
+                                                               capsys) -> None:
+    bad = tmp_path / "p.toml"
+    bad.write_bytes(REFERENCE_PARAMS.read_bytes().replace(b"kp = ", b"kp = 1e300 #"))
+    assert main(["image", "build", "--params", str(bad), "-o", str(tmp_path / "x")]) == EXIT_USAGE
+    assert capsys.readouterr().err.startswith(f"error: {bad}: pid.kp: ")
+    assert not (tmp_path / "x").exists()
 
 
 def test_protocol_dbc_writes_a_loadable_file(tmp_path: Path) -> None:
@@ -190,13 +233,58 @@ def test_monitor_reports_state_and_rates(tmp_path: Path, fcpid_image) -> None:
     assert report["lost_ticks"] == 0 and report["emergencies"] == []
 
 
+def test_monitor_counts_and_shows_values_the_protocol_lacks(tmp_path: Path, capsys) -> None:
+    """A heartbeat with a state no drive defines (a newer drive, a faulty node) once ended
+    the watch with exit 2 and no --json: it is counted and shown as a number instead."""
+    import threading
+    import uuid
+
+    import can
+
+    from protocol.frames import EMERGENCY, HEARTBEAT, Function, can_id
+
+    channel = f"fcpid-monitor-{uuid.uuid4().hex}"
+    out = tmp_path / "monitor.json"
+    done = threading.Event()
+
+    def odd_drive() -> None:
+        with can.Bus(interface="virtual", channel=channel) as bus:
+            while not done.is_set():
+                bus.send(can.Message(arbitration_id=can_id(Function.HEARTBEAT, 1),
+                                     data=HEARTBEAT.encode(99, 7, 42, 0, 4, 3),
+                                     is_extended_id=False))
+                bus.send(can.Message(arbitration_id=can_id(Function.EMERGENCY, 1),
+                                     data=EMERGENCY.encode(0x1234, 1, 5, 0),
+                                     is_extended_id=False))
+                time.sleep(0.02)
+
+    sender = threading.Thread(target=odd_drive, daemon=True)
+    sender.start()
+    try:
+        assert main(["monitor", "-i", "virtual", "-c", channel, "--duration", "0.5",
+                     "--json", str(out)]) == 0
+    finally:
+        done.set()
+        sender.join(2)
+    report = json.loads(out.read_text())
+    assert report["heartbeat"]["state"] == 99
+    unknown = report["unknown_values"]
+    assert set(unknown) == {"HEARTBEAT.state", "HEARTBEAT.mode", "HEARTBEAT.sequencer",
+                            "EMERGENCY.error_code"}
+    assert unknown["HEARTBEAT.state"] == report["frames"]["HEARTBEAT"] > 5
+    shown = capsys.readouterr().out
+    assert "unknown 99" in shown and "unknown 7" in shown and "unknown 42" in shown
+    assert "0x1234" in shown and "unknown HEARTBEAT.state values" in shown
+
+
 # -- "Measured failures" 6 of issue 15: each a clear one-line error or correct output ---------
 def test_a_lut_of_one_point_is_a_usage_error(tmp_path: Path, capsys) -> None:
     target = tmp_path / "x.fcpimg"
     assert main(["image", "build", "--params", str(REFERENCE_PARAMS), "-o", str(target),
                  "--lut-points", "1"]) == EXIT_USAGE
     err = capsys.readouterr().err
-    assert err.strip() == "error: lut_points 1: a look-up table has 2..1025 entries"
+    assert err.strip() == ("error: fcpid image build: argument --lut-points: expected an "
+                           "integer 2..1025, got '1' (see fcpid image build --help)")
     assert not target.exists()
 
 

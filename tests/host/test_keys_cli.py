@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import stat
@@ -17,10 +18,17 @@ from host.keys import (
     load_access_secret,
     load_public_key,
     load_signing_key,
+    write_keys,
 )
 from host.params import REFERENCE_PARAMS
 from protocol.image import image_trailer, parse_image
-from protocol.signing import SignatureCheck, check_signature, fingerprint, key_hash
+from protocol.signing import (
+    SignatureCheck,
+    check_signature,
+    fingerprint,
+    key_hash,
+    signature_defect,
+)
 from tests.keys import seeded_random
 
 
@@ -56,6 +64,69 @@ def test_generate_writes_three_private_files_and_never_overwrites(tmp_path: Path
     assert {p.name: p.read_bytes() for p in keys.iterdir()} == before
 
 
+def _disk_full_at(name: str, monkeypatch) -> None:
+    """Every file created whose name holds ``name`` fails as on a full disk."""
+    real_open = os.open
+
+    def full(path, flags, *rest):
+        if name in os.fspath(path) and flags & os.O_CREAT:
+            raise OSError(errno.ENOSPC, "No space left on device", os.fspath(path))
+        return real_open(path, flags, *rest)
+
+    monkeypatch.setattr(os, "open", full)
+
+
+@pytest.mark.parametrize("existing", [False, True])
+def test_generate_writes_all_three_keys_or_none(tmp_path: Path, monkeypatch, capsys,
+                                                existing: bool) -> None:
+    """The disk fills up at the third file: the first two are gone too (a set without its
+    access secret serves nothing, and blocks the next attempt as "never overwritten")."""
+    keys = tmp_path / "keys"
+    if existing:
+        keys.mkdir()
+    _disk_full_at("access.secret", monkeypatch)
+    assert main(["keys", "generate", str(keys)]) == EXIT_USAGE
+    assert "No space left on device" in capsys.readouterr().err
+    assert keys.exists() is existing and (not existing or list(keys.iterdir()) == [])
+    monkeypatch.undo()
+    assert main(["keys", "generate", str(keys)]) == 0  # nothing left in the way
+    assert sorted(p.name for p in keys.iterdir()) == ["access.secret", "signing.key",
+                                                      "signing.pub"]
+
+
+def test_generate_never_replaces_a_key_that_appears_meanwhile(tmp_path: Path,
+                                                              monkeypatch) -> None:
+    keys = tmp_path / "keys"
+    real_link = os.link
+
+    def raced(source, target):
+        if os.fspath(target).endswith("access.secret"):  # another generate got there first
+            Path(target).write_text("theirs\n")
+        return real_link(source, target)
+
+    monkeypatch.setattr(os, "link", raced)
+    with pytest.raises(KeyFileError, match="never overwritten"):
+        write_keys(keys, KeyMaterial.generate(seeded_random(1)))
+    assert [(p.name, p.read_text()) for p in keys.iterdir()] == [("access.secret", "theirs\n")]
+
+
+def test_an_interrupted_generate_leaves_nothing(tmp_path: Path, monkeypatch) -> None:
+    keys = tmp_path / "deeper" / "keys"
+    real_link = os.link
+    calls = []
+
+    def interrupted(source, target):
+        calls.append(target)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real_link(source, target)
+
+    monkeypatch.setattr(os, "link", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        write_keys(keys, KeyMaterial.generate(seeded_random(2)))
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_fresh_keys_differ_and_seeded_ones_repeat() -> None:
     assert KeyMaterial.generate().access_secret != KeyMaterial.generate().access_secret
     a, b = KeyMaterial.generate(seeded_random(4)), KeyMaterial.generate(seeded_random(4))
@@ -86,6 +157,44 @@ def test_sign_then_inspect_shows_the_key(keys: Path, unsigned: Path, tmp_path: P
     assert main(["image", "sign", str(unsigned), "--key", str(keys / "signing.key"),
                  "-o", str(again)]) == 0
     assert again.read_bytes()[:unsigned.stat().st_size] == unsigned.read_bytes()
+
+
+@pytest.mark.parametrize("damage,says", [
+    (lambda sig: sig[:32] + bytes(31) + b"\xf0", "S half is not below the group order"),
+    (lambda sig: b"\xff" * 31 + b"\x7f" + sig[32:], "R half is not a canonical point"),
+    (lambda sig: (2).to_bytes(32, "little") + sig[32:], "R half is not a point of the curve"),
+])
+def test_inspect_without_a_key_shows_a_damaged_signature_as_damaged(
+        keys: Path, unsigned: Path, tmp_path: Path, capsys, damage, says: str) -> None:
+    """Without --verify, a signature no key can verify was shown as "Ed25519, key ..." as
+    if it were fine; what can be told without the key is said, and that it was not
+    verified."""
+    signed = tmp_path / "signed.fcpimg"
+    assert main(["image", "sign", str(unsigned), "--key", str(keys / "signing.key"),
+                 "-o", str(signed)]) == 0
+    data = signed.read_bytes()
+    trailer = image_trailer(data)
+    damaged = tmp_path / "damaged.fcpimg"
+    damaged.write_bytes(data[:-64] + damage(trailer.signature))
+    public = load_public_key(keys / "signing.pub")
+    assert check_signature(damaged.read_bytes(), public) is SignatureCheck.INVALID  # the truth
+    capsys.readouterr()
+    report = tmp_path / "inspect.json"
+    assert main(["image", "inspect", str(damaged), "--json", str(report)]) == 0
+    shown = capsys.readouterr().out
+    assert "damaged" in shown and says in shown and "every drive refuses it" in shown
+    assert says in json.loads(report.read_text())["signature"]["defect"]
+    assert main(["image", "inspect", str(signed), "--json", str(report)]) == 0
+    shown = capsys.readouterr().out
+    assert "not verified" in shown and "--verify" in shown and "damaged" not in shown
+    assert json.loads(report.read_text())["signature"]["defect"] is None
+
+
+def test_the_form_check_passes_every_genuine_signature() -> None:
+    from tests.keys import SIGNING_KEY
+
+    for n in range(64):
+        assert signature_defect(SIGNING_KEY.sign(bytes([n]) * n)) is None, n
 
 
 def test_inspect_verify_refuses_other_keys_and_unsigned_images(keys: Path, unsigned: Path,
@@ -155,9 +264,7 @@ def test_the_key_directory_comes_from_the_option_or_the_environment(
 def test_no_secret_on_the_command_line(capsys) -> None:
     for argv in (["flash", "x.fcpimg", "--secret", "s", "-i", "virtual"],
                  ["experiment", "square", "--secret", "s"]):
-        with pytest.raises(SystemExit) as exc:
-            main(argv)
-        assert exc.value.code == 2
+        assert main(argv) == EXIT_USAGE
     assert "unrecognized arguments: --secret" in capsys.readouterr().err
 
 
