@@ -69,6 +69,7 @@ TRACE_COLUMNS = (
     "t_s", "mode", "ref_raw", "gyro_rad_s", "speed_rad_s", "relative_speed_rad_s",
     "inertial_angle_rad", "relative_angle_rad", "base_angle_rad", "r_rad_s", "cmd_nm",
     "ff_nm", "u_pid_nm", "motor_torque_nm", "friction_nm", "static_active", "encoder_counts",
+    "observer_nm",
 )
 """Columns of a recorded trace (units in the names)."""
 
@@ -171,7 +172,7 @@ class CoSimulation:
                         plant.theta_l, plant.relative_angle(), plant.base.angle(t - delay),
                         ctl.r_q31 * q31_to_rad_s, cmd * q15_to_nm, ctl.ff_q15 * q15_to_nm,
                         ctl.u_pid_q31 * q31_to_nm, plant.torque_nm, plant.friction_nm,
-                        int(ctl.static_active), counts))
+                        int(ctl.static_active), counts, ctl.obs_q31 * q31_to_nm))
             advance(rest)
             if self.realtime:
                 deadline = wall_start + (i + 1) * period

@@ -39,6 +39,8 @@ class TickEngine(Protocol):
     theta: int
     r_q31: int
     ff_q15: int
+    obs_q31: int
+    """The friction observer's estimate added to the command (Q31 torque; 0 without)."""
     u_pid_q31: int
     static_active: Any
     cmd_q15: int

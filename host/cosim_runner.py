@@ -79,8 +79,11 @@ class CosimSequenceRunner:
             return trace[name][:count]
 
         counts = column("encoder_counts")
+        # the friction compensation as telemetry A carries it: look-up plus observer
+        compensation = column("ff_nm") + column("observer_nm")
         return RunTrace(reference_rad_s=column("r_rad_s"), measured_rad_s=column("gyro_rad_s"),
-                        command_nm=column("cmd_nm"), feedforward_nm=column("ff_nm"),
+                        command_nm=column("cmd_nm"), feedforward_nm=compensation,
+                        friction_nm=column("friction_nm"),
                         period_s=scal.period_s, inertial_angle_rad=column("inertial_angle_rad"),
                         base_angle_rad=column("base_angle_rad"),
                         encoder_counts=(counts - counts[0]).astype(np.int64))

@@ -29,15 +29,17 @@ import can
 from firmware_sim.flash import Flash
 from firmware_sim.platform.config import PlatformConfig
 from host.client import DriveClient, DriveError
+from host.cosim_runner import CosimSequenceRunner
 from host.embedded import CLIENT_TIMEOUT_S, EmbeddedEmulator
+from host.experiments import square_segments
 from host.flash import await_confirmation, flash_image
 from host.identify import IdentifyOptions, identify
 from host.identify_report import identification_truth, params_toml, public_report
 from host.image_builder import build_controller_image
 from host.jsonio import write_atomically, write_json
 from host.params import ControllerParams, params_from_mapping
-from host.report import report_html, report_markdown, write_plots
-from host.sequence import Rig, detect_rig
+from host.report import plot_friction_estimate, report_html, report_markdown, write_plots
+from host.sequence import Rig, RunTrace, detect_rig
 from host.study import CONTROLLERS, EXPERIMENTS, ORACLE, DriveLab, Plan, result_key
 from host.tune import tune_drive
 from host.tuning import BISECTION_STEPS
@@ -159,12 +161,29 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
     document = {key: document[key] for key in ("tuning", "identification", *EXPERIMENTS,
                                                "flash", "seed", "sim_time_s")}
     plots = write_plots(traces, out_dir)
+    if bus is None:
+        plots.append(plot_friction_estimate(
+            observer_friction_run(params, platform, options), result_key(OBSERVER_PRESET),
+            out_dir / f"friction_estimate_{result_key(OBSERVER_PRESET)}.png"))
     document["elapsed_s"] = time.monotonic() - start
     markdown = report_markdown(document, plots)
     write_atomically(out_dir / "report.md", markdown)
     write_atomically(out_dir / "report.html", report_html(markdown, out_dir))
     say("done", 1.0)
     return document
+
+
+OBSERVER_PRESET = "fcpid-observer"
+
+
+def observer_friction_run(params: ControllerParams, platform: PlatformConfig,
+                          options: DemoOptions) -> RunTrace:
+    """Exp. 1 with the observer preset on the co-simulation of the demo's platform: the same
+    image and tick the drive runs, with the plant's friction recorded (the emulator's truth,
+    which no drive sends), for the plot of the estimate beside it."""
+    image = build_controller_image(params.with_features(CONTROLLERS[OBSERVER_PRESET]))
+    segments, _ = square_segments(image.header.scalings, options.plan.square_periods)
+    return CosimSequenceRunner(image, platform, seed=options.seed).run(segments)
 
 
 Signer = Callable[[bytes], bytes]

@@ -9,9 +9,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
+from host.observer_design import estimate_bound_nm, kalman_gain, observer_model
 from host.params import ControllerParams
 from protocol.image import FeatureFlag, FrictionParams
 from protocol.modes import ControlMode
+from protocol.scaling import Scalings
 
 
 @dataclass(frozen=True)
@@ -132,6 +136,13 @@ class FloatFcpid:
         self.gq_beta = 1.0 - math.exp(-2.0 * math.pi * params.loop_bandwidth_hz * self.period)
         anti_windup = bool(self.flags & FeatureFlag.ANTI_WINDUP)
         self.i_limit = params.torque_limit_nm if anti_windup else params.torque_fs_nm
+        self.observer = None
+        if self.flags & FeatureFlag.OBSERVER:
+            scalings = Scalings(speed_fs_rad_s=params.speed_fs_rad_s,
+                                torque_fs_nm=params.torque_fs_nm, period_s=self.period)
+            model = observer_model(params.observer, scalings)
+            self.observer = (model, kalman_gain(model, params.observer, scalings),
+                             estimate_bound_nm(params))
         self.theta = 0.0
         self.reset()
 
@@ -152,6 +163,28 @@ class FloatFcpid:
         self.u_g = 0.0
         self.u_pid = 0.0
         self.cmd = 0.0
+        self.obs_x = np.zeros(len(self.observer[0].names)) if self.observer else np.zeros(0)
+        self.obs_u_prev = 0.0
+        self.obs = 0.0
+
+    def _observer_correct(self, w: float) -> float:
+        """The float observer's correction (normalised units, as the image's); returns the
+        clamped estimate in N·m."""
+        model, gain, bound = self.observer
+        y = w / self.p.speed_fs_rad_s
+        if not self.primed:
+            self.obs_x = np.array([y if model.start_mask >> i & 1 else 0.0
+                                   for i in range(len(model.names))])
+            self.obs_u_prev = 0.0
+        self.obs_x = self.obs_x + gain * (y - self.obs_x[model.measured])
+        return min(max(self.obs_x[model.disturbance] * self.p.torque_fs_nm, -bound), bound)
+
+    def _observer_predict(self, u_model_nm: float) -> None:
+        model = self.observer[0]
+        u = u_model_nm / self.p.torque_fs_nm
+        self.obs_x = model.phi @ self.obs_x + model.gamma_prev * self.obs_u_prev \
+            + model.gamma_new * u
+        self.obs_u_prev = u
 
     def alpha_i(self, e_abs: float) -> float:
         """Eq 14 with the erratum fixed (|e|)."""
@@ -200,7 +233,8 @@ class FloatFcpid:
         e = min(max(r - w, -fs_w), fs_w)
         u_p = min(max(p.kp * e, -fs_t), fs_t)
         alpha = self.alpha_i(abs(e)) if self.flags & FeatureFlag.VARIABLE_INTEGRAL else 1.0
-        inc = p.ki * self.period * alpha * e
+        ki = 0.0 if self.observer else p.ki  # the observer's estimate is the integral action
+        inc = ki * self.period * alpha * e
         integ = min(max(self.integ + inc, -self.i_limit), self.i_limit)
         de = min(max(e - self.e_prev, -fs_w), fs_w)
         v = min(max(p.kd / self.period * de, -fs_t), fs_t)
@@ -216,6 +250,7 @@ class FloatFcpid:
                 u_g = tg - math.copysign(p.a_g, tg)
         lim = p.torque_limit_nm
         u_pid = min(max(u_p + integ + u_d - u_g, -lim), lim)
+        obs = self._observer_correct(w) if self.observer else 0.0
         ff_ref = ref if mode == ControlMode.POSITION else r
         direct = self.flags & FeatureFlag.BASE_DIRECT and self.flags & FeatureFlag.BASE_RELATIVE
         if self.flags & FeatureFlag.BASE_RELATIVE and not direct:
@@ -254,14 +289,17 @@ class FloatFcpid:
         else:
             self.static_active = False
         self.ref_sign = sign
-        u_raw = u_pid + ff
+        u_raw = u_pid + ff + obs
         u = min(max(u_raw, -lim), lim)
         if self.flags & FeatureFlag.ANTI_WINDUP and (
             (u_raw > lim and inc > 0) or (u_raw < -lim and inc < 0)
         ):
             integ = self.integ
             u_pid = min(max(u_p + integ + u_d - u_g, -lim), lim)
-            u = min(max(u_pid + ff, -lim), lim)
+            u = min(max(u_pid + ff + obs, -lim), lim)
+        if self.observer:
+            self._observer_predict(u - ff)
+        self.obs = obs
         self.integ = integ
         self.u_d = u_d
         self.e_prev = e

@@ -18,7 +18,13 @@ from firmware_sim.controller import (
 )
 from host.design import SegmentFrictionModel
 from host.params import ParamsError
-from protocol.image import ControllerImage, FeatureFlag, image_trailer, parse_image
+from protocol.image import (
+    OBSERVER_MAX_STATES,
+    ControllerImage,
+    FeatureFlag,
+    image_trailer,
+    parse_image,
+)
 from protocol.scaling import GAIN_FRAC_BITS, Q31_FRAC_BITS, TICK_FRAC_BITS, dequantize
 
 STATIC_GRID_POINTS = 101
@@ -162,10 +168,33 @@ def image_report(image: ControllerImage, t_yh_s: float | None = None) -> dict[st
             "t_yh_min_s": dequantize(c.t_yh_min_q16, TICK_FRAC_BITS) * period,
             "t_yh_max_s": dequantize(c.t_yh_max_q16, TICK_FRAC_BITS) * period,
         },
+        "observer": observer_report(image),
         "feedforward": feedforward_curves(image),
         "raw": {**{k: v for k, v in vars(c).items() if isinstance(v, int)},
                 **{f"{label}.{k}": v for label in ("cw", "ccw")
                    for k, v in vars(getattr(c, label)).items()}},
+    }
+
+
+def observer_report(image: ControllerImage) -> dict[str, Any]:
+    """The observer section as the tick runs it: its design values (SI), its layout, the
+    estimate's clamp (N·m), and the dequantised model and gain (the states' normalised units:
+    speeds of full-scale speed, torques of full-scale torque, the friction's rate per tick;
+    docs/controller.md, "The friction observer"); ``states`` 0 when the image has none."""
+    o, d = image.observer, image.design.observer
+    n, m = o.states, OBSERVER_MAX_STATES
+
+    def q23(values: tuple[int, ...]) -> list[float]:
+        return [dequantize(v, GAIN_FRAC_BITS) for v in values[:n]]
+
+    return {
+        "states": n, "measured_state": o.measured, "disturbance_state": o.disturbance,
+        "start_mask": o.start_mask,
+        "bound_nm": image.header.scalings.torque_from_q31(o.bound_q31),
+        "design": dict(vars(d)),
+        "phi": [q23(o.phi_q23[i * m:i * m + n]) for i in range(n)],
+        "gamma_prev": q23(o.gamma_prev_q23), "gamma_new": q23(o.gamma_new_q23),
+        "gain": q23(o.gain_q23),
     }
 
 

@@ -26,7 +26,7 @@ from host.sequence import RunTrace
 
 ARCSEC_PER_RAD = 180.0 / math.pi * 3600.0
 LABELS = {"pid": "PID", "fcpid": "FCPID", "fcpid_presliding": "FCPID + pre-sliding",
-          "oracle": "oracle (bound)"}
+          "fcpid_observer": "FCPID + observer", "oracle": "oracle (bound)"}
 """Every controller a report can show, in table order; the bound last."""
 BOUND = "oracle"
 """The emulator's oracle compensation: reported beside the controllers, never ranked."""
@@ -179,6 +179,31 @@ def plot_square(run: RunTrace, controller: str, path: Path) -> Path:
     band_ax.set_title("(c) the same half-period at the scale of the ±0.05 °/s band")
     zoom.legend(loc="lower right")
     band_ax.legend(loc="lower right", fontsize=8)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_friction_estimate(run: RunTrace, controller: str, path: Path) -> Path:
+    """The controller's friction compensation (look-up feed-forward plus the observer's
+    estimate, as telemetry A carries it) beside the plant's true friction, which only the
+    emulator knows (a co-simulated run): the whole square wave and one reversal."""
+    if run.friction_nm is None:
+        raise ValueError("the true friction is known only on a co-simulated run")
+    t = run.t_s
+    fig, (ax, zoom) = plt.subplots(2, 1, figsize=(9, 6.5), constrained_layout=True)
+    for a in (ax, zoom):
+        a.plot(t, run.friction_nm, lw=0.8, color="tab:red", label="true friction (emulator)")
+        a.plot(t, run.feedforward_nm, lw=0.8, color="tab:blue",
+               label="compensation (feed-forward + estimate)")
+        a.set_xlabel("time (s)")
+        a.set_ylabel("torque (N·m)")
+        a.grid(alpha=0.3)
+    ax.set_title(f"(a) {LABELS[controller]}: friction and its compensation, Exp. 1")
+    ax.legend(loc="upper right", fontsize=8)
+    edge = 2 * ex.SQUARE_PERIOD_S
+    zoom.set_xlim(edge - 0.01, edge + 0.06)
+    zoom.set_title("(b) one reversal: the pre-sliding spring and the estimate")
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

@@ -50,6 +50,9 @@ class RunTrace:
     base_angle_rad: np.ndarray | None = None
     encoder_counts: np.ndarray | None = None
     """The encoder reading each tick used, unwrapped (counts; None unless telemetry D ran)."""
+    friction_nm: np.ndarray | None = None
+    """The plant's friction torque each tick: the emulator's truth, which only the
+    co-simulation records (None over a bus)."""
 
     def __len__(self) -> int:
         return len(self.measured_rad_s)

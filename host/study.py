@@ -59,6 +59,7 @@ ABLATIONS: dict[str, FeatureFlag] = {
     "incomplete derivative": FeatureFlag.INCOMPLETE_DERIVATIVE,
     "acceleration feedback": FeatureFlag.ACCEL_FEEDBACK,
     "base-relative feed-forward speed": FeatureFlag.BASE_RELATIVE,
+    "friction observer": FeatureFlag.OBSERVER,
 }
 """FCPID with each addition removed in turn (removing the feed-forward removes the static
 zone and the base-relative speed with it: both act only through it)."""
@@ -193,8 +194,8 @@ class DriveLab:
         return self.run(experiment, features, oracle)
 
     def ablation(self, experiment: str, preset: str = "fcpid") -> dict[str, dict[str, Any]]:
-        """A preset (``fcpid`` or ``fcpid-presliding``), then the preset with each of its
-        additions removed in turn (the rows of ABLATIONS it has)."""
+        """A preset (``fcpid``, ``fcpid-presliding`` or ``fcpid-observer``), then the preset
+        with each of its additions removed in turn (the rows of ABLATIONS it has)."""
         features = CONTROLLERS[preset]
         rows = {}
         for name, flag in ((f"none ({preset})", FeatureFlag(0)), *ABLATIONS.items()):

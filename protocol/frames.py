@@ -251,7 +251,8 @@ SETPOINT = FrameSpec("SETPOINT", Function.SETPOINT, (
 TELEMETRY_A = FrameSpec("TELEMETRY_A", Function.TELEMETRY_A, (
     Field("tick", Int16ul, 1, "", "drive tick counter (low 16 bits)"),
     Field("reference", Int32sl, SPEED_LSB_RAD_S, "rad/s", "speed reference r"),
-    Field("feedforward", Int16sl, TERM_LSB_NM, "N*m", "friction feed-forward"),
+    Field("feedforward", Int16sl, TERM_LSB_NM, "N*m",
+          "friction compensation: the look-up feed-forward plus the observer's estimate"),
 ), "Telemetry 1/4: reference and feed-forward", "drive", "T × divider")
 
 TELEMETRY_B = FrameSpec("TELEMETRY_B", Function.TELEMETRY_B, (

@@ -372,7 +372,8 @@ class DriveNode:
             tel_ids = self._telemetry_ids
             if mask & 0x01:
                 self.transmit(tel_ids[0], fr.TELEMETRY_A.encode(
-                    t16, s.q31_to_speed(ctl.r_q31), s.q15_to_term(ctl.ff_q15)), slot)
+                    t16, s.q31_to_speed(ctl.r_q31),
+                    s.q31_to_term((ctl.ff_q15 << 16) + ctl.obs_q31)), slot)
             if mask & 0x02:
                 self.transmit(tel_ids[1], fr.TELEMETRY_B.encode(
                     t16, s.q31_to_speed(gyro_q31), s.q15_to_term(cmd)), slot)

@@ -24,6 +24,9 @@ from host.cli.common import (
 from host.jsonio import write_json
 from host.params import REFERENCE_PARAMS
 
+ABLATION_PRESETS = ("fcpid", "fcpid-presliding", "fcpid-observer")
+"""The presets ``--ablation`` takes apart (the PID baseline has nothing to remove)."""
+
 if TYPE_CHECKING:
     from host.study import DriveLab
 
@@ -97,9 +100,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         lab = _lab(args, stack)
         lab.progress = lambda text: progress.update(task, description=text)
         if args.ablation:
-            if args.controller not in ("fcpid", "fcpid-presliding"):
-                raise ValueError("--ablation removes FCPID's additions: use it with "
-                                 "--controller fcpid or fcpid-presliding")
+            if args.controller not in ABLATION_PRESETS:
+                raise ValueError("--ablation removes a preset's additions: use it with "
+                                 "--controller " + ", ".join(ABLATION_PRESETS))
             document["ablation"] = lab.ablation(args.experiment, args.controller)
         else:
             figures, trace = lab.run(args.experiment, features, oracle)
@@ -132,8 +135,9 @@ def add_experiment_parser(verbs: argparse._SubParsersAction) -> None:
     experiment.add_argument("--controller", choices=(*CONTROLLER_NAMES, "oracle"),
                             default="fcpid",
                             help="the image's controller: the paper's FCPID, its PID baseline "
-                                 "(eq 13), or FCPID with the pre-sliding feed-forward "
-                                 "(fcpid-presliding); oracle: the PID baseline plus the "
+                                 "(eq 13), FCPID with the pre-sliding feed-forward "
+                                 "(fcpid-presliding), or the friction observer "
+                                 "(fcpid-observer); oracle: the PID baseline plus the "
                                  "plant's own friction of the previous period, the bound for "
                                  "any compensation (the emulator's rig only)")
     experiment.add_argument("--image", help="controller image (embedded: run it; on a bus: "
@@ -142,7 +146,8 @@ def add_experiment_parser(verbs: argparse._SubParsersAction) -> None:
     experiment.add_argument("--params", default=str(REFERENCE_PARAMS),
                             help="params TOML for the default image")
     experiment.add_argument("--ablation", action="store_true",
-                            help="the --controller preset (fcpid or fcpid-presliding) with "
+                            help="the --controller preset (fcpid, fcpid-presliding or "
+                                 "fcpid-observer) with "
                                  "each addition removed in turn (a table). Friction drift, "
                                  "seeds and plants: fcpid campaign")
     experiment.add_argument("--seed", type=seed, default=1, help="noise seed of the runs")

@@ -88,6 +88,20 @@ def _print_report(report: dict[str, Any]) -> None:
     for k, v in report["controller"].items():
         c.add_row(k, f"{v:.6g}")
     out.print(c)
+    o = report["observer"]
+    if o["states"]:
+        names = ", ".join(f"{k} {v:.6g}" for k, v in o["design"].items())
+        table = Table(title=f"friction observer: {o['states']} states, the gyro reads state "
+                      f"{o['measured_state']}, the estimate is state {o['disturbance_state']} "
+                      f"(clamped to ±{o['bound_nm']:.4g} N·m); designed for {names}")
+        for col in ("state", *(f"phi·x{j}" for j in range(o["states"])), "gamma prev",
+                    "gamma new", "gain"):
+            table.add_column(col)
+        for i in range(o["states"]):
+            table.add_row(str(i), *(f"{v:.6g}" for v in o["phi"][i]),
+                          f"{o['gamma_prev'][i]:.6g}", f"{o['gamma_new'][i]:.6g}",
+                          f"{o['gain'][i]:.6g}")
+        out.print(table)
 
 
 def cmd_image_inspect(args: argparse.Namespace) -> int:

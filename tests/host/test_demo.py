@@ -17,7 +17,7 @@ from host.report import best, comparison_header, comparison_rows, comparison_tab
 from host.sequence import Rig
 from host.study import CONTROLLERS, DriveLab, Plan
 
-RESULT_KEYS = ("pid", "fcpid", "fcpid_presliding", "oracle")
+RESULT_KEYS = ("pid", "fcpid", "fcpid_presliding", "fcpid_observer", "oracle")
 """The demo's controllers and the bound, by JSON key."""
 CONTRACT = {
     "square": ("steady_state_error_deg_s", "response_time_ms", "overshoot_pct"),
