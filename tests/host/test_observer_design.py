@@ -1,0 +1,175 @@
+"""The observer's float design (host/observer_design.py): the discrete models, the Kalman
+gain, the quantised section, the loop margins and the rule for the process noise."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from host.image_builder import build_controller_image, quantized_header
+from host.observer_design import (
+    PROCESS_NOISE_GRID,
+    choose_process_noise,
+    estimate_bound_nm,
+    kalman_gain,
+    loop_margins,
+    observer_coefficients,
+    observer_model,
+)
+from host.params import ControllerParams, ParamsError, params_from_mapping, params_to_toml
+from protocol.image import OBSERVER_MAX_STATES, FeatureFlag, parse_image
+from protocol.tomlschema import parse_toml_text
+
+
+def scalings(params: ControllerParams):
+    return quantized_header(params).scalings
+
+
+def test_the_forward_model_is_the_rigid_axis_and_the_gyro_lag(reference_params) -> None:
+    o = reference_params.observer
+    s = scalings(reference_params)
+    m = observer_model(o, s)
+    assert m.names == ("w", "g", "f", "r")
+    k = s.torque_fs_nm / (o.inertia_kg_m2 * s.speed_fs_rad_s) * s.period_s
+    lag = math.exp(-2 * math.pi * o.gyro_bandwidth_hz * s.period_s)
+    assert m.phi[0, 2] == pytest.approx(-k) and m.gamma_new[0] == pytest.approx(k)
+    assert m.phi[1, 1] == pytest.approx(lag) and m.phi[1, 0] == pytest.approx(1 - lag)
+    assert m.phi[2, 3] == 1.0 and m.measured == 1 and m.disturbance == 2
+    assert m.start_mask == 0b0011
+
+
+def test_the_zoh_model_holds_the_old_command_for_the_actuation_delay(reference_params
+                                                                     ) -> None:
+    """A unit command held for a period moves the speed as k·(T − delay) at once and k·delay
+    one period later (the motor's lag shifts it a little later still), k·T in all."""
+    o = replace(reference_params.observer, model="zoh", motor_bandwidth_hz=0.0)
+    s = scalings(reference_params)
+    m = observer_model(o, s)
+    k = s.torque_fs_nm / (o.inertia_kg_m2 * s.speed_fs_rad_s)
+    assert m.gamma_new[0] == pytest.approx(k * (s.period_s - o.actuation_delay_s))
+    assert m.gamma_prev[0] == pytest.approx(k * o.actuation_delay_s)
+    with_motor = observer_model(replace(o, motor_bandwidth_hz=800.0), s)
+    assert with_motor.names == ("w", "g", "m", "f", "r")
+    assert with_motor.gamma_new[0] < m.gamma_new[0]
+
+
+@pytest.mark.parametrize("delay", [0, 1, 2])
+def test_a_gyro_delay_is_a_delay_line_the_gyro_reads_the_end_of(reference_params,
+                                                                 delay: int) -> None:
+    o = replace(reference_params.observer, gyro_delay_samples=delay)
+    m = observer_model(o, scalings(reference_params))
+    assert len(m.names) == 4 + delay
+    assert m.measured == (1 if delay == 0 else len(m.names) - 1)
+    assert bin(m.start_mask).count("1") == 2 + delay
+
+
+def test_too_many_states_are_refused_by_name(reference_params) -> None:
+    o = replace(reference_params.observer, model="zoh", gyro_delay_samples=2)
+    with pytest.raises(ParamsError, match="gyro_delay_samples"):
+        observer_model(o, scalings(reference_params))
+
+
+@settings(max_examples=30, deadline=None)
+@given(inertia=st.floats(0.003, 0.05), gyro_hz=st.floats(30.0, 200.0),
+       q=st.sampled_from(PROCESS_NOISE_GRID), delay=st.integers(0, 2))
+def test_the_kalman_gain_makes_the_estimation_error_decay(reference_params, inertia: float,
+                                                          gyro_hz: float, q: float,
+                                                          delay: int) -> None:
+    o = replace(reference_params.observer, inertia_kg_m2=inertia, gyro_bandwidth_hz=gyro_hz,
+                process_noise=q, gyro_delay_samples=delay)
+    s = scalings(reference_params)
+    m = observer_model(o, s)
+    gain = kalman_gain(m, o, s)
+    error_dynamics = m.phi @ (np.eye(len(gain)) - np.outer(gain, m.c))
+    assert max(abs(np.linalg.eigvals(error_dynamics))) < 1.0
+
+
+def test_the_section_is_the_quantised_design(reference_params) -> None:
+    s = scalings(reference_params)
+    coefficients, design = observer_coefficients(reference_params, s)
+    m = observer_model(reference_params.observer, s)
+    gain = kalman_gain(m, reference_params.observer, s)
+    n = len(m.names)
+    assert coefficients.states == n
+    for i in range(n):
+        assert coefficients.gain_q23[i] == round(gain[i] * 2 ** 23)
+        for j in range(n):
+            assert coefficients.phi_q23[i * OBSERVER_MAX_STATES + j] == \
+                round(m.phi[i, j] * 2 ** 23)
+    assert design.inertia_kg_m2 == reference_params.observer.inertia_kg_m2
+    bound = estimate_bound_nm(reference_params)
+    assert bound == pytest.approx(1.25 * 0.359)  # ccw f_max above f_k + m_v at the limit
+    assert abs(coefficients.bound_q31 / 2 ** 31 * s.torque_fs_nm - bound) < 1e-9
+    image = build_controller_image(reference_params)
+    assert parse_image(image.to_bytes()).observer == coefficients
+
+
+def test_a_coefficient_beyond_q8_23_is_refused_by_name(reference_params) -> None:
+    tiny = replace(reference_params, observer=replace(reference_params.observer,
+                                                      inertia_kg_m2=1e-7))
+    with pytest.raises(ParamsError, match="observer"):
+        build_controller_image(tiny)
+
+
+def test_margins_without_and_with_the_observer(reference_params) -> None:
+    """The linear loop as the co-simulation shows it: the tuned PID alone has ample margins;
+    the observer's loop is stable, and it loses stability where the co-simulation does (the
+    process noise far too high, or the inertia far off)."""
+    tuned = replace(reference_params, **TUNED)
+    p = tuned.with_features(FeatureFlag.OBSERVER)
+    s = scalings(p)
+    pid = loop_margins(tuned.with_features(FeatureFlag(0)), s, observer=False)
+    assert pid.stable and pid.gain_margin_db > 4.0 and pid.phase_margin_deg > 30.0
+    assert loop_margins(p, s, True, 1e4).stable
+    assert not loop_margins(p, s, True, 1e6).stable
+    assert not loop_margins(p, s, True, 1e4, inertia_scale=2.0).stable
+
+
+def test_an_untuned_loop_has_no_process_noise_to_offer(reference_params) -> None:
+    p = reference_params.with_features(FeatureFlag.OBSERVER)  # Table 1's placeholder gains
+    with pytest.raises(ParamsError, match="inertia"):
+        choose_process_noise(p, scalings(p))
+
+
+TUNED = {"kp": 3.418, "ki": 581.8, "kd": 0.01339, "t_f": 0.000392}
+"""The reference axis's gains as ``fcpid tune`` finds them (docs/identification.md)."""
+
+
+def test_the_rule_steps_back_from_the_stability_edge(reference_params) -> None:
+    p = replace(reference_params, **TUNED).with_features(FeatureFlag.OBSERVER)
+    s = scalings(p)
+    q = choose_process_noise(p, s)
+    assert q in PROCESS_NOISE_GRID
+    above = PROCESS_NOISE_GRID[PROCESS_NOISE_GRID.index(q) + 1]
+    scales = (1 / 1.3, 1.0, 1 / 0.7)
+    assert all(loop_margins(p, s, True, q, k).stable for k in scales)
+    assert all(loop_margins(p, s, True, above, k).stable for k in scales)  # the edge
+    beyond = PROCESS_NOISE_GRID[PROCESS_NOISE_GRID.index(q) + 2]
+    assert not all(loop_margins(p, s, True, beyond, k).stable for k in scales)
+
+
+def test_the_params_file_carries_the_observer_and_reads_it_back(reference_params) -> None:
+    observed = replace(reference_params, observer=replace(
+        reference_params.observer, inertia_kg_m2=0.02, gyro_bandwidth_hz=41.0,
+        gyro_delay_samples=1, process_noise=3162.0, model="zoh"))
+    text = params_to_toml(observed, "test")
+    assert params_from_mapping(parse_toml_text(text, "t.toml")) == observed
+
+
+@pytest.mark.parametrize("section,problem", [
+    ({"gyro_delay_samples": 3}, "observer.gyro_delay_samples"),
+    ({"model": "exact"}, "observer.model"),
+    ({"inertia_kg_m2": 0.0}, "observer.inertia_kg_m2"),
+    ({"actuation_delay_s": 0.002}, "observer.actuation_delay_s"),
+])
+def test_bad_observer_keys_are_named(reference_params, section: dict, problem: str) -> None:
+    text = params_to_toml(reference_params, "test")
+    doc = parse_toml_text(text, "t.toml")
+    doc["observer"].update(section)
+    with pytest.raises(ParamsError, match=problem):
+        params_from_mapping(doc)
