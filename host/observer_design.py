@@ -251,11 +251,25 @@ def _linear_map(step, n_state: int, n_in: int) -> tuple[np.ndarray, ...]:
     return a, b, c, d
 
 
+@dataclass(frozen=True)
+class OpenLoop:
+    """The speed loop broken at the torque command, one period per step: x' = A·x + B·u_in
+    + B_err·err, the controller's command u_c = C·x + D_err·err; it closes as u_in = u_c.
+    ``err``: an error added to the controller's command where it is formed (it reaches the
+    axis and the observer's model input), then one per observer state, added to its
+    prediction: where the image's rounding enters."""
+
+    a: np.ndarray
+    b: np.ndarray
+    c: np.ndarray
+    b_err: np.ndarray
+    d_err: np.ndarray
+
+
 def open_loop(params: ControllerParams, scalings: Scalings, observer: bool = True,
               process_noise: float | None = None, inertia_scale: float = 1.0,
-              plant_model: str = "zoh") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(A, B, C) of the speed loop broken at the torque command: the axis's input to the
-    controller's output, one period per step (the loop closes as u_in = C·x); the axis as
+              plant_model: str = "zoh") -> OpenLoop:
+    """The speed loop broken at the torque command (:class:`OpenLoop`); the axis as
     ``plant_model`` has it, its inertia ``inertia_scale`` times the observer's model's."""
     o = params.observer
     if process_noise is not None:
@@ -280,7 +294,8 @@ def open_loop(params: ControllerParams, scalings: Scalings, observer: bool = Tru
     # there, so no unused state sits on the unit circle
     n_c = (n_obs + 1 if observer else 0) + 1 + int(filtered) + int(not observer)
 
-    def controller(state: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def controller(state: np.ndarray, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        y, command_error, state_errors = inputs[:1], inputs[1], inputs[2:]
         rest = list(state[n_obs + 1:] if observer else state)
         e_prev = rest.pop(0)
         u_d_prev = rest.pop(0) if filtered else 0.0
@@ -295,9 +310,10 @@ def open_loop(params: ControllerParams, scalings: Scalings, observer: bool = Tru
             estimate = x[model.disturbance]
         else:
             integral = integral + ki_t * e
-        u = kp * e + u_d + integral + estimate
+        u = kp * e + u_d + integral + estimate + command_error
         if observer:
-            nxt += list(model.phi @ x + model.gamma_prev * state[n_obs] + model.gamma_new * u)
+            nxt += list(model.phi @ x + model.gamma_prev * state[n_obs] + model.gamma_new * u
+                        + state_errors)
             nxt.append(u)
         nxt.append(e)
         if filtered:
@@ -306,7 +322,7 @@ def open_loop(params: ControllerParams, scalings: Scalings, observer: bool = Tru
             nxt.append(integral)
         return np.array(nxt), np.array([u])
 
-    a_c, b_c, c_c, d_c = _linear_map(controller, n_c, 1)
+    a_c, b_c, c_c, d_c = _linear_map(controller, n_c, 2 + n_obs)
     n_p = len(keep)
     # open loop from the plant's input u_in to the controller's output; plant states plus
     # the held previous input
@@ -319,14 +335,34 @@ def open_loop(params: ControllerParams, scalings: Scalings, observer: bool = Tru
     a[n_p + 1:, :n_p] = np.outer(b_c[:, 0], p_c)
     a[n_p + 1:, n_p + 1:] = a_c
     c = np.concatenate([d_c[0, 0] * p_c, [0.0], c_c[0]])
-    return a, b, c
+    b_err = np.zeros((len(a), 1 + n_obs))
+    b_err[n_p + 1:] = b_c[:, 1:]
+    return OpenLoop(a, b, c, b_err, d_c[0, 1:])
+
+
+def command_error_gains(params: ControllerParams, scalings: Scalings,
+                        plant_model: str = "forward", horizon: int = 20_000) -> np.ndarray:
+    """How much of an error per tick reaches the command in the closed loop: the l1 norm
+    (sum over ticks of the magnitude) of the impulse response from each error input of
+    :class:`OpenLoop` (the command's, then each observer state's) to the command. An error
+    bounded by e every tick moves the command by at most gain·e."""
+    loop = open_loop(params, scalings, True, plant_model=plant_model)
+    closed = loop.a + np.outer(loop.b, loop.c)
+    inputs = loop.b_err + np.outer(loop.b, loop.d_err)
+    gains = np.abs(loop.d_err).astype(float)
+    state = inputs.copy()
+    for _ in range(horizon):
+        gains += np.abs(loop.c @ state)
+        state = closed @ state
+    return gains
 
 
 def loop_response(params: ControllerParams, scalings: Scalings, freqs_hz: np.ndarray,
                   **options: object) -> np.ndarray:
     """The loop gain L(e^{j·2π·f·T}) (negative-feedback convention: the loop closes at
     L = -1) at each of ``freqs_hz``; ``options`` as :func:`open_loop`."""
-    a, b, c = open_loop(params, scalings, **options)
+    loop = open_loop(params, scalings, **options)
+    a, b, c = loop.a, loop.b, loop.c
     t = scalings.period_s
     identity = np.eye(len(a))
     return np.array([-(c @ np.linalg.solve(np.exp(2j * math.pi * f * t) * identity - a, b))
@@ -345,9 +381,9 @@ def loop_margins(params: ControllerParams, scalings: Scalings, observer: bool = 
     crossover."""
     options = {"observer": observer, "process_noise": process_noise,
                "inertia_scale": inertia_scale, "plant_model": plant_model}
-    a, b, c = open_loop(params, scalings, **options)
+    loop = open_loop(params, scalings, **options)
     t = scalings.period_s
-    closed = a + np.outer(b, c)
+    closed = loop.a + np.outer(loop.b, loop.c)
     stable = bool(np.max(np.abs(np.linalg.eigvals(closed))) < 1.0)
     freqs = np.geomspace(0.05, 0.5 / t * 0.999, 4000)
     loop = loop_response(params, scalings, freqs, **options)

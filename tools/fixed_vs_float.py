@@ -10,6 +10,17 @@
    command difference is checked against the derived bound (docs/controller.md, "Fixed vs
    float") on ticks where both took the same discrete decisions; ticks where a threshold
    decision differs are counted and reported.
+3. The friction observer, in a closed loop: the observer preset (the reference params with
+   the gains ``fcpid tune`` recorded, docs/results/tune_reference.json) and the float design
+   model each close their own loop around the same linear axis (the observer's forward
+   model, a friction of constant and viscous parts, the same gyro noise), on Exp. 1's square
+   wave. Open-loop replay does not apply: the observer estimates what its own command does
+   not explain, so with the gyro held to recorded values a rounding difference integrates
+   without bound; in the loop the axis answers and the difference stays bounded. The derived
+   bound (:func:`observer_bound_nm`) is the closed loop's gain from an error at the command
+   (:func:`host.observer_design.command_error_gains`) times the controller's own bound, plus
+   each observer state's gain times what its coefficient quantisation and rounding add per
+   tick.
 """
 
 from __future__ import annotations
@@ -26,13 +37,24 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from dataclasses import replace  # noqa: E402
+
+import numpy as np  # noqa: E402
+
 from firmware_sim.controller import FcpidController  # noqa: E402
 from firmware_sim.vectors import TickInput, read_vector  # noqa: E402
 from host.design import FloatFcpid  # noqa: E402
+from host.image_builder import build_controller_image  # noqa: E402
+from host.observer_design import command_error_gains, observer_model  # noqa: E402
 from host.params import REFERENCE_PARAMS, ControllerParams, load_params  # noqa: E402
-from protocol.image import ControllerImage, FeatureFlag, parse_image  # noqa: E402
+from protocol.image import (  # noqa: E402
+    OBSERVER_MAX_STATES,
+    ControllerImage,
+    FeatureFlag,
+    parse_image,
+)
 from protocol.modes import ControlMode  # noqa: E402
-from protocol.scaling import TICK_FRAC_BITS  # noqa: E402
+from protocol.scaling import GAIN_FRAC_BITS, TICK_FRAC_BITS  # noqa: E402
 from tools.gen_vectors import vector_params  # noqa: E402
 
 VECTORS = ROOT / "tests" / "vectors"
@@ -187,6 +209,102 @@ def compare_controller(image: ControllerImage, params: ControllerParams,
                             + presliding_lag_nm(image))
 
 
+TUNING_RECORD = ROOT / "docs" / "results" / "tune_reference.json"
+
+
+def observer_params() -> ControllerParams:
+    """The observer preset on the reference: Table 1 with the gains ``fcpid tune`` found on
+    the reference axis (its recorded run)."""
+    tuned = json.loads(TUNING_RECORD.read_text())
+    base = load_params(REFERENCE_PARAMS)
+    return replace(base, **{k: tuned[k] for k in ("kp", "ki", "kd", "t_f", "kpos",
+                                                   "loop_bandwidth_hz")}
+                   ).with_features(FeatureFlag.fcpid_observer())
+
+
+def observer_bound_nm(image: ControllerImage, params: ControllerParams) -> dict[str, float]:
+    """The derived closed-loop bound on |command_fixed - command_float| (N·m) and its terms.
+
+    Per tick the fixed controller's command differs from the float one's by at most
+    :func:`output_bound_nm` (feed-forward, pre-sliding, PID terms and the final rounding,
+    whose error also enters the observer's model input); each observer state's prediction
+    differs by the quantisation of its coefficients times the largest value of what they
+    multiply (the speeds up to the speed limit, the friction and its rate per tick up to the
+    bound and twice the bound, the model input up to the torque limit) plus half a Q31 LSB
+    per product. The closed loop passes an error of e per tick to the command as at most
+    gain·e (:func:`command_error_gains`, in normalised units)."""
+    s = image.header.scalings
+    o = image.observer
+    m = OBSERVER_MAX_STATES
+    model = observer_model(params.observer, s)
+    n = o.states
+    speed_limit = params.speed_limit_rad_s / s.speed_fs_rad_s
+    bound = o.bound_q31 / 2 ** 31
+    largest = [{"f": bound, "r": 2 * bound}.get(name, speed_limit) for name in model.names]
+    u_max = params.torque_limit_nm / s.torque_fs_nm
+    q = 2.0 ** -GAIN_FRAC_BITS
+
+    def error(quantised: int, exact: float) -> float:
+        return abs(quantised * q - exact)
+
+    state_errors = []
+    for i in range(n):
+        e = sum(error(o.phi_q23[i * m + j], model.phi[i, j]) * largest[j] for j in range(n))
+        e += (error(o.gamma_prev_q23[i], model.gamma_prev[i])
+              + error(o.gamma_new_q23[i], model.gamma_new[i])) * u_max
+        e += (n + 3) * 0.5 * 2.0 ** -31  # the prediction's products and the correction's
+        state_errors.append(e)
+    gains = command_error_gains(params, s)
+    command = output_bound_nm(image)
+    from_states = float(np.dot(gains[1:], state_errors)) * s.torque_fs_nm
+    return {"command_error_gain": float(gains[0]), "controller_bound_nm": command,
+            "observer_states_nm": from_states, "bound_nm": gains[0] * command + from_states}
+
+
+@dataclass(frozen=True)
+class ObserverResult:
+    ticks: int
+    worst_error_nm: float
+    worst_error_lsb: float
+    bound_nm: float
+    bound_terms: dict
+
+    @property
+    def within_bound(self) -> bool:
+        return self.worst_error_nm <= self.bound_nm
+
+
+def compare_observer(image: ControllerImage, params: ControllerParams, seeds: int = 5,
+                     ticks: int = 2160) -> ObserverResult:
+    """Fixed and float, each in its own loop around the same linear axis, the same noise."""
+    s = image.header.scalings
+    o = params.observer
+    lag = math.exp(-2 * math.pi * o.gyro_bandwidth_hz * s.period_s)
+    k = s.period_s / o.inertia_kg_m2
+    lsb = s.torque_fs_nm / (1 << 15)
+    half = round(0.18 / s.period_s)
+    amplitude = math.radians(0.2)
+    worst = 0.0
+    for seed in range(seeds):
+        rng = np.random.default_rng(seed)
+        axes = [[0.0, 0.0], [0.0, 0.0]]  # (speed, gyro state) per loop
+        fixed, float_ctl = FcpidController(image), FloatFcpid(params, period_s=s.period_s)
+        for n in range(ticks):
+            ref = s.speed_to_q31(amplitude if (n // half) % 2 == 0 else -amplitude)
+            noise = rng.normal(0.0, o.gyro_noise_rad_s)
+            gyro = s.speed_to_q31(axes[0][1] + noise)
+            cmd = s.torque_from_q15(fixed.tick(gyro, ControlMode.SPEED, ref))
+            u = float_ctl.tick(s.speed_from_q31(s.speed_to_q31(axes[1][1] + noise)),
+                               ControlMode.SPEED, s.speed_from_q31(ref))
+            worst = max(worst, abs(cmd - u))
+            for axis, torque in ((axes[0], cmd), (axes[1], u)):
+                friction = 0.12 + 0.03 * axis[0]  # constant and viscous: a linear axis
+                axis[1] = lag * axis[1] + (1 - lag) * axis[0]
+                axis[0] += k * (torque - friction)
+    terms = observer_bound_nm(image, params)
+    return ObserverResult(seeds * ticks, worst, worst / lsb, terms["bound_nm"], terms)
+
+
 def vector_runs(image_name: str) -> dict[str, list[TickInput]]:
     """Inputs of the float-comparable conformance sequences of one vector image."""
     runs = {}
@@ -217,6 +335,11 @@ def main() -> int:
         entry["controller"] = {**vars(res), "within_bound": res.within_bound}
         ok &= res.within_bound
         report[name] = entry
+    params = observer_params()
+    observed = compare_observer(build_controller_image(params), params)
+    report["observer"] = {"closed_loop": {**vars(observed), "within_bound":
+                                          observed.within_bound}}
+    ok &= observed.within_bound
     text = json.dumps(report, indent=2)
     print(text)
     if args.json:

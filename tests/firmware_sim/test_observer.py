@@ -187,3 +187,16 @@ def test_fixed_and_float_observers_agree_in_a_closed_loop(reference_params, fric
         axes[1].step(u)
         worst = max(worst, abs(cmd - u))
     assert worst <= 8 * lsb
+
+
+def test_the_closed_loop_difference_stays_within_the_derived_bound() -> None:
+    """tools/fixed_vs_float.py's observer section: measured against its derived bound, and
+    the bound's terms as docs/controller.md states them."""
+    from tools.fixed_vs_float import compare_observer, observer_params
+
+    params = observer_params()
+    result = compare_observer(build_controller_image(params), params, seeds=2)
+    assert result.within_bound
+    terms = result.bound_terms
+    assert 1.0 < terms["command_error_gain"] < 10.0
+    assert terms["observer_states_nm"] < 0.01 * terms["bound_nm"]
