@@ -189,8 +189,8 @@ class FcpidController:
     __slots__ = (
         "_a_g", "_beta_d", "_ccw", "_cw", "_flags", "_gq_beta", "_ilim", "_kd_t", "_ki_t",
         "_kp", "_kpos_t", "_l1", "_l2", "_lambda_j", "_obs_bound", "_obs_f", "_obs_gain",
-        "_obs_rows", "_obs_start", "_obs_y", "_omega_g", "_shape", "_sig", "_slim",
-        "_str_ccw", "_str_cw", "_tau_g_t", "_tlim", "_tlim_q15", "_tmax", "_tmin",
+        "_obs_rest_gain", "_obs_rows", "_obs_start", "_obs_y", "_omega_g", "_shape", "_sig",
+        "_slim", "_str_ccw", "_str_cw", "_tau_g_t", "_tlim", "_tlim_q15", "_tmax", "_tmin",
         "alpha_q15", "cmd_q15", "e_prev_q31", "e_q31", "ff_q15", "image", "integ_q47",
         "obs_q31", "obs_u_prev_q31", "obs_x", "primed", "ps_q31", "r_est_q31", "r_q31",
         "ref_sign", "static_active", "static_ticks", "t_yh_q16", "theta", "u_d_q31",
@@ -240,6 +240,7 @@ class FcpidController:
             (tuple((j, o.phi_q23[i * m + j]) for j in range(n) if o.phi_q23[i * m + j]),
              o.gamma_prev_q23[i], o.gamma_new_q23[i]) for i in range(n))
         self._obs_gain = tuple(o.gain_q23[:n])
+        self._obs_rest_gain = tuple(o.rest_gain_q23[:n])
         self._obs_start = tuple((o.start_mask >> i) & 1 for i in range(n))
         self._obs_y, self._obs_f, self._obs_bound = o.measured, o.disturbance, o.bound_q31
         self.theta = 0
@@ -377,7 +378,11 @@ class FcpidController:
 
         obs = 0
         if self._obs_gain:
-            obs = self._observer_correct(w)
+            # held at rest (no speed commanded, no base motion estimated) the slow gain: the
+            # friction then changes only as a load does, and the gyro's noise would reach the
+            # command through the full gain
+            rest = (ref if mode == _POSITION else r) == 0 and base_rate_q31 == 0
+            obs = self._observer_correct(w, self._obs_rest_gain if rest else self._obs_gain)
 
         # Friction feed-forward from the reference through G_q (Fig. 1b), segment model eq 11.
         # Its input is the *reference* speed: in position mode the trajectory's own speed
@@ -479,19 +484,20 @@ class FcpidController:
         self.cmd_q15 = cmd
         return cmd
 
-    def _observer_correct(self, gyro_q31: int) -> int:
+    def _observer_correct(self, gyro_q31: int, gain: tuple[int, ...]) -> int:
         """The observer's correction with this tick's gyro sample (Q31 speed): every state moves
         by its gain times the innovation (gyro minus the measured state, saturated to int32;
-        the products Q8.23 x Q31 rounded half up to Q31, the sums saturated to int32). On the
-        loop's first tick the states start as ``start_mask`` says. Returns the friction
-        estimate, clamped to ±bound (Q31 of full-scale torque)."""
+        the products Q8.23 x Q31 rounded half up to Q31, the sums saturated to int32), with
+        ``gain`` (the moving or the rest gain, Q8.23). On the loop's first tick the states start
+        as ``start_mask`` says. Returns the friction estimate, clamped to ±bound (Q31 of
+        full-scale torque)."""
         x = self.obs_x
         if not self.primed:
             for i, starts in enumerate(self._obs_start):
                 x[i] = gyro_q31 if starts else 0
             self.obs_u_prev_q31 = 0
         innovation = sat32(gyro_q31 - x[self._obs_y])
-        for i, k in enumerate(self._obs_gain):
+        for i, k in enumerate(gain):
             x[i] = sat32(x[i] + ((k * innovation + _HALF_GAIN) >> GAIN_FRAC_BITS))
         bound = self._obs_bound
         f = x[self._obs_f]

@@ -7,7 +7,7 @@ from. Everything here is SI units and float64; nothing here runs on the drive.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -140,9 +140,11 @@ class FloatFcpid:
         if self.flags & FeatureFlag.OBSERVER:
             scalings = Scalings(speed_fs_rad_s=params.speed_fs_rad_s,
                                 torque_fs_nm=params.torque_fs_nm, period_s=self.period)
-            model = observer_model(params.observer, scalings)
-            self.observer = (model, kalman_gain(model, params.observer, scalings),
-                             estimate_bound_nm(params))
+            o = params.observer
+            model = observer_model(o, scalings)
+            rest = replace(o, process_noise=o.process_noise * o.rest_noise_ratio)
+            self.observer = (model, kalman_gain(model, o, scalings),
+                             estimate_bound_nm(params), kalman_gain(model, rest, scalings))
         self.theta = 0.0
         self.reset()
 
@@ -167,10 +169,11 @@ class FloatFcpid:
         self.obs_u_prev = 0.0
         self.obs = 0.0
 
-    def _observer_correct(self, w: float) -> float:
-        """The float observer's correction (normalised units, as the image's); returns the
-        clamped estimate in N·m."""
-        model, gain, bound = self.observer
+    def _observer_correct(self, w: float, rest: bool) -> float:
+        """The float observer's correction (normalised units, as the image's; the rest gain
+        while held at rest); returns the clamped estimate in N·m."""
+        model, gain, bound, rest_gain = self.observer
+        gain = rest_gain if rest else gain
         y = w / self.p.speed_fs_rad_s
         if not self.primed:
             self.obs_x = np.array([y if model.start_mask >> i & 1 else 0.0
@@ -250,7 +253,8 @@ class FloatFcpid:
                 u_g = tg - math.copysign(p.a_g, tg)
         lim = p.torque_limit_nm
         u_pid = min(max(u_p + integ + u_d - u_g, -lim), lim)
-        obs = self._observer_correct(w) if self.observer else 0.0
+        rest = (ref if mode == ControlMode.POSITION else r) == 0.0 and base_rate == 0.0
+        obs = self._observer_correct(w, rest) if self.observer else 0.0
         ff_ref = ref if mode == ControlMode.POSITION else r
         direct = self.flags & FeatureFlag.BASE_DIRECT and self.flags & FeatureFlag.BASE_RELATIVE
         if self.flags & FeatureFlag.BASE_RELATIVE and not direct:

@@ -184,6 +184,8 @@ def observer_coefficients(params: ControllerParams, scalings: Scalings
     o = params.observer
     model = observer_model(o, scalings)
     gain = kalman_gain(model, o, scalings)
+    rest = ObserverParams(**{**vars(o), "process_noise": o.process_noise * o.rest_noise_ratio})
+    rest_gain = kalman_gain(model, rest, scalings)
     n, m = len(model.names), OBSERVER_MAX_STATES
     phi = [0] * (m * m)
     for row in range(n):
@@ -201,7 +203,8 @@ def observer_coefficients(params: ControllerParams, scalings: Scalings
         states=n, measured=model.measured, disturbance=model.disturbance,
         start_mask=model.start_mask, bound_q31=bound, phi_q23=tuple(phi),
         gamma_prev_q23=vector(model.gamma_prev, "gamma_prev"),
-        gamma_new_q23=vector(model.gamma_new, "gamma_new"), gain_q23=vector(gain, "gain"))
+        gamma_new_q23=vector(model.gamma_new, "gamma_new"), gain_q23=vector(gain, "gain"),
+        rest_gain_q23=vector(rest_gain, "rest_gain"))
     design = ObserverDesign(
         inertia_kg_m2=o.inertia_kg_m2, gyro_bandwidth_hz=o.gyro_bandwidth_hz,
         gyro_delay_samples=float(o.gyro_delay_samples), actuation_delay_s=o.actuation_delay_s,

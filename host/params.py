@@ -123,6 +123,11 @@ SCHEMA: Schema = {
                              "N²·m²/s³, spectral density of the friction's rate of change "
                              "the Kalman gain assumes: the observer's speed against its "
                              "noise"),
+        "rest_noise_ratio": Key(1e-3, positive, "> 0",
+                                "process_noise while the axis is held at rest (the commanded "
+                                "speed and the base rate zero), as a fraction: held still the "
+                                "friction changes only as a load does, and the gyro's noise "
+                                "would otherwise reach the command through the full gain"),
         "gyro_noise_rad_s": Key(3.5e-5, positive, "> 0",
                                 "rad/s rms per sample, the gyro's noise (the Kalman gain's "
                                 "measurement noise)"),
@@ -156,6 +161,7 @@ class ObserverParams:
     actuation_delay_s: float = 0.00037
     motor_bandwidth_hz: float = 800.0
     process_noise: float = 1e4
+    rest_noise_ratio: float = 1e-3
     gyro_noise_rad_s: float = 3.5e-5
     bound_margin: float = 0.25
     model: str = "forward"

@@ -286,6 +286,7 @@ ObserverStruct = Struct(
     "gamma_prev_q23" / Array(OBSERVER_MAX_STATES, Int32sl),
     "gamma_new_q23" / Array(OBSERVER_MAX_STATES, Int32sl),
     "gain_q23" / Array(OBSERVER_MAX_STATES, Int32sl),
+    "rest_gain_q23" / Array(OBSERVER_MAX_STATES, Int32sl),
 )
 
 FrictionDesignStruct = Struct(
@@ -399,7 +400,9 @@ class ObserverCoefficients:
     ±bound (Q31 of full-scale torque). ``phi_q23`` (row-major, ``OBSERVER_MAX_STATES`` square),
     ``gamma_prev_q23``, ``gamma_new_q23`` (the previous and this tick's model input, the
     command less the look-up feed-forward) and ``gain_q23`` (per unit of the gyro's
-    innovation) are Q8.23; entries past ``states`` are zero. ``states`` 0: no observer."""
+    innovation) are Q8.23; ``rest_gain_q23`` replaces ``gain_q23`` while the axis is held at
+    rest (the commanded speed and the base-rate estimate both zero); entries past ``states``
+    are zero. ``states`` 0: no observer."""
 
     states: int = 0
     measured: int = 0
@@ -410,6 +413,7 @@ class ObserverCoefficients:
     gamma_prev_q23: tuple[int, ...] = (0,) * OBSERVER_MAX_STATES
     gamma_new_q23: tuple[int, ...] = (0,) * OBSERVER_MAX_STATES
     gain_q23: tuple[int, ...] = (0,) * OBSERVER_MAX_STATES
+    rest_gain_q23: tuple[int, ...] = (0,) * OBSERVER_MAX_STATES
 
 
 @dataclass(frozen=True)
@@ -684,7 +688,8 @@ def validate_observer(o: ObserverCoefficients, c: ControllerCoefficients) -> Non
     if not 0 <= n <= m:
         problems.append(f"observer states {n} outside 0..{m}")
         n = m
-    lengths = {"phi_q23": m * m, "gamma_prev_q23": m, "gamma_new_q23": m, "gain_q23": m}
+    lengths = {"phi_q23": m * m, "gamma_prev_q23": m, "gamma_new_q23": m, "gain_q23": m,
+               "rest_gain_q23": m}
     for name, length in lengths.items():
         if len(getattr(o, name)) != length:
             problems.append(f"observer {name} has {len(getattr(o, name))} entries, not {length}")
@@ -692,7 +697,7 @@ def validate_observer(o: ObserverCoefficients, c: ControllerCoefficients) -> Non
         raise ImageValueError("; ".join(problems))
     used = [(i, j) for i in range(n) for j in range(n)]
     if any(o.phi_q23[i * m + j] for i in range(m) for j in range(m) if (i, j) not in used) or \
-            any(v for name in ("gamma_prev_q23", "gamma_new_q23", "gain_q23")
+            any(v for name in ("gamma_prev_q23", "gamma_new_q23", "gain_q23", "rest_gain_q23")
                 for v in getattr(o, name)[n:]):
         problems.append("observer entries past its states must be zero")
     if o.start_mask >> n:
