@@ -200,3 +200,29 @@ def test_the_closed_loop_difference_stays_within_the_derived_bound() -> None:
     terms = result.bound_terms
     assert 1.0 < terms["command_error_gain"] < 10.0
     assert terms["observer_states_nm"] < 0.01 * terms["bound_nm"]
+
+
+def test_held_at_rest_the_observer_takes_its_slow_gain(reference_params, monkeypatch
+                                                       ) -> None:
+    """No speed commanded and no base motion estimated: the rest gain corrects the states;
+    any commanded speed, or a moving base, and the full gain does."""
+    params = observer_params(reference_params)
+    image = build_controller_image(params)
+    o = image.observer
+    assert o.rest_gain_q23 != o.gain_q23
+    used: list[tuple[int, ...]] = []
+    correct = FcpidController._observer_correct
+
+    def spy(self, gyro_q31: int, gain: tuple[int, ...]) -> int:
+        used.append(gain)
+        return correct(self, gyro_q31, gain)
+
+    monkeypatch.setattr(FcpidController, "_observer_correct", spy)
+    n = o.states
+    for mode, ref, base, gain in ((SPEED, 0, 0, o.rest_gain_q23), (SPEED, 1000, 0, o.gain_q23),
+                                  (SPEED, 0, 5000, o.gain_q23),
+                                  (POSITION, 0, 0, o.rest_gain_q23),
+                                  (POSITION, 1000, 0, o.gain_q23)):
+        ctl = FcpidController(image)
+        ctl.tick(12345, mode, ref, 0, base)
+        assert used[-1] == gain[:n], (mode, ref, base)
