@@ -466,7 +466,7 @@ class FcpidController:
         if self._obs_gain:
             # The model's input is the torque commanded less the look-up feed-forward: the
             # observer estimates the friction the look-up leaves, never counts it twice.
-            self._observer_predict((cmd - ff) << 16)
+            self._observer_predict(sat32((cmd - ff) << 16))
 
         self.u_d_q31 = u_d
         self.e_prev_q31 = e
@@ -505,9 +505,10 @@ class FcpidController:
 
     def _observer_predict(self, u_model_q31: int) -> None:
         """The observer's prediction to the next tick: x <- phi x + gamma_prev u(n-1) + gamma_new
-        u(n), ``u_model_q31`` this tick's model input (Q31 torque). Each product is rounded
-        half up to Q31 on its own (so a row's sum stays far inside int64), the row saturated
-        to int32."""
+        u(n), ``u_model_q31`` this tick's model input (Q31 torque, saturated to int32: the
+        command less a feed-forward of the other sign can pass full scale). Each product is
+        rounded half up to Q31 on its own (so a row's sum stays far inside int64), the row
+        saturated to int32."""
         x = self.obs_x
         u_prev = self.obs_u_prev_q31
         self.obs_x = [sat32(sum((c * x[j] + _HALF_GAIN) >> GAIN_FRAC_BITS for j, c in row)
