@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from construct import Bytes, FormatField, Padded, Renamed, Struct  # noqa: E402
+from construct import Array, Bytes, FormatField, Padded, Renamed, Struct  # noqa: E402
 
 from firmware import IMAGE_REFUSALS  # noqa: E402
 from protocol import image as fmt  # noqa: E402
@@ -37,6 +37,8 @@ STRUCTS = (
     ("section_header", fmt.SectionHeaderStruct, "section table entry before each payload"),
     ("direction", fmt.DirectionStruct, "per-direction friction coefficients"),
     ("params", fmt.ParamsStruct, "the PARAMS section: every number the tick uses but the LUTs"),
+    ("observer", fmt.ObserverStruct, "the OBSERVER section: the observer's model and gain "
+     "(phi_q23 row-major)"),
 )
 """(C name, construct struct, what it is): each becomes ``fcpid_NAME_t``, offset macros and a
 decoder ``fcpid_decode_NAME``. Nested structs must come after the structs they contain."""
@@ -112,6 +114,12 @@ def _c_field(subcon: object, nested: dict[int, str]) -> tuple[str, str, str]:
         n = subcon.length
         return "uint8_t", f"[{n}]", (f"for (i = 0; i < {n}u; i++) {{{{ {{dst}}[i] = ({{src}})[i]; "
                                      "}}")
+    if isinstance(subcon, Array) and isinstance(subcon.subcon, FormatField) \
+            and isinstance(subcon.count, int):
+        n, ctype = subcon.count, _C_TYPES[subcon.subcon.fmtstr]
+        width = subcon.subcon.sizeof()
+        return ctype, f"[{n}]", (f"for (i = 0; i < {n}u; i++) {{{{\n        {{dst}}[i] = "
+                                 f"{_READERS[ctype]}({{src}} + {width}u * i);\n    }}}}")
     raise TypeError(f"no C mapping for {subcon!r}")
 
 
@@ -154,6 +162,8 @@ def _constants() -> str:
         f"#define FCPID_MAX_LUT_POINTS {fmt.MAX_LUT_POINTS}u",
         f"#define FCPID_DESIGN_SIZE {fmt.DesignStruct.sizeof()}u /* informational: length "
         "checked, never read */",
+        f"#define FCPID_OBSERVER_MAX_STATES {fmt.OBSERVER_MAX_STATES}u /* the observer's "
+        "arrays are this size */",
         "",
         "/* Section kinds: each appears exactly once; kinds are 1..FCPID_SECTION_KIND_LAST. */",
     ]

@@ -10,14 +10,15 @@
 #include <stdint.h>
 
 /* Image constants (protocol/image.py). */
-#define FCPID_FORMAT_VERSION 3u
+#define FCPID_FORMAT_VERSION 4u
 #define FCPID_MAGIC_0 0x46u /* 'FCPI' */
 #define FCPID_MAGIC_1 0x43u
 #define FCPID_MAGIC_2 0x50u
 #define FCPID_MAGIC_3 0x49u
 #define FCPID_CRC_SIZE 4u
 #define FCPID_MAX_LUT_POINTS 1025u
-#define FCPID_DESIGN_SIZE 104u /* informational: length checked, never read */
+#define FCPID_DESIGN_SIZE 168u /* informational: length checked, never read */
+#define FCPID_OBSERVER_MAX_STATES 6u /* the observer's arrays are this size */
 
 /* Section kinds: each appears exactly once; kinds are 1..FCPID_SECTION_KIND_LAST. */
 #define FCPID_SECTION_PARAMS 1u
@@ -26,7 +27,8 @@
 #define FCPID_SECTION_LUT_SIGMOID 4u
 #define FCPID_SECTION_DESIGN 5u
 #define FCPID_SECTION_LUT_PRESLIDING 6u
-#define FCPID_SECTION_KIND_LAST 6u
+#define FCPID_SECTION_OBSERVER 7u
+#define FCPID_SECTION_KIND_LAST 7u
 
 /* Feature flags (the PARAMS flags field). */
 #define FCPID_FLAG_FEEDFORWARD 0x0001u
@@ -38,7 +40,8 @@
 #define FCPID_FLAG_BASE_RELATIVE 0x0040u
 #define FCPID_FLAG_PRESLIDING 0x0080u
 #define FCPID_FLAG_BASE_DIRECT 0x0100u
-#define FCPID_FLAGS_KNOWN 0x01FFu
+#define FCPID_FLAG_OBSERVER 0x0200u
+#define FCPID_FLAGS_KNOWN 0x03FFu
 
 /* Signature trailer after the image CRC (MCUboot-style TLV area): magic u16, total u16,
    then entries type u16, length u16, value[length], each type at most once. */
@@ -260,6 +263,50 @@ static inline void fcpid_decode_params(const uint8_t *p, fcpid_params_t *out)
     out->t_yh_max_q16 = fcpid_rd_i32(p + FCPID_PARAMS_OFF_T_YH_MAX_Q16);
     fcpid_decode_direction(p + FCPID_PARAMS_OFF_CW, &out->cw);
     fcpid_decode_direction(p + FCPID_PARAMS_OFF_CCW, &out->ccw);
+}
+
+/* the OBSERVER section: the observer's model and gain (phi_q23 row-major): 224 bytes on the wire. */
+#define FCPID_OBSERVER_SIZE 224u
+#define FCPID_OBSERVER_OFF_STATES 0u
+#define FCPID_OBSERVER_OFF_MEASURED 1u
+#define FCPID_OBSERVER_OFF_DISTURBANCE 2u
+#define FCPID_OBSERVER_OFF_START_MASK 3u
+#define FCPID_OBSERVER_OFF_BOUND_Q31 4u
+#define FCPID_OBSERVER_OFF_PHI_Q23 8u
+#define FCPID_OBSERVER_OFF_GAMMA_PREV_Q23 152u
+#define FCPID_OBSERVER_OFF_GAMMA_NEW_Q23 176u
+#define FCPID_OBSERVER_OFF_GAIN_Q23 200u
+typedef struct fcpid_observer {
+    uint8_t states;
+    uint8_t measured;
+    uint8_t disturbance;
+    uint8_t start_mask;
+    int32_t bound_q31;
+    int32_t phi_q23[36];
+    int32_t gamma_prev_q23[6];
+    int32_t gamma_new_q23[6];
+    int32_t gain_q23[6];
+} fcpid_observer_t;
+static inline void fcpid_decode_observer(const uint8_t *p, fcpid_observer_t *out)
+{
+    uint32_t i;
+    out->states = fcpid_rd_u8(p + FCPID_OBSERVER_OFF_STATES);
+    out->measured = fcpid_rd_u8(p + FCPID_OBSERVER_OFF_MEASURED);
+    out->disturbance = fcpid_rd_u8(p + FCPID_OBSERVER_OFF_DISTURBANCE);
+    out->start_mask = fcpid_rd_u8(p + FCPID_OBSERVER_OFF_START_MASK);
+    out->bound_q31 = fcpid_rd_i32(p + FCPID_OBSERVER_OFF_BOUND_Q31);
+    for (i = 0; i < 36u; i++) {
+        out->phi_q23[i] = fcpid_rd_i32(p + FCPID_OBSERVER_OFF_PHI_Q23 + 4u * i);
+    }
+    for (i = 0; i < 6u; i++) {
+        out->gamma_prev_q23[i] = fcpid_rd_i32(p + FCPID_OBSERVER_OFF_GAMMA_PREV_Q23 + 4u * i);
+    }
+    for (i = 0; i < 6u; i++) {
+        out->gamma_new_q23[i] = fcpid_rd_i32(p + FCPID_OBSERVER_OFF_GAMMA_NEW_Q23 + 4u * i);
+    }
+    for (i = 0; i < 6u; i++) {
+        out->gain_q23[i] = fcpid_rd_i32(p + FCPID_OBSERVER_OFF_GAIN_Q23 + 4u * i);
+    }
 }
 
 #endif /* FCPID_FORMAT_H */

@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 
 from protocol import image as fmt
-from tools.gen_firmware_header import HEADER_PATH, header_text
+from tools.gen_firmware_header import HEADER_PATH, header_text, struct_fields
 
 
 def test_committed_header_is_what_the_generator_writes() -> None:
@@ -37,6 +37,30 @@ def test_header_carries_the_python_definitions() -> None:
                                                               range(1, len(codes) + 1)]
     for kind in fmt.SectionKind:
         assert m[f"FCPID_SECTION_{kind.name}"] == f"{int(kind)}u"
+    assert m["FCPID_SECTION_KIND_LAST"] == f"{len(fmt.SectionKind)}u"
+    assert m["FCPID_DESIGN_SIZE"].startswith(f"{fmt.DesignStruct.sizeof()}u ")
+
+
+def test_header_carries_the_observer_section() -> None:
+    """Format 4's OBSERVER section: its flag, kind, size, every field's offset, and arrays of
+    the Python's lengths (the tick indexes them up to OBSERVER_MAX_STATES)."""
+    text = header_text()
+    m = _macros(text)
+    n = fmt.OBSERVER_MAX_STATES
+    assert m["FCPID_FLAG_OBSERVER"] == "0x0200u"
+    assert m["FCPID_SECTION_OBSERVER"] == f"{int(fmt.SectionKind.OBSERVER)}u"
+    assert m["FCPID_OBSERVER_MAX_STATES"].startswith(f"{n}u ")
+    assert m["FCPID_OBSERVER_SIZE"] == f"{fmt.ObserverStruct.sizeof()}u"
+    offsets = {name: offset for name, offset, _ in struct_fields(fmt.ObserverStruct)}
+    assert offsets["phi_q23"] == 8 and offsets["gain_q23"] == 8 + 4 * (n * n + 2 * n)
+    for name, offset in offsets.items():
+        assert m[f"FCPID_OBSERVER_OFF_{name.upper()}"] == f"{offset}u"
+    for decl in (f"int32_t phi_q23[{n * n}];", f"int32_t gamma_prev_q23[{n}];",
+                 f"int32_t gamma_new_q23[{n}];", f"int32_t gain_q23[{n}];",
+                 "uint8_t states;", "uint8_t start_mask;", "int32_t bound_q31;"):
+        assert f"    {decl}\n" in text, decl
+    assert ("out->gain_q23[i] = fcpid_rd_i32(p + FCPID_OBSERVER_OFF_GAIN_Q23 + 4u * i);"
+            in text)
 
 
 def test_a_new_params_field_is_a_regeneration(monkeypatch) -> None:
