@@ -5,7 +5,7 @@ from Python: :mod:`firmware.build` (the ``ziglang`` compiler, cached builds),
 
 from __future__ import annotations
 
-from protocol.image import ImageError
+from protocol.image import OBSERVER_MAX_STATES, ControllerImage, FeatureFlag, ImageError
 
 IMAGE_REFUSALS: tuple[type[ImageError], ...] = tuple(ImageError.__subclasses__())
 """The refusal classes in the order protocol/image.py declares them: the C parser's status n
@@ -20,3 +20,14 @@ def refusal(status: int, where: str) -> ImageError:
         return ImageError(f"{where} returned the unknown status {status}")
     cls = IMAGE_REFUSALS[status - 1]
     return cls(f"{where} refused an image Python accepted ({cls.code})")
+
+
+OBSERVER_STATE_FIELDS: tuple[str, ...] = tuple(f"obs_x{i}" for i in range(OBSERVER_MAX_STATES))
+"""The C struct's observer states, one field each in its field table (``fcpid_host.c``)."""
+
+
+def observer_state_names(image: ControllerImage) -> tuple[str, ...]:
+    """The observer states ``FcpidController.state()`` lists after its STATE_FIELDS for
+    ``image``: ``obs_x0`` .. as many as the observer has with the OBSERVER flag, else none."""
+    on = image.coefficients.flags & FeatureFlag.OBSERVER
+    return OBSERVER_STATE_FIELDS[:image.observer.states] if on else ()

@@ -31,7 +31,7 @@ from elftools.elf.elffile import ELFFile
 from unicorn import UC_ARCH_ARM, UC_HOOK_BLOCK, UC_MODE_MCLASS, UC_MODE_THUMB, Uc, UcError
 from unicorn import arm_const as arm
 
-from firmware import refusal
+from firmware import observer_state_names, refusal
 from firmware.build import artefact
 from firmware_sim.controller import FcpidController
 from protocol.image import ControllerImage
@@ -245,6 +245,7 @@ class CortexM4Controller:
 
     def __init__(self, image: ControllerImage, count_instructions: bool = False) -> None:
         self.image = image
+        self._observer_names = observer_state_names(image)
         self.cpu = CortexM4(count_instructions=count_instructions)
         status = self.cpu.load_image(image._encoded or image.to_bytes())
         if status != 0:
@@ -318,5 +319,12 @@ class CortexM4Controller:
         return {name: int(self._values[name]) for name in self.TELEMETRY_FIELDS}
 
     def state(self) -> dict[str, int]:
-        return {name: int(self._values[name]) for name in self.STATE_FIELDS}
+        """STATE_FIELDS, then the observer's states ``obs_x0``, ... (FcpidController.state())."""
+        return {name: int(self._values[name])
+                for name in self.STATE_FIELDS + self._observer_names}
+
+    @property
+    def obs_x(self) -> list[int]:
+        """The observer's states (FcpidController.obs_x): as many as it runs."""
+        return [int(self._values[name]) for name in self._observer_names]
 

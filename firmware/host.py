@@ -18,7 +18,7 @@ from typing import Any
 import cffi
 import numpy as np
 
-from firmware import refusal
+from firmware import OBSERVER_STATE_FIELDS, observer_state_names, refusal
 from firmware.build import BuildError, artefact
 from firmware_sim.controller import FcpidController
 from protocol.image import ControllerImage
@@ -79,6 +79,7 @@ class HostController(ctypes.Structure):
         if status != 0:
             raise refusal(status, "the C parser")
         lib.fcpid_init(self, self._decoded)
+        self._observer_names = observer_state_names(image)
         self._self = _ffi.cast("void *", ctypes.addressof(self))
         self._tick = _calls.fcpid_tick
 
@@ -107,8 +108,15 @@ class HostController(ctypes.Structure):
         return {name: int(getattr(self, name)) for name in self.TELEMETRY_FIELDS}
 
     def state(self) -> dict[str, int]:
-        """The loop state carried to the next tick, by STATE_FIELDS name."""
-        return {name: int(getattr(self, name)) for name in self.STATE_FIELDS}
+        """The loop state carried to the next tick, by STATE_FIELDS name, then the observer's
+        states ``obs_x0``, ... (none without the observer), as FcpidController.state()."""
+        return {name: int(getattr(self, name))
+                for name in self.STATE_FIELDS + self._observer_names}
+
+    @property
+    def obs_x(self) -> list[int]:
+        """The observer's states (FcpidController.obs_x): as many as it runs."""
+        return [int(getattr(self, name)) for name in self._observer_names]
 
 
 _lib: ctypes.CDLL | None = None
@@ -148,7 +156,8 @@ def _bind(lib: ctypes.CDLL) -> None:
     if ctypes.sizeof(HostController) != size or any(
             getattr(HostController, n).offset != off for n, (off, _, _) in fields.items()):
         raise BuildError("the ctypes view of fcpid_controller_t does not match the library")
-    missing = set(FcpidController.TELEMETRY_FIELDS + FcpidController.STATE_FIELDS) - set(fields)
+    missing = set(FcpidController.TELEMETRY_FIELDS + FcpidController.STATE_FIELDS
+                  + OBSERVER_STATE_FIELDS) - set(fields)
     if missing:
         raise BuildError(f"fcpid_controller_t lacks {sorted(missing)}")
     ctl = ctypes.POINTER(HostController)

@@ -57,6 +57,9 @@ typedef struct fcpid_image {
     const uint8_t *stribeck_ccw;
     const uint8_t *sigmoid;     /* eq 2 normalised: M_sta/f_max over t/t_yh in [0, 1] (Q15) */
     const uint8_t *presliding_shape; /* PRESLIDING's Dahl shape h(v) = v**i, v in [0, 1] (Q15) */
+    fcpid_observer_t observer;  /* the OBSERVER section, decoded: the tick reads its model and
+                                   gain every period, so they are copied out of the image
+                                   (224 bytes) rather than read byte by byte from flash */
     const uint8_t *key_hash;    /* trailer KEYHASH: SHA-256 of the signer's public key
                                    (FCPID_TLV_KEYHASH_SIZE bytes), or NULL when absent */
     const uint8_t *signature;   /* trailer ED25519 signature (FCPID_TLV_ED25519_SIZE bytes),
@@ -104,6 +107,7 @@ uint32_t fcpid_image_crc32(const uint8_t *data, uint32_t length);
 #define FCPID_CONTROLLER_VARS(X)                                                            \
     X(int64_t, theta)          /* state: integrated angle (int64 speed-LSB x period units) */ \
     X(int64_t, integ_q47)      /* state: integrator, Q16.47 */                                \
+    X(int64_t, obs_u_prev_q31) /* state: observer input cmd - ff, Q31 torque, below 2**32 */  \
     X(int32_t, r_q31)          /* speed reference after position loop and speed limit */     \
     X(int32_t, r_est_q31)      /* state: closed-loop speed estimate G_q r (Fig. 1b) */        \
     X(int32_t, e_q31)          /* speed error r - w, saturated */                             \
@@ -116,6 +120,7 @@ uint32_t fcpid_image_crc32(const uint8_t *data, uint32_t length);
     X(int32_t, e_prev_q31)     /* state: error kept for the next derivative */                \
     X(int32_t, w_prev_q31)     /* state: speed kept for the next acceleration */              \
     X(int32_t, ps_q31)         /* state: pre-sliding friction, signed Q31 (PRESLIDING) */     \
+    X(int32_t, obs_q31)        /* the observer's friction estimate in the command, Q31 */     \
     X(uint32_t, static_ticks)  /* state: ticks elapsed in the current static zone */          \
     X(uint16_t, alpha_q15)     /* variable-integral coefficient (eq 14), 32768 = 1.0 */       \
     X(int16_t, ff_q15)         /* friction feed-forward, signed Q15 */                        \
@@ -128,8 +133,17 @@ uint32_t fcpid_image_crc32(const uint8_t *data, uint32_t length);
 typedef struct fcpid_controller {
     const fcpid_image_t *image;
     int64_t integ_limit_q47;   /* derived at init: integrator clamp (Q16.47) */
+    int32_t ki_t_q23;          /* derived at init: the integral gain; 0 with the observer, whose
+                                  estimate is the loop's integral action */
     int16_t torque_limit_q15;  /* derived at init: torque-mode clamp (Q15, truncated) */
+    uint8_t obs_states;        /* derived at init: the observer's states the tick runs (0:
+                                  no observer, the OBSERVER flag off) */
     FCPID_CONTROLLER_VARS(FCPID_DECLARE_VAR)
+    /* state: the observer's states (FCPID_FLAG_OBSERVER), signed Q31 of their units (speeds
+     * of full-scale speed, torques of full-scale torque); the first obs_states are used, the
+     * rest stay 0. FcpidController's obs_x, state() names them obs_x0, obs_x1, ...; the host
+     * field table lists them so (fcpid_host.c). */
+    int32_t obs_x[FCPID_OBSERVER_MAX_STATES];
 } fcpid_controller_t;
 #undef FCPID_DECLARE_VAR
 

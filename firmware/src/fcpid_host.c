@@ -14,7 +14,18 @@
 #define FCPID_FIELD(type, name) \
     {#name, (uint16_t)offsetof(fcpid_controller_t, name), (uint8_t)sizeof(type), \
      (uint8_t)((type)-1 < 0)},
-const fcpid_field_t fcpid_controller_fields[] = {FCPID_CONTROLLER_VARS(FCPID_FIELD)};
+/* The observer's states are an array in the struct and one field each here, named as
+ * FcpidController.state() names them: obs_x0 .. obs_x5. */
+#define FCPID_OBS_X_FIELD(i) \
+    {"obs_x" #i, (uint16_t)(offsetof(fcpid_controller_t, obs_x) + (i) * sizeof(int32_t)), \
+     (uint8_t)sizeof(int32_t), 1u},
+typedef char fcpid_obs_x_fields_list_every_state[FCPID_OBSERVER_MAX_STATES == 6u ? 1 : -1];
+const fcpid_field_t fcpid_controller_fields[] = {
+    FCPID_CONTROLLER_VARS(FCPID_FIELD)
+    FCPID_OBS_X_FIELD(0) FCPID_OBS_X_FIELD(1) FCPID_OBS_X_FIELD(2)
+    FCPID_OBS_X_FIELD(3) FCPID_OBS_X_FIELD(4) FCPID_OBS_X_FIELD(5)
+};
+#undef FCPID_OBS_X_FIELD
 #undef FCPID_FIELD
 const uint32_t fcpid_controller_field_count =
     sizeof fcpid_controller_fields / sizeof fcpid_controller_fields[0];

@@ -117,6 +117,45 @@ static int coefficients_ok(const fcpid_params_t *c, const fcpid_image_t *img)
         && magnitudes_ok(img->sigmoid, n) && magnitudes_ok(img->presliding_shape, n);
 }
 
+/* validate_observer of protocol/image.py: 1 when the tick can run this observer section.
+ * Its layout must name states it has (at most FCPID_OBSERVER_MAX_STATES; every entry past
+ * them zero, so the tick's loops over the first states see the whole model); with the
+ * OBSERVER flag it needs two states or more and a bound in (0, 1]. */
+static int observer_ok(const fcpid_observer_t *o, uint32_t flags)
+{
+    const uint32_t m = FCPID_OBSERVER_MAX_STATES;
+    const uint32_t n = o->states;
+    uint32_t i, j;
+    if (n > m) {
+        return 0;
+    }
+    for (i = 0; i < m; i++) {
+        for (j = 0; j < m; j++) {
+            if ((i >= n || j >= n) && o->phi_q23[i * m + j] != 0) {
+                return 0;
+            }
+        }
+        if (i >= n && (o->gamma_prev_q23[i] != 0 || o->gamma_new_q23[i] != 0
+                       || o->gain_q23[i] != 0)) {
+            return 0;
+        }
+    }
+    /* n <= 6 here, so the shift of the 8-bit mask is defined */
+    if (((uint32_t)o->start_mask >> n) != 0u) {
+        return 0; /* a state that starts at the gyro's reading but does not exist */
+    }
+    if (n != 0u && !(o->measured < n && o->disturbance < n && o->measured != o->disturbance)) {
+        return 0;
+    }
+    if (o->bound_q31 < 0) {
+        return 0;
+    }
+    if ((flags & FCPID_FLAG_OBSERVER) && (n < 2u || o->bound_q31 == 0)) {
+        return 0;
+    }
+    return 1;
+}
+
 /* The trailer's entry kinds, by position in FCPID_TLV_KINDS. */
 #define FCPID_TLV_POSITION(name, type, size) TLV_AT_##name,
 enum { FCPID_TLV_KINDS(FCPID_TLV_POSITION) TLV_KIND_COUNT };
@@ -266,7 +305,8 @@ int32_t fcpid_image_parse(const uint8_t *data, uint32_t length, fcpid_image_t *o
         return FCPID_IMAGE_LAYOUT; /* bytes after the last section, or missing sections */
     }
     if (payload_length[FCPID_SECTION_PARAMS] != FCPID_PARAMS_SIZE
-        || payload_length[FCPID_SECTION_DESIGN] != FCPID_DESIGN_SIZE) {
+        || payload_length[FCPID_SECTION_DESIGN] != FCPID_DESIGN_SIZE
+        || payload_length[FCPID_SECTION_OBSERVER] != FCPID_OBSERVER_SIZE) {
         return FCPID_IMAGE_LAYOUT;
     }
     fcpid_decode_params(payload[FCPID_SECTION_PARAMS], &out->params);
@@ -285,6 +325,12 @@ int32_t fcpid_image_parse(const uint8_t *data, uint32_t length, fcpid_image_t *o
     out->sigmoid = payload[FCPID_SECTION_LUT_SIGMOID];
     out->presliding_shape = payload[FCPID_SECTION_LUT_PRESLIDING];
     if (!coefficients_ok(&out->params, out)) {
+        return FCPID_IMAGE_VALUE;
+    }
+    /* The observer section is checked after the coefficients, as parse_image does; both
+     * refusals are VALUE, so the order only matters against the layout checks above. */
+    fcpid_decode_observer(payload[FCPID_SECTION_OBSERVER], &out->observer);
+    if (!observer_ok(&out->observer, out->params.flags)) {
         return FCPID_IMAGE_VALUE;
     }
     return FCPID_IMAGE_OK;

@@ -3,12 +3,13 @@
  * Same structure, same names, same order of operations as the Python; paper equations are
  * cited where they are implemented and the seed errata noted where the code departs from the
  * printed text (docs/architecture.md §10). Formats: speeds Q31, torque terms Q31, command and LUTs
- * Q15, gains Q8.23, integrator Q16.47 in int64.
+ * Q15, gains Q8.23 (the observer's model and gain too), integrator Q16.47 in int64.
  *
  * Rounding: every right shift rounds half up (add 1 << (n-1), then shift arithmetically),
  * except the LUT positions, which truncate; divisions only see non-negative operands and
  * truncate (unsigned '/'). Products are 64-bit: the product of two int32 values is at most
- * 2**62 in magnitude, so adding a rounding constant never overflows. Where the Python's
+ * 2**62 in magnitude, so adding a rounding constant never overflows (the one wider factor,
+ * the observer's model input, is below 2**32: see mul_q23_input). Where the Python's
  * unbounded integers could exceed int64 (the integrated angle, the position error), the C
  * saturates or rounds without an overflowing intermediate; every other intermediate is
  * bounded as the comment beside it says. Left shifts of values that may be negative are
@@ -262,10 +263,97 @@ int16_t fcpid_feedforward_q15(const fcpid_controller_t *c, int32_t sign, int32_t
     return (int16_t)(sign > 0 ? mag : -mag);
 }
 
+/* ---- the friction observer (FCPID_FLAG_OBSERVER) ----------------------------------------- */
+
+/* The observer's two steps stay out of line where the compiler can be told so (GCC, Clang):
+ * inlined into fcpid_tick they raise its register pressure on every tick, observer or not (on
+ * the Cortex-M4, about 17 instructions and 40 bytes of stack a tick more for the paper's
+ * controllers), while the calls cost the observer's ticks about 10 instructions. */
+#if defined(__GNUC__) || defined(__clang__)
+#define FCPID_OUT_OF_LINE __attribute__((noinline))
+#else
+#define FCPID_OUT_OF_LINE
+#endif
+
+/* Q8.23 coefficient times a Q31 value -> Q31, rounded half up: (k*v + 2**22) >> 23, the shift
+ * arithmetic, so a negative product rounds as the Python's floor does. Both factors are int32:
+ * the product is at most 2**62 in magnitude and the rounding constant cannot overflow. */
+static inline int64_t mul_q23(int32_t k_q23, int32_t v_q31)
+{
+    return ((int64_t)k_q23 * v_q31 + HALF_GAIN) >> FCPID_GAIN_FRAC_BITS;
+}
+
+/* The same with the model input as the Q31 factor: |u| <= 65535 * 2**16 < 2**32 (cmd - ff,
+ * both Q15), so |k*u| <= 2**31 * 65535 * 2**16 = 65535 * 2**47 and the product plus 2**22
+ * stays below 2**63. */
+static inline int64_t mul_q23_input(int32_t k_q23, int64_t u_q31)
+{
+    return ((int64_t)k_q23 * u_q31 + HALF_GAIN) >> FCPID_GAIN_FRAC_BITS;
+}
+
+/* The observer's correction with this tick's gyro sample (Q31 speed), _observer_correct of the
+ * Python. On the loop's first tick (not primed) state i starts at the gyro's reading when bit
+ * i of start_mask is set, else at zero, and the previous model input is zero. Then every state
+ * moves by its gain (Q8.23) times the innovation gyro - x[measured] (saturated to int32), the
+ * product rounded half up to Q31 (mul_q23) and the sum saturated to int32: |x| <= 2**31 and
+ * the step below 2**39, so the sum is exact in int64. Returns the friction estimate
+ * x[disturbance] clamped to +-bound (Q31 of full-scale torque; 0 < bound <= INT32_MAX).
+ * measured and disturbance are below n <= FCPID_OBSERVER_MAX_STATES (the parser checks). */
+FCPID_OUT_OF_LINE static int32_t observer_correct(fcpid_controller_t *c,
+                                                  const fcpid_observer_t *o, uint32_t n,
+                                                  int32_t gyro_q31)
+{
+    const int32_t bound = o->bound_q31;
+    int32_t innovation, f;
+    uint32_t i;
+    if (!c->primed) {
+        for (i = 0; i < n; i++) {
+            c->obs_x[i] = (((uint32_t)o->start_mask >> i) & 1u) ? gyro_q31 : 0;
+        }
+        c->obs_u_prev_q31 = 0;
+    }
+    innovation = sat32((int64_t)gyro_q31 - c->obs_x[o->measured]);
+    for (i = 0; i < n; i++) {
+        c->obs_x[i] = sat32(c->obs_x[i] + mul_q23(o->gain_q23[i], innovation));
+    }
+    f = c->obs_x[o->disturbance];
+    return f > bound ? bound : f < -bound ? -bound : f;
+}
+
+/* The observer's prediction to the next tick, _observer_predict of the Python:
+ * x <- phi x + gamma_prev u(n-1) + gamma_new u(n), u_model_q31 this tick's model input (Q31
+ * torque, |u| < 2**32). Each product is rounded half up to Q31 on its own (mul_q23,
+ * mul_q23_input) and the row summed in int64: n <= 6 terms below 2**39 and two below 2**40,
+ * far inside int64; the row is then saturated to int32. The loops run over every entry of the
+ * first n rows and columns, zeros included: a zero coefficient's term is (0 + 2**22) >> 23 =
+ * 0, so the sums are the Python's, which skips them. The new states are formed from the old
+ * ones only (next[]), then stored. */
+FCPID_OUT_OF_LINE static void observer_predict(fcpid_controller_t *c,
+                                               const fcpid_observer_t *o, uint32_t n,
+                                               int64_t u_model_q31)
+{
+    int32_t next[FCPID_OBSERVER_MAX_STATES];
+    uint32_t i, j;
+    for (i = 0; i < n; i++) {
+        const int32_t *phi_row = &o->phi_q23[i * FCPID_OBSERVER_MAX_STATES];
+        int64_t sum = mul_q23_input(o->gamma_prev_q23[i], c->obs_u_prev_q31)
+            + mul_q23_input(o->gamma_new_q23[i], u_model_q31);
+        for (j = 0; j < n; j++) {
+            sum += mul_q23(phi_row[j], c->obs_x[j]);
+        }
+        next[i] = sat32(sum);
+    }
+    for (i = 0; i < n; i++) {
+        c->obs_x[i] = next[i];
+    }
+    c->obs_u_prev_q31 = u_model_q31;
+}
+
 /* ---- the tick ---------------------------------------------------------------------------- */
 
 void fcpid_reset(fcpid_controller_t *c)
 {
+    uint32_t i;
     c->integ_q47 = 0;
     c->u_d_q31 = 0;
     c->e_prev_q31 = 0;
@@ -277,6 +365,11 @@ void fcpid_reset(fcpid_controller_t *c)
     c->static_ticks = 0;
     c->t_yh_q16 = 0;
     c->ps_q31 = 0;
+    for (i = 0; i < FCPID_OBSERVER_MAX_STATES; i++) {
+        c->obs_x[i] = 0;
+    }
+    c->obs_u_prev_q31 = 0;
+    c->obs_q31 = 0;
     c->r_q31 = 0;
     c->e_q31 = 0;
     c->alpha_q15 = FCPID_ALPHA_ONE;
@@ -294,9 +387,15 @@ void fcpid_init(fcpid_controller_t *c, const fcpid_image_t *image)
     /* Without anti-windup the integrator still saturates (at the Q31 output range), never
      * wraps. */
     int64_t limit_q31 = (p->flags & FCPID_FLAG_ANTI_WINDUP) ? p->torque_limit_q31 : INT32_MAX;
+    const int observer = (p->flags & FCPID_FLAG_OBSERVER) != 0u;
     c->image = image;
     c->integ_limit_q47 = limit_q31 * (INT64_C(1) << INTEG_TO_Q31);
+    /* With the observer its friction estimate is the loop's integral action: the integral of
+     * eq 13 would integrate the same residual a second time (docs/controller.md, "The friction
+     * observer"), so its gain is 0 and the integrator stays at 0. */
+    c->ki_t_q23 = observer ? 0 : p->ki_t_q23;
     c->torque_limit_q15 = (int16_t)(p->torque_limit_q31 >> 16);
+    c->obs_states = observer ? image->observer.states : (uint8_t)0;
     c->theta = 0;
     fcpid_reset(c);
 }
@@ -309,7 +408,7 @@ int16_t fcpid_tick(fcpid_controller_t *c, int32_t gyro_q31, int32_t mode, int32_
     const int32_t w = gyro_q31;
     uint32_t flags, alpha;
     int64_t slim, tlim, r, ie, inc, ilim, integ_old, integ, u_pid, ff_ref, u_raw, u, cmd;
-    int32_t e, u_p, u_i, de, v, u_d, u_g, r_est, w_ff, sign;
+    int32_t e, u_p, u_i, de, v, u_d, u_g, obs, r_est, w_ff, sign;
     int16_t ff;
     int direct, moving;
 
@@ -356,7 +455,7 @@ int16_t fcpid_tick(fcpid_controller_t *c, int32_t gyro_q31, int32_t mode, int32_
         ie = e;
     }
     /* Q8.23 * Q31 = Q54 -> Q47; |ie| <= 2**31 so the product stays below 2**62. */
-    inc = ((int64_t)p->ki_t_q23 * ie + (1 << (GAIN_TO_INTEG - 1))) >> GAIN_TO_INTEG;
+    inc = ((int64_t)c->ki_t_q23 * ie + (1 << (GAIN_TO_INTEG - 1))) >> GAIN_TO_INTEG;
     ilim = c->integ_limit_q47;
     integ_old = c->integ_q47;
     integ = clamp64(integ_old + inc, -ilim, ilim); /* |integ_old| <= 2**47, |inc| < 2**55 */
@@ -393,6 +492,9 @@ int16_t fcpid_tick(fcpid_controller_t *c, int32_t gyro_q31, int32_t mode, int32_
     }
 
     u_pid = clamp64((int64_t)u_p + u_i + u_d - u_g, -tlim, tlim);
+
+    /* The friction observer's estimate from this tick's gyro sample (0 without it). */
+    obs = c->obs_states ? observer_correct(c, &img->observer, c->obs_states, w) : 0;
 
     /* Friction feed-forward from the reference through G_q (Fig. 1b), segment model eq 11.
      * Its input is the *reference* speed: in position mode the trajectory's own speed (ref),
@@ -473,7 +575,7 @@ int16_t fcpid_tick(fcpid_controller_t *c, int32_t gyro_q31, int32_t mode, int32_
     }
     c->ref_sign = (int8_t)sign;
 
-    u_raw = u_pid + (int64_t)ff * Q15_TO_Q31;
+    u_raw = u_pid + (int64_t)ff * Q15_TO_Q31 + obs; /* three terms below 2**31 each */
     u = clamp64(u_raw, -tlim, tlim);
     if ((flags & FCPID_FLAG_ANTI_WINDUP)
         && ((u_raw > tlim && inc > 0) || (u_raw < -tlim && inc < 0))) {
@@ -482,12 +584,18 @@ int16_t fcpid_tick(fcpid_controller_t *c, int32_t gyro_q31, int32_t mode, int32_
         integ = integ_old;
         u_i = (int32_t)((integ + (1 << (INTEG_TO_Q31 - 1))) >> INTEG_TO_Q31);
         u_pid = clamp64((int64_t)u_p + u_i + u_d - u_g, -tlim, tlim);
-        u_raw = u_pid + (int64_t)ff * Q15_TO_Q31;
+        u_raw = u_pid + (int64_t)ff * Q15_TO_Q31 + obs;
         u = clamp64(u_raw, -tlim, tlim);
     }
     c->integ_q47 = integ;
     cmd = (u + (1 << 15)) >> 16;
     cmd = cmd > INT16_MAX ? INT16_MAX : cmd;
+    if (c->obs_states) {
+        /* The model's input is the torque commanded less the look-up feed-forward: the
+         * observer estimates the friction the look-up leaves, never counts it twice. cmd and
+         * ff are Q15 (|ff| <= 32767), so the difference in Q31 is below 2**32 in magnitude. */
+        observer_predict(c, &img->observer, c->obs_states, (cmd - ff) * Q15_TO_Q31);
+    }
 
     c->u_d_q31 = u_d;
     c->e_prev_q31 = e;
@@ -501,6 +609,7 @@ int16_t fcpid_tick(fcpid_controller_t *c, int32_t gyro_q31, int32_t mode, int32_
     c->u_g_q31 = u_g;
     c->u_pid_q31 = (int32_t)u_pid;
     c->ff_q15 = ff;
+    c->obs_q31 = obs;
     c->cmd_q15 = (int16_t)cmd;
     return (int16_t)cmd;
 }
