@@ -22,7 +22,8 @@ from host.replay import read_inputs, replay  # noqa: E402
 from protocol.image import parse_image  # noqa: E402
 from tools.gen_vectors import DEFAULT_OUT  # noqa: E402
 
-IMAGES = ("fcpid", "pid", "tight", "presliding", "presliding_tight")
+IMAGES = ("fcpid", "pid", "tight", "presliding", "presliding_tight", "observer",
+          "observer_zoh", "observer_extreme")
 """Every image of tests/vectors (the test checks that none is left out)."""
 PERIOD_CYCLES = 168_000
 """A 1 ms period at 168 MHz."""
@@ -49,7 +50,7 @@ def costs(vectors: Path = DEFAULT_OUT) -> dict[str, dict]:
 
 
 PARSER_SYMBOLS = ("fcpid_image_", "fcpid_decode_", "fcpid_crc32", "coefficients_ok",
-                  "direction_ok", "magnitudes_ok", "parse_trailer")
+                  "direction_ok", "magnitudes_ok", "observer_ok", "parse_trailer")
 
 
 def code_breakdown() -> dict[str, int]:

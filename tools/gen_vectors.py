@@ -3,10 +3,11 @@
     python tools/gen_vectors.py [--out tests/vectors]
 
 Inputs come from fixed sequences (steps, square waves, ramps, zero crossings, saturation, noise,
-position ramps, mode changes, extreme values). Closed-loop sequences close the loop through a
-small *integer-only* plant (inertia, Coulomb friction with stiction, LCG gyro noise), so the
-gyro column looks like real closed-loop data and regeneration is exactly reproducible. The
-vectors then record, tick by tick, what the controller image does with those inputs.
+position ramps, mode changes, a held load, extreme values). Closed-loop sequences close the
+loop through a small *integer-only* plant (inertia, Coulomb friction with stiction, LCG gyro
+noise, a load torque where a sequence asks for one), so the gyro column looks like real
+closed-loop data and regeneration is exactly reproducible. The vectors then record, tick by
+tick, what the controller image does with those inputs.
 """
 
 from __future__ import annotations
@@ -26,7 +27,13 @@ from firmware_sim.controller import FcpidController  # noqa: E402
 from firmware_sim.vectors import TickInput, format_vector, record_row  # noqa: E402
 from host.image_builder import build_controller_image  # noqa: E402
 from host.params import REFERENCE_PARAMS, ControllerParams, load_params  # noqa: E402
-from protocol.image import ControllerImage, FeatureFlag  # noqa: E402
+from protocol.image import (  # noqa: E402
+    FEATURE_PRESETS,
+    OBSERVER_MAX_STATES,
+    ControllerImage,
+    FeatureFlag,
+    ObserverCoefficients,
+)
 from protocol.modes import ControlMode  # noqa: E402
 from protocol.scaling import INT32_MAX, INT32_MIN, LUT_POINTS_DEFAULT, Scalings  # noqa: E402
 
@@ -49,7 +56,9 @@ class Lcg:
 
 @dataclass
 class IntegerPlant:
-    """w += (cmd - friction) * gain per tick; stiction holds w at 0 while |cmd| < breakaway."""
+    """w += (cmd - load - friction) * gain per tick; stiction holds w at 0 while the net torque
+    |cmd - load| is below breakaway. ``load_q15``: an external torque (an unbalance), 0 unless
+    the sequence sets one."""
 
     gain_q31_per_q15: int
     coulomb_q15: int
@@ -57,6 +66,7 @@ class IntegerPlant:
     noise_q31: int
     seed: int
     w_q31: int = 0
+    load_q15: int = 0
 
     def __post_init__(self) -> None:
         self.rng = Lcg(self.seed)
@@ -64,16 +74,20 @@ class IntegerPlant:
     def step(self, cmd_q15: int) -> int:
         """Advance one tick under ``cmd_q15``; returns the next gyro reading (Q31)."""
         w = self.w_q31
-        if w == 0 and abs(cmd_q15) < self.breakaway_q15:
+        drive = cmd_q15 - self.load_q15
+        if w == 0 and abs(drive) < self.breakaway_q15:
             w = 0
         else:
-            friction = self.coulomb_q15 if (w > 0 or (w == 0 and cmd_q15 > 0)) else \
+            friction = self.coulomb_q15 if (w > 0 or (w == 0 and drive > 0)) else \
                 -self.coulomb_q15
-            new = w + (cmd_q15 - friction) * self.gain_q31_per_q15
+            new = w + (drive - friction) * self.gain_q31_per_q15
             w = 0 if (w > 0 > new) or (w < 0 < new) else max(min(new, INT32_MAX), INT32_MIN)
         self.w_q31 = w
         return max(min(w + self.rng.next_signed(self.noise_q31), INT32_MAX), INT32_MIN)
 
+
+VECTOR_PLANT_INERTIA_KG_M2 = 0.02
+"""The closed-loop sequences' integer plant's inertia."""
 
 Reference = Callable[[int], tuple[int, int, int]]
 """tick -> (mode, ref, pos_ref)."""
@@ -81,13 +95,16 @@ Reference = Callable[[int], tuple[int, int, int]]
 
 @dataclass(frozen=True)
 class Sequence:
-    """A named input sequence: its reference programme, length and whether the loop is closed."""
+    """A named input sequence: its reference programme, length and whether the loop is closed;
+    ``load_nm`` from tick ``load_from`` on: an external torque on the plant."""
 
     name: str
     ticks: int
     reference: Callable[[Scalings], Reference]
     closed_loop: bool = True
     description: str = ""
+    load_nm: float = 0.0
+    load_from: int = 0
 
 
 def _speed(s: Scalings, rad_s: float) -> int:
@@ -186,6 +203,36 @@ def base_rate_input(s: Scalings, seq_name: str, n: int) -> int:
     return -peak + peak * (phase - 3 * quarter) // quarter
 
 
+def _load(s: Scalings) -> Reference:
+    """Standstill, a held load torque from tick 100 (the sequence's load_nm), then a step the
+    torque limit cuts while the observer holds the load's estimate, then standstill again."""
+    hi = _speed(s, 1.5)
+    return lambda n: (SPEED, hi if 500 <= n < 700 else 0, 0)
+
+
+def _switch(s: Scalings) -> Reference:
+    """Speed and position mode in turn without leaving closed loop (the loop state and the
+    observer carry over), then a reset (disabled) and closed loop again from rest: speed
+    0.05 deg/s, position following the same ramp, a position hold, speed backwards, disabled,
+    speed again."""
+    v = _speed(s, math.radians(0.05))
+
+    def ref(n: int) -> tuple[int, int, int]:
+        if n < 200:
+            return SPEED, v, 0
+        if n < 400:
+            return POSITION, v, v * n
+        if n < 550:
+            return POSITION, 0, v * 400
+        if n < 700:
+            return SPEED, -v, 0
+        if n < 750:
+            return DISABLED, 0, 0
+        return SPEED, v, 0
+
+    return ref
+
+
 def _extremes(s: Scalings) -> Reference:
     rng = Lcg(7)
     values = (INT32_MAX, INT32_MIN, 0, 1, -1, INT32_MAX // 2, INT32_MIN // 2)
@@ -215,13 +262,36 @@ SEQUENCES = (
              "and shorter half-periods: reversals from every state of the pre-sliding range"),
     Sequence("base", 1200, _base, description="position hold under a triangle-wave base rate "
              "(base_rate_q31 input)"),
+    Sequence("load", 900, _load, description="standstill under a held 0.3 N.m load from tick "
+             "100, a +1.5 rad/s step into the torque limit at 500, standstill again at 700",
+             load_nm=0.3, load_from=100),
+    Sequence("switch", 1000, _switch, description="speed, position and speed mode without "
+             "leaving closed loop, then disabled (a reset) and speed mode again from rest"),
 )
+
+
+OBSERVER_SEQUENCES = ("step", "square", "reversals", "saturation", "modes", "base", "load",
+                      "switch", "extremes")
+"""What the observer images run: start from rest, square wave, reversals, the torque limit
+(with a large estimate under load too), mode changes and resets, the base rate, extremes."""
 
 
 def vector_params(base: ControllerParams
                   ) -> dict[str, tuple[ControllerParams, int, tuple[str, ...]]]:
     """The fixed images' designs: (params, LUT points, the sequences each one runs)."""
-    every = tuple(seq.name for seq in SEQUENCES if seq.name not in ("speeds", "base"))
+    every = tuple(seq.name for seq in SEQUENCES
+                  if seq.name not in ("speeds", "base", "load", "switch"))
+    # the fcpid-observer preset as built from the params file, its [observer] the defaults (the
+    # reference axis): on the vector plant, nearly twice as heavy and without a gyro lag, it
+    # limit-cycles against its bound, which pins the estimate's clamp and the states' saturation
+    observer = base.with_features(FEATURE_PRESETS["fcpid-observer"])
+    # designed for the vector plant (its inertia, a slower friction model) with the exact
+    # discretisation, the current loop's lag and one sample of gyro delay: six states (the most
+    # the section holds), a non-zero gamma_prev (the previous command held for the actuation
+    # delay), and an estimate that tracks a load inside its bound
+    observer_zoh = replace(observer, observer=replace(
+        observer.observer, model="zoh", gyro_delay_samples=1,
+        inertia_kg_m2=VECTOR_PLANT_INERTIA_KG_M2, process_noise=1e2))
     tight = replace(base, torque_fs_nm=1.0, torque_limit_nm=0.4, t_f=0.0, lambda1=0.0,
                     kp=8.0, ki=300.0, kd=0.004, tau_g=1e-3, loop_bandwidth_hz=80.0,
                     t_yh_min_s=0.001)
@@ -238,13 +308,46 @@ def vector_params(base: ControllerParams
                                      presliding_stiffness_ccw=6000.0, dahl_exponent=0.5
                                      ).with_features(FeatureFlag.fcpid_presliding()), 33,
                              ("speeds", "saturation", "extremes")),
+        "observer": (observer, default, OBSERVER_SEQUENCES),
+        "observer_zoh": (observer_zoh, 33, ("square", "reversals", "saturation", "load",
+                                             "switch", "extremes")),
     }
+
+
+def extreme_observer_image(base: ControllerImage) -> ControllerImage:
+    """An observer at the ends of its domain, which no params file gives: six states, every
+    coefficient of its model and gain INT32_MIN or INT32_MAX (alternating: products of both
+    signs at 2**62), a bound of 1.0, on a torque limit of 1.0 and a look-up feed-forward of
+    ±1.0 (eq 7 at full scale, no static zone), so a command at one limit meets a feed-forward
+    at the other and the model input cmd - ff reaches 65535 << 16, beyond int32."""
+    m = OBSERVER_MAX_STATES
+    c = base.coefficients
+    n = c.lut_points
+
+    def extreme(k: int) -> int:
+        return INT32_MIN if k % 2 else INT32_MAX
+
+    full = replace(c.cw, f_max_q15=32767, f_k_q15=32767)
+    coefficients = replace(c, flags=int(FeatureFlag.FEEDFORWARD | FeatureFlag.OBSERVER),
+                           torque_limit_q31=INT32_MAX, speed_limit_q31=INT32_MAX, cw=full,
+                           ccw=full)
+    observer = ObserverCoefficients(
+        states=m, measured=m - 1, disturbance=0, start_mask=(1 << m) - 1, bound_q31=INT32_MAX,
+        phi_q23=tuple(extreme(i + j) for i in range(m) for j in range(m)),
+        gamma_prev_q23=tuple(extreme(i) for i in range(m)),
+        gamma_new_q23=tuple(extreme(i + 1) for i in range(m)),
+        gain_q23=tuple(extreme(i) for i in range(m)))
+    return replace(base, coefficients=coefficients, stribeck_cw=(32767,) * n,
+                   stribeck_ccw=(32767,) * n, observer=observer, _encoded=b"")
 
 
 def vector_images(base: ControllerParams) -> dict[str, tuple[ControllerImage, tuple[str, ...]]]:
     """The fixed images and which sequences each one runs."""
-    return {name: (build_controller_image(params, lut_points=points), sequences)
-            for name, (params, points, sequences) in vector_params(base).items()}
+    images = {name: (build_controller_image(params, lut_points=points), sequences)
+              for name, (params, points, sequences) in vector_params(base).items()}
+    images["observer_extreme"] = (extreme_observer_image(images["observer_zoh"][0]),
+                                  ("extremes",))
+    return images
 
 
 def generate(image: ControllerImage, seq: Sequence, seed: int) -> Iterator[tuple[int, ...]]:
@@ -252,10 +355,11 @@ def generate(image: ControllerImage, seq: Sequence, seed: int) -> Iterator[tuple
     s = image.header.scalings
     reference = seq.reference(s)
     plant = IntegerPlant(
-        gain_q31_per_q15=round(s.torque_fs_nm / (1 << 15) / 0.02 * s.period_s
-                               / s.speed_fs_rad_s * (1 << 31)),
+        gain_q31_per_q15=round(s.torque_fs_nm / (1 << 15) / VECTOR_PLANT_INERTIA_KG_M2
+                               * s.period_s / s.speed_fs_rad_s * (1 << 31)),
         coulomb_q15=s.torque_to_q15(0.12), breakaway_q15=s.torque_to_q15(0.25),
         noise_q31=s.speed_to_q31(3e-4), seed=seed)
+    load_q15 = s.torque_to_q15(seq.load_nm)
     ctl = FcpidController(image)
     rng = Lcg(seed)
     gyro = 0
@@ -269,6 +373,7 @@ def generate(image: ControllerImage, seq: Sequence, seed: int) -> Iterator[tuple
         cmd = ctl.tick(inp.gyro_q31, inp.mode, inp.ref, inp.pos_ref, inp.base_rate_q31)
         yield record_row(n, inp, ctl)
         if seq.closed_loop:
+            plant.load_q15 = load_q15 if n + 1 >= seq.load_from else 0
             gyro = plant.step(cmd)
 
 

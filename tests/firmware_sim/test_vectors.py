@@ -20,6 +20,42 @@ def test_vector_set_is_complete() -> None:
         assert f"fcpid__{seq}" in names and f"pid__{seq}" in names
 
 
+def _column(rows: tuple[tuple[int, ...], ...], name: str) -> list[int]:
+    return [r[COLUMNS.index(name)] for r in rows]
+
+
+def test_the_observer_vectors_exercise_the_observer() -> None:
+    """Both observer images run start-up, square wave, reversals, saturation, a held load, the
+    mode switch and a reset; between them the estimate is clamped at both signs, tracks a load
+    inside its bound, and is large while the torque limit cuts the command; the extreme
+    observer's model input leaves int32 (a port must hold it in 64 bits)."""
+    names = {p.stem for p in VECTOR_FILES}
+    for image in ("observer", "observer_zoh"):
+        for seq in ("square", "reversals", "saturation", "load", "switch", "extremes"):
+            assert f"{image}__{seq}" in names
+    assert {"observer__step", "observer__modes", "observer__base"} <= names
+    bound = {}
+    for image in ("observer", "observer_zoh", "observer_extreme"):
+        bound[image] = parse_image((DEFAULT_OUT / f"{image}.fcpimg").read_bytes()
+                                   ).observer.bound_q31
+    for image in ("observer", "observer_zoh"):
+        vec = read_vector(DEFAULT_OUT / f"{image}__load.csv")
+        obs, cmd = _column(vec.rows, "obs_q31"), _column(vec.rows, "cmd_q15")
+        limit = max(abs(c) for c in cmd)
+        # the torque limit cuts the command while the estimate holds the load's
+        assert any(abs(c) == limit and abs(o) > bound[image] // 2
+                   for c, o in zip(cmd, obs, strict=True))
+        switch = read_vector(DEFAULT_OUT / f"{image}__switch.csv")
+        modes, primed = _column(switch.rows, "mode"), _column(switch.rows, "state_primed")
+        assert {1, 2} <= set(modes) and 0 in primed[1:]  # both modes, and a reset between
+    square = _column(read_vector(DEFAULT_OUT / "observer__square.csv").rows, "obs_q31")
+    assert {-bound["observer"], bound["observer"]} <= set(square)
+    tracking = _column(read_vector(DEFAULT_OUT / "observer_zoh__load.csv").rows, "obs_q31")[100:]
+    assert sum(0 < abs(o) < bound["observer_zoh"] for o in tracking) > 0.95 * len(tracking)
+    extreme = read_vector(DEFAULT_OUT / "observer_extreme__extremes.csv").rows
+    assert max(abs(u) for u in _column(extreme, "state_obs_u_prev_q31")) == 65535 << 16
+
+
 @pytest.mark.parametrize("path", VECTOR_FILES, ids=lambda p: p.stem)
 def test_replay_is_bit_exact(path: Path) -> None:
     vec = read_vector(path)
