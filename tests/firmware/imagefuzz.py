@@ -4,7 +4,11 @@ random.Random.
 Random damage is almost always caught by a CRC; to reach the later checks (version, magic,
 layout, values) most mutations rewrite a field and then repair both CRCs, as a buggy or
 malicious image builder would. The signature trailer after the image CRC is outside both CRCs,
-so its mutations (cut, magic, total, entries) reach the trailer checks directly.
+so its mutations (cut, magic, total, entries) reach the trailer checks directly. A section
+grown or shrunk with its declared length and the image length reaches the size checks of each
+section kind. The OBSERVER section's fields (every entry of its arrays included) are rewritten
+as the PARAMS fields are, often with the OBSERVER flag turned on or off with them and often an
+entry past its states, to reach each rule of ``validate_observer``.
 """
 
 from __future__ import annotations
@@ -17,13 +21,16 @@ from collections.abc import Callable
 from protocol.image import (
     CRC_SIZE,
     HEADER_SIZE,
+    OBSERVER_MAX_STATES,
     SECTION_HEADER_SIZE,
     TLV_HEADER_SIZE,
     TRAILER_INFO_SIZE,
     TRAILER_MAGIC,
     DirectionStruct,
+    FeatureFlag,
     HeaderStruct,
     ImageError,
+    ObserverStruct,
     ParamsStruct,
     SectionKind,
     TlvType,
@@ -31,12 +38,14 @@ from protocol.image import (
     parse_image,
     split_image,
 )
+from protocol.scaling import INT32_MAX, INT32_MIN
 from tools.gen_firmware_header import struct_fields
 
 _FMT = {"<B": "<B", "<H": "<H", "<L": "<I", "<b": "<b", "<h": "<h", "<l": "<i"}
 PARAMS_AT = HEADER_SIZE + SECTION_HEADER_SIZE
 """The PARAMS payload is the first section of every image ``build_image`` writes."""
-
+FLAGS_AT = PARAMS_AT + {n: o for n, o, _ in struct_fields(ParamsStruct)}["flags"]
+"""The PARAMS flags field (the OBSERVER flag decides which observer rules apply)."""
 
 
 def _spans() -> list[tuple[int, str]]:
@@ -53,6 +62,26 @@ def _spans() -> list[tuple[int, str]]:
 
 
 SPANS = _spans()
+
+
+def _observer_spans() -> list[tuple[int, str, str, int]]:
+    """(offset in the OBSERVER payload, struct format, field name, the fewest states that use
+    it) of every integer of the section, each array entry on its own: entry (i, j) of phi is
+    used when i, j < states, entry i of a vector when i < states, the layout fields always."""
+    spans = []
+    for name, offset, sub in struct_fields(ObserverStruct):
+        if getattr(sub, "fmtstr", None) in _FMT:
+            spans.append((offset, _FMT[sub.fmtstr], name, 0))
+        else:  # an Array of integers
+            width = sub.subcon.sizeof()
+            m = OBSERVER_MAX_STATES
+            spans += [(offset + k * width, _FMT[sub.subcon.fmtstr], name,
+                       max(divmod(k, m)) + 1 if sub.count == m * m else k + 1)
+                      for k in range(sub.count)]
+    return spans
+
+
+OBSERVER_SPANS = _observer_spans()
 
 
 def python_class(data: bytes) -> str:
@@ -120,6 +149,23 @@ def section_table(data: bytes, rng: random.Random) -> bytes:
     return bytes(fix_crcs(out, trailer))
 
 
+def section_size(data: bytes, rng: random.Random) -> bytes:
+    """Grow or shrink one section's payload by a few bytes, its declared length and the
+    image length with it: a section table that adds up, with one section of the wrong size
+    for its kind (then repair the CRCs)."""
+    out, trailer = _parts(data)
+    at, _kind, length = rng.choice(_section_entries(out))
+    delta = rng.choice((-4, -2, -1, 1, 2, 4, 8, rng.randint(1, 64)))
+    delta = max(delta, -length) or 1
+    end = at + SECTION_HEADER_SIZE + length
+    out[end:end] = rng.randbytes(delta) if delta > 0 else b""
+    if delta < 0:
+        del out[end + delta:end]
+    struct.pack_into("<I", out, at + 2, length + delta)
+    struct.pack_into("<I", out, 12, len(out))
+    return bytes(fix_crcs(out, trailer))
+
+
 LUT_KINDS = tuple(k for k in SectionKind if k.name.startswith("LUT_"))
 
 
@@ -131,6 +177,37 @@ def lut_entry(data: bytes, rng: random.Random) -> bytes:
     at, _kind, length = next(e for e in _section_entries(out) if e[1] == kind)
     struct.pack_into("<h", out, at + SECTION_HEADER_SIZE + 2 * rng.randrange(length // 2),
                      rng.randint(-32768, 32767))
+    return bytes(fix_crcs(out, trailer))
+
+
+def observer_field(data: bytes, rng: random.Random) -> bytes:
+    """Rewrite one integer of the OBSERVER section (a layout field, with the values that sit on
+    each rule's edge, the bound with its signs and ends; an entry past the states; any entry,
+    as any other field), and with it, a third of the time, turn the OBSERVER flag on or off;
+    then repair the CRCs."""
+    out, trailer = _parts(data)
+    at = next(e for e in _section_entries(out) if e[1] == SectionKind.OBSERVER)[0]
+    at += SECTION_HEADER_SIZE
+    states = out[at]
+    layout = [span for span in OBSERVER_SPANS if span[3] == 0]
+    unused = [span for span in OBSERVER_SPANS if span[3] > states]  # entries that must be 0
+    pick = rng.random()
+    offset, fmt, name, _ = rng.choice(layout if pick < 0.4 else unused if unused and pick < 0.7
+                                      else OBSERVER_SPANS)
+    offset += at
+    old = struct.unpack_from(fmt, out, offset)[0]
+    if name in ("states", "measured", "disturbance"):
+        new = rng.choice((0, 1, 2, 3, 4, 5, 6, 7, 255, min(255, old + 1), max(0, old - 1)))
+    elif name == "start_mask":
+        new = rng.choice((0, 0xFF, 1 << rng.randrange(8), old | (1 << rng.randrange(8))))
+    elif name == "bound_q31":
+        new = rng.choice((-1, 0, 1, INT32_MAX, INT32_MIN, old, min(-old, INT32_MAX)))
+    else:
+        new = _value(rng, fmt, old)
+    struct.pack_into(fmt, out, offset, new)
+    if rng.random() < 1 / 3:
+        flags = struct.unpack_from("<H", out, FLAGS_AT)[0]
+        struct.pack_into("<H", out, FLAGS_AT, flags ^ int(FeatureFlag.OBSERVER))
     return bytes(fix_crcs(out, trailer))
 
 
@@ -226,8 +303,9 @@ def random_bytes(data: bytes, rng: random.Random) -> bytes:
 
 
 MUTATIONS: tuple[Callable[[bytes, random.Random], bytes], ...] = (
-    set_field, set_field, set_field, section_table, lut_entry, magic, flip_bits, truncate,
-    extend, resize, random_bytes, trailer, trailer)
+    set_field, set_field, set_field, section_table, section_size, lut_entry, observer_field,
+    observer_field,
+    magic, flip_bits, truncate, extend, resize, random_bytes, trailer, trailer)
 
 
 def mutate(data: bytes, rng: random.Random) -> bytes:

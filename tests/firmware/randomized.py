@@ -11,7 +11,14 @@ from __future__ import annotations
 import random
 from dataclasses import replace
 
-from protocol.image import ControllerImage, DirectionCoefficients, FeatureFlag, parse_image
+from protocol.image import (
+    OBSERVER_MAX_STATES,
+    ControllerImage,
+    DirectionCoefficients,
+    FeatureFlag,
+    ObserverCoefficients,
+    parse_image,
+)
 from protocol.modes import ControlMode
 from protocol.scaling import INT32_MAX, INT32_MIN, INT64_MAX, INT64_MIN
 
@@ -37,10 +44,68 @@ def _direction(rng: random.Random, d: DirectionCoefficients) -> DirectionCoeffic
         presliding_k_q23=_nonneg(rng, d.presliding_k_q23))
 
 
+def _coefficient(rng: random.Random, typical: int) -> int:
+    return rng.choice((0, 1, -1, INT32_MAX, INT32_MIN, typical, -typical,
+                       typical >> rng.randint(1, 12), rng.randint(INT32_MIN, INT32_MAX)))
+
+
+def random_observer(rng: random.Random, base: ObserverCoefficients) -> ObserverCoefficients:
+    """A valid observer section: 2..OBSERVER_MAX_STATES states, any measured, disturbance and
+    start states, any positive bound. Half the time its model and gain are ``base``'s (a
+    designed, stable observer, zero-padded to the new size) with a few entries changed, else
+    every entry is drawn from the int32 extremes and random values (saturation everywhere)."""
+    m = OBSERVER_MAX_STATES
+    n = rng.choice((2, 3, m, rng.randint(2, m), max(2, base.states)))
+    designed = rng.random() < 0.5
+
+    def entry(typical: int) -> int:
+        return typical if designed and rng.random() < 0.9 else _coefficient(rng, typical)
+
+    def vector(values: tuple[int, ...]) -> tuple[int, ...]:
+        return tuple(entry(values[i]) for i in range(n)) + (0,) * (m - n)
+
+    phi = [0] * (m * m)
+    for i in range(n):
+        for j in range(n):
+            phi[i * m + j] = entry(base.phi_q23[i * m + j])
+    measured, disturbance = rng.sample(range(n), 2)
+    if designed and base.states <= n and rng.random() < 0.7:
+        measured, disturbance = base.measured, base.disturbance
+    return ObserverCoefficients(
+        states=n, measured=measured, disturbance=disturbance,
+        start_mask=rng.choice((0, (1 << n) - 1, base.start_mask & ((1 << n) - 1),
+                               rng.randrange(1 << n))),
+        bound_q31=rng.choice((1, INT32_MAX, base.bound_q31 or 1, rng.randint(1, INT32_MAX))),
+        phi_q23=tuple(phi), gamma_prev_q23=vector(base.gamma_prev_q23),
+        gamma_new_q23=vector(base.gamma_new_q23), gain_q23=vector(base.gain_q23))
+
+
+def extreme_observer(n: int = OBSERVER_MAX_STATES) -> ObserverCoefficients:
+    """The observer at the ends of its domain: every coefficient of the model and the gain
+    INT32_MIN or INT32_MAX (alternating, so products of both signs reach 2**62 and the model
+    input's 65535 * 2**47), the largest bound, every state started from the gyro."""
+    m = OBSERVER_MAX_STATES
+
+    def extreme(k: int) -> int:
+        return INT32_MIN if k % 2 else INT32_MAX
+
+    phi = [0] * (m * m)
+    for i in range(n):
+        for j in range(n):
+            phi[i * m + j] = extreme(i + j)
+    pad = (0,) * (m - n)
+    return ObserverCoefficients(
+        states=n, measured=n - 1, disturbance=0, start_mask=(1 << n) - 1, bound_q31=INT32_MAX,
+        phi_q23=tuple(phi), gamma_prev_q23=tuple(extreme(i) for i in range(n)) + pad,
+        gamma_new_q23=tuple(extreme(i + 1) for i in range(n)) + pad,
+        gain_q23=tuple(extreme(i) for i in range(n)) + pad)
+
+
 def random_image(rng: random.Random, base: ControllerImage,
                  flags_set: int = 0) -> ControllerImage:
     """A valid image with random coefficients and tables (``base`` gives typical values);
-    random feature flags, with those of ``flags_set`` always on."""
+    random feature flags, with those of ``flags_set`` always on, and a random observer
+    section (:func:`random_observer`), which runs when the OBSERVER flag is on."""
     c = base.coefficients
     n = rng.choice((2, 3, 17, c.lut_points))
     lambda2 = _positive(rng, c.lambda2_q31)
@@ -63,14 +128,17 @@ def random_image(rng: random.Random, base: ControllerImage,
 
     image = replace(base, coefficients=coefficients, stribeck_cw=table(), stribeck_ccw=table(),
                     sigmoid=tuple(sorted(table())), presliding_shape=tuple(sorted(table())),
-                    _encoded=b"")
+                    observer=random_observer(rng, base.observer), _encoded=b"")
     return parse_image(image.to_bytes())
 
 
-def extreme_presliding_image(base: ControllerImage, flags: int) -> ControllerImage:
+def extreme_presliding_image(base: ControllerImage, flags: int,
+                             observer: ObserverCoefficients | None = None) -> ControllerImage:
     """PRESLIDING at the ends of its domain: the largest gain, eq 7 at full scale in both
     directions (the largest bound), a shape of ones, no speed limit and an estimate that
-    follows the reference at once: every tick's step is as large as the format allows."""
+    follows the reference at once: every tick's step is as large as the format allows. With
+    ``observer`` (and the OBSERVER flag in ``flags``) the feed-forward of ±32767 meets a
+    command of the other sign: the observer's model input reaches ±65535 in Q15."""
     c = base.coefficients
     n = c.lut_points
     full = DirectionCoefficients(f_max_q15=32767, f_k_q15=32767, m_v_q23=INT32_MAX,
@@ -80,7 +148,8 @@ def extreme_presliding_image(base: ControllerImage, flags: int) -> ControllerIma
                            torque_limit_q31=INT32_MAX, gq_beta_q31=INT32_MAX, cw=full,
                            ccw=replace(full, presliding_k_q23=INT32_MAX // 3))
     image = replace(base, coefficients=coefficients, stribeck_cw=(32767,) * n,
-                    stribeck_ccw=(32767,) * n, presliding_shape=(32767,) * n, _encoded=b"")
+                    stribeck_ccw=(32767,) * n, presliding_shape=(32767,) * n,
+                    observer=observer or base.observer, _encoded=b"")
     return parse_image(image.to_bytes())
 
 

@@ -95,7 +95,7 @@ def test_target_parser_refuses_as_python() -> None:
     cpu = CortexM4(count_instructions=False)
     rng = random.Random(4)
     seen = set()
-    for name in ("tight", "presliding_tight"):
+    for name in ("tight", "presliding_tight", "observer_zoh"):
         unsigned = (DEFAULT_OUT / f"{name}.fcpimg").read_bytes()
         for data in (unsigned, signed(unsigned)):
             for _ in range(30):

@@ -20,13 +20,14 @@ from firmware_sim.vectors import COLUMNS, INPUT_COLUMNS, read_vector
 from protocol.image import (
     TRAILER_MAGIC,
     ControllerImage,
+    ImageError,
     image_crc32,
     image_trailer,
     parse_image,
 )
 from protocol.scaling import INT32_MAX, INT32_MIN
 from tests import keys
-from tests.firmware.imagefuzz import mutate, python_class
+from tests.firmware.imagefuzz import mutate, observer_field, python_class
 from tests.firmware.randomized import random_image, random_inputs
 from tools.gen_vectors import DEFAULT_OUT
 
@@ -214,3 +215,31 @@ def test_damaged_images_get_the_python_refusal_class(seed: int, name: str,
                                                      signed: bool) -> None:
     data = mutate(_image_bytes(name, signed), random.Random(seed))
     assert parse_in_c(data)[0] == python_class(data)
+
+
+OBSERVER_RULES = ("observer states", "observer entries past", "observer start_mask",
+                  "observer measured", "observer bound", "the OBSERVER flag needs")
+"""The beginnings of validate_observer's refusals, one per rule."""
+
+
+def test_damaged_observer_sections_get_the_python_refusal_class() -> None:
+    """Every rule of validate_observer, each one alone the reason of some refusal (so a rule
+    the C left out would let that image through), refused by the C parser as by Python."""
+    rng = random.Random(7)
+    alone: set[str] = set()
+    for name in IMAGE_NAMES:
+        data = _image_bytes(name, signed=False)
+        for _ in range(80):
+            damaged = observer_field(data, rng)
+            if rng.random() < 0.3:
+                damaged = observer_field(damaged, rng)
+            try:
+                parse_image(damaged)
+                expected = "ok"
+            except ImageError as exc:
+                expected = exc.code
+                problems = str(exc).split("; ")
+                if len(problems) == 1:
+                    alone.update(r for r in OBSERVER_RULES if problems[0].startswith(r))
+            assert parse_in_c(damaged)[0] == expected, damaged.hex()
+    assert alone == set(OBSERVER_RULES)

@@ -20,9 +20,14 @@ from firmware import IMAGE_STATUS_CODES
 from firmware_sim.controller import FcpidController
 from host.image_builder import build_controller_image
 from protocol.image import ControllerImage, FeatureFlag, parse_image
-from protocol.scaling import INT64_MAX, INT64_MIN
+from protocol.scaling import INT32_MAX, INT64_MAX, INT64_MIN
 from tests.firmware.imagefuzz import mutate, python_class
-from tests.firmware.randomized import extreme_presliding_image, random_image, random_inputs
+from tests.firmware.randomized import (
+    extreme_observer,
+    extreme_presliding_image,
+    random_image,
+    random_inputs,
+)
 from tests.keys import signed
 from tools.gen_vectors import DEFAULT_OUT
 
@@ -55,8 +60,9 @@ def _run_child(cases: list[dict]) -> list:
 def vector_images() -> list[bytes]:
     """Every vector image, and the small ones signed too (the trailer checks)."""
     images = [(DEFAULT_OUT / f"{n}.fcpimg").read_bytes()
-              for n in ("fcpid", "pid", "tight", "presliding", "presliding_tight")]
-    return [*images, signed(images[2]), signed(images[4])]
+              for n in ("fcpid", "pid", "tight", "presliding", "presliding_tight", "observer",
+                        "observer_zoh")]
+    return [*images, signed(images[2]), signed(images[4]), signed(images[6])]
 
 
 def test_parser_never_misbehaves_and_refuses_as_python(vector_images: list[bytes],
@@ -77,10 +83,17 @@ def test_parser_never_misbehaves_and_refuses_as_python(vector_images: list[bytes
 def test_ticks_of_random_images_never_misbehave(fcpid_image: ControllerImage) -> None:
     rng = random.Random(14)
     presliding = int(FeatureFlag.FEEDFORWARD | FeatureFlag.PRESLIDING)
-    images = [random_image(rng, fcpid_image, presliding if n % 2 else 0) for n in range(16)]
+    observer = int(FeatureFlag.OBSERVER)
+    images = [random_image(rng, fcpid_image, (presliding if n % 2 else 0)
+                           | (observer if n % 4 < 2 else 0)) for n in range(16)]
     images += [extreme_presliding_image(fcpid_image, presliding | extra)
                for extra in (0, int(FeatureFlag.BASE_RELATIVE),
                              int(FeatureFlag.BASE_RELATIVE | FeatureFlag.BASE_DIRECT))]
+    # the observer at its extremes, with the largest feed-forward of either sign against it:
+    # every product of its model at 2**62, the model input at 65535 * 2**16
+    images += [extreme_presliding_image(fcpid_image, presliding | observer | extra,
+                                        extreme_observer(n))
+               for n, extra in ((6, 0), (2, int(FeatureFlag.ANTI_WINDUP)))]
     runs = [random_inputs(rng, image, 150) for image in images]
     # the integrated angle starts anywhere, its int64 ends included (saturation, not overflow)
     thetas = [rng.choice((0, INT64_MAX - (1 << 33), INT64_MIN + (1 << 33),
@@ -88,6 +101,7 @@ def test_ticks_of_random_images_never_misbehave(fcpid_image: ControllerImage) ->
     results = _run_child([{"tick": img.to_bytes().hex(), "theta": theta,
                            "inputs": [list(a) for a in inputs]}
                           for img, theta, inputs in zip(images, thetas, runs, strict=True)])
+    widest_model_input = 0
     for image, theta, inputs, after in zip(images, thetas, runs, results, strict=True):
         py = FcpidController(parse_image(image.to_bytes()))
         py.theta = theta
@@ -95,3 +109,5 @@ def test_ticks_of_random_images_never_misbehave(fcpid_image: ControllerImage) ->
             py.tick(*args)
             expected = {**py.telemetry(), **py.state()}
             assert {k: c_fields[k] for k in expected} == expected, args
+            widest_model_input = max(widest_model_input, abs(py.obs_u_prev_q31))
+    assert widest_model_input > INT32_MAX  # the observer's input beyond int32 was reached
