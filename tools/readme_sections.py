@@ -124,6 +124,12 @@ def _firmware_costs_table() -> str:
     return table(document["images"]) + f"\n\n.text by part, bytes: {parts}."
 
 
+def _observer_costs_table() -> str:
+    from tools.firmware_costs import observer_table
+
+    return observer_table(recorded("firmware_costs.json")["observer"])
+
+
 def _platform_table() -> str:
     from tools.platform_doc import platform_table
 
@@ -181,6 +187,8 @@ SECTIONS = (
     Section("benchmarks", ROOT / "docs" / "benchmarks.md", _benchmarks_table,
             "fcpid bench --json docs/results/bench.json"),
     Section("firmware-costs", ROOT / "docs" / "benchmarks.md", _firmware_costs_table,
+            "python tools/firmware_costs.py --json docs/results/firmware_costs.json"),
+    Section("observer-costs", ROOT / "docs" / "firmware.md", _observer_costs_table,
             "python tools/firmware_costs.py --json docs/results/firmware_costs.json"),
     Section("platform-reference", ROOT / "docs" / "platform.md", _platform_table,
             "the platform schema (firmware_sim/platform/config.py)"),
