@@ -30,8 +30,9 @@ def _square(image: ControllerImage):
     return lambda n: (speed, amp if (n // 90) % 2 == 0 else -amp, 0)
 
 
-@pytest.mark.parametrize("features", [FeatureFlag.fcpid(), FeatureFlag.fcpid_presliding()],
-                         ids=["fcpid", "presliding"])
+@pytest.mark.parametrize("features", [FeatureFlag.fcpid(), FeatureFlag.fcpid_presliding(),
+                                      FeatureFlag.fcpid_observer()],
+                         ids=["fcpid", "presliding", "observer"])
 @pytest.mark.parametrize("engine,ticks", [("c", 600), ("cortex-m4", 250)])
 def test_cosimulation_trace_is_identical_on_every_engine(engine: str, ticks: int,
                                                          features: FeatureFlag,
