@@ -391,10 +391,12 @@ void fcpid_init(fcpid_controller_t *c, const fcpid_image_t *image)
     c->image = image;
     c->integ_limit_q47 = limit_q31 * (INT64_C(1) << INTEG_TO_Q31);
     /* With the observer its friction estimate is the loop's integral action: the integral of
-     * eq 13 would integrate the same residual a second time (docs/controller.md, "The friction
-     * observer"), so its gain is 0 and the integrator stays at 0. */
+     * eq 13 would integrate the same residual a second time (FcpidController.__init__), so
+     * its gain is 0 and the integrator stays at 0. */
     c->ki_t_q23 = observer ? 0 : p->ki_t_q23;
     c->torque_limit_q15 = (int16_t)(p->torque_limit_q31 >> 16);
+    /* fcpid_image_parse has checked that states <= FCPID_OBSERVER_MAX_STATES and that measured
+     * and disturbance are below it: the observer's loops and indices stay inside obs_x[]. */
     c->obs_states = observer ? image->observer.states : (uint8_t)0;
     c->theta = 0;
     fcpid_reset(c);
