@@ -673,12 +673,6 @@ def validate_coefficients(c: ControllerCoefficients, tables: dict[str, tuple[int
         raise ImageValueError("; ".join(problems))
 
 
-OBSERVER_COEFFICIENT_LIMIT_Q23 = 1 << 31
-"""Every observer coefficient fits int32; with states of at most 2**31 each product term,
-rounded to Q31, is below 2**39, and a row's sum of at most 2*OBSERVER_MAX_STATES terms fits
-int64 with room to spare."""
-
-
 def validate_observer(o: ObserverCoefficients, c: ControllerCoefficients) -> None:
     """Refuse (ImageValueError) an observer section the tick cannot run: its layout must name
     states it has, every entry past ``states`` must be zero, and an image with the OBSERVER

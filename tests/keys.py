@@ -12,7 +12,14 @@ from collections.abc import Callable
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from firmware_sim.flash import Provisioning
-from protocol.image import CRC_SIZE, HEADER_SIZE, image_crc32, split_image
+from protocol.image import (
+    CRC_SIZE,
+    HEADER_SIZE,
+    SECTION_HEADER_SIZE,
+    SectionKind,
+    image_crc32,
+    split_image,
+)
 from protocol.signing import raw_public_key, sign_image
 
 
@@ -34,6 +41,18 @@ def signed(data: bytes, key: Ed25519PrivateKey = SIGNING_KEY) -> bytes:
 def seeded_random(seed: int) -> Callable[[int], bytes]:
     """A repeatable random source for a drive's seeds."""
     return random.Random(seed).randbytes
+
+
+def design_offset(data: bytes) -> int:
+    """The offset of the design record's first byte in an image: informational values no
+    check reads, so only the signature can tell it was altered."""
+    offset = HEADER_SIZE
+    while True:
+        kind, length = struct.unpack_from("<HI", data, offset)
+        offset += SECTION_HEADER_SIZE
+        if kind == SectionKind.DESIGN:
+            return offset
+        offset += length
 
 
 def altered_after_signing(data: bytes, offset: int) -> bytes:

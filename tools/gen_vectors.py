@@ -336,7 +336,8 @@ def extreme_observer_image(base: ControllerImage) -> ControllerImage:
         phi_q23=tuple(extreme(i + j) for i in range(m) for j in range(m)),
         gamma_prev_q23=tuple(extreme(i) for i in range(m)),
         gamma_new_q23=tuple(extreme(i + 1) for i in range(m)),
-        gain_q23=tuple(extreme(i) for i in range(m)))
+        gain_q23=tuple(extreme(i) for i in range(m)),
+        rest_gain_q23=tuple(extreme(i + 2) for i in range(m)))
     return replace(base, coefficients=coefficients, stribeck_cw=(32767,) * n,
                    stribeck_ccw=(32767,) * n, observer=observer, _encoded=b"")
 

@@ -107,7 +107,7 @@ uint32_t fcpid_image_crc32(const uint8_t *data, uint32_t length);
 #define FCPID_CONTROLLER_VARS(X)                                                            \
     X(int64_t, theta)          /* state: integrated angle (int64 speed-LSB x period units) */ \
     X(int64_t, integ_q47)      /* state: integrator, Q16.47 */                                \
-    X(int64_t, obs_u_prev_q31) /* state: observer input cmd - ff, Q31 torque, below 2**32 */  \
+    X(int32_t, obs_u_prev_q31) /* state: observer input cmd - ff, Q31 torque (saturated) */  \
     X(int32_t, r_q31)          /* speed reference after position loop and speed limit */     \
     X(int32_t, r_est_q31)      /* state: closed-loop speed estimate G_q r (Fig. 1b) */        \
     X(int32_t, e_q31)          /* speed error r - w, saturated */                             \

@@ -265,8 +265,8 @@ static inline void fcpid_decode_params(const uint8_t *p, fcpid_params_t *out)
     fcpid_decode_direction(p + FCPID_PARAMS_OFF_CCW, &out->ccw);
 }
 
-/* the OBSERVER section: the observer's model and gain (phi_q23 row-major): 224 bytes on the wire. */
-#define FCPID_OBSERVER_SIZE 224u
+/* the OBSERVER section: the observer's model and gain (phi_q23 row-major): 248 bytes on the wire. */
+#define FCPID_OBSERVER_SIZE 248u
 #define FCPID_OBSERVER_OFF_STATES 0u
 #define FCPID_OBSERVER_OFF_MEASURED 1u
 #define FCPID_OBSERVER_OFF_DISTURBANCE 2u
@@ -276,6 +276,7 @@ static inline void fcpid_decode_params(const uint8_t *p, fcpid_params_t *out)
 #define FCPID_OBSERVER_OFF_GAMMA_PREV_Q23 152u
 #define FCPID_OBSERVER_OFF_GAMMA_NEW_Q23 176u
 #define FCPID_OBSERVER_OFF_GAIN_Q23 200u
+#define FCPID_OBSERVER_OFF_REST_GAIN_Q23 224u
 typedef struct fcpid_observer {
     uint8_t states;
     uint8_t measured;
@@ -286,6 +287,7 @@ typedef struct fcpid_observer {
     int32_t gamma_prev_q23[6];
     int32_t gamma_new_q23[6];
     int32_t gain_q23[6];
+    int32_t rest_gain_q23[6];
 } fcpid_observer_t;
 static inline void fcpid_decode_observer(const uint8_t *p, fcpid_observer_t *out)
 {
@@ -306,6 +308,9 @@ static inline void fcpid_decode_observer(const uint8_t *p, fcpid_observer_t *out
     }
     for (i = 0; i < 6u; i++) {
         out->gain_q23[i] = fcpid_rd_i32(p + FCPID_OBSERVER_OFF_GAIN_Q23 + 4u * i);
+    }
+    for (i = 0; i < 6u; i++) {
+        out->rest_gain_q23[i] = fcpid_rd_i32(p + FCPID_OBSERVER_OFF_REST_GAIN_Q23 + 4u * i);
     }
 }
 

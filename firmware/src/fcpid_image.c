@@ -136,7 +136,7 @@ static int observer_ok(const fcpid_observer_t *o, uint32_t flags)
             }
         }
         if (i >= n && (o->gamma_prev_q23[i] != 0 || o->gamma_new_q23[i] != 0
-                       || o->gain_q23[i] != 0)) {
+                       || o->gain_q23[i] != 0 || o->rest_gain_q23[i] != 0)) {
             return 0;
         }
     }

@@ -8,8 +8,7 @@
  * Rounding: every right shift rounds half up (add 1 << (n-1), then shift arithmetically),
  * except the LUT positions, which truncate; divisions only see non-negative operands and
  * truncate (unsigned '/'). Products are 64-bit: the product of two int32 values is at most
- * 2**62 in magnitude, so adding a rounding constant never overflows (the one wider factor,
- * the observer's model input, is below 2**32: see mul_q23_input). Where the Python's
+ * 2**62 in magnitude, so adding a rounding constant never overflows. Where the Python's
  * unbounded integers could exceed int64 (the integrated angle, the position error), the C
  * saturates or rounds without an overflowing intermediate; every other intermediate is
  * bounded as the comment beside it says. Left shifts of values that may be negative are
@@ -283,25 +282,18 @@ static inline int64_t mul_q23(int32_t k_q23, int32_t v_q31)
     return ((int64_t)k_q23 * v_q31 + HALF_GAIN) >> FCPID_GAIN_FRAC_BITS;
 }
 
-/* The same with the model input as the Q31 factor: |u| <= 65535 * 2**16 < 2**32 (cmd - ff,
- * both Q15), so |k*u| <= 2**31 * 65535 * 2**16 = 65535 * 2**47 and the product plus 2**22
- * stays below 2**63. */
-static inline int64_t mul_q23_input(int32_t k_q23, int64_t u_q31)
-{
-    return ((int64_t)k_q23 * u_q31 + HALF_GAIN) >> FCPID_GAIN_FRAC_BITS;
-}
-
 /* The observer's correction with this tick's gyro sample (Q31 speed), _observer_correct of the
  * Python. On the loop's first tick (not primed) state i starts at the gyro's reading when bit
  * i of start_mask is set, else at zero, and the previous model input is zero. Then every state
- * moves by its gain (Q8.23) times the innovation gyro - x[measured] (saturated to int32), the
+ * moves by its gain (Q8.23: gain_q23, or rest_gain_q23 while the axis is held at rest) times
+ * the innovation gyro - x[measured] (saturated to int32), the
  * product rounded half up to Q31 (mul_q23) and the sum saturated to int32: |x| <= 2**31 and
  * the step below 2**39, so the sum is exact in int64. Returns the friction estimate
  * x[disturbance] clamped to +-bound (Q31 of full-scale torque; 0 < bound <= INT32_MAX).
  * measured and disturbance are below n <= FCPID_OBSERVER_MAX_STATES (the parser checks). */
 FCPID_OUT_OF_LINE static int32_t observer_correct(fcpid_controller_t *c,
                                                   const fcpid_observer_t *o, uint32_t n,
-                                                  int32_t gyro_q31)
+                                                  const int32_t *gain_q23, int32_t gyro_q31)
 {
     const int32_t bound = o->bound_q31;
     int32_t innovation, f;
@@ -314,7 +306,7 @@ FCPID_OUT_OF_LINE static int32_t observer_correct(fcpid_controller_t *c,
     }
     innovation = sat32((int64_t)gyro_q31 - c->obs_x[o->measured]);
     for (i = 0; i < n; i++) {
-        c->obs_x[i] = sat32(c->obs_x[i] + mul_q23(o->gain_q23[i], innovation));
+        c->obs_x[i] = sat32(c->obs_x[i] + mul_q23(gain_q23[i], innovation));
     }
     f = c->obs_x[o->disturbance];
     return f > bound ? bound : f < -bound ? -bound : f;
@@ -322,22 +314,22 @@ FCPID_OUT_OF_LINE static int32_t observer_correct(fcpid_controller_t *c,
 
 /* The observer's prediction to the next tick, _observer_predict of the Python:
  * x <- phi x + gamma_prev u(n-1) + gamma_new u(n), u_model_q31 this tick's model input (Q31
- * torque, |u| < 2**32). Each product is rounded half up to Q31 on its own (mul_q23,
- * mul_q23_input) and the row summed in int64: n <= 6 terms below 2**39 and two below 2**40,
- * far inside int64; the row is then saturated to int32. The loops run over every entry of the
+ * torque, int32). Each product is rounded half up to Q31 on its own (mul_q23) and the row
+ * summed in int64: at most n + 2 <= 8 terms below 2**39, far inside int64; the row is then
+ * saturated to int32. The loops run over every entry of the
  * first n rows and columns, zeros included: a zero coefficient's term is (0 + 2**22) >> 23 =
  * 0, so the sums are the Python's, which skips them. The new states are formed from the old
  * ones only (next[]), then stored. */
 FCPID_OUT_OF_LINE static void observer_predict(fcpid_controller_t *c,
                                                const fcpid_observer_t *o, uint32_t n,
-                                               int64_t u_model_q31)
+                                               int32_t u_model_q31)
 {
     int32_t next[FCPID_OBSERVER_MAX_STATES];
     uint32_t i, j;
     for (i = 0; i < n; i++) {
         const int32_t *phi_row = &o->phi_q23[i * FCPID_OBSERVER_MAX_STATES];
-        int64_t sum = mul_q23_input(o->gamma_prev_q23[i], c->obs_u_prev_q31)
-            + mul_q23_input(o->gamma_new_q23[i], u_model_q31);
+        int64_t sum = mul_q23(o->gamma_prev_q23[i], c->obs_u_prev_q31)
+            + mul_q23(o->gamma_new_q23[i], u_model_q31);
         for (j = 0; j < n; j++) {
             sum += mul_q23(phi_row[j], c->obs_x[j]);
         }
@@ -495,8 +487,17 @@ int16_t fcpid_tick(fcpid_controller_t *c, int32_t gyro_q31, int32_t mode, int32_
 
     u_pid = clamp64((int64_t)u_p + u_i + u_d - u_g, -tlim, tlim);
 
-    /* The friction observer's estimate from this tick's gyro sample (0 without it). */
-    obs = c->obs_states ? observer_correct(c, &img->observer, c->obs_states, w) : 0;
+    /* The friction observer's estimate from this tick's gyro sample (0 without it). Held at
+     * rest (no speed commanded, no base motion estimated) it corrects with its slow gain: the
+     * friction then changes only as a load does, and the gyro's noise would reach the command
+     * through the full gain. */
+    obs = 0;
+    if (c->obs_states) {
+        const int rest = (mode == FCPID_MODE_POSITION ? (int64_t)ref : r) == 0
+            && base_rate_q31 == 0;
+        obs = observer_correct(c, &img->observer, c->obs_states,
+                               rest ? img->observer.rest_gain_q23 : img->observer.gain_q23, w);
+    }
 
     /* Friction feed-forward from the reference through G_q (Fig. 1b), segment model eq 11.
      * Its input is the *reference* speed: in position mode the trajectory's own speed (ref),
@@ -595,8 +596,9 @@ int16_t fcpid_tick(fcpid_controller_t *c, int32_t gyro_q31, int32_t mode, int32_
     if (c->obs_states) {
         /* The model's input is the torque commanded less the look-up feed-forward: the
          * observer estimates the friction the look-up leaves, never counts it twice. cmd and
-         * ff are Q15 (|ff| <= 32767), so the difference in Q31 is below 2**32 in magnitude. */
-        observer_predict(c, &img->observer, c->obs_states, (cmd - ff) * Q15_TO_Q31);
+         * ff are Q15 (|ff| <= 32767); their difference in Q31 can pass full scale, so it is
+         * saturated to int32 as the Python does. */
+        observer_predict(c, &img->observer, c->obs_states, sat32((cmd - ff) * Q15_TO_Q31));
     }
 
     c->u_d_q31 = u_d;

@@ -77,7 +77,8 @@ def random_observer(rng: random.Random, base: ObserverCoefficients) -> ObserverC
                                rng.randrange(1 << n))),
         bound_q31=rng.choice((1, INT32_MAX, base.bound_q31 or 1, rng.randint(1, INT32_MAX))),
         phi_q23=tuple(phi), gamma_prev_q23=vector(base.gamma_prev_q23),
-        gamma_new_q23=vector(base.gamma_new_q23), gain_q23=vector(base.gain_q23))
+        gamma_new_q23=vector(base.gamma_new_q23), gain_q23=vector(base.gain_q23),
+        rest_gain_q23=vector(base.rest_gain_q23))
 
 
 def extreme_observer(n: int = OBSERVER_MAX_STATES) -> ObserverCoefficients:
@@ -98,7 +99,8 @@ def extreme_observer(n: int = OBSERVER_MAX_STATES) -> ObserverCoefficients:
         states=n, measured=n - 1, disturbance=0, start_mask=(1 << n) - 1, bound_q31=INT32_MAX,
         phi_q23=tuple(phi), gamma_prev_q23=tuple(extreme(i) for i in range(n)) + pad,
         gamma_new_q23=tuple(extreme(i + 1) for i in range(n)) + pad,
-        gain_q23=tuple(extreme(i) for i in range(n)) + pad)
+        gain_q23=tuple(extreme(i) for i in range(n)) + pad,
+        rest_gain_q23=tuple(extreme(i + 2) for i in range(n)) + pad)
 
 
 def random_image(rng: random.Random, base: ControllerImage,

@@ -19,10 +19,16 @@ from firmware_sim.flash import (
 )
 from host.image_builder import build_controller_image
 from host.params import ControllerParams
-from protocol.image import CRC_SIZE, ControllerImage
+from protocol.image import ControllerImage
 from protocol.uds import CheckStatus, Nrc
 from tests.firmware_sim.harness import Harness, deploy
-from tests.keys import OTHER_SIGNING_KEY, PROVISIONING, altered_after_signing, signed
+from tests.keys import (
+    OTHER_SIGNING_KEY,
+    PROVISIONING,
+    altered_after_signing,
+    design_offset,
+    signed,
+)
 
 
 @pytest.fixture()
@@ -210,7 +216,7 @@ def test_unauthentic_images_are_refused_after_the_transfer(tmp_path: Path, image
         "unsigned": lambda: new.to_bytes(),
         "other key": lambda: signed(with_counter(new, 2).to_bytes(), OTHER_SIGNING_KEY),
         "altered after signing": lambda: altered_after_signing(
-            signed(with_counter(new, 2).to_bytes()), len(new.to_bytes()) - CRC_SIZE - 8),
+            signed(with_counter(new, 2).to_bytes()), design_offset(new.to_bytes()) + 3),
         "signature damaged": lambda: signed(with_counter(new, 2).to_bytes())[:-1] + b"\0",
         "lower security counter": lambda: signed(with_counter(new, 1).to_bytes()),
     }[case]()

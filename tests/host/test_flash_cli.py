@@ -17,10 +17,10 @@ from host.flash import await_confirmation
 from host.image_builder import build_controller_image
 from host.params import ControllerParams
 from protocol.frames import DriveState
-from protocol.image import CRC_SIZE, parse_image
+from protocol.image import parse_image
 from protocol.uds import Did
 from tests.host import simproc
-from tests.keys import altered_after_signing
+from tests.keys import altered_after_signing, design_offset
 
 
 def read_image(bus: list[str], path: Path) -> dict:
@@ -47,7 +47,7 @@ def test_signed_flash_confirm_restart_and_unauthentic_images_refused(
     sign(files["unsigned"], files["other key"], other, 3)
     sign(files["unsigned"], files["lower counter"], keys, 2)
     files["altered"].write_bytes(altered_after_signing(
-        files["signed"].read_bytes(), len(new.to_bytes()) - CRC_SIZE - 8))
+        files["signed"].read_bytes(), design_offset(new.to_bytes()) + 3))
     files["foreign"].write_bytes(build_controller_image(
         replace(reference_params, axis_id=9)).to_bytes())
     flash_file = tmp_path / "drive.flash"

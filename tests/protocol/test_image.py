@@ -158,7 +158,8 @@ def _observer(states: int = 4, **changes: object) -> ObserverCoefficients:
                       for i in range(M) for j in range(M)),
         gamma_prev_q23=tuple(-(i + 1) << 12 if i < states else 0 for i in range(M)),
         gamma_new_q23=tuple((i + 1) << 14 if i < states else 0 for i in range(M)),
-        gain_q23=tuple((-1) ** i * (i + 1) << 20 if i < states else 0 for i in range(M)))
+        gain_q23=tuple((-1) ** i * (i + 1) << 20 if i < states else 0 for i in range(M)),
+        rest_gain_q23=tuple((-1) ** i * (i + 1) << 14 if i < states else 0 for i in range(M)))
     fields.update(changes)
     return ObserverCoefficients(**fields)  # type: ignore[arg-type]
 
@@ -191,6 +192,7 @@ def test_the_format_is_version_4_with_an_observer_section(fcpid_image: Controlle
     (_observer(gamma_prev_q23=_set(_observer().gamma_prev_q23, 4, 1)), "past its states"),
     (_observer(gamma_new_q23=_set(_observer().gamma_new_q23, 5, -1)), "past its states"),
     (_observer(gain_q23=_set(_observer().gain_q23, 4, INT32_MAX)), "past its states"),
+    (_observer(rest_gain_q23=_set(_observer().rest_gain_q23, 5, -1)), "past its states"),
     (_observer(start_mask=1 << 4), "start_mask names states"),
     (_observer(start_mask=0x80), "start_mask names states"),
     (_observer(measured=4), "measured and disturbance"),
@@ -275,7 +277,8 @@ def observers(draw: st.DrawFn) -> ObserverCoefficients:
     return ObserverCoefficients(
         states=n, measured=measured, disturbance=disturbance,
         start_mask=draw(st.integers(0, (1 << n) - 1)), bound_q31=draw(st.integers(1, INT32_MAX)),
-        phi_q23=tuple(phi), gamma_prev_q23=vector(), gamma_new_q23=vector(), gain_q23=vector())
+        phi_q23=tuple(phi), gamma_prev_q23=vector(), gamma_new_q23=vector(), gain_q23=vector(),
+        rest_gain_q23=vector())
 
 
 FINITE = st.floats(allow_nan=False, allow_infinity=False)
