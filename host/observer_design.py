@@ -84,8 +84,11 @@ def _zoh(a: np.ndarray, b: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray
     return e[:n, :n], e[:n, n]
 
 
-def observer_model(o: ObserverParams, scalings: Scalings) -> ObserverModel:
-    """The discrete model of :class:`ObserverParams` at the image's scalings."""
+def observer_model(o: ObserverParams, scalings: Scalings,
+                   max_states: int | None = OBSERVER_MAX_STATES) -> ObserverModel:
+    """The discrete model of :class:`ObserverParams` at the image's scalings; ParamsError if
+    it has more than ``max_states`` states (None: any number, for a model that only the
+    loop analysis uses, never the image)."""
     t = scalings.period_s
     k_w = scalings.torque_fs_nm / (o.inertia_kg_m2 * scalings.speed_fs_rad_s)  # 1/s
     tau_g = 1.0 / (2.0 * math.pi * o.gyro_bandwidth_hz)
@@ -120,10 +123,10 @@ def observer_model(o: ObserverParams, scalings: Scalings) -> ObserverModel:
         gamma_prev, gamma_new = new_phi @ held_gamma, new_gamma
     delay = o.gyro_delay_samples
     total = n + delay
-    if total > OBSERVER_MAX_STATES:
+    if max_states is not None and total > max_states:
         raise ParamsError(f"observer.gyro_delay_samples: {delay} samples of delay make "
                           f"{total} states with the {o.model} model; the image holds "
-                          f"{OBSERVER_MAX_STATES}")
+                          f"{max_states}")
     big = np.zeros((total, total))
     big[:n, :n] = phi
     for d in range(delay):
@@ -263,7 +266,7 @@ def open_loop(params: ControllerParams, scalings: Scalings, observer: bool = Tru
     t = scalings.period_s
     plant_params = ObserverParams(**{**vars(o), "model": plant_model,
                                      "inertia_kg_m2": o.inertia_kg_m2 * inertia_scale})
-    plant = observer_model(plant_params, scalings)
+    plant = observer_model(plant_params, scalings, max_states=None)  # the axis, not the image
     keep = [k for k, name in enumerate(plant.names) if name not in ("f", "r")]
     p_phi = plant.phi[np.ix_(keep, keep)]
     p_prev, p_new = plant.gamma_prev[keep], plant.gamma_new[keep]
