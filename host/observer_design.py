@@ -350,8 +350,7 @@ def loop_margins(params: ControllerParams, scalings: Scalings, observer: bool = 
                "inertia_scale": inertia_scale, "plant_model": plant_model}
     a, b, c = open_loop(params, scalings, **options)
     t = scalings.period_s
-    closed = a + np.outer(b, c)
-    stable = bool(np.max(np.abs(np.linalg.eigvals(closed))) < 1.0)
+    stable = _closes_stably(a, b, c)
     freqs = np.geomspace(0.05, 0.5 / t * 0.999, 4000)
     loop = loop_response(params, scalings, freqs, **options)
     gm, pm, crossover = math.inf, math.inf, 0.0
@@ -369,6 +368,22 @@ def loop_margins(params: ControllerParams, scalings: Scalings, observer: bool = 
     return LoopMargins(gm, pm, crossover, stable)
 
 
+def _closes_stably(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> bool:
+    """The loop :func:`open_loop` breaks, closed (u_in = C·x): every eigenvalue inside the
+    unit circle."""
+    return bool(np.max(np.abs(np.linalg.eigvals(a + np.outer(b, c)))) < 1.0)
+
+
+def loop_stable(params: ControllerParams, scalings: Scalings, observer: bool = True,
+                process_noise: float | None = None, inertia_scale: float = 1.0,
+                plant_model: str = "zoh") -> bool:
+    """:attr:`LoopMargins.stable` of :func:`loop_margins` with the same arguments, without
+    the frequency sweep of its margins (4000 frequencies: 20 times as long on the
+    reference)."""
+    return _closes_stably(*open_loop(params, scalings, observer, process_noise,
+                                     inertia_scale, plant_model))
+
+
 def choose_process_noise(params: ControllerParams, scalings: Scalings) -> float:
     """The rule for the observer's one tuning knob, from the axis's figures alone (inertia,
     gyro lag, actuation delay, motor lag, gains): one grid step (a quarter decade) below the
@@ -378,7 +393,7 @@ def choose_process_noise(params: ControllerParams, scalings: Scalings) -> float:
     -30 %) limit-cycles in the co-simulation, the step below (1e4) does not. ParamsError if
     even the smallest value is unstable."""
     scales = (1.0 / (1.0 + INERTIA_ERROR), 1.0, 1.0 / (1.0 - INERTIA_ERROR))
-    stable = [all(loop_margins(params, scalings, True, q, s).stable for s in scales)
+    stable = [all(loop_stable(params, scalings, True, q, s) for s in scales)
               for q in PROCESS_NOISE_GRID]
     if not stable[0]:
         raise ParamsError("no observer process noise keeps the loop stable with the inertia "
