@@ -95,6 +95,48 @@ exactly those ticks (tick counters), with the encoder reading each tick used (te
    least-squares fit of eq 12, t_yh = λ_J/√u_in, in log space (a power law with
    multiplicative scatter); the free exponent is reported beside it. f_yh is set to 0.99,
    so the sigmoid reaches 99 % of f_max at t_yh (a choice, not a measurement).
+6. **Inertia** (what the friction observer's model needs, with the gyro's lag): per
+   direction, the closed speed loop steps between two speeds well above every Stribeck
+   speed (0.3 and 0.7 rad/s: ramps of 50 ms, 8 rad/s², each speed held 0.1 s,
+   ``axis_cycles`` times), where the friction is f_k + m_v·w: J·θ'' = u(t - δ) - c - b·θ'
+   with the encoder's angle θ (exact but for its count, no lag) and the commanded torque u.
+   Integrated twice, the model is linear in (1/J, c/J, b/J) and the window's start angle
+   and speed, so one least-squares fit of the angle gives J with the friction as nuisance
+   parameters (:func:`inertia_fit`), nothing differentiated. δ, the torque's delay after
+   the sample (sensor frame, compute slot, actuator frame, and the current loop's lag as its
+   time constant), is fitted as well, by the smallest residual (0.63 ms over the embedded
+   emulator's bus: 0.425 ms and 0.2 ms at 800 Hz; 1.2 ms with a 200 Hz current loop, J
+   unchanged). Taking δ as 0 instead costs 0.2-0.5 % of J on the co-simulation, the 0.37 ms
+   actuation delay alone 0.05-0.16 %, the fitted δ leaves under 0.06 %. The directions'
+   mean is the inertia; a direction whose shaft slowed below ``linear_from_rad_s`` (a speed
+   loop that rings) is left out, with a warning.
+   Chosen by measurement over open-loop torque doublets while sliding (±0.15 N·m about the
+   friction, the speed up and back): they give J within 0.15 % on the co-simulation whatever
+   δ is taken as (friction and delay cancel between the up and down pulses), but their speed
+   excursion is ΔT·t/J, so a pulse has to be sized from the inertia it is to measure (one
+   sized for the reference overshoots by twice as much on half its inertia); the speed loop
+   keeps the steps within the speed and travel limits on any inertia, and with δ fitted it is
+   as exact. The holds between the ramps are for loops that ring: a triangle without them
+   built up a poorly damped loop's ringing (0.5× the inertia, a 40 Hz gyro two samples late)
+   from one ramp to the next until the shaft all but stopped.
+7. **Gyro lag**, from the same runs: the gyro as a first-order lag (bandwidth) followed by an
+   integer delay of D samples, fitted as the map from the encoder's angle to the integrated
+   gyro (:func:`gyro_lag_fit`). Integrating the gyro (trapezoids), not differentiating the
+   encoder, keeps the encoder's count (6 µrad) from becoming 6 mrad/s of speed noise. The
+   lag of the angle (its samples joined by straight lines, the first-order hold, which
+   commits the same O(T²·θ'') error as the trapezoids, so the two cancel) is shifted by D
+   samples and fitted to the integrated gyro with a scale factor, an offset and a bias
+   (linear); the bandwidth by grid and parabola on each D from 0 to
+   ``gyro_max_delay_samples``, and the pair with the smallest residual wins. A lag and a
+   delay look alike at low frequency (both shift the signal by about tau + D·T); the
+   steps of acceleration at the ramps' ends tell them apart: over the embedded emulator's
+   bus the next-best D leaves 4-15 times the winner's residual (about 1 µrad). Neither the
+   torque's delay nor the current loop enters: the fit maps measured motion to the gyro.
+   Each run starts at rest, and the base must be still: the encoder measures the angle
+   relative to the base, the gyro the inertial rate.
+   The observer models at most 2 samples of delay: a longer one is reported as measured,
+   and its params get 2 samples with the rest folded into the lag (tau + (D - 2)·T, the
+   same shift at low frequency), with a warning (:mod:`host.identify_report`).
 """
 
 from __future__ import annotations
@@ -128,6 +170,12 @@ MACRO_CONFIRM_GROWTH = 0.1
 F_YH = 0.99
 TORQUE, SPEED, DISABLED = int(ControlMode.TORQUE), int(ControlMode.SPEED), int(
     ControlMode.DISABLED)
+
+
+class AxisTestError(DriveError):
+    """The inertia and gyro-lag test (6, 7) could not be judged: the shaft did not slide as
+    planned, or the fit found no inertia. The friction identified stands without it; the
+    report says why under ``inertia`` and ``gyro``."""
 
 
 @dataclass
@@ -198,6 +246,21 @@ class IdentifyOptions:
     fallback_omega_s_rad_s: tuple[float, float] | None = None
     """(cw, ccw) omega_s to use where the sweep cannot identify it, e.g. from a stiffer loop's
     run or the supplier's data; the report marks it "given". None: such a run fails."""
+    axis_speeds_rad_s: tuple[float, float] = (0.3, 0.7)
+    """The inertia and gyro-lag test's two speeds, low and high (rad/s): far above any
+    Stribeck speed, where friction is f_k + m_v·w. Within ``max_speed_rad_s``: both are cut
+    in proportion so that the high one is that, the low one never below
+    ``linear_from_rad_s``."""
+    axis_ramp_s: float = 0.05
+    """Each ramp between them (s): 8 rad/s² on the default speeds, steps of acceleration
+    at its ends that tell the gyro's lag from its delay..."""
+    axis_dwell_s: float = 0.1
+    """...and each speed is held this long between them (s), so that a speed loop's ringing
+    decays instead of building up from one ramp to the next."""
+    axis_cycles: int = 3
+    """Steps up and down per direction (fewer when ``max_travel_rad`` asks for it)."""
+    gyro_max_delay_samples: int = 5
+    """The gyro-lag fit tries delays of 0 to this many samples."""
 
 
 def parse_omega_s_pair(text: str) -> tuple[float, float]:
@@ -425,13 +488,102 @@ class Identifier:
                 "no_macroscopic_motion_rad_s": missed,
                 "t_yh_longest_s": float(np.max(t))}
 
+    # -- 6./7. inertia and gyro lag -----------------------------------------------------
+    def axis_plan(self) -> tuple[float, float, int]:
+        """The inertia test's speed steps within the options' limits: (low, high speed in
+        rad/s, steps up and down per direction)."""
+        o = self.options
+        low, high = o.axis_speeds_rad_s
+        cut = min(1.0, o.max_speed_rad_s / high)
+        low, high = max(cut * low, o.linear_from_rad_s), cut * high
+        if low >= 0.8 * high:
+            raise DriveError(f"--max-speed {o.max_speed_rad_s} rad/s leaves no speed steps "
+                             f"above {o.linear_from_rad_s} rad/s for the inertia test")
+        # travel at the low speed (ramps from and to rest count half) and per step up and down
+        fixed = low * (AXIS_START_S + AXIS_HOLD_S + AXIS_END_HOLD_S)
+        per_cycle = (o.axis_ramp_s + o.axis_dwell_s) * (low + high)
+        cycles = min(o.axis_cycles, math.floor((o.max_travel_rad - fixed) / per_cycle))
+        if cycles < 1:
+            raise DriveError(f"--max-travel {o.max_travel_rad} rad is too short for the "
+                             f"inertia test's speed steps ({fixed + per_cycle:.3g} rad)")
+        return low, high, cycles
+
+    def axis_motion(self, sign: int) -> dict[str, Any]:
+        """One direction's speed steps in the closed speed loop (module docstring, test 6):
+        its ``trace``, the encoder's ``angle_rad`` from the start (signed), the ``window`` of
+        ticks, sliding between the two speeds, the inertia is fitted on, and the shaft's
+        slowest speed in it (``slowest_rad_s``, over ``stop_window_s``, from the encoder)."""
+        o = self.options
+        low, high, cycles = self.axis_plan()
+        start, hold, ramp, dwell, end = (self.scalings.ticks(t) for t in (
+            AXIS_START_S, AXIS_HOLD_S, o.axis_ramp_s, o.axis_dwell_s, AXIS_END_HOLD_S))
+        low_q, high_q = self.speed_q31(sign * low), self.speed_q31(sign * high)
+        segments = [SegmentSpec(SPEED, start, 0, low_q), SegmentSpec(SPEED, hold, low_q)]
+        for _ in range(cycles):
+            segments += [SegmentSpec(SPEED, ramp, low_q, high_q), SegmentSpec(SPEED, dwell, high_q),
+                         SegmentSpec(SPEED, ramp, high_q, low_q), SegmentSpec(SPEED, dwell, low_q)]
+        segments += [SegmentSpec(SPEED, end, low_q), SegmentSpec(SPEED, start, low_q, 0),
+                     SegmentSpec(SPEED, self.scalings.ticks(AXIS_REST_S), 0)]
+        trace = self.run(segments)
+        window = slice(start, start + hold + 2 * cycles * (ramp + dwell) + end)
+        angle = self.travel_rad(trace, 0, 1)
+        # the shaft's own speed (the gyro lags it), averaged over a few ticks
+        averaging = self.scalings.ticks(o.stop_window_s)
+        inside = angle[window.start:window.stop + averaging] * sign
+        slowest = float(np.min(inside[averaging:] - inside[:-averaging])) / (
+            averaging * self.period_s)
+        return {"trace": trace, "angle_rad": angle, "window": window,
+                "low_rad_s": low, "high_rad_s": high, "steps": cycles,
+                "slowest_rad_s": slowest}
+
+    def inertia(self, motions: dict[str, dict[str, Any]]) -> dict[str, Any]:
+        """Test 6 on :meth:`axis_motion`'s runs by direction: each direction's
+        :func:`inertia_fit`, and their mean as ``inertia_kg_m2``. A run whose shaft slowed
+        below ``linear_from_rad_s`` in its window (friction there is not f_k + m_v·w: a
+        speed loop that rings) is left out, and ``left_out`` says why; AxisTestError if
+        every run is, or a fit found no positive inertia."""
+        limit = self.options.linear_from_rad_s
+        left_out = {d: (f"the shaft slowed to {m['slowest_rad_s']:.3g} rad/s, below the "
+                        f"{limit} rad/s where friction is f_k + m_v·w (a speed loop that "
+                        "rings)")
+                    for d, m in motions.items() if m["slowest_rad_s"] < limit}
+        fits = {d: inertia_fit(m["angle_rad"], m["trace"].command_nm, self.period_s,
+                               m["window"]) for d, m in motions.items() if d not in left_out}
+        if not fits:
+            raise AxisTestError("the inertia test's runs did not slide steadily: "
+                                + "; ".join(f"{d}: {why}" for d, why in left_out.items()))
+        values = [f["inertia_kg_m2"] for f in fits.values()]
+        if not all(v is not None and v > 0.0 for v in values):
+            raise AxisTestError("the inertia test found no positive inertia: the torque did not "
+                                "explain the encoder's motion")
+        return {"inertia_kg_m2": float(np.mean(values)), "spread_kg_m2": float(np.ptp(values)),
+                **fits, "left_out": left_out}
+
+    def gyro_lag(self, motions: dict[str, dict[str, Any]]) -> dict[str, Any]:
+        """Test 7 on :meth:`axis_motion`'s runs: :func:`gyro_lag_fit` over all of them."""
+        return gyro_lag_fit([(m["angle_rad"], m["trace"].measured_rad_s)
+                             for m in motions.values()], self.period_s,
+                            self.options.gyro_max_delay_samples)
+
+    def axis(self) -> dict[str, Any]:
+        """Tests 6 and 7: the speed steps both ways, the inertia and the gyro's lag
+        (``inertia``, ``gyro``) and the runs (``motions``). An inertia the runs cannot give
+        (:class:`AxisTestError`) is ``inertia`` = {"error": why}: the gyro's lag needs
+        motion, not sliding."""
+        motions = {d: self.axis_motion(sign) for d, sign in (("cw", 1), ("ccw", -1))}
+        try:
+            inertia = self.inertia(motions)
+        except AxisTestError as exc:
+            inertia = {"error": str(exc)}
+        return {"inertia": inertia, "gyro": self.gyro_lag(motions), "motions": motions}
+
     # -- the whole identification ------------------------------------------------------
     def measure(self) -> dict[str, Any]:
         """Every test, in order (the axis must be enabled): the raw results for
         :meth:`report`."""
         start = time.monotonic()
         directions = (("cw", 1), ("ccw", -1))
-        steps = 7
+        steps = 8
         breakaways, presliding = {}, {}
         for i, (direction, sign) in enumerate(directions):
             self.progress(f"breakaway {direction}", i / steps)
@@ -445,8 +597,10 @@ class Identifier:
         self.progress("start-up transition time", 5 / steps)
         startup = self.startup({sign: presliding[direction]["breakaway_displacement_rad"]
                                 for direction, sign in directions})
+        self.progress("inertia and gyro lag", 6 / steps)
+        axis = self.axis()
         return {"breakaways": breakaways, "presliding": presliding, "sweep": sweep,
-                "startup": startup, "start": start}
+                "startup": startup, "axis": axis, "start": start}
 
     def report(self, measured: dict[str, Any]) -> dict[str, Any]:
         """The fits of :meth:`measure`'s results: the JSON-ready report (SI units,
@@ -455,7 +609,7 @@ class Identifier:
         results, presliding = measured["breakaways"], measured["presliding"]
         sweep, startup = measured["sweep"], measured["startup"]
         directions = ("cw", "ccw")
-        self.progress("fitting", 6 / 7)
+        self.progress("fitting", 7 / 8)
         report: dict[str, Any] = {"details": {}}
         report.update(fit_both_directions(sweep["points"], results, o))
         report["presliding"] = {d: {k: v for k, v in presliding[d].items()
@@ -468,6 +622,17 @@ class Identifier:
             "fit", "log_rms", "lambda_j_linear_fit", "free_exponent",
             "no_macroscopic_motion_rad_s")}
         report["f_yh"] = F_YH
+        axis = measured["axis"]
+        report["inertia"], report["gyro"] = axis["inertia"], axis["gyro"]
+        if "error" in axis["inertia"]:
+            report.setdefault("warnings", []).append(
+                f"inertia not measured: {axis['inertia']['error']}")
+        for direction, why in axis["inertia"].get("left_out", {}).items():
+            report.setdefault("warnings", []).append(
+                f"inertia: the {direction} run is left out ({why})")
+        report["details"]["axis_test"] = {d: {k: m[k] for k in (
+            "low_rad_s", "high_rad_s", "steps", "slowest_rad_s")}
+            for d, m in axis["motions"].items()}
         report["details"]["startup"] = startup["runs"]
         report["details"]["sweep_reruns"] = sweep["rerun_points"]
         report["details"]["sweep_rounds"] = sweep["rounds"]
@@ -1176,6 +1341,218 @@ def fit_both_directions(points: dict[str, list[dict[str, Any]]],
     if warnings:
         report["warnings"] = warnings
     return report
+
+
+# -- 6./7. inertia and gyro lag: the fits ------------------------------------------------
+
+AXIS_START_S = 0.15
+"""The inertia test's run starts with a ramp from rest to its low speed over this long (s)
+(and ends with one back)..."""
+AXIS_HOLD_S = 0.15
+"""...holds the low speed this long before the first step (s): the breakaway and the
+Stribeck region lie behind it, and the fit's window starts here..."""
+AXIS_END_HOLD_S = 0.1
+"""...and this long after the last one (s), where the window ends..."""
+AXIS_REST_S = 0.2
+"""...and rests this long at the end (s)."""
+TORQUE_DELAYS_PERIODS = np.linspace(0.0, 2.0, 101)
+"""The torque delays :func:`inertia_fit` tries, in control periods (then a parabola through
+the best three): the actuation delay is under a period, and the current loop's lag adds its
+time constant (0.2 ms at 800 Hz)."""
+GYRO_BANDWIDTHS_PERIODS = np.geomspace(1e-3, 2.0, 400)
+"""The bandwidths :func:`gyro_lag_fit` tries, times the control period (1 Hz to 2 kHz at
+1 kHz; 1.9 % apart, then a parabola through the best three): a lag much faster than a
+period cannot be told from none."""
+
+
+def torque_double_integral(command_nm: np.ndarray, period_s: float, delay_s: float
+                           ) -> np.ndarray:
+    """The torque's double integral over time at each sample instant (N·m·s²), from the
+    first: command k acts from ``delay_s`` after sample k until ``delay_s`` after sample k + 1
+    (zero-order hold; nothing before command 0). Exact for such a torque."""
+    u = np.asarray(command_nm, dtype=float)
+    whole = min(int(delay_s // period_s), len(u))
+    u = np.concatenate([np.zeros(whole), u[:len(u) - whole]])  # a whole-period delay
+    rest = period_s - (delay_s - whole * period_s)  # from the shifted instant to the sample
+    # the first integral at the shifted instants t_k + fraction is a running sum; the second
+    # integrates its straight pieces exactly
+    first = np.concatenate([[0.0], np.cumsum(u[:-1]) * period_s])
+    second = np.concatenate([[0.0], np.cumsum(0.5 * (first[1:] + first[:-1])) * period_s])
+    out = np.zeros(len(u))
+    out[1:] = second[:-1] + first[:-1] * rest + u[:-1] * (0.5 * rest * rest)
+    return out
+
+
+def _cumulative_trapezoid(values: np.ndarray, period_s: float) -> np.ndarray:
+    """Running trapezoidal integral of samples one period apart, from 0 at the first."""
+    return np.concatenate([[0.0], np.cumsum(0.5 * (values[1:] + values[:-1])) * period_s])
+
+
+def _inertia_regression(angle_rad: np.ndarray, double_integral: np.ndarray,
+                        angle_integral: np.ndarray, period_s: float, window: slice
+                        ) -> tuple[np.ndarray, float]:
+    """Least squares of the window's angle on 1, t, t²/2, the torque's double integral and
+    the angle's integral: (coefficients, sum of squared residuals in rad²)."""
+    t = np.arange(len(angle_rad))[window] * period_s
+    t = t - t[0]
+    a = np.column_stack([np.ones_like(t), t, -0.5 * t * t, double_integral[window],
+                         -angle_integral[window]])
+    coef, *_ = np.linalg.lstsq(a, angle_rad[window], rcond=None)
+    residual = angle_rad[window] - a @ coef
+    return coef, float(residual @ residual)
+
+
+def inertia_fit(angle_rad: np.ndarray, command_nm: np.ndarray, period_s: float,
+                window: slice, delays_s: np.ndarray | None = None) -> dict[str, Any]:
+    """The axis's inertia from a run that slides one way through ``window`` (ticks), where
+    friction is c + b·w (Coulomb and viscous; c signed with the motion): J·θ'' = u(t - δ) -
+    c - b·θ', integrated twice from the window's start, θ = θ0 + v0·t + (U(t) - c·t²/2 -
+    b·∫θ)/J with U the torque's double integral (:func:`torque_double_integral`): linear in
+    (θ0, v0, 1/J, c/J, b/J) for a given torque delay δ. ``angle_rad``: the encoder's, per
+    tick from the run's start; ``command_nm``: the torque commanded on each tick.
+
+    δ is the one of ``delays_s`` (default: :data:`TORQUE_DELAYS_PERIODS`) with the smallest
+    residual, refined by a parabola through its neighbours. Returns ``inertia_kg_m2``
+    (None unless positive), ``friction_nm`` (c), ``viscous_nm_s_per_rad`` (b),
+    ``torque_delay_s`` (δ), ``residual_rms_rad`` and ``samples``."""
+    angle = np.asarray(angle_rad, dtype=float)
+    angle_integral = _cumulative_trapezoid(angle, period_s)
+    delays = TORQUE_DELAYS_PERIODS * period_s if delays_s is None else np.asarray(delays_s)
+
+    def fit(delay: float) -> tuple[np.ndarray, float]:
+        return _inertia_regression(angle, torque_double_integral(command_nm, period_s, delay),
+                                   angle_integral, period_s, window)
+
+    costs = [fit(float(d))[1] for d in delays]
+    k = int(np.argmin(costs))
+    delay = float(delays[k])
+    if 0 < k < len(delays) - 1:
+        c0, c1, c2 = costs[k - 1:k + 2]
+        curvature = c0 - 2.0 * c1 + c2
+        if curvature > 0.0:
+            delay += 0.5 * float(delays[k + 1] - delays[k]) * float((c0 - c2) / curvature)
+    coef, cost = fit(delay)
+    samples = len(angle[window])
+    inverse = float(coef[3])
+    return {"inertia_kg_m2": 1.0 / inverse if inverse > 0.0 else None,
+            "friction_nm": float(coef[2] / inverse) if inverse else None,
+            "viscous_nm_s_per_rad": float(coef[4] / inverse) if inverse else None,
+            "torque_delay_s": delay, "residual_rms_rad": math.sqrt(cost / samples),
+            "samples": samples}
+
+
+def first_order_hold_lag(angle_rad: np.ndarray, tau_s: np.ndarray, period_s: float
+                         ) -> np.ndarray:
+    """A first-order lag of time constant tau (each of ``tau_s``, s) applied to the angle,
+    from rest at its first sample, at each sample: exact for an angle that moves in straight
+    lines between its samples (the first-order hold). Shape (len(tau_s), len(angle_rad))."""
+    x = np.asarray(angle_rad, dtype=float)
+    tau = np.asarray(tau_s, dtype=float)
+    a = np.exp(-period_s / tau)
+    now = 1.0 - tau * (1.0 - a) / period_s  # weight of the sample the step ends on
+    before = (1.0 - a) - now  # ...and of the one it starts from
+    out = np.zeros((len(tau), len(x)))
+    for k in range(len(x) - 1):
+        out[:, k + 1] = a * out[:, k] + now * x[k + 1] + before * x[k]
+    return out
+
+
+@dataclass(frozen=True)
+class _GyroRecord:
+    """One run prepared for :func:`gyro_lag_fit`: the integrated gyro (rad), and an
+    orthonormal basis of what the fit takes out freely (an offset, and a bias growing with
+    time)."""
+
+    angle_rad: np.ndarray
+    integrated_rad: np.ndarray
+    basis: np.ndarray
+
+    @classmethod
+    def of(cls, angle_rad: np.ndarray, gyro_rad_s: np.ndarray, period_s: float
+           ) -> _GyroRecord:
+        angle = np.asarray(angle_rad, dtype=float)
+        t = np.arange(len(angle)) * period_s
+        basis, _ = np.linalg.qr(np.column_stack([np.ones_like(t), t]))
+        return cls(angle - angle[0], _cumulative_trapezoid(np.asarray(gyro_rad_s, dtype=float),
+                                                          period_s), basis)
+
+    def costs(self, lagged: np.ndarray, delay: int) -> tuple[np.ndarray, np.ndarray]:
+        """(sum of squared residuals in rad², scale factor) for each row of ``lagged``
+        (:func:`first_order_hold_lag`) delayed by ``delay`` samples."""
+        shifted = np.zeros_like(lagged)
+        shifted[:, delay:] = lagged[:, :lagged.shape[1] - delay]
+        shifted -= (shifted @ self.basis) @ self.basis.T
+        target = self.integrated_rad - self.basis @ (self.basis.T @ self.integrated_rad)
+        power = np.einsum("ij,ij->i", shifted, shifted)
+        cross = shifted @ target
+        with np.errstate(divide="ignore", invalid="ignore"):
+            scale = np.where(power > 0.0, cross / power, 0.0)
+        return target @ target - scale * cross, scale
+
+
+def gyro_lag_fit(records: list[tuple[np.ndarray, np.ndarray]], period_s: float,
+                 max_delay_samples: int = 5) -> dict[str, Any]:
+    """The gyro's lag from runs that start at rest: ``records`` of (the encoder's angle in
+    rad, the gyro in rad/s), one sample a period. The model: the gyro's sample is a
+    first-order lag (bandwidth f, tau = 1/(2π·f)) of the shaft's speed, D samples late, times
+    a scale factor, plus a bias; integrated (trapezoids), the first-order-hold lag of the
+    angle (:func:`first_order_hold_lag`) shifted by D, times the scale, plus an offset and
+    the bias times t, per record (linear). For each D from 0 to ``max_delay_samples`` the
+    bandwidth of :data:`GYRO_BANDWIDTHS_PERIODS` with the smallest residual over all records,
+    refined by a parabola in log f; the (f, D) with the smallest residual wins.
+
+    Returns ``bandwidth_hz``, ``delay_samples``, ``residual_rms_rad`` (of the integrated
+    gyro), ``scale_factor`` and ``bias_rad_s`` (per record), ``by_delay`` (each D's best
+    bandwidth and residual: how clearly the winner won), and ``at_limit`` when the winner
+    lies on the edge of what was tried (a delay of ``max_delay_samples`` is a lower bound;
+    a bandwidth at the grid's top, no lag to be seen)."""
+    prepared = [_GyroRecord.of(angle, gyro, period_s) for angle, gyro in records]
+    bandwidths = GYRO_BANDWIDTHS_PERIODS / period_s
+    taus = 1.0 / (2.0 * math.pi * bandwidths)
+    lagged = [first_order_hold_lag(r.angle_rad, taus, period_s) for r in prepared]
+    samples = sum(len(r.angle_rad) for r in prepared)
+
+    def evaluate(bandwidth_hz: float, delay: int) -> tuple[float, list[float], list[float]]:
+        """(sum of squared residuals, scale factors, biases) at one (f, D)."""
+        tau = np.array([1.0 / (2.0 * math.pi * bandwidth_hz)])
+        cost, scales, biases = 0.0, [], []
+        for record in prepared:
+            lag = first_order_hold_lag(record.angle_rad, tau, period_s)
+            c, scale = record.costs(lag, delay)
+            cost += float(c[0])
+            scales.append(float(scale[0]))
+            shifted = np.zeros(len(record.angle_rad))
+            shifted[delay:] = lag[0, :len(shifted) - delay]
+            rest = record.integrated_rad - scale[0] * shifted
+            t = np.arange(len(rest)) * period_s
+            biases.append(float(np.polyfit(t, rest, 1)[0]))
+        return cost, scales, biases
+
+    by_delay = []
+    for delay in range(max_delay_samples + 1):
+        costs = sum(record.costs(lag, delay)[0] for record, lag in zip(prepared, lagged,
+                                                                        strict=True))
+        k = int(np.argmin(costs))
+        bandwidth = float(bandwidths[k])
+        if 0 < k < len(bandwidths) - 1:
+            c0, c1, c2 = costs[k - 1:k + 2]
+            curvature = c0 - 2.0 * c1 + c2
+            if curvature > 0.0:
+                bandwidth *= float(bandwidths[k + 1] / bandwidths[k]) ** (
+                    0.5 * (c0 - c2) / curvature)
+        bandwidth = float(bandwidth)
+        cost, scales, biases = evaluate(bandwidth, delay)
+        by_delay.append({"delay_samples": delay, "bandwidth_hz": bandwidth,
+                         "residual_rms_rad": math.sqrt(max(cost, 0.0) / samples),
+                         "scale_factor": scales, "bias_rad_s": biases,
+                         "grid_edge": k in (0, len(bandwidths) - 1)})
+    best = min(by_delay, key=lambda row: row["residual_rms_rad"])
+    return {"bandwidth_hz": best["bandwidth_hz"], "delay_samples": best["delay_samples"],
+            "residual_rms_rad": best["residual_rms_rad"], "scale_factor": best["scale_factor"],
+            "bias_rad_s": best["bias_rad_s"],
+            "at_limit": best["grid_edge"] or best["delay_samples"] == max_delay_samples,
+            "by_delay": [{k: row[k] for k in ("delay_samples", "bandwidth_hz",
+                                              "residual_rms_rad")} for row in by_delay]}
 
 
 def identify(client: DriveClient, options: IdentifyOptions | None = None,
