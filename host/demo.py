@@ -32,7 +32,13 @@ from host.client import DriveClient, DriveError
 from host.embedded import CLIENT_TIMEOUT_S, EmbeddedEmulator
 from host.flash import await_confirmation, flash_image
 from host.identify import IdentifyOptions, identify
-from host.identify_report import identification_truth, params_toml, public_report
+from host.identify_report import (
+    add_observer_design,
+    axis_errors,
+    identification_truth,
+    params_toml,
+    public_report,
+)
 from host.image_builder import build_controller_image
 from host.jsonio import write_atomically, write_json
 from host.params import ControllerParams, params_from_mapping
@@ -116,6 +122,8 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
                              progress=lambda text, fraction: tell(text), rig=rig)
             if bus is None:
                 ident["truth"] = identification_truth(platform)
+                ident["axis_errors"] = axis_errors(ident)
+            add_observer_design(ident, tuned)
             ident["source"] = "embedded emulator" if bus is None else client.bus.channel_info
             ident["options"] = asdict(options.identify)
             document["identification"] = {k: v for k, v in public_report(ident).items()

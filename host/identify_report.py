@@ -13,7 +13,9 @@ import numpy as np
 
 from firmware_sim.platform.config import PlatformConfig
 from host.design import eq10_intercept, stribeck_magnitude
-from host.params import ControllerParams, params_to_toml
+from host.image_builder import quantized_header
+from host.observer_design import choose_process_noise
+from host.params import ControllerParams, ObserverParams, ParamsError, params_to_toml
 from protocol.image import FrictionParams
 
 
@@ -37,10 +39,44 @@ def presliding_truth(platform: PlatformConfig) -> dict[str, dict[str, float]]:
             for d in ("cw", "ccw")}
 
 
+def axis_truth(platform: PlatformConfig) -> dict[str, float]:
+    """The emulator's configured inertia and gyro lag, as identification reports them: the
+    whole inertia (shaft and payload: what the torque moves at low frequency), the gyro's
+    bandwidth and delay, and the current loop's bandwidth beside them."""
+    axis = platform.axis
+    return {"inertia_kg_m2": axis.load_inertia_kg_m2 + axis.motor_inertia_kg_m2,
+            "gyro_bandwidth_hz": platform.gyro.bandwidth_hz,
+            "gyro_delay_samples": platform.gyro.delay_samples,
+            "motor_bandwidth_hz": platform.motor.current_bandwidth_hz}
+
+
 def identification_truth(platform: PlatformConfig) -> dict[str, Any]:
     """What ``report.json`` holds as ``truth`` on an emulator: the friction per direction,
-    and the pre-sliding and memory under ``presliding``."""
-    return {**friction_truth(platform), "presliding": presliding_truth(platform)}
+    the pre-sliding and memory under ``presliding``, the inertia and gyro lag under
+    ``axis``."""
+    return {**friction_truth(platform), "presliding": presliding_truth(platform),
+            "axis": axis_truth(platform)}
+
+
+def axis_errors(result: dict[str, Any]) -> dict[str, float | int | None] | None:
+    """The identified inertia and gyro lag against ``result["truth"]["axis"]``:
+    ``inertia_percent`` and ``gyro_bandwidth_percent`` (identified over truth, minus 1, in
+    %; None where not measured), ``gyro_delay_samples`` (identified minus truth). None
+    without the truth."""
+    truth = result.get("truth", {}).get("axis")
+    if truth is None:
+        return None
+    inertia = result.get("inertia", {}).get("inertia_kg_m2")
+    gyro = result.get("gyro", {})
+
+    def percent(value: float | None, true: float) -> float | None:
+        return None if value is None else 100.0 * (value / true - 1.0)
+
+    return {"inertia_percent": percent(inertia, truth["inertia_kg_m2"]),
+            "gyro_bandwidth_percent": percent(gyro.get("bandwidth_hz"),
+                                              truth["gyro_bandwidth_hz"]),
+            "gyro_delay_samples": (None if gyro.get("delay_samples") is None
+                                   else gyro["delay_samples"] - truth["gyro_delay_samples"])}
 
 
 def public_report(result: dict[str, Any]) -> dict[str, Any]:
@@ -90,16 +126,99 @@ def presliding_design(result: dict[str, Any], base: ControllerParams
     return stiffness[0], stiffness[1], exponent
 
 
+OBSERVER_MEASURED = ("inertia_kg_m2", "gyro_bandwidth_hz", "gyro_delay_samples",
+                     "process_noise")
+"""The ``[observer]`` keys identification sets; the others keep the base file's values."""
+OBSERVER_MAX_GYRO_DELAY_SAMPLES = 2
+"""The most gyro delay the observer models (params ``observer.gyro_delay_samples``)."""
+
+
+def observer_design(result: dict[str, Any], base: ControllerParams) -> dict[str, Any]:
+    """The friction observer's ``[observer]`` figures from an identification: the measured
+    inertia, gyro bandwidth and delay, and the process noise that
+    :func:`host.observer_design.choose_process_noise` (the documented rule) picks for them
+    with ``base``'s gains and its other observer keys. A gyro delay beyond
+    OBSERVER_MAX_GYRO_DELAY_SAMPLES is modelled as that many samples, the rest folded into
+    the lag (tau + (D - max)·T: the same shift at low frequency). What was not measured,
+    or a rule that finds no value, keeps ``base``'s figure. Returns the keys of
+    OBSERVER_MEASURED, ``process_noise_rule`` (how it was chosen) and ``warnings``."""
+    observer = base.observer
+    warnings: list[str] = []
+    inertia = result.get("inertia", {})
+    if inertia.get("inertia_kg_m2") is not None:
+        observer = replace(observer, inertia_kg_m2=float(inertia["inertia_kg_m2"]))
+    else:
+        warnings.append(f"observer: inertia not measured, {observer.inertia_kg_m2} kg·m² kept")
+    gyro = result.get("gyro", {})
+    if gyro.get("bandwidth_hz") is None:
+        warnings.append(f"observer: gyro lag not measured, {observer.gyro_bandwidth_hz} Hz "
+                        f"and {observer.gyro_delay_samples} samples kept")
+    else:
+        delay = int(gyro["delay_samples"])
+        if gyro.get("at_limit"):
+            warnings.append(f"observer: the gyro's fit ended at the edge of what it tried "
+                            f"({gyro['bandwidth_hz']:.4g} Hz, {delay} samples): a bound, not "
+                            "a measurement")
+        bandwidth = float(gyro["bandwidth_hz"])
+        modelled = min(delay, OBSERVER_MAX_GYRO_DELAY_SAMPLES)
+        if delay > modelled:
+            tau = 1.0 / (2.0 * math.pi * bandwidth) + (delay - modelled) * base.period_s
+            bandwidth = 1.0 / (2.0 * math.pi * tau)
+            warnings.append(
+                f"observer: the gyro's delay of {delay} samples is beyond the "
+                f"{OBSERVER_MAX_GYRO_DELAY_SAMPLES} the observer models; it gets {modelled} and "
+                f"a lag of {bandwidth:.4g} Hz for the rest (measured "
+                f"{gyro['bandwidth_hz']:.4g} Hz)")
+        observer = replace(observer, gyro_bandwidth_hz=bandwidth, gyro_delay_samples=modelled)
+    params = replace(base, observer=observer)
+    try:
+        noise = choose_process_noise(params, quantized_header(params).scalings)
+        rule = "host.observer_design.choose_process_noise"
+        observer = replace(observer, process_noise=noise)
+    except ParamsError as exc:
+        rule = f"kept: {exc}"
+        warnings.append(f"observer: process_noise {observer.process_noise:g} kept, the rule "
+                        f"chose none ({exc})")
+    return {**{key: getattr(observer, key) for key in OBSERVER_MEASURED},
+            "process_noise_rule": rule, "warnings": warnings}
+
+
+def measured_axis(result: dict[str, Any]) -> bool:
+    """Whether ``result`` comes from an identification that ran the inertia and gyro-lag
+    test (successfully or not)."""
+    return "inertia" in result or "gyro" in result
+
+
+def identified_observer(result: dict[str, Any], base: ControllerParams) -> ObserverParams:
+    """``base``'s observer with the figures of ``result["observer"]`` (or, without it, of
+    :func:`observer_design`); ``base``'s own where the axis was not measured."""
+    if not measured_axis(result):
+        return base.observer
+    design = result.get("observer") or observer_design(result, base)
+    return replace(base.observer, **{key: design[key] for key in OBSERVER_MEASURED})
+
+
+def add_observer_design(result: dict[str, Any], base: ControllerParams) -> None:
+    """Put :func:`observer_design` into ``result`` as ``observer``, its warnings beside the
+    others."""
+    design = observer_design(result, base)
+    result["observer"] = design
+    if design["warnings"]:
+        result["warnings"] = [*result.get("warnings", []), *design["warnings"]]
+
+
 def params_toml(result: dict[str, Any], base: ControllerParams) -> str:
     """A params TOML ready for ``fcpid image build``: identified friction, static zone
-    (its upper clamp raised to cover every measured start-up) and pre-sliding design, the rest
-    (gains, limits, scalings and the features) from ``base``."""
+    (its upper clamp raised to cover every measured start-up), pre-sliding design and the
+    observer's measured figures (:func:`identified_observer`), the rest (gains, limits,
+    scalings, the features and the other observer keys) from ``base``."""
     stiffness_cw, stiffness_ccw, exponent = presliding_design(result, base)
     identified = replace(base, cw=friction_of(result, "cw"), ccw=friction_of(result, "ccw"),
                          f_yh=result["f_yh"], lambda_j=result["lambda_j"],
                          t_yh_max_s=t_yh_max_s(result, base),
                          presliding_stiffness_cw=stiffness_cw,
-                         presliding_stiffness_ccw=stiffness_ccw, dahl_exponent=exponent)
+                         presliding_stiffness_ccw=stiffness_ccw, dahl_exponent=exponent,
+                         observer=identified_observer(result, base))
     return params_to_toml(identified, "Identified by fcpid identify. Friction: magnitudes, "
                                       "SI units.")
 
@@ -108,12 +227,18 @@ def write_outputs(result: dict[str, Any], base: ControllerParams, out_dir: Path
                   ) -> tuple[dict[str, Any], list[Path]]:
     """Write what ``fcpid identify`` leaves in ``out_dir``: ``params.toml`` (only when the
     friction was identified; checked to load as params), ``report.json``, ``sweep.csv`` and the
-    plots. Returns the report document and the files written, ``params.toml`` first."""
+    plots. ``result`` gets ``axis_errors`` (with a truth) and ``observer``
+    (:func:`add_observer_design`, where the axis was measured) first. Returns the report
+    document and the files written, ``params.toml`` first."""
     from host.jsonio import write_atomically, write_json
     from host.params import params_from_mapping
     from protocol.tomlschema import parse_toml_text
 
     written = []
+    if "truth" in result:
+        result["axis_errors"] = axis_errors(result)
+    if "observer" not in result and measured_axis(result):
+        add_observer_design(result, base)
     if "error" not in result:
         toml_text = params_toml(result, base)
         params_path = out_dir / "params.toml"

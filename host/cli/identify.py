@@ -98,6 +98,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
             t.add_row("  truth", *(f"{truth[d][k]:.5g}" for k in ("f_max", "f_k", "omega_s",
                                                                 "m_v")), "")
     out.print(t)
+    out.print(axis_summary(result))
     out.print(f"λ_J {result['lambda_j']:.5g} s·√(N·m), f_yh {result['f_yh']}; "
               f"{result['sim_time_s']:.1f} s simulated in {result['elapsed_s']:.1f} s; wrote "
               + ", ".join(str(p) for p in written))
@@ -115,6 +116,32 @@ def cmd_identify(args: argparse.Namespace) -> int:
         write_atomically(Path(args.build_image), image_bytes)
         out.print(f"built {args.build_image} ({len(image_bytes)} bytes)")
     return 0
+
+
+def axis_summary(result: dict) -> str:
+    """A line on the inertia and the gyro's lag (and their errors against a truth), and the
+    observer's process noise."""
+    inertia, gyro = result.get("inertia", {}), result.get("gyro", {})
+    errors = result.get("axis_errors") or {}
+    parts = []
+    if inertia.get("inertia_kg_m2") is not None:
+        text = f"inertia {inertia['inertia_kg_m2']:.5g} kg·m²"
+        if errors.get("inertia_percent") is not None:
+            text += f" ({errors['inertia_percent']:+.2f} %)"
+        parts.append(text)
+    else:
+        parts.append(f"inertia not measured ({inertia.get('error', 'no test')})")
+    if gyro.get("bandwidth_hz") is not None:
+        delay = gyro["delay_samples"]
+        text = (f"gyro {gyro['bandwidth_hz']:.4g} Hz, {delay} sample{'' if delay == 1 else 's'}"
+                f" late, residual {gyro['residual_rms_rad'] * 1e6:.2f} µrad")
+        if errors.get("gyro_bandwidth_percent") is not None:
+            text += (f" ({errors['gyro_bandwidth_percent']:+.2f} %, delay "
+                     f"{errors['gyro_delay_samples']:+d})")
+        parts.append(text)
+    if "observer" in result:
+        parts.append(f"observer process noise {result['observer']['process_noise']:g}")
+    return "; ".join(parts)
 
 
 def add_parser(verbs: argparse._SubParsersAction) -> None:
