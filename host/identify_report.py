@@ -200,7 +200,9 @@ def identified_observer(result: dict[str, Any], base: ControllerParams) -> Obser
 
 def add_observer_design(result: dict[str, Any], base: ControllerParams) -> None:
     """Put :func:`observer_design` into ``result`` as ``observer``, its warnings beside the
-    others."""
+    others; nothing for a result without the axis test (:func:`measured_axis`)."""
+    if not measured_axis(result):
+        return
     design = observer_design(result, base)
     result["observer"] = design
     if design["warnings"]:
@@ -237,7 +239,7 @@ def write_outputs(result: dict[str, Any], base: ControllerParams, out_dir: Path
     written = []
     if "truth" in result:
         result["axis_errors"] = axis_errors(result)
-    if "observer" not in result and measured_axis(result):
+    if "observer" not in result:
         add_observer_design(result, base)
     if "error" not in result:
         toml_text = params_toml(result, base)
