@@ -37,7 +37,7 @@ from host.identify import (
     stribeck_by_intersection,
     torque_settling,
 )
-from host.identify_report import friction_truth, presliding_truth
+from host.identify_report import axis_truth, friction_truth, presliding_truth
 from host.image_builder import build_controller_image
 from host.params import ControllerParams, load_params
 from host.sequence import Rig, RunTrace
@@ -106,6 +106,10 @@ def test_identification_on_the_cosimulation_within_tolerance(
     # t_yh ends at macroscopic motion, far beyond the ~2 ms an elastic deflection takes to
     # cross the speed threshold
     assert min(run["t_yh_s"] for run in result["details"]["startup"]) > 0.02
+    axis = axis_truth(cfg)
+    assert result["inertia"]["inertia_kg_m2"] == pytest.approx(axis["inertia_kg_m2"], rel=0.05)
+    assert result["gyro"]["bandwidth_hz"] == pytest.approx(axis["gyro_bandwidth_hz"], rel=0.1)
+    assert result["gyro"]["delay_samples"] == axis["gyro_delay_samples"]
 
 
 def test_cli_identify_asymmetric_platform_contract_and_outputs(tmp_path: Path) -> None:
@@ -127,6 +131,17 @@ def test_cli_identify_asymmetric_platform_contract_and_outputs(tmp_path: Path) -
     assert params.ccw.f_max == pytest.approx(r["ccw"]["f_max"])
     assert params.features == FeatureFlag.fcpid()
     assert image.stat().st_size > 0
+    # the inertia and the gyro's lag, beside the truth, and in the params' [observer]
+    errors = r["axis_errors"]
+    assert abs(errors["inertia_percent"]) < 5.0 and abs(errors["gyro_bandwidth_percent"]) < 10.0
+    assert errors["gyro_delay_samples"] == 0
+    assert r["truth"]["axis"]["inertia_kg_m2"] == pytest.approx(0.011)
+    observer = params.observer
+    assert observer.inertia_kg_m2 == r["inertia"]["inertia_kg_m2"]
+    assert observer.gyro_bandwidth_hz == r["gyro"]["bandwidth_hz"]
+    assert observer.gyro_delay_samples == r["gyro"]["delay_samples"]
+    assert observer.process_noise == r["observer"]["process_noise"]
+    assert r["observer"]["process_noise_rule"] == "host.observer_design.choose_process_noise"
 
 
 def test_run_through_counts_the_run_containing_an_index() -> None:
