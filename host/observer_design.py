@@ -84,8 +84,11 @@ def _zoh(a: np.ndarray, b: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray
     return e[:n, :n], e[:n, n]
 
 
-def observer_model(o: ObserverParams, scalings: Scalings) -> ObserverModel:
-    """The discrete model of :class:`ObserverParams` at the image's scalings."""
+def observer_model(o: ObserverParams, scalings: Scalings,
+                   max_states: int | None = OBSERVER_MAX_STATES) -> ObserverModel:
+    """The discrete model of :class:`ObserverParams` at the image's scalings; ParamsError if
+    it has more than ``max_states`` states (None: any number, for a model that only the
+    loop analysis uses, never the image)."""
     t = scalings.period_s
     k_w = scalings.torque_fs_nm / (o.inertia_kg_m2 * scalings.speed_fs_rad_s)  # 1/s
     tau_g = 1.0 / (2.0 * math.pi * o.gyro_bandwidth_hz)
@@ -120,10 +123,10 @@ def observer_model(o: ObserverParams, scalings: Scalings) -> ObserverModel:
         gamma_prev, gamma_new = new_phi @ held_gamma, new_gamma
     delay = o.gyro_delay_samples
     total = n + delay
-    if total > OBSERVER_MAX_STATES:
+    if max_states is not None and total > max_states:
         raise ParamsError(f"observer.gyro_delay_samples: {delay} samples of delay make "
                           f"{total} states with the {o.model} model; the image holds "
-                          f"{OBSERVER_MAX_STATES}")
+                          f"{max_states}")
     big = np.zeros((total, total))
     big[:n, :n] = phi
     for d in range(delay):
@@ -280,7 +283,7 @@ def open_loop(params: ControllerParams, scalings: Scalings, observer: bool = Tru
     t = scalings.period_s
     plant_params = ObserverParams(**{**vars(o), "model": plant_model,
                                      "inertia_kg_m2": o.inertia_kg_m2 * inertia_scale})
-    plant = observer_model(plant_params, scalings)
+    plant = observer_model(plant_params, scalings, max_states=None)  # the axis, not the image
     keep = [k for k, name in enumerate(plant.names) if name not in ("f", "r")]
     p_phi = plant.phi[np.ix_(keep, keep)]
     p_prev, p_new = plant.gamma_prev[keep], plant.gamma_new[keep]
@@ -386,8 +389,7 @@ def loop_margins(params: ControllerParams, scalings: Scalings, observer: bool = 
                "inertia_scale": inertia_scale, "plant_model": plant_model}
     loop = open_loop(params, scalings, **options)
     t = scalings.period_s
-    closed = loop.a + np.outer(loop.b, loop.c)
-    stable = bool(np.max(np.abs(np.linalg.eigvals(closed))) < 1.0)
+    stable = _closes_stably(loop)
     freqs = np.geomspace(0.05, 0.5 / t * 0.999, 4000)
     loop = loop_response(params, scalings, freqs, **options)
     gm, pm, crossover = math.inf, math.inf, 0.0
@@ -405,19 +407,48 @@ def loop_margins(params: ControllerParams, scalings: Scalings, observer: bool = 
     return LoopMargins(gm, pm, crossover, stable)
 
 
-def choose_process_noise(params: ControllerParams, scalings: Scalings) -> float:
+def _closes_stably(loop: OpenLoop) -> bool:
+    """The loop :func:`open_loop` breaks, closed (u_in = C·x): every eigenvalue inside the
+    unit circle."""
+    return bool(np.max(np.abs(np.linalg.eigvals(loop.a + np.outer(loop.b, loop.c)))) < 1.0)
+
+
+def loop_stable(params: ControllerParams, scalings: Scalings, observer: bool = True,
+                process_noise: float | None = None, inertia_scale: float = 1.0,
+                plant_model: str = "zoh") -> bool:
+    """:attr:`LoopMargins.stable` of :func:`loop_margins` with the same arguments, without
+    the frequency sweep of its margins (4000 frequencies: 20 times as long on the
+    reference)."""
+    return _closes_stably(*open_loop(params, scalings, observer, process_noise,
+                                     inertia_scale, plant_model))
+
+
+ROBUSTNESS_STEPS = (INERTIA_ERROR, INERTIA_ERROR / 2, 0.0)
+"""The inertia errors the rule asks the loop to survive, in the order it relaxes them."""
+
+
+def choose_process_noise(params: ControllerParams, scalings: Scalings
+                         ) -> tuple[float, float]:
     """The rule for the observer's one tuning knob, from the axis's figures alone (inertia,
-    gyro lag, actuation delay, motor lag, gains): one grid step (a quarter decade) below the
-    largest :data:`PROCESS_NOISE_GRID` value whose linear loop stays stable with the axis's
-    inertia :data:`INERTIA_ERROR` above and below the model's. The step back is what the
-    friction's nonlinearity costs: on the reference the linear boundary (1.8e4 at inertia
-    -30 %) limit-cycles in the co-simulation, the step below (1e4) does not. ParamsError if
-    even the smallest value is unstable."""
-    scales = (1.0 / (1.0 + INERTIA_ERROR), 1.0, 1.0 / (1.0 - INERTIA_ERROR))
-    stable = [all(loop_margins(params, scalings, True, q, s).stable for s in scales)
-              for q in PROCESS_NOISE_GRID]
-    if not stable[0]:
-        raise ParamsError("no observer process noise keeps the loop stable with the inertia "
-                          "30 % off: check the identified inertia and gyro lag")
-    edge = stable.index(False) - 1 if False in stable else len(stable) - 1
-    return PROCESS_NOISE_GRID[max(edge - 1, 0)]
+    gyro lag, actuation delay, motor lag, gains), never from the experiments: (process
+    noise, the inertia error its loop survives).
+
+    For the largest inertia error of :data:`ROBUSTNESS_STEPS` that any
+    :data:`PROCESS_NOISE_GRID` value survives (the linear loop stays stable with the axis's
+    inertia that much above and below the model's): the largest such value, one grid step
+    (a quarter decade) back when that step survives too. The step back is what the
+    friction's nonlinearity costs: on the reference the linear edge at 30 % (1.8e4) limit-
+    cycles in the co-simulation with the inertia 30 % low, the step below (1e4) does not. A
+    gyro delay shrinks the stable range (with the reference's gains, 1 sample: about 6e2 to
+    3e3 at 30 %), so the rule relaxes the inertia error before it gives up. ParamsError when
+    no value is stable even with the inertia exact: the observer cannot run on this loop."""
+    for error in ROBUSTNESS_STEPS:
+        scales = (1.0 / (1.0 + error), 1.0, 1.0 / (1.0 - error))
+        stable = [q for q in PROCESS_NOISE_GRID
+                  if all(loop_stable(params, scalings, True, q, k) for k in scales)]
+        if stable:
+            edge = PROCESS_NOISE_GRID.index(stable[-1])
+            back = PROCESS_NOISE_GRID[edge - 1] if edge > 0 else None
+            return (back if back in stable else stable[-1]), error
+    raise ParamsError("no observer process noise keeps the speed loop stable even with the "
+                      "inertia exact: the observer cannot run with these gains and this gyro")

@@ -130,10 +130,16 @@ def test_margins_without_and_with_the_observer(reference_params) -> None:
     assert not loop_margins(p, s, True, 1e4, inertia_scale=2.0).stable
 
 
-def test_an_untuned_loop_has_no_process_noise_to_offer(reference_params) -> None:
-    p = reference_params.with_features(FeatureFlag.OBSERVER)  # Table 1's placeholder gains
-    with pytest.raises(ParamsError, match="inertia"):
-        choose_process_noise(p, scalings(p))
+def test_the_rule_relaxes_the_inertia_error_before_it_gives_up(reference_params) -> None:
+    """With a gyro delay the stable range shrinks: one sample keeps some values stable at
+    30 %; a loop that no value keeps stable is refused."""
+    delayed = replace(reference_params, **TUNED, observer=replace(
+        reference_params.observer, gyro_delay_samples=1)).with_features(FeatureFlag.OBSERVER)
+    q, survived = choose_process_noise(delayed, scalings(delayed))
+    assert survived > 0.0 and q < 1e4
+    untuned = reference_params.with_features(FeatureFlag.OBSERVER)  # Table 1's placeholders
+    with pytest.raises(ParamsError, match="cannot run"):
+        choose_process_noise(untuned, scalings(untuned))
 
 
 TUNED = {"kp": 3.418, "ki": 581.8, "kd": 0.01339, "t_f": 0.000392}
@@ -143,8 +149,8 @@ TUNED = {"kp": 3.418, "ki": 581.8, "kd": 0.01339, "t_f": 0.000392}
 def test_the_rule_steps_back_from_the_stability_edge(reference_params) -> None:
     p = replace(reference_params, **TUNED).with_features(FeatureFlag.OBSERVER)
     s = scalings(p)
-    q = choose_process_noise(p, s)
-    assert q in PROCESS_NOISE_GRID
+    q, survived = choose_process_noise(p, s)
+    assert q in PROCESS_NOISE_GRID and survived == 0.3
     above = PROCESS_NOISE_GRID[PROCESS_NOISE_GRID.index(q) + 1]
     scales = (1 / 1.3, 1.0, 1 / 0.7)
     assert all(loop_margins(p, s, True, q, k).stable for k in scales)
