@@ -419,8 +419,8 @@ def loop_stable(params: ControllerParams, scalings: Scalings, observer: bool = T
     """:attr:`LoopMargins.stable` of :func:`loop_margins` with the same arguments, without
     the frequency sweep of its margins (4000 frequencies: 20 times as long on the
     reference)."""
-    return _closes_stably(*open_loop(params, scalings, observer, process_noise,
-                                     inertia_scale, plant_model))
+    return _closes_stably(open_loop(params, scalings, observer, process_noise, inertia_scale,
+                                    plant_model))
 
 
 ROBUSTNESS_STEPS = (INERTIA_ERROR, INERTIA_ERROR / 2, 0.0)

@@ -131,15 +131,20 @@ def test_margins_without_and_with_the_observer(reference_params) -> None:
 
 
 def test_the_rule_relaxes_the_inertia_error_before_it_gives_up(reference_params) -> None:
-    """With a gyro delay the stable range shrinks: one sample keeps some values stable at
-    30 %; a loop that no value keeps stable is refused."""
+    """With a gyro delay the stable range shrinks: with the reference's gains one sample of
+    delay keeps no value stable at 30 % (heavier axes want a low value, lighter ones a high
+    one), 15 % is kept; two samples only with the inertia exact. A loop that no value keeps
+    stable is refused."""
     delayed = replace(reference_params, **TUNED, observer=replace(
         reference_params.observer, gyro_delay_samples=1)).with_features(FeatureFlag.OBSERVER)
     q, survived = choose_process_noise(delayed, scalings(delayed))
-    assert survived > 0.0 and q < 1e4
-    untuned = reference_params.with_features(FeatureFlag.OBSERVER)  # Table 1's placeholders
+    assert 0.0 < survived < 0.3 and q < 1e4
+    two = replace(delayed, observer=replace(delayed.observer, gyro_delay_samples=2))
+    assert choose_process_noise(two, scalings(two))[1] == 0.0
+    wild = replace(delayed, kp=40.0)  # a loop the PID alone cannot close
+    assert not loop_margins(wild.with_features(FeatureFlag(0)), scalings(wild), False).stable
     with pytest.raises(ParamsError, match="cannot run"):
-        choose_process_noise(untuned, scalings(untuned))
+        choose_process_noise(wild, scalings(wild))
 
 
 TUNED = {"kp": 3.418, "ki": 581.8, "kd": 0.01339, "t_f": 0.000392}

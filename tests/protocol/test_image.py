@@ -26,6 +26,7 @@ from protocol.image import (
     ImageVersionError,
     ObserverCoefficients,
     ObserverDesign,
+    ObserverStruct,
     build_image,
     image_crc32,
     parse_image,
@@ -254,7 +255,9 @@ def test_the_observer_section_has_a_fixed_size(fcpid_image: ControllerImage) -> 
     struct.pack_into("<I", data, offset + 2, length + 4)
     data[offset + 6 + length:offset + 6 + length] = bytes(4)
     struct.pack_into("<I", data, 12, len(data))
-    with pytest.raises(ImageLayoutError, match="section OBSERVER is 228 bytes, expected 224"):
+    size = ObserverStruct.sizeof()
+    with pytest.raises(ImageLayoutError,
+                       match=f"section OBSERVER is {size + 4} bytes, expected {size}"):
         parse_image(_reseal(data))
 
 
