@@ -184,6 +184,10 @@ SECTIONS = (
             _ablation_table("fcpid_presliding"),
             "the same with --controller fcpid-presliding: docs/results/"
             "ablation_fcpid_presliding.json"),
+    Section("ablation-fcpid-observer", ROOT / "docs" / "experiments.md",
+            _ablation_table("fcpid_observer"),
+            "the same with --controller fcpid-observer: docs/results/"
+            "ablation_fcpid_observer.json"),
     Section("benchmarks", ROOT / "docs" / "benchmarks.md", _benchmarks_table,
             "fcpid bench --json docs/results/bench.json"),
     Section("firmware-costs", ROOT / "docs" / "benchmarks.md", _firmware_costs_table,

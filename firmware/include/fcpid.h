@@ -59,7 +59,7 @@ typedef struct fcpid_image {
     const uint8_t *presliding_shape; /* PRESLIDING's Dahl shape h(v) = v**i, v in [0, 1] (Q15) */
     fcpid_observer_t observer;  /* the OBSERVER section, decoded: the tick reads its model and
                                    gain every period, so they are copied out of the image
-                                   (224 bytes) rather than read byte by byte from flash */
+                                   (248 bytes) rather than read byte by byte from flash */
     const uint8_t *key_hash;    /* trailer KEYHASH: SHA-256 of the signer's public key
                                    (FCPID_TLV_KEYHASH_SIZE bytes), or NULL when absent */
     const uint8_t *signature;   /* trailer ED25519 signature (FCPID_TLV_ED25519_SIZE bytes),
