@@ -10,7 +10,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from firmware_sim.drive.boot import NoBootableImage, boot
@@ -244,6 +244,8 @@ def attacker_probe(h: Harness) -> list[bytes | None]:
 @settings(max_examples=60, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(ops=operations())
+@example(ops=[("signed", None, 1), ("signed", 0, 1), ("signed", None, 1)])  # a cut boots the
+# armed trial; the next download finds the confirmed image in the only slot it could erase
 def test_any_sequence_runs_only_verified_images_and_no_keyless_tester_writes(
         images, ops) -> None:
     flash = Flash()
@@ -254,7 +256,12 @@ def test_any_sequence_runs_only_verified_images_and_no_keyless_tester_writes(
         return drive(flash, images)
 
     for name, cut, session in ops:
-        if name in DOWNLOADS:
+        if name in DOWNLOADS and h.drive.trial:
+            # the slot that is not running holds the confirmed image, the trial's rollback
+            # target: no tester may erase it, key or not
+            h.unlock(b"\x10\x02")
+            assert h.uds(ERASE) == bytes((0x7F, 0x31, Nrc.CONDITIONS_NOT_CORRECT))
+        elif name in DOWNLOADS:
             flash.power_cut_after(cut)
             try:
                 deploy(h, images.data(name), reset=False)
