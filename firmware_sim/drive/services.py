@@ -108,6 +108,19 @@ _SIGNATURE_NRC = {SignatureCheck.UNSIGNED: Nrc.IMAGE_NOT_SIGNED,
                   SignatureCheck.INVALID: Nrc.INVALID_SIGNATURE}
 
 
+_PROGRAMMING_SERVICES = (Service.REQUEST_DOWNLOAD, Service.TRANSFER_DATA,
+                         Service.REQUEST_TRANSFER_EXIT)
+_PROGRAMMING_ROUTINES = (Routine.ERASE_SLOT, Routine.CHECK_SLOT)
+
+
+def _is_programming_request(request: bytes) -> bool:
+    """A step of a deployment: the download services, or the erase or check routine."""
+    if request[0] in _PROGRAMMING_SERVICES:
+        return True
+    return (request[0] == Service.ROUTINE_CONTROL and len(request) >= 4
+            and (request[2] << 8 | request[3]) in _PROGRAMMING_ROUTINES)
+
+
 class ServiceError(Exception):
     def __init__(self, nrc: Nrc) -> None:
         self.nrc = nrc
@@ -156,11 +169,15 @@ class UdsServer:
         try:
             return handler(request, now_ns)
         except ServiceError as exc:
-            self.node.counters.rejected_service += 1
-            return uds.negative_response(sid, exc.nrc)
+            nrc = exc.nrc
         except (ConstructError, struct.error, ValueError, IndexError):
-            self.node.counters.rejected_service += 1
-            return uds.negative_response(sid, Nrc.INCORRECT_LENGTH)
+            nrc = Nrc.INCORRECT_LENGTH
+        self.node.counters.rejected_service += 1
+        if _is_programming_request(request):
+            # a refused step ends the deployment it belonged to: whoever goes on (the same
+            # tester or another node on the bus) starts again from the seed
+            self._relock()
+        return uds.negative_response(sid, nrc)
 
     def after_response(self, now_ns: int) -> None:
         """Actions that must follow the response (a reset answers first, then resets)."""

@@ -295,3 +295,16 @@ def test_a_flash_file_is_created_readable_by_its_owner_only(tmp_path: Path) -> N
     path = tmp_path / "drive.flash"
     Flash(path)
     assert path.stat().st_mode & 0o777 == 0o600
+
+
+def test_a_refused_programming_step_ends_the_unlock(images) -> None:
+    """A tester whose erase, download or transfer is refused and who then walks away leaves
+    nothing for the next: the refusal locks the drive."""
+    flash = Flash()
+    h = drive(flash, images)
+    for refused_step in (b"\x34\x00\x44" + struct.pack(">II", SLOT_BASE[1], 64),  # no erase
+                         b"\x37",  # no transfer
+                         b"\x36\x05" + bytes(8)):  # no download
+        h.unlock(b"\x10\x02")
+        assert h.uds(refused_step)[0] == 0x7F
+        assert h.uds(ERASE) == bytes((0x7F, 0x31, Nrc.SECURITY_ACCESS_DENIED))

@@ -131,15 +131,22 @@ def test_wrong_sequence_duplicates_and_dropped_frames(tmp_path: Path, images) ->
     data = signed(new.to_bytes())
     path, flash = fresh(tmp_path, old)
     h = Harness(old, flash=flash)
-    # a repeated block is acknowledged and not written twice; a skipped counter is refused
+    # a repeated block is acknowledged and not written twice; a skipped counter is refused,
+    # and the refusal ends the deployment: nothing more is taken without a new unlock
     h.unlock(b"\x10\x02")
     erased = h.uds(b"\x31\x01\xff\x00")
     address = struct.unpack(">I", erased[5:9])[0]
     h.uds(b"\x34\x00\x44" + struct.pack(">II", address, len(data)))
-    assert h.uds(b"\x36\x02" + data[:1024]) == bytes((0x7F, 0x36, Nrc.WRONG_BLOCK_SEQUENCE_COUNTER))
+    assert h.uds(b"\x31\x01\xff\x01")[4] == CheckStatus.INCOMPLETE  # nothing arrived yet
+    h.unlock(b"\x10\x02")
+    erased = h.uds(b"\x31\x01\xff\x00")
+    h.uds(b"\x34\x00\x44" + struct.pack(">II", address, len(data)))
     assert h.uds(b"\x36\x01" + data[:1024]) == b"\x76\x01"
     assert h.uds(b"\x36\x01" + data[:1024]) == b"\x76\x01"  # duplicate: fine
-    assert h.uds(b"\x31\x01\xff\x01")[4] == CheckStatus.INCOMPLETE
+    assert h.uds(b"\x36\x03" + data[1024:2048]) == \
+        bytes((0x7F, 0x36, Nrc.WRONG_BLOCK_SEQUENCE_COUNTER))
+    assert h.uds(b"\x36\x02" + data[1024:2048]) == bytes((0x7F, 0x36, Nrc.SECURITY_ACCESS_DENIED))
+    assert h.uds(b"\x31\x01\xff\x01") == bytes((0x7F, 0x31, Nrc.SECURITY_ACCESS_DENIED))
     # frames lost or doubled on the bus: the request never completes, nothing is armed
     state = {"n": 0}
 
@@ -153,7 +160,8 @@ def test_wrong_sequence_duplicates_and_dropped_frames(tmp_path: Path, images) ->
 
     h2 = Harness(old, flash=Flash(path), frame_filter=lossy)
     steps = deploy(h2, data)
-    assert steps["check"] is None or steps["check"][4] != CheckStatus.OK
+    check = steps["check"]
+    assert check is None or check[0] == 0x7F or check[4] != CheckStatus.OK
     assert boot_crc(path) == old.crc32
 
 
