@@ -340,7 +340,8 @@ def ablation_markdown(square: dict[str, Any], isolation: dict[str, Any]) -> str:
 def report_markdown(results: dict[str, Any], plots: list[Path]) -> str:
     """The demo report: identification, the comparison table, notes, plots."""
     ident = results.get("identification", {})
-    parts = ["# fcpid demo: PID, FCPID and FCPID with pre-sliding on the emulated platform", ""]
+    parts = ["# fcpid demo: PID, FCPID, FCPID with pre-sliding and with the friction observer "
+             "on the emulated platform", ""]
     parts.append(f"Seed {results.get('seed')}; {results.get('sim_time_s', 0):.1f} s simulated in "
                  f"{results.get('elapsed_s', 0):.1f} s. Every experiment ran on the drive as a "
                  "sequencer programme over the bus; metrics come from the drive's telemetry and "

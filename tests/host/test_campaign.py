@@ -441,7 +441,7 @@ def test_the_shipped_spec_is_valid_and_has_200_cases() -> None:
     root = Path(__file__).resolve().parents[2]
     spec = load_spec(root / "docs" / "campaigns" / "friction_drift.toml")
     assert len(spec.cases) >= 200
-    assert spec.controllers == ("pid", "fcpid", "fcpid-presliding")
+    assert spec.controllers == ("pid", "fcpid", "fcpid-presliding", "fcpid-observer")
     assert len(spec.seeds) == 10
     scales = sorted(p.parameters["friction.scale"] for p in spec.plants)
     assert (scales[0], scales[-1]) == (0.7, 1.3)
@@ -453,7 +453,7 @@ def test_the_platform_file_specs_cover_every_platform_file_in_the_repository() -
     root = Path(__file__).resolve().parents[2]
     with_base = load_spec(root / "docs" / "campaigns" / "platform_files.toml")
     still = load_spec(root / "docs" / "campaigns" / "platform_files_still.toml")
-    assert (len(with_base.cases), len(still.cases)) == (200, 40)
+    assert (len(with_base.cases), len(still.cases)) == (250, 50)
     assert with_base.image.mode == still.image.mode == PER_PLANT
     assert "isolation" in with_base.experiments and "isolation" not in still.experiments
     files = {Path(p.platform_name).name for spec in (with_base, still) for p in spec.plants}

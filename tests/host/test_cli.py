@@ -24,7 +24,7 @@ def test_build_then_inspect_json_contract(built: Path, tmp_path: Path) -> None:
     report_path = tmp_path / "inspect.json"
     assert main(["image", "inspect", str(built), "--json", str(report_path)]) == 0
     r = json.loads(report_path.read_text())
-    assert r["format_version"] == 3 and r["security_counter"] == 0
+    assert r["format_version"] == FORMAT_VERSION and r["security_counter"] == 0
     assert r["signature"] == {"signed": False, "key_fingerprint": None, "key_hash": None,
                               "trailer_bytes": 0}
     assert r["crc32"].startswith("0x") and r["period_s"] == 0.001

@@ -56,11 +56,13 @@ def test_shortened_demo_end_to_end(tmp_path: Path) -> None:
                  *(f"{e}_{c}.png" for e in CONTRACT for c in RESULT_KEYS)):
         assert (out / name).stat().st_size > 0, name
     md = (out / "report.md").read_text()
-    assert ("| metric | PID | FCPID | FCPID + pre-sliding | oracle (bound) | paper PID | "
+    assert ("| metric | PID | FCPID | FCPID + pre-sliding | FCPID + observer | oracle (bound) | "
+            "paper PID | "
             "paper FCPID | best |" in md)
     assert "0.0328" in md and "-38.1" in md and "The oracle is not a controller" in md
     html = (out / "report.html").read_text()
-    assert html.count("data:image/png;base64,") == 12 and "<table>" in html
+    assert html.count("data:image/png;base64,") == 16 and "<table>" in html
+    assert (out / "friction_estimate_fcpid_observer.png").stat().st_size > 0
 
 
 def _square_figures(seed: int) -> dict:

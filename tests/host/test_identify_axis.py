@@ -238,12 +238,20 @@ def test_a_gyro_delay_beyond_the_observer_s_is_folded_into_its_lag(
 
 def test_a_rule_that_finds_no_process_noise_keeps_the_base_s(
         reference_params: ControllerParams) -> None:
-    """The Table 1 file's untuned gains: no process noise keeps the loop stable, so the base's
+    """A loop the PID alone cannot close: no process noise keeps it stable, so the base's
     stays, and the report says why."""
-    design = observer_design(_identified(0.011, 59.5, 0), reference_params)
-    assert design["process_noise"] == reference_params.observer.process_noise
+    wild = replace(reference_params, kp=40.0)
+    design = observer_design(_identified(0.011, 59.5, 0), wild)
+    assert design["process_noise"] == wild.observer.process_noise
     assert design["process_noise_rule"].startswith("kept: no observer process noise")
     assert any("process_noise" in w for w in design["warnings"])
+
+
+def test_a_rule_that_relaxes_the_inertia_error_says_so(reference_params: ControllerParams
+                                                       ) -> None:
+    design = observer_design(_identified(0.011, 59.5, 1), _reference_gains(reference_params))
+    assert design["process_noise_rule"] == "host.observer_design.choose_process_noise"
+    assert any("not 30 %" in w for w in design["warnings"])
 
 
 def test_axis_errors_against_the_truth() -> None:
