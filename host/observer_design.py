@@ -431,7 +431,8 @@ def choose_process_noise(params: ControllerParams, scalings: Scalings
                          ) -> tuple[float, float]:
     """The rule for the observer's one tuning knob, from the axis's figures alone (inertia,
     gyro lag, actuation delay, motor lag, gains), never from the experiments: (process
-    noise, the inertia error its loop survives).
+    noise, the inertia error its loop survives), for the loop of the ``fcpid-observer``
+    preset whatever ``params``' own features.
 
     For the largest inertia error of :data:`ROBUSTNESS_STEPS` that any
     :data:`PROCESS_NOISE_GRID` value survives (the linear loop stays stable with the axis's
@@ -442,10 +443,11 @@ def choose_process_noise(params: ControllerParams, scalings: Scalings
     gyro delay shrinks the stable range (with the reference's gains, 1 sample: about 6e2 to
     3e3 at 30 %), so the rule relaxes the inertia error before it gives up. ParamsError when
     no value is stable even with the inertia exact: the observer cannot run on this loop."""
+    preset = params.with_features(FeatureFlag.fcpid_observer())  # the loop it will run in
     for error in ROBUSTNESS_STEPS:
         scales = (1.0 / (1.0 + error), 1.0, 1.0 / (1.0 - error))
         stable = [q for q in PROCESS_NOISE_GRID
-                  if all(loop_stable(params, scalings, True, q, k) for k in scales)]
+                  if all(loop_stable(preset, scalings, True, q, k) for k in scales)]
         if stable:
             edge = PROCESS_NOISE_GRID.index(stable[-1])
             back = PROCESS_NOISE_GRID[edge - 1] if edge > 0 else None
