@@ -121,6 +121,17 @@ def _raw_client(server: SocketcandServer, receive_buffer: int | None = None) -> 
     return sock
 
 
+def _served_node_id(server: SocketcandServer) -> int:
+    """A host attaching with python-can and reading the drive's node id over its services."""
+    bus = can.Bus(interface="socketcand", host="127.0.0.1", port=server.address[1],
+                  channel="can0")
+    try:
+        with DriveClient(bus, 1, timeout_s=10) as client:
+            return client.identity()["node_id"]
+    finally:
+        bus.shutdown()
+
+
 def _read_until_echo(sock: socket.socket) -> None:
     """Read frame lines until the server's ``< echo >`` (which queues behind them)."""
     buffer = ""
@@ -186,13 +197,7 @@ def test_a_stalled_host_that_vanishes_releases_the_simulation(served, fcpid_imag
     sock.sendall(b"< open can0 >< rawmode >")
     stalled_at = _wait_until_still(runner)
     sock.close()
-    bus = can.Bus(interface="socketcand", host="127.0.0.1", port=server.address[1],
-                  channel="can0")
-    try:
-        with DriveClient(bus, 1, timeout_s=10) as client:
-            assert client.identity()["node_id"] == 1
-    finally:
-        bus.shutdown()
+    assert _served_node_id(server) == 1
     assert runner.stats.ticks > stalled_at
     assert server.counters == {"clients": 2, "malformed_commands": 0,
                                "dropped_frames": 0, "stalled_clients": 0}
@@ -461,13 +466,7 @@ def test_a_client_that_stops_reading_is_disconnected_and_the_others_go_on(
         while server.counters["stalled_clients"] == 0:
             assert time.monotonic() < deadline, "the stalled client was never dropped"
             time.sleep(0.05)
-        bus = can.Bus(interface="socketcand", host="127.0.0.1", port=server.address[1],
-                      channel="can0")
-        try:
-            with DriveClient(bus, 1, timeout_s=10) as client:
-                assert client.identity()["node_id"] == 1
-        finally:
-            bus.shutdown()
+        assert _served_node_id(server) == 1
         assert runner.stats.ticks > held_at + 100
         assert server.counters["stalled_clients"] == 1
     finally:
