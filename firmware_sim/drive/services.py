@@ -361,6 +361,9 @@ class UdsServer:
                 raise ServiceError(Nrc.INCORRECT_LENGTH)
             value = struct.unpack(">H", data)[0]
             if did == Did.WATCHDOG_TICKS:
+                # how long the drive holds its torque without SYNC: a safety setting, so as
+                # guarded as a parameter
+                self._require_unlocked_at_rest()
                 if not 1 <= value <= 10_000:
                     raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
                 node.watchdog_ticks = value
@@ -387,15 +390,20 @@ class UdsServer:
             raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
         if len(data) != 4:
             raise ServiceError(Nrc.INCORRECT_LENGTH)
+        self._require_unlocked_at_rest()
+        value = struct.unpack(">i", data)[0]
+        self._set_parameter(uds.PARAMETER_NAMES[index], value)
+        return b"\x6e" + request[1:3]
+
+    def _require_unlocked_at_rest(self) -> None:
+        """What a write of the drive's settings needs: a non-default session, security access,
+        and the axis not enabled."""
         if self.session == Session.DEFAULT:
             raise ServiceError(Nrc.SERVICE_NOT_SUPPORTED_IN_SESSION)
         if not self.unlocked:
             raise ServiceError(Nrc.SECURITY_ACCESS_DENIED)
-        if node.state == DriveState.OPERATION_ENABLED:
+        if self.node.state == DriveState.OPERATION_ENABLED:
             raise ServiceError(Nrc.CONDITIONS_NOT_CORRECT)
-        value = struct.unpack(">i", data)[0]
-        self._set_parameter(uds.PARAMETER_NAMES[index], value)
-        return b"\x6e" + request[1:3]
 
     def _set_parameter(self, name: str, value: int) -> None:
         image = self.node.image
@@ -466,6 +474,10 @@ class UdsServer:
                 raise ServiceError(Nrc.SUB_FUNCTION_NOT_SUPPORTED)
             if record:
                 raise ServiceError(Nrc.INCORRECT_LENGTH)
+            if self.session == Session.DEFAULT:  # the fault log is evidence: key-guarded
+                raise ServiceError(Nrc.SERVICE_NOT_SUPPORTED_IN_SESSION)
+            if not self.unlocked:
+                raise ServiceError(Nrc.SECURITY_ACCESS_DENIED)
             node.counters.faults.clear()
             return head + b"\x00"
         raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
@@ -498,6 +510,7 @@ class UdsServer:
             return struct.pack(">BII", target, SLOT_BASE[target], SLOT_SIZE)
         # CHECK_SLOT: one verdict per unlock, whatever it is
         if self.downloaded is None or self.downloaded[0] != target:
+            self._relock()
             return bytes((uds.CheckStatus.INCOMPLETE,))
         try:
             return bytes((self._check_and_arm(target),))

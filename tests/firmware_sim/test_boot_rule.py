@@ -222,12 +222,16 @@ def operations(draw) -> list[tuple[str, int | None, int]]:
 
 
 def attacker_probe(h: Harness) -> list[bytes | None]:
-    """A tester without the key: erase, download, transfer, a parameter write, a check; as
-    the drive is, after a session change, after a seed request, and after a wrong key."""
+    """A tester without the key: erase, download, transfer, a parameter write, the SYNC
+    watchdog's write, clearing the fault log, a check; as the drive is, after a session
+    change, after a seed request, and after a wrong key."""
     did = struct.pack(">H", uds.parameter_did("kp_q23"))
     kp = h.drive.image.coefficients.kp_q23 + 1
+    watchdog = b"\x2e" + struct.pack(">HH", uds.Did.WATCHDOG_TICKS, 10_000)
+    clear_faults = b"\x31\x01" + struct.pack(">H", uds.Routine.CLEAR_FAULT_LOG)
     tries = [ERASE, b"\x34\x00\x44" + struct.pack(">II", SLOT_BASE[1], 1024),
-             b"\x36\x01" + bytes(1024), b"\x2e" + did + struct.pack(">i", kp), CHECK]
+             b"\x36\x01" + bytes(1024), b"\x2e" + did + struct.pack(">i", kp), watchdog,
+             clear_faults, CHECK]
     answers = [h.uds(r) for r in tries]
     for session in (b"\x10\x02", b"\x10\x03"):
         h.uds(session)

@@ -160,7 +160,7 @@ def test_security_lockout_slows_brute_force(h: Harness) -> None:
     (b"\x11\x09", Nrc.SUB_FUNCTION_NOT_SUPPORTED),
     (b"\x31\x01\x99\x99", Nrc.REQUEST_OUT_OF_RANGE),
     (b"\x2e\xfd\x20\x00", Nrc.INCORRECT_LENGTH),
-    (b"\x2e\xfd\x20\x00\x00", Nrc.REQUEST_OUT_OF_RANGE),
+    (b"\x2e\xfd\x20\x00\x00", Nrc.SERVICE_NOT_SUPPORTED_IN_SESSION),  # the watchdog: key-guarded
 ])
 def test_malformed_requests_get_the_right_negative_response(h: Harness, request_bytes: bytes,
                                                             nrc: Nrc) -> None:
@@ -239,3 +239,20 @@ def test_fuzz_random_service_requests_get_well_formed_answers(h: Harness) -> Non
             assert response == bytes((0x7F, sid, Nrc.SERVICE_NOT_SUPPORTED))
     assert answered > 9_000
     assert h.drive.counters.missed_sensor == 0
+
+
+def test_the_watchdog_and_the_fault_log_need_the_key(h: Harness) -> None:
+    """How long the drive holds its torque without SYNC, and the record of its faults: an
+    unlocked tester may change them at rest, no keyless one."""
+    watchdog = struct.pack(">BH", 0x2E, Did.WATCHDOG_TICKS)
+    clear = b"\x31\x01" + struct.pack(">H", uds.Routine.CLEAR_FAULT_LOG)
+    assert h.uds(b"\x10\x03")[0] == 0x50
+    assert h.uds(watchdog + struct.pack(">H", 50)) == bytes((0x7F, 0x2E,
+                                                             Nrc.SECURITY_ACCESS_DENIED))
+    assert h.uds(clear) == bytes((0x7F, 0x31, Nrc.SECURITY_ACCESS_DENIED))
+    h.unlock()
+    assert h.uds(watchdog + struct.pack(">H", 0)) == bytes((0x7F, 0x2E,
+                                                            Nrc.REQUEST_OUT_OF_RANGE))
+    assert h.uds(watchdog + struct.pack(">H", 50)) == b"\x6e" + watchdog[1:]
+    assert h.drive.watchdog_ticks == 50
+    assert h.uds(clear) == clear[:1].replace(b"\x31", b"\x71") + clear[1:] + b"\x00"
