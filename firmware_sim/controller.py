@@ -489,8 +489,9 @@ class FcpidController:
         by its gain times the innovation (gyro minus the measured state, saturated to int32;
         the products Q8.23 x Q31 rounded half up to Q31, the sums saturated to int32), with
         ``gain`` (the moving or the rest gain, Q8.23). On the loop's first tick the states start
-        as ``start_mask`` says. Returns the friction estimate, clamped to ±bound (Q31 of
-        full-scale torque)."""
+        as ``start_mask`` says. Returns the friction estimate clamped to ±bound (Q31 of
+        full-scale torque); the state itself is not clamped (the model's ramp state would wind
+        up against a clamped one)."""
         x = self.obs_x
         if not self.primed:
             for i, starts in enumerate(self._obs_start):

@@ -7,11 +7,11 @@ from. Everything here is SI units and float64; nothing here runs on the drive.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
-from host.observer_design import estimate_bound_nm, kalman_gain, observer_model
+from host.observer_design import estimate_bound_nm, kalman_gains, observer_model
 from host.params import ControllerParams
 from protocol.image import FeatureFlag, FrictionParams
 from protocol.modes import ControlMode
@@ -140,11 +140,9 @@ class FloatFcpid:
         if self.flags & FeatureFlag.OBSERVER:
             scalings = Scalings(speed_fs_rad_s=params.speed_fs_rad_s,
                                 torque_fs_nm=params.torque_fs_nm, period_s=self.period)
-            o = params.observer
-            model = observer_model(o, scalings)
-            rest = replace(o, process_noise=o.process_noise * o.rest_noise_ratio)
-            self.observer = (model, kalman_gain(model, o, scalings),
-                             estimate_bound_nm(params), kalman_gain(model, rest, scalings))
+            model = observer_model(params.observer, scalings)
+            gain, rest_gain = kalman_gains(model, params.observer, scalings)
+            self.observer = (model, gain, estimate_bound_nm(params), rest_gain)
         self.theta = 0.0
         self.reset()
 

@@ -18,8 +18,11 @@ from protocol.image import (
     ControllerImage,
     DesignRecord,
     DirectionCoefficients,
+    FeatureFlag,
     FrictionParams,
     ImageHeader,
+    ObserverCoefficients,
+    ObserverDesign,
 )
 from protocol.scaling import (
     GAIN_FRAC_BITS,
@@ -167,7 +170,14 @@ def build_controller_image(params: ControllerParams,
     except ScalingError as exc:
         raise ParamsError(str(exc)) from None
     cw_model, ccw_model = models(params)
-    observer, observer_design = observer_coefficients(params, s)
+    try:
+        observer, observer_design = observer_coefficients(params, s)
+    except ParamsError:
+        if params.features & FeatureFlag.OBSERVER:
+            raise
+        # an observer this axis's figures cannot give does not stop the other controllers:
+        # the image has none (its OBSERVER flag can then not be set)
+        observer, observer_design = ObserverCoefficients(), ObserverDesign()
     return ControllerImage(
         header=header,
         coefficients=coefficients,

@@ -166,6 +166,14 @@ def kalman_gain(model: ObserverModel, o: ObserverParams, scalings: Scalings) -> 
     return predicted @ c / (c @ predicted @ c + r)
 
 
+def kalman_gains(model: ObserverModel, o: ObserverParams, scalings: Scalings
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The moving and the rest gain: the Kalman gain for ``o.process_noise`` and for it times
+    ``o.rest_noise_ratio`` (the axis held at rest)."""
+    rest = ObserverParams(**{**vars(o), "process_noise": o.process_noise * o.rest_noise_ratio})
+    return kalman_gain(model, o, scalings), kalman_gain(model, rest, scalings)
+
+
 def estimate_bound_nm(params: ControllerParams) -> float:
     """The estimate's clamp: (1 + margin) times the largest eq 7 friction of either direction
     from standstill to the speed limit (f_max, or the viscous branch at the limit)."""
@@ -186,9 +194,7 @@ def observer_coefficients(params: ControllerParams, scalings: Scalings
     """The image's observer section (and its design record) for ``params``."""
     o = params.observer
     model = observer_model(o, scalings)
-    gain = kalman_gain(model, o, scalings)
-    rest = ObserverParams(**{**vars(o), "process_noise": o.process_noise * o.rest_noise_ratio})
-    rest_gain = kalman_gain(model, rest, scalings)
+    gain, rest_gain = kalman_gains(model, o, scalings)
     n, m = len(model.names), OBSERVER_MAX_STATES
     phi = [0] * (m * m)
     for row in range(n):
@@ -218,11 +224,9 @@ def observer_coefficients(params: ControllerParams, scalings: Scalings
 
 # -- the loop with the observer: stability margins and the rule for the process noise ------
 
-MARGIN_GAIN_DB = 6.0
-MARGIN_PHASE_DEG = 30.0
 INERTIA_ERROR = 0.3
-"""The rule's robustness: the margins must hold with the axis's true inertia 30 % above or
-below the model's."""
+"""The rule's robustness: the linear loop must stay stable with the model's inertia 30 % above
+and 30 % below the axis's (the axis 1/1.3 and 1/0.7 times the model's)."""
 PROCESS_NOISE_GRID = tuple(10.0 ** (e / 4) for e in range(8, 25))
 """Candidates for the rule, N²·m²/s³: 1e2 to 1e6 in quarter decades."""
 
@@ -236,11 +240,6 @@ class LoopMargins:
     crossover_hz: float
     stable: bool
     """The closed loop's eigenvalues are all inside the unit circle."""
-
-    def meets(self, gain_db: float = MARGIN_GAIN_DB, phase_deg: float = MARGIN_PHASE_DEG
-              ) -> bool:
-        return self.stable and self.gain_margin_db >= gain_db \
-            and self.phase_margin_deg >= phase_deg
 
 
 def _linear_map(step, n_state: int, n_in: int) -> tuple[np.ndarray, ...]:
@@ -439,15 +438,24 @@ def choose_process_noise(params: ControllerParams, scalings: Scalings
     inertia that much above and below the model's): the largest such value, one grid step
     (a quarter decade) back when that step survives too. The step back is what the
     friction's nonlinearity costs: on the reference the linear edge at 30 % (1.8e4) limit-
-    cycles in the co-simulation with the inertia 30 % low, the step below (1e4) does not. A
+    cycles in the co-simulation with the inertia 30 % low, the step below (1e4) does not. Values
+    whose gain would not fit the image's Q8.23 coefficients are never chosen. A
     gyro delay shrinks the stable range (with the reference's gains, 1 sample: about 6e2 to
     3e3 at 30 %), so the rule relaxes the inertia error before it gives up. ParamsError when
     no value is stable even with the inertia exact: the observer cannot run on this loop."""
     preset = params.with_features(FeatureFlag.fcpid_observer())  # the loop it will run in
+    model = observer_model(params.observer, scalings)
+
+    def fits(q: float) -> bool:
+        """The value's gain fits the image's Q8.23 coefficients."""
+        o = ObserverParams(**{**vars(params.observer), "process_noise": q})
+        return bool(np.all(np.abs(np.concatenate(kalman_gains(model, o, scalings)))
+                           < INT32_MAX / (1 << GAIN_FRAC_BITS)))
+
     for error in ROBUSTNESS_STEPS:
         scales = (1.0 / (1.0 + error), 1.0, 1.0 / (1.0 - error))
-        stable = [q for q in PROCESS_NOISE_GRID
-                  if all(loop_stable(preset, scalings, True, q, k) for k in scales)]
+        stable = [q for q in PROCESS_NOISE_GRID if fits(q)
+                  and all(loop_stable(preset, scalings, True, q, k) for k in scales)]
         if stable:
             edge = PROCESS_NOISE_GRID.index(stable[-1])
             back = PROCESS_NOISE_GRID[edge - 1] if edge > 0 else None

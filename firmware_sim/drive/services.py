@@ -36,6 +36,7 @@ from protocol.image import (
     ControllerImage,
     ImageValueError,
     validate_coefficients,
+    validate_observer,
 )
 from protocol.isotp import IsoTpEndpoint
 from protocol.modes import ControlMode
@@ -421,6 +422,7 @@ class UdsServer:
                                                  "stribeck_ccw": image.stribeck_ccw,
                                                  "sigmoid": image.sigmoid,
                                                  "presliding_shape": image.presliding_shape})
+            validate_observer(image.observer, coefficients)  # e.g. the flag without a design
             new_image = replace(image, coefficients=coefficients, _encoded=b"")
             new_image.to_bytes()
         except ImageValueError:

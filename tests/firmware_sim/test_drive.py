@@ -256,3 +256,25 @@ def test_the_watchdog_and_the_fault_log_need_the_key(h: Harness) -> None:
     assert h.uds(watchdog + struct.pack(">H", 50)) == b"\x6e" + watchdog[1:]
     assert h.drive.watchdog_ticks == 50
     assert h.uds(clear) == clear[:1].replace(b"\x31", b"\x71") + clear[1:] + b"\x00"
+
+
+def test_a_parameter_write_cannot_switch_on_an_observer_the_image_lacks(reference_params
+                                                                        ) -> None:
+    """The OBSERVER flag written into an image without an observer section would run the PID
+    without its integral and with nothing in its place: refused, 0x31."""
+    from dataclasses import replace
+
+    from firmware_sim.controller import FcpidController  # noqa: F401 - the tick it would run
+    from host.image_builder import build_controller_image
+    from protocol.image import FeatureFlag, ObserverCoefficients
+
+    image = build_controller_image(reference_params)
+    bare = replace(image, observer=ObserverCoefficients(), _encoded=b"")
+    h = Harness(bare)
+    h.net.run(5)
+    h.unlock()
+    did = struct.pack(">H", uds.parameter_did("flags"))
+    flags = int(FeatureFlag.fcpid() | FeatureFlag.OBSERVER)
+    assert h.uds(b"\x2e" + did + struct.pack(">i", flags)) == \
+        bytes((0x7F, 0x2E, Nrc.REQUEST_OUT_OF_RANGE))
+    assert not h.drive.image.flags & FeatureFlag.OBSERVER

@@ -113,7 +113,8 @@ def test_a_coefficient_beyond_q8_23_is_refused_by_name(reference_params) -> None
     tiny = replace(reference_params, observer=replace(reference_params.observer,
                                                       inertia_kg_m2=1e-7))
     with pytest.raises(ParamsError, match="observer"):
-        build_controller_image(tiny)
+        build_controller_image(tiny.with_features(FeatureFlag.fcpid_observer()))
+    assert build_controller_image(tiny).observer.states == 0  # the paper's FCPID still builds
 
 
 def test_margins_without_and_with_the_observer(reference_params) -> None:
@@ -184,3 +185,24 @@ def test_bad_observer_keys_are_named(reference_params, section: dict, problem: s
     doc["observer"].update(section)
     with pytest.raises(ParamsError, match=problem):
         params_from_mapping(doc)
+
+
+def test_an_observer_the_figures_cannot_give_stops_only_the_observer(reference_params
+                                                                    ) -> None:
+    """A zoh model with two samples of gyro delay needs seven states: the PID and FCPID
+    images build without an observer; the observer preset is refused by name; and a drive
+    refuses to switch the OBSERVER flag on for the image without one."""
+    odd = replace(reference_params, observer=replace(reference_params.observer, model="zoh",
+                                                     gyro_delay_samples=2))
+    image = build_controller_image(odd.with_features(FeatureFlag.pid_baseline()))
+    assert image.observer.states == 0
+    with pytest.raises(ParamsError, match="gyro_delay_samples"):
+        build_controller_image(odd.with_features(FeatureFlag.fcpid_observer()))
+
+
+def test_the_rule_never_picks_a_gain_that_does_not_fit(reference_params) -> None:
+    heavy = replace(reference_params, **TUNED, observer=replace(reference_params.observer,
+                                                                inertia_kg_m2=0.03))
+    p = heavy.with_features(FeatureFlag.OBSERVER)
+    q, _ = choose_process_noise(p, scalings(p))
+    build_controller_image(replace(p, observer=replace(p.observer, process_noise=q)))
