@@ -45,7 +45,11 @@ from firmware_sim.controller import FcpidController  # noqa: E402
 from firmware_sim.vectors import TickInput, read_vector  # noqa: E402
 from host.design import FloatFcpid  # noqa: E402
 from host.image_builder import build_controller_image  # noqa: E402
-from host.observer_design import command_error_gains, observer_model  # noqa: E402
+from host.observer_design import (  # noqa: E402
+    command_error_gains,
+    kalman_gains,
+    observer_model,
+)
 from host.params import REFERENCE_PARAMS, ControllerParams, load_params  # noqa: E402
 from protocol.image import (  # noqa: E402
     OBSERVER_MAX_STATES,
@@ -230,8 +234,10 @@ def observer_bound_nm(image: ControllerImage, params: ControllerParams) -> dict[
     whose error also enters the observer's model input); each observer state's prediction
     differs by the quantisation of its coefficients times the largest value of what they
     multiply (the speeds up to the speed limit, the friction and its rate per tick up to the
-    bound and twice the bound, the model input up to the torque limit) plus half a Q31 LSB
-    per product. The closed loop passes an error of e per tick to the command as at most
+    bound and twice the bound: the rate is not enforced, but a larger one would move the
+    estimate across the whole bound in one tick; the model input up to the torque limit plus
+    the largest feed-forward), the gains' quantisation times the largest innovation, plus half
+    a Q31 LSB per product. The closed loop passes an error of e per tick to the command as at most
     gain·e (:func:`command_error_gains`, in normalised units)."""
     s = image.header.scalings
     o = image.observer
@@ -241,7 +247,14 @@ def observer_bound_nm(image: ControllerImage, params: ControllerParams) -> dict[
     speed_limit = params.speed_limit_rad_s / s.speed_fs_rad_s
     bound = o.bound_q31 / 2 ** 31
     largest = [{"f": bound, "r": 2 * bound}.get(name, speed_limit) for name in model.names]
-    u_max = params.torque_limit_nm / s.torque_fs_nm
+    # the model input is the command less the look-up feed-forward: at most the torque limit
+    # plus the largest feed-forward (the pre-sliding state is bounded by eq 7, below f_max)
+    f_max = max(params.cw.f_max, params.ccw.f_max, params.cw.f_k + params.cw.m_v
+                * params.speed_limit_rad_s, params.ccw.f_k + params.ccw.m_v
+                * params.speed_limit_rad_s)
+    u_max = (params.torque_limit_nm + f_max) / s.torque_fs_nm
+    gains = kalman_gains(model, params.observer, s)
+    innovation_max = 2 * speed_limit  # the gyro and the measured state, each within the limit
     q = 2.0 ** -GAIN_FRAC_BITS
 
     def error(quantised: int, exact: float) -> float:
@@ -252,13 +265,16 @@ def observer_bound_nm(image: ControllerImage, params: ControllerParams) -> dict[
         e = sum(error(o.phi_q23[i * m + j], model.phi[i, j]) * largest[j] for j in range(n))
         e += (error(o.gamma_prev_q23[i], model.gamma_prev[i])
               + error(o.gamma_new_q23[i], model.gamma_new[i])) * u_max
+        e += max(error(o.gain_q23[i], gains[0][i]), error(o.rest_gain_q23[i], gains[1][i])) \
+            * innovation_max  # the correction's gain, moving or at rest
         e += (n + 3) * 0.5 * 2.0 ** -31  # the prediction's products and the correction's
         state_errors.append(e)
-    gains = command_error_gains(params, s)
+    loop_gains = command_error_gains(params, s)
     command = output_bound_nm(image)
-    from_states = float(np.dot(gains[1:], state_errors)) * s.torque_fs_nm
-    return {"command_error_gain": float(gains[0]), "controller_bound_nm": command,
-            "observer_states_nm": from_states, "bound_nm": gains[0] * command + from_states}
+    from_states = float(np.dot(loop_gains[1:], state_errors)) * s.torque_fs_nm
+    return {"command_error_gain": float(loop_gains[0]), "controller_bound_nm": command,
+            "observer_states_nm": from_states,
+            "bound_nm": loop_gains[0] * command + from_states}
 
 
 @dataclass(frozen=True)
