@@ -238,7 +238,7 @@ class FloatFcpid:
         inc = ki * self.period * alpha * e
         integ = min(max(self.integ + inc, -self.i_limit), self.i_limit)
         de = min(max(e - self.e_prev, -fs_w), fs_w)
-        v = min(max(p.kd / self.period * de, -fs_t), fs_t)
+        v = min(max(p.derivative_gain / self.period * de, -fs_t), fs_t)
         if self.flags & FeatureFlag.INCOMPLETE_DERIVATIVE:
             u_d = self.alpha_d * self.u_d + (1.0 - self.alpha_d) * v
         else:

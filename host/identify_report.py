@@ -14,7 +14,7 @@ import numpy as np
 from firmware_sim.platform.config import PlatformConfig
 from host.design import eq10_intercept, stribeck_magnitude
 from host.image_builder import quantized_header
-from host.observer_design import choose_process_noise
+from host.observer_design import choose_observer_tuning
 from host.params import ControllerParams, ObserverParams, ParamsError, params_to_toml
 from protocol.image import FrictionParams
 
@@ -127,7 +127,7 @@ def presliding_design(result: dict[str, Any], base: ControllerParams
 
 
 OBSERVER_MEASURED = ("inertia_kg_m2", "gyro_bandwidth_hz", "gyro_delay_samples",
-                     "process_noise")
+                     "process_noise", "derivative_scale")
 """The ``[observer]`` keys identification sets; the others keep the base file's values."""
 OBSERVER_MAX_GYRO_DELAY_SAMPLES = 2
 """The most gyro delay the observer models (params ``observer.gyro_delay_samples``)."""
@@ -136,8 +136,9 @@ OBSERVER_MAX_GYRO_DELAY_SAMPLES = 2
 def observer_design(result: dict[str, Any], base: ControllerParams) -> dict[str, Any]:
     """The friction observer's ``[observer]`` figures from an identification: the measured
     inertia, gyro bandwidth and delay, and the process noise that
-    :func:`host.observer_design.choose_process_noise` (the documented rule) picks for them
-    with ``base``'s gains and its other observer keys. A gyro delay beyond
+    :func:`host.observer_design.choose_observer_tuning` (the documented rule) picks for them,
+    with the share of kd the observer runs with, from ``base``'s gains, its other observer
+    keys and the pre-sliding stiffness of ``base``. A gyro delay beyond
     OBSERVER_MAX_GYRO_DELAY_SAMPLES is modelled as that many samples, the rest folded into
     the lag (tau + (D - max)·T: the same shift at low frequency). What was not measured,
     or a rule that finds no value, keeps ``base``'s figure. Returns the keys of
@@ -170,19 +171,24 @@ def observer_design(result: dict[str, Any], base: ControllerParams) -> dict[str,
                 f"a lag of {bandwidth:.4g} Hz for the rest (measured "
                 f"{gyro['bandwidth_hz']:.4g} Hz)")
         observer = replace(observer, gyro_bandwidth_hz=bandwidth, gyro_delay_samples=modelled)
-    params = replace(base, observer=observer)
+    stiffness_cw, stiffness_ccw, _ = presliding_design(result, base)
+    params = replace(base, observer=observer, presliding_stiffness_cw=stiffness_cw,
+                     presliding_stiffness_ccw=stiffness_ccw)
     try:
-        noise, inertia_error = choose_process_noise(params, quantized_header(params).scalings)
-        rule = "host.observer_design.choose_process_noise"
-        observer = replace(observer, process_noise=noise)
-        if inertia_error < 0.3:
-            warnings.append(f"observer: process_noise {noise:g} keeps the loop stable with the "
-                            f"inertia {inertia_error:.0%} off, not 30 %: the gyro's lag leaves "
-                            "the observer little room on this axis")
+        tuning = choose_observer_tuning(params, quantized_header(params).scalings)
+        rule = "host.observer_design.choose_observer_tuning"
+        observer = replace(observer, process_noise=tuning.process_noise,
+                           derivative_scale=tuning.derivative_scale)
+        if tuning.inertia_error < 0.3:
+            warnings.append(f"observer: process_noise {tuning.process_noise:g} with "
+                            f"{tuning.derivative_scale:g} of kd keeps the loop stable, sliding "
+                            f"and stuck, with the inertia {tuning.inertia_error:.0%} off, not "
+                            "30 %: the gyro's lag leaves the observer little room on this axis")
     except ParamsError as exc:
         rule = f"kept: {exc}"
-        warnings.append(f"observer: process_noise {observer.process_noise:g} kept, the rule "
-                        f"chose none ({exc})")
+        warnings.append(f"observer: process_noise {observer.process_noise:g} and "
+                        f"derivative_scale {observer.derivative_scale:g} kept, the rule chose "
+                        f"none ({exc})")
     return {**{key: getattr(observer, key) for key in OBSERVER_MEASURED},
             "process_noise_rule": rule, "warnings": warnings}
 

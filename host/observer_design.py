@@ -21,7 +21,7 @@ Pure numpy; no I/O.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -85,10 +85,16 @@ def _zoh(a: np.ndarray, b: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray
 
 
 def observer_model(o: ObserverParams, scalings: Scalings,
-                   max_states: int | None = OBSERVER_MAX_STATES) -> ObserverModel:
+                   max_states: int | None = OBSERVER_MAX_STATES,
+                   stiffness_nm_per_rad: float = 0.0) -> ObserverModel:
     """The discrete model of :class:`ObserverParams` at the image's scalings; ParamsError if
     it has more than ``max_states`` states (None: any number, for a model that only the
-    loop analysis uses, never the image)."""
+    loop analysis uses, never the image). ``stiffness_nm_per_rad`` > 0 (``zoh`` only, for
+    the loop analysis): the axis stuck in its pre-sliding spring, ``f`` the bristle's force
+    (f' = stiffness·w, undamped: the bristle's damping is not identified) instead of a
+    ramp."""
+    if stiffness_nm_per_rad > 0.0 and o.model != "zoh":
+        raise ValueError("a stuck axis is modelled with the zoh discretisation only")
     t = scalings.period_s
     k_w = scalings.torque_fs_nm / (o.inertia_kg_m2 * scalings.speed_fs_rad_s)  # 1/s
     tau_g = 1.0 / (2.0 * math.pi * o.gyro_bandwidth_hz)
@@ -116,7 +122,12 @@ def observer_model(o: ObserverParams, scalings: Scalings,
             b[i["w"]] = k_w
         a[i["w"], i["f"]] = -k_w
         a[i["g"], i["w"]], a[i["g"], i["g"]] = 1.0 / tau_g, -1.0 / tau_g
-        a[i["f"], i["r"]] = 1.0 / t  # r: the friction's change per period
+        if stiffness_nm_per_rad > 0.0:
+            # the bristle's force (Q31 of torque_fs) grows as the shaft (speed_fs units) moves
+            a[i["f"], i["w"]] = stiffness_nm_per_rad * scalings.speed_fs_rad_s \
+                / scalings.torque_fs_nm
+        else:
+            a[i["f"], i["r"]] = 1.0 / t  # r: the friction's change per period
         held_phi, held_gamma = _zoh(a, b, o.actuation_delay_s)
         new_phi, new_gamma = _zoh(a, b, t - o.actuation_delay_s)
         phi = new_phi @ held_phi
@@ -273,24 +284,29 @@ class OpenLoop:
 
 def open_loop(params: ControllerParams, scalings: Scalings, observer: bool = True,
               process_noise: float | None = None, inertia_scale: float = 1.0,
-              plant_model: str = "zoh") -> OpenLoop:
+              plant_model: str = "zoh", stiffness_nm_per_rad: float = 0.0) -> OpenLoop:
     """The speed loop broken at the torque command (:class:`OpenLoop`); the axis as
-    ``plant_model`` has it, its inertia ``inertia_scale`` times the observer's model's."""
+    ``plant_model`` has it, its inertia ``inertia_scale`` times the observer's model's;
+    sliding, or (``stiffness_nm_per_rad`` > 0) stuck in its pre-sliding spring. The
+    derivative gain is the image's: with the observer, times its ``derivative_scale``."""
     o = params.observer
     if process_noise is not None:
         o = ObserverParams(**{**vars(o), "process_noise": process_noise})
     t = scalings.period_s
     plant_params = ObserverParams(**{**vars(o), "model": plant_model,
                                      "inertia_kg_m2": o.inertia_kg_m2 * inertia_scale})
-    plant = observer_model(plant_params, scalings, max_states=None)  # the axis, not the image
-    keep = [k for k, name in enumerate(plant.names) if name not in ("f", "r")]
+    plant = observer_model(plant_params, scalings, max_states=None,  # the axis, not the image
+                           stiffness_nm_per_rad=stiffness_nm_per_rad)
+    friction = ("r",) if stiffness_nm_per_rad > 0.0 else ("f", "r")  # a spring is the axis's
+    keep = [k for k, name in enumerate(plant.names) if name not in friction]
     p_phi = plant.phi[np.ix_(keep, keep)]
     p_prev, p_new = plant.gamma_prev[keep], plant.gamma_new[keep]
     p_c = plant.c[keep]
     model = observer_model(o, scalings)
     gain = kalman_gain(model, o, scalings)
     g = scalings.speed_fs_rad_s / scalings.torque_fs_nm  # gains in normalised units
-    kp, kd_t, ki_t = params.kp * g, params.kd / t * g, params.ki * t * g
+    kd = params.kd * (o.derivative_scale if observer else 1.0)
+    kp, kd_t, ki_t = params.kp * g, kd / t * g, params.ki * t * g
     filtered = bool(params.features & FeatureFlag.INCOMPLETE_DERIVATIVE)
     beta = t / (params.t_f + t)
     n_obs = len(model.names) if observer else 0
@@ -424,27 +440,62 @@ def loop_stable(params: ControllerParams, scalings: Scalings, observer: bool = T
 
 ROBUSTNESS_STEPS = (INERTIA_ERROR, INERTIA_ERROR / 2, 0.0)
 """The inertia errors the rule asks the loop to survive, in the order it relaxes them."""
+DERIVATIVE_SCALES = (1.0, 0.5, 0.25, 0.0)
+"""Candidates for ``observer.derivative_scale``: the tuned kd, down to none."""
+_EQUILIBRIUM_TOLERANCE = 1e-6
+"""Stuck in its spring, the loop has one eigenvalue at exactly 1: any constant bristle force
+with the estimate equal to it is an equilibrium (the estimate is the loop's integral). It is
+neither growth nor decay, so the spectral radius leaves out eigenvalues this close to 1."""
 
 
-def choose_process_noise(params: ControllerParams, scalings: Scalings
-                         ) -> tuple[float, float]:
-    """The rule for the observer's one tuning knob, from the axis's figures alone (inertia,
-    gyro lag, actuation delay, motor lag, gains), never from the experiments: (process
-    noise, the inertia error its loop survives), for the loop of the ``fcpid-observer``
-    preset whatever ``params``' own features.
+def spectral_radius(params: ControllerParams, scalings: Scalings, process_noise: float,
+                    inertia_scale: float = 1.0, stiffness_nm_per_rad: float = 0.0) -> float:
+    """The largest closed-loop eigenvalue magnitude of the speed loop with the observer
+    (:func:`open_loop` on the ``zoh`` axis, sliding or stuck in a spring of
+    ``stiffness_nm_per_rad``): below 1 it is stable, and the smaller the faster its slowest
+    mode decays (by that factor per period)."""
+    loop = open_loop(params, scalings, True, process_noise, inertia_scale,
+                     stiffness_nm_per_rad=stiffness_nm_per_rad)
+    eigenvalues = np.linalg.eigvals(loop.a + np.outer(loop.b, loop.c))
+    if stiffness_nm_per_rad > 0.0:
+        eigenvalues = eigenvalues[np.abs(eigenvalues - 1.0) > _EQUILIBRIUM_TOLERANCE]
+    return float(np.max(np.abs(eigenvalues)))
 
-    For the largest inertia error of :data:`ROBUSTNESS_STEPS` that any
-    :data:`PROCESS_NOISE_GRID` value survives (the linear loop stays stable with the axis's
-    inertia that much above and below the model's): the largest such value, one grid step
-    (a quarter decade) back when that step survives too. The step back is what the
-    friction's nonlinearity costs: on the reference the linear edge at 30 % (1.8e4) limit-
-    cycles in the co-simulation with the inertia 30 % low, the step below (1e4) does not. Values
-    whose gain would not fit the image's Q8.23 coefficients are never chosen. A
-    gyro delay shrinks the stable range (with the reference's gains, 1 sample: about 6e2 to
-    3e3 at 30 %), so the rule relaxes the inertia error before it gives up. ParamsError when
-    no value is stable even with the inertia exact: the observer cannot run on this loop."""
+
+@dataclass(frozen=True)
+class ObserverTuning:
+    """What :func:`choose_observer_tuning` chose, and why it holds."""
+
+    process_noise: float
+    """N²·m²/s³, ``observer.process_noise``."""
+    derivative_scale: float
+    """``observer.derivative_scale``."""
+    inertia_error: float
+    """The inertia error (fraction, either way) the loop survives, sliding and stuck."""
+    spectral_radius: float
+    """The loop's spectral radius with the inertia exact, the worse of sliding and stuck."""
+
+
+def choose_observer_tuning(params: ControllerParams, scalings: Scalings) -> ObserverTuning:
+    """The rule for the observer's two knobs, the process noise and the share of kd it runs
+    with, from the axis's figures alone (inertia, gyro lag and delay, actuation delay, motor
+    lag, pre-sliding stiffness, the tuned gains), never from the experiments, for the loop
+    of the ``fcpid-observer`` preset whatever ``params``' own features.
+
+    The linear loop must stay stable both ways the axis runs: sliding (a free inertia) and
+    stuck in its pre-sliding spring (each direction's identified stiffness, undamped): at
+    every reversal the axis spends tens of ms in the spring, and a loop stable only sliding
+    limit-cycles there (a plant of docs/campaigns/plant_sample.toml with two samples of gyro
+    delay did, at 120 Hz: the spring at 64 Hz and the delay). For the largest inertia error
+    of :data:`ROBUSTNESS_STEPS` (the axis that much above and below the model's) at which
+    some pair of :data:`DERIVATIVE_SCALES` and :data:`PROCESS_NOISE_GRID` is stable in all
+    six loops, the pair whose loop is the most damped with the inertia exact (the smallest
+    :func:`spectral_radius`, sliding or stuck). Values whose gain would not fit the image's
+    Q8.23 coefficients are never chosen. ParamsError when no pair is stable even with the
+    inertia exact: the observer cannot run on this loop."""
     preset = params.with_features(FeatureFlag.fcpid_observer())  # the loop it will run in
     model = observer_model(params.observer, scalings)
+    springs = sorted({params.presliding_stiffness_cw, params.presliding_stiffness_ccw})
 
     def fits(q: float) -> bool:
         """The value's gain fits the image's Q8.23 coefficients."""
@@ -452,13 +503,22 @@ def choose_process_noise(params: ControllerParams, scalings: Scalings
         return bool(np.all(np.abs(np.concatenate(kalman_gains(model, o, scalings)))
                            < INT32_MAX / (1 << GAIN_FRAC_BITS)))
 
+    noises = [q for q in PROCESS_NOISE_GRID if fits(q)]
+    candidates = [(scale, q) for scale in DERIVATIVE_SCALES for q in noises]
+
+    def radius(scale: float, q: float, inertia_scale: float) -> float:
+        p = replace(preset, observer=replace(preset.observer, derivative_scale=scale))
+        return max(spectral_radius(p, scalings, q, inertia_scale, stiffness)
+                   for stiffness in (0.0, *springs))
+
+    nominal = {pair: radius(*pair, 1.0) for pair in candidates}
     for error in ROBUSTNESS_STEPS:
-        scales = (1.0 / (1.0 + error), 1.0, 1.0 / (1.0 - error))
-        stable = [q for q in PROCESS_NOISE_GRID if fits(q)
-                  and all(loop_stable(preset, scalings, True, q, k) for k in scales)]
+        scales = (1.0 / (1.0 + error), 1.0 / (1.0 - error)) if error else ()
+        stable = [pair for pair in candidates if nominal[pair] < 1.0
+                  and all(radius(*pair, k) < 1.0 for k in scales)]
         if stable:
-            edge = PROCESS_NOISE_GRID.index(stable[-1])
-            back = PROCESS_NOISE_GRID[edge - 1] if edge > 0 else None
-            return (back if back in stable else stable[-1]), error
-    raise ParamsError("no observer process noise keeps the speed loop stable even with the "
-                      "inertia exact: the observer cannot run with these gains and this gyro")
+            scale, q = min(stable, key=lambda pair: nominal[pair])
+            return ObserverTuning(q, scale, error, nominal[(scale, q)])
+    raise ParamsError("no observer process noise and derivative keep the speed loop stable "
+                      "sliding and stuck even with the inertia exact: the observer cannot "
+                      "run with these gains and this gyro")

@@ -134,6 +134,11 @@ SCHEMA: Schema = {
         "bound_margin": Key(0.25, non_negative, ">= 0",
                             "the estimate is clamped to (1 + margin) times the largest eq 7 "
                             "friction up to the speed limit"),
+        "derivative_scale": Key(1.0, lambda x: 0.0 <= x <= 1.0, "0..1",
+                                "share of pid.kd an image with the observer runs: the "
+                                "estimate raises the loop's gain beyond the gyro's bandwidth, "
+                                "where the derivative's gain costs more phase than its lead "
+                                "gives (fcpid identify chooses it with process_noise)"),
         "model": Key("forward", lambda x: x in ("forward", "zoh"), "forward | zoh",
                      "the observer's discrete model: forward (Euler steps of the rigid axis "
                      "and the gyro lag, the command acting at once) or zoh (the exact "
@@ -164,6 +169,7 @@ class ObserverParams:
     rest_noise_ratio: float = 1e-3
     gyro_noise_rad_s: float = 3.5e-5
     bound_margin: float = 0.25
+    derivative_scale: float = 1.0
     model: str = "forward"
 
 
@@ -200,6 +206,14 @@ class ControllerParams:
     axis_id: int
     features: FeatureFlag
     observer: ObserverParams = ObserverParams()
+
+    @property
+    def derivative_gain(self) -> float:
+        """N·m·s/rad, the derivative gain the image runs: ``kd``, times
+        ``observer.derivative_scale`` when the features include OBSERVER."""
+        if self.features & FeatureFlag.OBSERVER:
+            return self.kd * self.observer.derivative_scale
+        return self.kd
 
     def with_features(self, features: FeatureFlag) -> ControllerParams:
         """The same parameters with another feature set (e.g. the PID baseline)."""

@@ -141,7 +141,8 @@ def test_cli_identify_asymmetric_platform_contract_and_outputs(tmp_path: Path) -
     assert observer.gyro_bandwidth_hz == r["gyro"]["bandwidth_hz"]
     assert observer.gyro_delay_samples == r["gyro"]["delay_samples"]
     assert observer.process_noise == r["observer"]["process_noise"]
-    assert r["observer"]["process_noise_rule"] == "host.observer_design.choose_process_noise"
+    assert observer.derivative_scale == r["observer"]["derivative_scale"]
+    assert r["observer"]["process_noise_rule"] == "host.observer_design.choose_observer_tuning"
 
 
 def test_run_through_counts_the_run_containing_an_index() -> None:

@@ -28,7 +28,7 @@ from host.identify import (
 )
 from host.identify_report import axis_errors, axis_truth, observer_design, params_toml
 from host.image_builder import build_controller_image, quantized_header
-from host.observer_design import choose_process_noise
+from host.observer_design import choose_observer_tuning
 from host.params import ControllerParams, ObserverParams, params_from_mapping
 from host.sequence import Rig, RunTrace
 from host.tuning import ziegler_nichols
@@ -214,8 +214,10 @@ def test_the_params_get_the_measured_observer_figures_and_the_rule_s_process_noi
     params = params_from_mapping(parse_toml_text(params_toml(result, base), "identified"))
     o = params.observer
     assert (o.inertia_kg_m2, o.gyro_bandwidth_hz, o.gyro_delay_samples) == (0.0112, 58.0, 0)
-    rule, _ = choose_process_noise(params, quantized_header(params).scalings)
-    assert o.process_noise == rule == observer_design(result, base)["process_noise"]
+    rule = choose_observer_tuning(params, quantized_header(params).scalings)
+    design = observer_design(result, base)
+    assert o.process_noise == rule.process_noise == design["process_noise"]
+    assert o.derivative_scale == rule.derivative_scale == design["derivative_scale"]
     defaults = ObserverParams()
     for key in ("actuation_delay_s", "motor_bandwidth_hz", "gyro_noise_rad_s", "bound_margin",
                 "model"):
@@ -244,13 +246,14 @@ def test_a_rule_that_finds_no_process_noise_keeps_the_base_s(
     design = observer_design(_identified(0.011, 59.5, 0), wild)
     assert design["process_noise"] == wild.observer.process_noise
     assert design["process_noise_rule"].startswith("kept: no observer process noise")
+    assert design["derivative_scale"] == wild.observer.derivative_scale
     assert any("process_noise" in w for w in design["warnings"])
 
 
 def test_a_rule_that_relaxes_the_inertia_error_says_so(reference_params: ControllerParams
                                                        ) -> None:
     design = observer_design(_identified(0.011, 59.5, 1), _reference_gains(reference_params))
-    assert design["process_noise_rule"] == "host.observer_design.choose_process_noise"
+    assert design["process_noise_rule"] == "host.observer_design.choose_observer_tuning"
     assert any("not 30 %" in w for w in design["warnings"])
 
 

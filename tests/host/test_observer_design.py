@@ -1,5 +1,6 @@
 """The observer's float design (host/observer_design.py): the discrete models, the Kalman
-gain, the quantised section, the loop margins and the rule for the process noise."""
+gain, the quantised section, the loop margins and the rule for the process noise and the
+derivative."""
 
 from __future__ import annotations
 
@@ -13,13 +14,15 @@ from hypothesis import strategies as st
 
 from host.image_builder import build_controller_image, quantized_header
 from host.observer_design import (
+    DERIVATIVE_SCALES,
     PROCESS_NOISE_GRID,
-    choose_process_noise,
+    choose_observer_tuning,
     estimate_bound_nm,
     kalman_gain,
     loop_margins,
     observer_coefficients,
     observer_model,
+    spectral_radius,
 )
 from host.params import ControllerParams, ParamsError, params_from_mapping, params_to_toml
 from protocol.image import OBSERVER_MAX_STATES, FeatureFlag, parse_image
@@ -133,42 +136,86 @@ def test_margins_without_and_with_the_observer(reference_params) -> None:
 
 def test_the_rule_relaxes_the_inertia_error_before_it_gives_up(reference_params) -> None:
     """With a gyro delay the stable range shrinks: with the reference's gains one sample of
-    delay keeps no value stable at 30 % (heavier axes want a low value, lighter ones a high
-    one), 15 % is kept; two samples only with the inertia exact. A loop that no value keeps
-    stable is refused."""
+    delay keeps no pair stable at 30 %, 15 % is kept; two samples only with the inertia
+    exact. A loop that no pair keeps stable is refused."""
     delayed = replace(reference_params, **TUNED, observer=replace(
         reference_params.observer, gyro_delay_samples=1)).with_features(FeatureFlag.OBSERVER)
-    q, survived = choose_process_noise(delayed, scalings(delayed))
-    assert 0.0 < survived < 0.3 and q < 1e4
+    one = choose_observer_tuning(delayed, scalings(delayed))
+    assert one.inertia_error == 0.15 and one.spectral_radius < 1.0
     two = replace(delayed, observer=replace(delayed.observer, gyro_delay_samples=2))
-    assert choose_process_noise(two, scalings(two))[1] == 0.0
+    assert choose_observer_tuning(two, scalings(two)).inertia_error == 0.0
     wild = replace(delayed, kp=40.0)  # a loop the PID alone cannot close
     assert not loop_margins(wild.with_features(FeatureFlag(0)), scalings(wild), False).stable
     with pytest.raises(ParamsError, match="cannot run"):
-        choose_process_noise(wild, scalings(wild))
+        choose_observer_tuning(wild, scalings(wild))
 
 
 TUNED = {"kp": 3.418, "ki": 581.8, "kd": 0.01339, "t_f": 0.000392}
 """The reference axis's gains as ``fcpid tune`` finds them (docs/identification.md)."""
 
 
-def test_the_rule_steps_back_from_the_stability_edge(reference_params) -> None:
+def _with(params: ControllerParams, q: float, scale: float) -> ControllerParams:
+    return replace(params, observer=replace(params.observer, process_noise=q,
+                                            derivative_scale=scale))
+
+
+def test_a_loop_stable_sliding_can_ring_in_the_pre_sliding_spring(reference_params) -> None:
+    """Two samples of gyro delay with the reference's gains: sliding, the loop with the full
+    derivative and q = 1e3 is stable; stuck in the 1500 N·m/rad spring it is not (the
+    co-simulation limit-cycled at every reversal). Without the derivative it is stable both
+    ways: the pair the rule takes."""
+    p = replace(reference_params, **TUNED, observer=replace(
+        reference_params.observer, gyro_delay_samples=2)).with_features(FeatureFlag.OBSERVER)
+    s = scalings(p)
+    full = _with(p, 1e3, 1.0)
+    assert spectral_radius(full, s, 1e3) < 1.0
+    assert spectral_radius(full, s, 1e3, stiffness_nm_per_rad=1500.0) > 1.0
+    tuning = choose_observer_tuning(p, s)
+    chosen = _with(p, tuning.process_noise, tuning.derivative_scale)
+    for stiffness in (0.0, p.presliding_stiffness_cw, p.presliding_stiffness_ccw):
+        assert spectral_radius(chosen, s, tuning.process_noise,
+                               stiffness_nm_per_rad=stiffness) < 1.0
+
+
+def test_the_rule_takes_the_most_damped_pair_that_survives(reference_params) -> None:
+    """On the reference the pair survives 30 % either way, sliding and stuck, and no other
+    pair that survives is more damped with the inertia exact."""
     p = replace(reference_params, **TUNED).with_features(FeatureFlag.OBSERVER)
     s = scalings(p)
-    q, survived = choose_process_noise(p, s)
-    assert q in PROCESS_NOISE_GRID and survived == 0.3
-    above = PROCESS_NOISE_GRID[PROCESS_NOISE_GRID.index(q) + 1]
-    scales = (1 / 1.3, 1.0, 1 / 0.7)
-    assert all(loop_margins(p, s, True, q, k).stable for k in scales)
-    assert all(loop_margins(p, s, True, above, k).stable for k in scales)  # the edge
-    beyond = PROCESS_NOISE_GRID[PROCESS_NOISE_GRID.index(q) + 2]
-    assert not all(loop_margins(p, s, True, beyond, k).stable for k in scales)
+    tuning = choose_observer_tuning(p, s)
+    assert tuning.inertia_error == 0.3
+    assert tuning.process_noise in PROCESS_NOISE_GRID
+    assert tuning.derivative_scale in DERIVATIVE_SCALES
+    springs = (0.0, p.presliding_stiffness_cw, p.presliding_stiffness_ccw)
+
+    def worst(q: float, scale: float, inertia_scale: float) -> float:
+        return max(spectral_radius(_with(p, q, scale), s, q, inertia_scale, k) for k in springs)
+
+    assert worst(tuning.process_noise, tuning.derivative_scale, 1.0) \
+        == pytest.approx(tuning.spectral_radius)
+    for k in (1 / 1.3, 1 / 0.7):
+        assert worst(tuning.process_noise, tuning.derivative_scale, k) < 1.0
+    for scale in DERIVATIVE_SCALES:
+        for q in PROCESS_NOISE_GRID[::4]:
+            if worst(q, scale, 1.0) < tuning.spectral_radius:
+                assert max(worst(q, scale, k) for k in (1 / 1.3, 1 / 0.7)) >= 1.0
+
+
+def test_the_derivative_scale_reaches_only_images_with_the_observer(reference_params
+                                                                   ) -> None:
+    p = _with(replace(reference_params, **TUNED), 1e4, 0.25)
+    pid = build_controller_image(p.with_features(FeatureFlag.pid_baseline()))
+    observer = build_controller_image(p.with_features(FeatureFlag.fcpid_observer()))
+    assert observer.coefficients.kd_t_q23 == pytest.approx(pid.coefficients.kd_t_q23 / 4,
+                                                           abs=1)
+    assert p.with_features(FeatureFlag.fcpid_observer()).derivative_gain \
+        == pytest.approx(TUNED["kd"] / 4)
 
 
 def test_the_params_file_carries_the_observer_and_reads_it_back(reference_params) -> None:
     observed = replace(reference_params, observer=replace(
         reference_params.observer, inertia_kg_m2=0.02, gyro_bandwidth_hz=41.0,
-        gyro_delay_samples=1, process_noise=3162.0, model="zoh"))
+        gyro_delay_samples=1, process_noise=3162.0, derivative_scale=0.25, model="zoh"))
     text = params_to_toml(observed, "test")
     assert params_from_mapping(parse_toml_text(text, "t.toml")) == observed
 
@@ -204,5 +251,5 @@ def test_the_rule_never_picks_a_gain_that_does_not_fit(reference_params) -> None
     heavy = replace(reference_params, **TUNED, observer=replace(reference_params.observer,
                                                                 inertia_kg_m2=0.03))
     p = heavy.with_features(FeatureFlag.OBSERVER)
-    q, _ = choose_process_noise(p, scalings(p))
-    build_controller_image(replace(p, observer=replace(p.observer, process_noise=q)))
+    tuning = choose_observer_tuning(p, scalings(p))
+    build_controller_image(_with(p, tuning.process_noise, tuning.derivative_scale))
