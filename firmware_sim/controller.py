@@ -206,7 +206,9 @@ class FcpidController:
         # of eq 13 would integrate the same residual a second time, and two integrators in one
         # loop overshoot (docs/controller.md, "The friction observer").
         self._ki_t = 0 if self._flags & _OBSERVER else c.ki_t_q23
-        self._kd_t = c.kd_t_q23
+        # The estimate raises the loop's gain beyond the gyro's bandwidth, where the full
+        # derivative costs more phase than its lead gives: the observer's loop runs its own.
+        self._kd_t = image.observer.kd_t_q23 if self._flags & _OBSERVER else c.kd_t_q23
         self._beta_d = c.deriv_beta_q31
         self._l1 = c.lambda1_q31
         self._l2 = c.lambda2_q31

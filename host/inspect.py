@@ -178,7 +178,8 @@ def image_report(image: ControllerImage, t_yh_s: float | None = None) -> dict[st
 
 def observer_report(image: ControllerImage) -> dict[str, Any]:
     """The observer section as the tick runs it: its design values (SI), its layout, the
-    estimate's clamp (N·m), and the dequantised model and gain (the states' normalised units:
+    estimate's clamp (N·m), the derivative gain its loop runs (N·m·s/rad), and the
+    dequantised model and gain (the states' normalised units:
     speeds of full-scale speed, torques of full-scale torque, the friction's rate per tick;
     docs/controller.md, "The friction observer"); ``states`` 0 when the image has none."""
     o, d = image.observer, image.design.observer
@@ -187,10 +188,14 @@ def observer_report(image: ControllerImage) -> dict[str, Any]:
     def q23(values: tuple[int, ...]) -> list[float]:
         return [dequantize(v, GAIN_FRAC_BITS) for v in values[:n]]
 
+    s = image.header.scalings
     return {
         "states": n, "measured_state": o.measured, "disturbance_state": o.disturbance,
         "start_mask": o.start_mask,
-        "bound_nm": image.header.scalings.torque_from_q31(o.bound_q31),
+        "bound_nm": s.torque_from_q31(o.bound_q31),
+        # the derivative gain its loop runs in place of the PID's, N·m·s/rad
+        "kd": dequantize(o.kd_t_q23, GAIN_FRAC_BITS) * s.torque_fs_nm / s.speed_fs_rad_s
+        * s.period_s,
         "design": dict(vars(d)),
         "phi": [q23(o.phi_q23[i * m:i * m + n]) for i in range(n)],
         "gamma_prev": q23(o.gamma_prev_q23), "gamma_new": q23(o.gamma_new_q23),

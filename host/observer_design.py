@@ -219,9 +219,13 @@ def observer_coefficients(params: ControllerParams, scalings: Scalings
     bound_nm = estimate_bound_nm(params)
     bound = min(math.floor(bound_nm / scalings.torque_fs_nm * (1 << Q31_FRAC_BITS) + 0.5),
                 INT32_MAX)
+    kd_t = params.kd * o.derivative_scale / scalings.period_s \
+        * scalings.speed_fs_rad_s / scalings.torque_fs_nm  # normalised, as the PID's kd_t
     coefficients = ObserverCoefficients(
         states=n, measured=model.measured, disturbance=model.disturbance,
-        start_mask=model.start_mask, bound_q31=bound, phi_q23=tuple(phi),
+        start_mask=model.start_mask, bound_q31=bound,
+        kd_t_q23=_q23(kd_t, "observer kd (pid.kd times observer.derivative_scale)"),
+        phi_q23=tuple(phi),
         gamma_prev_q23=vector(model.gamma_prev, "gamma_prev"),
         gamma_new_q23=vector(model.gamma_new, "gamma_new"), gain_q23=vector(gain, "gain"),
         rest_gain_q23=vector(rest_gain, "rest_gain"))

@@ -282,16 +282,18 @@ def vector_params(base: ControllerParams
     every = tuple(seq.name for seq in SEQUENCES
                   if seq.name not in ("speeds", "base", "load", "switch"))
     # the fcpid-observer preset as built from the params file, its [observer] the defaults (the
-    # reference axis): on the vector plant, nearly twice as heavy and without a gyro lag, it
-    # limit-cycles against its bound, which pins the estimate's clamp and the states' saturation
-    observer = base.with_features(FEATURE_PRESETS["fcpid-observer"])
+    # reference axis) but for a quarter of kd (what the rule gives the reference): on the
+    # vector plant, nearly twice as heavy and without a gyro lag, it limit-cycles against its
+    # bound, which pins the estimate's clamp and the states' saturation
+    observer = replace(base, observer=replace(base.observer, derivative_scale=0.25)
+                       ).with_features(FEATURE_PRESETS["fcpid-observer"])
     # designed for the vector plant (its inertia, a slower friction model) with the exact
     # discretisation, the current loop's lag and one sample of gyro delay: six states (the most
     # the section holds), a non-zero gamma_prev (the previous command held for the actuation
-    # delay), and an estimate that tracks a load inside its bound
+    # delay), an estimate that tracks a load inside its bound, and no derivative
     observer_zoh = replace(observer, observer=replace(
         observer.observer, model="zoh", gyro_delay_samples=1,
-        inertia_kg_m2=VECTOR_PLANT_INERTIA_KG_M2, process_noise=1e2))
+        inertia_kg_m2=VECTOR_PLANT_INERTIA_KG_M2, process_noise=1e2, derivative_scale=0.0))
     tight = replace(base, torque_fs_nm=1.0, torque_limit_nm=0.4, t_f=0.0, lambda1=0.0,
                     kp=8.0, ki=300.0, kd=0.004, tau_g=1e-3, loop_bandwidth_hz=80.0,
                     t_yh_min_s=0.001)
@@ -317,9 +319,10 @@ def vector_params(base: ControllerParams
 def extreme_observer_image(base: ControllerImage) -> ControllerImage:
     """An observer at the ends of its domain, which no params file gives: six states, every
     coefficient of its model and gain INT32_MIN or INT32_MAX (alternating: products of both
-    signs at 2**62), a bound of 1.0, on a torque limit of 1.0 and a look-up feed-forward of
-    ±1.0 (eq 7 at full scale, no static zone), so a command at one limit meets a feed-forward
-    at the other and the model input cmd - ff reaches 65535 << 16, beyond int32."""
+    signs at 2**62), its derivative gain INT32_MAX, a bound of 1.0, on a torque limit of 1.0
+    and a look-up feed-forward of ±1.0 (eq 7 at full scale, no static zone), so a command at
+    one limit meets a feed-forward at the other and the model input cmd - ff reaches
+    65535 << 16, beyond int32."""
     m = OBSERVER_MAX_STATES
     c = base.coefficients
     n = c.lut_points
@@ -333,7 +336,7 @@ def extreme_observer_image(base: ControllerImage) -> ControllerImage:
                            ccw=full)
     observer = ObserverCoefficients(
         states=m, measured=m - 1, disturbance=0, start_mask=(1 << m) - 1, bound_q31=INT32_MAX,
-        phi_q23=tuple(extreme(i + j) for i in range(m) for j in range(m)),
+        kd_t_q23=INT32_MAX, phi_q23=tuple(extreme(i + j) for i in range(m) for j in range(m)),
         gamma_prev_q23=tuple(extreme(i) for i in range(m)),
         gamma_new_q23=tuple(extreme(i + 1) for i in range(m)),
         gain_q23=tuple(extreme(i) for i in range(m)),

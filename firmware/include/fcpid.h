@@ -135,6 +135,8 @@ typedef struct fcpid_controller {
     int64_t integ_limit_q47;   /* derived at init: integrator clamp (Q16.47) */
     int32_t ki_t_q23;          /* derived at init: the integral gain; 0 with the observer, whose
                                   estimate is the loop's integral action */
+    int32_t kd_t_q23;          /* derived at init: the derivative gain k_d/T (Q8.23); with the
+                                  observer, its section's own */
     int16_t torque_limit_q15;  /* derived at init: torque-mode clamp (Q15, truncated) */
     uint8_t obs_states;        /* derived at init: the observer's states the tick runs (0:
                                   no observer, the OBSERVER flag off) */

@@ -10,7 +10,7 @@
 #include <stdint.h>
 
 /* Image constants (protocol/image.py). */
-#define FCPID_FORMAT_VERSION 4u
+#define FCPID_FORMAT_VERSION 5u
 #define FCPID_MAGIC_0 0x46u /* 'FCPI' */
 #define FCPID_MAGIC_1 0x43u
 #define FCPID_MAGIC_2 0x50u
@@ -265,24 +265,26 @@ static inline void fcpid_decode_params(const uint8_t *p, fcpid_params_t *out)
     fcpid_decode_direction(p + FCPID_PARAMS_OFF_CCW, &out->ccw);
 }
 
-/* the OBSERVER section: the observer's model and gain (phi_q23 row-major): 248 bytes on the wire. */
-#define FCPID_OBSERVER_SIZE 248u
+/* the OBSERVER section: the observer's model and gain (phi_q23 row-major): 252 bytes on the wire. */
+#define FCPID_OBSERVER_SIZE 252u
 #define FCPID_OBSERVER_OFF_STATES 0u
 #define FCPID_OBSERVER_OFF_MEASURED 1u
 #define FCPID_OBSERVER_OFF_DISTURBANCE 2u
 #define FCPID_OBSERVER_OFF_START_MASK 3u
 #define FCPID_OBSERVER_OFF_BOUND_Q31 4u
-#define FCPID_OBSERVER_OFF_PHI_Q23 8u
-#define FCPID_OBSERVER_OFF_GAMMA_PREV_Q23 152u
-#define FCPID_OBSERVER_OFF_GAMMA_NEW_Q23 176u
-#define FCPID_OBSERVER_OFF_GAIN_Q23 200u
-#define FCPID_OBSERVER_OFF_REST_GAIN_Q23 224u
+#define FCPID_OBSERVER_OFF_KD_T_Q23 8u
+#define FCPID_OBSERVER_OFF_PHI_Q23 12u
+#define FCPID_OBSERVER_OFF_GAMMA_PREV_Q23 156u
+#define FCPID_OBSERVER_OFF_GAMMA_NEW_Q23 180u
+#define FCPID_OBSERVER_OFF_GAIN_Q23 204u
+#define FCPID_OBSERVER_OFF_REST_GAIN_Q23 228u
 typedef struct fcpid_observer {
     uint8_t states;
     uint8_t measured;
     uint8_t disturbance;
     uint8_t start_mask;
     int32_t bound_q31;
+    int32_t kd_t_q23;
     int32_t phi_q23[36];
     int32_t gamma_prev_q23[6];
     int32_t gamma_new_q23[6];
@@ -297,6 +299,7 @@ static inline void fcpid_decode_observer(const uint8_t *p, fcpid_observer_t *out
     out->disturbance = fcpid_rd_u8(p + FCPID_OBSERVER_OFF_DISTURBANCE);
     out->start_mask = fcpid_rd_u8(p + FCPID_OBSERVER_OFF_START_MASK);
     out->bound_q31 = fcpid_rd_i32(p + FCPID_OBSERVER_OFF_BOUND_Q31);
+    out->kd_t_q23 = fcpid_rd_i32(p + FCPID_OBSERVER_OFF_KD_T_Q23);
     for (i = 0; i < 36u; i++) {
         out->phi_q23[i] = fcpid_rd_i32(p + FCPID_OBSERVER_OFF_PHI_Q23 + 4u * i);
     }

@@ -386,6 +386,9 @@ void fcpid_init(fcpid_controller_t *c, const fcpid_image_t *image)
      * eq 13 would integrate the same residual a second time (FcpidController.__init__), so
      * its gain is 0 and the integrator stays at 0. */
     c->ki_t_q23 = observer ? 0 : p->ki_t_q23;
+    /* The estimate raises the loop's gain beyond the gyro's bandwidth, where the full
+     * derivative costs more phase than its lead gives: the observer's loop runs its own. */
+    c->kd_t_q23 = observer ? image->observer.kd_t_q23 : p->kd_t_q23;
     c->torque_limit_q15 = (int16_t)(p->torque_limit_q31 >> 16);
     /* fcpid_image_parse has checked that states <= FCPID_OBSERVER_MAX_STATES and that measured
      * and disturbance are below it: the observer's loops and indices stay inside obs_x[]. */
@@ -459,7 +462,7 @@ int16_t fcpid_tick(fcpid_controller_t *c, int32_t gyro_q31, int32_t mode, int32_
      * u_d(n) = u_d(n-1) + (1-alpha_d)(v(n) - u_d(n-1)), v = (k_d/T)*de (erratum: eq 16
      * indices). */
     de = sat32((int64_t)e - c->e_prev_q31);
-    v = sat32(((int64_t)p->kd_t_q23 * de + HALF_GAIN) >> FCPID_GAIN_FRAC_BITS);
+    v = sat32(((int64_t)c->kd_t_q23 * de + HALF_GAIN) >> FCPID_GAIN_FRAC_BITS);
     if (flags & FCPID_FLAG_INCOMPLETE_DERIVATIVE) {
         /* beta_d < 1 and |v - u_d| < 2**32: the step is at most |v - u_d|, so u_d stays
          * between its old value and v (an int32). */

@@ -93,7 +93,8 @@ def _print_report(report: dict[str, Any]) -> None:
         names = ", ".join(f"{k} {v:.6g}" for k, v in o["design"].items())
         table = Table(title=f"friction observer: {o['states']} states, the gyro reads state "
                       f"{o['measured_state']}, the estimate is state {o['disturbance_state']} "
-                      f"(clamped to ±{o['bound_nm']:.4g} N·m); designed for {names}")
+                      f"(clamped to ±{o['bound_nm']:.4g} N·m), its loop's kd "
+                      f"{o['kd']:.4g} N·m·s/rad; designed for {names}")
         for col in ("state", *(f"phi·x{j}" for j in range(o["states"])), "gamma prev",
                     "gamma new", "gain"):
             table.add_column(col)

@@ -3,6 +3,7 @@ costs there (instructions per tick, flash, RAM)."""
 
 from __future__ import annotations
 
+import itertools
 import random
 from pathlib import Path
 
@@ -59,6 +60,7 @@ def test_block_counts_equal_the_instructions_executed_plus_skipped_it_slots(
                     begin=start, end=start + size - 1)
     cs = Cs(CS_ARCH_ARM, CS_MODE_THUMB | CS_MODE_MCLASS)
     cs.detail = True
+    page = cpu.uc.ctl_get_page_size()
     vec = read_vector(DEFAULT_OUT / "fcpid__reversals.csv")
     for row in vec.rows[:120]:
         executed.clear()
@@ -66,11 +68,16 @@ def test_block_counts_equal_the_instructions_executed_plus_skipped_it_slots(
         ctl.tick(*row[1:N_IN])
         issued = [i for a, s in blocks for i in cs.disasm(cpu.read(a, s), a)]
         assert ctl.costs.per_tick[-1] == len(issued)
+        # a block that falls through into the next page: the emulator starts a new block at
+        # the page's first instruction and does not report that instruction to the code hook
+        fall_through = {a for (p, n), (a, _) in itertools.pairwise(blocks)
+                        if p + n == a and a % page == 0}
         remaining = list(executed)
         for insn in issued:
             if remaining and remaining[0] == insn.address:
                 remaining.pop(0)
-            else:  # not reported as executed: must be a condition-failed IT slot
+            elif insn.address not in fall_through:
+                # not reported as executed: must be a condition-failed IT slot
                 assert insn.cc not in (ARM_CC_AL, ARM_CC_INVALID), insn.mnemonic
         assert not remaining
 

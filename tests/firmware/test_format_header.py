@@ -42,7 +42,7 @@ def test_header_carries_the_python_definitions() -> None:
 
 
 def test_header_carries_the_observer_section() -> None:
-    """Format 4's OBSERVER section: its flag, kind, size, every field's offset, and arrays of
+    """Format 5's OBSERVER section: its flag, kind, size, every field's offset, and arrays of
     the Python's lengths (the tick indexes them up to OBSERVER_MAX_STATES)."""
     text = header_text()
     m = _macros(text)
@@ -52,7 +52,8 @@ def test_header_carries_the_observer_section() -> None:
     assert m["FCPID_OBSERVER_MAX_STATES"].startswith(f"{n}u ")
     assert m["FCPID_OBSERVER_SIZE"] == f"{fmt.ObserverStruct.sizeof()}u"
     offsets = {name: offset for name, offset, _ in struct_fields(fmt.ObserverStruct)}
-    assert offsets["phi_q23"] == 8 and offsets["gain_q23"] == 8 + 4 * (n * n + 2 * n)
+    assert offsets["kd_t_q23"] == 8 and offsets["phi_q23"] == 12
+    assert offsets["gain_q23"] == 12 + 4 * (n * n + 2 * n)
     for name, offset in offsets.items():
         assert m[f"FCPID_OBSERVER_OFF_{name.upper()}"] == f"{offset}u"
     for decl in (f"int32_t phi_q23[{n * n}];", f"int32_t gamma_prev_q23[{n}];",

@@ -135,6 +135,23 @@ def test_the_flag_decides_and_without_it_nothing_changes(reference_params) -> No
     assert a.integ_q47 != 0
 
 
+def test_the_observer_s_loop_runs_the_observer_s_derivative(reference_params) -> None:
+    """One image, the flags switched as a drive does: with OBSERVER the derivative term is
+    the observer section's gain (here none), without it the PID's, whatever the section."""
+    params = replace(observer_params(reference_params), observer=replace(
+        reference_params.observer, derivative_scale=0.0))
+    image = build_controller_image(params)
+    assert image.observer.kd_t_q23 == 0 < image.coefficients.kd_t_q23
+    pid = replace(image, coefficients=replace(image.coefficients,
+                                              flags=int(FeatureFlag.pid_baseline())),
+                  _encoded=b"")
+    for img, derivative in ((image, False), (pid, True)):
+        ctl = FcpidController(img)
+        ctl.tick(0, SPEED, 0)
+        ctl.tick(0, SPEED, 2 ** 24)  # a step of the error: only a derivative reacts at once
+        assert (ctl.u_d_q31 != 0) == derivative
+
+
 def test_position_mode_runs_the_observer_too(reference_params) -> None:
     params = observer_params(reference_params)
     ctl = FcpidController(build_controller_image(params))

@@ -201,13 +201,16 @@ def test_the_rule_takes_the_most_damped_pair_that_survives(reference_params) -> 
                 assert max(worst(q, scale, k) for k in (1 / 1.3, 1 / 0.7)) >= 1.0
 
 
-def test_the_derivative_scale_reaches_only_images_with_the_observer(reference_params
-                                                                   ) -> None:
+def test_the_observer_s_derivative_rides_in_its_section_the_pid_s_stays(reference_params
+                                                                        ) -> None:
     p = _with(replace(reference_params, **TUNED), 1e4, 0.25)
     pid = build_controller_image(p.with_features(FeatureFlag.pid_baseline()))
     observer = build_controller_image(p.with_features(FeatureFlag.fcpid_observer()))
-    assert observer.coefficients.kd_t_q23 == pytest.approx(pid.coefficients.kd_t_q23 / 4,
-                                                           abs=1)
+    # one image runs every preset (a drive switches the flags): the PID's kd stays in the
+    # coefficients, the observer's loop gets its own
+    assert observer.coefficients.kd_t_q23 == pid.coefficients.kd_t_q23
+    assert observer.observer.kd_t_q23 == pytest.approx(pid.coefficients.kd_t_q23 / 4, abs=1)
+    assert pid.observer.kd_t_q23 == observer.observer.kd_t_q23
     assert p.with_features(FeatureFlag.fcpid_observer()).derivative_gain \
         == pytest.approx(TUNED["kd"] / 4)
 

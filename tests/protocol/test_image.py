@@ -79,8 +79,9 @@ def _reseal(data: bytearray) -> bytes:
 
 
 def test_wrong_version_is_refused_as_version(fcpid_image: ControllerImage) -> None:
-    # 1: no security counter or trailer; 2: no pre-sliding; 3: no observer; 5: not yet
-    for version in (1, 2, 3, 5):
+    # 1: no security counter or trailer; 2: no pre-sliding; 3: no observer; 4: no observer
+    # derivative; 6: not yet
+    for version in (1, 2, 3, 4, 6):
         header = replace(fcpid_image.header, format_version=version)
         data = build_image(replace(fcpid_image, header=header))
         with pytest.raises(ImageVersionError, match=f"format version {version}"):
@@ -177,8 +178,8 @@ def _set(values: tuple[int, ...], index: int, value: int) -> tuple[int, ...]:
     return (*values[:index], value, *values[index + 1:])
 
 
-def test_the_format_is_version_4_with_an_observer_section(fcpid_image: ControllerImage) -> None:
-    assert FORMAT_VERSION == 4 and int(FeatureFlag.OBSERVER) == 0x0200
+def test_the_format_is_version_5_with_an_observer_section(fcpid_image: ControllerImage) -> None:
+    assert FORMAT_VERSION == 5 and int(FeatureFlag.OBSERVER) == 0x0200
     assert FeatureFlag.OBSERVER in FeatureFlag.every()
     observer = parse_image(fcpid_image.to_bytes()).observer
     assert 2 <= observer.states <= M and observer.bound_q31 > 0  # the builder always fills it
@@ -194,6 +195,7 @@ def test_the_format_is_version_4_with_an_observer_section(fcpid_image: Controlle
     (_observer(gamma_new_q23=_set(_observer().gamma_new_q23, 5, -1)), "past its states"),
     (_observer(gain_q23=_set(_observer().gain_q23, 4, INT32_MAX)), "past its states"),
     (_observer(rest_gain_q23=_set(_observer().rest_gain_q23, 5, -1)), "past its states"),
+    (_observer(kd_t_q23=-1), "kd_t must not be negative"),
     (_observer(start_mask=1 << 4), "start_mask names states"),
     (_observer(start_mask=0x80), "start_mask names states"),
     (_observer(measured=4), "measured and disturbance"),
