@@ -466,6 +466,30 @@ def spectral_radius(params: ControllerParams, scalings: Scalings, process_noise:
     return float(np.max(np.abs(eigenvalues)))
 
 
+def step_overshoot(params: ControllerParams, scalings: Scalings, inertia_scale: float = 1.0,
+                   ticks: int = 400) -> float:
+    """Overshoot (a fraction of the step) of the gyro's speed after a unit step of the speed
+    reference, in the linear loop of :func:`open_loop` with the observer (the axis sliding,
+    its inertia ``inertia_scale`` times the model's) over ``ticks`` periods. The reference
+    reaches the command as the PID's error does: kp times the step, and the derivative's kick
+    (the observer's share of kd) on the first tick."""
+    loop = open_loop(params, scalings, True, None, inertia_scale)
+    closed = loop.a + np.outer(loop.b, loop.c)
+    into = loop.b_err[:, 0] + loop.b * loop.d_err[0]  # an error at the command, as it forms
+    g = scalings.speed_fs_rad_s / scalings.torque_fs_nm
+    kp = params.kp * g
+    kd_t = params.kd * params.observer.derivative_scale / scalings.period_s * g
+    axis = observer_model(replace(params.observer, model="zoh", inertia_kg_m2=params.observer
+                                  .inertia_kg_m2 * inertia_scale), scalings, max_states=None)
+    gyro = axis.c[[k for k, name in enumerate(axis.names) if name not in ("f", "r")]]
+    state = np.zeros(len(closed))
+    peak = 0.0
+    for tick in range(ticks):
+        peak = max(peak, float(gyro @ state[:len(gyro)]))
+        state = closed @ state + into * (kp + (kd_t if tick == 0 else 0.0))
+    return peak - 1.0
+
+
 @dataclass(frozen=True)
 class ObserverTuning:
     """What :func:`choose_observer_tuning` chose, and why it holds."""
@@ -478,6 +502,8 @@ class ObserverTuning:
     """The inertia error (fraction, either way) the loop survives, sliding and stuck."""
     spectral_radius: float
     """The loop's spectral radius with the inertia exact, the worse of sliding and stuck."""
+    step_overshoot: float
+    """The linear loop's step overshoot (fraction) with the inertia exact, sliding."""
 
 
 def choose_observer_tuning(params: ControllerParams, scalings: Scalings) -> ObserverTuning:
@@ -487,15 +513,19 @@ def choose_observer_tuning(params: ControllerParams, scalings: Scalings) -> Obse
     of the ``fcpid-observer`` preset whatever ``params``' own features.
 
     The linear loop must stay stable both ways the axis runs: sliding (a free inertia) and
-    stuck in its pre-sliding spring (each direction's identified stiffness, undamped): at
+    stuck in its pre-sliding spring (each direction's identified stiffness, undamped),
+    with the inertia exact and off by the error either way, both as the axis off the model
+    (the gain designed for the identified inertia) and as the model off the axis (the gain
+    designed for the wrong one, the knobs kept): at
     every reversal the axis spends tens of ms in the spring, and a loop stable only sliding
     limit-cycles there (a plant of docs/campaigns/plant_sample.toml with two samples of gyro
     delay did, at 120 Hz: the spring at 64 Hz and the delay). For the largest inertia error
     of :data:`ROBUSTNESS_STEPS` (the axis that much above and below the model's) at which
-    some pair of :data:`DERIVATIVE_SCALES` and :data:`PROCESS_NOISE_GRID` is stable in all
-    six loops, the pair whose loop is the most damped with the inertia exact (the smallest
-    :func:`spectral_radius`, sliding or stuck). Values whose gain would not fit the image's
-    Q8.23 coefficients are never chosen. ParamsError when no pair is stable even with the
+    some pair of :data:`DERIVATIVE_SCALES` and :data:`PROCESS_NOISE_GRID` is stable in every
+    one of those loops, the pair whose step response overshoots least with the inertia exact
+    (:func:`step_overshoot`: every reversal is a step of the speed reference), the smaller
+    :func:`spectral_radius` on a tie. Values whose gain would not fit the image's Q8.23
+    coefficients are never chosen. ParamsError when no pair is stable even with the
     inertia exact: the observer cannot run on this loop."""
     preset = params.with_features(FeatureFlag.fcpid_observer())  # the loop it will run in
     model = observer_model(params.observer, scalings)
@@ -510,19 +540,33 @@ def choose_observer_tuning(params: ControllerParams, scalings: Scalings) -> Obse
     noises = [q for q in PROCESS_NOISE_GRID if fits(q)]
     candidates = [(scale, q) for scale in DERIVATIVE_SCALES for q in noises]
 
-    def radius(scale: float, q: float, inertia_scale: float) -> float:
-        p = replace(preset, observer=replace(preset.observer, derivative_scale=scale))
+    def with_pair(scale: float, q: float) -> ControllerParams:
+        return replace(preset, observer=replace(preset.observer, derivative_scale=scale,
+                                                process_noise=q))
+
+    def radius(scale: float, q: float, inertia_scale: float, model_off: bool = False) -> float:
+        p = with_pair(scale, q)
+        if model_off:  # the axis as identified, the model's inertia off it
+            p = replace(p, observer=replace(p.observer, inertia_kg_m2=p.observer.inertia_kg_m2
+                                            / inertia_scale))
         return max(spectral_radius(p, scalings, q, inertia_scale, stiffness)
                    for stiffness in (0.0, *springs))
 
+    def survives(pair: tuple[float, float], inertia_scale: float) -> bool:
+        return all(radius(*pair, inertia_scale, off) < 1.0 for off in (False, True))
+
     nominal = {pair: radius(*pair, 1.0) for pair in candidates}
+    overshoot: dict[tuple[float, float], float] = {}
     for error in ROBUSTNESS_STEPS:
         scales = (1.0 / (1.0 + error), 1.0 / (1.0 - error)) if error else ()
         stable = [pair for pair in candidates if nominal[pair] < 1.0
-                  and all(radius(*pair, k) < 1.0 for k in scales)]
+                  and all(survives(pair, k) for k in scales)]
         if stable:
-            scale, q = min(stable, key=lambda pair: nominal[pair])
-            return ObserverTuning(q, scale, error, nominal[(scale, q)])
+            for pair in stable:
+                if pair not in overshoot:
+                    overshoot[pair] = step_overshoot(with_pair(*pair), scalings)
+            scale, q = min(stable, key=lambda pair: (overshoot[pair], nominal[pair]))
+            return ObserverTuning(q, scale, error, nominal[(scale, q)], overshoot[(scale, q)])
     raise ParamsError("no observer process noise and derivative keep the speed loop stable "
                       "sliding and stuck even with the inertia exact: the observer cannot "
                       "run with these gains and this gyro")

@@ -38,14 +38,12 @@ from host.image_builder import build_controller_image  # noqa: E402
 from host.observer_design import (  # noqa: E402
     INERTIA_ERROR,
     loop_margins,
-    observer_model,
-    open_loop,
     spectral_radius,
+    step_overshoot,
 )
 from host.params import ControllerParams, load_params  # noqa: E402
 from protocol.image import FEATURE_PRESETS  # noqa: E402
 from protocol.modes import ControlMode  # noqa: E402
-from protocol.scaling import Scalings  # noqa: E402
 from protocol.uds import SegmentSpec  # noqa: E402
 
 STEP_FROM_RAD_S = 0.30
@@ -53,29 +51,6 @@ STEP_TO_RAD_S = 0.33
 """The co-simulation's check: a 10 % speed step while sliding fast."""
 SETTLE_S = 0.4
 STEP_S = 0.3
-
-
-def linear_step_overshoot(params: ControllerParams, scalings: Scalings,
-                          inertia_scale: float = 1.0, ticks: int = 400) -> float:
-    """Overshoot (fraction of the step) of the gyro's speed after a unit step of the speed
-    reference, in the linear loop of :func:`open_loop` with the observer (the axis sliding,
-    its inertia ``inertia_scale`` times the model's). The reference reaches the command as
-    the PID's does: kp times the step, and the derivative's kick on the first tick."""
-    loop = open_loop(params, scalings, True, None, inertia_scale)
-    closed = loop.a + np.outer(loop.b, loop.c)
-    into = loop.b_err[:, 0] + loop.b * loop.d_err[0]  # an error at the command, as it forms
-    g = scalings.speed_fs_rad_s / scalings.torque_fs_nm
-    kp = params.kp * g
-    kd_t = params.kd * params.observer.derivative_scale / scalings.period_s * g
-    axis = observer_model(replace(params.observer, model="zoh", inertia_kg_m2=params.observer
-                                  .inertia_kg_m2 * inertia_scale), scalings, max_states=None)
-    gyro = axis.c[[k for k, name in enumerate(axis.names) if name not in ("f", "r")]]
-    state = np.zeros(len(closed))
-    peak = 0.0
-    for tick in range(ticks):
-        peak = max(peak, float(gyro @ state[:len(gyro)]))
-        state = closed @ state + into * (kp + (kd_t if tick == 0 else 0.0))
-    return peak - 1.0
 
 
 def cosim_step_overshoot(params: ControllerParams, platform_path: str | None,
@@ -114,12 +89,12 @@ def report(params_path: str, platform_path: str | None) -> dict:
             "radius_stuck": max(spectral_radius(observed, s, q, scale, k) for k in
                                 (observed.presliding_stiffness_cw,
                                  observed.presliding_stiffness_ccw)),
-            "linear_step_overshoot_pct": 100.0 * linear_step_overshoot(observed, s, scale)})
+            "linear_step_overshoot_pct": 100.0 * step_overshoot(observed, s, scale)})
         # the same error in the co-simulation: the image's model inertia off the axis's
         off = replace(observed, observer=replace(
             observed.observer, inertia_kg_m2=observed.observer.inertia_kg_m2 / scale))
         rows[-1]["cosim_step_overshoot_pct"] = 100.0 * cosim_step_overshoot(off, platform_path)
-        rows[-1]["linear_step_overshoot_same_pct"] = 100.0 * linear_step_overshoot(off, s, scale)
+        rows[-1]["linear_step_overshoot_same_pct"] = 100.0 * step_overshoot(off, s, scale)
     return {
         "params": params_path,
         "observer": {"process_noise": observed.observer.process_noise,

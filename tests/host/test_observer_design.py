@@ -23,6 +23,7 @@ from host.observer_design import (
     observer_coefficients,
     observer_model,
     spectral_radius,
+    step_overshoot,
 )
 from host.params import ControllerParams, ParamsError, params_from_mapping, params_to_toml
 from protocol.image import OBSERVER_MAX_STATES, FeatureFlag, parse_image
@@ -177,9 +178,10 @@ def test_a_loop_stable_sliding_can_ring_in_the_pre_sliding_spring(reference_para
                                stiffness_nm_per_rad=stiffness) < 1.0
 
 
-def test_the_rule_takes_the_most_damped_pair_that_survives(reference_params) -> None:
+def test_the_rule_takes_the_pair_that_overshoots_least_of_those_that_survive(
+        reference_params) -> None:
     """On the reference the pair survives 30 % either way, sliding and stuck, and no other
-    pair that survives is more damped with the inertia exact."""
+    pair that survives overshoots less in the linear loop's step."""
     p = replace(reference_params, **TUNED).with_features(FeatureFlag.OBSERVER)
     s = scalings(p)
     tuning = choose_observer_tuning(p, s)
@@ -191,14 +193,26 @@ def test_the_rule_takes_the_most_damped_pair_that_survives(reference_params) -> 
     def worst(q: float, scale: float, inertia_scale: float) -> float:
         return max(spectral_radius(_with(p, q, scale), s, q, inertia_scale, k) for k in springs)
 
+    chosen = _with(p, tuning.process_noise, tuning.derivative_scale)
     assert worst(tuning.process_noise, tuning.derivative_scale, 1.0) \
         == pytest.approx(tuning.spectral_radius)
+    assert step_overshoot(chosen, s) == pytest.approx(tuning.step_overshoot)
     for k in (1 / 1.3, 1 / 0.7):
         assert worst(tuning.process_noise, tuning.derivative_scale, k) < 1.0
     for scale in DERIVATIVE_SCALES:
         for q in PROCESS_NOISE_GRID[::4]:
-            if worst(q, scale, 1.0) < tuning.spectral_radius:
-                assert max(worst(q, scale, k) for k in (1 / 1.3, 1 / 0.7)) >= 1.0
+            if step_overshoot(_with(p, q, scale), s) < tuning.step_overshoot:
+                assert max(worst(q, scale, k) for k in (1.0, 1 / 1.3, 1 / 0.7)) >= 1.0
+
+
+def test_the_step_overshoot_is_the_loop_s(reference_params) -> None:
+    """Without the derivative the observer's loop overshoots more than with half of it; a
+    model inertia below the axis's (the axis heavier) overshoots more still."""
+    p = replace(reference_params, **TUNED).with_features(FeatureFlag.OBSERVER)
+    s = scalings(p)
+    none, half = step_overshoot(_with(p, 1e4, 0.0), s), step_overshoot(_with(p, 1e4, 0.5), s)
+    assert 0.0 < half < none < 1.0
+    assert step_overshoot(_with(p, 1e4, 0.5), s, inertia_scale=1 / 0.7) > half
 
 
 def test_the_observer_s_derivative_rides_in_its_section_the_pid_s_stays(reference_params
