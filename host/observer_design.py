@@ -570,3 +570,23 @@ def choose_observer_tuning(params: ControllerParams, scalings: Scalings) -> Obse
     raise ParamsError("no observer process noise and derivative keep the speed loop stable "
                       "sliding and stuck even with the inertia exact: the observer cannot "
                       "run with these gains and this gyro")
+
+
+def with_observer_tuning(params: ControllerParams, scalings: Scalings
+                         ) -> tuple[ControllerParams, str]:
+    """``params`` with ``[observer]``'s process noise and derivative share as
+    :func:`choose_observer_tuning` picks them for its gains (after a retuning of the PID the
+    previous pair was chosen for other gains), and a line saying what was chosen; ``params``
+    as it is, and why, when the rule finds no pair."""
+    try:
+        tuning = choose_observer_tuning(params, scalings)
+    except ParamsError as exc:
+        return params, (f"observer: process_noise {params.observer.process_noise:g} and "
+                        f"derivative_scale {params.observer.derivative_scale:g} kept ({exc})")
+    observer = replace(params.observer, process_noise=tuning.process_noise,
+                       derivative_scale=tuning.derivative_scale)
+    return replace(params, observer=observer), (
+        f"observer: process_noise {tuning.process_noise:.4g} and derivative_scale "
+        f"{tuning.derivative_scale:g} for these gains (stable sliding and stuck with the "
+        f"inertia {tuning.inertia_error:.0%} off, step overshoot "
+        f"{100.0 * tuning.step_overshoot:.1f} %)")

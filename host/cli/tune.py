@@ -88,8 +88,15 @@ def cmd_tune(args: argparse.Namespace) -> int:
     out.print(t)
     written = []
     if args.output:
+        from host.image_builder import quantized_header
+        from host.observer_design import with_observer_tuning
+
+        # the observer's pair was chosen for the gains it came with: choose it for these
+        tuned_params, note = with_observer_tuning(result.params,
+                                                  quantized_header(result.params).scalings)
+        out.print(note)
         target = Path(args.output)
-        write_atomically(target, params_to_toml(result.params, f"Tuned by fcpid tune (critical "
+        write_atomically(target, params_to_toml(tuned_params, f"Tuned by fcpid tune (critical "
                                                 f"proportioning, rule {args.rule}) on {source}."))
         load_params(target)  # ready for fcpid image build and fcpid identify --params
         written.append(str(target))

@@ -27,6 +27,15 @@ def test_tuning_over_the_bus_agrees_with_the_in_process_tuning(tmp_path: Path) -
     tuned = load_params(toml)
     assert tuned.kp == pytest.approx(doc["kp"]) and tuned.ki == pytest.approx(doc["ki"])
     assert tuned.cw == load_params(REFERENCE_PARAMS).cw  # only the gains are tuned
+    # and the observer's pair is the rule's for these gains, not the one the file came with
+    from host.image_builder import quantized_header
+    from host.observer_design import choose_observer_tuning
+
+    rule = choose_observer_tuning(tuned, quantized_header(tuned).scalings)
+    assert (tuned.observer.process_noise, tuned.observer.derivative_scale) \
+        == (rule.process_noise, rule.derivative_scale)
+    assert tuned.observer.derivative_scale != load_params(REFERENCE_PARAMS).observer\
+        .derivative_scale
 
 
 def test_tune_writes_its_gains_into_a_running_drive(tmp_path: Path,
