@@ -44,11 +44,12 @@ import numpy as np  # noqa: E402
 from firmware_sim.controller import FcpidController  # noqa: E402
 from firmware_sim.vectors import TickInput, read_vector  # noqa: E402
 from host.design import FloatFcpid  # noqa: E402
-from host.image_builder import build_controller_image  # noqa: E402
+from host.image_builder import build_controller_image, quantized_header  # noqa: E402
 from host.observer_design import (  # noqa: E402
     command_error_gains,
     kalman_gains,
     observer_model,
+    with_observer_tuning,
 )
 from host.params import REFERENCE_PARAMS, ControllerParams, load_params  # noqa: E402
 from protocol.image import (  # noqa: E402
@@ -78,7 +79,7 @@ class FeedforwardResult:
 
     @property
     def within_tolerance(self) -> bool:
-        return self.worst_excess_nm <= 0.0
+        return bool(self.worst_excess_nm <= 0.0)
 
 
 def feedforward_tolerance_nm(image: ControllerImage, sign: int) -> float:
@@ -168,8 +169,8 @@ class ControllerResult:
 
     @property
     def within_bound(self) -> bool:
-        return (self.worst_error_nm <= self.bound_nm
-                and self.worst_feedforward_error_nm <= self.feedforward_tolerance_nm)
+        return bool(self.worst_error_nm <= self.bound_nm
+                    and self.worst_feedforward_error_nm <= self.feedforward_tolerance_nm)
 
 
 def _inputs_to_float(image: ControllerImage, inp: TickInput) -> tuple[float, int, float, float]:
@@ -218,12 +219,14 @@ TUNING_RECORD = ROOT / "docs" / "results" / "tune_reference.json"
 
 def observer_params() -> ControllerParams:
     """The observer preset on the reference: Table 1 with the gains ``fcpid tune`` found on
-    the reference axis (its recorded run)."""
+    the reference axis (its recorded run), and the observer's process noise and derivative
+    share as its rule picks them for those gains (what ``fcpid tune -o`` writes)."""
     tuned = json.loads(TUNING_RECORD.read_text())
     base = load_params(REFERENCE_PARAMS)
-    return replace(base, **{k: tuned[k] for k in ("kp", "ki", "kd", "t_f", "kpos",
-                                                   "loop_bandwidth_hz")}
-                   ).with_features(FeatureFlag.fcpid_observer())
+    params = replace(base, **{k: tuned[k] for k in ("kp", "ki", "kd", "t_f", "kpos",
+                                                     "loop_bandwidth_hz")})
+    params, _ = with_observer_tuning(params, quantized_header(params).scalings)
+    return params.with_features(FeatureFlag.fcpid_observer())
 
 
 def observer_bound_nm(image: ControllerImage, params: ControllerParams) -> dict[str, float]:
@@ -287,7 +290,7 @@ class ObserverResult:
 
     @property
     def within_bound(self) -> bool:
-        return self.worst_error_nm <= self.bound_nm
+        return bool(self.worst_error_nm <= self.bound_nm)
 
 
 def compare_observer(image: ControllerImage, params: ControllerParams, seeds: int = 5,
