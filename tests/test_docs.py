@@ -67,7 +67,7 @@ def test_readme_starts_with_the_two_commands() -> None:
     assert lines[1:3] == ["", "```sh"] and lines[5] == "```"
     demo, tests = lines[3], lines[4]
     assert demo.endswith("fcpid demo --out out/demo") and "pip install" in demo
-    assert "pip install -q -e '.[test]'" in tests and tests.endswith("python -m pytest -q")
+    assert "pip install -q -e '.[test]'" in tests and tests.endswith("python -m pytest -q -n auto")
     ci = (ROOT / ".ci" / "run").read_text(encoding="utf-8")
     assert tests in ci, ".ci/run must run the README's test command"
 
