@@ -29,6 +29,7 @@ from protocol.scaling import (
     INT32_MAX,
     INTEGRATOR_FRAC_BITS,
     POSITION_ERROR_SHIFT,
+    Q15_FRAC_BITS,
     Q31_FRAC_BITS,
 )
 
@@ -207,8 +208,10 @@ class FcpidController:
         # loop overshoot (docs/controller.md, "The friction observer").
         self._ki_t = 0 if self._flags & _OBSERVER else c.ki_t_q23
         # The estimate raises the loop's gain beyond the gyro's bandwidth, where the full
-        # derivative costs more phase than its lead gives: the observer's loop runs its own.
-        self._kd_t = image.observer.kd_t_q23 if self._flags & _OBSERVER else c.kd_t_q23
+        # derivative costs more phase than its lead gives: the observer's loop runs its share of
+        # it (Q15 in [0, 1], rounded half up).
+        self._kd_t = (c.kd_t_q23 * image.observer.kd_share_q15 + (1 << (Q15_FRAC_BITS - 1))
+                      >> Q15_FRAC_BITS) if self._flags & _OBSERVER else c.kd_t_q23
         self._beta_d = c.deriv_beta_q31
         self._l1 = c.lambda1_q31
         self._l2 = c.lambda2_q31

@@ -46,8 +46,9 @@ from firmware_sim.platform.config import PlatformConfig, platform_from_mapping
 from host.cosim_runner import CosimSequenceRunner, identify_on_cosim
 from host.identify import IdentifyOptions
 from host.identify_report import friction_truth, params_toml
-from host.image_builder import build_controller_image
+from host.image_builder import build_controller_image, quantized_header
 from host.jsonio import write_atomically, write_json
+from host.observer_design import with_observer_tuning
 from host.params import REFERENCE_PARAMS, params_from_mapping
 from host.study import CONTROLLERS, EXPERIMENTS, ORACLE, Plan, controller_setup, run_experiment
 from host.tuning import ziegler_nichols
@@ -483,6 +484,9 @@ def prepare_image(image: ImageSpec, platform: PlatformConfig) -> dict[str, Any]:
             params = ziegler_nichols(params, platform).params
             info["tuned"] = {"kp": params.kp, "ki": params.ki, "kd": params.kd,
                              "kpos": params.kpos, "loop_bandwidth_hz": params.loop_bandwidth_hz}
+            if not image.identify:  # identification chooses it with the axis's own figures
+                params, info["observer"] = with_observer_tuning(
+                    params, quantized_header(params).scalings)
         if image.identify:
             factory = build_controller_image(params.with_features(FeatureFlag.pid_baseline()))
             report = identify_on_cosim(factory, platform, image.identification,

@@ -19,6 +19,7 @@ from firmware_sim.controller import (
 from host.design import SegmentFrictionModel
 from host.params import ParamsError
 from protocol.image import (
+    KD_SHARE_ONE_Q15,
     OBSERVER_MAX_STATES,
     ControllerImage,
     FeatureFlag,
@@ -178,7 +179,8 @@ def image_report(image: ControllerImage, t_yh_s: float | None = None) -> dict[st
 
 def observer_report(image: ControllerImage) -> dict[str, Any]:
     """The observer section as the tick runs it: its design values (SI), its layout, the
-    estimate's clamp (N·m), the derivative gain its loop runs (N·m·s/rad), and the
+    estimate's clamp (N·m), the share of the PID's derivative gain its loop runs and that
+    gain (N·m·s²/rad), and the
     dequantised model and gain (the states' normalised units:
     speeds of full-scale speed, torques of full-scale torque, the friction's rate per tick;
     docs/controller.md, "The friction observer"); ``states`` 0 when the image has none."""
@@ -193,9 +195,10 @@ def observer_report(image: ControllerImage) -> dict[str, Any]:
         "states": n, "measured_state": o.measured, "disturbance_state": o.disturbance,
         "start_mask": o.start_mask,
         "bound_nm": s.torque_from_q31(o.bound_q31),
-        # the derivative gain its loop runs in place of the PID's, N·m·s/rad
-        "kd": dequantize(o.kd_t_q23, GAIN_FRAC_BITS) * s.torque_fs_nm / s.speed_fs_rad_s
-        * s.period_s,
+        # the share of the PID's derivative gain its loop runs, and that gain, N·m·s²/rad
+        "kd_share": o.kd_share_q15 / KD_SHARE_ONE_Q15,
+        "kd": dequantize(image.coefficients.kd_t_q23, GAIN_FRAC_BITS) * s.torque_fs_nm
+        / s.speed_fs_rad_s * s.period_s * o.kd_share_q15 / KD_SHARE_ONE_Q15,
         "design": dict(vars(d)),
         "phi": [q23(o.phi_q23[i * m:i * m + n]) for i in range(n)],
         "gamma_prev": q23(o.gamma_prev_q23), "gamma_new": q23(o.gamma_new_q23),

@@ -26,7 +26,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from host.params import ControllerParams, ObserverParams, ParamsError
-from protocol.image import OBSERVER_MAX_STATES, FeatureFlag, ObserverCoefficients, ObserverDesign
+from protocol.image import (
+    KD_SHARE_ONE_Q15,
+    OBSERVER_MAX_STATES,
+    FeatureFlag,
+    ObserverCoefficients,
+    ObserverDesign,
+)
 from protocol.scaling import GAIN_FRAC_BITS, INT32_MAX, Q31_FRAC_BITS, Scalings
 
 SPEED_STATE_PROCESS_NOISE = 1e-12
@@ -219,12 +225,10 @@ def observer_coefficients(params: ControllerParams, scalings: Scalings
     bound_nm = estimate_bound_nm(params)
     bound = min(math.floor(bound_nm / scalings.torque_fs_nm * (1 << Q31_FRAC_BITS) + 0.5),
                 INT32_MAX)
-    kd_t = params.kd * o.derivative_scale / scalings.period_s \
-        * scalings.speed_fs_rad_s / scalings.torque_fs_nm  # normalised, as the PID's kd_t
     coefficients = ObserverCoefficients(
         states=n, measured=model.measured, disturbance=model.disturbance,
         start_mask=model.start_mask, bound_q31=bound,
-        kd_t_q23=_q23(kd_t, "observer kd (pid.kd times observer.derivative_scale)"),
+        kd_share_q15=math.floor(o.derivative_scale * KD_SHARE_ONE_Q15 + 0.5),
         phi_q23=tuple(phi),
         gamma_prev_q23=vector(model.gamma_prev, "gamma_prev"),
         gamma_new_q23=vector(model.gamma_new, "gamma_new"), gain_q23=vector(gain, "gain"),
@@ -457,13 +461,18 @@ def spectral_radius(params: ControllerParams, scalings: Scalings, process_noise:
     """The largest closed-loop eigenvalue magnitude of the speed loop with the observer
     (:func:`open_loop` on the ``zoh`` axis, sliding or stuck in a spring of
     ``stiffness_nm_per_rad``): below 1 it is stable, and the smaller the faster its slowest
-    mode decays (by that factor per period)."""
-    loop = open_loop(params, scalings, True, process_noise, inertia_scale,
-                     stiffness_nm_per_rad=stiffness_nm_per_rad)
-    eigenvalues = np.linalg.eigvals(loop.a + np.outer(loop.b, loop.c))
+    mode decays (by that factor per period); infinite for a model beyond float range."""
+    try:
+        with np.errstate(over="ignore", invalid="ignore"):
+            loop = open_loop(params, scalings, True, process_noise, inertia_scale,
+                             stiffness_nm_per_rad=stiffness_nm_per_rad)
+            eigenvalues = np.linalg.eigvals(loop.a + np.outer(loop.b, loop.c))
+    except (np.linalg.LinAlgError, ValueError, OverflowError):
+        return math.inf  # a model beyond float range (a spring of 1e200 N·m/rad): not a loop
     if stiffness_nm_per_rad > 0.0:
         eigenvalues = eigenvalues[np.abs(eigenvalues - 1.0) > _EQUILIBRIUM_TOLERANCE]
-    return float(np.max(np.abs(eigenvalues)))
+    radius = float(np.max(np.abs(eigenvalues)))
+    return radius if math.isfinite(radius) else math.inf
 
 
 def step_overshoot(params: ControllerParams, scalings: Scalings, inertia_scale: float = 1.0,
@@ -472,7 +481,7 @@ def step_overshoot(params: ControllerParams, scalings: Scalings, inertia_scale: 
     reference, in the linear loop of :func:`open_loop` with the observer (the axis sliding,
     its inertia ``inertia_scale`` times the model's) over ``ticks`` periods. The reference
     reaches the command as the PID's error does: kp times the step, and the derivative's kick
-    (the observer's share of kd) on the first tick."""
+    (the observer's share of kd) on the first tick. Infinite when the loop diverges."""
     loop = open_loop(params, scalings, True, None, inertia_scale)
     closed = loop.a + np.outer(loop.b, loop.c)
     into = loop.b_err[:, 0] + loop.b * loop.d_err[0]  # an error at the command, as it forms
@@ -484,9 +493,13 @@ def step_overshoot(params: ControllerParams, scalings: Scalings, inertia_scale: 
     gyro = axis.c[[k for k, name in enumerate(axis.names) if name not in ("f", "r")]]
     state = np.zeros(len(closed))
     peak = 0.0
-    for tick in range(ticks):
-        peak = max(peak, float(gyro @ state[:len(gyro)]))
-        state = closed @ state + into * (kp + (kd_t if tick == 0 else 0.0))
+    with np.errstate(over="ignore", invalid="ignore"):
+        for tick in range(ticks):
+            speed = float(gyro @ state[:len(gyro)])
+            if not math.isfinite(speed):
+                return math.inf  # the loop is unstable: no overshoot to speak of
+            peak = max(peak, speed)
+            state = closed @ state + into * (kp + (kd_t if tick == 0 else 0.0))
     return peak - 1.0
 
 
@@ -537,7 +550,15 @@ def choose_observer_tuning(params: ControllerParams, scalings: Scalings) -> Obse
         return bool(np.all(np.abs(np.concatenate(kalman_gains(model, o, scalings)))
                            < INT32_MAX / (1 << GAIN_FRAC_BITS)))
 
+    limit = INT32_MAX / (1 << GAIN_FRAC_BITS)
+    if not np.all(np.abs(np.concatenate([model.phi.ravel(), model.gamma_prev, model.gamma_new]))
+                  < limit):
+        raise ParamsError(f"the observer's model of a {params.observer.inertia_kg_m2:g} kg·m² "
+                          "axis does not fit the image's Q8.23 coefficients")
     noises = [q for q in PROCESS_NOISE_GRID if fits(q)]
+    if not noises:
+        raise ParamsError("no observer process noise gives a gain that fits the image's Q8.23 "
+                          "coefficients with this inertia and gyro")
     candidates = [(scale, q) for scale in DERIVATIVE_SCALES for q in noises]
 
     def with_pair(scale: float, q: float) -> ControllerParams:

@@ -209,7 +209,7 @@ class ControllerParams:
 
     @property
     def derivative_gain(self) -> float:
-        """N·m·s/rad, the derivative gain the image runs: ``kd``, times
+        """N·m·s²/rad, the derivative gain the image runs: ``kd``, times
         ``observer.derivative_scale`` when the features include OBSERVER."""
         if self.features & FeatureFlag.OBSERVER:
             return self.kd * self.observer.derivative_scale

@@ -46,7 +46,8 @@ from protocol.scaling import INT32_MAX, Q15_FRAC_BITS, Scalings
 
 IMAGE_MAGIC = b"FCPI"
 FORMAT_VERSION = 5
-"""5: the derivative gain the observer's loop runs (OBSERVER section, ``kd_t_q23``). 4: the
+"""5: the share of the PID's derivative gain the observer's loop runs (OBSERVER section,
+``kd_share_q15``). 4: the
 friction observer (flag OBSERVER, the OBSERVER section with its discrete model and gain, the
 observer's design values in DESIGN). 3: the pre-sliding feed-forward (flag
 PRESLIDING, per-direction ``presliding_k_q23``, the LUT_PRESLIDING section) and the base-rate
@@ -275,6 +276,8 @@ ParamsStruct = Struct(
     "ccw" / DirectionStruct,
 )
 
+KD_SHARE_ONE_Q15 = 1 << Q15_FRAC_BITS
+"""The observer's whole share of the PID's derivative gain (Q15 1.0)."""
 OBSERVER_MAX_STATES = 6
 """States the observer section has room for (the C drive's arrays are this size)."""
 ObserverStruct = Struct(
@@ -283,7 +286,7 @@ ObserverStruct = Struct(
     "disturbance" / Int8ul,
     "start_mask" / Int8ul,
     "bound_q31" / Int32sl,
-    "kd_t_q23" / Int32sl,
+    "kd_share_q15" / Int32sl,
     "phi_q23" / Array(OBSERVER_MAX_STATES * OBSERVER_MAX_STATES, Int32sl),
     "gamma_prev_q23" / Array(OBSERVER_MAX_STATES, Int32sl),
     "gamma_new_q23" / Array(OBSERVER_MAX_STATES, Int32sl),
@@ -404,17 +407,18 @@ class ObserverCoefficients:
     command less the look-up feed-forward) and ``gain_q23`` (per unit of the gyro's
     innovation) are Q8.23; ``rest_gain_q23`` replaces ``gain_q23`` while the axis is held at
     rest (the commanded speed and the base-rate estimate both zero); entries past ``states``
-    are zero. ``states`` 0: no observer. ``kd_t_q23``: the derivative gain k_d/T (Q8.23, as
-    the coefficients' ``kd_t_q23``) the tick runs in place of the PID's while OBSERVER is set:
+    are zero. ``states`` 0: no observer. ``kd_share_q15``: the share of the coefficients'
+    derivative gain the tick runs while OBSERVER is set, Q15 in [0, 1] (32768: all of it):
     the estimate raises the loop's gain beyond the gyro's bandwidth, where the full
-    derivative costs more phase than its lead gives (docs/controller.md)."""
+    derivative costs more phase than its lead gives (docs/controller.md). A share, not a
+    gain, so a written ``kd_t_q23`` reaches the observer's loop too."""
 
     states: int = 0
     measured: int = 0
     disturbance: int = 0
     start_mask: int = 0
     bound_q31: int = 0
-    kd_t_q23: int = 0
+    kd_share_q15: int = KD_SHARE_ONE_Q15
     phi_q23: tuple[int, ...] = (0,) * (OBSERVER_MAX_STATES * OBSERVER_MAX_STATES)
     gamma_prev_q23: tuple[int, ...] = (0,) * OBSERVER_MAX_STATES
     gamma_new_q23: tuple[int, ...] = (0,) * OBSERVER_MAX_STATES
@@ -706,8 +710,8 @@ def validate_observer(o: ObserverCoefficients, c: ControllerCoefficients) -> Non
         problems.append("observer measured and disturbance states must be two of its states")
     if not 0 <= o.bound_q31 <= INT32_MAX:
         problems.append("observer bound must be in [0, 1]")
-    if o.kd_t_q23 < 0:
-        problems.append("observer kd_t must not be negative")
+    if not 0 <= o.kd_share_q15 <= KD_SHARE_ONE_Q15:
+        problems.append("observer kd share must be in [0, 1]")
     if c.flags & FeatureFlag.OBSERVER and (n < 2 or o.bound_q31 == 0):
         problems.append("the OBSERVER flag needs an observer of two states or more and a "
                         "non-zero bound")

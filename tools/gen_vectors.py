@@ -29,6 +29,7 @@ from host.image_builder import build_controller_image  # noqa: E402
 from host.params import REFERENCE_PARAMS, ControllerParams, load_params  # noqa: E402
 from protocol.image import (  # noqa: E402
     FEATURE_PRESETS,
+    KD_SHARE_ONE_Q15,
     OBSERVER_MAX_STATES,
     ControllerImage,
     FeatureFlag,
@@ -282,10 +283,10 @@ def vector_params(base: ControllerParams
     every = tuple(seq.name for seq in SEQUENCES
                   if seq.name not in ("speeds", "base", "load", "switch"))
     # the fcpid-observer preset as built from the params file, its [observer] the defaults (the
-    # reference axis) but for a quarter of kd (what the rule gives the reference): on the
+    # reference axis) but for half of kd (what the rule gives the reference): on the
     # vector plant, nearly twice as heavy and without a gyro lag, it limit-cycles against its
     # bound, which pins the estimate's clamp and the states' saturation
-    observer = replace(base, observer=replace(base.observer, derivative_scale=0.25)
+    observer = replace(base, observer=replace(base.observer, derivative_scale=0.5)
                        ).with_features(FEATURE_PRESETS["fcpid-observer"])
     # designed for the vector plant (its inertia, a slower friction model) with the exact
     # discretisation, the current loop's lag and one sample of gyro delay: six states (the most
@@ -319,7 +320,7 @@ def vector_params(base: ControllerParams
 def extreme_observer_image(base: ControllerImage) -> ControllerImage:
     """An observer at the ends of its domain, which no params file gives: six states, every
     coefficient of its model and gain INT32_MIN or INT32_MAX (alternating: products of both
-    signs at 2**62), its derivative gain INT32_MAX, a bound of 1.0, on a torque limit of 1.0
+    signs at 2**62), the whole of the PID's derivative, a bound of 1.0, on a torque limit of 1.0
     and a look-up feed-forward of ±1.0 (eq 7 at full scale, no static zone), so a command at
     one limit meets a feed-forward at the other and the model input cmd - ff reaches
     65535 << 16, beyond int32."""
@@ -336,7 +337,8 @@ def extreme_observer_image(base: ControllerImage) -> ControllerImage:
                            ccw=full)
     observer = ObserverCoefficients(
         states=m, measured=m - 1, disturbance=0, start_mask=(1 << m) - 1, bound_q31=INT32_MAX,
-        kd_t_q23=INT32_MAX, phi_q23=tuple(extreme(i + j) for i in range(m) for j in range(m)),
+        kd_share_q15=KD_SHARE_ONE_Q15,
+        phi_q23=tuple(extreme(i + j) for i in range(m) for j in range(m)),
         gamma_prev_q23=tuple(extreme(i) for i in range(m)),
         gamma_new_q23=tuple(extreme(i + 1) for i in range(m)),
         gain_q23=tuple(extreme(i) for i in range(m)),

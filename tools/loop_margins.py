@@ -5,8 +5,9 @@
 1. The float design model (host/observer_design.py): gain and phase margins of the loop
    broken at the torque command, for the PID alone and for the ``fcpid-observer`` preset with
    the model's inertia exact, 30 % below and 30 % above the axis's; and the closed loop's
-   spectral radius sliding and stuck in the pre-sliding spring (what the observer's rule,
-   ``choose_observer_tuning``, looks at).
+   spectral radius sliding and stuck in the pre-sliding spring, with the axis off the model
+   and with the model off the axis (what the observer's rule, ``choose_observer_tuning``,
+   looks at).
 2. The check in the co-simulation: a small speed step while sliding fast (0.30 to 0.33 rad/s,
    far above any Stribeck speed, where friction is nearly f_k + m_v·w), the observer image
    on the platform, its gyro speed's overshoot against the linear model's step response of
@@ -89,6 +90,12 @@ def report(params_path: str, platform_path: str | None) -> dict:
             "radius_stuck": max(spectral_radius(observed, s, q, scale, k) for k in
                                 (observed.presliding_stiffness_cw,
                                  observed.presliding_stiffness_ccw)),
+            # the rule's other check: the model's inertia off the axis's, its gain designed
+            # for the wrong inertia (what the co-simulation rows below run)
+            "radius_model_off": max(spectral_radius(replace(observed, observer=replace(
+                observed.observer, inertia_kg_m2=observed.observer.inertia_kg_m2 / scale)),
+                s, q, scale, k) for k in (0.0, observed.presliding_stiffness_cw,
+                                          observed.presliding_stiffness_ccw)),
             "linear_step_overshoot_pct": 100.0 * step_overshoot(observed, s, scale)})
         # the same error in the co-simulation: the image's model inertia off the axis's
         off = replace(observed, observer=replace(
@@ -122,7 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     for r in doc["observer_loop"]:
         print(f"  {r['case']:<28} {r['gain_margin_db']:4.1f} dB {r['phase_margin_deg']:5.1f}° at "
               f"{r['crossover_hz']:3.0f} Hz; radius sliding {r['radius_sliding']:.3f}, stuck "
-              f"{r['radius_stuck']:.3f}; step overshoot {r['linear_step_overshoot_pct']:.1f} %"
+              f"{r['radius_stuck']:.3f}, model off {r['radius_model_off']:.3f}; step overshoot "
+              f"{r['linear_step_overshoot_pct']:.1f} %"
               + ("" if r["stable"] else " UNSTABLE"))
     c = doc["cosim_step"]
     print(f"the check, a {c['from_rad_s']} -> {c['to_rad_s']} rad/s step sliding:")

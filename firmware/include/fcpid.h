@@ -59,7 +59,7 @@ typedef struct fcpid_image {
     const uint8_t *presliding_shape; /* PRESLIDING's Dahl shape h(v) = v**i, v in [0, 1] (Q15) */
     fcpid_observer_t observer;  /* the OBSERVER section, decoded: the tick reads its model and
                                    gain every period, so they are copied out of the image
-                                   (248 bytes) rather than read byte by byte from flash */
+                                   (252 bytes) rather than read byte by byte from flash */
     const uint8_t *key_hash;    /* trailer KEYHASH: SHA-256 of the signer's public key
                                    (FCPID_TLV_KEYHASH_SIZE bytes), or NULL when absent */
     const uint8_t *signature;   /* trailer ED25519 signature (FCPID_TLV_ED25519_SIZE bytes),
@@ -136,7 +136,7 @@ typedef struct fcpid_controller {
     int32_t ki_t_q23;          /* derived at init: the integral gain; 0 with the observer, whose
                                   estimate is the loop's integral action */
     int32_t kd_t_q23;          /* derived at init: the derivative gain k_d/T (Q8.23); with the
-                                  observer, its section's own */
+                                  observer, its section's share of the coefficients' */
     int16_t torque_limit_q15;  /* derived at init: torque-mode clamp (Q15, truncated) */
     uint8_t obs_states;        /* derived at init: the observer's states the tick runs (0:
                                   no observer, the OBSERVER flag off) */

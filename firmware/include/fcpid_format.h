@@ -272,7 +272,7 @@ static inline void fcpid_decode_params(const uint8_t *p, fcpid_params_t *out)
 #define FCPID_OBSERVER_OFF_DISTURBANCE 2u
 #define FCPID_OBSERVER_OFF_START_MASK 3u
 #define FCPID_OBSERVER_OFF_BOUND_Q31 4u
-#define FCPID_OBSERVER_OFF_KD_T_Q23 8u
+#define FCPID_OBSERVER_OFF_KD_SHARE_Q15 8u
 #define FCPID_OBSERVER_OFF_PHI_Q23 12u
 #define FCPID_OBSERVER_OFF_GAMMA_PREV_Q23 156u
 #define FCPID_OBSERVER_OFF_GAMMA_NEW_Q23 180u
@@ -284,7 +284,7 @@ typedef struct fcpid_observer {
     uint8_t disturbance;
     uint8_t start_mask;
     int32_t bound_q31;
-    int32_t kd_t_q23;
+    int32_t kd_share_q15;
     int32_t phi_q23[36];
     int32_t gamma_prev_q23[6];
     int32_t gamma_new_q23[6];
@@ -299,7 +299,7 @@ static inline void fcpid_decode_observer(const uint8_t *p, fcpid_observer_t *out
     out->disturbance = fcpid_rd_u8(p + FCPID_OBSERVER_OFF_DISTURBANCE);
     out->start_mask = fcpid_rd_u8(p + FCPID_OBSERVER_OFF_START_MASK);
     out->bound_q31 = fcpid_rd_i32(p + FCPID_OBSERVER_OFF_BOUND_Q31);
-    out->kd_t_q23 = fcpid_rd_i32(p + FCPID_OBSERVER_OFF_KD_T_Q23);
+    out->kd_share_q15 = fcpid_rd_i32(p + FCPID_OBSERVER_OFF_KD_SHARE_Q15);
     for (i = 0; i < 36u; i++) {
         out->phi_q23[i] = fcpid_rd_i32(p + FCPID_OBSERVER_OFF_PHI_Q23 + 4u * i);
     }

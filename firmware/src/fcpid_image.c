@@ -120,8 +120,8 @@ static int coefficients_ok(const fcpid_params_t *c, const fcpid_image_t *img)
 /* validate_observer of protocol/image.py: 1 when the tick can run this observer section.
  * Its layout must name states it has (at most FCPID_OBSERVER_MAX_STATES; every entry past
  * them zero, so the tick's loops over the first states see the whole model); with the
- * OBSERVER flag it needs two states or more and a bound in (0, 1]; its derivative gain is not
- * negative. */
+ * OBSERVER flag it needs two states or more and a bound in (0, 1]; its share of the derivative
+ * gain is in [0, 1]. */
 static int observer_ok(const fcpid_observer_t *o, uint32_t flags)
 {
     const uint32_t m = FCPID_OBSERVER_MAX_STATES;
@@ -148,7 +148,7 @@ static int observer_ok(const fcpid_observer_t *o, uint32_t flags)
     if (n != 0u && !(o->measured < n && o->disturbance < n && o->measured != o->disturbance)) {
         return 0;
     }
-    if (o->bound_q31 < 0 || o->kd_t_q23 < 0) {
+    if (o->bound_q31 < 0 || o->kd_share_q15 < 0 || o->kd_share_q15 > (1 << 15)) {
         return 0;
     }
     if ((flags & FCPID_FLAG_OBSERVER) && (n < 2u || o->bound_q31 == 0)) {

@@ -387,8 +387,11 @@ void fcpid_init(fcpid_controller_t *c, const fcpid_image_t *image)
      * its gain is 0 and the integrator stays at 0. */
     c->ki_t_q23 = observer ? 0 : p->ki_t_q23;
     /* The estimate raises the loop's gain beyond the gyro's bandwidth, where the full
-     * derivative costs more phase than its lead gives: the observer's loop runs its own. */
-    c->kd_t_q23 = observer ? image->observer.kd_t_q23 : p->kd_t_q23;
+     * derivative costs more phase than its lead gives: the observer's loop runs its share of
+     * it (Q15, at most 1, of a gain the parser keeps >= 0: the product stays below 2^46). */
+    c->kd_t_q23 = observer
+        ? (int32_t)(((int64_t)p->kd_t_q23 * image->observer.kd_share_q15 + (1 << 14)) >> 15)
+        : p->kd_t_q23;
     c->torque_limit_q15 = (int16_t)(p->torque_limit_q31 >> 16);
     /* fcpid_image_parse has checked that states <= FCPID_OBSERVER_MAX_STATES and that measured
      * and disturbance are below it: the observer's loops and indices stay inside obs_x[]. */

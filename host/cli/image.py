@@ -94,7 +94,8 @@ def _print_report(report: dict[str, Any]) -> None:
         table = Table(title=f"friction observer: {o['states']} states, the gyro reads state "
                       f"{o['measured_state']}, the estimate is state {o['disturbance_state']} "
                       f"(clamped to ±{o['bound_nm']:.4g} N·m), its loop's kd "
-                      f"{o['kd']:.4g} N·m·s/rad; designed for {names}")
+                      f"{o['kd']:.4g} N·m·s²/rad ({o['kd_share']:.4g} of the PID's); "
+                      f"designed for {names}")
         for col in ("state", *(f"phi·x{j}" for j in range(o["states"])), "gamma prev",
                     "gamma new", "gain"):
             table.add_column(col)

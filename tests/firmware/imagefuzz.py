@@ -182,9 +182,9 @@ def lut_entry(data: bytes, rng: random.Random) -> bytes:
 
 def observer_field(data: bytes, rng: random.Random) -> bytes:
     """Rewrite one integer of the OBSERVER section (a layout field, with the values that sit on
-    each rule's edge, the bound with its signs and ends; an entry past the states; any entry,
-    as any other field), and with it, a third of the time, turn the OBSERVER flag on or off;
-    then repair the CRCs."""
+    each rule's edge, the bound and the derivative's share with their signs and ends; an
+    entry past the states; any entry, as any other field), and with it, a third of the time,
+    turn the OBSERVER flag on or off; then repair the CRCs."""
     out, trailer = _parts(data)
     at = next(e for e in _section_entries(out) if e[1] == SectionKind.OBSERVER)[0]
     at += SECTION_HEADER_SIZE
@@ -202,6 +202,8 @@ def observer_field(data: bytes, rng: random.Random) -> bytes:
         new = rng.choice((0, 0xFF, 1 << rng.randrange(8), old | (1 << rng.randrange(8))))
     elif name == "bound_q31":
         new = rng.choice((-1, 0, 1, INT32_MAX, INT32_MIN, old, min(-old, INT32_MAX)))
+    elif name == "kd_share_q15":  # the edges of [0, 1] in Q15
+        new = rng.choice((-1, 0, 1, 1 << 15, (1 << 15) + 1, INT32_MAX, INT32_MIN, old))
     else:
         new = _value(rng, fmt, old)
     struct.pack_into(fmt, out, offset, new)

@@ -51,9 +51,10 @@ def _coefficient(rng: random.Random, typical: int) -> int:
 
 def random_observer(rng: random.Random, base: ObserverCoefficients) -> ObserverCoefficients:
     """A valid observer section: 2..OBSERVER_MAX_STATES states, any measured, disturbance and
-    start states, any positive bound. Half the time its model and gain are ``base``'s (a
-    designed, stable observer, zero-padded to the new size) with a few entries changed, else
-    every entry is drawn from the int32 extremes and random values (saturation everywhere)."""
+    start states, any positive bound, any share of the derivative. Half the time its model
+    and gain are ``base``'s (a designed, stable observer, zero-padded to the new size) with a
+    few entries changed, else every entry is drawn from the int32 extremes and random values
+    (saturation everywhere)."""
     m = OBSERVER_MAX_STATES
     n = rng.choice((2, 3, m, rng.randint(2, m), max(2, base.states)))
     designed = rng.random() < 0.5
@@ -76,6 +77,7 @@ def random_observer(rng: random.Random, base: ObserverCoefficients) -> ObserverC
         start_mask=rng.choice((0, (1 << n) - 1, base.start_mask & ((1 << n) - 1),
                                rng.randrange(1 << n))),
         bound_q31=rng.choice((1, INT32_MAX, base.bound_q31 or 1, rng.randint(1, INT32_MAX))),
+        kd_share_q15=rng.choice((0, 1 << 15, base.kd_share_q15, rng.randint(0, 1 << 15))),
         phi_q23=tuple(phi), gamma_prev_q23=vector(base.gamma_prev_q23),
         gamma_new_q23=vector(base.gamma_new_q23), gain_q23=vector(base.gain_q23),
         rest_gain_q23=vector(base.rest_gain_q23))

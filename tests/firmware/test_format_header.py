@@ -52,7 +52,7 @@ def test_header_carries_the_observer_section() -> None:
     assert m["FCPID_OBSERVER_MAX_STATES"].startswith(f"{n}u ")
     assert m["FCPID_OBSERVER_SIZE"] == f"{fmt.ObserverStruct.sizeof()}u"
     offsets = {name: offset for name, offset, _ in struct_fields(fmt.ObserverStruct)}
-    assert offsets["kd_t_q23"] == 8 and offsets["phi_q23"] == 12
+    assert offsets["kd_share_q15"] == 8 and offsets["phi_q23"] == 12
     assert offsets["gain_q23"] == 12 + 4 * (n * n + 2 * n)
     for name, offset in offsets.items():
         assert m[f"FCPID_OBSERVER_OFF_{name.upper()}"] == f"{offset}u"

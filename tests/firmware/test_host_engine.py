@@ -218,7 +218,8 @@ def test_damaged_images_get_the_python_refusal_class(seed: int, name: str,
 
 
 OBSERVER_RULES = ("observer states", "observer entries past", "observer start_mask",
-                  "observer measured", "observer bound", "the OBSERVER flag needs")
+                  "observer measured", "observer bound", "observer kd share",
+                  "the OBSERVER flag needs")
 """The beginnings of validate_observer's refusals, one per rule."""
 
 

@@ -141,7 +141,7 @@ def test_the_observer_s_loop_runs_the_observer_s_derivative(reference_params) ->
     params = replace(observer_params(reference_params), observer=replace(
         reference_params.observer, derivative_scale=0.0))
     image = build_controller_image(params)
-    assert image.observer.kd_t_q23 == 0 < image.coefficients.kd_t_q23
+    assert image.observer.kd_share_q15 == 0 < image.coefficients.kd_t_q23
     pid = replace(image, coefficients=replace(image.coefficients,
                                               flags=int(FeatureFlag.pid_baseline())),
                   _encoded=b"")
@@ -150,6 +150,25 @@ def test_the_observer_s_loop_runs_the_observer_s_derivative(reference_params) ->
         ctl.tick(0, SPEED, 0)
         ctl.tick(0, SPEED, 2 ** 24)  # a step of the error: only a derivative reacts at once
         assert (ctl.u_d_q31 != 0) == derivative
+
+
+def test_a_written_derivative_gain_reaches_the_observer_s_loop_by_its_share(reference_params
+                                                                           ) -> None:
+    """The section holds a share, not a gain: a drive's written kd_t (a retuning) scales the
+    observer's derivative as it does the PID's."""
+    params = replace(observer_params(reference_params), observer=replace(
+        reference_params.observer, derivative_scale=0.5))
+    image = build_controller_image(params)
+    retuned = replace(image, coefficients=replace(
+        image.coefficients, kd_t_q23=2 * image.coefficients.kd_t_q23), _encoded=b"")
+    kicks = []
+    for img in (image, retuned):
+        ctl = FcpidController(img)
+        ctl.tick(0, SPEED, 0)
+        ctl.tick(0, SPEED, 2 ** 24)
+        kicks.append(ctl.u_d_q31)
+    full = (image.coefficients.kd_t_q23 * 2 ** 24 + (1 << 22)) >> 23
+    assert kicks[0] == pytest.approx(full / 2, abs=2) and kicks[1] == pytest.approx(full, abs=2)
 
 
 def test_position_mode_runs_the_observer_too(reference_params) -> None:

@@ -205,6 +205,27 @@ def test_the_rule_takes_the_pair_that_overshoots_least_of_those_that_survive(
                 assert max(worst(q, scale, k) for k in (1.0, 1 / 1.3, 1 / 0.7)) >= 1.0
 
 
+def test_the_rule_refuses_a_pair_whose_loop_breaks_with_the_model_off_the_axis(
+        reference_params) -> None:
+    """On the tuned reference, (1.78e4, ½ of kd) overshoots less than the rule's pair and
+    survives the axis 30 % off the model, sliding and stuck; with the model's inertia 30 %
+    low (its gain designed for it, the knobs kept) its linear loop is unstable: the check
+    that keeps it out."""
+    p = replace(reference_params, **TUNED).with_features(FeatureFlag.OBSERVER)
+    s = scalings(p)
+    tuning = choose_observer_tuning(p, s)
+    q = PROCESS_NOISE_GRID[9]
+    tempting = _with(p, q, 0.5)
+    assert step_overshoot(tempting, s) < tuning.step_overshoot
+    springs = (0.0, p.presliding_stiffness_cw, p.presliding_stiffness_ccw)
+    for k in (1.0, 1 / 1.3, 1 / 0.7):
+        assert max(spectral_radius(tempting, s, q, k, st) for st in springs) < 1.0
+    light_model = replace(tempting, observer=replace(
+        tempting.observer, inertia_kg_m2=tempting.observer.inertia_kg_m2 * 0.7))
+    assert spectral_radius(light_model, s, q, 1 / 0.7) > 1.0
+    assert (tuning.process_noise, tuning.derivative_scale) != (q, 0.5)
+
+
 def test_the_step_overshoot_is_the_loop_s(reference_params) -> None:
     """Without the derivative the observer's loop overshoots more than with half of it; a
     model inertia below the axis's (the axis heavier) overshoots more still."""
@@ -221,10 +242,9 @@ def test_the_observer_s_derivative_rides_in_its_section_the_pid_s_stays(referenc
     pid = build_controller_image(p.with_features(FeatureFlag.pid_baseline()))
     observer = build_controller_image(p.with_features(FeatureFlag.fcpid_observer()))
     # one image runs every preset (a drive switches the flags): the PID's kd stays in the
-    # coefficients, the observer's loop gets its own
+    # coefficients, the observer's loop gets its share of it
     assert observer.coefficients.kd_t_q23 == pid.coefficients.kd_t_q23
-    assert observer.observer.kd_t_q23 == pytest.approx(pid.coefficients.kd_t_q23 / 4, abs=1)
-    assert pid.observer.kd_t_q23 == observer.observer.kd_t_q23
+    assert observer.observer.kd_share_q15 == pid.observer.kd_share_q15 == 1 << 13
     assert p.with_features(FeatureFlag.fcpid_observer()).derivative_gain \
         == pytest.approx(TUNED["kd"] / 4)
 

@@ -146,7 +146,7 @@ def test_every_feature_flag_says_what_it_does() -> None:
     assert set(FEATURE_DOCS) == set(FeatureFlag) and all(FEATURE_DOCS.values())
 
 
-# -- the OBSERVER section (format 4) ---------------------------------------------------------
+# -- the OBSERVER section (format 5) ---------------------------------------------------------
 
 M = OBSERVER_MAX_STATES
 
@@ -195,7 +195,8 @@ def test_the_format_is_version_5_with_an_observer_section(fcpid_image: Controlle
     (_observer(gamma_new_q23=_set(_observer().gamma_new_q23, 5, -1)), "past its states"),
     (_observer(gain_q23=_set(_observer().gain_q23, 4, INT32_MAX)), "past its states"),
     (_observer(rest_gain_q23=_set(_observer().rest_gain_q23, 5, -1)), "past its states"),
-    (_observer(kd_t_q23=-1), "kd_t must not be negative"),
+    (_observer(kd_share_q15=-1), "kd share must be in"),
+    (_observer(kd_share_q15=(1 << 15) + 1), "kd share must be in"),
     (_observer(start_mask=1 << 4), "start_mask names states"),
     (_observer(start_mask=0x80), "start_mask names states"),
     (_observer(measured=4), "measured and disturbance"),
