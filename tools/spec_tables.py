@@ -129,8 +129,8 @@ def did_table() -> str:
             continue
         out.append(f"| 0x{int(did):04X} | {did.name} | yes | "
                    f"{f'yes ({writable[did]})' if did in writable else 'no'} |")
-    for i, name in enumerate(uds.PARAMETER_NAMES):
-        out.append(f"| 0x{int(uds.Did.PARAMETER_BASE) + i:04X} | parameter `{name}` (int32) | "
+    for name, number in uds.PARAMETER_DIDS.items():
+        out.append(f"| 0x{number:04X} | parameter `{name}` (int32) | "
                    f"yes | extended session + security, not while operation enabled |")
     return "\n".join(out)
 

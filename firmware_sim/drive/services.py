@@ -328,9 +328,9 @@ class UdsServer:
             return bytes((node.telemetry_mask,))
         if did == Did.DRIVE_STATE:
             return bytes((int(node.state),))
-        index = did - Did.PARAMETER_BASE
-        if 0 <= index < len(uds.PARAMETER_NAMES):
-            return struct.pack(">i", self._parameter(uds.PARAMETER_NAMES[index]))
+        name = uds.PARAMETER_BY_DID.get(did)
+        if name is not None:
+            return struct.pack(">i", self._parameter(name))
         raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
 
     def _parameter(self, name: str) -> int:
@@ -386,14 +386,14 @@ class UdsServer:
                 raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
             node.motion_threshold_q31 = value
             return b"\x6e" + request[1:3]
-        index = did - Did.PARAMETER_BASE
-        if not 0 <= index < len(uds.PARAMETER_NAMES):
+        name = uds.PARAMETER_BY_DID.get(did)
+        if name is None:
             raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
         if len(data) != 4:
             raise ServiceError(Nrc.INCORRECT_LENGTH)
         self._require_unlocked_at_rest()
         value = struct.unpack(">i", data)[0]
-        self._set_parameter(uds.PARAMETER_NAMES[index], value)
+        self._set_parameter(name, value)
         return b"\x6e" + request[1:3]
 
     def _require_unlocked_at_rest(self) -> None:
