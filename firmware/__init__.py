@@ -5,20 +5,40 @@ from Python: :mod:`firmware.build` (the ``ziglang`` compiler, cached builds),
 
 from __future__ import annotations
 
-from protocol.image import OBSERVER_MAX_STATES, ControllerImage, FeatureFlag, ImageError
+from protocol.image import (
+    OBSERVER_MAX_STATES,
+    ControllerImage,
+    FeatureFlag,
+    ImageCrcError,
+    ImageError,
+    ImageLayoutError,
+    ImageMagicError,
+    ImageTruncatedError,
+    ImageValueError,
+    ImageVersionError,
+)
 
-IMAGE_REFUSALS: tuple[type[ImageError], ...] = tuple(ImageError.__subclasses__())
-"""The refusal classes in the order protocol/image.py declares them: the C parser's status n
-(n >= 1, ``FCPID_IMAGE_*`` of the generated header) is ``IMAGE_REFUSALS[n - 1]``."""
-IMAGE_STATUS_CODES: tuple[str, ...] = ("ok", *(cls.code for cls in IMAGE_REFUSALS))
+IMAGE_STATUS: dict[int, type[ImageError]] = {
+    1: ImageTruncatedError,
+    2: ImageCrcError,
+    3: ImageMagicError,
+    4: ImageVersionError,
+    5: ImageLayoutError,
+    6: ImageValueError,
+}
+"""The C parser's status numbers (``FCPID_IMAGE_*`` of the generated header; 0: accepted) and
+the refusal class each stands for: numbers of the C port's interface, written out, never the
+classes' declaration order (tests/firmware/test_format_header.py pins them)."""
+IMAGE_STATUS_CODES: tuple[str, ...] = ("ok", *(IMAGE_STATUS[n].code
+                                                for n in range(1, len(IMAGE_STATUS) + 1)))
 """C status -> ``ImageError.code`` ("ok" for 0)."""
 
 
 def refusal(status: int, where: str) -> ImageError:
     """The ImageError for a C parser status (``where`` says which parser refused)."""
-    if not 1 <= status <= len(IMAGE_REFUSALS):
+    cls = IMAGE_STATUS.get(status)
+    if cls is None:
         return ImageError(f"{where} returned the unknown status {status}")
-    cls = IMAGE_REFUSALS[status - 1]
     return cls(f"{where} refused an image Python accepted ({cls.code})")
 
 

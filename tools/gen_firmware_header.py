@@ -25,7 +25,7 @@ if str(ROOT) not in sys.path:
 
 from construct import Array, Bytes, FormatField, Padded, Renamed, Struct  # noqa: E402
 
-from firmware import IMAGE_REFUSALS  # noqa: E402
+from firmware import IMAGE_STATUS  # noqa: E402
 from protocol import image as fmt  # noqa: E402
 from protocol import scaling  # noqa: E402
 from protocol.modes import ControlMode  # noqa: E402
@@ -190,10 +190,10 @@ def _constants() -> str:
     lines.append("#define FCPID_TLV_KINDS(X)" + "".join(
         f" \\\n    X({k.name}, FCPID_TLV_{k.name}, FCPID_TLV_{k.name}_SIZE)"
         for k in fmt.TlvType))
-    lines += ["", "/* Image refusal classes, in the order protocol/image.py declares them "
-              "(ImageError.code). */", "#define FCPID_IMAGE_OK 0"]
+    lines += ["", "/* Image refusal classes and their status numbers (firmware.IMAGE_STATUS; "
+              "ImageError.code). */", "#define FCPID_IMAGE_OK 0"]
     names = ['"ok"']
-    for n, cls in enumerate(IMAGE_REFUSALS, start=1):
+    for n, cls in sorted(IMAGE_STATUS.items()):
         lines.append(f"#define FCPID_IMAGE_{cls.code.upper()} {n}")
         names.append(f'"{cls.code}"')
     lines.append(f"#define FCPID_IMAGE_STATUS_NAMES {{ {', '.join(names)} }}")

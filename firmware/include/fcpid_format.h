@@ -57,7 +57,7 @@
     X(KEYHASH, FCPID_TLV_KEYHASH, FCPID_TLV_KEYHASH_SIZE) \
     X(ED25519, FCPID_TLV_ED25519, FCPID_TLV_ED25519_SIZE)
 
-/* Image refusal classes, in the order protocol/image.py declares them (ImageError.code). */
+/* Image refusal classes and their status numbers (firmware.IMAGE_STATUS; ImageError.code). */
 #define FCPID_IMAGE_OK 0
 #define FCPID_IMAGE_TRUNCATED 1
 #define FCPID_IMAGE_CRC 2

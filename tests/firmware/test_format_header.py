@@ -81,3 +81,20 @@ def test_a_new_params_field_is_a_regeneration(monkeypatch) -> None:
     assert "    int32_t next_gain_q23;" in text
     assert "out->next_gain_q23 = fcpid_rd_i32(p + FCPID_PARAMS_OFF_NEXT_GAIN_Q23);" in text
     assert f"#define FCPID_PARAMS_SIZE {size + 4}u" in text
+
+
+def test_the_c_status_numbers_are_written_out_and_cover_every_refusal() -> None:
+    """The C parser's status numbers are its interface: pinned here, one per refusal class
+    of protocol/image.py (a new class without a number fails), whatever the declaration
+    order; the header defines each as the table says."""
+    from firmware import IMAGE_STATUS, IMAGE_STATUS_CODES
+    from protocol.image import ImageError
+
+    assert {n: cls.code for n, cls in IMAGE_STATUS.items()} == {
+        1: "truncated", 2: "crc", 3: "magic", 4: "version", 5: "layout", 6: "value"}
+    assert set(IMAGE_STATUS.values()) == set(ImageError.__subclasses__())
+    assert IMAGE_STATUS_CODES == ("ok", "truncated", "crc", "magic", "version", "layout",
+                                  "value")
+    m = _macros(header_text())
+    for n, cls in IMAGE_STATUS.items():
+        assert m[f"FCPID_IMAGE_{cls.code.upper()}"] == str(n)
