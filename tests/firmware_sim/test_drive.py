@@ -138,6 +138,29 @@ def test_writing_parameters_needs_session_security_and_valid_values(h: Harness) 
     assert h.uds(write) == bytes((0x7F, 0x2E, Nrc.CONDITIONS_NOT_CORRECT))
 
 
+def test_a_kd_written_to_a_drive_running_the_observer_reaches_its_loop(
+        fcpid_image: ControllerImage) -> None:
+    """What ``fcpid tune --write`` does to a drive whose image runs the observer: the written
+    kd_t takes effect in the observer's loop at the section's share, as read back."""
+    from dataclasses import replace
+
+    from protocol.image import FeatureFlag
+
+    image = replace(fcpid_image, coefficients=replace(
+        fcpid_image.coefficients, flags=int(FeatureFlag.fcpid_observer())),
+        observer=replace(fcpid_image.observer, kd_share_q15=1 << 14), _encoded=b"")
+    h = Harness(image)
+    assert h.uds(b"\x10\x03")[:2] == b"\x50\x03"
+    h.unlock()
+    did = uds.parameter_did("kd_t_q23")
+    assert h.uds(struct.pack(">BHi", 0x2E, did, 2_000_000)) == b"\x6e" + struct.pack(">H", did)
+    assert struct.unpack(">i", h.uds(struct.pack(">BH", 0x22, did))[3:])[0] == 2_000_000
+    controller = h.drive.controller
+    controller.tick(0, int(ControlMode.SPEED), 0)
+    controller.tick(0, int(ControlMode.SPEED), 1 << 24)  # an error step: the derivative's kick
+    assert controller.u_d_q31 == (1_000_000 * (1 << 24) + (1 << 22)) >> 23
+
+
 def test_security_lockout_slows_brute_force(h: Harness) -> None:
     assert h.uds(b"\x27\x01") == bytes((0x7F, 0x27, Nrc.SERVICE_NOT_SUPPORTED_IN_SESSION))
     h.uds(b"\x10\x03")
