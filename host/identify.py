@@ -1402,6 +1402,15 @@ def _inertia_regression(angle_rad: np.ndarray, double_integral: np.ndarray,
     return coef, float(residual @ residual)
 
 
+def _parabola_offset(costs, k: int) -> float:
+    """Where the parabola through ``costs`` at k - 1, k, k + 1 has its vertex, in grid steps
+    from k (0 when it does not curve upwards): the sub-grid refinement of a grid search's
+    minimum at an inner point k."""
+    c0, c1, c2 = costs[k - 1:k + 2]
+    curvature = c0 - 2.0 * c1 + c2
+    return float(0.5 * (c0 - c2) / curvature) if curvature > 0.0 else 0.0
+
+
 def inertia_fit(angle_rad: np.ndarray, command_nm: np.ndarray, period_s: float,
                 window: slice, delays_s: np.ndarray | None = None) -> dict[str, Any]:
     """The axis's inertia from a run that slides one way through ``window`` (ticks), where
@@ -1427,10 +1436,7 @@ def inertia_fit(angle_rad: np.ndarray, command_nm: np.ndarray, period_s: float,
     k = int(np.argmin(costs))
     delay = float(delays[k])
     if 0 < k < len(delays) - 1:
-        c0, c1, c2 = costs[k - 1:k + 2]
-        curvature = c0 - 2.0 * c1 + c2
-        if curvature > 0.0:
-            delay += 0.5 * float(delays[k + 1] - delays[k]) * float((c0 - c2) / curvature)
+        delay += float(delays[k + 1] - delays[k]) * _parabola_offset(costs, k)
     coef, cost = fit(delay)
     samples = len(angle[window])
     inverse = float(coef[3])
@@ -1534,13 +1540,8 @@ def gyro_lag_fit(records: list[tuple[np.ndarray, np.ndarray]], period_s: float,
                                                                         strict=True))
         k = int(np.argmin(costs))
         bandwidth = float(bandwidths[k])
-        if 0 < k < len(bandwidths) - 1:
-            c0, c1, c2 = costs[k - 1:k + 2]
-            curvature = c0 - 2.0 * c1 + c2
-            if curvature > 0.0:
-                bandwidth *= float(bandwidths[k + 1] / bandwidths[k]) ** (
-                    0.5 * (c0 - c2) / curvature)
-        bandwidth = float(bandwidth)
+        if 0 < k < len(bandwidths) - 1:  # the grid is geometric: the offset is in its log
+            bandwidth *= float(bandwidths[k + 1] / bandwidths[k]) ** _parabola_offset(costs, k)
         cost, scales, biases = evaluate(bandwidth, delay)
         by_delay.append({"delay_samples": delay, "bandwidth_hz": bandwidth,
                          "residual_rms_rad": math.sqrt(max(cost, 0.0) / samples),
