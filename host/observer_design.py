@@ -503,6 +503,14 @@ def step_overshoot(params: ControllerParams, scalings: Scalings, inertia_scale: 
     return peak - 1.0
 
 
+def model_off_axis(params: ControllerParams, inertia_scale: float) -> ControllerParams:
+    """``params`` with the observer's model inertia off the axis's: for the loop analysis
+    with ``inertia_scale`` (the axis that many times the model), the axis stays as
+    ``params`` has it and the model's inertia (and so its gain) moves."""
+    return replace(params, observer=replace(
+        params.observer, inertia_kg_m2=params.observer.inertia_kg_m2 / inertia_scale))
+
+
 @dataclass(frozen=True)
 class ObserverTuning:
     """What :func:`choose_observer_tuning` chose, and why it holds."""
@@ -544,13 +552,13 @@ def choose_observer_tuning(params: ControllerParams, scalings: Scalings) -> Obse
     model = observer_model(params.observer, scalings)
     springs = sorted({params.presliding_stiffness_cw, params.presliding_stiffness_ccw})
 
+    limit = INT32_MAX / (1 << GAIN_FRAC_BITS)  # the largest Q8.23 coefficient
+
     def fits(q: float) -> bool:
         """The value's gain fits the image's Q8.23 coefficients."""
         o = ObserverParams(**{**vars(params.observer), "process_noise": q})
-        return bool(np.all(np.abs(np.concatenate(kalman_gains(model, o, scalings)))
-                           < INT32_MAX / (1 << GAIN_FRAC_BITS)))
+        return bool(np.all(np.abs(np.concatenate(kalman_gains(model, o, scalings))) < limit))
 
-    limit = INT32_MAX / (1 << GAIN_FRAC_BITS)
     if not np.all(np.abs(np.concatenate([model.phi.ravel(), model.gamma_prev, model.gamma_new]))
                   < limit):
         raise ParamsError(f"the observer's model of a {params.observer.inertia_kg_m2:g} kg·m² "
@@ -568,8 +576,7 @@ def choose_observer_tuning(params: ControllerParams, scalings: Scalings) -> Obse
     def radius(scale: float, q: float, inertia_scale: float, model_off: bool = False) -> float:
         p = with_pair(scale, q)
         if model_off:  # the axis as identified, the model's inertia off it
-            p = replace(p, observer=replace(p.observer, inertia_kg_m2=p.observer.inertia_kg_m2
-                                            / inertia_scale))
+            p = model_off_axis(p, inertia_scale)
         return max(spectral_radius(p, scalings, q, inertia_scale, stiffness)
                    for stiffness in (0.0, *springs))
 

@@ -24,7 +24,6 @@ import argparse
 import json
 import math
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -39,6 +38,7 @@ from host.image_builder import build_controller_image  # noqa: E402
 from host.observer_design import (  # noqa: E402
     INERTIA_ERROR,
     loop_margins,
+    model_off_axis,
     spectral_radius,
     step_overshoot,
 )
@@ -92,14 +92,13 @@ def report(params_path: str, platform_path: str | None) -> dict:
                                  observed.presliding_stiffness_ccw)),
             # the rule's other check: the model's inertia off the axis's, its gain designed
             # for the wrong inertia (what the co-simulation rows below run)
-            "radius_model_off": max(spectral_radius(replace(observed, observer=replace(
-                observed.observer, inertia_kg_m2=observed.observer.inertia_kg_m2 / scale)),
-                s, q, scale, k) for k in (0.0, observed.presliding_stiffness_cw,
-                                          observed.presliding_stiffness_ccw)),
+            "radius_model_off": max(spectral_radius(model_off_axis(observed, scale), s, q,
+                                                    scale, k)
+                                    for k in (0.0, observed.presliding_stiffness_cw,
+                                              observed.presliding_stiffness_ccw)),
             "linear_step_overshoot_pct": 100.0 * step_overshoot(observed, s, scale)})
         # the same error in the co-simulation: the image's model inertia off the axis's
-        off = replace(observed, observer=replace(
-            observed.observer, inertia_kg_m2=observed.observer.inertia_kg_m2 / scale))
+        off = model_off_axis(observed, scale)
         rows[-1]["cosim_step_overshoot_pct"] = 100.0 * cosim_step_overshoot(off, platform_path)
         rows[-1]["linear_step_overshoot_same_pct"] = 100.0 * step_overshoot(off, s, scale)
     return {
