@@ -184,20 +184,19 @@ def network_realtime_factor(params: ControllerParams, ticks: int) -> dict[str, A
 
 def socketcand_telemetry(params: ControllerParams, seconds: float) -> dict[str, Any]:
     """``fcpid sim --realtime`` serving socketcand in its own process; this process records
-    telemetry over loopback with python-can's socketcand interface: lost ticks, and the
-    simulator's missed deadlines (from its JSON report)."""
+    telemetry over loopback with fcpid's socketcand client (:mod:`host.socketcand`): lost
+    ticks, and the simulator's missed deadlines (from its JSON report)."""
     import json
     import tempfile
     from pathlib import Path
 
-    import can
-
+    from host.socketcand import SocketcandBus
     from host.telemetry import record
 
     with tempfile.TemporaryDirectory() as tmp:
         stats_path = Path(tmp) / "sim.json"
         with spawned_sim("--realtime", "--json", str(stats_path)) as (port, _proc):
-            bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="can0")
+            bus = SocketcandBus("can0", "127.0.0.1", port)
             ticks = round(seconds * 1000)
             try:
                 result = record(bus, 1, ticks, Path(tmp) / "bench.log",
@@ -224,6 +223,7 @@ def flash_throughput(params: ControllerParams, over_socketcand: bool) -> dict[st
     from host.client import DriveClient
     from host.flash import flash_image
     from host.keys import KeyMaterial, write_keys
+    from host.socketcand import SocketcandBus
     from protocol.signing import sign_image
 
     keys = KeyMaterial.generate()
@@ -261,8 +261,7 @@ def flash_throughput(params: ControllerParams, over_socketcand: bool) -> dict[st
             write_keys(Path(tmp) / "keys", keys)
             with spawned_sim("--flash", str(flash_path), "--provision",
                              str(Path(tmp) / "keys")) as (port, _proc):
-                bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port,
-                              channel="can0")
+                bus = SocketcandBus("can0", "127.0.0.1", port)
                 try:
                     with DriveClient(bus, 1, access_secret=keys.access_secret,
                                      timeout_s=5.0) as client:

@@ -12,8 +12,6 @@ from __future__ import annotations
 import argparse
 import ast
 import logging
-import select
-import socket
 import struct
 import threading
 import time
@@ -24,17 +22,16 @@ from dataclasses import dataclass, field
 import can
 import isotp
 import udsoncan
-from can.interfaces.socketcand import SocketCanDaemonBus
 from udsoncan.client import Client
 from udsoncan.connections import BaseConnection
 
+from host.socketcand import SocketcandBus
 from protocol import frames as fr
 from protocol import uds
 from protocol.frames import Controlword, DriveState, Function
 from protocol.image import HEADER_SIZE, ImageHeader, parse_header
 from protocol.uds import Did, Routine, SegmentSpec, encode_segments
 
-logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
 # udsoncan and can-isotp log every timeout and failure they raise; the raised error is what the
 # user sees (one line, DriveError), so their log records would only repeat it
 for _name in ("UdsClient", "isotp", "Connection"):
@@ -76,58 +73,18 @@ def open_bus(args: argparse.Namespace) -> can.BusABC:
         kwargs["bitrate"] = args.bitrate
     described = ", ".join(f"{key}={value}" for key, value in kwargs.items()) or "defaults"
     try:
+        config = can.util.load_config(config=kwargs)
+        if config.get("interface") == "socketcand":
+            # fcpid's client in place of python-can's, whose closed connection spins unseen
+            config = {key: value for key, value in config.items() if key != "interface"}
+            return SocketcandBus(**config)
         bus = can.Bus(**kwargs)
     except (can.CanError, OSError) as exc:  # no such interface, server, device or channel
         raise RuntimeError(f"cannot open the CAN bus ({described}): {exc}") from exc
     except (TypeError, ValueError) as exc:  # a misspelt or missing --bus-kwargs key, a bad value
         raise ValueError(f"cannot open the CAN bus ({described}): {exc} (check -i/-c/-b and "
                          "--bus-kwargs)") from None
-    if type(bus) is SocketCanDaemonBus:
-        bus.__class__ = WatchedSocketcandBus  # python-can built it; this adds what it lacks
     return bus
-
-
-class WatchedSocketcandBus(SocketCanDaemonBus):
-    """python-can's socketcand client, which reads a connection the server closed as "no
-    frame" for ever (and spins on it), and raises OSError from a send into it. This one
-    raises :class:`can.CanOperationError` on both, once, and is silent after: python-can's
-    notifier hands the error to its listeners (:class:`BusLink`)."""
-
-    closed_by_server: str | None = None
-
-    def _socket(self) -> socket.socket | None:
-        return getattr(self, "_SocketCanDaemonBus__socket", None)
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        if self.closed_by_server is not None:
-            time.sleep(timeout or 0.0)
-            return None, False
-        sock = self._socket()
-        buffered = getattr(self, "_SocketCanDaemonBus__message_buffer", None)
-        if sock is not None and not buffered:
-            try:
-                readable, _, _ = select.select([sock], [], [], timeout)
-                closed = bool(readable) and sock.recv(1, socket.MSG_PEEK) == b""
-            except OSError as exc:
-                closed, timeout = True, 0.0
-                self.closed_by_server = f"socketcand connection failed: {exc}"
-            if closed:
-                self.closed_by_server = (self.closed_by_server
-                                         or "the socketcand server closed the connection")
-                raise can.CanOperationError(self.closed_by_server)
-            if not readable:
-                return None, False
-            timeout = 0.0
-        return super()._recv_internal(timeout)
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if self.closed_by_server is not None:
-            raise can.CanOperationError(self.closed_by_server)
-        try:
-            super().send(msg, timeout)
-        except OSError as exc:
-            self.closed_by_server = f"socketcand connection lost: {exc}"
-            raise can.CanOperationError(self.closed_by_server) from None
 
 
 class BusLinkError(RuntimeError):

@@ -1,0 +1,221 @@
+"""A socketcand client (rawmode) as a python-can bus, registered as the interface
+``fcpid-socketcand`` (pyproject's ``can.interface`` entry point); :func:`host.client.open_bus`
+uses it for ``-i socketcand``.
+
+python-can's own client reads a connection the server closed as "no frame" for ever (and
+spins on it), raises OSError from a send into it, and reads the handshake's replies with one
+``recv`` each, so frames right behind an ``< ok >`` corrupt it. This one reads lines: every
+reply is one ``< ... >`` however the bytes arrive, a closed connection raises
+:class:`can.CanOperationError` once (python-can's notifier hands it to its listeners) and the
+bus is silent after, and every line from the server is treated as hostile input: a line that
+is not a frame is skipped, never an exception in the receive thread.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import select
+import socket
+import time
+from collections import deque
+from typing import Any
+
+import can
+
+log = logging.getLogger(__name__)
+
+MAX_LINE_CHARS = 256
+"""The longest ``< ... >`` line kept while its ``>`` is awaited: a classic frame line is at most
+about 60 characters; anything longer is garbage, dropped up to the next ``<``."""
+RECV_BYTES = 65536
+"""One ``recv``: the server batches up to 256 lines in one write."""
+CONNECT_TIMEOUT_S = 10.0
+"""How long the connection and the handshake may take (python-can's client waits as long)."""
+
+
+IGNORED_OPTIONS = frozenset({"bitrate", "data_bitrate", "fd", "receive_own_messages"})
+"""python-can's generic bus options, which a TCP link to a server has no use for."""
+
+
+class SocketcandError(can.CanInitializationError):
+    """The server refused the handshake, or answered it with something else."""
+
+
+def parse_frame_line(line: str) -> can.Message | None:
+    """A rawmode ``< frame ID SECONDS DATAHEX >`` line -> a received message (an 8-digit ID is
+    extended, 3 digits standard), or None for any other line or a malformed one."""
+    parts = line[1:-1].split()
+    if len(parts) not in (3, 4) or parts[0] != "frame":
+        return None
+    ident, stamp = parts[1], parts[2]
+    data = parts[3] if len(parts) == 4 else ""
+    if len(ident) not in (3, 8) or len(data) % 2 or len(data) > 16:
+        return None
+    try:
+        arbitration_id = int(ident, 16)
+        timestamp = float(stamp)
+        payload = bytes.fromhex(data)
+    except ValueError:
+        return None
+    if not math.isfinite(timestamp):
+        return None
+    extended = len(ident) == 8
+    if arbitration_id > (0x1FFFFFFF if extended else 0x7FF):
+        return None
+    return can.Message(timestamp=timestamp, arbitration_id=arbitration_id, data=payload,
+                       is_extended_id=extended, is_rx=True)
+
+
+def send_line(msg: can.Message) -> str:
+    """The rawmode ``< send ID LEN B0 B1 ... >`` line of ``msg`` (classic CAN)."""
+    ident = (f"{msg.arbitration_id & 0x1FFFFFFF:08X}" if msg.is_extended_id
+             else f"{msg.arbitration_id & 0x7FF:03X}")
+    data = bytes(msg.data[:msg.dlc])
+    return f"< send {ident} {len(data):X} {' '.join(f'{b:02X}' for b in data)} >".replace(
+        "  >", " >")
+
+
+class LineReader:
+    """Splits the server's byte stream into ``< ... >`` lines, whatever the chunks."""
+
+    def __init__(self) -> None:
+        self.pending = ""
+        self.dropped = 0
+        """Characters dropped as garbage (outside any line, or a line too long)."""
+
+    def feed(self, chunk: bytes) -> list[str]:
+        """The complete lines in ``chunk`` and what came before it."""
+        text = self.pending + chunk.decode("ascii", errors="replace")
+        lines: list[str] = []
+        while True:
+            start = text.find("<")
+            if start < 0:
+                self.dropped += len(text)
+                text = ""
+                break
+            self.dropped += start
+            end = text.find(">", start)
+            if end < 0:
+                text = text[start:]
+                if len(text) > MAX_LINE_CHARS:
+                    restart = text.find("<", 1)
+                    self.dropped += len(text) if restart < 0 else restart
+                    text = "" if restart < 0 else text[restart:]
+                    continue
+                break
+            line = text[start:end + 1]
+            if "<" in line[1:]:  # an unfinished line cut short by the next one
+                restart = line.find("<", 1)
+                self.dropped += restart
+                text = text[start + restart:]
+                continue
+            lines.append(line)
+            text = text[end + 1:]
+        self.pending = text
+        return lines
+
+
+class SocketcandBus(can.BusABC):
+    """A bus on ``channel`` of the socketcand server at ``host``:``port``, in rawmode.
+
+    ``tcp_tune``: also acknowledge at once (TCP_QUICKACK, Linux); TCP_NODELAY is always set,
+    since every frame is a small write that must not wait for the previous one's ACK."""
+
+    def __init__(self, channel: str, host: str, port: int, tcp_tune: bool = False,
+                 can_filters: can.typechecking.CanFilters | None = None,
+                 connect_timeout_s: float = CONNECT_TIMEOUT_S, **kwargs: Any) -> None:
+        unknown = sorted(set(kwargs) - IGNORED_OPTIONS)
+        if unknown:  # a misspelt option must not pass for a default
+            raise TypeError(f"socketcand takes no option {', '.join(map(repr, unknown))} "
+                            "(it takes channel, host, port, tcp_tune, connect_timeout_s)")
+        self.channel = channel
+        self.channel_info = f"socketcand on {channel}@{host}:{port}"
+        self.closed_by_server: str | None = None
+        self._quickack = tcp_tune and hasattr(socket, "TCP_QUICKACK")
+        self._reader = LineReader()
+        self._frames: deque[can.Message] = deque()
+        try:
+            self._socket = socket.create_connection((host, int(port)),
+                                                    timeout=connect_timeout_s)
+        except OSError as exc:
+            raise can.CanInitializationError(
+                f"cannot connect to the socketcand server at {host}:{port}: {exc}") from exc
+        try:
+            self._socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            deadline = time.monotonic() + connect_timeout_s
+            self._expect("< hi >", deadline)
+            self._send_text(f"< open {channel} >")
+            self._expect("< ok >", deadline)
+            self._send_text("< rawmode >")
+            self._expect("< ok >", deadline)
+            self._socket.settimeout(None)
+        except BaseException:
+            self._socket.close()
+            raise
+        super().__init__(channel=channel, can_filters=can_filters)
+
+    def _expect(self, reply: str, deadline: float) -> None:
+        while True:
+            for line in self._lines(max(0.0, deadline - time.monotonic())):
+                if line == reply:
+                    return
+                if line.startswith("< frame "):
+                    continue  # frames may start before the reply to rawmode is read
+                raise SocketcandError(f"socketcand: expected {reply!r}, the server sent "
+                                      f"{line[:80]!r}")
+            if time.monotonic() >= deadline:
+                raise SocketcandError(f"socketcand: no {reply!r} from the server in time")
+
+    def _lines(self, timeout: float) -> list[str]:
+        """The lines that arrive within ``timeout`` (one read); the connection's end raises."""
+        readable, _, _ = select.select([self._socket], [], [], timeout)
+        if not readable:
+            return []
+        chunk = self._socket.recv(RECV_BYTES)
+        if not chunk:
+            raise ConnectionResetError("the socketcand server closed the connection")
+        if self._quickack:
+            self._socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_QUICKACK, 1)
+        lines = self._reader.feed(chunk)
+        for line in lines:
+            frame = parse_frame_line(line) if line.startswith("< frame ") else None
+            if frame is not None:  # anything else after the handshake is skipped
+                frame.channel = self.channel
+                self._frames.append(frame)
+        return lines
+
+    def _send_text(self, text: str) -> None:
+        self._socket.sendall(text.encode("ascii"))
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._frames:
+            return self._frames.popleft(), False
+        if self.closed_by_server is not None:
+            time.sleep(timeout or 0.0)
+            return None, False
+        try:
+            self._lines(timeout)  # type: ignore[arg-type]  # None: wait for data
+        except (OSError, ValueError) as exc:  # ValueError: the socket was closed under us
+            self.closed_by_server = (
+                str(exc) if isinstance(exc, ConnectionResetError) and not exc.errno
+                else f"socketcand connection failed: {exc}")
+            raise can.CanOperationError(self.closed_by_server) from None
+        return (self._frames.popleft(), False) if self._frames else (None, False)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send ``msg`` (``timeout`` is not used: the write goes to the kernel's buffer)."""
+        if self.closed_by_server is not None:
+            raise can.CanOperationError(self.closed_by_server)
+        try:
+            self._send_text(send_line(msg))
+        except OSError as exc:
+            self.closed_by_server = f"socketcand connection lost: {exc}"
+            raise can.CanOperationError(self.closed_by_server) from None
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        try:
+            self._socket.close()
+        except OSError:
+            pass
