@@ -1,6 +1,6 @@
 """Metrics of the paper's three experiments, computed from recorded series (pure numpy).
 
-Definitions (issue 7; the experiments and their figures are the paper's §5):
+Definitions (the experiments and their figures are the paper's §5):
 
 * Square wave (Exp. 1): for every half-period after the first full period, the steady-state
   error is max |w - r| over the second half of that half-period; the response time runs from the

@@ -100,7 +100,7 @@ SCHEDULES = (
              (fr.SYNC, fr.SENSOR, fr.ACTUATOR, *INVESTIGATED, fr.RIG_TRUTH), 0, 1),
     Schedule("one axis, one bus, during identification (A+B+D every period: the encoder)",
              (fr.SYNC, fr.SENSOR, fr.ACTUATOR, *INVESTIGATED, fr.TELEMETRY_D), 0, 1),
-    Schedule("one axis, one bus, every frame every period (the schedule before issue 15)",
+    Schedule("one axis, one bus, every frame every period (no heartbeat phases)",
              (fr.SYNC, fr.SENSOR, fr.ACTUATOR, *fr.TELEMETRY_FRAMES), 0, 1),
 )
 """The configurations SPEC.md states (the default heartbeat phases keep at most one frame of

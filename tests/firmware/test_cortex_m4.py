@@ -24,7 +24,7 @@ from tools.gen_vectors import DEFAULT_OUT
 VECTOR_FILES = sorted(DEFAULT_OUT.glob("*.csv"))
 N_IN = len(INPUT_COLUMNS)
 BUDGET_INSTRUCTIONS = 3000
-"""Issue 16: a tick within 2 % of a 1 ms period at 168 MHz, even at 1.5 cycles an instruction."""
+"""The budget: a tick within 2 % of a 1 ms period at 168 MHz, even at 1.5 cycles an instruction."""
 
 
 @pytest.mark.parametrize("path", VECTOR_FILES, ids=lambda p: p.stem)

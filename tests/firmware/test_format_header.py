@@ -65,7 +65,7 @@ def test_header_carries_the_observer_section() -> None:
 
 
 def test_a_new_params_field_is_a_regeneration(monkeypatch) -> None:
-    """What issue 14 did with presliding_k_q23: a field appended to the PARAMS struct appears
+    """A field appended to the PARAMS struct appears
     in the C struct, its offset macro and its decoder without a hand edit."""
     from construct import Int32sl, Struct
 

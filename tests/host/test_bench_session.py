@@ -45,9 +45,8 @@ def _read(port: int, out: Path) -> dict:
 def test_services_telemetry_and_a_flash_against_a_running_real_time_drive(
         tmp_path: Path, reference_params: ControllerParams) -> None:
     """Every service answers a host that joins a drive already running in real time with a
-    monitor attached (services timed out there: issue 15, failure 1); telemetry records at
-    full rate; the flash ends confirmed, and a new emulator from the same flash file, in real
-    time again, boots the new image (failure 2)."""
+    monitor attached; telemetry records at full rate; the flash ends confirmed, and a new
+    emulator from the same flash file, in real time again, boots the new image."""
     flash_file = tmp_path / "drive.flash"
     new = build_controller_image(replace(reference_params, kp=6.5))
     keys, image = _signed_image(tmp_path, new)
@@ -90,8 +89,8 @@ def test_a_drive_that_dies_mid_flash_is_one_line_of_error(tmp_path: Path, capsys
                                                           reference_params: ControllerParams
                                                           ) -> None:
     """The emulator is killed while the image is being downloaded: the host says it lost the
-    bus and how far it got (it used to raise isotp's BlockingSendFailure with a traceback,
-    or wait out its timeout on a closed connection)."""
+    bus and how far it got (not isotp's BlockingSendFailure with a traceback, nor a wait for
+    its timeout on a closed connection)."""
     import host.flash
 
     real_flash = host.flash.flash_image

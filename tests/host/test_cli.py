@@ -277,7 +277,7 @@ def test_monitor_counts_and_shows_values_the_protocol_lacks(tmp_path: Path, caps
     assert "0x1234" in shown and "unknown HEARTBEAT.state values" in shown
 
 
-# -- "Measured failures" 6 of issue 15: each a clear one-line error or correct output ---------
+# -- bad input to the CLI: each a clear one-line error or correct output ---------------------
 def test_a_lut_of_one_point_is_a_usage_error(tmp_path: Path, capsys) -> None:
     target = tmp_path / "x.fcpimg"
     assert main(["image", "build", "--params", str(REFERENCE_PARAMS), "-o", str(target),
