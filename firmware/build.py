@@ -28,7 +28,6 @@ from pathlib import Path
 
 FIRMWARE_DIR = Path(__file__).resolve().parent
 INCLUDE_DIR = FIRMWARE_DIR / "include"
-SOURCE_DIR = FIRMWARE_DIR / "src"
 M4_DIR = FIRMWARE_DIR / "cortex_m4"
 
 CORE_SOURCES = ("src/fcpid_tick.c", "src/fcpid_image.c")

@@ -89,13 +89,6 @@ class Trace:
     def __len__(self) -> int:
         return len(self.columns["t_s"])
 
-    def save_csv(self, path: str) -> None:
-        """Write every column as CSV with a header row."""
-        names = list(self.columns)
-        data = np.column_stack([self.columns[n] for n in names])
-        np.savetxt(path, data, delimiter=",", header=",".join(names), comments="",
-                   fmt="%.10g")
-
 
 @dataclass
 class CoSimulation:

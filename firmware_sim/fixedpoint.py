@@ -136,6 +136,3 @@ def isqrt_u64(x: int) -> int:
     return math.isqrt(x)
 
 
-def div_trunc_u(num: int, den: int) -> int:
-    """Unsigned 64-bit division, truncating (num >= 0, den > 0), as C's ``/`` on uint64_t."""
-    return num // den

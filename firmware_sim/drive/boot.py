@@ -27,6 +27,7 @@ the exact bytes that were verified.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, replace
 
 from firmware_sim.flash import (
@@ -47,6 +48,8 @@ from firmware_sim.flash import (
 )
 from protocol.image import ControllerImage, ImageError, parse_image
 
+log = logging.getLogger(__name__)
+
 
 class NoBootableImage(RuntimeError):  # noqa: N818
     """Neither slot holds a verified, valid image for this drive."""
@@ -57,7 +60,6 @@ class BootResult:
     image: ControllerImage
     slot: int
     trial: bool
-    note: str
 
 
 @dataclass(frozen=True)
@@ -117,16 +119,17 @@ def boot(flash: Flash, identity: tuple[int, int], allow_lower_counter: bool = Fa
             raise NoBootableImage("the flash holds an older fcpid's boot record, without "
                                   "verified digests: nothing in it may boot")
         raise NoBootableImage("no boot record: the flash holds no verified image")
-    slot, trial, note = record.active_slot, record.state == TRIAL, ""
+    slot, trial = record.active_slot, record.state == TRIAL
     if trial:
         if record.trial_boots >= MAX_TRIAL_BOOTS:
             forgotten = record.with_digest(slot, NO_DIGEST)
-            slot, trial = record.previous_slot, False
+            trial_slot, slot, trial = slot, record.previous_slot, False
             record = replace(record, sequence=record.sequence + 1, active_slot=slot,
                              state=CONFIRMED, trial_boots=0, previous_slot=slot,
                              digests=forgotten)
             write_boot_record(flash, record)
-            note = "trial image never confirmed: rolled back"
+            log.warning("slot %d's trial image was never confirmed: rolled back to slot %d",
+                        trial_slot, slot)
         else:
             record = replace(record, sequence=record.sequence + 1,
                              trial_boots=record.trial_boots + 1)
@@ -141,8 +144,9 @@ def boot(flash: Flash, identity: tuple[int, int], allow_lower_counter: bool = Fa
                                          active_slot=other, state=CONFIRMED, trial_boots=0,
                                          previous_slot=other,
                                          digests=record.with_digest(slot, NO_DIGEST)))
-        return BootResult(fallback, other, False, f"{image}: booted slot {other}")
-    return BootResult(image, slot, trial, note)
+        log.warning("%s: booted slot %d", image, other)
+        return BootResult(fallback, other, False)
+    return BootResult(image, slot, trial)
 
 
 def confirm(flash: Flash, security_counter: int, allow_lower_counter: bool = False) -> None:

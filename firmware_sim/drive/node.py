@@ -125,7 +125,6 @@ class DriveNode:
             write_provisioning(flash, config.provisioning)
         self.trial = False
         self.boot_slot = 0
-        self.boot_note = ""
         self.boot_tick = 0
         if flash is not None:
             if image is not None and read_boot_record(flash)[0] is None:
@@ -148,7 +147,7 @@ class DriveNode:
         self.provisioning = read_provisioning(self.flash)
         result = boot(self.flash, self.identity, self._lower_counters_allowed())
         self.load_image(result.image)
-        self.trial, self.boot_slot, self.boot_note = result.trial, result.slot, result.note
+        self.trial, self.boot_slot = result.trial, result.slot
         self.boot_tick = self.counters.ticks
 
     def _lower_counters_allowed(self) -> bool:
@@ -183,7 +182,6 @@ class DriveNode:
         self.sync_tick = 0
         self.sensor_pending = False
         self.sensor_misses = 0
-        self.encoder_last: int | None = None
         self.telemetry_divider = self.config.telemetry_divider
         self.telemetry_mask = self.config.telemetry_mask
         self._telemetry_phase = fr.telemetry_phase(self.node_id, self.telemetry_divider)
@@ -455,6 +453,3 @@ class DriveNode:
     def _send_isotp(self, data: bytes) -> None:
         self.transmit(self.ids[Function.SERVICE_RESPONSE], data, 0)
 
-    @property
-    def sequencer_state(self) -> SequencerState:
-        return self.sequencer.state

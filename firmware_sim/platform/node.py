@@ -63,7 +63,6 @@ class PlatformNode:
         self.actuator_ids = {fr.can_id(Function.ACTUATOR, n): n for n in node_ids}
         self.rig_ids = {fr.can_id(Function.RIG_CONTROL, n): n for n in node_ids}
         self.truth_ids = {n: fr.can_id(Function.RIG_TRUTH, n) for n in node_ids}
-        self.accepted_ids = frozenset(self.actuator_ids) | frozenset(self.rig_ids)
         self.pending_restart: dict[int, RigRestart] = {}
         self.truth_enabled: set[int] = set()
         self.truth_pending: dict[int, bytes] = {}
