@@ -3,7 +3,7 @@ client that speaks the services with udsoncan over can-isotp.
 
 :func:`open_bus` reads the bus options, named as python-can's own tools name them
 (``-i/--interface``, ``-c/--channel``, ``-b/--bitrate``, ``--bus-kwargs KEY=VALUE ...``; the
-CLI adds them with :func:`host.cli.common.add_bus_options`), and otherwise python-can's
+CLI adds them with :func:`workbench.cli.common.add_bus_options`), and otherwise python-can's
 configuration file and ``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_BITRATE``.
 """
 

@@ -136,7 +136,7 @@ exactly those ticks (tick counters), with the encoder reading each tick used (te
    relative to the base, the gyro the inertial rate.
    The observer models at most 2 samples of delay: a longer one is reported as measured,
    and its params get 2 samples with the rest folded into the lag (tau + (D - 2)·T, the
-   same shift at low frequency), with a warning (:mod:`host.identify_report`).
+   same shift at low frequency), with a warning (:mod:`workbench.identify_report`).
 """
 
 from __future__ import annotations
@@ -284,7 +284,7 @@ def limited_speed_q31(scalings: Scalings, options: IdentifyOptions, speed: float
 
 class SequenceRunner(Protocol):
     """What the tests run on: a drive over the bus (:class:`BusSequenceRunner` with the encoder
-    column) or the co-simulation (:class:`host.cosim_runner.CosimSequenceRunner`)."""
+    column) or the co-simulation (:class:`workbench.cosim_runner.CosimSequenceRunner`)."""
 
     sim_ticks: int
 
@@ -1561,7 +1561,7 @@ def identify(client: DriveClient, options: IdentifyOptions | None = None,
              rig: Rig | None = None) -> dict[str, Any]:
     """The whole identification on a drive; returns the JSON-ready result (SI units,
     magnitudes). With ``rig`` (the emulator) every test starts from a restarted axis:
-    reproducible. The co-simulation's is :func:`host.cosim_runner.identify_on_cosim`."""
+    reproducible. The co-simulation's is :func:`workbench.cosim_runner.identify_on_cosim`."""
     ident = Identifier.on_drive(client, options or IdentifyOptions(), progress, rig)
     client.enable()
     try:

@@ -3,7 +3,7 @@
 :class:`BusSequenceRunner` runs it on the drive's sequencer over CAN (embedded emulator,
 ``fcpid sim`` or a real drive). Telemetry comes from the drive's frames; the true inertial
 angle from the emulator's RIG_TRUTH frames when a :class:`Rig` is present. For calibration
-and batch studies (``fcpid campaign``), :mod:`host.cosim_runner` gives the same
+and batch studies (``fcpid campaign``), :mod:`workbench.cosim_runner` gives the same
 :class:`RunTrace` from the lockstep co-simulation (one of the host modules that may start
 an emulator: docs/architecture.md §2).
 

@@ -12,9 +12,8 @@ Both controllers (PID and FCPID) share these gains.
 The method needs only a way to run a speed programme with a given image and see the measured
 speed, tick by tick (:class:`Trials`): :func:`critical_proportioning` runs it on any. On a
 drive that is its sequencer over the bus (:mod:`host.tune`, ``fcpid tune``); in process it is
-the lockstep co-simulation of the image and the platform (:class:`CoSimTrials`,
-:func:`ziegler_nichols`), which starts an emulator of its own and is what the bus tuning is
-checked against.
+the lockstep co-simulation of the image and the platform (:mod:`workbench.cosim_tuning`),
+which starts an emulator of its own and is what the bus tuning is checked against.
 """
 
 from __future__ import annotations
@@ -22,7 +21,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Protocol
+from typing import Protocol
 
 import numpy as np
 
@@ -32,9 +31,6 @@ from protocol.image import FeatureFlag
 from protocol.modes import ControlMode
 from protocol.scaling import Scalings
 from protocol.uds import SegmentSpec
-
-if TYPE_CHECKING:
-    from firmware_sim.platform.config import PlatformConfig
 
 SLIDING_SPEED_RAD_S = 0.3
 SPEED_BUMP_RAD_S = 0.03
@@ -94,7 +90,8 @@ def _period(deviation: np.ndarray, period_s: float) -> float:
     return float(np.mean(np.diff(crossings))) * period_s
 
 
-def _scalings(params: ControllerParams) -> Scalings:
+def params_scalings(params: ControllerParams) -> Scalings:
+    """The scalings of the image ``params`` build."""
     return build_controller_image(params).header.scalings
 
 
@@ -140,7 +137,7 @@ BISECTION_STEPS = 14
 interval: 14 pin it far below the 4 % the growth threshold itself allows)."""
 
 
-def _bisect_ultimate(response: Callable[[float], np.ndarray], lo: float, hi: float,
+def bisect_ultimate(response: Callable[[float], np.ndarray], lo: float, hi: float,
                      period_s: float, ceiling: float,
                      iterations: int = BISECTION_STEPS) -> UltimateGain:
     """Geometric bisection of the gain at which the oscillation neither grows nor decays.
@@ -169,8 +166,8 @@ def speed_ultimate_on(trials: Trials, params: ControllerParams,
                       iterations: int = BISECTION_STEPS) -> UltimateGain:
     """K_u in N·m/(rad/s) and T_u of the P-only speed loop that ``trials`` runs."""
     ceiling = 250.0 / params.speed_fs_rad_s * params.torque_fs_nm  # Q8.23 range
-    scalings = _scalings(params)
-    return _bisect_ultimate(
+    scalings = params_scalings(params)
+    return bisect_ultimate(
         lambda kp: deviation_after(trials.run(p_only(params, kp), bump_segments(scalings, kp))),
         0.5, 1.0, params.period_s, ceiling, iterations)
 
@@ -179,7 +176,7 @@ def bandwidth_on(trials: Trials, params: ControllerParams) -> float:
     """Bandwidth (Hz) of the tuned PID speed loop (first-order fit: 63 % rise of a small step
     while sliding), the G_q model of Fig. 1b. Identified on the PID baseline, never on FCPID."""
     w = trials.run(params.with_features(FeatureFlag.pid_baseline()),
-                   step_segments(_scalings(params)))
+                   step_segments(params_scalings(params)))
     before = float(np.mean(w[SETTLE_TICKS - 100:SETTLE_TICKS]))
     after = float(np.mean(w[-100:]))
     if abs(after - before) < 0.5 * SPEED_BUMP_RAD_S:
@@ -247,80 +244,3 @@ def critical_proportioning(trials: Trials, params: ControllerParams,
     tuned = replace(tuned, loop_bandwidth_hz=bandwidth)
     tuned = replace(tuned, kpos=cascade_kpos(params, bandwidth))
     return TuningResult(speed, UltimateGain(math.nan, math.nan), bandwidth, tuned)
-
-
-# -- in process: the lockstep co-simulation --------------------------------------------------
-class CoSimTrials:
-    """Trials on the image and ``platform`` in lockstep (an emulator of its own, fresh and at
-    rest for every trial)."""
-
-    def __init__(self, platform: PlatformConfig) -> None:
-        self.platform = platform
-
-    def run(self, params: ControllerParams, segments: list[SegmentSpec]) -> np.ndarray:
-        from firmware_sim.cosim import CoSimulation
-
-        references = [(s.mode, s.start) for s in segments for _ in range(s.duration_ticks)]
-        trace = CoSimulation(build_controller_image(params), self.platform).run(
-            len(references), lambda n: (*references[n], 0))
-        return trace["gyro_rad_s"]
-
-
-def _speed_loop_response(params: ControllerParams, platform: PlatformConfig,
-                         kp: float) -> np.ndarray:
-    """Speed deviation after a one-tick reference bump, P-only loop sliding at 0.3 rad/s."""
-    trials = CoSimTrials(platform)
-    return deviation_after(trials.run(p_only(params, kp), bump_segments(_scalings(params), kp)))
-
-
-def _position_loop_response(params: ControllerParams, platform: PlatformConfig,
-                            kpos: float) -> np.ndarray:
-    """Position error after a small target step, P-only position loop around the speed loop."""
-    from firmware_sim.cosim import CoSimulation
-
-    trial = replace(params.with_features(FeatureFlag(0)), kpos=kpos)
-    image = build_controller_image(trial)
-    s = image.header.scalings
-    v = s.speed_to_q31(SLIDING_SPEED_RAD_S)
-    step = s.angle_to_units(POSITION_STEP_RAD)
-    sim = CoSimulation(image, platform)
-    mode = int(ControlMode.POSITION)
-    trace = sim.run(SETTLE_TICKS + LATE_WINDOW[1], lambda n: (
-        mode, v, v * n + (step if n >= SETTLE_TICKS else 0)))
-    target = s.speed_from_q31(v) * trace["t_s"] + np.where(
-        np.arange(len(trace)) >= SETTLE_TICKS, s.angle_from_units(step), 0.0)
-    err = (trace["inertial_angle_rad"] - target)[SETTLE_TICKS:]
-    return err - float(np.mean(err[-50:]))
-
-
-def speed_loop_ultimate(params: ControllerParams, platform: PlatformConfig) -> UltimateGain:
-    """K_u in N·m/(rad/s) and T_u of the P-only speed loop on ``platform`` (in process)."""
-    return speed_ultimate_on(CoSimTrials(platform), params)
-
-
-def position_loop_ultimate(params: ControllerParams, platform: PlatformConfig) -> UltimateGain:
-    """K_u in 1/s and T_u of the P-only position loop around the tuned speed loop."""
-    ceiling = 0.5 / params.period_s  # kpos·T must stay well inside Q0.31
-    return _bisect_ultimate(lambda k: _position_loop_response(params, platform, k),
-                            1.0, 20.0, params.period_s, ceiling)
-
-
-def closed_loop_bandwidth_hz(params: ControllerParams, platform: PlatformConfig) -> float:
-    """:func:`bandwidth_on` in process."""
-    return bandwidth_on(CoSimTrials(platform), params)
-
-
-def ziegler_nichols(params: ControllerParams, platform: PlatformConfig,
-                    rule: str = DEFAULT_RULE, position_rule: str = "cascade") -> TuningResult:
-    """:func:`critical_proportioning` in process, on ``platform`` with its base still.
-
-    ``position_rule``: "cascade" sets kpos = 2π·f_speed/5 from the identified speed-loop
-    bandwidth; "zn" uses the ZN P rule (0.5·K_u) on the outer loop.
-    """
-    still = platform.with_base("none")
-    result = critical_proportioning(CoSimTrials(still), params, rule)
-    if position_rule != "zn":
-        return result
-    position = position_loop_ultimate(result.params, still)
-    return replace(result, position=position,
-                   params=replace(result.params, kpos=0.5 * position.gain))

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from host.cli import build_parser
 from tools.readme_sections import ROOT, SECTIONS, Section, section_problem
+from workbench.cli import build_parser
 
 README = ROOT / "README.md"
 DOCS = [*sorted((ROOT / "docs").glob("*.md")), README, ROOT / "CHANGELOG.md",
@@ -115,7 +115,7 @@ def test_the_readme_runnable_blocks_run_as_shown(tmp_path: Path) -> None:
     env = {**os.environ, "COLUMNS": "100"}
     for command in runnable:
         for argv in fcpid_invocations(command):
-            done = subprocess.run([sys.executable, "-m", "host.cli", *argv], cwd=tmp_path,
+            done = subprocess.run([sys.executable, "-m", "workbench.cli", *argv], cwd=tmp_path,
                                   env=env, capture_output=True, text=True, timeout=120)
             assert done.returncode == 0, f"`{command}`: {done.stderr[-2000:]}"
     assert (tmp_path / "signed.fcpimg").stat().st_size > (tmp_path / "table1.fcpimg").stat().st_size

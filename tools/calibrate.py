@@ -45,7 +45,6 @@ from firmware_sim.platform.config import (  # noqa: E402
     load_platform,
     platform_from_mapping,
 )
-from host.cosim_runner import CosimSequenceRunner  # noqa: E402
 from host.design import m_dyna_slope  # noqa: E402
 from host.experiments import (  # noqa: E402
     RAMP_SEARCH_DEG_S,
@@ -61,15 +60,17 @@ from host.identify import (  # noqa: E402
     constant_speed_sweep,
     fit_direction,
 )
-from host.identify_report import friction_truth  # noqa: E402
 from host.image_builder import build_controller_image  # noqa: E402
 from host.jsonio import json_safe  # noqa: E402
 from host.metrics import ARCSEC, RESPONSE_BAND_RAD_S, SMOOTH_LIMIT_RAD  # noqa: E402
 from host.params import REFERENCE_PARAMS, load_params  # noqa: E402
-from host.tuning import DEFAULT_RULE, ziegler_nichols  # noqa: E402
+from host.tuning import DEFAULT_RULE  # noqa: E402
 from protocol.image import FeatureFlag, FrictionParams  # noqa: E402
 from protocol.tomlschema import ConfigError  # noqa: E402
 from protocol.uds import SegmentSpec  # noqa: E402
+from workbench.cosim_runner import CosimSequenceRunner  # noqa: E402
+from workbench.cosim_tuning import ziegler_nichols  # noqa: E402
+from workbench.identify_report import friction_truth  # noqa: E402
 
 PAPER_PID = {"lowest_smooth_speed_deg_s": 0.0328, "isolation_db": -38.1}
 PAPER_FCPID = {"steady_state_error_deg_s": 0.05, "response_time_ms": 15.0,

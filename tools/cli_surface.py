@@ -158,7 +158,7 @@ def parse_help_document(text: str) -> dict[str, str]:
 
 
 def live_parser() -> argparse.ArgumentParser:
-    from host.cli import build_parser
+    from workbench.cli import build_parser
 
     return build_parser()
 

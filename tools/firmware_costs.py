@@ -21,9 +21,9 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from host.replay import read_inputs, replay  # noqa: E402
 from protocol.image import ControllerImage, FeatureFlag, parse_image  # noqa: E402
 from tools.gen_vectors import DEFAULT_OUT  # noqa: E402
+from workbench.replay import read_inputs, replay  # noqa: E402
 
 IMAGES = ("fcpid", "pid", "tight", "presliding", "presliding_tight", "observer",
           "observer_zoh", "observer_extreme")

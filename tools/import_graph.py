@@ -10,7 +10,7 @@ of a parent package's ``__init__`` is not an arrow. Imports made by name at run 
 (``importlib.import_module``) are invisible here: ``firmware_sim.engines`` loads the C engines
 that way, as plugins.
 
-The layer rule (docs/architecture.md §2) is :data:`ALLOWED` with :data:`EMULATOR_STARTERS`.
+The layer rule (docs/architecture.md §2) is :data:`ALLOWED`.
 
     python -m tools.import_graph          # cycles and layer violations, exit 1 if any
 """
@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("protocol", "firmware_sim", "host", "firmware", "tools")
+PACKAGES = ("protocol", "firmware_sim", "host", "workbench", "firmware", "tools")
 """The packages pyproject installs, and the developers' tools."""
 
 ALLOWED: Mapping[str, frozenset[str]] = {
@@ -33,31 +33,13 @@ ALLOWED: Mapping[str, frozenset[str]] = {
     "firmware_sim": frozenset({"protocol"}),
     "firmware": frozenset({"protocol", "firmware_sim"}),
     "host": frozenset({"protocol"}),
+    "workbench": frozenset({"protocol", "firmware_sim", "firmware", "host"}),
 }
-"""Which other packages a package may import (its own is always allowed). ``firmware`` (the C
-port's Python side) wraps its tick as a drop-in for ``firmware_sim.controller``. ``tools`` may
-import anything and is not listed."""
-
-EMULATOR_STARTERS: Mapping[str, frozenset[str]] = {
-    # the CLI starts the emulator (fcpid sim, demo, platform check) and selects the engine
-    "host.cli": frozenset({"firmware_sim"}),
-    "host.embedded": frozenset({"firmware_sim"}),  # an emulator on an in-process bus
-    "host.simulate": frozenset({"firmware_sim"}),  # fcpid sim's drive and platform nodes
-    "host.demo": frozenset({"firmware_sim"}),  # fcpid demo: a drive on flash, a platform
-    "host.platform_check": frozenset({"firmware_sim"}),  # runs the platform file's plant
-    "host.cosim_runner": frozenset({"firmware_sim"}),  # the co-simulation behind the sequencer
-    "host.tuning": frozenset({"firmware_sim"}),  # the ultimate-gain search on a co-simulation
-    "host.campaign": frozenset({"firmware_sim"}),  # each run's platform file, then an emulator
-    "host.identify_report": frozenset({"firmware_sim"}),  # the platform file's friction truth
-    "host.bench": frozenset({"firmware_sim", "firmware"}),  # times every engine and the nodes
-    "host.replay": frozenset({"firmware_sim"}),  # conformance vectors through a chosen engine
-    "host.inspect": frozenset({"firmware_sim"}),  # an image's LUTs through the reference tick
-    "host.study": frozenset({"firmware_sim"}),  # lab_on_emulator: the platform it starts
-}
-"""The host modules that may import ``firmware_sim`` (and what else beyond ``protocol``):
-those that start an embedded emulator or run the image's tick in-process. A key names a
-module or a package (``host.cli`` covers ``host/cli.py`` and every module of ``host/cli/``).
-Everything else the host does goes through the drive's services and telemetry."""
+"""Which other packages a package may import (its own is always allowed), with no exception
+for any module. ``firmware`` (the C port's Python side) wraps its tick as a drop-in for
+``firmware_sim.controller``; ``host`` reaches a drive only through ``protocol``;
+``workbench`` (the CLI and whatever runs the emulator or the tick in this process) sits on
+them all. ``tools`` may import anything and is not listed."""
 
 
 @dataclass(frozen=True)
@@ -244,25 +226,19 @@ def format_cycle(cycle: list[Arrow]) -> str:
     return names + "".join(f"\n    {arrow}" for arrow in cycle)
 
 
-def _allowed(module: str, rules: Mapping[str, frozenset[str]],
-             starters: Mapping[str, frozenset[str]]) -> frozenset[str] | None:
+def _allowed(module: str, rules: Mapping[str, frozenset[str]]) -> frozenset[str] | None:
     package = module.split(".")[0]
     if package not in rules:
         return None  # no rule: may import anything
-    extra: frozenset[str] = frozenset()
-    for key, packages in starters.items():
-        if module == key or module.startswith(key + "."):
-            extra |= packages
-    return rules[package] | extra | {package}
+    return rules[package] | {package}
 
 
 def layer_violations(graph: Mapping[str, Iterable[Arrow]],
-                     rules: Mapping[str, frozenset[str]] = ALLOWED,
-                     starters: Mapping[str, frozenset[str]] = EMULATOR_STARTERS) -> list[Arrow]:
+                     rules: Mapping[str, frozenset[str]] = ALLOWED) -> list[Arrow]:
     """The arrows that go to a package their module's layer may not import."""
     bad = []
     for module, arrows in sorted(graph.items()):
-        allowed = _allowed(module, rules, starters)
+        allowed = _allowed(module, rules)
         if allowed is None:
             continue
         bad.extend(a for a in arrows if a.target.split(".")[0] not in allowed)

@@ -33,7 +33,6 @@ if str(ROOT) not in sys.path:
 import numpy as np  # noqa: E402
 
 from firmware_sim.platform.config import load_platform  # noqa: E402
-from host.cosim_runner import CosimSequenceRunner  # noqa: E402
 from host.image_builder import build_controller_image  # noqa: E402
 from host.observer_design import (  # noqa: E402
     INERTIA_ERROR,
@@ -46,6 +45,7 @@ from host.params import ControllerParams, load_params  # noqa: E402
 from protocol.image import FEATURE_PRESETS  # noqa: E402
 from protocol.modes import ControlMode  # noqa: E402
 from protocol.uds import SegmentSpec  # noqa: E402
+from workbench.cosim_runner import CosimSequenceRunner  # noqa: E402
 
 STEP_FROM_RAD_S = 0.30
 STEP_TO_RAD_S = 0.33

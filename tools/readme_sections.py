@@ -60,7 +60,7 @@ def _demo_table() -> str:
 def _robustness_table(name: str) -> Callable[[], str]:
     """The robustness table of a recorded campaign summary (``campaign.json``)."""
     def body() -> str:
-        from host.campaign_report import robustness_table
+        from workbench.campaign_report import robustness_table
 
         return robustness_table(recorded(name))
     return body
@@ -78,8 +78,8 @@ def _ablation_table(preset: str) -> Callable[[], str]:
 def _platform_files_table() -> str:
     import csv
 
-    from host.campaign_report import platform_ranges_table
-    from host.study import CONTROLLERS, ORACLE
+    from workbench.campaign_report import platform_ranges_table
+    from workbench.study import CONTROLLERS, ORACLE
 
     rows = []
     for name in ("platform_files_cases.csv", "platform_files_still_cases.csv"):
@@ -111,7 +111,7 @@ def _tuning_table() -> str:
 
 
 def _benchmarks_table() -> str:
-    from host.bench import benchmarks_markdown
+    from workbench.bench import benchmarks_markdown
 
     return benchmarks_markdown(recorded("bench.json"))
 

@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from host.simulate import spawned_sim  # noqa: E402
+from workbench.simulate import spawned_sim  # noqa: E402
 
 
 def _reader(bus: can.BusABC, stop: threading.Event) -> None:

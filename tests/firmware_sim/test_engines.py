@@ -96,7 +96,7 @@ def test_unknown_engine_is_refused_with_the_choices() -> None:
 
 def test_a_missing_extra_is_named_before_any_work(monkeypatch, capsys) -> None:
     import firmware_sim.engines as engines
-    from host.cli import EXIT_FAILED, main
+    from workbench.cli import EXIT_FAILED, main
 
     def no_cffi(name: str):
         raise ModuleNotFoundError("No module named 'cffi'", name="cffi")

@@ -19,11 +19,11 @@ from firmware_sim.platform.config import (
     reference_platform,
 )
 from firmware_sim.platform.plant import AxisPlant
-from host.platform_check import breakaway, steady_state
 from protocol.image import ControllerImage
 from protocol.modes import ControlMode
 from protocol.tomlschema import ConfigError
 from tools.platform_doc import reference_toml
+from workbench.platform_check import breakaway, steady_state
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -246,7 +246,7 @@ def test_a_resting_contact_ages_back_to_breakaway() -> None:
 
 
 def test_the_platform_check_passes_with_memory_and_names_each_check() -> None:
-    from host.platform_check import memory_relaxation
+    from workbench.platform_check import memory_relaxation
 
     relaxation = memory_relaxation(platform_from_mapping(MEMORY))
     for direction, slip in (("cw", 1e-3), ("ccw", 5e-4)):
@@ -259,8 +259,8 @@ def test_the_platform_check_passes_with_memory_and_names_each_check() -> None:
 
 
 def test_platform_check_cli_passes_and_fails_by_its_limits(tmp_path: Path, capsys) -> None:
-    from host import platform_check
-    from host.cli import main
+    from workbench import platform_check
+    from workbench.cli import main
 
     path = tmp_path / "memory.toml"
     path.write_text("[memory]\nslip_distance_cw_rad = 0.001\nslip_distance_ccw_rad = 0.0005\n")

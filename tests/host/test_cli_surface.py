@@ -1,6 +1,6 @@
 """The ``fcpid`` commands, options and ``--help`` texts are what the snapshot says.
 
-The snapshot was written from the parser before the CLI moved into ``host/cli/``; a difference
+The snapshot was written from the parser before the CLI moved into ``workbench/cli/``; a difference
 is a change users see. Regenerate it (``python tools/cli_surface.py --regenerate``) only for a
 change to the surface that is meant.
 """
@@ -66,11 +66,11 @@ def test_every_help_text_is_unchanged(live_help: dict[str, str], command: str) -
 
 
 def test_the_installed_command_prints_the_same_help(live_help: dict[str, str]) -> None:
-    """``python -m host.cli`` (the console script's own entry) in a process of its own: the
+    """``python -m workbench.cli`` (the console script's own entry) in a process of its own: the
     package's ``__main__`` and the lazy imports of the handlers."""
     for command in ("fcpid", "fcpid image build", "fcpid sim"):
         args = command.split()[1:]
-        done = subprocess.run([sys.executable, "-m", "host.cli", *args, "--help"], cwd=ROOT,
+        done = subprocess.run([sys.executable, "-m", "workbench.cli", *args, "--help"], cwd=ROOT,
                               capture_output=True, text=True, timeout=60,
                               env={**os.environ, "COLUMNS": str(HELP_COLUMNS)})
         assert done.returncode == 0, done.stderr
@@ -91,7 +91,7 @@ def test_the_help_loads_no_bus_plotting_signing_or_cluster_library() -> None:
     """The handlers import what they run inside themselves: ``fcpid --help`` (and a usage
     error) builds the parsers only, without python-can, udsoncan, matplotlib, cryptography or
     Dask, the slow imports of the commands."""
-    probe = ("import sys\nfrom host.cli import main\ntry:\n    main(['--help'])\n"
+    probe = ("import sys\nfrom workbench.cli import main\ntry:\n    main(['--help'])\n"
              "except SystemExit:\n    pass\n"
              "print(sorted({m.split('.')[0] for m in sys.modules}))")
     done = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True,

@@ -16,13 +16,13 @@ import can
 import pytest
 from udsoncan import MemoryLocation
 
-from host.cli import EXIT_FAILED, EXIT_IMAGE_REFUSED, main
 from host.client import DriveClient, DriveError
 from host.image_builder import build_controller_image
 from host.keys import load_access_secret
 from host.params import ControllerParams
 from protocol.uds import Did, Nrc, Routine, Session
-from tests.host import simproc
+from tests.workbench import simproc
+from workbench.cli import EXIT_FAILED, EXIT_IMAGE_REFUSED, main
 
 
 @contextmanager

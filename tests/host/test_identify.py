@@ -13,9 +13,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_sim.platform.config import load_platform, platform_from_mapping, reference_platform
-from host.cli import main
-from host.cosim_runner import identify_on_cosim
-from host.embedded import EmbeddedEmulator
 from host.identify import (
     REST_LOG_STEP,
     Identifier,
@@ -37,12 +34,15 @@ from host.identify import (
     stribeck_by_intersection,
     torque_settling,
 )
-from host.identify_report import axis_truth, friction_truth, presliding_truth
 from host.image_builder import build_controller_image
 from host.params import ControllerParams, load_params
 from host.sequence import Rig, RunTrace
-from host.tuning import ziegler_nichols
 from protocol.image import ControllerImage, FeatureFlag, parse_image
+from workbench.cli import main
+from workbench.cosim_runner import identify_on_cosim
+from workbench.cosim_tuning import ziegler_nichols
+from workbench.embedded import EmbeddedEmulator
+from workbench.identify_report import axis_truth, friction_truth, presliding_truth
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 TOLERANCE = {"f_max": 0.05, "f_k": 0.05, "m_v": 0.05, "omega_s": 0.25}

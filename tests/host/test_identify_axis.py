@@ -16,7 +16,6 @@ from hypothesis import strategies as st
 
 from firmware_sim.platform.config import load_platform
 from host.client import DriveError
-from host.embedded import EmbeddedEmulator
 from host.identify import (
     AxisTestError,
     Identifier,
@@ -26,14 +25,15 @@ from host.identify import (
     inertia_fit,
     torque_double_integral,
 )
-from host.identify_report import axis_errors, axis_truth, observer_design, params_toml
 from host.image_builder import build_controller_image, quantized_header
 from host.observer_design import choose_observer_tuning
 from host.params import ControllerParams, ObserverParams, params_from_mapping
 from host.sequence import Rig, RunTrace
-from host.tuning import ziegler_nichols
 from protocol.image import FeatureFlag
 from protocol.tomlschema import parse_toml_text
+from workbench.cosim_tuning import ziegler_nichols
+from workbench.embedded import EmbeddedEmulator
+from workbench.identify_report import axis_errors, axis_truth, observer_design, params_toml
 
 PERIOD_S = 1e-3
 COUNT_RAD = 2.0 * math.pi / (1 << 20)

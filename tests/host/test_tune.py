@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from host.cli import EXIT_USAGE, main
 from host.params import REFERENCE_PARAMS, ControllerParams, load_params
 from protocol.uds import Did
-from tests.host import simproc
+from tests.workbench import simproc
+from workbench.cli import EXIT_USAGE, main
 
 
 def test_tuning_over_the_bus_agrees_with_the_in_process_tuning(tmp_path: Path) -> None:

@@ -8,7 +8,8 @@ import pytest
 
 from firmware_sim.platform.config import platform_from_mapping, reference_platform
 from host.params import ControllerParams
-from host.tuning import CASCADE_RATIO, RULES, _growth, _speed_loop_response, ziegler_nichols
+from host.tuning import CASCADE_RATIO, RULES, _growth
+from workbench.cosim_tuning import _speed_loop_response, ziegler_nichols
 
 
 def test_ultimate_gain_separates_decay_from_growth(reference_params: ControllerParams) -> None:

@@ -136,11 +136,11 @@ def test_frictional_memory_keeps_the_reference_pid_sliding_where_the_curve_falls
 
     from firmware_sim.platform.config import MemoryConfig
     from firmware_sim.platform.config import reference_platform as ref
-    from host.cosim_runner import CosimSequenceRunner
     from host.image_builder import build_controller_image
     from host.params import REFERENCE_PARAMS, load_params
-    from host.tuning import ziegler_nichols
     from protocol.image import FeatureFlag
+    from workbench.cosim_runner import CosimSequenceRunner
+    from workbench.cosim_tuning import ziegler_nichols
 
     platform = ref()
     tuned = ziegler_nichols(load_params(REFERENCE_PARAMS), platform).params

@@ -11,7 +11,6 @@ import pytest
 
 from tools.import_graph import (
     ALLOWED,
-    EMULATOR_STARTERS,
     PACKAGES,
     ROOT,
     Arrow,
@@ -49,14 +48,12 @@ def test_the_tree_keeps_its_layers(tree: dict[str, list[Arrow]]) -> None:
     assert not violations, "imports across the layer rule:\n" + "\n".join(map(str, violations))
 
 
-def test_every_emulator_starter_still_needs_its_exception(tree: dict[str, list[Arrow]]) -> None:
-    """The list is the truth, not a licence: an entry whose module no longer imports the
-    emulator is struck off."""
-    for key, packages in EMULATOR_STARTERS.items():
-        members = [m for m in tree if m == key or m.startswith(key + ".")]
-        assert members, f"{key} is listed but is no module or package of the tree"
-        imported = {a.target.split(".")[0] for m in members for a in tree[m]}
-        assert packages <= imported, f"{key} no longer imports {sorted(packages - imported)}"
+def test_host_imports_only_protocol(tree: dict[str, list[Arrow]]) -> None:
+    """The drive-facing library reaches a drive only through the protocol: no module of
+    ``host`` imports the emulator, the C port or the workbench, not even lazily."""
+    reached = {a.target.split(".")[0] for m, arrows in tree.items() if m.split(".")[0] == "host"
+               for a in arrows}
+    assert reached <= {"host", "protocol"}, sorted(reached - {"host", "protocol"})
 
 
 def test_every_module_of_every_package_is_read(tree: dict[str, list[Arrow]]) -> None:
@@ -65,7 +62,7 @@ def test_every_module_of_every_package_is_read(tree: dict[str, list[Arrow]]) -> 
     assert len(tree) == len(files)
     assert {"protocol.frames", "firmware_sim.drive.node", "firmware_sim.drive.services",
             "host.client", "firmware.host", "tools.import_graph"} <= set(tree)
-    assert any(m == "host.cli" or m.startswith("host.cli.") for m in tree)
+    assert any(m == "workbench.cli" or m.startswith("workbench.cli.") for m in tree)
     # the drive's known arrows are seen, a lazy one included
     node = {a.target for a in tree["firmware_sim.drive.node"]}
     assert {"firmware_sim.drive.services", "firmware_sim.drive.boot", "protocol.frames"} <= node
@@ -143,30 +140,27 @@ def test_only_the_type_checking_branch_is_type_only(tmp_path: Path) -> None:
                                                                 ("pkg.y", False)]
 
 
-def test_the_layer_rule_flags_arrows_up_and_unlisted_emulator_imports(tmp_path: Path) -> None:
+def test_the_layer_rule_flags_arrows_up_and_across(tmp_path: Path) -> None:
     graph = _write(tmp_path, {
         "protocol/__init__.py": "", "protocol/wire.py": "from host import tool\n",
         "firmware_sim/__init__.py": "", "firmware_sim/node.py": "from protocol import wire\n",
         "host/__init__.py": "", "host/tool.py": "import firmware_sim.node\n",
-        "host/cli/__init__.py": "", "host/cli/sim.py": "from firmware_sim import node\n",
+        "workbench/cli/__init__.py": "", "workbench/cli/sim.py": "from firmware_sim import node\n",
         "tools/__init__.py": "", "tools/any.py": "import host.tool, firmware_sim.node\n",
     })
-    rules = {key: ALLOWED[key] for key in ("protocol", "firmware_sim", "host")}
-    starters = {"host.cli": frozenset({"firmware_sim"})}
-    bad = [str(a) for a in layer_violations(graph, rules, starters)]
+    rules = {key: ALLOWED[key] for key in ("protocol", "firmware_sim", "host", "workbench")}
+    bad = [str(a) for a in layer_violations(graph, rules)]
     assert bad == ["host.tool -> firmware_sim.node (line 1)",
                    "protocol.wire -> host.tool (line 1)"]
-    starters["host.tool"] = frozenset({"firmware_sim"})
-    assert [str(a) for a in layer_violations(graph, rules, starters)] == [
-        "protocol.wire -> host.tool (line 1)"]
 
 
-def test_the_architecture_page_lists_the_same_exceptions() -> None:
-    """docs/architecture.md §2 names the host modules that may import firmware_sim: the same
-    list as EMULATOR_STARTERS, so the page cannot drift from what the test enforces."""
+def test_the_architecture_page_states_the_same_rule() -> None:
+    """docs/architecture.md §2 lists every package with what it may import: the same table as
+    ALLOWED, so the page cannot drift from what the test enforces."""
     text = (ROOT / "docs" / "architecture.md").read_text(encoding="utf-8")
     section = text.split("## 2.", 1)[1].split("\n## 3.", 1)[0]
-    listed = set(re.findall(r"^\| `(host\.[a-z_.]+)`", section, flags=re.MULTILINE))
-    assert listed == set(EMULATOR_STARTERS)
-    for package in ALLOWED:
-        assert f"| `{package}` |" in section
+    for package, allowed in ALLOWED.items():
+        row = re.search(rf"^\| `{package}` \| (.*) \|$", section, flags=re.MULTILINE)
+        assert row, f"no row for {package}"
+        listed = set(re.findall(r"`([a-z_]+)`", row.group(1)))
+        assert listed == set(allowed), (package, listed)
