@@ -55,11 +55,9 @@ from host.experiments import (  # noqa: E402
     ramp,
     square_wave,
 )
-from host.identify import (  # noqa: E402
-    IdentifyOptions,
-    constant_speed_sweep,
-    fit_direction,
-)
+from host.identification.options import IdentifyOptions  # noqa: E402
+from host.identification.stribeck import fit_direction  # noqa: E402
+from host.identification.sweep import constant_speed_sweep  # noqa: E402
 from host.image_builder import build_controller_image  # noqa: E402
 from host.jsonio import json_safe  # noqa: E402
 from host.metrics import ARCSEC, RESPONSE_BAND_RAD_S, SMOOTH_LIMIT_RAD  # noqa: E402

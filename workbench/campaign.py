@@ -43,7 +43,7 @@ import numpy as np
 
 from firmware_sim.platform.config import SCHEMA as PLATFORM_SCHEMA
 from firmware_sim.platform.config import PlatformConfig, platform_from_mapping
-from host.identify import IdentifyOptions
+from host.identification.options import IdentifyOptions
 from host.image_builder import build_controller_image, quantized_header
 from host.jsonio import write_atomically, write_json
 from host.observer_design import with_observer_tuning

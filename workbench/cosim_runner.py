@@ -25,7 +25,8 @@ from firmware_sim.cosim import CoSimulation
 from firmware_sim.drive.node import DEFAULT_MOTION_THRESHOLD_RAD_S
 from firmware_sim.drive.sequencer import Sequencer, Step
 from firmware_sim.platform.config import PlatformConfig
-from host.identify import MOTION_THRESHOLD_RAD_S, Identifier, IdentifyOptions
+from host.identification.identifier import Identifier
+from host.identification.options import MOTION_THRESHOLD_RAD_S, IdentifyOptions
 from host.sequence import Rig, RunTrace
 from protocol.image import ControllerImage
 from protocol.uds import SegmentFlag, SegmentSpec
@@ -92,10 +93,11 @@ class CosimSequenceRunner:
 def identify_on_cosim(factory: ControllerImage, platform: PlatformConfig,
                       options: IdentifyOptions | None = None, seed: int = 1,
                       progress: Callable[[str, float], None] | None = None) -> dict[str, Any]:
-    """``fcpid identify``'s tests and fits (:class:`host.identify.Identifier`) on the
-    co-simulation of ``platform`` with the ``factory`` image (the tuned PID baseline), the
-    runs seeded from ``seed`` as the emulator's rig seeds them. Returns the same report as
-    :func:`host.identify.identify`."""
+    """``fcpid identify``'s tests and fits
+    (:class:`~host.identification.identifier.Identifier`) on the co-simulation of
+    ``platform`` with the ``factory`` image (the tuned PID baseline), the runs seeded from
+    ``seed`` as the emulator's rig seeds them. Returns the same report as
+    :func:`host.identification.identifier.identify`."""
     runner = CosimSequenceRunner(factory, platform, seed=seed)
     runner.motion_threshold_q31 = factory.header.scalings.speed_to_q31(MOTION_THRESHOLD_RAD_S)
     identifier = Identifier(runner, factory.header.scalings,

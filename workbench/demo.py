@@ -4,7 +4,7 @@ or on a drive reached over a bus (``fcpid demo -i socketcand ...`` against ``fcp
 1. The drive runs a factory image (the Table 1 file's placeholder gains); critical
    proportioning over the bus (``host.tune``, as ``fcpid tune --write``) commissions its
    speed loop and leaves the PID baseline with the tuned gains in it.
-2. Identification over the bus (``host.identify``) gives the friction and the static zone.
+2. Identification over the bus (``host.identification``) gives the friction and the static zone.
 3. The FCPID image built from it is signed with the emulator's fresh key and flashed over the
    bus (``host.flash``).
 4. The three experiments of §5 run for PID and FCPID (same image, ``flags`` switched).
@@ -31,7 +31,8 @@ from firmware_sim.platform.config import PlatformConfig
 from host.client import DriveClient, DriveError
 from host.experiments import square_segments
 from host.flash import await_confirmation, flash_image
-from host.identify import IdentifyOptions, identify
+from host.identification.identifier import identify
+from host.identification.options import IdentifyOptions
 from host.image_builder import build_controller_image
 from host.jsonio import write_atomically, write_json
 from host.params import ControllerParams, params_from_mapping

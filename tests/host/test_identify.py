@@ -13,26 +13,28 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_sim.platform.config import load_platform, platform_from_mapping, reference_platform
-from host.identify import (
-    REST_LOG_STEP,
-    Identifier,
-    IdentifyOptions,
-    _run_through,
-    constant_speed_sweep,
+from host.identification.identifier import Identifier
+from host.identification.memory import relaxation_fit, torque_settling
+from host.identification.options import IdentifyOptions, parse_omega_s_pair
+from host.identification.presliding import (
     dahl_deflection,
     dahl_fit,
+    macroscopic_motion_tick,
+    presliding_stiffness,
+)
+from host.identification.stribeck import (
     fit_both_directions,
     fit_direction,
     fit_line,
-    judge_sweep_point,
-    macroscopic_motion_tick,
-    parse_omega_s_pair,
-    presliding_stiffness,
-    relaxation_fit,
-    residual_factor,
     stribeck_by_fit,
     stribeck_by_intersection,
-    torque_settling,
+)
+from host.identification.sweep import (
+    REST_LOG_STEP,
+    constant_speed_sweep,
+    judge_sweep_point,
+    residual_factor,
+    run_through,
 )
 from host.image_builder import build_controller_image
 from host.params import ControllerParams, load_params
@@ -147,8 +149,8 @@ def test_cli_identify_asymmetric_platform_contract_and_outputs(tmp_path: Path) -
 
 def test_run_through_counts_the_run_containing_an_index() -> None:
     flags = np.array([False, True, True, False, True, True, True, False])
-    assert [_run_through(flags, k) for k in range(len(flags))] == [0, 2, 2, 0, 3, 3, 3, 0]
-    assert _run_through(np.array([True, True]), 1) == 2
+    assert [run_through(flags, k) for k in range(len(flags))] == [0, 2, 2, 0, 3, 3, 3, 0]
+    assert run_through(np.array([True, True]), 1) == 2
 
 
 def test_breakaway_on_stiff_bristles_ignores_the_spring_back(
@@ -340,9 +342,9 @@ def test_cli_identify_without_omega_s_writes_the_report_and_no_params(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys) -> None:
     """The measured report and sweep are written, no params.toml or image, and the exit code
     says it failed."""
-    import host.identify
+    import host.identification.identifier
 
-    monkeypatch.setattr(host.identify, "identify", _unidentifiable)
+    monkeypatch.setattr(host.identification.identifier, "identify", _unidentifiable)
     out = tmp_path / "out"
     code = main(["identify", "--out", str(out), "--json", str(tmp_path / "r.json"),
                  "--build-image", str(tmp_path / "x.fcpimg")])
@@ -358,9 +360,9 @@ def test_cli_identify_without_omega_s_writes_the_report_and_no_params(
 
 def test_cli_identify_with_a_given_omega_s_builds_the_image(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys) -> None:
-    import host.identify
+    import host.identification.identifier
 
-    monkeypatch.setattr(host.identify, "identify", _unidentifiable)
+    monkeypatch.setattr(host.identification.identifier, "identify", _unidentifiable)
     out = tmp_path / "out"
     assert main(["identify", "--out", str(out), "--fallback-omega-s", "0.0021,0.0023",
                  "--build-image", str(tmp_path / "x.fcpimg")]) == 0
@@ -630,7 +632,7 @@ def test_identify_keeps_the_params_gains_only_when_asked(tmp_path: Path, monkeyp
     ``fcpid tune -o``); without it identification tunes first, as the demo's drive is tuned."""
     from dataclasses import replace
 
-    import host.identify
+    import host.identification.identifier
     from host.client import DriveError
     from host.image_builder import build_controller_image
     from host.params import REFERENCE_PARAMS, load_params, params_to_toml
@@ -644,7 +646,7 @@ def test_identify_keeps_the_params_gains_only_when_asked(tmp_path: Path, monkeyp
         seen["kp_q23"] = client.read_parameter("kp_q23")
         raise DriveError("stopped by the test")
 
-    monkeypatch.setattr(host.identify, "identify", drive_gain)
+    monkeypatch.setattr(host.identification.identifier, "identify", drive_gain)
     argv = ["identify", "--params", str(params_file), "--out", str(tmp_path / "out")]
     assert main([*argv, "--keep-gains"] if keep else argv) == 1  # the stand-in's error
     file_gain = build_controller_image(tuned).coefficients.kp_q23

@@ -1,5 +1,6 @@
-"""Identification's inertia and gyro-lag tests (host/identify.py, tests 6 and 7): the fits on
-synthetic axes, the params' observer figures, and the tests on the embedded emulator."""
+"""Identification's inertia and gyro-lag tests (host/identification/axis.py, tests 6 and 7):
+the fits on synthetic axes, the params' observer figures, and the tests on the embedded
+emulator."""
 
 from __future__ import annotations
 
@@ -16,15 +17,14 @@ from hypothesis import strategies as st
 
 from firmware_sim.platform.config import load_platform
 from host.client import DriveError
-from host.identify import (
-    AxisTestError,
-    Identifier,
-    IdentifyOptions,
+from host.identification.axis import (
     first_order_hold_lag,
     gyro_lag_fit,
     inertia_fit,
     torque_double_integral,
 )
+from host.identification.identifier import Identifier
+from host.identification.options import AxisTestError, IdentifyOptions
 from host.image_builder import build_controller_image, quantized_header
 from host.observer_design import choose_observer_tuning
 from host.params import ControllerParams, ObserverParams, params_from_mapping

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from firmware_sim.platform.config import TABLE1, reference_platform
-from host.identify import MOTION_THRESHOLD_RAD_S
+from host.identification.options import MOTION_THRESHOLD_RAD_S
 from host.image_builder import build_controller_image
 from host.params import REFERENCE_PARAMS, load_params
 from protocol.image import FeatureFlag

@@ -37,7 +37,8 @@ def cmd_identify(args: argparse.Namespace) -> int:
 
     from firmware_sim.platform.config import load_platform
     from host.client import DriveClient, open_bus
-    from host.identify import IdentifyOptions, identify, parse_omega_s_pair
+    from host.identification.identifier import identify
+    from host.identification.options import IdentifyOptions, parse_omega_s_pair
     from host.image_builder import build_controller_image
     from host.sequence import Rig, detect_rig
     from protocol.image import FEATURE_PRESETS, FeatureFlag

@@ -1,0 +1,10 @@
+"""Friction identification (paper §3.2) and the axis's inertia and gyro lag, as drive-side
+sequences evaluated from telemetry (:func:`identify`; the tests and how each is judged:
+:mod:`~host.identification.identifier`; the fits: :mod:`~host.identification.presliding`,
+:mod:`~host.identification.sweep`, :mod:`~host.identification.stribeck`,
+:mod:`~host.identification.axis`; the limits: :mod:`~host.identification.options`)."""
+
+from host.identification.identifier import identify
+from host.identification.options import IdentifyOptions
+
+__all__ = ["IdentifyOptions", "identify"]
