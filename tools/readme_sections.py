@@ -60,7 +60,7 @@ def _demo_table() -> str:
 def _robustness_table(name: str) -> Callable[[], str]:
     """The robustness table of a recorded campaign summary (``campaign.json``)."""
     def body() -> str:
-        from workbench.campaign_report import robustness_table
+        from workbench.campaigns.report import robustness_table
 
         return robustness_table(recorded(name))
     return body
@@ -78,7 +78,7 @@ def _ablation_table(preset: str) -> Callable[[], str]:
 def _platform_files_table() -> str:
     import csv
 
-    from workbench.campaign_report import platform_ranges_table
+    from workbench.campaigns.report import platform_ranges_table
     from workbench.study import CONTROLLERS, ORACLE
 
     rows = []

@@ -4,7 +4,7 @@
         [--workers N] [--out DIR]
 
 One demo run is one noise sample. This is a one-plant campaign (``fcpid campaign``,
-workbench/campaign.py): the image built from the params as they are (no tuning: a demo's
+workbench/campaigns/): the image built from the params as they are (no tuning: a demo's
 params.toml already holds its tuned gains), every controller and the oracle, seeds 100, 200, …
 (each case's Exp. 1 runs on its seed and Exp. 3 on the next), on a local Dask cluster. It
 prints each figure seed by seed; the campaign's report and table go to ``--out``.
@@ -21,14 +21,9 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from workbench.campaign import (  # noqa: E402
-    dask_client,
-    local_workers,
-    parse_spec,
-    run_campaign,
-    write_results,
-)
-from workbench.campaign_report import metric_value  # noqa: E402
+from workbench.campaigns.report import metric_value  # noqa: E402
+from workbench.campaigns.run import dask_client, local_workers, run_campaign, write_results  # noqa: E402
+from workbench.campaigns.spec import parse_spec  # noqa: E402
 from workbench.study import CONTROLLERS, ORACLE  # noqa: E402
 
 FIGURES = (("square", "steady_state_error_deg_s", "Exp. 1 error °/s"),

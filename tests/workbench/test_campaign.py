@@ -22,17 +22,11 @@ from protocol.image import FeatureFlag
 from protocol.modes import ControlMode
 from protocol.tomlschema import ConfigError
 from protocol.uds import SegmentFlag, SegmentSpec
-from workbench.campaign import (
-    PER_PLANT,
-    Case,
-    CaseTable,
-    ImageSpec,
-    load_spec,
-    plant_platform,
-    prepare_image,
-    run_case,
-)
-from workbench.campaign_report import quantile, statistics
+from workbench.campaigns.model import PER_PLANT, Case, ImageSpec
+from workbench.campaigns.report import quantile, statistics
+from workbench.campaigns.spec import load_spec, plant_platform
+from workbench.campaigns.table import CaseTable
+from workbench.campaigns.worker import prepare_image, run_case
 from workbench.cli import EXIT_USAGE, main
 from workbench.cosim_runner import CosimSequenceRunner, identify_on_cosim
 from workbench.cosim_tuning import ziegler_nichols
@@ -254,7 +248,7 @@ def test_the_table_keeps_whole_rows_and_the_last_of_a_case(tmp_path: Path) -> No
 
 def test_the_table_and_the_images_are_not_written_through_planted_links(
         tmp_path: Path) -> None:
-    from workbench.campaign import _save_prepared
+    from workbench.campaigns.run import _save_prepared
 
     victim = tmp_path / "victim"
     victim.write_text("precious\n")
@@ -430,9 +424,9 @@ def test_a_killed_campaign_finishes_only_the_missing_cases(campaign_dir: Path) -
 
 def test_pip_install_without_dask_still_says_what_to_install(monkeypatch, tmp_path: Path,
                                                              capsys) -> None:
-    import workbench.campaign
+    import workbench.campaigns.run
 
-    monkeypatch.setattr(workbench.campaign, "dask_available", lambda: False)
+    monkeypatch.setattr(workbench.campaigns.run, "dask_available", lambda: False)
     assert main(["campaign", str(_spec(tmp_path)), "--out", str(tmp_path / "o")]) == EXIT_USAGE
     assert "pip install -e '.[campaign]'" in capsys.readouterr().err
 

@@ -6,7 +6,7 @@ import json
 import math
 
 from host.jsonio import json_safe
-from workbench.campaign_report import robustness_table, statistics
+from workbench.campaigns.report import robustness_table, statistics
 
 
 def _rows() -> list[dict[str, str]]:
@@ -37,7 +37,7 @@ def test_a_figure_never_reached_reads_never_from_campaign_json_too() -> None:
 
 
 def test_the_per_platform_table_gives_each_files_ranges() -> None:
-    from workbench.campaign_report import platform_ranges_table
+    from workbench.campaigns.report import platform_ranges_table
 
     rows = _rows()
     for r in rows[:2]:

@@ -24,14 +24,9 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         TimeRemainingColumn,
     )
 
-    from workbench.campaign import (
-        dask_client,
-        load_spec,
-        local_workers,
-        run_campaign,
-        write_results,
-    )
-    from workbench.campaign_report import ROBUSTNESS_HEADER, robustness_rows
+    from workbench.campaigns.report import ROBUSTNESS_HEADER, robustness_rows
+    from workbench.campaigns.run import dask_client, local_workers, run_campaign, write_results
+    from workbench.campaigns.spec import load_spec
 
     spec = load_spec(args.spec)
     out_dir = Path(args.out)

@@ -1,10 +1,10 @@
 """A campaign's table as robustness figures: statistics, win rates against PID, plots, report.
 
-Pure presentation: reads the rows of ``cases.csv`` (workbench.campaign) and writes files into the
-output directory it is given. Every metric of :data:`host.report.ROWS` is lower-is-better; a
-figure that was never reached (an Exp. 1 response that never settles, an Exp. 2 search rough
-at its highest speed) counts as infinitely bad, and a search smooth down to its floor as the
-floor (the lowest smooth speed is at most that).
+Pure presentation: reads the rows of ``cases.csv`` (:mod:`workbench.campaigns`) and writes
+files into the output directory it is given. Every metric of :data:`host.report.ROWS` is
+lower-is-better; a figure that was never reached (an Exp. 1 response that never settles, an
+Exp. 2 search rough at its highest speed) counts as infinitely bad, and a search smooth down
+to its floor as the floor (the lowest smooth speed is at most that).
 """
 
 from __future__ import annotations
