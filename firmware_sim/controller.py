@@ -8,24 +8,42 @@ Paper equations are cited where they are implemented; the paper's errata
 Formats (see ``protocol.scaling``): speeds Q31 of full-scale speed, torque terms Q31 of
 full-scale torque, command and LUTs Q15, gains Q8.23, integrator Q16.47 in int64, integrated
 angle int64 in units of one speed LSB times one period. All right shifts round half up except
-the LUT position computations, which truncate (documented at each). The hot path below inlines
-the primitives of :mod:`firmware_sim.fixedpoint` by hand for speed; the conformance vectors and
-``tests/firmware_sim/test_controller.py`` pin the inlined code to those definitions.
+the LUT position computations, which truncate (documented at each).
+
+:class:`FcpidController` is the reference: its tick is written in named steps that call the
+primitives of :mod:`firmware_sim.fixedpoint`, as the C port's ``fcpid_tick`` does. The
+``python`` engine runs :class:`firmware_sim.tick_fast.FastFcpidController`, the same tick with
+the primitives inlined by hand for speed; the conformance vectors and
+``tests/firmware_sim/test_tick_fast.py`` pin the two to each other bit for bit.
 """
 
 from __future__ import annotations
 
-from firmware_sim.fixedpoint import abs_sat32, clamp, interp_q15, isqrt_u64, sat16, sat32, sat64
+from firmware_sim.fixedpoint import (
+    abs_sat32,
+    clamp,
+    mul_shift_sat32,
+    q31_sub,
+    rshift_round,
+    sat32,
+    sat64,
+)
+from firmware_sim.friction_q15 import (
+    presliding_step_q31,
+    static_zone_q15,
+    stribeck_q15,
+    transition_ticks_q16,
+)
 from protocol.image import (
     OBSERVER_MAX_STATES,
     ControllerImage,
-    DirectionCoefficients,
     FeatureFlag,
 )
 from protocol.modes import ControlMode
 from protocol.scaling import (
     ALPHA_ONE,
     GAIN_FRAC_BITS,
+    INT16_MAX,
     INT32_MAX,
     INTEGRATOR_FRAC_BITS,
     POSITION_ERROR_SHIFT,
@@ -54,106 +72,6 @@ _ANTI_WINDUP = int(FeatureFlag.ANTI_WINDUP)
 _PRESLIDING = int(FeatureFlag.PRESLIDING)
 _BASE_DIRECT = int(FeatureFlag.BASE_DIRECT)
 _OBSERVER = int(FeatureFlag.OBSERVER)
-
-
-def stribeck_q15(
-    table: tuple[int, ...], d: DirectionCoefficients, speed_q31: int
-) -> int:
-    """Dynamic-zone friction magnitude (eq 7) at speed magnitude ``speed_q31`` >= 0 -> Q15.
-
-    LUT position ``(speed * lut_inv_step) >> lut_inv_shift`` is Q16 (64-bit product, truncating:
-    the 16 fraction bits keep the index error below 2**-16 of a step); inside the table, linear
-    interpolation; past its last point, the analytic eq 9 ``f_k + m_v*|w|`` in a 64-bit Q31
-    accumulator, rounded half up to Q15 and saturated.
-    """
-    pos = (speed_q31 * d.lut_inv_step) >> d.lut_inv_shift
-    last = len(table) - 1
-    if pos >= last << 16:
-        torque_q31 = (d.f_k_q15 << 16) + ((d.m_v_q23 * speed_q31 + _HALF_GAIN) >> GAIN_FRAC_BITS)
-        return sat16((torque_q31 + (1 << 15)) >> 16)
-    i = pos >> 16
-    return interp_q15(table[i], table[i + 1], pos & 0xFFFF)
-
-
-def static_zone_q15(
-    sigmoid: tuple[int, ...], f_max_q15: int, ticks: int, t_yh_q16: int
-) -> int | None:
-    """Static-zone friction magnitude (eq 2 normalised) ``ticks`` after start-up -> Q15.
-
-    Returns None once ``ticks > t_yh`` (the segment switch of eq 11; compared exactly as
-    ``ticks << 16 > t_yh_q16``). The sigmoid LUT is ``M_sta/f_max`` over ``t/t_yh`` in [0, 1];
-    its position ``ticks*(N-1)*2**32 // t_yh_q16`` is Q16 (64-bit, truncating division of
-    non-negative operands). The product with ``f_max`` is Q15*Q15 rounded half up to Q15.
-    """
-    if ticks << 16 > t_yh_q16:
-        return None
-    last = len(sigmoid) - 1
-    pos = ((ticks * last) << 32) // t_yh_q16
-    i = pos >> 16
-    s = sigmoid[last] if i >= last else interp_q15(sigmoid[i], sigmoid[i + 1], pos & 0xFFFF)
-    return (f_max_q15 * s + (1 << 14)) >> 15
-
-
-def transition_ticks_q16(
-    u_abs_q31: int, lambda_j_q16: int, t_min_q16: int, t_max_q16: int
-) -> int:
-    """Transition time t_yh = lambda_J / sqrt(u_in) (eq 12) in Q16.16 ticks, clamped.
-
-    ``u_abs_q31`` is |controller output| at start-up (Q31 of full-scale torque);
-    ``lambda_j_q16`` is ``lambda_J / (T*sqrt(torque_fs))`` in Q16.16 ticks. The square root is
-    exact (``isqrt(u << 31)`` is sqrt(u) in Q31); the division truncates.
-    """
-    if u_abs_q31 <= 0:
-        return t_max_q16
-    root_q31 = isqrt_u64(u_abs_q31 << 31)
-    if root_q31 == 0:
-        return t_max_q16
-    return clamp((lambda_j_q16 << 31) // root_q31, t_min_q16, t_max_q16)
-
-
-def presliding_step_q31(
-    state_q31: int, dx_q31: int, bound_q31: int, k_q23: int, shape: tuple[int, ...]
-) -> int:
-    """One tick of the pre-sliding state (Dahl's law), returns the new state (signed Q31 of
-    full-scale torque).
-
-    ``dx_q31``: travel this tick (the estimated speed in Q31: one tick of it is the travel, in
-    the integrated angle's unit); ``bound_q31`` > 0: eq 7 at that speed in the direction of
-    travel (Q31 of full-scale torque); ``k_q23``: that direction's gain (Q8.23); ``shape``: h(v)
-    = v**i, Q15. With s = sign(dx), the state is first clamped on the side of travel only
-    (s*state <= bound): the trailing side keeps what the other direction's bound allowed, so a
-    reversal between directions of unequal friction is continuous. v = min(bound - s*state,
-    2*bound) / (2*bound), in [0, 1], is Q16 (``(left << 15) // bound``, non-negative operands,
-    truncating): beyond -bound on the trailing side the slope is Dahl's largest, 2**i. The shape
-    is interpolated at the Q16 position ``v*(N-1)``; the step ``(k * |dx| >> 23) * h >> 15``
-    (both rounded half up, 64-bit products) moves the state in the direction of travel, and
-    the result is clamped on that side again, so a step longer than what is left ends on the
-    bound: stable at any speed.
-    """
-    if dx_q31 > 0:
-        if state_q31 > bound_q31:
-            state_q31 = bound_q31
-        left = bound_q31 - state_q31
-        travel = dx_q31
-    else:
-        if state_q31 < -bound_q31:
-            state_q31 = -bound_q31
-        left = bound_q31 + state_q31
-        travel = -dx_q31
-    if left > 2 * bound_q31:
-        left = 2 * bound_q31
-    v_q16 = (left << 15) // bound_q31
-    last = len(shape) - 1
-    pos = v_q16 * last
-    i = pos >> 16
-    h = shape[last] if i >= last else interp_q15(shape[i], shape[i + 1], pos & 0xFFFF)
-    step = (k_q23 * travel + _HALF_GAIN) >> GAIN_FRAC_BITS
-    step = (step * h + (1 << 14)) >> 15
-    if dx_q31 > 0:
-        state_q31 += step
-        return bound_q31 if state_q31 > bound_q31 else state_q31
-    state_q31 -= step
-    return -bound_q31 if state_q31 < -bound_q31 else state_q31
 
 
 def variable_integral_alpha(e_abs_q31: int, lambda1_q31: int, lambda2_q31: int) -> int:
@@ -305,82 +223,18 @@ class FcpidController:
         :mod:`firmware_sim.sensing`), used by the feed-forward when BASE_RELATIVE is set.
         """
         w = gyro_q31
-        theta = self.theta + w
-        if theta > 0x7FFFFFFFFFFFFFFF or theta < -0x8000000000000000:
-            theta = sat64(theta)
-        self.theta = theta
-
+        self.theta = sat64(self.theta + w)
         if mode != _SPEED and mode != _POSITION:
-            self.reset()
-            if mode == _TORQUE:
-                lim = self._tlim_q15
-                cmd = lim if ref > lim else -lim if ref < -lim else ref
-            else:
-                cmd = 0
-            self.cmd_q15 = cmd
-            return cmd
-
-        flags = self._flags
-        slim = self._slim
-        tlim = self._tlim
-        if mode == _POSITION:
-            # Outer position loop: r = v_ff + kpos*T*(theta_ref - theta); eq-free, paper §5.
-            e_theta = sat64(pos_ref - theta)
-            e_pos = sat32((e_theta + (1 << (POSITION_ERROR_SHIFT - 1))) >> POSITION_ERROR_SHIFT)
-            r = ref + ((self._kpos_t * e_pos + (1 << (_POS_GAIN_SHIFT - 1))) >> _POS_GAIN_SHIFT)
-        else:
-            r = ref
-        r = slim if r > slim else -slim if r < -slim else r
-        e = r - w
-        e = 0x7FFFFFFF if e > 0x7FFFFFFF else -0x80000000 if e < -0x80000000 else e
-
-        # Proportional: Q8.23 * Q31 -> Q31.
-        u_p = (self._kp * e + _HALF_GAIN) >> GAIN_FRAC_BITS
-        u_p = 0x7FFFFFFF if u_p > 0x7FFFFFFF else -0x80000000 if u_p < -0x80000000 else u_p
-
-        # Integral, eqs 14-15. Erratum: eq 14 must use |e|. Eq 15 is read as the recursive
-        # variable-speed integral S(n) = S(n-1) + alpha_i(n)*e(n): the printed sum gives every
-        # past error full weight, which would undo eq 14 one tick later.
-        if flags & _VARIABLE_INTEGRAL:
-            alpha = variable_integral_alpha(abs_sat32(e), self._l1, self._l2)
-            ie = (alpha * e + (1 << 14)) >> 15
-        else:
-            alpha = ALPHA_ONE
-            ie = e
-        inc = (self._ki_t * ie + (1 << (_GAIN_TO_INTEG - 1))) >> _GAIN_TO_INTEG  # Q54 -> Q47
-        ilim = self._ilim
+            return self._open_loop(mode, ref)
+        r = self._speed_reference(mode, ref, pos_ref)
+        e = q31_sub(r, w)
+        u_p = mul_shift_sat32(self._kp, e, GAIN_FRAC_BITS)
+        alpha, inc = self._integral_increment(e)
         integ_old = self.integ_q47
-        integ = integ_old + inc
-        integ = ilim if integ > ilim else -ilim if integ < -ilim else integ
-        u_i = (integ + (1 << (_INTEG_TO_Q31 - 1))) >> _INTEG_TO_Q31
-
-        # Derivative on the error; eq 16 as the recursive first-order filter
-        # u_d(n) = u_d(n-1) + (1-alpha_d)(v(n) - u_d(n-1)), v = (k_d/T)*de (erratum: eq 16 indices).
-        de = e - self.e_prev_q31
-        de = 0x7FFFFFFF if de > 0x7FFFFFFF else -0x80000000 if de < -0x80000000 else de
-        v = (self._kd_t * de + _HALF_GAIN) >> GAIN_FRAC_BITS
-        v = 0x7FFFFFFF if v > 0x7FFFFFFF else -0x80000000 if v < -0x80000000 else v
-        if flags & _INCOMPLETE_DERIVATIVE:
-            u_d = self.u_d_q31
-            u_d += (self._beta_d * (v - u_d) + _HALF_Q31) >> Q31_FRAC_BITS
-        else:
-            u_d = v
-
-        # Nonlinear acceleration feedback, eq 17 (erratum: the speed condition is |w| <= w_g).
-        u_g = 0
-        if flags & _ACCEL_FEEDBACK and self.primed:
-            dw = sat32(w - self.w_prev_q31)
-            tg = sat32((self._tau_g_t * dw + _HALF_GAIN) >> GAIN_FRAC_BITS)
-            a_g = self._a_g
-            if abs_sat32(w) <= self._omega_g:
-                if tg >= a_g:
-                    u_g = tg - a_g
-                elif tg <= -a_g:
-                    u_g = tg + a_g
-
-        u_pid = u_p + u_i + u_d - u_g
-        u_pid = tlim if u_pid > tlim else -tlim if u_pid < -tlim else u_pid
-
+        integ = clamp(integ_old + inc, -self._ilim, self._ilim)
+        u_d = self._derivative(e)
+        u_g = self._acceleration_feedback(w)
+        u_pid = self._pid_sum(u_p, integ, u_d, u_g)
         obs = 0
         if self._obs_gain:
             # held at rest (no speed commanded, no base motion estimated) the slow gain: the
@@ -388,106 +242,152 @@ class FcpidController:
             # command through the full gain
             rest = (ref if mode == _POSITION else r) == 0 and base_rate_q31 == 0
             obs = self._observer_correct(w, self._obs_rest_gain if rest else self._obs_gain)
+        # The feed-forward's input is the *reference* speed: in position mode the trajectory's
+        # own speed (``ref``), never the position loop's output, which carries feedback and
+        # would turn the friction model into the friction feedback of Fig. 1a.
+        ff = self._feedforward(ref if mode == _POSITION else r, base_rate_q31, u_pid)
+        u_raw = u_pid + (ff << 16) + obs
+        if self._flags & _ANTI_WINDUP and (
+                (u_raw > self._tlim and inc > 0) or (u_raw < -self._tlim and inc < 0)):
+            # Conditional integration: the output saturates in the direction the integrator is
+            # pushing, so this tick's increment is dropped and the output recomputed without it.
+            integ = integ_old
+            u_pid = self._pid_sum(u_p, integ, u_d, u_g)
+            u_raw = u_pid + (ff << 16) + obs
+        self.integ_q47 = integ
+        u = clamp(u_raw, -self._tlim, self._tlim)
+        cmd = min(rshift_round(u, 16), INT16_MAX)
+        if self._obs_gain:
+            # The model's input is the torque commanded less the look-up feed-forward: the
+            # observer estimates the friction the look-up leaves, never counts it twice.
+            self._observer_predict(sat32((cmd - ff) << 16))
+        self.u_d_q31, self.e_prev_q31, self.w_prev_q31, self.primed = u_d, e, w, True
+        self.r_q31, self.e_q31, self.alpha_q15, self.u_p_q31 = r, e, alpha, u_p
+        self.u_i_q31, self.u_g_q31, self.u_pid_q31 = rshift_round(integ, _INTEG_TO_Q31), u_g, u_pid
+        self.ff_q15, self.obs_q31, self.cmd_q15 = ff, obs, cmd
+        return cmd
 
-        # Friction feed-forward from the reference through G_q (Fig. 1b), segment model eq 11.
-        # Its input is the *reference* speed: in position mode the trajectory's own speed
-        # (``ref``), never the position loop's output, which carries feedback and would turn the
-        # friction model into the friction feedback of Fig. 1a.
-        ff_ref = ref if mode == _POSITION else r
+    def _open_loop(self, mode: int, ref: int) -> int:
+        """TORQUE (``ref`` Q15, clamped to the torque limit) or DISABLED (0): the loop state
+        is cleared, as entering closed loop expects."""
+        self.reset()
+        cmd = clamp(ref, -self._tlim_q15, self._tlim_q15) if mode == _TORQUE else 0
+        self.cmd_q15 = cmd
+        return cmd
+
+    def _speed_reference(self, mode: int, ref: int, pos_ref: int) -> int:
+        """The speed loop's reference (Q31), clamped to the speed limit. POSITION: the outer
+        loop r = v_ff + kpos·T·(theta_ref - theta) (paper §5), the angle error shifted by
+        POSITION_ERROR_SHIFT to Q31 (rounded half up, saturated), times the Q0.31 gain."""
+        r = ref
+        if mode == _POSITION:
+            e_pos = sat32(rshift_round(sat64(pos_ref - self.theta), POSITION_ERROR_SHIFT))
+            r = ref + rshift_round(self._kpos_t * e_pos, _POS_GAIN_SHIFT)
+        return clamp(r, -self._slim, self._slim)
+
+    def _integral_increment(self, e: int) -> tuple[int, int]:
+        """Eqs 14-15: (alpha_i in Q15, the integrator's increment in Q16.47). Erratum: eq 14
+        must use |e|. Eq 15 is read as the recursive variable-speed integral S(n) = S(n-1) +
+        alpha_i(n)·e(n): the printed sum gives every past error full weight, which would undo
+        eq 14 one tick later. Q8.23 × Q31 = Q54, rounded half up to Q47."""
+        alpha = ALPHA_ONE
+        ie = e
+        if self._flags & _VARIABLE_INTEGRAL:
+            alpha = variable_integral_alpha(abs_sat32(e), self._l1, self._l2)
+            ie = rshift_round(alpha * e, Q15_FRAC_BITS)
+        return alpha, rshift_round(self._ki_t * ie, _GAIN_TO_INTEG)
+
+    def _derivative(self, e: int) -> int:
+        """The derivative on the error (Q31): v = (k_d/T)·de, and with INCOMPLETE_DERIVATIVE
+        eq 16 as the recursive first-order filter u_d(n) = u_d(n-1) + (1-alpha_d)(v(n) -
+        u_d(n-1)) (erratum: eq 16's indices), its step rounded half up."""
+        v = mul_shift_sat32(self._kd_t, q31_sub(e, self.e_prev_q31), GAIN_FRAC_BITS)
+        if not self._flags & _INCOMPLETE_DERIVATIVE:
+            return v
+        return self.u_d_q31 + rshift_round(self._beta_d * (v - self.u_d_q31), Q31_FRAC_BITS)
+
+    def _acceleration_feedback(self, w: int) -> int:
+        """Eq 17's nonlinear acceleration feedback (Q31; erratum: the speed condition is |w| <=
+        w_g): tau_g times the speed's change, less its dead band a_g, below w_g only; 0 on the
+        loop's first tick."""
+        if not (self._flags & _ACCEL_FEEDBACK and self.primed):
+            return 0
+        tg = mul_shift_sat32(self._tau_g_t, q31_sub(w, self.w_prev_q31), GAIN_FRAC_BITS)
+        if abs_sat32(w) > self._omega_g:
+            return 0
+        if tg >= self._a_g:
+            return tg - self._a_g
+        if tg <= -self._a_g:
+            return tg + self._a_g
+        return 0
+
+    def _pid_sum(self, u_p: int, integ_q47: int, u_d: int, u_g: int) -> int:
+        """Eq 13's output (Q31): u_p + u_i + u_d - u_g, the integrator rounded half up to Q31,
+        clamped to the torque limit."""
+        u_i = rshift_round(integ_q47, _INTEG_TO_Q31)
+        return clamp(u_p + u_i + u_d - u_g, -self._tlim, self._tlim)
+
+    def _feedforward(self, ff_ref: int, base_rate_q31: int, u_pid: int) -> int:
+        """The friction feed-forward (signed Q15) from the reference speed through G_q (Fig.
+        1b): the pre-sliding state, or the segment model of eq 11 (the static zone after each
+        start-up and reversal, then eq 7), in the direction of the estimated motion. Updates
+        the G_q state, the pre-sliding state and the static zone's."""
+        flags = self._flags
         direct = flags & _BASE_DIRECT and flags & _BASE_RELATIVE
         if flags & _BASE_RELATIVE and not direct:
             # Friction acts on the speed relative to the base, r - w_b. It passes G_q with the
             # reference, which also smooths the encoder's per-tick quantisation.
             ff_ref -= base_rate_q31
-        ff_ref = slim if ff_ref > slim else -slim if ff_ref < -slim else ff_ref
-        r_est = self.r_est_q31
-        r_est += (self._gq_beta * (ff_ref - r_est) + _HALF_Q31) >> Q31_FRAC_BITS
-        self.r_est_q31 = r_est
-        w_ff = r_est
+        ff_ref = clamp(ff_ref, -self._slim, self._slim)
+        self.r_est_q31 += rshift_round(self._gq_beta * (ff_ref - self.r_est_q31), Q31_FRAC_BITS)
+        w_ff = self.r_est_q31
+        moving = ff_ref != 0
         if direct:
             # BASE_DIRECT: the base rate is a measurement; only the reference passes G_q.
-            w_ff = r_est - base_rate_q31
-            w_ff = slim if w_ff > slim else -slim if w_ff < -slim else w_ff
-            moving = ff_ref != 0 or base_rate_q31 != 0
-        else:
-            moving = ff_ref != 0
+            w_ff = clamp(w_ff - base_rate_q31, -self._slim, self._slim)
+            moving = moving or base_rate_q31 != 0
         # The direction is that of the estimated motion: t_0 of a reversal is when the estimated
         # speed passes zero (paper §3.1), not the instant the reference jumps.
         sign = ((w_ff > 0) - (w_ff < 0)) if moving else 0
         ff = 0
         if flags & _FEEDFORWARD and flags & _PRESLIDING:
-            # Beyond the paper: the pre-sliding state follows the estimated travel (one tick of
-            # w_ff), bounded by eq 7 at the estimated speed; it replaces the static zone. The
-            # G_q lag's rounding stalls a few LSB from zero (beta*|r_est| <= 2**30); that is no
-            # travel, or the state would creep towards the bound while the axis holds still.
-            w_abs = w_ff if w_ff > 0 else -w_ff
-            if self._gq_beta * w_abs > _HALF_Q31:
-                d = self._cw if w_ff > 0 else self._ccw
-                bound = stribeck_q15(self._str_cw if w_ff > 0 else self._str_ccw, d,
-                                     w_abs) << 16
-                if bound > 0:
-                    self.ps_q31 = presliding_step_q31(self.ps_q31, w_ff, bound,
-                                                      d.presliding_k_q23, self._shape)
-            ff = (self.ps_q31 + (1 << 15)) >> 16
+            ff = self._presliding_feedforward(w_ff)
             self.static_active = False
         elif sign and flags & _FEEDFORWARD:
             if sign != self.ref_sign and flags & _STATIC_ZONE:
                 # Start-up or reversal (t_0): restart the static zone, eq 12 from |u_pid| now.
-                self.static_active = True
-                self.static_ticks = 0
-                self.t_yh_q16 = transition_ticks_q16(
-                    u_pid if u_pid >= 0 else -u_pid, self._lambda_j, self._tmin, self._tmax
-                )
+                self.static_active, self.static_ticks = True, 0
+                self.t_yh_q16 = transition_ticks_q16(abs(u_pid), self._lambda_j, self._tmin,
+                                                     self._tmax)
+            ff = self.feedforward_q15(sign, w_ff, self.static_ticks if self.static_active
+                                      else None, self.t_yh_q16)
             if self.static_active:
-                d = self._cw if sign > 0 else self._ccw
-                mag = static_zone_q15(self._sig, d.f_max_q15, self.static_ticks, self.t_yh_q16)
-                if mag is None:
+                if self._static_zone_over():
                     self.static_active = False  # t > t_yh: switch to the dynamic zone (eq 11)
                 else:
                     self.static_ticks += 1
-                    ff = mag if sign > 0 else -mag
-            if not self.static_active:
-                ff = self.feedforward_q15(sign, w_ff, None, 0)
         else:
             self.static_active = False
         self.ref_sign = sign
+        return ff
 
-        u_raw = u_pid + (ff << 16) + obs
-        u = tlim if u_raw > tlim else -tlim if u_raw < -tlim else u_raw
-        if flags & _ANTI_WINDUP and (
-            (u_raw > tlim and inc > 0) or (u_raw < -tlim and inc < 0)
-        ):
-            # Conditional integration: the output saturates in the direction the integrator is
-            # pushing, so this tick's increment is dropped and the output recomputed without it.
-            integ = integ_old
-            u_i = (integ + (1 << (_INTEG_TO_Q31 - 1))) >> _INTEG_TO_Q31
-            u_pid = u_p + u_i + u_d - u_g
-            u_pid = tlim if u_pid > tlim else -tlim if u_pid < -tlim else u_pid
-            u_raw = u_pid + (ff << 16) + obs
-            u = tlim if u_raw > tlim else -tlim if u_raw < -tlim else u_raw
-        self.integ_q47 = integ
-        cmd = (u + (1 << 15)) >> 16
-        cmd = 32767 if cmd > 32767 else cmd
-        if self._obs_gain:
-            # The model's input is the torque commanded less the look-up feed-forward: the
-            # observer estimates the friction the look-up leaves, never counts it twice.
-            self._observer_predict(sat32((cmd - ff) << 16))
+    def _static_zone_over(self) -> bool:
+        """The static zone ends at this tick (eq 11's switch: ``ticks << 16 > t_yh_q16``)."""
+        return self.static_ticks << 16 > self.t_yh_q16
 
-        self.u_d_q31 = u_d
-        self.e_prev_q31 = e
-        self.w_prev_q31 = w
-        self.primed = True
-        self.r_q31 = r
-        self.e_q31 = e
-        self.alpha_q15 = alpha
-        self.u_p_q31 = u_p
-        self.u_i_q31 = u_i
-        self.u_g_q31 = u_g
-        self.u_pid_q31 = u_pid
-        self.ff_q15 = ff
-        self.obs_q31 = obs
-        self.cmd_q15 = cmd
-        return cmd
+    def _presliding_feedforward(self, w_ff: int) -> int:
+        """Beyond the paper: the pre-sliding state follows the estimated travel (one tick of
+        w_ff), bounded by eq 7 at the estimated speed (Q15, rounded half up). The G_q lag's
+        rounding stalls a few LSB from zero (beta·|r_est| <= 2**30); that is no travel, or the
+        state would creep towards the bound while the axis holds still."""
+        w_abs = abs(w_ff)
+        if self._gq_beta * w_abs > _HALF_Q31:
+            d = self._cw if w_ff > 0 else self._ccw
+            bound = stribeck_q15(self._str_cw if w_ff > 0 else self._str_ccw, d, w_abs) << 16
+            if bound > 0:
+                self.ps_q31 = presliding_step_q31(self.ps_q31, w_ff, bound,
+                                                  d.presliding_k_q23, self._shape)
+        return rshift_round(self.ps_q31, 16)
 
     def _observer_correct(self, gyro_q31: int, gain: tuple[int, ...]) -> int:
         """The observer's correction with this tick's gyro sample (Q31 speed): every state moves

@@ -1,6 +1,7 @@
 """Which implementation of the controller image's tick runs: the engines.
 
-* ``python``: :class:`firmware_sim.controller.FcpidController`, the reference;
+* ``python``: :class:`firmware_sim.tick_fast.FastFcpidController`, the reference
+  :class:`firmware_sim.controller.FcpidController` with its primitives inlined;
 * ``c``: the C99 port built as a shared library for this machine (``firmware.host``);
 * ``cortex-m4``: the same C built for a Cortex-M4 and executed under an instruction-set
   emulator (``firmware.cortex_m4``): exact, but tens of microseconds a tick.
@@ -21,7 +22,7 @@ from contextlib import contextmanager
 from types import ModuleType
 from typing import Any, Protocol
 
-from firmware_sim.controller import FcpidController
+from firmware_sim.tick_fast import FastFcpidController
 from protocol.image import ControllerImage
 
 ENGINES = ("python", "c", "cortex-m4")
@@ -102,7 +103,7 @@ def new_controller(image: ControllerImage, engine: str | None = None,
     ``options`` go to the engine's constructor (cortex-m4: ``count_instructions``)."""
     name = check_engine(engine or _default)
     if name == "python":
-        return FcpidController(image, **options)
+        return FastFcpidController(image, **options)
     module = engine_module(name)
     controller = module.HostController if name == "c" else module.CortexM4Controller
     return controller(image, **options)

@@ -49,9 +49,12 @@ def record_row(tick: int, inp: TickInput, ctl: FcpidController) -> tuple[int, ..
     )
 
 
-def run_vector(image: ControllerImage, inputs: Iterable[TickInput]) -> Iterator[tuple[int, ...]]:
-    """Run a fresh controller over ``inputs``, yielding every tick's row."""
-    ctl = FcpidController(image)
+def run_vector(image: ControllerImage, inputs: Iterable[TickInput],
+               controller: type[FcpidController] = FcpidController
+               ) -> Iterator[tuple[int, ...]]:
+    """Run a fresh ``controller`` (the reference tick, or another implementation of it) over
+    ``inputs``, yielding every tick's row."""
+    ctl = controller(image)
     for n, inp in enumerate(inputs):
         ctl.tick(inp.gyro_q31, inp.mode, inp.ref, inp.pos_ref, inp.base_rate_q31)
         yield record_row(n, inp, ctl)

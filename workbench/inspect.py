@@ -10,12 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from firmware_sim.controller import (
-    FcpidController,
-    presliding_step_q31,
-    static_zone_q15,
-    stribeck_q15,
-)
+from firmware_sim.controller import FcpidController
+from firmware_sim.friction_q15 import presliding_step_q31, static_zone_q15, stribeck_q15
 from host.design import SegmentFrictionModel
 from host.params import ParamsError
 from protocol.image import (

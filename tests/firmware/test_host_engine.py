@@ -14,8 +14,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware.host import HostController, input_dtype, library, parse_in_c, run_ticks
-from firmware_sim.controller import FcpidController, presliding_step_q31
+from firmware_sim.controller import FcpidController
 from firmware_sim.flash import SLOT_BASE, SLOT_SIZE, Flash, slot_bytes
+from firmware_sim.friction_q15 import presliding_step_q31
 from firmware_sim.vectors import COLUMNS, INPUT_COLUMNS, read_vector
 from protocol.image import (
     TRAILER_MAGIC,

@@ -10,11 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_sim import fixedpoint as fx
-from firmware_sim.controller import (
-    FcpidController,
-    transition_ticks_q16,
-    variable_integral_alpha,
-)
+from firmware_sim.controller import FcpidController, variable_integral_alpha
+from firmware_sim.friction_q15 import transition_ticks_q16
+from firmware_sim.tick_fast import FastFcpidController
 from host.design import SegmentFrictionModel, stribeck_magnitude
 from host.image_builder import build_controller_image
 from host.params import ControllerParams
@@ -34,13 +32,15 @@ def image_with(params: ControllerParams, features: FeatureFlag, **changes) -> Co
 q31 = st.integers(INT32_MIN, INT32_MAX)
 
 
+@pytest.mark.parametrize("controller", [FcpidController, FastFcpidController],
+                         ids=["reference", "fast"])
 @settings(max_examples=200, deadline=None)
-@given(st.lists(st.tuples(q31, st.sampled_from([SPEED, POSITION]), q31,
-                          st.integers(-(1 << 62), 1 << 62)), min_size=1, max_size=30))
-def test_inlined_tick_arithmetic_matches_the_primitives(fcpid_image: ControllerImage,
-                                                         inputs: list) -> None:
+@given(inputs=st.lists(st.tuples(q31, st.sampled_from([SPEED, POSITION]), q31,
+                                 st.integers(-(1 << 62), 1 << 62)), min_size=1, max_size=30))
+def test_the_tick_arithmetic_matches_the_primitives(fcpid_image: ControllerImage, inputs: list,
+                                                    controller: type[FcpidController]) -> None:
     c = fcpid_image.coefficients
-    ctl = FcpidController(fcpid_image)
+    ctl = controller(fcpid_image)
     tlim = c.torque_limit_q31
     for gyro, mode, ref, pos in inputs:
         cmd = ctl.tick(gyro, mode, ref, pos)
@@ -291,7 +291,7 @@ def test_position_mode_feedforward_follows_the_trajectory_speed(
        st.integers(1 << 20, INT32_MAX >> 2), st.integers(0, 300 << 23))
 def test_presliding_step_stays_bounded_and_moves_with_the_travel(travel: list[int],
                                                                   bound: int, k: int) -> None:
-    from firmware_sim.controller import presliding_step_q31
+    from firmware_sim.friction_q15 import presliding_step_q31
     from host.image_builder import presliding_shape_table
 
     shape = presliding_shape_table(1.0, 129)
@@ -307,7 +307,7 @@ def test_presliding_step_stays_bounded_and_moves_with_the_travel(travel: list[in
 def test_presliding_matches_dahls_law_in_float(reference_params: ControllerParams) -> None:
     """The integer step against host.design.dahl_step over a reversal, exponent 1: the
     shape table is exact there, so they agree to the rounding of the bound's Q15 LUT."""
-    from firmware_sim.controller import presliding_step_q31, stribeck_q15
+    from firmware_sim.friction_q15 import presliding_step_q31, stribeck_q15
     from host.design import dahl_step
 
     image = image_with(reference_params, FeatureFlag.fcpid_presliding())

@@ -84,7 +84,7 @@ def test_process_default_applies_where_no_engine_is_named(fcpid_image: Controlle
         assert type(net.drives[1].controller).__name__ == "HostController"
         net.drives[1].reset()  # a reset keeps the engine the node was made with
         assert type(net.drives[1].controller).__name__ == "HostController"
-    assert type(new_controller(fcpid_image, "python")).__name__ == "FcpidController"
+    assert type(new_controller(fcpid_image, "python")).__name__ == "FastFcpidController"
 
 
 def test_unknown_engine_is_refused_with_the_choices() -> None:

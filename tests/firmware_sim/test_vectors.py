@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pytest
 
+from firmware_sim.controller import FcpidController
+from firmware_sim.tick_fast import FastFcpidController
 from firmware_sim.vectors import COLUMNS, VectorFormatError, read_vector, run_vector
 from protocol.image import parse_image
 from tools.gen_vectors import DEFAULT_OUT, write_vectors
@@ -57,12 +59,14 @@ def test_the_observer_vectors_exercise_the_observer() -> None:
     assert max(abs(u) for u in _column(extreme, "state_obs_u_prev_q31")) >= (1 << 31) - 1
 
 
+@pytest.mark.parametrize("controller", [FcpidController, FastFcpidController],
+                         ids=["reference", "fast"])
 @pytest.mark.parametrize("path", VECTOR_FILES, ids=lambda p: p.stem)
-def test_replay_is_bit_exact(path: Path) -> None:
+def test_replay_is_bit_exact(path: Path, controller: type[FcpidController]) -> None:
     vec = read_vector(path)
     image = parse_image((path.parent / vec.image_name).read_bytes())
     assert image.crc32 == vec.image_crc32
-    replayed = run_vector(image, vec.inputs)
+    replayed = run_vector(image, vec.inputs, controller)
     for expected, got in zip(vec.rows, replayed, strict=True):
         assert got == expected, f"{path.name} tick {expected[0]}: " + ", ".join(
             f"{c}: {e} != {g}" for c, e, g in zip(COLUMNS, expected, got, strict=True) if e != g)
