@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+from host.coefficients import encode_coefficients
 from host.design import models, static_shape, stribeck_magnitude
 from host.observer_design import observer_coefficients
 from host.params import ControllerParams, ParamsError
@@ -32,7 +33,6 @@ from protocol.scaling import (
     Q15_FRAC_BITS,
     Q31_FRAC_BITS,
     STRIBECK_LUT_SPAN,
-    TICK_FRAC_BITS,
     ScalingError,
     Scalings,
     quantize,
@@ -116,14 +116,10 @@ def build_controller_image(params: ControllerParams,
                           f"period ({params.period_s} s)")
     header = quantized_header(params)
     s = header.scalings
-    period = s.period_s
     g = s.speed_gain_scale
 
     def gain(value: float, name: str) -> int:
         return quantize(value, GAIN_FRAC_BITS, 32, name)
-
-    def fraction_q31(value: float, name: str) -> int:
-        return min(quantize(value, Q31_FRAC_BITS, 33, name), INT32_MAX)
 
     def direction(f: FrictionParams, stiffness: float, label: str) -> DirectionCoefficients:
         inv_step, shift = lut_index_scale(stribeck_lut_span_rad_s(f), s, lut_points)
@@ -141,29 +137,7 @@ def build_controller_image(params: ControllerParams,
         coefficients = ControllerCoefficients(
             flags=int(params.features),
             lut_points=lut_points,
-            kp_q23=gain(params.kp * g, "pid.kp"),
-            ki_t_q23=gain(params.ki * period * g, "pid.ki"),
-            kd_t_q23=gain(params.kd / period * g, "pid.kd"),
-            deriv_beta_q31=fraction_q31(period / (params.t_f + period), "pid.t_f"),
-            lambda1_q31=s.speed_to_q31(params.lambda1, "pid.lambda1"),
-            lambda2_q31=s.speed_to_q31(params.lambda2, "pid.lambda2"),
-            tau_g_t_q23=gain(params.tau_g / period * g, "accel_feedback.tau_g"),
-            a_g_q31=s.torque_to_q31(params.a_g, "accel_feedback.a_g"),
-            omega_g_q31=s.speed_to_q31(params.omega_g, "accel_feedback.omega_g"),
-            kpos_t_q31=quantize(params.kpos * period, Q31_FRAC_BITS, 32, "position.kpos"),
-            speed_limit_q31=fraction_q31(params.speed_limit_rad_s / s.speed_fs_rad_s,
-                                         "limits.speed_rad_s"),
-            torque_limit_q31=fraction_q31(params.torque_limit_nm / s.torque_fs_nm,
-                                          "limits.torque_nm"),
-            gq_beta_q31=fraction_q31(
-                1.0 - math.exp(-2.0 * math.pi * params.loop_bandwidth_hz * period),
-                "feedforward.loop_bandwidth_hz"),
-            lambda_j_q16=quantize(params.lambda_j / (period * math.sqrt(s.torque_fs_nm)),
-                                  TICK_FRAC_BITS, 32, "static_zone.lambda_j"),
-            t_yh_min_q16=quantize(params.t_yh_min_s / period, TICK_FRAC_BITS, 32,
-                                  "static_zone.t_yh_min_s"),
-            t_yh_max_q16=quantize(params.t_yh_max_s / period, TICK_FRAC_BITS, 32,
-                                  "static_zone.t_yh_max_s"),
+            **encode_coefficients(params, s),
             cw=direction(params.cw, params.presliding_stiffness_cw, "cw"),
             ccw=direction(params.ccw, params.presliding_stiffness_ccw, "ccw"),
         )

@@ -26,7 +26,8 @@ from __future__ import annotations
 import enum
 import struct
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from typing import Any
 
 from construct import (
     Array,
@@ -243,39 +244,6 @@ assert HeaderStruct.sizeof() == HEADER_SIZE
 SectionHeaderStruct = Struct("kind" / Int16ul, "length" / Int32ul)
 SECTION_HEADER_SIZE = SectionHeaderStruct.sizeof()
 
-DirectionStruct = Struct(
-    "f_max_q15" / Int16sl,
-    "f_k_q15" / Int16sl,
-    "m_v_q23" / Int32sl,
-    "lut_inv_step" / Int32sl,
-    "lut_inv_shift" / Int8ul,
-    Padding(3),
-    "presliding_k_q23" / Int32sl,
-)
-
-ParamsStruct = Struct(
-    "flags" / Int16ul,
-    "lut_points" / Int16ul,
-    "kp_q23" / Int32sl,
-    "ki_t_q23" / Int32sl,
-    "kd_t_q23" / Int32sl,
-    "deriv_beta_q31" / Int32sl,
-    "lambda1_q31" / Int32sl,
-    "lambda2_q31" / Int32sl,
-    "tau_g_t_q23" / Int32sl,
-    "a_g_q31" / Int32sl,
-    "omega_g_q31" / Int32sl,
-    "kpos_t_q31" / Int32sl,
-    "speed_limit_q31" / Int32sl,
-    "torque_limit_q31" / Int32sl,
-    "gq_beta_q31" / Int32sl,
-    "lambda_j_q16" / Int32sl,
-    "t_yh_min_q16" / Int32sl,
-    "t_yh_max_q16" / Int32sl,
-    "cw" / DirectionStruct,
-    "ccw" / DirectionStruct,
-)
-
 KD_SHARE_ONE_Q15 = 1 << Q15_FRAC_BITS
 """The observer's whole share of the PID's derivative gain (Q15 1.0)."""
 OBSERVER_MAX_STATES = 6
@@ -345,6 +313,34 @@ class ImageHeader:
         )
 
 
+NON_NEGATIVE = "non-negative"
+"""A coefficient's rule (:func:`wire`): it must not be negative (the image is refused)."""
+
+
+def wire(subcon: Any, rule: str | None = None, padding_after: int = 0) -> dict[str, Any]:
+    """The metadata of a coefficient field: its wire format (a construct, little-endian),
+    the rule :func:`validate_coefficients` (and the C parser) check it against, and the
+    padding bytes after it. The section's struct is derived from these (:func:`struct_of`)."""
+    return {"wire": subcon, "rule": rule, "padding_after": padding_after}
+
+
+def struct_of(cls: type) -> Struct:
+    """The construct struct of a dataclass whose fields carry :func:`wire` metadata, in field
+    order: the layout is declared once, beside the field it encodes."""
+    parts: list[Any] = []
+    for f in fields(cls):
+        parts.append(f.name / f.metadata["wire"])
+        if f.metadata["padding_after"]:
+            parts.append(Padding(f.metadata["padding_after"]))
+    return Struct(*parts)
+
+
+def non_negative_coefficients() -> tuple[str, ...]:
+    """The coefficients whose rule is :data:`NON_NEGATIVE`, in field order."""
+    return tuple(f.name for f in fields(ControllerCoefficients)
+                 if f.metadata.get("rule") == NON_NEGATIVE)
+
+
 @dataclass(frozen=True)
 class DirectionCoefficients:
     """Per-direction friction coefficients of the fixed-point tick.
@@ -358,38 +354,44 @@ class DirectionCoefficients:
     tick of travel); ``2**i * stiffness * speed_fs * T / torque_fs``.
     """
 
-    f_max_q15: int
-    f_k_q15: int
-    m_v_q23: int
-    lut_inv_step: int
-    lut_inv_shift: int
-    presliding_k_q23: int = 0
+    f_max_q15: int = field(metadata=wire(Int16sl))
+    f_k_q15: int = field(metadata=wire(Int16sl))
+    m_v_q23: int = field(metadata=wire(Int32sl))
+    lut_inv_step: int = field(metadata=wire(Int32sl))
+    lut_inv_shift: int = field(metadata=wire(Int8ul, padding_after=3))
+    presliding_k_q23: int = field(default=0, metadata=wire(Int32sl))
+
+
+DirectionStruct = struct_of(DirectionCoefficients)
 
 
 @dataclass(frozen=True)
 class ControllerCoefficients:
     """The parameter block: every number the tick uses besides the LUTs (see SPEC.md)."""
 
-    flags: int
-    lut_points: int
-    kp_q23: int
-    ki_t_q23: int
-    kd_t_q23: int
-    deriv_beta_q31: int
-    lambda1_q31: int
-    lambda2_q31: int
-    tau_g_t_q23: int
-    a_g_q31: int
-    omega_g_q31: int
-    kpos_t_q31: int
-    speed_limit_q31: int
-    torque_limit_q31: int
-    gq_beta_q31: int
-    lambda_j_q16: int
-    t_yh_min_q16: int
-    t_yh_max_q16: int
-    cw: DirectionCoefficients
-    ccw: DirectionCoefficients
+    flags: int = field(metadata=wire(Int16ul))
+    lut_points: int = field(metadata=wire(Int16ul))
+    kp_q23: int = field(metadata=wire(Int32sl, NON_NEGATIVE))
+    ki_t_q23: int = field(metadata=wire(Int32sl, NON_NEGATIVE))
+    kd_t_q23: int = field(metadata=wire(Int32sl, NON_NEGATIVE))
+    deriv_beta_q31: int = field(metadata=wire(Int32sl))
+    lambda1_q31: int = field(metadata=wire(Int32sl))
+    lambda2_q31: int = field(metadata=wire(Int32sl))
+    tau_g_t_q23: int = field(metadata=wire(Int32sl, NON_NEGATIVE))
+    a_g_q31: int = field(metadata=wire(Int32sl, NON_NEGATIVE))
+    omega_g_q31: int = field(metadata=wire(Int32sl, NON_NEGATIVE))
+    kpos_t_q31: int = field(metadata=wire(Int32sl, NON_NEGATIVE))
+    speed_limit_q31: int = field(metadata=wire(Int32sl))
+    torque_limit_q31: int = field(metadata=wire(Int32sl))
+    gq_beta_q31: int = field(metadata=wire(Int32sl))
+    lambda_j_q16: int = field(metadata=wire(Int32sl, NON_NEGATIVE))
+    t_yh_min_q16: int = field(metadata=wire(Int32sl))
+    t_yh_max_q16: int = field(metadata=wire(Int32sl))
+    cw: DirectionCoefficients = field(metadata=wire(DirectionStruct))
+    ccw: DirectionCoefficients = field(metadata=wire(DirectionStruct))
+
+
+ParamsStruct = struct_of(ControllerCoefficients)
 
 
 @dataclass(frozen=True)
@@ -662,8 +664,7 @@ def validate_coefficients(c: ControllerCoefficients, tables: dict[str, tuple[int
         problems.append("need 0 <= lambda1 < lambda2")
     if not (1 << 16) <= c.t_yh_min_q16 <= c.t_yh_max_q16:
         problems.append("need 1 tick <= t_yh_min <= t_yh_max")
-    for name in ("kp_q23", "ki_t_q23", "kd_t_q23", "tau_g_t_q23", "a_g_q31", "omega_g_q31",
-                 "kpos_t_q31", "lambda_j_q16"):
+    for name in non_negative_coefficients():
         if getattr(c, name) < 0:
             problems.append(f"{name} must not be negative")
     for label, d in (("cw", c.cw), ("ccw", c.ccw)):

@@ -175,6 +175,10 @@ def _constants() -> str:
     lines += ["", "/* Feature flags (the PARAMS flags field). */"]
     lines += [f"#define FCPID_FLAG_{f.name} 0x{int(f):04X}u" for f in fmt.FeatureFlag]
     lines.append(f"#define FCPID_FLAGS_KNOWN 0x{int(fmt.FeatureFlag.every()):04X}u")
+    lines += ["", "/* The PARAMS coefficients that must not be negative (their rule in",
+              "   protocol/image.py): X(field) for each. */"]
+    lines.append("#define FCPID_PARAMS_NON_NEGATIVE(X)" + "".join(
+        f" \\\n    X({name})" for name in fmt.non_negative_coefficients()))
     lines += [
         "",
         "/* Signature trailer after the image CRC (MCUboot-style TLV area): magic u16, total u16,",

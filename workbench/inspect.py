@@ -12,6 +12,7 @@ import numpy as np
 
 from firmware_sim.controller import FcpidController
 from firmware_sim.friction_q15 import presliding_step_q31, static_zone_q15, stribeck_q15
+from host.coefficients import decode_coefficients
 from host.design import SegmentFrictionModel
 from host.params import ParamsError
 from protocol.image import (
@@ -22,7 +23,7 @@ from protocol.image import (
     image_trailer,
     parse_image,
 )
-from protocol.scaling import GAIN_FRAC_BITS, Q31_FRAC_BITS, TICK_FRAC_BITS, dequantize
+from protocol.scaling import GAIN_FRAC_BITS, TICK_FRAC_BITS, dequantize
 
 STATIC_GRID_POINTS = 101
 
@@ -149,22 +150,7 @@ def image_report(image: ControllerImage, t_yh_s: float | None = None) -> dict[st
                        "gain_cw": dequantize(c.cw.presliding_k_q23, GAIN_FRAC_BITS),
                        "gain_ccw": dequantize(c.ccw.presliding_k_q23, GAIN_FRAC_BITS),
                        "curves": presliding_curves(image)},
-        "controller": {
-            "kp": gain(c.kp_q23),
-            "ki": gain(c.ki_t_q23) / period,
-            "kd": gain(c.kd_t_q23) * period,
-            "t_f": period * ((1 << Q31_FRAC_BITS) / c.deriv_beta_q31 - 1.0),
-            "lambda1": s.speed_from_q31(c.lambda1_q31),
-            "lambda2": s.speed_from_q31(c.lambda2_q31),
-            "tau_g": gain(c.tau_g_t_q23) * period,
-            "a_g": s.torque_from_q31(c.a_g_q31),
-            "omega_g": s.speed_from_q31(c.omega_g_q31),
-            "kpos": dequantize(c.kpos_t_q31, Q31_FRAC_BITS) / period,
-            "torque_limit_nm": s.torque_from_q31(c.torque_limit_q31),
-            "speed_limit_rad_s": s.speed_from_q31(c.speed_limit_q31),
-            "t_yh_min_s": dequantize(c.t_yh_min_q16, TICK_FRAC_BITS) * period,
-            "t_yh_max_s": dequantize(c.t_yh_max_q16, TICK_FRAC_BITS) * period,
-        },
+        "controller": decode_coefficients(c, s),
         "observer": observer_report(image),
         "feedforward": feedforward_curves(image),
         "raw": {**{k: v for k, v in vars(c).items() if isinstance(v, int)},

@@ -43,6 +43,18 @@
 #define FCPID_FLAG_OBSERVER 0x0200u
 #define FCPID_FLAGS_KNOWN 0x03FFu
 
+/* The PARAMS coefficients that must not be negative (their rule in
+   protocol/image.py): X(field) for each. */
+#define FCPID_PARAMS_NON_NEGATIVE(X) \
+    X(kp_q23) \
+    X(ki_t_q23) \
+    X(kd_t_q23) \
+    X(tau_g_t_q23) \
+    X(a_g_q31) \
+    X(omega_g_q31) \
+    X(kpos_t_q31) \
+    X(lambda_j_q16)
+
 /* Signature trailer after the image CRC (MCUboot-style TLV area): magic u16, total u16,
    then entries type u16, length u16, value[length], each type at most once. */
 #define FCPID_TRAILER_MAGIC 0x6907u

@@ -101,6 +101,9 @@ static int magnitudes_ok(const uint8_t *table, uint32_t points)
     return 1;
 }
 
+/* One "&& c->field >= 0" per coefficient whose rule is non-negative (fcpid_format.h). */
+#define NON_NEGATIVE_OK(name) && c->name >= 0
+
 static int coefficients_ok(const fcpid_params_t *c, const fcpid_image_t *img)
 {
     uint32_t n = c->lut_points;
@@ -109,13 +112,13 @@ static int coefficients_ok(const fcpid_params_t *c, const fcpid_image_t *img)
         && c->deriv_beta_q31 > 0 && c->gq_beta_q31 > 0
         && 0 <= c->lambda1_q31 && c->lambda1_q31 < c->lambda2_q31
         && (INT32_C(1) << 16) <= c->t_yh_min_q16 && c->t_yh_min_q16 <= c->t_yh_max_q16
-        && c->kp_q23 >= 0 && c->ki_t_q23 >= 0 && c->kd_t_q23 >= 0 && c->tau_g_t_q23 >= 0
-        && c->a_g_q31 >= 0 && c->omega_g_q31 >= 0 && c->kpos_t_q31 >= 0
-        && c->lambda_j_q16 >= 0
+        FCPID_PARAMS_NON_NEGATIVE(NON_NEGATIVE_OK)
         && direction_ok(&c->cw) && direction_ok(&c->ccw)
         && magnitudes_ok(img->stribeck_cw, n) && magnitudes_ok(img->stribeck_ccw, n)
         && magnitudes_ok(img->sigmoid, n) && magnitudes_ok(img->presliding_shape, n);
 }
+
+#undef NON_NEGATIVE_OK
 
 /* validate_observer of protocol/image.py: 1 when the tick can run this observer section.
  * Its layout must name states it has (at most FCPID_OBSERVER_MAX_STATES; every entry past
