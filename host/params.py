@@ -312,6 +312,18 @@ def _toml_values(params: ControllerParams) -> dict[str, dict[str, Any]]:
     return out
 
 
+def checked_params(params: ControllerParams) -> ControllerParams:
+    """``params`` checked as a params file is (every key's rule, and the rules between keys):
+    ParamsError naming ``section.key`` for what a file could not hold, else ``params``."""
+    doc: dict[str, Any] = {}
+    for section, keys in _toml_values(params).items():
+        table = doc
+        for part in section.split("."):
+            table = table.setdefault(part, {})
+        table.update(keys)
+    return params_from_mapping(doc)
+
+
 def params_to_toml(params: ControllerParams, comment: str) -> str:
     """``params`` as a params TOML that :func:`load_params` reads back to the same values
     (``comment`` heads it, a line of its own)."""

@@ -68,7 +68,7 @@ from protocol.tomlschema import ConfigError  # noqa: E402
 from protocol.uds import SegmentSpec  # noqa: E402
 from workbench.cosim_runner import CosimSequenceRunner  # noqa: E402
 from workbench.cosim_tuning import ziegler_nichols  # noqa: E402
-from workbench.identify_report import friction_truth  # noqa: E402
+from workbench.platform_truth import friction_truth  # noqa: E402
 
 PAPER_PID = {"lowest_smooth_speed_deg_s": 0.0328, "isolation_db": -38.1}
 PAPER_FCPID = {"steady_state_error_deg_s": 0.05, "response_time_ms": 15.0,

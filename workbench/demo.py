@@ -33,24 +33,24 @@ from host.experiments import square_segments
 from host.flash import await_confirmation, flash_image
 from host.identification.identifier import identify
 from host.identification.options import IdentifyOptions
+from host.identification.report import (
+    add_observer_design,
+    axis_errors,
+    identified_params,
+    identified_toml,
+    public_report,
+)
 from host.image_builder import build_controller_image
 from host.jsonio import write_atomically, write_json
-from host.params import ControllerParams, params_from_mapping
+from host.params import ControllerParams
 from host.report import plot_friction_estimate, report_html, report_markdown, write_plots
 from host.sequence import Rig, RunTrace, detect_rig
 from host.tune import tune_drive
 from host.tuning import BISECTION_STEPS
 from protocol.image import FeatureFlag
-from protocol.tomlschema import parse_toml_text
 from workbench.cosim_runner import CosimSequenceRunner
 from workbench.embedded import CLIENT_TIMEOUT_S, EmbeddedEmulator
-from workbench.identify_report import (
-    add_observer_design,
-    axis_errors,
-    identification_truth,
-    params_toml,
-    public_report,
-)
+from workbench.platform_truth import identification_truth
 from workbench.study import CONTROLLERS, EXPERIMENTS, ORACLE, DriveLab, Plan, result_key
 
 Progress = Callable[[str, float], None]
@@ -134,10 +134,8 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
             sim_s = ident["sim_time_s"]
             if "error" in ident:
                 raise DriveError(f"identification: {ident['error']}")
-            toml_text = params_toml(ident, tuned)
-            write_atomically(out_dir / "params.toml", toml_text)
-            params = params_from_mapping(parse_toml_text(toml_text,
-                                                         str(out_dir / "params.toml")))
+            params = identified_params(ident, tuned)
+            write_atomically(out_dir / "params.toml", identified_toml(params))
             image_bytes = build_controller_image(params).to_bytes()
             write_atomically(out_dir / "fcpid.fcpimg", image_bytes)
             tell = step("flash")

@@ -42,7 +42,7 @@ Each run starts at rest, and the base must be still: the encoder measures the an
 relative to the base, the gyro the inertial rate.
 The observer models at most 2 samples of delay: a longer one is reported as measured,
 and its params get 2 samples with the rest folded into the lag (tau + (D - 2)·T, the
-same shift at low frequency), with a warning (:mod:`workbench.identify_report`).
+same shift at low frequency), with a warning (:mod:`host.identification.report`).
 """
 
 from __future__ import annotations

@@ -44,7 +44,7 @@ from workbench.cli import main
 from workbench.cosim_runner import identify_on_cosim
 from workbench.cosim_tuning import ziegler_nichols
 from workbench.embedded import EmbeddedEmulator
-from workbench.identify_report import axis_truth, friction_truth, presliding_truth
+from workbench.platform_truth import axis_truth, friction_truth, presliding_truth
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 TOLERANCE = {"f_max": 0.05, "f_k": 0.05, "m_v": 0.05, "omega_s": 0.25}

@@ -25,6 +25,7 @@ from host.identification.axis import (
 )
 from host.identification.identifier import Identifier
 from host.identification.options import AxisTestError, IdentifyOptions
+from host.identification.report import axis_errors, observer_design, params_toml
 from host.image_builder import build_controller_image, quantized_header
 from host.observer_design import choose_observer_tuning
 from host.params import ControllerParams, ObserverParams, params_from_mapping
@@ -33,7 +34,7 @@ from protocol.image import FeatureFlag
 from protocol.tomlschema import parse_toml_text
 from workbench.cosim_tuning import ziegler_nichols
 from workbench.embedded import EmbeddedEmulator
-from workbench.identify_report import axis_errors, axis_truth, observer_design, params_toml
+from workbench.platform_truth import axis_truth
 
 PERIOD_S = 1e-3
 COUNT_RAD = 2.0 * math.pi / (1 << 20)

@@ -7,7 +7,13 @@ from pathlib import Path
 
 import pytest
 
-from host.params import REFERENCE_PARAMS, ParamsError, load_params, params_from_mapping
+from host.params import (
+    REFERENCE_PARAMS,
+    ControllerParams,
+    ParamsError,
+    load_params,
+    params_from_mapping,
+)
 from protocol.image import FeatureFlag
 
 
@@ -91,3 +97,19 @@ def test_the_presliding_preset_and_its_defaults() -> None:
     assert (q.presliding_stiffness_cw, q.presliding_stiffness_ccw, q.dahl_exponent) == \
         (900.0, 1500.0, 0.5)
     assert q.features == (FeatureFlag.fcpid() & ~FeatureFlag.STATIC_ZONE) | FeatureFlag.PRESLIDING
+
+
+def test_checked_params_holds_a_params_object_to_the_files_rules(
+        reference_params: ControllerParams) -> None:
+    """Params made in code (an identification's) pass the same checks as a file, without a
+    round trip through TOML text."""
+    from dataclasses import replace
+
+    from host.params import checked_params
+
+    assert checked_params(reference_params) == reference_params
+    bad = replace(reference_params, cw=replace(reference_params.cw, f_k=1.0, f_max=0.5))
+    with pytest.raises(ParamsError, match=r"friction\.cw\.f_k"):
+        checked_params(bad)
+    with pytest.raises(ParamsError, match=r"pid\.kp"):
+        checked_params(replace(reference_params, kp=-1.0))

@@ -7,6 +7,7 @@ from dataclasses import replace
 from typing import Any
 
 from firmware_sim.platform.config import PlatformConfig
+from host.identification.report import identified_params
 from host.image_builder import build_controller_image, quantized_header
 from host.observer_design import with_observer_tuning
 from host.params import params_from_mapping
@@ -17,7 +18,7 @@ from protocol.tomlschema import (
 from workbench.campaigns.model import FIGURE_COLUMNS, Case, ImageSpec
 from workbench.cosim_runner import CosimSequenceRunner, identify_on_cosim
 from workbench.cosim_tuning import ziegler_nichols
-from workbench.identify_report import friction_truth, params_toml
+from workbench.platform_truth import friction_truth
 from workbench.study import Plan, controller_setup, run_experiment
 
 
@@ -43,8 +44,7 @@ def prepare_image(image: ImageSpec, platform: PlatformConfig) -> dict[str, Any]:
                                        image.identify_seed)
             if "error" in report:
                 raise RuntimeError(f"identification: {report['error']}")
-            params = params_from_mapping(parse_toml_text(params_toml(report, params),
-                                                         "identified params"))
+            params = identified_params(report, params)
             truth = friction_truth(platform)
             info["identified"] = {d: {k: report[d][k] for k in ("f_max", "f_k", "omega_s",
                                                                  "m_v")} for d in truth}

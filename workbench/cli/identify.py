@@ -39,12 +39,13 @@ def cmd_identify(args: argparse.Namespace) -> int:
     from host.client import DriveClient, open_bus
     from host.identification.identifier import identify
     from host.identification.options import IdentifyOptions, parse_omega_s_pair
+    from host.identification.report import write_outputs
     from host.image_builder import build_controller_image
     from host.sequence import Rig, detect_rig
     from protocol.image import FEATURE_PRESETS, FeatureFlag
     from workbench.cosim_tuning import ziegler_nichols
     from workbench.embedded import EmbeddedEmulator
-    from workbench.identify_report import identification_truth, write_outputs
+    from workbench.platform_truth import identification_truth
 
     fallback = (parse_omega_s_pair(args.fallback_omega_s) if args.fallback_omega_s is not None
                 else None)

@@ -1,4 +1,5 @@
-"""Outputs of ``fcpid identify``: params TOML, JSON report, sweep CSV, PNG plots."""
+"""What an identification leaves: the params it gives (:func:`identified_params`), and
+``fcpid identify``'s files: params TOML, JSON report, sweep CSV, PNG plots."""
 
 from __future__ import annotations
 
@@ -11,51 +12,17 @@ from typing import Any
 
 import numpy as np
 
-from firmware_sim.platform.config import PlatformConfig
 from host.design import eq10_intercept, stribeck_magnitude
 from host.image_builder import quantized_header
 from host.observer_design import choose_observer_tuning
-from host.params import ControllerParams, ObserverParams, ParamsError, params_to_toml
+from host.params import (
+    ControllerParams,
+    ObserverParams,
+    ParamsError,
+    checked_params,
+    params_to_toml,
+)
 from protocol.image import FrictionParams
-
-
-def friction_truth(platform: PlatformConfig) -> dict[str, dict[str, float]]:
-    """The emulator's configured friction (drift applied), as identification reports it."""
-    f = platform.friction
-    return {d: {k: getattr(getattr(f, d), k) * (f.drift if k != "omega_s" else 1.0)
-                for k in ("f_max", "f_k", "omega_s", "m_v")} for d in ("cw", "ccw")}
-
-
-def presliding_truth(platform: PlatformConfig) -> dict[str, dict[str, float]]:
-    """The emulator's configured pre-sliding and memory, as identification reports them:
-    the bristle stiffness, its deflection at breakaway f_max/stiffness (drift applied) and the
-    memory's slip distance, per direction."""
-    stiffness = platform.presliding.stiffness_nm_per_rad
-    friction = friction_truth(platform)
-    memory = platform.memory
-    return {d: {"stiffness_nm_per_rad": stiffness,
-                "range_rad": friction[d]["f_max"] / stiffness,
-                "memory_slip_rad": getattr(memory, f"slip_distance_{d}_rad")}
-            for d in ("cw", "ccw")}
-
-
-def axis_truth(platform: PlatformConfig) -> dict[str, float]:
-    """The emulator's configured inertia and gyro lag, as identification reports them: the
-    whole inertia (shaft and payload: what the torque moves at low frequency), the gyro's
-    bandwidth and delay, and the current loop's bandwidth beside them."""
-    axis = platform.axis
-    return {"inertia_kg_m2": axis.load_inertia_kg_m2 + axis.motor_inertia_kg_m2,
-            "gyro_bandwidth_hz": platform.gyro.bandwidth_hz,
-            "gyro_delay_samples": platform.gyro.delay_samples,
-            "motor_bandwidth_hz": platform.motor.current_bandwidth_hz}
-
-
-def identification_truth(platform: PlatformConfig) -> dict[str, Any]:
-    """What ``report.json`` holds as ``truth`` on an emulator: the friction per direction,
-    the pre-sliding and memory under ``presliding``, the inertia and gyro lag under
-    ``axis``."""
-    return {**friction_truth(platform), "presliding": presliding_truth(platform),
-            "axis": axis_truth(platform)}
 
 
 def axis_errors(result: dict[str, Any]) -> dict[str, float | int | None] | None:
@@ -219,20 +186,30 @@ def add_observer_design(result: dict[str, Any], base: ControllerParams) -> None:
         result["warnings"] = [*result.get("warnings", []), *design["warnings"]]
 
 
-def params_toml(result: dict[str, Any], base: ControllerParams) -> str:
-    """A params TOML ready for ``fcpid image build``: identified friction, static zone
-    (its upper clamp raised to cover every measured start-up), pre-sliding design and the
-    observer's measured figures (:func:`identified_observer`), the rest (gains, limits,
-    scalings, the features and the other observer keys) from ``base``."""
+def identified_params(result: dict[str, Any], base: ControllerParams) -> ControllerParams:
+    """The params an identification gives, ready to build an image from: identified
+    friction, static zone (its upper clamp raised to cover every measured start-up),
+    pre-sliding design and the observer's measured figures (:func:`identified_observer`),
+    the rest (gains, limits, scalings, the features and the other observer keys) from
+    ``base``; checked as a params file is (ParamsError naming the key)."""
     stiffness_cw, stiffness_ccw, exponent = presliding_design(result, base)
-    identified = replace(base, cw=friction_of(result, "cw"), ccw=friction_of(result, "ccw"),
-                         f_yh=result["f_yh"], lambda_j=result["lambda_j"],
-                         t_yh_max_s=t_yh_max_s(result, base),
-                         presliding_stiffness_cw=stiffness_cw,
-                         presliding_stiffness_ccw=stiffness_ccw, dahl_exponent=exponent,
-                         observer=identified_observer(result, base))
-    return params_to_toml(identified, "Identified by fcpid identify. Friction: magnitudes, "
-                                      "SI units.")
+    return checked_params(replace(
+        base, cw=friction_of(result, "cw"), ccw=friction_of(result, "ccw"),
+        f_yh=result["f_yh"], lambda_j=result["lambda_j"], t_yh_max_s=t_yh_max_s(result, base),
+        presliding_stiffness_cw=stiffness_cw, presliding_stiffness_ccw=stiffness_ccw,
+        dahl_exponent=exponent, observer=identified_observer(result, base)))
+
+
+def identified_toml(params: ControllerParams) -> str:
+    """Identified params (:func:`identified_params`) as the params TOML ``fcpid identify``
+    writes, for ``fcpid image build``."""
+    return params_to_toml(params, "Identified by fcpid identify. Friction: magnitudes, SI "
+                                  "units.")
+
+
+def params_toml(result: dict[str, Any], base: ControllerParams) -> str:
+    """:func:`identified_toml` of :func:`identified_params`."""
+    return identified_toml(identified_params(result, base))
 
 
 def write_outputs(result: dict[str, Any], base: ControllerParams, out_dir: Path
@@ -243,8 +220,6 @@ def write_outputs(result: dict[str, Any], base: ControllerParams, out_dir: Path
     (:func:`add_observer_design`, where the axis was measured) first. Returns the report
     document and the files written, ``params.toml`` first."""
     from host.jsonio import write_atomically, write_json
-    from host.params import params_from_mapping
-    from protocol.tomlschema import parse_toml_text
 
     written = []
     if "truth" in result:
@@ -252,10 +227,8 @@ def write_outputs(result: dict[str, Any], base: ControllerParams, out_dir: Path
     if "observer" not in result:
         add_observer_design(result, base)
     if "error" not in result:
-        toml_text = params_toml(result, base)
         params_path = out_dir / "params.toml"
-        write_atomically(params_path, toml_text)
-        params_from_mapping(parse_toml_text(toml_text, str(params_path)))  # ready to build
+        write_atomically(params_path, params_toml(result, base))
         written.append(params_path)
     write_sweep_csv(result, out_dir / "sweep.csv")
     plots = write_plots(result, out_dir)
