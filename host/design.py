@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from host.observer_design import estimate_bound_nm, kalman_gains, observer_model
+from host.observer_model import estimate_bound_nm, kalman_gains, observer_model
 from host.params import ControllerParams
 from protocol.image import FeatureFlag, FrictionParams
 from protocol.modes import ControlMode

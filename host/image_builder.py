@@ -11,7 +11,7 @@ import math
 
 from host.coefficients import encode_coefficients
 from host.design import models, static_shape, stribeck_magnitude
-from host.observer_design import observer_coefficients
+from host.observer_model import observer_coefficients
 from host.params import ControllerParams, ParamsError
 from protocol.image import (
     MAX_LUT_POINTS,

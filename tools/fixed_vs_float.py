@@ -18,7 +18,7 @@
    not explain, so with the gyro held to recorded values a rounding difference integrates
    without bound; in the loop the axis answers and the difference stays bounded. The derived
    bound (:func:`observer_bound_nm`) is the closed loop's gain from an error at the command
-   (:func:`host.observer_design.command_error_gains`) times the controller's own bound, plus
+   (:func:`host.observer_loop.command_error_gains`) times the controller's own bound, plus
    each observer state's gain times what its coefficient quantisation and rounding add per
    tick.
 """
@@ -45,12 +45,9 @@ from firmware_sim.controller import FcpidController  # noqa: E402
 from firmware_sim.vectors import TickInput, read_vector  # noqa: E402
 from host.design import FloatFcpid  # noqa: E402
 from host.image_builder import build_controller_image, quantized_header  # noqa: E402
-from host.observer_design import (  # noqa: E402
-    command_error_gains,
-    kalman_gains,
-    observer_model,
-    with_observer_tuning,
-)
+from host.observer_design import with_observer_tuning  # noqa: E402
+from host.observer_loop import command_error_gains  # noqa: E402
+from host.observer_model import kalman_gains, observer_model  # noqa: E402
 from host.params import REFERENCE_PARAMS, ControllerParams, load_params  # noqa: E402
 from protocol.image import (  # noqa: E402
     OBSERVER_MAX_STATES,

@@ -34,13 +34,8 @@ import numpy as np  # noqa: E402
 
 from firmware_sim.platform.config import load_platform  # noqa: E402
 from host.image_builder import build_controller_image  # noqa: E402
-from host.observer_design import (  # noqa: E402
-    INERTIA_ERROR,
-    loop_margins,
-    model_off_axis,
-    spectral_radius,
-    step_overshoot,
-)
+from host.observer_design import INERTIA_ERROR  # noqa: E402
+from host.observer_loop import loop_margins, model_off_axis, spectral_radius, step_overshoot  # noqa: E402
 from host.params import ControllerParams, load_params  # noqa: E402
 from protocol.image import FEATURE_PRESETS  # noqa: E402
 from protocol.modes import ControlMode  # noqa: E402

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from firmware_sim.controller import FcpidController
 from host.design import FloatFcpid
 from host.image_builder import build_controller_image
-from host.observer_design import observer_model
+from host.observer_model import observer_model
 from host.params import ControllerParams
 from protocol.image import FeatureFlag, ObserverCoefficients
 from protocol.modes import ControlMode

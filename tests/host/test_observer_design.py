@@ -13,17 +13,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from host.image_builder import build_controller_image, quantized_header
-from host.observer_design import (
-    DERIVATIVE_SCALES,
-    PROCESS_NOISE_GRID,
-    choose_observer_tuning,
+from host.observer_design import DERIVATIVE_SCALES, PROCESS_NOISE_GRID, choose_observer_tuning
+from host.observer_loop import loop_margins, spectral_radius, step_overshoot
+from host.observer_model import (
     estimate_bound_nm,
     kalman_gain,
-    loop_margins,
     observer_coefficients,
     observer_model,
-    spectral_radius,
-    step_overshoot,
 )
 from host.params import ControllerParams, ParamsError, params_from_mapping, params_to_toml
 from protocol.image import OBSERVER_MAX_STATES, FeatureFlag, parse_image
