@@ -1,23 +1,15 @@
-"""Host side of the drive protocol: the python-can bus, the cyclic-frame reader, and a drive
-client that speaks the services with udsoncan over can-isotp.
-
-:func:`open_bus` reads the bus options, named as python-can's own tools name them
-(``-i/--interface``, ``-c/--channel``, ``-b/--bitrate``, ``--bus-kwargs KEY=VALUE ...``; the
-CLI adds them with :func:`workbench.cli.common.add_bus_options`), and otherwise python-can's
-configuration file and ``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_BITRATE``.
-"""
+"""The drive client: the services with udsoncan over can-isotp on a python-can bus
+(:class:`DriveClient`), and whether that bus still works (:class:`BusLink`). The bus itself
+comes from :func:`host.bus.open_bus`; the cyclic frames are read by
+:class:`host.cyclic.CyclicReader`."""
 
 from __future__ import annotations
 
-import argparse
-import ast
 import logging
 import struct
 import threading
 import time
-from collections import defaultdict
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import can
 import isotp
@@ -25,7 +17,7 @@ import udsoncan
 from udsoncan.client import Client
 from udsoncan.connections import BaseConnection
 
-from host.socketcand import SocketcandBus
+from host.cyclic import CyclicReader
 from protocol import frames as fr
 from protocol import uds
 from protocol.frames import Controlword, DriveState, Function
@@ -36,55 +28,6 @@ from protocol.uds import Did, Routine, SegmentSpec, encode_segments
 # user sees (one line, DriveError), so their log records would only repeat it
 for _name in ("UdsClient", "isotp", "Connection"):
     logging.getLogger(_name).setLevel(logging.CRITICAL)
-
-
-def parse_bus_kwargs(items: list[str]) -> dict[str, object]:
-    """``KEY=VALUE`` strings -> keyword arguments (Python literals where they parse)."""
-    out: dict[str, object] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--bus-kwargs: expected KEY=VALUE, got {item!r}")
-        try:
-            out[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            out[key] = value
-    return out
-
-
-def bus_configured(args: argparse.Namespace) -> bool:
-    """True when the options or python-can's configuration name an interface."""
-    if args.interface:
-        return True
-    try:
-        return bool(can.util.load_config().get("interface"))
-    except can.CanInterfaceNotImplementedError:
-        return False
-
-
-def open_bus(args: argparse.Namespace) -> can.BusABC:
-    """A python-can bus from the options (python-can's config and environment fill the gaps)."""
-    kwargs = parse_bus_kwargs(args.bus_kwargs)
-    if args.interface:
-        kwargs["interface"] = args.interface
-    if args.channel:
-        kwargs["channel"] = args.channel
-    if args.bitrate:
-        kwargs["bitrate"] = args.bitrate
-    described = ", ".join(f"{key}={value}" for key, value in kwargs.items()) or "defaults"
-    try:
-        config = can.util.load_config(config=kwargs)
-        if config.get("interface") == "socketcand":
-            # fcpid's client in place of python-can's, whose closed connection spins unseen
-            config = {key: value for key, value in config.items() if key != "interface"}
-            return SocketcandBus(**config)
-        bus = can.Bus(**kwargs)
-    except (can.CanError, OSError) as exc:  # no such interface, server, device or channel
-        raise RuntimeError(f"cannot open the CAN bus ({described}): {exc}") from exc
-    except (TypeError, ValueError) as exc:  # a misspelt or missing --bus-kwargs key, a bad value
-        raise ValueError(f"cannot open the CAN bus ({described}): {exc} (check -i/-c/-b and "
-                         "--bus-kwargs)") from None
-    return bus
 
 
 class BusLinkError(RuntimeError):
@@ -118,122 +61,6 @@ class BusLink(can.Listener):
     def check_as_drive_error(self) -> None:
         if self.error is not None:
             raise DriveError(f"lost the CAN bus: {self.error}")
-
-
-@dataclass
-class TelemetrySample:
-    """One tick of telemetry, decoded to SI units (None until all three frames arrived)."""
-
-    tick: int
-    values: dict[str, float] = field(default_factory=dict)
-
-
-class CyclicReader(can.Listener):
-    """Collects and decodes the cyclic frames of one node; detects lost telemetry ticks."""
-
-    def __init__(self, node_id: int) -> None:
-        self.node_id = node_id
-        self.lock = threading.Lock()
-        self.counts: dict[str, int] = defaultdict(int)
-        self.last: dict[str, dict[str, float]] = {}
-        self.rows: list[dict[str, float | int]] = []
-        self.keep_samples = False
-        self.lost_ticks = 0
-        """Telemetry samples missing from the stream, at the drive's announced stride."""
-        self.telemetry_ticks = 0
-        """Telemetry samples received (one per sending period, whatever the mask)."""
-        self.telemetry_stride: int | None = None
-        """The drive's telemetry divider, from its heartbeat (None until the first one)."""
-        self._unaccounted_steps: list[int] = []
-        self._paused = False
-        self.last_tick: int | None = None
-        self.first_tick: int | None = None
-        """The drive tick of the first sample, unwrapped as :attr:`rows` are."""
-        self._unwrapped = -1
-        self.emergencies: list[tuple[int, int]] = []
-        self.unknown_values: dict[str, int] = defaultdict(int)
-        """Frames whose enumerated field held a value the protocol does not define, by
-        ``FRAME.field`` (a newer or faulty drive): counted, the frame kept as it came."""
-        self.sync_tick: int | None = None
-        """The latest SYNC counter, unwrapped (None before the first SYNC)."""
-        self.truth: dict[int, tuple[float, float]] = {}
-        """While :attr:`keep_samples`: RIG_TRUTH (inertial angle, base angle in rad) by
-        unwrapped SYNC counter."""
-        self.ids = {fr.can_id(spec.function, node_id): spec for spec in fr.CYCLIC_FRAMES
-                    if spec.function is not None}
-        self.ids[fr.SYNC_ID] = fr.SYNC
-
-    def on_message_received(self, msg: can.Message) -> None:
-        spec = self.ids.get(msg.arbitration_id)
-        if spec is None or msg.is_extended_id:
-            return
-        try:
-            values = spec.physical(bytes(msg.data))
-        except fr.FrameError:
-            return
-        unknown = spec.unknown_values(values)
-        with self.lock:
-            self.counts[spec.name] += 1
-            self.last[spec.name] = values
-            for name in unknown:
-                self.unknown_values[f"{spec.name}.{name}"] += 1
-            if spec is fr.SYNC:
-                tick = int(values["tick"])
-                self.sync_tick = tick if self.sync_tick is None else (
-                    self.sync_tick + ((tick - self.sync_tick) & 0xFFFF))
-            elif spec is fr.RIG_TRUTH:
-                if self.keep_samples and self.sync_tick is not None:
-                    # sent in the period it was sampled in: unwrap against the latest SYNC
-                    tick = self.sync_tick - ((self.sync_tick - int(values["tick"])) & 0xFFFF)
-                    self.truth[tick] = (values["inertial_angle"], values["base_angle"])
-            elif spec is fr.EMERGENCY:
-                self.emergencies.append((int(values["error_code"]), int(values["tick"])))
-            elif spec is fr.HEARTBEAT:
-                stride = int(values["telemetry_divider"])
-                if stride:
-                    self.telemetry_stride = stride
-                    for step in self._unaccounted_steps:  # seen before the stride was known
-                        self.lost_ticks += (step - 1) // stride
-                    self._unaccounted_steps.clear()
-                else:  # telemetry off or held back: the gap until it resumes is no loss
-                    self._paused = True
-            if spec in fr.TELEMETRY_FRAMES:
-                tick = int(values["tick"])
-                if tick != self.last_tick:  # the first frame of a sample, whatever the mask
-                    if self.last_tick is not None:
-                        step = (tick - self.last_tick) & 0xFFFF
-                        if self._paused:
-                            self._paused = False
-                        elif self.telemetry_stride is None:
-                            self._unaccounted_steps.append(step)
-                        else:  # a step up to the stride is none lost (a change of stride)
-                            self.lost_ticks += (step - 1) // self.telemetry_stride
-                        self._unwrapped += step
-                    else:
-                        self._unwrapped = self.first_tick = tick
-                    self.last_tick = tick
-                    self.telemetry_ticks += 1
-                    if self.keep_samples:
-                        self.rows.append({"tick": self._unwrapped})
-                if self.keep_samples and self.rows and tick == self.last_tick:
-                    row = self.rows[-1]
-                    for name, value in values.items():
-                        if name != "tick":
-                            row[TELEMETRY_COLUMNS.get(name, name)] = value
-
-
-    @property
-    def span_ticks(self) -> int:
-        """Drive ticks from the first sample to the latest, both included (0 before any)."""
-        return 0 if self.first_tick is None else self._unwrapped - self.first_tick + 1
-
-
-TELEMETRY_COLUMNS = {
-    "reference": "reference_rad_s", "feedforward": "feedforward_nm", "measured": "measured_rad_s",
-    "command": "command_nm", "u_p": "u_p_nm", "u_i": "u_i_nm", "u_d": "u_d_nm",
-    "u_g": "u_g_nm", "state": "state", "flags": "flags", "encoder": "encoder_counts",
-}
-"""Telemetry field -> CSV column (units in the names)."""
 
 
 class DriveError(RuntimeError):

@@ -1,5 +1,5 @@
 """A socketcand client (rawmode) as a python-can bus, registered as the interface
-``fcpid-socketcand`` (pyproject's ``can.interface`` entry point); :func:`host.client.open_bus`
+``fcpid-socketcand`` (pyproject's ``can.interface`` entry point); :func:`host.bus.open_bus`
 uses it for ``-i socketcand``.
 
 python-can's own client reads a connection the server closed as "no frame" for ever (and

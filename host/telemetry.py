@@ -18,7 +18,8 @@ from typing import Any
 
 import can
 
-from host.client import TELEMETRY_COLUMNS, BusLink, CyclicReader, DriveClient
+from host.client import BusLink, DriveClient
+from host.cyclic import TELEMETRY_COLUMNS, CyclicReader
 from host.jsonio import write_atomically
 from protocol.frames import TELEMETRY_FRAMES
 from protocol.uds import Did

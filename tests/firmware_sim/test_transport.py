@@ -380,7 +380,8 @@ def test_a_server_that_goes_away_is_a_lost_bus_not_a_timeout(fcpid_image) -> Non
     the bus is lost instead of waiting out its timeout."""
     import argparse
 
-    from host.client import DriveError, open_bus
+    from host.bus import open_bus
+    from host.client import DriveError
 
     server = SocketcandServer("127.0.0.1", 0)
     with _running(server, fcpid_image):

@@ -85,7 +85,7 @@ def _heartbeat(divider: int) -> can.Message:
 def test_lost_samples_are_counted_at_the_announced_stride() -> None:
     """Telemetry every 4th tick is no loss; the stride comes from the heartbeat, also for
     samples that came before it; a change of stride loses nothing."""
-    from host.client import CyclicReader
+    from host.cyclic import CyclicReader
 
     reader = CyclicReader(1)
     for tick in (65530, 65534, 2, 10):  # across the 16-bit wrap; 6 is missing
@@ -106,7 +106,7 @@ def test_lost_samples_are_counted_at_the_announced_stride() -> None:
 def test_a_pause_the_drive_announces_is_no_loss() -> None:
     """The programming session holds telemetry back (its heartbeat says divider 0): the gap
     until telemetry resumes is not counted as lost."""
-    from host.client import CyclicReader
+    from host.cyclic import CyclicReader
 
     reader = CyclicReader(1)
     reader.on_message_received(_heartbeat(4))

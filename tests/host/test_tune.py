@@ -42,7 +42,8 @@ def test_tune_writes_its_gains_into_a_running_drive(tmp_path: Path,
                                                     reference_params: ControllerParams) -> None:
     """Against ``fcpid sim`` in another process, over socketcand: the drive runs the tuned
     gains afterwards, with its own feature flags."""
-    from host.client import DriveClient, open_bus
+    from host.bus import open_bus
+    from host.client import DriveClient
     from host.image_builder import build_controller_image
 
     doc_file = tmp_path / "tune.json"

@@ -39,7 +39,8 @@ def cmd_protocol_dbc(args: argparse.Namespace) -> int:
 def cmd_telemetry_record(args: argparse.Namespace) -> int:
     from contextlib import ExitStack
 
-    from host.client import DriveClient, open_bus
+    from host.bus import open_bus
+    from host.client import DriveClient
     from host.telemetry import frames_mask, record, recording_schedule
 
     require_bus(args, "fcpid telemetry record")
@@ -81,7 +82,9 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     import can
     from rich.live import Live
 
-    from host.client import BusLink, CyclicReader, open_bus
+    from host.bus import open_bus
+    from host.client import BusLink
+    from host.cyclic import CyclicReader
     from protocol.frames import HEARTBEAT, FaultCode, member_name
 
     require_bus(args, "fcpid monitor")

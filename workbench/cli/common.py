@@ -182,7 +182,7 @@ def spinner(bar: bool = False) -> Progress:
 
 def add_bus_options(parser: argparse.ArgumentParser, node: bool = True) -> None:
     """The python-can command-line options, as python-can's own tools name them (``-i``,
-    ``-c``, ``-b``, ``--bus-kwargs``; :func:`host.client.open_bus` reads them), and
+    ``-c``, ``-b``, ``--bus-kwargs``; :func:`host.bus.open_bus` reads them), and
     ``--node``."""
     group = parser.add_argument_group("CAN bus (python-can)")
     group.add_argument("-i", "--interface", help="python-can interface (socketcand, socketcan, "
@@ -199,7 +199,7 @@ def add_bus_options(parser: argparse.ArgumentParser, node: bool = True) -> None:
 def require_bus(args: argparse.Namespace, command: str) -> None:
     """Refuse (ValueError: exit 2) a command that talks to a drive when neither the options
     nor python-can's configuration name a bus: these have no embedded emulator."""
-    from host.client import bus_configured
+    from host.bus import bus_configured
 
     if not bus_configured(args):
         raise ValueError(f"{command} needs the drive's bus: give -i/-c (e.g. -i socketcand -c "

@@ -33,7 +33,7 @@ if TYPE_CHECKING:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from firmware_sim.platform.config import load_platform
-    from host.client import open_bus
+    from host.bus import open_bus
     from host.params import load_params
     from host.report import comparison_table
     from workbench.demo import DemoOptions, quick_options, run_demo
@@ -71,7 +71,7 @@ def _lab(args: argparse.Namespace, stack: ExitStack) -> DriveLab:
 
     image = read_image_file(args.image) if args.image else None
     if args.interface:
-        from host.client import open_bus
+        from host.bus import open_bus
         from host.keys import access_secret
 
         bus = open_bus(args)

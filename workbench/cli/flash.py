@@ -23,7 +23,8 @@ from workbench.cli.common import (
 
 
 def cmd_flash(args: argparse.Namespace) -> int:
-    from host.client import DriveClient, DriveError, open_bus
+    from host.bus import open_bus
+    from host.client import DriveClient, DriveError
     from host.flash import ImageRefused, await_confirmation, check_compatible, flash_image
     from host.keys import access_secret
     from workbench.inspect import read_image_file

@@ -36,7 +36,8 @@ def cmd_identify(args: argparse.Namespace) -> int:
     from dataclasses import asdict
 
     from firmware_sim.platform.config import load_platform
-    from host.client import DriveClient, open_bus
+    from host.bus import open_bus
+    from host.client import DriveClient
     from host.identification.identifier import identify
     from host.identification.options import IdentifyOptions, parse_omega_s_pair
     from host.identification.report import write_outputs

@@ -180,7 +180,8 @@ def cmd_image_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_image_read(args: argparse.Namespace) -> int:
-    from host.client import DriveClient, open_bus
+    from host.bus import open_bus
+    from host.client import DriveClient
     from host.flash import running_image_report
 
     require_bus(args, "fcpid image read")

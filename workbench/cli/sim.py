@@ -24,7 +24,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from firmware_sim.platform.config import load_platform
     from firmware_sim.runner import SimRunner
     from firmware_sim.transport import PythonCanPort, SlcanPtyPort, SocketcandServer
-    from host.client import bus_configured, open_bus
+    from host.bus import bus_configured, open_bus
     from protocol.frames import HOST_BUS
     from workbench.simulate import (
         build_network,

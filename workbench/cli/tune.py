@@ -33,7 +33,8 @@ FIGURES = (("K_u, N·m·s/rad", "speed_ultimate_gain_nm_s_per_rad", 1.0),
 def cmd_tune(args: argparse.Namespace) -> int:
     from contextlib import ExitStack
 
-    from host.client import DriveClient, open_bus
+    from host.bus import open_bus
+    from host.client import DriveClient
     from host.keys import access_secret
     from host.params import params_to_toml
     from host.sequence import Rig, detect_rig
