@@ -19,21 +19,20 @@ from can.interfaces.socketcand.socketcand import (
 from hypothesis import given
 from hypothesis import strategies as st
 
-from firmware_sim import transport
+from firmware_sim import socketcand_server
 from firmware_sim.netsim import Network
 from firmware_sim.platform.config import reference_platform
 from firmware_sim.runner import SimRunner
 from firmware_sim.simbus import SimFrame
-from firmware_sim.transport import (
+from firmware_sim.socketcand_server import (
     OUTBOUND_QUEUE_FRAMES,
     SOCKET_SEND_BUFFER_BYTES,
-    PythonCanPort,
-    SlcanPtyPort,
     SocketcandServer,
     format_frame,
     parse_commands,
     parse_send,
 )
+from firmware_sim.transport import PythonCanPort, SlcanPtyPort
 from host.client import DriveClient
 from protocol import frames as fr
 from protocol.image import ControllerImage
@@ -458,7 +457,7 @@ def test_a_client_that_stops_reading_is_disconnected_and_the_others_go_on(
         served, monkeypatch) -> None:
     """Virtual time: the stalled client holds the simulation for STALLED_CLIENT_S at most, then
     is dropped and counted; the drive and another host go on."""
-    monkeypatch.setattr(transport, "STALLED_CLIENT_S", 0.5)
+    monkeypatch.setattr(socketcand_server, "STALLED_CLIENT_S", 0.5)
     server, runner = served
     stalled = _stalled_client(server)
     try:
@@ -478,7 +477,7 @@ def test_in_real_time_a_stalled_client_loses_frames_not_the_drive(fcpid_image,
                                                                    monkeypatch) -> None:
     """Real time: a full client's frames are dropped and counted at once, so the drive keeps
     its period and a second host is served while the first one stalls."""
-    monkeypatch.setattr(transport, "STALLED_CLIENT_S", 30.0)  # keep it attached throughout
+    monkeypatch.setattr(socketcand_server, "STALLED_CLIENT_S", 30.0)  # keep it attached throughout
     server = SocketcandServer("127.0.0.1", 0)
     runner = SimRunner(Network(reference_platform().with_base("none"), {1: fcpid_image}),
                        [server], realtime=True)

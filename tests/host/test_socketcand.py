@@ -15,7 +15,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from firmware_sim.simbus import SimFrame
-from firmware_sim.transport import format_frame, parse_commands, parse_send
+from firmware_sim.socketcand_server import format_frame, parse_commands, parse_send
 from host.socketcand import (
     MAX_LINE_CHARS,
     LineReader,

@@ -23,7 +23,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     from firmware_sim.platform.config import load_platform
     from firmware_sim.runner import SimRunner
-    from firmware_sim.transport import PythonCanPort, SlcanPtyPort, SocketcandServer
+    from firmware_sim.socketcand_server import SocketcandServer
+    from firmware_sim.transport import PythonCanPort, SlcanPtyPort
     from host.bus import bus_configured, open_bus
     from protocol.frames import HOST_BUS
     from workbench.simulate import (
