@@ -1,12 +1,12 @@
 """The UDS server knows the drive only through DriveServicesHost: the interface lists exactly
-what services.py uses of the node, and the node provides all of it."""
+what services.py and programming.py use of the node, and the node provides all of it."""
 
 from __future__ import annotations
 
 import ast
 import inspect
 
-from firmware_sim.drive import services
+from firmware_sim.drive import programming, services
 from firmware_sim.drive.config import DriveConfig
 from firmware_sim.drive.node import DriveNode
 from firmware_sim.drive.services import DriveServicesHost
@@ -21,10 +21,11 @@ def _interface_members() -> set[str]:
 
 
 def _used_of_the_node() -> set[str]:
-    """Attributes read or written on ``self.node`` or on a local ``node = self.node``."""
-    tree = ast.parse(inspect.getsource(services.UdsServer))
+    """Attributes read or written on ``self.node`` or on a local ``node = self.node``, by the
+    server and the programming services it is made of."""
     used = set()
-    for n in ast.walk(tree):
+    for n in (n for part in (services.UdsServer, programming.ProgrammingServices)
+              for n in ast.walk(ast.parse(inspect.getsource(part)))):
         if not isinstance(n, ast.Attribute):
             continue
         owner = n.value
