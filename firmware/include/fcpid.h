@@ -1,6 +1,6 @@
 /* fcpid.h: the FCPID controller image in C99, the one header a drive project includes.
  *
- * A bit-exact port of firmware_sim/controller.py (the tick) and protocol/image.py (the image
+ * A bit-exact port of firmware_sim/controller.py (the tick) and protocol/image/ (the image
  * parser and verifier, format version FCPID_FORMAT_VERSION); tests/vectors/ is the contract.
  * Integers only (stdint.h), no heap, no floats, no library calls: it builds freestanding
  * (Cortex-M4: thumb-freestanding-eabihf).
@@ -46,7 +46,7 @@ typedef char fcpid_requires_arithmetic_right_shift[
  * trailer pointers the values of its entries there.
  *
  * The signature trailer (MCUboot-style TLV area after the image CRC) is checked for its form
- * only, as protocol/image.py's parse_image does: the Ed25519 signature itself is verified by
+ * only, as protocol/image/'s parse_image does: the Ed25519 signature itself is verified by
  * the bootloader before it hands the slot over (protocol/signing.py on the emulated drive),
  * over SHA-256 of image bytes 0 .. header.image_length - 1. The core has no SHA-256 nor
  * Ed25519: a drive has them in its bootloader or crypto block. */
@@ -69,12 +69,12 @@ typedef struct fcpid_image {
 } fcpid_image_t;
 
 /* Verify and decode the header only (a compatibility check before a transfer). Returns
- * FCPID_IMAGE_OK or the refusal class of protocol/image.py's parse_header. */
+ * FCPID_IMAGE_OK or the refusal class of protocol/image/'s parse_header. */
 int32_t fcpid_image_parse_header(const uint8_t *data, uint32_t length, fcpid_header_t *out);
 
 /* Verify and decode a complete image of length bytes, its signature trailer included if it
  * has one: header CRC, version, the declared image length, image CRC, the trailer's form,
- * layout, values, in the order protocol/image.py checks them, so each defect gets the same
+ * layout, values, in the order protocol/image/ checks them, so each defect gets the same
  * refusal class (FCPID_IMAGE_TRUNCATED, _CRC, _MAGIC, _VERSION, _LAYOUT, _VALUE). *out is
  * valid only when FCPID_IMAGE_OK is returned. */
 int32_t fcpid_image_parse(const uint8_t *data, uint32_t length, fcpid_image_t *out);
@@ -96,7 +96,7 @@ uint32_t fcpid_crc32(const uint8_t *data, uint32_t length);
 uint32_t fcpid_crc32_continue(uint32_t crc, const uint8_t *data, uint32_t length);
 
 /* The image CRC of an image's first length bytes (all but its last four): CRC-32 of header
- * bytes 0..31, continued over every byte from offset 36 (protocol/image.py's image_crc32). */
+ * bytes 0..31, continued over every byte from offset 36 (protocol/image/'s image_crc32). */
 uint32_t fcpid_image_crc32(const uint8_t *data, uint32_t length);
 
 /* ---- the controller ---------------------------------------------------------------------- */

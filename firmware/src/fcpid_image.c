@@ -1,4 +1,4 @@
-/* fcpid_image.c: the image parser and verifier, check for check as protocol/image.py.
+/* fcpid_image.c: the image parser and verifier, check for check as protocol/image/.
  *
  * The order of the checks is the Python's, so a defective image gets the same refusal class
  * from both: a short buffer, a header that declares more bytes than present or a signature
@@ -8,7 +8,7 @@
  * run with are VALUE. The trailer lies outside both CRCs: its form is checked here, its
  * signature by the bootloader (see fcpid.h). Every length is checked before the bytes it covers are read,
  * and no sum of lengths can wrap (comparisons are written as differences from what is left).
- * Layout, offsets and constants come from fcpid_format.h, generated from protocol/image.py.
+ * Layout, offsets and constants come from fcpid_format.h, generated from protocol/image/.
  */
 #include "fcpid.h"
 
@@ -83,7 +83,7 @@ int32_t fcpid_image_parse_header(const uint8_t *data, uint32_t length, fcpid_hea
     return FCPID_IMAGE_OK;
 }
 
-/* validate_coefficients of protocol/image.py: 1 when the tick can run with these values. */
+/* validate_coefficients of protocol/image/: 1 when the tick can run with these values. */
 static int direction_ok(const fcpid_direction_t *d)
 {
     return 0 <= d->f_k_q15 && d->f_k_q15 <= d->f_max_q15 && d->m_v_q23 >= 0
@@ -120,7 +120,7 @@ static int coefficients_ok(const fcpid_params_t *c, const fcpid_image_t *img)
 
 #undef NON_NEGATIVE_OK
 
-/* validate_observer of protocol/image.py: 1 when the tick can run this observer section.
+/* validate_observer of protocol/image/: 1 when the tick can run this observer section.
  * Its layout must name states it has (at most FCPID_OBSERVER_MAX_STATES; every entry past
  * them zero, so the tick's loops over the first states see the whole model); with the
  * OBSERVER flag it needs two states or more and a bound in (0, 1]; its share of the derivative
@@ -165,7 +165,7 @@ static int observer_ok(const fcpid_observer_t *o, uint32_t flags)
 enum { FCPID_TLV_KINDS(FCPID_TLV_POSITION) TLV_KIND_COUNT };
 #undef FCPID_TLV_POSITION
 
-/* parse_trailer of protocol/image.py, for its form only (the signature is verified by the
+/* parse_trailer of protocol/image/, for its form only (the signature is verified by the
  * bootloader or protocol/signing.py, not here): the n bytes after the image CRC. A trailer
  * cut short is TRUNCATED; anything else malformed is LAYOUT. */
 static int32_t parse_trailer(const uint8_t *t, uint32_t n, fcpid_image_t *out)

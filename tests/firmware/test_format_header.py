@@ -1,4 +1,4 @@
-"""The C port's view of the image format is generated from protocol/image.py and in step."""
+"""The C port's view of the image format is generated from protocol/image/ and in step."""
 
 from __future__ import annotations
 
@@ -85,7 +85,7 @@ def test_a_new_params_field_is_a_regeneration(monkeypatch) -> None:
 
 def test_the_c_status_numbers_are_written_out_and_cover_every_refusal() -> None:
     """The C parser's status numbers are its interface: pinned here, one per refusal class
-    of protocol/image.py (a new class without a number fails), whatever the declaration
+    of protocol/image/ (a new class without a number fails), whatever the declaration
     order; the header defines each as the table says."""
     from firmware import IMAGE_STATUS, IMAGE_STATUS_CODES
     from protocol.image import ImageError
