@@ -85,34 +85,39 @@ class LineReader:
         """Characters dropped as garbage (outside any line, or a line too long)."""
 
     def feed(self, chunk: bytes) -> list[str]:
-        """The complete lines in ``chunk`` and what came before it."""
+        """The complete lines in ``chunk`` and what came before it. One pass over the text
+        (positions, never re-slicing what is left): a 64 KiB chunk holds a thousand lines."""
         text = self.pending + chunk.decode("ascii", errors="replace")
         lines: list[str] = []
+        pos, size = 0, len(text)
         while True:
-            start = text.find("<")
+            start = text.find("<", pos)
             if start < 0:
-                self.dropped += len(text)
-                text = ""
+                self.dropped += size - pos
+                pos = size
                 break
-            self.dropped += start
+            self.dropped += start - pos
             end = text.find(">", start)
-            if end < 0:
-                text = text[start:]
-                if len(text) > MAX_LINE_CHARS:
-                    restart = text.find("<", 1)
-                    self.dropped += len(text) if restart < 0 else restart
-                    text = "" if restart < 0 else text[restart:]
-                    continue
-                break
-            line = text[start:end + 1]
-            if "<" in line[1:]:  # an unfinished line cut short by the next one
-                restart = line.find("<", 1)
-                self.dropped += restart
-                text = text[start + restart:]
+            if end < 0:  # incomplete: kept for the next chunk, unless it is garbage
+                if size - start <= MAX_LINE_CHARS:
+                    pos = start
+                    break
+                restart = text.find("<", start + 1)
+                if restart < 0:
+                    self.dropped += size - start
+                    pos = size
+                    break
+                self.dropped += restart - start
+                pos = restart
                 continue
-            lines.append(line)
-            text = text[end + 1:]
-        self.pending = text
+            cut = text.find("<", start + 1, end)
+            if cut >= 0:  # an unfinished line cut short by the next one
+                self.dropped += cut - start
+                pos = cut
+                continue
+            lines.append(text[start:end + 1])
+            pos = end + 1
+        self.pending = text[pos:]
         return lines
 
 
