@@ -4,6 +4,7 @@ socketcand, an SLCAN pseudo-terminal or a python-can bus."""
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING, Any
 
 from host.jsonio import write_json
 from workbench.cli.common import (
@@ -17,24 +18,30 @@ from workbench.cli.common import (
     warn,
 )
 
+if TYPE_CHECKING:
+    from firmware_sim.netsim import Network
+    from firmware_sim.runner import SimRunner
+
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    import signal
-
-    from firmware_sim.platform.config import load_platform
     from firmware_sim.runner import SimRunner
-    from firmware_sim.socketcand_server import SocketcandServer
-    from firmware_sim.transport import PythonCanPort, SlcanPtyPort
-    from host.bus import bus_configured, open_bus
-    from protocol.frames import HOST_BUS
-    from workbench.simulate import (
-        build_network,
-        describe_provisioning,
-        is_loopback,
-        load_provisioning,
-        parse_endpoint,
-        run_report,
-    )
+
+    network = _network(args)
+    ports = _ports(args, network)
+    if not ports and args.duration is None:
+        raise ValueError("nothing to serve: give --serve-socketcand, --serial-pty, a python-can "
+                         "bus (-i/-c), or --duration for a standalone run")
+    runner = SimRunner(network, ports, realtime=args.realtime)
+    _announce(args, network, runner)
+    _run(args, network, runner, ports)
+    _summarise(args, network, runner, ports)
+    return 0
+
+
+def _network(args: argparse.Namespace) -> Network:
+    """The drive node(s) and the platform the options ask for."""
+    from firmware_sim.platform.config import load_platform
+    from workbench.simulate import build_network, load_provisioning
 
     platform = load_platform(args.platform)
     if args.allow_lower_security_counter and not args.provision:
@@ -42,10 +49,25 @@ def cmd_sim(args: argparse.Namespace) -> int:
                          "--provision DIR too")
     provisioning = (load_provisioning(args.provision, args.allow_lower_security_counter)
                     if args.provision else None)
-    network = build_network(platform, args.node or [1], args.image, args.params, args.flash,
-                            provisioning, args.rig_links, note=warn)
-    links = tuple(name for name in network.channels if name != HOST_BUS)
-    ports = []
+    return build_network(platform, args.node or [1], args.image, args.params, args.flash,
+                         provisioning, args.rig_links, note=warn)
+
+
+def _rig_links(network: Network) -> tuple[str, ...]:
+    from protocol.frames import HOST_BUS
+
+    return tuple(name for name in network.channels if name != HOST_BUS)
+
+
+def _ports(args: argparse.Namespace, network: Network) -> list[Any]:
+    """The ports the options open (socketcand, SLCAN pty, python-can bus), each said."""
+    from firmware_sim.socketcand_server import SocketcandServer
+    from firmware_sim.transport import PythonCanPort, SlcanPtyPort
+    from host.bus import bus_configured, open_bus
+    from workbench.simulate import is_loopback, parse_endpoint
+
+    links = _rig_links(network)
+    ports: list[Any] = []
     if args.serve_socketcand:
         host, port = parse_endpoint(args.serve_socketcand)
         if not is_loopback(host):
@@ -70,10 +92,13 @@ def cmd_sim(args: argparse.Namespace) -> int:
         bus = open_bus(args)
         ports.append(PythonCanPort(bus))
         out.print(f"attached to {ports[-1].name.removeprefix('python-can:')}")
-    if not ports and args.duration is None:
-        raise ValueError("nothing to serve: give --serve-socketcand, --serial-pty, a python-can "
-                         "bus (-i/-c), or --duration for a standalone run")
-    runner = SimRunner(network, ports, realtime=args.realtime)
+    return ports
+
+
+def _announce(args: argparse.Namespace, network: Network, runner: SimRunner) -> None:
+    """What runs, how it is paced, and each drive's provisioning."""
+    from workbench.simulate import describe_provisioning
+
     nodes = ", ".join(str(n) for n in network.drives)
     if args.realtime:
         pacing = "real time"
@@ -85,6 +110,13 @@ def cmd_sim(args: argparse.Namespace) -> int:
     for n, drive in network.drives.items():
         out.print(f"drive {n}: {describe_provisioning(drive.provisioning)}"
                   + (f" (keys from {args.provision})" if drive.provisioning else ""))
+
+
+def _run(args: argparse.Namespace, network: Network, runner: SimRunner,
+         ports: list[Any]) -> None:
+    """Run until ``--duration``, Ctrl-C or SIGTERM, with a progress line; the ports closed
+    after, whatever stopped it."""
+    import signal
 
     def stop(*_: object) -> None:
         # Only flags: the handler runs in the main thread between two bytecodes, possibly
@@ -99,7 +131,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         with spinner() as progress:
             task = progress.add_task("running", total=None)
 
-            def show(stats) -> None:
+            def show(stats: Any) -> None:
                 sim_s = stats.ticks * network.period_ns * 1e-9
                 progress.update(task, description=f"{stats.ticks} ticks, {sim_s:.1f} s "
                                 f"simulated, {stats.missed_deadlines} missed deadlines")
@@ -110,6 +142,14 @@ def cmd_sim(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, previous)
         for port in ports:
             port.close()
+
+
+def _summarise(args: argparse.Namespace, network: Network, runner: SimRunner,
+               ports: list[Any]) -> None:
+    """The run's figures, a warning for each port that lost frames, and ``--json``."""
+    from workbench.simulate import run_report
+
+    links = _rig_links(network)
     stats = runner.stats
     report = run_report(network, stats, ports)
     links_load = (f"; rig links {max(report['channels'][n]['mean'] for n in links):.0%}"
@@ -128,7 +168,6 @@ def cmd_sim(args: argparse.Namespace) -> int:
                  "clients")
     if args.json:
         write_json(args.json, report)
-    return 0
 
 
 def add_parser(verbs: argparse._SubParsersAction) -> None:
