@@ -50,16 +50,8 @@ class FastFcpidController(FcpidController):
 
     def tick(self, gyro_q31: int, mode: int, ref: int, pos_ref: int = 0,
              base_rate_q31: int = 0) -> int:
-        """Run one control period; returns the torque command (Q15 of full-scale torque).
-
-        ``gyro_q31``: measured inertial speed (Q31). ``mode``: a :class:`ControlMode`.
-        ``ref``: SPEED -> speed reference (Q31); POSITION -> the trajectory's speed (Q31), added to
-        the position loop's output and driving the friction feed-forward; TORQUE -> torque
-        command (Q15); DISABLED -> ignored.
-        ``pos_ref``: POSITION only, target integrated angle (int64 angle units).
-        ``base_rate_q31``: the base's inertial rate as the drive estimates it (Q31; see
-        :mod:`firmware_sim.sensing`), used by the feed-forward when BASE_RELATIVE is set.
-        """
+        """:meth:`FcpidController.tick <firmware_sim.controller.FcpidController.tick>`, the
+        same arguments and the same integers, inlined."""
         w = gyro_q31
         theta = self.theta + w
         if theta > 0x7FFFFFFFFFFFFFFF or theta < -0x8000000000000000:
