@@ -1,7 +1,7 @@
 """The ``fcpid`` commands, options and ``--help`` texts are what the snapshot says.
 
-The snapshot was written from the parser before the CLI moved into ``workbench/cli/``; a difference
-is a change users see. Regenerate it (``python tools/cli_surface.py --regenerate``) only for a
+The snapshot is what users see, wherever the parser's code lives; a difference is a change
+users see. Regenerate it (``python tools/cli_surface.py --regenerate``) only for a
 change to the surface that is meant.
 """
 
@@ -66,8 +66,8 @@ def test_every_help_text_is_unchanged(live_help: dict[str, str], command: str) -
 
 
 def test_the_installed_command_prints_the_same_help(live_help: dict[str, str]) -> None:
-    """``python -m workbench.cli`` (the console script's own entry) in a process of its own: the
-    package's ``__main__`` and the lazy imports of the handlers."""
+    """``python -m workbench.cli`` (the console script's own entry) in a process of its own:
+    the package's ``__main__`` and the lazy imports of the handlers."""
     for command in ("fcpid", "fcpid image build", "fcpid sim"):
         args = command.split()[1:]
         done = subprocess.run([sys.executable, "-m", "workbench.cli", *args, "--help"], cwd=ROOT,
