@@ -6,8 +6,7 @@ simulation put on the bus (:meth:`deliver`). The socketcand and SLCAN ports neve
 slow receiver blocks the simulation (TCP or pty backpressure through small buffers), so virtual
 time can never outrun an attached host by more than those buffers hold. A python-can bus gives
 no backpressure (a slow reader's socket drops frames), so it is served in real time
-(:attr:`PythonCanPort.paces_simulation` is False). The socketcand server binds 127.0.0.1 unless
-told otherwise.
+(:attr:`PythonCanPort.paces_simulation` is False).
 """
 
 from __future__ import annotations

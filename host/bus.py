@@ -8,17 +8,10 @@ from __future__ import annotations
 
 import argparse
 import ast
-import logging
 
 import can
 
 from host.socketcand import SocketcandBus
-
-# udsoncan and can-isotp log every timeout and failure they raise; the raised error is what the
-# user sees (one line, DriveError), so their log records would only repeat it
-for _name in ("UdsClient", "isotp", "Connection"):
-    logging.getLogger(_name).setLevel(logging.CRITICAL)
-
 
 
 def parse_bus_kwargs(items: list[str]) -> dict[str, object]:

@@ -3,7 +3,6 @@ tick by tick, lost ticks counted (:class:`CyclicReader`)."""
 
 from __future__ import annotations
 
-import logging
 import threading
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -11,12 +10,6 @@ from dataclasses import dataclass, field
 import can
 
 from protocol import frames as fr
-
-# udsoncan and can-isotp log every timeout and failure they raise; the raised error is what the
-# user sees (one line, DriveError), so their log records would only repeat it
-for _name in ("UdsClient", "isotp", "Connection"):
-    logging.getLogger(_name).setLevel(logging.CRITICAL)
-
 
 
 @dataclass

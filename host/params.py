@@ -314,7 +314,8 @@ def _toml_values(params: ControllerParams) -> dict[str, dict[str, Any]]:
 
 def checked_params(params: ControllerParams) -> ControllerParams:
     """``params`` checked as a params file is (every key's rule, and the rules between keys):
-    ParamsError naming ``section.key`` for what a file could not hold, else ``params``."""
+    ParamsError naming ``section.key`` for what a file could not hold, else the params as a
+    file would give them (equal to ``params``; numbers as the schema's kinds)."""
     doc: dict[str, Any] = {}
     for section, keys in _toml_values(params).items():
         table = doc

@@ -7,14 +7,14 @@ spins on it), raises OSError from a send into it, and reads the handshake's repl
 ``recv`` each, so frames right behind an ``< ok >`` corrupt it. This one reads lines: every
 reply is one ``< ... >`` however the bytes arrive, a closed connection raises
 :class:`can.CanOperationError` once (python-can's notifier hands it to its listeners) and the
-bus is silent after, and every line from the server is treated as hostile input: a line that
-is not a frame is skipped, never an exception in the receive thread.
+bus is silent after (a ``recv`` without a timeout raises again), and every line from the
+server is treated as hostile input: a line that is not a frame is skipped, never an exception
+in the receive thread.
 """
 
 from __future__ import annotations
 
-import logging
-import math
+import re
 import select
 import socket
 import time
@@ -23,15 +23,17 @@ from typing import Any
 
 import can
 
-log = logging.getLogger(__name__)
-
 MAX_LINE_CHARS = 256
 """The longest ``< ... >`` line kept while its ``>`` is awaited: a classic frame line is at most
 about 60 characters; anything longer is garbage, dropped up to the next ``<``."""
 RECV_BYTES = 65536
 """One ``recv``: the server batches up to 256 lines in one write."""
 CONNECT_TIMEOUT_S = 10.0
-"""How long the connection and the handshake may take (python-can's client waits as long)."""
+"""How long the connection and the handshake may take together (python-can's client waits as
+long)."""
+MAX_HANDSHAKE_FRAMES = 100_000
+"""Frames kept while the reply to rawmode is awaited; a server that sends more and never
+replies is refused, so it cannot fill the memory."""
 
 
 IGNORED_OPTIONS = frozenset({"bitrate", "data_bitrate", "fd", "receive_own_messages"})
@@ -42,24 +44,23 @@ class SocketcandError(can.CanInitializationError):
     """The server refused the handshake, or answered it with something else."""
 
 
+_FRAME_TOKENS = re.compile(r"([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8}) ([0-9]{1,12}(?:\.[0-9]{1,9})?)"
+                           r"(?: ((?:[0-9A-Fa-f]{2}){0,8}))?")
+"""ID (3 hex digits standard, 8 extended), seconds, data: plain digits only (no sign, prefix
+or underscore that ``int`` and ``float`` would take)."""
+
+
 def parse_frame_line(line: str) -> can.Message | None:
     """A rawmode ``< frame ID SECONDS DATAHEX >`` line -> a received message (an 8-digit ID is
     extended, 3 digits standard), or None for any other line or a malformed one."""
     parts = line[1:-1].split()
     if len(parts) not in (3, 4) or parts[0] != "frame":
         return None
-    ident, stamp = parts[1], parts[2]
-    data = parts[3] if len(parts) == 4 else ""
-    if len(ident) not in (3, 8) or len(data) % 2 or len(data) > 16:
+    tokens = _FRAME_TOKENS.fullmatch(" ".join(parts[1:]))
+    if tokens is None:
         return None
-    try:
-        arbitration_id = int(ident, 16)
-        timestamp = float(stamp)
-        payload = bytes.fromhex(data)
-    except ValueError:
-        return None
-    if not math.isfinite(timestamp):
-        return None
+    ident, stamp, data = tokens.group(1), tokens.group(2), tokens.group(3) or ""
+    arbitration_id, timestamp, payload = int(ident, 16), float(stamp), bytes.fromhex(data)
     extended = len(ident) == 8
     if arbitration_id > (0x1FFFFFFF if extended else 0x7FF):
         return None
@@ -98,23 +99,16 @@ class LineReader:
                 break
             self.dropped += start - pos
             end = text.find(">", start)
-            if end < 0:  # incomplete: kept for the next chunk, unless it is garbage
-                if size - start <= MAX_LINE_CHARS:
-                    pos = start
-                    break
-                restart = text.find("<", start + 1)
-                if restart < 0:
-                    self.dropped += size - start
-                    pos = size
-                    break
-                self.dropped += restart - start
-                pos = restart
-                continue
-            cut = text.find("<", start + 1, end)
-            if cut >= 0:  # an unfinished line cut short by the next one
+            if end < 0:  # no ">" left: keep the last "<" for the next chunk if it fits
+                last = text.rfind("<", start)
+                keep = last if size - last <= MAX_LINE_CHARS else size
+                self.dropped += keep - start
+                pos = keep
+                break
+            cut = text.rfind("<", start + 1, end)
+            if cut >= 0:  # unfinished lines cut short by the last one before this ">"
                 self.dropped += cut - start
-                pos = cut
-                continue
+                start = cut
             lines.append(text[start:end + 1])
             pos = end + 1
         self.pending = text[pos:]
@@ -140,6 +134,8 @@ class SocketcandBus(can.BusABC):
         self._quickack = tcp_tune and hasattr(socket, "TCP_QUICKACK")
         self._reader = LineReader()
         self._frames: deque[can.Message] = deque()
+        self._frames_due = False  # frames are the server's only after the rawmode request
+        deadline = time.monotonic() + connect_timeout_s  # the connection and the handshake
         try:
             self._socket = socket.create_connection((host, int(port)),
                                                     timeout=connect_timeout_s)
@@ -148,13 +144,17 @@ class SocketcandBus(can.BusABC):
                 f"cannot connect to the socketcand server at {host}:{port}: {exc}") from exc
         try:
             self._socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            deadline = time.monotonic() + connect_timeout_s
             self._expect("< hi >", deadline)
             self._send_text(f"< open {channel} >")
             self._expect("< ok >", deadline)
+            self._frames_due = True
             self._send_text("< rawmode >")
             self._expect("< ok >", deadline)
             self._socket.settimeout(None)
+        except OSError as exc:
+            self._socket.close()
+            raise SocketcandError(f"socketcand handshake with {host}:{port} failed: "
+                                  f"{exc}") from exc
         except BaseException:
             self._socket.close()
             raise
@@ -165,7 +165,9 @@ class SocketcandBus(can.BusABC):
             for line in self._lines(max(0.0, deadline - time.monotonic())):
                 if line == reply:
                     return
-                if line.startswith("< frame "):
+                if line.startswith("< frame ") and self._frames_due:
+                    if len(self._frames) > MAX_HANDSHAKE_FRAMES:
+                        raise SocketcandError("socketcand: frames and no reply to rawmode")
                     continue  # frames may start before the reply to rawmode is read
                 raise SocketcandError(f"socketcand: expected {reply!r}, the server sent "
                                       f"{line[:80]!r}")
@@ -184,7 +186,8 @@ class SocketcandBus(can.BusABC):
             self._socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_QUICKACK, 1)
         lines = self._reader.feed(chunk)
         for line in lines:
-            frame = parse_frame_line(line) if line.startswith("< frame ") else None
+            frame = (parse_frame_line(line) if self._frames_due and line.startswith("< frame ")
+                     else None)
             if frame is not None:  # anything else after the handshake is skipped
                 frame.channel = self.channel
                 self._frames.append(frame)
@@ -197,7 +200,9 @@ class SocketcandBus(can.BusABC):
         if self._frames:
             return self._frames.popleft(), False
         if self.closed_by_server is not None:
-            time.sleep(timeout or 0.0)
+            if timeout is None:  # a wait for ever on a dead connection: say so every time
+                raise can.CanOperationError(self.closed_by_server)
+            time.sleep(timeout)
             return None, False
         try:
             self._lines(timeout)  # type: ignore[arg-type]  # None: wait for data

@@ -2,7 +2,7 @@
 
     python tools/loop_margins.py PARAMS [--platform FILE] [--json FILE]
 
-1. The float design model (host/observer_design.py): gain and phase margins of the loop
+1. The float design model (host/observer_loop.py): gain and phase margins of the loop
    broken at the torque command, for the PID alone and for the ``fcpid-observer`` preset with
    the model's inertia exact, 30 % below and 30 % above the axis's; and the closed loop's
    spectral radius sliding and stuck in the pre-sliding spring, with the axis off the model

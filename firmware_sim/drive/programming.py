@@ -32,7 +32,6 @@ _SIGNATURE_NRC = {SignatureCheck.UNSIGNED: Nrc.IMAGE_NOT_SIGNED,
                   SignatureCheck.INVALID: Nrc.INVALID_SIGNATURE}
 
 
-
 class ServiceError(Exception):
     """A request refused with negative response code ``nrc`` (the server answers 0x7F)."""
 

@@ -150,8 +150,10 @@ NON_NEGATIVE = "non-negative"
 
 def wire(subcon: Any, rule: str | None = None, padding_after: int = 0) -> dict[str, Any]:
     """The metadata of a coefficient field: its wire format (a construct, little-endian),
-    the rule :func:`validate_coefficients` (and the C parser) check it against, and the
-    padding bytes after it. The section's struct is derived from these (:func:`struct_of`)."""
+    its rule, and the padding bytes after it. The section's struct is derived from these
+    (:func:`struct_of`); the rule is checked (by ``validate_coefficients`` and the C parser)
+    for :class:`ControllerCoefficients`' own fields, :func:`non_negative_coefficients`: the
+    per-direction fields' rules are written out in both."""
     return {"wire": subcon, "rule": rule, "padding_after": padding_after}
 
 

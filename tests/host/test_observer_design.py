@@ -1,6 +1,6 @@
-"""The observer's float design (host/observer_design.py): the discrete models, the Kalman
-gain, the quantised section, the loop margins and the rule for the process noise and the
-derivative."""
+"""The observer's float design: the discrete models, the Kalman gain and the quantised
+section (host/observer_model.py), the loop margins (host/observer_loop.py) and the rule for
+the process noise and the derivative (host/observer_design.py)."""
 
 from __future__ import annotations
 

@@ -57,6 +57,9 @@ def test_an_extended_frame_keeps_its_29_bits_both_ways() -> None:
     "< frame >", "< frame 123 >", "< frame 12 1.0 00 >", "< frame 800 1.0 00 >",
     "< frame 123 nan 00 >", "< frame 123 1.0 0 >", "< frame 123 1.0 001122334455667788 >",
     "< frame 123 1.0 zz >", "< frame 123 x 00 >", "< ok >", "< echo >", "< frame 123 1 2 3 >",
+    "< frame -01 1.0 11 >", "< frame 0x1 1.0 11 >", "< frame 7_F 1.0 11 >",
+    "< frame 123 1_0 11 >", "< frame 123 -5.0 11 >", "< frame 123 1e3 11 >",
+    "< frame 123 inf 11 >", "< frame 123 1.0 +1 >",
 ])
 def test_a_line_that_is_not_a_good_frame_is_none(line: str) -> None:
     assert parse_frame_line(line) is None
@@ -88,6 +91,15 @@ def test_garbage_is_bounded_and_the_next_line_still_reads(garbage: bytes) -> Non
     reader.feed(garbage)
     assert len(reader.pending) <= MAX_LINE_CHARS
     assert reader.feed(b"> < ok >")[-1:] == ["< ok >"]
+
+
+def test_a_flood_of_openers_is_read_in_one_pass() -> None:
+    """Thousands of "<" without a ">" (or with one far away) leave only what may still
+    become a line, and the line after them reads."""
+    reader = LineReader()
+    assert reader.feed(b"<" * 60000) == []
+    assert reader.pending == "<"
+    assert reader.feed(b"<" * 60000 + b" ok >< ok >") == ["< ok >", "< ok >"]
 
 
 def test_an_unterminated_line_is_dropped_at_the_next_one() -> None:
@@ -146,6 +158,19 @@ def test_frames_right_behind_the_last_ok_are_received() -> None:
             bus.shutdown()
 
 
+def test_a_server_that_closes_in_the_handshake_is_a_handshake_error() -> None:
+    with fake_server([b"< hi >", b""]) as (port, _):
+        with pytest.raises(SocketcandError, match=r"handshake .* failed: the socketcand server "
+                                                   r"closed the connection"):
+            SocketcandBus("can0", "127.0.0.1", port)
+
+
+def test_frames_before_the_rawmode_request_are_refused() -> None:
+    with fake_server([b"< frame 101 1.000000 AA >< hi >"]) as (port, _):
+        with pytest.raises(SocketcandError, match="expected '< hi >'"):
+            SocketcandBus("can0", "127.0.0.1", port)
+
+
 def test_a_refused_channel_is_a_clear_error() -> None:
     with fake_server([b"< hi >", b"< error could not open bus >"]) as (port, _):
         with pytest.raises(SocketcandError, match=r"expected '< ok >'.*could not open bus"):
@@ -181,6 +206,8 @@ def test_a_closed_connection_raises_once_then_the_bus_is_silent() -> None:
     started = time.monotonic()
     assert bus.recv(0.1) is None
     assert time.monotonic() - started >= 0.09  # it waits out the timeout, no busy spin
+    with pytest.raises(can.CanOperationError, match="closed the connection"):
+        bus.recv()  # no timeout: never a wait for ever on a dead connection
     with pytest.raises(can.CanOperationError, match="closed the connection"):
         bus.send(can.Message(arbitration_id=0x601, data=b"", is_extended_id=False))
     bus.shutdown()
