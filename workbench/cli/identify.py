@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from rich.table import Table
 
@@ -25,6 +26,10 @@ from workbench.cli.common import (
     warn,
 )
 
+if TYPE_CHECKING:
+    from host.identification.options import IdentifyOptions
+    from host.params import ControllerParams
+
 UNIDENTIFIED = ("No params.toml or image was written; the sweep (sweep.csv, "
                 "friction_speed.png) shows which points were not steady. Either identify again "
                 "with a speed loop stiff enough to slide steadily at those speeds, or give "
@@ -35,30 +40,62 @@ UNIDENTIFIED = ("No params.toml or image was written; the sweep (sweep.csv, "
 def cmd_identify(args: argparse.Namespace) -> int:
     from dataclasses import asdict
 
+    from host.identification.report import write_outputs
+
+    options = _options(args)
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    base = load_params(args.params)
+    result, base, truth, source = _identify(args, options, base)
+    if truth is not None:
+        result["truth"] = truth
+    result["source"] = source
+    result["options"] = asdict(options)
+    document, written = write_outputs(result, base, out_dir)
+    _print_result(result, truth, source, written)
+    if args.json:
+        write_json(args.json, document)
+    for warning in result.get("warnings", []):
+        warn(warning)
+    if "error" in result:
+        err.print(f"error: {result['error']}. {UNIDENTIFIED}")
+        return EXIT_FAILED
+    if args.build_image:
+        _build_image(args, out_dir)
+    return 0
+
+
+def _options(args: argparse.Namespace) -> IdentifyOptions:
+    """The identification's limits from the command line."""
+    from host.identification.options import IdentifyOptions, parse_omega_s_pair
+
+    fallback = (parse_omega_s_pair(args.fallback_omega_s) if args.fallback_omega_s is not None
+                else None)
+    return IdentifyOptions(repeats=args.repeats, max_torque_nm=args.max_torque,
+                           max_speed_rad_s=args.max_speed, max_travel_rad=args.max_travel,
+                           fallback_omega_s_rad_s=fallback)
+
+
+def _identify(args: argparse.Namespace, options: IdentifyOptions, base: ControllerParams
+              ) -> tuple[dict[str, Any], ControllerParams, dict[str, Any] | None, str]:
+    """The identification on the drive the bus options name, or on the embedded emulator
+    (its speed loop tuned first unless ``--keep-gains``): (result, the params it is based
+    on, the platform's truth on an emulator, where it ran)."""
     from firmware_sim.platform.config import load_platform
-    from host.bus import open_bus
     from host.client import DriveClient
     from host.identification.identifier import identify
-    from host.identification.options import IdentifyOptions, parse_omega_s_pair
-    from host.identification.report import write_outputs
     from host.image_builder import build_controller_image
     from host.sequence import Rig, detect_rig
-    from protocol.image import FEATURE_PRESETS, FeatureFlag
+    from protocol.image import FeatureFlag
     from workbench.cosim_tuning import ziegler_nichols
     from workbench.embedded import EmbeddedEmulator
     from workbench.platform_truth import identification_truth
 
-    fallback = (parse_omega_s_pair(args.fallback_omega_s) if args.fallback_omega_s is not None
-                else None)
-    options = IdentifyOptions(repeats=args.repeats, max_torque_nm=args.max_torque,
-                              max_speed_rad_s=args.max_speed, max_travel_rad=args.max_travel,
-                              fallback_omega_s_rad_s=fallback)
-    out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    base = load_params(args.params)
     embedded = None
     truth = None
     if args.interface:
+        from host.bus import open_bus
+
         bus = open_bus(args)
         source = f"drive {args.node} on {bus.channel_info}"
     else:
@@ -84,11 +121,12 @@ def cmd_identify(args: argparse.Namespace) -> int:
             embedded.stop()
         else:
             bus.shutdown()
-    if truth is not None:
-        result["truth"] = truth
-    result["source"] = source
-    result["options"] = asdict(options)
-    document, written = write_outputs(result, base, out_dir)
+    return result, base, truth, source
+
+
+def _print_result(result: dict[str, Any], truth: dict[str, Any] | None, source: str,
+                  written: list[Path]) -> None:
+    """The identified friction (beside the truth on an emulator), the axis, and the files."""
     t = Table(title=f"identified friction ({source})")
     for col in ("dir", "f_max N·m", "f_k N·m", "ω_s rad/s", "m_v N·m·s/rad", "ω_s method"):
         t.add_column(col)
@@ -105,21 +143,18 @@ def cmd_identify(args: argparse.Namespace) -> int:
     out.print(f"λ_J {result['lambda_j']:.5g} s·√(N·m), f_yh {result['f_yh']}; "
               f"{result['sim_time_s']:.1f} s simulated in {result['elapsed_s']:.1f} s; wrote "
               + ", ".join(str(p) for p in written))
-    if args.json:
-        write_json(args.json, document)
-    for warning in result.get("warnings", []):
-        warn(warning)
-    if "error" in result:
-        err.print(f"error: {result['error']}. {UNIDENTIFIED}")
-        return EXIT_FAILED
-    if args.build_image:
-        params = load_params(out_dir / "params.toml")
-        params = params.with_features(FEATURE_PRESETS[args.controller])
-        image_bytes = build_controller_image(params).to_bytes()
-        write_atomically(Path(args.build_image), image_bytes)
-        out.print(f"built {args.build_image} ({len(image_bytes)} bytes)")
-    return 0
 
+
+def _build_image(args: argparse.Namespace, out_dir: Path) -> None:
+    """``--build-image``: the image of the identified params, with ``--controller``'s flags."""
+    from host.image_builder import build_controller_image
+    from protocol.image import FEATURE_PRESETS
+
+    params = load_params(out_dir / "params.toml")
+    params = params.with_features(FEATURE_PRESETS[args.controller])
+    image_bytes = build_controller_image(params).to_bytes()
+    write_atomically(Path(args.build_image), image_bytes)
+    out.print(f"built {args.build_image} ({len(image_bytes)} bytes)")
 
 def axis_summary(result: dict) -> str:
     """A line on the inertia and the gyro's lag (and their errors against a truth), and the
