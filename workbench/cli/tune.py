@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 from rich.table import Table
 
 from host.jsonio import write_atomically, write_json
 from host.params import REFERENCE_PARAMS, load_params
-from host.tuning import DEFAULT_RULE, RULES
+from host.tuning import DEFAULT_RULE, RULES, TuningResult
 from workbench.cli.common import (
     add_bus_options,
     out,
@@ -36,9 +37,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from host.bus import open_bus
     from host.client import DriveClient
     from host.keys import access_secret
-    from host.params import params_to_toml
     from host.sequence import Rig, detect_rig
-    from host.tune import compare, tune_drive, tuning_figures
+    from host.tune import compare, tune_drive
 
     params = load_params(args.params)
     in_process = None
@@ -74,6 +74,22 @@ def cmd_tune(args: argparse.Namespace) -> int:
     document["rig"] = rig is not None
     if in_process is not None:
         document["difference_from_in_process_pct"] = compare(document, in_process)
+    _print_figures(args, source, result, in_process, document)
+    written = [_write_params(args, result, source)] if args.output else []
+    out.print(f"{document['trials']} trials, {document['sim_time_s']:.1f} s of drive time in "
+              f"{document['elapsed_s']:.1f} s"
+              + ("; the tuned gains are in the drive (until it resets)" if args.write else "")
+              + ("; wrote " + ", ".join(written) if written else ""))
+    if args.json:
+        write_json(args.json, document)
+    return 0
+
+
+def _print_figures(args: argparse.Namespace, source: str, result: TuningResult,
+                   in_process: TuningResult | None, document: dict[str, Any]) -> None:
+    """The tuned figures, beside the in-process tuning's on the embedded emulator."""
+    from host.tune import tuning_figures
+
     t = Table(title=f"critical proportioning ({source}, rule {args.rule})")
     for col in ("figure", "tuned over the bus", *(("in process", "difference")
                                                   if in_process else ())):
@@ -87,27 +103,24 @@ def cmd_tune(args: argparse.Namespace) -> int:
                     f"{document['difference_from_in_process_pct'][key]:+.1f} %"]
         t.add_row(*row)
     out.print(t)
-    written = []
-    if args.output:
-        from host.image_builder import quantized_header
-        from host.observer_design import with_observer_tuning
 
-        # the observer's pair was chosen for the gains it came with: choose it for these
-        tuned_params, note = with_observer_tuning(result.params,
-                                                  quantized_header(result.params).scalings)
-        out.print(note)
-        target = Path(args.output)
-        write_atomically(target, params_to_toml(tuned_params, f"Tuned by fcpid tune (critical "
-                                                f"proportioning, rule {args.rule}) on {source}."))
-        load_params(target)  # ready for fcpid image build and fcpid identify --params
-        written.append(str(target))
-    out.print(f"{document['trials']} trials, {document['sim_time_s']:.1f} s of drive time in "
-              f"{document['elapsed_s']:.1f} s"
-              + ("; the tuned gains are in the drive (until it resets)" if args.write else "")
-              + ("; wrote " + ", ".join(written) if written else ""))
-    if args.json:
-        write_json(args.json, document)
-    return 0
+
+def _write_params(args: argparse.Namespace, result: TuningResult, source: str) -> str:
+    """``-o``: the tuned params with the observer's pair chosen anew for these gains, checked
+    to load; returns the file's name."""
+    from host.image_builder import quantized_header
+    from host.observer_design import with_observer_tuning
+    from host.params import params_to_toml
+
+    # the observer's pair was chosen for the gains it came with: choose it for these
+    tuned_params, note = with_observer_tuning(result.params,
+                                              quantized_header(result.params).scalings)
+    out.print(note)
+    target = Path(args.output)
+    write_atomically(target, params_to_toml(tuned_params, f"Tuned by fcpid tune (critical "
+                                            f"proportioning, rule {args.rule}) on {source}."))
+    load_params(target)  # ready for fcpid image build and fcpid identify --params
+    return str(target)
 
 
 def add_parser(verbs: argparse._SubParsersAction) -> None:
