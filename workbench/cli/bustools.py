@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rich.progress import Progress, SpinnerColumn, TextColumn
 from rich.table import Table
@@ -23,6 +24,9 @@ from workbench.cli.common import (
     require_bus,
     warn,
 )
+
+if TYPE_CHECKING:
+    from host.cyclic import CyclicReader
 
 
 def cmd_protocol_dbc(args: argparse.Namespace) -> int:
@@ -85,7 +89,6 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     from host.bus import open_bus
     from host.client import BusLink
     from host.cyclic import CyclicReader
-    from protocol.frames import HEARTBEAT, FaultCode, member_name
 
     require_bus(args, "fcpid monitor")
     bus = open_bus(args)
@@ -94,50 +97,16 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     notifier = can.Notifier(bus, [reader, link], timeout=0.05)
     start = time.monotonic()
 
-    def table() -> Table:
-        t = Table(title=f"drive node {args.node}")
-        t.add_column("item")
-        t.add_column("value")
-        elapsed = max(time.monotonic() - start, 1e-9)
-        with reader.lock:
-            hb = reader.last.get("HEARTBEAT")
-            counts = dict(reader.counts)
-            lost = reader.lost_ticks
-            emcy = list(reader.emergencies)
-            last_d = reader.last.get("TELEMETRY_D")
-            last_b = reader.last.get("TELEMETRY_B")
-            unknown = dict(reader.unknown_values)
-        if hb:
-            # a value the protocol lacks is shown as a number: one odd frame ends no watch
-            for field in HEARTBEAT.fields:
-                if field.values is not None:
-                    t.add_row(field.name, member_name(field.values, hb[field.name]))
-        else:
-            t.add_row("state", "no heartbeat yet")
-        if last_b:
-            t.add_row("measured speed", f"{last_b['measured']:.6f} rad/s")
-            t.add_row("command", f"{last_b['command']:.4f} N·m")
-        if last_d:
-            t.add_row("telemetry tick", str(int(last_d["tick"])))
-        for name, n in sorted(counts.items()):
-            t.add_row(f"{name} rate", f"{n / elapsed:.0f} /s")
-        t.add_row("lost telemetry ticks", str(lost))
-        for code, tick in emcy[-3:]:
-            name = FaultCode(code).name if code in FaultCode._value2member_map_ else hex(code)
-            t.add_row("emergency", f"{name} at tick {tick}")
-        for name, n in sorted(unknown.items()):
-            t.add_row(f"unknown {name} values", str(n))
-        return t
-
     def interrupted(*_: object) -> None:
         raise KeyboardInterrupt  # SIGTERM ends the watch as Ctrl-C does: with the report
 
     previous = signal.signal(signal.SIGTERM, interrupted)
     try:
-        with Live(table(), console=out, refresh_per_second=4, transient=False) as live:
+        with Live(_monitor_table(args.node, reader, start), console=out, refresh_per_second=4,
+                  transient=False) as live:
             while args.duration is None or time.monotonic() - start < args.duration:
                 time.sleep(0.25)
-                live.update(table())
+                live.update(_monitor_table(args.node, reader, start))
                 if link.error is not None:  # the bus went away: an error, after the report
                     break
     except KeyboardInterrupt:
@@ -159,6 +128,45 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     link.check()
     return 0
 
+
+def _monitor_table(node: int, reader: CyclicReader, start: float) -> Table:
+    """What ``fcpid monitor`` shows now: the heartbeat's fields, the latest speed and command,
+    every frame's rate since ``start``, lost ticks, the last emergencies, values the protocol
+    lacks (shown as numbers: one odd frame ends no watch)."""
+    from protocol.frames import HEARTBEAT, FaultCode, member_name
+
+    t = Table(title=f"drive node {node}")
+    t.add_column("item")
+    t.add_column("value")
+    elapsed = max(time.monotonic() - start, 1e-9)
+    with reader.lock:
+        hb = reader.last.get("HEARTBEAT")
+        counts = dict(reader.counts)
+        lost = reader.lost_ticks
+        emcy = list(reader.emergencies)
+        last_d = reader.last.get("TELEMETRY_D")
+        last_b = reader.last.get("TELEMETRY_B")
+        unknown = dict(reader.unknown_values)
+    if hb:
+        for field in HEARTBEAT.fields:
+            if field.values is not None:
+                t.add_row(field.name, member_name(field.values, hb[field.name]))
+    else:
+        t.add_row("state", "no heartbeat yet")
+    if last_b:
+        t.add_row("measured speed", f"{last_b['measured']:.6f} rad/s")
+        t.add_row("command", f"{last_b['command']:.4f} N·m")
+    if last_d:
+        t.add_row("telemetry tick", str(int(last_d["tick"])))
+    for name, n in sorted(counts.items()):
+        t.add_row(f"{name} rate", f"{n / elapsed:.0f} /s")
+    t.add_row("lost telemetry ticks", str(lost))
+    for code, tick in emcy[-3:]:
+        name = FaultCode(code).name if code in FaultCode._value2member_map_ else hex(code)
+        t.add_row("emergency", f"{name} at tick {tick}")
+    for name, n in sorted(unknown.items()):
+        t.add_row(f"unknown {name} values", str(n))
+    return t
 
 def add_parser(verbs: argparse._SubParsersAction) -> None:
     monitor = verbs.add_parser("monitor", help="live state, rates and faults of a drive")
