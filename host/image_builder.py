@@ -105,6 +105,27 @@ def quantized_header(params: ControllerParams) -> ImageHeader:
     )
 
 
+def direction_coefficients(params: ControllerParams, label: str, scalings: Scalings,
+                           lut_points: int) -> DirectionCoefficients:
+    """One direction's (``label``: "cw" or "ccw") friction coefficients: eq 7's levels (Q15),
+    the viscous slope and the pre-sliding gain (Q8.23), the Stribeck table's index scale;
+    ScalingError naming the TOML key of a value that does not fit."""
+    f = getattr(params, label)
+    stiffness = getattr(params, f"presliding_stiffness_{label}")
+    s = scalings
+    inv_step, shift = lut_index_scale(stribeck_lut_span_rad_s(f), s, lut_points)
+    return DirectionCoefficients(
+        f_max_q15=s.torque_to_q15(f.f_max, f"friction.{label}.f_max"),
+        f_k_q15=s.torque_to_q15(f.f_k, f"friction.{label}.f_k"),
+        m_v_q23=quantize(f.m_v * s.speed_gain_scale, GAIN_FRAC_BITS, 32,
+                         f"friction.{label}.m_v"),
+        lut_inv_step=inv_step,
+        lut_inv_shift=shift,
+        presliding_k_q23=quantize(presliding_gain(stiffness, params.dahl_exponent, s),
+                                  GAIN_FRAC_BITS, 32, f"presliding.stiffness_{label}_nm_per_rad"),
+    )
+
+
 def build_controller_image(params: ControllerParams,
                            lut_points: int = LUT_POINTS_DEFAULT) -> ControllerImage:
     """Quantise ``params`` into an image; raises ParamsError naming any unrepresentable value."""
@@ -116,30 +137,13 @@ def build_controller_image(params: ControllerParams,
                           f"period ({params.period_s} s)")
     header = quantized_header(params)
     s = header.scalings
-    g = s.speed_gain_scale
-
-    def gain(value: float, name: str) -> int:
-        return quantize(value, GAIN_FRAC_BITS, 32, name)
-
-    def direction(f: FrictionParams, stiffness: float, label: str) -> DirectionCoefficients:
-        inv_step, shift = lut_index_scale(stribeck_lut_span_rad_s(f), s, lut_points)
-        return DirectionCoefficients(
-            f_max_q15=s.torque_to_q15(f.f_max, f"friction.{label}.f_max"),
-            f_k_q15=s.torque_to_q15(f.f_k, f"friction.{label}.f_k"),
-            m_v_q23=gain(f.m_v * g, f"friction.{label}.m_v"),
-            lut_inv_step=inv_step,
-            lut_inv_shift=shift,
-            presliding_k_q23=gain(presliding_gain(stiffness, params.dahl_exponent, s),
-                                  f"presliding.stiffness_{label}_nm_per_rad"),
-        )
-
     try:
         coefficients = ControllerCoefficients(
             flags=int(params.features),
             lut_points=lut_points,
             **encode_coefficients(params, s),
-            cw=direction(params.cw, params.presliding_stiffness_cw, "cw"),
-            ccw=direction(params.ccw, params.presliding_stiffness_ccw, "ccw"),
+            cw=direction_coefficients(params, "cw", s, lut_points),
+            ccw=direction_coefficients(params, "ccw", s, lut_points),
         )
     except ScalingError as exc:
         raise ParamsError(str(exc)) from None

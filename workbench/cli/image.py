@@ -207,6 +207,14 @@ def cmd_image_read(args: argparse.Namespace) -> int:
 def add_parser(verbs: argparse._SubParsersAction) -> None:
     image = verbs.add_parser("image", help="build and inspect controller images")
     image_verbs = image.add_subparsers(dest="image_verb", required=True, metavar="ACTION")
+    _add_build(image_verbs)
+    _add_inspect(image_verbs)
+    _add_replay(image_verbs)
+    _add_sign(image_verbs)
+    _add_read(image_verbs)
+
+
+def _add_build(image_verbs: argparse._SubParsersAction) -> None:
     build = image_verbs.add_parser("build", help="build an image from a params TOML")
     build.add_argument("--params", required=True, help="controller parameters TOML")
     build.add_argument("-o", "--output", required=True, type=output_file,
@@ -223,6 +231,8 @@ def add_parser(verbs: argparse._SubParsersAction) -> None:
                        help="also write a JSON summary ('-': stdout)")
     build.set_defaults(func=cmd_image_build)
 
+
+def _add_inspect(image_verbs: argparse._SubParsersAction) -> None:
     inspect = image_verbs.add_parser("inspect", help="verify and describe an image")
     inspect.add_argument("image", help="image file")
     inspect.add_argument("--t-yh", type=positive_float, default=None, metavar="SECONDS",
@@ -234,6 +244,8 @@ def add_parser(verbs: argparse._SubParsersAction) -> None:
                          help="write the report as JSON ('-': stdout)")
     inspect.set_defaults(func=cmd_image_inspect)
 
+
+def _add_replay(image_verbs: argparse._SubParsersAction) -> None:
     rp = image_verbs.add_parser("replay", help="run an image over a file of tick inputs on "
                                 "an engine (Python, the C port, or the C port on a Cortex-M4)")
     rp.add_argument("image", help="image file")
@@ -250,6 +262,8 @@ def add_parser(verbs: argparse._SubParsersAction) -> None:
                     "costs) as JSON ('-': stdout)")
     rp.set_defaults(func=cmd_image_replay)
 
+
+def _add_sign(image_verbs: argparse._SubParsersAction) -> None:
     sign = image_verbs.add_parser("sign", help="sign an image (Ed25519 trailer, MCUboot-style)")
     sign.add_argument("image", help="image file (signed or not: an old signature is replaced)")
     sign.add_argument("--key", required=True, metavar="FILE",
@@ -261,6 +275,8 @@ def add_parser(verbs: argparse._SubParsersAction) -> None:
                            "the image's). Drives refuse an image below the one they run")
     sign.set_defaults(func=cmd_image_sign)
 
+
+def _add_read(image_verbs: argparse._SubParsersAction) -> None:
     read = image_verbs.add_parser("read", help="read the running image from a drive")
     read.add_argument("--json", metavar="FILE", type=output_file,
                       help="write the report as JSON")
