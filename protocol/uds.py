@@ -16,7 +16,12 @@ from dataclasses import dataclass
 
 from construct import Array, Int8ub, Int32sb, Int32ub, Struct
 
-from protocol.image import ControllerCoefficients, DirectionCoefficients
+from protocol.image import (
+    DIRECTIONS,
+    ControllerCoefficients,
+    DirectionCoefficients,
+    parameter_dids,
+)
 
 
 class Service(enum.IntEnum):
@@ -150,43 +155,13 @@ class Did(enum.IntEnum):
     """The first of the controller coefficients' DIDs (:data:`PARAMETER_DIDS`)."""
 
 
-PARAMETER_DIDS: dict[str, int] = {
-    "flags": 0xFE00,
-    "lut_points": 0xFE01,
-    "kp_q23": 0xFE02,
-    "ki_t_q23": 0xFE03,
-    "kd_t_q23": 0xFE04,
-    "deriv_beta_q31": 0xFE05,
-    "lambda1_q31": 0xFE06,
-    "lambda2_q31": 0xFE07,
-    "tau_g_t_q23": 0xFE08,
-    "a_g_q31": 0xFE09,
-    "omega_g_q31": 0xFE0A,
-    "kpos_t_q31": 0xFE0B,
-    "speed_limit_q31": 0xFE0C,
-    "torque_limit_q31": 0xFE0D,
-    "gq_beta_q31": 0xFE0E,
-    "lambda_j_q16": 0xFE0F,
-    "t_yh_min_q16": 0xFE10,
-    "t_yh_max_q16": 0xFE11,
-    "cw.f_max_q15": 0xFE12,
-    "cw.f_k_q15": 0xFE13,
-    "cw.m_v_q23": 0xFE14,
-    "cw.lut_inv_step": 0xFE15,
-    "cw.lut_inv_shift": 0xFE16,
-    "cw.presliding_k_q23": 0xFE17,
-    "ccw.f_max_q15": 0xFE18,
-    "ccw.f_k_q15": 0xFE19,
-    "ccw.m_v_q23": 0xFE1A,
-    "ccw.lut_inv_step": 0xFE1B,
-    "ccw.lut_inv_shift": 0xFE1C,
-    "ccw.presliding_k_q23": 0xFE1D,
-}
+PARAMETER_DIDS: dict[str, int] = parameter_dids()
 """Every controller coefficient (its field of ``ControllerCoefficients``, ``cw.``/``ccw.`` for
-a ``DirectionCoefficients`` field) and its DID, value an int32 raw: wire numbers written out,
-never derived from field order, so a reordered or inserted field cannot renumber the bus (a
-coefficient without a number fails tests/protocol/test_uds.py)."""
-PARAMETER_NAMES: tuple[str, ...] = tuple(PARAMETER_DIDS)
+a ``DirectionCoefficients`` field) and its DID, value an int32 raw: the numbers are written
+out in each field's declaration (:func:`protocol.image.wire`), never derived from field
+order, so a reordered or inserted field cannot renumber the bus (tests/protocol/test_uds.py
+pins every number)."""
+PARAMETER_NAMES: tuple[str, ...] = tuple(sorted(PARAMETER_DIDS, key=PARAMETER_DIDS.__getitem__))
 """The coefficients in the order of their DIDs."""
 PARAMETER_BY_DID: dict[int, str] = {did: name for name, did in PARAMETER_DIDS.items()}
 
@@ -194,8 +169,8 @@ PARAMETER_BY_DID: dict[int, str] = {did: name for name, did in PARAMETER_DIDS.it
 def coefficient_names() -> tuple[str, ...]:
     """Every coefficient of the image's parameter block, as :data:`PARAMETER_DIDS` names it."""
     return tuple(name for name in ControllerCoefficients.__dataclass_fields__
-                 if name not in ("cw", "ccw")) + tuple(
-        f"{d}.{name}" for d in ("cw", "ccw") for name in DirectionCoefficients.__dataclass_fields__)
+                 if name not in DIRECTIONS) + tuple(
+        f"{d}.{name}" for d in DIRECTIONS for name in DirectionCoefficients.__dataclass_fields__)
 
 
 def parameter_did(name: str) -> int:

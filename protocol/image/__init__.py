@@ -21,7 +21,9 @@ declared lengths that disagree with each other are *layout*; values the tick can
 are *value*. Pure: no I/O.
 
 The package's modules: :mod:`~protocol.image.layout` (constants, structs, the parameter
-block's fields), :mod:`~protocol.image.codec` (build and parse), :mod:`~protocol.image.features`,
+block's fields, each with its wire format, DID and SI meaning),
+:mod:`~protocol.image.conversions` (the SI conversions those fields declare),
+:mod:`~protocol.image.codec` (build and parse), :mod:`~protocol.image.features`,
 :mod:`~protocol.image.errors`, :mod:`~protocol.image.trailer`; every name is importable from
 ``protocol.image``.
 """
@@ -37,6 +39,7 @@ from protocol.image.codec import (
     validate_coefficients,
     validate_observer,
 )
+from protocol.image.conversions import Conversion
 from protocol.image.errors import (
     ImageCrcError,
     ImageError,
@@ -53,6 +56,7 @@ from protocol.image.features import (
 )
 from protocol.image.layout import (
     CRC_SIZE,
+    DIRECTIONS,
     FORMAT_VERSION,
     HEADER_SIZE,
     IMAGE_MAGIC,
@@ -78,6 +82,8 @@ from protocol.image.layout import (
     SectionHeaderStruct,
     SectionKind,
     non_negative_coefficients,
+    parameter_dids,
+    scalar_conversions,
     struct_of,
     wire,
 )
@@ -94,6 +100,7 @@ from protocol.image.trailer import (
 
 __all__ = [
     "CRC_SIZE",
+    "DIRECTIONS",
     "FEATURE_DOCS",
     "FEATURE_PRESETS",
     "FORMAT_VERSION",
@@ -111,6 +118,7 @@ __all__ = [
     "TRAILER_MAGIC",
     "ControllerCoefficients",
     "ControllerImage",
+    "Conversion",
     "DesignRecord",
     "DesignStruct",
     "DirectionCoefficients",
@@ -140,9 +148,11 @@ __all__ = [
     "image_crc32",
     "image_trailer",
     "non_negative_coefficients",
+    "parameter_dids",
     "parse_header",
     "parse_image",
     "parse_trailer",
+    "scalar_conversions",
     "split_image",
     "struct_of",
     "validate_coefficients",

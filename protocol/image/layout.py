@@ -5,6 +5,7 @@ and sections; the parameter block's fields, each with its wire format and rule
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -21,6 +22,18 @@ from construct import (
     Struct,
 )
 
+from protocol.image.conversions import (
+    Conversion,
+    derivative_beta_q31,
+    fraction_of_full_scale_q31,
+    gain_q23,
+    one_pole_q31,
+    per_tick_q31,
+    speed_gain,
+    speed_q31,
+    ticks_q16,
+    torque_q31,
+)
 from protocol.scaling import Q15_FRAC_BITS, Scalings
 
 IMAGE_MAGIC = b"FCPI"
@@ -148,13 +161,20 @@ NON_NEGATIVE = "non-negative"
 """A coefficient's rule (:func:`wire`): it must not be negative (the image is refused)."""
 
 
-def wire(subcon: Any, rule: str | None = None, padding_after: int = 0) -> dict[str, Any]:
-    """The metadata of a coefficient field: its wire format (a construct, little-endian),
-    its rule, and the padding bytes after it. The section's struct is derived from these
-    (:func:`struct_of`); the rule is checked (by ``validate_coefficients`` and the C parser)
-    for :class:`ControllerCoefficients`' own fields, :func:`non_negative_coefficients`: the
+def wire(subcon: Any, rule: str | None = None, padding_after: int = 0,
+         did: int | None = None, si: Conversion | None = None) -> dict[str, Any]:
+    """The metadata of a coefficient field, its one declaration: its wire format (a
+    construct, little-endian), its rule, the padding bytes after it, its DID on the bus
+    (``did``: written out, never derived from field order; for a per-direction field, its
+    offset from its direction's base DID) and, for a scalar coefficient made from one
+    controller parameter, its SI meaning (``si``). The section's struct is derived from
+    these (:func:`struct_of`), and so are :data:`protocol.uds.PARAMETER_DIDS`
+    (:func:`parameter_dids`) and the host's conversions (:func:`scalar_conversions`); the
+    rule is checked (by ``validate_coefficients`` and the C parser) for
+    :class:`ControllerCoefficients`' own fields, :func:`non_negative_coefficients`: the
     per-direction fields' rules are written out in both."""
-    return {"wire": subcon, "rule": rule, "padding_after": padding_after}
+    return {"wire": subcon, "rule": rule, "padding_after": padding_after, "did": did,
+            "si": si}
 
 
 def struct_of(cls: type) -> Struct:
@@ -187,12 +207,12 @@ class DirectionCoefficients:
     tick of travel); ``2**i * stiffness * speed_fs * T / torque_fs``.
     """
 
-    f_max_q15: int = field(metadata=wire(Int16sl))
-    f_k_q15: int = field(metadata=wire(Int16sl))
-    m_v_q23: int = field(metadata=wire(Int32sl))
-    lut_inv_step: int = field(metadata=wire(Int32sl))
-    lut_inv_shift: int = field(metadata=wire(Int8ul, padding_after=3))
-    presliding_k_q23: int = field(default=0, metadata=wire(Int32sl))
+    f_max_q15: int = field(metadata=wire(Int16sl, did=0))
+    f_k_q15: int = field(metadata=wire(Int16sl, did=1))
+    m_v_q23: int = field(metadata=wire(Int32sl, did=2))
+    lut_inv_step: int = field(metadata=wire(Int32sl, did=3))
+    lut_inv_shift: int = field(metadata=wire(Int8ul, padding_after=3, did=4))
+    presliding_k_q23: int = field(default=0, metadata=wire(Int32sl, did=5))
 
 
 DirectionStruct = struct_of(DirectionCoefficients)
@@ -202,29 +222,72 @@ DirectionStruct = struct_of(DirectionCoefficients)
 class ControllerCoefficients:
     """The parameter block: every number the tick uses besides the LUTs (see SPEC.md)."""
 
-    flags: int = field(metadata=wire(Int16ul))
-    lut_points: int = field(metadata=wire(Int16ul))
-    kp_q23: int = field(metadata=wire(Int32sl, NON_NEGATIVE))
-    ki_t_q23: int = field(metadata=wire(Int32sl, NON_NEGATIVE))
-    kd_t_q23: int = field(metadata=wire(Int32sl, NON_NEGATIVE))
-    deriv_beta_q31: int = field(metadata=wire(Int32sl))
-    lambda1_q31: int = field(metadata=wire(Int32sl))
-    lambda2_q31: int = field(metadata=wire(Int32sl))
-    tau_g_t_q23: int = field(metadata=wire(Int32sl, NON_NEGATIVE))
-    a_g_q31: int = field(metadata=wire(Int32sl, NON_NEGATIVE))
-    omega_g_q31: int = field(metadata=wire(Int32sl, NON_NEGATIVE))
-    kpos_t_q31: int = field(metadata=wire(Int32sl, NON_NEGATIVE))
-    speed_limit_q31: int = field(metadata=wire(Int32sl))
-    torque_limit_q31: int = field(metadata=wire(Int32sl))
-    gq_beta_q31: int = field(metadata=wire(Int32sl))
-    lambda_j_q16: int = field(metadata=wire(Int32sl, NON_NEGATIVE))
-    t_yh_min_q16: int = field(metadata=wire(Int32sl))
-    t_yh_max_q16: int = field(metadata=wire(Int32sl))
-    cw: DirectionCoefficients = field(metadata=wire(DirectionStruct))
-    ccw: DirectionCoefficients = field(metadata=wire(DirectionStruct))
+    flags: int = field(metadata=wire(Int16ul, did=0xFE00))
+    lut_points: int = field(metadata=wire(Int16ul, did=0xFE01))
+    kp_q23: int = field(metadata=wire(Int32sl, NON_NEGATIVE, did=0xFE02,
+        si=gain_q23("kp", speed_gain)))
+    ki_t_q23: int = field(metadata=wire(Int32sl, NON_NEGATIVE, did=0xFE03,
+        si=gain_q23("ki", lambda s: s.period_s * speed_gain(s))))
+    kd_t_q23: int = field(metadata=wire(Int32sl, NON_NEGATIVE, did=0xFE04,
+        si=gain_q23("kd", lambda s: speed_gain(s) / s.period_s)))
+    deriv_beta_q31: int = field(metadata=wire(Int32sl, did=0xFE05,
+        si=derivative_beta_q31("t_f")))
+    lambda1_q31: int = field(metadata=wire(Int32sl, did=0xFE06,
+        si=speed_q31("lambda1")))
+    lambda2_q31: int = field(metadata=wire(Int32sl, did=0xFE07,
+        si=speed_q31("lambda2")))
+    tau_g_t_q23: int = field(metadata=wire(Int32sl, NON_NEGATIVE, did=0xFE08,
+        si=gain_q23("tau_g", lambda s: speed_gain(s) / s.period_s)))
+    a_g_q31: int = field(metadata=wire(Int32sl, NON_NEGATIVE, did=0xFE09,
+        si=torque_q31("a_g")))
+    omega_g_q31: int = field(metadata=wire(Int32sl, NON_NEGATIVE, did=0xFE0A,
+        si=speed_q31("omega_g")))
+    kpos_t_q31: int = field(metadata=wire(Int32sl, NON_NEGATIVE, did=0xFE0B,
+        si=per_tick_q31("kpos")))
+    speed_limit_q31: int = field(metadata=wire(Int32sl, did=0xFE0C,
+        si=fraction_of_full_scale_q31("speed_limit_rad_s", lambda s: s.speed_fs_rad_s,
+                                      lambda raw, s: s.speed_from_q31(raw))))
+    torque_limit_q31: int = field(metadata=wire(Int32sl, did=0xFE0D,
+        si=fraction_of_full_scale_q31("torque_limit_nm", lambda s: s.torque_fs_nm,
+                                      lambda raw, s: s.torque_from_q31(raw))))
+    gq_beta_q31: int = field(metadata=wire(Int32sl, did=0xFE0E,
+        si=one_pole_q31("loop_bandwidth_hz")))
+    lambda_j_q16: int = field(metadata=wire(Int32sl, NON_NEGATIVE, did=0xFE0F,
+        si=ticks_q16("lambda_j", lambda s: s.period_s * math.sqrt(s.torque_fs_nm))))
+    t_yh_min_q16: int = field(metadata=wire(Int32sl, did=0xFE10,
+        si=ticks_q16("t_yh_min_s", lambda s: s.period_s)))
+    t_yh_max_q16: int = field(metadata=wire(Int32sl, did=0xFE11,
+        si=ticks_q16("t_yh_max_s", lambda s: s.period_s)))
+    cw: DirectionCoefficients = field(metadata=wire(DirectionStruct, did=0xFE12))
+    ccw: DirectionCoefficients = field(metadata=wire(DirectionStruct, did=0xFE18))
 
 
 ParamsStruct = struct_of(ControllerCoefficients)
+
+DIRECTIONS = ("cw", "ccw")
+"""The per-direction fields of :class:`ControllerCoefficients`."""
+
+
+def parameter_dids() -> dict[str, int]:
+    """Every coefficient's DID from its :func:`wire` declaration, in field order: a scalar by
+    its field name, a per-direction one as ``cw.f_max_q15`` (its direction's DID plus its
+    own offset)."""
+    dids: dict[str, int] = {}
+    for f in fields(ControllerCoefficients):
+        if f.name in DIRECTIONS:
+            dids.update({f"{f.name}.{d.name}": f.metadata["did"] + d.metadata["did"]
+                         for d in fields(DirectionCoefficients)})
+        else:
+            dids[f.name] = f.metadata["did"]
+    return dids
+
+
+def scalar_conversions() -> dict[str, Conversion]:
+    """The SI meaning of every scalar coefficient made from one controller parameter, by
+    field name in the section's order (``flags``, ``lut_points`` and the per-direction
+    friction are built beside the look-up tables they index)."""
+    return {f.name: f.metadata["si"] for f in fields(ControllerCoefficients)
+            if f.metadata["si"] is not None}
 
 
 @dataclass(frozen=True)

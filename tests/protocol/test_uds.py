@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from dataclasses import fields
+
+from protocol.image import DIRECTIONS, ControllerCoefficients, DirectionCoefficients
 from protocol.uds import (
     PARAMETER_BY_DID,
     PARAMETER_DIDS,
@@ -40,3 +43,15 @@ def test_names_and_numbers_map_both_ways() -> None:
     for name in PARAMETER_NAMES:
         assert PARAMETER_BY_DID[parameter_did(name)] == name
     assert PARAMETER_NAMES == tuple(sorted(PARAMETER_DIDS, key=PARAMETER_DIDS.__getitem__))
+
+
+def test_each_number_is_the_one_its_field_declares_not_its_position() -> None:
+    for f in fields(ControllerCoefficients):
+        assert isinstance(f.metadata["did"], int), f"{f.name} declares no DID"
+        if f.name not in DIRECTIONS:
+            assert PARAMETER_DIDS[f.name] == f.metadata["did"]
+    offsets = [d.metadata["did"] for d in fields(DirectionCoefficients)]
+    assert all(isinstance(k, int) for k in offsets)
+    spans = sorted(f.metadata["did"] for f in fields(ControllerCoefficients)
+                   if f.name in DIRECTIONS)
+    assert max(offsets) < spans[1] - spans[0], "a direction's DIDs run into the next's"
