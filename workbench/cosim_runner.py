@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any
 
 import numpy as np
 
@@ -27,6 +26,7 @@ from firmware_sim.drive.sequencer import Sequencer, Step
 from firmware_sim.platform.config import PlatformConfig
 from host.identification.identifier import Identifier
 from host.identification.options import MOTION_THRESHOLD_RAD_S, IdentifyOptions
+from host.identification.result import Identification
 from host.sequence import Rig, RunTrace
 from protocol.image import ControllerImage
 from protocol.uds import SegmentFlag, SegmentSpec
@@ -92,11 +92,11 @@ class CosimSequenceRunner:
 
 def identify_on_cosim(factory: ControllerImage, platform: PlatformConfig,
                       options: IdentifyOptions | None = None, seed: int = 1,
-                      progress: Callable[[str, float], None] | None = None) -> dict[str, Any]:
+                      progress: Callable[[str, float], None] | None = None) -> Identification:
     """``fcpid identify``'s tests and fits
     (:class:`~host.identification.identifier.Identifier`) on the co-simulation of
     ``platform`` with the ``factory`` image (the tuned PID baseline), the runs seeded from
-    ``seed`` as the emulator's rig seeds them. Returns the same report as
+    ``seed`` as the emulator's rig seeds them. Returns the same result as
     :func:`host.identification.identifier.identify`."""
     runner = CosimSequenceRunner(factory, platform, seed=seed)
     runner.motion_threshold_q31 = factory.header.scalings.speed_to_q31(MOTION_THRESHOLD_RAD_S)

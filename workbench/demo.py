@@ -33,13 +33,9 @@ from host.experiments import square_segments
 from host.flash import await_confirmation, flash_image
 from host.identification.identifier import identify
 from host.identification.options import IdentifyOptions
-from host.identification.report import (
-    add_observer_design,
-    axis_errors,
-    identified_params,
-    identified_toml,
-    public_report,
-)
+from host.identification.pipeline import Commissioned, IdentificationError, commission
+from host.identification.report import identified_toml, public_report
+from host.identification.result import Identification
 from host.image_builder import build_controller_image
 from host.jsonio import write_atomically, write_json
 from host.params import ControllerParams
@@ -86,6 +82,17 @@ def quick_options(seed: int = 1) -> DemoOptions:
                                  isolation_periods=2), tuning_steps=6)
 
 
+class _Steps:
+    """The demo's progress: each step's share of the bar (STEP_WEIGHTS) after the last's."""
+
+    def __init__(self, say: Progress) -> None:
+        self.say, self.done = say, 0.0
+
+    def step(self, name: str) -> Callable[[str], None]:
+        base, self.done = self.done, self.done + STEP_WEIGHTS[name]
+        return lambda text: self.say(f"{name}: {text}", base)
+
+
 def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: DemoOptions,
              out_dir: Path, progress: Progress | None = None,
              bus: can.BusABC | None = None, keys: str | None = None) -> dict[str, Any]:
@@ -96,13 +103,7 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
     say = progress or (lambda text, fraction: None)
     start = time.monotonic()
     out_dir.mkdir(parents=True, exist_ok=True)
-    done = 0.0
-
-    def step(name: str) -> Callable[[str], None]:
-        nonlocal done
-        base, done = done, done + STEP_WEIGHTS[name]
-        return lambda text: say(f"{name}: {text}", base)
-
+    steps = _Steps(say)
     document: dict[str, Any] = {"seed": options.seed}
     traces: dict[str, dict[str, Any]] = {}
     try:
@@ -112,51 +113,16 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
                 raise DriveError("no emulator rig on this bus: the demo's slope tracking and "
                                  "isolation are judged on the true angle only it provides "
                                  "(use fcpid tune, identify, flash and experiment square)")
-            tell = step("tune")
-            tell("critical proportioning")
-            tuned, document["tuning"] = tune_drive(client, base_params, rig, write=True,
-                                                   flags=FeatureFlag.pid_baseline(),
-                                                   progress=tell,
-                                                   iterations=options.tuning_steps)
-            tuned = tuned.params
-            document["tuning"].pop("elapsed_s")
-            tell = step("identify")
-            ident = identify(client, options.identify,
-                             progress=lambda text, fraction: tell(text), rig=rig)
-            if bus is None:
-                ident["truth"] = identification_truth(platform)
-                ident["axis_errors"] = axis_errors(ident)
-            add_observer_design(ident, tuned)
-            ident["source"] = "embedded emulator" if bus is None else client.bus.channel_info
-            ident["options"] = asdict(options.identify)
-            document["identification"] = {k: v for k, v in public_report(ident).items()
-                                          if k != "elapsed_s"}
-            sim_s = ident["sim_time_s"]
-            if "error" in ident:
-                raise DriveError(f"identification: {ident['error']}")
-            params = identified_params(ident, tuned)
+            commissioned = _commission(client, rig, platform, base_params, options, steps,
+                                       document, embedded=bus is None)
+            params = commissioned.params
             write_atomically(out_dir / "params.toml", identified_toml(params))
-            image_bytes = build_controller_image(params).to_bytes()
+            image_bytes = commissioned.image().to_bytes()
             write_atomically(out_dir / "fcpid.fcpimg", image_bytes)
-            tell = step("flash")
-            tell(f"{len(image_bytes)} bytes")
-            flashed = await_confirmation(client, flash_image(client, sign(image_bytes)))
-            if flashed["state"] != "confirmed":
-                raise DriveError(f"the drive did not confirm the new image: {flashed['state']}")
-            document["flash"] = {k: flashed[k] for k in ("bytes", "crc32", "slot", "trial",
-                                                         "state")}
-            lab = DriveLab(client, rig, options.plan)
-            for experiment in EXPERIMENTS:
-                tell = step(experiment)
-                document[experiment], traces[experiment] = {}, {}
-                for controller in (*CONTROLLERS, ORACLE):
-                    lab.progress = lambda text, c=controller, t=tell: t(f"{c} {text}")
-                    tell(controller)
-                    figures, trace = lab.run_controller(experiment, controller)
-                    document[experiment][result_key(controller)] = figures
-                    traces[experiment][result_key(controller)] = trace
-            lab.close()
-            sim_s += lab.sim_time_s + document["tuning"]["sim_time_s"]
+            document["flash"] = _flash(client, image_bytes, sign, steps.step("flash"))
+            lab_s = _experiments(DriveLab(client, rig, options.plan), steps, document, traces)
+            sim_s = commissioned.identification.report["sim_time_s"] + (
+                lab_s + document["tuning"]["sim_time_s"])
     except BaseException as exc:
         # nothing measured is lost: what finished goes to partial.json with the error
         document["error"] = f"{type(exc).__name__}: {exc}"
@@ -164,7 +130,7 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
         write_json(str(out_dir / "partial.json"), document)
         raise
     document["sim_time_s"] = sim_s
-    step("report")("plots")
+    steps.step("report")("plots")
     document = {key: document[key] for key in ("tuning", "identification", *EXPERIMENTS,
                                                "flash", "seed", "sim_time_s")}
     plots = write_plots(traces, out_dir)
@@ -178,6 +144,70 @@ def run_demo(platform: PlatformConfig, base_params: ControllerParams, options: D
     write_atomically(out_dir / "report.html", report_html(markdown, out_dir))
     say("done", 1.0)
     return document
+
+
+def _commission(client: DriveClient, rig: Rig, platform: PlatformConfig,
+                base_params: ControllerParams, options: DemoOptions, steps: _Steps,
+                document: dict[str, Any], embedded: bool) -> Commissioned:
+    """Tune the drive's speed loop (the gains written to it) and identify the axis
+    (:func:`host.identification.pipeline.commission`); ``document`` gets ``tuning`` and
+    ``identification`` as each finishes, a failed identification's too (DriveError)."""
+
+    def tune(params: ControllerParams) -> ControllerParams:
+        tell = steps.step("tune")
+        tell("critical proportioning")
+        tuned, document["tuning"] = tune_drive(client, params, rig, write=True,
+                                               flags=FeatureFlag.pid_baseline(),
+                                               progress=tell, iterations=options.tuning_steps)
+        document["tuning"].pop("elapsed_s")
+        return tuned.params
+
+    def identify_drive(_tuned: ControllerParams) -> Identification:
+        tell = steps.step("identify")
+        return identify(client, options.identify,
+                        progress=lambda text, fraction: tell(text), rig=rig)
+
+    def record(result: Identification) -> None:
+        result.report["source"] = "embedded emulator" if embedded else client.bus.channel_info
+        result.report["options"] = asdict(options.identify)
+        document["identification"] = {k: v for k, v in public_report(result).items()
+                                      if k != "elapsed_s"}
+
+    try:
+        commissioned = commission(base_params, identify_drive, tune,
+                                  truth=identification_truth(platform) if embedded else None)
+    except IdentificationError as exc:
+        record(exc.result)
+        raise DriveError(str(exc)) from exc
+    record(commissioned.identification)
+    return commissioned
+
+
+def _flash(client: DriveClient, image_bytes: bytes, sign: Signer, tell: Callable[[str], None]
+           ) -> dict[str, Any]:
+    """Flash the image, signed, and confirm it; the flash's figures for the report."""
+    tell(f"{len(image_bytes)} bytes")
+    flashed = await_confirmation(client, flash_image(client, sign(image_bytes)))
+    if flashed["state"] != "confirmed":
+        raise DriveError(f"the drive did not confirm the new image: {flashed['state']}")
+    return {k: flashed[k] for k in ("bytes", "crc32", "slot", "trial", "state")}
+
+
+def _experiments(lab: DriveLab, steps: _Steps, document: dict[str, Any],
+                 traces: dict[str, dict[str, Any]]) -> float:
+    """The paper's three experiments, each controller and the oracle, into ``document`` and
+    ``traces``; returns the simulated seconds."""
+    for experiment in EXPERIMENTS:
+        tell = steps.step(experiment)
+        document[experiment], traces[experiment] = {}, {}
+        for controller in (*CONTROLLERS, ORACLE):
+            lab.progress = lambda text, c=controller, t=tell: t(f"{c} {text}")
+            tell(controller)
+            figures, trace = lab.run_controller(experiment, controller)
+            document[experiment][result_key(controller)] = figures
+            traces[experiment][result_key(controller)] = trace
+    lab.close()
+    return lab.sim_time_s
 
 
 OBSERVER_PRESET = "fcpid-observer"

@@ -59,6 +59,7 @@ from host.identification.options import (
     limited_speed_q31,
 )
 from host.identification.presliding import dahl_fit, macroscopic_motion_tick, presliding_stiffness
+from host.identification.result import Identification
 from host.identification.stribeck import fit_both_directions
 from host.identification.sweep import constant_speed_sweep, run_through
 from host.sequence import BusSequenceRunner, Rig, RunTrace
@@ -387,9 +388,9 @@ class Identifier:
         return {"breakaways": breakaways, "presliding": presliding, "sweep": sweep,
                 "startup": startup, "axis": axis, "start": start}
 
-    def report(self, measured: dict[str, Any]) -> dict[str, Any]:
-        """The fits of :meth:`measure`'s results: the JSON-ready report (SI units,
-        magnitudes)."""
+    def report(self, measured: dict[str, Any]) -> Identification:
+        """The fits of :meth:`measure`'s results: the typed figures and the JSON-ready report
+        (SI units, magnitudes)."""
         o = self.options
         results, presliding = measured["breakaways"], measured["presliding"]
         sweep, startup = measured["sweep"], measured["startup"]
@@ -431,14 +432,14 @@ class Identifier:
         report["_sweep"] = sweep
         report["_breakaway_traces"] = {d: results[d]["traces"] for d in directions}
         self.progress("done", 1.0)
-        return report
+        return Identification.from_report(report)
 
 
 
 def identify(client: DriveClient, options: IdentifyOptions | None = None,
              progress: Callable[[str, float], None] | None = None,
-             rig: Rig | None = None) -> dict[str, Any]:
-    """The whole identification on a drive; returns the JSON-ready result (SI units,
+             rig: Rig | None = None) -> Identification:
+    """The whole identification on a drive: its typed figures and report (SI units,
     magnitudes). With ``rig`` (the emulator) every test starts from a restarted axis:
     reproducible. The co-simulation's is :func:`workbench.cosim_runner.identify_on_cosim`."""
     ident = Identifier.on_drive(client, options or IdentifyOptions(), progress, rig)

@@ -22,6 +22,7 @@ from host.identification.presliding import (
     macroscopic_motion_tick,
     presliding_stiffness,
 )
+from host.identification.result import Identification
 from host.identification.stribeck import (
     fit_both_directions,
     fit_direction,
@@ -69,10 +70,11 @@ def test_fits_recover_eq7_parameters_from_exact_points() -> None:
     assert fit["f_max"] == pytest.approx(0.3, rel=1e-3)
 
 
-def _check(result: dict, truth: dict) -> None:
+def _check(result: Identification, truth: dict) -> None:
     for d in ("cw", "ccw"):
         for key, tol in TOLERANCE.items():
-            assert result[d][key] == pytest.approx(truth[d][key], rel=tol), (d, key)
+            assert getattr(result.friction(d), key) == pytest.approx(truth[d][key], rel=tol), (
+                d, key)
 
 
 @pytest.mark.parametrize("name", ["reference", "low_stribeck", "memory"])
@@ -88,10 +90,11 @@ def test_identification_on_the_cosimulation_within_tolerance(
            else load_platform(DATA / f"{name}_platform.toml")).with_base("none")
     tuned = ziegler_nichols(reference_params, cfg).params
     factory = build_controller_image(tuned.with_features(FeatureFlag.pid_baseline()))
-    result = identify_on_cosim(factory, cfg)
-    assert "error" not in result
-    _check(result, friction_truth(cfg))
-    assert result["lambda_j"] > 0 and result["f_yh"] == 0.99
+    identified = identify_on_cosim(factory, cfg)
+    assert identified.error is None
+    _check(identified, friction_truth(cfg))
+    assert identified.lambda_j > 0 and identified.f_yh == 0.99
+    result = identified.report
     truth_ps = presliding_truth(cfg)
     for d in ("cw", "ccw"):
         ps = result["presliding"][d]
@@ -112,6 +115,8 @@ def test_identification_on_the_cosimulation_within_tolerance(
     assert result["inertia"]["inertia_kg_m2"] == pytest.approx(axis["inertia_kg_m2"], rel=0.05)
     assert result["gyro"]["bandwidth_hz"] == pytest.approx(axis["gyro_bandwidth_hz"], rel=0.1)
     assert result["gyro"]["delay_samples"] == axis["gyro_delay_samples"]
+    assert identified.axis is not None
+    assert identified.axis.inertia_kg_m2 == result["inertia"]["inertia_kg_m2"]
 
 
 def test_cli_identify_asymmetric_platform_contract_and_outputs(tmp_path: Path) -> None:
@@ -125,7 +130,7 @@ def test_cli_identify_asymmetric_platform_contract_and_outputs(tmp_path: Path) -
     for d in ("cw", "ccw"):
         assert set(r[d]) == {"f_max", "f_k", "omega_s", "m_v"}
     assert {"lambda_j", "f_yh", "elapsed_s", "sim_time_s", "truth"} <= set(r)
-    _check(r, r["truth"])
+    _check(Identification.from_report(r), r["truth"])  # the report reads back typed
     for name in ("params.toml", "report.json", "sweep.csv", "friction_speed.png",
                  "breakaway.png"):
         assert (out / name).stat().st_size > 0
@@ -324,7 +329,7 @@ def test_bad_omega_s_pairs_are_refused(text: str) -> None:
         parse_omega_s_pair(text)
 
 
-def _unidentifiable(client, options, progress=None, rig=None) -> dict:
+def _unidentifiable(client, options, progress=None, rig=None) -> Identification:
     """What identify returns on a plant whose speed loop stick-slips through the Stribeck
     region (f_max, f_k and m_v measured, the rise never seen), without running it."""
     sweep = _sweep_points(lambda v: v > 0.007)
@@ -332,10 +337,10 @@ def _unidentifiable(client, options, progress=None, rig=None) -> dict:
                                  {d: {"f_max": 0.286, "traces": []} for d in ("cw", "ccw")},
                                  options)
     points = [{**p, "torque_std_nm": 0.0, "min_speed_rad_s": 0.0} for p in sweep]
-    return {**report, "lambda_j": 0.004, "f_yh": 0.99, "sim_time_s": 1.0, "elapsed_s": 1.0,
-            "_sweep": {"points": {"cw": points, "ccw": points}},
-            "_breakaway_traces": {d: [RunTrace(*np.zeros((4, 10)), 0.001)]
-                                  for d in ("cw", "ccw")}}
+    return Identification.from_report({
+        **report, "lambda_j": 0.004, "f_yh": 0.99, "sim_time_s": 1.0, "elapsed_s": 1.0,
+        "_sweep": {"points": {"cw": points, "ccw": points}},
+        "_breakaway_traces": {d: [RunTrace(*np.zeros((4, 10)), 0.001)] for d in ("cw", "ccw")}})
 
 
 def test_cli_identify_without_omega_s_writes_the_report_and_no_params(

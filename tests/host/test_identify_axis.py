@@ -26,6 +26,7 @@ from host.identification.axis import (
 from host.identification.identifier import Identifier
 from host.identification.options import AxisTestError, IdentifyOptions
 from host.identification.report import axis_errors, observer_design, params_toml
+from host.identification.result import Identification
 from host.image_builder import build_controller_image, quantized_header
 from host.observer_design import choose_observer_tuning
 from host.params import ControllerParams, ObserverParams, params_from_mapping
@@ -198,14 +199,19 @@ def _reference_gains(params: ControllerParams) -> ControllerParams:
     return replace(params, kp=3.6037, ki=632.23, kd=0.013694, t_f=0.00038)
 
 
-def _identified(inertia: float, bandwidth_hz: float, delay: int) -> dict:
-    """An identification's result as the params need it, its figures numpy scalars as fits
+def _report(inertia: float, bandwidth_hz: float, delay: int) -> dict:
+    """An identification's report as the params need it, its figures numpy scalars as fits
     leave them (the TOML must still be TOML)."""
     friction = {"f_max": 0.3, "f_k": 0.1, "omega_s": 0.002, "m_v": 0.02}
     return {"cw": friction, "ccw": friction, "f_yh": 0.99, "lambda_j": 0.05,
             "inertia": {"inertia_kg_m2": np.float64(inertia)},
             "gyro": {"bandwidth_hz": np.float64(bandwidth_hz),
                      "delay_samples": np.int64(delay), "at_limit": False}}
+
+
+def _identified(inertia: float, bandwidth_hz: float, delay: int) -> Identification:
+    """:func:`_report` as the identifier returns it."""
+    return Identification.from_report(_report(inertia, bandwidth_hz, delay))
 
 
 def test_the_params_get_the_measured_observer_figures_and_the_rule_s_process_noise(
@@ -224,7 +230,8 @@ def test_the_params_get_the_measured_observer_figures_and_the_rule_s_process_noi
                 "model"):
         assert getattr(o, key) == getattr(defaults, key), key
     # a report without the axis test (an older one) leaves the base's observer as it is
-    older = {k: v for k, v in result.items() if k not in ("inertia", "gyro")}
+    older = Identification.from_report({k: v for k, v in result.report.items()
+                                        if k not in ("inertia", "gyro")})
     kept = params_from_mapping(parse_toml_text(params_toml(older, base), "identified"))
     assert kept.observer == base.observer
 
@@ -260,13 +267,14 @@ def test_a_rule_that_relaxes_the_inertia_error_says_so(reference_params: Control
 
 def test_axis_errors_against_the_truth() -> None:
     truth = {"inertia_kg_m2": 0.011, "gyro_bandwidth_hz": 59.5, "gyro_delay_samples": 1}
-    result = {**_identified(0.0111, 60.0, 1), "truth": {"axis": truth}}
-    errors = axis_errors(result)
+    report = {**_report(0.0111, 60.0, 1), "truth": {"axis": truth}}
+    errors = axis_errors(Identification.from_report(report))
     assert errors["inertia_percent"] == pytest.approx(100.0 * (0.0111 / 0.011 - 1.0))
     assert errors["gyro_bandwidth_percent"] == pytest.approx(100.0 * (60.0 / 59.5 - 1.0))
     assert errors["gyro_delay_samples"] == 0
     assert axis_errors(_identified(0.0111, 60.0, 1)) is None
-    assert axis_errors({**result, "inertia": {"error": "x"}})["inertia_percent"] is None
+    unmeasured = Identification.from_report({**report, "inertia": {"error": "x"}})
+    assert axis_errors(unmeasured)["inertia_percent"] is None
 
 
 class _PerfectSpeedLoop:

@@ -219,12 +219,12 @@ def factory_image():
 
 
 def test_identification_on_the_cosimulation_finds_table_1(factory_image) -> None:
-    report = identify_on_cosim(factory_image, reference_platform(), quick_options().identify)
-    assert "error" not in report
+    result = identify_on_cosim(factory_image, reference_platform(), quick_options().identify)
+    assert result.error is None
     for direction in ("cw", "ccw"):
         for key in ("f_max", "f_k", "m_v"):
-            assert report[direction][key] == pytest.approx(getattr(TABLE1[direction], key),
-                                                           rel=0.05), (direction, key)
+            assert getattr(result.friction(direction), key) == pytest.approx(
+                getattr(TABLE1[direction], key), rel=0.05), (direction, key)
 
 
 # -- the table and the statistics ----------------------------------------------------------

@@ -176,14 +176,15 @@ def test_a_demo_whose_identification_finds_no_omega_s_stops_there(tmp_path: Path
     """A plant whose loop stick-slips through the Stribeck region: no image is built from an
     unidentified model, the error says why, and the identification is kept."""
     import workbench.demo
+    from host.identification.result import Identification
 
     real = workbench.demo.identify
 
-    def without_omega_s(*args, **kwargs) -> dict:
-        result = real(*args, **kwargs)
-        result["ccw"]["omega_s"] = None
-        result["error"] = "omega_s not identified (ccw): ccw: not identified: 0 steady ..."
-        return result
+    def without_omega_s(*args, **kwargs) -> Identification:
+        report = real(*args, **kwargs).report
+        report["ccw"]["omega_s"] = None
+        report["error"] = "omega_s not identified (ccw): ccw: not identified: 0 steady ..."
+        return Identification.from_report(report)
 
     monkeypatch.setattr(workbench.demo, "identify", without_omega_s)
     out = tmp_path / "demo"

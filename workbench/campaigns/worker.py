@@ -7,11 +7,11 @@ from dataclasses import replace
 from typing import Any
 
 from firmware_sim.platform.config import PlatformConfig
-from host.identification.report import identified_params
+from host.identification.pipeline import commission, pid_baseline_image
 from host.image_builder import build_controller_image, quantized_header
 from host.observer_design import with_observer_tuning
-from host.params import params_from_mapping
-from protocol.image import FeatureFlag, parse_image
+from host.params import ControllerParams, params_from_mapping
+from protocol.image import parse_image
 from protocol.tomlschema import (
     parse_toml_text,
 )
@@ -31,30 +31,36 @@ def prepare_image(image: ImageSpec, platform: PlatformConfig) -> dict[str, Any]:
             return {"image": image.image_bytes, "info": {"source": image.params_origin}}
         params = params_from_mapping(parse_toml_text(image.params_text, image.params_origin))
         info: dict[str, Any] = {"source": image.params_origin}
-        if image.tune:
-            params = ziegler_nichols(params, platform).params
-            info["tuned"] = {"kp": params.kp, "ki": params.ki, "kd": params.kd,
-                             "kpos": params.kpos, "loop_bandwidth_hz": params.loop_bandwidth_hz}
-            if not image.identify:  # identification chooses it with the axis's own figures
-                params, info["observer"] = with_observer_tuning(
-                    params, quantized_header(params).scalings)
+        tune = (lambda p: ziegler_nichols(p, platform).params) if image.tune else None
         if image.identify:
-            factory = build_controller_image(params.with_features(FeatureFlag.pid_baseline()))
-            report = identify_on_cosim(factory, platform, image.identification,
-                                       image.identify_seed)
-            if "error" in report:
-                raise RuntimeError(f"identification: {report['error']}")
-            params = identified_params(report, params)
+            commissioned = commission(params, lambda tuned: identify_on_cosim(
+                pid_baseline_image(tuned), platform, image.identification,
+                image.identify_seed), tune)
+            params, report = commissioned.params, commissioned.identification
+            if image.tune:
+                info["tuned"] = _tuned_gains(params)
             truth = friction_truth(platform)
-            info["identified"] = {d: {k: report[d][k] for k in ("f_max", "f_k", "omega_s",
-                                                                 "m_v")} for d in truth}
+            info["identified"] = {d: {k: getattr(report.friction(d), k) for k in (
+                "f_max", "f_k", "omega_s", "m_v")} for d in truth}
             info["truth"] = truth
-            info["identification_sim_time_s"] = report["sim_time_s"]
+            info["identification_sim_time_s"] = report.report["sim_time_s"]
+        elif tune is not None:
+            params = tune(params)
+            info["tuned"] = _tuned_gains(params)
+            # without identification, the observer is tuned on the params' own axis figures
+            params, info["observer"] = with_observer_tuning(
+                params, quantized_header(params).scalings)
         data = build_controller_image(params).to_bytes()
         info["elapsed_s"] = time.monotonic() - start
         return {"image": data, "info": info}
     except Exception as exc:  # any failure is this plant's result, recorded, never fatal
         return {"error": f"image: {type(exc).__name__}: {exc}"}
+
+
+def _tuned_gains(params: ControllerParams) -> dict[str, float]:
+    """The speed loop's tuned figures a case's image records."""
+    return {"kp": params.kp, "ki": params.ki, "kd": params.kd, "kpos": params.kpos,
+            "loop_bandwidth_hz": params.loop_bandwidth_hz}
 
 
 def run_case(case: Case, platform: PlatformConfig, prepared: dict[str, Any],

@@ -27,7 +27,13 @@ from workbench.cli.common import (
 )
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from firmware_sim.platform.config import PlatformConfig
+    from host.client import DriveClient
     from host.identification.options import IdentifyOptions
+    from host.identification.pipeline import Commissioned
+    from host.identification.result import Identification
     from host.params import ControllerParams
 
 UNIDENTIFIED = ("No params.toml or image was written; the sweep (sweep.csv, "
@@ -45,20 +51,17 @@ def cmd_identify(args: argparse.Namespace) -> int:
     options = _options(args)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    base = load_params(args.params)
-    result, base, truth, source = _identify(args, options, base)
-    if truth is not None:
-        result["truth"] = truth
-    result["source"] = source
-    result["options"] = asdict(options)
-    document, written = write_outputs(result, base, out_dir)
-    _print_result(result, truth, source, written)
+    result, tuned, source = _identify(args, options, load_params(args.params))
+    result.report["source"] = source
+    result.report["options"] = asdict(options)
+    document, written = write_outputs(result, tuned, out_dir)
+    _print_result(result, source, written)
     if args.json:
         write_json(args.json, document)
-    for warning in result.get("warnings", []):
+    for warning in result.warnings:
         warn(warning)
-    if "error" in result:
-        err.print(f"error: {result['error']}. {UNIDENTIFIED}")
+    if result.error is not None:
+        err.print(f"error: {result.error}. {UNIDENTIFIED}")
         return EXIT_FAILED
     if args.build_image:
         _build_image(args, out_dir)
@@ -77,71 +80,99 @@ def _options(args: argparse.Namespace) -> IdentifyOptions:
 
 
 def _identify(args: argparse.Namespace, options: IdentifyOptions, base: ControllerParams
-              ) -> tuple[dict[str, Any], ControllerParams, dict[str, Any] | None, str]:
-    """The identification on the drive the bus options name, or on the embedded emulator
-    (its speed loop tuned first unless ``--keep-gains``): (result, the params it is based
-    on, the platform's truth on an emulator, where it ran)."""
+              ) -> tuple[Identification, ControllerParams, str]:
+    """The commissioning (:func:`host.identification.pipeline.commission`) on the drive the
+    bus options name, or on the embedded emulator (its speed loop tuned first unless
+    ``--keep-gains``, the platform's truth in the report): (the identification, failed or
+    not, the params it ran with, where it ran)."""
     from firmware_sim.platform.config import load_platform
     from host.client import DriveClient
-    from host.identification.identifier import identify
-    from host.image_builder import build_controller_image
-    from host.sequence import Rig, detect_rig
-    from protocol.image import FeatureFlag
-    from workbench.cosim_tuning import ziegler_nichols
-    from workbench.embedded import EmbeddedEmulator
+    from host.identification.pipeline import commission
     from workbench.platform_truth import identification_truth
 
-    embedded = None
-    truth = None
     if args.interface:
         from host.bus import open_bus
 
         bus = open_bus(args)
-        source = f"drive {args.node} on {bus.channel_info}"
-    else:
-        platform = load_platform(args.platform).with_base("none")
-        if not args.keep_gains:
-            err.print("tuning the embedded emulator's speed loop (critical proportioning)…")
-            base = ziegler_nichols(base, platform).params
-        image = build_controller_image(base.with_features(FeatureFlag.pid_baseline()))
-        embedded = EmbeddedEmulator(platform, {args.node: image}).start()
-        bus = embedded.bus
-        truth = identification_truth(platform)
-        source = f"embedded emulator ({args.platform or 'reference platform'})"
-    try:
-        client = embedded.client(args.node) if embedded is not None else DriveClient(
-            bus, args.node)
-        with client, spinner(bar=True) as progress:
-            task = progress.add_task("identification", total=1.0)
-            rig = Rig(seed=args.seed) if embedded is not None or detect_rig(client) else None
-            result = identify(client, options, progress=lambda step, fraction: progress.update(
-                task, completed=fraction, description=step), rig=rig)
-    finally:
-        if embedded is not None:
-            embedded.stop()
-        else:
+        try:
+            return (*_outcome(lambda: commission(base, lambda _tuned: _identify_drive(
+                args, options, DriveClient(bus, args.node), emulator=False))),
+                f"drive {args.node} on {bus.channel_info}")
+        finally:
             bus.shutdown()
-    return result, base, truth, source
+    platform = load_platform(args.platform).with_base("none")
+    tune = None if args.keep_gains else (lambda params: _tune_embedded(params, platform))
+    return (*_outcome(lambda: commission(
+        base, lambda tuned: _identify_embedded(args, options, platform, tuned), tune,
+        truth=identification_truth(platform))),
+        f"embedded emulator ({args.platform or 'reference platform'})")
 
 
-def _print_result(result: dict[str, Any], truth: dict[str, Any] | None, source: str,
-                  written: list[Path]) -> None:
+def _outcome(run: Callable[[], Commissioned]) -> tuple[Identification, ControllerParams]:
+    """(the identification, the params it ran with) of ``run()``, a failed one's too."""
+    from host.identification.pipeline import IdentificationError
+
+    try:
+        done = run()
+    except IdentificationError as exc:
+        return exc.result, exc.tuned
+    return done.identification, done.tuned
+
+
+def _tune_embedded(params: ControllerParams, platform: PlatformConfig) -> ControllerParams:
+    """The embedded emulator's speed loop tuned by critical proportioning."""
+    from workbench.cosim_tuning import ziegler_nichols
+
+    err.print("tuning the embedded emulator's speed loop (critical proportioning)…")
+    return ziegler_nichols(params, platform).params
+
+
+def _identify_embedded(args: argparse.Namespace, options: IdentifyOptions,
+                       platform: PlatformConfig, tuned: ControllerParams) -> Identification:
+    """The identification on an embedded emulator of ``platform`` running ``tuned``'s PID
+    baseline."""
+    from host.identification.pipeline import pid_baseline_image
+    from workbench.embedded import EmbeddedEmulator
+
+    embedded = EmbeddedEmulator(platform, {args.node: pid_baseline_image(tuned)}).start()
+    try:
+        return _identify_drive(args, options, embedded.client(args.node), emulator=True)
+    finally:
+        embedded.stop()
+
+
+def _identify_drive(args: argparse.Namespace, options: IdentifyOptions, client: DriveClient,
+                    emulator: bool) -> Identification:
+    """The identification on ``client``'s drive with a progress bar; the emulator's rig
+    (seeded ``--seed``) where there is one."""
+    from host.identification.identifier import identify
+    from host.sequence import Rig, detect_rig
+
+    with client, spinner(bar=True) as progress:
+        task = progress.add_task("identification", total=1.0)
+        rig = Rig(seed=args.seed) if emulator or detect_rig(client) else None
+        return identify(client, options, progress=lambda step, fraction: progress.update(
+            task, completed=fraction, description=step), rig=rig)
+
+
+def _print_result(result: Identification, source: str, written: list[Path]) -> None:
     """The identified friction (beside the truth on an emulator), the axis, and the files."""
     t = Table(title=f"identified friction ({source})")
     for col in ("dir", "f_max N·m", "f_k N·m", "ω_s rad/s", "m_v N·m·s/rad", "ω_s method"):
         t.add_column(col)
+    report = result.report
+    truth = report.get("truth")
     for d in ("cw", "ccw"):
-        r = result[d]
-        row = [d] + ["—" if r[k] is None else f"{r[k]:.5g}"
-                     for k in ("f_max", "f_k", "omega_s", "m_v")]
-        t.add_row(*row, result["details"][d]["omega_s_method"] or "not identified")
+        r = result.friction(d)
+        row = [d] + ["—" if v is None else f"{v:.5g}" for v in (r.f_max, r.f_k, r.omega_s, r.m_v)]
+        t.add_row(*row, report["details"][d]["omega_s_method"] or "not identified")
         if truth is not None:
             t.add_row("  truth", *(f"{truth[d][k]:.5g}" for k in ("f_max", "f_k", "omega_s",
                                                                 "m_v")), "")
     out.print(t)
-    out.print(axis_summary(result))
-    out.print(f"λ_J {result['lambda_j']:.5g} s·√(N·m), f_yh {result['f_yh']}; "
-              f"{result['sim_time_s']:.1f} s simulated in {result['elapsed_s']:.1f} s; wrote "
+    out.print(axis_summary(report))
+    out.print(f"λ_J {result.lambda_j:.5g} s·√(N·m), f_yh {result.f_yh}; "
+              f"{report['sim_time_s']:.1f} s simulated in {report['elapsed_s']:.1f} s; wrote "
               + ", ".join(str(p) for p in written))
 
 
@@ -156,9 +187,10 @@ def _build_image(args: argparse.Namespace, out_dir: Path) -> None:
     write_atomically(Path(args.build_image), image_bytes)
     out.print(f"built {args.build_image} ({len(image_bytes)} bytes)")
 
-def axis_summary(result: dict) -> str:
+
+def axis_summary(result: dict[str, Any]) -> str:
     """A line on the inertia and the gyro's lag (and their errors against a truth), and the
-    observer's process noise."""
+    observer's process noise, from an identification's report."""
     inertia, gyro = result.get("inertia", {}), result.get("gyro", {})
     errors = result.get("axis_errors") or {}
     parts = []
