@@ -167,24 +167,32 @@ class CoSimulation:
                         ctl.u_pid_q31 * q31_to_nm, plant.torque_nm, plant.friction_nm,
                         int(ctl.static_active), counts, ctl.obs_q31 * q31_to_nm))
             advance(rest)
-            if self.realtime:
-                deadline = wall_start + (i + 1) * period
-                slack = deadline - time.perf_counter()
-                if slack > 0:
-                    time.sleep(slack)
-                else:
-                    missed += 1
+            if self.realtime and not _sleep_until(wall_start + (i + 1) * period):
+                missed += 1
             if progress is not None and (i & 1023) == 0:
                 progress(i)
             ran = i + 1
         self.tick_count = n0 + ran
-        wall = time.perf_counter() - wall_start
-        if rows:
-            arr = np.array(rows, dtype=float)
-            columns = {name: arr[:, j] for j, name in enumerate(TRACE_COLUMNS)}
-        else:
-            columns = {name: np.zeros(0) for name in TRACE_COLUMNS}
-        return Trace(columns, self.timing.period_s, missed, wall)
+        return _trace_of(rows, self.timing.period_s, missed, time.perf_counter() - wall_start)
+
+
+def _sleep_until(deadline: float) -> bool:
+    """Sleep until ``deadline`` (time.perf_counter() seconds); False if it has passed."""
+    slack = deadline - time.perf_counter()
+    if slack <= 0:
+        return False
+    time.sleep(slack)
+    return True
+
+
+def _trace_of(rows: list[tuple], period_s: float, missed: int, wall_s: float) -> Trace:
+    """The trace of the recorded rows (TRACE_COLUMNS each; empty columns without rows)."""
+    if rows:
+        arr = np.array(rows, dtype=float)
+        columns = {name: arr[:, j] for j, name in enumerate(TRACE_COLUMNS)}
+    else:
+        columns = {name: np.zeros(0) for name in TRACE_COLUMNS}
+    return Trace(columns, period_s, missed, wall_s)
 
 
 def constant_reference(mode: ControlMode, ref: int = 0, pos_ref: int = 0) -> Reference:

@@ -98,6 +98,28 @@ class Network:
         self._routes: dict[int, tuple[SimBus, ...]] = {}
         self.platform = PlatformNode(platform, self.period_ns, sorted(images),
                                      self._transmitter("platform"))
+        self._attach_platform(separate)
+        self.drives: dict[int, DriveNode] = {}
+        compute_ns = round(platform.timing.compute_slot_s * 1e9)
+        for n, image in sorted(images.items()):
+            cfg = (configs or {}).get(n) or DriveConfig(
+                node_id=n, compute_slot_ns=compute_ns,
+                encoder_counts_per_rev=platform.encoder.counts_per_rev,
+                provisioning=(provisioning or {}).get(n), engine=engine,
+                **({"random_bytes": random_bytes} if random_bytes is not None else {}))
+            self.drives[n] = DriveNode(image, cfg, self._transmitter(f"drive{n}"),
+                                       flash=(flashes or {}).get(n))
+            self._attach_drive(n, separate)
+        self.taps: list[Tap] = self.bus.taps
+        """Outside listeners of the host bus: see every frame but those injected as
+        :data:`EXTERNAL_SENDER` (each rig link has its own ``taps``)."""
+        self.ticks = 0
+        self.peak_period_busy_ns = dict.fromkeys(self.channels, 0)
+        """The busiest control period so far after power-on, per channel: bus time in ns."""
+
+    def _attach_platform(self, separate: bool) -> None:
+        """The platform node's ports: its actuator frames on each axis's link and the rig's
+        controls on the host bus (separate links), or all of them on the one bus."""
         rig_controls = frozenset(self.platform.rig_ids)
         if separate:
             for n, link in self.rig_links.items():
@@ -107,34 +129,22 @@ class Network:
         else:
             self.bus.attach(_Port("platform", self.platform.on_frame,
                                   frozenset(self.platform.actuator_ids) | rig_controls))
-        self.drives: dict[int, DriveNode] = {}
-        compute_ns = round(platform.timing.compute_slot_s * 1e9)
-        for n, image in sorted(images.items()):
-            cfg = (configs or {}).get(n) or DriveConfig(
-                node_id=n, compute_slot_ns=compute_ns,
-                encoder_counts_per_rev=platform.encoder.counts_per_rev,
-                provisioning=(provisioning or {}).get(n), engine=engine,
-                **({"random_bytes": random_bytes} if random_bytes is not None else {}))
-            drive = DriveNode(image, cfg, self._transmitter(f"drive{n}"),
-                              flash=(flashes or {}).get(n))
-            self.drives[n] = drive
-            if separate:
-                # the drive's tick follows its link's SYNC (its own sampling, on a real
-                # drive); on the host bus it takes setpoints and services
-                outputs = _ids(_DRIVE_OUTPUTS, n)
-                self.rig_links[n].attach(_Port(f"drive{n}", drive.on_frame, frozenset(
-                    {fr.SYNC_ID, fr.can_id(Function.SENSOR, n)}) | outputs))
-                self.bus.attach(_Port(f"drive{n}", drive.on_frame,
-                                      _ids(_DRIVE_HOST_INPUTS, n) | outputs))
-            else:
-                # every identifier but the drive's own outputs: it counts frames that claim them
-                self.bus.attach(_Port(f"drive{n}", drive.on_frame))
-        self.taps: list[Tap] = self.bus.taps
-        """Outside listeners of the host bus: see every frame but those injected as
-        :data:`EXTERNAL_SENDER` (each rig link has its own ``taps``)."""
-        self.ticks = 0
-        self.peak_period_busy_ns = dict.fromkeys(self.channels, 0)
-        """The busiest control period so far after power-on, per channel: bus time in ns."""
+
+    def _attach_drive(self, n: int, separate: bool) -> None:
+        """Drive ``n``'s ports: on its rig link (SYNC and its sensor) and the host bus
+        (setpoints and services) when separate, else every identifier of the one bus."""
+        drive = self.drives[n]
+        if separate:
+            # the drive's tick follows its link's SYNC (its own sampling, on a real drive); on
+            # the host bus it takes setpoints and services
+            outputs = _ids(_DRIVE_OUTPUTS, n)
+            self.rig_links[n].attach(_Port(f"drive{n}", drive.on_frame, frozenset(
+                {fr.SYNC_ID, fr.can_id(Function.SENSOR, n)}) | outputs))
+            self.bus.attach(_Port(f"drive{n}", drive.on_frame,
+                                  _ids(_DRIVE_HOST_INPUTS, n) | outputs))
+        else:
+            # every identifier but the drive's own outputs: it counts frames that claim them
+            self.bus.attach(_Port(f"drive{n}", drive.on_frame))
 
     def _route(self, arbitration_id: int) -> tuple[SimBus, ...]:
         """The channels a frame goes out on (a SYNC on all), worked out once per identifier."""

@@ -223,13 +223,38 @@ class FloatFcpid:
             lim = p.torque_limit_nm
             self.cmd = min(max(ref, -lim), lim) if mode == ControlMode.TORQUE else 0.0
             return self.cmd
-        if mode == ControlMode.POSITION:
-            r = ref + p.kpos * (pos_ref - self.theta)
-        else:
-            r = ref
+        r = ref + p.kpos * (pos_ref - self.theta) if mode == ControlMode.POSITION else ref
         r = min(max(r, -p.speed_limit_rad_s), p.speed_limit_rad_s)
-        # The image's terms live in fixed ranges (speeds within ±speed_fs, torque terms within
-        # ±torque_fs) and saturate there; the reference models the same narrowing points.
+        e, u_p, inc, integ, u_d, u_g = self._pid_terms(w, r)
+        lim = p.torque_limit_nm
+        u_pid = min(max(u_p + integ + u_d - u_g, -lim), lim)
+        ff_ref = ref if mode == ControlMode.POSITION else r
+        rest = ff_ref == 0.0 and base_rate == 0.0
+        obs = self._observer_correct(w, rest) if self.observer else 0.0
+        ff = self._feedforward_step(ff_ref, base_rate, u_pid)
+        u_raw = u_pid + ff + obs
+        u = min(max(u_raw, -lim), lim)
+        if self.flags & FeatureFlag.ANTI_WINDUP and (
+            (u_raw > lim and inc > 0) or (u_raw < -lim and inc < 0)
+        ):
+            integ = self.integ
+            u_pid = min(max(u_p + integ + u_d - u_g, -lim), lim)
+            u = min(max(u_pid + ff + obs, -lim), lim)
+        if self.observer:
+            self._observer_predict(u - ff)
+        self.obs, self.integ, self.u_d, self.e_prev, self.w_prev = obs, integ, u_d, e, w
+        self.primed = True
+        self.ff, self.u_g, self.u_pid, self.cmd = ff, u_g, u_pid, u
+        return u
+
+    def _pid_terms(self, w: float, r: float
+                   ) -> tuple[float, float, float, float, float, float]:
+        """The speed PID's terms for measured speed ``w`` and reference ``r`` (rad/s):
+        (error, proportional, integral increment, integral, derivative, acceleration
+        feedback), torques in N·m. The image's terms live in fixed ranges (speeds within
+        ±speed_fs, torque terms within ±torque_fs) and saturate there; the reference models
+        the same narrowing points."""
+        p = self.p
         fs_w, fs_t = p.speed_fs_rad_s, p.torque_fs_nm
         e = min(max(r - w, -fs_w), fs_w)
         u_p = min(max(p.kp * e, -fs_t), fs_t)
@@ -249,11 +274,13 @@ class FloatFcpid:
             tg = min(max(p.tau_g * dw / self.period, -fs_t), fs_t)
             if abs(tg) >= p.a_g and abs(w) <= p.omega_g:
                 u_g = tg - math.copysign(p.a_g, tg)
-        lim = p.torque_limit_nm
-        u_pid = min(max(u_p + integ + u_d - u_g, -lim), lim)
-        rest = (ref if mode == ControlMode.POSITION else r) == 0.0 and base_rate == 0.0
-        obs = self._observer_correct(w, rest) if self.observer else 0.0
-        ff_ref = ref if mode == ControlMode.POSITION else r
+        return e, u_p, inc, integ, u_d, u_g
+
+    def _feedforward_step(self, ff_ref: float, base_rate: float, u_pid: float) -> float:
+        """The friction feed-forward (N·m) for the feed-forward's reference ``ff_ref``
+        (rad/s), the base rate and this tick's PID command (which sets t_yh at a reversal):
+        the Dahl pre-sliding law, or the static zone then eq 7's dynamic friction."""
+        p = self.p
         direct = self.flags & FeatureFlag.BASE_DIRECT and self.flags & FeatureFlag.BASE_RELATIVE
         if self.flags & FeatureFlag.BASE_RELATIVE and not direct:
             ff_ref -= base_rate  # rad/s, as the image (BASE_RELATIVE)
@@ -275,40 +302,26 @@ class FloatFcpid:
             ff = self.ps
             self.static_active = False
         elif sign and self.flags & FeatureFlag.FEEDFORWARD:
-            if sign != self.ref_sign and self.flags & FeatureFlag.STATIC_ZONE:
-                self.static_active = True
-                self.static_ticks = 0
-                self.t_yh = self.transition_time(abs(u_pid))
-            if self.static_active:
-                t = self.static_ticks * self.period
-                if t > self.t_yh:
-                    self.static_active = False
-                else:
-                    self.static_ticks += 1
-                    ff = self.feedforward(sign, self.r_est, t, self.t_yh)
-            if not self.static_active:
-                ff = self.feedforward(sign, w_ff, None, 0.0)
+            ff = self._static_then_dynamic(sign, w_ff, u_pid)
         else:
             self.static_active = False
         self.ref_sign = sign
-        u_raw = u_pid + ff + obs
-        u = min(max(u_raw, -lim), lim)
-        if self.flags & FeatureFlag.ANTI_WINDUP and (
-            (u_raw > lim and inc > 0) or (u_raw < -lim and inc < 0)
-        ):
-            integ = self.integ
-            u_pid = min(max(u_p + integ + u_d - u_g, -lim), lim)
-            u = min(max(u_pid + ff + obs, -lim), lim)
-        if self.observer:
-            self._observer_predict(u - ff)
-        self.obs = obs
-        self.integ = integ
-        self.u_d = u_d
-        self.e_prev = e
-        self.w_prev = w
-        self.primed = True
-        self.ff = ff
-        self.u_g = u_g
-        self.u_pid = u_pid
-        self.cmd = u
-        return u
+        return ff
+
+    def _static_then_dynamic(self, sign: int, w_ff: float, u_pid: float) -> float:
+        """Eq 11's static zone for t_yh after a reversal (STATIC_ZONE), then eq 7 (N·m)."""
+        ff = 0.0
+        if sign != self.ref_sign and self.flags & FeatureFlag.STATIC_ZONE:
+            self.static_active = True
+            self.static_ticks = 0
+            self.t_yh = self.transition_time(abs(u_pid))
+        if self.static_active:
+            t = self.static_ticks * self.period
+            if t > self.t_yh:
+                self.static_active = False
+            else:
+                self.static_ticks += 1
+                ff = self.feedforward(sign, self.r_est, t, self.t_yh)
+        if not self.static_active:
+            ff = self.feedforward(sign, w_ff, None, 0.0)
+        return ff

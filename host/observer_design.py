@@ -10,7 +10,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from host.observer_loop import model_off_axis, spectral_radius, step_overshoot
-from host.observer_model import kalman_gains, observer_model
+from host.observer_model import ObserverModel, kalman_gains, observer_model
 from host.params import ControllerParams, ObserverParams, ParamsError
 from protocol.image import (
     FeatureFlag,
@@ -45,6 +45,29 @@ class ObserverTuning:
     """The linear loop's step overshoot (fraction) with the inertia exact, sliding."""
 
 
+def _fitting_candidates(params: ControllerParams, model: ObserverModel, scalings: Scalings
+                        ) -> list[tuple[float, float]]:
+    """Every (derivative scale, process noise) of :data:`DERIVATIVE_SCALES` and
+    :data:`PROCESS_NOISE_GRID` whose model and gain fit the image's Q8.23 coefficients;
+    ParamsError when the model or every gain does not."""
+    limit = INT32_MAX / (1 << GAIN_FRAC_BITS)  # the largest Q8.23 coefficient
+
+    def fits(q: float) -> bool:
+        """The value's gain fits the image's Q8.23 coefficients."""
+        o = ObserverParams(**{**vars(params.observer), "process_noise": q})
+        return bool(np.all(np.abs(np.concatenate(kalman_gains(model, o, scalings))) < limit))
+
+    if not np.all(np.abs(np.concatenate([model.phi.ravel(), model.gamma_prev, model.gamma_new]))
+                  < limit):
+        raise ParamsError(f"the observer's model of a {params.observer.inertia_kg_m2:g} kg·m² "
+                          "axis does not fit the image's Q8.23 coefficients")
+    noises = [q for q in PROCESS_NOISE_GRID if fits(q)]
+    if not noises:
+        raise ParamsError("no observer process noise gives a gain that fits the image's Q8.23 "
+                          "coefficients with this inertia and gyro")
+    return [(scale, q) for scale in DERIVATIVE_SCALES for q in noises]
+
+
 def choose_observer_tuning(params: ControllerParams, scalings: Scalings) -> ObserverTuning:
     """The rule for the observer's two knobs, the process noise and the share of kd it runs
     with, from the axis's figures alone (inertia, gyro lag and delay, actuation delay, motor
@@ -70,22 +93,7 @@ def choose_observer_tuning(params: ControllerParams, scalings: Scalings) -> Obse
     model = observer_model(params.observer, scalings)
     springs = sorted({params.presliding_stiffness_cw, params.presliding_stiffness_ccw})
 
-    limit = INT32_MAX / (1 << GAIN_FRAC_BITS)  # the largest Q8.23 coefficient
-
-    def fits(q: float) -> bool:
-        """The value's gain fits the image's Q8.23 coefficients."""
-        o = ObserverParams(**{**vars(params.observer), "process_noise": q})
-        return bool(np.all(np.abs(np.concatenate(kalman_gains(model, o, scalings))) < limit))
-
-    if not np.all(np.abs(np.concatenate([model.phi.ravel(), model.gamma_prev, model.gamma_new]))
-                  < limit):
-        raise ParamsError(f"the observer's model of a {params.observer.inertia_kg_m2:g} kg·m² "
-                          "axis does not fit the image's Q8.23 coefficients")
-    noises = [q for q in PROCESS_NOISE_GRID if fits(q)]
-    if not noises:
-        raise ParamsError("no observer process noise gives a gain that fits the image's Q8.23 "
-                          "coefficients with this inertia and gyro")
-    candidates = [(scale, q) for scale in DERIVATIVE_SCALES for q in noises]
+    candidates = _fitting_candidates(params, model, scalings)
 
     def with_pair(scale: float, q: float) -> ControllerParams:
         return replace(preset, observer=replace(preset.observer, derivative_scale=scale,

@@ -7,11 +7,12 @@ per tick moves the command. Pure numpy; no I/O."""
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from host.observer_model import kalman_gain, observer_model
+from host.observer_model import ObserverModel, kalman_gain, observer_model
 from host.params import ControllerParams, ObserverParams
 from protocol.image import (
     FeatureFlag,
@@ -69,18 +70,51 @@ def open_loop(params: ControllerParams, scalings: Scalings, observer: bool = Tru
     o = params.observer
     if process_noise is not None:
         o = ObserverParams(**{**vars(o), "process_noise": process_noise})
-    t = scalings.period_s
     plant_params = ObserverParams(**{**vars(o), "model": plant_model,
                                      "inertia_kg_m2": o.inertia_kg_m2 * inertia_scale})
     plant = observer_model(plant_params, scalings, max_states=None,  # the axis, not the image
                            stiffness_nm_per_rad=stiffness_nm_per_rad)
     friction = ("r",) if stiffness_nm_per_rad > 0.0 else ("f", "r")  # a spring is the axis's
     keep = [k for k, name in enumerate(plant.names) if name not in friction]
+    model = observer_model(o, scalings)
+    n_c, controller = _speed_controller(params, scalings, model,
+                                        kalman_gain(model, o, scalings) if observer else None)
+    a_c, b_c, c_c, d_c = _linear_map(controller, n_c,
+                                     2 + (len(model.names) if observer else 0))
     p_phi = plant.phi[np.ix_(keep, keep)]
     p_prev, p_new = plant.gamma_prev[keep], plant.gamma_new[keep]
     p_c = plant.c[keep]
-    model = observer_model(o, scalings)
-    gain = kalman_gain(model, o, scalings)
+    n_p = len(keep)
+    # open loop from the plant's input u_in to the controller's output; plant states plus
+    # the held previous input
+    a = np.zeros((n_p + 1 + n_c, n_p + 1 + n_c))
+    b = np.zeros(n_p + 1 + n_c)
+    a[:n_p, :n_p] = p_phi
+    a[:n_p, n_p] = p_prev
+    b[:n_p] = p_new
+    b[n_p] = 1.0
+    a[n_p + 1:, :n_p] = np.outer(b_c[:, 0], p_c)
+    a[n_p + 1:, n_p + 1:] = a_c
+    c = np.concatenate([d_c[0, 0] * p_c, [0.0], c_c[0]])
+    b_err = np.zeros((len(a), 1 + (len(model.names) if observer else 0)))
+    b_err[n_p + 1:] = b_c[:, 1:]
+    return OpenLoop(a, b, c, b_err, d_c[0, 1:])
+
+
+ControllerMap = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+"""(state, inputs) -> (next state, [command]) of one tick of a linear controller."""
+
+
+def _speed_controller(params: ControllerParams, scalings: Scalings, model: ObserverModel,
+                      gain: np.ndarray | None) -> tuple[int, ControllerMap]:
+    """The tick as a linear map, in normalised units: the speed PID (the image's gains, kd
+    times the observer's ``derivative_scale`` with it) and, with the observer's ``gain``,
+    the observer in place of the integral. Inputs: the gyro reading, an error added to the
+    command, errors added to the observer's next state. Returns (its number of states, the
+    map)."""
+    observer = gain is not None
+    o = params.observer
+    t = scalings.period_s
     g = scalings.speed_fs_rad_s / scalings.torque_fs_nm  # gains in normalised units
     kd = params.kd * (o.derivative_scale if observer else 1.0)
     kp, kd_t, ki_t = params.kp * g, kd / t * g, params.ki * t * g
@@ -103,7 +137,7 @@ def open_loop(params: ControllerParams, scalings: Scalings, observer: bool = Tru
         u_d = u_d_prev + beta * (v - u_d_prev) if filtered else v
         estimate = 0.0
         nxt: list[float] = []
-        if observer:
+        if gain is not None:
             x = state[:n_obs] + gain * (y[0] - state[model.measured])
             estimate = x[model.disturbance]
         else:
@@ -120,22 +154,7 @@ def open_loop(params: ControllerParams, scalings: Scalings, observer: bool = Tru
             nxt.append(integral)
         return np.array(nxt), np.array([u])
 
-    a_c, b_c, c_c, d_c = _linear_map(controller, n_c, 2 + n_obs)
-    n_p = len(keep)
-    # open loop from the plant's input u_in to the controller's output; plant states plus
-    # the held previous input
-    a = np.zeros((n_p + 1 + n_c, n_p + 1 + n_c))
-    b = np.zeros(n_p + 1 + n_c)
-    a[:n_p, :n_p] = p_phi
-    a[:n_p, n_p] = p_prev
-    b[:n_p] = p_new
-    b[n_p] = 1.0
-    a[n_p + 1:, :n_p] = np.outer(b_c[:, 0], p_c)
-    a[n_p + 1:, n_p + 1:] = a_c
-    c = np.concatenate([d_c[0, 0] * p_c, [0.0], c_c[0]])
-    b_err = np.zeros((len(a), 1 + n_obs))
-    b_err[n_p + 1:] = b_c[:, 1:]
-    return OpenLoop(a, b, c, b_err, d_c[0, 1:])
+    return n_c, controller
 
 
 def command_error_gains(params: ControllerParams, scalings: Scalings,

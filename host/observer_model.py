@@ -108,35 +108,10 @@ def observer_model(o: ObserverParams, scalings: Scalings,
     i = {name: index for index, name in enumerate(names)}
     n = len(names)
     if o.model == "forward":
-        lag = math.exp(-t / tau_g)
-        phi = np.eye(n)
-        phi[i["w"], i["f"]] = -k_w * t
-        phi[i["g"], i["w"]], phi[i["g"], i["g"]] = 1.0 - lag, lag
-        phi[i["f"], i["r"]] = 1.0
-        gamma_prev = np.zeros(n)
-        gamma_new = np.zeros(n)
-        gamma_new[i["w"]] = k_w * t
+        phi, gamma_prev, gamma_new = _forward_model(i, k_w, t, tau_g)
     else:
-        a = np.zeros((n, n))
-        b = np.zeros(n)
-        if motor:
-            tau_m = 1.0 / (2.0 * math.pi * o.motor_bandwidth_hz)
-            a[i["w"], i["m"]] = k_w
-            a[i["m"], i["m"]], b[i["m"]] = -1.0 / tau_m, 1.0 / tau_m
-        else:
-            b[i["w"]] = k_w
-        a[i["w"], i["f"]] = -k_w
-        a[i["g"], i["w"]], a[i["g"], i["g"]] = 1.0 / tau_g, -1.0 / tau_g
-        if stiffness_nm_per_rad > 0.0:
-            # the bristle's force (Q31 of torque_fs) grows as the shaft (speed_fs units) moves
-            a[i["f"], i["w"]] = stiffness_nm_per_rad * scalings.speed_fs_rad_s \
-                / scalings.torque_fs_nm
-        else:
-            a[i["f"], i["r"]] = 1.0 / t  # r: the friction's change per period
-        held_phi, held_gamma = _zoh(a, b, o.actuation_delay_s)
-        new_phi, new_gamma = _zoh(a, b, t - o.actuation_delay_s)
-        phi = new_phi @ held_phi
-        gamma_prev, gamma_new = new_phi @ held_gamma, new_gamma
+        phi, gamma_prev, gamma_new = _zoh_model(o, scalings, i, k_w, tau_g, motor,
+                                                stiffness_nm_per_rad)
     delay = o.gyro_delay_samples
     total = n + delay
     if max_states is not None and total > max_states:
@@ -155,6 +130,54 @@ def observer_model(o: ObserverParams, scalings: Scalings,
         gamma_new=np.concatenate([gamma_new, pad]),
         measured=total - 1 if delay else i["g"], disturbance=i["f"],
         start_mask=sum(1 << index for index, name in enumerate(names) if name in speeds))
+
+
+Discrete = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""(phi, gamma_prev, gamma_new) of a discrete model without its gyro delay."""
+
+
+def _forward_model(i: dict[str, int], k_w: float, t: float, tau_g: float) -> Discrete:
+    """The forward-Euler model: the friction torque ``f`` a ramp, the speed integrating the
+    command less ``f`` (``k_w`` 1/s: Q31 speed per Q31 torque per second), the gyro a
+    one-pole lag ``tau_g`` (s), period ``t`` (s)."""
+    n = len(i)
+    lag = math.exp(-t / tau_g)
+    phi = np.eye(n)
+    phi[i["w"], i["f"]] = -k_w * t
+    phi[i["g"], i["w"]], phi[i["g"], i["g"]] = 1.0 - lag, lag
+    phi[i["f"], i["r"]] = 1.0
+    gamma_prev = np.zeros(n)
+    gamma_new = np.zeros(n)
+    gamma_new[i["w"]] = k_w * t
+    return phi, gamma_prev, gamma_new
+
+
+def _zoh_model(o: ObserverParams, scalings: Scalings, i: dict[str, int], k_w: float,
+               tau_g: float, motor: bool, stiffness_nm_per_rad: float) -> Discrete:
+    """The exact zero-order-hold model with the actuation delay (the command held
+    ``o.actuation_delay_s`` into the period), the motor's lag where ``motor``, and ``f``
+    a ramp or (``stiffness_nm_per_rad`` > 0) the pre-sliding spring."""
+    n = len(i)
+    t = scalings.period_s
+    a = np.zeros((n, n))
+    b = np.zeros(n)
+    if motor:
+        tau_m = 1.0 / (2.0 * math.pi * o.motor_bandwidth_hz)
+        a[i["w"], i["m"]] = k_w
+        a[i["m"], i["m"]], b[i["m"]] = -1.0 / tau_m, 1.0 / tau_m
+    else:
+        b[i["w"]] = k_w
+    a[i["w"], i["f"]] = -k_w
+    a[i["g"], i["w"]], a[i["g"], i["g"]] = 1.0 / tau_g, -1.0 / tau_g
+    if stiffness_nm_per_rad > 0.0:
+        # the bristle's force (Q31 of torque_fs) grows as the shaft (speed_fs units) moves
+        a[i["f"], i["w"]] = stiffness_nm_per_rad * scalings.speed_fs_rad_s \
+            / scalings.torque_fs_nm
+    else:
+        a[i["f"], i["r"]] = 1.0 / t  # r: the friction's change per period
+    held_phi, held_gamma = _zoh(a, b, o.actuation_delay_s)
+    new_phi, new_gamma = _zoh(a, b, t - o.actuation_delay_s)
+    return new_phi @ held_phi, new_phi @ held_gamma, new_gamma
 
 
 def kalman_gain(model: ObserverModel, o: ObserverParams, scalings: Scalings) -> np.ndarray:

@@ -217,11 +217,6 @@ def flash_throughput(params: ControllerParams, over_socketcand: bool) -> dict[st
     from dataclasses import replace
     from pathlib import Path
 
-    import can
-
-    from firmware_sim.flash import Flash, Provisioning
-    from host.client import DriveClient
-    from host.flash import flash_image
     from host.keys import KeyMaterial, write_keys
     from host.socketcand import SocketcandBus
     from protocol.signing import sign_image
@@ -232,44 +227,56 @@ def flash_throughput(params: ControllerParams, over_socketcand: bool) -> dict[st
     with tempfile.TemporaryDirectory() as tmp:
         flash_path = Path(tmp) / "bench.flash"
         if not over_socketcand:
-            import threading
-
-            from firmware_sim.netsim import Network
-            from firmware_sim.runner import SimRunner
-            from firmware_sim.transport import PythonCanPort
-
-            platform = reference_platform().with_base("none")
-            net = Network(platform, {1: build_controller_image(params)},
-                          flashes={1: Flash(flash_path)},
-                          provisioning={1: Provisioning(keys.public_key, keys.access_secret)})
-            channel = "fcpid-bench-flash"
-            sim_bus = can.Bus(interface="virtual", channel=channel)
-            runner = SimRunner(net, [PythonCanPort(sim_bus)])
-            thread = threading.Thread(target=runner.run, daemon=True)
-            thread.start()
-            bus = can.Bus(interface="virtual", channel=channel)
-            try:
-                with DriveClient(bus, 1, access_secret=keys.access_secret,
-                                 timeout_s=5.0) as client:
-                    result = flash_image(client, data)
-            finally:
-                runner.request_stop()
-                thread.join(5)
-                bus.shutdown()
-                sim_bus.shutdown()
+            result = _flash_in_process(params, keys, flash_path, data)
         else:
             write_keys(Path(tmp) / "keys", keys)
             with spawned_sim("--flash", str(flash_path), "--provision",
                              str(Path(tmp) / "keys")) as (port, _proc):
-                bus = SocketcandBus("can0", "127.0.0.1", port)
-                try:
-                    with DriveClient(bus, 1, access_secret=keys.access_secret,
-                                     timeout_s=5.0) as client:
-                        result = flash_image(client, data)
-                finally:
-                    bus.shutdown()
+                result = _flash_over(SocketcandBus("can0", "127.0.0.1", port), keys, data)
     return {"image_bytes": len(data), "bytes_per_s": result["bytes_per_s"],
             "seconds": result["seconds"], "slot": result["slot"]}
+
+
+def _flash_over(bus: Any, keys: Any, data: bytes) -> dict[str, Any]:
+    """fcpid flash of ``data`` to drive 1 on ``bus`` (shut down after)."""
+    from host.client import DriveClient
+    from host.flash import flash_image
+
+    try:
+        with DriveClient(bus, 1, access_secret=keys.access_secret, timeout_s=5.0) as client:
+            return flash_image(client, data)
+    finally:
+        bus.shutdown()
+
+
+def _flash_in_process(params: ControllerParams, keys: Any, flash_path: Any, data: bytes
+                      ) -> dict[str, Any]:
+    """:func:`_flash_over` a virtual bus to a simulated network in this process (its drive
+    provisioned with ``keys``, its flash at ``flash_path``)."""
+    import threading
+
+    import can
+
+    from firmware_sim.flash import Flash, Provisioning
+    from firmware_sim.netsim import Network
+    from firmware_sim.runner import SimRunner
+    from firmware_sim.transport import PythonCanPort
+
+    platform = reference_platform().with_base("none")
+    net = Network(platform, {1: build_controller_image(params)},
+                  flashes={1: Flash(flash_path)},
+                  provisioning={1: Provisioning(keys.public_key, keys.access_secret)})
+    channel = "fcpid-bench-flash"
+    sim_bus = can.Bus(interface="virtual", channel=channel)
+    runner = SimRunner(net, [PythonCanPort(sim_bus)])
+    thread = threading.Thread(target=runner.run, daemon=True)
+    thread.start()
+    try:
+        return _flash_over(can.Bus(interface="virtual", channel=channel), keys, data)
+    finally:
+        runner.request_stop()
+        thread.join(5)
+        sim_bus.shutdown()
 
 
 def demo_wall_time(seed: int = 1) -> dict[str, Any]:

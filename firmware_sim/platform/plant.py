@@ -263,8 +263,9 @@ class AxisPlant:
         ccw = (*self.friction_ccw, self.slip_ccw)
         memory, age_cap = self.memory, self.age_cap_s
         ripple, ripple_n, base_angle = self.ripple, self.ripple_n, self.base.angle
-        s0, s1, elastic = self.sigma0, self.sigma1, self.elastic_fraction
-        exp, expm1, sin, pi = math.exp, math.expm1, math.sin, math.pi
+        s0, s1 = self.sigma0, self.sigma1
+        bristle = _bristle_law(s0, self.elastic_fraction)
+        exp, sin = math.exp, math.sin
 
         def friction_step(v: float, z: float, age: float, h: float, theta_m: float,
                           t: float) -> tuple[float, float, float]:
@@ -297,48 +298,7 @@ class AxisPlant:
                 # no Coulomb or Stribeck part left (f_k = 0 beyond the Stribeck region): no
                 # bristle
                 return 0.0, age, m_v * v
-            z_new = z
-            damping = ex
-            if v != 0.0:
-                z_max = g / s0
-                # alpha(z, v) of the elasto-plastic model (Dupont et al. 2002): 0 while the
-                # bristle is unloading or within its elastic deflection z_ba, 1 at the steady
-                # deflection z_max, a smooth sine blend between. With elastic_fraction 0 it is
-                # LuGre (alpha 1).
-                if elastic <= 0.0:
-                    alpha = 1.0
-                elif (z > 0.0) != (v > 0.0) or z == 0.0:
-                    alpha = 0.0
-                else:
-                    z_abs = abs(z)
-                    z_ba = elastic * z_max
-                    if z_abs <= z_ba:
-                        alpha = 0.0
-                    elif z_abs >= z_max:
-                        alpha = 1.0
-                    else:
-                        alpha = 0.5 * sin(pi * (z_abs - 0.5 * (z_max + z_ba))
-                                          / (z_max - z_ba)) + 0.5
-                # full sigma_1 while the bristle is elastic (Dupont's model), LuGre's
-                # sigma_1·exp(-(v/w_s)^2) as sliding takes over: a stuck axis never rings
-                # undamped
-                damping = 1.0 - alpha * (1.0 - ex)
-                if alpha >= 1.0:
-                    # dz/dt = v - a z with a constant over the sub-step: exact exponential
-                    # solution.
-                    z_ss = z_max if v > 0.0 else -z_max
-                    ah = s0 * abs(v) * h / g
-                    z_new = z_ss if ah > 40.0 else z_ss + (z - z_ss) * exp(-ah)
-                else:
-                    a = alpha * s0 * abs(v) / g
-                    ah = a * h
-                    phi = 1.0 if ah < 1e-12 else -expm1(-ah) / ah  # (1 - e^-ah)/ah
-                    z_new = z + (v - a * z) * h * phi
-                    # a loading bristle never passes its steady deflection within one sub-step
-                    if v > 0.0 and z_new > z_max:
-                        z_new = max(z, z_max)
-                    elif v < 0.0 and z_new < -z_max:
-                        z_new = min(z, -z_max)
+            z_new, damping = bristle(v, z, g, h, ex) if v != 0.0 else (z, ex)
             return z_new, age, s0 * z_new + s1 * damping * (z_new - z) / h + m_v * v
 
         return friction_step
@@ -397,3 +357,51 @@ class AxisPlant:
             twist = self.theta_m - self.theta_l
             e += 0.5 * self.j_l * self.w_l ** 2 + 0.5 * self.k_s * twist ** 2
         return e
+
+
+def _bristle_law(s0: float, elastic: float
+                 ) -> Callable[[float, float, float, float, float], tuple[float, float]]:
+    """The elasto-plastic bristle's sub-step with its stiffness ``s0`` (N·m/rad) and elastic
+    fraction bound: ``bristle(v, z, g, h, ex) -> (z_new, damping)`` at relative speed ``v``
+    != 0 (rad/s) over ``h`` s, from deflection ``z`` (rad), with friction level ``g`` (N·m)
+    and ``ex`` = exp(-(v/w_s)^2); ``damping`` is the share of sigma_1 that acts."""
+    exp, expm1, sin, pi = math.exp, math.expm1, math.sin, math.pi
+
+    def bristle(v: float, z: float, g: float, h: float, ex: float) -> tuple[float, float]:
+        z_max = g / s0
+        # alpha(z, v) of the elasto-plastic model (Dupont et al. 2002): 0 while the bristle
+        # is unloading or within its elastic deflection z_ba, 1 at the steady deflection
+        # z_max, a smooth sine blend between. With elastic_fraction 0 it is LuGre (alpha 1).
+        if elastic <= 0.0:
+            alpha = 1.0
+        elif (z > 0.0) != (v > 0.0) or z == 0.0:
+            alpha = 0.0
+        else:
+            z_abs = abs(z)
+            z_ba = elastic * z_max
+            if z_abs <= z_ba:
+                alpha = 0.0
+            elif z_abs >= z_max:
+                alpha = 1.0
+            else:
+                alpha = 0.5 * sin(pi * (z_abs - 0.5 * (z_max + z_ba)) / (z_max - z_ba)) + 0.5
+        # full sigma_1 while the bristle is elastic (Dupont's model), LuGre's
+        # sigma_1·exp(-(v/w_s)^2) as sliding takes over: a stuck axis never rings undamped
+        damping = 1.0 - alpha * (1.0 - ex)
+        if alpha >= 1.0:
+            # dz/dt = v - a z with a constant over the sub-step: exact exponential solution
+            z_ss = z_max if v > 0.0 else -z_max
+            ah = s0 * abs(v) * h / g
+            return (z_ss if ah > 40.0 else z_ss + (z - z_ss) * exp(-ah)), damping
+        a = alpha * s0 * abs(v) / g
+        ah = a * h
+        phi = 1.0 if ah < 1e-12 else -expm1(-ah) / ah  # (1 - e^-ah)/ah
+        z_new = z + (v - a * z) * h * phi
+        # a loading bristle never passes its steady deflection within one sub-step
+        if v > 0.0 and z_new > z_max:
+            z_new = max(z, z_max)
+        elif v < 0.0 and z_new < -z_max:
+            z_new = min(z, -z_max)
+        return z_new, damping
+
+    return bristle

@@ -75,23 +75,11 @@ def relaxation_fit(torque_nm: np.ndarray, speed_ratio: np.ndarray, log_step: flo
     step = block * travel_per_tick_rad
     span = n * step
     lengths = RELAXATION_GRID * span
-    q = np.exp(-step / lengths)
-    state = np.empty((len(lengths), n))
-    state[:, 0] = -log_step * np.sqrt(q)  # at the first block's middle
-    for k in range(1, n):  # exact for a speed held over each block, vectorised over L
-        state[:, k] = q * state[:, k - 1] - (1.0 - q) * slip[k - 1]
+    state = _memory_states(np.exp(-step / lengths), n, log_step, slip)
     start = first
     for _ in range(5):
         f = means[start:]
-        costs, fits = [], []
-        for k in range(len(lengths)):
-            x = state[k, start:]
-            a = np.column_stack([np.ones_like(x), x, x * x])
-            coef, *_ = np.linalg.lstsq(a, f, rcond=None)
-            costs.append(float(np.sum((f - a @ coef) ** 2)))
-            fits.append((coef, a))
-        k = int(np.argmin(costs))
-        coef, a = fits[k]
+        k, costs, coef, a = _best_length(state[:, start:], f)
         length = float(lengths[k])
         if k > len(lengths) - 3 or length > span:
             break  # longer than the segment: fitted from its start, a lower bound
@@ -110,14 +98,48 @@ def relaxation_fit(torque_nm: np.ndarray, speed_ratio: np.ndarray, log_step: flo
     if k < 2:
         return None
     bound = k > len(lengths) - 3 or length > span
-    model = a @ coef
+    return _accepted(f, a @ coef, float(coef[1]), span if bound else length, bound,
+                     relevant_nm)
+
+
+def _accepted(f: np.ndarray, model: np.ndarray, sensitivity_nm: float, length_rad: float,
+              at_least: bool, relevant_nm: float) -> dict[str, float] | None:
+    """:func:`relaxation_fit`'s result if the fitted change (N·m) is at least
+    ``relevant_nm`` and ten times the scatter of the residual's block means, else None."""
     m = len(f) // SETTLE_BLOCKS * SETTLE_BLOCKS
     scatter = float(np.std((f - model)[len(f) - m:].reshape(SETTLE_BLOCKS, -1).mean(axis=1)))
     change = abs(float(model[0] - model[-1]))
     if change < max(relevant_nm, 10.0 * scatter):
         return None
-    return {"length_rad": span if bound else length, "at_least": bound, "change_nm": change,
-            "scatter_nm": scatter, "sensitivity_nm": float(coef[1])}
+    return {"length_rad": length_rad, "at_least": at_least, "change_nm": change,
+            "scatter_nm": scatter, "sensitivity_nm": sensitivity_nm}
+
+
+def _memory_states(q: np.ndarray, n: int, log_step: float, slip: np.ndarray) -> np.ndarray:
+    """The memory state at each of ``n`` blocks' middles for every candidate length (its
+    decay per block ``q``), from -``log_step`` towards the measured slip: exact for a speed
+    held over each block, vectorised over the lengths."""
+    state = np.empty((len(q), n))
+    state[:, 0] = -log_step * np.sqrt(q)  # at the first block's middle
+    for k in range(1, n):
+        state[:, k] = q * state[:, k - 1] - (1.0 - q) * slip[k - 1]
+    return state
+
+
+def _best_length(states: np.ndarray, f: np.ndarray
+                 ) -> tuple[int, list[float], np.ndarray, np.ndarray]:
+    """The candidate whose memory state explains the block means ``f`` best (F_inf + S·x +
+    B·x², least squares): (its index, every candidate's squared residual, its coefficients,
+    its design matrix)."""
+    costs, fits = [], []
+    for x in states:
+        a = np.column_stack([np.ones_like(x), x, x * x])
+        coef, *_ = np.linalg.lstsq(a, f, rcond=None)
+        costs.append(float(np.sum((f - a @ coef) ** 2)))
+        fits.append((coef, a))
+    k = int(np.argmin(costs))
+    coef, a = fits[k]
+    return k, costs, coef, a
 
 
 def relaxation_length(points: list[dict[str, Any]]) -> float | None:

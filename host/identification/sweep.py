@@ -95,6 +95,40 @@ def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings:
     ``relaxation_at_least_rad`` (where only a lower bound was: a memory longer than every
     segment) and ``relaxation_fits_rad`` (every per-point length)."""
     o = options
+    plan, stribeck = _first_pass(scalings, o)
+    latest: dict[tuple[str, float], dict[str, Any]] = {}
+    history: dict[str, list[dict[str, Any]]] = {"cw": [], "ccw": []}
+    traces = []
+    reruns = 0
+    relaxation: dict[str, float | None] = {"cw": None, "ccw": None}
+    bounded = {"cw": True, "ccw": True}
+    for round_ in range(o.sweep_rounds + 1):
+        if round_ > 0:
+            plan = _rerun_plan(list(latest.values()), relaxation, bounded, scalings, o,
+                               stribeck)
+            if not any(s.measured for s in plan):
+                break
+            reruns += sum(s.measured for s in plan)
+        result = _sweep_run(run, scalings, o, plan)
+        traces.append(result["trace"])
+        for point in result["points"]:
+            point["round"] = round_
+            latest[(point["direction"], point["reference_rad_s"])] = point
+            history[point["direction"]].append(point)
+        relaxation = {d: relaxation_length(history[d]) for d in history}
+        bounded = {d: not any(p["relaxation_rad"] for p in history[d]) for d in history}
+        for point in latest.values():
+            judge_sweep_point(point, relaxation[point["direction"]], o)
+    else:  # the rounds are used up: would any point still have run longer?
+        _rerun_plan(list(latest.values()), relaxation, bounded, scalings, o, stribeck)
+    return _sweep_result(latest, history, relaxation, traces, reruns)
+
+
+def _first_pass(scalings: Scalings, o: IdentifyOptions) -> tuple[list[SweepSegment],
+                                                                   list[float]]:
+    """The sweep's first sequence (a run-in, then every speed each way in the run order)
+    and the Stribeck speeds it covers, fastest first (rad/s); DriveError when the travel
+    limit leaves a segment under 0.1 s."""
 
     def first_segment(direction: str, sign: int, v: float) -> SweepSegment:
         # two thirds of the first-pass travel before the window, a third in it; half of
@@ -126,31 +160,15 @@ def constant_speed_sweep(run: Callable[[list[SegmentSpec]], RunTrace], scalings:
     head = plan[0]
     plan.insert(0, SweepSegment(head.direction, head.sign, head.speed_rad_s, scalings.ticks(
         min(SWEEP_RUN_IN_S, o.max_travel_rad / head.speed_rad_s)), 0, measured=False))
-    latest: dict[tuple[str, float], dict[str, Any]] = {}
-    history: dict[str, list[dict[str, Any]]] = {"cw": [], "ccw": []}
-    traces = []
-    reruns = 0
-    relaxation: dict[str, float | None] = {"cw": None, "ccw": None}
-    bounded = {"cw": True, "ccw": True}
-    for round_ in range(o.sweep_rounds + 1):
-        if round_ > 0:
-            plan = _rerun_plan(list(latest.values()), relaxation, bounded, scalings, o,
-                               stribeck)
-            if not any(s.measured for s in plan):
-                break
-            reruns += sum(s.measured for s in plan)
-        result = _sweep_run(run, scalings, o, plan)
-        traces.append(result["trace"])
-        for point in result["points"]:
-            point["round"] = round_
-            latest[(point["direction"], point["reference_rad_s"])] = point
-            history[point["direction"]].append(point)
-        relaxation = {d: relaxation_length(history[d]) for d in history}
-        bounded = {d: not any(p["relaxation_rad"] for p in history[d]) for d in history}
-        for point in latest.values():
-            judge_sweep_point(point, relaxation[point["direction"]], o)
-    else:  # the rounds are used up: would any point still have run longer?
-        _rerun_plan(list(latest.values()), relaxation, bounded, scalings, o, stribeck)
+    return plan, stribeck
+
+
+def _sweep_result(latest: dict[tuple[str, float], dict[str, Any]],
+                  history: dict[str, list[dict[str, Any]]],
+                  relaxation: dict[str, float | None], traces: list[RunTrace], reruns: int
+                  ) -> dict[str, Any]:
+    """:func:`constant_speed_sweep`'s result from its last round: each unsettled point says
+    why it was not run again."""
     for point in latest.values():
         if not point["settled"]:
             point["reason"] += (", at the longest segment allowed" if point.get("longest")

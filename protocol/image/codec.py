@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import zlib
 from dataclasses import dataclass, field
+from typing import Any
 
 from construct import (
     Array,
@@ -335,7 +336,30 @@ def parse_image(data: bytes) -> ControllerImage:
     _expect_length(SectionKind.DESIGN, sections[SectionKind.DESIGN], DesignStruct.sizeof())
     _expect_length(SectionKind.OBSERVER, sections[SectionKind.OBSERVER], ObserverStruct.sizeof())
     p = ParamsStruct.parse(sections[SectionKind.PARAMS])
-    n = p.lut_points
+    tables = _parse_tables(sections, p.lut_points)
+    coefficients = _coefficients_of(p)
+    validate_coefficients(coefficients, tables)
+    raw_observer = ObserverStruct.parse(sections[SectionKind.OBSERVER])
+    observer = ObserverCoefficients(**{
+        k: (tuple(v) if isinstance(v, list) else v) for k, v in raw_observer.items()
+        if k in ObserverCoefficients.__dataclass_fields__})
+    validate_observer(observer, coefficients)
+    return ControllerImage(
+        header=hdr,
+        coefficients=coefficients,
+        stribeck_cw=tables["stribeck_cw"],
+        stribeck_ccw=tables["stribeck_ccw"],
+        sigmoid=tables["sigmoid"],
+        design=_design_of(DesignStruct.parse(sections[SectionKind.DESIGN])),
+        presliding_shape=tables["presliding_shape"],
+        observer=observer,
+        _encoded=data,
+    )
+
+
+def _parse_tables(sections: dict[SectionKind, bytes], n: int) -> dict[str, tuple[int, ...]]:
+    """The four Q15 look-up tables of ``n`` points each (ImageValueError for an ``n``
+    outside 2..MAX_LUT_POINTS, ImageLayoutError for a section of another length)."""
     if not 2 <= n <= MAX_LUT_POINTS:
         raise ImageValueError(f"lut_points {n} outside 2..{MAX_LUT_POINTS}")
     tables: dict[str, tuple[int, ...]] = {}
@@ -347,6 +371,11 @@ def parse_image(data: bytes) -> ControllerImage:
     ):
         _expect_length(kind, sections[kind], 2 * n)
         tables[name] = tuple(Array(n, Int16sl).parse(sections[kind]))
+    return tables
+
+
+def _coefficients_of(p: Any) -> ControllerCoefficients:
+    """The parameter block's dataclass from its parsed construct container."""
 
     def direction(container: object) -> DirectionCoefficients:
         return DirectionCoefficients(
@@ -356,34 +385,20 @@ def parse_image(data: bytes) -> ControllerImage:
     fields = {k: getattr(p, k) for k in ControllerCoefficients.__dataclass_fields__}
     fields["cw"] = direction(p.cw)
     fields["ccw"] = direction(p.ccw)
-    coefficients = ControllerCoefficients(**fields)
-    validate_coefficients(coefficients, tables)
-    raw_observer = ObserverStruct.parse(sections[SectionKind.OBSERVER])
-    observer = ObserverCoefficients(**{
-        k: (tuple(v) if isinstance(v, list) else v) for k, v in raw_observer.items()
-        if k in ObserverCoefficients.__dataclass_fields__})
-    validate_observer(observer, coefficients)
-    d = DesignStruct.parse(sections[SectionKind.DESIGN])
+    return ControllerCoefficients(**fields)
+
+
+def _design_of(d: Any) -> DesignRecord:
+    """The DESIGN section's record from its parsed construct container."""
 
     def friction(container: object) -> FrictionParams:
         return FrictionParams(
             **{k: getattr(container, k) for k in FrictionParams.__dataclass_fields__}
         )
 
-    design = DesignRecord(
+    return DesignRecord(
         cw=friction(d.cw), ccw=friction(d.ccw),
         observer=ObserverDesign(**{k: getattr(d.observer, k)
                                    for k in ObserverDesign.__dataclass_fields__}),
         **{k: getattr(d, k) for k in DesignRecord.__dataclass_fields__
            if k not in ("cw", "ccw", "observer")})
-    return ControllerImage(
-        header=hdr,
-        coefficients=coefficients,
-        stribeck_cw=tables["stribeck_cw"],
-        stribeck_ccw=tables["stribeck_ccw"],
-        sigmoid=tables["sigmoid"],
-        design=design,
-        presliding_shape=tables["presliding_shape"],
-        observer=observer,
-        _encoded=data,
-    )
