@@ -1,6 +1,6 @@
 """Build the C port with the ``ziglang`` package's C compiler, at first use, into a cache.
 
-Three builds, each cached under a key made of its compiler flags, the text of every source and
+Four builds, each cached under a key made of its compiler flags, the text of every source and
 header, and the Zig version, so a build runs once per change of any of them, whatever process
 asks first (a file lock serialises concurrent first uses):
 
@@ -8,6 +8,8 @@ asks first (a file lock serialises concurrent first uses):
 * ``host-ubsan``: the same with UndefinedBehaviorSanitizer, aborting on the first finding (the
   parser fuzz and extreme-tick test run it in a child process). Zig ships no AddressSanitizer
   runtime, so out-of-bounds reads are caught by guard pages instead (see ``firmware.fuzz``);
+* ``plant``: the emulated axis's integration (``sim/fcpid_plant.c``) as a shared library, the
+  co-simulation's fast plant (``firmware.plant``);
 * ``cortex-m4``: an ELF for a Cortex-M4 (``thumb-freestanding-eabihf``, ``-mcpu=cortex_m4``)
   linked with ``cortex_m4/fcpid_m4.ld``, run by ``firmware.cortex_m4`` under unicorn.
 
@@ -34,6 +36,12 @@ CORE_SOURCES = ("src/fcpid_tick.c", "src/fcpid_image.c")
 """What a drive project compiles (with include/fcpid.h and include/fcpid_format.h)."""
 HOST_SOURCES = (*CORE_SOURCES, "src/fcpid_host.c")
 M4_SOURCES = (*HOST_SOURCES, "cortex_m4/fcpid_m4.c")
+PLANT_SOURCES = ("sim/fcpid_plant.c",)
+"""The emulated axis's integration (not drive firmware: the co-simulation's fast plant)."""
+PLANT_FLOAT = ("-ffp-contract=off", "-fno-fast-math", "-fno-builtin", "-lm")
+"""The plant computes what the Python plant does, bit for bit: no fused multiply-add, no
+reassociation, and exp/expm1/sin/cos from the C library's libm (CPython's math calls the
+same), never a compiler's inlined or folded copy."""
 
 WARNINGS = ("-std=c99", "-pedantic", "-Wall", "-Wextra", "-Wconversion", "-Wsign-conversion",
             "-Wshadow", "-Werror")
@@ -67,6 +75,8 @@ BUILDS = {
     "host-ubsan": Build("host-ubsan", HOST_SOURCES,
                         (*WARNINGS, "-O1", "-g", "-shared", "-fPIC", "-fsanitize=undefined",
                          "-fno-sanitize-recover=undefined"), _shared_suffix()),
+    "plant": Build("plant", PLANT_SOURCES, (*WARNINGS, "-O2", "-shared", "-fPIC", *PLANT_FLOAT),
+                   _shared_suffix()),
     "cortex-m4": Build("cortex-m4", M4_SOURCES, (
         "-target", "thumb-freestanding-eabihf", "-mcpu=cortex_m4", *WARNINGS, "-O2",
         "-ffreestanding", "-fno-unwind-tables", "-fno-asynchronous-unwind-tables",
@@ -134,7 +144,8 @@ _built: dict[str, Path] = {}
 
 
 def artefact(name: str) -> Path:
-    """The path of build ``name`` ("host", "host-ubsan", "cortex-m4"), built if needed."""
+    """The path of build ``name`` ("host", "host-ubsan", "plant", "cortex-m4"), built if
+    needed."""
     if name in _built and _built[name].exists():
         return _built[name]
     build = BUILDS[name]

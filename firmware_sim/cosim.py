@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from firmware_sim.engines import TickEngine, new_controller
+from firmware_sim.engines import TickEngine, new_controller, new_plant
 from firmware_sim.platform.config import PlatformConfig
 from firmware_sim.platform.plant import AxisPlant
 from firmware_sim.sensing import BaseRateEstimator
@@ -94,7 +94,8 @@ class Trace:
 class CoSimulation:
     """The controller image and the plant in lockstep. Reusable: :meth:`run` continues from
     where the previous call stopped (virtual time and tick count carry on). ``engine``: which
-    implementation of the tick runs (:mod:`firmware_sim.engines`; None: the process default)."""
+    implementation of the tick (and the plant) runs (:mod:`firmware_sim.engines`; None: the
+    process default)."""
 
     image: ControllerImage
     platform: PlatformConfig
@@ -113,7 +114,7 @@ class CoSimulation:
     def __post_init__(self) -> None:
         scal = self.image.header.scalings
         self.controller = new_controller(self.image, self.engine)
-        self.plant = AxisPlant(self.platform, scal.period_s)
+        self.plant = new_plant(self.platform, scal.period_s, self.engine)
         self.plant.oracle = self.oracle
         self.timing = Timing.for_platform(self.platform, scal.period_s)
         self.base_rate = BaseRateEstimator.for_image(self.platform.encoder.counts_per_rev,

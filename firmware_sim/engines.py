@@ -6,7 +6,10 @@
 * ``cortex-m4``: the same C built for a Cortex-M4 and executed under an instruction-set
   emulator (``firmware.cortex_m4``): exact, but tens of microseconds a tick.
 
-All three are bit-exact (tests/vectors); they differ in speed and in what they prove.
+All three are bit-exact (tests/vectors); they differ in speed and in what they prove. The
+plant follows the choice (:func:`new_plant`): ``c`` integrates the axis in C too
+(``firmware.plant``, bit-exact with :class:`~firmware_sim.platform.plant.AxisPlant`, the
+readable reference, which the other two engines run).
 :class:`firmware_sim.cosim.CoSimulation` and the drive node take an ``engine`` argument; where
 none is given, the process default applies: ``FCPID_ENGINE`` in the environment, else
 ``python``, changed for a block of code with :func:`engine_selected` (``--engine`` of the CLI).
@@ -22,6 +25,8 @@ from contextlib import contextmanager
 from types import ModuleType
 from typing import Any, Protocol
 
+from firmware_sim.platform.config import PlatformConfig
+from firmware_sim.platform.plant import AxisPlant
 from firmware_sim.tick_fast import FastFcpidController
 from protocol.image import ControllerImage
 
@@ -107,3 +112,17 @@ def new_controller(image: ControllerImage, engine: str | None = None,
     module = engine_module(name)
     controller = module.HostController if name == "c" else module.CortexM4Controller
     return controller(image, **options)
+
+
+def new_plant(cfg: PlatformConfig, period_s: float, engine: str | None = None) -> AxisPlant:
+    """A fresh emulated axis for ``engine`` (None: the process default): its integration in
+    C for ``c`` (``firmware.plant.CAxisPlant``), the Python plant for the others."""
+    if check_engine(engine or _default) != "c":
+        return AxisPlant(cfg, period_s)
+    try:
+        module = importlib.import_module("firmware.plant")
+    except ImportError as exc:
+        raise EngineUnavailableError(f"the c engine needs the package {exc.name}: "
+                                     f"pip install -e '.[c]'") from None
+    plant: AxisPlant = module.CAxisPlant(cfg, period_s)
+    return plant

@@ -97,7 +97,7 @@ class Network:
         self._channels = tuple(self.channels.items())
         self._routes: dict[int, tuple[SimBus, ...]] = {}
         self.platform = PlatformNode(platform, self.period_ns, sorted(images),
-                                     self._transmitter("platform"))
+                                     self._transmitter("platform"), engine)
         self._attach_platform(separate)
         self.drives: dict[int, DriveNode] = {}
         compute_ns = round(platform.timing.compute_slot_s * 1e9)

@@ -15,6 +15,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from firmware_sim.engines import default_engine, new_plant
 from firmware_sim.platform.config import PlatformConfig
 from firmware_sim.platform.plant import AxisPlant
 from protocol import frames as fr
@@ -50,12 +51,16 @@ class PlatformNode:
     name = "platform"
 
     def __init__(self, cfg: PlatformConfig, period_ns: int, node_ids: list[int],
-                 transmit: Transmit) -> None:
+                 transmit: Transmit, engine: str | None = None) -> None:
+        """``engine``: which plant integrates each axis (:func:`firmware_sim.engines.new_plant`;
+        None: the process default when the node is built)."""
         self.cfg = cfg
+        self.engine = engine or default_engine()
         self.period_ns = period_ns
         self.transmit = transmit
         self.axis_configs = {n: cfg.with_seed(cfg.seed + i) for i, n in enumerate(node_ids)}
-        self.axes = {n: AxisPlant(c, period_ns * NS) for n, c in self.axis_configs.items()}
+        self.axes = {n: new_plant(c, period_ns * NS, self.engine)
+                     for n, c in self.axis_configs.items()}
         self.origin_ns = dict.fromkeys(node_ids, 0)
         """Virtual time of each axis' time zero (its last restart). Plant time is computed
         from integer ns, so a run's float arithmetic does not depend on when it started."""
@@ -100,7 +105,7 @@ class PlatformNode:
         cfg = cfg.with_friction(drift=cfg.friction.drift * restart.friction_scale)
         if not restart.base_motion:
             cfg = cfg.with_base("none")
-        plant = self.axes[n] = AxisPlant(cfg, self.period_ns * NS)
+        plant = self.axes[n] = new_plant(cfg, self.period_ns * NS, self.engine)
         plant.oracle = restart.oracle
         self.origin_ns[n] = now_ns
         return plant
