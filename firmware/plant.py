@@ -14,6 +14,8 @@ The library is built at first use like the C tick (:mod:`firmware.build`, the ``
 
 from __future__ import annotations
 
+import ctypes
+from operator import attrgetter
 from typing import Any
 
 import cffi
@@ -49,19 +51,29 @@ BASE_KINDS = {"none": 0, "sine": 1, "file": 2}
 
 _ffi = cffi.FFI()
 _ffi.cdef(_CDEF)
-_lib: Any = None
+_advance: Any = None
 
 
-def library() -> Any:
-    """The plant library, built and loaded at first use (BuildError without the compiler)."""
-    global _lib
-    if _lib is None:
-        _lib = _ffi.dlopen(str(artefact("plant")))
-    return _lib
+def advance_function() -> Any:
+    """``fcpid_plant_advance`` of the plant library, built and loaded at first use
+    (BuildError without the compiler). Called through ``ctypes.PyDLL``, which keeps the GIL:
+    the call is well under a microsecond, and cffi's release and re-acquisition of the GIL
+    around it hands the interpreter to the embedded host's threads twice a period, each time
+    for up to the switch interval, which in the embedded emulator costs more than the plant
+    itself (the struct is still cffi's: its fields read fastest from Python)."""
+    global _advance
+    if _advance is None:
+        function = ctypes.PyDLL(str(artefact("plant"))).fcpid_plant_advance
+        function.argtypes = [ctypes.c_void_p, ctypes.c_int32, ctypes.c_double, ctypes.c_double,
+                             ctypes.c_double]
+        function.restype = None
+        _advance = function
+    return _advance
 
 
 def _state(name: str) -> property:
-    return property(lambda self: getattr(self._c, name),
+    # read through attrgetter (no Python frame): the co-simulation reads the state each tick
+    return property(attrgetter(f"_c.{name}"),
                     lambda self, value: setattr(self._c, name, value),
                     doc=f"``{name}`` of the C struct")
 
@@ -71,7 +83,8 @@ class CAxisPlant(AxisPlant):
 
     def __init__(self, cfg: PlatformConfig, period_s: float) -> None:
         self._c = _ffi.new("fcpid_plant_t *")  # before AxisPlant's reset() writes the state
-        self._advance = library().fcpid_plant_advance
+        self._address = int(_ffi.cast("uintptr_t", self._c))
+        self._advance = advance_function()
         super().__init__(cfg, period_s)
         c = self._c
         c.rigid, c.memory = int(self.rigid), int(self.memory)
@@ -95,7 +108,7 @@ class CAxisPlant(AxisPlant):
         if duration_s <= 0.0:
             return
         n, h, motor_a, gyro_a = self._coefficients(duration_s)
-        self._advance(self._c, n, h, motor_a, gyro_a)
+        self._advance(self._address, n, h, motor_a, gyro_a)
 
 
 for _name in STATE_FIELDS:

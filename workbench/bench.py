@@ -279,15 +279,17 @@ def _flash_in_process(params: ControllerParams, keys: Any, flash_path: Any, data
         sim_bus.shutdown()
 
 
-def demo_wall_time(seed: int = 1) -> dict[str, Any]:
-    """The full ``fcpid demo`` on the reference platform (into a temporary directory)."""
+def demo_wall_time(seed: int = 1, engine: str = "python") -> dict[str, Any]:
+    """The full ``fcpid demo`` on the reference platform (into a temporary directory), its
+    drive and platform on ``engine``."""
     import tempfile
     from pathlib import Path
 
+    from firmware_sim.engines import engine_selected
     from host.params import REFERENCE_PARAMS, load_params
     from workbench.demo import DemoOptions, run_demo
 
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, engine_selected(engine):
         document = run_demo(reference_platform(), load_params(REFERENCE_PARAMS),
                             DemoOptions(seed=seed), Path(tmp))
     return {"elapsed_s": document["elapsed_s"], "sim_time_s": document["sim_time_s"],
@@ -297,10 +299,11 @@ def demo_wall_time(seed: int = 1) -> dict[str, Any]:
 def c_engine_figures(params: ControllerParams, ticks: int,
                      progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """The C port's figures: tick rates from Python (per call, and replaying many ticks per
-    call), the co-simulation on each engine, and the Cortex-M4's cost per tick. Without the
-    ``c``/``cortex-m4`` extras, the reason instead."""
+    call), the co-simulation on each engine (C tick and C plant on ``c``), the network on the
+    c engine, and the Cortex-M4's cost per tick. Without the ``c``/``cortex-m4`` extras, the
+    reason instead."""
     from firmware.build import BuildError
-    from firmware_sim.engines import EngineUnavailableError
+    from firmware_sim.engines import EngineUnavailableError, engine_selected
 
     out: dict[str, Any] = {}
     try:
@@ -315,6 +318,10 @@ def c_engine_figures(params: ControllerParams, ticks: int,
             if progress:
                 progress(f"co-simulation, {engine} engine")
             out["cosim"][engine] = cosim_realtime_factor(params, n, engine=engine)
+        if progress:
+            progress("network, c engine")
+        with engine_selected("c"):
+            out["network"] = network_realtime_factor(params, max(ticks // 20, 1000))
         if progress:
             progress("Cortex-M4 instructions per tick")
         out["cortex_m4"] = cortex_m4_tick_costs(params, max(ticks // 40, 500))
@@ -357,6 +364,10 @@ def run_benchmarks(params: ControllerParams, ticks: int,
         if progress:
             progress("fcpid demo (full, reference platform)")
         results["demo"] = demo_wall_time()
+        if "unavailable" not in results["c_engine"]:
+            if progress:
+                progress("fcpid demo, c engine")
+            results["c_engine"]["demo"] = demo_wall_time(engine="c")
     return results
 
 
@@ -380,8 +391,10 @@ def benchmark_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
     rows.append((f"plant + controller at 1 kHz ({co['sub_steps']} sub-steps), × real time",
                  f"{co['realtime_factor']:.1f}", "≥ 40"))
     for engine, figure in c.get("cosim", {}).items():
-        rows.append((f"  the same on the {engine} engine, × real time",
-                     f"{figure['realtime_factor']:.1f}", ""))
+        ratio = figure["realtime_factor"] / co["realtime_factor"]
+        rows.append((f"  the same on the {engine} engine, × real time (× python: {ratio:.1f})",
+                     f"{figure['realtime_factor']:.1f}", "≥ 10 × python" if engine == "c"
+                     else ""))
     if "cortex_m4" in c:
         m4 = c["cortex_m4"]
         images = [k for k, v in m4.items() if isinstance(v, dict)]
@@ -398,6 +411,10 @@ def benchmark_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
                  "loop, × real time", f"{net['realtime_factor']:.1f}", "≥ 25"))
     rows.append(("  the same with the drive idle (control law skipped), × real time",
                  f"{net['idle_realtime_factor']:.1f}", ""))
+    if "network" in c:
+        ratio = c["network"]["realtime_factor"] / net["realtime_factor"]
+        rows.append((f"  the same in closed loop on the c engine, × real time (× python: "
+                     f"{ratio:.1f})", f"{c['network']['realtime_factor']:.1f}", ""))
     for where, fl in results.get("flash", {}).items():
         rows.append((f"flash {fl['image_bytes']} bytes ({where.replace('_', ' ')}), KB/s",
                      f"{fl['bytes_per_s'] / 1e3:.1f}", "≥ 20" if where == "in_process" else ""))
@@ -409,6 +426,10 @@ def benchmark_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
         d = results["demo"]
         rows.append((f"fcpid demo wall time ({d['sim_time_s']:.0f} s simulated), s",
                      f"{d['elapsed_s']:.1f}", "≤ 120"))
+        if "demo" in c:
+            rows.append(("  the same on the c engine, s (× python: "
+                         f"{d['elapsed_s'] / c['demo']['elapsed_s']:.2f})",
+                         f"{c['demo']['elapsed_s']:.1f}", ""))
     return rows
 
 

@@ -49,6 +49,7 @@ def test_the_c_engine_figures_cover_every_engine(reference_params: ControllerPar
     assert set(figures["ticks_per_s_per_call"]) == {"fcpid", "pid", "presliding"}
     assert figures["ticks_per_s_replay"] > 0
     assert set(figures["cosim"]) == {"c", "cortex-m4"}
+    assert figures["network"]["realtime_factor"] > 0 and figures["network"]["frames"] > 0
     m4 = figures["cortex_m4"]
     assert 0 < m4["pid"]["mean"] < m4["fcpid"]["mean"] <= m4["fcpid"]["max"]
     assert m4["pid"]["mean"] < m4["presliding"]["mean"] <= m4["presliding"]["max"] <= 3000

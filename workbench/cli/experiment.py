@@ -32,6 +32,7 @@ if TYPE_CHECKING:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    from firmware_sim.engines import default_engine
     from firmware_sim.platform.config import load_platform
     from host.bus import open_bus
     from host.params import load_params
@@ -57,8 +58,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.json:
         write_json(args.json, document)
     out.print(comparison_table(document, args.platform))
-    out.print(f"{document['sim_time_s']:.1f} s simulated in {document['elapsed_s']:.1f} s "
-              f"(seed {document['seed']}); wrote {out_dir / 'report.md'}, "
+    where = "the drive on the bus" if args.interface else (
+        f"the embedded emulator, {default_engine()} engine")
+    out.print(f"{document['sim_time_s']:.1f} s simulated in {document['elapsed_s']:.1f} s on "
+              f"{where} (seed {document['seed']}); wrote {out_dir / 'report.md'}, "
               f"{out_dir / 'report.html'}, {out_dir / 'report.json'} and the plots")
     return 0
 
