@@ -124,6 +124,8 @@ def zig_version() -> str:
 def _inputs(build: Build) -> list[Path]:
     files = [FIRMWARE_DIR / s for s in build.sources]
     files += sorted(INCLUDE_DIR.glob("*.h"))
+    if build.name == "plant":
+        files += sorted((FIRMWARE_DIR / "sim").glob("*.h"))
     if build.name == "cortex-m4":
         files.append(M4_DIR / "fcpid_m4.ld")
     return files

@@ -20,37 +20,31 @@ from typing import Any
 
 import cffi
 
-from firmware.build import artefact
+from firmware.build import FIRMWARE_DIR, artefact
 from firmware_sim.platform.config import PlatformConfig
 from firmware_sim.platform.plant import AxisPlant
 
-_CDEF = """
-typedef struct {
-    double f_k, d_f, w_s, m_v, slip;
-} fcpid_plant_friction_t;
-typedef struct {
-    int32_t rigid, memory, base_kind, base_count;
-    double j_m, j_l, k_s, c_s;
-    double sigma0, sigma1, elastic_fraction;
-    fcpid_plant_friction_t cw, ccw;
-    double age_cap_s, ripple, ripple_n;
-    double base_amplitude, base_omega;
-    const double *base_times, *base_angles;
-    double t, z, age_s, theta_m, w_m, theta_l, w_l, torque_nm, torque_cmd_nm, gyro_state;
-    double friction_nm, friction_impulse_nms;
-} fcpid_plant_t;
-void fcpid_plant_advance(fcpid_plant_t *p, int32_t n, double h, double motor_a, double gyro_a);
-double fcpid_plant_base_angle(const fcpid_plant_t *p, double t);
-"""
+HEADER = FIRMWARE_DIR / "sim" / "fcpid_plant.h"
+
+
+def _declarations(header: str) -> str:
+    """The header as cffi takes it: its declarations and integer ``#define`` constants, the
+    include guard and includes left out (the struct is declared once, in C)."""
+    kept = []
+    for line in header.splitlines():
+        words = line.split()
+        if words and words[0].startswith("#") and not (words[0] == "#define" and len(words) == 3):
+            continue
+        kept.append(line)
+    return "\n".join(kept)
+
+
 STATE_FIELDS = ("t", "z", "age_s", "theta_m", "w_m", "theta_l", "w_l", "torque_nm",
                 "torque_cmd_nm", "gyro_state", "friction_nm", "friction_impulse_nms")
 """The plant's integrated state, SI units: what the C struct holds and the Python plant's
 attributes of the same names read and write."""
-BASE_KINDS = {"none": 0, "sine": 1, "file": 2}
-"""The C code's numbers of the base motions (``FCPID_BASE_*``)."""
-
 _ffi = cffi.FFI()
-_ffi.cdef(_CDEF)
+_ffi.cdef(_declarations(HEADER.read_text(encoding="utf-8")))
 _advance: Any = None
 
 
@@ -69,6 +63,22 @@ def advance_function() -> Any:
         function.restype = None
         _advance = function
     return _advance
+
+
+def base_kind(kind: str) -> int:
+    """The C code's number of a base motion (``FCPID_BASE_NONE`` for ``"none"``, ...)."""
+    return int(getattr(_constants(), f"FCPID_BASE_{kind.upper()}"))
+
+
+_constants_lib: Any = None
+
+
+def _constants() -> Any:
+    """The header's constants (cffi reads them from the declarations, no library needed)."""
+    global _constants_lib
+    if _constants_lib is None:
+        _constants_lib = _ffi.dlopen(None)
+    return _constants_lib
 
 
 def _state(name: str) -> property:
@@ -97,7 +107,7 @@ class CAxisPlant(AxisPlant):
             direction.slip = slip
         c.age_cap_s, c.ripple, c.ripple_n = self.age_cap_s, self.ripple, self.ripple_n
         base = self.base
-        c.base_kind = BASE_KINDS[base.kind]
+        c.base_kind = base_kind(base.kind)
         c.base_amplitude, c.base_omega = base.amplitude, base.omega
         self._base_arrays = (_ffi.new("double[]", base.times), _ffi.new("double[]", base.angles))
         c.base_times, c.base_angles = self._base_arrays

@@ -9,34 +9,11 @@
  * Units are SI (rad, rad/s, N·m, s) throughout; see the Python module for the model.
  */
 #include <math.h>
-#include <stdint.h>
+
+#include "fcpid_plant.h"
 
 /* math.pi: the double nearest pi (M_PI is POSIX, not C99) */
 static const double PI = 3.141592653589793;
-
-#define FCPID_BASE_NONE 0
-#define FCPID_BASE_SINE 1
-#define FCPID_BASE_FILE 2
-
-/* One direction's friction: f_k, f_max - f_k (N·m), omega_s (rad/s), m_v (N·m·s/rad), the
- * memory's slip distance (rad; <= 0: none this way). */
-typedef struct {
-    double f_k, d_f, w_s, m_v, slip;
-} fcpid_plant_friction_t;
-
-/* The constants (set once from the platform file) and the state of one axis. */
-typedef struct {
-    int32_t rigid, memory, base_kind, base_count;
-    double j_m, j_l, k_s, c_s;
-    double sigma0, sigma1, elastic_fraction;
-    fcpid_plant_friction_t cw, ccw;
-    double age_cap_s, ripple, ripple_n;
-    double base_amplitude, base_omega;
-    const double *base_times, *base_angles;
-    /* state */
-    double t, z, age_s, theta_m, w_m, theta_l, w_l, torque_nm, torque_cmd_nm, gyro_state;
-    double friction_nm, friction_impulse_nms;
-} fcpid_plant_t;
 
 /* bisect.bisect_right(times, t) - 1 */
 static int32_t base_index(const fcpid_plant_t *p, double t) {
