@@ -43,6 +43,10 @@ STATE_FIELDS = ("t", "z", "age_s", "theta_m", "w_m", "theta_l", "w_l", "torque_n
                 "torque_cmd_nm", "gyro_state", "friction_nm", "friction_impulse_nms")
 """The plant's integrated state, SI units: what the C struct holds and the Python plant's
 attributes of the same names read and write."""
+MAX_SUB_STEPS_PER_CALL = (1 << 31) - 1
+"""The most sub-steps one C call runs (its count is an int32); the state carries over from
+call to call, so more run as several calls with the same results."""
+
 _ffi = cffi.FFI()
 _ffi.cdef(_declarations(HEADER.read_text(encoding="utf-8")))
 _advance: Any = None
@@ -118,7 +122,10 @@ class CAxisPlant(AxisPlant):
         if duration_s <= 0.0:
             return
         n, h, motor_a, gyro_a = self._coefficients(duration_s)
-        self._advance(self._address, n, h, motor_a, gyro_a)
+        while n > 0:  # the C count is an int32 (ctypes would wrap a larger one silently)
+            chunk = min(n, MAX_SUB_STEPS_PER_CALL)
+            self._advance(self._address, chunk, h, motor_a, gyro_a)
+            n -= chunk
 
 
 for _name in STATE_FIELDS:

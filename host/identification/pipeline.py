@@ -12,7 +12,7 @@ from typing import Any
 from host.identification.report import add_observer_design, axis_errors, identified_params
 from host.identification.result import Identification
 from host.image_builder import build_controller_image
-from host.params import ControllerParams
+from host.params import ControllerParams, ParamsError
 from protocol.image import ControllerImage, FeatureFlag
 
 
@@ -53,14 +53,18 @@ def commission(base: ControllerParams,
     """``tune(base)`` (None: ``base``'s gains as they are), then ``identify(tuned)`` on the
     engine running the tuned PID baseline; the report gets the emulator's ``truth`` (with
     the axis figures' errors against it) and the observer's design from the measured axis.
-    Raises :class:`IdentificationError` when the friction was not identified (the result
-    and the tuned params on the exception)."""
+    Raises :class:`IdentificationError` when the friction was not identified, or its figures
+    make no valid params (the report's ``error`` says which), with the result and the tuned
+    params on the exception: nothing measured is lost."""
     tuned = base if tune is None else tune(base)
     result = identify(tuned)
     if truth is not None:
         result.report["truth"] = truth
         result.report["axis_errors"] = axis_errors(result)
     add_observer_design(result, tuned)
-    if result.error is not None:
-        raise IdentificationError(result, tuned)
-    return Commissioned(tuned, result, identified_params(result, tuned))
+    if result.error is None:
+        try:
+            return Commissioned(tuned, result, identified_params(result, tuned))
+        except ParamsError as exc:  # figures no params file may hold: the measurement is kept
+            result.report["error"] = f"the identified figures make no valid params: {exc}"
+    raise IdentificationError(result, tuned)

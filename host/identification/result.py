@@ -7,9 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from protocol.image import FrictionParams
-
-DIRECTIONS = ("cw", "ccw")
+from protocol.image import DIRECTIONS, FrictionParams
 
 
 @dataclass(frozen=True)
@@ -58,8 +56,9 @@ class Identification:
     figures (``f_yh`` the eq 12 threshold fraction, ``lambda_j``, the longest start-up in s),
     the pre-sliding fits (None without the test), the axis figures (None without the test),
     the error that stopped it (None: identified) and its warnings. ``report`` is the whole
-    JSON-ready report (SI units; keys starting ``_`` hold raw traces, left out of the file):
-    :func:`host.identification.report.write_outputs` adds to it."""
+    JSON-ready report (SI units; keys starting ``_`` hold raw traces, left out of the file),
+    the record: the typed figures are read from it once (:meth:`from_report`), ``error`` and
+    ``warnings`` each time; :func:`host.identification.report.write_outputs` adds to it."""
 
     cw: DirectionFriction
     ccw: DirectionFriction
@@ -68,8 +67,13 @@ class Identification:
     t_yh_longest_s: float | None
     presliding: dict[str, PreslidingFit] | None
     axis: AxisFigures | None
-    error: str | None
     report: dict[str, Any] = field(repr=False)
+
+    @property
+    def error(self) -> str | None:
+        """Why the identification failed (the report's ``error``), None when it did not."""
+        error = self.report.get("error")
+        return None if error is None else str(error)
 
     @property
     def warnings(self) -> list[str]:
@@ -89,7 +93,7 @@ class Identification:
             f_yh=float(report["f_yh"]), lambda_j=float(report["lambda_j"]),
             t_yh_longest_s=_optional(report.get("t_yh_longest_s")),
             presliding=_presliding(report.get("presliding")),
-            axis=_axis(report), error=report.get("error"), report=report)
+            axis=_axis(report), report=report)
 
 
 def _optional(value: Any) -> float | None:

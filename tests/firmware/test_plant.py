@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import math
 import random
+import struct
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
-from firmware.plant import STATE_FIELDS, CAxisPlant
+from firmware.plant import MAX_SUB_STEPS_PER_CALL, STATE_FIELDS, CAxisPlant
 from firmware_sim.cosim import CoSimulation, constant_reference
 from firmware_sim.engines import new_plant
 from firmware_sim.platform.config import PlatformConfig, load_platform, reference_platform
@@ -35,6 +36,11 @@ def _file_base(cfg: PlatformConfig) -> PlatformConfig:
     return cfg.with_base("file", samples=samples)
 
 
+def _bits(value: float) -> bytes:
+    """The double's bytes: equal values with different signs of zero, or NaNs, differ."""
+    return struct.pack("<d", value)
+
+
 def _compare(cfg: PlatformConfig, ticks: int, seed: int) -> None:
     """Both plants through ``ticks`` periods of a random torque programme (a new command
     every few periods, up to the motor's peak and beyond, applied after a random actuation
@@ -49,7 +55,7 @@ def _compare(cfg: PlatformConfig, ticks: int, seed: int) -> None:
             command = rng.uniform(-1.2, 1.2) * peak * rng.random() ** 2
         if tick == ticks // 3:
             python.oracle = c.oracle = True
-        assert python.sample_gyro() == c.sample_gyro(), tick
+        assert _bits(python.sample_gyro()) == _bits(c.sample_gyro()), tick
         python.end_period()
         c.end_period()
         assert python.encoder_counts() == c.encoder_counts(), tick
@@ -58,10 +64,10 @@ def _compare(cfg: PlatformConfig, ticks: int, seed: int) -> None:
             plant.advance(delay)
             plant.set_torque_command(command)
             plant.advance(PERIOD_S - delay)
-        differ = [k for k in STATE_FIELDS if getattr(python, k) != getattr(c, k)]
+        differ = [k for k in STATE_FIELDS if _bits(getattr(python, k)) != _bits(getattr(c, k))]
         assert not differ, (tick, {k: (getattr(python, k), getattr(c, k)) for k in differ})
-    assert python.relative_speed == c.relative_speed
-    assert python.period_friction_nm == c.period_friction_nm
+    assert _bits(python.relative_speed) == _bits(c.relative_speed)
+    assert _bits(python.period_friction_nm) == _bits(c.period_friction_nm)
 
 
 @pytest.mark.parametrize("base", ["none", "sine", "file"])
@@ -74,13 +80,54 @@ def test_the_c_plant_is_the_python_plant_bit_for_bit(name: str, base: str) -> No
 
 def test_a_long_random_torque_sequence_stays_bit_exact() -> None:
     """10⁵ periods on the reference platform with its base motion, the structural mode, the
-    memory and a torque ripple: nothing drifts apart."""
+    memory and a torque ripple of 37 cycles a revolution: nothing drifts apart."""
     cfg = reference_platform()
     cfg = replace(cfg, axis=replace(cfg.axis, resonance_hz=180.0, resonance_damping=0.05),
                   memory=replace(cfg.memory, slip_distance_cw_rad=0.002,
                                  slip_distance_ccw_rad=0.0005),
-                  friction=replace(cfg.friction, ripple_fraction=0.05))
+                  friction=replace(cfg.friction, ripple_fraction=0.05,
+                                   ripple_cycles_per_rev=37))
     _compare(cfg, 100_000, seed=11)
+
+
+def _variant(name: str) -> PlatformConfig:
+    """Branches no platform file takes: LuGre (no elastic range), memory one way only, no
+    Coulomb friction (the level reaches zero when sliding fast: no bristle), a ripple on a
+    recorded base."""
+    cfg = reference_platform()
+    f = cfg.friction
+    if name == "lugre":
+        return replace(cfg, presliding=replace(cfg.presliding, elastic_fraction=0.0))
+    if name == "memory_cw_only":
+        return replace(cfg, memory=replace(cfg.memory, slip_distance_cw_rad=0.003,
+                                           slip_distance_ccw_rad=0.0))
+    if name == "no_coulomb":
+        return replace(cfg, friction=replace(f, cw=replace(f.cw, f_k=0.0),
+                                             ccw=replace(f.ccw, f_k=0.0)))
+    return _file_base(replace(cfg, friction=replace(f, ripple_fraction=0.1,
+                                                    ripple_cycles_per_rev=100)))
+
+
+@pytest.mark.parametrize("name", ["lugre", "memory_cw_only", "no_coulomb", "ripple_on_file"])
+def test_the_branches_no_platform_file_takes_are_bit_exact_too(name: str) -> None:
+    _compare(_variant(name), 6_000, seed=3)
+
+
+def test_an_advance_beyond_an_int32_of_sub_steps_runs_in_several_calls() -> None:
+    """The C call's sub-step count is an int32: a longer advance runs as several calls, each
+    carrying the state on, so it integrates the whole duration."""
+    calls: list[int] = []
+    plant = CAxisPlant(reference_platform().with_base("none"), PERIOD_S)
+    real = plant._advance
+
+    def counting(address: int, n: int, *factors: float) -> None:
+        calls.append(n)
+        real(address, min(n, 3), *factors)  # the counts are what is checked, not 2**31 steps
+
+    plant._advance = counting
+    plant._coefficients = lambda duration: ((1 << 32) + 5, 1e-4, 0.1, 0.1)  # type: ignore
+    plant.advance(1.0)
+    assert calls == [MAX_SUB_STEPS_PER_CALL, MAX_SUB_STEPS_PER_CALL, 7]
 
 
 def test_the_c_engine_picks_the_c_plant_and_the_co_simulation_agrees() -> None:
