@@ -36,8 +36,9 @@ CORE_SOURCES = ("src/fcpid_tick.c", "src/fcpid_image.c")
 """What a drive project compiles (with include/fcpid.h and include/fcpid_format.h)."""
 HOST_SOURCES = (*CORE_SOURCES, "src/fcpid_host.c")
 M4_SOURCES = (*HOST_SOURCES, "cortex_m4/fcpid_m4.c")
-PLANT_SOURCES = ("sim/fcpid_plant.c",)
-"""The emulated axis's integration (not drive firmware: the co-simulation's fast plant)."""
+PLANT_SOURCES = ("sim/fcpid_plant.c", "sim/fcpid_cosim.c")
+"""The emulated axis's integration and the co-simulation's period around the tick (not drive
+firmware: the fast engine's emulator side)."""
 PLANT_FLOAT = ("-ffp-contract=off", "-fno-fast-math", "-fno-builtin", "-lm")
 """The plant computes what the Python plant does, bit for bit: no fused multiply-add, no
 reassociation, and exp/expm1/sin/cos from the C library's libm (CPython's math calls the

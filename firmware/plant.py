@@ -15,14 +15,25 @@ The library is built at first use like the C tick (:mod:`firmware.build`, the ``
 from __future__ import annotations
 
 import ctypes
+import time
 from operator import attrgetter
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cffi
+import numpy as np
 
 from firmware.build import FIRMWARE_DIR, artefact
+from firmware.host import library as tick_library
+from firmware_sim.cosim import TRACE_COLUMNS, Trace
 from firmware_sim.platform.config import PlatformConfig
 from firmware_sim.platform.plant import AxisPlant
+from protocol.frames import SequencerState
+from protocol.modes import ControlMode
+from protocol.scaling import Q15_FRAC_BITS, Q31_FRAC_BITS
+
+if TYPE_CHECKING:
+    from firmware_sim.cosim import CoSimulation
+    from firmware_sim.drive.sequencer import Sequencer
 
 HEADER = FIRMWARE_DIR / "sim" / "fcpid_plant.h"
 
@@ -67,6 +78,17 @@ def advance_function() -> Any:
         function.restype = None
         _advance = function
     return _advance
+
+
+_lib: Any = None
+
+
+def library() -> Any:
+    """The plant library through cffi (the co-simulation's batched periods: one call each)."""
+    global _lib
+    if _lib is None:
+        _lib = _ffi.dlopen(str(artefact("plant")))
+    return _lib
 
 
 def base_kind(kind: str) -> int:
@@ -127,6 +149,110 @@ class CAxisPlant(AxisPlant):
             self._advance(self._address, chunk, h, motor_a, gyro_a)
             n -= chunk
 
+    def run_sequence(self, sim: CoSimulation, seq: Sequencer, threshold_q31: int, ticks: int,
+                     record: bool = True) -> Trace:
+        """``sim.run`` on ``seq`` (:meth:`firmware_sim.cosim.CoSimulation.run_sequence`) with
+        every period in C (``fcpid_cosim_run``): the Python loop's steps in its order, the
+        trace and every state after it (the plant's, the gyro's noise generator and delay
+        line, the base-rate estimator's, the sequencer's, the tick's) the same bit for bit."""
+        return _run_sequence(sim, self, seq, threshold_q31, ticks, record)
+
 
 for _name in STATE_FIELDS:
     setattr(CAxisPlant, _name, _state(_name))
+
+
+PERIODS_PER_CALL = 4096
+"""Periods one ``fcpid_cosim_run`` call runs before the progress callback gets a word."""
+
+
+def _cosim_state(sim: CoSimulation, plant: CAxisPlant, seq: Sequencer, threshold_q31: int
+                 ) -> tuple[Any, list[Any]]:
+    """The C period's struct from the co-simulation's Python state (and the arrays it points
+    into, to keep alive)."""
+    s = _ffi.new("fcpid_cosim_t *")
+    steps = _ffi.new("fcpid_step_t[]", [(int(st.mode), st.duration_ticks, st.start, st.end,
+                                         int(st.stop_on_motion)) for st in seq.steps] or 1)
+    s.steps, s.step_count = steps, len(seq.steps)
+    s.index, s.k, s.ticks_run, s.state = seq.index, seq.k, seq.ticks_run, int(seq.state)
+    s.pos_ref, s.motion_threshold_q31 = seq.pos_ref, threshold_q31
+    s.state_running, s.state_done = int(SequencerState.RUNNING), int(SequencerState.DONE)
+    s.mode_disabled, s.mode_position = int(ControlMode.DISABLED), int(ControlMode.POSITION)
+    s.gyro_bias, s.gyro_noise, s.gyro_lsb = plant.gyro_bias, plant.gyro_noise, plant.gyro_lsb
+    fifo = _ffi.new("double[]", list(plant.gyro_fifo) or 1)
+    s.fifo, s.fifo_length, s.fifo_head = fifo, len(plant.gyro_fifo), 0
+    _, internal, gauss_next = plant.rng.getstate()
+    s.rng.mt = list(internal[:624])
+    s.rng.index = internal[624]
+    s.rng.has_gauss_next = gauss_next is not None
+    s.rng.gauss_next = 0.0 if gauss_next is None else gauss_next
+    s.oracle = int(plant.oracle)
+    s.mark_t, s.mark_impulse = plant._period_mark
+    s.period_friction_nm = plant.period_friction_nm
+    s.torque_lsb, s.peak_torque_nm = plant.torque_lsb, plant.peak
+    s.counts_per_rev = plant.counts_per_rev
+    estimator = sim.base_rate
+    s.has_last_count = estimator.last_count is not None
+    s.last_count = estimator.last_count or 0
+    s.filtered_q31, s.k_q24 = estimator.filtered_q31, estimator._k_q24
+    s.deadband_q31, s.low_pass = estimator._deadband_q31, int(estimator.low_pass)
+    scal = sim.image.header.scalings
+    s.gyro_to_q31 = (1 << Q31_FRAC_BITS) / scal.speed_fs_rad_s
+    s.q15_to_nm = scal.torque_fs_nm / (1 << Q15_FRAC_BITS)
+    s.q31_to_nm = scal.torque_fs_nm / (1 << Q31_FRAC_BITS)
+    s.q31_to_rad_s = scal.speed_fs_rad_s / (1 << Q31_FRAC_BITS)
+    delay = sim.timing.actuation_delay_s
+    s.delay_s = delay
+    for prefix, duration in (("delay", delay), ("rest", sim.timing.period_s - delay)):
+        n, h, motor_a, gyro_a = plant._coefficients(duration) if duration > 0.0 else (0, 0.0,
+                                                                                     0.0, 0.0)
+        setattr(s, f"{prefix}_n", n)
+        setattr(s, f"{prefix}_h", h)
+        setattr(s, f"{prefix}_motor_a", motor_a)
+        setattr(s, f"{prefix}_gyro_a", gyro_a)
+    return s, [steps, fifo]
+
+
+def _write_back(s: Any, sim: CoSimulation, plant: CAxisPlant, seq: Sequencer) -> None:
+    """The C period's state back into the co-simulation's Python objects."""
+    seq.index, seq.k, seq.ticks_run, seq.pos_ref = s.index, s.k, s.ticks_run, s.pos_ref
+    seq.state = SequencerState(s.state)
+    length = s.fifo_length
+    plant.gyro_fifo.clear()
+    plant.gyro_fifo.extend(s.fifo[(s.fifo_head + i) % length] for i in range(length))
+    plant.rng.setstate((3, (*s.rng.mt, s.rng.index),
+                        s.rng.gauss_next if s.rng.has_gauss_next else None))
+    plant._period_mark = (s.mark_t, s.mark_impulse)
+    plant.period_friction_nm = s.period_friction_nm
+    estimator = sim.base_rate
+    estimator.last_count = s.last_count if s.has_last_count else None
+    estimator.filtered_q31 = s.filtered_q31
+    sim.gyro_q31 = s.gyro_q31
+
+
+def _run_sequence(sim: CoSimulation, plant: CAxisPlant, seq: Sequencer, threshold_q31: int,
+                  ticks: int, record: bool) -> Trace:
+    lib = library()
+    s, keep = _cosim_state(sim, plant, seq, threshold_q31)
+    controller = _ffi.cast("void *", ctypes.addressof(sim.controller))
+    tick = _ffi.cast("fcpid_tick_fn", ctypes.cast(tick_library().fcpid_tick,
+                                                   ctypes.c_void_p).value)
+    columns = len(TRACE_COLUMNS)
+    rows = np.empty((ticks if record else 0, columns))
+    start = time.perf_counter()
+    ran = 0
+    while ran < ticks:
+        chunk = min(PERIODS_PER_CALL, ticks - ran)
+        out = _ffi.cast("double *", rows[ran:].ctypes.data) if record else _ffi.NULL
+        done = lib.fcpid_cosim_run(s, plant._c, controller, tick, chunk, out)
+        ran += done
+        if done < chunk:
+            break
+    wall = time.perf_counter() - start
+    _write_back(s, sim, plant, seq)
+    sim.tick_count += ran
+    del keep
+    if s.failed:
+        raise ValueError(f"the gyro read {plant.gyro_state!r} rad/s: not a finite number")
+    return Trace({name: rows[:ran, j].copy() for j, name in enumerate(TRACE_COLUMNS)},
+                 sim.timing.period_s, 0, wall)

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from firmware_sim.drive.sequencer import Sequencer
 from firmware_sim.engines import TickEngine, new_controller, new_plant
 from firmware_sim.platform.config import PlatformConfig
 from firmware_sim.platform.plant import AxisPlant
@@ -175,6 +176,30 @@ class CoSimulation:
             ran = i + 1
         self.tick_count = n0 + ran
         return _trace_of(rows, self.timing.period_s, missed, time.perf_counter() - wall_start)
+
+    def run_sequence(self, seq: Sequencer, threshold_q31: int, ticks: int,
+                     record: bool = True) -> Trace:
+        """:meth:`run` with the reference programme of a started ``seq`` (a drive's
+        sequencer; stop-on-motion segments end when |gyro| exceeds ``threshold_q31``, Q31).
+        On the c engine every period runs in C (``firmware.plant``), the same trace and
+        states bit for bit; in real time, or on the other engines, the loop above."""
+        fast = getattr(self.plant, "run_sequence", None)
+        if fast is not None and not self.realtime:
+            trace: Trace = fast(self, seq, threshold_q31, ticks, record)
+            return trace
+        return self.run(ticks, _sequence_reference(self, seq, threshold_q31), record)
+
+
+def _sequence_reference(sim: CoSimulation, seq: Sequencer, threshold_q31: int) -> Reference:
+    """The reference programme of a drive's sequencer: its next reference each period, None
+    once it is done (a stop-on-motion segment reads the period's gyro sample)."""
+
+    def reference(n: int) -> tuple[int, int, int] | None:
+        if not seq.running:
+            return None
+        return seq.next_reference(sim.gyro_q31, threshold_q31)
+
+    return reference
 
 
 def _sleep_until(deadline: float) -> bool:

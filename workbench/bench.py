@@ -111,21 +111,26 @@ def cortex_m4_tick_costs(params: ControllerParams, ticks: int) -> dict[str, Any]
 
 def cosim_realtime_factor(params: ControllerParams, ticks: int,
                           engine: str = "python") -> dict[str, Any]:
-    """Plant plus FCPID tick in-process at 1 kHz (square wave, not recording), the tick on
-    ``engine``: × real time."""
+    """Plant plus FCPID tick in-process at 1 kHz on the paper's square wave, run by the
+    drive's sequencer as the experiments run it (not recording), on ``engine``: × real
+    time."""
     from firmware_sim.cosim import CoSimulation
+    from firmware_sim.drive.sequencer import Sequencer, Step
 
     image = build_controller_image(params.with_features(FeatureFlag.fcpid()))
     platform = reference_platform().with_base("none")
     s = image.header.scalings
     amp = s.speed_to_q31(SQUARE_AMPLITUDE_RAD_S)
-    mode = int(ControlMode.SPEED)
     half = SQUARE_HALF_PERIOD_TICKS
+    square = tuple(Step(int(ControlMode.SPEED), half, sign * amp, sign * amp)
+                   for _ in range(ticks // (2 * half) + 1) for sign in (1, -1))
     best = math.inf
     for _ in range(2):
         sim = CoSimulation(image, platform, engine=engine)
+        seq = Sequencer()
+        seq.start(square, 0, 0)
         start = time.perf_counter()
-        sim.run(ticks, lambda n: (mode, amp if (n // half) % 2 == 0 else -amp, 0), record=False)
+        sim.run_sequence(seq, 0, ticks, record=False)
         best = min(best, time.perf_counter() - start)
     return {"ticks": ticks, "sub_steps": platform.axis.sub_steps,
             "realtime_factor": ticks * s.period_s / best}

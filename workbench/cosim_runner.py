@@ -62,14 +62,7 @@ class CosimSequenceRunner:
                              bool(s.flags & SegmentFlag.STOP_ON_MOTION))
                         for s in segments), 0, 0)
         total = sum(s.duration_ticks for s in segments)
-        threshold = self.motion_threshold_q31
-
-        def reference(n: int) -> tuple[int, int, int] | None:
-            if not seq.running:
-                return None
-            return seq.next_reference(sim.gyro_q31, threshold)
-
-        trace = sim.run(total, reference)
+        trace = sim.run_sequence(seq, self.motion_threshold_q31, total)
         # a stop-on-motion segment that ends on the last segment disables the drive on that
         # tick without counting it: the sequence is the ticks it ran
         count = seq.ticks_run

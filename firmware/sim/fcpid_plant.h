@@ -33,10 +33,61 @@ typedef struct {
     double friction_nm, friction_impulse_nms;
 } fcpid_plant_t;
 
+/* CPython's random.Random: the MT19937 state as getstate() gives it, and gauss()'s cache */
+typedef struct {
+    uint32_t mt[624];
+    int32_t index, has_gauss_next;
+    double gauss_next;
+} fcpid_rng_t;
+
+/* One segment of a sequence (firmware_sim/drive/sequencer.py's Step) */
+typedef struct {
+    int32_t mode, duration_ticks, start, end, stop_on_motion;
+} fcpid_step_t;
+
+/* Everything one control period of the co-simulation needs besides the plant and the tick
+ * (firmware_sim/cosim.py's run on a sequence): the sequencer, the gyro's per-period path,
+ * the oracle's period mark, the motor command's quantum and limit, the encoder, the
+ * base-rate estimator, the scalings and the period's two advances. */
+typedef struct {
+    const fcpid_step_t *steps;
+    int32_t step_count, index, k, ticks_run, state, motion_threshold_q31;
+    int64_t pos_ref;
+    int32_t state_running, state_done, mode_disabled, mode_position;
+    double gyro_bias, gyro_noise, gyro_lsb;
+    double *fifo;
+    int32_t fifo_length, fifo_head;
+    fcpid_rng_t rng;
+    int32_t oracle;
+    double mark_t, mark_impulse, period_friction_nm;
+    double torque_lsb, peak_torque_nm;
+    int64_t counts_per_rev;
+    int32_t has_last_count, last_count, filtered_q31, deadband_q31, low_pass;
+    int64_t k_q24;
+    double gyro_to_q31, q15_to_nm, q31_to_nm, q31_to_rad_s, delay_s;
+    int32_t delay_n, rest_n;
+    double delay_h, delay_motor_a, delay_gyro_a, rest_h, rest_motor_a, rest_gyro_a;
+    int32_t gyro_q31, failed;
+} fcpid_cosim_t;
+
+/* fcpid_tick's signature (the tick's library gives the address) */
+typedef int16_t (*fcpid_tick_fn)(void *controller, int32_t gyro_q31, int32_t mode, int32_t ref,
+                                 int64_t pos_ref, int32_t base_rate_q31);
+
+#define FCPID_COSIM_COLUMNS 18
+
 /* AxisPlant.advance's loop: n sub-steps of h seconds with the torque command held; motor_a
  * and gyro_a the motor's and the gyro's one-pole factors for h. */
 void fcpid_plant_advance(fcpid_plant_t *p, int32_t n, double h, double motor_a, double gyro_a);
 /* BaseMotion.angle (rad) at t (s) */
 double fcpid_plant_base_angle(const fcpid_plant_t *p, double t);
+/* Up to `ticks` control periods of the co-simulation on a sequence, or until it ends: per
+ * period the gyro's sample, the period mark, the encoder and base-rate estimate, the
+ * sequencer's reference, `tick` on `controller` (an fcpid_controller_t), the actuation delay,
+ * the command and the rest of the period; a row of FCPID_COSIM_COLUMNS doubles per period
+ * into `rows` (NULL: none). Returns the periods run; s->failed is set (1) when the gyro's
+ * value is not a finite number, which CPython's int() refuses. */
+int32_t fcpid_cosim_run(fcpid_cosim_t *s, fcpid_plant_t *p, void *controller, fcpid_tick_fn tick,
+                        int32_t ticks, double *rows);
 
 #endif
