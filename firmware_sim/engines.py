@@ -11,14 +11,16 @@ plant follows the choice (:func:`new_plant`): ``c`` integrates the axis in C too
 (``firmware.plant``, bit-exact with :class:`~firmware_sim.platform.plant.AxisPlant`, the
 readable reference, which the other two engines run).
 :class:`firmware_sim.cosim.CoSimulation` and the drive node take an ``engine`` argument; where
-none is given, the process default applies: ``FCPID_ENGINE`` in the environment, else
-``python``, changed for a block of code with :func:`engine_selected` (``--engine`` of the CLI).
+none is given, the process default applies: ``FCPID_ENGINE`` in the environment, else ``c``
+where the ``c`` extra is installed, else ``python``; changed for a block of code with
+:func:`engine_selected` (``--engine`` of the CLI).
 The C engines are imported only when chosen (they need the ``c`` / ``cortex-m4`` extras).
 """
 
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -68,7 +70,21 @@ def check_engine(name: str) -> str:
     return name
 
 
-_default = check_engine(os.environ.get("FCPID_ENGINE") or "python")
+def c_extra_installed() -> bool:
+    """Whether the ``c`` extra's packages (the compiler and cffi) are installed."""
+    return all(importlib.util.find_spec(name) is not None for name in ("ziglang", "cffi"))
+
+
+def _initial_default() -> str:
+    """``FCPID_ENGINE`` if set, else ``c`` where its extra is installed (bit-exact with
+    ``python``, and the co-simulation runs every period in C), else ``python``."""
+    named = os.environ.get("FCPID_ENGINE")
+    if named:
+        return check_engine(named)
+    return "c" if c_extra_installed() else "python"
+
+
+_default = _initial_default()
 
 
 def default_engine() -> str:

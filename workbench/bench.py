@@ -338,7 +338,10 @@ def c_engine_figures(params: ControllerParams, ticks: int,
 def run_benchmarks(params: ControllerParams, ticks: int,
                    progress: Callable[[str], None] | None = None,
                    socketcand_seconds: float = 5.0, demo: bool = True) -> dict[str, Any]:
-    """Every benchmark figure of the project, as one JSON-ready document."""
+    """Every benchmark figure of the project, as one JSON-ready document: each on the python
+    engine, and beside it on the c engine where it differs (:func:`c_engine_figures`)."""
+    from firmware_sim.engines import engine_selected
+
     results: dict[str, Any] = {
         "python": platform.python_version(),
         "machine": platform.machine(),
@@ -356,7 +359,8 @@ def run_benchmarks(params: ControllerParams, ticks: int,
     results["c_engine"] = c_engine_figures(params, ticks, progress)
     if progress:
         progress("network (drive + platform nodes, all frames)")
-    results["network"] = network_realtime_factor(params, max(ticks // 20, 1000))
+    with engine_selected("python"):  # the c engine's figure is c_engine_figures'
+        results["network"] = network_realtime_factor(params, max(ticks // 20, 1000))
     if socketcand_seconds:
         if progress:
             progress(f"socketcand telemetry, {socketcand_seconds:g} s real time")

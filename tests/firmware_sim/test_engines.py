@@ -87,6 +87,21 @@ def test_process_default_applies_where_no_engine_is_named(fcpid_image: Controlle
     assert type(new_controller(fcpid_image, "python")).__name__ == "FastFcpidController"
 
 
+def test_the_default_is_c_where_its_extra_is_installed_unless_the_environment_says(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from firmware_sim import engines
+
+    monkeypatch.delenv("FCPID_ENGINE", raising=False)
+    assert engines._initial_default() == ("c" if engines.c_extra_installed() else "python")
+    monkeypatch.setattr(engines, "c_extra_installed", lambda: False)
+    assert engines._initial_default() == "python"  # the README's first command, no extras
+    monkeypatch.setenv("FCPID_ENGINE", "cortex-m4")
+    assert engines._initial_default() == "cortex-m4"
+    monkeypatch.setenv("FCPID_ENGINE", "fortran")
+    with pytest.raises(ValueError, match="unknown engine 'fortran'"):
+        engines._initial_default()
+
+
 def test_unknown_engine_is_refused_with_the_choices() -> None:
     with pytest.raises(ValueError, match="choose one of python, c, cortex-m4"):
         check_engine("verilog")

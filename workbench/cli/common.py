@@ -209,8 +209,10 @@ def require_bus(args: argparse.Namespace, command: str) -> None:
 def add_engine_option(parser: argparse.ArgumentParser) -> None:
     """``--engine`` of the commands that simulate a drive (read by :func:`run`)."""
     parser.add_argument("--engine", dest="sim_engine", choices=ENGINES, default=None,
-                        help="the simulated drive's tick: python (default, or $FCPID_ENGINE), "
-                             "c (the C port) or cortex-m4 (the C port emulated: slow)")
+                        help="the simulated drive's tick and plant: c (the C port; the "
+                             "default where the c extra is installed), python (the default "
+                             "without it) or cortex-m4 (the C port emulated: slow); "
+                             "$FCPID_ENGINE sets the default")
 
 
 def run(args: argparse.Namespace) -> int:
