@@ -150,11 +150,16 @@ class CAxisPlant(AxisPlant):
             n -= chunk
 
     def run_sequence(self, sim: CoSimulation, seq: Sequencer, threshold_q31: int, ticks: int,
-                     record: bool = True) -> Trace:
+                     record: bool = True) -> Trace | None:
         """``sim.run`` on ``seq`` (:meth:`firmware_sim.cosim.CoSimulation.run_sequence`) with
         every period in C (``fcpid_cosim_run``): the Python loop's steps in its order, the
         trace and every state after it (the plant's, the gyro's noise generator and delay
-        line, the base-rate estimator's, the sequencer's, the tick's) the same bit for bit."""
+        line, the base-rate estimator's, the sequencer's, the tick's) the same bit for bit.
+        None for a run the C period does not take (:func:`_c_takes`): the caller runs the
+        Python loop. Where the Python loop raises (a value ``math.floor`` or ``int`` refuses:
+        a diverged plant), this raises the same exception, the states then not specified."""
+        if not _c_takes(sim, seq, threshold_q31, ticks):
+            return None
         return _run_sequence(sim, self, seq, threshold_q31, ticks, record)
 
 
@@ -163,7 +168,29 @@ for _name in STATE_FIELDS:
 
 
 PERIODS_PER_CALL = 4096
-"""Periods one ``fcpid_cosim_run`` call runs before the progress callback gets a word."""
+"""Periods one ``fcpid_cosim_run`` call runs (and the trace's rows it fills)."""
+_INT32 = range(-(1 << 31), 1 << 31)
+_INT64 = range(-(1 << 63), 1 << 63)
+
+
+def _c_takes(sim: CoSimulation, seq: Sequencer, threshold_q31: int, ticks: int) -> bool:
+    """Whether the C period runs this: a running sequence of steps at least a tick long,
+    every number within its C type. What it does not take (an empty sequence, a step of no
+    ticks, where the Python loop raises; out-of-range numbers) runs in Python."""
+    estimator = sim.base_rate
+    return (ticks > 0 and bool(seq.steps) and seq.index < len(seq.steps)
+            and all(0 < st.duration_ticks in _INT32 and st.start in _INT32 and st.end in _INT32
+                    and int(st.mode) in _INT32 for st in seq.steps)
+            and threshold_q31 in _INT32 and seq.pos_ref in _INT64 and seq.k in _INT32
+            and seq.ticks_run in _INT32 and estimator._k_q24 in _INT64
+            and estimator._deadband_q31 in _INT32)
+
+
+_FAILURES = {1: (ValueError, "cannot convert float NaN to integer"),
+             2: (OverflowError, "cannot convert float infinity to integer"),
+             3: (OverflowError, "the encoder count is beyond int64: the c engine's period "
+                                "cannot hold it")}
+"""What the Python loop raises where ``fcpid_cosim_run`` stops (``FCPID_COSIM_*``)."""
 
 
 def _cosim_state(sim: CoSimulation, plant: CAxisPlant, seq: Sequencer, threshold_q31: int
@@ -191,6 +218,7 @@ def _cosim_state(sim: CoSimulation, plant: CAxisPlant, seq: Sequencer, threshold
     s.period_friction_nm = plant.period_friction_nm
     s.torque_lsb, s.peak_torque_nm = plant.torque_lsb, plant.peak
     s.counts_per_rev = plant.counts_per_rev
+    s.gyro_q31 = sim.gyro_q31
     estimator = sim.base_rate
     s.has_last_count = estimator.last_count is not None
     s.last_count = estimator.last_count or 0
@@ -233,26 +261,35 @@ def _write_back(s: Any, sim: CoSimulation, plant: CAxisPlant, seq: Sequencer) ->
 def _run_sequence(sim: CoSimulation, plant: CAxisPlant, seq: Sequencer, threshold_q31: int,
                   ticks: int, record: bool) -> Trace:
     lib = library()
+    columns = len(TRACE_COLUMNS)
+    if _constants().FCPID_COSIM_COLUMNS != columns:
+        raise RuntimeError(f"fcpid_cosim_run writes {_constants().FCPID_COSIM_COLUMNS} trace "
+                           f"columns, the co-simulation has {columns}")
     s, keep = _cosim_state(sim, plant, seq, threshold_q31)
     controller = _ffi.cast("void *", ctypes.addressof(sim.controller))
     tick = _ffi.cast("fcpid_tick_fn", ctypes.cast(tick_library().fcpid_tick,
                                                    ctypes.c_void_p).value)
-    columns = len(TRACE_COLUMNS)
-    rows = np.empty((ticks if record else 0, columns))
+    chunks: list[np.ndarray] = []
     start = time.perf_counter()
     ran = 0
-    while ran < ticks:
-        chunk = min(PERIODS_PER_CALL, ticks - ran)
-        out = _ffi.cast("double *", rows[ran:].ctypes.data) if record else _ffi.NULL
-        done = lib.fcpid_cosim_run(s, plant._c, controller, tick, chunk, out)
-        ran += done
-        if done < chunk:
-            break
-    wall = time.perf_counter() - start
-    _write_back(s, sim, plant, seq)
-    sim.tick_count += ran
-    del keep
+    try:
+        while ran < ticks:
+            chunk = min(PERIODS_PER_CALL, ticks - ran)
+            rows = np.empty((chunk if record else 0, columns))
+            out = _ffi.cast("double *", rows.ctypes.data) if record else _ffi.NULL
+            done = lib.fcpid_cosim_run(s, plant._c, controller, tick, chunk, out)
+            chunks.append(rows[:done])
+            ran += done
+            if done < chunk or s.failed:
+                break
+    finally:  # the C state moved on: the Python objects follow it, whatever happened
+        _write_back(s, sim, plant, seq)
+        del keep
     if s.failed:
-        raise ValueError(f"the gyro read {plant.gyro_state!r} rad/s: not a finite number")
-    return Trace({name: rows[:ran, j].copy() for j, name in enumerate(TRACE_COLUMNS)},
+        kind, message = _FAILURES[s.failed]
+        raise kind(message)
+    sim.tick_count += ran
+    wall = time.perf_counter() - start
+    rows = np.concatenate(chunks) if chunks else np.empty((0, columns))
+    return Trace({name: rows[:, j].copy() for j, name in enumerate(TRACE_COLUMNS)},
                  sim.timing.period_s, 0, wall)

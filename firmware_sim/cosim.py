@@ -185,8 +185,9 @@ class CoSimulation:
         states bit for bit; in real time, or on the other engines, the loop above."""
         fast = getattr(self.plant, "run_sequence", None)
         if fast is not None and not self.realtime:
-            trace: Trace = fast(self, seq, threshold_q31, ticks, record)
-            return trace
+            trace: Trace | None = fast(self, seq, threshold_q31, ticks, record)
+            if trace is not None:
+                return trace
         return self.run(ticks, _sequence_reference(self, seq, threshold_q31), record)
 
 

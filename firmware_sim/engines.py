@@ -12,7 +12,7 @@ plant follows the choice (:func:`new_plant`): ``c`` integrates the axis in C too
 readable reference, which the other two engines run).
 :class:`firmware_sim.cosim.CoSimulation` and the drive node take an ``engine`` argument; where
 none is given, the process default applies: ``FCPID_ENGINE`` in the environment, else ``c``
-where the ``c`` extra is installed, else ``python``; changed for a block of code with
+where the ``c`` extra is installed and builds, else ``python``; changed for a block of code with
 :func:`engine_selected` (``--engine`` of the CLI).
 The C engines are imported only when chosen (they need the ``c`` / ``cortex-m4`` extras).
 """
@@ -22,6 +22,7 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import os
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from types import ModuleType
@@ -75,21 +76,48 @@ def c_extra_installed() -> bool:
     return all(importlib.util.find_spec(name) is not None for name in ("ziglang", "cffi"))
 
 
+AUTOMATIC = "automatic"
+"""The default where the ``c`` extra is installed and ``FCPID_ENGINE`` names none: ``c`` once
+its libraries build and load (:func:`default_engine`), else ``python``."""
+
+
 def _initial_default() -> str:
-    """``FCPID_ENGINE`` if set, else ``c`` where its extra is installed (bit-exact with
-    ``python``, and the co-simulation runs every period in C), else ``python``."""
+    """``FCPID_ENGINE`` if set, else :data:`AUTOMATIC` where the ``c`` extra is installed
+    (bit-exact with ``python``, and the co-simulation runs every period in C), else
+    ``python``."""
     named = os.environ.get("FCPID_ENGINE")
     if named:
         return check_engine(named)
-    return "c" if c_extra_installed() else "python"
+    return AUTOMATIC if c_extra_installed() else "python"
 
 
 _default = _initial_default()
+_automatic_choice: str | None = None
+
+
+def _resolved(name: str) -> str:
+    """The engine ``name`` stands for: :data:`AUTOMATIC` is ``c`` if its two libraries (the
+    tick's and the plant's) build and load here, else ``python``, with a warning that says
+    why; decided once a process."""
+    global _automatic_choice
+    if name != AUTOMATIC:
+        return name
+    if _automatic_choice is None:
+        try:
+            importlib.import_module("firmware.host").library()
+            importlib.import_module("firmware.plant").advance_function()
+            _automatic_choice = "c"
+        except (ImportError, OSError, RuntimeError) as exc:  # a failed build or load
+            warnings.warn(f"the c engine is installed but does not build or load here "
+                          f"({exc}); running on python (FCPID_ENGINE chooses)",
+                          RuntimeWarning, stacklevel=3)
+            _automatic_choice = "python"
+    return _automatic_choice
 
 
 def default_engine() -> str:
     """The engine used where none is named."""
-    return _default
+    return _resolved(_default)
 
 
 @contextmanager
@@ -100,7 +128,7 @@ def engine_selected(name: str | None) -> Iterator[str]:
     if name is not None:
         _default = check_engine(name)
     try:
-        yield _default
+        yield default_engine()
     finally:
         _default = previous
 
@@ -122,7 +150,7 @@ def new_controller(image: ControllerImage, engine: str | None = None,
                    **options: Any) -> TickEngine:
     """A fresh controller on ``image`` running on ``engine`` (None: the process default);
     ``options`` go to the engine's constructor (cortex-m4: ``count_instructions``)."""
-    name = check_engine(engine or _default)
+    name = check_engine(engine or default_engine())
     if name == "python":
         return FastFcpidController(image, **options)
     module = engine_module(name)
@@ -133,7 +161,7 @@ def new_controller(image: ControllerImage, engine: str | None = None,
 def new_plant(cfg: PlatformConfig, period_s: float, engine: str | None = None) -> AxisPlant:
     """A fresh emulated axis for ``engine`` (None: the process default): its integration in
     C for ``c`` (``firmware.plant.CAxisPlant``), the Python plant for the others."""
-    if check_engine(engine or _default) != "c":
+    if check_engine(engine or default_engine()) != "c":
         return AxisPlant(cfg, period_s)
     try:
         module = importlib.import_module("firmware.plant")

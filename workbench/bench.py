@@ -338,8 +338,10 @@ def c_engine_figures(params: ControllerParams, ticks: int,
 def run_benchmarks(params: ControllerParams, ticks: int,
                    progress: Callable[[str], None] | None = None,
                    socketcand_seconds: float = 5.0, demo: bool = True) -> dict[str, Any]:
-    """Every benchmark figure of the project, as one JSON-ready document: each on the python
-    engine, and beside it on the c engine where it differs (:func:`c_engine_figures`)."""
+    """Every benchmark figure of the project, as one JSON-ready document: the tick, the
+    co-simulation, the network and the demo on the python engine, and beside them on the c
+    engine (:func:`c_engine_figures`); the socketcand and flash figures on the process's
+    default engine."""
     from firmware_sim.engines import engine_selected
 
     results: dict[str, Any] = {

@@ -90,13 +90,24 @@ static double base_rate_at(const fcpid_plant_t *p, double t) {
     return 0.0;
 }
 
+/* s->failed as CPython's math.floor() and int() refuse a value: 1 NaN (ValueError), 2 an
+ * infinity (OverflowError); 0 for a finite value */
+static int32_t not_finite(double x) {
+    return x != x ? FCPID_COSIM_NAN : (x == HUGE_VAL || x == -HUGE_VAL) ? FCPID_COSIM_INFINITY : 0;
+}
+
 static double sample_gyro(fcpid_cosim_t *s, const fcpid_plant_t *p) {
     double value = p->gyro_state + s->gyro_bias;
     if (s->gyro_noise != 0.0) {
         value += rng_gauss(&s->rng, s->gyro_noise);
     }
     if (s->gyro_lsb != 0.0) {
-        value = floor(value / s->gyro_lsb + 0.5) * s->gyro_lsb;
+        double scaled = value / s->gyro_lsb + 0.5;
+        s->failed = not_finite(scaled);
+        if (s->failed) {
+            return 0.0;
+        }
+        value = floor(scaled) * s->gyro_lsb;
     }
     if (s->fifo_length > 0) {
         double out = s->fifo[s->fifo_head];
@@ -115,21 +126,31 @@ static void end_period(fcpid_cosim_t *s, const fcpid_plant_t *p) {
     s->mark_impulse = p->friction_impulse_nms;
 }
 
-static void set_torque_command(const fcpid_cosim_t *s, fcpid_plant_t *p, double torque_nm) {
+static void set_torque_command(fcpid_cosim_t *s, fcpid_plant_t *p, double torque_nm) {
     double limited;
     if (s->oracle) {
         torque_nm += s->period_friction_nm;
     }
     if (s->torque_lsb > 0.0) {
-        torque_nm = floor(torque_nm / s->torque_lsb + 0.5) * s->torque_lsb;
+        double scaled = torque_nm / s->torque_lsb + 0.5;
+        s->failed = not_finite(scaled);
+        if (s->failed) {
+            return;
+        }
+        torque_nm = floor(scaled) * s->torque_lsb;
     }
     limited = -s->peak_torque_nm > torque_nm ? -s->peak_torque_nm : torque_nm;
     p->torque_cmd_nm = s->peak_torque_nm < limited ? s->peak_torque_nm : limited;
 }
 
-static int64_t encoder_counts(const fcpid_cosim_t *s, const fcpid_plant_t *p) {
+static int64_t encoder_counts(fcpid_cosim_t *s, const fcpid_plant_t *p) {
     double relative = p->theta_m - fcpid_plant_base_angle(p, p->t);
-    return (int64_t)floor(relative / TWO_PI * (double)s->counts_per_rev);
+    double counts = floor(relative / TWO_PI * (double)s->counts_per_rev);
+    s->failed = not_finite(counts);
+    if (!s->failed && !(counts >= -9223372036854775808.0 && counts < 9223372036854775808.0)) {
+        s->failed = FCPID_COSIM_BEYOND_INT64; /* Python's int has no bound; int64_t has */
+    }
+    return s->failed ? 0 : (int64_t)counts;
 }
 
 /* -- the drive's sensing and sequencer (firmware_sim/sensing.py, drive/sequencer.py) ----- */
@@ -204,8 +225,8 @@ static void next_reference(fcpid_cosim_t *s, int32_t speed_q31, int32_t *mode, i
  * s->failed for a value that is not a finite number */
 static int32_t gyro_to_q31(fcpid_cosim_t *s, double gyro) {
     double q = gyro * s->gyro_to_q31;
-    if (q != q || q == HUGE_VAL || q == -HUGE_VAL) { /* int() raises for these */
-        s->failed = 1;
+    s->failed = not_finite(q);
+    if (s->failed) {
         return 0;
     }
     if (q >= 0) {
@@ -227,12 +248,18 @@ int32_t fcpid_cosim_run(fcpid_cosim_t *s, fcpid_plant_t *p, void *controller, fc
         int32_t q, w_b, mode, ref;
         int64_t counts;
         int16_t cmd;
+        if (s->failed) {
+            return n;
+        }
         end_period(s, p);
         q = gyro_to_q31(s, gyro);
         if (s->failed) {
             return n;
         }
         counts = encoder_counts(s, p);
+        if (s->failed) {
+            return n;
+        }
         w_b = base_rate_update(s, q, (int32_t)(counts & 0xFFFF));
         s->gyro_q31 = q;
         if (s->state != s->state_running) {
@@ -244,6 +271,9 @@ int32_t fcpid_cosim_run(fcpid_cosim_t *s, fcpid_plant_t *p, void *controller, fc
             fcpid_plant_advance(p, s->delay_n, s->delay_h, s->delay_motor_a, s->delay_gyro_a);
         }
         set_torque_command(s, p, cmd * s->q15_to_nm);
+        if (s->failed) {
+            return n;
+        }
         if (rows != NULL) {
             double *row = rows + (int64_t)n * FCPID_COSIM_COLUMNS;
             double t = p->t;

@@ -75,6 +75,10 @@ typedef int16_t (*fcpid_tick_fn)(void *controller, int32_t gyro_q31, int32_t mod
                                  int64_t pos_ref, int32_t base_rate_q31);
 
 #define FCPID_COSIM_COLUMNS 18
+/* fcpid_cosim_t.failed: why a period stopped where the Python loop raises */
+#define FCPID_COSIM_NAN 1
+#define FCPID_COSIM_INFINITY 2
+#define FCPID_COSIM_BEYOND_INT64 3
 
 /* AxisPlant.advance's loop: n sub-steps of h seconds with the torque command held; motor_a
  * and gyro_a the motor's and the gyro's one-pole factors for h. */
@@ -85,8 +89,9 @@ double fcpid_plant_base_angle(const fcpid_plant_t *p, double t);
  * period the gyro's sample, the period mark, the encoder and base-rate estimate, the
  * sequencer's reference, `tick` on `controller` (an fcpid_controller_t), the actuation delay,
  * the command and the rest of the period; a row of FCPID_COSIM_COLUMNS doubles per period
- * into `rows` (NULL: none). Returns the periods run; s->failed is set (1) when the gyro's
- * value is not a finite number, which CPython's int() refuses. */
+ * into `rows` (NULL: none). Returns the periods run; s->failed (FCPID_COSIM_*) says why a
+ * period stopped: a value CPython's math.floor() or int() refuses, or an encoder count
+ * beyond int64_t. Steps must have durations >= 1 (the caller checks). */
 int32_t fcpid_cosim_run(fcpid_cosim_t *s, fcpid_plant_t *p, void *controller, fcpid_tick_fn tick,
                         int32_t ticks, double *rows);
 

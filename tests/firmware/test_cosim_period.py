@@ -86,3 +86,57 @@ def test_a_run_longer_than_one_call_and_one_that_stops_on_motion_last() -> None:
     _assert_same(python, c)
     assert len(python[0]) > PERIODS_PER_CALL
     assert python[1][2] < sum(st.duration_ticks for st in steps)  # it stopped on motion
+
+
+def _prepared(engine: str, steps: tuple[Step, ...]) -> tuple[CoSimulation, Sequencer]:
+    image = build_controller_image(load_params(REFERENCE_PARAMS))
+    sim = CoSimulation(image, reference_platform(), engine=engine)
+    seq = Sequencer()
+    seq.start(steps, 0, 0)
+    return sim, seq
+
+
+@pytest.mark.parametrize("steps, error", [
+    ((Step(int(ControlMode.SPEED), 2, 0, 0), Step(int(ControlMode.SPEED), 0, 0, 0)),
+     ZeroDivisionError),
+    ((), IndexError),
+])
+def test_a_sequence_the_c_period_does_not_take_fails_as_the_python_loop_does(
+        steps: tuple[Step, ...], error: type[Exception]) -> None:
+    """A step of no ticks, an empty sequence: the drive refuses them; in process the c
+    engine leaves them to the Python loop, which raises, never the C code (a division by
+    zero there would kill the process)."""
+    for engine in ("python", "c"):
+        sim, seq = _prepared(engine, steps)
+        with pytest.raises(error):
+            sim.run_sequence(seq, 0, 5)
+
+
+@pytest.mark.parametrize("field, error", [("gyro_state", OverflowError),
+                                          ("theta_m", ValueError)])
+def test_a_diverged_plant_raises_what_the_python_loop_raises(field: str,
+                                                             error: type[Exception]) -> None:
+    """An infinite gyro reading (its quantum) and a NaN shaft angle (the encoder): the same
+    exception on both engines, as a campaign records it by its type."""
+    value = float("inf") if field == "gyro_state" else float("nan")
+    raised = []
+    for engine in ("python", "c"):
+        sim, seq = _prepared(engine, (Step(int(ControlMode.SPEED), 50, 0, 0),))
+        sim.run_sequence(seq, 0, 10)
+        setattr(sim.plant, field, value)
+        with pytest.raises(error) as caught:
+            sim.run_sequence(seq, 0, 10)
+        raised.append((type(caught.value), str(caught.value)))
+    assert raised[0] == raised[1]
+
+
+def test_no_ticks_leave_every_state_as_it_was() -> None:
+    results = []
+    for engine in ("python", "c"):
+        sim, seq = _prepared(engine, (Step(int(ControlMode.SPEED), 100, 1 << 20, 1 << 20),))
+        sim.run_sequence(seq, 0, 50)
+        before = (sim.gyro_q31, sim.tick_count, seq.ticks_run)
+        assert len(sim.run_sequence(seq, 0, 0)) == 0
+        results.append(before)
+        assert (sim.gyro_q31, sim.tick_count, seq.ticks_run) == before
+    assert results[0] == results[1]

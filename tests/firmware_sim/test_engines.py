@@ -92,7 +92,9 @@ def test_the_default_is_c_where_its_extra_is_installed_unless_the_environment_sa
     from firmware_sim import engines
 
     monkeypatch.delenv("FCPID_ENGINE", raising=False)
-    assert engines._initial_default() == ("c" if engines.c_extra_installed() else "python")
+    installed = engines.c_extra_installed()
+    assert engines._initial_default() == (engines.AUTOMATIC if installed else "python")
+    assert engines._resolved(engines.AUTOMATIC) == ("c" if installed else "python")
     monkeypatch.setattr(engines, "c_extra_installed", lambda: False)
     assert engines._initial_default() == "python"  # the README's first command, no extras
     monkeypatch.setenv("FCPID_ENGINE", "cortex-m4")
@@ -100,6 +102,21 @@ def test_the_default_is_c_where_its_extra_is_installed_unless_the_environment_sa
     monkeypatch.setenv("FCPID_ENGINE", "fortran")
     with pytest.raises(ValueError, match="unknown engine 'fortran'"):
         engines._initial_default()
+
+
+def test_an_installed_c_engine_that_does_not_build_leaves_the_default_on_python(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from firmware.build import BuildError
+    from firmware_sim import engines
+
+    def no_build() -> None:
+        raise BuildError("building the host C engine failed: zig: not found")
+
+    monkeypatch.setattr("firmware.host.library", no_build)
+    monkeypatch.setattr(engines, "_automatic_choice", None)
+    with pytest.warns(RuntimeWarning, match="does not build or load here.*zig: not found"):
+        assert engines._resolved(engines.AUTOMATIC) == "python"
+    assert engines._resolved(engines.AUTOMATIC) == "python"  # decided once
 
 
 def test_unknown_engine_is_refused_with_the_choices() -> None:
