@@ -121,14 +121,16 @@ def default_engine() -> str:
 
 
 @contextmanager
-def engine_selected(name: str | None) -> Iterator[str]:
-    """Make ``name`` the process default inside the block (None: leave it)."""
+def engine_selected(name: str | None) -> Iterator[None]:
+    """Make ``name`` the process default inside the block (None: leave it). An automatic
+    default is resolved only where an engine is needed, so a command that simulates nothing
+    never builds or loads the C libraries."""
     global _default
     previous = _default
     if name is not None:
         _default = check_engine(name)
     try:
-        yield default_engine()
+        yield
     finally:
         _default = previous
 

@@ -5,6 +5,9 @@ checked as the command line is parsed, before any work, and every refusal is one
 from __future__ import annotations
 
 import argparse
+import os
+import subprocess
+import sys
 import uuid
 from pathlib import Path
 
@@ -228,3 +231,17 @@ def test_good_output_paths_pass_and_standard_output_is_one(tmp_path: Path) -> No
         assert output_file(str(path)) == str(path)
         assert output_directory(str(path.parent)) == str(path.parent)
     assert output_directory(str(tmp_path)) == str(tmp_path)
+
+
+def test_a_command_that_simulates_nothing_never_loads_a_c_engine() -> None:
+    """The automatic default (c where installed) is resolved only where an engine is needed:
+    ``fcpid image inspect`` neither builds nor loads the C libraries."""
+    vector = Path(__file__).resolve().parents[1] / "vectors" / "fcpid.fcpimg"
+    code = ("import sys, workbench.cli as cli; "
+            f"status = cli.main(['image', 'inspect', {str(vector)!r}]); "
+            "print(status, 'firmware.host' in sys.modules, 'firmware.plant' in sys.modules, "
+            "file=sys.stderr)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=60, env={k: v for k, v in os.environ.items()
+                                           if k != "FCPID_ENGINE"})
+    assert done.stderr.strip().splitlines()[-1] == "0 False False", done.stderr
