@@ -84,7 +84,8 @@ _lib: Any = None
 
 
 def library() -> Any:
-    """The plant library through cffi (the co-simulation's batched periods: one call each)."""
+    """The plant library through cffi (the header's constants, and the co-simulation's
+    batched periods: one call each)."""
     global _lib
     if _lib is None:
         _lib = _ffi.dlopen(str(artefact("plant")))
@@ -93,18 +94,7 @@ def library() -> Any:
 
 def base_kind(kind: str) -> int:
     """The C code's number of a base motion (``FCPID_BASE_NONE`` for ``"none"``, ...)."""
-    return int(getattr(_constants(), f"FCPID_BASE_{kind.upper()}"))
-
-
-_constants_lib: Any = None
-
-
-def _constants() -> Any:
-    """The header's constants (cffi reads them from the declarations, no library needed)."""
-    global _constants_lib
-    if _constants_lib is None:
-        _constants_lib = _ffi.dlopen(None)
-    return _constants_lib
+    return int(getattr(library(), f"FCPID_BASE_{kind.upper()}"))
 
 
 def _state(name: str) -> property:
@@ -262,8 +252,8 @@ def _run_sequence(sim: CoSimulation, plant: CAxisPlant, seq: Sequencer, threshol
                   ticks: int, record: bool) -> Trace:
     lib = library()
     columns = len(TRACE_COLUMNS)
-    if _constants().FCPID_COSIM_COLUMNS != columns:
-        raise RuntimeError(f"fcpid_cosim_run writes {_constants().FCPID_COSIM_COLUMNS} trace "
+    if lib.FCPID_COSIM_COLUMNS != columns:
+        raise RuntimeError(f"fcpid_cosim_run writes {lib.FCPID_COSIM_COLUMNS} trace "
                            f"columns, the co-simulation has {columns}")
     s, keep = _cosim_state(sim, plant, seq, threshold_q31)
     controller = _ffi.cast("void *", ctypes.addressof(sim.controller))

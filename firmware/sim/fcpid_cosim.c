@@ -66,30 +66,6 @@ static double rng_gauss(fcpid_rng_t *r, double sigma) {
 }
 
 /* -- the plant's per-period code (firmware_sim/platform/plant.py) ------------------------ */
-static double base_rate_at(const fcpid_plant_t *p, double t) {
-    if (p->base_kind == FCPID_BASE_SINE) {
-        return p->base_amplitude * p->base_omega * cos(p->base_omega * t);
-    }
-    if (p->base_kind == FCPID_BASE_FILE) {
-        int32_t lo = 0, hi = p->base_count;
-        while (lo < hi) { /* bisect_right */
-            int32_t mid = (lo + hi) / 2;
-            if (t < p->base_times[mid]) {
-                hi = mid;
-            } else {
-                lo = mid + 1;
-            }
-        }
-        lo -= 1;
-        if (lo < 0 || lo >= p->base_count - 1) {
-            return 0.0;
-        }
-        return (p->base_angles[lo + 1] - p->base_angles[lo])
-            / (p->base_times[lo + 1] - p->base_times[lo]);
-    }
-    return 0.0;
-}
-
 /* s->failed as CPython's math.floor() and int() refuse a value: 1 NaN (ValueError), 2 an
  * infinity (OverflowError); 0 for a finite value */
 static int32_t not_finite(double x) {
@@ -282,7 +258,7 @@ int32_t fcpid_cosim_run(fcpid_cosim_t *s, fcpid_plant_t *p, void *controller, fc
             row[2] = ref;
             row[3] = gyro;
             row[4] = p->w_l;
-            row[5] = p->w_m - base_rate_at(p, t);
+            row[5] = p->w_m - fcpid_plant_base_rate(p, t);
             row[6] = p->theta_l;
             row[7] = p->theta_m - fcpid_plant_base_angle(p, t);
             row[8] = fcpid_plant_base_angle(p, t - s->delay_s);

@@ -60,6 +60,14 @@ static double base_file_rate(const fcpid_plant_t *p, double t) {
     return (p->base_angles[i + 1] - p->base_angles[i]) / (p->base_times[i + 1] - p->base_times[i]);
 }
 
+/* BaseMotion.rate (rad/s) */
+double fcpid_plant_base_rate(const fcpid_plant_t *p, double t) {
+    if (p->base_kind == FCPID_BASE_SINE) {
+        return p->base_amplitude * p->base_omega * cos(p->base_omega * t);
+    }
+    return p->base_kind == FCPID_BASE_FILE ? base_file_rate(p, t) : 0.0;
+}
+
 /* The elasto-plastic bristle over h at relative speed v != 0: the new deflection, and in
  * *damping the share of sigma_1 that acts (plant.py's _bristle_law). */
 static double bristle(const fcpid_plant_t *p, double v, double z, double g, double h, double ex,

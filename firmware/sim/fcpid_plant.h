@@ -85,6 +85,8 @@ typedef int16_t (*fcpid_tick_fn)(void *controller, int32_t gyro_q31, int32_t mod
 void fcpid_plant_advance(fcpid_plant_t *p, int32_t n, double h, double motor_a, double gyro_a);
 /* BaseMotion.angle (rad) at t (s) */
 double fcpid_plant_base_angle(const fcpid_plant_t *p, double t);
+/* BaseMotion.rate (rad/s) at t (s) */
+double fcpid_plant_base_rate(const fcpid_plant_t *p, double t);
 /* Up to `ticks` control periods of the co-simulation on a sequence, or until it ends: per
  * period the gyro's sample, the period mark, the encoder and base-rate estimate, the
  * sequencer's reference, `tick` on `controller` (an fcpid_controller_t), the actuation delay,
