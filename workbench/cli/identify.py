@@ -32,7 +32,6 @@ if TYPE_CHECKING:
     from firmware_sim.platform.config import PlatformConfig
     from host.client import DriveClient
     from host.identification.options import IdentifyOptions
-    from host.identification.pipeline import Commissioned
     from host.identification.result import Identification
     from host.params import ControllerParams
 
@@ -87,7 +86,6 @@ def _identify(args: argparse.Namespace, options: IdentifyOptions, base: Controll
     not, the params it ran with, where it ran)."""
     from firmware_sim.platform.config import load_platform
     from host.client import DriveClient
-    from host.identification.pipeline import commission
     from workbench.platform_truth import identification_truth
 
     if args.interface:
@@ -95,25 +93,29 @@ def _identify(args: argparse.Namespace, options: IdentifyOptions, base: Controll
 
         bus = open_bus(args)
         try:
-            return (*_outcome(lambda: commission(base, lambda _tuned: _identify_drive(
-                args, options, DriveClient(bus, args.node), emulator=False))),
-                f"drive {args.node} on {bus.channel_info}")
+            result, tuned = _commission(base, lambda _tuned: _identify_drive(
+                args, options, DriveClient(bus, args.node), emulator=False))
+            return result, tuned, f"drive {args.node} on {bus.channel_info}"
         finally:
             bus.shutdown()
     platform = load_platform(args.platform).with_base("none")
-    tune = None if args.keep_gains else (lambda params: _tune_embedded(params, platform))
-    return (*_outcome(lambda: commission(
-        base, lambda tuned: _identify_embedded(args, options, platform, tuned), tune,
-        truth=identification_truth(platform))),
-        f"embedded emulator ({args.platform or 'reference platform'})")
+    result, tuned = _commission(
+        base, lambda params: _identify_embedded(args, options, platform, params),
+        None if args.keep_gains else (lambda params: _tune_embedded(params, platform)),
+        identification_truth(platform))
+    return result, tuned, f"embedded emulator ({args.platform or 'reference platform'})"
 
 
-def _outcome(run: Callable[[], Commissioned]) -> tuple[Identification, ControllerParams]:
-    """(the identification, the params it ran with) of ``run()``, a failed one's too."""
-    from host.identification.pipeline import IdentificationError
+def _commission(base: ControllerParams,
+                identify: Callable[[ControllerParams], Identification],
+                tune: Callable[[ControllerParams], ControllerParams] | None = None,
+                truth: dict[str, Any] | None = None) -> tuple[Identification, ControllerParams]:
+    """:func:`host.identification.pipeline.commission`'s (identification, the params it ran
+    with), a failed one's too: its report is written either way."""
+    from host.identification.pipeline import IdentificationError, commission
 
     try:
-        done = run()
+        done = commission(base, identify, tune, truth)
     except IdentificationError as exc:
         return exc.result, exc.tuned
     return done.identification, done.tuned
