@@ -33,8 +33,11 @@ INCLUDE_DIR = FIRMWARE_DIR / "include"
 M4_DIR = FIRMWARE_DIR / "cortex_m4"
 
 CORE_SOURCES = ("src/fcpid_tick.c", "src/fcpid_image.c")
-"""What a drive project compiles (with include/fcpid.h and include/fcpid_format.h)."""
-HOST_SOURCES = (*CORE_SOURCES, "src/fcpid_host.c")
+"""What a drive project compiles for the controller (with include/fcpid.h and
+include/fcpid_format.h)."""
+CRYPTO_SOURCES = ("src/fcpid_sha2.c", "src/fcpid_ed25519.c")
+"""What a drive's bootloader and security access compile (include/fcpid_crypto.h)."""
+HOST_SOURCES = (*CORE_SOURCES, *CRYPTO_SOURCES, "src/fcpid_host.c")
 M4_SOURCES = (*HOST_SOURCES, "cortex_m4/fcpid_m4.c")
 PLANT_SOURCES = ("sim/fcpid_plant.c", "sim/fcpid_cosim.c")
 """The emulated axis's integration and the co-simulation's period around the tick (not drive
@@ -49,7 +52,8 @@ WARNINGS = ("-std=c99", "-pedantic", "-Wall", "-Wextra", "-Wconversion", "-Wsign
 M4_KEPT_SYMBOLS = ("fcpid_m4_start", "fcpid_m4_boot", "fcpid_m4_axis", "fcpid_m4_image",
                    "fcpid_tick", "fcpid_reset", "fcpid_feedforward_q15",
                    "fcpid_controller_fields", "fcpid_controller_field_count",
-                   "fcpid_controller_size")
+                   "fcpid_controller_size", "fcpid_sha256", "fcpid_hmac_sha256",
+                   "fcpid_ed25519_verify")
 """Entry points and data the emulator reaches by symbol; kept by the section garbage
 collection that drops whatever else the program does not use."""
 

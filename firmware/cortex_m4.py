@@ -150,9 +150,11 @@ class CortexM4:
             n = self._block_counts[key] = sum(1 for _ in self._cs.disasm_lite(code, address))
         self.instructions += n
 
-    def call(self, function: str, *args: int, stack: bytes = b"") -> int:
+    def call(self, function: str, *args: int, stack: bytes = b"",
+             max_instructions: int = RUN_TIMEOUT_INSTRUCTIONS) -> int:
         """Call ``function`` with up to four int32 register arguments and ``stack`` (the
-        stack-passed ones); returns r0 (unsigned 32-bit)."""
+        stack-passed ones); returns r0 (unsigned 32-bit). A call that has not returned after
+        ``max_instructions`` raises EmulationError (a hang)."""
         uc = self.uc
         sp = self.stack_top - ARGUMENT_AREA
         if stack:
@@ -163,13 +165,13 @@ class CortexM4:
         uc.reg_write(arm.UC_ARM_REG_LR, self.halt | 1)
         try:
             uc.emu_start(self.info.address(function) | 1, self.halt,
-                         count=RUN_TIMEOUT_INSTRUCTIONS)
+                         count=max_instructions)
         except UcError as exc:
             pc = uc.reg_read(arm.UC_ARM_REG_PC)
             raise EmulationError(f"{function} faulted at 0x{pc:08x}: {exc}") from None
         if uc.reg_read(arm.UC_ARM_REG_PC) != self.halt:
             raise EmulationError(f"{function} did not return within "
-                                 f"{RUN_TIMEOUT_INSTRUCTIONS} instructions")
+                                 f"{max_instructions} instructions")
         return uc.reg_read(arm.UC_ARM_REG_R0)
 
     def read(self, address: int, size: int) -> bytes:

@@ -10,11 +10,13 @@ page below it, so a read past either end of the buffer is a segmentation fault, 
 
 stdin: a JSON list of cases, each ``{"parse": HEX}`` (image bytes) or
 ``{"tick": HEX, "theta": INT, "inputs": [[gyro, mode, ref, pos_ref, base_rate], ...]}``
-(``theta``: the integrated angle to start from, as a drive node sets it). stdout: one JSON
-line per case, written and flushed before the next starts (a crash names its case by the
-count of lines): for ``parse`` the two statuses (end-aligned, start-aligned) of
+(``theta``: the integrated angle to start from, as a drive node sets it) or
+``{"verify": [SIGNATURE, MESSAGE, PUBLIC_KEY]}`` (hex; Ed25519 by ``fcpid_ed25519_verify``).
+stdout: one JSON line per case, written and flushed before the next starts (a crash names
+its case by the count of lines): for ``parse`` the two statuses (end-aligned, start-aligned) of
 ``fcpid_image_parse`` and the two lengths ``fcpid_image_slot_length`` finds in the same
-bytes taken as a slot, for ``tick`` the controller's fields after each tick.
+bytes taken as a slot, for ``tick`` the controller's fields after each tick, for ``verify``
+the verdicts (1: valid) with the message against either guard page.
 """
 
 from __future__ import annotations
@@ -68,6 +70,8 @@ def _bind(lib: ctypes.CDLL) -> None:
     lib.fcpid_init.restype = None
     lib.fcpid_tick.argtypes = [p, i32, i32, i32, i64, i32]
     lib.fcpid_tick.restype = ctypes.c_int16
+    lib.fcpid_ed25519_verify.argtypes = [p, p, ctypes.c_size_t, p]
+    lib.fcpid_ed25519_verify.restype = i32
 
 
 def run(cases: list[dict[str, Any]], out: Any) -> None:
@@ -90,6 +94,10 @@ def run(cases: list[dict[str, Any]], out: Any) -> None:
             result: Any = [lib.fcpid_image_parse(place(data), len(data), image)
                            for place in places]
             result += [lib.fcpid_image_slot_length(place(data), len(data)) for place in places]
+        elif "verify" in case:
+            signature, message, key = (bytes.fromhex(part) for part in case["verify"])
+            result = [lib.fcpid_ed25519_verify(signature, place(message), len(message), key)
+                      for place in (buffer.at_end, buffer.at_start)]
         else:
             data = bytes.fromhex(case["tick"])
             status = lib.fcpid_image_parse(tick_buffer.at_end(data), len(data), image)
