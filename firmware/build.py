@@ -1,6 +1,6 @@
 """Build the C port with the ``ziglang`` package's C compiler, at first use, into a cache.
 
-Four builds, each cached under a key made of its compiler flags, the text of every source and
+Five builds, each cached under a key made of its compiler flags, the text of every source and
 header, and the Zig version, so a build runs once per change of any of them, whatever process
 asks first (a file lock serialises concurrent first uses):
 
@@ -8,6 +8,8 @@ asks first (a file lock serialises concurrent first uses):
 * ``host-ubsan``: the same with UndefinedBehaviorSanitizer, aborting on the first finding (the
   parser fuzz and extreme-tick test run it in a child process). Zig ships no AddressSanitizer
   runtime, so out-of-bounds reads are caught by guard pages instead (see ``firmware.fuzz``);
+* ``boot-host``: the bootloader (``src/fcpid_boot.c``) on the host test board
+  (``boards/host/``), as a shared library (``firmware.boot``);
 * ``plant``: the emulated axis's integration (``sim/fcpid_plant.c``) as a shared library, the
   co-simulation's fast plant (``firmware.plant``);
 * ``cortex-m4``: an ELF for a Cortex-M4 (``thumb-freestanding-eabihf``, ``-mcpu=cortex_m4``)
@@ -37,7 +39,13 @@ CORE_SOURCES = ("src/fcpid_tick.c", "src/fcpid_image.c")
 include/fcpid_format.h)."""
 CRYPTO_SOURCES = ("src/fcpid_sha2.c", "src/fcpid_ed25519.c")
 """What a drive's bootloader and security access compile (include/fcpid_crypto.h)."""
+BOOT_SOURCES = ("src/fcpid_boot.c",)
+"""The bootloader's decision and boot-record updates (include/fcpid_boot.h), on a board's
+flash (include/fcpid_board.h)."""
 HOST_SOURCES = (*CORE_SOURCES, *CRYPTO_SOURCES, "src/fcpid_host.c")
+BOOT_HOST_SOURCES = (*CORE_SOURCES, *CRYPTO_SOURCES, *BOOT_SOURCES,
+                     "boards/host/fcpid_board_host.c")
+"""The bootloader on the host test board (an array for flash, power cuts on demand)."""
 M4_SOURCES = (*HOST_SOURCES, "cortex_m4/fcpid_m4.c")
 PLANT_SOURCES = ("sim/fcpid_plant.c", "sim/fcpid_cosim.c")
 """The emulated axis's integration and the co-simulation's period around the tick (not drive
@@ -80,6 +88,8 @@ BUILDS = {
     "host-ubsan": Build("host-ubsan", HOST_SOURCES,
                         (*WARNINGS, "-O1", "-g", "-shared", "-fPIC", "-fsanitize=undefined",
                          "-fno-sanitize-recover=undefined"), _shared_suffix()),
+    "boot-host": Build("boot-host", BOOT_HOST_SOURCES,
+                       (*WARNINGS, "-O2", "-shared", "-fPIC"), _shared_suffix()),
     "plant": Build("plant", PLANT_SOURCES, (*WARNINGS, "-O2", "-shared", "-fPIC", *PLANT_FLOAT),
                    _shared_suffix()),
     "cortex-m4": Build("cortex-m4", M4_SOURCES, (

@@ -185,8 +185,20 @@ def read_boot_record(flash: Flash) -> tuple[BootRecord | None, int]:
     return best, where
 
 
+MAX_SEQUENCE = 0xFFFF_FFFF
+"""The boot record's sequence is a u32: a record there cannot be superseded."""
+
+
+class BootRecordExhaustedError(ValueError):
+    """The current boot record's sequence is at its maximum: no newer record can win."""
+
+
 def write_boot_record(flash: Flash, record: BootRecord) -> None:
-    """Write ``record`` atomically: into the sector not holding the current record."""
+    """Write ``record`` atomically: into the sector not holding the current record. A
+    sequence beyond the u32 (only a hostile flash gets there) is refused before anything is
+    erased."""
+    if record.sequence > MAX_SEQUENCE:
+        raise BootRecordExhaustedError("the boot record's sequence is exhausted")
     _, current = read_boot_record(flash)
     target = BOOT_SECTORS[1] if current == BOOT_SECTORS[0] else BOOT_SECTORS[0]
     flash.erase_sector(target)

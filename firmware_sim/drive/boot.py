@@ -39,6 +39,7 @@ from firmware_sim.flash import (
     SLOT_SECTORS,
     TRIAL,
     BootRecord,
+    BootRecordExhaustedError,
     Flash,
     image_digest,
     legacy_boot_record,
@@ -112,7 +113,15 @@ def bootable_image(flash: Flash, slot: int, record: BootRecord, identity: tuple[
 
 def boot(flash: Flash, identity: tuple[int, int], allow_lower_counter: bool = False
          ) -> BootResult:
-    """Decide and record what runs after this reset (``identity``: hardware id, axis id)."""
+    """Decide and record what runs after this reset (``identity``: hardware id, axis id).
+    A boot that must update a record whose sequence is exhausted boots nothing."""
+    try:
+        return _boot(flash, identity, allow_lower_counter)
+    except BootRecordExhaustedError as exc:
+        raise NoBootableImage(f"{exc}: nothing boots until the factory rewrites it") from None
+
+
+def _boot(flash: Flash, identity: tuple[int, int], allow_lower_counter: bool) -> BootResult:
     record, _ = read_boot_record(flash)
     if record is None:
         if legacy_boot_record(flash):
