@@ -1,6 +1,6 @@
 """Build the C port with the ``ziglang`` package's C compiler, at first use, into a cache.
 
-Five builds, each cached under a key made of its compiler flags, the text of every source and
+Six builds, each cached under a key made of its compiler flags, the text of every source and
 header, and the Zig version, so a build runs once per change of any of them, whatever process
 asks first (a file lock serialises concurrent first uses):
 
@@ -8,6 +8,8 @@ asks first (a file lock serialises concurrent first uses):
 * ``host-ubsan``: the same with UndefinedBehaviorSanitizer, aborting on the first finding (the
   parser fuzz and extreme-tick test run it in a child process). Zig ships no AddressSanitizer
   runtime, so out-of-bounds reads are caught by guard pages instead (see ``firmware.fuzz``);
+* ``stm32g4``: the drive for an STM32G474 (``boards/stm32g4/``, its linker script), the ELF
+  that goes on the part and that ``firmware.stm32g4`` runs on the emulated board;
 * ``boot-host``: the bootloader (``src/fcpid_boot.c``) on the host test board
   (``boards/host/``), as a shared library (``firmware.boot``);
 * ``plant``: the emulated axis's integration (``sim/fcpid_plant.c``) as a shared library, the
@@ -47,6 +49,14 @@ BOOT_HOST_SOURCES = (*CORE_SOURCES, *CRYPTO_SOURCES, *BOOT_SOURCES,
                      "boards/host/fcpid_board_host.c")
 """The bootloader on the host test board (an array for flash, power cuts on demand)."""
 M4_SOURCES = (*HOST_SOURCES, "cortex_m4/fcpid_m4.c")
+G4_DIR = FIRMWARE_DIR / "boards" / "stm32g4"
+G4_SOURCES = (*CORE_SOURCES, *CRYPTO_SOURCES, *BOOT_SOURCES,
+              "boards/stm32g4/fcpid_board_stm32g4.c", "boards/stm32g4/fcpid_stm32g4_main.c")
+"""The drive for the STM32G474: what goes on the part, and what the emulated board runs."""
+G4_KEPT_SYMBOLS = ("fcpid_g4_start", "fcpid_g4_boot", "fcpid_g4_boot_result", "fcpid_g4_image",
+                   "fcpid_sha256", "fcpid_hmac_sha256", "fcpid_ed25519_verify")
+"""The drive's entry points and its cryptography (the services that verify a download and
+answer security access call them; tests call them by symbol)."""
 PLANT_SOURCES = ("sim/fcpid_plant.c", "sim/fcpid_cosim.c")
 """The emulated axis's integration and the co-simulation's period around the tick (not drive
 firmware: the fast engine's emulator side)."""
@@ -60,8 +70,7 @@ WARNINGS = ("-std=c99", "-pedantic", "-Wall", "-Wextra", "-Wconversion", "-Wsign
 M4_KEPT_SYMBOLS = ("fcpid_m4_start", "fcpid_m4_boot", "fcpid_m4_axis", "fcpid_m4_image",
                    "fcpid_tick", "fcpid_reset", "fcpid_feedforward_q15",
                    "fcpid_controller_fields", "fcpid_controller_field_count",
-                   "fcpid_controller_size", "fcpid_sha256", "fcpid_hmac_sha256",
-                   "fcpid_ed25519_verify")
+                   "fcpid_controller_size")
 """Entry points and data the emulator reaches by symbol; kept by the section garbage
 collection that drops whatever else the program does not use."""
 
@@ -88,6 +97,12 @@ BUILDS = {
     "host-ubsan": Build("host-ubsan", HOST_SOURCES,
                         (*WARNINGS, "-O1", "-g", "-shared", "-fPIC", "-fsanitize=undefined",
                          "-fno-sanitize-recover=undefined"), _shared_suffix()),
+    "stm32g4": Build("stm32g4", G4_SOURCES, (
+        "-target", "thumb-freestanding-eabihf", "-mcpu=cortex_m4", *WARNINGS, "-O2",
+        "-ffreestanding", "-fno-unwind-tables", "-fno-asynchronous-unwind-tables",
+        "-ffunction-sections", "-fdata-sections", "-g0",
+        "-T", str(G4_DIR / "fcpid_stm32g4.ld"), "-Wl,-e,Reset_Handler", "-Wl,--gc-sections",
+        *(f"-Wl,-u,{s}" for s in G4_KEPT_SYMBOLS)), ".elf"),
     "boot-host": Build("boot-host", BOOT_HOST_SOURCES,
                        (*WARNINGS, "-O2", "-shared", "-fPIC"), _shared_suffix()),
     "plant": Build("plant", PLANT_SOURCES, (*WARNINGS, "-O2", "-shared", "-fPIC", *PLANT_FLOAT),
@@ -143,6 +158,8 @@ def _inputs(build: Build) -> list[Path]:
         files += sorted((FIRMWARE_DIR / "sim").glob("*.h"))
     if build.name == "cortex-m4":
         files.append(M4_DIR / "fcpid_m4.ld")
+    if build.name == "stm32g4":
+        files.append(G4_DIR / "fcpid_stm32g4.ld")
     return files
 
 

@@ -105,6 +105,51 @@ class MemoryFigures:
         return self.data_bytes + self.bss_bytes + self.stack_bytes
 
 
+class InstructionCounter:
+    """Counts the instructions a program issues in its ``.text``: a block hook adds up the
+    instructions of each executed translation block, disassembled once per block."""
+
+    def __init__(self, uc: Uc, info: ElfInfo) -> None:
+        self.instructions = 0
+        self._block_counts: dict[tuple[int, int], int] = {}
+        self._cs = Cs(CS_ARCH_ARM, CS_MODE_THUMB | CS_MODE_MCLASS)
+        text_start, text_size = info.sections[".text"]
+        uc.hook_add(UC_HOOK_BLOCK, self._on_block, begin=text_start,
+                    end=text_start + text_size - 1)
+
+    def _on_block(self, uc: Uc, address: int, size: int, _user: Any) -> None:
+        key = (address, size)
+        n = self._block_counts.get(key)
+        if n is None:
+            code = bytes(uc.mem_read(address, size))
+            n = self._block_counts[key] = sum(1 for _ in self._cs.disasm_lite(code, address))
+        self.instructions += n
+
+
+def call_function(uc: Uc, info: ElfInfo, halt: int, sp: int, function: str,
+                  args: tuple[int, ...], stack: bytes, max_instructions: int) -> int:
+    """Run ``function`` of the program as an interrupt handler would call it: up to four
+    int32 arguments in r0-r3, ``stack`` at ``sp`` for the rest, returning into ``halt``.
+    Returns r0 (unsigned 32-bit); a fault, or no return within ``max_instructions``, raises
+    EmulationError. A hook that stops the emulator on purpose (a power cut) leaves the PC
+    elsewhere: the caller that asked for the stop checks for it first."""
+    if stack:
+        uc.mem_write(sp, stack)
+    for reg, value in zip(_ARG_REGS, args, strict=False):
+        uc.reg_write(reg, value & 0xFFFFFFFF)
+    uc.reg_write(arm.UC_ARM_REG_SP, sp)
+    uc.reg_write(arm.UC_ARM_REG_LR, halt | 1)
+    try:
+        uc.emu_start(info.address(function) | 1, halt, count=max_instructions)
+    except UcError as exc:
+        pc = uc.reg_read(arm.UC_ARM_REG_PC)
+        raise EmulationError(f"{function} faulted at 0x{pc:08x}: {exc}") from None
+    if uc.reg_read(arm.UC_ARM_REG_PC) != halt:
+        raise EmulationError(f"{function} did not return within {max_instructions} "
+                             "instructions")
+    return uc.reg_read(arm.UC_ARM_REG_R0)
+
+
 class CortexM4:
     """One emulated Cortex-M4 running the program of ``elf`` (default: the cached build)."""
 
@@ -124,13 +169,7 @@ class CortexM4:
         uc.mem_map(self.ram_start, self.ram_size)
         for address, data in info.segments:
             uc.mem_write(address, data)
-        self.instructions = 0
-        self._block_counts: dict[tuple[int, int], int] = {}
-        self._cs = Cs(CS_ARCH_ARM, CS_MODE_THUMB | CS_MODE_MCLASS)
-        if count_instructions:
-            text_start, text_size = info.sections[".text"]
-            uc.hook_add(UC_HOOK_BLOCK, self._on_block, begin=text_start,
-                        end=text_start + text_size - 1)
+        self._counter = InstructionCounter(uc, info) if count_instructions else None
         self.call("fcpid_m4_start")
         self.call_sp = self.stack_top - ARGUMENT_AREA
         self._paint_from = (info.address("__bss_end") + 7) & ~7
@@ -142,37 +181,18 @@ class CortexM4:
         self.uc.mem_write(self._paint_from,
                           bytes([STACK_PAINT]) * (self.call_sp - self._paint_from))
 
-    def _on_block(self, uc: Uc, address: int, size: int, _user: Any) -> None:
-        key = (address, size)
-        n = self._block_counts.get(key)
-        if n is None:
-            code = bytes(uc.mem_read(address, size))
-            n = self._block_counts[key] = sum(1 for _ in self._cs.disasm_lite(code, address))
-        self.instructions += n
+    @property
+    def instructions(self) -> int:
+        """Instructions issued in the program's code so far (0 when not counting)."""
+        return self._counter.instructions if self._counter else 0
 
     def call(self, function: str, *args: int, stack: bytes = b"",
              max_instructions: int = RUN_TIMEOUT_INSTRUCTIONS) -> int:
         """Call ``function`` with up to four int32 register arguments and ``stack`` (the
         stack-passed ones); returns r0 (unsigned 32-bit). A call that has not returned after
         ``max_instructions`` raises EmulationError (a hang)."""
-        uc = self.uc
-        sp = self.stack_top - ARGUMENT_AREA
-        if stack:
-            uc.mem_write(sp, stack)
-        for reg, value in zip(_ARG_REGS, args, strict=False):
-            uc.reg_write(reg, value & 0xFFFFFFFF)
-        uc.reg_write(arm.UC_ARM_REG_SP, sp)
-        uc.reg_write(arm.UC_ARM_REG_LR, self.halt | 1)
-        try:
-            uc.emu_start(self.info.address(function) | 1, self.halt,
-                         count=max_instructions)
-        except UcError as exc:
-            pc = uc.reg_read(arm.UC_ARM_REG_PC)
-            raise EmulationError(f"{function} faulted at 0x{pc:08x}: {exc}") from None
-        if uc.reg_read(arm.UC_ARM_REG_PC) != self.halt:
-            raise EmulationError(f"{function} did not return within "
-                                 f"{max_instructions} instructions")
-        return uc.reg_read(arm.UC_ARM_REG_R0)
+        return call_function(self.uc, self.info, self.halt, self.stack_top - ARGUMENT_AREA,
+                             function, args, stack, max_instructions)
 
     def read(self, address: int, size: int) -> bytes:
         return bytes(self.uc.mem_read(address, size))

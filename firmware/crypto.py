@@ -1,13 +1,13 @@
 """The drive's C cryptography (``include/fcpid_crypto.h``) called from Python, on the host
-build (:func:`sha256`, :func:`hmac_sha256`, :func:`ed25519_verify`) and on the Cortex-M4 build
-(:class:`CortexM4Crypto`), so that tests hold both to ``hashlib``, ``hmac`` and
-``cryptography``, and the emulator can count what a verification costs the drive."""
+build (:func:`sha256`, :func:`hmac_sha256`, :func:`ed25519_verify`) and in the STM32G474
+drive build on the emulated board (:class:`CortexM4Crypto`), so that tests hold both to
+``hashlib``, ``hmac`` and ``cryptography``, and the emulator counts what a verification costs
+the drive."""
 
 from __future__ import annotations
 
 import ctypes
 
-from firmware.cortex_m4 import CortexM4
 from firmware.host import library
 
 SHA256_BYTES = 32
@@ -59,11 +59,15 @@ def ed25519_verify(signature: bytes, message: bytes, public_key: bytes) -> bool:
 
 
 class CortexM4Crypto:
-    """The same functions run by the Cortex-M4 build under the emulator; after each call
-    ``instructions`` and ``stack_bytes`` are what that call took."""
+    """The same functions run by the drive build's Cortex-M4 code on the emulated board
+    (a blank flash behind it); after each call ``instructions`` and ``stack_bytes`` are what
+    that call took."""
 
     def __init__(self) -> None:
-        self.cpu = CortexM4()
+        from firmware.stm32g4 import EmulatedG4Board  # needs the cortex-m4 extra (unicorn)
+        from firmware_sim.flash import Flash
+
+        self.cpu = EmulatedG4Board(Flash(None))
         self.cpu.uc.mem_map(SCRATCH_ADDRESS, SCRATCH_BYTES)
         self.instructions = 0
         self.stack_bytes = 0
@@ -71,7 +75,7 @@ class CortexM4Crypto:
     def sha256(self, data: bytes) -> bytes:
         out = SCRATCH_ADDRESS + ((len(data) + 7) & ~7)
         self._run("fcpid_sha256", [(SCRATCH_ADDRESS, data)], SCRATCH_ADDRESS, len(data), out)
-        return self.cpu.read(out, SHA256_BYTES)
+        return bytes(self.cpu.uc.mem_read(out, SHA256_BYTES))
 
     def hmac_sha256(self, key: bytes, message: bytes) -> bytes:
         key_at = SCRATCH_ADDRESS
@@ -79,7 +83,7 @@ class CortexM4Crypto:
         out = message_at + ((len(message) + 7) & ~7)
         self._run("fcpid_hmac_sha256", [(key_at, key), (message_at, message)], key_at, len(key),
                   message_at, len(message), stack=out.to_bytes(4, "little"))
-        return self.cpu.read(out, SHA256_BYTES)
+        return bytes(self.cpu.uc.mem_read(out, SHA256_BYTES))
 
     def ed25519_verify(self, signature: bytes, message: bytes, public_key: bytes) -> bool:
         signature_at = SCRATCH_ADDRESS
@@ -98,11 +102,13 @@ class CortexM4Crypto:
         if end + SHA256_BYTES > SCRATCH_ADDRESS + SCRATCH_BYTES:
             raise ValueError("arguments larger than the emulator's scratch region")
         for at, data in inputs:
-            self.cpu.write(at, data)
+            self.cpu.uc.mem_write(at, data)
         self.cpu.paint_stack()
         before = self.cpu.instructions
         status = self.cpu.call(function, *args, stack=stack,
                                max_instructions=VERIFY_MAX_INSTRUCTIONS)
+        if status is None:
+            raise RuntimeError(f"{function} stopped: the emulated board lost power")
         self.instructions = self.cpu.instructions - before
         self.stack_bytes = self.cpu.stack_bytes()
         return status

@@ -50,13 +50,17 @@ class Images(list):
         return f"<{len(self)} images>"
 
 
-@pytest.fixture(scope="module")
-def images(reference_params: ControllerParams) -> Images:
+def boot_images(reference_params: ControllerParams) -> Images:
     """Stored images: the drive's (counters 1-4, signed and not), another axis's, another
     hardware's."""
     ours = [_variant(reference_params, 6.0 + c / 2, c).to_bytes() for c in range(1, 5)]
     return Images([*ours, signed(ours[2]), _variant(reference_params, 6.2, 3, axis=1).to_bytes(),
                    _variant(reference_params, 6.3, 3, hardware=2).to_bytes()])
+
+
+@pytest.fixture(scope="module")
+def images(reference_params: ControllerParams) -> Images:
+    return boot_images(reference_params)
 
 
 def _flash(data: bytes) -> Flash:

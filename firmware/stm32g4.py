@@ -1,0 +1,208 @@
+"""The emulated board: the STM32G474 drive build (``boards/stm32g4/``) under unicorn, with the
+part's flash controller modelled register by register (RM0440 section 3.7) in front of a
+``firmware_sim.flash.Flash`` — the same flash, and flash file, the Python drive uses. The
+binary that runs here is the one that goes on the part.
+
+The model: FLASH_KEYR unlocks FLASH_CR with the two keys (a wrong key locks it until reset);
+with PER set, setting STRT erases the page PNB; with PG set, two word writes to an aligned
+double word of the drive region program it (the bits can only be cleared). A write anywhere
+else, programming while locked or a page outside the region sets an error flag in FLASH_SR,
+as the part does (WRPERR, PGAERR), and changes nothing. Operations finish at once: BSY is
+never seen set. A power cut (``Flash.power_cut_after``) stops the CPU at the byte where it
+happens: the emulator stops there, and nothing after it runs.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from typing import Any
+
+from unicorn import UC_ARCH_ARM, UC_MODE_MCLASS, UC_MODE_THUMB, Uc
+from unicorn import arm_const as arm
+
+from firmware.boot import BOOT_STATUS, SLOT_REFUSALS
+from firmware.build import artefact
+from firmware.cortex_m4 import (
+    ARGUMENT_AREA,
+    STACK_PAINT,
+    ElfInfo,
+    EmulationError,
+    InstructionCounter,
+    call_function,
+)
+from firmware_sim.flash import FLASH_SIZE, SECTOR_SIZE, WRITE_UNIT, Flash, PowerLoss
+
+FLASH_REGISTERS = 0x4002_2000
+FLASH_KEYR, FLASH_SR, FLASH_CR = 0x08, 0x10, 0x14
+FLASH_KEYS = (0x4567_0123, 0xCDEF_89AB)
+SR_EOP, SR_WRPERR, SR_PGAERR, SR_PGSERR = 1 << 0, 1 << 4, 1 << 5, 1 << 7
+CR_PG, CR_PER, CR_STRT, CR_LOCK = 1 << 0, 1 << 1, 1 << 16, 1 << 31
+CR_PNB_SHIFT, CR_PNB_MASK = 3, 0x7F << 3
+FLASH_BASE = 0x0800_0000
+PAGE_SIZE = 4096
+BOOT_MAX_INSTRUCTIONS = 20_000_000
+"""A boot (two slot hashes, a parse, record writes) that has not returned by then hangs."""
+
+
+class FlashController:
+    """The FLASH peripheral's registers and the drive region behind them."""
+
+    def __init__(self, flash: Flash, region: int) -> None:
+        self.flash = flash
+        self.region = region
+        self.first_page = (region - FLASH_BASE) // PAGE_SIZE
+        self.cr = CR_LOCK
+        self.sr = 0
+        self._keys_seen = 0
+        self._locked_until_reset = False
+        self._pending: dict[int, int] = {}
+        self.power_lost = False
+
+    # -- registers --
+    def read_register(self, uc: Uc, offset: int, size: int, _user: Any) -> int:
+        return {FLASH_SR: self.sr, FLASH_CR: self.cr}.get(offset, 0)
+
+    def write_register(self, uc: Uc, offset: int, size: int, value: int, _user: Any) -> None:
+        if offset == FLASH_KEYR:
+            self._unlock_step(value)
+        elif offset == FLASH_SR:
+            self.sr &= ~value  # write 1 to clear
+        elif offset == FLASH_CR:
+            self._write_cr(uc, value)
+
+    def _unlock_step(self, value: int) -> None:
+        if not self.cr & CR_LOCK or self._locked_until_reset:
+            return
+        if value != FLASH_KEYS[self._keys_seen]:
+            self._locked_until_reset = True  # a wrong key, or keys out of order (RM0440)
+            return
+        self._keys_seen += 1
+        if self._keys_seen == len(FLASH_KEYS):
+            self.cr &= ~CR_LOCK
+            self._keys_seen = 0
+
+    def _write_cr(self, uc: Uc, value: int) -> None:
+        if self.cr & CR_LOCK:
+            return
+        self.cr = value & ~CR_STRT
+        if value & CR_STRT and value & CR_PER:
+            page = ((value & CR_PNB_MASK) >> CR_PNB_SHIFT) - self.first_page
+            if not 0 <= page < FLASH_SIZE // SECTOR_SIZE:
+                self.sr |= SR_WRPERR  # the program's own pages are write-protected here
+                return
+            self._do(uc, lambda: self.flash.erase_sector(page))
+        if not value & CR_PG:
+            self._pending.clear()
+
+    # -- the drive region --
+    def read_region(self, uc: Uc, offset: int, size: int, _user: Any) -> int:
+        return int.from_bytes(self.flash.data[offset:offset + size], "little")
+
+    def write_region(self, uc: Uc, offset: int, size: int, value: int, _user: Any) -> None:
+        if self.cr & CR_LOCK:
+            self.sr |= SR_WRPERR
+            return
+        if not self.cr & CR_PG:
+            self.sr |= SR_PGSERR
+            return
+        unit = offset - offset % WRITE_UNIT
+        if size != 4 or offset % 4 or (offset != unit and unit not in self._pending):
+            self.sr |= SR_PGAERR  # a double word is two aligned words, the first first
+            self._pending.clear()
+            return
+        if offset == unit:
+            self._pending = {unit: value}
+            return
+        data = self._pending.pop(unit).to_bytes(4, "little") + value.to_bytes(4, "little")
+        self._do(uc, lambda: self.flash.program(unit, data))
+
+    def _do(self, uc: Uc, operation: Any) -> None:
+        try:
+            operation()
+            self.sr |= SR_EOP
+        except PowerLoss:
+            self.power_lost = True
+            uc.emu_stop()
+
+
+@dataclass(frozen=True)
+class G4BootResult:
+    status: str
+    """As firmware.boot.CBootResult's."""
+    slot: int
+    trial: bool
+    refusals: tuple[str | None, str | None]
+    instructions: int
+    """What the boot took on the part's core."""
+
+
+class EmulatedG4Board:
+    """The STM32G474 drive build on the emulated part, its drive region on ``flash``."""
+
+    def __init__(self, flash: Flash, count_instructions: bool = True) -> None:
+        self.info = info = ElfInfo.read(artefact("stm32g4"))
+        self.region = info.address("__drive_flash")
+        if info.address("__drive_flash_size") != FLASH_SIZE:
+            raise EmulationError("the linker script's drive region is not the flash layout's")
+        self.stack_top = info.address("__stack_top")
+        self.halt = info.address("fcpid_g4_halt")
+        uc = self.uc = Uc(UC_ARCH_ARM, UC_MODE_THUMB | UC_MODE_MCLASS)
+        uc.ctl_set_cpu_model(arm.UC_CPU_ARM_CORTEX_M4)
+        uc.mem_map(info.address("__flash_start"), info.address("__flash_size"))
+        uc.mem_map(info.address("__ram_start"), info.address("__ram_size"))
+        for address, data in info.segments:
+            uc.mem_write(address, data)
+        self.controller = FlashController(flash, self.region)
+        c = self.controller
+        uc.mmio_map(self.region, FLASH_SIZE, c.read_region, None, c.write_region, None)
+        uc.mmio_map(FLASH_REGISTERS, 0x400, c.read_register, None, c.write_register, None)
+        self._counter = InstructionCounter(uc, info) if count_instructions else None
+        self._call_sp = self.stack_top - ARGUMENT_AREA
+        self.call("fcpid_g4_start")
+        self._paint_from = (info.address("__bss_end") + 7) & ~7
+        self.paint_stack()
+
+    def paint_stack(self) -> None:
+        """Fill the free stack with the paint byte: :meth:`stack_bytes` measures from here."""
+        self.uc.mem_write(self._paint_from,
+                          bytes([STACK_PAINT]) * (self._call_sp - self._paint_from))
+
+    def stack_bytes(self) -> int:
+        """The deepest stack the calls since the last painting have used."""
+        painted = bytes(self.uc.mem_read(self._paint_from, self._call_sp - self._paint_from))
+        return len(painted.lstrip(bytes([STACK_PAINT])))  # the paint left below the deepest
+
+    @property
+    def instructions(self) -> int:
+        return self._counter.instructions if self._counter else 0
+
+    def call(self, function: str, *args: int, stack: bytes = b"",
+             max_instructions: int = BOOT_MAX_INSTRUCTIONS) -> int | None:
+        """Run ``function`` (arguments as :func:`firmware.cortex_m4.call_function` takes
+        them); None when the power was cut during it (the CPU stopped)."""
+        try:
+            return call_function(self.uc, self.info, self.halt, self._call_sp, function, args,
+                                 stack, max_instructions)
+        except EmulationError:
+            if self.controller.power_lost:
+                return None
+            raise
+
+    def boot(self, identity: tuple[int, int]) -> G4BootResult | None:
+        """The bootloader's decision after a reset; None when the power was cut in it."""
+        before = self.instructions
+        status = self.call("fcpid_g4_boot", *identity)
+        if status is None:
+            return None
+        raw = bytes(self.uc.mem_read(self.info.address("fcpid_g4_boot_result"), 16))
+        refusals = struct.unpack_from("<ii", raw, 8)
+        return G4BootResult(BOOT_STATUS[status], raw[4], bool(raw[5]),
+                            (SLOT_REFUSALS[refusals[0]], SLOT_REFUSALS[refusals[1]]),
+                            self.instructions - before)
+
+    def sizes(self) -> dict[str, int]:
+        """Flash and RAM of the build, in bytes."""
+        size = self.info.size
+        return {"flash": size(".isr_vector") + size(".text") + size(".rodata") + size(".data"),
+                "ram_static": size(".data") + size(".bss")}
