@@ -135,6 +135,51 @@ static void sha512_block(uint64_t state[8], const uint8_t block[FCPID_SHA512_BLO
     state[4] += e; state[5] += f; state[6] += g; state[7] += h;
 }
 
+/* The streaming shared by both hashes: a block buffer compressed each time it fills, and
+ * FIPS 180-4's padding (0x80, zeros, the length in bits big-endian at the block's end; the
+ * length field is length_field bytes, of which only the last 8 are ever non-zero here). */
+typedef void (*compress_t)(void *state, const uint8_t *block);
+
+static void sha256_compress(void *state, const uint8_t *block)
+{
+    sha256_block((uint32_t *)state, block);
+}
+
+static void sha512_compress(void *state, const uint8_t *block)
+{
+    sha512_block((uint64_t *)state, block);
+}
+
+static void absorb(void *state, compress_t compress, uint8_t *block, uint32_t block_bytes,
+                   uint32_t *fill, const uint8_t *data, size_t length)
+{
+    for (size_t i = 0; i < length; i++) {
+        block[(*fill)++] = data[i];
+        if (*fill == block_bytes) {
+            compress(state, block);
+            *fill = 0;
+        }
+    }
+}
+
+static void pad(void *state, compress_t compress, uint8_t *block, uint32_t block_bytes,
+                uint32_t fill, uint32_t length_field, uint64_t length_bytes)
+{
+    block[fill++] = 0x80u;
+    if (fill > block_bytes - length_field) {
+        while (fill < block_bytes) {
+            block[fill++] = 0;
+        }
+        compress(state, block);
+        fill = 0;
+    }
+    while (fill < block_bytes - 8u) {
+        block[fill++] = 0;
+    }
+    store_be64(block + block_bytes - 8u, length_bytes * 8u);
+    compress(state, block);
+}
+
 void fcpid_sha256_init(fcpid_sha256_t *h)
 {
     for (unsigned i = 0; i < 8u; i++) {
@@ -147,31 +192,14 @@ void fcpid_sha256_init(fcpid_sha256_t *h)
 void fcpid_sha256_update(fcpid_sha256_t *h, const uint8_t *data, size_t length)
 {
     h->length_bytes += length;
-    for (size_t i = 0; i < length; i++) {
-        h->block[h->block_fill++] = data[i];
-        if (h->block_fill == FCPID_SHA256_BLOCK_BYTES) {
-            sha256_block(h->state, h->block);
-            h->block_fill = 0;
-        }
-    }
+    absorb(h->state, sha256_compress, h->block, FCPID_SHA256_BLOCK_BYTES, &h->block_fill,
+           data, length);
 }
 
 void fcpid_sha256_final(fcpid_sha256_t *h, uint8_t digest[FCPID_SHA256_BYTES])
 {
-    uint64_t bits = h->length_bytes * 8u;
-    h->block[h->block_fill++] = 0x80u;
-    if (h->block_fill > FCPID_SHA256_BLOCK_BYTES - 8u) {
-        while (h->block_fill < FCPID_SHA256_BLOCK_BYTES) {
-            h->block[h->block_fill++] = 0;
-        }
-        sha256_block(h->state, h->block);
-        h->block_fill = 0;
-    }
-    while (h->block_fill < FCPID_SHA256_BLOCK_BYTES - 8u) {
-        h->block[h->block_fill++] = 0;
-    }
-    store_be64(h->block + FCPID_SHA256_BLOCK_BYTES - 8u, bits);
-    sha256_block(h->state, h->block);
+    pad(h->state, sha256_compress, h->block, FCPID_SHA256_BLOCK_BYTES, h->block_fill, 8u,
+        h->length_bytes);
     for (unsigned i = 0; i < 8u; i++) {
         digest[4u * i] = (uint8_t)(h->state[i] >> 24);
         digest[4u * i + 1u] = (uint8_t)(h->state[i] >> 16);
@@ -200,32 +228,14 @@ void fcpid_sha512_init(fcpid_sha512_t *h)
 void fcpid_sha512_update(fcpid_sha512_t *h, const uint8_t *data, size_t length)
 {
     h->length_bytes += length;
-    for (size_t i = 0; i < length; i++) {
-        h->block[h->block_fill++] = data[i];
-        if (h->block_fill == FCPID_SHA512_BLOCK_BYTES) {
-            sha512_block(h->state, h->block);
-            h->block_fill = 0;
-        }
-    }
+    absorb(h->state, sha512_compress, h->block, FCPID_SHA512_BLOCK_BYTES, &h->block_fill,
+           data, length);
 }
 
 void fcpid_sha512_final(fcpid_sha512_t *h, uint8_t digest[FCPID_SHA512_BYTES])
 {
-    /* The 128-bit length field: its high half is zero for any message a drive hashes. */
-    uint64_t bits = h->length_bytes * 8u;
-    h->block[h->block_fill++] = 0x80u;
-    if (h->block_fill > FCPID_SHA512_BLOCK_BYTES - 16u) {
-        while (h->block_fill < FCPID_SHA512_BLOCK_BYTES) {
-            h->block[h->block_fill++] = 0;
-        }
-        sha512_block(h->state, h->block);
-        h->block_fill = 0;
-    }
-    while (h->block_fill < FCPID_SHA512_BLOCK_BYTES - 8u) {
-        h->block[h->block_fill++] = 0;
-    }
-    store_be64(h->block + FCPID_SHA512_BLOCK_BYTES - 8u, bits);
-    sha512_block(h->state, h->block);
+    pad(h->state, sha512_compress, h->block, FCPID_SHA512_BLOCK_BYTES, h->block_fill, 16u,
+        h->length_bytes);
     for (unsigned i = 0; i < 8u; i++) {
         store_be64(digest + 8u * i, h->state[i]);
     }
