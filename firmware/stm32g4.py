@@ -5,10 +5,14 @@ binary that runs here is the one that goes on the part.
 
 The model: FLASH_KEYR unlocks FLASH_CR with the two keys (a wrong key locks it until reset);
 with PER set, setting STRT erases the page PNB; with PG set, two word writes to an aligned
-double word of the drive region program it (the bits can only be cleared). A write anywhere
-else, programming while locked or a page outside the region sets an error flag in FLASH_SR,
-as the part does (WRPERR, PGAERR), and changes nothing. Operations finish at once: BSY is
-never seen set. A power cut (``Flash.power_cut_after``) stops the CPU at the byte where it
+double word of the drive region program it, if it is erased (or the data is zero). A
+write while locked or without PG, of another size, out of order, to a programmed double
+word, or a page outside the region sets the part's flag in FLASH_SR (WRPERR, PGSERR,
+SIZERR, PGAERR, PROGERR) and changes nothing; EOP only with EOPIE. FLASH_OPTR reads as
+provisioned (single bank) unless given. Not modelled: BSY is never seen set (operations
+finish at once), no ECC (a double word half-programmed by a power cut reads back as its
+bits; the part may raise an uncorrectable-ECC NMI there: docs/firmware.md), no caches.
+A power cut (``Flash.power_cut_after``) stops the CPU at the byte where it
 happens: the emulator stops there, and nothing after it runs.
 """
 
@@ -34,10 +38,14 @@ from firmware.cortex_m4 import (
 from firmware_sim.flash import FLASH_SIZE, SECTOR_SIZE, WRITE_UNIT, Flash, PowerLoss
 
 FLASH_REGISTERS = 0x4002_2000
-FLASH_KEYR, FLASH_SR, FLASH_CR = 0x08, 0x10, 0x14
+FLASH_KEYR, FLASH_SR, FLASH_CR, FLASH_OPTR = 0x08, 0x10, 0x14, 0x20
 FLASH_KEYS = (0x4567_0123, 0xCDEF_89AB)
-SR_EOP, SR_WRPERR, SR_PGAERR, SR_PGSERR = 1 << 0, 1 << 4, 1 << 5, 1 << 7
-CR_PG, CR_PER, CR_STRT, CR_LOCK = 1 << 0, 1 << 1, 1 << 16, 1 << 31
+SR_EOP, SR_PROGERR, SR_WRPERR, SR_PGAERR, SR_SIZERR, SR_PGSERR = (1 << 0, 1 << 3, 1 << 4,
+                                                                  1 << 5, 1 << 6, 1 << 7)
+CR_PG, CR_PER, CR_STRT, CR_EOPIE, CR_LOCK = 1 << 0, 1 << 1, 1 << 16, 1 << 24, 1 << 31
+OPTR_DBANK = 1 << 22
+OPTR_SINGLE_BANK = 0xFFAF_F8AA
+"""FLASH_OPTR as the drive's provisioning leaves it: ST's factory value with DBANK cleared."""
 CR_PNB_SHIFT, CR_PNB_MASK = 3, 0x7F << 3
 FLASH_BASE = 0x0800_0000
 PAGE_SIZE = 4096
@@ -48,9 +56,10 @@ BOOT_MAX_INSTRUCTIONS = 20_000_000
 class FlashController:
     """The FLASH peripheral's registers and the drive region behind them."""
 
-    def __init__(self, flash: Flash, region: int) -> None:
+    def __init__(self, flash: Flash, region: int, optr: int = OPTR_SINGLE_BANK) -> None:
         self.flash = flash
         self.region = region
+        self.optr = optr
         self.first_page = (region - FLASH_BASE) // PAGE_SIZE
         self.cr = CR_LOCK
         self.sr = 0
@@ -61,7 +70,7 @@ class FlashController:
 
     # -- registers --
     def read_register(self, uc: Uc, offset: int, size: int, _user: Any) -> int:
-        return {FLASH_SR: self.sr, FLASH_CR: self.cr}.get(offset, 0)
+        return {FLASH_SR: self.sr, FLASH_CR: self.cr, FLASH_OPTR: self.optr}.get(offset, 0)
 
     def write_register(self, uc: Uc, offset: int, size: int, value: int, _user: Any) -> None:
         if offset == FLASH_KEYR:
@@ -107,7 +116,11 @@ class FlashController:
             self.sr |= SR_PGSERR
             return
         unit = offset - offset % WRITE_UNIT
-        if size != 4 or offset % 4 or (offset != unit and unit not in self._pending):
+        if size != 4:
+            self.sr |= SR_SIZERR
+            self._pending.clear()
+            return
+        if offset % 4 or (offset != unit and unit not in self._pending):
             self.sr |= SR_PGAERR  # a double word is two aligned words, the first first
             self._pending.clear()
             return
@@ -115,12 +128,17 @@ class FlashController:
             self._pending = {unit: value}
             return
         data = self._pending.pop(unit).to_bytes(4, "little") + value.to_bytes(4, "little")
+        erased = self.flash.data[unit:unit + WRITE_UNIT] == b"\xff" * WRITE_UNIT
+        if not erased and data != bytes(WRITE_UNIT):
+            self.sr |= SR_PROGERR  # the part programs only an erased double word (or zeros)
+            return
         self._do(uc, lambda: self.flash.program(unit, data))
 
     def _do(self, uc: Uc, operation: Any) -> None:
         try:
             operation()
-            self.sr |= SR_EOP
+            if self.cr & CR_EOPIE:
+                self.sr |= SR_EOP
         except PowerLoss:
             self.power_lost = True
             uc.emu_stop()
@@ -140,7 +158,8 @@ class G4BootResult:
 class EmulatedG4Board:
     """The STM32G474 drive build on the emulated part, its drive region on ``flash``."""
 
-    def __init__(self, flash: Flash, count_instructions: bool = True) -> None:
+    def __init__(self, flash: Flash, count_instructions: bool = True,
+                 optr: int = OPTR_SINGLE_BANK) -> None:
         self.info = info = ElfInfo.read(artefact("stm32g4"))
         self.region = info.address("__drive_flash")
         if info.address("__drive_flash_size") != FLASH_SIZE:
@@ -153,7 +172,7 @@ class EmulatedG4Board:
         uc.mem_map(info.address("__ram_start"), info.address("__ram_size"))
         for address, data in info.segments:
             uc.mem_write(address, data)
-        self.controller = FlashController(flash, self.region)
+        self.controller = FlashController(flash, self.region, optr)
         c = self.controller
         uc.mmio_map(self.region, FLASH_SIZE, c.read_region, None, c.write_region, None)
         uc.mmio_map(FLASH_REGISTERS, 0x400, c.read_register, None, c.write_register, None)

@@ -280,8 +280,9 @@ int32_t fcpid_boot_forget_slot(uint8_t slot, uint8_t running_slot)
 int32_t fcpid_boot_erase_slot(uint8_t slot, uint8_t running_slot)
 {
     uint32_t first = SLOT_BASE[slot & 1u] / FCPID_FLASH_SECTOR_SIZE;
-    if (fcpid_boot_forget_slot(slot, running_slot) != FCPID_BOOT_OK) {
-        return FCPID_BOOT_FLASH_FAILED;
+    int32_t forgotten = fcpid_boot_forget_slot(slot, running_slot);
+    if (forgotten != FCPID_BOOT_OK) {
+        return forgotten;
     }
     for (uint32_t sector = first; sector < first + FCPID_SLOT_SECTORS; sector++) {
         if (fcpid_board_flash_erase(sector) != FCPID_BOARD_OK) {

@@ -2,8 +2,9 @@
 drive's boot (firmware_sim/drive/boot.py): on the same flash, over every sequence of factory
 installs, downloads, trials, confirmations, erasures, reboots and damage hypothesis finds, it
 decides the same slot, refuses for the same reasons and leaves the same flash byte for byte,
-and a power cut at any byte of its own writes or of a download leaves what the Python drive's
-cut leaves, from which it boots only verified bytes."""
+and a power cut at any of the points sampled over its own writes (40 per write) or over a
+download (30) leaves what the Python drive's cut leaves, from which it boots only verified
+bytes."""
 
 from __future__ import annotations
 

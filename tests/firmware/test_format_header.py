@@ -4,13 +4,31 @@ from __future__ import annotations
 
 import re
 
+from firmware_sim import flash
 from protocol import image as fmt
-from tools.gen_firmware_header import HEADER_PATH, header_text, struct_fields
+from tools.gen_firmware_header import (
+    HEADER_PATH,
+    LAYOUT_PATH,
+    header_text,
+    layout_text,
+    struct_fields,
+)
 
 
 def test_committed_header_is_what_the_generator_writes() -> None:
     assert HEADER_PATH.read_text(encoding="utf-8") == header_text(), (
         "firmware/include/fcpid_format.h is stale: run python tools/gen_firmware_header.py")
+
+
+def test_committed_flash_layout_is_what_the_generator_writes() -> None:
+    assert LAYOUT_PATH.read_text(encoding="utf-8") == layout_text(), (
+        "firmware/include/fcpid_flash_layout.h is stale: run python tools/gen_firmware_header.py")
+    m = _macros(layout_text())
+    assert m["FCPID_FLASH_SECTOR_SIZE"].startswith(f"{flash.SECTOR_SIZE}u")
+    assert m["FCPID_BOOT_RECORD_SIZE"] == f"{flash.BootRecordStruct.size}u"
+    assert m["FCPID_BOOT_RECORD_OFF_CRC32"] == f"{flash.BootRecordStruct.size - 4}u"
+    assert m["FCPID_PROVISIONING_OFF_CRC32"] == f"{flash.ProvisioningStruct.size - 4}u"
+    assert m["FCPID_SLOT_B_BASE"] == f"{flash.SLOT_BASE[1]}u"
 
 
 def _macros(text: str) -> dict[str, str]:

@@ -7,7 +7,15 @@ from __future__ import annotations
 
 import pytest
 
-from firmware.stm32g4 import CR_LOCK, SR_WRPERR, EmulatedG4Board
+from firmware.stm32g4 import (
+    CR_LOCK,
+    CR_PG,
+    OPTR_DBANK,
+    OPTR_SINGLE_BANK,
+    SR_PROGERR,
+    SR_WRPERR,
+    EmulatedG4Board,
+)
 from firmware_sim.drive import boot as pyboot
 from firmware_sim.flash import SLOT_BASE, Flash, PowerLoss, image_digest, slot_bytes
 from host.params import ControllerParams
@@ -24,6 +32,7 @@ from tests.firmware.test_boot import (
 )
 
 G4_RAM_BYTES = 96 * 1024
+SR_OPTVERR = 1 << 15
 G4_PROGRAM_FLASH_BYTES = 468 * 1024
 
 
@@ -103,18 +112,56 @@ def test_a_power_cut_stops_the_board_where_the_python_drive_stops(images: Images
 
 
 def test_the_flash_controller_refuses_what_the_part_refuses(images: Images) -> None:
-    flash = _flash(_states(images)[1])
+    trial = _states(images)[2]  # its boot must write a record
+    flash = _flash(trial)
     board = EmulatedG4Board(flash)
-    before = bytes(flash.data)
     controller = board.controller
     assert controller.cr & CR_LOCK
     controller.write_region(board.uc, SLOT_BASE[0], 4, 0, None)  # locked: refused
-    assert controller.sr & SR_WRPERR and bytes(flash.data) == before
+    assert controller.sr & SR_WRPERR and bytes(flash.data) == trial
     controller.write_register(board.uc, 0x08, 4, 0x1234_5678, None)  # a wrong key
     controller.write_register(board.uc, 0x08, 4, 0x4567_0123, None)
     controller.write_register(board.uc, 0x08, 4, 0xCDEF_89AB, None)
     assert controller.cr & CR_LOCK  # stays locked until reset
-    assert board.boot(IDENTITY) is not None  # the boot then fails to write, never hangs
+    result = board.boot(IDENTITY)
+    assert result is not None and result.status == "flash failed"  # refused, never a hang
+    assert bytes(flash.data) == trial
+
+
+def test_a_programmed_double_word_is_not_programmed_again(images: Images) -> None:
+    flash = _flash(_states(images)[1])
+    board = EmulatedG4Board(flash)
+    controller = board.controller
+    for key in (0x4567_0123, 0xCDEF_89AB):
+        controller.write_register(board.uc, 0x08, 4, key, None)
+    controller.write_register(board.uc, 0x14, 4, CR_PG, None)
+    before = bytes(flash.data)
+    controller.write_region(board.uc, SLOT_BASE[0], 4, 0x0F0F_0F0F, None)  # the header's
+    controller.write_region(board.uc, SLOT_BASE[0] + 4, 4, 0x0F0F_0F0F, None)
+    assert controller.sr & SR_PROGERR and bytes(flash.data) == before
+
+
+def test_a_part_left_in_dual_bank_mode_has_its_writes_refused(images: Images) -> None:
+    trial = _states(images)[2]
+    flash = _flash(trial)
+    result = EmulatedG4Board(flash, optr=OPTR_SINGLE_BANK | OPTR_DBANK).boot(IDENTITY)
+    assert result is not None and result.status == "flash failed"
+    assert bytes(flash.data) == trial  # no page of another bank layout erased
+    confirmed = _states(images)[1]  # a boot that needs no write still boots
+    result = EmulatedG4Board(_flash(confirmed), optr=OPTR_SINGLE_BANK | OPTR_DBANK).boot(
+        IDENTITY)
+    assert result is not None and result.status == "ok"
+
+
+def test_a_flag_left_from_before_does_not_fail_the_next_operation(images: Images) -> None:
+    trial = _states(images)[2]
+    expected, python_flash = python_boot(trial, False)
+    flash = _flash(trial)
+    board = EmulatedG4Board(flash)
+    board.controller.sr |= SR_OPTVERR  # as some parts leave it at power-on
+    result = board.boot(IDENTITY)
+    assert result is not None and ("ok", result.slot, result.trial) == expected
+    assert bytes(flash.data) == python_flash
 
 
 def test_the_build_fits_the_part_and_states_its_costs(images: Images) -> None:

@@ -1,7 +1,9 @@
 /* fcpid_board_stm32g4.c: the board layer (fcpid_board.h) for an STM32G474, written against
  * the registers of its reference manual (RM0440, section 3.7: embedded flash memory), in
  * single-bank mode (DBANK = 0: 4 KiB pages, one FCPID_FLASH_SECTOR_SIZE sector each) with
- * 64-bit (double-word) programming, FCPID_FLASH_WRITE_UNIT. The emulated board of the tests
+ * 64-bit (double-word) programming, FCPID_FLASH_WRITE_UNIT. ST ships the part with DBANK = 1;
+ * the option bit is cleared once when the bootloader is put on (docs/firmware.md), and a
+ * part still in dual-bank mode has every erase and program refused here. The emulated board of the tests
  * (firmware/stm32g4.py) models these registers, so this file runs there as on the part. */
 #include "fcpid_board.h"
 #include "fcpid_flash_layout.h"
@@ -10,6 +12,7 @@
 #define FLASH_KEYR (*(volatile uint32_t *)(FLASH_REGISTERS + 0x08u))
 #define FLASH_SR (*(volatile uint32_t *)(FLASH_REGISTERS + 0x10u))
 #define FLASH_CR (*(volatile uint32_t *)(FLASH_REGISTERS + 0x14u))
+#define FLASH_OPTR (*(volatile uint32_t *)(FLASH_REGISTERS + 0x20u))
 
 #define FLASH_KEY1 0x45670123u
 #define FLASH_KEY2 0xCDEF89ABu
@@ -23,6 +26,7 @@
 #define FLASH_CR_PNB_MASK (0x7Fu << FLASH_CR_PNB_SHIFT)
 #define FLASH_CR_STRT (1u << 16)
 #define FLASH_CR_LOCK (1u << 31)
+#define FLASH_OPTR_DBANK (1u << 22) /* 1: dual bank, 2 KiB pages (ST's factory setting) */
 #define FLASH_PAGE_SIZE 4096u
 #define FLASH_BASE 0x08000000u
 
@@ -44,7 +48,7 @@ static void flash_unlock(void)
 
 static void flash_lock(void) { FLASH_CR |= FLASH_CR_LOCK; }
 
-/* Wait until the controller is idle; clear and report what the last operation left. */
+/* Wait until the controller is idle; clear and report what the operation left. */
 static int32_t flash_wait(void)
 {
     uint32_t status;
@@ -58,6 +62,19 @@ static int32_t flash_wait(void)
     return (status & FLASH_SR_ERRORS) != 0u ? FCPID_BOARD_FLASH_ERROR : FCPID_BOARD_OK;
 }
 
+/* Before an operation: unlocked, idle, and no flag left from before (a flag a reset or an
+ * earlier operation left, such as OPTVERR at power-on, is not this operation's failure).
+ * Refused on a part in dual-bank mode, whose pages are not the layout's sectors. */
+static int32_t flash_prepare(void)
+{
+    if (FLASH_OPTR & FLASH_OPTR_DBANK) {
+        return FCPID_BOARD_FLASH_ERROR;
+    }
+    flash_unlock();
+    (void)flash_wait();
+    return FCPID_BOARD_OK;
+}
+
 static uint32_t region_page(void)
 {
     return ((uint32_t)(uintptr_t)__drive_flash - FLASH_BASE) / FLASH_PAGE_SIZE;
@@ -69,8 +86,7 @@ int32_t fcpid_board_flash_erase(uint32_t sector)
     if (sector >= FCPID_FLASH_SIZE / FCPID_FLASH_SECTOR_SIZE) {
         return FCPID_BOARD_FLASH_ERROR;
     }
-    flash_unlock();
-    status = flash_wait();
+    status = flash_prepare();
     if (status == FCPID_BOARD_OK) {
         FLASH_CR = (FLASH_CR & ~(FLASH_CR_PNB_MASK | FLASH_CR_PG)) | FLASH_CR_PER
                    | ((region_page() + sector) << FLASH_CR_PNB_SHIFT);
@@ -101,8 +117,10 @@ int32_t fcpid_board_flash_program(uint32_t offset, const uint8_t *data, uint32_t
         || padded > FCPID_FLASH_SIZE - offset) {
         return FCPID_BOARD_FLASH_ERROR;
     }
-    flash_unlock();
-    status = flash_wait();
+    status = flash_prepare();
+    if (status != FCPID_BOARD_OK) {
+        return status;
+    }
     FLASH_CR = (FLASH_CR & ~FLASH_CR_PER) | FLASH_CR_PG;
     for (uint32_t at = 0; at < padded && status == FCPID_BOARD_OK;
          at += FCPID_FLASH_WRITE_UNIT) {

@@ -20,8 +20,8 @@ void fcpid_g4_start(void)
     }
 }
 
-/* The boot decision for this drive (its identity from the board's configuration), with the
- * provisioning's rule on lower security counters; the outcome in fcpid_g4_boot_result. */
+/* The boot decision for the drive of that identity, with the provisioning's rule on lower
+ * security counters; the outcome in fcpid_g4_boot_result. */
 int32_t fcpid_g4_boot(uint32_t hardware_id, uint32_t axis_id)
 {
     fcpid_provisioning_t provisioning;
@@ -42,7 +42,8 @@ __attribute__((noreturn)) void fcpid_g4_halt(void)
 __attribute__((noreturn)) void Reset_Handler(void)
 {
     fcpid_g4_start();
-    (void)fcpid_g4_boot(1u, 0u);
+    (void)fcpid_g4_boot(1u, 0u); /* the reference identity: the node's configuration, which
+                                    names the drive's, is not in C yet */
     for (;;) {
         __asm__ volatile("wfi"); /* the drive's period timer and CAN interrupts run from here */
     }
