@@ -46,7 +46,7 @@ _IMAGE_BYTES = 4096
 def library() -> ctypes.CDLL:
     global _lib
     if _lib is None:
-        lib = ctypes.CDLL(str(artefact("boot-host")))
+        lib = ctypes.CDLL(str(artefact("drive-host")))
         lib.fcpid_host_board_flash.restype = ctypes.POINTER(ctypes.c_uint8 * FLASH_SIZE)
         lib.fcpid_host_board_power_cut_after.argtypes = [ctypes.c_int64]
         lib.fcpid_boot.argtypes = [ctypes.c_uint16, ctypes.c_uint8, ctypes.c_int32,

@@ -10,8 +10,8 @@ asks first (a file lock serialises concurrent first uses):
   runtime, so out-of-bounds reads are caught by guard pages instead (see ``firmware.fuzz``);
 * ``stm32g4``: the drive for an STM32G474 (``boards/stm32g4/``, its linker script), the ELF
   that goes on the part and that ``firmware.stm32g4`` runs on the emulated board;
-* ``boot-host``: the bootloader (``src/fcpid_boot.c``) on the host test board
-  (``boards/host/``), as a shared library (``firmware.boot``);
+* ``drive-host``: the drive's C (``src/fcpid_boot.c``, ``src/fcpid_isotp.c``) on the host
+  test board (``boards/host/``), as a shared library (``firmware.boot``, ``firmware.isotp``);
 * ``plant``: the emulated axis's integration (``sim/fcpid_plant.c``) as a shared library, the
   co-simulation's fast plant (``firmware.plant``);
 * ``cortex-m4``: an ELF for a Cortex-M4 (``thumb-freestanding-eabihf``, ``-mcpu=cortex_m4``)
@@ -41,16 +41,17 @@ CORE_SOURCES = ("src/fcpid_tick.c", "src/fcpid_image.c")
 include/fcpid_format.h)."""
 CRYPTO_SOURCES = ("src/fcpid_sha2.c", "src/fcpid_ed25519.c")
 """What a drive's bootloader and security access compile (include/fcpid_crypto.h)."""
-BOOT_SOURCES = ("src/fcpid_boot.c",)
-"""The bootloader's decision and boot-record updates (include/fcpid_boot.h), on a board's
-flash (include/fcpid_board.h)."""
+DRIVE_SOURCES = ("src/fcpid_boot.c", "src/fcpid_isotp.c")
+"""The drive firmware ported so far: the bootloader's decision and boot-record updates
+(include/fcpid_boot.h, on a board's flash: include/fcpid_board.h) and the ISO-TP link
+(include/fcpid_isotp.h)."""
 HOST_SOURCES = (*CORE_SOURCES, *CRYPTO_SOURCES, "src/fcpid_host.c")
-BOOT_HOST_SOURCES = (*CORE_SOURCES, *CRYPTO_SOURCES, *BOOT_SOURCES,
-                     "boards/host/fcpid_board_host.c")
-"""The bootloader on the host test board (an array for flash, power cuts on demand)."""
+DRIVE_HOST_SOURCES = (*CORE_SOURCES, *CRYPTO_SOURCES, *DRIVE_SOURCES,
+                      "boards/host/fcpid_board_host.c")
+"""The drive's C on the host test board (an array for flash, power cuts on demand)."""
 M4_SOURCES = (*HOST_SOURCES, "cortex_m4/fcpid_m4.c")
 G4_DIR = FIRMWARE_DIR / "boards" / "stm32g4"
-G4_SOURCES = (*CORE_SOURCES, *CRYPTO_SOURCES, *BOOT_SOURCES,
+G4_SOURCES = (*CORE_SOURCES, *CRYPTO_SOURCES, *DRIVE_SOURCES,
               "boards/stm32g4/fcpid_board_stm32g4.c", "boards/stm32g4/fcpid_stm32g4_main.c")
 """The drive for the STM32G474: what goes on the part, and what the emulated board runs."""
 G4_KEPT_SYMBOLS = ("fcpid_g4_start", "fcpid_g4_boot", "fcpid_g4_boot_result", "fcpid_g4_image",
@@ -103,8 +104,8 @@ BUILDS = {
         "-ffunction-sections", "-fdata-sections", "-g0",
         "-T", str(G4_DIR / "fcpid_stm32g4.ld"), "-Wl,-e,Reset_Handler", "-Wl,--gc-sections",
         *(f"-Wl,-u,{s}" for s in G4_KEPT_SYMBOLS)), ".elf"),
-    "boot-host": Build("boot-host", BOOT_HOST_SOURCES,
-                       (*WARNINGS, "-O2", "-shared", "-fPIC"), _shared_suffix()),
+    "drive-host": Build("drive-host", DRIVE_HOST_SOURCES,
+                        (*WARNINGS, "-O2", "-shared", "-fPIC"), _shared_suffix()),
     "plant": Build("plant", PLANT_SOURCES, (*WARNINGS, "-O2", "-shared", "-fPIC", *PLANT_FLOAT),
                    _shared_suffix()),
     "cortex-m4": Build("cortex-m4", M4_SOURCES, (
