@@ -10,8 +10,9 @@ asks first (a file lock serialises concurrent first uses):
   runtime, so out-of-bounds reads are caught by guard pages instead (see ``firmware.fuzz``);
 * ``stm32g4``: the drive for an STM32G474 (``boards/stm32g4/``, its linker script), the ELF
   that goes on the part and that ``firmware.stm32g4`` runs on the emulated board;
-* ``drive-host``: the drive's C (``src/fcpid_boot.c``, ``src/fcpid_isotp.c``) on the host
-  test board (``boards/host/``), as a shared library (``firmware.boot``, ``firmware.isotp``);
+* ``drive-host``: the drive's C (``src/fcpid_boot.c``, ``fcpid_isotp.c``, ``fcpid_uds.c``) on
+  the host test board (``boards/host/``), as a shared library (``firmware.boot``,
+  ``firmware.isotp``, ``firmware.uds``);
 * ``plant``: the emulated axis's integration (``sim/fcpid_plant.c``) as a shared library, the
   co-simulation's fast plant (``firmware.plant``);
 * ``cortex-m4``: an ELF for a Cortex-M4 (``thumb-freestanding-eabihf``, ``-mcpu=cortex_m4``)
@@ -41,13 +42,14 @@ CORE_SOURCES = ("src/fcpid_tick.c", "src/fcpid_image.c")
 include/fcpid_format.h)."""
 CRYPTO_SOURCES = ("src/fcpid_sha2.c", "src/fcpid_ed25519.c")
 """What a drive's bootloader and security access compile (include/fcpid_crypto.h)."""
-DRIVE_SOURCES = ("src/fcpid_boot.c", "src/fcpid_isotp.c")
+DRIVE_SOURCES = ("src/fcpid_boot.c", "src/fcpid_isotp.c", "src/fcpid_uds.c")
 """The drive firmware ported so far: the bootloader's decision and boot-record updates
-(include/fcpid_boot.h, on a board's flash: include/fcpid_board.h) and the ISO-TP link
-(include/fcpid_isotp.h)."""
+(include/fcpid_boot.h, on a board's flash: include/fcpid_board.h), the ISO-TP link
+(include/fcpid_isotp.h) and the UDS server's sessions, security access and programming
+services (include/fcpid_uds.h)."""
 HOST_SOURCES = (*CORE_SOURCES, *CRYPTO_SOURCES, "src/fcpid_host.c")
 DRIVE_HOST_SOURCES = (*CORE_SOURCES, *CRYPTO_SOURCES, *DRIVE_SOURCES,
-                      "boards/host/fcpid_board_host.c")
+                      "boards/host/fcpid_board_host.c", "boards/host/fcpid_host_uds.c")
 """The drive's C on the host test board (an array for flash, power cuts on demand)."""
 M4_SOURCES = (*HOST_SOURCES, "cortex_m4/fcpid_m4.c")
 G4_DIR = FIRMWARE_DIR / "boards" / "stm32g4"

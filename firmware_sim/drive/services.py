@@ -20,6 +20,7 @@ from firmware_sim.drive.programming import ProgrammingServices, ServiceError
 from firmware_sim.drive.sequencer import Sequencer, Step
 from firmware_sim.engines import TickEngine
 from firmware_sim.flash import (
+    BootRecordExhaustedError,
     Flash,
     Provisioning,
 )
@@ -150,6 +151,8 @@ class UdsServer(ProgrammingServices):
             return handler(request, now_ns)
         except ServiceError as exc:
             nrc = exc.nrc
+        except BootRecordExhaustedError:  # a hostile flash: no record update can win
+            nrc = Nrc.GENERAL_PROGRAMMING_FAILURE
         except (ConstructError, struct.error, ValueError, IndexError):
             nrc = Nrc.INCORRECT_LENGTH
         self.node.counters.rejected_service += 1

@@ -9,9 +9,11 @@ from protocol import image as fmt
 from tools.gen_firmware_header import (
     HEADER_PATH,
     LAYOUT_PATH,
+    UDS_PATH,
     header_text,
     layout_text,
     struct_fields,
+    uds_text,
 )
 
 
@@ -29,6 +31,15 @@ def test_committed_flash_layout_is_what_the_generator_writes() -> None:
     assert m["FCPID_BOOT_RECORD_OFF_CRC32"] == f"{flash.BootRecordStruct.size - 4}u"
     assert m["FCPID_PROVISIONING_OFF_CRC32"] == f"{flash.ProvisioningStruct.size - 4}u"
     assert m["FCPID_SLOT_B_BASE"] == f"{flash.SLOT_BASE[1]}u"
+
+
+def test_committed_uds_numbers_are_what_the_generator_writes() -> None:
+    assert UDS_PATH.read_text(encoding="utf-8") == uds_text(), (
+        "firmware/include/fcpid_uds_protocol.h is stale: run python tools/gen_firmware_header.py")
+    m = _macros(uds_text())
+    assert m["FCPID_NRC_INVALID_SIGNATURE"] == "0x51u"
+    assert m["FCPID_ROUTINE_ID_CHECK_SLOT"] == "0xFF01u"
+    assert m["FCPID_UDS_LOCKOUT_NS"] == "INT64_C(10000000000)"
 
 
 def _macros(text: str) -> dict[str, str]:

@@ -1,0 +1,84 @@
+/* fcpid_uds.h: the drive's UDS server, the part ported so far from
+ * firmware_sim/drive/services.py and programming.py (the reference model: the same response,
+ * byte for byte, and the same flash writes for the same requests, clock and seeds):
+ * DiagnosticSessionControl with the S3 timeout, ECUReset, TesterPresent, SecurityAccess (seed
+ * and HMAC key, the attempt counter and the lock-out), and the programming services: the
+ * erase and check routines, RequestDownload, TransferData and RequestTransferExit, each image
+ * parsed, its signature verified with the provisioned key and its security counter checked
+ * before it is armed for a trial boot. Not yet: ReadDataByIdentifier,
+ * WriteDataByIdentifier, the sequencer and fault-log routines (answered
+ * serviceNotSupported / requestOutOfRange until they are).
+ *
+ * Every request gets a positive response, a suppressed one (length 0) or a negative one; a
+ * refused programming step relocks security access, as the Python drive does. */
+#ifndef FCPID_UDS_H
+#define FCPID_UDS_H
+
+#include <stdint.h>
+
+#include "fcpid_boot.h"
+#include "fcpid_isotp.h"
+#include "fcpid_uds_protocol.h"
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+/* What the services read and change of the drive (DriveServicesHost of services.py). */
+typedef struct fcpid_uds_drive {
+    uint8_t state;       /* FCPID_STATE_*: programming is refused while switched on */
+    uint8_t boot_slot;   /* the slot that runs */
+    uint8_t trial;       /* 1: it runs on trial */
+    uint8_t has_flash;   /* 0: a drive without flash refuses the programming services */
+    uint16_t hardware_id;
+    uint8_t axis_id;
+    uint8_t provisioned; /* 0: no secret, nothing unlocks */
+    fcpid_provisioning_t provisioning;
+    uint32_t running_security_counter; /* the running image's header */
+    uint32_t rejected_service;         /* counted here, read by the frame-counter DID */
+    /* seed bytes for SecurityAccess (the board's random source) */
+    void (*random_bytes)(void *context, uint8_t *out, uint32_t length);
+    /* a heartbeat now: entering or leaving programming pauses or resumes telemetry */
+    void (*announce)(void *context);
+    void *context;
+} fcpid_uds_drive_t;
+
+typedef struct fcpid_uds {
+    fcpid_uds_drive_t *drive;
+    uint8_t session;  /* FCPID_SESSION_* */
+    uint8_t unlocked;
+    uint8_t has_seed; /* a seed is on offer, answered by one key */
+    uint8_t seed[FCPID_UDS_SEED_SIZE];
+    uint32_t attempts;
+    int64_t locked_until_ns;
+    int64_t last_request_ns;
+    uint8_t pending_reset; /* ECUReset answered: the node reboots after sending it */
+    int8_t erased_slot;    /* the slot erased for a download, -1: none */
+    uint8_t downloading;   /* a transfer under way */
+    uint8_t download_slot;
+    uint8_t download_counter;
+    uint32_t download_address, download_size, download_received;
+    int8_t downloaded_slot; /* a finished transfer not yet checked, -1: none */
+    uint32_t downloaded_size;
+} fcpid_uds_t;
+
+/* A server in the default session, locked, nothing under way (the attempt counter and the
+ * lock-out survive fcpid_uds_reset, as they survive a session change). */
+void fcpid_uds_init(fcpid_uds_t *server, fcpid_uds_drive_t *drive);
+
+/* Back to the default session, locked (a reboot of the node). */
+void fcpid_uds_reset(fcpid_uds_t *server);
+
+/* One request -> its response in response[] (at most FCPID_ISOTP_MAX_PAYLOAD bytes);
+ * returns its length, 0 when the positive response is suppressed or the request empty. */
+uint32_t fcpid_uds_handle(fcpid_uds_t *server, const uint8_t *request, uint32_t length,
+                          int64_t now_ns, uint8_t *response);
+
+/* The S3 timeout: a non-default session falls back to default, locked. */
+void fcpid_uds_poll(fcpid_uds_t *server, int64_t now_ns);
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif /* FCPID_UDS_H */

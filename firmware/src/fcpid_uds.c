@@ -1,0 +1,525 @@
+/* fcpid_uds.c: the drive's UDS server (fcpid_uds.h), handler for handler services.py and
+ * programming.py. A handler returns the response's length, or the negative of the NRC that
+ * refuses the request (services.py's ServiceError). */
+#include "fcpid_uds.h"
+
+#include "fcpid_board.h"
+
+#define REFUSE(nrc) (-(int32_t)(nrc))
+
+static const uint32_t SLOT_BASE[2] = {FCPID_SLOT_A_BASE, FCPID_SLOT_B_BASE};
+
+static void wr_be16(uint8_t *p, uint32_t v)
+{
+    p[0] = (uint8_t)(v >> 8);
+    p[1] = (uint8_t)v;
+}
+
+static void wr_be32(uint8_t *p, uint32_t v)
+{
+    wr_be16(p, v >> 16);
+    wr_be16(p + 2, v);
+}
+
+static uint32_t rd_be32(const uint8_t *p)
+{
+    return ((uint32_t)p[0] << 24) | ((uint32_t)p[1] << 16) | ((uint32_t)p[2] << 8) | p[3];
+}
+
+/* End what an unlock allowed: security access, the seed on offer, an erased slot waiting
+ * for its download, a transfer under way and a finished one not yet checked. */
+static void relock(fcpid_uds_t *server)
+{
+    server->unlocked = 0;
+    server->has_seed = 0;
+    server->erased_slot = -1;
+    server->downloading = 0;
+    server->downloaded_slot = -1;
+}
+
+static void enter(fcpid_uds_t *server, uint8_t session)
+{
+    int32_t was = server->session == FCPID_SESSION_PROGRAMMING;
+    int32_t is = session == FCPID_SESSION_PROGRAMMING;
+    server->session = session;
+    if (was != is && server->drive->announce != 0) {
+        server->drive->announce(server->drive->context);
+    }
+}
+
+void fcpid_uds_reset(fcpid_uds_t *server)
+{
+    server->session = FCPID_SESSION_DEFAULT;
+    server->last_request_ns = 0;
+    server->pending_reset = 0;
+    relock(server);
+}
+
+void fcpid_uds_init(fcpid_uds_t *server, fcpid_uds_drive_t *drive)
+{
+    server->drive = drive;
+    server->attempts = 0;
+    server->locked_until_ns = 0;
+    fcpid_uds_reset(server);
+}
+
+void fcpid_uds_poll(fcpid_uds_t *server, int64_t now_ns)
+{
+    if (server->session != FCPID_SESSION_DEFAULT
+        && now_ns - server->last_request_ns > FCPID_UDS_S3_SERVER_NS) {
+        enter(server, FCPID_SESSION_DEFAULT);
+        relock(server);
+    }
+}
+
+static int32_t is_session(uint32_t sub)
+{
+    return sub == FCPID_SESSION_DEFAULT || sub == FCPID_SESSION_PROGRAMMING
+           || sub == FCPID_SESSION_EXTENDED;
+}
+
+static int32_t session_control(fcpid_uds_t *server, const uint8_t *request, uint32_t length,
+                               uint8_t *response)
+{
+    uint8_t sub;
+    if (length != 2u) {
+        return REFUSE(FCPID_NRC_INCORRECT_LENGTH);
+    }
+    sub = request[1] & 0x7Fu;
+    if (!is_session(sub)) {
+        return REFUSE(FCPID_NRC_SUB_FUNCTION_NOT_SUPPORTED);
+    }
+    if (sub == FCPID_SESSION_PROGRAMMING && (server->drive->state == FCPID_STATE_SWITCHED_ON
+                                             || server->drive->state
+                                                    == FCPID_STATE_OPERATION_ENABLED)) {
+        return REFUSE(FCPID_NRC_CONDITIONS_NOT_CORRECT); /* only disabled at zero torque */
+    }
+    relock(server); /* ISO 14229-1: every session transition locks security access */
+    enter(server, sub);
+    if (request[1] & 0x80u) {
+        return 0;
+    }
+    response[0] = 0x50u;
+    response[1] = sub;
+    wr_be16(response + 2, FCPID_UDS_P2_MS);
+    wr_be16(response + 4, FCPID_UDS_P2_STAR_10MS);
+    return 6;
+}
+
+static int32_t ecu_reset(fcpid_uds_t *server, const uint8_t *request, uint32_t length,
+                         uint8_t *response)
+{
+    uint8_t sub;
+    if (length != 2u) {
+        return REFUSE(FCPID_NRC_INCORRECT_LENGTH);
+    }
+    sub = request[1] & 0x7Fu;
+    if (sub != FCPID_RESET_HARD && sub != FCPID_RESET_SOFT) {
+        return REFUSE(FCPID_NRC_SUB_FUNCTION_NOT_SUPPORTED);
+    }
+    server->pending_reset = 1;
+    if (request[1] & 0x80u) {
+        return 0;
+    }
+    response[0] = 0x51u;
+    response[1] = sub;
+    return 2;
+}
+
+static int32_t tester_present(const uint8_t *request, uint32_t length, uint8_t *response)
+{
+    if (length != 2u) {
+        return REFUSE(FCPID_NRC_INCORRECT_LENGTH);
+    }
+    if ((request[1] & 0x7Fu) != 0u) {
+        return REFUSE(FCPID_NRC_SUB_FUNCTION_NOT_SUPPORTED);
+    }
+    if (request[1] & 0x80u) {
+        return 0;
+    }
+    response[0] = 0x7Eu;
+    response[1] = 0x00u;
+    return 2;
+}
+
+static int32_t security_key(fcpid_uds_t *server, const uint8_t *request, uint32_t length,
+                            int64_t now_ns, uint8_t *response)
+{
+    uint8_t mac[FCPID_SHA256_BYTES];
+    if (length != 2u + FCPID_UDS_KEY_SIZE) {
+        return REFUSE(FCPID_NRC_INCORRECT_LENGTH);
+    }
+    if (now_ns < server->locked_until_ns) {
+        return REFUSE(FCPID_NRC_REQUIRED_TIME_DELAY_NOT_EXPIRED);
+    }
+    if (!server->has_seed || !server->drive->provisioned) {
+        return REFUSE(FCPID_NRC_REQUEST_SEQUENCE_ERROR);
+    }
+    server->has_seed = 0; /* one key per seed: a replayed key finds none */
+    fcpid_hmac_sha256(server->drive->provisioning.access_secret,
+                      sizeof server->drive->provisioning.access_secret, server->seed,
+                      FCPID_UDS_SEED_SIZE, mac);
+    if (!fcpid_equal_constant_time(request + 2, mac, FCPID_UDS_KEY_SIZE)) {
+        server->attempts++;
+        if (server->attempts >= FCPID_UDS_MAX_KEY_ATTEMPTS) {
+            server->attempts = 0;
+            server->locked_until_ns = now_ns + FCPID_UDS_LOCKOUT_NS;
+            return REFUSE(FCPID_NRC_EXCEEDED_NUMBER_OF_ATTEMPTS);
+        }
+        return REFUSE(FCPID_NRC_INVALID_KEY);
+    }
+    server->attempts = 0;
+    server->unlocked = 1;
+    response[0] = 0x67u;
+    response[1] = 0x02u;
+    return 2;
+}
+
+/* Seed and key with a MAC: a fresh random seed per request, answered by exactly one key,
+ * HMAC-SHA256(access secret, seed) truncated (protocol/uds.py's security_key). */
+static int32_t security_access(fcpid_uds_t *server, const uint8_t *request, uint32_t length,
+                               int64_t now_ns, uint8_t *response)
+{
+    uint8_t sub;
+    if (length < 2u) {
+        return REFUSE(FCPID_NRC_INCORRECT_LENGTH);
+    }
+    sub = request[1] & 0x7Fu;
+    if (server->session == FCPID_SESSION_DEFAULT) {
+        return REFUSE(FCPID_NRC_SERVICE_NOT_SUPPORTED_IN_SESSION);
+    }
+    if (sub == 0x02u) {
+        return security_key(server, request, length, now_ns, response);
+    }
+    if (sub != 0x01u) {
+        return REFUSE(FCPID_NRC_SUB_FUNCTION_NOT_SUPPORTED);
+    }
+    if (length != 2u) {
+        return REFUSE(FCPID_NRC_INCORRECT_LENGTH);
+    }
+    if (!server->drive->provisioned) {
+        return REFUSE(FCPID_NRC_CONDITIONS_NOT_CORRECT); /* no secret: nothing unlocks */
+    }
+    if (now_ns < server->locked_until_ns) {
+        return REFUSE(FCPID_NRC_REQUIRED_TIME_DELAY_NOT_EXPIRED);
+    }
+    /* A seed request starts a new unlock, whoever sends it: it locks what was unlocked. */
+    relock(server);
+    server->drive->random_bytes(server->drive->context, server->seed, FCPID_UDS_SEED_SIZE);
+    server->has_seed = 1;
+    response[0] = 0x67u;
+    response[1] = 0x01u;
+    for (uint32_t i = 0; i < FCPID_UDS_SEED_SIZE; i++) {
+        response[2u + i] = server->seed[i];
+    }
+    return 2 + (int32_t)FCPID_UDS_SEED_SIZE;
+}
+
+static int32_t require_programming(const fcpid_uds_t *server)
+{
+    if (!server->drive->has_flash) {
+        return REFUSE(FCPID_NRC_CONDITIONS_NOT_CORRECT);
+    }
+    if (server->session != FCPID_SESSION_PROGRAMMING) {
+        return REFUSE(FCPID_NRC_SERVICE_NOT_SUPPORTED_IN_SESSION);
+    }
+    if (!server->unlocked) {
+        return REFUSE(FCPID_NRC_SECURITY_ACCESS_DENIED);
+    }
+    return 0;
+}
+
+/* A record update refused by the flash: a hostile record (its sequence exhausted) or a
+ * failed erase or program. */
+static int32_t programming_failure(int32_t status)
+{
+    return status == FCPID_BOOT_OK ? 0 : REFUSE(FCPID_NRC_GENERAL_PROGRAMMING_FAILURE);
+}
+
+/* The signature and security counter of the parsed image in stored[0..length): what
+ * protocol/signing.py's check_signature and programming.py's _authenticate conclude. */
+static int32_t authenticate(const fcpid_uds_t *server, const uint8_t *stored,
+                            const fcpid_image_t *image)
+{
+    const fcpid_provisioning_t *provisioning = &server->drive->provisioning;
+    uint8_t digest[FCPID_SHA256_BYTES];
+    fcpid_boot_record_t record;
+    uint32_t floor = server->drive->running_security_counter;
+    if (!server->drive->provisioned) {
+        return REFUSE(FCPID_NRC_CONDITIONS_NOT_CORRECT);
+    }
+    if (image->signature == 0) {
+        return REFUSE(FCPID_NRC_IMAGE_NOT_SIGNED);
+    }
+    fcpid_sha256(provisioning->signing_public_key, FCPID_ED25519_PUBLIC_KEY_BYTES, digest);
+    if (image->key_hash == 0
+        || !fcpid_equal_constant_time(image->key_hash, digest, FCPID_SHA256_BYTES)) {
+        return REFUSE(FCPID_NRC_UNTRUSTED_KEY);
+    }
+    fcpid_sha256(stored, image->header.image_length, digest);
+    if (!fcpid_ed25519_verify(image->signature, digest, FCPID_SHA256_BYTES,
+                              provisioning->signing_public_key)) {
+        return REFUSE(FCPID_NRC_INVALID_SIGNATURE);
+    }
+    if (fcpid_boot_record_read(&record) >= 0 && record.security_floor > floor) {
+        floor = record.security_floor;
+    }
+    if (image->header.security_counter < floor && !provisioning->allow_lower_security_counter) {
+        return REFUSE(FCPID_NRC_SECURITY_COUNTER_TOO_LOW);
+    }
+    return 0;
+}
+
+static uint8_t check_status(int32_t status)
+{
+    switch (status) {
+    case FCPID_IMAGE_TRUNCATED: return FCPID_CHECK_TRUNCATED;
+    case FCPID_IMAGE_CRC: return FCPID_CHECK_CRC;
+    case FCPID_IMAGE_VERSION: return FCPID_CHECK_VERSION;
+    default: return FCPID_CHECK_INVALID;
+    }
+}
+
+/* Verify the downloaded slot and, only if it passes every check, arm it for a trial boot.
+ * A CheckStatus for a broken or foreign image; a refusal for one that is not authentic. */
+static int32_t check_and_arm(fcpid_uds_t *server, uint8_t target, uint8_t *status)
+{
+    fcpid_image_t image;
+    uint32_t length;
+    uint8_t digest[FCPID_SHA256_BYTES];
+    const uint8_t *stored = fcpid_slot_bytes(target, &length);
+    int32_t parsed = fcpid_image_parse(stored, length, &image), refused;
+    if (parsed != FCPID_IMAGE_OK) {
+        *status = check_status(parsed);
+        return 0;
+    }
+    if (image.header.hardware_id != server->drive->hardware_id
+        || image.header.axis_id != server->drive->axis_id) {
+        *status = FCPID_CHECK_WRONG_TARGET;
+        return 0;
+    }
+    if (length != server->downloaded_size) {
+        *status = FCPID_CHECK_INVALID;
+        return 0;
+    }
+    refused = authenticate(server, stored, &image);
+    if (refused != 0) {
+        return refused;
+    }
+    fcpid_sha256(stored, length, digest);
+    refused = programming_failure(fcpid_boot_arm_trial(target, server->drive->boot_slot,
+                                                       digest));
+    *status = FCPID_CHECK_OK;
+    return refused;
+}
+
+static int32_t programming_routine(fcpid_uds_t *server, uint32_t routine, uint8_t control,
+                                   uint32_t record_length, uint8_t *response)
+{
+    uint8_t target = (uint8_t)(1u - server->drive->boot_slot); /* never the slot that runs */
+    int32_t refused = require_programming(server);
+    if (refused != 0) {
+        return refused;
+    }
+    if (control != FCPID_ROUTINE_START || record_length != 0u) {
+        return REFUSE(record_length == 0u ? FCPID_NRC_SUB_FUNCTION_NOT_SUPPORTED
+                                          : FCPID_NRC_INCORRECT_LENGTH);
+    }
+    if (routine == FCPID_ROUTINE_ID_ERASE_SLOT) {
+        if (server->drive->trial) {
+            return REFUSE(FCPID_NRC_CONDITIONS_NOT_CORRECT); /* the other slot is the rollback */
+        }
+        server->downloading = 0;
+        server->downloaded_slot = -1;
+        refused = programming_failure(fcpid_boot_erase_slot(target, server->drive->boot_slot));
+        if (refused != 0) {
+            return refused;
+        }
+        server->erased_slot = (int8_t)target;
+        response[4] = target;
+        wr_be32(response + 5, SLOT_BASE[target]);
+        wr_be32(response + 9, FCPID_SLOT_SIZE);
+        return 13;
+    }
+    /* CHECK_SLOT: one verdict per unlock, whatever it is */
+    if (server->downloaded_slot != (int8_t)target) {
+        relock(server);
+        response[4] = FCPID_CHECK_INCOMPLETE;
+        return 5;
+    }
+    refused = check_and_arm(server, target, &response[4]);
+    relock(server);
+    return refused != 0 ? refused : 5;
+}
+
+static int32_t routine_control(fcpid_uds_t *server, const uint8_t *request, uint32_t length,
+                               uint8_t *response)
+{
+    uint8_t control;
+    uint32_t routine;
+    if (length < 4u) {
+        return REFUSE(FCPID_NRC_INCORRECT_LENGTH);
+    }
+    control = request[1] & 0x7Fu;
+    routine = ((uint32_t)request[2] << 8) | request[3];
+    if (control != FCPID_ROUTINE_START && control != FCPID_ROUTINE_STOP
+        && control != FCPID_ROUTINE_RESULTS) {
+        return REFUSE(FCPID_NRC_SUB_FUNCTION_NOT_SUPPORTED);
+    }
+    response[0] = 0x71u;
+    response[1] = control;
+    response[2] = request[2];
+    response[3] = request[3];
+    if (routine == FCPID_ROUTINE_ID_ERASE_SLOT || routine == FCPID_ROUTINE_ID_CHECK_SLOT) {
+        return programming_routine(server, routine, control, length - 4u, response);
+    }
+    return REFUSE(FCPID_NRC_REQUEST_OUT_OF_RANGE); /* the sequencer's are not in C yet */
+}
+
+static int32_t request_download(fcpid_uds_t *server, const uint8_t *request, uint32_t length,
+                                uint8_t *response)
+{
+    uint32_t address, size;
+    int32_t refused = require_programming(server);
+    if (refused != 0) {
+        return refused;
+    }
+    if (length != 11u || request[1] != 0x00u || request[2] != 0x44u) {
+        return REFUSE(length != 11u ? FCPID_NRC_INCORRECT_LENGTH
+                                    : FCPID_NRC_REQUEST_OUT_OF_RANGE);
+    }
+    address = rd_be32(request + 3);
+    size = rd_be32(request + 7);
+    if (server->erased_slot < 0 || address != SLOT_BASE[server->erased_slot]) {
+        return REFUSE(FCPID_NRC_UPLOAD_DOWNLOAD_NOT_ACCEPTED);
+    }
+    if (size == 0u || size > FCPID_SLOT_SIZE) {
+        return REFUSE(FCPID_NRC_REQUEST_OUT_OF_RANGE);
+    }
+    server->downloading = 1;
+    server->download_slot = (uint8_t)server->erased_slot;
+    server->download_address = address;
+    server->download_size = size;
+    server->download_received = 0;
+    server->download_counter = 0;
+    server->erased_slot = -1; /* one download per erase: flash cannot be rewritten in place */
+    response[0] = 0x74u;
+    response[1] = 0x20u;
+    wr_be16(response + 2, FCPID_UDS_TRANSFER_BLOCK + 2u);
+    return 4;
+}
+
+static int32_t transfer_data(fcpid_uds_t *server, const uint8_t *request, uint32_t length,
+                             uint8_t *response)
+{
+    uint8_t counter;
+    uint32_t size, received;
+    int32_t refused = require_programming(server);
+    if (refused != 0) {
+        return refused;
+    }
+    if (!server->downloading) {
+        return REFUSE(FCPID_NRC_REQUEST_SEQUENCE_ERROR);
+    }
+    if (length < 3u || length > FCPID_UDS_TRANSFER_BLOCK + 2u) {
+        return REFUSE(FCPID_NRC_INCORRECT_LENGTH);
+    }
+    counter = request[1];
+    size = length - 2u;
+    received = server->download_received;
+    response[0] = 0x76u;
+    response[1] = counter;
+    if (counter == server->download_counter && received != 0u) {
+        return 2; /* a repeated block: already written */
+    }
+    if (counter != (uint8_t)(server->download_counter + 1u)) {
+        return REFUSE(FCPID_NRC_WRONG_BLOCK_SEQUENCE_COUNTER);
+    }
+    if (size > server->download_size - received
+        || (size < server->download_size - received && size != FCPID_UDS_TRANSFER_BLOCK)) {
+        return REFUSE(FCPID_NRC_INCORRECT_LENGTH);
+    }
+    if (fcpid_board_flash_program(server->download_address + received, request + 2, size)
+        != FCPID_BOARD_OK) {
+        return REFUSE(FCPID_NRC_GENERAL_PROGRAMMING_FAILURE);
+    }
+    server->download_received = received + size;
+    server->download_counter = counter;
+    return 2;
+}
+
+static int32_t transfer_exit(fcpid_uds_t *server, uint32_t length, uint8_t *response)
+{
+    int32_t refused = require_programming(server);
+    if (refused != 0) {
+        return refused;
+    }
+    if (!server->downloading || server->download_received != server->download_size) {
+        return REFUSE(FCPID_NRC_REQUEST_SEQUENCE_ERROR);
+    }
+    if (length != 1u) {
+        return REFUSE(FCPID_NRC_INCORRECT_LENGTH);
+    }
+    server->downloaded_slot = (int8_t)server->download_slot;
+    server->downloaded_size = server->download_size;
+    server->downloading = 0;
+    response[0] = 0x77u;
+    return 1;
+}
+
+static int32_t is_programming_request(const uint8_t *request, uint32_t length)
+{
+    uint32_t routine;
+    if (request[0] == FCPID_SID_REQUEST_DOWNLOAD || request[0] == FCPID_SID_TRANSFER_DATA
+        || request[0] == FCPID_SID_REQUEST_TRANSFER_EXIT) {
+        return 1;
+    }
+    if (request[0] != FCPID_SID_ROUTINE_CONTROL || length < 4u) {
+        return 0;
+    }
+    routine = ((uint32_t)request[2] << 8) | request[3];
+    return routine == FCPID_ROUTINE_ID_ERASE_SLOT || routine == FCPID_ROUTINE_ID_CHECK_SLOT;
+}
+
+static int32_t dispatch(fcpid_uds_t *server, const uint8_t *request, uint32_t length,
+                        int64_t now_ns, uint8_t *response)
+{
+    switch (request[0]) {
+    case FCPID_SID_DIAGNOSTIC_SESSION_CONTROL:
+        return session_control(server, request, length, response);
+    case FCPID_SID_ECU_RESET: return ecu_reset(server, request, length, response);
+    case FCPID_SID_SECURITY_ACCESS:
+        return security_access(server, request, length, now_ns, response);
+    case FCPID_SID_ROUTINE_CONTROL: return routine_control(server, request, length, response);
+    case FCPID_SID_TESTER_PRESENT: return tester_present(request, length, response);
+    case FCPID_SID_REQUEST_DOWNLOAD: return request_download(server, request, length, response);
+    case FCPID_SID_TRANSFER_DATA: return transfer_data(server, request, length, response);
+    case FCPID_SID_REQUEST_TRANSFER_EXIT: return transfer_exit(server, length, response);
+    default: return REFUSE(FCPID_NRC_SERVICE_NOT_SUPPORTED);
+    }
+}
+
+uint32_t fcpid_uds_handle(fcpid_uds_t *server, const uint8_t *request, uint32_t length,
+                          int64_t now_ns, uint8_t *response)
+{
+    int32_t result;
+    server->last_request_ns = now_ns;
+    if (length == 0u) {
+        server->drive->rejected_service++;
+        return 0;
+    }
+    result = dispatch(server, request, length, now_ns, response);
+    if (result >= 0) {
+        return (uint32_t)result;
+    }
+    server->drive->rejected_service++;
+    if (is_programming_request(request, length)) {
+        /* a refused step ends the deployment it belonged to: whoever goes on starts again
+           from the seed */
+        relock(server);
+    }
+    response[0] = FCPID_UDS_NEGATIVE_RESPONSE;
+    response[1] = request[0];
+    response[2] = (uint8_t)(-result);
+    return 3;
+}

@@ -1,0 +1,341 @@
+"""The C drive's UDS server (firmware/src/fcpid_uds.c) against its reference model, the
+Python drive's (firmware_sim/drive/services.py, programming.py): given the same flash, drive
+facts, seeds, clock and requests, the two give the same response byte for byte, write the
+same flash, count the same rejections and reach the same session and unlock state — over a
+whole deployment with every refusal, and over the request sequences hypothesis draws from
+sessions, seeds, keys, erases, downloads, blocks, checks, garbage and the passing of time."""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass, replace
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from firmware.boot import HostBootloader
+from firmware.uds import CUdsServer, DriveFacts
+from firmware_sim.drive import boot as pyboot
+from firmware_sim.drive.config import Counters, DriveConfig
+from firmware_sim.drive.services import UdsServer
+from firmware_sim.flash import SLOT_BASE, Flash, read_provisioning, write_provisioning
+from host.image_builder import build_controller_image
+from host.params import ControllerParams
+from protocol import uds
+from protocol.frames import DriveState
+from protocol.image import ControllerImage
+from protocol.uds import Nrc
+from tests.keys import (
+    ACCESS_SECRET,
+    OTHER_SIGNING_KEY,
+    PROVISIONING,
+    altered_after_signing,
+    design_offset,
+    signed,
+)
+
+IDENTITY = (1, 0)
+SECOND = 1_000_000_000
+
+
+def _variant(params: ControllerParams, kp: float, counter: int, axis: int = 0) -> ControllerImage:
+    image = build_controller_image(replace(params, kp=kp))
+    return replace(image, header=replace(image.header, security_counter=counter, hardware_id=1,
+                                         axis_id=axis), _encoded=b"")
+
+
+class Downloads(dict):
+    def __repr__(self) -> str:
+        return f"<{len(self)} downloads>"
+
+
+@dataclass
+class World:
+    factory: ControllerImage
+    downloads: Downloads
+    """What a tester may download, by name: the good one and one of each refusal."""
+
+
+@pytest.fixture(scope="module")
+def world(reference_params: ControllerParams) -> World:
+    factory = _variant(reference_params, reference_params.kp, 2)
+    good = _variant(reference_params, 6.5, 3).to_bytes()
+    return World(factory, Downloads({
+        "signed": signed(good),
+        "unsigned": good,
+        "other key": signed(good, OTHER_SIGNING_KEY),
+        "altered": altered_after_signing(signed(good), design_offset(good)),
+        "lower counter": signed(_variant(reference_params, 7.0, 1).to_bytes()),
+        "wrong axis": signed(_variant(reference_params, 7.5, 3, axis=1).to_bytes()),
+        "truncated": signed(good)[:500],
+    }))
+
+
+class PythonDrive:
+    """What the Python UdsServer reads of a drive, and nothing more."""
+
+    def __init__(self, flash: Flash, facts: DriveFacts, image: ControllerImage,
+                 random_bytes) -> None:
+        self.config = DriveConfig(random_bytes=random_bytes)
+        self.counters = Counters()
+        self.state = DriveState(facts.state)
+        self.flash = flash if facts.has_flash else None
+        self.provisioning = read_provisioning(flash)
+        self.boot_slot, self.trial = facts.boot_slot, facts.trial
+        self.identity = facts.identity
+        self.image = image
+        self.announcements = 0
+
+    def announce(self) -> None:
+        self.announcements += 1
+
+    def reboot(self) -> None:
+        pass
+
+
+class Pair:
+    """The Python and the C server on copies of one flash."""
+
+    def __init__(self, flash: Flash, facts: DriveFacts, image: ControllerImage) -> None:
+        self.flash = flash
+        self.c_board = HostBootloader(bytes(flash.data))
+        self.drive = PythonDrive(flash, facts, image, random.Random(7).randbytes)
+        self.python = UdsServer(self.drive)
+        self.c = CUdsServer(facts, random.Random(7).randbytes)
+
+    def request(self, request: bytes, now: int) -> bytes:
+        expected = self.python.handle(request, now)
+        got = self.c.handle(request, now)
+        assert got == expected, f"request {request[:12].hex()}"
+        self.check()
+        return got
+
+    def poll(self, now: int) -> None:
+        self.python.poll(now)
+        self.c.poll(now)
+        self.check()
+
+    def check(self) -> None:
+        status = self.c.status
+        assert self.c_board.flash == bytes(self.flash.data)
+        assert status.rejected_service == self.drive.counters.rejected_service
+        assert status.announcements == self.drive.announcements
+        assert status.pending_reset == self.python.pending_reset
+        assert (status.session, status.unlocked) == (int(self.python.session),
+                                                     self.python.unlocked)
+
+    def key(self) -> bytes:
+        """The key the Python server's seed on offer expects (none on offer: a wrong one)."""
+        seed = self.python.seed
+        return uds.security_key(seed, ACCESS_SECRET) if seed else bytes(uds.KEY_SIZE)
+
+
+def _drive(world: World, provisioned: bool = True, state: int = DriveState.SWITCH_ON_DISABLED,
+           has_flash: bool = True) -> Pair:
+    flash = Flash(None)
+    if provisioned:
+        write_provisioning(flash, PROVISIONING)
+    pyboot.install(flash, world.factory.to_bytes(), 0)
+    facts = DriveFacts(int(state), 0, False, has_flash, IDENTITY,
+                       world.factory.header.security_counter)
+    return Pair(flash, facts, world.factory)
+
+
+def _blocks(data: bytes) -> list[bytes]:
+    return [data[i:i + uds.TRANSFER_BLOCK] for i in range(0, len(data), uds.TRANSFER_BLOCK)]
+
+
+def deploy(pair: Pair, data: bytes, now: int = 0) -> bytes:
+    """A whole deployment of ``data``; returns the check's response."""
+    pair.request(b"\x10\x02", now)
+    pair.request(b"\x27\x01", now)
+    assert pair.request(b"\x27\x02" + pair.key(), now) == b"\x67\x02"
+    erased = pair.request(b"\x31\x01\xff\x00", now)
+    assert erased[:5] == b"\x71\x01\xff\x00\x01"
+    pair.request(b"\x34\x00\x44" + SLOT_BASE[1].to_bytes(4, "big")
+                 + len(data).to_bytes(4, "big"), now)
+    for counter, block in enumerate(_blocks(data), start=1):
+        assert pair.request(bytes((0x36, counter & 0xFF)) + block, now)[0] == 0x76
+    pair.request(b"\x37", now)
+    return pair.request(b"\x31\x01\xff\x01", now)
+
+
+@pytest.mark.parametrize(("name", "expected"), [
+    ("signed", b"\x71\x01\xff\x01\x00"),
+    ("unsigned", bytes((0x7F, 0x31, Nrc.IMAGE_NOT_SIGNED))),
+    ("other key", bytes((0x7F, 0x31, Nrc.UNTRUSTED_KEY))),
+    ("altered", bytes((0x7F, 0x31, Nrc.INVALID_SIGNATURE))),
+    ("lower counter", bytes((0x7F, 0x31, Nrc.SECURITY_COUNTER_TOO_LOW))),
+    ("wrong axis", b"\x71\x01\xff\x01" + bytes((uds.CheckStatus.WRONG_TARGET,))),
+    ("truncated", b"\x71\x01\xff\x01" + bytes((uds.CheckStatus.CRC,))),  # 0xFF after it
+])
+def test_a_deployment_and_each_refusal_answer_as_the_python_drive(world: World, name: str,
+                                                                  expected: bytes) -> None:
+    pair = _drive(world)
+    assert deploy(pair, world.downloads[name]) == expected
+    record, _ = pyboot.read_boot_record(pair.flash)
+    assert record is not None and (record.state == 2) == (name == "signed")  # armed only then
+    assert not pair.c.status.unlocked  # one verdict per unlock
+
+
+def test_an_unprovisioned_drive_a_drive_without_flash_and_an_enabled_one_refuse(
+        world: World) -> None:
+    pair = _drive(world, provisioned=False)
+    pair.request(b"\x10\x02", 0)
+    assert pair.request(b"\x27\x01", 0) == bytes((0x7F, 0x27, Nrc.CONDITIONS_NOT_CORRECT))
+    pair = _drive(world, has_flash=False)
+    pair.request(b"\x10\x02", 0)
+    pair.request(b"\x27\x01", 0)
+    pair.request(b"\x27\x02" + pair.key(), 0)
+    assert pair.request(b"\x31\x01\xff\x00", 0) == bytes((0x7F, 0x31,
+                                                         Nrc.CONDITIONS_NOT_CORRECT))
+    pair = _drive(world, state=DriveState.OPERATION_ENABLED)
+    assert pair.request(b"\x10\x02", 0) == bytes((0x7F, 0x10, Nrc.CONDITIONS_NOT_CORRECT))
+
+
+def test_three_wrong_keys_lock_security_access_out_for_ten_seconds(world: World) -> None:
+    pair = _drive(world)
+    pair.request(b"\x10\x03", 0)
+    answers = []
+    for _ in range(3):
+        pair.request(b"\x27\x01", 0)
+        answers.append(pair.request(b"\x27\x02" + bytes(16), 0)[2])
+    assert answers == [Nrc.INVALID_KEY, Nrc.INVALID_KEY, Nrc.EXCEEDED_NUMBER_OF_ATTEMPTS]
+    pair.request(b"\x3e\x00", 4 * SECOND)
+    assert pair.request(b"\x27\x01", 9 * SECOND)[2] == Nrc.REQUIRED_TIME_DELAY_NOT_EXPIRED
+    assert pair.request(b"\x27\x01", 10 * SECOND)[:2] == b"\x67\x01"
+    pair.poll(16 * SECOND)  # S3: back to default, locked
+    assert pair.c.status.session == uds.Session.DEFAULT
+
+
+def test_one_download_per_erase_and_whole_blocks_but_the_last(world: World) -> None:
+    data = world.downloads["signed"]
+    pair = _drive(world)
+    for request in (b"\x10\x02", b"\x27\x01"):
+        pair.request(request, 0)
+    pair.request(b"\x27\x02" + pair.key(), 0)
+    pair.request(b"\x31\x01\xff\x00", 0)
+    download = b"\x34\x00\x44" + SLOT_BASE[1].to_bytes(4, "big") + len(data).to_bytes(4, "big")
+    assert pair.request(download, 0)[0] == 0x74
+    assert pair.request(download, 0) == bytes((0x7F, 0x34, Nrc.UPLOAD_DOWNLOAD_NOT_ACCEPTED))
+    pair = _drive(world)
+    for request in (b"\x10\x02", b"\x27\x01"):
+        pair.request(request, 0)
+    pair.request(b"\x27\x02" + pair.key(), 0)
+    pair.request(b"\x31\x01\xff\x00", 0)
+    pair.request(download, 0)
+    assert pair.request(b"\x36\x01" + data[:100], 0) == bytes(
+        (0x7F, 0x36, Nrc.INCORRECT_LENGTH))  # short, and not the last block
+
+
+ACTION = st.one_of(
+    st.sampled_from(["session 1", "session 2", "session 3", "session suppressed", "seed",
+                     "key", "wrong key", "erase", "check", "download", "download elsewhere",
+                     "next block", "repeat block", "skip block", "short block", "exit",
+                     "tester", "reset",
+                     "poll", "wait s3", "wait lockout", "routine results"]),
+    st.binary(min_size=0, max_size=20).map(lambda b: ("garbage", b)),
+    st.tuples(st.sampled_from([0x10, 0x11, 0x27, 0x31, 0x34, 0x36, 0x37, 0x3E]),
+              st.binary(max_size=14)).map(lambda t: ("service", bytes((t[0],)) + t[1])),
+)
+
+
+NOT_IN_C = (uds.Service.READ_DATA_BY_IDENTIFIER, uds.Service.WRITE_DATA_BY_IDENTIFIER)
+"""Services the C server does not have yet (answered serviceNotSupported): not compared."""
+
+
+def _ported(request: bytes) -> bytes:
+    """``request``, or, for a service or routine the C server does not have yet, the same
+    bytes to TesterPresent."""
+    if request and request[0] in NOT_IN_C:
+        return b"\x3e" + request[1:]
+    if len(request) >= 4 and request[0] == uds.Service.ROUTINE_CONTROL and \
+            (request[2] << 8 | request[3]) in (uds.Routine.SEQUENCER, uds.Routine.SEQUENCER_AT,
+                                               uds.Routine.CLEAR_FAULT_LOG):
+        return request[:2] + b"\xff\x02" + request[4:]  # an unknown routine
+    return request
+
+
+def _request_for(pair: Pair, action, data: bytes, progress: dict) -> bytes | None:
+    """The request bytes an action sends (None: the action is a poll or a wait)."""
+    if isinstance(action, tuple):
+        return _ported(action[1])
+    simple = {"session 1": b"\x10\x01", "session 2": b"\x10\x02", "session 3": b"\x10\x03",
+              "session suppressed": b"\x10\x82", "seed": b"\x27\x01", "erase": b"\x31\x01\xff\x00",
+              "check": b"\x31\x01\xff\x01", "exit": b"\x37", "tester": b"\x3e\x00",
+              "reset": b"\x11\x01", "routine results": b"\x31\x03\xff\x00"}
+    if action in simple:
+        return simple[action]
+    if action == "key":
+        return b"\x27\x02" + pair.key()
+    if action == "wrong key":
+        return b"\x27\x02" + bytes(16)
+    if action.startswith("download"):
+        address = SLOT_BASE[1] if action == "download" else SLOT_BASE[0]
+        progress["block"] = 0
+        return b"\x34\x00\x44" + address.to_bytes(4, "big") + len(data).to_bytes(4, "big")
+    blocks = _blocks(data)
+    if action == "next block":
+        progress["block"] += 1
+    elif action in ("skip block", "short block"):
+        progress["block"] += 2 if action == "skip block" else 1
+    index = max(progress["block"], 1)
+    block = blocks[min(index, len(blocks)) - 1]
+    return bytes((0x36, index & 0xFF)) + (block[:100] if action == "short block" else block)
+
+
+@settings(max_examples=200, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(actions=st.lists(ACTION, max_size=30), download=st.sampled_from(
+    ["signed", "unsigned", "other key", "altered", "lower counter", "wrong axis", "truncated"]),
+    provisioned=st.booleans())
+def test_any_request_sequence_gets_the_python_drives_answers(world: World, actions: list,
+                                                             download: str,
+                                                             provisioned: bool) -> None:
+    pair = _drive(world, provisioned=provisioned)
+    data = world.downloads[download]
+    now, progress = 0, {"block": 0}
+    for action in actions:
+        now += 1_000_000
+        if action == "poll":
+            pair.poll(now)
+            continue
+        if action in ("wait s3", "wait lockout"):
+            now += 5_000_000_001 if action == "wait s3" else 10 * SECOND
+            pair.poll(now)
+            continue
+        request = _request_for(pair, action, data, progress)
+        assert request is not None
+        pair.request(request, now)
+
+
+def _happy_path(data: bytes) -> list:
+    return ["session 2", "seed", "key", "erase", "download",
+            *["next block"] * len(_blocks(data)), "exit", "check"]
+
+
+@settings(max_examples=300, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(insertions=st.lists(st.tuples(st.integers(0, 40), ACTION), max_size=4),
+       deletions=st.lists(st.integers(0, 40), max_size=2),
+       download=st.sampled_from(["signed", "unsigned", "other key", "altered", "lower counter",
+                                 "wrong axis", "truncated"]))
+def test_a_deployment_disturbed_anywhere_gets_the_python_drives_answers(
+        world: World, insertions: list, deletions: list, download: str) -> None:
+    data = world.downloads[download]
+    actions = _happy_path(data)
+    for at in deletions:
+        if actions:
+            del actions[at % len(actions)]
+    for at, action in insertions:
+        actions.insert(at % (len(actions) + 1), action)
+    pair = _drive(world)
+    now, progress = 0, {"block": 0}
+    for action in actions:
+        now += 1_000_000
+        if action in ("poll", "wait s3", "wait lockout"):
+            now += {"poll": 0, "wait s3": 5_000_000_001, "wait lockout": 10 * SECOND}[action]
+            pair.poll(now)
+            continue
+        pair.request(_request_for(pair, action, data, progress) or b"", now)
