@@ -42,11 +42,13 @@ CORE_SOURCES = ("src/fcpid_tick.c", "src/fcpid_image.c")
 include/fcpid_format.h)."""
 CRYPTO_SOURCES = ("src/fcpid_sha2.c", "src/fcpid_ed25519.c")
 """What a drive's bootloader and security access compile (include/fcpid_crypto.h)."""
-DRIVE_SOURCES = ("src/fcpid_boot.c", "src/fcpid_isotp.c", "src/fcpid_uds.c")
+DRIVE_SOURCES = ("src/fcpid_boot.c", "src/fcpid_isotp.c", "src/fcpid_uds.c",
+                 "src/fcpid_sequencer.c")
 """The drive firmware ported so far: the bootloader's decision and boot-record updates
 (include/fcpid_boot.h, on a board's flash: include/fcpid_board.h), the ISO-TP link
-(include/fcpid_isotp.h) and the UDS server's sessions, security access and programming
-services (include/fcpid_uds.h)."""
+(include/fcpid_isotp.h), the UDS server's sessions, security access and programming
+services (include/fcpid_uds.h), and the sequencer and base-rate estimate
+(include/fcpid_sequencer.h, which the co-simulation's C period runs too)."""
 HOST_SOURCES = (*CORE_SOURCES, *CRYPTO_SOURCES, "src/fcpid_host.c")
 DRIVE_HOST_SOURCES = (*CORE_SOURCES, *CRYPTO_SOURCES, *DRIVE_SOURCES,
                       "boards/host/fcpid_board_host.c", "boards/host/fcpid_host_uds.c")
@@ -57,10 +59,14 @@ G4_SOURCES = (*CORE_SOURCES, *CRYPTO_SOURCES, *DRIVE_SOURCES,
               "boards/stm32g4/fcpid_board_stm32g4.c", "boards/stm32g4/fcpid_stm32g4_main.c")
 """The drive for the STM32G474: what goes on the part, and what the emulated board runs."""
 G4_KEPT_SYMBOLS = ("fcpid_g4_start", "fcpid_g4_boot", "fcpid_g4_boot_result", "fcpid_g4_image",
-                   "fcpid_sha256", "fcpid_hmac_sha256", "fcpid_ed25519_verify")
-"""The drive's entry points and its cryptography (the services that verify a download and
-answer security access call them; tests call them by symbol)."""
-PLANT_SOURCES = ("sim/fcpid_plant.c", "sim/fcpid_cosim.c")
+                   "fcpid_sha256", "fcpid_hmac_sha256", "fcpid_ed25519_verify",
+                   "fcpid_uds_handle", "fcpid_uds_poll", "fcpid_isotp_on_frame",
+                   "fcpid_isotp_send", "fcpid_isotp_poll", "fcpid_sequencer_next",
+                   "fcpid_base_rate_update")
+"""The drive's entry points and the parts of it ported so far (the node that will call them
+is not in C yet: kept so that they are built, linked and sized for the part, and tests call
+them by symbol)."""
+PLANT_SOURCES = ("sim/fcpid_plant.c", "sim/fcpid_cosim.c", "src/fcpid_sequencer.c")
 """The emulated axis's integration and the co-simulation's period around the tick (not drive
 firmware: the fast engine's emulator side)."""
 PLANT_FLOAT = ("-ffp-contract=off", "-fno-fast-math", "-fno-builtin", "-lm")

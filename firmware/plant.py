@@ -28,7 +28,6 @@ from firmware_sim.cosim import TRACE_COLUMNS, Trace
 from firmware_sim.platform.config import PlatformConfig
 from firmware_sim.platform.plant import AxisPlant
 from protocol.frames import SequencerState
-from protocol.modes import ControlMode
 from protocol.scaling import Q15_FRAC_BITS, Q31_FRAC_BITS
 
 if TYPE_CHECKING:
@@ -36,6 +35,8 @@ if TYPE_CHECKING:
     from firmware_sim.drive.sequencer import Sequencer
 
 HEADER = FIRMWARE_DIR / "sim" / "fcpid_plant.h"
+SEQUENCER_HEADER = FIRMWARE_DIR / "include" / "fcpid_sequencer.h"
+"""Declared before the plant's: its structs are part of the co-simulation's."""
 
 
 def _declarations(header: str) -> str:
@@ -59,7 +60,8 @@ MAX_SUB_STEPS_PER_CALL = (1 << 31) - 1
 call to call, so more run as several calls with the same results."""
 
 _ffi = cffi.FFI()
-_ffi.cdef(_declarations(HEADER.read_text(encoding="utf-8")))
+_ffi.cdef(_declarations(SEQUENCER_HEADER.read_text(encoding="utf-8"))
+          + _declarations(HEADER.read_text(encoding="utf-8")))
 _advance: Any = None
 
 
@@ -190,11 +192,11 @@ def _cosim_state(sim: CoSimulation, plant: CAxisPlant, seq: Sequencer, threshold
     s = _ffi.new("fcpid_cosim_t *")
     steps = _ffi.new("fcpid_step_t[]", [(int(st.mode), st.duration_ticks, st.start, st.end,
                                          int(st.stop_on_motion)) for st in seq.steps] or 1)
-    s.steps, s.step_count = steps, len(seq.steps)
-    s.index, s.k, s.ticks_run, s.state = seq.index, seq.k, seq.ticks_run, int(seq.state)
-    s.pos_ref, s.motion_threshold_q31 = seq.pos_ref, threshold_q31
-    s.state_running, s.state_done = int(SequencerState.RUNNING), int(SequencerState.DONE)
-    s.mode_disabled, s.mode_position = int(ControlMode.DISABLED), int(ControlMode.POSITION)
+    c_seq = s.sequencer
+    c_seq.steps, c_seq.step_count = steps, len(seq.steps)
+    c_seq.index, c_seq.k, c_seq.ticks_run, c_seq.state = (seq.index, seq.k, seq.ticks_run,
+                                                          int(seq.state))
+    c_seq.pos_ref, s.motion_threshold_q31 = seq.pos_ref, threshold_q31
     s.gyro_bias, s.gyro_noise, s.gyro_lsb = plant.gyro_bias, plant.gyro_noise, plant.gyro_lsb
     fifo = _ffi.new("double[]", list(plant.gyro_fifo) or 1)
     s.fifo, s.fifo_length, s.fifo_head = fifo, len(plant.gyro_fifo), 0
@@ -209,11 +211,11 @@ def _cosim_state(sim: CoSimulation, plant: CAxisPlant, seq: Sequencer, threshold
     s.torque_lsb, s.peak_torque_nm = plant.torque_lsb, plant.peak
     s.counts_per_rev = plant.counts_per_rev
     s.gyro_q31 = sim.gyro_q31
-    estimator = sim.base_rate
-    s.has_last_count = estimator.last_count is not None
-    s.last_count = estimator.last_count or 0
-    s.filtered_q31, s.k_q24 = estimator.filtered_q31, estimator._k_q24
-    s.deadband_q31, s.low_pass = estimator._deadband_q31, int(estimator.low_pass)
+    estimator, c_rate = sim.base_rate, s.base_rate
+    c_rate.has_last_count = estimator.last_count is not None
+    c_rate.last_count = estimator.last_count or 0
+    c_rate.filtered_q31, c_rate.k_q24 = estimator.filtered_q31, estimator._k_q24
+    c_rate.deadband_q31, c_rate.low_pass = estimator._deadband_q31, int(estimator.low_pass)
     scal = sim.image.header.scalings
     s.gyro_to_q31 = (1 << Q31_FRAC_BITS) / scal.speed_fs_rad_s
     s.q15_to_nm = scal.torque_fs_nm / (1 << Q15_FRAC_BITS)
@@ -233,8 +235,10 @@ def _cosim_state(sim: CoSimulation, plant: CAxisPlant, seq: Sequencer, threshold
 
 def _write_back(s: Any, sim: CoSimulation, plant: CAxisPlant, seq: Sequencer) -> None:
     """The C period's state back into the co-simulation's Python objects."""
-    seq.index, seq.k, seq.ticks_run, seq.pos_ref = s.index, s.k, s.ticks_run, s.pos_ref
-    seq.state = SequencerState(s.state)
+    c_seq = s.sequencer
+    seq.index, seq.k, seq.ticks_run, seq.pos_ref = (c_seq.index, c_seq.k, c_seq.ticks_run,
+                                                    c_seq.pos_ref)
+    seq.state = SequencerState(c_seq.state)
     length = s.fifo_length
     plant.gyro_fifo.clear()
     plant.gyro_fifo.extend(s.fifo[(s.fifo_head + i) % length] for i in range(length))
@@ -243,8 +247,8 @@ def _write_back(s: Any, sim: CoSimulation, plant: CAxisPlant, seq: Sequencer) ->
     plant._period_mark = (s.mark_t, s.mark_impulse)
     plant.period_friction_nm = s.period_friction_nm
     estimator = sim.base_rate
-    estimator.last_count = s.last_count if s.has_last_count else None
-    estimator.filtered_q31 = s.filtered_q31
+    estimator.last_count = s.base_rate.last_count if s.base_rate.has_last_count else None
+    estimator.filtered_q31 = s.base_rate.filtered_q31
     sim.gyro_q31 = s.gyro_q31
 
 

@@ -321,7 +321,7 @@ def uds_text() -> str:
     service timing (firmware_sim/drive/services.py)."""
     from firmware_sim.drive import services
     from protocol import uds
-    from protocol.frames import DriveState
+    from protocol.frames import DriveState, SequencerState
 
     lines = [
         "/* fcpid_uds_protocol.h: the services' numbers, for the C drive.",
@@ -332,11 +332,13 @@ def uds_text() -> str:
         "#ifndef FCPID_UDS_PROTOCOL_H",
         "#define FCPID_UDS_PROTOCOL_H",
         "",
+        "#include <stdint.h>",
+        "",
     ]
     for enum_type, prefix in ((uds.Service, "SID"), (uds.Nrc, "NRC"), (uds.Session, "SESSION"),
                               (uds.ResetType, "RESET"), (uds.RoutineControlType, "ROUTINE"),
                               (uds.Routine, "ROUTINE_ID"), (uds.CheckStatus, "CHECK"),
-                              (DriveState, "STATE")):
+                              (DriveState, "STATE"), (SequencerState, "SEQUENCER")):
         lines.append(f"/* {enum_type.__name__} */")
         lines += [f"#define FCPID_{prefix}_{m.name} 0x{int(m):02X}u" for m in enum_type]
         lines.append("")
@@ -346,6 +348,7 @@ def uds_text() -> str:
         f"#define FCPID_UDS_SEED_SIZE {uds.SEED_SIZE}u",
         f"#define FCPID_UDS_KEY_SIZE {uds.KEY_SIZE}u",
         f"#define FCPID_UDS_TRANSFER_BLOCK {uds.TRANSFER_BLOCK}u",
+        f"#define FCPID_UDS_MAX_SEGMENTS {uds.MAX_SEGMENTS}u",
         f"#define FCPID_UDS_P2_MS {services.P2_MS}u",
         f"#define FCPID_UDS_P2_STAR_10MS {services.P2_STAR_10MS}u",
         f"#define FCPID_UDS_S3_SERVER_NS INT64_C({services.S3_SERVER_NS})",

@@ -10,6 +10,7 @@
 
 #include "fcpid.h"
 #include "fcpid_plant.h"
+#include "fcpid_uds_protocol.h"
 
 static const double TWO_PI = 6.283185307179586; /* 2.0 * math.pi */
 
@@ -129,74 +130,6 @@ static int64_t encoder_counts(fcpid_cosim_t *s, const fcpid_plant_t *p) {
     return s->failed ? 0 : (int64_t)counts;
 }
 
-/* -- the drive's sensing and sequencer (firmware_sim/sensing.py, drive/sequencer.py) ----- */
-static int32_t sat32(int64_t x) {
-    return x > INT32_MAX ? INT32_MAX : x < INT32_MIN ? INT32_MIN : (int32_t)x;
-}
-
-/* BaseRateEstimator.update: Python's >> is a floor shift, as clang's on signed values */
-static int32_t base_rate_update(fcpid_cosim_t *s, int32_t gyro_q31, int32_t encoder_low16) {
-    int64_t delta, relative, raw, y;
-    int32_t last = s->last_count, had = s->has_last_count;
-    s->last_count = encoder_low16;
-    s->has_last_count = 1;
-    if (!had) {
-        return 0;
-    }
-    delta = ((((int64_t)encoder_low16 - last + 32768) % 65536 + 65536) % 65536) - 32768;
-    relative = (int64_t)((__extension__(__int128)delta * s->k_q24 + ((__int128)1 << 23)) >> 24);
-    raw = sat32((int64_t)gyro_q31 - relative);
-    if (s->low_pass) {
-        y = s->filtered_q31;
-        y += (raw - y + 2) >> 2;
-    } else {
-        y = raw;
-    }
-    s->filtered_q31 = (int32_t)y;
-    return (-s->deadband_q31 <= y && y <= s->deadband_q31) ? 0 : (int32_t)y;
-}
-
-/* ramp_value: start + (end - start)·k/duration, truncating */
-static int32_t ramp_value(int32_t start, int32_t end, int32_t k, int32_t duration) {
-    int64_t delta = (int64_t)end - start;
-    int64_t magnitude = delta < 0 ? -delta : delta;
-    int64_t q = (int64_t)((__extension__(__int128)magnitude * k) / duration);
-    return (int32_t)(start + (delta >= 0 ? q : -q));
-}
-
-/* Sequencer.next_reference */
-static void next_reference(fcpid_cosim_t *s, int32_t speed_q31, int32_t *mode, int32_t *ref) {
-    const fcpid_step_t *step = &s->steps[s->index];
-    int64_t speed = speed_q31 < 0 ? -(int64_t)speed_q31 : speed_q31;
-    if (step->stop_on_motion && speed > s->motion_threshold_q31 && s->k) {
-        s->k = 0;
-        s->index += 1;
-        if (s->index >= s->step_count) {
-            s->state = s->state_done;
-            s->index = s->step_count - 1;
-            *mode = s->mode_disabled;
-            *ref = 0;
-            return;
-        }
-        step = &s->steps[s->index];
-    }
-    *ref = ramp_value(step->start, step->end, s->k, step->duration_ticks);
-    if (step->mode == s->mode_position) {
-        s->pos_ref += *ref;
-    }
-    s->k += 1;
-    s->ticks_run += 1;
-    if (s->k >= step->duration_ticks) {
-        s->k = 0;
-        s->index += 1;
-        if (s->index >= s->step_count) {
-            s->state = s->state_done;
-            s->index = s->step_count - 1;
-        }
-    }
-    *mode = step->mode;
-}
-
 /* The gyro's Q31 as the Python loop rounds it: half away from zero, then saturated; 0 and
  * s->failed for a value that is not a finite number */
 static int32_t gyro_to_q31(fcpid_cosim_t *s, double gyro) {
@@ -236,13 +169,13 @@ int32_t fcpid_cosim_run(fcpid_cosim_t *s, fcpid_plant_t *p, void *controller, fc
         if (s->failed) {
             return n;
         }
-        w_b = base_rate_update(s, q, (int32_t)(counts & 0xFFFF));
+        w_b = fcpid_base_rate_update(&s->base_rate, q, (int32_t)(counts & 0xFFFF));
         s->gyro_q31 = q;
-        if (s->state != s->state_running) {
+        if (s->sequencer.state != (int32_t)FCPID_SEQUENCER_RUNNING) {
             return n;
         }
-        next_reference(s, q, &mode, &ref);
-        cmd = tick(controller, q, mode, ref, s->pos_ref, w_b);
+        fcpid_sequencer_next(&s->sequencer, q, s->motion_threshold_q31, &mode, &ref);
+        cmd = tick(controller, q, mode, ref, s->sequencer.pos_ref, w_b);
         if (s->delay_n > 0) {
             fcpid_plant_advance(p, s->delay_n, s->delay_h, s->delay_motor_a, s->delay_gyro_a);
         }

@@ -1,12 +1,15 @@
 /*
  * The emulated axis's constants and state, and the plant's entry points
  * (firmware/sim/fcpid_plant.c). firmware/plant.py gives these declarations to cffi as they
- * are, so the struct is declared once.
+ * are (after fcpid_sequencer.h's, the drive's sequencer and base-rate estimate, which the
+ * period runs), so the struct is declared once.
  */
 #ifndef FCPID_PLANT_H
 #define FCPID_PLANT_H
 
 #include <stdint.h>
+
+#include "fcpid_sequencer.h"
 
 /* base_kind: the base motion (firmware_sim/platform/plant.py's BaseMotion.kind) */
 #define FCPID_BASE_NONE 0
@@ -40,20 +43,13 @@ typedef struct {
     double gauss_next;
 } fcpid_rng_t;
 
-/* One segment of a sequence (firmware_sim/drive/sequencer.py's Step) */
-typedef struct {
-    int32_t mode, duration_ticks, start, end, stop_on_motion;
-} fcpid_step_t;
-
 /* Everything one control period of the co-simulation needs besides the plant and the tick
  * (firmware_sim/cosim.py's run on a sequence): the sequencer, the gyro's per-period path,
  * the oracle's period mark, the motor command's quantum and limit, the encoder, the
  * base-rate estimator, the scalings and the period's two advances. */
 typedef struct {
-    const fcpid_step_t *steps;
-    int32_t step_count, index, k, ticks_run, state, motion_threshold_q31;
-    int64_t pos_ref;
-    int32_t state_running, state_done, mode_disabled, mode_position;
+    fcpid_sequencer_t sequencer;
+    int32_t motion_threshold_q31;
     double gyro_bias, gyro_noise, gyro_lsb;
     double *fifo;
     int32_t fifo_length, fifo_head;
@@ -62,8 +58,7 @@ typedef struct {
     double mark_t, mark_impulse, period_friction_nm;
     double torque_lsb, peak_torque_nm;
     int64_t counts_per_rev;
-    int32_t has_last_count, last_count, filtered_q31, deadband_q31, low_pass;
-    int64_t k_q24;
+    fcpid_base_rate_t base_rate;
     double gyro_to_q31, q15_to_nm, q31_to_nm, q31_to_rad_s, delay_s;
     int32_t delay_n, rest_n;
     double delay_h, delay_motor_a, delay_gyro_a, rest_h, rest_motor_a, rest_gyro_a;
