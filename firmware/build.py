@@ -59,6 +59,8 @@ G4_SOURCES = (*CORE_SOURCES, *CRYPTO_SOURCES, *DRIVE_SOURCES,
               "boards/stm32g4/fcpid_board_stm32g4.c", "boards/stm32g4/fcpid_stm32g4_main.c")
 """The drive for the STM32G474: what goes on the part, and what the emulated board runs."""
 G4_KEPT_SYMBOLS = ("fcpid_g4_start", "fcpid_g4_boot", "fcpid_g4_boot_result", "fcpid_g4_image",
+                   "fcpid_g4_services_start", "fcpid_g4_request", "fcpid_g4_response",
+                   "fcpid_g4_services",
                    "fcpid_sha256", "fcpid_hmac_sha256", "fcpid_ed25519_verify",
                    "fcpid_uds_handle", "fcpid_uds_poll", "fcpid_isotp_on_frame",
                    "fcpid_isotp_send", "fcpid_isotp_poll", "fcpid_sequencer_next",

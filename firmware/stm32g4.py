@@ -18,6 +18,7 @@ happens: the emulator stops there, and nothing after it runs.
 
 from __future__ import annotations
 
+import os
 import struct
 from dataclasses import dataclass
 from typing import Any
@@ -51,6 +52,8 @@ FLASH_BASE = 0x0800_0000
 PAGE_SIZE = 4096
 BOOT_MAX_INSTRUCTIONS = 20_000_000
 """A boot (two slot hashes, a parse, record writes) that has not returned by then hangs."""
+REQUEST_MAX_INSTRUCTIONS = 60_000_000
+"""A service request (the slot check verifies a signature: 25 M) that has not returned."""
 
 
 class FlashController:
@@ -144,6 +147,61 @@ class FlashController:
             uc.emu_stop()
 
 
+RCC_REGISTERS = 0x4002_1000
+RCC_CRRCR, CRRCR_HSI48ON, CRRCR_HSI48RDY = 0x98, 1 << 0, 1 << 1
+RNG_PAGE, RNG_OFFSET = 0x5006_0000, 0x800
+RNG_CR, RNG_SR, RNG_DR = 0x00, 0x04, 0x08
+RNG_CR_RNGEN, RNG_SR_DRDY, RNG_SR_SECS, RNG_SR_SEIS = 1 << 2, 1 << 0, 1 << 2, 1 << 6
+SCRATCH_ADDRESS = 0x6000_0000
+"""Where a request is put for the services (the bytes ISO-TP would have reassembled): the
+external-RAM region, apart from the program's RAM."""
+SCRATCH_BYTES = 1 << 16
+
+
+class ClockAndRandom:
+    """RCC (HSI48 becomes ready as soon as it is switched on; enable bits read back) and the
+    RNG: with RNGEN set, DRDY is set and each read of DR gives the next four bytes of
+    ``random_bytes`` (little-endian). ``fail_next`` makes the next read a seed error (SECS and
+    SEIS set, DRDY clear), as the part reports one."""
+
+    def __init__(self, random_bytes: Any) -> None:
+        self.random_bytes = random_bytes
+        self.rcc: dict[int, int] = {}
+        self.rng_cr = 0
+        self.rng_sr = 0
+        self.fail_next = False
+
+    def read_rcc(self, uc: Uc, offset: int, size: int, _user: Any) -> int:
+        value = self.rcc.get(offset, 0)
+        if offset == RCC_CRRCR and value & CRRCR_HSI48ON:
+            value |= CRRCR_HSI48RDY
+        return value
+
+    def write_rcc(self, uc: Uc, offset: int, size: int, value: int, _user: Any) -> None:
+        self.rcc[offset] = value
+
+    def read_rng(self, uc: Uc, offset: int, size: int, _user: Any) -> int:
+        offset -= RNG_OFFSET
+        if offset == RNG_CR:
+            return self.rng_cr
+        if offset == RNG_SR:
+            if self.fail_next:
+                return RNG_SR_SECS | RNG_SR_SEIS
+            return self.rng_sr | (RNG_SR_DRDY if self.rng_cr & RNG_CR_RNGEN else 0)
+        if offset == RNG_DR and self.rng_cr & RNG_CR_RNGEN and not self.fail_next:
+            return int.from_bytes(self.random_bytes(4), "little")
+        return 0
+
+    def write_rng(self, uc: Uc, offset: int, size: int, value: int, _user: Any) -> None:
+        offset -= RNG_OFFSET
+        if offset == RNG_CR:
+            if self.rng_cr & RNG_CR_RNGEN and not value & RNG_CR_RNGEN:
+                self.fail_next = False  # a restart clears the seed error
+            self.rng_cr = value
+        elif offset == RNG_SR:
+            self.rng_sr &= value  # SEIS and CEIS are cleared by writing 0
+
+
 @dataclass(frozen=True)
 class G4BootResult:
     status: str
@@ -159,7 +217,8 @@ class EmulatedG4Board:
     """The STM32G474 drive build on the emulated part, its drive region on ``flash``."""
 
     def __init__(self, flash: Flash, count_instructions: bool = True,
-                 optr: int = OPTR_SINGLE_BANK) -> None:
+                 optr: int = OPTR_SINGLE_BANK, random_bytes: Any = None) -> None:
+        """``random_bytes(n)``: what the RNG gives (default: os.urandom)."""
         self.info = info = ElfInfo.read(artefact("stm32g4"))
         self.region = info.address("__drive_flash")
         if info.address("__drive_flash_size") != FLASH_SIZE:
@@ -176,6 +235,10 @@ class EmulatedG4Board:
         c = self.controller
         uc.mmio_map(self.region, FLASH_SIZE, c.read_region, None, c.write_region, None)
         uc.mmio_map(FLASH_REGISTERS, 0x400, c.read_register, None, c.write_register, None)
+        self.clocks = k = ClockAndRandom(random_bytes or os.urandom)
+        uc.mmio_map(RCC_REGISTERS, 0x400, k.read_rcc, None, k.write_rcc, None)
+        uc.mmio_map(RNG_PAGE, 0x1000, k.read_rng, None, k.write_rng, None)
+        uc.mem_map(SCRATCH_ADDRESS, SCRATCH_BYTES)
         self._counter = InstructionCounter(uc, info) if count_instructions else None
         self._call_sp = self.stack_top - ARGUMENT_AREA
         self.call("fcpid_g4_start")
@@ -219,6 +282,23 @@ class EmulatedG4Board:
         return G4BootResult(BOOT_STATUS[status], raw[4], bool(raw[5]),
                             (SLOT_REFUSALS[refusals[0]], SLOT_REFUSALS[refusals[1]]),
                             self.instructions - before)
+
+    def start_services(self, identity: tuple[int, int]) -> None:
+        """The UDS server after a boot that ran (:meth:`boot` gave "ok")."""
+        self.call("fcpid_g4_services_start", *identity)
+
+    def request(self, request: bytes, now_ns: int) -> bytes | None:
+        """One service request to the drive's UDS server; its response (b"": suppressed), or
+        None when the power was cut while it ran."""
+        if len(request) > SCRATCH_BYTES:
+            raise ValueError("a request larger than the scratch region")
+        self.uc.mem_write(SCRATCH_ADDRESS, request)
+        length = self.call("fcpid_g4_request", SCRATCH_ADDRESS, len(request),
+                           now_ns & 0xFFFF_FFFF, (now_ns >> 32) & 0xFFFF_FFFF,
+                           max_instructions=REQUEST_MAX_INSTRUCTIONS)
+        if length is None:
+            return None
+        return bytes(self.uc.mem_read(self.info.address("fcpid_g4_response"), length))
 
     def sizes(self) -> dict[str, int]:
         """Flash and RAM of the build, in bytes."""

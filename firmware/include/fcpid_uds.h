@@ -36,8 +36,9 @@ typedef struct fcpid_uds_drive {
     fcpid_provisioning_t provisioning;
     uint32_t running_security_counter; /* the running image's header */
     uint32_t rejected_service;         /* counted here, read by the frame-counter DID */
-    /* seed bytes for SecurityAccess (the board's random source) */
-    void (*random_bytes)(void *context, uint8_t *out, uint32_t length);
+    /* seed bytes for SecurityAccess (the board's random source): 0 when done; anything else
+     * refuses the seed request (conditionsNotCorrect), never offering a predictable seed */
+    int32_t (*random_bytes)(void *context, uint8_t *out, uint32_t length);
     /* a heartbeat now: entering or leaving programming pauses or resumes telemetry */
     void (*announce)(void *context);
     void *context;

@@ -205,7 +205,10 @@ static int32_t security_access(fcpid_uds_t *server, const uint8_t *request, uint
     }
     /* A seed request starts a new unlock, whoever sends it: it locks what was unlocked. */
     relock(server);
-    server->drive->random_bytes(server->drive->context, server->seed, FCPID_UDS_SEED_SIZE);
+    if (server->drive->random_bytes(server->drive->context, server->seed, FCPID_UDS_SEED_SIZE)
+        != 0) {
+        return REFUSE(FCPID_NRC_CONDITIONS_NOT_CORRECT); /* the board's random source failed */
+    }
     server->has_seed = 1;
     response[0] = 0x67u;
     response[1] = 0x01u;

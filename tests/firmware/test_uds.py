@@ -57,8 +57,7 @@ class World:
     """What a tester may download, by name: the good one and one of each refusal."""
 
 
-@pytest.fixture(scope="module")
-def world(reference_params: ControllerParams) -> World:
+def make_world(reference_params: ControllerParams) -> World:
     factory = _variant(reference_params, reference_params.kp, 2)
     good = _variant(reference_params, 6.5, 3).to_bytes()
     return World(factory, Downloads({
@@ -70,6 +69,11 @@ def world(reference_params: ControllerParams) -> World:
         "wrong axis": signed(_variant(reference_params, 7.5, 3, axis=1).to_bytes()),
         "truncated": signed(good)[:500],
     }))
+
+
+@pytest.fixture(scope="module")
+def world(reference_params: ControllerParams) -> World:
+    return make_world(reference_params)
 
 
 class PythonDrive:

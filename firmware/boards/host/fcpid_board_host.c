@@ -39,6 +39,14 @@ static int32_t spend(void)
 
 const uint8_t *fcpid_board_flash(void) { return flash; }
 
+/* The host board has no random source of its own: the tests give the services theirs. */
+int32_t fcpid_board_random(uint8_t *out, uint32_t length)
+{
+    (void)out;
+    (void)length;
+    return FCPID_BOARD_RANDOM_ERROR;
+}
+
 int32_t fcpid_board_flash_erase(uint32_t sector)
 {
     if (sector >= FCPID_FLASH_SIZE / FCPID_FLASH_SECTOR_SIZE) {

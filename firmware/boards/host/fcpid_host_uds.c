@@ -10,10 +10,11 @@ static fcpid_uds_t server;
 static random_callback_t random_source;
 static uint32_t announcements;
 
-static void host_random(void *context, uint8_t *out, uint32_t length)
+static int32_t host_random(void *context, uint8_t *out, uint32_t length)
 {
     (void)context;
     random_source(out, length);
+    return 0;
 }
 
 static void host_announce(void *context)

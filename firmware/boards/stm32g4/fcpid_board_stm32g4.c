@@ -30,6 +30,23 @@
 #define FLASH_PAGE_SIZE 4096u
 #define FLASH_BASE 0x08000000u
 
+#define RCC_REGISTERS 0x40021000u
+#define RCC_AHB2ENR (*(volatile uint32_t *)(RCC_REGISTERS + 0x4Cu))
+#define RCC_CRRCR (*(volatile uint32_t *)(RCC_REGISTERS + 0x98u))
+#define RCC_AHB2ENR_RNGEN (1u << 26)
+#define RCC_CRRCR_HSI48ON (1u << 0)
+#define RCC_CRRCR_HSI48RDY (1u << 1)
+#define RNG_REGISTERS 0x50060800u /* RM0440 section 26: the true random number generator */
+#define RNG_CR (*(volatile uint32_t *)(RNG_REGISTERS + 0x00u))
+#define RNG_SR (*(volatile uint32_t *)(RNG_REGISTERS + 0x04u))
+#define RNG_DR (*(volatile uint32_t *)(RNG_REGISTERS + 0x08u))
+#define RNG_CR_RNGEN (1u << 2)
+#define RNG_SR_DRDY (1u << 0)
+#define RNG_SR_CECS (1u << 1)
+#define RNG_SR_SECS (1u << 2)
+#define RNG_SR_CEIS (1u << 5)
+#define RNG_SR_SEIS (1u << 6)
+
 extern const uint8_t __drive_flash[];
 
 /* Loops that wait for the controller end after this many polls: a stuck controller is an
@@ -133,4 +150,47 @@ int32_t fcpid_board_flash_program(uint32_t offset, const uint8_t *data, uint32_t
     FLASH_CR &= ~FLASH_CR_PG;
     flash_lock();
     return status;
+}
+
+/* The RNG runs from HSI48: start the oscillator, clock the peripheral, enable it. */
+static int32_t rng_start(void)
+{
+    RCC_CRRCR |= RCC_CRRCR_HSI48ON;
+    for (uint32_t polls = 0; !(RCC_CRRCR & RCC_CRRCR_HSI48RDY); polls++) {
+        if (polls >= FLASH_POLL_LIMIT) {
+            return FCPID_BOARD_RANDOM_ERROR;
+        }
+    }
+    RCC_AHB2ENR |= RCC_AHB2ENR_RNGEN;
+    RNG_CR |= RNG_CR_RNGEN;
+    return FCPID_BOARD_OK;
+}
+
+int32_t fcpid_board_random(uint8_t *out, uint32_t length)
+{
+    if (!(RNG_CR & RNG_CR_RNGEN) && rng_start() != FCPID_BOARD_OK) {
+        return FCPID_BOARD_RANDOM_ERROR;
+    }
+    for (uint32_t at = 0; at < length; at += 4u) {
+        uint32_t word;
+        uint32_t polls = 0;
+        while (!(RNG_SR & RNG_SR_DRDY)) {
+            if (RNG_SR & (RNG_SR_SECS | RNG_SR_CECS) || ++polls >= FLASH_POLL_LIMIT) {
+                break;
+            }
+        }
+        if (!(RNG_SR & RNG_SR_DRDY) || RNG_SR & (RNG_SR_SECS | RNG_SR_CECS | RNG_SR_SEIS)) {
+            /* a seed or clock error (RM0440 26.3.7): clear it, restart the generator, and
+               refuse: the caller asks again rather than use a doubtful value */
+            RNG_SR = ~(RNG_SR_SEIS | RNG_SR_CEIS) & RNG_SR;
+            RNG_CR &= ~RNG_CR_RNGEN;
+            RNG_CR |= RNG_CR_RNGEN;
+            return FCPID_BOARD_RANDOM_ERROR;
+        }
+        word = RNG_DR;
+        for (uint32_t i = 0; i < 4u && at + i < length; i++) {
+            out[at + i] = (uint8_t)(word >> (8u * i));
+        }
+    }
+    return FCPID_BOARD_OK;
 }

@@ -1,12 +1,17 @@
 /* fcpid_stm32g4_main.c: the drive's start-up on the STM32G474: vector table, C runtime
  * start-up, and the bootloader's entry. The emulator (firmware/stm32g4.py) runs
  * Reset_Handler's pieces as a reset would: fcpid_g4_start, then fcpid_g4_boot. */
+#include "fcpid_board.h"
 #include "fcpid_boot.h"
+#include "fcpid_uds.h"
 
 extern uint32_t __stack_top, __data_start, __data_end, __data_load, __bss_start, __bss_end;
 
 fcpid_image_t fcpid_g4_image;
 fcpid_boot_result_t fcpid_g4_boot_result;
+fcpid_uds_drive_t fcpid_g4_drive;
+fcpid_uds_t fcpid_g4_services;
+uint8_t fcpid_g4_response[FCPID_ISOTP_MAX_PAYLOAD];
 
 void fcpid_g4_start(void)
 {
@@ -30,6 +35,39 @@ int32_t fcpid_g4_boot(uint32_t hardware_id, uint32_t axis_id)
     fcpid_boot((uint16_t)hardware_id, (uint8_t)axis_id, allow_lower, &fcpid_g4_image,
                &fcpid_g4_boot_result);
     return fcpid_g4_boot_result.status;
+}
+
+static int32_t board_random(void *context, uint8_t *out, uint32_t length)
+{
+    (void)context;
+    return fcpid_board_random(out, length);
+}
+
+/* The services after a boot that ran (FCPID_BOOT_OK): the drive's facts from the boot and
+ * its provisioning, in switch-on disabled. */
+void fcpid_g4_services_start(uint32_t hardware_id, uint32_t axis_id)
+{
+    fcpid_uds_drive_t *drive = &fcpid_g4_drive;
+    drive->state = FCPID_STATE_SWITCH_ON_DISABLED;
+    drive->boot_slot = fcpid_g4_boot_result.slot;
+    drive->trial = fcpid_g4_boot_result.trial;
+    drive->has_flash = 1;
+    drive->hardware_id = (uint16_t)hardware_id;
+    drive->axis_id = (uint8_t)axis_id;
+    drive->provisioned = (uint8_t)fcpid_provisioning_read(&drive->provisioning);
+    drive->running_security_counter = fcpid_g4_image.header.security_counter;
+    drive->rejected_service = 0;
+    drive->random_bytes = board_random;
+    drive->announce = 0;
+    drive->context = 0;
+    fcpid_uds_init(&fcpid_g4_services, drive);
+}
+
+/* One service request (as ISO-TP delivers it) at now_ns; the response in fcpid_g4_response,
+ * its length returned. */
+uint32_t fcpid_g4_request(const uint8_t *request, uint32_t length, int64_t now_ns)
+{
+    return fcpid_uds_handle(&fcpid_g4_services, request, length, now_ns, fcpid_g4_response);
 }
 
 __attribute__((noreturn)) void fcpid_g4_halt(void)
