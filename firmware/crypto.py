@@ -13,10 +13,6 @@ from firmware.host import library
 SHA256_BYTES = 32
 SIGNATURE_BYTES = 64
 PUBLIC_KEY_BYTES = 32
-SCRATCH_ADDRESS = 0x6000_0000
-"""Where :class:`CortexM4Crypto` puts its arguments: the Cortex-M4's external-RAM region,
-mapped apart from the program's RAM so that the stack figure stays the call's own."""
-SCRATCH_BYTES = 1 << 20
 VERIFY_MAX_INSTRUCTIONS = 50_000_000
 """A verification that has not returned after this many instructions is a hang."""
 
@@ -64,21 +60,23 @@ class CortexM4Crypto:
     that call took."""
 
     def __init__(self) -> None:
-        from firmware.stm32g4 import EmulatedG4Board  # needs the cortex-m4 extra (unicorn)
+        from firmware import stm32g4  # needs the cortex-m4 extra (unicorn)
         from firmware_sim.flash import Flash
 
-        self.cpu = EmulatedG4Board(Flash(None))
-        self.cpu.uc.mem_map(SCRATCH_ADDRESS, SCRATCH_BYTES)
+        self.cpu = stm32g4.EmulatedG4Board(Flash(None))
+        # arguments go to the board's scratch region, apart from the program's RAM, so that
+        # the stack figure stays the call's own
+        self.scratch, self.scratch_bytes = stm32g4.SCRATCH_ADDRESS, stm32g4.SCRATCH_BYTES
         self.instructions = 0
         self.stack_bytes = 0
 
     def sha256(self, data: bytes) -> bytes:
-        out = SCRATCH_ADDRESS + ((len(data) + 7) & ~7)
-        self._run("fcpid_sha256", [(SCRATCH_ADDRESS, data)], SCRATCH_ADDRESS, len(data), out)
+        out = self.scratch + ((len(data) + 7) & ~7)
+        self._run("fcpid_sha256", [(self.scratch, data)], self.scratch, len(data), out)
         return bytes(self.cpu.uc.mem_read(out, SHA256_BYTES))
 
     def hmac_sha256(self, key: bytes, message: bytes) -> bytes:
-        key_at = SCRATCH_ADDRESS
+        key_at = self.scratch
         message_at = key_at + ((len(key) + 7) & ~7)
         out = message_at + ((len(message) + 7) & ~7)
         self._run("fcpid_hmac_sha256", [(key_at, key), (message_at, message)], key_at, len(key),
@@ -86,7 +84,7 @@ class CortexM4Crypto:
         return bytes(self.cpu.uc.mem_read(out, SHA256_BYTES))
 
     def ed25519_verify(self, signature: bytes, message: bytes, public_key: bytes) -> bool:
-        signature_at = SCRATCH_ADDRESS
+        signature_at = self.scratch
         key_at = signature_at + SIGNATURE_BYTES
         message_at = key_at + PUBLIC_KEY_BYTES
         status = self._run("fcpid_ed25519_verify",
@@ -99,7 +97,7 @@ class CortexM4Crypto:
     def _run(self, function: str, inputs: list[tuple[int, bytes]], *args: int,
              stack: bytes = b"") -> int:
         end = max(at + len(data) for at, data in inputs)
-        if end + SHA256_BYTES > SCRATCH_ADDRESS + SCRATCH_BYTES:
+        if end + SHA256_BYTES > self.scratch + self.scratch_bytes:
             raise ValueError("arguments larger than the emulator's scratch region")
         for at, data in inputs:
             self.cpu.uc.mem_write(at, data)
