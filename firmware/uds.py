@@ -60,6 +60,27 @@ class CUdsServer:
                                  facts.running_security_counter, self._random)
         self._response = ctypes.create_string_buffer(RESPONSE_BYTES)
 
+    def settings(self, serial_number: str, firmware_version: str, node_id: int,
+                 encoder_counts_per_rev: int, watchdog_ticks: int, telemetry_divider: int,
+                 telemetry_mask: int, motion_threshold_q31: int) -> None:
+        """The node's facts the data identifiers read."""
+        self._strings = (serial_number.encode(), firmware_version.encode())  # kept alive
+        self._lib.fcpid_host_uds_settings.argtypes = [ctypes.c_char_p, ctypes.c_char_p,
+                                                      *[ctypes.c_uint32] * 5, ctypes.c_int32]
+        self._lib.fcpid_host_uds_settings(*self._strings, node_id, encoder_counts_per_rev,
+                                          watchdog_ticks, telemetry_divider, telemetry_mask,
+                                          motion_threshold_q31)
+
+    def counters(self, received: int, rejected_length: int, rejected_id: int, ticks: int,
+                 missed_sensor: int, missed_sync: int,
+                 faults: list[tuple[int, int]]) -> None:
+        """The node's counts and fault log ((code, tick) pairs, oldest first)."""
+        counts = (ctypes.c_uint32 * 6)(received, rejected_length, rejected_id, ticks,
+                                       missed_sensor, missed_sync)
+        codes = (ctypes.c_uint32 * max(len(faults), 1))(*[code for code, _ in faults])
+        ticks_ = (ctypes.c_uint32 * max(len(faults), 1))(*[tick for _, tick in faults])
+        self._lib.fcpid_host_uds_counters(counts, len(faults), codes, ticks_)
+
     def handle(self, request: bytes, now_ns: int) -> bytes:
         length = self._lib.fcpid_host_uds_handle(request, len(request), now_ns, self._response)
         return self._response.raw[:length]

@@ -338,7 +338,8 @@ def uds_text() -> str:
     for enum_type, prefix in ((uds.Service, "SID"), (uds.Nrc, "NRC"), (uds.Session, "SESSION"),
                               (uds.ResetType, "RESET"), (uds.RoutineControlType, "ROUTINE"),
                               (uds.Routine, "ROUTINE_ID"), (uds.CheckStatus, "CHECK"),
-                              (DriveState, "STATE"), (SequencerState, "SEQUENCER")):
+                              (DriveState, "STATE"), (SequencerState, "SEQUENCER"),
+                              (uds.Did, "DID")):
         lines.append(f"/* {enum_type.__name__} */")
         lines += [f"#define FCPID_{prefix}_{m.name} 0x{int(m):02X}u" for m in enum_type]
         lines.append("")
@@ -349,6 +350,11 @@ def uds_text() -> str:
         f"#define FCPID_UDS_KEY_SIZE {uds.KEY_SIZE}u",
         f"#define FCPID_UDS_TRANSFER_BLOCK {uds.TRANSFER_BLOCK}u",
         f"#define FCPID_UDS_MAX_SEGMENTS {uds.MAX_SEGMENTS}u",
+        "",
+        "/* The parameter DIDs: X(DID, field of fcpid_params_t) for each. */",
+        "#define FCPID_PARAMETER_DIDS(X)" + "".join(
+            f" \\\n    X(0x{did:04X}u, {name})" for name, did in sorted(
+                uds.PARAMETER_DIDS.items(), key=lambda item: item[1])),
         f"#define FCPID_UDS_P2_MS {services.P2_MS}u",
         f"#define FCPID_UDS_P2_STAR_10MS {services.P2_STAR_10MS}u",
         f"#define FCPID_UDS_S3_SERVER_NS INT64_C({services.S3_SERVER_NS})",

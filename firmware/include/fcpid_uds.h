@@ -5,9 +5,9 @@
  * and HMAC key, the attempt counter and the lock-out), and the programming services: the
  * erase and check routines, RequestDownload, TransferData and RequestTransferExit, each image
  * parsed, its signature verified with the provisioned key and its security counter checked
- * before it is armed for a trial boot. Not yet: ReadDataByIdentifier,
- * WriteDataByIdentifier, the sequencer and fault-log routines (answered
- * serviceNotSupported / requestOutOfRange until they are).
+ * before it is armed for a trial boot; ReadDataByIdentifier. Not yet: WriteDataByIdentifier,
+ * the sequencer and fault-log routines (answered serviceNotSupported / requestOutOfRange
+ * until they are).
  *
  * Every request gets a positive response, a suppressed one (length 0) or a negative one; a
  * refused programming step relocks security access, as the Python drive does. */
@@ -24,6 +24,17 @@
 extern "C" {
 #endif
 
+#define FCPID_FAULT_LOG_SIZE 16u /* the node keeps the last 16 faults */
+
+/* What the node has counted (Counters of firmware_sim/drive/config.py). */
+typedef struct fcpid_counters {
+    uint32_t received, rejected_length, rejected_id, rejected_service;
+    uint32_t ticks, missed_sensor, missed_sync;
+    uint32_t fault_count;                       /* entries in the log, oldest first */
+    uint32_t fault_codes[FCPID_FAULT_LOG_SIZE];
+    uint32_t fault_ticks[FCPID_FAULT_LOG_SIZE];
+} fcpid_counters_t;
+
 /* What the services read and change of the drive (DriveServicesHost of services.py). */
 typedef struct fcpid_uds_drive {
     uint8_t state;       /* FCPID_STATE_*: programming is refused while switched on */
@@ -35,7 +46,19 @@ typedef struct fcpid_uds_drive {
     uint8_t provisioned; /* 0: no secret, nothing unlocks */
     fcpid_provisioning_t provisioning;
     uint32_t running_security_counter; /* the running image's header */
-    uint32_t rejected_service;         /* counted here, read by the frame-counter DID */
+    fcpid_counters_t counters;         /* rejected requests are counted here */
+    /* read by the data identifiers */
+    const char *serial_number;         /* NUL-terminated */
+    const char *firmware_version;      /* NUL-terminated */
+    uint8_t node_id;
+    const fcpid_image_t *image;        /* the running image, decoded */
+    const uint8_t *image_header;       /* its first FCPID_HEADER_SIZE bytes */
+    const fcpid_isotp_t *isotp;        /* its error count */
+    uint32_t encoder_counts_per_rev;
+    uint16_t watchdog_ticks;
+    uint16_t telemetry_divider;
+    uint8_t telemetry_mask;
+    int32_t motion_threshold_q31;
     /* seed bytes for SecurityAccess (the board's random source): 0 when done; anything else
      * refuses the seed request (conditionsNotCorrect), never offering a predictable seed */
     int32_t (*random_bytes)(void *context, uint8_t *out, uint32_t length);

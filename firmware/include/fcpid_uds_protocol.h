@@ -87,12 +87,66 @@
 #define FCPID_SEQUENCER_ABORTED 0x03u
 #define FCPID_SEQUENCER_ARMED 0x04u
 
+/* Did */
+#define FCPID_DID_PART_NUMBER 0xF187u
+#define FCPID_DID_SERIAL_NUMBER 0xF18Cu
+#define FCPID_DID_HARDWARE_ID 0xF191u
+#define FCPID_DID_FIRMWARE_VERSION 0xF195u
+#define FCPID_DID_NODE_ID 0xFD00u
+#define FCPID_DID_IMAGE_FORMAT_VERSION 0xFD01u
+#define FCPID_DID_ACTIVE_IMAGE_CRC 0xFD02u
+#define FCPID_DID_IMAGE_HEADER 0xFD03u
+#define FCPID_DID_BOOT_STATE 0xFD04u
+#define FCPID_DID_FAULT_LOG 0xFD10u
+#define FCPID_DID_FRAME_COUNTERS 0xFD11u
+#define FCPID_DID_TICK_COUNTERS 0xFD12u
+#define FCPID_DID_ENCODER_RESOLUTION 0xFD13u
+#define FCPID_DID_WATCHDOG_TICKS 0xFD20u
+#define FCPID_DID_TELEMETRY_DIVIDER 0xFD21u
+#define FCPID_DID_MOTION_THRESHOLD 0xFD22u
+#define FCPID_DID_TELEMETRY_FRAMES 0xFD23u
+#define FCPID_DID_DRIVE_STATE 0xFD30u
+#define FCPID_DID_PARAMETER_BASE 0xFE00u
+
 #define FCPID_UDS_NEGATIVE_RESPONSE 0x7Fu
 #define FCPID_UDS_POSITIVE_OFFSET 0x40u
 #define FCPID_UDS_SEED_SIZE 16u
 #define FCPID_UDS_KEY_SIZE 16u
 #define FCPID_UDS_TRANSFER_BLOCK 1024u
 #define FCPID_UDS_MAX_SEGMENTS 256u
+
+/* The parameter DIDs: X(DID, field of fcpid_params_t) for each. */
+#define FCPID_PARAMETER_DIDS(X) \
+    X(0xFE00u, flags) \
+    X(0xFE01u, lut_points) \
+    X(0xFE02u, kp_q23) \
+    X(0xFE03u, ki_t_q23) \
+    X(0xFE04u, kd_t_q23) \
+    X(0xFE05u, deriv_beta_q31) \
+    X(0xFE06u, lambda1_q31) \
+    X(0xFE07u, lambda2_q31) \
+    X(0xFE08u, tau_g_t_q23) \
+    X(0xFE09u, a_g_q31) \
+    X(0xFE0Au, omega_g_q31) \
+    X(0xFE0Bu, kpos_t_q31) \
+    X(0xFE0Cu, speed_limit_q31) \
+    X(0xFE0Du, torque_limit_q31) \
+    X(0xFE0Eu, gq_beta_q31) \
+    X(0xFE0Fu, lambda_j_q16) \
+    X(0xFE10u, t_yh_min_q16) \
+    X(0xFE11u, t_yh_max_q16) \
+    X(0xFE12u, cw.f_max_q15) \
+    X(0xFE13u, cw.f_k_q15) \
+    X(0xFE14u, cw.m_v_q23) \
+    X(0xFE15u, cw.lut_inv_step) \
+    X(0xFE16u, cw.lut_inv_shift) \
+    X(0xFE17u, cw.presliding_k_q23) \
+    X(0xFE18u, ccw.f_max_q15) \
+    X(0xFE19u, ccw.f_k_q15) \
+    X(0xFE1Au, ccw.m_v_q23) \
+    X(0xFE1Bu, ccw.lut_inv_step) \
+    X(0xFE1Cu, ccw.lut_inv_shift) \
+    X(0xFE1Du, ccw.presliding_k_q23)
 #define FCPID_UDS_P2_MS 50u
 #define FCPID_UDS_P2_STAR_10MS 500u
 #define FCPID_UDS_S3_SERVER_NS INT64_C(5000000000)

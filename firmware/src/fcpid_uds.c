@@ -470,6 +470,131 @@ static int32_t transfer_exit(fcpid_uds_t *server, uint32_t length, uint8_t *resp
     return 1;
 }
 
+/* The value of one data identifier appended at out[at..] when it fits a response; the new
+ * length either way (past FCPID_ISOTP_MAX_PAYLOAD: the response would not fit). */
+static uint32_t append(uint8_t *out, uint32_t at, const uint8_t *value, uint32_t length)
+{
+    for (uint32_t i = 0; i < length && at + i < FCPID_ISOTP_MAX_PAYLOAD; i++) {
+        out[at + i] = value[i];
+    }
+    return at + length;
+}
+
+static uint32_t string_length(const char *text)
+{
+    uint32_t n = 0;
+    while (text[n] != '\0') {
+        n++;
+    }
+    return n;
+}
+
+static int32_t parameter_value(const fcpid_params_t *params, uint32_t did, int32_t *value)
+{
+#define FCPID_PARAMETER_CASE(number, field) \
+    case number: *value = (int32_t)params->field; return 1;
+    switch (did) {
+        FCPID_PARAMETER_DIDS(FCPID_PARAMETER_CASE)
+    default: return 0;
+    }
+#undef FCPID_PARAMETER_CASE
+}
+
+static int32_t counters_value(const fcpid_uds_drive_t *drive, uint32_t did, uint8_t *value)
+{
+    const fcpid_counters_t *c = &drive->counters;
+    if (did == FCPID_DID_FRAME_COUNTERS) {
+        wr_be32(value, c->received);
+        wr_be32(value + 4, c->rejected_length);
+        wr_be32(value + 8, c->rejected_id);
+        wr_be32(value + 12, c->rejected_service);
+        wr_be32(value + 16, drive->isotp != 0 ? fcpid_isotp_errors(drive->isotp) : 0u);
+        return 20;
+    }
+    if (did == FCPID_DID_TICK_COUNTERS) {
+        wr_be32(value, c->ticks);
+        wr_be32(value + 4, c->missed_sensor);
+        wr_be32(value + 8, c->missed_sync);
+        return 12;
+    }
+    for (uint32_t i = 0; i < c->fault_count && i < FCPID_FAULT_LOG_SIZE; i++) {
+        wr_be32(value + 8u * i, c->fault_codes[i]);
+        wr_be32(value + 8u * i + 4u, c->fault_ticks[i]);
+    }
+    return 8 * (int32_t)(c->fault_count < FCPID_FAULT_LOG_SIZE ? c->fault_count
+                                                                : FCPID_FAULT_LOG_SIZE);
+}
+
+/* One data identifier's value into value[] (at most 8 * FCPID_FAULT_LOG_SIZE bytes but for
+ * the strings and the header, which are pointed at); its length, or a refusal. */
+static int32_t read_did(const fcpid_uds_drive_t *drive, uint32_t did, uint8_t *value,
+                        const uint8_t **pointed)
+{
+    int32_t parameter;
+    *pointed = 0;
+    switch (did) {
+    case FCPID_DID_PART_NUMBER: *pointed = (const uint8_t *)"FCPID-AXIS"; return 10;
+    case FCPID_DID_SERIAL_NUMBER:
+        *pointed = (const uint8_t *)drive->serial_number;
+        return (int32_t)string_length(drive->serial_number);
+    case FCPID_DID_FIRMWARE_VERSION:
+        *pointed = (const uint8_t *)drive->firmware_version;
+        return (int32_t)string_length(drive->firmware_version);
+    case FCPID_DID_IMAGE_HEADER:
+        *pointed = drive->image_header;
+        return (int32_t)FCPID_HEADER_SIZE;
+    case FCPID_DID_HARDWARE_ID: wr_be16(value, drive->image->header.hardware_id); return 2;
+    case FCPID_DID_NODE_ID: value[0] = drive->node_id; return 1;
+    case FCPID_DID_IMAGE_FORMAT_VERSION: wr_be16(value, FCPID_FORMAT_VERSION); return 2;
+    case FCPID_DID_ACTIVE_IMAGE_CRC: wr_be32(value, drive->image->crc32); return 4;
+    case FCPID_DID_BOOT_STATE: value[0] = drive->boot_slot; value[1] = drive->trial; return 2;
+    case FCPID_DID_FAULT_LOG:
+    case FCPID_DID_FRAME_COUNTERS:
+    case FCPID_DID_TICK_COUNTERS: return counters_value(drive, did, value);
+    case FCPID_DID_ENCODER_RESOLUTION: wr_be32(value, drive->encoder_counts_per_rev); return 4;
+    case FCPID_DID_WATCHDOG_TICKS: wr_be16(value, drive->watchdog_ticks); return 2;
+    case FCPID_DID_TELEMETRY_DIVIDER: wr_be16(value, drive->telemetry_divider); return 2;
+    case FCPID_DID_MOTION_THRESHOLD:
+        wr_be32(value, (uint32_t)drive->motion_threshold_q31);
+        return 4;
+    case FCPID_DID_TELEMETRY_FRAMES: value[0] = drive->telemetry_mask; return 1;
+    case FCPID_DID_DRIVE_STATE: value[0] = drive->state; return 1;
+    default:
+        if (parameter_value(&drive->image->params, did, &parameter)) {
+            wr_be32(value, (uint32_t)parameter);
+            return 4;
+        }
+        return REFUSE(FCPID_NRC_REQUEST_OUT_OF_RANGE);
+    }
+}
+
+/* Every identifier is read, so that an unknown one refuses the request even after the
+ * response has grown past what it may hold (services.py checks the size last). */
+static int32_t read_data(const fcpid_uds_t *server, const uint8_t *request, uint32_t length,
+                         uint8_t *response)
+{
+    uint8_t value[8u * FCPID_FAULT_LOG_SIZE];
+    uint32_t at = 1;
+    if (length < 3u || (length - 1u) % 2u != 0u) {
+        return REFUSE(FCPID_NRC_INCORRECT_LENGTH);
+    }
+    response[0] = 0x62u;
+    for (uint32_t i = 1; i < length; i += 2u) {
+        const uint8_t *pointed;
+        int32_t size = read_did(server->drive, ((uint32_t)request[i] << 8) | request[i + 1u],
+                                value, &pointed);
+        if (size < 0) {
+            return size;
+        }
+        at = append(response, at, request + i, 2u);
+        at = append(response, at, pointed != 0 ? pointed : value, (uint32_t)size);
+    }
+    if (at > FCPID_ISOTP_MAX_PAYLOAD) {
+        return REFUSE(FCPID_NRC_INCORRECT_LENGTH);
+    }
+    return (int32_t)at;
+}
+
 static int32_t is_programming_request(const uint8_t *request, uint32_t length)
 {
     uint32_t routine;
@@ -491,6 +616,7 @@ static int32_t dispatch(fcpid_uds_t *server, const uint8_t *request, uint32_t le
     case FCPID_SID_DIAGNOSTIC_SESSION_CONTROL:
         return session_control(server, request, length, response);
     case FCPID_SID_ECU_RESET: return ecu_reset(server, request, length, response);
+    case FCPID_SID_READ_DATA_BY_IDENTIFIER: return read_data(server, request, length, response);
     case FCPID_SID_SECURITY_ACCESS:
         return security_access(server, request, length, now_ns, response);
     case FCPID_SID_ROUTINE_CONTROL: return routine_control(server, request, length, response);
@@ -508,14 +634,14 @@ uint32_t fcpid_uds_handle(fcpid_uds_t *server, const uint8_t *request, uint32_t 
     int32_t result;
     server->last_request_ns = now_ns;
     if (length == 0u) {
-        server->drive->rejected_service++;
+        server->drive->counters.rejected_service++;
         return 0;
     }
     result = dispatch(server, request, length, now_ns, response);
     if (result >= 0) {
         return (uint32_t)result;
     }
-    server->drive->rejected_service++;
+    server->drive->counters.rejected_service++;
     if (is_programming_request(request, length)) {
         /* a refused step ends the deployment it belonged to: whoever goes on starts again
            from the seed */

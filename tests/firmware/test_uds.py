@@ -90,6 +90,10 @@ class PythonDrive:
         self.identity = facts.identity
         self.image = image
         self.announcements = 0
+        self.node_id = 1
+        self.isotp = type("NoErrors", (), {"errors": 0})()
+        self.watchdog_ticks, self.telemetry_divider, self.telemetry_mask = 10, 1, 0x0F
+        self.motion_threshold_q31 = 1 << 20
 
     def announce(self) -> None:
         self.announcements += 1
@@ -107,6 +111,20 @@ class Pair:
         self.drive = PythonDrive(flash, facts, image, random.Random(7).randbytes)
         self.python = UdsServer(self.drive)
         self.c = CUdsServer(facts, random.Random(7).randbytes)
+        self.set_node()
+
+    def set_node(self, counts: tuple[int, ...] = (0,) * 6,
+                 faults: tuple[tuple[int, int], ...] = ()) -> None:
+        """The same node facts and counts on both sides."""
+        d = self.drive
+        self.c.settings(d.config.serial_number, d.config.firmware_version, d.node_id,
+                        d.config.encoder_counts_per_rev, d.watchdog_ticks, d.telemetry_divider,
+                        d.telemetry_mask, d.motion_threshold_q31)
+        c = d.counters
+        (c.received, c.rejected_length, c.rejected_id, c.ticks, c.missed_sensor,
+         c.missed_sync) = counts
+        c.faults[:] = list(faults)
+        self.c.counters(*counts, list(faults))
 
     def request(self, request: bytes, now: int) -> bytes:
         expected = self.python.handle(request, now)
@@ -213,6 +231,39 @@ def test_three_wrong_keys_lock_security_access_out_for_ten_seconds(world: World)
     assert pair.c.status.session == uds.Session.DEFAULT
 
 
+U32 = st.integers(0, 0xFFFF_FFFF)
+KNOWN_DIDS = [int(d) for d in uds.Did if d != uds.Did.PARAMETER_BASE] + sorted(
+    uds.PARAMETER_BY_DID)
+
+
+@settings(max_examples=300, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(dids=st.lists(st.sampled_from(KNOWN_DIDS) | st.integers(0, 0xFFFF), min_size=0,
+                     max_size=40),
+       counts=st.tuples(*[U32] * 6),
+       faults=st.lists(st.tuples(U32, U32), max_size=16),
+       odd=st.booleans())
+def test_every_data_identifier_reads_as_the_python_drive(world: World, dids: list[int],
+                                                         counts: tuple[int, ...],
+                                                         faults: list, odd: bool) -> None:
+    pair = _drive(world)
+    pair.set_node(counts, tuple(faults))
+    request = b"\x22" + b"".join(did.to_bytes(2, "big") for did in dids) + (b"\x01" if odd
+                                                                           else b"")
+    pair.request(request, 0)
+
+
+def test_a_read_of_every_identifier_and_one_too_long(world: World) -> None:
+    pair = _drive(world)
+    pair.set_node((1, 2, 3, 4, 5, 6), ((0x1001, 7), (0x2002, 9)))
+    everything = b"\x22" + b"".join(did.to_bytes(2, "big") for did in KNOWN_DIDS)
+    assert pair.request(everything, 0)[0] == 0x62
+    header = uds.Did.IMAGE_HEADER.to_bytes(2, "big")
+    too_long = b"\x22" + header * 120 + b"\x12\x34"  # past 4095 bytes, then unknown
+    assert pair.request(too_long, 0)[2] == Nrc.REQUEST_OUT_OF_RANGE
+    assert pair.request(b"\x22" + header * 120, 0)[2] == Nrc.INCORRECT_LENGTH
+
+
 def test_one_download_per_erase_and_whole_blocks_but_the_last(world: World) -> None:
     data = world.downloads["signed"]
     pair = _drive(world)
@@ -245,7 +296,7 @@ ACTION = st.one_of(
 )
 
 
-NOT_IN_C = (uds.Service.READ_DATA_BY_IDENTIFIER, uds.Service.WRITE_DATA_BY_IDENTIFIER)
+NOT_IN_C = (uds.Service.WRITE_DATA_BY_IDENTIFIER,)
 """Services the C server does not have yet (answered serviceNotSupported): not compared."""
 
 

@@ -7,6 +7,7 @@ typedef void (*random_callback_t)(uint8_t *out, uint32_t length);
 
 static fcpid_uds_drive_t drive;
 static fcpid_uds_t server;
+static fcpid_image_t image;
 static random_callback_t random_source;
 static uint32_t announcements;
 
@@ -35,7 +36,15 @@ void fcpid_host_uds_setup(uint32_t state, uint32_t boot_slot, uint32_t trial, ui
     drive.axis_id = (uint8_t)axis_id;
     drive.running_security_counter = running_security_counter;
     drive.provisioned = (uint8_t)fcpid_provisioning_read(&drive.provisioning);
-    drive.rejected_service = 0;
+    drive.counters = (fcpid_counters_t){0};
+    {
+        uint32_t length;
+        const uint8_t *stored = fcpid_slot_bytes((uint8_t)boot_slot, &length);
+        (void)fcpid_image_parse(stored, length, &image); /* the test boots it first */
+        drive.image = &image;
+        drive.image_header = stored;
+    }
+    drive.isotp = 0;
     drive.random_bytes = host_random;
     drive.announce = host_announce;
     drive.context = 0;
@@ -52,11 +61,44 @@ uint32_t fcpid_host_uds_handle(const uint8_t *request, uint32_t length, int64_t 
 
 void fcpid_host_uds_poll(int64_t now_ns) { fcpid_uds_poll(&server, now_ns); }
 
+/* The node's facts the data identifiers read (the strings must outlive the server). */
+void fcpid_host_uds_settings(const char *serial_number, const char *firmware_version,
+                             uint32_t node_id, uint32_t encoder_counts_per_rev,
+                             uint32_t watchdog_ticks, uint32_t telemetry_divider,
+                             uint32_t telemetry_mask, int32_t motion_threshold_q31)
+{
+    drive.serial_number = serial_number;
+    drive.firmware_version = firmware_version;
+    drive.node_id = (uint8_t)node_id;
+    drive.encoder_counts_per_rev = encoder_counts_per_rev;
+    drive.watchdog_ticks = (uint16_t)watchdog_ticks;
+    drive.telemetry_divider = (uint16_t)telemetry_divider;
+    drive.telemetry_mask = (uint8_t)telemetry_mask;
+    drive.motion_threshold_q31 = motion_threshold_q31;
+}
+
+/* The node's counts and fault log as a test sets them (rejected_service stays the server's). */
+void fcpid_host_uds_counters(const uint32_t counts[6], uint32_t faults,
+                             const uint32_t *codes, const uint32_t *ticks)
+{
+    drive.counters.received = counts[0];
+    drive.counters.rejected_length = counts[1];
+    drive.counters.rejected_id = counts[2];
+    drive.counters.ticks = counts[3];
+    drive.counters.missed_sensor = counts[4];
+    drive.counters.missed_sync = counts[5];
+    drive.counters.fault_count = faults < FCPID_FAULT_LOG_SIZE ? faults : FCPID_FAULT_LOG_SIZE;
+    for (uint32_t i = 0; i < drive.counters.fault_count; i++) {
+        drive.counters.fault_codes[i] = codes[i];
+        drive.counters.fault_ticks[i] = ticks[i];
+    }
+}
+
 /* What a test compares with the Python server: rejected requests, heartbeats asked for, a
  * pending reset, the session and whether security access is unlocked. */
 void fcpid_host_uds_status(uint32_t out[5])
 {
-    out[0] = drive.rejected_service;
+    out[0] = drive.counters.rejected_service;
     out[1] = announcements;
     out[2] = server.pending_reset;
     out[3] = server.session;

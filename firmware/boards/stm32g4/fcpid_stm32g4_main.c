@@ -56,7 +56,11 @@ void fcpid_g4_services_start(uint32_t hardware_id, uint32_t axis_id)
     drive->axis_id = (uint8_t)axis_id;
     drive->provisioned = (uint8_t)fcpid_provisioning_read(&drive->provisioning);
     drive->running_security_counter = fcpid_g4_image.header.security_counter;
-    drive->rejected_service = 0;
+    drive->image = &fcpid_g4_image;
+    drive->image_header = fcpid_slot_bytes(fcpid_g4_boot_result.slot, &(uint32_t){0});
+    drive->serial_number = "G4-0001";
+    drive->firmware_version = "fcpid-drive-c 0.1.0";
+    drive->node_id = (uint8_t)axis_id;
     drive->random_bytes = board_random;
     drive->announce = 0;
     drive->context = 0;
