@@ -23,7 +23,7 @@ import struct
 from dataclasses import dataclass
 from typing import Any
 
-from unicorn import UC_ARCH_ARM, UC_MODE_MCLASS, UC_MODE_THUMB, Uc
+from unicorn import UC_ARCH_ARM, UC_HOOK_MEM_WRITE, UC_MODE_MCLASS, UC_MODE_THUMB, Uc
 from unicorn import arm_const as arm
 
 from firmware.boot import BOOT_STATUS, SLOT_REFUSALS
@@ -283,6 +283,25 @@ class EmulatedG4Board:
                             (SLOT_REFUSALS[refusals[0]], SLOT_REFUSALS[refusals[1]]),
                             self.instructions - before)
 
+    def watch_writes(self) -> list[tuple[int, int]]:
+        """From now on, record every write the CPU makes outside its RAM and the registers and
+        flash region it drives (a stray pointer); returns the list the hook fills."""
+        ram, ram_end = self.info.address("__ram_start"), (self.info.address("__ram_start")
+                                                           + self.info.address("__ram_size"))
+        allowed = ((FLASH_REGISTERS, FLASH_REGISTERS + 0x400),
+                   (RCC_REGISTERS, RCC_REGISTERS + 0x400), (RNG_PAGE, RNG_PAGE + 0x1000),
+                   (self.region, self.region + FLASH_SIZE))
+        strays: list[tuple[int, int]] = []
+
+        def on_write(uc: Uc, access: int, address: int, size: int, value: int,
+                     _user: Any) -> None:
+            if not any(lo <= address < hi for lo, hi in allowed):
+                strays.append((address, size))
+
+        self.uc.hook_add(UC_HOOK_MEM_WRITE, on_write, begin=0, end=ram - 1)
+        self.uc.hook_add(UC_HOOK_MEM_WRITE, on_write, begin=ram_end, end=0xFFFF_FFFF)
+        return strays
+
     def start_services(self, identity: tuple[int, int]) -> None:
         """The UDS server after a boot that ran (:meth:`boot` gave "ok")."""
         self.call("fcpid_g4_services_start", *identity)
@@ -299,6 +318,32 @@ class EmulatedG4Board:
         if length is None:
             return None
         return bytes(self.uc.mem_read(self.info.address("fcpid_g4_response"), length))
+
+    def _frames_sent(self) -> list[bytes]:
+        """Take the frames the service link queued since the last call."""
+        address = self.info.address
+        count = int.from_bytes(self.uc.mem_read(address("fcpid_g4_tx_count"), 4), "little")
+        lengths = bytes(self.uc.mem_read(address("fcpid_g4_tx_length"), count))
+        data = bytes(self.uc.mem_read(address("fcpid_g4_tx_data"), 8 * count))
+        self.uc.mem_write(address("fcpid_g4_tx_count"), bytes(4))
+        return [data[8 * i:8 * i + lengths[i]] for i in range(count)]
+
+    def service_frame(self, data: bytes, now_ns: int) -> list[bytes] | None:
+        """One frame (at most 8 bytes) on the service request identifier; the frames the drive
+        sent in answer, or None when the power was cut while it ran."""
+        if len(data) > 8:
+            raise ValueError("a CAN frame carries at most 8 bytes")
+        self.uc.mem_write(SCRATCH_ADDRESS, data)
+        done = self.call("fcpid_g4_service_frame", SCRATCH_ADDRESS, len(data),
+                         now_ns & 0xFFFF_FFFF, (now_ns >> 32) & 0xFFFF_FFFF,
+                         max_instructions=REQUEST_MAX_INSTRUCTIONS)
+        return None if done is None else self._frames_sent()
+
+    def service_poll(self, now_ns: int) -> list[bytes] | None:
+        """The service timers at ``now_ns``; the frames they sent (None: power cut)."""
+        done = self.call("fcpid_g4_service_poll", now_ns & 0xFFFF_FFFF,
+                         (now_ns >> 32) & 0xFFFF_FFFF)
+        return None if done is None else self._frames_sent()
 
     def sizes(self) -> dict[str, int]:
         """Flash and RAM of the build, in bytes."""

@@ -304,7 +304,7 @@ def _ported(request: bytes) -> bytes:
     """``request``, or, for a service or routine the C server does not have yet, the same
     bytes to TesterPresent."""
     if request and request[0] in NOT_IN_C:
-        return b"\x3e" + request[1:]
+        return b"\x3e" + request[1:]  # TesterPresent: C and Python refuse its garbage alike
     if len(request) >= 4 and request[0] == uds.Service.ROUTINE_CONTROL and \
             (request[2] << 8 | request[3]) in (uds.Routine.SEQUENCER, uds.Routine.SEQUENCER_AT,
                                                uds.Routine.CLEAR_FAULT_LOG):

@@ -11,7 +11,31 @@ fcpid_image_t fcpid_g4_image;
 fcpid_boot_result_t fcpid_g4_boot_result;
 fcpid_uds_drive_t fcpid_g4_drive;
 fcpid_uds_t fcpid_g4_services;
+fcpid_isotp_t fcpid_g4_link;
 uint8_t fcpid_g4_response[FCPID_ISOTP_MAX_PAYLOAD];
+
+/* The frames the service link sent since the emulator last took them (the CAN controller's
+ * transmit mailboxes will take them here); a frame beyond the queue is counted, not sent. */
+#define FCPID_G4_TX_FRAMES 64u
+uint8_t fcpid_g4_tx_data[FCPID_G4_TX_FRAMES][8];
+uint8_t fcpid_g4_tx_length[FCPID_G4_TX_FRAMES];
+uint32_t fcpid_g4_tx_count;
+uint32_t fcpid_g4_tx_dropped;
+uint32_t fcpid_g4_reset_requested;
+
+static void queue_frame(void *context, const uint8_t *data, uint32_t length)
+{
+    (void)context;
+    if (fcpid_g4_tx_count >= FCPID_G4_TX_FRAMES) {
+        fcpid_g4_tx_dropped++;
+        return;
+    }
+    for (uint32_t i = 0; i < length && i < 8u; i++) {
+        fcpid_g4_tx_data[fcpid_g4_tx_count][i] = data[i];
+    }
+    fcpid_g4_tx_length[fcpid_g4_tx_count] = (uint8_t)(length < 8u ? length : 8u);
+    fcpid_g4_tx_count++;
+}
 
 void fcpid_g4_start(void)
 {
@@ -64,7 +88,34 @@ void fcpid_g4_services_start(uint32_t hardware_id, uint32_t axis_id)
     drive->random_bytes = board_random;
     drive->announce = 0;
     drive->context = 0;
+    fcpid_isotp_init(&fcpid_g4_link, queue_frame, 0, FCPID_ISOTP_MAX_PAYLOAD);
+    drive->isotp = &fcpid_g4_link;
     fcpid_uds_init(&fcpid_g4_services, drive);
+}
+
+/* One frame on the service request identifier (the node's dispatch for that id): ISO-TP,
+ * and a request it completes answered through it. An ECUReset's answer goes out first; the
+ * reset itself is the node's (flagged in fcpid_g4_reset_requested). */
+void fcpid_g4_service_frame(const uint8_t *data, uint32_t length, int64_t now_ns)
+{
+    uint32_t request = fcpid_isotp_on_frame(&fcpid_g4_link, data, length, now_ns);
+    if (request != 0u) {
+        uint32_t response = fcpid_uds_handle(&fcpid_g4_services, fcpid_isotp_message(&fcpid_g4_link),
+                                             request, now_ns, fcpid_g4_response);
+        if (response != 0u) {
+            fcpid_isotp_send(&fcpid_g4_link, fcpid_g4_response, response, now_ns);
+        }
+        if (fcpid_g4_services.pending_reset) {
+            fcpid_g4_reset_requested = 1;
+        }
+    }
+}
+
+/* The service timers (the node's poll): ISO-TP's timeouts and paced frames, the S3 timeout. */
+void fcpid_g4_service_poll(int64_t now_ns)
+{
+    fcpid_isotp_poll(&fcpid_g4_link, now_ns);
+    fcpid_uds_poll(&fcpid_g4_services, now_ns);
 }
 
 /* One service request (as ISO-TP delivers it) at now_ns; the response in fcpid_g4_response,
