@@ -81,6 +81,22 @@ class CUdsServer:
         ticks_ = (ctypes.c_uint32 * max(len(faults), 1))(*[tick for _, tick in faults])
         self._lib.fcpid_host_uds_counters(counts, len(faults), codes, ticks_)
 
+    def motion(self, state: int, theta: int, ticks: int, sync_tick: int) -> None:
+        """The node's state the sequencer's routines read."""
+        self._lib.fcpid_host_uds_motion.argtypes = [ctypes.c_uint32, ctypes.c_int64,
+                                                    ctypes.c_uint32, ctypes.c_uint32]
+        self._lib.fcpid_host_uds_motion(state, theta, ticks, sync_tick)
+
+    def sequencer(self) -> dict[str, int]:
+        """The sequencer's state, the image changes made and the settings, as the C drive
+        holds them."""
+        out = (ctypes.c_int64 * 12)()
+        self._lib.fcpid_host_uds_sequencer(out)
+        names = ("state", "index", "k", "ticks_run", "step_count", "first_tick",
+                 "armed_sync_tick", "pos_ref", "image_changes", "watchdog_ticks",
+                 "telemetry", "motion_threshold_q31")
+        return dict(zip(names, out, strict=True))
+
     def handle(self, request: bytes, now_ns: int) -> bytes:
         length = self._lib.fcpid_host_uds_handle(request, len(request), now_ns, self._response)
         return self._response.raw[:length]

@@ -316,12 +316,25 @@ def layout_text() -> str:
     return "\n".join(lines)
 
 
+def _parameter_wire(name: str) -> str:
+    """"offset, bytes, signed" of a parameter (``kp_q23`` or ``cw.f_max_q15``) in PARAMS."""
+    fields = {n: (o, sc) for n, o, sc in struct_fields(fmt.ParamsStruct)}
+    head, _, tail = name.partition(".")
+    offset, subcon = fields[head]
+    if tail:
+        inner = {n: (o, sc) for n, o, sc in struct_fields(subcon)}
+        inner_offset, subcon = inner[tail]
+        offset += inner_offset
+    code = subcon.fmtstr
+    return f"{offset}u, {subcon.sizeof()}u, {int(code[-1].islower())}"
+
+
 def uds_text() -> str:
     """The complete text of fcpid_uds_protocol.h: protocol/uds.py's numbers and the drive's
     service timing (firmware_sim/drive/services.py)."""
     from firmware_sim.drive import services
     from protocol import uds
-    from protocol.frames import DriveState, SequencerState
+    from protocol.frames import TELEMETRY_ALL, DriveState, SequencerState
 
     lines = [
         "/* fcpid_uds_protocol.h: the services' numbers, for the C drive.",
@@ -350,10 +363,15 @@ def uds_text() -> str:
         f"#define FCPID_UDS_KEY_SIZE {uds.KEY_SIZE}u",
         f"#define FCPID_UDS_TRANSFER_BLOCK {uds.TRANSFER_BLOCK}u",
         f"#define FCPID_UDS_MAX_SEGMENTS {uds.MAX_SEGMENTS}u",
+        f"#define FCPID_UDS_MAX_SEGMENT_TICKS {uds.MAX_SEGMENT_TICKS}u",
+        f"#define FCPID_UDS_ARM_HORIZON_TICKS {uds.ARM_HORIZON_TICKS}u",
+        f"#define FCPID_UDS_SEGMENT_SIZE {uds.SEGMENT_SIZE}u",
+        f"#define FCPID_TELEMETRY_ALL 0x{TELEMETRY_ALL:02X}u",
         "",
-        "/* The parameter DIDs: X(DID, field of fcpid_params_t) for each. */",
+        "/* The parameter DIDs: X(DID, field of fcpid_params_t, byte offset in the PARAMS",
+        "   section, wire bytes, signed) for each. */",
         "#define FCPID_PARAMETER_DIDS(X)" + "".join(
-            f" \\\n    X(0x{did:04X}u, {name})" for name, did in sorted(
+            f" \\\n    X(0x{did:04X}u, {name}, {_parameter_wire(name)})" for name, did in sorted(
                 uds.PARAMETER_DIDS.items(), key=lambda item: item[1])),
         f"#define FCPID_UDS_P2_MS {services.P2_MS}u",
         f"#define FCPID_UDS_P2_STAR_10MS {services.P2_STAR_10MS}u",

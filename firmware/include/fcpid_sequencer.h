@@ -19,6 +19,8 @@ typedef struct {
     const fcpid_step_t *steps;
     int32_t step_count, index, k, ticks_run, state;
     int64_t pos_ref; /* the position target, integrated-angle units */
+    uint32_t first_tick;      /* the tick it started on (low 32 bits) */
+    int32_t armed_sync_tick;  /* the SYNC counter (low 16 bits) an armed sequence starts on */
 } fcpid_sequencer_t;
 
 /* BaseRateEstimator's state and constants: k_q24 is Q31 speed per encoder count (Q24),
@@ -27,6 +29,17 @@ typedef struct {
     int32_t has_last_count, last_count, filtered_q31, deadband_q31, low_pass;
     int64_t k_q24;
 } fcpid_base_rate_t;
+
+/* Start steps[0..count) now (Sequencer.start): from the integrated angle theta, on tick. */
+void fcpid_sequencer_start(fcpid_sequencer_t *s, const fcpid_step_t *steps, int32_t count,
+                           int64_t theta, uint32_t tick);
+
+/* Hold steps[0..count) until the period of SYNC counter sync_tick (Sequencer.arm). */
+void fcpid_sequencer_arm(fcpid_sequencer_t *s, const fcpid_step_t *steps, int32_t count,
+                         uint32_t sync_tick);
+
+/* Stop a running or armed sequence (Sequencer.abort). */
+void fcpid_sequencer_abort(fcpid_sequencer_t *s);
 
 /* start + (end - start)·k/duration, the division truncating toward zero (ramp_value). */
 int32_t fcpid_ramp_value(int32_t start, int32_t end, int32_t k, int32_t duration);

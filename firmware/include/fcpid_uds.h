@@ -5,9 +5,9 @@
  * and HMAC key, the attempt counter and the lock-out), and the programming services: the
  * erase and check routines, RequestDownload, TransferData and RequestTransferExit, each image
  * parsed, its signature verified with the provisioned key and its security counter checked
- * before it is armed for a trial boot; ReadDataByIdentifier. Not yet: WriteDataByIdentifier,
- * the sequencer and fault-log routines (answered serviceNotSupported / requestOutOfRange
- * until they are).
+ * before it is armed for a trial boot; ReadDataByIdentifier and WriteDataByIdentifier (the
+ * settings and the parameters: a written parameter makes a new image in RAM, checked as a
+ * flashed one is); the sequencer's routines and the fault log's.
  *
  * Every request gets a positive response, a suppressed one (length 0) or a negative one; a
  * refused programming step relocks security access, as the Python drive does. */
@@ -18,6 +18,7 @@
 
 #include "fcpid_boot.h"
 #include "fcpid_isotp.h"
+#include "fcpid_sequencer.h"
 #include "fcpid_uds_protocol.h"
 
 #ifdef __cplusplus
@@ -51,14 +52,24 @@ typedef struct fcpid_uds_drive {
     const char *serial_number;         /* NUL-terminated */
     const char *firmware_version;      /* NUL-terminated */
     uint8_t node_id;
-    const fcpid_image_t *image;        /* the running image, decoded */
-    const uint8_t *image_header;       /* its first FCPID_HEADER_SIZE bytes */
+    fcpid_image_t *image;              /* the running image, decoded (a write replaces it) */
+    const uint8_t *image_bytes;        /* its bytes (image proper, header first) */
+    uint8_t *image_ram;                /* FCPID_SLOT_SIZE bytes where a written image goes */
     const fcpid_isotp_t *isotp;        /* its error count */
     uint32_t encoder_counts_per_rev;
     uint16_t watchdog_ticks;
     uint16_t telemetry_divider;
     uint8_t telemetry_mask;
     int32_t motion_threshold_q31;
+    /* the sequencer's routines */
+    fcpid_sequencer_t sequencer;
+    fcpid_step_t steps[FCPID_UDS_MAX_SEGMENTS];
+    const int64_t *theta;              /* the controller's integrated angle */
+    uint32_t sync_tick;                /* the last SYNC's counter */
+    /* the node does what follows a change: a new image runs from the next tick with a fresh
+     * loop state and the same integrated angle; a new telemetry schedule is announced */
+    void (*image_changed)(void *context);
+    void (*telemetry_changed)(void *context);
     /* seed bytes for SecurityAccess (the board's random source): 0 when done; anything else
      * refuses the seed request (conditionsNotCorrect), never offering a predictable seed */
     int32_t (*random_bytes)(void *context, uint8_t *out, uint32_t length);

@@ -113,40 +113,45 @@
 #define FCPID_UDS_SEED_SIZE 16u
 #define FCPID_UDS_KEY_SIZE 16u
 #define FCPID_UDS_TRANSFER_BLOCK 1024u
-#define FCPID_UDS_MAX_SEGMENTS 256u
+#define FCPID_UDS_MAX_SEGMENTS 255u
+#define FCPID_UDS_MAX_SEGMENT_TICKS 2147483647u
+#define FCPID_UDS_ARM_HORIZON_TICKS 30000u
+#define FCPID_UDS_SEGMENT_SIZE 14u
+#define FCPID_TELEMETRY_ALL 0x0Fu
 
-/* The parameter DIDs: X(DID, field of fcpid_params_t) for each. */
+/* The parameter DIDs: X(DID, field of fcpid_params_t, byte offset in the PARAMS
+   section, wire bytes, signed) for each. */
 #define FCPID_PARAMETER_DIDS(X) \
-    X(0xFE00u, flags) \
-    X(0xFE01u, lut_points) \
-    X(0xFE02u, kp_q23) \
-    X(0xFE03u, ki_t_q23) \
-    X(0xFE04u, kd_t_q23) \
-    X(0xFE05u, deriv_beta_q31) \
-    X(0xFE06u, lambda1_q31) \
-    X(0xFE07u, lambda2_q31) \
-    X(0xFE08u, tau_g_t_q23) \
-    X(0xFE09u, a_g_q31) \
-    X(0xFE0Au, omega_g_q31) \
-    X(0xFE0Bu, kpos_t_q31) \
-    X(0xFE0Cu, speed_limit_q31) \
-    X(0xFE0Du, torque_limit_q31) \
-    X(0xFE0Eu, gq_beta_q31) \
-    X(0xFE0Fu, lambda_j_q16) \
-    X(0xFE10u, t_yh_min_q16) \
-    X(0xFE11u, t_yh_max_q16) \
-    X(0xFE12u, cw.f_max_q15) \
-    X(0xFE13u, cw.f_k_q15) \
-    X(0xFE14u, cw.m_v_q23) \
-    X(0xFE15u, cw.lut_inv_step) \
-    X(0xFE16u, cw.lut_inv_shift) \
-    X(0xFE17u, cw.presliding_k_q23) \
-    X(0xFE18u, ccw.f_max_q15) \
-    X(0xFE19u, ccw.f_k_q15) \
-    X(0xFE1Au, ccw.m_v_q23) \
-    X(0xFE1Bu, ccw.lut_inv_step) \
-    X(0xFE1Cu, ccw.lut_inv_shift) \
-    X(0xFE1Du, ccw.presliding_k_q23)
+    X(0xFE00u, flags, 0u, 2u, 0) \
+    X(0xFE01u, lut_points, 2u, 2u, 0) \
+    X(0xFE02u, kp_q23, 4u, 4u, 1) \
+    X(0xFE03u, ki_t_q23, 8u, 4u, 1) \
+    X(0xFE04u, kd_t_q23, 12u, 4u, 1) \
+    X(0xFE05u, deriv_beta_q31, 16u, 4u, 1) \
+    X(0xFE06u, lambda1_q31, 20u, 4u, 1) \
+    X(0xFE07u, lambda2_q31, 24u, 4u, 1) \
+    X(0xFE08u, tau_g_t_q23, 28u, 4u, 1) \
+    X(0xFE09u, a_g_q31, 32u, 4u, 1) \
+    X(0xFE0Au, omega_g_q31, 36u, 4u, 1) \
+    X(0xFE0Bu, kpos_t_q31, 40u, 4u, 1) \
+    X(0xFE0Cu, speed_limit_q31, 44u, 4u, 1) \
+    X(0xFE0Du, torque_limit_q31, 48u, 4u, 1) \
+    X(0xFE0Eu, gq_beta_q31, 52u, 4u, 1) \
+    X(0xFE0Fu, lambda_j_q16, 56u, 4u, 1) \
+    X(0xFE10u, t_yh_min_q16, 60u, 4u, 1) \
+    X(0xFE11u, t_yh_max_q16, 64u, 4u, 1) \
+    X(0xFE12u, cw.f_max_q15, 68u, 2u, 1) \
+    X(0xFE13u, cw.f_k_q15, 70u, 2u, 1) \
+    X(0xFE14u, cw.m_v_q23, 72u, 4u, 1) \
+    X(0xFE15u, cw.lut_inv_step, 76u, 4u, 1) \
+    X(0xFE16u, cw.lut_inv_shift, 80u, 1u, 0) \
+    X(0xFE17u, cw.presliding_k_q23, 84u, 4u, 1) \
+    X(0xFE18u, ccw.f_max_q15, 88u, 2u, 1) \
+    X(0xFE19u, ccw.f_k_q15, 90u, 2u, 1) \
+    X(0xFE1Au, ccw.m_v_q23, 92u, 4u, 1) \
+    X(0xFE1Bu, ccw.lut_inv_step, 96u, 4u, 1) \
+    X(0xFE1Cu, ccw.lut_inv_shift, 100u, 1u, 0) \
+    X(0xFE1Du, ccw.presliding_k_q23, 104u, 4u, 1)
 #define FCPID_UDS_P2_MS 50u
 #define FCPID_UDS_P2_STAR_10MS 500u
 #define FCPID_UDS_S3_SERVER_NS INT64_C(5000000000)

@@ -15,6 +15,34 @@ int32_t fcpid_ramp_value(int32_t start, int32_t end, int32_t k, int32_t duration
     return (int32_t)(start + (delta >= 0 ? q : -q));
 }
 
+void fcpid_sequencer_start(fcpid_sequencer_t *s, const fcpid_step_t *steps, int32_t count,
+                           int64_t theta, uint32_t tick)
+{
+    s->steps = steps;
+    s->step_count = count;
+    s->index = s->k = s->ticks_run = 0;
+    s->first_tick = tick;
+    s->pos_ref = theta;
+    s->state = (int32_t)FCPID_SEQUENCER_RUNNING;
+}
+
+void fcpid_sequencer_arm(fcpid_sequencer_t *s, const fcpid_step_t *steps, int32_t count,
+                         uint32_t sync_tick)
+{
+    s->steps = steps;
+    s->step_count = count;
+    s->index = s->ticks_run = 0; /* k, pos_ref and first_tick: set when it starts */
+    s->armed_sync_tick = (int32_t)(sync_tick & 0xFFFFu);
+    s->state = (int32_t)FCPID_SEQUENCER_ARMED;
+}
+
+void fcpid_sequencer_abort(fcpid_sequencer_t *s)
+{
+    if (s->state == (int32_t)FCPID_SEQUENCER_RUNNING || s->state == (int32_t)FCPID_SEQUENCER_ARMED) {
+        s->state = (int32_t)FCPID_SEQUENCER_ABORTED;
+    }
+}
+
 static void next_step(fcpid_sequencer_t *s)
 {
     s->k = 0;

@@ -9,6 +9,11 @@
 
 static const uint32_t SLOT_BASE[2] = {FCPID_SLOT_A_BASE, FCPID_SLOT_B_BASE};
 
+static int32_t sequencer_routine(fcpid_uds_t *server, uint32_t routine, uint8_t control,
+                                 const uint8_t *record, uint32_t length, uint8_t *response);
+static int32_t clear_fault_log(fcpid_uds_t *server, uint8_t control, uint32_t length,
+                               uint8_t *response);
+
 static void wr_be16(uint8_t *p, uint32_t v)
 {
     p[0] = (uint8_t)(v >> 8);
@@ -373,10 +378,16 @@ static int32_t routine_control(fcpid_uds_t *server, const uint8_t *request, uint
     response[1] = control;
     response[2] = request[2];
     response[3] = request[3];
+    if (routine == FCPID_ROUTINE_ID_SEQUENCER || routine == FCPID_ROUTINE_ID_SEQUENCER_AT) {
+        return sequencer_routine(server, routine, control, request + 4, length - 4u, response);
+    }
     if (routine == FCPID_ROUTINE_ID_ERASE_SLOT || routine == FCPID_ROUTINE_ID_CHECK_SLOT) {
         return programming_routine(server, routine, control, length - 4u, response);
     }
-    return REFUSE(FCPID_NRC_REQUEST_OUT_OF_RANGE); /* the sequencer's are not in C yet */
+    if (routine == FCPID_ROUTINE_ID_CLEAR_FAULT_LOG) {
+        return clear_fault_log(server, control, length - 4u, response);
+    }
+    return REFUSE(FCPID_NRC_REQUEST_OUT_OF_RANGE);
 }
 
 static int32_t request_download(fcpid_uds_t *server, const uint8_t *request, uint32_t length,
@@ -491,7 +502,7 @@ static uint32_t string_length(const char *text)
 
 static int32_t parameter_value(const fcpid_params_t *params, uint32_t did, int32_t *value)
 {
-#define FCPID_PARAMETER_CASE(number, field) \
+#define FCPID_PARAMETER_CASE(number, field, offset, bytes, is_signed) \
     case number: *value = (int32_t)params->field; return 1;
     switch (did) {
         FCPID_PARAMETER_DIDS(FCPID_PARAMETER_CASE)
@@ -541,7 +552,7 @@ static int32_t read_did(const fcpid_uds_drive_t *drive, uint32_t did, uint8_t *v
         *pointed = (const uint8_t *)drive->firmware_version;
         return (int32_t)string_length(drive->firmware_version);
     case FCPID_DID_IMAGE_HEADER:
-        *pointed = drive->image_header;
+        *pointed = drive->image_bytes;
         return (int32_t)FCPID_HEADER_SIZE;
     case FCPID_DID_HARDWARE_ID: wr_be16(value, drive->image->header.hardware_id); return 2;
     case FCPID_DID_NODE_ID: value[0] = drive->node_id; return 1;
@@ -595,6 +606,313 @@ static int32_t read_data(const fcpid_uds_t *server, const uint8_t *request, uint
     return (int32_t)at;
 }
 
+
+static uint32_t rd_be16(const uint8_t *p) { return ((uint32_t)p[0] << 8) | p[1]; }
+
+/* What a write of the drive's settings needs: a non-default session, security access, and
+ * the axis not enabled. */
+static int32_t require_unlocked_at_rest(const fcpid_uds_t *server)
+{
+    if (server->session == FCPID_SESSION_DEFAULT) {
+        return REFUSE(FCPID_NRC_SERVICE_NOT_SUPPORTED_IN_SESSION);
+    }
+    if (!server->unlocked) {
+        return REFUSE(FCPID_NRC_SECURITY_ACCESS_DENIED);
+    }
+    if (server->drive->state == FCPID_STATE_OPERATION_ENABLED) {
+        return REFUSE(FCPID_NRC_CONDITIONS_NOT_CORRECT);
+    }
+    return 0;
+}
+
+typedef struct parameter_wire {
+    uint32_t offset, bytes;
+    int32_t is_signed;
+} parameter_wire_t;
+
+static int32_t parameter_wire(uint32_t did, parameter_wire_t *wire)
+{
+#define FCPID_PARAMETER_WIRE(number, field, off, size, sign) \
+    case number: wire->offset = off; wire->bytes = size; wire->is_signed = sign; return 1;
+    switch (did) {
+        FCPID_PARAMETER_DIDS(FCPID_PARAMETER_WIRE)
+    default: return 0;
+    }
+#undef FCPID_PARAMETER_WIRE
+}
+
+/* Where the PARAMS section's payload starts in an image (0: not found; the image parsed). */
+static uint32_t params_offset(const uint8_t *bytes, uint32_t length)
+{
+    uint32_t at = FCPID_HEADER_SIZE;
+    while (at + FCPID_SECTION_HEADER_SIZE <= length) {
+        uint32_t kind = fcpid_rd_u16(bytes + at + FCPID_SECTION_HEADER_OFF_KIND);
+        uint32_t size = fcpid_rd_u32(bytes + at + FCPID_SECTION_HEADER_OFF_LENGTH);
+        at += FCPID_SECTION_HEADER_SIZE;
+        if (kind == FCPID_SECTION_PARAMS) {
+            return at;
+        }
+        if (size > length - at) {
+            return 0;
+        }
+        at += size;
+    }
+    return 0;
+}
+
+/* A parameter outside its field's wire type is out of range (the Python image's encoder
+ * refuses it as a value, ImageValueError, as its rules refuse one inside). */
+static int32_t out_of_wire(const parameter_wire_t *wire, int32_t value)
+{
+    int64_t low = wire->is_signed ? -((int64_t)1 << (8u * wire->bytes - 1u)) : 0;
+    int64_t high = wire->is_signed ? ((int64_t)1 << (8u * wire->bytes - 1u)) - 1
+                                   : ((int64_t)1 << (8u * wire->bytes)) - 1;
+    return value >= low && value <= high ? 0 : REFUSE(FCPID_NRC_REQUEST_OUT_OF_RANGE);
+}
+
+/* The running image with one parameter changed, checked as a flashed image is: a new image
+ * in RAM (its CRC recomputed) that runs from the next tick, or a refusal that changes
+ * nothing. */
+static int32_t set_parameter(fcpid_uds_t *server, uint32_t did, int32_t value)
+{
+    fcpid_uds_drive_t *drive = server->drive;
+    parameter_wire_t wire;
+    fcpid_image_t candidate;
+    uint32_t length = drive->image->header.image_length, at;
+    int32_t refused;
+    if (!parameter_wire(did, &wire) || did == FCPID_DID_PARAMETER_BASE + 0x01u) {
+        return REFUSE(FCPID_NRC_REQUEST_OUT_OF_RANGE); /* lut_points is layout, not tunable */
+    }
+    refused = out_of_wire(&wire, value);
+    if (refused != 0) {
+        return refused;
+    }
+    if (drive->image_ram == 0 || length > FCPID_SLOT_SIZE) {
+        return REFUSE(FCPID_NRC_CONDITIONS_NOT_CORRECT);
+    }
+    if (drive->image_bytes != drive->image_ram) {
+        for (uint32_t i = 0; i < length; i++) {
+            drive->image_ram[i] = drive->image_bytes[i];
+        }
+    }
+    at = params_offset(drive->image_ram, length);
+    if (at == 0u || at + wire.offset + wire.bytes > length - FCPID_CRC_SIZE) {
+        return REFUSE(FCPID_NRC_CONDITIONS_NOT_CORRECT);
+    }
+    {
+        uint8_t saved[4 + FCPID_CRC_SIZE];
+        uint8_t *field = drive->image_ram + at + wire.offset;
+        uint8_t *crc = drive->image_ram + length - FCPID_CRC_SIZE;
+        for (uint32_t i = 0; i < wire.bytes; i++) {
+            saved[i] = field[i];
+            field[i] = (uint8_t)((uint32_t)value >> (8u * i));
+        }
+        for (uint32_t i = 0; i < FCPID_CRC_SIZE; i++) {
+            saved[4u + i] = crc[i];
+        }
+        {
+            uint32_t sum = fcpid_image_crc32(drive->image_ram, length - FCPID_CRC_SIZE);
+            for (uint32_t i = 0; i < FCPID_CRC_SIZE; i++) {
+                crc[i] = (uint8_t)(sum >> (8u * i));
+            }
+        }
+        if (fcpid_image_parse(drive->image_ram, length, &candidate) != FCPID_IMAGE_OK) {
+            for (uint32_t i = 0; i < wire.bytes; i++) {
+                field[i] = saved[i];
+            }
+            for (uint32_t i = 0; i < FCPID_CRC_SIZE; i++) {
+                crc[i] = saved[4u + i];
+            }
+            return REFUSE(FCPID_NRC_REQUEST_OUT_OF_RANGE);
+        }
+    }
+    *drive->image = candidate;
+    drive->image_bytes = drive->image_ram;
+    if (drive->image_changed != 0) {
+        drive->image_changed(drive->context);
+    }
+    return 0;
+}
+
+static int32_t write_setting(fcpid_uds_t *server, uint32_t did, const uint8_t *data,
+                             uint32_t size)
+{
+    fcpid_uds_drive_t *drive = server->drive;
+    if (did == FCPID_DID_WATCHDOG_TICKS || did == FCPID_DID_TELEMETRY_DIVIDER) {
+        uint32_t value;
+        if (size != 2u) {
+            return REFUSE(FCPID_NRC_INCORRECT_LENGTH);
+        }
+        value = rd_be16(data);
+        if (did == FCPID_DID_WATCHDOG_TICKS) {
+            /* how long the drive holds its torque without SYNC: as guarded as a parameter */
+            int32_t refused = require_unlocked_at_rest(server);
+            if (refused != 0) {
+                return refused;
+            }
+            if (value < 1u || value > 10000u) {
+                return REFUSE(FCPID_NRC_REQUEST_OUT_OF_RANGE);
+            }
+            drive->watchdog_ticks = (uint16_t)value;
+            return 0;
+        }
+        drive->telemetry_divider = (uint16_t)value;
+    } else if (did == FCPID_DID_TELEMETRY_FRAMES) {
+        if (size != 1u) {
+            return REFUSE(FCPID_NRC_INCORRECT_LENGTH);
+        }
+        if (data[0] > FCPID_TELEMETRY_ALL) {
+            return REFUSE(FCPID_NRC_REQUEST_OUT_OF_RANGE);
+        }
+        drive->telemetry_mask = data[0];
+    } else {
+        int32_t value;
+        if (size != 4u) {
+            return REFUSE(FCPID_NRC_INCORRECT_LENGTH);
+        }
+        value = (int32_t)rd_be32(data);
+        if (value <= 0) {
+            return REFUSE(FCPID_NRC_REQUEST_OUT_OF_RANGE);
+        }
+        drive->motion_threshold_q31 = value;
+        return 0;
+    }
+    if (drive->telemetry_changed != 0) {
+        drive->telemetry_changed(drive->context);
+    }
+    return 0;
+}
+
+static int32_t write_data(fcpid_uds_t *server, const uint8_t *request, uint32_t length,
+                          uint8_t *response)
+{
+    uint32_t did;
+    int32_t refused, parameter;
+    if (length < 4u) {
+        return REFUSE(FCPID_NRC_INCORRECT_LENGTH);
+    }
+    did = rd_be16(request + 1);
+    if (did == FCPID_DID_WATCHDOG_TICKS || did == FCPID_DID_TELEMETRY_DIVIDER
+        || did == FCPID_DID_TELEMETRY_FRAMES || did == FCPID_DID_MOTION_THRESHOLD) {
+        refused = write_setting(server, did, request + 3, length - 3u);
+    } else if (!parameter_value(&server->drive->image->params, did, &parameter)) {
+        refused = REFUSE(FCPID_NRC_REQUEST_OUT_OF_RANGE);
+    } else if (length != 7u) {
+        refused = REFUSE(FCPID_NRC_INCORRECT_LENGTH);
+    } else {
+        refused = require_unlocked_at_rest(server);
+        if (refused == 0) {
+            refused = set_parameter(server, did, (int32_t)rd_be32(request + 3));
+        }
+    }
+    if (refused != 0) {
+        return refused;
+    }
+    response[0] = 0x6Eu;
+    response[1] = request[1];
+    response[2] = request[2];
+    return 3;
+}
+
+/* The segments of a sequencer start, into the drive's steps; their count or a refusal. */
+static int32_t parse_segments(fcpid_uds_drive_t *drive, const uint8_t *record, uint32_t length)
+{
+    uint32_t count;
+    if (length == 0u || length % FCPID_UDS_SEGMENT_SIZE != 0u) {
+        return REFUSE(FCPID_NRC_INCORRECT_LENGTH);
+    }
+    count = length / FCPID_UDS_SEGMENT_SIZE;
+    if (count > FCPID_UDS_MAX_SEGMENTS) {
+        return REFUSE(FCPID_NRC_REQUEST_OUT_OF_RANGE);
+    }
+    for (uint32_t i = 0; i < count; i++) {
+        const uint8_t *segment = record + i * FCPID_UDS_SEGMENT_SIZE;
+        uint32_t mode = segment[0], flags = segment[1], duration = rd_be32(segment + 2);
+        if (mode > FCPID_MODE_TORQUE || duration < 1u || duration > FCPID_UDS_MAX_SEGMENT_TICKS
+            || (flags & ~1u) != 0u) {
+            return REFUSE(FCPID_NRC_REQUEST_OUT_OF_RANGE);
+        }
+        drive->steps[i].mode = (int32_t)mode;
+        drive->steps[i].duration_ticks = (int32_t)duration;
+        drive->steps[i].start = (int32_t)rd_be32(segment + 6);
+        drive->steps[i].end = (int32_t)rd_be32(segment + 10);
+        drive->steps[i].stop_on_motion = (int32_t)(flags & 1u);
+    }
+    return (int32_t)count;
+}
+
+static int32_t sequencer_routine(fcpid_uds_t *server, uint32_t routine, uint8_t control,
+                                 const uint8_t *record, uint32_t length, uint8_t *response)
+{
+    fcpid_uds_drive_t *drive = server->drive;
+    fcpid_sequencer_t *seq = &drive->sequencer;
+    if (control == FCPID_ROUTINE_START) {
+        uint32_t at_tick = 0;
+        int32_t count;
+        if (routine == FCPID_ROUTINE_ID_SEQUENCER_AT) {
+            if (length < 2u) {
+                return REFUSE(FCPID_NRC_INCORRECT_LENGTH);
+            }
+            at_tick = rd_be16(record);
+            record += 2;
+            length -= 2u;
+        }
+        count = parse_segments(drive, record, length);
+        if (count < 0) {
+            return count;
+        }
+        if (drive->state != FCPID_STATE_OPERATION_ENABLED) {
+            return REFUSE(FCPID_NRC_CONDITIONS_NOT_CORRECT);
+        }
+        if (routine == FCPID_ROUTINE_ID_SEQUENCER) {
+            fcpid_sequencer_start(seq, drive->steps, count, drive->theta != 0 ? *drive->theta : 0,
+                                  drive->counters.ticks);
+        } else {
+            uint32_t ahead = (at_tick - drive->sync_tick) & 0xFFFFu;
+            if (ahead < 1u || ahead > FCPID_UDS_ARM_HORIZON_TICKS) {
+                return REFUSE(FCPID_NRC_REQUEST_OUT_OF_RANGE); /* already past, or too far */
+            }
+            fcpid_sequencer_arm(seq, drive->steps, count, at_tick);
+        }
+        response[4] = (uint8_t)seq->state;
+        return 5;
+    }
+    if (length != 0u) {
+        return REFUSE(FCPID_NRC_INCORRECT_LENGTH);
+    }
+    if (control == FCPID_ROUTINE_STOP) {
+        fcpid_sequencer_abort(seq);
+        response[4] = (uint8_t)seq->state;
+        return 5;
+    }
+    response[4] = (uint8_t)seq->state;
+    response[5] = (uint8_t)seq->index;
+    response[6] = (uint8_t)seq->step_count;
+    wr_be32(response + 7, (uint32_t)seq->ticks_run);
+    wr_be32(response + 11, seq->first_tick);
+    return 15;
+}
+
+static int32_t clear_fault_log(fcpid_uds_t *server, uint8_t control, uint32_t length,
+                               uint8_t *response)
+{
+    if (control != FCPID_ROUTINE_START) {
+        return REFUSE(FCPID_NRC_SUB_FUNCTION_NOT_SUPPORTED);
+    }
+    if (length != 0u) {
+        return REFUSE(FCPID_NRC_INCORRECT_LENGTH);
+    }
+    if (server->session == FCPID_SESSION_DEFAULT) { /* the fault log is evidence: key-guarded */
+        return REFUSE(FCPID_NRC_SERVICE_NOT_SUPPORTED_IN_SESSION);
+    }
+    if (!server->unlocked) {
+        return REFUSE(FCPID_NRC_SECURITY_ACCESS_DENIED);
+    }
+    server->drive->counters.fault_count = 0;
+    response[4] = 0x00u;
+    return 5;
+}
+
 static int32_t is_programming_request(const uint8_t *request, uint32_t length)
 {
     uint32_t routine;
@@ -617,6 +935,8 @@ static int32_t dispatch(fcpid_uds_t *server, const uint8_t *request, uint32_t le
         return session_control(server, request, length, response);
     case FCPID_SID_ECU_RESET: return ecu_reset(server, request, length, response);
     case FCPID_SID_READ_DATA_BY_IDENTIFIER: return read_data(server, request, length, response);
+    case FCPID_SID_WRITE_DATA_BY_IDENTIFIER:
+        return write_data(server, request, length, response);
     case FCPID_SID_SECURITY_ACCESS:
         return security_access(server, request, length, now_ns, response);
     case FCPID_SID_ROUTINE_CONTROL: return routine_control(server, request, length, response);

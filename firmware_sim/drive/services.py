@@ -476,7 +476,8 @@ class UdsServer(ProgrammingServices):
         steps = []
         for i in range(count):
             s = uds.Segment.parse(record[i * uds.SEGMENT_SIZE:(i + 1) * uds.SEGMENT_SIZE])
-            if s.mode not in tuple(int(m) for m in ControlMode) or s.duration_ticks == 0 \
+            if s.mode not in tuple(int(m) for m in ControlMode) \
+                    or not 1 <= s.duration_ticks <= uds.MAX_SEGMENT_TICKS \
                     or s.flags & ~int(uds.SegmentFlag.STOP_ON_MOTION):
                 raise ServiceError(Nrc.REQUEST_OUT_OF_RANGE)
             steps.append(Step(s.mode, s.duration_ticks, s.start, s.end,

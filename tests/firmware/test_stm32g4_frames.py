@@ -1,8 +1,7 @@
 """10⁵ random and malformed frames on the service request identifier into the running
 STM32G474 build (the emulated board): ISO-TP sequence errors, bad lengths, flow control out of
-place, every service the C server has with garbage (WriteDataByIdentifier and the sequencer's
-routines are not in C yet: such requests go to TesterPresent), oversize downloads, and real
-unlocks and deployments among them so the deep states are reached. The CPU never faults,
+place, every service with garbage, oversize downloads, and real unlocks and deployments
+among them so the deep states are reached. The CPU never faults,
 never hangs, writes nowhere but its RAM, its registers and its flash region, answers every
 frame as the Python drive's ISO-TP link and UDS server do (frame for frame), and still
 answers an image read afterwards."""
@@ -22,12 +21,11 @@ from protocol import uds
 from protocol.frames import DriveState
 from protocol.image import HEADER_SIZE
 from protocol.isotp import IsoTpEndpoint
-from tests.firmware.test_uds import (
+from tests.firmware.test_uds_server import (
     IDENTITY,
     PythonDrive,
     World,
     _drive,
-    _ported,
     make_world,
 )
 from tests.keys import ACCESS_SECRET
@@ -84,16 +82,6 @@ def _segments(message: bytes) -> list[bytes]:
     for sn, at in enumerate(range(6, len(message), 7), start=1):
         frames.append(bytes([0x20 | sn & 0x0F]) + message[at:at + 7])
     return frames
-
-
-def _ported_frame(frame: bytes) -> bytes:
-    """A raw frame whose request (a single frame's, or a first frame's start) is one the C
-    server does not have yet, sent as the same bytes to TesterPresent (see _ported)."""
-    kind = frame[0] >> 4 if frame else -1
-    start = {0: 1, 1: 2}.get(kind)
-    if start is None or len(frame) <= start:
-        return frame
-    return frame[:start] + _ported(frame[start:])
 
 
 def _response(frames: list[bytes]) -> bytes | None:
@@ -158,9 +146,9 @@ class Hostile:
             self.block += 1
             chunk = self.data[(self.block - 1) * 1024:self.block * 1024] or rng.randbytes(1030)
             return bytes((0x36, self.block & 0xFF)) + chunk
-        sid = rng.choice([0x10, 0x11, 0x22, 0x27, 0x31, 0x34, 0x36, 0x37, 0x3E,
+        sid = rng.choice([0x10, 0x11, 0x22, 0x27, 0x2E, 0x31, 0x34, 0x36, 0x37, 0x3E,
                           rng.randrange(256)])
-        return _ported(bytes((sid,)) + rng.randbytes(rng.choice([0, 1, 2, 3, 5, 10, 40, 300])))
+        return bytes((sid,)) + rng.randbytes(rng.choice([0, 1, 2, 3, 5, 10, 40, 300]))
 
     def frames(self) -> list[bytes]:
         rng = self.rng
@@ -168,7 +156,7 @@ class Hostile:
             frame = bytearray(rng.randbytes(rng.randrange(0, 9)))
             if frame and rng.random() < 0.7:
                 frame[0] = (rng.randrange(5) << 4) | (frame[0] & 0x0F)
-            return [_ported_frame(bytes(frame))]
+            return [bytes(frame)]
         message = self.request()
         if len(message) <= 7:
             return [_single(message)]

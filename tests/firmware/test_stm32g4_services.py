@@ -19,7 +19,7 @@ from host.params import ControllerParams
 from protocol import uds
 from protocol.frames import DriveState
 from protocol.uds import Nrc
-from tests.firmware.test_uds import (
+from tests.firmware.test_uds_server import (
     IDENTITY,
     PythonDrive,
     World,

@@ -8,6 +8,9 @@ typedef void (*random_callback_t)(uint8_t *out, uint32_t length);
 static fcpid_uds_drive_t drive;
 static fcpid_uds_t server;
 static fcpid_image_t image;
+static uint8_t image_ram[FCPID_SLOT_SIZE];
+static int64_t theta;
+static uint32_t image_changes;
 static random_callback_t random_source;
 static uint32_t announcements;
 
@@ -22,6 +25,12 @@ static void host_announce(void *context)
 {
     (void)context;
     announcements++;
+}
+
+static void host_image_changed(void *context)
+{
+    (void)context;
+    image_changes++;
 }
 
 void fcpid_host_uds_setup(uint32_t state, uint32_t boot_slot, uint32_t trial, uint32_t has_flash,
@@ -42,9 +51,16 @@ void fcpid_host_uds_setup(uint32_t state, uint32_t boot_slot, uint32_t trial, ui
         const uint8_t *stored = fcpid_slot_bytes((uint8_t)boot_slot, &length);
         (void)fcpid_image_parse(stored, length, &image); /* the test boots it first */
         drive.image = &image;
-        drive.image_header = stored;
+        drive.image_bytes = stored;
     }
+    drive.image_ram = image_ram;
     drive.isotp = 0;
+    drive.sequencer = (fcpid_sequencer_t){0};
+    drive.theta = &theta;
+    drive.sync_tick = 0;
+    drive.image_changed = host_image_changed;
+    drive.telemetry_changed = host_announce; /* the node announces a new schedule */
+    image_changes = 0;
     drive.random_bytes = host_random;
     drive.announce = host_announce;
     drive.context = 0;
@@ -92,6 +108,34 @@ void fcpid_host_uds_counters(const uint32_t counts[6], uint32_t faults,
         drive.counters.fault_codes[i] = codes[i];
         drive.counters.fault_ticks[i] = ticks[i];
     }
+}
+
+/* The node's state the sequencer's routines read: drive state, angle, tick, last SYNC. */
+void fcpid_host_uds_motion(uint32_t state, int64_t angle, uint32_t ticks, uint32_t sync_tick)
+{
+    drive.state = (uint8_t)state;
+    theta = angle;
+    drive.counters.ticks = ticks;
+    drive.sync_tick = sync_tick;
+}
+
+/* The sequencer's state after the requests: state, index, k, ticks run, step count, first
+ * tick, armed SYNC tick, position target; and the image changes and the settings. */
+void fcpid_host_uds_sequencer(int64_t out[12])
+{
+    const fcpid_sequencer_t *q = &drive.sequencer;
+    out[0] = q->state;
+    out[1] = q->index;
+    out[2] = q->k;
+    out[3] = q->ticks_run;
+    out[4] = q->step_count;
+    out[5] = q->first_tick;
+    out[6] = q->armed_sync_tick;
+    out[7] = q->pos_ref;
+    out[8] = image_changes;
+    out[9] = drive.watchdog_ticks;
+    out[10] = drive.telemetry_divider | ((int64_t)drive.telemetry_mask << 16);
+    out[11] = drive.motion_threshold_q31;
 }
 
 /* What a test compares with the Python server: rejected requests, heartbeats asked for, a

@@ -12,6 +12,7 @@ fcpid_boot_result_t fcpid_g4_boot_result;
 fcpid_uds_drive_t fcpid_g4_drive;
 fcpid_uds_t fcpid_g4_services;
 fcpid_isotp_t fcpid_g4_link;
+uint8_t fcpid_g4_image_ram[FCPID_SLOT_SIZE]; /* a parameter write's image */
 uint8_t fcpid_g4_response[FCPID_ISOTP_MAX_PAYLOAD];
 
 /* The frames the service link sent since the emulator last took them (the CAN controller's
@@ -81,7 +82,8 @@ void fcpid_g4_services_start(uint32_t hardware_id, uint32_t axis_id)
     drive->provisioned = (uint8_t)fcpid_provisioning_read(&drive->provisioning);
     drive->running_security_counter = fcpid_g4_image.header.security_counter;
     drive->image = &fcpid_g4_image;
-    drive->image_header = fcpid_slot_bytes(fcpid_g4_boot_result.slot, &(uint32_t){0});
+    drive->image_bytes = fcpid_slot_bytes(fcpid_g4_boot_result.slot, &(uint32_t){0});
+    drive->image_ram = fcpid_g4_image_ram;
     drive->serial_number = "G4-0001";
     drive->firmware_version = "fcpid-drive-c 0.1.0";
     drive->node_id = (uint8_t)axis_id;

@@ -18,6 +18,7 @@ from firmware.boot import HostBootloader
 from firmware.uds import CUdsServer, DriveFacts
 from firmware_sim.drive import boot as pyboot
 from firmware_sim.drive.config import Counters, DriveConfig
+from firmware_sim.drive.sequencer import Sequencer
 from firmware_sim.drive.services import UdsServer
 from firmware_sim.flash import SLOT_BASE, Flash, read_provisioning, write_provisioning
 from host.image_builder import build_controller_image
@@ -94,6 +95,21 @@ class PythonDrive:
         self.isotp = type("NoErrors", (), {"errors": 0})()
         self.watchdog_ticks, self.telemetry_divider, self.telemetry_mask = 10, 1, 0x0F
         self.motion_threshold_q31 = 1 << 20
+        self.sequencer = Sequencer()
+        self.controller = type("Angle", (), {"theta": 0})()
+        self.sync_tick = 0
+        self.image_changes = 0
+
+    def set_telemetry(self, divider: int | None = None, mask: int | None = None) -> None:
+        if divider is not None:
+            self.telemetry_divider = divider
+        if mask is not None:
+            self.telemetry_mask = mask
+        self.announce()
+
+    def load_image(self, image: ControllerImage) -> None:
+        self.image = image
+        self.image_changes += 1
 
     def announce(self) -> None:
         self.announcements += 1
@@ -146,6 +162,18 @@ class Pair:
         assert status.pending_reset == self.python.pending_reset
         assert (status.session, status.unlocked) == (int(self.python.session),
                                                      self.python.unlocked)
+        d, q = self.drive, self.drive.sequencer
+        c = self.c.sequencer()
+        assert (c["state"], c["index"], c["ticks_run"], c["first_tick"]) == (
+            int(q.state), q.index, q.ticks_run, q.first_tick & 0xFFFF_FFFF)
+        assert c["step_count"] == len(q.steps)
+        if q.state == 4:  # armed
+            assert c["armed_sync_tick"] == q.armed_sync_tick
+        if q.state == 1:  # running
+            assert (c["k"], c["pos_ref"]) == (q.k, q.pos_ref)
+        assert (c["image_changes"], c["watchdog_ticks"], c["motion_threshold_q31"]) == (
+            d.image_changes, d.watchdog_ticks, d.motion_threshold_q31)
+        assert c["telemetry"] == d.telemetry_divider | d.telemetry_mask << 16
 
     def key(self) -> bytes:
         """The key the Python server's seed on offer expects (none on offer: a wrong one)."""
@@ -264,6 +292,75 @@ def test_a_read_of_every_identifier_and_one_too_long(world: World) -> None:
     assert pair.request(b"\x22" + header * 120, 0)[2] == Nrc.INCORRECT_LENGTH
 
 
+SETTING_DIDS = [uds.Did.WATCHDOG_TICKS, uds.Did.TELEMETRY_DIVIDER, uds.Did.TELEMETRY_FRAMES,
+                uds.Did.MOTION_THRESHOLD]
+VALUES = st.one_of(st.integers(-(1 << 31), (1 << 31) - 1),
+                   st.sampled_from([0, 1, -1, 255, 256, 32767, 32768, 40000, -32769, 65535,
+                                    65536, 62, 63, (1 << 31) - 1, -(1 << 31)]))
+
+
+def _unlock(pair: Pair, session: bytes = b"\x10\x03") -> None:
+    pair.request(session, 0)
+    pair.request(b"\x27\x01", 0)
+    assert pair.request(b"\x27\x02" + pair.key(), 0) == b"\x67\x02"
+
+
+@settings(max_examples=400, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(writes=st.lists(st.tuples(st.sampled_from(SETTING_DIDS + sorted(uds.PARAMETER_BY_DID))
+                                 | st.integers(0, 0xFFFF), VALUES, st.sampled_from([1, 2, 4, 5])),
+                       min_size=1, max_size=8),
+       unlocked=st.booleans(), enabled=st.booleans())
+def test_writes_of_settings_and_parameters_answer_as_the_python_drive(
+        world: World, writes: list, unlocked: bool, enabled: bool) -> None:
+    pair = _drive(world)
+    if unlocked:
+        _unlock(pair)
+    if enabled:
+        pair.drive.state = DriveState.OPERATION_ENABLED
+        pair.c.motion(int(DriveState.OPERATION_ENABLED), 0, 0, 0)
+    for did, value, size in writes:
+        word = (value & 0xFFFF_FFFF).to_bytes(4, "big")
+        data = word[4 - size:] if size <= 4 else word + bytes(size - 4)  # right and wrong sizes
+        pair.request(b"\x2e" + int(did).to_bytes(2, "big") + data, 0)
+        pair.request(b"\x22" + int(uds.Did.ACTIVE_IMAGE_CRC).to_bytes(2, "big") + (
+            int(did).to_bytes(2, "big") if did in uds.PARAMETER_BY_DID else b""), 0)
+
+
+SEGMENT = st.tuples(st.integers(0, 4), st.integers(0, 2), st.sampled_from(
+    [0, 1, 2, 5, (1 << 31) - 1, 1 << 31]), st.integers(-(1 << 31), (1 << 31) - 1),
+    st.integers(-(1 << 31), (1 << 31) - 1))
+
+
+@settings(max_examples=300, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(routines=st.lists(st.tuples(st.sampled_from([0x0200, 0x0202, 0x0201]),
+                                   st.integers(1, 4),
+                                   st.lists(SEGMENT, max_size=3), st.integers(0, 0xFFFF)),
+                         min_size=1, max_size=6),
+       enabled=st.booleans(), theta=st.integers(-(1 << 40), 1 << 40),
+       ticks=st.integers(0, 0xFFFF_FFFF), sync_tick=st.integers(0, 0xFFFF), unlocked=st.booleans())
+def test_the_sequencer_and_fault_log_routines_answer_as_the_python_drive(
+        world: World, routines: list, enabled: bool, theta: int, ticks: int, sync_tick: int,
+        unlocked: bool) -> None:
+    pair = _drive(world)
+    pair.set_node((0, 0, 0, ticks, 0, 0), ((1, 2), (3, 4)))
+    if unlocked:
+        _unlock(pair)
+    state = DriveState.OPERATION_ENABLED if enabled else DriveState.SWITCH_ON_DISABLED
+    pair.drive.state, pair.drive.controller.theta, pair.drive.sync_tick = state, theta, sync_tick
+    pair.c.motion(int(state), theta, ticks, sync_tick)
+    for routine, control, segments, at_tick in routines:
+        record = b"".join(bytes((mode, flags)) + duration.to_bytes(4, "big")
+                          + start.to_bytes(4, "big", signed=True)
+                          + end.to_bytes(4, "big", signed=True)
+                          for mode, flags, duration, start, end in segments)
+        if routine == 0x0202 and control == 1:
+            record = at_tick.to_bytes(2, "big") + record
+        pair.request(bytes((0x31, control)) + routine.to_bytes(2, "big") + record, 0)
+    pair.request(b"\x22\xfd\x10", 0)  # the fault log, cleared or not
+
+
 def test_one_download_per_erase_and_whole_blocks_but_the_last(world: World) -> None:
     data = world.downloads["signed"]
     pair = _drive(world)
@@ -291,31 +388,15 @@ ACTION = st.one_of(
                      "tester", "reset",
                      "poll", "wait s3", "wait lockout", "routine results"]),
     st.binary(min_size=0, max_size=20).map(lambda b: ("garbage", b)),
-    st.tuples(st.sampled_from([0x10, 0x11, 0x27, 0x31, 0x34, 0x36, 0x37, 0x3E]),
+    st.tuples(st.sampled_from([0x10, 0x11, 0x22, 0x27, 0x2E, 0x31, 0x34, 0x36, 0x37, 0x3E]),
               st.binary(max_size=14)).map(lambda t: ("service", bytes((t[0],)) + t[1])),
 )
-
-
-NOT_IN_C = (uds.Service.WRITE_DATA_BY_IDENTIFIER,)
-"""Services the C server does not have yet (answered serviceNotSupported): not compared."""
-
-
-def _ported(request: bytes) -> bytes:
-    """``request``, or, for a service or routine the C server does not have yet, the same
-    bytes to TesterPresent."""
-    if request and request[0] in NOT_IN_C:
-        return b"\x3e" + request[1:]  # TesterPresent: C and Python refuse its garbage alike
-    if len(request) >= 4 and request[0] == uds.Service.ROUTINE_CONTROL and \
-            (request[2] << 8 | request[3]) in (uds.Routine.SEQUENCER, uds.Routine.SEQUENCER_AT,
-                                               uds.Routine.CLEAR_FAULT_LOG):
-        return request[:2] + b"\xff\x02" + request[4:]  # an unknown routine
-    return request
 
 
 def _request_for(pair: Pair, action, data: bytes, progress: dict) -> bytes | None:
     """The request bytes an action sends (None: the action is a poll or a wait)."""
     if isinstance(action, tuple):
-        return _ported(action[1])
+        return action[1]
     simple = {"session 1": b"\x10\x01", "session 2": b"\x10\x02", "session 3": b"\x10\x03",
               "session suppressed": b"\x10\x82", "seed": b"\x27\x01", "erase": b"\x31\x01\xff\x00",
               "check": b"\x31\x01\xff\x01", "exit": b"\x37", "tester": b"\x3e\x00",
@@ -394,3 +475,22 @@ def test_a_deployment_disturbed_anywhere_gets_the_python_drives_answers(
             pair.poll(now)
             continue
         pair.request(_request_for(pair, action, data, progress) or b"", now)
+
+
+def test_a_parameter_write_makes_a_new_image_as_the_python_drive_does(world: World) -> None:
+    pair = _drive(world)
+    crc = b"\x22" + int(uds.Did.ACTIVE_IMAGE_CRC).to_bytes(2, "big")
+    before = pair.request(crc, 0)
+    _unlock(pair)
+    kp = uds.PARAMETER_DIDS["kp_q23"].to_bytes(2, "big")
+    assert pair.request(b"\x2e" + kp + (5 << 23).to_bytes(4, "big"), 0) == b"\x6e" + kp
+    after = pair.request(crc, 0)
+    assert after != before and pair.drive.image_changes == 1
+    assert pair.request(b"\x22" + kp, 0) == b"\x62" + kp + (5 << 23).to_bytes(4, "big")
+    f_k = uds.PARAMETER_DIDS["cw.f_k_q15"].to_bytes(2, "big")  # above f_max: refused
+    assert pair.request(b"\x2e" + f_k + (32000).to_bytes(4, "big"), 0)[2] == \
+        Nrc.REQUEST_OUT_OF_RANGE
+    assert pair.request(crc, 0) == after  # nothing changed
+    f_max = uds.PARAMETER_DIDS["cw.f_max_q15"].to_bytes(2, "big")  # beyond its int16
+    assert pair.request(b"\x2e" + f_max + (40000).to_bytes(4, "big"), 0)[2] == \
+        Nrc.REQUEST_OUT_OF_RANGE
