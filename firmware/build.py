@@ -43,15 +43,17 @@ include/fcpid_format.h)."""
 CRYPTO_SOURCES = ("src/fcpid_sha2.c", "src/fcpid_ed25519.c")
 """What a drive's bootloader and security access compile (include/fcpid_crypto.h)."""
 DRIVE_SOURCES = ("src/fcpid_boot.c", "src/fcpid_isotp.c", "src/fcpid_uds.c",
-                 "src/fcpid_sequencer.c")
+                 "src/fcpid_sequencer.c", "src/fcpid_node.c")
 """The drive firmware ported so far: the bootloader's decision and boot-record updates
 (include/fcpid_boot.h, on a board's flash: include/fcpid_board.h), the ISO-TP link
 (include/fcpid_isotp.h), the UDS server's sessions, security access and programming
-services (include/fcpid_uds.h), and the sequencer and base-rate estimate
-(include/fcpid_sequencer.h, which the co-simulation's C period runs too)."""
+services (include/fcpid_uds.h), the sequencer and base-rate estimate
+(include/fcpid_sequencer.h, which the co-simulation's C period runs too), and the node
+(include/fcpid_node.h)."""
 HOST_SOURCES = (*CORE_SOURCES, *CRYPTO_SOURCES, "src/fcpid_host.c")
 DRIVE_HOST_SOURCES = (*CORE_SOURCES, *CRYPTO_SOURCES, *DRIVE_SOURCES,
-                      "boards/host/fcpid_board_host.c", "boards/host/fcpid_host_uds.c")
+                      "boards/host/fcpid_board_host.c", "boards/host/fcpid_host_uds.c",
+                      "boards/host/fcpid_host_node.c")
 """The drive's C on the host test board (an array for flash, power cuts on demand)."""
 M4_SOURCES = (*HOST_SOURCES, "cortex_m4/fcpid_m4.c")
 G4_DIR = FIRMWARE_DIR / "boards" / "stm32g4"

@@ -329,6 +329,37 @@ def _parameter_wire(name: str) -> str:
     return f"{offset}u, {subcon.sizeof()}u, {int(code[-1].islower())}"
 
 
+def _frame_lines() -> list[str]:
+    """The cyclic frames' identifiers, lengths and field offsets (protocol/frames.py), and the
+    node's constants (firmware_sim/drive/node.py, firmware_sim/sensing.py)."""
+    from firmware_sim import sensing
+    from firmware_sim.drive import node
+    from protocol import frames
+
+    lines = ["/* Cyclic frames: function codes (identifier = code + node id), layouts. */",
+             f"#define FCPID_SYNC_ID 0x{frames.SYNC_ID:03X}u"]
+    lines += [f"#define FCPID_FUNCTION_{f.name} 0x{int(f):03X}u" for f in frames.Function]
+    for spec in (frames.SYNC, frames.SENSOR, frames.ACTUATOR, frames.SETPOINT,
+                 *frames.TELEMETRY_FRAMES, frames.HEARTBEAT, frames.EMERGENCY):
+        lines.append(f"#define FCPID_FRAME_{spec.name}_LENGTH {spec.length}u")
+        at = 0
+        for field in spec.fields:
+            lines.append(f"#define FCPID_FRAME_{spec.name}_OFF_{field.name.upper()} {at}u")
+            at += field.kind.sizeof()
+    lines += [f"#define FCPID_CONTROLWORD_{c.name} 0x{int(c):04X}u" for c in frames.Controlword]
+    lines += [f"#define FCPID_FAULT_{c.name} 0x{int(c):04X}u" for c in frames.FaultCode]
+    lines += [f"#define FCPID_STATUS_{b.name} 0x{int(b):02X}u" for b in frames.StatusBit]
+    lines += [
+        f"#define FCPID_TELEMETRY_DIVIDER_DEFAULT {frames.TELEMETRY_DIVIDER_DEFAULT}u",
+        f"#define FCPID_TELEMETRY_MASK_DEFAULT 0x{frames.TELEMETRY_MASK_DEFAULT:02X}u",
+        f"#define FCPID_NODE_FAULT_LOG_SIZE {node.FAULT_LOG_SIZE}u",
+        f"#define FCPID_DEFAULT_MOTION_THRESHOLD_RAD_S {node.DEFAULT_MOTION_THRESHOLD_RAD_S!r}",
+        f"#define FCPID_RATE_SHIFT {sensing.RATE_SHIFT}u",
+        f"#define FCPID_DEADBAND_COUNTS_PER_TICK {sensing.DEADBAND_COUNTS_PER_TICK!r}",
+    ]
+    return lines
+
+
 def uds_text() -> str:
     """The complete text of fcpid_uds_protocol.h: protocol/uds.py's numbers and the drive's
     service timing (firmware_sim/drive/services.py)."""
@@ -367,6 +398,8 @@ def uds_text() -> str:
         f"#define FCPID_UDS_ARM_HORIZON_TICKS {uds.ARM_HORIZON_TICKS}u",
         f"#define FCPID_UDS_SEGMENT_SIZE {uds.SEGMENT_SIZE}u",
         f"#define FCPID_TELEMETRY_ALL 0x{TELEMETRY_ALL:02X}u",
+        "",
+        *_frame_lines(),
         "",
         "/* The parameter DIDs: X(DID, field of fcpid_params_t, byte offset in the PARAMS",
         "   section, wire bytes, signed) for each. */",

@@ -9,10 +9,18 @@
 #define FCPID_BOARD_POWER_LOST (-2)
 
 static uint8_t flash[FCPID_FLASH_SIZE];
+static int32_t changed; /* set by every erase and program: the host copies the flash out */
 static int64_t bytes_before_cut = -1; /* -1: no cut armed */
 static int32_t power_lost;
 
 uint8_t *fcpid_host_board_flash(void) { return flash; }
+
+int32_t fcpid_host_board_take_changed(void)
+{
+    int32_t was = changed;
+    changed = 0;
+    return was;
+}
 
 void fcpid_host_board_power_cut_after(int64_t bytes)
 {
@@ -39,12 +47,20 @@ static int32_t spend(void)
 
 const uint8_t *fcpid_board_flash(void) { return flash; }
 
-/* The host board has no random source of its own: the tests give the services theirs. */
+/* The host board's random source is the test's (a seeded one makes a run repeatable);
+ * without one it fails, and a seed request is refused. */
+typedef void (*host_random_t)(uint8_t *out, uint32_t length);
+static host_random_t random_source;
+
+void fcpid_host_board_set_random(host_random_t source) { random_source = source; }
+
 int32_t fcpid_board_random(uint8_t *out, uint32_t length)
 {
-    (void)out;
-    (void)length;
-    return FCPID_BOARD_RANDOM_ERROR;
+    if (random_source == 0) {
+        return FCPID_BOARD_RANDOM_ERROR;
+    }
+    random_source(out, length);
+    return FCPID_BOARD_OK;
 }
 
 int32_t fcpid_board_flash_erase(uint32_t sector)
@@ -58,6 +74,7 @@ int32_t fcpid_board_flash_erase(uint32_t sector)
             return FCPID_BOARD_POWER_LOST;
         }
         flash[i] = 0xFFu;
+        changed = 1;
     }
     return FCPID_BOARD_OK;
 }
@@ -75,6 +92,7 @@ int32_t fcpid_board_flash_program(uint32_t offset, const uint8_t *data, uint32_t
             return FCPID_BOARD_POWER_LOST;
         }
         flash[offset + i] &= i < length ? data[i] : 0xFFu;
+        changed = 1;
     }
     return FCPID_BOARD_OK;
 }
