@@ -6,6 +6,9 @@ writes, power cuts included."""
 from __future__ import annotations
 
 import ctypes
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 from firmware.build import artefact
@@ -38,6 +41,20 @@ class CBootResult:
     examined."""
 
 
+HARNESS_BOARD = 0
+"""The host board the test harnesses use (the C nodes of firmware.node take the others)."""
+BOARD_LOCK = threading.RLock()
+"""Held from selecting a host board to the end of the calls on it: the simulation's thread
+and a harness may both reach the library (ctypes releases the GIL during a call)."""
+
+
+@contextmanager
+def harness_board() -> Iterator[ctypes.CDLL]:
+    """The library with the harness's board selected, the board lock held."""
+    with BOARD_LOCK:
+        lib = library()
+        lib.fcpid_host_board_select(HARNESS_BOARD)
+        yield lib
 _lib: ctypes.CDLL | None = None
 _IMAGE_BYTES = 4096
 """Room for the C ``fcpid_image_t`` the boot decodes into (its size is a few hundred bytes)."""
@@ -73,35 +90,42 @@ class HostBootloader:
     def load(self, flash: bytes) -> None:
         if len(flash) != FLASH_SIZE:
             raise ValueError(f"a flash region is {FLASH_SIZE} bytes, not {len(flash)}")
-        lib = library()
-        ctypes.memmove(lib.fcpid_host_board_flash(), flash, FLASH_SIZE)
-        lib.fcpid_host_board_power_cut_after(-1)
+        with harness_board() as lib:
+            ctypes.memmove(lib.fcpid_host_board_flash(), flash, FLASH_SIZE)
+            lib.fcpid_host_board_power_cut_after(-1)
 
     @property
     def flash(self) -> bytes:
-        return bytes(library().fcpid_host_board_flash().contents)
+        with harness_board() as lib:
+            return bytes(lib.fcpid_host_board_flash().contents)
 
     def power_cut_after(self, nbytes: int | None) -> None:
         """Cut the power once ``nbytes`` more bytes have been erased or programmed."""
-        library().fcpid_host_board_power_cut_after(-1 if nbytes is None else nbytes)
+        with harness_board() as lib:
+            lib.fcpid_host_board_power_cut_after(-1 if nbytes is None else nbytes)
 
     @property
     def power_lost(self) -> bool:
-        return bool(library().fcpid_host_board_power_lost())
+        with harness_board() as lib:
+            return bool(lib.fcpid_host_board_power_lost())
 
     def boot(self, identity: tuple[int, int], allow_lower_counter: bool = False) -> CBootResult:
         result = _Result()
         image = ctypes.create_string_buffer(_IMAGE_BYTES)
-        library().fcpid_boot(identity[0], identity[1], int(allow_lower_counter), image,
-                             ctypes.byref(result))
+        with harness_board() as lib:
+            lib.fcpid_boot(identity[0], identity[1], int(allow_lower_counter), image,
+                           ctypes.byref(result))
         return CBootResult(BOOT_STATUS[result.status], result.slot, bool(result.trial),
                            (SLOT_REFUSALS[result.refusal[0]], SLOT_REFUSALS[result.refusal[1]]))
 
     def confirm(self, security_counter: int, allow_lower_counter: bool = False) -> int:
-        return library().fcpid_boot_confirm(security_counter, int(allow_lower_counter))
+        with harness_board():
+            return library().fcpid_boot_confirm(security_counter, int(allow_lower_counter))
 
     def arm_trial(self, new_slot: int, running_slot: int, digest: bytes) -> int:
-        return library().fcpid_boot_arm_trial(new_slot, running_slot, digest)
+        with harness_board():
+            return library().fcpid_boot_arm_trial(new_slot, running_slot, digest)
 
     def erase_slot(self, slot: int, running_slot: int) -> int:
-        return library().fcpid_boot_erase_slot(slot, running_slot)
+        with harness_board():
+            return library().fcpid_boot_erase_slot(slot, running_slot)

@@ -16,14 +16,15 @@ class CStep(ctypes.Structure):
 
 class CSequencer(ctypes.Structure):
     _fields_ = [("steps", ctypes.POINTER(CStep)), ("step_count", ctypes.c_int32),
-                ("index", ctypes.c_int32), ("k", ctypes.c_int32), ("ticks_run", ctypes.c_int32),
-                ("state", ctypes.c_int32), ("pos_ref", ctypes.c_int64)]
+                ("index", ctypes.c_int32), ("k", ctypes.c_int32), ("state", ctypes.c_int32),
+                ("ticks_run", ctypes.c_uint32), ("pos_ref", ctypes.c_int64),
+                ("first_tick", ctypes.c_uint32), ("armed_sync_tick", ctypes.c_int32)]
 
 
 class CBaseRate(ctypes.Structure):
     _fields_ = [("has_last_count", ctypes.c_int32), ("last_count", ctypes.c_int32),
-                ("filtered_q31", ctypes.c_int32), ("deadband_q31", ctypes.c_int32),
-                ("low_pass", ctypes.c_int32), ("k_q24", ctypes.c_int64)]
+                ("filtered_q31", ctypes.c_int32), ("low_pass", ctypes.c_int32),
+                ("deadband_q31", ctypes.c_int64), ("k_q24", ctypes.c_int64)]
 
 
 def _bind() -> ctypes.CDLL:

@@ -9,7 +9,7 @@ import ctypes
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from firmware.boot import library
+from firmware.boot import harness_board, library
 
 _RANDOM = ctypes.CFUNCTYPE(None, ctypes.POINTER(ctypes.c_uint8), ctypes.c_uint32)
 RESPONSE_BYTES = 4095
@@ -55,9 +55,10 @@ class CUdsServer:
             ctypes.memmove(out, data, length)
 
         self._random = _RANDOM(fill)
-        lib.fcpid_host_uds_setup(facts.state, facts.boot_slot, int(facts.trial),
-                                 int(facts.has_flash), facts.identity[0], facts.identity[1],
-                                 facts.running_security_counter, self._random)
+        with harness_board():
+            lib.fcpid_host_uds_setup(facts.state, facts.boot_slot, int(facts.trial),
+                                     int(facts.has_flash), facts.identity[0], facts.identity[1],
+                                     facts.running_security_counter, self._random)
         self._response = ctypes.create_string_buffer(RESPONSE_BYTES)
 
     def settings(self, serial_number: str, firmware_version: str, node_id: int,
@@ -98,11 +99,14 @@ class CUdsServer:
         return dict(zip(names, out, strict=True))
 
     def handle(self, request: bytes, now_ns: int) -> bytes:
-        length = self._lib.fcpid_host_uds_handle(request, len(request), now_ns, self._response)
+        with harness_board():
+            length = self._lib.fcpid_host_uds_handle(request, len(request), now_ns,
+                                                     self._response)
         return self._response.raw[:length]
 
     def poll(self, now_ns: int) -> None:
-        self._lib.fcpid_host_uds_poll(now_ns)
+        with harness_board():
+            self._lib.fcpid_host_uds_poll(now_ns)
 
     @property
     def status(self) -> ServerStatus:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from firmware_sim.drive.node import DriveConfig, DriveNode
 from firmware_sim.flash import Flash, Provisioning
@@ -62,6 +63,13 @@ _DRIVE_OUTPUTS = (Function.ACTUATOR, Function.TELEMETRY_A, Function.TELEMETRY_B,
 """What a drive sends: it counts frames of others that claim these identifiers."""
 
 
+DriveFactory = Callable[[ControllerImage, DriveConfig, Callable[[int, bytes, int], None],
+                         Flash | None], Any]
+"""Makes one drive node: (factory image, config, transmit, flash or None) -> an object with
+DriveNode's interface (``on_frame``, ``poll``, ``state``, ``counters``, ``provisioning``).
+Default: :class:`DriveNode` itself; ``fcpid sim --drive c`` gives the C drive's."""
+
+
 def rig_channel(node_id: int) -> str:
     """The network channel name of axis ``node_id``'s rig link (served under that name)."""
     return f"{RIG_BUS}{node_id}"
@@ -75,7 +83,8 @@ class Network:
                  flashes: dict[int, Flash] | None = None,
                  provisioning: dict[int, Provisioning] | None = None,
                  random_bytes: Callable[[int], bytes] | None = None,
-                 engine: str | None = None, rig_links: bool | None = None) -> None:
+                 engine: str | None = None, rig_links: bool | None = None,
+                 drive_factory: DriveFactory | None = None) -> None:
         """``provisioning``, ``random_bytes``: the keys and random source of the drives built
         here (not of those given in ``configs``); see :class:`DriveConfig`. ``engine``: the
         tick implementation of drives without a config of their own
@@ -107,8 +116,8 @@ class Network:
                 encoder_counts_per_rev=platform.encoder.counts_per_rev,
                 provisioning=(provisioning or {}).get(n), engine=engine,
                 **({"random_bytes": random_bytes} if random_bytes is not None else {}))
-            self.drives[n] = DriveNode(image, cfg, self._transmitter(f"drive{n}"),
-                                       flash=(flashes or {}).get(n))
+            self.drives[n] = (drive_factory or DriveNode)(
+                image, cfg, self._transmitter(f"drive{n}"), (flashes or {}).get(n))
             self._attach_drive(n, separate)
         self.taps: list[Tap] = self.bus.taps
         """Outside listeners of the host bus: see every frame but those injected as

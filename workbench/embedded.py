@@ -25,6 +25,7 @@ from host.client import DriveClient
 from host.keys import ACCESS_SECRET_BYTES
 from protocol.image import ControllerImage
 from protocol.signing import raw_public_key, sign_image
+from workbench.simulate import drive_factory
 
 _channels = itertools.count()
 
@@ -52,7 +53,7 @@ class EmbeddedEmulator:
         provisioning = {n: Provisioning(raw_public_key(self._signer), secret)
                         for n, secret in self._access_secrets.items()}
         self.network = Network(self.platform, self.images, flashes=self.flashes,
-                               provisioning=provisioning)
+                               provisioning=provisioning, drive_factory=drive_factory())
         self._sim_bus = can.Bus(interface="virtual", channel=channel)
         self.runner = SimRunner(self.network, [PythonCanPort(self._sim_bus)])
         self._thread = threading.Thread(target=self.runner.run, daemon=True,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ipaddress
+import os
 import queue
 import re
 import stat
@@ -16,8 +17,9 @@ from dataclasses import replace
 from pathlib import Path
 from typing import IO, Any
 
+from firmware_sim.drive.config import DriveConfig
 from firmware_sim.flash import Flash, Provisioning
-from firmware_sim.netsim import Network
+from firmware_sim.netsim import DriveFactory, Network
 from firmware_sim.platform.config import PlatformConfig
 from firmware_sim.runner import Port, RunnerStats
 from host.image_builder import build_controller_image
@@ -79,12 +81,14 @@ def build_network(platform: PlatformConfig, nodes: list[int], image_path: str | 
                   params_path: str | None = None, flash_path: str | None = None,
                   provisioning: Provisioning | None = None,
                   rig_links: bool | None = None,
-                  note: Callable[[str], None] = lambda _text: None) -> Network:
+                  note: Callable[[str], None] = lambda _text: None,
+                  drive: str | None = None) -> Network:
     """The network ``fcpid sim`` runs; with ``provisioning`` every drive gets those keys
     (without, they are unprovisioned: no security access, so no flashing and no parameter
     writes); ``rig_links``: each axis's plant frames on a link of its own, off the host bus
     (None: for more than one axis); ``note`` hears what was changed on the way (a flash file's
-    mode narrowed)."""
+    mode narrowed); ``drive``: which drive firmware runs, "python" (firmware_sim's) or "c"
+    (firmware/'s, on host boards: :func:`drive_factory`); None: :func:`default_drive`."""
     if len(set(nodes)) != len(nodes):
         raise ValueError(f"--node given twice: {nodes}")
     for n in nodes:
@@ -97,7 +101,35 @@ def build_network(platform: PlatformConfig, nodes: list[int], image_path: str | 
                    for n in nodes}
     return Network(platform, node_images(nodes, image_path, params_path), flashes=flashes,
                    provisioning={n: provisioning for n in nodes} if provisioning else None,
-                   rig_links=rig_links)
+                   rig_links=rig_links, drive_factory=drive_factory(drive))
+
+
+DRIVES = ("python", "c")
+"""The drive firmwares ``fcpid sim --drive`` runs: the Python drive (the reference model) and
+the C drive (firmware/src/, built for the host)."""
+
+
+def default_drive() -> str:
+    """``FCPID_DRIVE`` if set (so a whole test run or demo can be put on the C drive), else
+    "python", the reference model."""
+    return os.environ.get("FCPID_DRIVE") or "python"
+
+
+def drive_factory(drive: str | None = None) -> DriveFactory | None:
+    """How :class:`Network` makes a drive of firmware ``drive`` (None: :func:`default_drive`;
+    the Python drive is Network's own default)."""
+    drive = drive or default_drive()
+    if drive == "python":
+        return None
+    if drive != "c":
+        raise ValueError(f"--drive {drive}: the drives are {', '.join(DRIVES)}")
+    from firmware.node import CDriveNode  # needs the c extra (the compiler package)
+
+    def make(image: ControllerImage, config: DriveConfig,
+             transmit: Callable[[int, bytes, int], None], flash: Flash | None) -> CDriveNode:
+        return CDriveNode(image, config, transmit, flash)
+
+    return make
 
 
 def run_report(network: Network, stats: RunnerStats, ports: list[Port]) -> dict[str, Any]:

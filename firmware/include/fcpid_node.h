@@ -61,10 +61,20 @@ typedef struct fcpid_node {
     int64_t last_sync_ns, heartbeat_due_ns, now_ns;
 } fcpid_node_t;
 
-/* Boot from the board's flash and power on (switch-on disabled). Returns FCPID_BOOT_OK, or
- * the boot's refusal: then nothing runs (the caller says why: node->boot.refusal). */
+/* fcpid_node_init's refusal of an image whose scalings the node cannot compute exactly in 64
+ * bits: a full-scale speed below 500 µrad/s, or one so small for its period that the angle
+ * multiplier passes 2^56 (the Python node has unbounded integers there). */
+#define FCPID_NODE_SCALINGS_OUT_OF_RANGE 16
+
+/* Power on (switch-on disabled): booting from the board's flash, or, with image_bytes (a
+ * drive without flash, as DriveNode without one), running that image with provisioning
+ * (NULL: unprovisioned) and refusing the programming services. Returns FCPID_BOOT_OK, the
+ * boot's refusal (node->boot.refusal says why), FCPID_BOOT_NO_IMAGE for image bytes that do
+ * not parse, or FCPID_NODE_SCALINGS_OUT_OF_RANGE: then nothing runs. */
 int32_t fcpid_node_init(fcpid_node_t *node, const fcpid_node_config_t *config,
-                        fcpid_node_transmit_t transmit, void *context);
+                        fcpid_node_transmit_t transmit, void *context,
+                        const uint8_t *image_bytes, uint32_t image_length,
+                        const fcpid_provisioning_t *provisioning);
 
 /* One frame from the bus; nothing is refused silently: everything is counted. */
 void fcpid_node_on_frame(fcpid_node_t *node, uint32_t identifier, const uint8_t *data,

@@ -17,7 +17,8 @@ typedef struct {
 /* One uploaded sequence's progress (Sequencer); state is a SequencerState. */
 typedef struct {
     const fcpid_step_t *steps;
-    int32_t step_count, index, k, ticks_run, state;
+    int32_t step_count, index, k, state;
+    uint32_t ticks_run; /* wraps at 2^32, as the results report it */
     int64_t pos_ref; /* the position target, integrated-angle units */
     uint32_t first_tick;      /* the tick it started on (low 32 bits) */
     int32_t armed_sync_tick;  /* the SYNC counter (low 16 bits) an armed sequence starts on */
@@ -26,7 +27,8 @@ typedef struct {
 /* BaseRateEstimator's state and constants: k_q24 is Q31 speed per encoder count (Q24),
  * deadband_q31 the rate below which it reports 0, low_pass 1 for its 1/4 smoothing. */
 typedef struct {
-    int32_t has_last_count, last_count, filtered_q31, deadband_q31, low_pass;
+    int32_t has_last_count, last_count, filtered_q31, low_pass;
+    int64_t deadband_q31; /* may pass the Q31 range: then the estimate is always 0 */
     int64_t k_q24;
 } fcpid_base_rate_t;
 

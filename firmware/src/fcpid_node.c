@@ -82,17 +82,26 @@ static uint32_t id_of(const fcpid_node_t *node, uint32_t function)
 
 /* ---- the image's scalings (FrameScaling) and what depends on the image --------------- */
 
-static void set_scalings(fcpid_node_t *node)
+/* The scalings of FrameScaling; 0 when the node cannot compute them exactly in 64 bits.
+ * mul_round_shift is exact for a multiplier below 2^56 (its high part below 2^32); the angle
+ * multiplier, floor(floor(2^55 / fs) * 10^7 / period), is computed as
+ * (A / p) * 10^7 + (A % p) * 10^7 / p, which never passes 64 bits when it is below 2^56. */
+static int32_t set_scalings(fcpid_node_t *node)
 {
     const fcpid_header_t *h = &node->image.header;
-    int64_t fs_urad = (int64_t)h->speed_fs_urad_s;
-    node->speed_fs_1e8 = fs_urad * 100;
+    uint64_t fs_urad = h->speed_fs_urad_s, period = h->period_ns;
+    uint64_t a = (UINT64_C(1) << 55) / fs_urad;
+    if (fs_urad < 500u || a / period > (UINT64_C(1) << 56) / UINT64_C(10000000)) {
+        return 0; /* the motion threshold passes Q31, or the angle multiplier 2^56 */
+    }
+    node->speed_fs_1e8 = (int64_t)fs_urad * 100;
     node->torque_fs_unm = (int64_t)h->torque_fs_unm;
     node->k_speed_q24 = (int64_t)((UINT64_C(1) << 55) / (uint64_t)node->speed_fs_1e8);
     node->k_torque_q24 = (int64_t)((UINT64_C(1) << 39) / (uint64_t)node->torque_fs_unm);
-    node->k_angle_q24 = (int64_t)(((UINT64_C(1) << 55) / (uint64_t)fs_urad * UINT64_C(10000000))
-                                  / (uint64_t)h->period_ns);
-    node->period_ns = (int64_t)h->period_ns;
+    node->k_angle_q24 = (int64_t)(a / period * UINT64_C(10000000)
+                                  + a % period * UINT64_C(10000000) / period);
+    node->period_ns = (int64_t)period;
+    return node->k_angle_q24 < (INT64_C(1) << 56);
 }
 
 static int32_t speed_to_q31(const fcpid_node_t *n, int32_t v)
@@ -135,8 +144,8 @@ static void set_base_rate(fcpid_node_t *node)
     int64_t k = round_half_even(per_count / ((double)h->speed_fs_urad_s * 1e-6)
                                 * 36028797018963968.0); /* 2^55 */
     node->base_rate.k_q24 = k;
-    node->base_rate.deadband_q31 = (int32_t)round_half_even(
-        FCPID_DEADBAND_COUNTS_PER_TICK * (double)k / 16777216.0);
+    node->base_rate.deadband_q31 = round_half_even(FCPID_DEADBAND_COUNTS_PER_TICK * (double)k
+                                                   / 16777216.0);
     node->base_rate.low_pass = (node->image.params.flags & FCPID_FLAG_BASE_DIRECT) == 0u;
     node->base_rate.has_last_count = 0;
     node->base_rate.filtered_q31 = 0;
@@ -150,11 +159,17 @@ static int32_t motion_threshold_q31(const fcpid_node_t *node)
     return raw >= 2147483647.0 ? INT32_MAX : (int32_t)raw;
 }
 
-static void load_image(fcpid_node_t *node)
+static int32_t load_image(fcpid_node_t *node)
 {
-    set_scalings(node);
+    const fcpid_header_t *h = &node->image.header;
+    double per_count = 6.283185307179586 / (double)node->config.encoder_counts_per_rev
+                       / ((double)h->period_ns * 1e-9) / ((double)h->speed_fs_urad_s * 1e-6);
+    if (!set_scalings(node) || per_count > 128.0) { /* the base-rate multiplier passes 2^62 */
+        return FCPID_NODE_SCALINGS_OUT_OF_RANGE;
+    }
     fcpid_init(&node->controller, &node->image);
     set_base_rate(node);
+    return FCPID_BOOT_OK;
 }
 
 /* ---- heartbeat, state, faults ---------------------------------------------------------- */
@@ -253,7 +268,7 @@ static void image_changed(void *context)
 {
     fcpid_node_t *node = (fcpid_node_t *)context;
     int64_t theta = node->controller.theta;
-    load_image(node);
+    (void)load_image(node); /* a parameter write leaves the header, so its scalings hold */
     node->controller.theta = theta;
 }
 
@@ -293,28 +308,57 @@ static void reset(fcpid_node_t *node)
     fcpid_uds_reset(&node->services);
 }
 
+/* Boot from flash into a decoded image of its own, taken only when the boot succeeds: a
+ * failed one leaves the running image as it was. */
 static int32_t boot(fcpid_node_t *node)
 {
     fcpid_uds_drive_t *d = &node->drive;
+    fcpid_image_t booted;
     uint32_t length;
     d->provisioned = (uint8_t)fcpid_provisioning_read(&d->provisioning);
     fcpid_boot(node->config.hardware_id, node->config.axis_id,
-               d->provisioned && d->provisioning.allow_lower_security_counter, &node->image,
+               d->provisioned && d->provisioning.allow_lower_security_counter, &booted,
                &node->boot);
     if (node->boot.status != FCPID_BOOT_OK) {
         return node->boot.status;
     }
+    node->image = booted;
     d->image_bytes = fcpid_slot_bytes(node->boot.slot, &length);
-    load_image(node);
     d->trial = node->boot.trial;
     d->boot_slot = node->boot.slot;
     d->running_security_counter = node->image.header.security_counter;
     node->boot_tick = d->counters.ticks;
-    return FCPID_BOOT_OK;
+    return load_image(node);
+}
+
+/* A drive without flash: the given image, from a copy in RAM. */
+static int32_t run_without_flash(fcpid_node_t *node, const uint8_t *bytes, uint32_t length,
+                                 const fcpid_provisioning_t *provisioning)
+{
+    fcpid_uds_drive_t *d = &node->drive;
+    if (length > FCPID_SLOT_SIZE) {
+        return FCPID_BOOT_NO_IMAGE;
+    }
+    for (uint32_t i = 0; i < length; i++) {
+        node->image_ram[i] = bytes[i];
+    }
+    if (fcpid_image_parse(node->image_ram, length, &node->image) != FCPID_IMAGE_OK) {
+        return FCPID_BOOT_NO_IMAGE;
+    }
+    d->has_flash = 0;
+    d->provisioned = provisioning != 0;
+    if (provisioning != 0) {
+        d->provisioning = *provisioning;
+    }
+    d->image_bytes = node->image_ram;
+    d->running_security_counter = node->image.header.security_counter;
+    return load_image(node);
 }
 
 int32_t fcpid_node_init(fcpid_node_t *node, const fcpid_node_config_t *config,
-                        fcpid_node_transmit_t transmit, void *context)
+                        fcpid_node_transmit_t transmit, void *context,
+                        const uint8_t *image_bytes, uint32_t image_length,
+                        const fcpid_provisioning_t *provisioning)
 {
     fcpid_uds_drive_t *d = &node->drive;
     int32_t status;
@@ -341,7 +385,8 @@ int32_t fcpid_node_init(fcpid_node_t *node, const fcpid_node_config_t *config,
     fcpid_isotp_init(&node->isotp, service_response, node, FCPID_ISOTP_MAX_PAYLOAD);
     fcpid_uds_init(&node->services, d);
     node->now_ns = 0;
-    status = boot(node);
+    status = image_bytes != 0 ? run_without_flash(node, image_bytes, image_length, provisioning)
+                              : boot(node);
     if (status == FCPID_BOOT_OK) {
         reset(node);
     }
@@ -562,10 +607,14 @@ static void service_response(void *context, const uint8_t *data, uint32_t length
     node->transmit(node->context, id_of(node, FCPID_FUNCTION_SERVICE_RESPONSE), data, length, 0);
 }
 
+/* ECUReset: boot again (a drive without flash keeps its image) into switch-on disabled. A
+ * flash that no longer boots leaves the old image in FAULT, locked in the default session:
+ * no torque, nothing unlocked (the Python node raises out of its frame handler there). */
 static void reboot(fcpid_node_t *node)
 {
-    if (boot(node) != FCPID_BOOT_OK) {
-        fault(node, FCPID_FAULT_IMAGE_INVALID); /* the flash no longer boots: no torque */
+    if (node->drive.has_flash && boot(node) != FCPID_BOOT_OK) {
+        fault(node, FCPID_FAULT_IMAGE_INVALID);
+        fcpid_uds_reset(&node->services);
         return;
     }
     reset(node);

@@ -20,7 +20,8 @@ void fcpid_sequencer_start(fcpid_sequencer_t *s, const fcpid_step_t *steps, int3
 {
     s->steps = steps;
     s->step_count = count;
-    s->index = s->k = s->ticks_run = 0;
+    s->index = s->k = 0;
+    s->ticks_run = 0;
     s->first_tick = tick;
     s->pos_ref = theta;
     s->state = (int32_t)FCPID_SEQUENCER_RUNNING;
@@ -31,7 +32,8 @@ void fcpid_sequencer_arm(fcpid_sequencer_t *s, const fcpid_step_t *steps, int32_
 {
     s->steps = steps;
     s->step_count = count;
-    s->index = s->ticks_run = 0; /* k, pos_ref and first_tick: set when it starts */
+    s->index = 0; /* k, pos_ref and first_tick: set when it starts */
+    s->ticks_run = 0;
     s->armed_sync_tick = (int32_t)(sync_tick & 0xFFFFu);
     s->state = (int32_t)FCPID_SEQUENCER_ARMED;
 }
@@ -68,11 +70,11 @@ void fcpid_sequencer_next(fcpid_sequencer_t *s, int32_t speed_q31, int32_t motio
         step = &s->steps[s->index];
     }
     *ref = fcpid_ramp_value(step->start, step->end, s->k, step->duration_ticks);
-    if (step->mode == FCPID_MODE_POSITION) {
-        s->pos_ref += *ref;
+    if (step->mode == FCPID_MODE_POSITION) { /* wraps, never overflows (50 days of ramp) */
+        s->pos_ref = (int64_t)((uint64_t)s->pos_ref + (uint64_t)(int64_t)*ref);
     }
     s->k += 1;
-    s->ticks_run += 1;
+    s->ticks_run += 1u;
     *mode = step->mode;
     if (s->k >= step->duration_ticks) {
         next_step(s);

@@ -814,8 +814,9 @@ static int32_t write_data(fcpid_uds_t *server, const uint8_t *request, uint32_t 
     return 3;
 }
 
-/* The segments of a sequencer start, into the drive's steps; their count or a refusal. */
-static int32_t parse_segments(fcpid_uds_drive_t *drive, const uint8_t *record, uint32_t length)
+/* The count of the segments of a sequencer start, or a refusal; nothing is written: the
+ * running or armed sequence keeps its steps until the start is accepted. */
+static int32_t check_segments(const uint8_t *record, uint32_t length)
 {
     uint32_t count;
     if (length == 0u || length % FCPID_UDS_SEGMENT_SIZE != 0u) {
@@ -832,13 +833,21 @@ static int32_t parse_segments(fcpid_uds_drive_t *drive, const uint8_t *record, u
             || (flags & ~1u) != 0u) {
             return REFUSE(FCPID_NRC_REQUEST_OUT_OF_RANGE);
         }
-        drive->steps[i].mode = (int32_t)mode;
-        drive->steps[i].duration_ticks = (int32_t)duration;
-        drive->steps[i].start = (int32_t)rd_be32(segment + 6);
-        drive->steps[i].end = (int32_t)rd_be32(segment + 10);
-        drive->steps[i].stop_on_motion = (int32_t)(flags & 1u);
     }
     return (int32_t)count;
+}
+
+/* An accepted start's segments into the drive's steps. */
+static void store_segments(fcpid_uds_drive_t *drive, const uint8_t *record, uint32_t count)
+{
+    for (uint32_t i = 0; i < count; i++) {
+        const uint8_t *segment = record + i * FCPID_UDS_SEGMENT_SIZE;
+        drive->steps[i].mode = segment[0];
+        drive->steps[i].duration_ticks = (int32_t)rd_be32(segment + 2);
+        drive->steps[i].start = (int32_t)rd_be32(segment + 6);
+        drive->steps[i].end = (int32_t)rd_be32(segment + 10);
+        drive->steps[i].stop_on_motion = segment[1] & 1u;
+    }
 }
 
 static int32_t sequencer_routine(fcpid_uds_t *server, uint32_t routine, uint8_t control,
@@ -857,21 +866,24 @@ static int32_t sequencer_routine(fcpid_uds_t *server, uint32_t routine, uint8_t 
             record += 2;
             length -= 2u;
         }
-        count = parse_segments(drive, record, length);
+        count = check_segments(record, length);
         if (count < 0) {
             return count;
         }
         if (drive->state != FCPID_STATE_OPERATION_ENABLED) {
             return REFUSE(FCPID_NRC_CONDITIONS_NOT_CORRECT);
         }
-        if (routine == FCPID_ROUTINE_ID_SEQUENCER) {
-            fcpid_sequencer_start(seq, drive->steps, count, drive->theta != 0 ? *drive->theta : 0,
-                                  drive->counters.ticks);
-        } else {
+        if (routine == FCPID_ROUTINE_ID_SEQUENCER_AT) {
             uint32_t ahead = (at_tick - drive->sync_tick) & 0xFFFFu;
             if (ahead < 1u || ahead > FCPID_UDS_ARM_HORIZON_TICKS) {
                 return REFUSE(FCPID_NRC_REQUEST_OUT_OF_RANGE); /* already past, or too far */
             }
+        }
+        store_segments(drive, record, (uint32_t)count);
+        if (routine == FCPID_ROUTINE_ID_SEQUENCER) {
+            fcpid_sequencer_start(seq, drive->steps, count, drive->theta != 0 ? *drive->theta : 0,
+                                  drive->counters.ticks);
+        } else {
             fcpid_sequencer_arm(seq, drive->steps, count, at_tick);
         }
         response[4] = (uint8_t)seq->state;
@@ -888,7 +900,7 @@ static int32_t sequencer_routine(fcpid_uds_t *server, uint32_t routine, uint8_t 
     response[4] = (uint8_t)seq->state;
     response[5] = (uint8_t)seq->index;
     response[6] = (uint8_t)seq->step_count;
-    wr_be32(response + 7, (uint32_t)seq->ticks_run);
+    wr_be32(response + 7, seq->ticks_run);
     wr_be32(response + 11, seq->first_tick);
     return 15;
 }

@@ -26,15 +26,21 @@ from tests.keys import ACCESS_SECRET, PROVISIONING
 
 NODE = 1
 PERIOD = 1_000_000
+SEGMENTS = [uds.SegmentSpec(1, 30, 1 << 24, -(1 << 24)), uds.SegmentSpec(2, 20, 1 << 22),
+            uds.SegmentSpec(1, 15, 0, 0, uds.SegmentFlag.STOP_ON_MOTION)]
 
 
 class Pair:
-    """A Python and a C node on copies of one flash, each recording what it sends."""
+    """A Python and a C node on copies of one flash (or both without one), each recording
+    what it sends."""
 
-    def __init__(self, image: ControllerImage, config: DriveConfig) -> None:
+    def __init__(self, image: ControllerImage, config: DriveConfig,
+                 with_flash: bool = True) -> None:
         self.sent_python: list[tuple[int, bytes, int]] = []
         self.sent_c: list[tuple[int, bytes, int]] = []
-        self.flash_python, self.flash_c = Flash(None), Flash(None)
+        self.node = config.node_id
+        self.flash_python = Flash(None) if with_flash else None
+        self.flash_c = Flash(None) if with_flash else None
         self.python = DriveNode(image, replace(config, random_bytes=random.Random(3).randbytes),
                                 lambda i, d, t: self.sent_python.append((i, bytes(d), t)),
                                 flash=self.flash_python)
@@ -56,7 +62,10 @@ class Pair:
 
     def check(self) -> None:
         assert self.sent_c == self.sent_python, _first_difference(self.sent_python, self.sent_c)
-        assert bytes(self.flash_c.data) == bytes(self.flash_python.data)
+        if self.flash_c is not None:
+            assert bytes(self.flash_c.data) == bytes(self.flash_python.data)
+        assert self.c.state == self.python.state
+        assert self.c.counters == self.python.counters
 
 
 def _first_difference(expected: list, got: list) -> str:
@@ -72,7 +81,8 @@ class ServiceTester:
 
     def __init__(self, pair: Pair) -> None:
         self.pair = pair
-        self.request_id = fr.can_id(fr.Function.SERVICE_REQUEST, NODE)
+        self.request_id = fr.can_id(fr.Function.SERVICE_REQUEST, pair.node)
+        self.response_id = fr.can_id(fr.Function.SERVICE_RESPONSE, pair.node)
 
     def request(self, message: bytes, now: int) -> bytes:
         pair = self.pair
@@ -84,7 +94,7 @@ class ServiceTester:
             for sn, at in enumerate(range(6, len(message), 7), start=1):
                 sent = pair.frame(self.request_id, bytes((0x20 | sn & 0x0F,)) + message[at:at + 7],
                                   now)
-        responses = [d for i, d, _ in sent if i == fr.can_id(fr.Function.SERVICE_RESPONSE, NODE)]
+        responses = [d for i, d, _ in sent if i == self.response_id]
         if not responses:
             return b""
         first = responses[-1]
@@ -92,8 +102,7 @@ class ServiceTester:
             return first[1:1 + (first[0] & 0x0F)]
         length = (first[0] & 0x0F) << 8 | first[1]
         rest = pair.frame(self.request_id, b"\x30\x00\x00", now)
-        payload = first[2:] + b"".join(d[1:] for i, d, _ in rest
-                                       if i == fr.can_id(fr.Function.SERVICE_RESPONSE, NODE))
+        payload = first[2:] + b"".join(d[1:] for i, d, _ in rest if i == self.response_id)
         return payload[:length]
 
 
@@ -104,8 +113,9 @@ def _setpoint(controlword: int, mode: int, value: int) -> bytes:
 def run_scenario(pair: Pair, rng: random.Random, periods: int) -> None:
     """A drive's working life in ``periods`` control periods, the events at fixed periods."""
     tester = ServiceTester(pair)
-    sensor_id, setpoint_id = (fr.can_id(fr.Function.SENSOR, NODE),
-                              fr.can_id(fr.Function.SETPOINT, NODE))
+    node = pair.node
+    sensor_id, setpoint_id = (fr.can_id(fr.Function.SENSOR, node),
+                              fr.can_id(fr.Function.SETPOINT, node))
     seed = b""
     events = {
         5: lambda t: pair.frame(setpoint_id, _setpoint(0x06, 1, 0), t),
@@ -117,9 +127,14 @@ def run_scenario(pair: Pair, rng: random.Random, periods: int) -> None:
         80: lambda t: pair.frame(setpoint_id, _setpoint(0x0F, 3, 150_000), t),
         90: lambda t: tester.request(b"\x2e\xfd\x21\x00\x02", t),   # telemetry every 2nd SYNC
         91: lambda t: tester.request(b"\x2e\xfd\x23\x0f", t),       # all four frames
-        100: lambda t: tester.request(b"\x31\x01\x02\x00" + uds.encode_segments([
-            uds.SegmentSpec(1, 30, 1 << 24, -(1 << 24)), uds.SegmentSpec(2, 20, 1 << 22),
-            uds.SegmentSpec(1, 15, 0, 0, uds.SegmentFlag.STOP_ON_MOTION)]), t),
+        100: lambda t: tester.request(b"\x31\x01\x02\x00" + uds.encode_segments(SEGMENTS), t),
+        # refused starts while it runs leave it as it is: a start tick already past, and a
+        # bad segment after a good one
+        104: lambda t: tester.request(b"\x31\x01\x02\x02" + ((pair.python.sync_tick - 3)
+                                                               & 0xFFFF).to_bytes(2, "big")
+                                      + uds.encode_segments([uds.SegmentSpec(3, 9, 5)]), t),
+        106: lambda t: tester.request(b"\x31\x01\x02\x00" + uds.encode_segments(
+            [uds.SegmentSpec(3, 9, 5)]) + bytes(14), t),
         125: lambda t: tester.request(b"\x31\x03\x02\x00", t),
         170: lambda t: tester.request(b"\x22\xfd\x11\xfd\x12\xfd\x04\xfe\x02", t),
         180: lambda t: pair.frame(setpoint_id, _setpoint(0x06, 1, 0), t),
@@ -133,7 +148,7 @@ def run_scenario(pair: Pair, rng: random.Random, periods: int) -> None:
                                       t),
         260: lambda t: pair.frame(0x123, b"\x01\x02", t),
         261: lambda t: pair.frame(setpoint_id, b"\x0f\x00", t),      # a short setpoint
-        262: lambda t: pair.frame(fr.can_id(fr.Function.HEARTBEAT, NODE), b"\x00" * 7, t),
+        262: lambda t: pair.frame(fr.can_id(fr.Function.HEARTBEAT, node), b"\x00" * 7, t),
         263: lambda t: pair.frame(setpoint_id, _setpoint(0x0F, 9, 0), t),   # unknown mode
         264: lambda t: tester.request(b"\x10\x02", t),               # refused: enabled
         280: lambda t: pair.frame(setpoint_id, _setpoint(0x00, 0, 0), t),
@@ -165,27 +180,60 @@ def run_scenario(pair: Pair, rng: random.Random, periods: int) -> None:
     assert seed, "the scenario unlocked the drive"
 
 
+def _image(params: ControllerParams, features: FeatureFlag, axis: int = NODE
+           ) -> ControllerImage:
+    built = build_controller_image(params.with_features(features))
+    return replace(built, header=replace(built.header, axis_id=axis), _encoded=b"")
+
+
 @pytest.fixture(scope="module")
 def images(reference_params: ControllerParams) -> dict[str, ControllerImage]:
-    def image(features: FeatureFlag) -> ControllerImage:
-        built = build_controller_image(reference_params.with_features(features))
-        return replace(built, header=replace(built.header, axis_id=NODE), _encoded=b"")
-
-    return {"fcpid": image(FeatureFlag.fcpid()), "pid": image(FeatureFlag.pid_baseline()),
-            "observer": image(FeatureFlag.fcpid_observer())}
+    return {"fcpid": _image(reference_params, FeatureFlag.fcpid()),
+            "pid": _image(reference_params, FeatureFlag.pid_baseline()),
+            "observer": _image(reference_params, FeatureFlag.fcpid_observer()),
+            "node 3": _image(reference_params, FeatureFlag.fcpid(), axis=3)}
 
 
-@pytest.mark.parametrize("name", ["fcpid", "pid", "observer"])
-def test_the_c_node_sends_what_the_python_node_sends(images: dict, name: str) -> None:
-    config = DriveConfig(node_id=NODE, provisioning=PROVISIONING, encoder_counts_per_rev=1 << 20,
-                         confirm_ticks=150)
-    pair = Pair(images[name], config)
+@pytest.mark.parametrize(("name", "node", "with_flash"), [
+    ("fcpid", NODE, True), ("pid", NODE, True), ("observer", NODE, True),
+    ("node 3", 3, True), ("fcpid", NODE, False)],
+    ids=["fcpid", "pid", "observer", "node-3", "without-flash"])
+def test_the_c_node_sends_what_the_python_node_sends(images: dict, name: str, node: int,
+                                                     with_flash: bool) -> None:
+    config = DriveConfig(node_id=node, provisioning=PROVISIONING,
+                         encoder_counts_per_rev=1 << 20, confirm_ticks=150)
+    pair = Pair(images[name], config, with_flash)
     run_scenario(pair, random.Random(5), 360)
     kinds = {i for i, _, _ in pair.sent_python}
-    assert {fr.can_id(f, NODE) for f in (fr.Function.ACTUATOR, fr.Function.TELEMETRY_A,
+    assert {fr.can_id(f, node) for f in (fr.Function.ACTUATOR, fr.Function.TELEMETRY_A,
                                          fr.Function.TELEMETRY_D, fr.Function.HEARTBEAT,
                                          fr.Function.EMERGENCY,
                                          fr.Function.SERVICE_RESPONSE)} <= kinds
+
+
+def test_a_node_gives_its_board_back_once(images: dict) -> None:
+    config = DriveConfig(node_id=NODE, encoder_counts_per_rev=1 << 20)
+    first = CDriveNode(images["fcpid"], config, lambda *_: None, Flash(None))
+    board = first.board
+    first.close()
+    second = CDriveNode(images["fcpid"], config, lambda *_: None, Flash(None))
+    assert second.board == board
+    del first  # its finaliser ran at close(): the board stays the second node's
+    import gc
+
+    gc.collect()
+    third = CDriveNode(images["fcpid"], config, lambda *_: None, Flash(None))
+    assert third.board != second.board
+
+
+def test_an_image_beyond_the_c_nodes_exact_range_is_refused_with_the_reason(
+        images: dict) -> None:
+    from firmware_sim.drive.boot import NoBootableImage
+
+    tiny = replace(images["fcpid"], header=replace(images["fcpid"].header,
+                                                   speed_fs_urad_s=100), _encoded=b"")
+    with pytest.raises(NoBootableImage, match="64 bits"):
+        CDriveNode(tiny, DriveConfig(node_id=NODE), lambda *_: None, None)
 
 
 def test_a_deployment_through_the_node_reboots_on_trial_and_confirms_as_the_python_node(

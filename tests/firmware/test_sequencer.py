@@ -38,8 +38,8 @@ def test_the_c_sequencer_gives_the_python_sequencers_references(
     python.start(tuple(steps), theta, 0)
     array = (CStep * len(steps))(*[CStep(s.mode, s.duration_ticks, s.start, s.end,
                                          int(s.stop_on_motion)) for s in steps])
-    c = CSequencer(ctypes.cast(array, ctypes.POINTER(CStep)), len(steps), 0, 0, 0,
-                   int(SequencerState.RUNNING), theta)
+    c = CSequencer(steps=ctypes.cast(array, ctypes.POINTER(CStep)), step_count=len(steps),
+                   state=int(SequencerState.RUNNING), pos_ref=theta)
     threshold = min(threshold, (1 << 31) - 1)
     for speed in speeds:
         if python.state != SequencerState.RUNNING:
@@ -60,14 +60,16 @@ def test_the_ramp_truncates_as_the_python_ramp(start: int, end: int, duration: i
 
 @settings(max_examples=400, deadline=None)
 @given(k_q24=st.integers(-(1 << 63), (1 << 63) - 1) | st.integers(-(1 << 40), 1 << 40),
-       deadband=st.integers(0, (1 << 31) - 1), low_pass=st.booleans(),
+       deadband=st.integers(0, (1 << 31) - 1) | st.integers(1 << 31, 1 << 40),
+       low_pass=st.booleans(),
        samples=st.lists(st.tuples(INT32, st.integers(0, 0xFFFF)), min_size=1, max_size=60))
 def test_the_c_base_rate_gives_the_python_estimate(k_q24: int, deadband: int, low_pass: bool,
                                                   samples: list[tuple[int, int]]) -> None:
     python = BaseRateEstimator.__new__(BaseRateEstimator)
     python._k_q24, python._deadband_q31, python.low_pass = k_q24, deadband, low_pass
     python.reset()
-    c = CBaseRate(0, 0, python.filtered_q31, deadband, int(low_pass), k_q24)
+    c = CBaseRate(filtered_q31=python.filtered_q31, low_pass=int(low_pass),
+                  deadband_q31=deadband, k_q24=k_q24)
     for gyro, count in samples:
         assert base_rate_update(c, gyro, count) == python.update(gyro, count)
         assert c.filtered_q31 == python.filtered_q31

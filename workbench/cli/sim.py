@@ -50,7 +50,7 @@ def _network(args: argparse.Namespace) -> Network:
     provisioning = (load_provisioning(args.provision, args.allow_lower_security_counter)
                     if args.provision else None)
     return build_network(platform, args.node or [1], args.image, args.params, args.flash,
-                         provisioning, args.rig_links, note=warn)
+                         provisioning, args.rig_links, note=warn, drive=args.drive)
 
 
 def _rig_links(network: Network) -> tuple[str, ...]:
@@ -97,7 +97,7 @@ def _ports(args: argparse.Namespace, network: Network) -> list[Any]:
 
 def _announce(args: argparse.Namespace, network: Network, runner: SimRunner) -> None:
     """What runs, how it is paced, and each drive's provisioning."""
-    from workbench.simulate import describe_provisioning
+    from workbench.simulate import default_drive, describe_provisioning
 
     nodes = ", ".join(str(n) for n in network.drives)
     if args.realtime:
@@ -106,7 +106,8 @@ def _announce(args: argparse.Namespace, network: Network, runner: SimRunner) -> 
         pacing = "real time (a python-can bus cannot hold the simulation back)"
     else:
         pacing = "virtual time (paced by attached hosts)"
-    out.print(f"platform {args.platform or 'reference'}, drive node(s) {nodes}, {pacing}")
+    out.print(f"platform {args.platform or 'reference'}, drive node(s) {nodes} "
+              f"({args.drive or default_drive()} drive firmware), {pacing}")
     for n, drive in network.drives.items():
         out.print(f"drive {n}: {describe_provisioning(drive.provisioning)}"
                   + (f" (keys from {args.provision})" if drive.provisioning else ""))
@@ -191,6 +192,10 @@ def add_parser(verbs: argparse._SubParsersAction) -> None:
     sim.add_argument("--json", metavar="FILE", type=output_file,
                      help="write run statistics as JSON")
     add_engine_option(sim)
+    sim.add_argument("--drive", choices=("python", "c"), default=None,
+                     help="the drive firmware that runs: python (the reference model, default) "
+                          "or c (firmware/src/, the drive's C, built for this machine; needs "
+                          "the c extra); $FCPID_DRIVE sets the default")
     sim.add_argument("--rig-links", action=argparse.BooleanOptionalAction, default=None,
                      help="each axis's sensor and actuator frames (the emulated plant's, which a "
                           "real drive keeps to itself) on a link of its own, served over "
