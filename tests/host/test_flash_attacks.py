@@ -24,6 +24,8 @@ from protocol.uds import Did, Nrc, Routine, Session
 from tests.workbench import simproc
 from workbench.cli import EXIT_FAILED, EXIT_IMAGE_REFUSED, main
 
+pytestmark = pytest.mark.both_drives  # every test here on the Python and the C drive
+
 
 @contextmanager
 def bus_client(port: int, secret: bytes | None = None) -> Iterator[DriveClient]:

@@ -47,6 +47,8 @@ from workbench.cosim_tuning import ziegler_nichols
 from workbench.embedded import EmbeddedEmulator
 from workbench.platform_truth import axis_truth, friction_truth, presliding_truth
 
+pytestmark = pytest.mark.both_drives  # every test here on the Python and the C drive
+
 DATA = Path(__file__).resolve().parents[1] / "data"
 TOLERANCE = {"f_max": 0.05, "f_k": 0.05, "m_v": 0.05, "omega_s": 0.25}
 

@@ -14,6 +14,8 @@ from protocol.uds import Did
 from tests.workbench import simproc
 from workbench.cli import EXIT_USAGE, main
 
+pytestmark = pytest.mark.both_drives  # every test here on the Python and the C drive
+
 
 def test_tuning_over_the_bus_agrees_with_the_in_process_tuning(tmp_path: Path) -> None:
     """On the embedded emulator (the reference platform), within 10 % of the co-simulation's

@@ -17,6 +17,8 @@ from host.params import ControllerParams
 from tests.workbench import simproc
 from workbench.cli import EXIT_FAILED, main
 
+pytestmark = pytest.mark.both_drives  # every test here on the Python and the C drive
+
 
 def _monitor(port: int, report: Path, log: Path) -> subprocess.Popen:
     """``fcpid monitor`` on drive 1 in a process of its own, until stopped."""

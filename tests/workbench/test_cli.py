@@ -139,6 +139,7 @@ def test_platform_check_refuses_bad_file(tmp_path: Path, capsys) -> None:
     assert "unknown key gyro.bandwith_hz" in capsys.readouterr().err
 
 
+@pytest.mark.both_drives
 def test_sim_standalone_run_reports_json(tmp_path: Path) -> None:
     out = tmp_path / "sim.json"
     platform = Path(__file__).resolve().parents[1] / "data" / "still_platform.toml"
@@ -219,6 +220,7 @@ def test_telemetry_record_refuses_unknown_trace_format(tmp_path: Path, capsys) -
     assert "trace format by suffix" in capsys.readouterr().err
 
 
+@pytest.mark.both_drives
 def test_monitor_reports_state_and_rates(tmp_path: Path, fcpid_image) -> None:
     from firmware_sim.platform.config import reference_platform
     from workbench.embedded import EmbeddedEmulator
@@ -339,6 +341,7 @@ def test_piped_output_is_not_cut_to_80_columns(built: Path) -> None:
     assert "…" not in done.stdout and max(map(len, done.stdout.splitlines())) > 80
 
 
+@pytest.mark.both_drives
 def test_three_axes_fit_the_bus_with_the_plant_frames_on_their_links(tmp_path: Path) -> None:
     out = tmp_path / "three.json"
     platform = Path(__file__).resolve().parents[1] / "data" / "still_platform.toml"

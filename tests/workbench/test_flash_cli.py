@@ -22,6 +22,8 @@ from tests.keys import altered_after_signing, design_offset
 from tests.workbench import simproc
 from workbench.cli import EXIT_FAILED, EXIT_IMAGE_REFUSED, EXIT_USAGE, main
 
+pytestmark = pytest.mark.both_drives  # every test here on the Python and the C drive
+
 
 def read_image(bus: list[str], path: Path) -> dict:
     assert main(["image", "read", *bus, "--json", str(path)]) == 0

@@ -20,6 +20,8 @@ from protocol.uds import SegmentSpec
 from tests.workbench import simproc
 from workbench.simulate import spawned_sim
 
+pytestmark = pytest.mark.both_drives  # every test here on the Python and the C drive
+
 
 @pytest.fixture()
 def sim_process(tmp_path: Path):
