@@ -64,14 +64,13 @@ G4_KEPT_SYMBOLS = ("fcpid_g4_start", "fcpid_g4_boot", "fcpid_g4_boot_result", "f
                    "fcpid_g4_services_start", "fcpid_g4_request", "fcpid_g4_response",
                    "fcpid_g4_services", "fcpid_g4_service_frame", "fcpid_g4_service_poll",
                    "fcpid_g4_tx_data", "fcpid_g4_tx_length", "fcpid_g4_tx_count",
-                   "fcpid_g4_tx_dropped", "fcpid_g4_reset_requested",
-                   "fcpid_sha256", "fcpid_hmac_sha256", "fcpid_ed25519_verify",
-                   "fcpid_uds_handle", "fcpid_uds_poll", "fcpid_isotp_on_frame",
-                   "fcpid_isotp_send", "fcpid_isotp_poll", "fcpid_sequencer_next",
-                   "fcpid_base_rate_update")
-"""The drive's entry points and the parts of it ported so far (the node that will call them
-is not in C yet: kept so that they are built, linked and sized for the part, and tests call
-them by symbol)."""
+                   "fcpid_g4_tx_dropped", "fcpid_g4_tx_id", "fcpid_g4_reset_requested",
+                   "fcpid_g4_node_start", "fcpid_g4_node_frame", "fcpid_g4_node_poll",
+                   "fcpid_g4_node", "fcpid_sha256", "fcpid_hmac_sha256",
+                   "fcpid_ed25519_verify")
+"""The drive's entry points the emulated board calls: the boot, the service path, and the
+node's, as the part's CAN receive and timer interrupts will once their drivers exist; the
+crypto, which tests call by symbol."""
 PLANT_SOURCES = ("sim/fcpid_plant.c", "sim/fcpid_cosim.c", "src/fcpid_sequencer.c")
 """The emulated axis's integration and the co-simulation's period around the tick (not drive
 firmware: the fast engine's emulator side)."""

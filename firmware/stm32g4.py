@@ -345,6 +345,38 @@ class EmulatedG4Board:
                          (now_ns >> 32) & 0xFFFF_FFFF)
         return None if done is None else self._frames_sent()
 
+    def _sent_with_ids(self) -> list[tuple[int, bytes]]:
+        address = self.info.address
+        count = int.from_bytes(self.uc.mem_read(address("fcpid_g4_tx_count"), 4), "little")
+        ids = struct.unpack(f"<{count}I", bytes(self.uc.mem_read(address("fcpid_g4_tx_id"),
+                                                                  4 * count)))
+        return list(zip(ids, [f for f in self._frames_sent()], strict=True))
+
+    def node_start(self) -> int:
+        """Power on the node after :meth:`boot`; fcpid_node_init's status (0: running)."""
+        status = self.call("fcpid_g4_node_start")
+        if status is None:
+            raise EmulationError("the power was cut while the node started")
+        return status
+
+    def node_frame(self, identifier: int, data: bytes, now_ns: int) -> list[tuple[int, bytes]]:
+        """A received frame, as the CAN receive interrupt hands it over; the frames sent."""
+        if len(data) > 8:
+            raise ValueError("a CAN frame carries at most 8 bytes")
+        self.uc.mem_write(SCRATCH_ADDRESS, data)
+        done = self.call("fcpid_g4_node_frame", identifier, SCRATCH_ADDRESS, len(data), 0,
+                         stack=struct.pack("<q", now_ns))
+        if done is None:
+            raise EmulationError("the power was cut in a frame")
+        return self._sent_with_ids()
+
+    def node_poll(self, now_ns: int) -> list[tuple[int, bytes]]:
+        """The timer interrupt at ``now_ns``; the frames sent."""
+        if self.call("fcpid_g4_node_poll", now_ns & 0xFFFF_FFFF,
+                     (now_ns >> 32) & 0xFFFF_FFFF) is None:
+            raise EmulationError("the power was cut in the timer")
+        return self._sent_with_ids()
+
     def sizes(self) -> dict[str, int]:
         """Flash and RAM of the build, in bytes."""
         size = self.info.size

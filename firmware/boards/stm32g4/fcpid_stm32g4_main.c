@@ -3,6 +3,7 @@
  * Reset_Handler's pieces as a reset would: fcpid_g4_start, then fcpid_g4_boot. */
 #include "fcpid_board.h"
 #include "fcpid_boot.h"
+#include "fcpid_node.h"
 #include "fcpid_uds.h"
 
 extern uint32_t __stack_top, __data_start, __data_end, __data_load, __bss_start, __bss_end;
@@ -22,11 +23,25 @@ uint8_t fcpid_g4_tx_data[FCPID_G4_TX_FRAMES][8];
 uint8_t fcpid_g4_tx_length[FCPID_G4_TX_FRAMES];
 uint32_t fcpid_g4_tx_count;
 uint32_t fcpid_g4_tx_dropped;
+uint32_t fcpid_g4_tx_id[FCPID_G4_TX_FRAMES];
 uint32_t fcpid_g4_reset_requested;
+
+/* The node as the part's CAN and timer interrupts will run it (their drivers are not written
+ * yet: the emulator calls these as the interrupts would). */
+fcpid_node_t fcpid_g4_node;
+static const fcpid_node_config_t G4_NODE_CONFIG = {
+    .node_id = 1u, .hardware_id = 1u, .axis_id = 1u, .watchdog_ticks = 10u,
+    .heartbeat_ticks = 100u, .telemetry_divider = FCPID_TELEMETRY_DIVIDER_DEFAULT,
+    .telemetry_mask = FCPID_TELEMETRY_MASK_DEFAULT, .compute_slot_ns = 100000,
+    .confirm_ticks = 1000u, .encoder_counts_per_rev = 1u << 20,
+    .serial_number = "G4-0001", .firmware_version = "fcpid-drive-c 0.1.0"};
 
 static void queue_frame(void *context, const uint8_t *data, uint32_t length)
 {
     (void)context;
+    if (fcpid_g4_tx_count < FCPID_G4_TX_FRAMES) {
+        fcpid_g4_tx_id[fcpid_g4_tx_count] = 0u; /* the service link's: its response id */
+    }
     if (fcpid_g4_tx_count >= FCPID_G4_TX_FRAMES) {
         fcpid_g4_tx_dropped++;
         return;
@@ -126,6 +141,35 @@ uint32_t fcpid_g4_request(const uint8_t *request, uint32_t length, int64_t now_n
 {
     return fcpid_uds_handle(&fcpid_g4_services, request, length, now_ns, fcpid_g4_response);
 }
+
+static void node_transmit(void *context, uint32_t identifier, const uint8_t *data,
+                          uint32_t length, int64_t delay_ns)
+{
+    (void)delay_ns; /* the CAN controller sends at once; the slot is the emulator's matter */
+    if (fcpid_g4_tx_count < FCPID_G4_TX_FRAMES) {
+        uint32_t at = fcpid_g4_tx_count;
+        queue_frame(context, data, length);
+        fcpid_g4_tx_id[at] = identifier;
+    } else {
+        fcpid_g4_tx_dropped++;
+    }
+}
+
+/* Power on the node (after the boot); its status as fcpid_node_init's. */
+int32_t fcpid_g4_node_start(void)
+{
+    return fcpid_node_init(&fcpid_g4_node, &G4_NODE_CONFIG, node_transmit, 0, 0, 0, 0);
+}
+
+/* A received frame (the CAN receive interrupt). */
+void fcpid_g4_node_frame(uint32_t identifier, const uint8_t *data, uint32_t length,
+                         int64_t now_ns)
+{
+    fcpid_node_on_frame(&fcpid_g4_node, identifier, data, length, now_ns);
+}
+
+/* The timer interrupt. */
+void fcpid_g4_node_poll(int64_t now_ns) { fcpid_node_poll(&fcpid_g4_node, now_ns); }
 
 __attribute__((noreturn)) void fcpid_g4_halt(void)
 {
