@@ -206,7 +206,7 @@ SEGMENT_SIZE = Segment.sizeof()
 MAX_SEGMENTS = 255
 """The most segments a sequence holds: the results report their count in a u8."""
 MAX_SEGMENT_TICKS = (1 << 31) - 1
-"""The longest segment, in periods (24 days at 1 kHz): a drive counts ticks in an int32."""
+"""The longest segment, in periods (24 days at 1 kHz): a drive holds its length in an int32."""
 SequencerResults = Struct(
     "state" / Int8ub, "segment" / Int8ub, "segments" / Int8ub, "ticks_run" / Int32ub,
     "first_tick" / Int32ub,
