@@ -21,11 +21,13 @@ from host.image_builder import build_controller_image
 from host.params import ControllerParams
 from protocol import frames as fr
 from protocol import uds
+from protocol.frames import DriveState
 from protocol.image import ControllerImage, FeatureFlag
 from tests.keys import ACCESS_SECRET, PROVISIONING
 
 NODE = 1
 PERIOD = 1_000_000
+FRAMES = 100_000
 SEGMENTS = [uds.SegmentSpec(1, 30, 1 << 24, -(1 << 24)), uds.SegmentSpec(2, 20, 1 << 22),
             uds.SegmentSpec(1, 15, 0, 0, uds.SegmentFlag.STOP_ON_MOTION)]
 
@@ -271,3 +273,40 @@ def test_a_deployment_through_the_node_reboots_on_trial_and_confirms_as_the_pyth
         pair.frame(sensor_id, fr.SENSOR.encode(1000 * k, k, k & 0xFF, 0x03), t + 100_000)
         pair.poll(t + 500_000)
     assert not pair.python.trial  # confirmed, in both (the flash compared every step)
+
+
+def test_hostile_frames_on_every_identifier_get_the_python_nodes_answers(images: dict) -> None:
+    """10⁵ frames of any length on the node's identifiers and others', SYNC and sensor
+    frames among them in and out of turn, setpoints with any controlword and mode, timers at
+    any time: the C node answers as the Python node does, frame for frame."""
+    config = DriveConfig(node_id=NODE, provisioning=PROVISIONING, encoder_counts_per_rev=1 << 20)
+    pair = Pair(images["fcpid"], config)
+    rng = random.Random(2026)
+    states = set()
+    ids = [fr.SYNC_ID, *(fr.can_id(f, NODE) for f in fr.Function), 0x123, 0x7FF, 0]
+    now = 0
+    for n in range(FRAMES):
+        now += rng.choice((1, 1000, 100_000, 1_000_000, 20_000_000))
+        identifier = rng.choice(ids)
+        if identifier == fr.SYNC_ID and rng.random() < 0.8:
+            data = fr.SYNC.encode(n & 0xFFFF)
+        elif identifier == fr.can_id(fr.Function.SENSOR, NODE) and rng.random() < 0.8:
+            data = fr.SENSOR.encode(rng.randrange(-(1 << 31), 1 << 31), rng.randrange(1 << 16),
+                                    (pair.python.sync_tick + rng.choice((0, 0, 1))) & 0xFF,
+                                    rng.randrange(256))
+        elif identifier == fr.can_id(fr.Function.SETPOINT, NODE) and rng.random() < 0.8:
+            data = fr.SETPOINT.encode(rng.choice((0x06, 0x07, 0x0F, 0x80, rng.randrange(1 << 16))),
+                                      rng.randrange(6), 0, rng.randrange(-(1 << 31), 1 << 31))
+        else:
+            data = rng.randbytes(rng.randrange(9))
+        if n % 500 == 0:  # now and then a tester enables the drive (from a fault, too)
+            for controlword in (0x80, 0x00, 0x06, 0x07, 0x0F):
+                pair.frame(fr.can_id(fr.Function.SETPOINT, NODE),
+                           fr.SETPOINT.encode(controlword, 1, 0, 1 << 20), now)
+                states.add(pair.python.state)
+        pair.frame(identifier, data, now)
+        states.add(pair.python.state)
+        if rng.random() < 0.3:
+            pair.poll(now + rng.choice((0, 500_000)))
+    assert pair.python.counters.received >= FRAMES
+    assert states >= {DriveState.OPERATION_ENABLED, DriveState.FAULT}, states
