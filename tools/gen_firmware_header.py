@@ -90,6 +90,17 @@ static inline int32_t fcpid_rd_i32(const uint8_t *p)
     uint32_t u = fcpid_rd_u32(p);
     return u < 0x80000000u ? (int32_t)u : (int32_t)(u - 0x80000000u) - INT32_C(0x7FFFFFFF) - 1;
 }
+/* Little-endian field writers (the drive's records and frames). */
+static inline void fcpid_wr_u16(uint8_t *p, uint32_t v)
+{
+    p[0] = (uint8_t)v;
+    p[1] = (uint8_t)(v >> 8);
+}
+static inline void fcpid_wr_u32(uint8_t *p, uint32_t v)
+{
+    fcpid_wr_u16(p, v);
+    fcpid_wr_u16(p + 2, v >> 16);
+}
 """
 
 

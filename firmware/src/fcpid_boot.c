@@ -25,14 +25,6 @@ static int32_t same_bytes(const uint8_t *a, const uint8_t *b, uint32_t length)
     return 1;
 }
 
-static void wr_u32(uint8_t *p, uint32_t v)
-{
-    p[0] = (uint8_t)v;
-    p[1] = (uint8_t)(v >> 8);
-    p[2] = (uint8_t)(v >> 16);
-    p[3] = (uint8_t)(v >> 24);
-}
-
 static int32_t record_decode(const uint8_t *raw, fcpid_boot_record_t *out)
 {
     uint8_t slot = raw[FCPID_BOOT_RECORD_OFF_ACTIVE_SLOT];
@@ -59,16 +51,16 @@ static int32_t record_decode(const uint8_t *raw, fcpid_boot_record_t *out)
 static void record_encode(const fcpid_boot_record_t *record,
                           uint8_t out[FCPID_BOOT_RECORD_SIZE])
 {
-    wr_u32(out + FCPID_BOOT_RECORD_OFF_MAGIC, FCPID_BOOT_MAGIC);
-    wr_u32(out + FCPID_BOOT_RECORD_OFF_SEQUENCE, record->sequence);
+    fcpid_wr_u32(out + FCPID_BOOT_RECORD_OFF_MAGIC, FCPID_BOOT_MAGIC);
+    fcpid_wr_u32(out + FCPID_BOOT_RECORD_OFF_SEQUENCE, record->sequence);
     out[FCPID_BOOT_RECORD_OFF_ACTIVE_SLOT] = record->active_slot;
     out[FCPID_BOOT_RECORD_OFF_STATE] = record->state;
     out[FCPID_BOOT_RECORD_OFF_TRIAL_BOOTS] = record->trial_boots;
     out[FCPID_BOOT_RECORD_OFF_PREVIOUS_SLOT] = record->previous_slot;
-    wr_u32(out + FCPID_BOOT_RECORD_OFF_SECURITY_FLOOR, record->security_floor);
+    fcpid_wr_u32(out + FCPID_BOOT_RECORD_OFF_SECURITY_FLOOR, record->security_floor);
     copy_bytes(out + FCPID_BOOT_RECORD_OFF_DIGEST_A, record->digests[0], FCPID_SHA256_BYTES);
     copy_bytes(out + FCPID_BOOT_RECORD_OFF_DIGEST_B, record->digests[1], FCPID_SHA256_BYTES);
-    wr_u32(out + FCPID_BOOT_RECORD_OFF_CRC32, fcpid_crc32(out, FCPID_BOOT_RECORD_OFF_CRC32));
+    fcpid_wr_u32(out + FCPID_BOOT_RECORD_OFF_CRC32, fcpid_crc32(out, FCPID_BOOT_RECORD_OFF_CRC32));
 }
 
 int32_t fcpid_boot_record_read(fcpid_boot_record_t *out)

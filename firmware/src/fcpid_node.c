@@ -61,19 +61,7 @@ static int64_t round_half_even(double x)
     return n;
 }
 
-/* ---- little-endian frames -------------------------------------------------------------- */
-
-static void put16(uint8_t *p, uint32_t v)
-{
-    p[0] = (uint8_t)v;
-    p[1] = (uint8_t)(v >> 8);
-}
-
-static void put32(uint8_t *p, uint32_t v)
-{
-    put16(p, v);
-    put16(p + 2, v >> 16);
-}
+/* ---- identifiers --------------------------------------------------------------------- */
 
 static uint32_t id_of(const fcpid_node_t *node, uint32_t function)
 {
@@ -200,7 +188,7 @@ static void heartbeat(fcpid_node_t *node, int64_t delay_ns)
     frame[FCPID_FRAME_HEARTBEAT_OFF_MODE] = (uint8_t)reference_mode(node);
     frame[FCPID_FRAME_HEARTBEAT_OFF_SEQUENCER] = (uint8_t)node->drive.sequencer.state;
     frame[FCPID_FRAME_HEARTBEAT_OFF_ERROR_REGISTER] = node->drive.state == FCPID_STATE_FAULT;
-    put16(frame + FCPID_FRAME_HEARTBEAT_OFF_TELEMETRY_DIVIDER, divider);
+    fcpid_wr_u16(frame + FCPID_FRAME_HEARTBEAT_OFF_TELEMETRY_DIVIDER, divider);
     frame[FCPID_FRAME_HEARTBEAT_OFF_TELEMETRY_FRAMES] = node->drive.telemetry_mask;
     node->transmit(node->context, id_of(node, FCPID_FUNCTION_HEARTBEAT), frame, sizeof frame,
                    delay_ns);
@@ -240,9 +228,9 @@ static void fault(fcpid_node_t *node, uint32_t code)
     c->fault_codes[c->fault_count] = code;
     c->fault_ticks[c->fault_count] = c->ticks;
     c->fault_count++;
-    put16(emergency + FCPID_FRAME_EMERGENCY_OFF_ERROR_CODE, code);
+    fcpid_wr_u16(emergency + FCPID_FRAME_EMERGENCY_OFF_ERROR_CODE, code);
     emergency[FCPID_FRAME_EMERGENCY_OFF_ERROR_REGISTER] = 1u;
-    put32(emergency + FCPID_FRAME_EMERGENCY_OFF_TICK, c->ticks);
+    fcpid_wr_u32(emergency + FCPID_FRAME_EMERGENCY_OFF_TICK, c->ticks);
     node->transmit(node->context, id_of(node, FCPID_FUNCTION_EMERGENCY), emergency,
                    sizeof emergency, 0);
     actuator[FCPID_FRAME_ACTUATOR_OFF_SYNC_TICK] = (uint8_t)node->drive.sync_tick;
@@ -486,24 +474,24 @@ static void send_telemetry(fcpid_node_t *node, uint32_t tick, int32_t gyro_q31, 
     uint32_t mask = node->drive.telemetry_mask, t16 = tick & 0xFFFFu;
     uint8_t f[8];
     if (mask & 0x01u) {
-        put16(f, t16);
-        put32(f + 2, (uint32_t)q31_to_speed(node, ctl->r_q31));
-        put16(f + 6, (uint16_t)q31_to_term(node, (int64_t)ctl->ff_q15 * 65536 + ctl->obs_q31));
+        fcpid_wr_u16(f, t16);
+        fcpid_wr_u32(f + 2, (uint32_t)q31_to_speed(node, ctl->r_q31));
+        fcpid_wr_u16(f + 6, (uint16_t)q31_to_term(node, (int64_t)ctl->ff_q15 * 65536 + ctl->obs_q31));
         node->transmit(node->context, id_of(node, FCPID_FUNCTION_TELEMETRY_A), f,
                        FCPID_FRAME_TELEMETRY_A_LENGTH, slot);
     }
     if (mask & 0x02u) {
-        put16(f, t16);
-        put32(f + 2, (uint32_t)q31_to_speed(node, gyro_q31));
-        put16(f + 6, (uint16_t)q15_to_term(node, cmd));
+        fcpid_wr_u16(f, t16);
+        fcpid_wr_u32(f + 2, (uint32_t)q31_to_speed(node, gyro_q31));
+        fcpid_wr_u16(f + 6, (uint16_t)q15_to_term(node, cmd));
         node->transmit(node->context, id_of(node, FCPID_FUNCTION_TELEMETRY_B), f,
                        FCPID_FRAME_TELEMETRY_B_LENGTH, slot);
     }
     if (mask & 0x04u) {
-        put16(f, t16);
-        put16(f + 2, (uint16_t)q31_to_term(node, ctl->u_p_q31));
-        put16(f + 4, (uint16_t)q31_to_term(node, ctl->u_i_q31));
-        put16(f + 6, (uint16_t)q31_to_term(node, ctl->u_d_q31));
+        fcpid_wr_u16(f, t16);
+        fcpid_wr_u16(f + 2, (uint16_t)q31_to_term(node, ctl->u_p_q31));
+        fcpid_wr_u16(f + 4, (uint16_t)q31_to_term(node, ctl->u_i_q31));
+        fcpid_wr_u16(f + 6, (uint16_t)q31_to_term(node, ctl->u_d_q31));
         node->transmit(node->context, id_of(node, FCPID_FUNCTION_TELEMETRY_C), f,
                        FCPID_FRAME_TELEMETRY_C_LENGTH, slot);
     }
@@ -514,11 +502,11 @@ static void send_telemetry(fcpid_node_t *node, uint32_t tick, int32_t gyro_q31, 
                          | (uint32_t)(node->drive.sequencer.state
                                       == (int32_t)FCPID_SEQUENCER_RUNNING) << 2
                          | (uint32_t)mode << 4;
-        put16(f, t16);
-        put16(f + 2, (uint16_t)q31_to_term(node, ctl->u_g_q31));
+        fcpid_wr_u16(f, t16);
+        fcpid_wr_u16(f + 2, (uint16_t)q31_to_term(node, ctl->u_g_q31));
         f[4] = node->drive.state;
         f[5] = (uint8_t)flags;
-        put16(f + 6, encoder);
+        fcpid_wr_u16(f + 6, encoder);
         node->transmit(node->context, id_of(node, FCPID_FUNCTION_TELEMETRY_D), f,
                        FCPID_FRAME_TELEMETRY_D_LENGTH, slot);
     }
@@ -567,7 +555,7 @@ static void control_tick(fcpid_node_t *node, int32_t gyro_q31, uint32_t encoder,
     cmd = fcpid_tick(&node->controller, gyro_q31, mode, ref, pos_ref, base_rate);
     enabled = d->state == FCPID_STATE_OPERATION_ENABLED;
     d->counters.ticks = tick + 1u;
-    put32(actuator + FCPID_FRAME_ACTUATOR_OFF_TORQUE,
+    fcpid_wr_u32(actuator + FCPID_FRAME_ACTUATOR_OFF_TORQUE,
           enabled ? (uint32_t)(int32_t)q15_to_unm(node, cmd) : 0u);
     actuator[FCPID_FRAME_ACTUATOR_OFF_SYNC_TICK] = (uint8_t)d->sync_tick;
     actuator[FCPID_FRAME_ACTUATOR_OFF_ENABLED] = enabled;

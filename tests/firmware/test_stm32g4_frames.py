@@ -21,6 +21,7 @@ from protocol import uds
 from protocol.frames import DriveState
 from protocol.image import HEADER_SIZE
 from protocol.isotp import IsoTpEndpoint
+from tests.firmware.test_isotp_link import _segments
 from tests.firmware.test_uds_server import (
     IDENTITY,
     PythonDrive,
@@ -75,13 +76,6 @@ class PythonServiceLink:
 
 def _single(payload: bytes) -> bytes:
     return bytes((len(payload),)) + payload
-
-
-def _segments(message: bytes) -> list[bytes]:
-    frames = [bytes([0x10 | len(message) >> 8, len(message) & 0xFF]) + message[:6]]
-    for sn, at in enumerate(range(6, len(message), 7), start=1):
-        frames.append(bytes([0x20 | sn & 0x0F]) + message[at:at + 7])
-    return frames
 
 
 def _response(frames: list[bytes]) -> bytes | None:
